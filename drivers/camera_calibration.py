@@ -1,0 +1,213 @@
+"""Camera intrinsics files: read and write ``drivers.interfaces.CameraIntrinsics``.
+
+Formats, chosen by the file's extension:
+
+- ``.yaml`` / ``.yml`` / ``.xml``: OpenCV ``cv2.FileStorage`` with ``camera_matrix`` (3x3),
+  ``distortion_coefficients`` (1xN or Nx1, N = 4, 5 or 8), ``image_width``, ``image_height``, as
+  written by OpenCV's calibration sample. The ROS ``camera_info`` YAML layout (the same keys, with the
+  matrices as ``{rows, cols, data}`` maps) is read too.
+- ``.toml`` / ``.json``: a plain table ``fx, fy, cx, cy, width, height, distortion = [...]``, at the
+  top level or under ``[camera]``.
+
+Errors are ``CalibrationError`` (a ``ValueError``) naming the file and the missing or bad key.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.interfaces import CameraIntrinsics
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+OPENCV_SUFFIXES = (".yaml", ".yml", ".xml")
+PLAIN_SUFFIXES = (".toml", ".json")
+
+
+class CalibrationError(ValueError):
+    """A camera calibration file is missing, unreadable or lacks a key."""
+
+
+def _fmt(path: Path, fmt: str | None) -> str:
+    suffix = (fmt or path.suffix).lower()
+    if not suffix.startswith("."):
+        suffix = "." + suffix
+    if suffix in OPENCV_SUFFIXES:
+        return "opencv"
+    if suffix in PLAIN_SUFFIXES:
+        return suffix[1:]
+    raise CalibrationError(f"{path}: unknown calibration format {suffix!r} "
+                           f"(use one of {', '.join(OPENCV_SUFFIXES + PLAIN_SUFFIXES)})")
+
+
+def load_intrinsics(path: str | os.PathLike, fmt: str | None = None) -> CameraIntrinsics:
+    """Read intrinsics from ``path`` (format from the extension, or ``fmt``: yaml, xml, toml, json)."""
+    path = Path(path)
+    kind = _fmt(path, fmt)
+    if not path.is_file():
+        raise CalibrationError(f"{path}: calibration file not found")
+    if kind == "opencv":
+        return _load_opencv(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+        data = tomllib.loads(text) if kind == "toml" else json.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CalibrationError(f"{path}: not valid {kind.upper()}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise CalibrationError(f"{path}: expected a table of fx, fy, cx, cy, width, height")
+    return _from_plain(path, data)
+
+
+def save_intrinsics(path: str | os.PathLike, intrinsics: CameraIntrinsics, fmt: str | None = None) -> Path:
+    """Write ``intrinsics`` to ``path`` in the format given by its extension (or ``fmt``)."""
+    path = Path(path)
+    kind = _fmt(path, fmt)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if kind == "opencv":
+        import cv2
+
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE | (
+            cv2.FILE_STORAGE_FORMAT_XML if path.suffix.lower() == ".xml" or fmt == "xml"
+            else cv2.FILE_STORAGE_FORMAT_YAML))
+        if not fs.isOpened():
+            raise CalibrationError(f"{path}: cannot open for writing")
+        fs.write("image_width", int(intrinsics.width))
+        fs.write("image_height", int(intrinsics.height))
+        fs.write("camera_matrix", intrinsics.K)
+        fs.write("distortion_coefficients", np.asarray(intrinsics.distortion, float).reshape(1, -1))
+        fs.release()
+        return path
+    table = {"fx": intrinsics.fx, "fy": intrinsics.fy, "cx": intrinsics.cx, "cy": intrinsics.cy,
+             "width": intrinsics.width, "height": intrinsics.height,
+             "distortion": list(intrinsics.distortion)}
+    if kind == "json":
+        path.write_text(json.dumps({"camera": table}, indent=2) + "\n", encoding="utf-8")
+    else:
+        lines = ["# camera intrinsics (pixels); distortion = OpenCV k1, k2, p1, p2[, k3[, k4, k5, k6]]",
+                 "[camera]"]
+        for k in ("fx", "fy", "cx", "cy"):
+            lines.append(f"{k} = {float(table[k])!r}")
+        lines += [f"width = {int(table['width'])}", f"height = {int(table['height'])}",
+                  "distortion = [" + ", ".join(repr(float(c)) for c in table["distortion"]) + "]"]
+        path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+# --- plain TOML / JSON --------------------------------------------------------------
+
+
+def _from_plain(path: Path, data: dict[str, Any]) -> CameraIntrinsics:
+    if "camera" in data and isinstance(data["camera"], dict):
+        data = data["camera"]
+
+    def num(key: str, integer: bool = False):
+        if key not in data:
+            raise CalibrationError(f"{path}: missing key {key!r}")
+        v = data[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise CalibrationError(f"{path}: key {key!r} must be a number, got {v!r}")
+        if integer:
+            if float(v) != int(v):
+                raise CalibrationError(f"{path}: key {key!r} must be an integer, got {v!r}")
+            return int(v)
+        if not math.isfinite(v):
+            raise CalibrationError(f"{path}: key {key!r} is not finite: {v!r}")
+        return float(v)
+
+    dist = data.get("distortion", [0.0] * 5)
+    if not isinstance(dist, list) or not all(isinstance(c, (int, float)) and not isinstance(c, bool)
+                                            for c in dist):
+        raise CalibrationError(f"{path}: key 'distortion' must be a list of numbers, got {dist!r}")
+    return _build(path, num("fx"), num("fy"), num("cx"), num("cy"), num("width", True),
+                  num("height", True), [float(c) for c in dist])
+
+
+def _build(path: Path, fx, fy, cx, cy, width, height, dist) -> CameraIntrinsics:
+    if len(dist) > 8 and not any(dist[8:]):
+        dist = dist[:8]  # trailing zero thin-prism / tilt terms carry no information
+    if len(dist) == 8 and not any(dist[5:]):
+        dist = dist[:5]
+    try:
+        return CameraIntrinsics(fx, fy, cx, cy, int(width), int(height), tuple(float(c) for c in dist))
+    except ValueError as exc:
+        raise CalibrationError(f"{path}: {exc}") from exc
+
+
+# --- OpenCV FileStorage ---------------------------------------------------------------
+
+
+def _load_opencv(path: Path) -> CameraIntrinsics:
+    import cv2
+
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as exc:  # the constructor may wrap cv2.error in a SystemError
+        cause = exc.__cause__ or exc
+        msg = getattr(cause, "err", None) or str(cause).strip().splitlines()[-1]
+        raise CalibrationError(f"{path}: not a valid OpenCV YAML/XML file: {msg}") from exc
+    if not fs.isOpened():
+        raise CalibrationError(f"{path}: cannot be read by cv2.FileStorage")
+    try:
+        K = _matrix(fs, path, "camera_matrix")
+        if K.shape != (3, 3):
+            raise CalibrationError(f"{path}: key 'camera_matrix' must be 3x3, got {K.shape[0]}x{K.shape[1]}")
+        if not np.all(np.isfinite(K)) or K[2, 2] == 0:
+            raise CalibrationError(f"{path}: key 'camera_matrix' is not a valid camera matrix: {K.tolist()}")
+        K = K / K[2, 2]
+        d_node = fs.getNode("distortion_coefficients")
+        dist = [0.0] * 5 if d_node.empty() else _matrix(fs, path, "distortion_coefficients").ravel().tolist()
+        if len(dist) not in (4, 5, 8, 12, 14):
+            raise CalibrationError(f"{path}: key 'distortion_coefficients' needs 4, 5 or 8 values, got {len(dist)}")
+        if len(dist) > 8 and any(dist[8:]):
+            raise CalibrationError(f"{path}: key 'distortion_coefficients': thin-prism/tilt terms "
+                                   "(values 9..14) are not supported")
+        width = _integer(fs, path, "image_width")
+        height = _integer(fs, path, "image_height")
+    finally:
+        fs.release()
+    return _build(path, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), width, height, dist)
+
+
+def _matrix(fs, path: Path, key: str) -> np.ndarray:
+    node = fs.getNode(key)
+    if node.empty():
+        raise CalibrationError(f"{path}: missing key {key!r}")
+    if node.isMap():  # ROS camera_info layout: {rows, cols, data: [...]}
+        rows, cols, data = node.getNode("rows"), node.getNode("cols"), node.getNode("data")
+        if data.empty() or not data.isSeq():
+            raise CalibrationError(f"{path}: key {key!r} is a map without a 'data' list")
+        vals = [data.at(i).real() for i in range(data.size())]
+        r = int(rows.real()) if not rows.empty() else 1
+        c = int(cols.real()) if not cols.empty() else len(vals) // max(r, 1)
+        if r * c != len(vals):
+            raise CalibrationError(f"{path}: key {key!r}: rows*cols = {r}x{c} but {len(vals)} values")
+        return np.asarray(vals, float).reshape(r, c)
+    if node.isSeq():
+        vals = [node.at(i).real() for i in range(node.size())]
+        arr = np.asarray(vals, float)
+        return arr.reshape(3, 3) if key == "camera_matrix" and arr.size == 9 else arr.reshape(1, -1)
+    m = node.mat()
+    if m is None:
+        raise CalibrationError(f"{path}: key {key!r} is not a matrix")
+    return np.asarray(m, float).reshape(m.shape[0], -1)
+
+
+def _integer(fs, path: Path, key: str) -> int:
+    node = fs.getNode(key)
+    if node.empty():
+        raise CalibrationError(f"{path}: missing key {key!r}")
+    if not (node.isInt() or node.isReal()):
+        raise CalibrationError(f"{path}: key {key!r} must be an integer")
+    v = node.real()
+    if not math.isfinite(v) or v != int(v) or v <= 0:
+        raise CalibrationError(f"{path}: key {key!r} must be a positive integer, got {v!r}")
+    return int(v)
