@@ -1,0 +1,417 @@
+"""Camera displacement between the current and the desired image (seed 000, sections 3-4).
+
+    estimate_displacement(p, p_star, K, method="hl", previous=None) -> Displacement
+
+Convention: X = R X* + t (current frame F, desired F*), p ~ G p*, H = K^-1 G K = R + t n*^T / d*.
+
+* ``"hl"``  -- the paper's algorithm: homography of the virtual plane through the three reference
+  points that maximise the triangle area in both images (section 4.2), decomposed into
+  (R, t/d*, n*) (section 4.3). ``t`` is t/d*.
+* ``"vp"``  -- the virtual parallax algorithm of Boufama & Mohr (section 3.2.2, 4 reference points,
+  6 unknowns); the homography is taken from it and decomposed the same way. ``t`` is t/d*.
+* ``"el"``  -- normalised eight-point fundamental matrix (Hartley 1997), E = K^T F K (18), then
+  R and the direction of t (Tsai-Huang via OpenCV's recoverPose, which also picks the solution
+  with the points in front of both cameras). ``t`` is a unit vector.
+
+Disambiguation (section 4.3): without ``previous``, the decomposition's two physical solutions are
+told apart with a second reference plane (the common solution wins) and the visibility of the
+points; with ``previous`` (the last Displacement of the servo loop), its reference points are kept
+and the solution nearest to it is chosen, so the loop never jumps between solutions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from servo import virtual_parallax as vpx
+from servo.geometry import homogeneous, rotation_angle, skew
+
+METHODS = ("hl", "vp", "el")
+MIN_POINTS = 8
+# A triple whose triangle "quality" 4 sqrt(3) area / (a^2 + b^2 + c^2) (1 = equilateral, 0 = collinear)
+# is below this in either image is treated as collinear.
+COLLINEAR_QUALITY = 1e-3
+_I3 = np.eye(3)
+# Two candidate solutions whose (rotation + translation direction) disagreement with the second
+# reference plane differ by less than this (radians) are treated as indistinguishable.
+AMBIGUITY_RAD = 0.05
+
+
+class EstimationError(ValueError):
+    """The input cannot give a displacement; the message names the problem."""
+
+
+@dataclass
+class Displacement:
+    """Estimated displacement from the desired camera F* to the current camera F (X = R X* + t).
+
+    R: (3, 3). t: (3,) -- t/d* for hl and vp, a unit vector for el (zero if undetermined).
+    n: (3,) normal of the virtual plane in F* (hl, vp) or None (el).
+    rho: (n_points,) Z_i / Z*_i for every point (eq. 34, see :meth:`rho`).
+    r: d / d* = det(H) (eq. 35) for hl / vp, None for el.
+    H: the normalised homography (hl, vp), None for el.
+    candidates: every (R, t, n) solution before disambiguation.
+    reference: indices of the 3 reference points defining the virtual plane (hl, vp), None for el.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    n: np.ndarray | None
+    method: str
+    candidates: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]
+    reference: np.ndarray | None
+    rho_all: np.ndarray
+    r: float | None = None
+    H: np.ndarray | None = None
+    info: dict = field(default_factory=dict)
+
+    def rho(self, i: int | None = None):
+        """Z_i / Z*_i of point i (all points if i is None)."""
+        return self.rho_all if i is None else float(self.rho_all[i])
+
+    @property
+    def thetau(self) -> np.ndarray:
+        from servo.geometry import thetau_from_rotation
+
+        return thetau_from_rotation(self.R)
+
+
+# --- input checks ---------------------------------------------------------------------------
+
+
+def _check_inputs(p, p_star, K, method):
+    if method not in METHODS:
+        raise EstimationError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    p = np.asarray(p, dtype=float)
+    p_star = np.asarray(p_star, dtype=float)
+    K = np.asarray(K, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise EstimationError(f"p must be an (n, 2) array of pixel coordinates, got shape {p.shape}")
+    if p_star.shape != p.shape:
+        raise EstimationError(f"p and p_star must have the same shape, got {p.shape} and {p_star.shape}")
+    if p.shape[0] < MIN_POINTS:
+        raise EstimationError(f"need at least {MIN_POINTS} matched points, got {p.shape[0]}")
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(p_star))):
+        bad = np.flatnonzero(~(np.isfinite(p).all(1) & np.isfinite(p_star).all(1)))
+        raise EstimationError(f"non-finite point coordinates at indices {bad.tolist()}")
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise EstimationError(f"K must be a finite (3, 3) matrix, got shape {K.shape}")
+    # K is upper triangular for a camera: singular iff a diagonal entry (fx, fy, 1) vanishes
+    scale = max(1.0, float(np.abs(K).max()))
+    if abs(np.linalg.det(K)) < 1e-9 * scale ** 3 or min(abs(K[0, 0]), abs(K[1, 1]), abs(K[2, 2])) < 1e-9 * scale:
+        raise EstimationError(f"K is singular (fx={K[0, 0]}, fy={K[1, 1]}, K[2,2]={K[2, 2]})")
+    return p, p_star, K
+
+
+# --- reference points --------------------------------------------------------------------------
+
+
+def _triangle_quality(p: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """4 sqrt(3) area / (a^2 + b^2 + c^2) of each triangle: 1 equilateral, 0 collinear."""
+    a, b, c = p[idx[:, 0]], p[idx[:, 1]], p[idx[:, 2]]
+    ab, ac, bc = b - a, c - a, c - b
+    area = 0.5 * np.abs(ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0])
+    sides = (ab ** 2).sum(1) + (ac ** 2).sum(1) + (bc ** 2).sum(1)
+    return 4.0 * np.sqrt(3.0) * area / np.maximum(sides, 1e-300)
+
+
+def _double_areas(p: np.ndarray, i: np.ndarray, k: np.ndarray, l: np.ndarray) -> np.ndarray:
+    x, y = p[:, 0], p[:, 1]
+    return np.abs(x[i] * (y[k] - y[l]) + x[k] * (y[l] - y[i]) + x[l] * (y[i] - y[k]))
+
+
+def reference_scores(p: np.ndarray, p_star: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every triple and its score: the paper's criterion, the area of the triangle in both images
+    (the smaller of the two areas is maximised). Vectorised over all (n choose 3) triples."""
+    idx = vpx.triples(p.shape[0])
+    i, k, l = idx.T
+    return idx, 0.5 * np.minimum(_double_areas(p, i, k, l), _double_areas(p_star, i, k, l))
+
+
+def _best_triple(p, p_star, idx, score, allowed=None) -> np.ndarray | None:
+    """Highest-scoring allowed triple that is not (nearly) collinear in either image."""
+    score = score if allowed is None else np.where(allowed, score, -1.0)
+    top = np.argsort(-score, kind="stable")
+    for chunk in (top[:16], top[16:]):
+        chunk = chunk[score[chunk] > 0]
+        if chunk.size == 0:
+            continue
+        ok = np.minimum(_triangle_quality(p, idx[chunk]), _triangle_quality(p_star, idx[chunk])) >= COLLINEAR_QUALITY
+        if ok.any():
+            return idx[chunk[np.argmax(ok)]]
+    return None
+
+
+def choose_reference(p: np.ndarray, p_star: np.ndarray, scores=None) -> np.ndarray:
+    """The 3 reference points of the virtual plane (section 4.2)."""
+    idx, score = scores if scores is not None else reference_scores(p, p_star)
+    best = _best_triple(p, p_star, idx, score)
+    if best is None:
+        raise EstimationError("all candidate reference triples are (nearly) collinear in one of the images")
+    return best
+
+
+def second_reference(p, p_star, first, scores=None) -> np.ndarray | None:
+    """Best triple for the second reference plane: disjoint from the first if possible."""
+    idx, score = scores if scores is not None else reference_scores(p, p_star)
+    used = np.zeros(p.shape[0], dtype=np.int8)
+    used[first] = 1
+    shared = used[idx[:, 0]] + used[idx[:, 1]] + used[idx[:, 2]]
+    for max_shared in (0, 1, 2):
+        best = _best_triple(p, p_star, idx, score, shared <= max_shared)
+        if best is not None:
+            return best
+    return None
+
+
+def _fourth_point(p, p_star, ref) -> int:
+    """VP's 4th basis point: no three of the four collinear, best worst-case triangle."""
+    others = np.setdiff1d(np.arange(p.shape[0]), ref)
+    best, best_score = None, -1.0
+    for j in others:
+        quads = np.array([[ref[0], ref[1], j], [ref[0], ref[2], j], [ref[1], ref[2], j]])
+        i, k, l = quads.T
+        a = np.minimum(_double_areas(p, i, k, l), _double_areas(p_star, i, k, l))
+        q = np.minimum(_triangle_quality(p, quads), _triangle_quality(p_star, quads))
+        s = float(np.min(a)) if np.min(q) >= COLLINEAR_QUALITY else -1.0
+        if s > best_score:
+            best, best_score = j, s
+    if best is None or best_score < 0:
+        raise EstimationError("VP needs 4 reference points with no three collinear; none found")
+    return int(best)
+
+
+# --- homography -> (R, t/d*, n*) ----------------------------------------------------------------
+
+
+def normalise_homography(H: np.ndarray, m: np.ndarray, m_star: np.ndarray) -> np.ndarray:
+    """Scale H so that its middle singular value is 1 (H = R + t n^T has sigma_2 = 1) and its sign
+    so that the reference points are in front of both cameras (Z m = Z* H m*, Z, Z* > 0)."""
+    s = np.linalg.svd(H, compute_uv=False)
+    H = H / s[1]
+    if np.sum(m * (m_star @ H.T)) < 0:
+        H = -H
+    return H
+
+
+def decompose_homography(H: np.ndarray, m_ref: np.ndarray, m_ref_star: np.ndarray):
+    """Physical solutions (R, t/d*, n*) of H = R + t n*^T / d* (Faugeras-Lustman, via OpenCV).
+
+    Keeps the solutions for which the reference points (on the plane) lie in front of both cameras:
+    n*^T m* > 0 (d* > 0) and (R n*)^T m > 0 (d > 0)."""
+    _, Rs, ts, ns = cv2.decomposeHomographyMat(H, _I3)
+    Rs, ts, ns = np.asarray(Rs), np.asarray(ts)[:, :, 0], np.asarray(ns)[:, :, 0]
+    front_star = (m_ref_star @ ns.T > 0).all(0)  # n*^T m* > 0 for each solution
+    front = (np.einsum("ij,sjk,sk->si", m_ref, Rs, ns) > 0).all(1)  # (R n*)^T m > 0
+    keep = np.flatnonzero(front_star & front)
+    if keep.size == 0:  # numerical edge (e.g. n nearly parallel to the image plane): keep them all
+        keep = np.arange(len(Rs))
+    return [(Rs[i], ts[i], ns[i]) for i in keep]
+
+
+def rho_from_homography(H, R, t, n, m, m_star, on_plane=None) -> np.ndarray:
+    """Z_i / Z*_i for every point.
+
+    Eq. (34) has two cases: points on pi, and points off pi with rho = |[t]x R m*| / |[t]x m|, which
+    is 0/0 when t -> 0, i.e. at convergence. We use one relation valid for all points instead:
+    X = R X* + t and H = R + t n*^T/d* give, with beta = d*/Z* - n*^T m* (zero on the plane),
+
+        rho m = H m* + beta t                                      (virtual parallax)
+
+    solved in least squares for (rho, beta); with t -> 0 it tends to rho = (H m*)_z / m_z, the
+    correct limit. On the plane (beta = 0) it reduces to the first case of (34).
+    """
+    Hm = m_star @ H.T  # (n, 3)
+    tt = float(t @ t)
+    # normal equations of min |rho m - beta t - Hm|^2 over (rho, beta), with a tiny ridge on beta
+    a11 = np.einsum("ij,ij->i", m, m)
+    a12 = -(m @ t)
+    a22 = tt + 1e-12
+    b1 = np.einsum("ij,ij->i", m, Hm)
+    b2 = -(Hm @ t)
+    det = a11 * a22 - a12 * a12
+    rho = (b1 * a22 - a12 * b2) / det
+    if on_plane is not None:
+        # exact case of (34) for points of pi: Z = d / (n^T m), Z* = d* / (n*^T m*), d/d* = det(H)
+        r = float(np.linalg.det(H))
+        nc = R @ n
+        rho[on_plane] = r * (m_star[on_plane] @ n) / (m[on_plane] @ nc)
+    return rho
+
+
+def rho_eq34_off_plane(R, t, m, m_star) -> np.ndarray:
+    """Second case of eq. (34) as printed: |[t]x R m*| / |[t]x m| (undefined when t = 0)."""
+    S = skew(t)
+    return np.linalg.norm(m_star @ (S @ R).T, axis=1) / np.linalg.norm(m @ S.T, axis=1)
+
+
+# --- disambiguation ------------------------------------------------------------------------
+
+
+def _solution_distance(a, b) -> float:
+    """Distance between two (R, t, n) solutions: rotation angle + |t - t'| + |n - n'|."""
+    d = rotation_angle(a[0] @ b[0].T) + np.linalg.norm(a[1] - b[1])
+    if a[2] is not None and b[2] is not None:
+        d += np.linalg.norm(a[2] - b[2])
+    return float(d)
+
+
+def _motion_distance(a, b) -> float:
+    """Plane-independent distance: rotation angle + angle between translation directions."""
+    d = rotation_angle(a[0] @ b[0].T)
+    na, nb = np.linalg.norm(a[1]), np.linalg.norm(b[1])
+    if na > 1e-9 and nb > 1e-9:
+        d += float(np.arccos(np.clip(a[1] @ b[1] / (na * nb), -1, 1)))
+    return d
+
+
+def _visibility_violations(sol, H, m, m_star) -> int:
+    R, t, n = sol
+    rho = rho_from_homography(H, R, t, n, m, m_star)
+    return int(np.sum(rho <= 0))
+
+
+# --- the estimators --------------------------------------------------------------------------------
+
+
+def _collineation(method, p_h, ps_h, ref, info):
+    if method == "hl":
+        g, hl_info = vpx.hl_diagonal_collineation(p_h, ps_h, ref)
+        info.update(degenerate=hl_info["degenerate"], triples=hl_info["triples"])
+        M, Ms = p_h[ref].T, ps_h[ref].T
+    else:
+        ref4 = np.append(ref, _fourth_point(p_h[:, :2], ps_h[:, :2], ref))
+        info["fourth"] = int(ref4[3])
+        g, e, M, Ms = vpx.vp_diagonal_collineation(p_h, ps_h, ref4)
+        info["epipole_projective"] = e
+    if not np.all(np.isfinite(g)) or np.min(np.abs(g)) < 1e-12 * np.max(np.abs(g)):
+        raise EstimationError(f"{method}: collineation is singular (diag g = {g}); points too degenerate")
+    return M @ np.diag(g) @ np.linalg.inv(Ms)  # G = M diag(g) M*^-1  (15)
+
+
+def _homography_for(method, p, p_star, K, ref, info):
+    p_h, ps_h = homogeneous(p), homogeneous(p_star)
+    G = _collineation(method, p_h, ps_h, ref, info)
+    Kinv = np.linalg.inv(K)
+    m, ms = p_h @ Kinv.T, ps_h @ Kinv.T
+    H = normalise_homography(Kinv @ G @ K, m[ref], ms[ref])  # (32)
+    return H, m, ms
+
+
+def _estimate_plane_method(method, p, p_star, K, previous, normal_prior):
+    reuse = previous is not None and previous.reference is not None and previous.method == method \
+        and np.max(previous.reference) < p.shape[0]
+    scores = None if reuse else reference_scores(p, p_star)
+    ref = np.asarray(previous.reference) if reuse else choose_reference(p, p_star, scores)
+    info = {}
+    H, m, ms = _homography_for(method, p, p_star, K, ref, info)
+    cands = decompose_homography(H, m[ref], ms[ref])
+
+    if previous is not None and reuse:
+        prev = (previous.R, previous.t, previous.n)
+        best = min(cands, key=lambda c: _solution_distance(c, prev))
+        info["disambiguation"] = "previous"
+    elif len(cands) == 1:
+        best = cands[0]
+        info["disambiguation"] = "unique"
+    else:
+        # second reference plane: the true (R, t direction) is common to both decompositions
+        viol = [_visibility_violations(c, H, m, ms) for c in cands]
+        ref2 = second_reference(p, p_star, ref, scores)
+        scores = [0.0] * len(cands)
+        if ref2 is not None:
+            try:
+                H2, _, _ = _homography_for(method, p, p_star, K, ref2, {})
+                c2 = decompose_homography(H2, m[ref2], ms[ref2])
+                scores = [min(_motion_distance(c, d) for d in c2) for c in cands]
+                info["second_reference"] = ref2
+            except (EstimationError, np.linalg.LinAlgError):
+                pass
+        # visibility first (a solution putting points behind a camera is impossible), then agreement
+        order = sorted(range(len(cands)), key=lambda i: (viol[i], scores[i]))
+        best = cands[order[0]]
+        info["disambiguation"] = "second_plane"
+        i0, i1 = order[0], order[1]
+        if viol[i0] == viol[i1] and scores[i1] < 2.0 * scores[i0] + AMBIGUITY_RAD:
+            # both planes give the same pair: a planar object (or no usable second plane). Only a
+            # prior on the plane's normal in F* can tell them apart (section 4.3).
+            best = max((cands[i0], cands[i1]), key=lambda c: float(c[2] @ normal_prior))
+            info["disambiguation"] = "normal_prior"
+    R, t, n = best
+    on_plane = np.zeros(p.shape[0], dtype=bool)
+    on_plane[ref] = True
+    rho = rho_from_homography(H, R, t, n, m, ms, on_plane)
+    return Displacement(R=R, t=t, n=n, method=method, candidates=cands, reference=np.asarray(ref),
+                        rho_all=rho, r=float(np.linalg.det(H)), H=H, info=info)
+
+
+def _hartley_normaliser(p: np.ndarray) -> np.ndarray:
+    """T with T p centred and at mean distance sqrt(2) (Hartley 1997)."""
+    c = p.mean(0)
+    s = np.sqrt(2.0) / max(np.mean(np.linalg.norm(p - c, axis=1)), 1e-12)
+    return np.array([[s, 0.0, -s * c[0]], [0.0, s, -s * c[1]], [0.0, 0.0, 1.0]])
+
+
+def eight_point_fundamental(p: np.ndarray, p_star: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised eight-point algorithm (13-14): F with p^T F p* = 0 (12), rank 2 enforced.
+
+    Returns (F, singular values of the normalised measurement matrix C_f): an (almost) zero 8th value
+    means the epipolar geometry is degenerate (planar object or pure rotation)."""
+    T, Ts = _hartley_normaliser(p), _hartley_normaliser(p_star)
+    q, qs = homogeneous(p) @ T.T, homogeneous(p_star) @ Ts.T
+    Cf = (q[:, :, None] * qs[:, None, :]).reshape(-1, 9)  # row: q_a q*_b for F_ab
+    _, s, Vt = np.linalg.svd(Cf)
+    U, d, Wt = np.linalg.svd(Vt[-1].reshape(3, 3))
+    F = T.T @ (U @ np.diag([d[0], d[1], 0.0]) @ Wt) @ Ts
+    return F / np.linalg.norm(F), s
+
+
+def _estimate_el(p, p_star, K, previous):
+    """EL: normalised 8-point F (Hartley), E = K^T F K (18), (R, t/|t|) by Tsai-Huang / recoverPose."""
+    F, s = eight_point_fundamental(p, p_star)
+    if s[7] <= 1e-10 * s[0]:
+        raise EstimationError("el: the epipolar geometry is degenerate (planar object or pure rotation); "
+                              "use method='hl'")
+    E = K.T @ F @ K
+    Kinv = np.linalg.inv(K)
+    m, ms = homogeneous(p) @ Kinv.T, homogeneous(p_star) @ Kinv.T
+    R1, R2, tt = cv2.decomposeEssentialMat(E)
+    tt = tt.ravel()
+    cands = [(R1, tt, None), (R1, -tt, None), (R2, tt, None), (R2, -tt, None)]
+    if previous is not None and previous.method == "el":
+        prev = (previous.R, previous.t, None)
+        R, t, _ = min(cands, key=lambda c: _solution_distance(c, prev))
+        info = {"disambiguation": "previous"}
+    else:
+        _, R, t, _ = cv2.recoverPose(E, ms[:, :2].copy(), m[:, :2].copy(), np.eye(3))
+        t = t.ravel()
+        info = {"disambiguation": "cheirality"}
+    t = t / np.linalg.norm(t)
+    rho = rho_eq34_off_plane(R, t, m, ms)  # (34): scale-free ratio
+    return Displacement(R=R, t=t, n=None, method="el", candidates=cands, reference=None,
+                        rho_all=rho, info=info)
+
+
+def estimate_displacement(p, p_star, K, method: str = "hl", previous: Displacement | None = None,
+                          normal_prior=(0.0, 0.0, 1.0)) -> Displacement:
+    """Displacement between the desired camera (points p_star) and the current one (points p).
+
+    p, p_star: (n, 2) pixel coordinates of the same points, n >= 8. K: (3, 3) intrinsics.
+    method: "hl" (default), "vp" or "el". previous: the last result, for continuity in a loop.
+    Raises EstimationError for bad or degenerate input.
+    """
+    p, p_star, K = _check_inputs(p, p_star, K, method)
+    try:
+        if method == "el":
+            d = _estimate_el(p, p_star, K, previous)
+        else:
+            prior = np.asarray(normal_prior, dtype=float).reshape(3)
+            d = _estimate_plane_method(method, p, p_star, K, previous, prior / np.linalg.norm(prior))
+    except np.linalg.LinAlgError as exc:
+        raise EstimationError(f"{method}: numerical failure ({exc}); the points are degenerate") from exc
+    if not (np.all(np.isfinite(d.R)) and np.all(np.isfinite(d.t))):
+        raise EstimationError(f"{method}: non-finite result; the points are degenerate")
+    return d
