@@ -1,0 +1,340 @@
+"""USB/UVC camera through OpenCV (V4L2 on Linux), and video files / image sequences through the
+same code path.
+
+``USBCamera`` implements ``drivers.interfaces.Camera``. A grab thread reads continuously and keeps
+only the newest frame, so a slow consumer never gets a stale one (V4L2 queues 4 buffers by default).
+Each frame is stamped with ``time.monotonic_ns()`` as soon as ``grab()`` returns, and numbered by a
+counter of captured frames (gaps in the ids a consumer sees = frames it did not take).
+
+Sources: a device index (``0``), a device path (``/dev/video0``, ``/dev/v4l/by-id/...``), a video
+file (``run.avi``) or an image-sequence pattern (``frames/%04d.png``, read with ``cv2.CAP_IMAGES``).
+A file is read as fast as the grab thread can go unless ``pace=True``, which paces it at ``fps``
+(or the file's own rate), as a real camera would be.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from drivers.interfaces import CameraIntrinsics, Frame
+
+log = logging.getLogger(__name__)
+
+
+class CameraError(RuntimeError):
+    """A camera could not be opened, configured or read."""
+
+
+class IntrinsicsUnavailable(CameraError, AttributeError):
+    """The camera has no intrinsics (an AttributeError too, so ``hasattr`` and protocol checks
+    on Python 3.11 see a missing attribute instead of failing)."""
+
+
+def _fourcc_str(v: float) -> str:
+    i = int(v)
+    s = "".join(chr((i >> (8 * k)) & 0xFF) for k in range(4))
+    return s if s.isprintable() else ""
+
+
+class USBCamera:
+    """A camera (or file) behind ``cv2.VideoCapture``.
+
+    source: device index, /dev/video* path, video file, or image-sequence pattern with ``%``.
+    width, height, fps: requested capture settings (devices); ``fps`` also sets the pacing of files.
+    fourcc: e.g. "MJPG", "YUYV", "GREY" (devices; set before the size, as V4L2 wants).
+    exposure_s: manual exposure time in seconds (V4L2 ``exposure_time_absolute``, 100 us units;
+      switches auto exposure off); ``auto_exposure=True`` switches it on instead.
+    encoding: "bgr8" or "mono8" for the frames returned.
+    intrinsics: a ``CameraIntrinsics`` or the path of a calibration file
+      (``drivers.camera_calibration``); its size must match the frames.
+    pace: pace a file at ``fps`` (default: False: files are read unpaced).
+    loop: restart a file at its end.
+    buffer_size: CAP_PROP_BUFFERSIZE for devices (the grab thread keeps only the newest anyway).
+    """
+
+    def __init__(self, source: int | str | os.PathLike, *, name: str = "usb_camera",
+                 width: int | None = None, height: int | None = None, fps: float | None = None,
+                 fourcc: str | None = None, exposure_s: float | None = None,
+                 auto_exposure: bool | None = None, encoding: str = "bgr8",
+                 intrinsics: CameraIntrinsics | str | os.PathLike | None = None,
+                 pace: bool = False, loop: bool = False, buffer_size: int | None = 1,
+                 api_preference: int | None = None):
+        if encoding not in ("bgr8", "mono8"):
+            raise ValueError(f"USBCamera: encoding must be 'bgr8' or 'mono8', got {encoding!r}")
+        if fourcc is not None and len(fourcc) != 4:
+            raise ValueError(f"USBCamera: fourcc must be 4 characters, got {fourcc!r}")
+        if fps is not None and not fps > 0:
+            raise ValueError(f"USBCamera: fps must be > 0, got {fps}")
+        self.name = name
+        self.source = source
+        self.width, self.height, self.fps = width, height, fps
+        self.fourcc = fourcc
+        self.exposure_s = exposure_s
+        self.auto_exposure = auto_exposure
+        self.encoding = encoding
+        self.pace = pace
+        self.loop = loop
+        self.buffer_size = buffer_size
+        self._kind, self._open_arg, self._api = self._classify(source, api_preference)
+        self._intrinsics_src = intrinsics
+        self._intrinsics: CameraIntrinsics | None = None
+        if isinstance(intrinsics, CameraIntrinsics):
+            self._intrinsics = intrinsics
+        elif intrinsics is not None:
+            from drivers.camera_calibration import load_intrinsics
+
+            self._intrinsics = load_intrinsics(intrinsics)  # CalibrationError names the file
+        self._cap: cv2.VideoCapture | None = None
+        self._thread: threading.Thread | None = None
+        self._running = threading.Event()
+        self._cond = threading.Condition()
+        self._latest: Frame | None = None
+        self._last_returned_id = -1
+        self._next_id = 0
+        self._ended = False
+        self.last_error: str | None = None
+        self.actual: dict[str, object] = {}  # what the backend reports after configuration
+        self.frames_captured = 0
+
+    # --- Camera protocol -----------------------------------------------------------
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        if self._intrinsics is None:
+            raise IntrinsicsUnavailable(f"{self.name}: no intrinsics: pass intrinsics= (a CameraIntrinsics or a "
+                              "calibration file) to USBCamera")
+        return self._intrinsics
+
+    @property
+    def is_file(self) -> bool:
+        return self._kind in ("file", "images")
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def ended(self) -> bool:
+        """True once a file has been read to its end (without ``loop``) or the grab thread died."""
+        return self._ended
+
+    def start(self) -> None:
+        """Open the source, apply the settings, start the grab thread. Raises CameraError."""
+        if self.running:
+            return
+        cap = cv2.VideoCapture(self._open_arg, self._api)
+        if not cap.isOpened():
+            cap.release()
+            raise CameraError(f"{self.name}: cannot open {self._describe()} "
+                              f"(cv2.VideoCapture(..., {self._api_name()}) returned isOpened() False)")
+        try:
+            self._configure(cap)
+            self._check_intrinsics_size()
+        except Exception:
+            cap.release()
+            raise
+        self._cap = cap
+        self._ended = False
+        self.last_error = None
+        self._running.set()
+        self._thread = threading.Thread(target=self._grab_loop, name=f"{self.name}-grab", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop and join the grab thread and release the capture. Idempotent."""
+        self._running.clear()
+        t, self._thread = self._thread, None
+        if t is not None:
+            t.join(timeout=5.0)
+            if t.is_alive():  # a backend read blocked; release anyway
+                log.warning("%s: grab thread did not stop within 5 s", self.name)
+        cap, self._cap = self._cap, None
+        if cap is not None:
+            cap.release()
+        with self._cond:
+            self._latest = None  # stopped: nothing is fresh any more
+            self._cond.notify_all()
+
+    def read(self, timeout_s: float = 1.0) -> Frame | None:
+        """The newest frame newer than the last one returned, waiting up to ``timeout_s``;
+        None on timeout or when the source has ended. Never a stale frame."""
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        with self._cond:
+            while True:
+                f = self._latest
+                if f is not None and f.frame_id > self._last_returned_id:
+                    self._last_returned_id = f.frame_id
+                    return f
+                if self._ended or not self.running:
+                    return None
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+
+    def __enter__(self) -> "USBCamera":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # --- internals -------------------------------------------------------------------
+
+    @staticmethod
+    def _classify(source, api_preference):
+        linux = sys.platform.startswith("linux")
+        dev_api = cv2.CAP_V4L2 if linux else cv2.CAP_ANY
+        if isinstance(source, (int, np.integer)) or (isinstance(source, str) and source.isdigit()):
+            return "device", int(source), api_preference if api_preference is not None else dev_api
+        s = os.fspath(source)
+        if s.startswith("/dev/"):
+            return "device", s, api_preference if api_preference is not None else dev_api
+        if "%" in s:
+            return "images", s, api_preference if api_preference is not None else cv2.CAP_IMAGES
+        return "file", s, api_preference if api_preference is not None else cv2.CAP_ANY
+
+    def _describe(self) -> str:
+        s = self.source
+        if self._kind == "device":
+            extra = "" if isinstance(self._open_arg, int) or os.path.exists(self._open_arg) else ": no such device"
+            return f"camera device {s!r}{extra}"
+        if self._kind == "images":
+            first = None
+            try:
+                first = self._open_arg % 0, self._open_arg % 1
+            except (TypeError, ValueError):
+                return f"image sequence {s!r}: bad pattern (use e.g. frames/%04d.png)"
+            if not any(os.path.exists(p) for p in first):
+                return f"image sequence {s!r}: no {first[0]!r} or {first[1]!r}"
+            return f"image sequence {s!r}"
+        if not os.path.exists(self._open_arg):
+            return f"video file {s!r}: no such file"
+        return f"video file {s!r}"
+
+    def _api_name(self) -> str:
+        return {cv2.CAP_V4L2: "CAP_V4L2", cv2.CAP_IMAGES: "CAP_IMAGES", cv2.CAP_ANY: "CAP_ANY"}.get(
+            self._api, str(self._api))
+
+    def _configure(self, cap: cv2.VideoCapture) -> None:
+        if self._kind == "device":
+            if self.buffer_size is not None:
+                cap.set(cv2.CAP_PROP_BUFFERSIZE, self.buffer_size)
+            if self.fourcc is not None:  # before the size: V4L2 picks sizes per format
+                if not cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self.fourcc)):
+                    log.warning("%s: fourcc %s refused", self.name, self.fourcc)
+                if self.fourcc in ("GREY", "Y800", "Y16 "):
+                    cap.set(cv2.CAP_PROP_CONVERT_RGB, 0)
+            if self.width is not None:
+                cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
+            if self.height is not None:
+                cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
+            if self.fps is not None:
+                cap.set(cv2.CAP_PROP_FPS, self.fps)
+            if self.auto_exposure is True:
+                cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 3)  # V4L2_EXPOSURE_APERTURE_PRIORITY
+            elif self.exposure_s is not None or self.auto_exposure is False:
+                cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)  # V4L2_EXPOSURE_MANUAL
+                if self.exposure_s is not None:
+                    cap.set(cv2.CAP_PROP_EXPOSURE, self.exposure_s * 1e4)  # 100 us units
+        w = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        h = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        self.actual = {"width": w, "height": h, "fps": float(cap.get(cv2.CAP_PROP_FPS)),
+                       "fourcc": _fourcc_str(cap.get(cv2.CAP_PROP_FOURCC)),
+                       "backend": cap.getBackendName()}
+        if self._kind == "device":
+            for key, want in (("width", self.width), ("height", self.height)):
+                if want is not None and self.actual[key] != want:
+                    raise CameraError(f"{self.name}: {self._describe()} gives {key} {self.actual[key]}, "
+                                      f"asked for {want}")
+            if self.fps is not None and abs(float(self.actual["fps"]) - self.fps) > 0.5:
+                log.warning("%s: asked for %.1f fps, device says %.1f", self.name, self.fps, self.actual["fps"])
+        elif (self.width is not None and self.width != w) or (self.height is not None and self.height != h):
+            raise CameraError(f"{self.name}: {self._describe()} is {w}x{h}, asked for "
+                              f"{self.width}x{self.height} (files are not resized)")
+
+    def _check_intrinsics_size(self) -> None:
+        intr = self._intrinsics
+        w, h = self.actual.get("width"), self.actual.get("height")
+        if intr is None or not w or not h:
+            return
+        if (intr.width, intr.height) != (w, h):
+            src = self._intrinsics_src if not isinstance(self._intrinsics_src, CameraIntrinsics) else "given"
+            raise CameraError(f"{self.name}: intrinsics ({src}) are for {intr.width}x{intr.height}, "
+                              f"but {self._describe()} gives {w}x{h}")
+
+    def _period_s(self) -> float | None:
+        if not (self.is_file and self.pace):
+            return None
+        fps = self.fps or float(self.actual.get("fps") or 0.0)
+        if not fps > 0:
+            raise CameraError(f"{self.name}: pace=True but no fps given and {self._describe()} has none")
+        return 1.0 / fps
+
+    def _convert(self, img: np.ndarray) -> np.ndarray:
+        if img.dtype != np.uint8:  # 16-bit mono etc.
+            img = cv2.convertScaleAbs(img, alpha=255.0 / max(1, int(img.max())))
+        if img.ndim == 3 and img.shape[2] == 1:
+            img = img[:, :, 0]
+        if self.encoding == "mono8":
+            if img.ndim == 3:
+                img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+        elif img.ndim == 2:
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        elif img.shape[2] == 4:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+        return np.ascontiguousarray(img)
+
+    def _grab_loop(self) -> None:
+        cap = self._cap
+        assert cap is not None
+        period = self._period_s()
+        next_t = time.monotonic()
+        failures = 0
+        try:
+            while self._running.is_set():
+                if period is not None:
+                    delay = next_t - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                    next_t = max(next_t + period, time.monotonic() - period)
+                ok = cap.grab()
+                t_ns = time.monotonic_ns()
+                if ok:
+                    ok, img = cap.retrieve()
+                if not ok or img is None:
+                    if self.is_file:
+                        if self.loop and self.frames_captured > 0:
+                            cap.release()  # rewind by re-opening: works for videos and sequences
+                            if cap.open(self._open_arg, self._api):
+                                continue
+                            self.last_error = f"{self._describe()}: cannot re-open to loop"
+                        break  # end of file
+                    failures += 1
+                    self.last_error = f"{self._describe()}: read failed ({failures} in a row)"
+                    if failures in (1, 10, 100) or failures % 1000 == 0:
+                        log.warning("%s: %s", self.name, self.last_error)
+                    time.sleep(0.01)
+                    continue
+                failures = 0
+                frame = Frame(self._convert(img), t_ns, self._next_id, self.name, self.encoding)
+                self._next_id += 1
+                self.frames_captured += 1
+                with self._cond:
+                    self._latest = frame  # newest wins: the previous one is dropped if unread
+                    self._cond.notify_all()
+        except Exception as exc:  # never die silently
+            self.last_error = f"grab thread: {type(exc).__name__}: {exc}"
+            log.exception("%s: grab thread failed", self.name)
+        finally:
+            with self._cond:
+                self._ended = True
+                self._cond.notify_all()
