@@ -1,0 +1,714 @@
+"""Universal Robots arm through RTDE (the ``ur-rtde`` client), with a supervised client process.
+
+Layout::
+
+    parent process (your code)                     child process (spawned, supervised)
+    URArm.speed_base / speed_camera --shared mem--> fixed-rate loop at the controller rate:
+    URArm.state()  <--------------shared mem------    read RTDE state, check health,
+    supervisor thread: restarts a dead or hung        clamp speed / acceleration / workspace,
+    child (with back-off); after a restart the         speedL (or servoL) / speedStop,
+    arm is DISABLED until enable()                     kick the controller watchdog
+
+Why a child process: when the connection drops, ur-rtde's RTDEControlInterface reconnects on its
+own and has been seen to kill its process with SIGSEGV; its constructors also hold the GIL.
+Health is judged by the freshness of the received RTDE timestamp, never by return values
+(``speedL`` returns True while disconnected).
+
+Safety behaviour (the driver is the last line of defence):
+- the arm starts DISABLED; ``enable()`` (operator action) arms it when the state is fresh and the
+  controller healthy; any fault (protective / emergency stop, program not running, stale state,
+  lost connection, client restart) disarms it again until the next ``enable()``;
+- commands are clamped to ``ArmLimits`` speeds, ramped with its accelerations, and their
+  component towards a wall of the workspace box is limited to a braking curve (zero outside,
+  motion back into the box is allowed); NaN / inf commands are refused;
+- no fresh command for ``command_timeout_s`` -> speedStop (the arm stays READY: a new command moves it);
+- received timestamp not advancing for ``state_timeout_s`` -> stop (a zero speedL, which does not
+  wait for an answer) and status STALE; after ``reconnect_after_s`` the child exits and is restarted;
+- the controller-side watchdog (``setWatchdog``) is armed at start and kicked every cycle, so a
+  killed or stalled client lets the controller stop the program and the arm.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+import socket
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.interfaces import ArmLimits, ArmState, ArmStatus, clamp_twist
+
+_STATUSES = list(ArmStatus)
+_CODE = {s: i for i, s in enumerate(_STATUSES)}
+
+# command block (parent -> child)
+C_SEQ, C_TNS, C_TWIST, C_ENABLE, C_STOP, C_REUPLOAD, C_CLOSE = 0, 1, 2, 8, 9, 10, 11
+C_SIZE = 12
+# state block (child -> parent)
+(S_GEN, S_HEARTBEAT, S_RTDE_TS, S_ADV_NS, S_POSE, S_SPEED) = (0, 1, 2, 3, 4, 10)
+(S_ROBOT_MODE, S_SAFETY_MODE, S_SAFETY_BITS, S_RUNTIME, S_ROBOT_BITS, S_ARMED, S_STATUS, S_SENT,
+ S_OVERRUNS, S_CONNECTED, S_FREQ, S_BUSY_UNTIL, S_CYCLES, S_ENABLE_ACK) = (
+    16, 17, 18, 19, 20, 21, 22, 23, 29, 30, 31, 32, 33, 34)
+S_SIZE = 35
+
+RUNTIME_PLAYING = 2
+ROBOT_MODE_RUNNING = 7
+SAFETY_BIT_PROTECTIVE = 1 << 2
+SAFETY_BITS_ESTOP = (1 << 5) | (1 << 6) | (1 << 7)
+
+STATE_VARIABLES = ["timestamp", "actual_TCP_pose", "actual_TCP_speed", "robot_mode", "safety_mode",
+                   "safety_status_bits", "runtime_state", "robot_status_bits"]
+
+
+# --- kinematics -------------------------------------------------------------------------------
+
+
+def camera_twist_to_base(twist_camera: np.ndarray, T_base_tcp: np.ndarray, T_tcp_camera: np.ndarray) -> np.ndarray:
+    """TCP twist in the base frame (what speedL takes) from a camera twist in the camera frame.
+
+    With R_bt, R_tc the rotations of T_base_tcp, T_tcp_camera and t_tc the camera origin in the
+    TCP frame, for a camera twist (v_c, w_c) (velocity of the camera origin and angular velocity,
+    both in camera axes):
+
+        w_b   = R_bt R_tc w_c                                   (same rigid body, new axes)
+        v_tcp = R_bt (R_tc v_c + t_tc x (R_tc w_c))             (v_tcp = v_cam + w x (p_tcp - p_cam))
+
+    i.e. twist_base = diag(R_bt, R_bt) Ad(T_tcp_camera) twist_camera.
+    """
+    tw = np.asarray(twist_camera, dtype=float).reshape(6)
+    R_bt = np.asarray(T_base_tcp, dtype=float)[:3, :3]
+    R_tc, t_tc = np.asarray(T_tcp_camera, dtype=float)[:3, :3], np.asarray(T_tcp_camera, dtype=float)[:3, 3]
+    w_t = R_tc @ tw[3:]
+    v_t = R_tc @ tw[:3] + np.cross(t_tc, w_t)
+    return np.concatenate([R_bt @ v_t, R_bt @ w_t])
+
+
+def _rotvec_to_R(r: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(r))
+    if th < 1e-12:
+        return np.eye(3)
+    k = r / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * (K @ K)
+
+
+def _R_to_rotvec(R: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+def pose_to_T(pose) -> np.ndarray:
+    """UR pose [x, y, z, rx, ry, rz] (rotation vector) -> 4x4."""
+    p = np.asarray(pose, dtype=float).reshape(6)
+    T = np.eye(4)
+    T[:3, :3] = _rotvec_to_R(p[3:])
+    T[:3, 3] = p[:3]
+    return T
+
+
+def limit_workspace(twist: np.ndarray, position: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                    brake_accel: float) -> np.ndarray:
+    """Limit each linear component moving towards a wall of the box [lo, hi] to the braking curve
+    sqrt(2 a d) (d = distance to that wall; 0 on or beyond it). Motion back into the box is kept."""
+    out = np.array(twist, dtype=float)
+    for i in range(3):
+        if out[i] > 0:
+            out[i] = min(out[i], math.sqrt(2 * brake_accel * max(hi[i] - position[i], 0.0)))
+        elif out[i] < 0:
+            out[i] = max(out[i], -math.sqrt(2 * brake_accel * max(position[i] - lo[i], 0.0)))
+    return out
+
+
+def ramp(previous: np.ndarray, target: np.ndarray, max_lin_step: float, max_ang_step: float) -> np.ndarray:
+    """Move from previous toward target with norm-limited steps for v and for w."""
+    out = np.array(target, dtype=float)
+    for sl, step in ((slice(0, 3), max_lin_step), (slice(3, 6), max_ang_step)):
+        d = target[sl] - previous[sl]
+        n = float(np.linalg.norm(d))
+        if n > step:
+            out[sl] = previous[sl] + d * (step / n)
+    return out
+
+
+# --- dashboard (port 29999), plain sockets ----------------------------------------------------
+
+
+class Dashboard:
+    """Minimal dashboard-server client: one command line, one reply line."""
+
+    def __init__(self, host: str, timeout_s: float = 2.0, port: int = 29999) -> None:
+        self.sock = socket.create_connection((host, port), timeout=timeout_s)
+        self.file = self.sock.makefile("rb")
+        self.banner = self.file.readline().decode(errors="replace").strip()
+
+    def send(self, command: str) -> str:
+        self.sock.sendall(command.strip().encode() + b"\n")
+        line = self.file.readline()
+        if not line:
+            raise ConnectionError("dashboard closed the connection")
+        return line.decode(errors="replace").strip()
+
+    def close(self) -> None:
+        try:
+            self.sock.close()
+        except OSError:
+            pass
+
+    def __enter__(self) -> "Dashboard":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def controller_major_version(host: str, timeout_s: float = 2.0) -> int:
+    import re
+
+    with Dashboard(host, timeout_s) as db:
+        m = re.search(r"(\d+)\.(\d+)\.(\d+)", db.send("PolyscopeVersion"))
+    if not m:
+        raise RuntimeError("dashboard did not report a PolyScope version")
+    return int(m.group(1))
+
+
+# --- the child process ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _ChildConfig:
+    host: str
+    limits: ArmLimits
+    command: str  # "speedl" | "servol"
+    frequency: float | None
+    watchdog_hz: float
+    servo_lookahead_s: float
+    servo_gain: float
+    reconnect_after_s: float
+    connect_timeout_s: float
+    ur_flags: int | None
+    verbose: bool
+
+
+def _child_main(cfg: _ChildConfig, cmd, state, reason, lock, generation: int, parent_pid: int) -> None:
+    """Fixed-rate loop around the ur-rtde client. Exit codes: 0 closed, 2 parent gone,
+    3 connection lost / state stale, 4 could not connect."""
+    lim = cfg.limits
+    start_ns = time.monotonic_ns()
+
+    def set_reason(text: str) -> None:
+        reason.value = text.encode()[:250]
+
+    with lock:
+        state[S_GEN] = generation
+        state[S_CONNECTED] = 0
+        state[S_ARMED] = 0
+        state[S_STATUS] = _CODE[ArmStatus.DISCONNECTED]
+        state[S_HEARTBEAT] = start_ns
+        state[S_BUSY_UNTIL] = start_ns + cfg.connect_timeout_s * 1e9
+        set_reason("connecting")
+        enable_seen, stop_seen, reupload_seen = cmd[C_ENABLE], cmd[C_STOP], cmd[C_REUPLOAD]
+    try:
+        freq = cfg.frequency or (125.0 if controller_major_version(cfg.host) <= 3 else 500.0)
+        import rtde_control
+        import rtde_receive
+
+        rcv = rtde_receive.RTDEReceiveInterface(cfg.host, freq, STATE_VARIABLES)
+        if cfg.ur_flags is None:
+            ctl = rtde_control.RTDEControlInterface(cfg.host, freq)
+        else:
+            ctl = rtde_control.RTDEControlInterface(cfg.host, freq, cfg.ur_flags)
+        ctl.setWatchdog(cfg.watchdog_hz)
+    except Exception as e:  # noqa: BLE001 - reported through shared memory, then exit
+        with lock:
+            set_reason(f"cannot connect to {cfg.host}: {e}")
+            state[S_BUSY_UNTIL] = 0
+        os._exit(4)
+
+    period = 1.0 / freq
+    lo, hi = np.asarray(lim.workspace_min, float), np.asarray(lim.workspace_max, float)
+    sent = np.zeros(6)
+    stopped = True  # no motion commanded since the last stop
+    armed = False
+    last_ts, last_adv = -1.0, time.monotonic_ns()
+    servo_T = None
+    overruns = 0
+    cycles = 0
+    watchdog_pending = False
+    why = "disabled: call enable()"
+    deadline = time.monotonic()
+    with lock:
+        state[S_FREQ] = freq
+        state[S_CONNECTED] = 1
+        state[S_BUSY_UNTIL] = 0
+
+    def do_stop(fresh: bool) -> None:
+        nonlocal stopped, servo_T
+        if fresh:  # speedStop / servoStop wait for the controller's "done": only with fresh state
+            if cfg.command == "servol":
+                ctl.servoStop(lim.max_linear_accel)
+            else:
+                ctl.speedStop(lim.max_linear_accel)
+        else:  # a zero speedL does not wait for an answer
+            ctl.speedL([0.0] * 6, lim.max_linear_accel, 0.0)
+        sent[:] = 0.0
+        servo_T = None
+        stopped = True
+
+    while True:
+        cycles += 1
+        now = time.monotonic_ns()
+        ts = rcv.getTimestamp()
+        pose = np.asarray(rcv.getActualTCPPose(), float)
+        speed = np.asarray(rcv.getActualTCPSpeed(), float)
+        robot_mode, safety_mode = rcv.getRobotMode(), rcv.getSafetyMode()
+        safety_bits, runtime = rcv.getSafetyStatusBits(), rcv.getRuntimeState()
+        robot_bits = rcv.getRobotStatus()
+        if ts != last_ts:
+            last_ts, last_adv = ts, now
+        state_age = (now - last_adv) * 1e-9
+        # --- health
+        status = None
+        if int(safety_bits) & SAFETY_BITS_ESTOP:
+            status, why_now = ArmStatus.EMERGENCY_STOP, "emergency stop"
+        elif int(safety_bits) & SAFETY_BIT_PROTECTIVE or safety_mode == 3:
+            status, why_now = ArmStatus.PROTECTIVE_STOP, "protective stop"
+        elif state_age > lim.state_timeout_s:
+            status, why_now = ArmStatus.STALE, f"RTDE timestamp has not advanced for {state_age:.3f} s"
+        elif runtime != RUNTIME_PLAYING:
+            status, why_now = ArmStatus.PROGRAM_NOT_RUNNING, f"control program not running (runtime_state {runtime})"
+        elif robot_mode != ROBOT_MODE_RUNNING:
+            status, why_now = ArmStatus.DISABLED, f"robot mode {robot_mode} (not RUNNING)"
+        fresh = state_age <= lim.state_timeout_s
+        if status is not None and armed:
+            armed = False
+            why = f"disabled after {status.value}: {why_now}"
+        # --- commands from the parent
+        with lock:
+            seq, t_ns = cmd[C_SEQ], cmd[C_TNS]
+            twist = np.array(cmd[C_TWIST:C_TWIST + 6])
+            enable_req, stop_req, reupload_req, close_req = cmd[C_ENABLE], cmd[C_STOP], cmd[C_REUPLOAD], cmd[C_CLOSE]
+        if close_req:
+            try:
+                if not stopped:
+                    do_stop(fresh)
+                ctl.stopScript()
+                ctl.disconnect()
+                rcv.disconnect()
+            finally:
+                os._exit(0)
+        if reupload_req != reupload_seen:
+            reupload_seen = reupload_req
+            if runtime != RUNTIME_PLAYING and fresh and status in (ArmStatus.PROGRAM_NOT_RUNNING, None):
+                with lock:
+                    state[S_BUSY_UNTIL] = time.monotonic_ns() + 3e9
+                ctl.reuploadScript()
+                watchdog_pending = True
+                with lock:
+                    state[S_BUSY_UNTIL] = 0
+        if watchdog_pending and runtime == RUNTIME_PLAYING and fresh:
+            ctl.setWatchdog(cfg.watchdog_hz)
+            watchdog_pending = False
+            continue  # re-read the state after a blocking call
+        if enable_req != enable_seen:
+            enable_seen = enable_req
+            if status is None and not watchdog_pending:
+                armed, why = True, ""
+            else:
+                why = f"enable refused: {why_now}"
+        if stop_req != stop_seen:
+            stop_seen = stop_req
+            if not stopped:
+                do_stop(fresh)
+        # --- what to send
+        cmd_age = (now - t_ns) * 1e-9
+        want = None
+        if armed and seq > 0 and t_ns >= start_ns and cmd_age <= lim.command_timeout_s and np.all(np.isfinite(twist)):
+            want = clamp_twist(twist, lim.max_linear_speed, lim.max_angular_speed)
+        if want is None:
+            if not stopped:
+                do_stop(fresh)
+            else:
+                ctl.kickWatchdog()
+        else:
+            want = limit_workspace(want, pose[:3], lo, hi, 0.5 * lim.max_linear_accel)
+            out = ramp(sent, want, lim.max_linear_accel * period, lim.max_angular_accel * period)
+            if cfg.command == "servol":
+                T_meas = pose_to_T(pose)
+                if servo_T is None or np.linalg.norm(servo_T[:3, 3] - T_meas[:3, 3]) > 0.05:
+                    servo_T = T_meas
+                servo_T[:3, 3] += out[:3] * period
+                servo_T[:3, :3] = _rotvec_to_R(out[3:] * period) @ servo_T[:3, :3]
+                target = list(servo_T[:3, 3]) + list(_R_to_rotvec(servo_T[:3, :3]))
+                ctl.servoL(target, 0.5, 0.5, period, cfg.servo_lookahead_s, cfg.servo_gain)
+            else:
+                ctl.speedL(list(out), lim.max_linear_accel, 0.0)
+            sent = out
+            stopped = False
+        # --- publish
+        status_code = _CODE[status] if status is not None else _CODE[ArmStatus.READY if armed else ArmStatus.DISABLED]
+        with lock:
+            state[S_HEARTBEAT] = time.monotonic_ns()
+            state[S_RTDE_TS] = ts
+            state[S_ADV_NS] = last_adv
+            state[S_POSE:S_POSE + 6] = list(pose)
+            state[S_SPEED:S_SPEED + 6] = list(speed)
+            state[S_ROBOT_MODE], state[S_SAFETY_MODE], state[S_SAFETY_BITS] = robot_mode, safety_mode, safety_bits
+            state[S_RUNTIME], state[S_ROBOT_BITS] = runtime, robot_bits
+            state[S_ARMED] = 1 if armed else 0
+            state[S_STATUS] = status_code
+            state[S_SENT:S_SENT + 6] = list(sent)
+            state[S_OVERRUNS] = overruns
+            state[S_CYCLES] = cycles
+            state[S_ENABLE_ACK] = enable_seen
+            set_reason(why_now if status is not None else why)
+        # --- lost connection / parent gone
+        if state_age > cfg.reconnect_after_s or not rcv.isConnected():
+            with lock:
+                set_reason(f"connection lost (state not advancing for {state_age:.2f} s); restarting client")
+                state[S_CONNECTED] = 0
+            os._exit(3)
+        if os.getppid() != parent_pid:
+            if not stopped:
+                do_stop(fresh)
+            os._exit(2)
+        # --- wait for the next period
+        deadline += period
+        delay = deadline - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        else:
+            overruns += 1
+            if delay < -5 * period:
+                deadline = time.monotonic()
+
+
+# --- the parent-side driver -------------------------------------------------------------------
+
+
+class URArm:
+    """A UR arm through RTDE, implementing :class:`drivers.interfaces.Arm`.
+
+    host: controller address. limits: enforced on every command (speed, acceleration, workspace,
+    timeouts). T_tcp_camera: camera pose in the TCP frame (or give T_flange_camera and
+    T_flange_tcp, the TCP offset configured on the controller). command: "speedl" or "servol".
+    frequency: loop rate (default: 500 Hz for an e-Series, 125 Hz for a CB3, from PolyScope's version).
+    watchdog_hz: the controller-side watchdog's minimum input frequency (it stops the program when
+    no input arrives for 1/watchdog_hz s). reconnect_after_s: the child exits (and is restarted) when
+    the state has not advanced for this long. hang_timeout_s: the supervisor kills a child whose loop
+    has not run for this long. restart_backoff_s: (first, max) delay before a restart.
+    """
+
+    def __init__(self, host: str, limits: ArmLimits | None = None, *, T_tcp_camera: np.ndarray | None = None,
+                 T_flange_camera: np.ndarray | None = None, T_flange_tcp: np.ndarray | None = None,
+                 command: str = "speedl", frequency: float | None = None, watchdog_hz: float = 10.0,
+                 servo_lookahead_s: float = 0.1, servo_gain: float = 300.0, reconnect_after_s: float = 1.0,
+                 hang_timeout_s: float = 1.0, connect_timeout_s: float = 15.0,
+                 restart_backoff_s: tuple[float, float] = (0.5, 8.0), ur_flags: int | None = None,
+                 verbose: bool = False, start: bool = True) -> None:
+        if command not in ("speedl", "servol"):
+            raise ValueError(f"URArm: command must be 'speedl' or 'servol', got {command!r}")
+        self.host = host
+        self.limits = limits or ArmLimits()
+        if T_tcp_camera is None and T_flange_camera is not None:
+            T_ft = np.eye(4) if T_flange_tcp is None else np.asarray(T_flange_tcp, float)
+            R, t = T_ft[:3, :3], T_ft[:3, 3]
+            T_tf = np.eye(4)
+            T_tf[:3, :3], T_tf[:3, 3] = R.T, -R.T @ t
+            T_tcp_camera = T_tf @ np.asarray(T_flange_camera, float)
+        self.T_tcp_camera = None if T_tcp_camera is None else np.asarray(T_tcp_camera, float).copy()
+        self._cfg = _ChildConfig(host, self.limits, command, frequency, watchdog_hz, servo_lookahead_s, servo_gain,
+                                 reconnect_after_s, connect_timeout_s, ur_flags, verbose)
+        self.hang_timeout_s = hang_timeout_s
+        self.restart_backoff_s = restart_backoff_s
+        self._ctx = mp.get_context("spawn")
+        self._lock = self._ctx.Lock()
+        self._cmd = self._ctx.RawArray("d", C_SIZE)
+        self._state = self._ctx.RawArray("d", S_SIZE)
+        self._reason = self._ctx.RawArray("c", 256)
+        self._proc = None
+        self._gen = 0
+        self._started_ns = 0
+        self.restarts = 0
+        self.last_exit = ""  # why the last client process ended
+        self._closing = threading.Event()
+        self._sup: threading.Thread | None = None
+        self._plock = threading.Lock()
+        if start:
+            self.start()
+
+    # --- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> None:
+        if self._sup is not None:
+            return
+        self._spawn()
+        self._sup = threading.Thread(target=self._supervise, name="URArm-supervisor", daemon=True)
+        self._sup.start()
+
+    def _spawn(self) -> None:
+        self._gen += 1
+        with self._lock:
+            self._cmd[C_SEQ] = 0
+            self._cmd[C_TWIST:C_TWIST + 6] = [0.0] * 6
+            self._state[S_GEN] = 0
+        p = self._ctx.Process(target=_child_main, name=f"URArm-{self.host}-{self._gen}", daemon=True,
+                              args=(self._cfg, self._cmd, self._state, self._reason, self._lock, self._gen,
+                                    os.getpid()))
+        p.start()
+        self._proc, self._started_ns = p, time.monotonic_ns()
+
+    def _supervise(self) -> None:
+        backoff = self.restart_backoff_s[0]
+        while not self._closing.is_set():
+            p = self._proc
+            if p is not None and not p.is_alive():
+                code = p.exitcode
+                with self._lock:
+                    why = self._reason.value.decode(errors="replace")
+                self.last_exit = f"client process exited with code {code}" + (f" ({why})" if why else "")
+                ran_s = (time.monotonic_ns() - self._started_ns) * 1e-9
+                if ran_s > 10.0:
+                    backoff = self.restart_backoff_s[0]
+                if self._closing.wait(backoff):
+                    return
+                backoff = min(backoff * 2, self.restart_backoff_s[1])
+                with self._plock:
+                    if self._closing.is_set():
+                        return
+                    self.restarts += 1
+                    self._spawn()
+                continue
+            if p is not None:
+                with self._lock:
+                    gen, hb, busy = self._state[S_GEN], self._state[S_HEARTBEAT], self._state[S_BUSY_UNTIL]
+                now = time.monotonic_ns()
+                if gen == self._gen and now > max(hb + self.hang_timeout_s * 1e9, busy) \
+                        and now - self._started_ns > self.hang_timeout_s * 1e9:
+                    self.last_exit = "client process not responding: killed"
+                    p.kill()
+                    p.join(2.0)
+            self._closing.wait(0.02)
+
+    def close(self, timeout_s: float = 3.0) -> None:
+        """Stop the arm, stop the control script, end the client process."""
+        self._closing.set()
+        with self._plock:
+            p = self._proc
+            with self._lock:
+                self._cmd[C_CLOSE] = 1
+            if p is not None:
+                p.join(timeout_s)
+                if p.is_alive():
+                    p.kill()
+                    p.join(2.0)
+        if self._sup is not None:
+            self._sup.join(2.0)
+
+    def __enter__(self) -> "URArm":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # --- state -------------------------------------------------------------------------------
+    def _snapshot(self) -> tuple[list, str]:
+        with self._lock:
+            return list(self._state), self._reason.value.decode(errors="replace")
+
+    def state(self) -> ArmState:
+        s, why = self._snapshot()
+        now = time.monotonic_ns()
+        T = pose_to_T(s[S_POSE:S_POSE + 6])
+        twist = np.array(s[S_SPEED:S_SPEED + 6])
+        ts = int(s[S_ADV_NS])
+
+        def st(status: ArmStatus, reason: str) -> ArmState:
+            return ArmState(ts, T, twist, status, reason)
+
+        p = self._proc
+        if p is None or not p.is_alive() or s[S_GEN] != self._gen:
+            return st(ArmStatus.DISCONNECTED, self.last_exit or "client process starting")
+        if not s[S_CONNECTED]:
+            extra = f" (after: {self.last_exit})" if self.restarts and self.last_exit else ""
+            return st(ArmStatus.DISCONNECTED, (why or "connecting") + extra)
+        if now - s[S_HEARTBEAT] > self.hang_timeout_s * 1e9 and now > s[S_BUSY_UNTIL]:
+            return st(ArmStatus.DISCONNECTED, "client process not responding")
+        age = (now - s[S_ADV_NS]) * 1e-9
+        if age > self.limits.state_timeout_s:
+            return st(ArmStatus.STALE, f"RTDE timestamp has not advanced for {age:.3f} s")
+        status = _STATUSES[int(s[S_STATUS])]
+        if status is ArmStatus.DISABLED and self.restarts and not why.startswith("enable refused") \
+                and why == "disabled: call enable()":
+            why = f"disabled after a client restart ({self.last_exit}): call enable()"
+        return st(status, why if status is not ArmStatus.READY else "")
+
+    def controller_info(self) -> dict:
+        """Raw controller fields of the newest state (modes, bits, loop figures)."""
+        s, why = self._snapshot()
+        return {"robot_mode": int(s[S_ROBOT_MODE]), "safety_mode": int(s[S_SAFETY_MODE]),
+                "safety_status_bits": int(s[S_SAFETY_BITS]), "runtime_state": int(s[S_RUNTIME]),
+                "robot_status_bits": int(s[S_ROBOT_BITS]), "rtde_timestamp": s[S_RTDE_TS],
+                "frequency": s[S_FREQ], "overruns": int(s[S_OVERRUNS]), "cycles": int(s[S_CYCLES]),
+                "sent_twist": s[S_SENT:S_SENT + 6], "restarts": self.restarts, "reason": why}
+
+    def wait_connected(self, timeout_s: float = 15.0) -> bool:
+        """Wait until the client is connected and the state is fresh (any status but DISCONNECTED/STALE)."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if self.state().status not in (ArmStatus.DISCONNECTED, ArmStatus.STALE):
+                return True
+            time.sleep(0.02)
+        return False
+
+    def wait_status(self, status: ArmStatus, timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if self.state().status is status:
+                return True
+            time.sleep(0.01)
+        return False
+
+    # --- motion ------------------------------------------------------------------------------
+    def speed_base(self, twist_base: np.ndarray) -> bool:
+        """Stream one TCP twist (v, w) in the base frame. Refused (False) unless READY, or if not finite.
+        The client process clamps, ramps and limits it to the workspace; it stops the arm when no new
+        command arrives for limits.command_timeout_s."""
+        tw = np.asarray(twist_base, dtype=float).reshape(6)
+        if not np.all(np.isfinite(tw)):
+            return False
+        if self.state().status is not ArmStatus.READY:
+            return False
+        with self._lock:
+            self._cmd[C_TWIST:C_TWIST + 6] = list(tw)
+            self._cmd[C_TNS] = time.monotonic_ns()
+            self._cmd[C_SEQ] += 1
+        return True
+
+    def speed_camera(self, twist_camera: np.ndarray) -> bool:
+        """Stream a camera twist (v, w) expressed in the camera frame (needs T_tcp_camera), converted
+        with the measured TCP pose; see :func:`camera_twist_to_base`."""
+        if self.T_tcp_camera is None:
+            raise ValueError("URArm.speed_camera needs T_tcp_camera (or T_flange_camera) at construction")
+        tw = np.asarray(twist_camera, dtype=float).reshape(6)
+        if not np.all(np.isfinite(tw)):
+            return False
+        st = self.state()
+        if st.status is not ArmStatus.READY:
+            return False
+        return self.speed_base(camera_twist_to_base(tw, st.T_base_tcp, self.T_tcp_camera))
+
+    def stop(self) -> None:
+        """Decelerate to rest (speedStop / servoStop) and forget the last command."""
+        with self._lock:
+            self._cmd[C_TWIST:C_TWIST + 6] = [0.0] * 6
+            self._cmd[C_SEQ] += 1
+            self._cmd[C_TNS] = 0
+            self._cmd[C_STOP] += 1
+
+    def enable(self, timeout_s: float = 5.0, power_on: bool = False) -> bool:
+        """Operator re-enable: unlock a protective stop through the dashboard if needed, restart the
+        control script if it is not running, then arm the driver once the state is fresh and healthy.
+        With power_on=True also powers the arm on and releases the brakes (after an emergency stop
+        has been released). Returns True when READY; the reason is in state().reason otherwise."""
+        end = time.monotonic() + timeout_s
+        if not self.wait_connected(max(0.0, end - time.monotonic())):
+            return False
+        info = self.controller_info()
+        try:
+            if info["safety_status_bits"] & SAFETY_BITS_ESTOP:
+                return False
+            if info["safety_status_bits"] & SAFETY_BIT_PROTECTIVE or info["safety_mode"] == 3:
+                with Dashboard(self.host) as db:
+                    while time.monotonic() < end:
+                        reply = db.send("unlock protective stop")
+                        if "releasing" in reply.lower():
+                            break
+                        time.sleep(0.2)
+                    db.send("close safety popup")
+                if not self._wait(lambda i: not (i["safety_status_bits"] & SAFETY_BIT_PROTECTIVE), end):
+                    return False
+            if power_on and info["robot_mode"] != ROBOT_MODE_RUNNING:
+                with Dashboard(self.host) as db:
+                    db.send("power on")
+                    time.sleep(0.5)
+                    db.send("brake release")
+                if not self._wait(lambda i: i["robot_mode"] == ROBOT_MODE_RUNNING, end):
+                    return False
+        except OSError:
+            return False
+        if self.controller_info()["runtime_state"] != RUNTIME_PLAYING:
+            with self._lock:
+                self._cmd[C_REUPLOAD] += 1
+            if not self._wait(lambda i: i["runtime_state"] == RUNTIME_PLAYING, end):
+                return False
+            time.sleep(0.05)  # let the child arm the watchdog again
+        while time.monotonic() < end:
+            with self._lock:
+                self._cmd[C_ENABLE] += 1
+                want = self._cmd[C_ENABLE]
+            t1 = time.monotonic() + 0.5
+            while time.monotonic() < min(t1, end):
+                s, _ = self._snapshot()
+                if s[S_ENABLE_ACK] >= want:
+                    break
+                time.sleep(0.005)
+            if self.state().status is ArmStatus.READY:
+                return True
+            time.sleep(0.05)
+        return False
+
+    def _wait(self, pred, end: float) -> bool:
+        while time.monotonic() < end:
+            if pred(self.controller_info()) and self.state().status is not ArmStatus.STALE:
+                return True
+            time.sleep(0.02)
+        return False
+
+
+def read_status(host: str, timeout_s: float = 10.0) -> dict:
+    """One-shot status of a controller (no control script is uploaded): pose, speed, modes, from
+    RTDE in a spawned process (the client may crash its process), plus dashboard replies.
+    Raises ConnectionError if the controller cannot be reached."""
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_status_child, args=(host, q), daemon=True)
+    p.start()
+    try:
+        res = q.get(timeout=timeout_s)
+    except Exception:  # noqa: BLE001 - queue.Empty
+        res = {"error": f"no answer from {host} within {timeout_s} s"}
+    finally:
+        p.join(1.0)
+        if p.is_alive():
+            p.kill()
+            p.join(1.0)
+    if "error" in res:
+        raise ConnectionError(res["error"])
+    return res
+
+
+def _status_child(host: str, q) -> None:
+    out: dict = {}
+    try:
+        with Dashboard(host, 3.0) as db:
+            for key, c in (("polyscope", "PolyscopeVersion"), ("robotmode", "robotmode"),
+                           ("safetystatus", "safetystatus"), ("programstate", "programState")):
+                out[key] = db.send(c)
+        import rtde_receive
+
+        r = rtde_receive.RTDEReceiveInterface(host, -1.0, STATE_VARIABLES)
+        t0 = r.getTimestamp()
+        time.sleep(0.1)
+        out.update(timestamp=r.getTimestamp(), advancing=r.getTimestamp() != t0, tcp_pose=list(r.getActualTCPPose()),
+                   tcp_speed=list(r.getActualTCPSpeed()), robot_mode=r.getRobotMode(),
+                   safety_mode=r.getSafetyMode(), safety_status_bits=r.getSafetyStatusBits(),
+                   runtime_state=r.getRuntimeState(), robot_status_bits=r.getRobotStatus())
+        q.put(out)
+        r.disconnect()
+    except Exception as e:  # noqa: BLE001 - reported to the parent
+        q.put({"error": f"cannot read status from {host}: {e}"})
+    os._exit(0)
