@@ -200,6 +200,8 @@ def _child_main(cfg: _ChildConfig, cmd, state, reason, lock, generation: int, pa
     lim = cfg.limits
     start_ns = time.monotonic_ns()
 
+    why_now = ""
+
     def set_reason(text: str) -> None:
         reason.value = text.encode()[:250]
 
@@ -272,7 +274,7 @@ def _child_main(cfg: _ChildConfig, cmd, state, reason, lock, generation: int, pa
             last_ts, last_adv = ts, now
         state_age = (now - last_adv) * 1e-9
         # --- health
-        status = None
+        status, why_now = None, ""
         if int(safety_bits) & SAFETY_BITS_ESTOP:
             status, why_now = ArmStatus.EMERGENCY_STOP, "emergency stop"
         elif int(safety_bits) & SAFETY_BIT_PROTECTIVE or safety_mode == 3:
@@ -708,7 +710,8 @@ def _status_child(host: str, q) -> None:
                    safety_mode=r.getSafetyMode(), safety_status_bits=r.getSafetyStatusBits(),
                    runtime_state=r.getRuntimeState(), robot_status_bits=r.getRobotStatus())
         q.put(out)
-        r.disconnect()
     except Exception as e:  # noqa: BLE001 - reported to the parent
         q.put({"error": f"cannot read status from {host}: {e}"})
+    q.close()
+    q.join_thread()  # flush the queue's feeder thread before the hard exit
     os._exit(0)

@@ -767,6 +767,109 @@ class Controller:
             s.close()
 
 
+# --- helpers for tests and benchmarks: run an emulator as a child process --------------------
+
+
+_next_octet = [0]
+
+
+def free_loopback_address(first: int = 20) -> str:
+    """A 127.0.0.x address whose RTDE port is free (one emulator per address)."""
+    import os
+
+    start = first + (os.getpid() * 7) % 200
+    for k in range(230):
+        x = 2 + (start + _next_octet[0] + k) % 250
+        host = f"127.0.0.{x}"
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            s.bind((host, RTDE_PORT))
+        except OSError:
+            continue
+        finally:
+            s.close()
+        _next_octet[0] += k + 1
+        return host
+    raise RuntimeError("no free loopback address for an emulator")
+
+
+class EmulatorProcess:
+    """``python -m sim.ur_controller`` in a subprocess, with its control channel.
+
+    Always close it (``with EmulatorProcess(...) as emu:`` or ``try/finally emu.close()``)."""
+
+    def __init__(self, host: str | None = None, version: str = "5.11.1", pstop_cooldown_s: float = 0.2,
+                 pose: str | None = None, control_port: int = CONTROL_PORT, timeout_s: float = 10.0,
+                 extra_args: list[str] | None = None) -> None:
+        import subprocess
+
+        self.host = host or free_loopback_address()
+        self.control_port = control_port
+        args = [sys.executable, "-m", "sim.ur_controller", "--host", self.host, "--version", version,
+                "--control-port", str(control_port), "--pstop-cooldown", str(pstop_cooldown_s)]
+        if pose:
+            args += ["--pose", pose]
+        args += extra_args or []
+        import tempfile
+
+        self._log = tempfile.TemporaryFile("w+")
+        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, text=True)
+        self._sock = None
+        end = time.monotonic() + timeout_s
+        try:
+            while time.monotonic() < end:
+                if self.proc.poll() is not None:
+                    raise RuntimeError(f"emulator exited: {self.output()}")
+                try:
+                    self._sock = socket.create_connection((self.host, control_port), timeout=timeout_s)
+                    break
+                except OSError:
+                    time.sleep(0.05)
+            if self._sock is None:
+                raise RuntimeError(f"emulator on {self.host} did not come up within {timeout_s} s")
+            self._file = self._sock.makefile("rwb")
+        except BaseException:
+            self.close()
+            raise
+
+    def control(self, command: str) -> dict:
+        """Send one control-channel command; returns the JSON reply."""
+        self._file.write(command.encode() + b"\n")
+        self._file.flush()
+        line = self._file.readline()
+        if not line:
+            raise ConnectionError("emulator control channel closed")
+        return json.loads(line)
+
+    def state(self) -> dict:
+        return self.control("state")
+
+    def close(self) -> None:
+        try:
+            if self._sock is not None:
+                self._sock.close()
+        except OSError:
+            pass
+        if self.proc.poll() is None:
+            self.proc.kill()
+        try:
+            self.proc.wait(5.0)
+        except Exception:  # noqa: BLE001
+            pass
+
+    def output(self) -> str:
+        """What the emulator printed so far."""
+        self._log.flush()
+        self._log.seek(0)
+        return self._log.read()
+
+    def __enter__(self) -> "EmulatorProcess":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sim.ur_controller", description=__doc__.split("\n\n")[0])
     ap.add_argument("--host", default="127.0.0.2", help="loopback address to serve on (one per emulator)")
