@@ -1,0 +1,547 @@
+"""Synthetic camera: renders a :class:`sim.scene.Scene` into 8-bit images, as a real camera would.
+
+Rendering model (all in the camera frame, z forward, pixels with integer centres):
+
+- Faces (opaque planar convex polygons) are clipped against the near plane and a frustum slightly
+  larger than the image, sorted back to front (a plane-side test between overlapping faces, mean
+  depth otherwise: painter's algorithm) and filled with analytic anti-aliasing: the coverage of a
+  pixel is ``clip(0.5 + d, 0, 1)`` with d the signed distance (px) from the pixel centre to the
+  nearest polygon edge, so an edge's 50 % grey level lies exactly on its projected line.
+  (cv2.fillPoly with LINE_AA was measured to shift edges by ~0.7 px, so it is not used.)
+- Marks (discs) are rendered as the true perspective image of the 3D disc: every pixel of a small
+  patch is supersampled s x s times; each sample ray is intersected with the disc plane and kept if
+  it falls inside the disc and no nearer face lies on the ray (occlusion by depth, per sample).
+- The laser spot is an additive Gaussian (sigma, peak) at the pixel the World computed.
+- Distortion (OpenCV radial-tangential): the ideal pinhole image is rendered on a canvas large
+  enough to cover the distorted field of view and resampled with cv2.remap at the undistorted
+  position of every output pixel (maps computed once).
+- Effects, in this order: gain (exposure scale), Gaussian blur, Gaussian pixel noise (seeded numpy
+  Generator), rounding to uint8 (saturating).
+
+The class also implements :class:`drivers.interfaces.Camera` once bound to a World (``read``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from drivers.interfaces import CameraIntrinsics, Frame
+from sim.scene import Face, Mark, Scene, Texture
+from servo.geometry import transform_points
+
+
+@dataclass(frozen=True)
+class ImageEffects:
+    """Per-scenario image degradations (all off by default)."""
+
+    noise_sigma: float = 0.0  # grey levels, Gaussian, independent per pixel and frame
+    blur_sigma: float = 0.0  # px, Gaussian point-spread of the optics
+    gain: float = 1.0  # exposure x gain scale on the ideal intensities (saturates at 255)
+
+    def __post_init__(self) -> None:
+        for k in ("noise_sigma", "blur_sigma", "gain"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"ImageEffects.{k} must be finite and >= 0, got {v}")
+
+
+@dataclass(frozen=True)
+class SpotSpec:
+    """A laser spot to draw: ideal (undistorted) pixel, Gaussian sigma (px) and peak (grey levels)."""
+
+    u: float
+    v: float
+    sigma: float = 1.5
+    peak: float = 255.0
+
+
+# --- geometry helpers ------------------------------------------------------------------------
+
+
+def image_line(point: np.ndarray, direction: np.ndarray, K: np.ndarray) -> np.ndarray | None:
+    """Image (a, b, c) of the 3D line point + s direction (camera frame), a^2 + b^2 = 1, pixels.
+
+    The interpretation plane has normal h = P x u; its image line is l ~ K^-T h. None if the line
+    passes through the optical centre (it images to a point)."""
+    h = np.cross(np.asarray(point, float), np.asarray(direction, float))
+    lvec = np.linalg.inv(K).T @ h
+    n = np.hypot(lvec[0], lvec[1])
+    if n < 1e-12 * max(1.0, np.linalg.norm(lvec)) or n == 0.0:
+        return None
+    return lvec / n
+
+
+def disc_image_conic(centre: np.ndarray, normal: np.ndarray, radius: float, K: np.ndarray) -> np.ndarray:
+    """3x3 conic C (p^T C p = 0, pixels) of the perspective image of a disc (camera frame)."""
+    e1, e2 = _plane_axes(normal)
+    H = K @ np.column_stack([e1, e2, centre])  # disc coordinates (x, y, 1) -> pixels
+    Hi = np.linalg.inv(H)
+    Q = np.diag([1.0, 1.0, -radius * radius])
+    return Hi.T @ Q @ Hi
+
+
+def conic_centre(C: np.ndarray) -> np.ndarray:
+    """Centre of an ellipse given by its conic matrix: solves A c = -b for C = [[A, b], [b^T, f]]."""
+    return np.linalg.solve(C[:2, :2], -C[:2, 2])
+
+
+def _plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors (e1, e2) with (e1, e2, normal) orthonormal and right-handed."""
+    n = np.asarray(normal, float)
+    x, y, z = n
+    if abs(x) < 0.9:  # a = n x e_x
+        a = np.array([0.0, z, -y])
+    else:  # a = n x e_y
+        a = np.array([-z, 0.0, x])
+    a /= np.sqrt(a @ a)
+    b = np.array([y * a[2] - z * a[1], z * a[0] - x * a[2], x * a[1] - y * a[0]])  # n x a
+    return a, b
+
+
+def _clip_polygon(V: np.ndarray, planes: np.ndarray) -> np.ndarray:
+    """Sutherland-Hodgman: keep the part of polygon V (n, 3) with planes @ [X, 1] >= 0."""
+    for p in planes:
+        if len(V) == 0:
+            break
+        s = V @ p[:3] + p[3]
+        if np.all(s >= 0):
+            continue
+        if np.all(s < 0):
+            return V[:0]
+        out = []
+        n = len(V)
+        for i in range(n):
+            j = (i + 1) % n
+            a, b, sa, sb = V[i], V[j], s[i], s[j]
+            if sa >= 0:
+                out.append(a)
+            if (sa >= 0) != (sb >= 0):
+                out.append(a + (b - a) * (sa / (sa - sb)))
+        V = np.array(out)
+    return V
+
+
+@dataclass
+class _FaceDraw:
+    face: Face
+    Vc: np.ndarray  # clipped vertices, camera frame
+    P: np.ndarray  # projected clipped polygon (ideal pixels), counter-clockwise in the image
+    n: np.ndarray  # plane normal, camera frame
+    h: float  # plane offset n . X = h
+    depth: float
+    bbox: tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive), clipped to the canvas
+    edges: np.ndarray  # (m, 3) inward edge lines of P (see _polygon_edges)
+
+
+def _polygon_edges(P: np.ndarray) -> np.ndarray:
+    """Inward unit normals and offsets (a, b, c) with a x + b y + c = signed distance (> 0 inside)
+    for a counter-clockwise (in image axes, y down: signed area > 0) polygon."""
+    Q = np.roll(P, -1, axis=0)
+    d = Q - P
+    L = np.hypot(d[:, 0], d[:, 1])
+    keep = L > 1e-9
+    P, d, L = P[keep], d[keep], L[keep]
+    # for positive shoelace area in (x, y) the interior is to the left of each edge: (-dy, dx)
+    a, b = -d[:, 1] / L, d[:, 0] / L
+    c = -(a * P[:, 0] + b * P[:, 1])
+    return np.column_stack([a, b, c])
+
+
+def _signed_area(P: np.ndarray) -> float:
+    x, y = P[:, 0], P[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+class _TextureCache:
+    def __init__(self) -> None:
+        self._grids: dict[tuple, np.ndarray] = {}
+
+    def grid(self, t: Texture) -> np.ndarray:
+        key = (t.kind, t.seed)
+        if key not in self._grids:
+            rng = np.random.default_rng(t.seed)
+            self._grids[key] = rng.uniform(-1.0, 1.0, (64, 64)).astype(np.float32)
+        return self._grids[key]
+
+
+# --- the camera ------------------------------------------------------------------------------
+
+
+class SyntheticCamera:
+    """Pinhole (+ optional distortion) renderer with image effects, and a drivers Camera.
+
+    ``render(scene, T_camera_object, spot)`` returns the uint8 image (mono8 or bgr8). Bound to a
+    :class:`sim.world.World` (done by the World), ``read()`` returns :class:`Frame` objects stamped
+    with the world's simulated clock, one per frame period (``fps``).
+    """
+
+    def __init__(self, intrinsics: CameraIntrinsics, fps: float = 60.0, effects: ImageEffects | None = None,
+                 encoding: str = "mono8", name: str = "sim_camera", seed: int = 0, supersample: int = 4,
+                 near: float = 0.01, auto_advance: bool = True) -> None:
+        if encoding not in ("mono8", "bgr8"):
+            raise ValueError(f"SyntheticCamera: encoding must be mono8 or bgr8, got {encoding!r}")
+        if not (np.isfinite(fps) and fps > 0):
+            raise ValueError(f"SyntheticCamera: fps must be > 0, got {fps}")
+        if not (1 <= int(supersample) <= 16):
+            raise ValueError(f"SyntheticCamera: supersample must be in 1..16, got {supersample}")
+        self._intr = intrinsics
+        self.name = name
+        self.fps = float(fps)
+        self.effects = effects or ImageEffects()
+        self.encoding = encoding
+        self.supersample = int(supersample)
+        self.near = float(near)
+        self.auto_advance = auto_advance
+        self.rng = np.random.default_rng(seed)
+        self.frame_id = -1
+        self._running = False
+        self._world = None
+        self._last_capture_ns: int | None = None
+        self._tex = _TextureCache()
+        self._setup_canvas()
+
+    # --- drivers.interfaces.Camera --------------------------------------------------------
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self._intr
+
+    @property
+    def period_ns(self) -> int:
+        return int(round(1e9 / self.fps))
+
+    def start(self) -> None:
+        self._running = True
+
+    def stop(self) -> None:
+        self._running = False
+
+    def bind(self, world) -> None:
+        """Attach the world whose view ``read`` captures (World does this)."""
+        self._world = world
+
+    def read(self, timeout_s: float = 1.0) -> Frame | None:
+        """The next frame of the bound world, never a stale one.
+
+        A frame is due one period after the previous capture. If the world's clock has not reached
+        it: with ``auto_advance`` the world is stepped to the due time (a closed loop then runs at
+        the camera's rate in simulated time), otherwise None is returned."""
+        if not self._running or self._world is None:
+            return None
+        w = self._world
+        if self._last_capture_ns is not None:
+            due = self._last_capture_ns + self.period_ns
+            if w.time_ns < due:
+                if not self.auto_advance:
+                    return None
+                w.advance_to(due)
+        return w.render()
+
+    def capture(self, image: np.ndarray, timestamp_ns: int) -> Frame:
+        """Wrap a rendered image into a Frame with the next frame counter (used by World)."""
+        self.frame_id += 1
+        self._last_capture_ns = int(timestamp_ns)
+        return Frame(image, int(timestamp_ns), self.frame_id, self.name, self.encoding)
+
+    # --- projection (what the ground truth uses) -------------------------------------------
+
+    @property
+    def K(self) -> np.ndarray:
+        return self._intr.K
+
+    def project(self, X_cam: np.ndarray) -> np.ndarray:
+        """(n, 3) camera-frame points -> (n, 2) pixels, with the camera's distortion."""
+        X = np.asarray(X_cam, float).reshape(-1, 3)
+        m = X[:, :2] / X[:, 2:3]
+        return self.distort_normalised(m)
+
+    def distort_normalised(self, m: np.ndarray) -> np.ndarray:
+        """(n, 2) normalised undistorted coordinates -> (n, 2) pixels (OpenCV model)."""
+        m = np.asarray(m, float).reshape(-1, 2)
+        if not self._intr.has_distortion:
+            return m @ self.K[:2, :2].T + self.K[:2, 2]
+        pts = np.column_stack([m, np.ones(len(m))]).reshape(-1, 1, 3)
+        p, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), self.K, np.array(self._intr.distortion, float))
+        return p.reshape(-1, 2)
+
+    # --- rendering ---------------------------------------------------------------------------
+
+    def _setup_canvas(self) -> None:
+        """Ideal canvas: the image itself, or (with distortion) a larger pinhole canvas covering
+        the undistorted positions of every output pixel, plus the remap tables."""
+        it = self._intr
+        self._maps = None
+        self._ox = self._oy = 0
+        W, H = it.width, it.height
+        if it.has_distortion:
+            u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+            pts = np.column_stack([u.ravel(), v.ravel()]).reshape(-1, 1, 2)
+            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-6)
+            dist = np.array(it.distortion, float)
+            try:  # OpenCV >= 5: criteria is an argument of undistortPoints
+                und = cv2.undistortPoints(pts, it.K, dist, R=None, P=it.K, criteria=crit)
+            except (TypeError, cv2.error):  # OpenCV 4.x python binding
+                und = cv2.undistortPointsIter(pts, it.K, dist, None, it.K, crit)
+            und = und.reshape(H, W, 2)
+            ox = int(np.floor(min(0.0, und[..., 0].min()))) - 2
+            oy = int(np.floor(min(0.0, und[..., 1].min()))) - 2
+            W2 = int(np.ceil(max(W - 1.0, und[..., 0].max()))) + 3 - ox
+            H2 = int(np.ceil(max(H - 1.0, und[..., 1].max()))) + 3 - oy
+            self._ox, self._oy = ox, oy
+            mx = (und[..., 0] - ox).astype(np.float32)
+            my = (und[..., 1] - oy).astype(np.float32)
+            self._maps = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+            W, H = W2, H2
+        self._cw, self._ch = W, H
+        # canvas intrinsics: principal point shifted by the canvas origin
+        self._Kc = self.K.copy()
+        self._Kc[0, 2] -= self._ox
+        self._Kc[1, 2] -= self._oy
+        self._Kci = np.linalg.inv(self._Kc)
+        fx, fy, cx, cy = self._Kc[0, 0], self._Kc[1, 1], self._Kc[0, 2], self._Kc[1, 2]
+        m = 8.0  # frustum margin (px) so that anti-aliased borders are right at the image edge
+        xl, xr = (-m - cx) / fx, (W - 1 + m - cx) / fx
+        yt, yb = (-m - cy) / fy, (H - 1 + m - cy) / fy
+        # planes a . X + d >= 0 (camera frame)
+        self._planes = np.array([
+            [0, 0, 1, -self.near],
+            [1, 0, -xl, 0], [-1, 0, xr, 0],
+            [0, 1, -yt, 0], [0, -1, yb, 0],
+        ], float)
+
+    def _project_canvas(self, X: np.ndarray) -> np.ndarray:
+        m = X[:, :2] / X[:, 2:3]
+        return m @ self._Kc[:2, :2].T + self._Kc[:2, 2]
+
+    def _prepare_faces(self, scene: Scene, T_co: np.ndarray) -> list[_FaceDraw]:
+        R, t = T_co[:3, :3], T_co[:3, 3]
+        draws = []
+        for f in scene.faces:
+            Vc = f.vertices @ R.T + t
+            n = R @ f.normal
+            h = float(n @ Vc[0])
+            if not f.two_sided and h >= 0:  # camera behind a one-sided face: culled
+                continue
+            Vk = _clip_polygon(Vc, self._planes)
+            if len(Vk) < 3:
+                continue
+            P = self._project_canvas(Vk)
+            if _signed_area(P) < 0:
+                P = P[::-1]
+                Vk = Vk[::-1]
+            if abs(_signed_area(P)) < 1e-6:
+                continue
+            x0 = max(int(np.floor(P[:, 0].min())) - 1, 0)
+            y0 = max(int(np.floor(P[:, 1].min())) - 1, 0)
+            x1 = min(int(np.ceil(P[:, 0].max())) + 2, self._cw)
+            y1 = min(int(np.ceil(P[:, 1].max())) + 2, self._ch)
+            if x1 <= x0 or y1 <= y0:
+                continue
+            draws.append(_FaceDraw(f, Vk, P, n, h, float(Vk[:, 2].mean()), (x0, y0, x1, y1), _polygon_edges(P)))
+        return _painter_order(draws)
+
+    def _face_values(self, d: _FaceDraw, xs: np.ndarray, ys: np.ndarray) -> np.ndarray | float:
+        f = d.face
+        if f.texture is None:
+            return f.grey
+        # plane coordinates of each pixel's ray: X = lam * K^-1 p, lam = h / (n . K^-1 p)
+        # plane coordinates (a, b) along the face axes e1, e2 (in cells), as a projective map of
+        # the pixel: a = (A . p) / (n . K^-1 p) with p = (x, y, 1); float32 throughout
+        Ki = self._Kci
+        t = f.texture
+        e1, e2 = _plane_axes(d.n)
+        o = d.Vc[0]
+        rows = []
+        for e, off in ((e1, o @ e1), (e2, o @ e2)):
+            # lam * (e . K^-1 p) - off * 1 with lam = h / (n . K^-1 p): numerator/denominator
+            rows.append((d.h * (e @ Ki) - off * (d.n @ Ki)) / t.cell)
+        den = d.n @ Ki
+        X = xs[None, :]
+        Y = ys[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = np.float32(1.0) / (np.float32(den[0]) * X + (np.float32(den[1]) * Y + np.float32(den[2])))
+            a = (np.float32(rows[0][0]) * X + (np.float32(rows[0][1]) * Y + np.float32(rows[0][2]))) * inv
+            b = (np.float32(rows[1][0]) * X + (np.float32(rows[1][1]) * Y + np.float32(rows[1][2]))) * inv
+        if t.kind == "checker":
+            tex = ((np.floor(a) + np.floor(b)) % 2) * np.float32(2) - np.float32(1)
+        else:
+            g = self._tex.grid(t)
+            tex = cv2.remap(g, np.mod(a, np.float32(64)), np.mod(b, np.float32(64)), cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_WRAP)
+        return np.clip(np.float32(f.grey) + np.float32(t.amplitude) * tex, 0, 255)
+
+    def _draw_face(self, canvas: np.ndarray, d: _FaceDraw) -> None:
+        x0, y0, x1, y1 = d.bbox
+        E = d.edges
+        if len(E) < 3:
+            return
+        xs = np.arange(x0, x1, dtype=np.float32)
+        ys = np.arange(y0, y1, dtype=np.float32)
+        corners = np.array([[x0, y0], [x1 - 1, y0], [x0, y1 - 1], [x1 - 1, y1 - 1]], float)
+        val = self._face_values(d, xs, ys)
+        if np.all(corners @ E[:, :2].T + E[:, 2] >= 0.5):  # bbox fully inside: plain fill
+            canvas[y0:y1, x0:x1] = val
+            return
+        dmin = None
+        for a, b, c in E.astype(np.float32):
+            dist = (a * xs)[None, :] + (b * ys + c)[:, None]
+            dmin = dist if dmin is None else np.minimum(dmin, dist, out=dmin)
+        cov = np.clip(dmin + 0.5, 0.0, 1.0, out=dmin)
+        patch = canvas[y0:y1, x0:x1]
+        patch += (val - patch) * cov
+
+    def _draw_mark(self, canvas: np.ndarray, mk: Mark, R: np.ndarray, t: np.ndarray, faces: list[_FaceDraw]) -> None:
+        C = R @ mk.centre + t
+        n = R @ mk.normal
+        if n @ C >= 0:  # seen from behind (or edge-on)
+            return
+        e1, e2 = _plane_axes(n)
+        th = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+        B = C + mk.radius * (np.outer(np.cos(th), e1) + np.outer(np.sin(th), e2))
+        if np.any(B[:, 2] <= self.near):
+            return
+        Pb = self._project_canvas(B)
+        x0 = max(int(np.floor(Pb[:, 0].min())) - 1, 0)
+        y0 = max(int(np.floor(Pb[:, 1].min())) - 1, 0)
+        x1 = min(int(np.ceil(Pb[:, 0].max())) + 2, self._cw)
+        y1 = min(int(np.ceil(Pb[:, 1].max())) + 2, self._ch)
+        if x1 <= x0 or y1 <= y0:
+            return
+        s = self.supersample
+        off = (np.arange(s) + 0.5) / s - 0.5
+        us = (np.arange(x0, x1)[:, None] + off[None, :]).ravel()  # sample x, length (x1-x0)*s
+        vs = (np.arange(y0, y1)[:, None] + off[None, :]).ravel()
+        Ki = self._Kci
+        mx = (Ki[0, 0] * us + Ki[0, 2])[None, :]
+        my = (Ki[1, 1] * vs + Ki[1, 2])[:, None]
+        # depth of the disc plane along each sample ray: z = (n . C) / (n . (mx, my, 1))
+        den = n[0] * mx + n[1] * my + n[2]
+        z = (n @ C) / den
+        dx = z * mx - C[0]
+        dy = z * my - C[1]
+        dz = z - C[2]
+        inside = (dx * dx + dy * dy + dz * dz <= mk.radius ** 2) & (z > 0)
+        # occlusion by nearer faces (not the one the mark is printed on), per sample
+        zmax = float(B[:, 2].max())
+        for d in faces:
+            if d.face.name == mk.face or d.face.is_background or d.Vc[:, 2].min() >= zmax:
+                continue
+            fx0, fy0, fx1, fy1 = d.bbox
+            if fx1 <= x0 or fx0 >= x1 or fy1 <= y0 or fy0 >= y1:
+                continue
+            # the whole disc on the camera's side of the face's plane: the face cannot hide it
+            if np.all((B @ d.n - d.h) * np.sign(-d.h) >= -1e-9):
+                continue
+            E = d.edges
+            cover = np.ones(inside.shape, bool)
+            for a, b, c in E:
+                cover &= ((a * us)[None, :] + (b * vs + c)[:, None]) > 0
+            with np.errstate(divide="ignore", invalid="ignore"):
+                zf = d.h / (d.n[0] * mx + d.n[1] * my + d.n[2])
+            inside &= ~(cover & (zf > 0) & (zf < z - 1e-6))
+        h, w = y1 - y0, x1 - x0
+        cov = inside.reshape(h, s, w, s).mean(axis=(1, 3), dtype=np.float32)
+        patch = canvas[y0:y1, x0:x1]
+        patch += (np.float32(mk.grey) - patch) * cov
+
+    def _draw_spot(self, canvas: np.ndarray, spot: SpotSpec) -> None:
+        u, v = spot.u - self._ox, spot.v - self._oy
+        r = int(np.ceil(4 * spot.sigma)) + 1
+        x0, x1 = max(int(u) - r, 0), min(int(u) + r + 1, self._cw)
+        y0, y1 = max(int(v) - r, 0), min(int(v) + r + 1, self._ch)
+        if x1 <= x0 or y1 <= y0:
+            return
+        gx = np.exp(-0.5 * ((np.arange(x0, x1) - u) / spot.sigma) ** 2)
+        gy = np.exp(-0.5 * ((np.arange(y0, y1) - v) / spot.sigma) ** 2)
+        canvas[y0:y1, x0:x1] += (spot.peak * np.outer(gy, gx)).astype(np.float32)
+
+    def render_ideal(self, scene: Scene, T_camera_object: np.ndarray, spot: SpotSpec | None = None) -> np.ndarray:
+        """Float32 noise-free image on the ideal pinhole canvas (before distortion and effects)."""
+        canvas = np.full((self._ch, self._cw), np.float32(scene.clear_grey), np.float32)
+        faces = self._prepare_faces(scene, np.asarray(T_camera_object, float))
+        for d in faces:
+            self._draw_face(canvas, d)
+        R, t = T_camera_object[:3, :3], T_camera_object[:3, 3]
+        for mk in scene.marks:
+            self._draw_mark(canvas, mk, R, t, faces)
+        if spot is not None and self.encoding == "mono8":
+            self._draw_spot(canvas, spot)
+        return canvas
+
+    def render(self, scene: Scene, T_camera_object: np.ndarray, spot: SpotSpec | None = None) -> np.ndarray:
+        """The uint8 image the camera delivers (mono8 (h, w) or bgr8 (h, w, 3))."""
+        img = self.render_ideal(scene, T_camera_object, spot)
+        if self._maps is not None:
+            img = cv2.remap(img, self._maps[0], self._maps[1], cv2.INTER_LINEAR)
+        if self.encoding == "bgr8":
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+            if spot is not None:  # a red laser: mostly the red channel
+                red = np.zeros(img.shape[:2], np.float32)
+                self._draw_spot_output(red, spot)
+                img[..., 2] += red
+                img[..., 1] += 0.25 * red
+                img[..., 0] += 0.25 * red
+        return self._apply_effects(img)
+
+    def _draw_spot_output(self, plane: np.ndarray, spot: SpotSpec) -> None:
+        # spot on the output (distorted) image: its pixel is that of the distorted hit point
+        p = self.distort_normalised(((np.array([spot.u, spot.v]) - self.K[:2, 2]) / np.diag(self.K)[:2])[None])[0]
+        ox, oy = self._ox, self._oy
+        self._ox = self._oy = 0
+        cw, ch = self._cw, self._ch
+        self._cw, self._ch = plane.shape[1], plane.shape[0]
+        try:
+            self._draw_spot(plane, SpotSpec(p[0], p[1], spot.sigma, spot.peak))
+        finally:
+            self._ox, self._oy, self._cw, self._ch = ox, oy, cw, ch
+
+    def _apply_effects(self, img: np.ndarray) -> np.ndarray:
+        e = self.effects
+        if e.gain != 1.0:
+            img *= np.float32(e.gain)
+        if e.blur_sigma > 0:
+            img = cv2.GaussianBlur(img, (0, 0), e.blur_sigma)
+        if e.noise_sigma > 0:
+            img += self.rng.standard_normal(img.shape, dtype=np.float32) * np.float32(e.noise_sigma)
+        np.clip(img + np.float32(0.5), 0, 255, out=img)
+        return img.astype(np.uint8)
+
+
+def _painter_order(draws: list[_FaceDraw]) -> list[_FaceDraw]:
+    """Back-to-front order. Background first; for two faces whose boxes overlap, A is in front of
+    B if all of A lies on the camera's side of B's plane or all of B lies beyond A's plane; ties and
+    cycles fall back to mean depth (far first)."""
+    bg = [d for d in draws if d.face.is_background]
+    rest = sorted((d for d in draws if not d.face.is_background), key=lambda d: -d.depth)
+    n = len(rest)
+    eps = 1e-7
+
+    def side(d: _FaceDraw, X: np.ndarray) -> np.ndarray:
+        # > 0 on the camera's side of d's plane (camera at the origin: value -h)
+        return (X @ d.n - d.h) * np.sign(-d.h)
+
+    behind = [set() for _ in range(n)]  # behind[i]: faces that must be drawn before i
+    for i in range(n):
+        for j in range(i + 1, n):
+            a, b = rest[i], rest[j]
+            if a.bbox[2] <= b.bbox[0] or b.bbox[2] <= a.bbox[0] or a.bbox[3] <= b.bbox[1] or b.bbox[3] <= a.bbox[1]:
+                continue
+            a_front = np.all(side(b, a.Vc) >= -eps) or np.all(side(a, b.Vc) <= eps)
+            b_front = np.all(side(a, b.Vc) >= -eps) or np.all(side(b, a.Vc) <= eps)
+            if a_front and not b_front:
+                behind[i].add(j)
+            elif b_front and not a_front:
+                behind[j].add(i)
+    order, done = [], set()
+    while len(order) < n:
+        for i in range(n):  # first (farthest) face whose blockers are all drawn
+            if i not in done and behind[i] <= done:
+                break
+        else:  # cycle: take the farthest remaining
+            i = next(k for k in range(n) if k not in done)
+        order.append(i)
+        done.add(i)
+    return bg + [rest[i] for i in order]
