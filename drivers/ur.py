@@ -97,9 +97,25 @@ def _rotvec_to_R(r: np.ndarray) -> np.ndarray:
 
 
 def _R_to_rotvec(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
+    """Rotation vector of R, numpy only (no scipy import inside the real-time loop).
 
-    return Rotation.from_matrix(R).as_rotvec()
+    R = c I + s [u]x + (1 - c) u u^T: the antisymmetric part gives s u, the symmetric part
+    (1 - c) u u^T (used near pi, where s u vanishes); theta = atan2(s, c) is accurate everywhere."""
+    R = np.asarray(R, dtype=float)
+    c = (np.trace(R) - 1.0) / 2.0
+    su = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
+    s = float(np.linalg.norm(su))
+    th = math.atan2(s, c)
+    if th < 1e-6:
+        return su
+    if th < 2.0:
+        return su * (th / s)
+    S = ((R + R.T) / 2.0 - c * np.eye(3)) / (1.0 - c)  # = u u^T
+    k = int(np.argmax(np.diag(S)))
+    u = S[:, k] / math.sqrt(S[k, k])
+    if u @ su < 0:
+        u = -u
+    return u * th
 
 
 def pose_to_T(pose) -> np.ndarray:
