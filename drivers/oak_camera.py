@@ -23,6 +23,7 @@ from __future__ import annotations
 import datetime
 import logging
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -176,6 +177,7 @@ class OakCamera:
         self._queue = None
         self._last_id = -1
         self._ended = False
+        self._read_lock = threading.Lock()
         self.calibration = None  # dai.CalibrationHandler once started on a device
         self.device_info: str | None = None
 
@@ -222,6 +224,10 @@ class OakCamera:
     def read(self, timeout_s: float = 1.0) -> Frame | None:
         """The newest frame newer than the last returned, within ``timeout_s``; None on timeout or
         once the stream has ended."""
+        with self._read_lock:
+            return self._read(timeout_s)
+
+    def _read(self, timeout_s: float) -> Frame | None:
         q = self._queue
         if q is None or self._ended:
             return None

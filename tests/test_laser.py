@@ -203,21 +203,60 @@ def test_backoff_grows_and_is_capped(emu):
     drv = SerialLaser(emu.link, timeout_s=0.05, backoff_initial_s=0.01, backoff_max_s=0.04, connect=False)
     try:
         emu.vanish()
-        attempts = []
-        deadline = time.monotonic() + 0.6
-        while time.monotonic() < deadline:
+        delays, times = [], []
+        deadline = time.monotonic() + 0.5
+        while time.monotonic() < deadline and len(delays) < 6:
             before = drv.stats["open_failures"]
-            drv.state()
-            if drv.stats["open_failures"] > before:
-                attempts.append(time.monotonic())
+            st = drv.state()
+            assert st.status is LaserStatus.GONE
+            if drv.stats["open_failures"] > before:  # an open attempt was made (and failed)
+                times.append(time.monotonic())
+                delays.append(float(st.reason.rsplit("next attempt in ", 1)[1].split()[0]))
             time.sleep(0.002)
-        gaps = [b - a for a, b in zip(attempts, attempts[1:])]
-        assert len(gaps) >= 5
-        assert gaps[0] < 0.03  # starts near 10 ms
-        assert all(g < 0.04 + 0.03 for g in gaps)  # capped at 40 ms (+ scheduling slack)
-        assert max(gaps[-3:]) >= 0.035  # and it did grow to the cap
+        assert delays == [0.01, 0.02, 0.04, 0.04, 0.04, 0.04]  # doubling, capped
+        gaps = [b - a for a, b in zip(times, times[1:])]
+        assert all(g >= d - 0.002 for g, d in zip(gaps, delays)), (gaps, delays)  # no attempt too early
         emu.come_back()
         assert wait_for(lambda: drv.state().status is LaserStatus.OFF, timeout_s=2.0)
+        assert drv.reconnect_now() is True
+    finally:
+        drv.close()
+
+
+def test_backoff_resets_after_a_good_open(emu):
+    drv = SerialLaser(emu.link, timeout_s=0.05, backoff_initial_s=0.01, backoff_max_s=0.08)
+    try:
+        for _ in range(2):
+            emu.vanish()
+            assert drv.state().status is LaserStatus.GONE  # the I/O error
+            fails = []
+            while len(fails) < 3:
+                before = drv.stats["open_failures"]
+                st = drv.state()
+                if drv.stats["open_failures"] > before:
+                    fails.append(st.reason.rsplit("next attempt in ", 1)[1].split()[0])
+                time.sleep(0.002)
+            assert fails == ["0.01", "0.02", "0.04"]
+            emu.come_back()
+            assert wait_for(lambda: drv.state().status is LaserStatus.OFF, timeout_s=2.0)
+    finally:
+        drv.close()
+
+
+def test_vanish_during_a_command(emu, world):
+    drv = SerialLaser(emu.link, timeout_s=1.0, retries=0)
+    try:
+        assert drv.state().status is LaserStatus.OFF
+        emu.go_silent()
+        threading.Timer(0.05, emu.vanish).start()
+        t = time.monotonic()
+        assert drv.on() is False
+        assert time.monotonic() - t < 0.5  # the read failed at once, it did not wait for the timeout
+        assert drv.last_state.status is LaserStatus.GONE
+        emu.come_back()
+        emu.normal()
+        assert wait_for(lambda: drv.on(), timeout_s=2.0)
+        assert world.lit
     finally:
         drv.close()
 
@@ -282,3 +321,13 @@ def test_loop_url_is_accepted():
         assert drv.connected
     finally:
         drv.close()
+
+
+@pytest.mark.hardware
+@pytest.mark.skipif(os.environ.get("SERVOCELL_HARDWARE") != "1" or not os.environ.get("SERVOCELL_LASER_PORT"),
+                    reason="needs the laser board: set SERVOCELL_HARDWARE=1 and SERVOCELL_LASER_PORT")
+def test_real_laser_board():
+    with SerialLaser(os.environ["SERVOCELL_LASER_PORT"], timeout_s=0.5, settle_s=2.0) as drv:
+        assert drv.identify()
+        assert drv.on() is True and drv.state().status is LaserStatus.ON
+        assert drv.off() is True and drv.state().status is LaserStatus.OFF

@@ -6,6 +6,7 @@ shows a bright disc moving left to right, so order, duplicates and newest-wins c
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -18,6 +19,8 @@ from drivers.interfaces import Camera, CameraIntrinsics, Frame
 from drivers.usb_camera import CameraError, USBCamera
 
 pytestmark = pytest.mark.timeout(30)
+
+HARDWARE = os.environ.get("SERVOCELL_HARDWARE") == "1"
 
 W, H, N = 160, 120, 40
 BITS, BLOCK = 16, 8
@@ -246,3 +249,20 @@ def test_bad_arguments():
         USBCamera(0, fourcc="MJPEG")
     with pytest.raises(ValueError):
         USBCamera(0, fps=0)
+
+
+@pytest.mark.hardware
+@pytest.mark.skipif(not HARDWARE, reason="needs a UVC camera (SERVOCELL_USB_CAMERA, default 0): "
+                    "set SERVOCELL_HARDWARE=1")
+def test_real_device_newest_frames():
+    src = os.environ.get("SERVOCELL_USB_CAMERA", "0")
+    with USBCamera(src, width=640, height=480, fps=30.0, fourcc="MJPG", encoding="mono8") as cam:
+        frames = [cam.read(2.0) for _ in range(10)]
+        assert all(f is not None for f in frames)
+        ids = [f.frame_id for f in frames]
+        assert all(b > a for a, b in zip(ids, ids[1:]))
+        assert frames[0].image.shape == (480, 640)
+        time.sleep(0.5)  # ~15 frames queue up in a naive reader; here only the newest is kept
+        t = time.monotonic_ns()
+        f = cam.read(2.0)
+        assert f is not None and t - f.timestamp_ns < 100_000_000
