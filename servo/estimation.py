@@ -35,9 +35,12 @@ MIN_POINTS = 8
 # is below this in either image is treated as collinear.
 COLLINEAR_QUALITY = 1e-3
 _I3 = np.eye(3)
-# Two candidate solutions whose (rotation + translation direction) disagreement with the second
-# reference plane differ by less than this (radians) are treated as indistinguishable.
-AMBIGUITY_RAD = 0.05
+# Disambiguation at the first call: the rotations of the two candidates are compared with those of
+# EXTRA_PLANES other reference planes; when their disagreements differ by less than
+# AMBIGUITY_RATIO x + AMBIGUITY_RAD (radians) the two are indistinguishable (planar object).
+EXTRA_PLANES = 3
+AMBIGUITY_RATIO = 1.0
+AMBIGUITY_RAD = 1e-6
 
 
 class EstimationError(ValueError):
@@ -154,17 +157,25 @@ def choose_reference(p: np.ndarray, p_star: np.ndarray, scores=None) -> np.ndarr
     return best
 
 
-def second_reference(p, p_star, first, scores=None) -> np.ndarray | None:
-    """Best triple for the second reference plane: disjoint from the first if possible."""
+def other_references(p, p_star, first, scores=None, count: int = 1) -> list[np.ndarray]:
+    """Up to ``count`` more reference triples for disambiguation: each disjoint from the ones before
+    if possible (greedy on the same area criterion)."""
     idx, score = scores if scores is not None else reference_scores(p, p_star)
     used = np.zeros(p.shape[0], dtype=np.int8)
     used[first] = 1
-    shared = used[idx[:, 0]] + used[idx[:, 1]] + used[idx[:, 2]]
-    for max_shared in (0, 1, 2):
-        best = _best_triple(p, p_star, idx, score, shared <= max_shared)
-        if best is not None:
-            return best
-    return None
+    out: list[np.ndarray] = []
+    for _ in range(count):
+        shared = used[idx[:, 0]] + used[idx[:, 1]] + used[idx[:, 2]]
+        best = None
+        for max_shared in (0, 1, 2):
+            best = _best_triple(p, p_star, idx, score, shared <= max_shared)
+            if best is not None:
+                break
+        if best is None or any(np.array_equal(best, o) for o in out) or np.array_equal(best, first):
+            break
+        out.append(best)
+        used[best] = 1
+    return out
 
 
 def _fourth_point(p, p_star, ref) -> int:
@@ -197,19 +208,50 @@ def normalise_homography(H: np.ndarray, m: np.ndarray, m_star: np.ndarray) -> np
     return H
 
 
+def homography_solutions(H: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """All four (R, t/d*, n*) with H = R + t n*^T, for H normalised to sigma_2 = 1.
+
+    Faugeras-Lustman's SVD construction, in the form of Ma, Soatto, Kosecka & Sastry (2004, sec. 5.3):
+    H^T H = V diag(s1^2, 1, s3^2) V^T; the unit vectors u1, u2 of the plane spanned by v1, v3 that H
+    keeps at unit length give the two normals n = v2 x u, R = [Hv2, Hu, Hv2 x Hu][v2, u, v2 x u]^T,
+    t = (H - R) n; the other two solutions are (R, -t, -n). (OpenCV's decomposeHomographyMat was
+    found to return non-orthonormal R for some exact homographies, e.g. a planar object seen from a
+    tilted camera; see tests/test_estimation.py.)
+    If s1 = s3 = 1 the motion is a pure rotation: t = 0 and n is undefined (the optical axis is
+    returned for n).
+    """
+    evals, V = np.linalg.eigh(H.T @ H)  # ascending: s3^2, 1, s1^2
+    s3sq, s1sq = float(evals[0]), float(evals[2])
+    if s1sq - s3sq < 1e-12:
+        R = H / np.cbrt(np.linalg.det(H))
+        return [(R, np.zeros(3), np.array([0.0, 0.0, 1.0]))]
+    v3, v2, v1 = V[:, 0], V[:, 1], V[:, 2]
+    a = np.sqrt(max(1.0 - s3sq, 0.0))
+    b = np.sqrt(max(s1sq - 1.0, 0.0))
+    c = np.sqrt(s1sq - s3sq)
+    sols = []
+    Hv2 = H @ v2
+    for u in ((a * v1 + b * v3) / c, (a * v1 - b * v3) / c):
+        Hu = H @ u
+        U = np.stack([v2, u, np.cross(v2, u)], axis=1)
+        W = np.stack([Hv2, Hu, np.cross(Hv2, Hu)], axis=1)
+        R = W @ U.T
+        n = np.cross(v2, u)
+        t = (H - R) @ n
+        sols += [(R, t, n), (R, -t, -n)]
+    return sols
+
+
 def decompose_homography(H: np.ndarray, m_ref: np.ndarray, m_ref_star: np.ndarray):
-    """Physical solutions (R, t/d*, n*) of H = R + t n*^T / d* (Faugeras-Lustman, via OpenCV).
+    """Physical solutions (R, t/d*, n*) of H = R + t n*^T / d* (Faugeras-Lustman).
 
     Keeps the solutions for which the reference points (on the plane) lie in front of both cameras:
     n*^T m* > 0 (d* > 0) and (R n*)^T m > 0 (d > 0)."""
-    _, Rs, ts, ns = cv2.decomposeHomographyMat(H, _I3)
-    Rs, ts, ns = np.asarray(Rs), np.asarray(ts)[:, :, 0], np.asarray(ns)[:, :, 0]
-    front_star = (m_ref_star @ ns.T > 0).all(0)  # n*^T m* > 0 for each solution
-    front = (np.einsum("ij,sjk,sk->si", m_ref, Rs, ns) > 0).all(1)  # (R n*)^T m > 0
-    keep = np.flatnonzero(front_star & front)
-    if keep.size == 0:  # numerical edge (e.g. n nearly parallel to the image plane): keep them all
-        keep = np.arange(len(Rs))
-    return [(Rs[i], ts[i], ns[i]) for i in keep]
+    sols = homography_solutions(H)
+    if len(sols) == 1:
+        return sols
+    keep = [s for s in sols if np.all(m_ref_star @ s[2] > 0) and np.all(m_ref @ (s[0] @ s[2]) > 0)]
+    return keep or sols  # numerical edge (n nearly parallel to the image plane): keep them all
 
 
 def rho_from_homography(H, R, t, n, m, m_star, on_plane=None) -> np.ndarray:
@@ -257,15 +299,6 @@ def _solution_distance(a, b) -> float:
     if a[2] is not None and b[2] is not None:
         d += np.linalg.norm(a[2] - b[2])
     return float(d)
-
-
-def _motion_distance(a, b) -> float:
-    """Plane-independent distance: rotation angle + angle between translation directions."""
-    d = rotation_angle(a[0] @ b[0].T)
-    na, nb = np.linalg.norm(a[1]), np.linalg.norm(b[1])
-    if na > 1e-9 and nb > 1e-9:
-        d += float(np.arccos(np.clip(a[1] @ b[1] / (na * nb), -1, 1)))
-    return d
 
 
 def _visibility_violations(sol, H, m, m_star) -> int:
@@ -318,25 +351,24 @@ def _estimate_plane_method(method, p, p_star, K, previous, normal_prior):
         best = cands[0]
         info["disambiguation"] = "unique"
     else:
-        # second reference plane: the true (R, t direction) is common to both decompositions
+        # other reference planes (section 4.3): the rotation is common to every plane's decomposition
         viol = [_visibility_violations(c, H, m, ms) for c in cands]
-        ref2 = second_reference(p, p_star, ref, scores)
-        scores = [0.0] * len(cands)
-        if ref2 is not None:
+        other_sets = []
+        for ref2 in other_references(p, p_star, ref, scores, EXTRA_PLANES):
             try:
                 H2, _, _ = _homography_for(method, p, p_star, K, ref2, {})
-                c2 = decompose_homography(H2, m[ref2], ms[ref2])
-                scores = [min(_motion_distance(c, d) for d in c2) for c in cands]
-                info["second_reference"] = ref2
             except (EstimationError, np.linalg.LinAlgError):
-                pass
+                continue
+            other_sets.append(decompose_homography(H2, m[ref2], ms[ref2]))
+            info.setdefault("other_references", []).append(ref2)
+        agree = [sum(min(rotation_angle(c[0] @ d[0].T) for d in s) for s in other_sets) for c in cands]
         # visibility first (a solution putting points behind a camera is impossible), then agreement
-        order = sorted(range(len(cands)), key=lambda i: (viol[i], scores[i]))
+        order = sorted(range(len(cands)), key=lambda i: (viol[i], agree[i]))
         best = cands[order[0]]
-        info["disambiguation"] = "second_plane"
+        info["disambiguation"] = "other_planes"
         i0, i1 = order[0], order[1]
-        if viol[i0] == viol[i1] and scores[i1] < 2.0 * scores[i0] + AMBIGUITY_RAD:
-            # both planes give the same pair: a planar object (or no usable second plane). Only a
+        if viol[i0] == viol[i1] and agree[i1] <= AMBIGUITY_RATIO * agree[i0] + AMBIGUITY_RAD:
+            # every plane gives the same pair: a planar object (or no usable other plane). Only a
             # prior on the plane's normal in F* can tell them apart (section 4.3).
             best = max((cands[i0], cands[i1]), key=lambda c: float(c[2] @ normal_prior))
             info["disambiguation"] = "normal_prior"

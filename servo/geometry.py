@@ -45,8 +45,10 @@ def project_to_so3(R: np.ndarray) -> np.ndarray:
 
 def rotation_angle(R: np.ndarray) -> float:
     """Rotation angle of R in radians, in [0, pi] (geodesic distance to I)."""
-    c = (np.trace(np.asarray(R, dtype=float)) - 1.0) / 2.0
-    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+    R = np.asarray(R, dtype=float)
+    c = (np.trace(R) - 1.0) / 2.0  # cos(theta)
+    s = np.linalg.norm(unskew(R))  # sin(theta): the antisymmetric part of R is sin(theta) [u]x
+    return float(np.arctan2(s, c))  # accurate near 0 and pi, unlike arccos
 
 
 def rotation_error_deg(R: np.ndarray, R_hat: np.ndarray) -> float:

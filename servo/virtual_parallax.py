@@ -248,8 +248,14 @@ def vp_diagonal_collineation(p: np.ndarray, p_star: np.ndarray, ref4: np.ndarray
     # p^T [e]x diag(g) p* with [e]x = [[0,-ez,ey],[ez,0,-ex],[-ey,ex,0]]:
     #   = u(-ez gv vs + ey gw ws) + v(ez gu us - ex gw ws) + w(-ey gu us + ex gv vs)
     Cf = np.stack([-v * ws, w * vs, -w * us, u * ws, -u * vs, v * us], axis=1)  # columns of f~ (17)
-    _, _, Vt = np.linalg.svd(Cf)
+    _, s, Vt = np.linalg.svd(Cf)
     f = Vt[-1]
+    rank = int(np.count_nonzero(s >= 1e-9 * s[0]))
+    if rank < 5:
+        # exact degeneracy (no motion, pure rotation, planar object): every epipole fits and the null
+        # space holds the products e_a g_b for all e; a generic combination of it avoids the
+        # axis-aligned e for which only a ratio of g would be known (section 3.2.2)
+        f = np.array([1.0, 0.71, 0.53, 0.37, 0.29, 0.19])[: 6 - rank] @ Vt[rank:]
     exgw, exgv, eygu, eygw, ezgv, ezgu = f
     A = np.array([
         [-ezgv, ezgu, 0.0],   # ez gu * gv = ez gv * gu

@@ -1,0 +1,363 @@
+"""servo.estimation and servo.virtual_parallax: exactness, the rebuilt eqs. (26)-(27), decomposition,
+disambiguation, rho (34) and r (35), and the degenerate inputs."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from servo import virtual_parallax as vpx
+from servo.estimation import EstimationError, decompose_homography, estimate_displacement, rho_eq34_off_plane
+from servo.geometry import (angle_between_deg, homogeneous, intrinsics_matrix, project, rotation_error_deg,
+                            rotation_from_thetau, skew)
+from sim.two_view import K_DEFAULT, random_sample
+
+K = intrinsics_matrix(800.0, 790.0, 330.0, 235.0)
+
+
+def _scene(rng, planar=False, n=16, max_rot_deg=30.0, max_t=0.15):
+    """Random object in front of the desired camera and a random displacement keeping it in front."""
+    while True:
+        Xs = rng.uniform(-0.15, 0.15, (n, 3))
+        if planar:
+            Xs[:, 2] = 0.0
+        Xs += [0.0, 0.0, 0.6]
+        R = rotation_from_thetau(np.radians(rng.uniform(-max_rot_deg, max_rot_deg, 3)))
+        t = rng.uniform(-max_t, max_t, 3)
+        X = Xs @ R.T + t
+        if X[:, 2].min() > 0.15:
+            return Xs, X, R, t
+
+
+def _check_exact(d, R, t, X, Xs, method, t_is_direction=False):
+    assert rotation_error_deg(R, d.R) < 1e-5, method
+    assert angle_between_deg(d.t, t) < 1e-4, method
+    assert np.allclose(d.rho(), X[:, 2] / Xs[:, 2], rtol=1e-7, atol=1e-9), method
+    if t_is_direction:
+        assert np.linalg.norm(d.t) == pytest.approx(1.0)
+
+
+# --- exactness on noise-free data -------------------------------------------------------------
+
+
+@given(seed=st.integers(0, 2**32 - 1), planar=st.booleans(), method=st.sampled_from(["hl", "vp"]))
+@settings(max_examples=150, deadline=None)
+def test_plane_methods_exact_without_noise(seed, planar, method):
+    rng = np.random.default_rng(seed)
+    Xs, X, R, t = _scene(rng, planar)
+    d = estimate_displacement(project(X, K), project(Xs, K), K, method)
+    _check_exact(d, R, t, X, Xs, method)
+    # t is t/d*: d* is the distance from C* to the plane of the 3 reference points
+    P = Xs[d.reference]
+    d_star = float(d.n @ P[0])
+    assert np.allclose(P @ d.n, d_star, atol=1e-9)  # the 3 reference points are on the plane n*
+    assert np.allclose(d.t * d_star, t, atol=1e-8)
+    assert d.r == pytest.approx(1.0 + float(d.n @ R.T @ d.t), rel=1e-9)  # eq. (35), with R^T
+
+
+@given(seed=st.integers(0, 2**32 - 1))
+@settings(max_examples=80, deadline=None)
+def test_el_exact_without_noise(seed):
+    rng = np.random.default_rng(seed)
+    Xs, X, R, t = _scene(rng)
+    d = estimate_displacement(project(X, K), project(Xs, K), K, "el")
+    _check_exact(d, R, t, X, Xs, "el", t_is_direction=True)
+    assert d.n is None and d.reference is None and d.r is None
+
+
+@pytest.mark.parametrize("kind", ["planar", "final_position", "pure_rotation", "generic"])
+@pytest.mark.parametrize("method", ["hl", "vp"])
+def test_paper_scenarios_exact_without_noise(kind, method):
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        s = random_sample(kind, 16, rng)
+        d = estimate_displacement(s.p, s.p_star, s.K, method)
+        assert rotation_error_deg(s.R, d.R) < 1e-5
+        if np.linalg.norm(s.t) > 0:
+            assert angle_between_deg(d.t, s.t) < 1e-4
+        else:
+            assert np.linalg.norm(d.t) < 1e-8
+        assert np.allclose(d.rho(), s.X[:, 2] / s.X_star[:, 2], rtol=1e-7)
+        assert d.rho(0) == pytest.approx(s.X[0, 2] / s.X_star[0, 2], rel=1e-7)
+
+
+# --- the rebuilt measurement matrix (26) and system (27) -----------------------------------------
+
+
+def _basis_points(rng, planar=False, n=12):
+    Xs, X, R, t = _scene(rng, planar, n)
+    p, ps = homogeneous(project(X, K)), homogeneous(project(Xs, K))
+    ref = np.array([0, 1, 2])
+    others = np.arange(3, n)
+    pt = vpx.to_projective_basis(p, ref)[others]
+    pst = vpx.to_projective_basis(ps, ref)[others]
+    # true diagonal collineation: G~ = M^-1 G M* with G = K H K^-1 of the plane through points 0, 1, 2
+    P = Xs[:3]
+    nrm = np.cross(P[1] - P[0], P[2] - P[0])
+    nrm /= np.linalg.norm(nrm)
+    if nrm @ P[0] < 0:
+        nrm = -nrm
+    H = R + np.outer(t, nrm) / (nrm @ P[0])
+    G = K @ H @ np.linalg.inv(K)
+    Gt = np.linalg.inv(p[:3].T) @ G @ ps[:3].T
+    return pt, pst, np.diag(Gt), Gt
+
+
+def test_collineation_is_diagonal_in_the_reference_basis():
+    pt, pst, g, Gt = _basis_points(np.random.default_rng(3))
+    assert np.allclose(Gt - np.diag(g), 0.0, atol=1e-9 * np.abs(g).max())  # (15)
+
+
+def test_measurement_rows_match_the_trilinear_expansion_and_vanish_at_the_true_g():
+    rng = np.random.default_rng(4)
+    pt, pst, g, _ = _basis_points(rng)
+    C = vpx.hl_measurement_matrix(pt, pst)
+    idx = vpx.triples(pt.shape[0])
+    assert C.shape == (idx.shape[0], 7)
+    for r in rng.choice(idx.shape[0], 10, replace=False):
+        i, k, l = idx[r]
+        row = vpx.hl_row_trilinear(pt[i], pt[k], pt[l], pst[i], pst[k], pst[l])
+        assert np.allclose(C[r], row, atol=1e-12 * np.abs(row).max())
+        # the row is the cubic |l_i l_k l_l| (25): evaluate at a random g directly
+        h = rng.normal(size=3)
+        lines = [np.cross(pt[j], h * pst[j]) for j in (i, k, l)]
+        assert np.dot(C[r], vpx.monomials(h)) == pytest.approx(np.linalg.det(np.stack(lines, 1)), abs=1e-12)
+    x = vpx.monomials(g)
+    assert np.abs(C @ x).max() < 1e-9 * np.abs(C).max() * np.abs(x).max()  # (26) at the true g
+
+
+def test_pure_cubes_vanish():
+    pt, pst, _, _ = _basis_points(np.random.default_rng(5))
+    for a in range(3):
+        h = np.zeros(3)
+        h[a] = 1.0
+        lines = [np.cross(pt[j], h * pst[j]) for j in range(3)]
+        assert abs(np.linalg.det(np.stack(lines, 1))) < 1e-14
+
+
+def test_normal_matrix_by_cauchy_binet_equals_CtC():
+    pt, pst, _, _ = _basis_points(np.random.default_rng(6), n=20)
+    C = vpx.hl_measurement_matrix(pt, pst)
+    N = vpx.hl_normal_matrix(pt, pst)
+    assert np.allclose(N, C.T @ C, rtol=1e-9, atol=1e-12 * np.abs(C.T @ C).max())
+
+
+@given(st.lists(st.floats(-5, 5).filter(lambda v: abs(v) > 1e-2), min_size=3, max_size=3))
+@settings(max_examples=60, deadline=None)
+def test_system_27_rows_vanish_and_give_back_g(gl):
+    g = np.array(gl)
+    x = vpx.monomials(g)
+    assert np.allclose(vpx.g_from_monomials_matrix(x) @ g, 0.0, atol=1e-9 * np.abs(x).max())
+    gh = vpx.g_from_monomials(x)
+    assert np.allclose(np.cross(gh, g / np.linalg.norm(g)), 0.0, atol=1e-7)  # same direction
+
+
+def test_degenerate_rows_have_the_appendix_pattern():
+    """Planar object: every row is alpha [1/(gu^2 gv), -1/(gv^2 gu), -1/(gu^2 gw), 1/(gv^2 gw),
+    1/(gw^2 gu), -1/(gw^2 gv), 0] (eqs. 28-30 / appendix) and C has rank 1."""
+    pt, pst, g, _ = _basis_points(np.random.default_rng(8), planar=True)
+    C = vpx.hl_measurement_matrix(pt, pst)
+    gu, gv, gw = g
+    pattern = np.array([1 / (gu**2 * gv), -1 / (gv**2 * gu), -1 / (gu**2 * gw), 1 / (gv**2 * gw),
+                        1 / (gw**2 * gu), -1 / (gw**2 * gv), 0.0])
+    for row in C[:20]:
+        alpha = row[0] / pattern[0]
+        assert np.allclose(row, alpha * pattern, atol=1e-9 * np.abs(row).max())
+    s = np.linalg.svd(C, compute_uv=False)
+    assert s[1] < 1e-9 * s[0]
+
+
+# --- decomposition and disambiguation ---------------------------------------------------------
+
+
+def test_decomposition_round_trip():
+    rng = np.random.default_rng(9)
+    for _ in range(50):
+        R = rotation_from_thetau(rng.normal(size=3) * 0.5)
+        n = np.array([0.0, 0.0, 1.0]) + 0.3 * rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        td = rng.normal(size=3) * 0.2
+        H = R + np.outer(td, n)
+        # reference points on the plane n^T X = 1, in front of both cameras
+        Xs = rng.uniform(-0.2, 0.2, (3, 3))
+        Xs[:, 2] = (1.0 - Xs[:, :2] @ n[:2]) / n[2]
+        X = Xs @ R.T + td
+        if X[:, 2].min() < 0.1:
+            continue
+        sols = decompose_homography(H, X / X[:, 2:3], Xs / Xs[:, 2:3])
+        assert 1 <= len(sols) <= 2
+        assert min(rotation_error_deg(R, s[0]) + np.linalg.norm(s[1] - td) + np.linalg.norm(s[2] - n)
+                   for s in sols) < 1e-6
+        for Rs, ts, ns in sols:
+            assert np.allclose(Rs + np.outer(ts, ns), H, atol=1e-9)
+
+
+def test_first_call_uses_the_second_plane_on_non_planar_objects():
+    rng = np.random.default_rng(10)
+    for _ in range(30):
+        Xs, X, R, t = _scene(rng)
+        d = estimate_displacement(project(X, K), project(Xs, K), K, "hl")
+        assert len(d.candidates) in (1, 2)
+        if len(d.candidates) == 2:
+            assert d.info["disambiguation"] == "other_planes"
+            assert not set(d.info["other_references"][0]) & set(d.reference)  # a disjoint triple
+        assert rotation_error_deg(R, d.R) < 1e-5
+
+
+def test_previous_keeps_the_reference_and_the_branch_even_against_the_prior():
+    """Planar object: the two decompositions are both physical. With previous= the loop keeps its
+    branch; a misleading normal prior alone would pick the other one."""
+    rng = np.random.default_rng(11)
+    Xs, X, R, t = _scene(rng, planar=True)
+    p, ps = project(X, K), project(Xs, K)
+    d0 = estimate_displacement(p, ps, K, "hl")
+    assert len(d0.candidates) == 2 and d0.info["disambiguation"] == "normal_prior"
+    other = next(c for c in d0.candidates if rotation_error_deg(c[0], d0.R) > 1e-3)
+    wrong = estimate_displacement(p, ps, K, "hl", normal_prior=other[2])
+    assert rotation_error_deg(wrong.R, other[0]) < 1e-6
+    # small motion further along, with the previous solution: stays on the true branch
+    R2 = rotation_from_thetau(np.radians([1.0, -0.5, 0.7])) @ R
+    t2 = t + np.array([0.003, -0.002, 0.004])
+    X2 = Xs @ R2.T + t2
+    d1 = estimate_displacement(project(X2, K), ps, K, "hl", previous=d0, normal_prior=other[2])
+    assert d1.info["disambiguation"] == "previous"
+    assert np.array_equal(d1.reference, d0.reference)
+    assert rotation_error_deg(R2, d1.R) < 1e-5
+
+
+def test_servo_like_sequence_never_jumps_with_noise():
+    """A trajectory converging to the goal, 0.3 px noise: with previous= the estimate follows the
+    truth continuously (no jump to the other decomposition)."""
+    rng = np.random.default_rng(12)
+    Xs, _, R0, t0 = _scene(rng, max_rot_deg=25)
+    ps = project(Xs, K)
+    prev = None
+    from servo.geometry import thetau_from_rotation
+    tu0 = thetau_from_rotation(R0)
+    for s in np.linspace(1.0, 0.0, 30):
+        R, t = rotation_from_thetau(s * tu0), s * t0
+        X = Xs @ R.T + t
+        p = project(X, K) + rng.normal(0, 0.3, (16, 2))
+        d = estimate_displacement(p, ps + rng.normal(0, 0.3, (16, 2)), K, "hl", previous=prev)
+        assert rotation_error_deg(R, d.R) < 6.0
+        if prev is not None:  # the true motion per step is ~1 deg: no jump to the other branch
+            assert rotation_error_deg(prev.R, d.R) < 8.0
+            assert np.array_equal(d.reference, prev.reference)
+        prev = d
+
+
+# --- rho (34) and r (35) -------------------------------------------------------------------------
+
+
+def test_rho_is_stable_at_convergence_where_eq34_is_not():
+    rng = np.random.default_rng(13)
+    Xs, _, _, _ = _scene(rng)
+    ps = project(Xs, K)
+    p = ps + rng.normal(0, 0.1, ps.shape)
+    d = estimate_displacement(p, ps, K, "hl")
+    assert np.allclose(d.rho(), 1.0, atol=0.02)  # R = I, t = 0: rho = 1 for every point
+    m, ms = homogeneous(p) @ np.linalg.inv(K).T, homogeneous(ps) @ np.linalg.inv(K).T
+    printed = rho_eq34_off_plane(d.R, d.t, m, ms)  # |[t]x R m*| / |[t]x m|, 0/0 at t = 0
+    assert np.all(np.isfinite(d.rho()))
+    assert np.abs(printed - 1.0).max() > np.abs(d.rho() - 1.0).max()
+
+
+def test_printed_eq34_first_case_is_inverted():
+    """Eq. (34) as printed gives rho = (n^T m / n*^T m*) r on the plane; Z = d / n^T m gives the
+    inverse ratio: rho = r n*^T m* / n^T m. Checked on exact data."""
+    rng = np.random.default_rng(14)
+    Xs, X, R, t = _scene(rng)
+    d = estimate_displacement(project(X, K), project(Xs, K), K, "hl")
+    i = d.reference[0]
+    m, ms = X[i] / X[i, 2], Xs[i] / Xs[i, 2]
+    n_cur = R @ d.n
+    true_rho = X[i, 2] / Xs[i, 2]
+    assert d.r * (ms @ d.n) / (m @ n_cur) == pytest.approx(true_rho, rel=1e-9)
+    assert abs((m @ n_cur) / (ms @ d.n) * d.r - true_rho) > 1e-3
+
+
+# --- accuracy with noise (the paper's claim, a fixed seed) -----------------------------------------
+
+
+def test_hl_beats_el_at_the_final_position_with_noise():
+    rng = np.random.default_rng(15)
+    err = {"hl": [], "el": []}
+    for _ in range(40):
+        s = random_sample("final_position", 16, rng)
+        p = s.p + rng.normal(0, 1.0, s.p.shape)
+        ps = s.p_star + rng.normal(0, 1.0, s.p.shape)
+        for method in err:
+            err[method].append(rotation_error_deg(s.R, estimate_displacement(p, ps, s.K, method).R))
+    assert np.mean(err["hl"]) * 5 < np.mean(err["el"])
+
+
+# --- bad input ---------------------------------------------------------------------------------
+
+
+def _good():
+    rng = np.random.default_rng(16)
+    Xs, X, R, t = _scene(rng)
+    return project(X, K), project(Xs, K)
+
+
+@pytest.mark.parametrize("method", ["hl", "vp", "el"])
+def test_bad_inputs_raise_clear_errors(method):
+    p, ps = _good()
+    with pytest.raises(EstimationError, match="at least 8"):
+        estimate_displacement(p[:7], ps[:7], K, method)
+    with pytest.raises(EstimationError, match="same shape"):
+        estimate_displacement(p, ps[:-1], K, method)
+    with pytest.raises(EstimationError, match=r"\(n, 2\)"):
+        estimate_displacement(p.ravel(), ps.ravel(), K, method)
+    bad = p.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(EstimationError, match=r"non-finite.*\[3\]"):
+        estimate_displacement(bad, ps, K, method)
+    bad[3, 1] = np.inf
+    with pytest.raises(EstimationError, match="non-finite"):
+        estimate_displacement(bad, ps, K, method)
+    Ks = K.copy()
+    Ks[1, 1] = 0.0
+    with pytest.raises(EstimationError, match="singular"):
+        estimate_displacement(p, ps, Ks, method)
+    with pytest.raises(EstimationError, match=r"\(3, 3\)"):
+        estimate_displacement(p, ps, K[:2], method)
+
+
+@pytest.mark.parametrize("method", ["hl", "vp"])
+def test_collinear_points_raise(method):
+    x = np.linspace(50, 600, 12)
+    p = np.stack([x, 0.5 * x + 10], 1)
+    ps = np.stack([x, 0.4 * x + 30], 1)
+    with pytest.raises(EstimationError, match="collinear"):
+        estimate_displacement(p, ps, K, method)
+
+
+def test_unknown_method_and_degenerate_el():
+    p, ps = _good()
+    with pytest.raises(EstimationError, match="unknown method"):
+        estimate_displacement(p, ps, K, "nl")
+    rng = np.random.default_rng(17)
+    Xs, X, R, t = _scene(rng, planar=True)
+    with pytest.raises(EstimationError, match="degenerate"):
+        estimate_displacement(project(X, K), project(Xs, K), K, "el")
+    # pure rotation: degenerate for el, exact for hl
+    Xs, X, R, _ = _scene(rng)
+    Xr = Xs @ R.T
+    with pytest.raises(EstimationError, match="degenerate"):
+        estimate_displacement(project(Xr, K), project(Xs, K), K, "el")
+    d = estimate_displacement(project(Xr, K), project(Xs, K), K, "hl")
+    assert rotation_error_deg(R, d.R) < 1e-6 and np.linalg.norm(d.t) < 1e-8
+
+
+def test_results_never_contain_nan_on_random_noisy_input():
+    rng = np.random.default_rng(18)
+    for _ in range(100):
+        p = rng.uniform(0, 640, (10, 2))
+        ps = rng.uniform(0, 640, (10, 2))
+        for method in ("hl", "vp", "el"):
+            try:
+                d = estimate_displacement(p, ps, K_DEFAULT, method)
+            except EstimationError:
+                continue
+            assert np.all(np.isfinite(d.R)) and np.all(np.isfinite(d.t)) and np.all(np.isfinite(d.rho()))
