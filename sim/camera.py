@@ -544,4 +544,22 @@ def _painter_order(draws: list[_FaceDraw]) -> list[_FaceDraw]:
             i = next(k for k in range(n) if k not in done)
         order.append(i)
         done.add(i)
-    return bg + [rest[i] for i in order]
+    out = bg + [rest[i] for i in order]
+    _dilate_shared_edges(out)
+    return out
+
+
+def _dilate_shared_edges(draws: list[_FaceDraw]) -> None:
+    """Seams: where a face shares an edge with a face drawn after it, push that edge out by 1 px.
+
+    Without this, the anti-aliased pixels along a shared edge would blend the later face over a
+    half-covered earlier face (background showing through the seam), which biases the edge. The
+    extra pixel of the earlier face is covered by the later one, so the edge's 50 % level between
+    the two face greys lies exactly on the projected line."""
+    for i, a in enumerate(draws):
+        for b in draws[i + 1:]:
+            for k, ea in enumerate(a.edges):
+                for eb in b.edges:
+                    if abs(ea[0] + eb[0]) < 1e-6 and abs(ea[1] + eb[1]) < 1e-6 and abs(ea[2] + eb[2]) < 1e-3:
+                        a.edges[k, 2] += 1.0
+                        break
