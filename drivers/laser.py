@@ -140,7 +140,7 @@ class SerialLaser:
             if self.off_on_close and self._ser is not None:
                 self._transact("OFF", ("OK OFF",))
             self._closed = True
-            self._drop("closed", disconnect=False)
+            self._drop(f"{self.port}: closed", disconnect=False)
 
     def __enter__(self) -> "SerialLaser":
         return self

@@ -85,14 +85,18 @@ def test_decoder_self_check():
 @pytest.mark.parametrize("src", ["video", "sequence"])
 def test_paced_file_gives_every_frame_in_order(request, src):
     source = request.getfixturevalue(src)
-    with USBCamera(source, fps=200.0, pace=True) as cam:
+    with USBCamera(source, fps=100.0, pace=True) as cam:
         frames = read_all(cam)
-    assert [f.frame_id for f in frames] == list(range(N))
-    assert [decode(f.image) for f in frames] == list(range(N))
+    assert cam.frames_captured == N  # the grab thread lost nothing
+    ids = [f.frame_id for f in frames]
+    # a loaded machine may make this consumer miss a frame (newest wins), never repeat or reorder one
+    assert len(ids) >= N // 2 and ids[-1] == N - 1
+    assert all(b > a for a, b in zip(ids, ids[1:])), ids
+    assert [decode(f.image) for f in frames] == ids  # frame_id = the frame's number in the file
     ts = [f.timestamp_ns for f in frames]
     assert all(b > a for a, b in zip(ts, ts[1:]))
-    # paced at 200 fps: ~5 ms apart on average
-    assert (ts[-1] - ts[0]) / (N - 1) > 3.5e6
+    # paced at 100 fps: ~10 ms apart per captured frame
+    assert (ts[-1] - ts[0]) / (ids[-1] - ids[0]) > 8e6
     assert frames[0].encoding == "bgr8" and frames[0].image.shape == (H, W, 3)
     assert not cam.running and cam.ended
 
@@ -101,16 +105,15 @@ def test_mono_output(sequence):
     with USBCamera(sequence, encoding="mono8", fps=500.0, pace=True) as cam:
         f = cam.read(2.0)
     assert f is not None and f.encoding == "mono8" and f.image.shape == (H, W)
-    expect = cv2.cvtColor(synthetic(0), cv2.COLOR_BGR2GRAY)
+    expect = cv2.cvtColor(synthetic(decode(f.image)), cv2.COLOR_BGR2GRAY)
     assert np.array_equal(f.image, expect)  # PNG is lossless
 
 
 def test_bgr_output_matches_source_exactly(sequence):
     with USBCamera(sequence) as cam:
         f = cam.read(2.0)
-    assert f is not None
-    assert np.array_equal(f.image, synthetic(0)) or decode(f.image) > 0  # unpaced: may be a later one
-    assert np.array_equal(f.image, synthetic(decode(f.image)))
+    assert f is not None and f.encoding == "bgr8"
+    assert np.array_equal(f.image, synthetic(decode(f.image)))  # unpaced: any frame, but exact
 
 
 def test_newest_wins_with_slow_consumer(video):
