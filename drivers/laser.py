@@ -35,6 +35,12 @@ log = logging.getLogger(__name__)
 TAG_MODULO = 65536
 
 
+def _describe(exc: BaseException) -> str:
+    if isinstance(exc, _TermiosError) and len(exc.args) == 2:  # termios.error is (errno, text)
+        return f"termios.error: [Errno {exc.args[0]}] {exc.args[1]}"
+    return f"{type(exc).__name__}: {exc}"
+
+
 class SerialLaser:
     """A laser pointer behind a serial port.
 
@@ -242,7 +248,7 @@ class SerialLaser:
                 body = None
             except (serial.SerialException, OSError, _TermiosError, TypeError, AttributeError) as exc:
                 # TypeError/AttributeError: pyserial on a port whose fd was closed under it
-                self._drop(f"{self.port}: device gone ({exc.__class__.__name__}: {exc})")
+                self._drop(f"{self.port}: device gone ({_describe(exc)})")
                 return None
             if body is None:
                 continue

@@ -20,6 +20,7 @@ Run ``python -m sim.laser_firmware --link /tmp/servocell-laser`` to serve it by 
 from __future__ import annotations
 
 import argparse
+import collections
 import os
 import random
 import select
@@ -76,7 +77,7 @@ class LaserFirmwareEmulator:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._wake_r, self._wake_w = os.pipe()
-        self.received: list[str] = []  # every complete command line received (for tests)
+        self.received: collections.deque[str] = collections.deque(maxlen=1000)  # last command lines
         self.switch_count = 0
         self._closed = False
         self._banner_pending = False
