@@ -295,8 +295,10 @@ class OakCamera:
         return pipeline, node.out
 
     def _build_device(self, dai, frame_type):
-        os.environ["DEPTHAI_SEARCH_TIMEOUT"] = str(max(1, int(self.search_timeout_s * 1000)))
         sock = _socket(dai, self.socket)
+        timeout_ms = str(max(1, int(self.search_timeout_s * 1000)))
+        previous = os.environ.get("DEPTHAI_SEARCH_TIMEOUT")
+        os.environ["DEPTHAI_SEARCH_TIMEOUT"] = timeout_ms  # read by DepthAI at each search
         t0 = time.monotonic()
         try:
             if self.device_id is not None:
@@ -306,9 +308,14 @@ class OakCamera:
                 pipeline = dai.Pipeline()  # connects to the first device found
                 self._device = pipeline.getDefaultDevice()
         except RuntimeError as exc:
-            which = f"OAK device {self.device_id!r}" if self.device_id else "no OAK device"
+            which = f"OAK device {self.device_id!r} not" if self.device_id else "no OAK device"
             raise CameraError(f"{self.name}: {which} found within {time.monotonic() - t0:.1f} s "
-                              f"(DEPTHAI_SEARCH_TIMEOUT={os.environ['DEPTHAI_SEARCH_TIMEOUT']} ms): {exc}") from exc
+                              f"(DEPTHAI_SEARCH_TIMEOUT={timeout_ms} ms): {exc}") from exc
+        finally:
+            if previous is None:
+                os.environ.pop("DEPTHAI_SEARCH_TIMEOUT", None)
+            else:
+                os.environ["DEPTHAI_SEARCH_TIMEOUT"] = previous
         self._pipeline = pipeline
         try:
             self.device_info = f"{self._device.getDeviceName()} {self._device.getDeviceId()}"

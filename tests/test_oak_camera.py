@@ -117,6 +117,15 @@ def test_no_device_fails_fast_and_clearly():
     assert time.monotonic() - t < 6.0
     assert cam.read(0.05) is None and not cam.running
     cam.stop()
+    assert "DEPTHAI_SEARCH_TIMEOUT" not in os.environ or os.environ["DEPTHAI_SEARCH_TIMEOUT"] != "500"
+
+
+@pytest.mark.skipif(HARDWARE, reason="a device is attached")
+def test_no_such_device_id_fails_fast():
+    t = time.monotonic()
+    with pytest.raises(CameraError, match=r"OAK device '1844301011B546F500' not found"):
+        OakCamera(device_id="1844301011B546F500", search_timeout_s=0.5).start()
+    assert time.monotonic() - t < 6.0
 
 
 # --- host-only replay ------------------------------------------------------------------
