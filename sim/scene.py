@@ -69,7 +69,7 @@ def format_validation_error(err: ValidationError, source: str) -> str:
     """One line per problem: ``<source>: <dotted.key> <message>``."""
     lines = []
     for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        loc = ".".join(str(p) for p in e["loc"])
         msg = e["msg"]
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, "):]
@@ -77,7 +77,7 @@ def format_validation_error(err: ValidationError, source: str) -> str:
             msg = "is not a known key (misspelt?)"
         elif e["type"] == "missing":
             msg = "is required but missing"
-        lines.append(f"{source}: {loc} {msg}")
+        lines.append(f"{source}: {loc} {msg}" if loc else f"{source}: {msg}")
     return "\n".join(lines)
 
 
@@ -120,7 +120,7 @@ class PoseSpec(StrictModel):
     @model_validator(mode="after")
     def _one_orientation(self):
         if (self.look_at is None) == (self.rotation_deg is None):
-            raise ValueError("give exactly one of look_at or rotation_deg")
+            raise ValueError("must give exactly one of look_at or rotation_deg")
         if self.look_at is not None:
             look_at_rotation(np.array(self.position), np.array(self.look_at), np.array(self.up))
         return self
