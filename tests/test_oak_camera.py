@@ -109,7 +109,8 @@ def test_bad_socket_name():
 
 
 @pytest.mark.skipif(HARDWARE, reason="a device is attached")
-def test_no_device_fails_fast_and_clearly():
+def test_no_device_fails_fast_and_clearly(monkeypatch):
+    monkeypatch.setenv("DEPTHAI_SEARCH_TIMEOUT", "12345")  # the user's value, restored after the search
     cam = OakCamera(search_timeout_s=0.5)
     t = time.monotonic()
     with pytest.raises(CameraError, match=r"no OAK device found within .*DEPTHAI_SEARCH_TIMEOUT=500 ms"):
@@ -117,7 +118,7 @@ def test_no_device_fails_fast_and_clearly():
     assert time.monotonic() - t < 6.0
     assert cam.read(0.05) is None and not cam.running
     cam.stop()
-    assert "DEPTHAI_SEARCH_TIMEOUT" not in os.environ or os.environ["DEPTHAI_SEARCH_TIMEOUT"] != "500"
+    assert os.environ["DEPTHAI_SEARCH_TIMEOUT"] == "12345"
 
 
 @pytest.mark.skipif(HARDWARE, reason="a device is attached")
@@ -196,6 +197,18 @@ def test_replay_newest_wins_with_slow_consumer(mp4):
             got.append(f.frame_id)
             time.sleep(0.1)  # ~6 frames go by
     assert all(b - a >= 3 for a, b in zip(got[1:], got[2:])), got
+
+
+def test_replay_read_timeout(mp4):
+    with OakCamera(replay=mp4, width=W, height=H, fps=2.0,
+                   intrinsics=CameraIntrinsics(300.0, 300.0, 160.0, 120.0, W, H)) as cam:
+        first = cam.read(3.0)
+        assert first is not None
+        t = time.monotonic()
+        assert cam.read(0.1) is None  # the next frame is 0.5 s away
+        assert 0.08 <= time.monotonic() - t < 0.4
+        nxt = cam.read(2.0)
+        assert nxt is not None and nxt.frame_id > first.frame_id
 
 
 def test_replay_missing_file(tmp_path):
