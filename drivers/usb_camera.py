@@ -58,6 +58,9 @@ class USBCamera:
     pace: pace a file at ``fps`` (default: False: files are read unpaced).
     loop: restart a file at its end.
     buffer_size: CAP_PROP_BUFFERSIZE for devices (the grab thread keeps only the newest anyway).
+    reopen_after_s: a device whose reads keep failing this long (unplugged, USB reset) is released
+      and re-opened with the same settings, retrying with a back-off doubling up to
+      ``reopen_backoff_max_s``; meanwhile ``read()`` times out and ``last_error`` says why.
     """
 
     def __init__(self, source: int | str | os.PathLike, *, name: str = "usb_camera",
@@ -66,7 +69,8 @@ class USBCamera:
                  auto_exposure: bool | None = None, encoding: str = "bgr8",
                  intrinsics: CameraIntrinsics | str | os.PathLike | None = None,
                  pace: bool = False, loop: bool = False, buffer_size: int | None = 1,
-                 api_preference: int | None = None):
+                 api_preference: int | None = None, reopen_after_s: float = 1.0,
+                 reopen_backoff_max_s: float = 5.0):
         if encoding not in ("bgr8", "mono8"):
             raise ValueError(f"USBCamera: encoding must be 'bgr8' or 'mono8', got {encoding!r}")
         if fourcc is not None and len(fourcc) != 4:
@@ -83,6 +87,9 @@ class USBCamera:
         self.pace = pace
         self.loop = loop
         self.buffer_size = buffer_size
+        self.reopen_after_s = float(reopen_after_s)
+        self.reopen_backoff_max_s = float(reopen_backoff_max_s)
+        self.reopens = 0
         self._kind, self._open_arg, self._api = self._classify(source, api_preference)
         self._intrinsics_src = intrinsics
         self._intrinsics: CameraIntrinsics | None = None
@@ -293,12 +300,29 @@ class USBCamera:
             img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
         return np.ascontiguousarray(img)
 
+    def _reopen(self, cap: cv2.VideoCapture) -> bool:
+        """Release and re-open a device with the same settings (grab thread only)."""
+        cap.release()
+        try:
+            if not cap.open(self._open_arg, self._api):
+                return False
+            self._configure(cap)
+        except (CameraError, cv2.error) as exc:
+            self.last_error = f"re-open: {exc}"
+            cap.release()
+            return False
+        self.reopens += 1
+        log.warning("%s: %s re-opened", self.name, self._describe())
+        return True
+
     def _grab_loop(self) -> None:
         cap = self._cap
         assert cap is not None
         period = self._period_s()
         next_t = time.monotonic()
         failures = 0
+        first_failure = next_reopen = 0.0
+        backoff = 0.1
         try:
             while self._running.is_set():
                 if period is not None:
@@ -318,10 +342,21 @@ class USBCamera:
                                 continue
                             self.last_error = f"{self._describe()}: cannot re-open to loop"
                         break  # end of file
+                    now = time.monotonic()
+                    if failures == 0:
+                        first_failure, next_reopen, backoff = now, now + self.reopen_after_s, 0.1
                     failures += 1
                     self.last_error = f"{self._describe()}: read failed ({failures} in a row)"
                     if failures in (1, 10, 100) or failures % 1000 == 0:
                         log.warning("%s: %s", self.name, self.last_error)
+                    if now >= next_reopen:
+                        if self._reopen(cap):
+                            failures = 0
+                            continue
+                        next_reopen = time.monotonic() + backoff
+                        backoff = min(2.0 * backoff, self.reopen_backoff_max_s)
+                        self.last_error = (f"{self._describe()}: read failing for {now - first_failure:.1f} s, "
+                                           f"re-open failed; next try in {next_reopen - time.monotonic():.1f} s")
                     time.sleep(0.01)
                     continue
                 failures = 0

@@ -254,6 +254,66 @@ def test_bad_arguments():
         USBCamera(0, fps=0)
 
 
+class FakeDevice:
+    """Stands in for cv2.VideoCapture on a device that can be unplugged and plugged back."""
+
+    plugged = True
+    opens = 0
+
+    def __init__(self, *args):
+        self._open = False
+        self.open(*args)
+
+    def open(self, *args):
+        FakeDevice.opens += 1
+        self._open = FakeDevice.plugged
+        self._i = 0
+        return self._open
+
+    def isOpened(self):
+        return self._open
+
+    def release(self):
+        self._open = False
+
+    def set(self, prop, value):
+        return True
+
+    def get(self, prop):
+        return {cv2.CAP_PROP_FRAME_WIDTH: W, cv2.CAP_PROP_FRAME_HEIGHT: H, cv2.CAP_PROP_FPS: 100.0}.get(prop, 0.0)
+
+    def getBackendName(self):
+        return "FAKE"
+
+    def grab(self):
+        time.sleep(0.01)
+        return self._open and FakeDevice.plugged
+
+    def retrieve(self):
+        self._i += 1
+        return True, synthetic(self._i)
+
+
+def test_device_unplugged_and_back_is_reopened(monkeypatch):
+    monkeypatch.setattr(FakeDevice, "plugged", True)
+    monkeypatch.setattr(FakeDevice, "opens", 0)
+    monkeypatch.setattr(cv2, "VideoCapture", FakeDevice)
+    with USBCamera(0, reopen_after_s=0.1, reopen_backoff_max_s=0.2) as cam:
+        a = cam.read(1.0)
+        assert a is not None
+        FakeDevice.plugged = False
+        time.sleep(0.05)
+        while cam.read(0.01) is not None:  # drain what was captured before the unplug
+            pass
+        assert cam.read(0.4) is None  # no frames while unplugged, and no stale one
+        assert "read fail" in (cam.last_error or "")
+        assert FakeDevice.opens >= 2  # it tried to re-open
+        FakeDevice.plugged = True
+        b = cam.read(2.0)
+        assert b is not None and b.frame_id > a.frame_id
+        assert cam.reopens == 1 and cam.running
+
+
 @pytest.mark.hardware
 @pytest.mark.skipif(not HARDWARE, reason="needs a UVC camera (SERVOCELL_USB_CAMERA, default 0): "
                     "set SERVOCELL_HARDWARE=1")
