@@ -53,7 +53,8 @@ class LaserFirmwareEmulator:
     """Serves the laser line protocol on a pty.
 
     laser: optional object with ``on()`` and ``off()`` (e.g. the simulated world's laser), switched
-    when the emulated firmware is commanded. If it raises, the firmware answers ``ERR 4``.
+    when the emulated firmware is commanded. If it raises or returns False, the firmware answers
+    ``ERR 4``.
     link: path of the stable symlink to the slave; a temporary directory is used if None.
     """
 
@@ -318,10 +319,12 @@ class LaserFirmwareEmulator:
                 return
             want = cmd == "ON"
             try:
-                if self.laser is not None:
-                    (self.laser.on if want else self.laser.off)()
+                ok = (self.laser.on if want else self.laser.off)() if self.laser is not None else True
             except Exception as exc:  # the world's laser refused
                 self._reply(fd, tag, f"ERR {ERR_HARDWARE} {type(exc).__name__}: {exc}"[:MAX_LINE])
+                return
+            if ok is False:  # an on()/off() that reports failure by returning False
+                self._reply(fd, tag, f"ERR {ERR_HARDWARE} output did not switch")
                 return
             if self._is_on != want:
                 self.switch_count += 1

@@ -174,6 +174,25 @@ def test_error_reply_from_device(emu):
         drv.close()
 
 
+def test_world_laser_returning_false_is_an_error(emu):
+    class Refusing:
+        def on(self):
+            return False
+
+        def off(self):
+            return True
+
+    emu.laser = Refusing()
+    drv = SerialLaser(emu.link, timeout_s=0.1)
+    try:
+        assert drv.on() is False
+        assert "ERR 4 output did not switch" in drv.last_state.reason
+        assert drv.state().status is LaserStatus.OFF
+        assert drv.off() is True
+    finally:
+        drv.close()
+
+
 def test_survives_vanished_and_returning_pty(laser, emu, world):
     assert laser.on() is True
     old_slave = emu.port
