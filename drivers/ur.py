@@ -266,7 +266,7 @@ def _child_main(cfg: _ChildConfig, cmd, state, reason, lock, generation: int, pa
 
     def do_stop(fresh: bool) -> None:
         nonlocal stopped, servo_T
-        if fresh:  # speedStop / servoStop wait for the controller's "done": only with fresh state
+        if fresh:
             if cfg.command == "servol":
                 ctl.servoStop(lim.max_linear_accel)
             else:
@@ -301,7 +301,9 @@ def _child_main(cfg: _ChildConfig, cmd, state, reason, lock, generation: int, pa
             status, why_now = ArmStatus.PROGRAM_NOT_RUNNING, f"control program not running (runtime_state {runtime})"
         elif robot_mode != ROBOT_MODE_RUNNING:
             status, why_now = ArmStatus.DISABLED, f"robot mode {robot_mode} (not RUNNING)"
-        fresh = state_age <= lim.state_timeout_s
+        # speedStop / servoStop wait for the controller's "done" (up to 300 s in ur-rtde): use them only
+        # when the state advanced within the last few cycles, else stop with a zero speedL (no wait)
+        fresh = state_age <= min(lim.state_timeout_s, 3.5 * period)
         if status is not None and armed:
             armed = False
             why = f"disabled after {status.value}: {why_now}"
@@ -321,14 +323,15 @@ def _child_main(cfg: _ChildConfig, cmd, state, reason, lock, generation: int, pa
                 os._exit(0)
         if reupload_req != reupload_seen:
             reupload_seen = reupload_req
-            if runtime != RUNTIME_PLAYING and fresh and status in (ArmStatus.PROGRAM_NOT_RUNNING, None):
+            if runtime != RUNTIME_PLAYING and state_age <= lim.state_timeout_s \
+                    and status in (ArmStatus.PROGRAM_NOT_RUNNING, None):
                 with lock:
                     state[S_BUSY_UNTIL] = time.monotonic_ns() + 3e9
                 ctl.reuploadScript()
                 watchdog_pending = True
                 with lock:
                     state[S_BUSY_UNTIL] = 0
-        if watchdog_pending and runtime == RUNTIME_PLAYING and fresh:
+        if watchdog_pending and runtime == RUNTIME_PLAYING and fresh:  # setWatchdog waits for "done"
             ctl.setWatchdog(cfg.watchdog_hz)
             watchdog_pending = False
             continue  # re-read the state after a blocking call

@@ -528,8 +528,8 @@ class Controller:
             if low == "running":
                 return f"Program running: {'true' if w.runtime_state == RUNTIME_PLAYING else 'false'}"
             if low == "stop":
-                if w.runtime_state != RUNTIME_PLAYING:
-                    return "Failed to execute: stop"
+                # "Stopped" also when nothing plays: ur-rtde sends stopScript, then this, and throws
+                # on any other reply
                 w.stop_program("dashboard stop")
                 return "Stopped"
             if low == "play":

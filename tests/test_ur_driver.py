@@ -313,3 +313,68 @@ def test_stalled_client_process_is_killed_and_restarted(fresh):
             os.kill(pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
+
+
+def test_silent_stream_stops_reports_and_restarts(fresh):
+    emu, arm = fresh
+    _moving(emu, arm)
+    emu.control("freeze_stream 1.5 silent")  # no packages at all
+    assert wait_for(lambda: arm.state().status is ArmStatus.STALE, 0.5), arm.state()
+    assert not arm.speed_base(np.array([0.05, 0, 0, 0, 0, 0]))
+    # the inputs still arrive: the driver's stop reaches the controller at once
+    assert wait_for(lambda: np.all(true_twist(emu) == 0.0), 0.5)
+    assert wait_for(lambda: arm.restarts >= 1 and arm.state().status is ArmStatus.DISABLED, 15.0), arm.state()
+    assert arm.enable(5.0), arm.state().reason
+    _moving(emu, arm)
+
+
+PARENT = """
+import sys, time, numpy as np
+from drivers.interfaces import ArmLimits
+from drivers.ur import URArm
+if __name__ == "__main__":
+    arm = URArm(sys.argv[1], ArmLimits(state_timeout_s=0.15))
+    assert arm.enable(15.0), arm.state().reason
+    print(arm._proc.pid, flush=True)
+    while True:
+        arm.speed_base(np.array([0.05, 0, 0, 0, 0, 0]))
+        time.sleep(0.01)
+"""
+
+
+def test_client_process_ends_when_its_parent_dies(tmp_path):
+    import subprocess
+    import sys
+
+    script = tmp_path / "parent.py"
+    script.write_text(PARENT)
+    with EmulatorProcess() as emu:
+        repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env = dict(os.environ, PYTHONPATH=repo)
+        p = subprocess.Popen([sys.executable, str(script), emu.host], stdout=subprocess.PIPE, text=True, env=env)
+        child = None
+        try:
+            child = int(p.stdout.readline())
+            assert wait_for(lambda: abs(true_twist(emu)[0] - 0.05) < 1e-9, 5.0)
+            p.kill()
+            p.wait(5)
+            assert wait_for(lambda: np.all(true_twist(emu) == 0.0), 1.0)
+
+            def gone() -> bool:
+                try:
+                    os.kill(child, 0)
+                except ProcessLookupError:
+                    return True
+                with open(f"/proc/{child}/stat") as f:  # a zombie waiting for init counts as gone
+                    return f.read().split(")")[1].split()[0] == "Z"
+
+            assert wait_for(gone, 3.0), "client process outlived its parent"
+        finally:
+            p.kill()
+            p.wait(5)
+            p.stdout.close()
+            if child is not None:
+                try:
+                    os.kill(child, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass

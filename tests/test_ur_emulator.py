@@ -209,6 +209,25 @@ def test_dashboard_and_protective_stop(emu):
         assert db.send("unlock protective stop") == "Protective stop releasing"
         assert db.send("safetystatus") == "Safetystatus: NORMAL"
         assert db.send("close safety popup") == "closing safety popup"
-        assert db.send("stop") == "Failed to execute: stop"
+        assert db.send("stop") == "Stopped"
         assert db.send("programState").startswith("STOPPED")
         assert "Could not understand" in db.send("frobnicate")
+
+
+def test_second_client_takes_over_a_playing_script(emu):
+    # the first client leaves its script playing; the next one stops it (stopScript, dashboard stop)
+    # and uploads its own, as ur-rtde does
+    r1 = run_client("""
+        c = rtde_control.RTDEControlInterface(host)
+        print(json.dumps({"running": c.isProgramRunning()}))
+        """, emu.host)
+    assert r1["running"] and emu.state()["runtime_state"] == 2
+    r2 = run_client("""
+        r = rtde_receive.RTDEReceiveInterface(host)
+        c = rtde_control.RTDEControlInterface(host)
+        ok = c.moveL([0.42, 0.0, 0.4, 0.0, 3.14159, 0.0], 0.5, 2.0)
+        print(json.dumps({"ok": ok, "pose": r.getActualTCPPose()}))
+        c.stopScript()
+        """, emu.host)
+    assert r2["ok"] and r2["pose"][0] == pytest.approx(0.42, abs=1e-3)
+    assert emu.state()["counts"]["scripts"] == 2
