@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from servo import virtual_parallax as vpx
-from servo.geometry import homogeneous, rotation_angle, skew
+from servo.geometry import cross3, homogeneous, rotation_angle, skew
 
 METHODS = ("hl", "vp", "el")
 MIN_POINTS = 8
@@ -35,6 +35,8 @@ MIN_POINTS = 8
 # is below this in either image is treated as collinear.
 COLLINEAR_QUALITY = 1e-3
 _I3 = np.eye(3)
+# Reference triples are searched among the TOP_TRIPLES largest triangles.
+TOP_TRIPLES = 512
 # Disambiguation at the first call: the rotations of the two candidates are compared with those of
 # EXTRA_PLANES other reference planes; when their disagreements differ by less than
 # AMBIGUITY_RATIO x + AMBIGUITY_RAD (radians) the two are indistinguishable (planar object).
@@ -127,21 +129,26 @@ def _double_areas(p: np.ndarray, i: np.ndarray, k: np.ndarray, l: np.ndarray) ->
 
 
 def reference_scores(p: np.ndarray, p_star: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Every triple and its score: the paper's criterion, the area of the triangle in both images
-    (the smaller of the two areas is maximised). Vectorised over all (n choose 3) triples."""
+    """Every triple, and the order of those with a non-zero area, best first, by the paper's
+    criterion: the area of the triangle in both images (the smaller of the two areas is
+    maximised). Vectorised over all (n choose 3) triples."""
     idx = vpx.triples(p.shape[0])
     i, k, l = idx.T
-    return idx, 0.5 * np.minimum(_double_areas(p, i, k, l), _double_areas(p_star, i, k, l))
+    score = 0.5 * np.minimum(_double_areas(p, i, k, l), _double_areas(p_star, i, k, l))
+    if score.size > TOP_TRIPLES:  # only the best few hundred are ever looked at
+        top = np.argpartition(-score, TOP_TRIPLES - 1)[:TOP_TRIPLES]
+        order = top[np.argsort(-score[top], kind="stable")]
+    else:
+        order = np.argsort(-score, kind="stable")
+    return idx, order[score[order] > 0]
 
 
-def _best_triple(p, p_star, idx, score, allowed=None) -> np.ndarray | None:
-    """Highest-scoring allowed triple that is not (nearly) collinear in either image."""
-    score = score if allowed is None else np.where(allowed, score, -1.0)
-    top = np.argsort(-score, kind="stable")
-    for chunk in (top[:16], top[16:]):
-        chunk = chunk[score[chunk] > 0]
-        if chunk.size == 0:
-            continue
+def _best_triple(p, p_star, idx, order, allowed=None) -> np.ndarray | None:
+    """First triple in ``order`` (best score first) that is allowed and not (nearly) collinear in
+    either image."""
+    cand = order if allowed is None else order[allowed[order]]
+    for start in range(0, cand.size, 64):
+        chunk = cand[start:start + 64]
         ok = np.minimum(_triangle_quality(p, idx[chunk]), _triangle_quality(p_star, idx[chunk])) >= COLLINEAR_QUALITY
         if ok.any():
             return idx[chunk[np.argmax(ok)]]
@@ -150,8 +157,8 @@ def _best_triple(p, p_star, idx, score, allowed=None) -> np.ndarray | None:
 
 def choose_reference(p: np.ndarray, p_star: np.ndarray, scores=None) -> np.ndarray:
     """The 3 reference points of the virtual plane (section 4.2)."""
-    idx, score = scores if scores is not None else reference_scores(p, p_star)
-    best = _best_triple(p, p_star, idx, score)
+    idx, order = scores if scores is not None else reference_scores(p, p_star)
+    best = _best_triple(p, p_star, idx, order)
     if best is None:
         raise EstimationError("all candidate reference triples are (nearly) collinear in one of the images")
     return best
@@ -160,7 +167,7 @@ def choose_reference(p: np.ndarray, p_star: np.ndarray, scores=None) -> np.ndarr
 def other_references(p, p_star, first, scores=None, count: int = 1) -> list[np.ndarray]:
     """Up to ``count`` more reference triples for disambiguation: each disjoint from the ones before
     if possible (greedy on the same area criterion)."""
-    idx, score = scores if scores is not None else reference_scores(p, p_star)
+    idx, order = scores if scores is not None else reference_scores(p, p_star)
     used = np.zeros(p.shape[0], dtype=np.int8)
     used[first] = 1
     out: list[np.ndarray] = []
@@ -168,7 +175,7 @@ def other_references(p, p_star, first, scores=None, count: int = 1) -> list[np.n
         shared = used[idx[:, 0]] + used[idx[:, 1]] + used[idx[:, 2]]
         best = None
         for max_shared in (0, 1, 2):
-            best = _best_triple(p, p_star, idx, score, shared <= max_shared)
+            best = _best_triple(p, p_star, idx, order, shared <= max_shared)
             if best is not None:
                 break
         if best is None or any(np.array_equal(best, o) for o in out) or np.array_equal(best, first):
@@ -179,20 +186,20 @@ def other_references(p, p_star, first, scores=None, count: int = 1) -> list[np.n
 
 
 def _fourth_point(p, p_star, ref) -> int:
-    """VP's 4th basis point: no three of the four collinear, best worst-case triangle."""
+    """VP's 4th basis point: no three of the four collinear, the best worst-case triangle."""
     others = np.setdiff1d(np.arange(p.shape[0]), ref)
-    best, best_score = None, -1.0
-    for j in others:
-        quads = np.array([[ref[0], ref[1], j], [ref[0], ref[2], j], [ref[1], ref[2], j]])
-        i, k, l = quads.T
-        a = np.minimum(_double_areas(p, i, k, l), _double_areas(p_star, i, k, l))
-        q = np.minimum(_triangle_quality(p, quads), _triangle_quality(p_star, quads))
-        s = float(np.min(a)) if np.min(q) >= COLLINEAR_QUALITY else -1.0
-        if s > best_score:
-            best, best_score = j, s
-    if best is None or best_score < 0:
+    worst_area = np.full(others.size, np.inf)
+    worst_quality = np.full(others.size, np.inf)
+    for a, b in ((ref[0], ref[1]), (ref[0], ref[2]), (ref[1], ref[2])):
+        tri = np.stack([np.full(others.size, a), np.full(others.size, b), others], axis=1)
+        area = np.minimum(_double_areas(p, *tri.T), _double_areas(p_star, *tri.T))
+        quality = np.minimum(_triangle_quality(p, tri), _triangle_quality(p_star, tri))
+        worst_area, worst_quality = np.minimum(worst_area, area), np.minimum(worst_quality, quality)
+    score = np.where(worst_quality >= COLLINEAR_QUALITY, worst_area, -1.0)
+    j = int(np.argmax(score))
+    if score[j] < 0:
         raise EstimationError("VP needs 4 reference points with no three collinear; none found")
-    return int(best)
+    return int(others[j])
 
 
 # --- homography -> (R, t/d*, n*) ----------------------------------------------------------------
@@ -233,10 +240,10 @@ def homography_solutions(H: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np
     Hv2 = H @ v2
     for u in ((a * v1 + b * v3) / c, (a * v1 - b * v3) / c):
         Hu = H @ u
-        U = np.stack([v2, u, np.cross(v2, u)], axis=1)
-        W = np.stack([Hv2, Hu, np.cross(Hv2, Hu)], axis=1)
+        n = cross3(v2, u)
+        U = np.stack([v2, u, n], axis=1)
+        W = np.stack([Hv2, Hu, cross3(Hv2, Hu)], axis=1)
         R = W @ U.T
-        n = np.cross(v2, u)
         t = (H - R) @ n
         sols += [(R, t, n), (R, -t, -n)]
     return sols
@@ -255,6 +262,10 @@ def decompose_homography(H: np.ndarray, m_ref: np.ndarray, m_ref_star: np.ndarra
 
 
 def rho_from_homography(H, R, t, n, m, m_star, on_plane=None) -> np.ndarray:
+    return _rho_beta(H, R, t, n, m, m_star, on_plane)[0]
+
+
+def _rho_beta(H, R, t, n, m, m_star, on_plane=None) -> tuple[np.ndarray, np.ndarray]:
     """Z_i / Z*_i for every point.
 
     Eq. (34) has two cases: points on pi, and points off pi with rho = |[t]x R m*| / |[t]x m|, which
@@ -276,12 +287,14 @@ def rho_from_homography(H, R, t, n, m, m_star, on_plane=None) -> np.ndarray:
     b2 = -(Hm @ t)
     det = a11 * a22 - a12 * a12
     rho = (b1 * a22 - a12 * b2) / det
+    beta = (a11 * b2 - a12 * b1) / det
     if on_plane is not None:
         # exact case of (34) for points of pi: Z = d / (n^T m), Z* = d* / (n*^T m*), d/d* = det(H)
         r = float(np.linalg.det(H))
         nc = R @ n
         rho[on_plane] = r * (m_star[on_plane] @ n) / (m[on_plane] @ nc)
-    return rho
+        beta[on_plane] = 0.0
+    return rho, beta
 
 
 def rho_eq34_off_plane(R, t, m, m_star) -> np.ndarray:
@@ -334,7 +347,7 @@ def _homography_for(method, p, p_star, K, ref, info):
     return H, m, ms
 
 
-def _estimate_plane_method(method, p, p_star, K, previous, normal_prior):
+def _estimate_plane_method(method, p, p_star, K, previous, normal_prior, refine):
     reuse = previous is not None and previous.reference is not None and previous.method == method \
         and np.max(previous.reference) < p.shape[0]
     scores = None if reuse else reference_scores(p, p_star)
@@ -375,9 +388,32 @@ def _estimate_plane_method(method, p, p_star, K, previous, normal_prior):
     R, t, n = best
     on_plane = np.zeros(p.shape[0], dtype=bool)
     on_plane[ref] = True
-    rho = rho_from_homography(H, R, t, n, m, ms, on_plane)
+    rho, beta = _rho_beta(H, R, t, n, m, ms, on_plane)
+    if refine:
+        R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info)
     return Displacement(R=R, t=t, n=n, method=method, candidates=cands, reference=np.asarray(ref),
                         rho_all=rho, r=float(np.linalg.det(H)), H=H, info=info)
+
+
+def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info):
+    """Maximum-likelihood refinement (servo.refine) of an hl / vp solution, re-expressed on the same
+    virtual plane: n* and d* from the refined reference points, t/d*, H = R + t n*^T, rho."""
+    from servo.refine import refine_two_view
+
+    # start: units with d* = 1, so t = t/d* and 1/Z*_j = n*^T m*_j + beta_j (virtual parallax)
+    w0 = np.maximum(ms @ n + beta, 1e-3 * max(float(np.median(ms @ n)), 1e-6))
+    R, t_s, ms_r, w, rinfo = refine_two_view(p, p_star, K, R, t, w0)
+    X_ref = ms_r[ref] / w[ref, None]
+    n_new = cross3(X_ref[1] - X_ref[0], X_ref[2] - X_ref[0])
+    n_new /= np.linalg.norm(n_new)
+    if n_new @ n < 0:
+        n_new = -n_new
+    d_star = float(n_new @ X_ref[0])
+    t_d = t_s / d_star
+    H = R + np.outer(t_d, n_new)
+    rho = (ms_r @ R.T + w[:, None] * t_s)[:, 2]  # Z_j / Z*_j = (R m*_j + w_j t)_z
+    info.update(refined=True, refine_rms_px=rinfo["rms_px"], refine_iterations=rinfo["iterations"])
+    return R, t_d, n_new, H, rho
 
 
 def _hartley_normaliser(p: np.ndarray) -> np.ndarray:
@@ -428,7 +464,7 @@ def _estimate_el(p, p_star, K, previous):
 
 
 def estimate_displacement(p, p_star, K, method: str = "hl", previous: Displacement | None = None,
-                          normal_prior=(0.0, 0.0, 1.0)) -> Displacement:
+                          normal_prior=(0.0, 0.0, 1.0), refine: bool = False) -> Displacement:
     """Displacement between the desired camera (points p_star) and the current one (points p).
 
     p, p_star: (n, 2) pixel coordinates of the same points, n >= 8. K: (3, 3) intrinsics.
@@ -441,7 +477,7 @@ def estimate_displacement(p, p_star, K, method: str = "hl", previous: Displaceme
             d = _estimate_el(p, p_star, K, previous)
         else:
             prior = np.asarray(normal_prior, dtype=float).reshape(3)
-            d = _estimate_plane_method(method, p, p_star, K, previous, prior / np.linalg.norm(prior))
+            d = _estimate_plane_method(method, p, p_star, K, previous, prior / np.linalg.norm(prior), refine)
     except np.linalg.LinAlgError as exc:
         raise EstimationError(f"{method}: numerical failure ({exc}); the points are degenerate") from exc
     if not (np.all(np.isfinite(d.R)) and np.all(np.isfinite(d.t))):

@@ -361,3 +361,31 @@ def test_results_never_contain_nan_on_random_noisy_input():
             except EstimationError:
                 continue
             assert np.all(np.isfinite(d.R)) and np.all(np.isfinite(d.t)) and np.all(np.isfinite(d.rho()))
+
+
+# --- maximum-likelihood refinement (servo.refine) ----------------------------------------------------
+
+
+@pytest.mark.parametrize("planar", [False, True])
+def test_refinement_keeps_exact_solutions_exact(planar):
+    rng = np.random.default_rng(19)
+    for _ in range(10):
+        Xs, X, R, t = _scene(rng, planar)
+        d = estimate_displacement(project(X, K), project(Xs, K), K, "hl", refine=True)
+        _check_exact(d, R, t, X, Xs, "hl+ml")
+        assert d.info["refined"] and d.info["refine_rms_px"] < 1e-6
+        assert np.allclose(d.H, d.R + np.outer(d.t, d.n), atol=1e-9)
+
+
+def test_refinement_beats_linear_hl_on_generic_displacements():
+    rng = np.random.default_rng(20)
+    err = {False: [], True: []}
+    for _ in range(40):
+        s = random_sample("generic", 16, rng)
+        p = s.p + rng.normal(0, 1.0, s.p.shape)
+        ps = s.p_star + rng.normal(0, 1.0, s.p.shape)
+        for refine in err:
+            d = estimate_displacement(p, ps, s.K, "hl", refine=refine)
+            assert np.all(np.isfinite(d.rho())) and np.all(np.isfinite(d.t))
+            err[refine].append(rotation_error_deg(s.R, d.R))
+    assert np.mean(err[True]) < 0.6 * np.mean(err[False])

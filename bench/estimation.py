@@ -1,0 +1,265 @@
+#!/usr/bin/env python3
+"""Reproduce section 5 of Malis & Chaumette (seed 000): accuracy of the displacement estimators.
+
+Four simulations with 1 px Gaussian noise on both images, random objects and displacements
+(sim/two_view.py): planar object, final position (R = I, t = 0), pure 10 deg rotation, generic
+displacement; for 8 to 30 points; for the methods
+
+    hl     the paper's HL (virtual-plane homography, servo.estimation)
+    hl+ml  HL followed by the maximum-likelihood refinement (servo.refine; not in the paper)
+    vp     virtual parallax (Boufama & Mohr)
+    el     normalised eight-point + essential matrix
+    cv-E   OpenCV findEssentialMat (5-point, RANSAC) + recoverPose
+    cv-H   OpenCV findHomography (all points, least squares) + decomposeHomographyMat
+
+Prints a table of mean / std / max rotation error (deg, angle of R R_hat^T) and translation
+direction error (deg), the paper's figures where the text gives them, the timing of each method
+(median microseconds per call on 16 points, same run), and writes figures like the paper's
+Figures 6-9 (PNG) and a JSON file with every number.
+
+    python bench/estimation.py                 # 200 samples per point count (about a minute)
+    python bench/estimation.py --samples 2000  # closer to the paper's 10000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from servo.estimation import EstimationError, estimate_displacement  # noqa: E402
+from servo.geometry import angle_between_deg, rotation_error_deg  # noqa: E402
+from sim.two_view import SCENARIOS, random_sample  # noqa: E402
+
+METHODS = ("hl", "hl+ml", "vp", "el", "cv-E", "cv-H")
+# Numbers the paper's text gives (section 5.1, 16 points); the rest is only in its figures.
+PAPER = {("planar", "hl"): (6.0, 15.0), ("planar", "el"): (18.0, 40.0)}
+
+
+def _cv_essential(p, p_star, K):
+    E, _ = cv2.findEssentialMat(p_star, p, K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
+    if E is None or E.shape[0] < 3:
+        raise EstimationError("findEssentialMat failed")
+    _, R, t, _ = cv2.recoverPose(E[:3], p_star, p, K)
+    return R, t.ravel()
+
+
+def _cv_homography(p, p_star, K):
+    G, _ = cv2.findHomography(p_star, p, 0)
+    if G is None:
+        raise EstimationError("findHomography failed")
+    _, Rs, ts, ns = cv2.decomposeHomographyMat(G, K)
+    ps_n = cv2.undistortPoints(p_star.reshape(-1, 1, 2), K, None).astype(np.float32)
+    p_n = cv2.undistortPoints(p.reshape(-1, 1, 2), K, None).astype(np.float32)
+    keep = cv2.filterHomographyDecompByVisibleRefpoints(Rs, ns, ps_n, p_n)
+    idx = [int(i) for i in np.asarray(keep).ravel()] if keep is not None else []
+    idx = idx or list(range(len(Rs)))
+    # among the visible solutions, the plane facing the desired camera (what a user would pick)
+    best = max(idx, key=lambda i: float(ns[i].ravel()[2]))
+    return Rs[best], ts[best].ravel()
+
+
+def run_method(method, p, p_star, K):
+    if method == "cv-E":
+        return _cv_essential(p, p_star, K)
+    if method == "cv-H":
+        return _cv_homography(p, p_star, K)
+    if method == "hl+ml":
+        d = estimate_displacement(p, p_star, K, "hl", refine=True)
+    else:
+        d = estimate_displacement(p, p_star, K, method)
+    return d.R, d.t
+
+
+def accuracy(samples: int, points: list[int], noise: float, seed: int, progress=True) -> dict:
+    """errors[scenario][method][n] = {'rot': [...], 'trans': [...], 'failures': k}"""
+    rng = np.random.default_rng(seed)
+    out: dict = {}
+    total = len(SCENARIOS) * len(points)
+    done = 0
+    t0 = time.perf_counter()
+    for kind in SCENARIOS:
+        out[kind] = {m: {} for m in METHODS}
+        for n in points:
+            acc = {m: {"rot": [], "trans": [], "failures": 0} for m in METHODS}
+            for _ in range(samples):
+                s = random_sample(kind, n, rng)
+                p = s.p + rng.normal(0.0, noise, s.p.shape)
+                ps = s.p_star + rng.normal(0.0, noise, s.p.shape)
+                for m in METHODS:
+                    try:
+                        R, t = run_method(m, p, ps, s.K)
+                    except (EstimationError, cv2.error):
+                        acc[m]["failures"] += 1
+                        continue
+                    acc[m]["rot"].append(rotation_error_deg(s.R, R))
+                    if np.linalg.norm(s.t) > 0 and np.linalg.norm(t) > 1e-12:
+                        acc[m]["trans"].append(angle_between_deg(s.t, t))
+            for m in METHODS:
+                out[kind][m][n] = acc[m]
+            done += 1
+            if progress:
+                el = time.perf_counter() - t0
+                print(f"\r  {kind:15s} n={n:2d}  [{done}/{total}]  {el:5.0f} s elapsed, "
+                      f"~{el / done * (total - done):4.0f} s left", end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    return out
+
+
+def _stats(v):
+    if not v:
+        return None
+    a = np.asarray(v)
+    return {"mean": float(a.mean()), "std": float(a.std()), "max": float(a.max())}
+
+
+def timing(n: int, seed: int, repeats: int) -> dict:
+    """Median microseconds per call, all methods on the same generic samples, interleaved."""
+    rng = np.random.default_rng(seed)
+    cases = []
+    for _ in range(20):
+        s = random_sample("generic", n, rng)
+        cases.append((s.p + rng.normal(0, 1, s.p.shape), s.p_star + rng.normal(0, 1, s.p.shape), s.K))
+    prevs = [estimate_displacement(p, ps, K, "hl") for p, ps, K in cases]
+
+    def cv_8point(p, ps, K):
+        F, _ = cv2.findFundamentalMat(ps, p, cv2.FM_8POINT)
+        cv2.recoverPose(K.T @ F @ K, ps, p, K)
+
+    fns = {
+        "cv 8-point + recoverPose (baseline)": lambda i: cv_8point(*cases[i]),
+        "hl (first call: 4 planes for disambiguation)": lambda i: estimate_displacement(*cases[i], "hl"),
+        "hl (servo loop: previous=)": lambda i: estimate_displacement(*cases[i], "hl", previous=prevs[i]),
+        "hl+ml (servo loop: previous=, refine=True)": lambda i: estimate_displacement(*cases[i], "hl", previous=prevs[i], refine=True),
+        "vp": lambda i: estimate_displacement(*cases[i], "vp"),
+        "el": lambda i: estimate_displacement(*cases[i], "el"),
+        "cv-E": lambda i: _cv_essential(*cases[i]),
+        "cv-H": lambda i: _cv_homography(*cases[i]),
+    }
+    times = {k: [] for k in fns}
+    for r in range(repeats):
+        for k, f in fns.items():
+            i = r % len(cases)
+            t0 = time.perf_counter_ns()
+            f(i)
+            times[k].append((time.perf_counter_ns() - t0) / 1e3)
+    return {k: float(np.median(v)) for k, v in times.items()}
+
+
+def plot(results: dict, points: list[int], out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    markers = {"hl": "o", "hl+ml": "*", "vp": "s", "el": "^", "cv-E": "v", "cv-H": "D"}
+    files = []
+    titles = {"planar": "Fig. 6: planar object", "final_position": "Fig. 7: final position (R=I, t=0)",
+              "pure_rotation": "Fig. 8: pure 10 deg rotation", "generic": "Fig. 9: generic displacement"}
+    for kind in SCENARIOS:
+        has_t = kind in ("planar", "generic")
+        fig, axes = plt.subplots(1, 2 if has_t else 1, figsize=(11 if has_t else 6, 4.2), squeeze=False)
+        for col, key in enumerate(["rot", "trans"] if has_t else ["rot"]):
+            ax = axes[0, col]
+            for m in METHODS:
+                st = [_stats(results[kind][m][n][key]) for n in points]
+                mean = [s["mean"] if s else np.nan for s in st]
+                std = [s["std"] if s else np.nan for s in st]
+                ax.errorbar(points, mean, yerr=std, marker=markers[m], capsize=3, label=m, alpha=0.85)
+            ax.set_xlabel("number of points")
+            ax.set_ylabel(("rotation" if key == "rot" else "translation direction") + " error (deg)")
+            ax.set_yscale("log")
+            ax.grid(True, which="both", alpha=0.3)
+            ax.legend(fontsize=8)
+        fig.suptitle(titles[kind] + ", 1 px noise (mean, bars: std)")
+        fig.tight_layout()
+        path = out_dir / f"estimation_{kind}.png"
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        files.append(path)
+    return files
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--samples", type=int, default=200, help="random samples per scenario and point count (default 200)")
+    ap.add_argument("--points", default="8,10,12,16,20,25,30", help="point counts (default 8,10,12,16,20,25,30)")
+    ap.add_argument("--noise", type=float, default=1.0, help="image noise standard deviation, px (default 1)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--timing-repeats", type=int, default=400, help="calls per method for the timing (default 400)")
+    ap.add_argument("--out", type=Path, default=Path("out/bench"), help="folder for figures and JSON (default out/bench)")
+    ap.add_argument("--no-plots", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        points = [int(v) for v in args.points.split(",")]
+    except ValueError:
+        ap.error(f"--points must be comma-separated integers, got {args.points!r}")
+    if min(points) < 8:
+        ap.error("--points: every count must be >= 8 (the methods need 8 points)")
+    if args.samples < 1:
+        ap.error("--samples must be >= 1")
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    print(f"accuracy: {args.samples} samples x {len(points)} point counts x {len(SCENARIOS)} scenarios, "
+          f"noise {args.noise} px", file=sys.stderr)
+    res = accuracy(args.samples, points, args.noise, args.seed)
+
+    n_ref = 16 if 16 in points else points[len(points) // 2]
+    print(f"\n## Accuracy at {n_ref} points ({args.samples} samples, {args.noise} px noise)\n")
+    print("| scenario | method | rotation mean / std / max (deg) | translation dir. mean / std / max (deg) | failures | paper (rot / trans mean) |")
+    print("|---|---|---|---|---|---|")
+    table = {}
+    for kind in SCENARIOS:
+        for m in METHODS:
+            a = res[kind][m][n_ref]
+            r, t = _stats(a["rot"]), _stats(a["trans"])
+            table[f"{kind}/{m}"] = {"rot": r, "trans": t, "failures": a["failures"]}
+            fmt = lambda s: f"{s['mean']:.2f} / {s['std']:.2f} / {s['max']:.1f}" if s else "n/a"  # noqa: E731
+            paper = PAPER.get((kind, m))
+            print(f"| {kind} | {m} | {fmt(r)} | {fmt(t)} | {a['failures']} | "
+                  f"{f'{paper[0]:.0f} / {paper[1]:.0f}' if paper else ''} |")
+    print("\n## Rotation error ratio el / hl (mean), by number of points\n")
+    print("| scenario | " + " | ".join(str(n) for n in points) + " |")
+    print("|---|" + "---|" * len(points))
+    ratios = {}
+    for kind in SCENARIOS:
+        row = []
+        for n in points:
+            h, e = _stats(res[kind]["hl"][n]["rot"]), _stats(res[kind]["el"][n]["rot"])
+            ratio = e["mean"] / h["mean"] if (h and e) else float("nan")
+            row.append(ratio)
+        ratios[kind] = row
+        print(f"| {kind} | " + " | ".join(f"{v:.1f}" for v in row) + " |")
+
+    print(f"\n## Time per call (median of {args.timing_repeats}, same run)\n", flush=True)
+    times = {n: timing(n, args.seed, args.timing_repeats) for n in (16, 64)}
+    print("| method | 16 points (us) | 64 points (us) | 16 points vs baseline |")
+    print("|---|---|---|---|")
+    base = times[16]["cv 8-point + recoverPose (baseline)"]
+    for k in times[16]:
+        print(f"| {k} | {times[16][k]:.0f} | {times[64][k]:.0f} | {times[16][k] / base:.2f}x |")
+
+    summary = {"args": {k: str(v) for k, v in vars(args).items()}, "table_at_points": n_ref, "table": table,
+               "el_over_hl_rotation": ratios, "points": points, "timing_us": {str(k): v for k, v in times.items()},
+               "per_point_count": {kind: {m: {str(n): {"rot": _stats(res[kind][m][n]["rot"]),
+                                                         "trans": _stats(res[kind][m][n]["trans"]),
+                                                         "failures": res[kind][m][n]["failures"]}
+                                              for n in points} for m in METHODS} for kind in SCENARIOS}}
+    (args.out / "estimation.json").write_text(json.dumps(summary, indent=1))
+    if not args.no_plots:
+        files = plot(res, points, args.out)
+        print("\nfigures: " + ", ".join(str(f) for f in files))
+    print(f"json: {args.out / 'estimation.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
