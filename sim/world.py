@@ -80,21 +80,41 @@ class GroundTruth:
     laser: LaserTruth | None
 
 
-def _ray_face(o: np.ndarray, d: np.ndarray, f: Face, R: np.ndarray, t: np.ndarray) -> float | None:
-    """Ray parameter s > 0 where o + s d (camera frame) hits face f (object frame -> R, t)."""
-    n = R @ f.normal
-    V = f.vertices @ R.T + t
-    den = n @ d
-    if abs(den) < 1e-12:
-        return None
-    s = (n @ V[0] - n @ o) / den
-    if s <= 1e-9:
-        return None
-    X = o + s * d
-    E = np.roll(V, -1, axis=0) - V
-    if np.all(np.cross(E, X - V) @ n >= -1e-12):
-        return float(s)
-    return None
+class _FaceTable:
+    """All faces of a scene as arrays (object frame), for vectorised ray casting.
+
+    Face f: plane n_f . X = h_f; convex polygon: m_fk . X >= c_fk for its edges k, with the
+    in-plane inward normal m_fk = n_f x (V_k+1 - V_k) and c_fk = m_fk . V_k (padded edges: always true).
+    """
+
+    def __init__(self, faces: list[Face]) -> None:
+        self.names = [f.name for f in faces]
+        F = len(faces)
+        kmax = max((len(f.vertices) for f in faces), default=3)
+        self.n = np.zeros((F, 3))
+        self.h = np.zeros(F)
+        self.m = np.zeros((F, kmax, 3))
+        self.c = np.full((F, kmax), -1.0)
+        for i, f in enumerate(faces):
+            V = f.vertices
+            E = np.roll(V, -1, axis=0) - V
+            M = np.cross(f.normal, E)
+            self.n[i], self.h[i] = f.normal, f.normal @ V[0]
+            self.m[i, :len(V)] = M
+            self.c[i, :len(V)] = np.einsum("kj,kj->k", M, V)
+        self.key = [id(f) for f in faces]
+
+    def hits(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """(N, F) ray parameters s > 0 with o + s d on face f (inf where the ray misses it)."""
+        o = np.atleast_2d(o)
+        d = np.atleast_2d(d)
+        den = d @ self.n.T  # (N, F)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (self.h[None, :] - o @ self.n.T) / den
+            Y = o[:, None, :] + s[..., None] * d[:, None, :]  # (N, F, 3)
+            inside = np.all(np.einsum("fkj,nfj->nfk", self.m, Y) >= self.c[None] - 1e-12, axis=2)
+        ok = inside & (s > 1e-9) & np.isfinite(s) & (np.abs(den) > 1e-12)
+        return np.where(ok, s, np.inf)
 
 
 class World:
@@ -217,16 +237,30 @@ class World:
 
     # --- ground truth ------------------------------------------------------------------------
 
-    def _occluded(self, X: np.ndarray, exclude: str | None, R: np.ndarray, t: np.ndarray) -> bool:
+    def _faces(self) -> _FaceTable:
+        ft = getattr(self, "_face_table", None)
+        if ft is None or ft.key != [id(f) for f in self.scene.faces]:
+            ft = self._face_table = _FaceTable(self.scene.faces)
+        return ft
+
+    def _occluded_many(self, X_cam: np.ndarray, exclude: list[str | None]) -> np.ndarray:
+        """(N,) True where a face other than exclude[i] lies between the optical centre and X_cam[i]."""
+        X_cam = np.atleast_2d(X_cam)
+        ft = self._faces()
+        if len(X_cam) == 0 or len(ft.names) == 0:
+            return np.zeros(len(X_cam), bool)
+        T = self.T_object_camera
+        c = T[:3, 3]
+        Xo = X_cam @ T[:3, :3].T + c
+        s = ft.hits(np.broadcast_to(c, Xo.shape), Xo - c)  # s = 1 at X
+        names = np.array(ft.names, dtype=object)
+        mask = names[None, :] != np.array(exclude, dtype=object)[:, None]
+        return np.any((s < 1.0 - 1e-7) & mask, axis=1)
+
+    def _occluded(self, X: np.ndarray, exclude: str | None, R: np.ndarray | None = None,
+                  t: np.ndarray | None = None) -> bool:
         """True if a face other than ``exclude`` lies between the optical centre and X (camera frame)."""
-        o = np.zeros(3)
-        for f in self.scene.faces:
-            if f.name == exclude:
-                continue
-            s = _ray_face(o, X, f, R, t)
-            if s is not None and s < 1.0 - 1e-7:
-                return True
-        return False
+        return bool(self._occluded_many(np.asarray(X, float)[None], [exclude])[0])
 
     def _in_image(self, p: np.ndarray) -> np.ndarray:
         it = self.camera.intrinsics
@@ -244,6 +278,7 @@ class World:
         visible = np.zeros(n, bool)
         in_image = np.zeros(n, bool)
         th = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+        occluded = self._occluded_many(C, [m.face for m in marks]) if n else np.zeros(0, bool)
         for i, m in enumerate(marks):
             nc = R @ m.normal
             front = nc @ C[i] < 0 and C[i, 2] > cam.near
@@ -254,7 +289,7 @@ class World:
                 e1, e2 = _plane_axes(nc)
                 B = C[i] + m.radius * (np.outer(np.cos(th), e1) + np.outer(np.sin(th), e2))
                 in_image[i] = bool(np.all(B[:, 2] > cam.near) and np.all(self._in_image(cam.project(B))))
-                visible[i] = bool(self._in_image(centre_px[i])[0]) and not self._occluded(C[i], m.face, R, t)
+                visible[i] = bool(self._in_image(centre_px[i])[0]) and not occluded[i]
             else:
                 centroid[i] = np.nan
         return MarkTruth(tuple(m.name for m in marks), centre_px, centroid, C[:, 2].copy(), C, visible, in_image)
@@ -273,20 +308,21 @@ class World:
         lz = self.laser
         if lz is None:
             return None
-        T = self.T_camera_object
-        R, t = T[:3, :3], T[:3, 3]
-        best, face = None, None
-        for f in self.scene.faces:
-            s = _ray_face(lz.origin, lz.direction, f, R, t)
-            if s is not None and (best is None or s < best):
-                best, face = s, f.name
+        ft = self._faces()
+        best = face = None
+        if ft.names:
+            To = self.T_object_camera
+            s = ft.hits(To[:3, :3] @ lz.origin + To[:3, 3], To[:3, :3] @ lz.direction)[0]
+            k = int(np.argmin(s))
+            if np.isfinite(s[k]):
+                best, face = float(s[k]), ft.names[k]
         epi = lz.epipolar_line(self.camera.K)
         if best is None:
             return LaserTruth(lz.is_on, None, None, False, None, None, epi)
         X = lz.origin + best * lz.direction
         front = X[2] > self.camera.near
         px = self.camera.project(X[None])[0] if front else None
-        visible = bool(lz.is_on and front and self._in_image(px)[0] and not self._occluded(X, face, R, t))
+        visible = bool(lz.is_on and front and self._in_image(px)[0] and not self._occluded(X, face))
         return LaserTruth(lz.is_on, X, px, visible, face, float(X[2]), epi)
 
     def truth(self) -> GroundTruth:

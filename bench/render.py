@@ -1,0 +1,83 @@
+"""Rendering speed of the synthetic camera at 640x480 mono, on one core.
+
+Cases (same run, same machine):
+  baseline       np.zeros((480, 640), uint8) + cv2.GaussianBlur(sigma 1): the floor of any frame;
+  board12        the 12-mark board (scenario pure_rotation), clean, then with noise 2 + blur 0.8;
+  trihedron      the trihedron with the laser spot (scenario lines_laser_generic), clean / noisy;
+  *_loop         a closed-loop iteration: camera.read() (world stepped one frame period at 500 Hz
+                 physics, frame rendered) + truth() + speed_camera(): what a 60 fps loop pays.
+
+OpenCV is limited to one thread (cv2.setNumThreads(1)) so that the figures are single-core.
+
+    /work/venv/bin/python bench/render.py [--frames 300] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import cv2  # noqa: E402
+
+from sim.scenario import build_world  # noqa: E402
+
+
+def timeit(fn, n: int) -> np.ndarray:
+    for _ in range(min(10, n)):  # warm-up
+        fn()
+    out = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        fn()
+        out[i] = time.perf_counter() - t0
+    return out
+
+
+def report(name: str, dt: np.ndarray) -> None:
+    ms = dt * 1e3
+    print(f"{name:28s} {1.0 / dt.mean():8.1f} frames/s   mean {ms.mean():6.2f} ms   median {np.median(ms):6.2f} ms"
+          f"   p95 {np.percentile(ms, 95):6.2f} ms")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="Synthetic camera rendering speed (640x480 mono, one core).")
+    ap.add_argument("--frames", type=int, default=300, help="frames per case (default 300)")
+    ap.add_argument("--threads", type=int, default=1, help="OpenCV threads (default 1: single core)")
+    args = ap.parse_args(argv)
+    cv2.setNumThreads(args.threads)
+    n = args.frames
+    print(f"synthetic camera, 640x480 mono8, {n} frames per case, OpenCV threads = {args.threads}, "
+          f"OpenCV {cv2.__version__}, numpy {np.__version__}")
+
+    def baseline():
+        img = np.zeros((480, 640), np.uint8)
+        cv2.GaussianBlur(img, (0, 0), 1.0)
+
+    report("baseline zeros+GaussianBlur", timeit(baseline, n))
+    noisy = {"effects": {"noise_sigma": 2.0, "blur_sigma": 0.8}}
+    for label, scen in (("board12", "pure_rotation"), ("trihedron+laser", "lines_laser_generic")):
+        for tag, ov in (("clean", None), ("noise+blur", noisy)):
+            w = build_world(scen, overrides=ov)
+            report(f"{label} {tag}", timeit(w.render, n))
+        w = build_world(scen, overrides=noisy)
+        twist = np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.02])
+
+        def loop(w=w):
+            f = w.camera.read()
+            w.truth()
+            w.speed_camera(twist)
+            return f
+
+        report(f"{label} noisy loop", timeit(loop, n))
+    print("a closed loop at 60 frames/s needs < 16.7 ms per frame in total (render + tracking + control)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
