@@ -134,6 +134,7 @@ class _FaceDraw:
     depth: float
     bbox: tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive), clipped to the canvas
     edges: np.ndarray  # (m, 3) inward edge lines of P (see _polygon_edges)
+    zmin: float = 0.0  # nearest depth of the clipped polygon
 
 
 def _polygon_edges(P: np.ndarray) -> np.ndarray:
@@ -340,7 +341,8 @@ class SyntheticCamera:
             y1 = min(int(np.ceil(P[:, 1].max())) + 2, self._ch)
             if x1 <= x0 or y1 <= y0:
                 continue
-            draws.append(_FaceDraw(f, Vk, P, n, h, float(Vk[:, 2].mean()), (x0, y0, x1, y1), _polygon_edges(P)))
+            draws.append(_FaceDraw(f, Vk, P, n, h, float(Vk[:, 2].mean()), (x0, y0, x1, y1), _polygon_edges(P),
+                                   float(Vk[:, 2].min())))
         return _painter_order(draws)
 
     def _face_values(self, d: _FaceDraw, xs: np.ndarray, ys: np.ndarray) -> np.ndarray | float:
@@ -440,7 +442,7 @@ class SyntheticCamera:
             # occlusion by a nearer face (not the one the mark is printed on)
             zmax = float(B[:, 2].max())
             for d in faces:
-                if d.face.name == mk.face or d.face.is_background or d.Vc[:, 2].min() >= zmax:
+                if d.zmin >= zmax or d.face.is_background or d.face.name == mk.face:
                     continue
                 fx0, fy0, fx1, fy1 = d.bbox
                 if fx1 <= x0 or fx0 >= x1 or fy1 <= y0 or fy0 >= y1:
@@ -553,33 +555,35 @@ def _painter_order(draws: list[_FaceDraw]) -> list[_FaceDraw]:
     bg = [d for d in draws if d.face.is_background]
     rest = sorted((d for d in draws if not d.face.is_background), key=lambda d: -d.depth)
     n = len(rest)
-    eps = 1e-7
-
-    def side(d: _FaceDraw, X: np.ndarray) -> np.ndarray:
-        # > 0 on the camera's side of d's plane (camera at the origin: value -h)
-        return (X @ d.n - d.h) * np.sign(-d.h)
-
-    behind = [set() for _ in range(n)]  # behind[i]: faces that must be drawn before i
-    for i in range(n):
-        for j in range(i + 1, n):
-            a, b = rest[i], rest[j]
-            if a.bbox[2] <= b.bbox[0] or b.bbox[2] <= a.bbox[0] or a.bbox[3] <= b.bbox[1] or b.bbox[3] <= a.bbox[1]:
-                continue
-            a_front = np.all(side(b, a.Vc) >= -eps) or np.all(side(a, b.Vc) <= eps)
-            b_front = np.all(side(a, b.Vc) >= -eps) or np.all(side(b, a.Vc) <= eps)
-            if a_front and not b_front:
-                behind[i].add(j)
-            elif b_front and not a_front:
-                behind[j].add(i)
-    order, done = [], set()
+    if n > 1:
+        eps = 1e-7
+        kmax = max(len(d.Vc) for d in rest)
+        V = np.full((n, kmax, 3), np.nan)
+        for i, d in enumerate(rest):
+            V[i, :len(d.Vc)] = d.Vc
+        N = np.array([d.n for d in rest])
+        H = np.array([d.h for d in rest])
+        # side[i, j, v]: vertex v of face i relative to face j's plane, > 0 on the camera's side
+        side = (np.einsum("jc,ivc->ijv", N, V) - H[None, :, None]) * np.sign(-H)[None, :, None]
+        valid = ~np.isnan(side)
+        cam_side = np.all(np.where(valid, side >= -eps, True), axis=2)  # all of i in front of plane j
+        far_side = np.all(np.where(valid, side <= eps, True), axis=2)  # all of i beyond plane j
+        bb = np.array([d.bbox for d in rest])
+        overlap = (bb[:, None, 0] < bb[None, :, 2]) & (bb[None, :, 0] < bb[:, None, 2]) \
+            & (bb[:, None, 1] < bb[None, :, 3]) & (bb[None, :, 1] < bb[:, None, 3])
+        front = cam_side | far_side.T  # front[a, b]: a is in front of b
+        # behind[i, j]: j must be drawn before i (i in front of j, and not the other way round)
+        behind = overlap & front & ~front.T
+        np.fill_diagonal(behind, False)
+    else:
+        behind = np.zeros((n, n), bool)
+    order: list[int] = []
+    done = np.zeros(n, bool)
     while len(order) < n:
-        for i in range(n):  # first (farthest) face whose blockers are all drawn
-            if i not in done and behind[i] <= done:
-                break
-        else:  # cycle: take the farthest remaining
-            i = next(k for k in range(n) if k not in done)
+        ready = np.flatnonzero(~done & ~np.any(behind & ~done[None, :], axis=1))
+        i = int(ready[0]) if len(ready) else int(np.flatnonzero(~done)[0])  # cycle: farthest
         order.append(i)
-        done.add(i)
+        done[i] = True
     out = bg + [rest[i] for i in order]
     _dilate_shared_edges(out)
     return out

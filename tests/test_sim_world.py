@@ -175,3 +175,23 @@ def test_speed_refused_when_faulted():
     T0 = w.T_base_camera
     w.step(0.1)
     assert np.allclose(w.T_base_camera, T0)
+
+
+def test_closed_loop_through_the_driver_interfaces_reaches_the_goal():
+    """Position-based loop on ground truth at the camera's 60 frames/s, 30 ms command latency:
+    frames come from camera.read() (which steps the world), twists go through speed_camera()."""
+    w = build_world("large_displacement", overrides={"arm": {"latency_s": 0.03}})
+    cam = w.camera
+    last = None
+    for _ in range(4 * 60):
+        f = cam.read()
+        assert f is not None and (last is None or f.frame_id == last + 1)
+        last = f.frame_id
+        T_cg = w.T_camera_goal
+        twist = np.concatenate([2.0 * T_cg[:3, 3], 2.0 * thetau_from_rotation(T_cg[:3, :3])])
+        assert w.speed_camera(twist)
+    T_cg = w.T_camera_goal
+    assert np.linalg.norm(T_cg[:3, 3]) < 1e-3 and np.degrees(rotation_angle(T_cg[:3, :3])) < 0.1
+    assert f.timestamp_ns == w.time_ns == 4 * 60 * cam.period_ns - cam.period_ns
+    t, T = w.history()
+    assert len(t) > 4 * 500 * 0.9  # every 2 ms physics step recorded
