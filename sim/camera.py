@@ -135,6 +135,7 @@ class _FaceDraw:
     bbox: tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive), clipped to the canvas
     edges: np.ndarray  # (m, 3) inward edge lines of P (see _polygon_edges)
     zmin: float = 0.0  # nearest depth of the clipped polygon
+    T_co: np.ndarray | None = None  # object -> camera transform of this frame
 
 
 def _polygon_edges(P: np.ndarray) -> np.ndarray:
@@ -157,15 +158,41 @@ def _signed_area(P: np.ndarray) -> float:
 
 
 class _TextureCache:
+    """Per-face texture rasters (values in [-1, 1]) over the face's extent in its plane axes."""
+
     def __init__(self) -> None:
-        self._grids: dict[tuple, np.ndarray] = {}
+        self._grids: dict[int, np.ndarray] = {}
+        self._rasters: dict[int, tuple] = {}
 
     def grid(self, t: Texture) -> np.ndarray:
-        key = (t.kind, t.seed)
-        if key not in self._grids:
+        if t.seed not in self._grids:
             rng = np.random.default_rng(t.seed)
-            self._grids[key] = rng.uniform(-1.0, 1.0, (64, 64)).astype(np.float32)
-        return self._grids[key]
+            self._grids[t.seed] = rng.uniform(-1.0, 1.0, (64, 64)).astype(np.float32)
+        return self._grids[t.seed]
+
+    def raster(self, f: Face) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+        """(raster, origin, e1, e2, texel size): texel (i, j) is at origin + r (i e1 + j e2)."""
+        key = id(f)
+        if key not in self._rasters:
+            t = f.texture
+            e1, e2 = _plane_axes(f.normal)
+            V = f.vertices - f.vertices[0]
+            a, b = V @ e1, V @ e2
+            ext = max(a.max() - a.min(), b.max() - b.min())
+            r = max(t.cell / 4.0, ext / 2048.0)  # 4 texels per cell, at most 2048 texels a side
+            na = int(np.ceil((a.max() - a.min()) / r)) + 2
+            nb = int(np.ceil((b.max() - b.min()) / r)) + 2
+            A = (a.min() + r * (np.arange(na) - 0.5)) / t.cell  # in cells
+            B = (b.min() + r * (np.arange(nb) - 0.5)) / t.cell
+            if t.kind == "checker":
+                tex = (((np.floor(A)[None, :] + np.floor(B)[:, None]) % 2) * 2 - 1).astype(np.float32)
+            else:
+                u = np.broadcast_to(np.mod(A, 64)[None, :], (nb, na)).astype(np.float32)
+                v = np.broadcast_to(np.mod(B, 64)[:, None], (nb, na)).astype(np.float32)
+                tex = cv2.remap(self.grid(t), u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+            o = f.vertices[0] + (a.min() - 0.5 * r) * e1 + (b.min() - 0.5 * r) * e2
+            self._rasters[key] = (tex, o, e1, e2, r)
+        return self._rasters[key]
 
 
 # --- the camera ------------------------------------------------------------------------------
@@ -342,38 +369,24 @@ class SyntheticCamera:
             if x1 <= x0 or y1 <= y0:
                 continue
             draws.append(_FaceDraw(f, Vk, P, n, h, float(Vk[:, 2].mean()), (x0, y0, x1, y1), _polygon_edges(P),
-                                   float(Vk[:, 2].min())))
+                                   float(Vk[:, 2].min()), T_co))
         return _painter_order(draws)
 
     def _face_values(self, d: _FaceDraw, xs: np.ndarray, ys: np.ndarray) -> np.ndarray | float:
+        """The face's grey, or (textured) its texture warped into the bbox: the texture is a raster
+        in the face's plane axes (object frame, so it sticks to the face), and texel -> pixel is
+        the homography Kc [R e1 r, R e2 r, R o + t] of the plane."""
         f = d.face
         if f.texture is None:
             return f.grey
-        # plane coordinates of each pixel's ray: X = lam * K^-1 p, lam = h / (n . K^-1 p)
-        # plane coordinates (a, b) along the face axes e1, e2 (in cells), as a projective map of
-        # the pixel: a = (A . p) / (n . K^-1 p) with p = (x, y, 1); float32 throughout
-        Ki = self._Kci
-        t = f.texture
-        e1, e2 = _plane_axes(d.n)
-        o = d.Vc[0]
-        rows = []
-        for e, off in ((e1, o @ e1), (e2, o @ e2)):
-            # lam * (e . K^-1 p) - off * 1 with lam = h / (n . K^-1 p): numerator/denominator
-            rows.append((d.h * (e @ Ki) - off * (d.n @ Ki)) / t.cell)
-        den = d.n @ Ki
-        X = xs[None, :]
-        Y = ys[:, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = np.float32(1.0) / (np.float32(den[0]) * X + (np.float32(den[1]) * Y + np.float32(den[2])))
-            a = (np.float32(rows[0][0]) * X + (np.float32(rows[0][1]) * Y + np.float32(rows[0][2]))) * inv
-            b = (np.float32(rows[1][0]) * X + (np.float32(rows[1][1]) * Y + np.float32(rows[1][2]))) * inv
-        if t.kind == "checker":
-            tex = ((np.floor(a) + np.floor(b)) % 2) * np.float32(2) - np.float32(1)
-        else:
-            g = self._tex.grid(t)
-            tex = cv2.remap(g, np.mod(a, np.float32(64)), np.mod(b, np.float32(64)), cv2.INTER_LINEAR,
-                            borderMode=cv2.BORDER_WRAP)
-        return np.clip(np.float32(f.grey) + np.float32(t.amplitude) * tex, 0, 255)
+        tex, o, e1, e2, r = self._tex.raster(f)
+        R, t = d.T_co[:3, :3], d.T_co[:3, 3]
+        H = self._Kc @ np.column_stack([R @ e1 * r, R @ e2 * r, R @ o + t])
+        x0, y0 = int(xs[0]), int(ys[0])
+        H = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]]) @ H
+        vals = cv2.warpPerspective(tex, H, (len(xs), len(ys)), flags=cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_REPLICATE)
+        return np.clip(np.float32(f.grey) + np.float32(f.texture.amplitude) * vals, 0, 255)
 
     def _draw_face(self, canvas: np.ndarray, d: _FaceDraw) -> None:
         x0, y0, x1, y1 = d.bbox

@@ -265,3 +265,24 @@ def test_invalid_camera_settings():
         SyntheticCamera(K, fps=0)
     with pytest.raises(ValueError, match="noise_sigma"):
         ImageEffects(noise_sigma=-1)
+
+
+def test_texture_is_attached_to_the_faces():
+    """The same object points show the same texture value from two viewpoints."""
+    world = build_world("trihedron_textured_noisy", overrides={"effects": {"noise_sigma": 0.0, "blur_sigma": 0.0},
+                                                              "laser": {"on": False}})
+    rng = np.random.default_rng(0)
+    P = np.column_stack([rng.uniform(0.02, 0.13, 200), rng.uniform(0.02, 0.13, 200), np.zeros(200)])  # on tri_z
+    samples, inside = [], np.ones(len(P), bool)
+    for T in (world.T_base_camera, world.T_base_goal):
+        world.set_camera_pose(T)
+        img = world.render().image.astype(np.float32)
+        Tco = world.T_camera_object
+        p = world.camera.project(P @ Tco[:3, :3].T + Tco[:3, 3]).astype(np.float32)
+        inside &= (p[:, 0] > 2) & (p[:, 0] < 637) & (p[:, 1] > 2) & (p[:, 1] < 477)
+        samples.append(cv2.remap(img, p[:, 0:1], p[:, 1:2], cv2.INTER_LINEAR).ravel())
+    assert inside.sum() > 100
+    a, b = samples[0][inside], samples[1][inside]
+    assert a.std() > 5  # there is texture
+    assert np.corrcoef(a, b)[0, 1] > 0.9
+    assert np.corrcoef(a, rng.permutation(b))[0, 1] < 0.3
