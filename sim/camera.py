@@ -30,7 +30,6 @@ import numpy as np
 
 from drivers.interfaces import CameraIntrinsics, Frame
 from sim.scene import Face, Mark, Scene, Texture
-from servo.geometry import transform_points
 
 
 @dataclass(frozen=True)
@@ -472,16 +471,17 @@ class SyntheticCamera:
             patch = canvas[y0:y1, x0:x1]
             patch += (np.float32(mk.grey) - patch) * cov
 
-    def _draw_spot(self, canvas: np.ndarray, spot: SpotSpec) -> None:
-        u, v = spot.u - self._ox, spot.v - self._oy
-        r = int(np.ceil(4 * spot.sigma)) + 1
-        x0, x1 = max(int(u) - r, 0), min(int(u) + r + 1, self._cw)
-        y0, y1 = max(int(v) - r, 0), min(int(v) + r + 1, self._ch)
+    @staticmethod
+    def _draw_spot(canvas: np.ndarray, u: float, v: float, sigma: float, peak: float) -> None:
+        """Add peak * exp(-|p - (u, v)|^2 / (2 sigma^2)) around (u, v) (canvas pixels)."""
+        r = int(np.ceil(4 * sigma)) + 1
+        x0, x1 = max(int(u) - r, 0), min(int(u) + r + 1, canvas.shape[1])
+        y0, y1 = max(int(v) - r, 0), min(int(v) + r + 1, canvas.shape[0])
         if x1 <= x0 or y1 <= y0:
             return
-        gx = np.exp(-0.5 * ((np.arange(x0, x1) - u) / spot.sigma) ** 2)
-        gy = np.exp(-0.5 * ((np.arange(y0, y1) - v) / spot.sigma) ** 2)
-        canvas[y0:y1, x0:x1] += (spot.peak * np.outer(gy, gx)).astype(np.float32)
+        gx = np.exp(-0.5 * ((np.arange(x0, x1) - u) / sigma) ** 2)
+        gy = np.exp(-0.5 * ((np.arange(y0, y1) - v) / sigma) ** 2)
+        canvas[y0:y1, x0:x1] += (peak * np.outer(gy, gx)).astype(np.float32)
 
     def render_ideal(self, scene: Scene, T_camera_object: np.ndarray, spot: SpotSpec | None = None) -> np.ndarray:
         """Float32 noise-free image on the ideal pinhole canvas (before distortion and effects)."""
@@ -491,8 +491,8 @@ class SyntheticCamera:
             self._draw_face(canvas, d)
         R, t = T_camera_object[:3, :3], T_camera_object[:3, 3]
         self._draw_marks(canvas, scene.marks, R, t, faces)
-        if spot is not None and self.encoding == "mono8":
-            self._draw_spot(canvas, spot)
+        if spot is not None and self.encoding == "mono8":  # ideal pixel -> canvas pixel
+            self._draw_spot(canvas, spot.u - self._ox, spot.v - self._oy, spot.sigma, spot.peak)
         return canvas
 
     def render(self, scene: Scene, T_camera_object: np.ndarray, spot: SpotSpec | None = None) -> np.ndarray:
@@ -502,25 +502,15 @@ class SyntheticCamera:
             img = cv2.remap(img, self._maps[0], self._maps[1], cv2.INTER_LINEAR)
         if self.encoding == "bgr8":
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-            if spot is not None:  # a red laser: mostly the red channel
+            if spot is not None:  # a red laser: mostly the red channel, at the distorted pixel
                 red = np.zeros(img.shape[:2], np.float32)
-                self._draw_spot_output(red, spot)
+                m = (np.array([spot.u, spot.v]) - self.K[:2, 2]) / np.diag(self.K)[:2]
+                u, v = self.distort_normalised(m[None])[0]
+                self._draw_spot(red, u, v, spot.sigma, spot.peak)
                 img[..., 2] += red
                 img[..., 1] += 0.25 * red
                 img[..., 0] += 0.25 * red
         return self._apply_effects(img)
-
-    def _draw_spot_output(self, plane: np.ndarray, spot: SpotSpec) -> None:
-        # spot on the output (distorted) image: its pixel is that of the distorted hit point
-        p = self.distort_normalised(((np.array([spot.u, spot.v]) - self.K[:2, 2]) / np.diag(self.K)[:2])[None])[0]
-        ox, oy = self._ox, self._oy
-        self._ox = self._oy = 0
-        cw, ch = self._cw, self._ch
-        self._cw, self._ch = plane.shape[1], plane.shape[0]
-        try:
-            self._draw_spot(plane, SpotSpec(p[0], p[1], spot.sigma, spot.peak))
-        finally:
-            self._ox, self._oy, self._cw, self._ch = ox, oy, cw, ch
 
     def _noise(self, shape: tuple[int, ...]) -> np.ndarray:
         """A field of i.i.d. standard normal samples, fast: the sum of two windows, at random offsets

@@ -25,8 +25,8 @@ from servo.geometry import T_from_thetau, invert_T
 from sim.arm import SimArm
 from sim.camera import ImageEffects, SyntheticCamera
 from sim.laser import SimLaser
-from sim.scene import (PoseSpec, Scene, SceneError, StrictModel, Vec3, format_validation_error, load_scene,
-                       read_toml, resolve, scene_from_dict)
+from sim.scene import (PoseSpec, Scene, SceneError, StrictModel, Vec3, format_validation_error, read_toml,
+                       resolve, scene_from_dict)
 from sim.world import World
 
 SCENARIOS_DIR = Path(__file__).resolve().parent / "scenarios"

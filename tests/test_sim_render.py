@@ -8,7 +8,7 @@ import pytest
 
 from drivers.interfaces import Camera, CameraIntrinsics, Frame
 from servo.geometry import T_from_thetau
-from sim.camera import ImageEffects, SyntheticCamera, conic_centre, disc_image_conic
+from sim.camera import ImageEffects, SyntheticCamera, disc_image_conic
 from sim.scenario import build_world
 from sim.scene import load_scene
 from sim.world import World

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.interfaces import ArmLimits
-from servo.geometry import T_from_thetau, invert_T, rotation_angle, rotation_from_thetau, thetau_from_rotation
+from servo.geometry import T_from_thetau, invert_T, rotation_angle, thetau_from_rotation
 from sim.arm import SimArm
 from sim.scenario import build_world, paper_displacement
 
