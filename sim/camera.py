@@ -207,11 +207,13 @@ class SyntheticCamera:
 
     def __init__(self, intrinsics: CameraIntrinsics, fps: float = 60.0, effects: ImageEffects | None = None,
                  encoding: str = "mono8", name: str = "sim_camera", seed: int = 0, supersample: int = 4,
-                 near: float = 0.01, auto_advance: bool = True) -> None:
+                 near: float = 0.01, auto_advance: bool = True, timestamps: str = "sim") -> None:
         if encoding not in ("mono8", "bgr8"):
             raise ValueError(f"SyntheticCamera: encoding must be mono8 or bgr8, got {encoding!r}")
         if not (np.isfinite(fps) and fps > 0):
             raise ValueError(f"SyntheticCamera: fps must be > 0, got {fps}")
+        if timestamps not in ("sim", "monotonic"):
+            raise ValueError(f"SyntheticCamera: timestamps must be 'sim' or 'monotonic', got {timestamps!r}")
         if not (1 <= int(supersample) <= 16):
             raise ValueError(f"SyntheticCamera: supersample must be in 1..16, got {supersample}")
         self._intr = intrinsics
@@ -222,6 +224,7 @@ class SyntheticCamera:
         self.supersample = int(supersample)
         self.near = float(near)
         self.auto_advance = auto_advance
+        self.timestamps = timestamps  # "sim": the world's clock (SimArm.time_ns); "monotonic": host clock
         self.rng = np.random.default_rng(seed)
         self.frame_id = -1
         self._running = False
@@ -253,7 +256,9 @@ class SyntheticCamera:
     def read(self, timeout_s: float = 1.0) -> Frame | None:
         """The next frame of the bound world, never a stale one.
 
-        A frame is due one period after the previous capture. If the world's clock has not reached
+        A frame is due one period (of the world's clock) after the previous capture. Frames are
+        stamped with the world's clock, or ``time.monotonic_ns()`` if ``timestamps="monotonic"``
+        (frame pacing still follows the world's clock). If the world's clock has not reached
         it: with ``auto_advance`` the world is stepped to the due time (a closed loop then runs at
         the camera's rate in simulated time), otherwise None is returned."""
         if not self._running or self._world is None:
@@ -270,7 +275,7 @@ class SyntheticCamera:
     def capture(self, image: np.ndarray, timestamp_ns: int) -> Frame:
         """Wrap a rendered image into a Frame with the next frame counter (used by World)."""
         self.frame_id += 1
-        self._last_capture_ns = int(timestamp_ns)
+        self._last_capture_ns = self._world.time_ns if self._world is not None else int(timestamp_ns)
         return Frame(image, int(timestamp_ns), self.frame_id, self.name, self.encoding)
 
     # --- projection (what the ground truth uses) -------------------------------------------

@@ -58,6 +58,7 @@ class CameraSpec(StrictModel):
     encoding: Literal["mono8", "bgr8"] = "mono8"
     supersample: Annotated[int, Field(ge=1, le=16)] = 4
     name: str = "sim_camera"
+    timestamps: Literal["sim", "monotonic"] = "sim"  # frame stamps: simulated clock or host monotonic
 
     def intrinsics(self) -> CameraIntrinsics:
         return CameraIntrinsics(self.fx, self.fy, self.cx, self.cy, self.width, self.height, tuple(self.distortion))
@@ -205,7 +206,8 @@ def build_world(scenario: Scenario | str | Path, overrides: dict | None = None, 
     scene = sc.load_scene()
     cs = sc.camera
     camera = SyntheticCamera(cs.intrinsics(), cs.fps, sc.effects.effects(), cs.encoding, cs.name,
-                             sc.seed if seed is None else seed, cs.supersample, auto_advance=auto_advance)
+                             sc.seed if seed is None else seed, cs.supersample, auto_advance=auto_advance,
+                             timestamps=cs.timestamps)
     laser = None
     if sc.laser is not None:
         lz = sc.laser

@@ -14,6 +14,7 @@ the laser hit point, its pixel and the laser's epipolar line, and the poses.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -233,7 +234,8 @@ class World:
             p = self.camera.K @ (X / X[2])
             spot = SpotSpec(p[0], p[1], self.laser.spot_sigma_px, self.laser.spot_peak)
         img = self.camera.render(self.scene, self.T_camera_object, spot)
-        return self.camera.capture(img, self.time_ns)
+        stamp = self.time_ns if self.camera.timestamps == "sim" else time.monotonic_ns()
+        return self.camera.capture(img, stamp)
 
     # --- ground truth ------------------------------------------------------------------------
 

@@ -286,3 +286,30 @@ def test_texture_is_attached_to_the_faces():
     assert a.std() > 5  # there is texture
     assert np.corrcoef(a, b)[0, 1] > 0.9
     assert np.corrcoef(a, rng.permutation(b))[0, 1] < 0.3
+
+
+def test_monotonic_timestamps_option():
+    import time
+    world = build_world("pure_rotation", overrides={"camera": {"timestamps": "monotonic"}})
+    t0 = time.monotonic_ns()
+    f0, f1 = world.camera.read(), world.camera.read()
+    assert t0 <= f0.timestamp_ns <= f1.timestamp_ns <= time.monotonic_ns()
+    assert world.time_ns == world.camera.period_ns  # pacing still on the simulated clock
+
+
+def test_convex_trihedron_edges():
+    import tomllib
+    from sim.scene import SCENES_DIR, scene_from_dict
+    data = tomllib.loads((SCENES_DIR / "trihedron.toml").read_text())
+    data["trihedron"]["concave"] = False
+    scene = scene_from_dict(data, "convex.toml")
+    K = CameraIntrinsics(800, 800, 320, 240, 640, 480)
+    world = World(scene, SyntheticCamera(K))
+    world.set_camera_pose(scene.T_object_goal)
+    img = world.render().image
+    g = world.truth()
+    assert np.allclose(g.lines.directions_cam @ np.linalg.inv(world.T_camera_object)[:3, :3].T, -np.eye(3))
+    for i in range(3):
+        P, D = g.lines.points_cam[i], g.lines.directions_cam[i]
+        p0, p1 = world.camera.project(np.array([P, P + 0.15 * D]))
+        assert np.abs(_edge_offsets(img, g.lines.lines_px[i], p0, p1)).max() < 0.15

@@ -168,8 +168,9 @@ def test_paper_scenarios_encode_the_papers_numbers():
 
 
 def test_speed_refused_when_faulted():
-    from drivers.interfaces import ArmStatus
+    from drivers.interfaces import Arm, ArmStatus
     w = build_world("pure_rotation")
+    assert isinstance(w.arm, Arm)
     w.arm.fault(ArmStatus.PROTECTIVE_STOP, "test")
     assert not w.speed_camera(np.array([0.01, 0, 0, 0, 0, 0]))
     T0 = w.T_base_camera
