@@ -165,3 +165,21 @@ def test_any_wrong_vector_length_is_reported_with_its_key(key, n):
     with pytest.raises(ScenarioError) as ei:
         scenario_from_dict(data, "h.toml")
     assert f"scenario h.toml: {key} must be 3 numbers, got {n}" in str(ei.value)
+
+
+def test_goal_override_and_scene_path_relative_to_the_scenario(tmp_path):
+    from sim.scene import SCENES_DIR
+    (tmp_path / "my_board.toml").write_text((SCENES_DIR / "planar.toml").read_text().replace(
+        'name = "planar"', 'name = "my_board"'))
+    p = write(tmp_path, GOOD.replace('scene = "board12"', 'scene = "my_board.toml"') + textwrap.dedent("""
+        [goal]
+        position = [0.0, 0.0, 0.8]
+        look_at = [0.0, 0.0, 0.0]
+        up = [0.0, 1.0, 0.0]
+    """), "mine.toml")
+    w = build_world(load_scenario(p))
+    assert w.scene.name == "my_board" and len(w.scene.marks) == 12
+    T_obj_goal = np.linalg.inv(w.T_base_object) @ w.T_base_goal
+    assert np.allclose(T_obj_goal[:3, 3], [0, 0, 0.8])
+    w.set_camera_pose(w.T_base_goal)
+    assert np.allclose(w.mark_depths(), 0.8)
