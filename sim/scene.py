@@ -277,6 +277,9 @@ class Face:
         off = np.abs((V - V[0]) @ self.normal).max()
         if off > 1e-6:
             raise ValueError(f"face {self.name}: vertices are not coplanar (off by {off:.2g} m)")
+        turn = np.cross(V - np.roll(V, 1, axis=0), np.roll(V, -1, axis=0) - V) @ self.normal
+        if np.any(turn < -1e-12):
+            raise ValueError(f"face {self.name}: polygon is not convex (split it into convex faces)")
 
 
 @dataclass

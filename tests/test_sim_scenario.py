@@ -147,6 +147,8 @@ def test_clear_errors_for_bad_scenes():
     assert "s.toml: goal must give exactly one of look_at or rotation_deg" in _scene_err(
         BOARD.replace("up = [0.0, 1.0, 0.0]", "up = [0.0, 1.0, 0.0]\nrotation_deg = [0.0, 0.0, 0.0]"))
     assert "not coplanar" in _scene_err(BOARD.replace("[-0.1, 0.1, 0.0]]", "[-0.1, 0.1, 0.05]]"))
+    assert "s.toml: face board: polygon is not convex" in _scene_err(
+        BOARD.replace("[0.1, 0.1, 0.0], [-0.1, 0.1, 0.0]]", "[0.0, -0.05, 0.0], [-0.1, 0.1, 0.0]]"))
     assert "s.toml: goal is required but missing" in _scene_err(BOARD.replace("[goal]", "[goal_pose]"))
     e = _scene_err(BOARD + "\n[[box]]\nname = 'b'\nmin = [0.0, 0.0, 0.0]\nmax = [0.1, -0.1, 0.1]\ngrey = 10\n")
     assert "box.0" in e and "must be < max" in e
