@@ -15,6 +15,7 @@ OpenCV is limited to one thread (cv2.setNumThreads(1)) so that the figures are s
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -28,21 +29,24 @@ import cv2  # noqa: E402
 from sim.scenario import build_world  # noqa: E402
 
 
-def timeit(fn, n: int) -> np.ndarray:
+def timeit(fn, n: int) -> tuple[np.ndarray, float]:
+    """Wall-clock time of each call (s), and the mean CPU time of this thread per call (s)."""
     for _ in range(min(10, n)):  # warm-up
         fn()
     out = np.empty(n)
+    c0 = time.thread_time()
     for i in range(n):
         t0 = time.perf_counter()
         fn()
         out[i] = time.perf_counter() - t0
-    return out
+    return out, (time.thread_time() - c0) / n
 
 
-def report(name: str, dt: np.ndarray) -> None:
+def report(name: str, res: tuple[np.ndarray, float]) -> None:
+    dt, cpu = res
     ms = dt * 1e3
-    print(f"{name:28s} {1.0 / dt.mean():8.1f} frames/s   mean {ms.mean():6.2f} ms   median {np.median(ms):6.2f} ms"
-          f"   p95 {np.percentile(ms, 95):6.2f} ms")
+    print(f"{name:28s} {1.0 / dt.mean():7.1f} frames/s  wall mean {ms.mean():6.2f} ms  median {np.median(ms):6.2f} ms"
+          f"  p95 {np.percentile(ms, 95):6.2f} ms  | cpu {cpu * 1e3:6.2f} ms = {1.0 / cpu:6.1f} frames/s")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     cv2.setNumThreads(args.threads)
     n = args.frames
     print(f"synthetic camera, 640x480 mono8, {n} frames per case, OpenCV threads = {args.threads}, "
-          f"OpenCV {cv2.__version__}, numpy {np.__version__}")
+          f"OpenCV {cv2.__version__}, numpy {np.__version__}, load average {os.getloadavg()[0]:.2f} "
+          f"on {os.cpu_count()} cores (wall times suffer from other load; cpu = this thread's CPU time)")
 
     def baseline():
         img = np.zeros((480, 640), np.uint8)

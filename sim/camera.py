@@ -102,11 +102,14 @@ def _plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _clip_polygon(V: np.ndarray, planes: np.ndarray) -> np.ndarray:
     """Sutherland-Hodgman: keep the part of polygon V (n, 3) with planes @ [X, 1] >= 0."""
+    S = V @ planes[:, :3].T + planes[:, 3]
+    if S.min() >= 0:  # entirely inside: the common case
+        return V
     for p in planes:
         if len(V) == 0:
             break
         s = V @ p[:3] + p[3]
-        if np.all(s >= 0):
+        if s.min() >= 0:
             continue
         if np.all(s < 0):
             return V[:0]
@@ -140,7 +143,7 @@ class _FaceDraw:
 def _polygon_edges(P: np.ndarray) -> np.ndarray:
     """Inward unit normals and offsets (a, b, c) with a x + b y + c = signed distance (> 0 inside)
     for a counter-clockwise (in image axes, y down: signed area > 0) polygon."""
-    Q = np.roll(P, -1, axis=0)
+    Q = np.concatenate([P[1:], P[:1]])
     d = Q - P
     L = np.hypot(d[:, 0], d[:, 1])
     keep = L > 1e-9
@@ -153,7 +156,7 @@ def _polygon_edges(P: np.ndarray) -> np.ndarray:
 
 def _signed_area(P: np.ndarray) -> float:
     x, y = P[:, 0], P[:, 1]
-    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+    return 0.5 * float(x[:-1] @ y[1:] - x[1:] @ y[:-1] + x[-1] * y[0] - x[0] * y[-1])
 
 
 class _TextureCache:
@@ -361,15 +364,17 @@ class SyntheticCamera:
             if len(Vk) < 3:
                 continue
             P = self._project_canvas(Vk)
-            if _signed_area(P) < 0:
+            area = _signed_area(P)
+            if abs(area) < 1e-6:
+                continue
+            if area < 0:
                 P = P[::-1]
                 Vk = Vk[::-1]
-            if abs(_signed_area(P)) < 1e-6:
-                continue
-            x0 = max(int(np.floor(P[:, 0].min())) - 1, 0)
-            y0 = max(int(np.floor(P[:, 1].min())) - 1, 0)
-            x1 = min(int(np.ceil(P[:, 0].max())) + 2, self._cw)
-            y1 = min(int(np.ceil(P[:, 1].max())) + 2, self._ch)
+            (px0, py0), (px1, py1) = P.min(axis=0), P.max(axis=0)
+            x0 = max(int(np.floor(px0)) - 1, 0)
+            y0 = max(int(np.floor(py0)) - 1, 0)
+            x1 = min(int(np.ceil(px1)) + 2, self._cw)
+            y1 = min(int(np.ceil(py1)) + 2, self._ch)
             if x1 <= x0 or y1 <= y0:
                 continue
             draws.append(_FaceDraw(f, Vk, P, n, h, float(Vk[:, 2].mean()), (x0, y0, x1, y1), _polygon_edges(P),
@@ -437,10 +442,11 @@ class SyntheticCamera:
             if np.any(B[:, 2] <= self.near):
                 continue
             Pb = self._project_canvas(B)
-            x0 = max(int(np.floor(Pb[:, 0].min())) - 1, 0)
-            y0 = max(int(np.floor(Pb[:, 1].min())) - 1, 0)
-            x1 = min(int(np.ceil(Pb[:, 0].max())) + 2, self._cw)
-            y1 = min(int(np.ceil(Pb[:, 1].max())) + 2, self._ch)
+            (px0, py0), (px1, py1) = Pb.min(axis=0), Pb.max(axis=0)
+            x0 = max(int(np.floor(px0)) - 1, 0)
+            y0 = max(int(np.floor(py0)) - 1, 0)
+            x1 = min(int(np.ceil(px1)) + 2, self._cw)
+            y1 = min(int(np.ceil(py1)) + 2, self._ch)
             if x1 <= x0 or y1 <= y0:
                 continue
             xs = (np.arange(x0, x1)[:, None] + o[None, :]).ravel()  # sample columns (px)

@@ -22,7 +22,7 @@ import numpy as np
 from drivers.interfaces import Frame
 from servo.geometry import invert_T, relative_pose, skew
 from sim.arm import SimArm
-from sim.camera import SpotSpec, SyntheticCamera, _plane_axes, conic_centre, disc_image_conic, image_line
+from sim.camera import SpotSpec, SyntheticCamera, _plane_axes, image_line
 from sim.laser import SimLaser
 from sim.scene import Face, Scene
 
@@ -274,27 +274,44 @@ class World:
         K = cam.K
         marks = self.scene.marks
         n = len(marks)
-        C = np.array([R @ m.centre + t for m in marks]).reshape(n, 3)
-        centre_px = cam.project(C) if n else np.zeros((0, 2))
-        centroid = np.zeros((n, 2))
-        visible = np.zeros(n, bool)
+        names = tuple(m.name for m in marks)
+        if n == 0:
+            z2, z3, zb = np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, bool)
+            return MarkTruth(names, z2, z2.copy(), np.zeros(0), z3, zb, zb.copy())
+        C = np.array([m.centre for m in marks]) @ R.T + t
+        N = np.array([m.normal for m in marks]) @ R.T
+        rad = np.array([m.radius for m in marks])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            centre_px = cam.project(C)
+        front = (np.einsum("ij,ij->i", N, C) < 0) & (C[:, 2] > cam.near)
+        centroid = np.full((n, 2), np.nan)
         in_image = np.zeros(n, bool)
-        th = np.linspace(0, 2 * np.pi, 32, endpoint=False)
-        occluded = self._occluded_many(C, [m.face for m in marks]) if n else np.zeros(0, bool)
-        for i, m in enumerate(marks):
-            nc = R @ m.normal
-            front = nc @ C[i] < 0 and C[i, 2] > cam.near
-            if front:
-                Q = disc_image_conic(C[i], nc, m.radius, K)
-                c = conic_centre(Q)
-                centroid[i] = cam.distort_normalised(((c - K[:2, 2]) / np.diag(K)[:2])[None])[0]
-                e1, e2 = _plane_axes(nc)
-                B = C[i] + m.radius * (np.outer(np.cos(th), e1) + np.outer(np.sin(th), e2))
-                in_image[i] = bool(np.all(B[:, 2] > cam.near) and np.all(self._in_image(cam.project(B))))
-                visible[i] = bool(self._in_image(centre_px[i])[0]) and not occluded[i]
-            else:
-                centroid[i] = np.nan
-        return MarkTruth(tuple(m.name for m in marks), centre_px, centroid, C[:, 2].copy(), C, visible, in_image)
+        f = np.flatnonzero(front)
+        if len(f):
+            # image conic of each disc: C_img = H^-T diag(1, 1, -r^2) H^-1, H = K [e1 e2 C]
+            # (disc coordinates -> pixels); the ellipse centre solves A c = -b
+            ax = [_plane_axes(N[i]) for i in f]
+            e1 = np.array([a for a, _ in ax])
+            e2 = np.array([b for _, b in ax])
+            H = K @ np.stack([e1, e2, C[f]], axis=2)
+            Hi = np.linalg.inv(H)
+            Q = np.zeros((len(f), 3, 3))
+            Q[:, 0, 0] = Q[:, 1, 1] = 1.0
+            Q[:, 2, 2] = -rad[f] ** 2
+            Ci = np.transpose(Hi, (0, 2, 1)) @ Q @ Hi
+            c = np.linalg.solve(Ci[:, :2, :2], -Ci[:, :2, 2:3])[..., 0]
+            centroid[f] = cam.distort_normalised((c - K[:2, 2]) / np.diag(K)[:2])
+            th = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+            B = C[f, None, :] + rad[f, None, None] * (np.cos(th)[None, :, None] * e1[:, None, :]
+                                                      + np.sin(th)[None, :, None] * e2[:, None, :])
+            ahead = np.all(B[..., 2] > cam.near, axis=1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                rim = cam.project(B.reshape(-1, 3)).reshape(len(f), -1, 2)
+            inside = self._in_image(rim.reshape(-1, 2)).reshape(len(f), -1)
+            in_image[f] = ahead & np.all(inside, axis=1)
+        occluded = self._occluded_many(C, [m.face for m in marks])
+        visible = front & self._in_image(centre_px) & ~occluded
+        return MarkTruth(names, centre_px, centroid, C[:, 2].copy(), C, visible, in_image)
 
     def _line_truth(self, R: np.ndarray, t: np.ndarray) -> LineTruth:
         L = self.scene.lines
