@@ -21,6 +21,7 @@ and the solution nearest to it is chosen, so the loop never jumps between soluti
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import cv2
@@ -128,13 +129,28 @@ def _double_areas(p: np.ndarray, i: np.ndarray, k: np.ndarray, l: np.ndarray) ->
     return np.abs(x[i] * (y[k] - y[l]) + x[k] * (y[l] - y[i]) + x[l] * (y[i] - y[k]))
 
 
+@functools.lru_cache(maxsize=64)
+def _triple_flat_pairs(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Flat indices (i,k), (k,l), (l,i) into an n x n matrix, for every triple (cached per n)."""
+    i, k, l = vpx.triples(n).T
+    return i * n + k, k * n + l, l * n + i
+
+
+def _all_double_areas(p: np.ndarray) -> np.ndarray:
+    """Twice the area of every triangle (i, k, l) by the shoelace formula
+    2A = |c_ik + c_kl + c_li| with c_ab = x_a y_b - x_b y_a (an n x n table, then 3 gathers)."""
+    x, y = p[:, 0] - p[:, 0].mean(), p[:, 1] - p[:, 1].mean()  # centred: better rounding
+    c = (np.outer(x, y) - np.outer(y, x)).ravel()
+    ik, kl, li = _triple_flat_pairs(p.shape[0])
+    return np.abs(c[ik] + c[kl] + c[li])
+
+
 def reference_scores(p: np.ndarray, p_star: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Every triple, and the order of those with a non-zero area, best first, by the paper's
     criterion: the area of the triangle in both images (the smaller of the two areas is
     maximised). Vectorised over all (n choose 3) triples."""
     idx = vpx.triples(p.shape[0])
-    i, k, l = idx.T
-    score = 0.5 * np.minimum(_double_areas(p, i, k, l), _double_areas(p_star, i, k, l))
+    score = 0.5 * np.minimum(_all_double_areas(p), _all_double_areas(p_star))
     if score.size > TOP_TRIPLES:  # only the best few hundred are ever looked at
         top = np.argpartition(-score, TOP_TRIPLES - 1)[:TOP_TRIPLES]
         order = top[np.argsort(-score[top], kind="stable")]
@@ -227,8 +243,9 @@ def homography_solutions(H: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np
     If s1 = s3 = 1 the motion is a pure rotation: t = 0 and n is undefined (the optical axis is
     returned for n).
     """
-    evals, V = np.linalg.eigh(H.T @ H)  # ascending: s3^2, 1, s1^2
-    s3sq, s1sq = float(evals[0]), float(evals[2])
+    _, s, Vt = np.linalg.svd(H)  # descending: s1, 1, s3 (SVD of H, not eigh of H^T H: no squaring)
+    V = Vt[::-1].T  # columns v3, v2, v1
+    s3sq, s1sq = float(s[2] ** 2), float(s[0] ** 2)
     if s1sq - s3sq < 1e-12:
         R = H / np.cbrt(np.linalg.det(H))
         return [(R, np.zeros(3), np.array([0.0, 0.0, 1.0]))]
