@@ -12,6 +12,8 @@ import sys
 
 # Command-group modules, each with register(subparsers). Add new groups here.
 COMMAND_MODULES = [
+    "cell.cli_arm",
+    "cell.cli_laser",
 ]
 
 
