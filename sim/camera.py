@@ -397,16 +397,27 @@ class SyntheticCamera:
                                    borderMode=cv2.BORDER_REPLICATE)
         return np.clip(np.float32(f.grey) + np.float32(f.texture.amplitude) * vals, 0, 255)
 
+    _BLOCK = 8  # px, tiles of the face filler
+
     def _draw_face(self, canvas: np.ndarray, d: _FaceDraw) -> None:
+        """Blend the face over the canvas with coverage clip(0.5 + min_k d_k, 0, 1), d_k the signed
+        distance of the pixel centre to edge k. Large plain faces go by 8x8 tiles: the distance
+        is 1-Lipschitz, so a tile whose centre is farther than its half-diagonal from the boundary
+        is filled (or skipped) whole, and only the tiles along the edges are computed per pixel."""
         x0, y0, x1, y1 = d.bbox
         E = d.edges
         if len(E) < 3:
             return
+        corners = np.array([[x0, y0], [x1 - 1, y0], [x0, y1 - 1], [x1 - 1, y1 - 1]], float)
+        full = bool(np.all(corners @ E[:, :2].T + E[:, 2] >= 0.5))
+        Bk = self._BLOCK
+        if d.face.texture is None and not full and (x1 - x0) * (y1 - y0) > 16 * Bk * Bk:
+            self._draw_face_tiled(canvas, d)
+            return
         xs = np.arange(x0, x1, dtype=np.float32)
         ys = np.arange(y0, y1, dtype=np.float32)
-        corners = np.array([[x0, y0], [x1 - 1, y0], [x0, y1 - 1], [x1 - 1, y1 - 1]], float)
         val = self._face_values(d, xs, ys)
-        if np.all(corners @ E[:, :2].T + E[:, 2] >= 0.5):  # bbox fully inside: plain fill
+        if full:  # bbox fully inside: plain fill
             canvas[y0:y1, x0:x1] = val
             return
         dmin = None
@@ -417,70 +428,141 @@ class SyntheticCamera:
         patch = canvas[y0:y1, x0:x1]
         patch += (val - patch) * cov
 
+    def _draw_face_tiled(self, canvas: np.ndarray, d: _FaceDraw) -> None:
+        Bk = self._BLOCK
+        x0, y0, x1, y1 = d.bbox
+        bx0, by0 = x0 // Bk * Bk, y0 // Bk * Bk
+        bx1 = min(-(-x1 // Bk) * Bk, canvas.shape[1])  # the canvas is padded to whole tiles
+        by1 = min(-(-y1 // Bk) * Bk, canvas.shape[0])
+        nbx, nby = (bx1 - bx0) // Bk, (by1 - by0) // Bk
+        E = d.edges
+        cx = bx0 + Bk * np.arange(nbx) + (Bk - 1) / 2.0
+        cy = by0 + Bk * np.arange(nby) + (Bk - 1) / 2.0
+        dc = np.min(E[:, 0, None, None] * cx[None, None, :] + (E[:, 1, None] * cy[None, :] + E[:, 2, None])[:, :, None],
+                    axis=0)  # (nby, nbx) distance at tile centres
+        half = (Bk - 1) / 2.0 * np.sqrt(2.0)
+        inner = dc - half >= 0.5
+        edge = (dc + half > -0.5) & ~inner
+        tiles = canvas[by0:by1, bx0:bx1].reshape(nby, Bk, nbx, Bk).transpose(0, 2, 1, 3)  # a view
+        grey = np.float32(d.face.grey)
+        tiles[inner] = grey
+        ty, tx = np.nonzero(edge)
+        if len(ty) == 0:
+            return
+        px = (bx0 + Bk * tx[:, None] + np.arange(Bk)[None, :]).astype(np.float32)  # (m, Bk)
+        py = (by0 + Bk * ty[:, None] + np.arange(Bk)[None, :]).astype(np.float32)
+        dmin = None
+        for a, b, c in E.astype(np.float32):
+            dist = (a * px)[:, None, :] + (b * py + c)[:, :, None]  # (m, Bk, Bk)
+            dmin = dist if dmin is None else np.minimum(dmin, dist, out=dmin)
+        cov = np.clip(dmin + 0.5, 0.0, 1.0, out=dmin)
+        blk = tiles[ty, tx]
+        blk += (grey - blk) * cov
+        tiles[ty, tx] = blk
+
     def _draw_marks(self, canvas: np.ndarray, marks: list[Mark], R: np.ndarray, t: np.ndarray,
                     faces: list[_FaceDraw]) -> None:
-        """Each mark: s x s sample rays per pixel of its bounding box, kept if they meet the disc
-        and no nearer face covers them; the kept fraction is the pixel's coverage.
+        """Marks: s x s sample rays per pixel of each mark's bounding box, kept if they meet the
+        disc and no nearer face covers them; the kept fraction is the pixel's coverage.
 
         With m = K^-1 p = (mx, my, 1) the sample ray, the disc plane n . X = n . C is met at
         X = z m, z = (n . C) / (n . m), and in the disc's axes (e1, e2) the hit is
-        u_i = ((n . C)(e_i . m) - (C . e_i)(n . m)) / (n . m): both numerator and denominator are
+        u_i = ((n . C)(e_i . m) - (C . e_i)(n . m)) / (n . m): numerator and denominator are
         affine in the pixel (x, y), so on the supersampled grid each is one broadcast sum and the
-        test |u| <= r becomes A1^2 + A2^2 <= r^2 D^2 (float32, no division)."""
+        test |u| <= r becomes A1^2 + A2^2 <= r^2 D^2 (float32, no division). All marks are done
+        together on patches of a common size (the largest bounding box)."""
+        if not marks:
+            return
+        C = np.array([m.centre for m in marks]) @ R.T + t
+        N = np.array([m.normal for m in marks]) @ R.T
+        rad = np.array([m.radius for m in marks])
+        hC = np.einsum("ij,ij->i", N, C)
+        ok = hC < 0  # front side towards the camera
+        if not np.any(ok):
+            return
+        idx = np.flatnonzero(ok)
+        C, N, rad, hC = C[idx], N[idx], rad[idx], hC[idx]
+        ax = [_plane_axes(n) for n in N]
+        e1 = np.array([a for a, _ in ax])
+        e2 = np.array([b for _, b in ax])
+        th = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+        B = C[:, None, :] + rad[:, None, None] * (np.cos(th)[None, :, None] * e1[:, None, :]
+                                                   + np.sin(th)[None, :, None] * e2[:, None, :])
+        ahead = np.all(B[..., 2] > self.near, axis=1)
+        Bz = np.where(ahead[:, None], B[..., 2], 1.0)
+        Pb = B[..., :2] / Bz[..., None] * np.diag(self._Kc)[:2] + self._Kc[:2, 2]
+        x0 = np.floor(Pb[..., 0].min(axis=1)).astype(int) - 1
+        y0 = np.floor(Pb[..., 1].min(axis=1)).astype(int) - 1
+        x1 = np.ceil(Pb[..., 0].max(axis=1)).astype(int) + 2
+        y1 = np.ceil(Pb[..., 1].max(axis=1)).astype(int) + 2
+        keep = ahead & (x1 > 0) & (y1 > 0) & (x0 < self._cw) & (y0 < self._ch)
+        if not np.any(keep):
+            return
+        k = np.flatnonzero(keep)
+        W, H = int((x1 - x0)[k].max()), int((y1 - y0)[k].max())
+        if len(k) > 1 and W * H * len(k) > 4 * int(((x1 - x0) * (y1 - y0))[k].sum()):
+            groups = [[i] for i in k]  # very different sizes: one patch each
+        else:
+            groups = [list(k)]
         s = self.supersample
         o = (np.arange(s) + 0.5) / s - 0.5
-        th = np.linspace(0, 2 * np.pi, 24, endpoint=False)
         Ki = self._Kci
-        for mk in marks:
-            C = R @ mk.centre + t
-            n = R @ mk.normal
-            hC = float(n @ C)
-            if hC >= 0:  # seen from behind (or edge-on)
-                continue
-            e1, e2 = _plane_axes(n)
-            B = C + mk.radius * (np.outer(np.cos(th), e1) + np.outer(np.sin(th), e2))
-            if np.any(B[:, 2] <= self.near):
-                continue
-            Pb = self._project_canvas(B)
-            (px0, py0), (px1, py1) = Pb.min(axis=0), Pb.max(axis=0)
-            x0 = max(int(np.floor(px0)) - 1, 0)
-            y0 = max(int(np.floor(py0)) - 1, 0)
-            x1 = min(int(np.ceil(px1)) + 2, self._cw)
-            y1 = min(int(np.ceil(py1)) + 2, self._ch)
-            if x1 <= x0 or y1 <= y0:
-                continue
-            xs = (np.arange(x0, x1)[:, None] + o[None, :]).ravel()  # sample columns (px)
-            ys = (np.arange(y0, y1)[:, None] + o[None, :]).ravel()
+        for g in groups:
+            g = np.array(g)
+            W, H = int((x1 - x0)[g].max()), int((y1 - y0)[g].max())
+            xs = (x0[g, None] + (np.arange(W)[:, None] + o[None, :]).ravel()[None, :]).astype(np.float32)  # (n, W s)
+            ys = (y0[g, None] + (np.arange(H)[:, None] + o[None, :]).ravel()[None, :]).astype(np.float32)  # (n, H s)
 
             def affine(v: np.ndarray) -> np.ndarray:
-                """v . K^-1 (x, y, 1) on the sample grid, float32 (len(ys), len(xs))."""
-                cx, cy, c0 = v @ Ki
-                return (np.float32(cx) * xs.astype(np.float32))[None, :] + (np.float32(cy) * ys + c0).astype(np.float32)[:, None]
+                """v_i . K^-1 (x, y, 1) on each mark's sample grid, (n, H s, W s) float32."""
+                c = (v @ Ki).astype(np.float32)  # (n, 3)
+                return (c[:, 0, None, None] * xs[:, None, :]) + (c[:, 1, None] * ys + c[:, 2, None])[:, :, None]
 
-            D = affine(n)
-            A1 = affine(hC * e1 - (C @ e1) * n)
-            A2 = affine(hC * e2 - (C @ e2) * n)
-            inside = A1 * A1 + A2 * A2 <= np.float32(mk.radius ** 2) * D * D
+            D = affine(N[g])
+            A1 = affine(hC[g, None] * e1[g] - np.einsum("ij,ij->i", C[g], e1[g])[:, None] * N[g])
+            A2 = affine(hC[g, None] * e2[g] - np.einsum("ij,ij->i", C[g], e2[g])[:, None] * N[g])
+            A1 *= A1  # in place: A1^2 + A2^2 <= r^2 D^2
+            A2 *= A2
+            A1 += A2
+            D2 = D * D
+            D2 *= (rad[g] ** 2).astype(np.float32)[:, None, None]
+            inside = A1 <= D2
             inside &= D < 0  # z = hC / D > 0
-            # occlusion by a nearer face (not the one the mark is printed on)
-            zmax = float(B[:, 2].max())
-            for d in faces:
-                if d.zmin >= zmax or d.face.is_background or d.face.name == mk.face:
-                    continue
-                fx0, fy0, fx1, fy1 = d.bbox
-                if fx1 <= x0 or fx0 >= x1 or fy1 <= y0 or fy0 >= y1:
-                    continue
-                # the whole disc on the camera's side of the face's plane: the face cannot hide it
-                if np.all((B @ d.n - d.h) * np.sign(-d.h) >= -1e-9):
-                    continue
-                cover = np.ones(inside.shape, bool)
-                for ea, eb, ec in d.edges:
-                    cover &= ((ea * xs)[None, :] + (eb * ys + ec)[:, None]) > 0
-                inside &= ~(cover & _nearer(np.float32(d.h), affine(d.n), np.float32(hC), D))
-            h, w = y1 - y0, x1 - x0
-            cov = inside.reshape(h, s, w, s).sum(axis=(1, 3), dtype=np.float32) * np.float32(1.0 / (s * s))
-            patch = canvas[y0:y1, x0:x1]
-            patch += (np.float32(mk.grey) - patch) * cov
+            for j, i in enumerate(g):
+                self._occlude_mark(inside[j], marks[idx[i]], B[i], float(hC[i]), D[j], xs[j], ys[j],
+                                   (x0[i], y0[i], x1[i], y1[i]), faces)
+            # coverage = number of kept samples per pixel / s^2 (two uint8 sums: fast and exact)
+            cnt = inside.view(np.uint8).reshape(len(g), H, s, W * s).sum(axis=2, dtype=np.uint8)
+            cnt = cnt.reshape(len(g), H, W, s).sum(axis=3, dtype=np.uint16)
+            cov = cnt.astype(np.float32) * np.float32(1.0 / (s * s))
+            for j, i in enumerate(g):
+                cx0, cy0 = max(x0[i], 0), max(y0[i], 0)
+                cx1, cy1 = min(x0[i] + W, self._cw), min(y0[i] + H, self._ch)
+                c = cov[j, cy0 - y0[i]:cy1 - y0[i], cx0 - x0[i]:cx1 - x0[i]]
+                patch = canvas[cy0:cy1, cx0:cx1]
+                patch += (np.float32(marks[idx[i]].grey) - patch) * c
+
+    def _occlude_mark(self, inside: np.ndarray, mk: Mark, B: np.ndarray, hC: float, D: np.ndarray,
+                      xs: np.ndarray, ys: np.ndarray, bbox: tuple, faces: list[_FaceDraw]) -> None:
+        """Clear the samples of one mark that a nearer face (not the one it is printed on) covers."""
+        x0, y0, x1, y1 = bbox
+        zmax = float(B[:, 2].max())
+        Ki = self._Kci
+        for d in faces:
+            if d.zmin >= zmax or d.face.is_background or d.face.name == mk.face:
+                continue
+            fx0, fy0, fx1, fy1 = d.bbox
+            if fx1 <= x0 or fx0 >= x1 or fy1 <= y0 or fy0 >= y1:
+                continue
+            # the whole disc on the camera's side of the face's plane: the face cannot hide it
+            if np.all((B @ d.n - d.h) * np.sign(-d.h) >= -1e-9):
+                continue
+            cover = np.ones(inside.shape, bool)
+            for ea, eb, ec in d.edges:
+                cover &= ((ea * xs)[None, :] + (eb * ys + ec)[:, None]) > 0
+            cx, cy, c0 = (d.n @ Ki).astype(np.float32)
+            Df = (cx * xs)[None, :] + (cy * ys + c0)[:, None]
+            inside &= ~(cover & _nearer(np.float32(d.h), Df, np.float32(hC), D))
 
     @staticmethod
     def _draw_spot(canvas: np.ndarray, u: float, v: float, sigma: float, peak: float) -> None:
@@ -496,7 +578,8 @@ class SyntheticCamera:
 
     def render_ideal(self, scene: Scene, T_camera_object: np.ndarray, spot: SpotSpec | None = None) -> np.ndarray:
         """Float32 noise-free image on the ideal pinhole canvas (before distortion and effects)."""
-        canvas = np.full((self._ch, self._cw), np.float32(scene.clear_grey), np.float32)
+        Bk = self._BLOCK  # padded to whole tiles for the face filler, cropped on return
+        canvas = np.full((-(-self._ch // Bk) * Bk, -(-self._cw // Bk) * Bk), np.float32(scene.clear_grey), np.float32)
         faces = self._prepare_faces(scene, np.asarray(T_camera_object, float))
         for d in faces:
             self._draw_face(canvas, d)
@@ -504,7 +587,7 @@ class SyntheticCamera:
         self._draw_marks(canvas, scene.marks, R, t, faces)
         if spot is not None and self.encoding == "mono8":  # ideal pixel -> canvas pixel
             self._draw_spot(canvas, spot.u - self._ox, spot.v - self._oy, spot.sigma, spot.peak)
-        return canvas
+        return canvas[:self._ch, :self._cw]
 
     def render(self, scene: Scene, T_camera_object: np.ndarray, spot: SpotSpec | None = None) -> np.ndarray:
         """The uint8 image the camera delivers (mono8 (h, w) or bgr8 (h, w, 3))."""
