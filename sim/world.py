@@ -259,10 +259,10 @@ class World:
         mask = names[None, :] != np.array(exclude, dtype=object)[:, None]
         return np.any((s < 1.0 - 1e-7) & mask, axis=1)
 
-    def _occluded(self, X: np.ndarray, exclude: str | None, R: np.ndarray | None = None,
-                  t: np.ndarray | None = None) -> bool:
-        """True if a face other than ``exclude`` lies between the optical centre and X (camera frame)."""
-        return bool(self._occluded_many(np.asarray(X, float)[None], [exclude])[0])
+    def occluded(self, X_cam: np.ndarray, exclude: str | None = None) -> bool:
+        """True if a face (other than the one named ``exclude``) lies between the optical centre and
+        the camera-frame point X_cam: the world's own ray caster, independent of the renderer."""
+        return bool(self._occluded_many(np.asarray(X_cam, float)[None], [exclude])[0])
 
     def _in_image(self, p: np.ndarray) -> np.ndarray:
         it = self.camera.intrinsics
@@ -341,7 +341,7 @@ class World:
         X = lz.origin + best * lz.direction
         front = X[2] > self.camera.near
         px = self.camera.project(X[None])[0] if front else None
-        visible = bool(lz.is_on and front and self._in_image(px)[0] and not self._occluded(X, face))
+        visible = bool(lz.is_on and front and self._in_image(px)[0] and not self.occluded(X, face))
         return LaserTruth(lz.is_on, X, px, visible, face, float(X[2]), epi)
 
     def truth(self) -> GroundTruth:

@@ -184,7 +184,7 @@ def test_occluded_marks_do_not_render():
     for x, y in zip(xs, ys):
         d = Ki @ np.array([x, y, 1.0])
         X = d * (n @ z0) / (n @ d)
-        assert not world._occluded(X, "block1", R, t)
+        assert not world.occluded(X, "block1")
 
 
 def test_marks_partly_outside_the_image():
