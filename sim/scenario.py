@@ -185,7 +185,7 @@ def load_scenario(path_or_name: str | Path, overrides: dict | None = None) -> Sc
     try:
         sc.load_scene()
     except SceneError as e:
-        raise ScenarioError(f"scenario {path.name}: scene {sc.scene!r}: {e}") from None
+        raise ScenarioError(f"scenario {path.name}: {e}") from None
     return sc
 
 
