@@ -1,0 +1,191 @@
+"""2 1/2 D servoing from points, closed loop on rendered images of the simulated workcell:
+
+    render -> detect blobs -> track marks -> estimate (HL) -> 2 1/2 D law -> speedL -> arm moves
+
+The procedure is the workcell's: the camera is put at the goal and the desired marks are taught
+(mean of ``teach_frames`` frames); the arm is then moved to the start pose while the tracker follows
+the marks (as an operator jogging the arm away would), which gives the matching; then the loop runs
+until the law converges or ``max_iterations`` frames. Ground truth is only used for the summary.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from servo.control import AdaptiveGain, LawStatus
+from servo.geometry import intrinsics_matrix, invert_T, rotation_angle, rotation_from_thetau, thetau_from_rotation
+from servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
+from sim.scenario import build_world
+from tracking.blobs import detect_blobs
+from tracking.marks import MarkTracker, MatchError, match_marks
+
+
+@dataclass
+class PointsRunConfig:
+    scenario: str = "generic_displacement"
+    start_translation: tuple[float, float, float] | None = None  # m, start camera centre in the goal frame
+    start_rotation_deg: tuple[float, float, float] | None = None  # theta-u, deg
+    focal_error_pct: float = 20.0  # K_hat focal = (1 + pct/100) x true focal; principal point at the image centre
+    z_star: float = 0.5  # operator's guess of the reference point's depth at the goal (m)
+    method: str = "hl"
+    refine: bool = False
+    seed: int | None = None
+    max_iterations: int = 1500
+    teach_frames: int = 30
+    move_away_frames: int = 120
+    matching: str = "track"  # "track": follow the marks while moving away; "static": match at the start
+    gain: tuple[float, float, float] = (0.8, 0.3, 4.0)  # adaptive gain: at zero, at infinity, slope at zero
+    max_linear_speed: float = 0.1
+    max_angular_speed: float = 0.5
+    converged_px: float = 0.5
+    converged_frames: int = 10
+    noise_sigma: float | None = None  # override of the scenario's pixel noise (grey levels)
+
+
+@dataclass
+class PointsRunResult:
+    summary: dict
+    history: dict = field(repr=False)
+
+
+def _interpolate(T0: np.ndarray, T1: np.ndarray, s: float) -> np.ndarray:
+    """Pose a fraction s of the way from T0 to T1 (screw-free: rotation by theta-u, translation linear)."""
+    D = invert_T(T0) @ T1
+    T = np.eye(4)
+    T[:3, :3] = rotation_from_thetau(s * thetau_from_rotation(D[:3, :3]))
+    T[:3, 3] = s * D[:3, 3]
+    return T0 @ T
+
+
+def _teach(world, frames: int) -> np.ndarray:
+    """Mean blob centroids over ``frames`` renders at the goal (the scene is static)."""
+    first = detect_blobs(world.render().image).centroids
+    acc, count = first.copy(), np.ones(len(first))
+    for _ in range(frames - 1):
+        b = detect_blobs(world.render().image).centroids
+        if len(b) == 0:
+            continue
+        d = np.linalg.norm(first[:, None] - b[None], axis=2)
+        j = d.argmin(1)
+        ok = d[np.arange(len(first)), j] < 2.0
+        acc[ok] += b[j[ok]]
+        count[ok] += 1
+    return acc / count[:, None]
+
+
+def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
+    overrides: dict = {}
+    if cfg.start_translation is not None or cfg.start_rotation_deg is not None:
+        overrides["start"] = {}
+        if cfg.start_translation is not None:
+            overrides["start"]["translation"] = list(cfg.start_translation)
+        if cfg.start_rotation_deg is not None:
+            overrides["start"]["rotation_deg"] = list(cfg.start_rotation_deg)
+    if cfg.noise_sigma is not None:
+        overrides["effects"] = {"noise_sigma": cfg.noise_sigma}
+    world = build_world(cfg.scenario, overrides or None, seed=cfg.seed)
+    intr = world.camera.intrinsics
+    f_hat = 1.0 + cfg.focal_error_pct / 100.0
+    K_hat = intrinsics_matrix(intr.fx * f_hat, intr.fy * f_hat, intr.width / 2.0, intr.height / 2.0)
+    T_start = world.T_base_camera
+
+    # teach at the goal
+    world.set_camera_pose(world.T_base_goal)
+    truth_goal = world.truth()
+    desired = _teach(world, cfg.teach_frames)
+    n = len(desired)
+    if n < 8:
+        raise RuntimeError(f"teach: only {n} marks found in the desired image (need 8)")
+    # which scene mark each taught blob is (for the ground-truth summary only)
+    gt_ids = np.linalg.norm(desired[:, None] - truth_goal.marks.centroid_px[None], axis=2).argmin(1)
+    goal_px = truth_goal.marks.centroid_px[gt_ids]
+
+    tracker = MarkTracker(desired)
+    tracker.initialise(desired)
+    events: list[str] = []
+    if cfg.matching == "track":
+        for k in range(1, cfg.move_away_frames + 1):
+            world.set_camera_pose(_interpolate(world.T_base_goal, T_start, k / cfg.move_away_frames))
+            st = tracker.update(detect_blobs(world.render().image).centroids)
+            if st.lost:
+                events.append(f"move-away frame {k}: lost {st.lost}")
+    else:
+        world.set_camera_pose(T_start)
+        blobs = detect_blobs(world.render().image).centroids
+        try:
+            tracker.initialise(blobs)
+        except MatchError as exc:
+            raise RuntimeError(f"static matching failed: {exc}") from exc
+    world.set_camera_pose(T_start)
+    world.clear_history()
+
+    law = TwoHalfDServo(desired, K_hat, TwoHalfDConfig(
+        z_star_hat=cfg.z_star, method=cfg.method, refine=cfg.refine, gain=AdaptiveGain(*cfg.gain),
+        max_linear_speed=cfg.max_linear_speed, max_angular_speed=cfg.max_angular_speed,
+        converged_px=cfg.converged_px, converged_frames=cfg.converged_frames))
+
+    hist = {k: [] for k in ("t", "twist", "thetau", "t_dstar", "points", "truth_px", "feature_error_px",
+                            "status", "reference", "image_error_px")}
+    min_border = np.inf
+    all_visible = True
+    status = LawStatus.RUNNING
+    reason = ""
+    t0 = time.perf_counter()
+    it = 0
+    for it in range(1, cfg.max_iterations + 1):
+        frame = world.camera.read()
+        truth = world.truth()
+        px = truth.marks.centroid_px[gt_ids]
+        vis = truth.marks.visible[gt_ids] & truth.marks.in_image[gt_ids]
+        all_visible &= bool(vis.all())
+        w, h = intr.width, intr.height
+        border = np.min(np.stack([px[:, 0], w - 1 - px[:, 0], px[:, 1], h - 1 - px[:, 1]]))
+        min_border = min(min_border, float(border))
+        state = tracker.update(detect_blobs(frame.image).centroids)
+        for kind in ("lost", "refound", "ambiguous"):
+            if getattr(state, kind):
+                events.append(f"frame {it}: {kind} {getattr(state, kind)}")
+        cmd = law.step(state.points)
+        if cmd.status is LawStatus.STOPPED:
+            world.arm.stop()
+            events.append(f"frame {it}: law stopped: {cmd.reason}")
+        else:
+            world.speed_camera(cmd.twist)
+        fe = float(np.mean(np.linalg.norm(px - goal_px, axis=1)))
+        hist["t"].append(frame.timestamp_ns * 1e-9)
+        hist["twist"].append(cmd.twist)
+        hist["thetau"].append(cmd.info.get("thetau", np.full(3, np.nan)))
+        hist["t_dstar"].append(cmd.info.get("t", np.full(3, np.nan)))
+        hist["points"].append(state.points)
+        hist["truth_px"].append(px)
+        hist["feature_error_px"].append(fe)
+        hist["status"].append(cmd.status.value)
+        hist["reference"].append(cmd.info.get("reference", -1))
+        hist["image_error_px"].append(cmd.info.get("image_error_px", np.nan))
+        if progress is not None and it % 30 == 0:
+            progress(it, fe, cmd)
+        status, reason = cmd.status, cmd.reason
+        if cmd.status is LawStatus.CONVERGED:
+            world.arm.stop()
+            break
+    R, t = world.relative_to_goal()
+    twists = np.array(hist["twist"])
+    summary = {
+        "scenario": cfg.scenario, "method": cfg.method, "refine": cfg.refine,
+        "converged": status is LawStatus.CONVERGED, "status": status.value, "reason": reason,
+        "iterations": it, "sim_time_s": float(hist["t"][-1] - hist["t"][0]) if hist["t"] else 0.0,
+        "wall_time_s": time.perf_counter() - t0,
+        "final_feature_error_px": hist["feature_error_px"][-1],
+        "final_translation_error_m": float(np.linalg.norm(t)),
+        "final_rotation_error_deg": float(np.degrees(rotation_angle(R))),
+        "min_border_distance_px": min_border, "all_visible": all_visible,
+        "command_std_last20": np.std(twists[-20:], axis=0).tolist() if len(twists) >= 20 else None,
+        "focal_error_pct": cfg.focal_error_pct, "z_star": cfg.z_star,
+        "true_z_star_of_reference": float(truth_goal.marks.depth[gt_ids][hist["reference"][-1]])
+        if hist["reference"] and hist["reference"][-1] >= 0 else None,
+        "events": events[-50:],
+    }
+    return PointsRunResult(summary, {k: np.array(v) for k, v in hist.items()})

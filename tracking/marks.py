@@ -1,0 +1,212 @@
+"""Matching the taught marks to the blobs of a new image once, then tracking them frame to frame.
+
+Initial matching (the paper assumes it is given; here it is automatic for the board and point
+scenes): the cyclic order of the convex hull of a set of marks is kept by any camera motion that
+keeps the object in front (for a planar layout exactly, for a shallow 3D layout nearly). So we take
+4 well-spread hull vertices of the desired marks and try every 4 hull vertices of the current blobs
+in the same cyclic order (h^2-ish candidates, h = hull size); each gives a homography, which maps all
+the desired marks; an optimal assignment (Hungarian) with a gate counts the inliers. The best
+hypothesis wins if it explains enough marks and clearly beats the runner-up with a different
+assignment. What it cannot handle (it says so with MatchError rather than guess): layouts with a
+symmetry (a square grid rotated by 90 deg is ambiguous), views where the hull changes (marks near
+the hull hidden, or depth parallax larger than about a third of the mark spacing), fewer than 4
+matching hull vertices, and spurious blobs on the hull.
+
+Tracking: each mark is predicted from the homography fitted to the marks tracked in the last frame
+(with the frame-to-frame motion of the tracked marks when there are too few), blobs are assigned to
+predictions by the Hungarian algorithm with a gate, and a blob that is the best match of two marks
+within an ambiguity ratio is given to neither (no silent swaps). Unassigned marks are reported
+lost; a lost mark is re-found when a blob appears at its predicted position.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import ConvexHull, QhullError
+
+
+class MatchError(RuntimeError):
+    """The initial matching is not reliable; the message says why."""
+
+
+def _hull_ccw(p: np.ndarray) -> np.ndarray:
+    """Indices of the convex hull vertices, counter-clockwise in image coordinates (y down)."""
+    try:
+        return ConvexHull(p).vertices
+    except (QhullError, ValueError) as exc:
+        raise MatchError(f"marks are degenerate (collinear or too few): {exc}") from exc
+
+
+def _spread_four(p: np.ndarray, hull: np.ndarray) -> np.ndarray:
+    """4 hull vertices (in hull order) spanning the largest quadrilateral."""
+    h = len(hull)
+    best, best_area = None, -1.0
+    for a in range(h):
+        for b in range(a + 1, h):
+            for c in range(b + 1, h):
+                for d in range(c + 1, h):
+                    q = p[hull[[a, b, c, d]]]
+                    x, y = q[:, 0], q[:, 1]
+                    area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+                    if area > best_area:
+                        best, best_area = hull[[a, b, c, d]], area
+    return best
+
+
+@dataclass
+class MatchResult:
+    index: np.ndarray  # (n_desired,) blob index per desired mark, -1 if unmatched
+    inliers: int
+    residual_px: float  # mean distance of the matched blobs to the homography's prediction
+    H: np.ndarray  # desired -> current pixels
+
+
+def match_marks(desired: np.ndarray, blobs: np.ndarray, gate_fraction: float = 0.35,
+                min_fraction: float = 0.75) -> MatchResult:
+    """Match desired mark positions (n, 2) to blob centroids (m, 2) of another view of the object.
+
+    gate_fraction: gate radius as a fraction of the median nearest-neighbour spacing of the marks in
+    the current view. Raises MatchError when no hypothesis explains min_fraction of the marks or when
+    two hypotheses with different assignments explain them equally well (ambiguous layout).
+    """
+    desired = np.asarray(desired, float)
+    blobs = np.asarray(blobs, float)
+    n, m = len(desired), len(blobs)
+    if n < 4 or m < 4:
+        raise MatchError(f"need at least 4 marks in each image, got {n} desired and {m} seen")
+    hd = _spread_four(desired, _hull_ccw(desired))
+    hb = _hull_ccw(blobs)
+    if len(hb) < 4:
+        raise MatchError(f"the seen marks' convex hull has {len(hb)} vertices; need 4")
+    spacing = np.median(np.sort(np.linalg.norm(blobs[:, None] - blobs[None], axis=2), axis=1)[:, 1])
+    gate = gate_fraction * spacing
+    hyps = []
+    h = len(hb)
+    for a in range(h):
+        for b in range(1, h):
+            for c in range(b + 1, h):
+                for d in range(c + 1, h):
+                    if d >= h:
+                        continue
+                    idx = hb[[(a + k) % h for k in (0, b, c, d)]]
+                    H = cv2.getPerspectiveTransform(desired[hd].astype(np.float32), blobs[idx].astype(np.float32))
+                    proj = cv2.perspectiveTransform(desired[None].astype(np.float64), H)[0]
+                    if not np.all(np.isfinite(proj)):
+                        continue
+                    D = np.linalg.norm(proj[:, None] - blobs[None], axis=2)
+                    r, cidx = linear_sum_assignment(np.minimum(D, 10 * gate))
+                    ok = D[r, cidx] < gate
+                    assign = np.full(n, -1)
+                    assign[r[ok]] = cidx[ok]
+                    hyps.append((int(ok.sum()), float(D[r[ok], cidx[ok]].mean()) if ok.any() else np.inf, assign, H))
+    if not hyps:
+        raise MatchError("no matching hypothesis could be formed")
+    hyps.sort(key=lambda t: (-t[0], t[1]))
+    best = hyps[0]
+    if best[0] < max(4, int(np.ceil(min_fraction * min(n, m)))):
+        raise MatchError(f"best hypothesis explains only {best[0]} of {n} marks (need {min_fraction:.0%}); "
+                         "the view is too different from the taught one")
+    for other in hyps[1:]:
+        if other[0] < best[0]:
+            break
+        if not np.array_equal(other[2], best[2]) and other[1] < 1.5 * best[1] + 0.05 * gate:
+            raise MatchError("ambiguous: two different assignments explain the marks equally well "
+                             "(a symmetric layout?)")
+    # refine with every match: homography from all inliers, re-assign (parallax of 3D layouts)
+    assign, H = best[2], best[3]
+    sel = assign >= 0
+    if sel.sum() >= 4:
+        H2, _ = cv2.findHomography(desired[sel], blobs[assign[sel]], 0)
+        if H2 is not None:
+            proj = cv2.perspectiveTransform(desired[None], H2)[0]
+            D = np.linalg.norm(proj[:, None] - blobs[None], axis=2)
+            r, cidx = linear_sum_assignment(np.minimum(D, 10 * gate))
+            ok = D[r, cidx] < gate
+            if ok.sum() >= sel.sum():
+                assign = np.full(n, -1)
+                assign[r[ok]] = cidx[ok]
+                H = H2
+    proj = cv2.perspectiveTransform(desired[None], H)[0]
+    sel = assign >= 0
+    return MatchResult(assign, int(sel.sum()), float(np.linalg.norm(proj[sel] - blobs[assign[sel]], axis=1).mean()), H)
+
+
+@dataclass
+class TrackState:
+    """Positions of the taught marks in the current frame: NaN rows for marks not seen."""
+
+    points: np.ndarray  # (n, 2)
+    tracked: np.ndarray  # (n,) bool
+    lost: list[int] = field(default_factory=list)  # lost this frame
+    refound: list[int] = field(default_factory=list)  # re-found this frame
+    ambiguous: list[int] = field(default_factory=list)  # left out this frame: two marks claimed one blob
+
+
+class MarkTracker:
+    """Frame-to-frame tracking of n taught marks among detected blobs.
+
+    gate_px: a blob farther than this from a mark's prediction is not that mark.
+    ambiguity_ratio: if a blob's distance to its mark is not at least this many times smaller than
+    its distance to another mark's prediction, both are dropped for the frame (never a silent swap).
+    """
+
+    def __init__(self, desired: np.ndarray, gate_px: float = 12.0, ambiguity_ratio: float = 1.5):
+        self.desired = np.asarray(desired, float)
+        self.n = len(self.desired)
+        self.gate_px = float(gate_px)
+        self.ambiguity_ratio = float(ambiguity_ratio)
+        self.points = np.full((self.n, 2), np.nan)
+        self.velocity = np.zeros((self.n, 2))
+        self.initialised = False
+
+    def initialise(self, blobs: np.ndarray) -> MatchResult:
+        res = match_marks(self.desired, blobs)
+        self.points = np.full((self.n, 2), np.nan)
+        ok = res.index >= 0
+        self.points[ok] = blobs[res.index[ok]]
+        self.velocity[:] = 0.0
+        self.initialised = True
+        return res
+
+    def _predict(self) -> np.ndarray:
+        seen = np.all(np.isfinite(self.points), axis=1)
+        pred = self.points + self.velocity
+        if seen.sum() >= 4:  # lost marks: where the homography of the seen ones puts them
+            H, _ = cv2.findHomography(self.desired[seen], pred[seen], 0)
+            if H is not None:
+                guess = cv2.perspectiveTransform(self.desired[None], H)[0]
+                pred[~seen] = guess[~seen]
+        return pred
+
+    def update(self, blobs: np.ndarray) -> TrackState:
+        if not self.initialised:
+            raise RuntimeError("MarkTracker.update before initialise")
+        blobs = np.asarray(blobs, float).reshape(-1, 2)
+        was = np.all(np.isfinite(self.points), axis=1)
+        pred = self._predict()
+        new = np.full((self.n, 2), np.nan)
+        ambiguous: list[int] = []
+        valid_pred = np.all(np.isfinite(pred), axis=1)
+        if len(blobs) and valid_pred.any():
+            P = np.where(valid_pred[:, None], pred, 1e9)
+            D = np.linalg.norm(P[:, None] - blobs[None], axis=2)
+            r, c = linear_sum_assignment(np.minimum(D, 10 * self.gate_px))
+            for i, j in zip(r, c):
+                if D[i, j] >= self.gate_px:
+                    continue
+                others = np.delete(D[:, j], i)
+                if others.size and others.min() < self.ambiguity_ratio * D[i, j]:
+                    ambiguous.append(int(i))
+                    continue
+                new[i] = blobs[j]
+        now = np.all(np.isfinite(new), axis=1)
+        both = now & was
+        self.velocity[both] = new[both] - self.points[both]
+        self.velocity[~now] = 0.0
+        self.points = new
+        return TrackState(new.copy(), now, lost=np.flatnonzero(was & ~now).tolist(),
+                          refound=np.flatnonzero(~was & now).tolist(), ambiguous=ambiguous)
