@@ -14,6 +14,7 @@ import sys
 COMMAND_MODULES = [
     "cell.cli_arm",
     "cell.cli_laser",
+    "cell.cli_sim",
 ]
 
 

@@ -37,12 +37,13 @@ class PointsRunConfig:
     teach_frames: int = 30
     move_away_frames: int = 120
     matching: str = "track"  # "track": follow the marks while moving away; "static": match at the start
-    gain: tuple[float, float, float] = (0.8, 0.3, 4.0)  # adaptive gain: at zero, at infinity, slope at zero
+    gain: tuple[float, float, float] = (2.0, 0.6, 8.0)  # adaptive gain: at zero, at infinity, slope at zero
     max_linear_speed: float = 0.1
     max_angular_speed: float = 0.5
     converged_px: float = 0.5
     converged_frames: int = 10
     noise_sigma: float | None = None  # override of the scenario's pixel noise (grey levels)
+    feature_noise_px: float = 0.0  # Gaussian noise added to the tracked centroids (the papers' "image noise")
 
 
 @dataclass
@@ -103,8 +104,11 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
     gt_ids = np.linalg.norm(desired[:, None] - truth_goal.marks.centroid_px[None], axis=2).argmin(1)
     goal_px = truth_goal.marks.centroid_px[gt_ids]
 
+    noise_rng = np.random.default_rng(1000 + (cfg.seed or 0))
+    if cfg.feature_noise_px > 0:  # the taught marks are a mean over teach_frames frames
+        desired = desired + noise_rng.normal(0.0, cfg.feature_noise_px / np.sqrt(cfg.teach_frames), desired.shape)
     tracker = MarkTracker(desired)
-    tracker.initialise(desired)
+    tracker.start_at(desired)
     events: list[str] = []
     if cfg.matching == "track":
         for k in range(1, cfg.move_away_frames + 1):
@@ -148,7 +152,10 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
         for kind in ("lost", "refound", "ambiguous"):
             if getattr(state, kind):
                 events.append(f"frame {it}: {kind} {getattr(state, kind)}")
-        cmd = law.step(state.points)
+        points = state.points
+        if cfg.feature_noise_px > 0:
+            points = points + noise_rng.normal(0.0, cfg.feature_noise_px, points.shape)
+        cmd = law.step(points)
         if cmd.status is LawStatus.STOPPED:
             world.arm.stop()
             events.append(f"frame {it}: law stopped: {cmd.reason}")

@@ -81,17 +81,36 @@ class Command:
         return cls(np.zeros(6), LawStatus.STOPPED, reason=reason, info=info)
 
 
-@dataclass
 class ConvergenceCriterion:
-    """Converged when the image error stays below ``threshold`` for ``frames`` consecutive frames."""
+    """Converged when the image error, averaged over the last ``frames`` frames *as vectors* (so
+    zero-mean measurement noise cancels, as it does in the paper's plots near the goal), has a mean
+    norm over the features below ``threshold``. A mean of norms would never go below the noise floor
+    (about 1.25 sigma for Gaussian noise of sigma per axis)."""
 
-    threshold: float
-    frames: int = 5
-    _count: int = 0
+    def __init__(self, threshold: float, frames: int = 5) -> None:
+        if not (np.isfinite(threshold) and threshold > 0) or frames < 1:
+            raise ValueError(f"ConvergenceCriterion: need threshold > 0 and frames >= 1, got {threshold}, {frames}")
+        self.threshold = float(threshold)
+        self.frames = int(frames)
+        self._window: list[np.ndarray] = []
+        self.averaged_error = float("inf")
 
-    def update(self, error: float) -> bool:
-        self._count = self._count + 1 if error < self.threshold else 0
-        return self._count >= self.frames
+    def update(self, errors: np.ndarray) -> bool:
+        """errors: (n, d) error vectors of n features this frame (NaN rows: unseen)."""
+        errors = np.asarray(errors, dtype=float)
+        if self._window and self._window[-1].shape != errors.shape:
+            self._window.clear()
+        self._window.append(errors)
+        if len(self._window) > self.frames:
+            self._window.pop(0)
+        if len(self._window) < self.frames:
+            return False
+        with np.errstate(invalid="ignore"):
+            mean = np.nanmean(np.stack(self._window), axis=0)
+            norms = np.linalg.norm(mean, axis=1)
+        self.averaged_error = float(np.nanmean(norms)) if np.any(np.isfinite(norms)) else float("inf")
+        return self.averaged_error < self.threshold
 
     def reset(self) -> None:
-        self._count = 0
+        self._window.clear()
+        self.averaged_error = float("inf")

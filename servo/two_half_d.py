@@ -104,8 +104,8 @@ class TwoHalfDConfig:
     max_linear_speed: float = 0.1  # m/s, the saturation keeps the twist's direction
     max_angular_speed: float = 0.5  # rad/s
     switch_blend_frames: int = 10  # a reference-point change is blended over this many frames
-    converged_px: float = 0.5  # mean image error of the marks (px) ...
-    converged_frames: int = 5  # ... for this many consecutive frames
+    converged_px: float = 0.5  # mean image error of the marks (px), averaged as vectors ...
+    converged_frames: int = 10  # ... over this many frames (see servo.control.ConvergenceCriterion)
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.z_star_hat) and self.z_star_hat > 0):
@@ -227,11 +227,11 @@ class TwoHalfDServo:
             return Command.stop("non-finite twist", visible=visible)
         twist = saturate_twist(twist, cfg.max_linear_speed, cfg.max_angular_speed)
         self._last_twist = twist
-        converged = self._converged.update(image_error)
+        converged = self._converged.update(np.where(visible[:, None], p - self.p_star, np.nan))
         status = LawStatus.CONVERGED if converged else LawStatus.RUNNING
         return Command(twist, status, e, info={
             "reference": ref, "image_error_px": image_error, "gain": gain, "visible": visible,
-            "rho": rho_all, "R": d.R, "t": d.t, "n": d.n, "thetau": thetau_from_rotation(d.R.T),
+            "rho": rho_all, "averaged_image_error_px": self._converged.averaged_error, "R": d.R, "t": d.t, "n": d.n, "thetau": thetau_from_rotation(d.R.T),
             "estimator_reference": vis_idx[d.reference] if d.reference is not None else None,
             "disambiguation": d.info.get("disambiguation"),
         })

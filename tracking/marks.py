@@ -12,8 +12,8 @@ symmetry (a square grid rotated by 90 deg is ambiguous), views where the hull ch
 the hull hidden, or depth parallax larger than about a third of the mark spacing), fewer than 4
 matching hull vertices, and spurious blobs on the hull.
 
-Tracking: each mark is predicted from the homography fitted to the marks tracked in the last frame
-(with the frame-to-frame motion of the tracked marks when there are too few), blobs are assigned to
+Tracking: each seen mark is predicted with a constant velocity, each lost mark at its last known
+position carried along by the frame-to-frame homography of the seen marks; blobs are assigned to
 predictions by the Hungarian algorithm with a gate, and a blob that is the best match of two marks
 within an ambiguity ratio is given to neither (no silent swaps). Unassigned marks are reported
 lost; a lost mark is re-found when a blob appears at its predicted position.
@@ -160,27 +160,47 @@ class MarkTracker:
         self.gate_px = float(gate_px)
         self.ambiguity_ratio = float(ambiguity_ratio)
         self.points = np.full((self.n, 2), np.nan)
+        self.last_known = np.full((self.n, 2), np.nan)
         self.velocity = np.zeros((self.n, 2))
         self.initialised = False
 
+    def start_at(self, points: np.ndarray) -> None:
+        """Start tracking from known positions of the marks (e.g. the taught image itself)."""
+        pts = np.asarray(points, float)
+        if pts.shape != self.desired.shape:
+            raise ValueError(f"start_at: expected shape {self.desired.shape}, got {pts.shape}")
+        self.points = pts.copy()
+        self.last_known = pts.copy()
+        self.velocity[:] = 0.0
+        self.initialised = True
+
     def initialise(self, blobs: np.ndarray) -> MatchResult:
+        """Match the taught marks to the blobs of the current image (see match_marks) and start."""
         res = match_marks(self.desired, blobs)
         self.points = np.full((self.n, 2), np.nan)
         ok = res.index >= 0
         self.points[ok] = blobs[res.index[ok]]
+        self.last_known = cv2.perspectiveTransform(self.desired[None], res.H)[0]
+        self.last_known[ok] = self.points[ok]
         self.velocity[:] = 0.0
         self.initialised = True
         return res
 
     def _predict(self) -> np.ndarray:
+        """Seen marks: constant velocity. Lost marks: their last known position, carried along by
+        the frame-to-frame homography of the seen marks (incremental, so depth parallax between
+        the taught and the current view does not matter)."""
         seen = np.all(np.isfinite(self.points), axis=1)
         pred = self.points + self.velocity
-        if seen.sum() >= 4:  # lost marks: where the homography of the seen ones puts them
-            H, _ = cv2.findHomography(self.desired[seen], pred[seen], 0)
-            if H is not None:
-                guess = cv2.perspectiveTransform(self.desired[None], H)[0]
-                pred[~seen] = guess[~seen]
+        pred[~seen] = self.last_known[~seen]
         return pred
+
+    def _carry_lost(self, before: np.ndarray, after: np.ndarray, lost: np.ndarray) -> None:
+        both = np.all(np.isfinite(before), axis=1) & np.all(np.isfinite(after), axis=1)
+        if lost.any() and both.sum() >= 4:
+            H, _ = cv2.findHomography(before[both], after[both], 0)
+            if H is not None and np.all(np.isfinite(self.last_known[lost])):
+                self.last_known[lost] = cv2.perspectiveTransform(self.last_known[lost][None], H)[0]
 
     def update(self, blobs: np.ndarray) -> TrackState:
         if not self.initialised:
@@ -205,8 +225,10 @@ class MarkTracker:
                 new[i] = blobs[j]
         now = np.all(np.isfinite(new), axis=1)
         both = now & was
+        self._carry_lost(self.points, new, ~now)
         self.velocity[both] = new[both] - self.points[both]
         self.velocity[~now] = 0.0
         self.points = new
+        self.last_known[now] = new[now]
         return TrackState(new.copy(), now, lost=np.flatnonzero(was & ~now).tolist(),
                           refound=np.flatnonzero(~was & now).tolist(), ambiguous=ambiguous)

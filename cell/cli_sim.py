@@ -1,0 +1,108 @@
+"""``servocell sim ...``: closed loops in the simulated workcell.
+
+    servocell sim points --scenario generic_displacement --json out/run.json --plot out/run.png
+    servocell sim list
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _triple(text: str) -> tuple[float, float, float]:
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {text!r}") from None
+    if len(vals) != 3:
+        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {len(vals)}: {text!r}")
+    return vals  # type: ignore[return-value]
+
+
+def register(subparsers) -> None:
+    sim = subparsers.add_parser("sim", help="run a servo task closed-loop in the simulated workcell",
+                                description="Closed loops on rendered images: render -> track -> estimate -> "
+                                            "control -> move the simulated arm. Ground truth is used only for the summary.")
+    sub = sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
+    sub.add_parser("list", help="list the shipped scenarios").set_defaults(func=_list)
+
+    pts = sub.add_parser("points", help="2 1/2 D visual servoing from points (Malis & Chaumette)",
+                         description="2 1/2 D visual servoing from the marks of a scene, with the HL (or VP / EL) "
+                                     "displacement estimate, coarse calibration and a rough Z*.")
+    pts.add_argument("--scenario", default="generic_displacement",
+                     help="scenario name (see `servocell sim list`) or a TOML file (default generic_displacement)")
+    pts.add_argument("--start-translation", type=_triple, metavar="X,Y,Z",
+                     help="start camera centre in the goal camera frame, m (overrides the scenario)")
+    pts.add_argument("--start-rotation-deg", type=_triple, metavar="RX,RY,RZ",
+                     help="start camera orientation in the goal frame, theta-u in degrees (overrides the scenario)")
+    pts.add_argument("--focal-error", type=float, default=20.0, metavar="PCT",
+                     help="coarse calibration: focal length off by PCT %% (default 20); the principal point is "
+                          "always taken at the image centre")
+    pts.add_argument("--zstar", type=float, default=0.5, metavar="Z",
+                     help="operator's guess of the reference point's depth at the goal, m (default 0.5)")
+    pts.add_argument("--method", choices=["hl", "vp", "el"], default="hl", help="displacement estimator (default hl)")
+    pts.add_argument("--refine", action="store_true", help="ML refinement of the estimate (not in the paper)")
+    pts.add_argument("--feature-noise", type=float, default=0.2, metavar="PX",
+                     help="Gaussian noise added to the measured mark centroids, px (default 0.2)")
+    pts.add_argument("--seed", type=int, help="random seed (image and feature noise)")
+    pts.add_argument("--max-iterations", type=int, default=1500, help="frame limit (default 1500 = 25 s at 60 Hz)")
+    pts.add_argument("--matching", choices=["track", "static"], default="track",
+                     help="how marks are matched to the taught ones: 'track' follows them while the arm moves "
+                          "from the goal to the start (default), 'static' matches the start image directly")
+    pts.add_argument("--json", type=Path, required=True, metavar="OUT", help="write the JSON summary here")
+    pts.add_argument("--plot", type=Path, metavar="OUT.png", help="write the plots (velocities, estimates, image trajectories)")
+    pts.add_argument("--quiet", action="store_true", help="no progress lines")
+    pts.set_defaults(func=_points)
+
+
+def _list(args) -> int:
+    from sim.scenario import list_scenarios, load_scenario
+
+    for name in list_scenarios():
+        sc = load_scenario(name)
+        print(f"{name:28s} {sc.scene:20s} {sc.description}")
+    return 0
+
+
+def _points(args) -> int:
+    from cell.sim_points import PointsRunConfig, run_points
+    from sim.scenario import ScenarioError
+
+    if args.zstar <= 0:
+        print("--zstar must be > 0 (metres)", file=sys.stderr)
+        return 2
+    if args.feature_noise < 0:
+        print("--feature-noise must be >= 0", file=sys.stderr)
+        return 2
+    cfg = PointsRunConfig(scenario=args.scenario, start_translation=args.start_translation,
+                          start_rotation_deg=args.start_rotation_deg, focal_error_pct=args.focal_error,
+                          z_star=args.zstar, method=args.method, refine=args.refine, seed=args.seed,
+                          max_iterations=args.max_iterations, matching=args.matching,
+                          feature_noise_px=args.feature_noise)
+
+    def progress(it, fe, cmd):
+        if not args.quiet:
+            print(f"  frame {it:5d}  true feature error {fe:8.2f} px  |v| {float((cmd.twist[:3] ** 2).sum() ** 0.5):.4f} m/s"
+                  f"  |w| {float((cmd.twist[3:] ** 2).sum() ** 0.5):.4f} rad/s  {cmd.status.value}", flush=True)
+
+    try:
+        res = run_points(cfg, progress=progress)
+    except (ScenarioError, FileNotFoundError, RuntimeError, ValueError) as exc:
+        print(f"servocell sim points: {exc}", file=sys.stderr)
+        return 2
+    s = res.summary
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(s, indent=1, default=float))
+    print(f"{'converged' if s['converged'] else 'NOT converged'} after {s['iterations']} frames: "
+          f"feature error {s['final_feature_error_px']:.3f} px, translation {s['final_translation_error_m'] * 1000:.1f} mm, "
+          f"rotation {s['final_rotation_error_deg']:.2f} deg, all marks visible: {s['all_visible']} "
+          f"(closest to the border {s['min_border_distance_px']:.0f} px) -> {args.json}")
+    if args.plot:
+        from cell.plots import plot_points_run
+
+        plot_points_run(res, args.plot)
+        print(f"plots -> {args.plot}")
+    return 0 if s["converged"] else 1
