@@ -264,6 +264,8 @@ def _child_main(cfg: _ChildConfig, cmd, state, reason, lock, generation: int, pa
         state[S_CONNECTED] = 1
         state[S_BUSY_UNTIL] = 0
 
+    stop_cycles = [0]  # cycles since the last stop
+
     def do_stop(fresh: bool) -> None:
         nonlocal stopped, servo_T
         if fresh:
@@ -276,6 +278,7 @@ def _child_main(cfg: _ChildConfig, cmd, state, reason, lock, generation: int, pa
         sent[:] = 0.0
         servo_T = None
         stopped = True
+        stop_cycles[0] = 0
 
     while True:
         cycles += 1
@@ -353,6 +356,12 @@ def _child_main(cfg: _ChildConfig, cmd, state, reason, lock, generation: int, pa
         if want is None:
             if not stopped:
                 do_stop(fresh)
+            elif stop_cycles[0] < 10 or float(np.abs(speed).max()) > 1e-4:
+                # The controller samples its input registers once a cycle: a zero speedL followed at once
+                # by another package can be lost. Repeat it while the arm still moves (also kicks the
+                # watchdog).
+                stop_cycles[0] += 1
+                ctl.speedL([0.0] * 6, lim.max_linear_accel, 0.0)
             else:
                 ctl.kickWatchdog()
         else:

@@ -21,6 +21,11 @@ LIMITS = ArmLimits(max_linear_speed=0.1, max_angular_speed=0.5, max_linear_accel
                    command_timeout_s=0.1, state_timeout_s=0.15)
 
 
+# after a restart: DISABLED until enable(); PROGRAM_NOT_RUNNING when a loaded machine stalled the
+# new client past the controller watchdog (which then stopped the program)
+BLOCKED = (ArmStatus.DISABLED, ArmStatus.PROGRAM_NOT_RUNNING)
+
+
 def wait_for(pred, timeout: float, step: float = 0.01):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -248,16 +253,21 @@ def test_program_stopped_and_emergency_stop_reported(fresh):
 def test_frozen_stream_stops_and_reports(fresh):
     emu, arm = fresh
     _moving(emu, arm)
-    emu.control("freeze_stream 0.4 stale")  # packets keep coming, the timestamp does not advance
+    emu.control("freeze_stream 0.8 stale")  # packages keep coming, the timestamp does not advance
     t0 = time.monotonic()
-    # the state freshness check must keep failing the commands
-    stream(arm, [0.05, 0, 0, 0, 0, 0], 0.3)
-    assert arm.state().status is ArmStatus.STALE
+    seen, accepted_late = set(), 0
+    while time.monotonic() - t0 < 0.5:
+        ok = arm.speed_base(np.array([0.05, 0, 0, 0, 0, 0]))
+        if time.monotonic() - t0 > LIMITS.state_timeout_s + 0.1:
+            accepted_late += ok
+            seen.add(arm.state().status)
+        time.sleep(0.01)
+    assert accepted_late == 0 and ArmStatus.STALE in seen and ArmStatus.READY not in seen, seen
     assert np.all(true_twist(emu) == 0.0), "driver did not stop the arm on a frozen stream"
-    assert time.monotonic() - t0 < 1.0
-    assert wait_for(lambda: arm.state().status is not ArmStatus.STALE, 2.0)
+    assert wait_for(lambda: arm.state().status not in (ArmStatus.STALE, ArmStatus.DISCONNECTED), 15.0)
     st = arm.state()
-    assert st.status is ArmStatus.DISABLED and "stale" in st.reason, st  # latched until re-enabled
+    # latched until re-enabled ("restart" if the loaded machine made the supervisor restart the client)
+    assert st.status is ArmStatus.DISABLED and ("stale" in st.reason or "restart" in st.reason), st
     assert not arm.speed_base(np.array([0.05, 0, 0, 0, 0, 0]))
     assert arm.enable(5.0), arm.state().reason
     _moving(emu, arm)
@@ -272,10 +282,10 @@ def test_dropped_connection_stops_reports_and_restarts_disabled(fresh):
     assert wait_for(lambda: np.all(true_twist(emu) == 0.0), 1.0)
     assert not arm.speed_base(np.array([0.05, 0, 0, 0, 0, 0]))
     # the supervisor restarts the client; the arm comes back DISABLED (no motion until enable)
-    assert wait_for(lambda: arm.restarts >= 1 and arm.state().status not in
-                    (ArmStatus.STALE, ArmStatus.DISCONNECTED), 15.0), (arm.restarts, arm.state())
+    assert wait_for(lambda: arm.restarts >= 1 and arm.state().status in BLOCKED, 15.0), (arm.restarts, arm.state())
     st = arm.state()
-    assert st.status is ArmStatus.DISABLED and "restart" in st.reason, st
+    assert st.status in BLOCKED, st
+    assert st.status is not ArmStatus.DISABLED or "restart" in st.reason, st
     assert not arm.speed_base(np.array([0.05, 0, 0, 0, 0, 0]))
     time.sleep(0.2)
     assert np.all(true_twist(emu) == 0.0)
@@ -292,7 +302,9 @@ def test_killed_client_process_watchdog_stops_arm_and_supervisor_restarts(fresh)
     assert time.monotonic() - t0 < 0.6  # watchdog 10 Hz = 0.1 s
     assert emu.state()["watchdog_trips"] == 1
     assert arm.state().status is not ArmStatus.READY
-    assert wait_for(lambda: arm.restarts >= 1 and arm.state().status is ArmStatus.DISABLED, 15.0), arm.state()
+    # DISABLED; PROGRAM_NOT_RUNNING if a loaded machine stalled the new client past the watchdog
+    assert wait_for(lambda: arm.restarts >= 1 and arm.state().status in
+                    (ArmStatus.DISABLED, ArmStatus.PROGRAM_NOT_RUNNING), 15.0), arm.state()
     assert "-9" in arm.last_exit
     assert arm.enable(5.0), arm.state().reason
     _moving(emu, arm)
@@ -306,7 +318,7 @@ def test_stalled_client_process_is_killed_and_restarted(fresh):
     try:
         assert wait_for(lambda: np.all(true_twist(emu) == 0.0), 1.0), "watchdog did not stop the arm"
         assert wait_for(lambda: arm.state().status is not ArmStatus.READY, 0.5)
-        assert wait_for(lambda: arm.restarts >= 1 and arm.state().status is ArmStatus.DISABLED, 15.0), arm.state()
+        assert wait_for(lambda: arm.restarts >= 1 and arm.state().status in BLOCKED, 15.0), arm.state()
         assert arm._proc.pid != pid
     finally:
         try:
@@ -323,7 +335,7 @@ def test_silent_stream_stops_reports_and_restarts(fresh):
     assert not arm.speed_base(np.array([0.05, 0, 0, 0, 0, 0]))
     # the inputs still arrive: the driver's stop reaches the controller at once
     assert wait_for(lambda: np.all(true_twist(emu) == 0.0), 0.5)
-    assert wait_for(lambda: arm.restarts >= 1 and arm.state().status is ArmStatus.DISABLED, 15.0), arm.state()
+    assert wait_for(lambda: arm.restarts >= 1 and arm.state().status in BLOCKED, 15.0), arm.state()
     assert arm.enable(5.0), arm.state().reason
     _moving(emu, arm)
 

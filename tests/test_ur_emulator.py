@@ -100,23 +100,27 @@ def test_speedl_moves_the_arm_and_speedstop_stops_it(emu):
         c = rtde_control.RTDEControlInterface(host)
         p0 = r.getActualTCPPose()
         ok = True
+        t_start = time.monotonic()
         for i in range(250):                      # 0.5 s at 500 Hz
             t0 = c.initPeriod()
             ok &= c.speedL([0.04, -0.02, 0.0, 0.0, 0.0, 0.2], 2.0, 0.0)
             c.waitPeriod(t0)
         moving = r.getActualTCPSpeed()
+        elapsed = time.monotonic() - t_start
         stopped = c.speedStop(5.0)
         time.sleep(0.1)
         print(json.dumps({"ok": ok, "stopped": stopped, "moving": moving, "after": r.getActualTCPSpeed(),
-                          "p0": p0, "p1": r.getActualTCPPose(), "running": c.isProgramRunning()}))
+                          "p0": p0, "p1": r.getActualTCPPose(), "running": c.isProgramRunning(),
+                          "elapsed": elapsed}))
         c.stopScript()
         """, emu.host)
     assert r["ok"] and r["stopped"] and r["running"]
     assert np.allclose(r["moving"], [0.04, -0.02, 0, 0, 0, 0.2], atol=1e-6)
     assert np.allclose(r["after"], 0.0, atol=1e-9)
     d = np.array(r["p1"][:3]) - np.array(r["p0"][:3])
-    # about 0.5 s (+ the deceleration) at the commanded speed
-    assert d[0] == pytest.approx(0.04 * 0.5, rel=0.25) and d[1] == pytest.approx(-0.02 * 0.5, rel=0.25)
+    # the streaming time (+ the deceleration and the last read) at the commanded speed
+    T = r["elapsed"]
+    assert d[0] == pytest.approx(0.04 * T, rel=0.1, abs=1e-3) and d[1] == pytest.approx(-0.02 * T, rel=0.1, abs=1e-3)
     st = emu.state()
     assert st["counts"].get("cmd_10", 0) >= 200 and st["counts"].get("cmd_15", 0) == 1
 
