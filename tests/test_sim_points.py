@@ -1,0 +1,48 @@
+"""2 1/2 D servoing closed-loop on rendered images (short runs; not timed)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from cell.cli import main
+from cell.sim_points import PointsRunConfig, run_points
+
+
+def test_pure_translation_converges_on_rendered_images():
+    res = run_points(PointsRunConfig(scenario="pure_translation", feature_noise_px=0.1, max_iterations=600, seed=1))
+    s = res.summary
+    assert s["converged"], s
+    assert s["final_feature_error_px"] < 0.5
+    assert s["all_visible"] and s["min_border_distance_px"] > 0
+    assert s["final_translation_error_m"] < 0.005 and s["final_rotation_error_deg"] < 0.5
+    tw = res.history["twist"]
+    assert np.all(np.isfinite(tw))
+    assert np.all(np.linalg.norm(tw[:, :3], axis=1) <= 0.1 + 1e-9)  # the saturation held
+    # the reference point moves on a straight line in the image (the 2 1/2 D property), up to noise
+    ref = int(res.history["reference"][0])
+    traj = res.history["truth_px"][:, ref]
+    d = traj[-1] - traj[0]
+    normal = np.array([-d[1], d[0]]) / np.linalg.norm(d)
+    assert np.abs((traj - traj[0]) @ normal).max() < 0.05 * np.linalg.norm(d) + 1.0
+
+
+def test_cli_writes_the_summary_and_plots(tmp_path):
+    out = tmp_path / "run.json"
+    png = tmp_path / "run.png"
+    code = main(["sim", "points", "--scenario", "pure_translation", "--feature-noise", "0.1", "--max-iterations", "40",
+                 "--json", str(out), "--plot", str(png), "--quiet"])
+    s = json.loads(out.read_text())
+    assert code == 1 and s["converged"] is False and s["iterations"] == 40  # not enough frames: says so
+    for key in ("converged", "iterations", "final_feature_error_px", "final_translation_error_m",
+                "final_rotation_error_deg", "min_border_distance_px", "all_visible"):
+        assert key in s
+    assert png.stat().st_size > 10_000
+
+
+def test_cli_rejects_bad_arguments(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["sim", "points", "--start-translation", "1,2", "--json", str(tmp_path / "x.json")])
+    assert "three comma-separated numbers" in capsys.readouterr().err
+    assert main(["sim", "points", "--scenario", "no_such_scenario", "--json", str(tmp_path / "x.json")]) == 2
+    assert "no_such_scenario" in capsys.readouterr().err
