@@ -55,6 +55,67 @@ C_SIZE = 12
     16, 17, 18, 19, 20, 21, 22, 23, 29, 30, 31, 32, 33, 34)
 S_SIZE = 35
 
+
+class _SharedBlock:
+    """Numbers (and a short text) in shared memory, written by one process and read by the other
+    without a cross-process lock: a seqlock. The writer makes the counter (last slot) odd, writes,
+    makes it even; a reader copies until the counter was even and unchanged across the copy.
+
+    No lock, because the writer is the process that gets killed (SIGKILL, SIGSEGV, SIGSTOP): a
+    lock it held would never be released and the other side would block forever. A writer that dies
+    mid-write leaves the counter odd; readers then get None, and the supervisor gives every new
+    client process fresh blocks."""
+
+    def __init__(self, ctx, n: int, text_size: int = 0) -> None:
+        self.n = n
+        self.arr = ctx.RawArray("d", n + 1)
+        self.text = ctx.RawArray("c", text_size) if text_size else None
+        self._wlock = threading.Lock()  # several writer threads in one process
+
+    def __getstate__(self):  # pickled only when spawning the child (shared memory travels as fds)
+        return {"n": self.n, "arr": self.arr, "text": self.text}
+
+    def __setstate__(self, st) -> None:
+        self.__dict__.update(st)
+        self._wlock = threading.Lock()
+
+    def write(self, values: dict[int, float | list], text: str | None = None) -> None:
+        a = self.arr
+        with self._wlock:
+            a[self.n] += 1.0
+            try:
+                for i, v in values.items():
+                    if isinstance(v, (list, tuple, np.ndarray)):
+                        a[i:i + len(v)] = [float(x) for x in v]
+                    else:
+                        a[i] = float(v)
+                if text is not None and self.text is not None:
+                    self.text.value = text.encode(errors="replace")[: len(self.text) - 1]
+            finally:
+                a[self.n] += 1.0
+
+    def add(self, index: int, delta: float = 1.0) -> float:
+        with self._wlock:
+            a = self.arr
+            a[self.n] += 1.0
+            a[index] += delta
+            v = a[index]
+            a[self.n] += 1.0
+            return v
+
+    def read(self, tries: int = 200) -> tuple[list, str] | None:
+        a = self.arr
+        for k in range(tries):
+            s1 = a[self.n]
+            if s1 % 2 == 0:
+                vals = a[: self.n]
+                txt = self.text.value.decode(errors="replace") if self.text is not None else ""
+                if a[self.n] == s1:
+                    return vals, txt
+            if k > 20:
+                time.sleep(0.0002)
+        return None
+
 RUNTIME_PLAYING = 2
 ROBOT_MODE_RUNNING = 7
 SAFETY_BIT_PROTECTIVE = 1 << 2
@@ -210,26 +271,21 @@ class _ChildConfig:
     verbose: bool
 
 
-def _child_main(cfg: _ChildConfig, cmd, state, reason, lock, generation: int, parent_pid: int) -> None:
+def _child_main(cfg: _ChildConfig, cmd: _SharedBlock, state: _SharedBlock, generation: int, parent_pid: int) -> None:
     """Fixed-rate loop around the ur-rtde client. Exit codes: 0 closed, 2 parent gone,
     3 connection lost / state stale, 4 could not connect."""
     lim = cfg.limits
     start_ns = time.monotonic_ns()
 
     why_now = ""
-
-    def set_reason(text: str) -> None:
-        reason.value = text.encode()[:250]
-
-    with lock:
-        state[S_GEN] = generation
-        state[S_CONNECTED] = 0
-        state[S_ARMED] = 0
-        state[S_STATUS] = _CODE[ArmStatus.DISCONNECTED]
-        state[S_HEARTBEAT] = start_ns
-        state[S_BUSY_UNTIL] = start_ns + cfg.connect_timeout_s * 1e9
-        set_reason("connecting")
-        enable_seen, stop_seen, reupload_seen = cmd[C_ENABLE], cmd[C_STOP], cmd[C_REUPLOAD]
+    state.write({S_GEN: generation, S_CONNECTED: 0, S_ARMED: 0, S_STATUS: _CODE[ArmStatus.DISCONNECTED],
+                 S_HEARTBEAT: start_ns, S_BUSY_UNTIL: start_ns + cfg.connect_timeout_s * 1e9}, "connecting")
+    c0 = None
+    while c0 is None:
+        c0 = cmd.read()
+    c = c0[0]
+    enable_seen, stop_seen, reupload_seen = c[C_ENABLE], c[C_STOP], c[C_REUPLOAD]
+    last_cmd = c
     try:
         freq = cfg.frequency or (125.0 if controller_major_version(cfg.host) <= 3 else 500.0)
         import rtde_control
@@ -242,9 +298,7 @@ def _child_main(cfg: _ChildConfig, cmd, state, reason, lock, generation: int, pa
             ctl = rtde_control.RTDEControlInterface(cfg.host, freq, cfg.ur_flags)
         ctl.setWatchdog(cfg.watchdog_hz)
     except Exception as e:  # noqa: BLE001 - reported through shared memory, then exit
-        with lock:
-            set_reason(f"cannot connect to {cfg.host}: {e}")
-            state[S_BUSY_UNTIL] = 0
+        state.write({S_BUSY_UNTIL: 0}, f"cannot connect to {cfg.host}: {e}")
         os._exit(4)
 
     period = 1.0 / freq
@@ -259,10 +313,7 @@ def _child_main(cfg: _ChildConfig, cmd, state, reason, lock, generation: int, pa
     watchdog_pending = False
     why = "disabled: call enable()"
     deadline = time.monotonic()
-    with lock:
-        state[S_FREQ] = freq
-        state[S_CONNECTED] = 1
-        state[S_BUSY_UNTIL] = 0
+    state.write({S_FREQ: freq, S_CONNECTED: 1, S_BUSY_UNTIL: 0, S_HEARTBEAT: time.monotonic_ns()})
 
     stop_cycles = [0]  # cycles since the last stop
 
@@ -311,10 +362,13 @@ def _child_main(cfg: _ChildConfig, cmd, state, reason, lock, generation: int, pa
             armed = False
             why = f"disabled after {status.value}: {why_now}"
         # --- commands from the parent
-        with lock:
-            seq, t_ns = cmd[C_SEQ], cmd[C_TNS]
-            twist = np.array(cmd[C_TWIST:C_TWIST + 6])
-            enable_req, stop_req, reupload_req, close_req = cmd[C_ENABLE], cmd[C_STOP], cmd[C_REUPLOAD], cmd[C_CLOSE]
+        got = cmd.read(tries=50)
+        if got is not None:  # else the parent is mid-write: keep the previous command (it ages out)
+            last_cmd = got[0]
+        c = last_cmd
+        seq, t_ns = c[C_SEQ], c[C_TNS]
+        twist = np.array(c[C_TWIST:C_TWIST + 6])
+        enable_req, stop_req, reupload_req, close_req = c[C_ENABLE], c[C_STOP], c[C_REUPLOAD], c[C_CLOSE]
         if close_req:
             try:
                 if not stopped:
@@ -328,12 +382,10 @@ def _child_main(cfg: _ChildConfig, cmd, state, reason, lock, generation: int, pa
             reupload_seen = reupload_req
             if runtime != RUNTIME_PLAYING and state_age <= lim.state_timeout_s \
                     and status in (ArmStatus.PROGRAM_NOT_RUNNING, None):
-                with lock:
-                    state[S_BUSY_UNTIL] = time.monotonic_ns() + 3e9
+                state.write({S_BUSY_UNTIL: time.monotonic_ns() + 3e9})
                 ctl.reuploadScript()
                 watchdog_pending = True
-                with lock:
-                    state[S_BUSY_UNTIL] = 0
+                state.write({S_BUSY_UNTIL: 0})
         if watchdog_pending and runtime == RUNTIME_PLAYING and fresh:  # setWatchdog waits for "done"
             ctl.setWatchdog(cfg.watchdog_hz)
             watchdog_pending = False
@@ -381,26 +433,15 @@ def _child_main(cfg: _ChildConfig, cmd, state, reason, lock, generation: int, pa
             stopped = False
         # --- publish
         status_code = _CODE[status] if status is not None else _CODE[ArmStatus.READY if armed else ArmStatus.DISABLED]
-        with lock:
-            state[S_HEARTBEAT] = time.monotonic_ns()
-            state[S_RTDE_TS] = ts
-            state[S_ADV_NS] = last_adv
-            state[S_POSE:S_POSE + 6] = list(pose)
-            state[S_SPEED:S_SPEED + 6] = list(speed)
-            state[S_ROBOT_MODE], state[S_SAFETY_MODE], state[S_SAFETY_BITS] = robot_mode, safety_mode, safety_bits
-            state[S_RUNTIME], state[S_ROBOT_BITS] = runtime, robot_bits
-            state[S_ARMED] = 1 if armed else 0
-            state[S_STATUS] = status_code
-            state[S_SENT:S_SENT + 6] = list(sent)
-            state[S_OVERRUNS] = overruns
-            state[S_CYCLES] = cycles
-            state[S_ENABLE_ACK] = enable_seen
-            set_reason(why_now if status is not None else why)
+        state.write({S_HEARTBEAT: time.monotonic_ns(), S_RTDE_TS: ts, S_ADV_NS: last_adv, S_POSE: pose,
+                     S_SPEED: speed, S_ROBOT_MODE: robot_mode, S_SAFETY_MODE: safety_mode,
+                     S_SAFETY_BITS: safety_bits, S_RUNTIME: runtime, S_ROBOT_BITS: robot_bits,
+                     S_ARMED: 1 if armed else 0, S_STATUS: status_code, S_SENT: sent, S_OVERRUNS: overruns,
+                     S_CYCLES: cycles, S_ENABLE_ACK: enable_seen}, why_now if status is not None else why)
         # --- lost connection / parent gone
         if state_age > cfg.reconnect_after_s or not rcv.isConnected():
-            with lock:
-                set_reason(f"connection lost (state not advancing for {state_age:.2f} s); restarting client")
-                state[S_CONNECTED] = 0
+            state.write({S_CONNECTED: 0}, f"connection lost (state not advancing for {state_age:.2f} s); "
+                        "restarting client")
             os._exit(3)
         if os.getppid() != parent_pid:
             if not stopped:
@@ -456,10 +497,9 @@ class URArm:
         self.hang_timeout_s = hang_timeout_s
         self.restart_backoff_s = restart_backoff_s
         self._ctx = mp.get_context("spawn")
-        self._lock = self._ctx.Lock()
-        self._cmd = self._ctx.RawArray("d", C_SIZE)
-        self._state = self._ctx.RawArray("d", S_SIZE)
-        self._reason = self._ctx.RawArray("c", 256)
+        self._cmd = _SharedBlock(self._ctx, C_SIZE)
+        self._state = _SharedBlock(self._ctx, S_SIZE, 256)
+        self._last_state: tuple[list, str] = ([0.0] * S_SIZE, "client process starting")
         self._proc = None
         self._gen = 0
         self._started_ns = 0
@@ -481,13 +521,12 @@ class URArm:
 
     def _spawn(self) -> None:
         self._gen += 1
-        with self._lock:
-            self._cmd[C_SEQ] = 0
-            self._cmd[C_TWIST:C_TWIST + 6] = [0.0] * 6
-            self._state[S_GEN] = 0
+        # fresh shared blocks for every client process: a killed one cannot leave them half-written
+        self._cmd = _SharedBlock(self._ctx, C_SIZE)
+        self._state = _SharedBlock(self._ctx, S_SIZE, 256)
+        self._last_state = ([0.0] * S_SIZE, "client process starting")
         p = self._ctx.Process(target=_child_main, name=f"URArm-{self.host}-{self._gen}", daemon=True,
-                              args=(self._cfg, self._cmd, self._state, self._reason, self._lock, self._gen,
-                                    os.getpid()))
+                              args=(self._cfg, self._cmd, self._state, self._gen, os.getpid()))
         p.start()
         self._proc, self._started_ns = p, time.monotonic_ns()
 
@@ -497,8 +536,7 @@ class URArm:
             p = self._proc
             if p is not None and not p.is_alive():
                 code = p.exitcode
-                with self._lock:
-                    why = self._reason.value.decode(errors="replace")
+                why = self._snapshot()[1]
                 self.last_exit = f"client process exited with code {code}" + (f" ({why})" if why else "")
                 ran_s = (time.monotonic_ns() - self._started_ns) * 1e-9
                 if ran_s > 10.0:
@@ -513,8 +551,8 @@ class URArm:
                     self._spawn()
                 continue
             if p is not None:
-                with self._lock:
-                    gen, hb, busy = self._state[S_GEN], self._state[S_HEARTBEAT], self._state[S_BUSY_UNTIL]
+                s, _ = self._snapshot()
+                gen, hb, busy = s[S_GEN], s[S_HEARTBEAT], s[S_BUSY_UNTIL]
                 now = time.monotonic_ns()
                 if gen == self._gen and now > max(hb + self.hang_timeout_s * 1e9, busy) \
                         and now - self._started_ns > self.hang_timeout_s * 1e9:
@@ -528,8 +566,7 @@ class URArm:
         self._closing.set()
         with self._plock:
             p = self._proc
-            with self._lock:
-                self._cmd[C_CLOSE] = 1
+            self._cmd.write({C_CLOSE: 1})
             if p is not None:
                 p.join(timeout_s)
                 if p.is_alive():
@@ -546,8 +583,11 @@ class URArm:
 
     # --- state -------------------------------------------------------------------------------
     def _snapshot(self) -> tuple[list, str]:
-        with self._lock:
-            return list(self._state), self._reason.value.decode(errors="replace")
+        got = self._state.read()
+        if got is None:  # the client died or stopped mid-write: the old snapshot ages out (heartbeat)
+            return self._last_state
+        self._last_state = got
+        return got
 
     def state(self) -> ArmState:
         s, why = self._snapshot()
@@ -612,10 +652,8 @@ class URArm:
             return False
         if self.state().status is not ArmStatus.READY:
             return False
-        with self._lock:
-            self._cmd[C_TWIST:C_TWIST + 6] = list(tw)
-            self._cmd[C_TNS] = time.monotonic_ns()
-            self._cmd[C_SEQ] += 1
+        cmd = self._cmd  # written only by this process: reading its own fields needs no protocol
+        cmd.write({C_TWIST: tw, C_TNS: time.monotonic_ns(), C_SEQ: cmd.arr[C_SEQ] + 1})
         return True
 
     def speed_camera(self, twist_camera: np.ndarray) -> bool:
@@ -633,11 +671,8 @@ class URArm:
 
     def stop(self) -> None:
         """Decelerate to rest (speedStop / servoStop) and forget the last command."""
-        with self._lock:
-            self._cmd[C_TWIST:C_TWIST + 6] = [0.0] * 6
-            self._cmd[C_SEQ] += 1
-            self._cmd[C_TNS] = 0
-            self._cmd[C_STOP] += 1
+        a = self._cmd.arr
+        self._cmd.write({C_TWIST: [0.0] * 6, C_SEQ: a[C_SEQ] + 1, C_TNS: 0, C_STOP: a[C_STOP] + 1})
 
     def enable(self, timeout_s: float = 5.0, power_on: bool = False) -> bool:
         """Operator re-enable: unlock a protective stop through the dashboard if needed, restart the
@@ -671,15 +706,12 @@ class URArm:
         except OSError:
             return False
         if self.controller_info()["runtime_state"] != RUNTIME_PLAYING:
-            with self._lock:
-                self._cmd[C_REUPLOAD] += 1
+            self._cmd.add(C_REUPLOAD)
             if not self._wait(lambda i: i["runtime_state"] == RUNTIME_PLAYING, end):
                 return False
             time.sleep(0.05)  # let the child arm the watchdog again
         while time.monotonic() < end:
-            with self._lock:
-                self._cmd[C_ENABLE] += 1
-                want = self._cmd[C_ENABLE]
+            want = self._cmd.add(C_ENABLE)
             t1 = time.monotonic() + 0.5
             while time.monotonic() < min(t1, end):
                 s, _ = self._snapshot()
