@@ -44,7 +44,8 @@ def register(subparsers) -> None:
     pts.add_argument("--zstar", type=float, default=0.5, metavar="Z",
                      help="operator's guess of the reference point's depth at the goal, m (default 0.5)")
     pts.add_argument("--method", choices=["hl", "vp", "el"], default="hl", help="displacement estimator (default hl)")
-    pts.add_argument("--refine", action="store_true", help="ML refinement of the estimate (not in the paper)")
+    pts.add_argument("--no-refine", dest="refine", action="store_false",
+                     help="the paper's linear estimate only (default: HL followed by the ML refinement of servo.refine)")
     pts.add_argument("--feature-noise", type=float, default=0.2, metavar="PX",
                      help="Gaussian noise added to the measured mark centroids, px (default 0.2)")
     pts.add_argument("--seed", type=int, help="random seed (image and feature noise)")

@@ -97,6 +97,15 @@ class Frame:
         return cv2.cvtColor(self.image, cv2.COLOR_BGR2GRAY)
 
 
+class CameraError(RuntimeError):
+    """A camera could not be opened, configured or read."""
+
+
+class IntrinsicsUnavailable(CameraError, AttributeError):
+    """The camera has no intrinsics (an AttributeError too, so ``hasattr`` and protocol checks
+    on Python 3.11 see a missing attribute instead of failing)."""
+
+
 @runtime_checkable
 class Camera(Protocol):
     """A source of frames. ``read`` blocks up to ``timeout_s`` for a frame newer than the last one

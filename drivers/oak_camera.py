@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.interfaces import CameraIntrinsics, Frame
-from drivers.usb_camera import CameraError, IntrinsicsUnavailable
+from drivers.interfaces import CameraError, IntrinsicsUnavailable
 
 log = logging.getLogger(__name__)
 

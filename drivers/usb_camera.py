@@ -24,18 +24,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drivers.interfaces import CameraIntrinsics, Frame
+from drivers.interfaces import CameraError, CameraIntrinsics, Frame, IntrinsicsUnavailable  # noqa: F401 (re-exported)
+
 
 log = logging.getLogger(__name__)
-
-
-class CameraError(RuntimeError):
-    """A camera could not be opened, configured or read."""
-
-
-class IntrinsicsUnavailable(CameraError, AttributeError):
-    """The camera has no intrinsics (an AttributeError too, so ``hasattr`` and protocol checks
-    on Python 3.11 see a missing attribute instead of failing)."""
 
 
 def _fourcc_str(v: float) -> str:
