@@ -68,6 +68,17 @@ RT_COMMANDS = {24, 11, 9, 10, 6, 25, 26, 27, 38, 58}  # processed every cycle, a
 Q_CONST = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
 
 
+def _default_value(rtde_type: str):
+    f = rp.TYPE_FORMATS[rtde_type]
+    zero = 0.0 if f[-1] == "d" else False if f[-1] == "?" else 0
+    return (zero,) * int(f[:-1]) if len(f) > 1 else zero
+
+
+_DEFAULT_OUTPUTS = {name: _default_value(t) for name, t in rp.OUTPUTS.items()}
+_OUT_INT_NAMES = [f"output_int_register_{i}" for i in range(48)]
+_OUT_DOUBLE_NAMES = [f"output_double_register_{i}" for i in range(48)]
+
+
 def _parse_version(s: str) -> tuple[int, int, int, int]:
     parts = [int(p) for p in s.split(".")]
     parts += [0] * (4 - len(parts))
@@ -306,12 +317,7 @@ class World:
     def output_values(self) -> dict:
         pose = self.tcp_pose()
         tw = list(self.arm.twist)
-        vals = {name: (0 if t in ("INT32", "UINT32", "UINT64", "UINT8") else 0.0 if t == "DOUBLE" else False)
-                for name, t in rp.OUTPUTS.items() if rp.TYPE_FORMATS[t] in ("d", "i", "I", "Q", "B", "?")}
-        for name, t in rp.OUTPUTS.items():
-            f = rp.TYPE_FORMATS[t]
-            if len(f) > 1:
-                vals[name] = (0.0 if f[-1] == "d" else 0,) * int(f[:-1])
+        vals = dict(_DEFAULT_OUTPUTS)
         vals.update({
             "timestamp": self.timestamp,
             "actual_TCP_pose": pose, "target_TCP_pose": pose,
@@ -330,9 +336,8 @@ class World:
             "actual_execution_time": 0.3,
             "payload": 0.0, "payload_cog": (0.0, 0.0, 0.0), "actual_tool_accelerometer": (0.0, 0.0, 9.81),
         })
-        for i in range(48):
-            vals[f"output_int_register_{i}"] = self.out_int[i]
-            vals[f"output_double_register_{i}"] = self.out_double[i]
+        vals.update(zip(_OUT_INT_NAMES, self.out_int))
+        vals.update(zip(_OUT_DOUBLE_NAMES, self.out_double))
         return vals
 
     def public_state(self) -> dict:

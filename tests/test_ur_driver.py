@@ -390,3 +390,19 @@ def test_client_process_ends_when_its_parent_dies(tmp_path):
                     os.kill(child, signal.SIGKILL)
                 except ProcessLookupError:
                     pass
+
+
+def test_cb3_controller_runs_the_loop_at_125_hz():
+    with EmulatorProcess(version="3.15.0") as emu:
+        arm = URArm(emu.host, LIMITS)
+        try:
+            assert arm.enable(15.0), arm.state().reason
+            info = arm.controller_info()
+            assert info["frequency"] == 125.0
+            emu.control("reset_stats")
+            stream(arm, [0.02, 0, 0, 0, 0, 0], 0.8)
+            st = emu.control("cmd_stats")
+            assert st["rate_hz"] == pytest.approx(125.0, rel=0.1), st
+            assert true_pose(emu)[0] > 0.4 + 0.01
+        finally:
+            arm.close()
