@@ -41,6 +41,7 @@ import time
 import numpy as np
 
 from drivers.interfaces import ArmLimits, ArmStatus
+from drivers.ur import _R_to_rotvec
 from servo.geometry import T_from_thetau, thetau_from_rotation
 from sim import rtde_protocol as rp
 from sim.arm import SimArm
@@ -193,7 +194,7 @@ class World:
 
     def tcp_pose(self) -> list[float]:
         T = self.arm.T_base_tcp
-        return list(T[:3, 3]) + list(thetau_from_rotation(T[:3, :3]))
+        return list(T[:3, 3]) + list(_R_to_rotvec(T[:3, :3]))
 
     # --- inputs ------------------------------------------------------------------------------
     def apply_inputs(self, values: dict) -> None:
@@ -740,10 +741,15 @@ class Controller:
         deadline = time.monotonic()
         w = self.world
         while self.running:
+            with self.conn_lock:
+                conns = [c for c in self.rtde_conns if c.alive and c.started and c.output is not None
+                         and (self.ticks + 1) % c.decimation == 0]
             with w.lock:
                 w.tick()
                 values = None
-                if w.freeze_mode == "stale":
+                if not conns:
+                    pass  # nobody to send to this tick
+                elif w.freeze_mode == "stale":
                     if w.frozen_values is None:
                         w.frozen_values = w.output_values()
                     values = w.frozen_values
@@ -751,11 +757,8 @@ class Controller:
                     values = w.output_values()
             self.ticks += 1
             if values is not None:
-                with self.conn_lock:
-                    conns = list(self.rtde_conns)
                 for conn in conns:
-                    if conn.alive and conn.started and conn.output is not None \
-                            and self.ticks % conn.decimation == 0:
+                    if conn.alive:
                         try:
                             conn.enqueue(conn.output.pack_outputs(values))
                         except (struct.error, KeyError) as e:
