@@ -22,8 +22,10 @@ Safety behaviour (the driver is the last line of defence):
   component towards a wall of the workspace box is limited to a braking curve (zero outside,
   motion back into the box is allowed); NaN / inf commands are refused;
 - no fresh command for ``command_timeout_s`` -> speedStop (the arm stays READY: a new command moves it);
-- received timestamp not advancing for ``state_timeout_s`` -> stop (a zero speedL, which does not
-  wait for an answer) and status STALE; after ``reconnect_after_s`` the child exits and is restarted;
+  speedStop waits for the controller's answer, so it is used only when the state advanced within the
+  last few cycles; otherwise (and while the arm still moves) a zero speedL, which does not wait;
+- received timestamp not advancing for ``state_timeout_s`` -> that stop and status STALE; after
+  ``reconnect_after_s`` the child exits and is restarted;
 - the controller-side watchdog (``setWatchdog``) is armed at start and kicked every cycle, so a
   killed or stalled client lets the controller stop the program and the arm.
 """
