@@ -294,10 +294,14 @@ def _child_main(cfg: _ChildConfig, cmd: _SharedBlock, state: _SharedBlock, gener
         import rtde_receive
 
         rcv = rtde_receive.RTDEReceiveInterface(cfg.host, freq, STATE_VARIABLES)
-        if cfg.ur_flags is None:
+        flags = cfg.ur_flags
+        if flags is None and cfg.verbose:
+            flags = int(rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT) | int(
+                rtde_control.RTDEControlInterface.FLAG_VERBOSE)
+        if flags is None:
             ctl = rtde_control.RTDEControlInterface(cfg.host, freq)
         else:
-            ctl = rtde_control.RTDEControlInterface(cfg.host, freq, cfg.ur_flags)
+            ctl = rtde_control.RTDEControlInterface(cfg.host, freq, flags)
         ctl.setWatchdog(cfg.watchdog_hz)
     except Exception as e:  # noqa: BLE001 - reported through shared memory, then exit
         state.write({S_BUSY_UNTIL: 0}, f"cannot connect to {cfg.host}: {e}")
@@ -671,12 +675,23 @@ class URArm:
             return False
         return self.speed_base(camera_twist_to_base(tw, st.T_base_tcp, self.T_tcp_camera))
 
+    def speed_tool(self, twist_tool: np.ndarray) -> bool:
+        """Stream a TCP twist (v, w) expressed in the TCP (tool) frame, rotated to the base frame with
+        the measured TCP pose."""
+        tw = np.asarray(twist_tool, dtype=float).reshape(6)
+        if not np.all(np.isfinite(tw)):
+            return False
+        st = self.state()
+        if st.status is not ArmStatus.READY:
+            return False
+        return self.speed_base(camera_twist_to_base(tw, st.T_base_tcp, np.eye(4)))
+
     def stop(self) -> None:
         """Decelerate to rest (speedStop / servoStop) and forget the last command."""
         a = self._cmd.arr
         self._cmd.write({C_TWIST: [0.0] * 6, C_SEQ: a[C_SEQ] + 1, C_TNS: 0, C_STOP: a[C_STOP] + 1})
 
-    def enable(self, timeout_s: float = 5.0, power_on: bool = False) -> bool:
+    def enable(self, timeout_s: float = 10.0, power_on: bool = False) -> bool:
         """Operator re-enable: unlock a protective stop through the dashboard if needed, restart the
         control script if it is not running, then arm the driver once the state is fresh and healthy.
         With power_on=True also powers the arm on and releases the brakes (after an emergency stop

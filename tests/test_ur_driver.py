@@ -180,6 +180,18 @@ def test_speed_camera_moves_the_camera_as_commanded(ready):
         arm.stop()
 
 
+def test_speed_tool_uses_the_tool_axes(ready):
+    emu, arm = ready
+    R = arm.state().T_base_tcp[:3, :3]  # TCP pointing down: rotation of pi about base y
+    end = time.monotonic() + 0.4
+    while time.monotonic() < end:
+        assert arm.speed_tool(np.array([0.02, 0.0, 0.0, 0.0, 0.0, 0.0]))
+        time.sleep(0.01)
+    assert np.allclose(true_twist(emu)[:3], 0.02 * R[:, 0], atol=1e-6)
+    assert true_twist(emu)[0] == pytest.approx(-0.02, abs=1e-4)
+    arm.stop()
+
+
 def test_servol_mode_moves(rig):
     emu, _ = rig
     with EmulatorProcess() as emu2:
