@@ -821,7 +821,11 @@ class EmulatorProcess:
         import tempfile
 
         self._log = tempfile.TemporaryFile("w+")
-        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, text=True)
+        import os
+
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # run from any directory
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([root] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
+        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, text=True, env=env)
         self._sock = None
         end = time.monotonic() + timeout_s
         try:
