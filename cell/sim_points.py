@@ -37,11 +37,14 @@ class PointsRunConfig:
     teach_frames: int = 30
     move_away_frames: int = 120
     matching: str = "track"  # "track": follow the marks while moving away; "static": match at the start
-    gain: tuple[float, float, float] = (2.0, 0.6, 8.0)  # adaptive gain: at zero, at infinity, slope at zero
+    # adaptive gain (at zero, at infinity, slope at zero). Constant 0.8 here: near the goal the
+    # estimate's noise times the gain is the command's jitter; a gain of 2 at zero error left the
+    # marks jittering by ~1 px at 0.2 px noise (docs/servo-points.md)
+    gain: tuple[float, float, float] = (0.8, 0.8, 1.0)
     max_linear_speed: float = 0.1
     max_angular_speed: float = 0.5
-    converged_px: float = 0.5
-    converged_frames: int = 10
+    converged_px: float = 0.3  # averaged measured error (vectors over converged_frames): margin for the 0.5 px goal
+    converged_frames: int = 20
     noise_sigma: float | None = None  # override of the scenario's pixel noise (grey levels)
     feature_noise_px: float = 0.0  # Gaussian noise added to the tracked centroids (the papers' "image noise")
 
