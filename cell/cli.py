@@ -15,6 +15,7 @@ COMMAND_MODULES = [
     "cell.cli_arm",
     "cell.cli_laser",
     "cell.cli_sim",
+    "cell.cli_doctor",
 ]
 
 
