@@ -47,6 +47,8 @@ class PointsRunConfig:
     converged_frames: int = 20
     noise_sigma: float | None = None  # override of the scenario's pixel noise (grey levels)
     feature_noise_px: float = 0.0  # Gaussian noise added to the tracked centroids (the papers' "image noise")
+    occlude_from_frame: int | None = None  # fault injection: from this frame on, the blobs of ...
+    occluded_marks: tuple[int, ...] = ()  # ... these taught marks are removed before tracking
 
 
 @dataclass
@@ -151,7 +153,12 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
         w, h = intr.width, intr.height
         border = np.min(np.stack([px[:, 0], w - 1 - px[:, 0], px[:, 1], h - 1 - px[:, 1]]))
         min_border = min(min_border, float(border))
-        state = tracker.update(detect_blobs(frame.image).centroids)
+        blobs = detect_blobs(frame.image).centroids
+        if cfg.occlude_from_frame is not None and it >= cfg.occlude_from_frame and len(blobs):
+            hide = [int(np.linalg.norm(blobs - tracker.last_known[j], axis=1).argmin()) for j in cfg.occluded_marks
+                    if np.all(np.isfinite(tracker.last_known[j]))]
+            blobs = np.delete(blobs, hide, axis=0)
+        state = tracker.update(blobs)
         for kind in ("lost", "refound", "ambiguous"):
             if getattr(state, kind):
                 events.append(f"frame {it}: {kind} {getattr(state, kind)}")

@@ -27,6 +27,27 @@ def test_pure_translation_converges_on_rendered_images():
     assert np.abs((traj - traj[0]) @ normal).max() < 0.05 * np.linalg.norm(d) + 1.0
 
 
+@pytest.mark.parametrize("scenario", ["pure_rotation", "large_displacement"])
+def test_paper_scenarios_converge_on_rendered_images(scenario):
+    s = run_points(PointsRunConfig(scenario=scenario, feature_noise_px=0.2, refine=True, seed=1)).summary
+    assert s["converged"], s
+    assert s["final_feature_error_px"] < 0.5 and s["all_visible"]
+
+
+def test_losing_marks_stops_the_arm_with_a_reason():
+    cfg = PointsRunConfig(scenario="generic_displacement", feature_noise_px=0.1, max_iterations=140,
+                          occlude_from_frame=60, occluded_marks=(0, 1, 2, 3, 4))
+    res = run_points(cfg)
+    s, h = res.summary, res.history
+    assert not s["converged"] and s["status"] == "stopped"
+    assert "only 7 marks seen, need 8" in s["reason"]
+    assert any("law stopped" in e for e in s["events"])
+    tw = h["twist"]
+    assert np.linalg.norm(tw[40:59], axis=1).min() > 0.01  # it was moving
+    assert np.all(tw[61:] == 0.0)  # then the command is zero, and the arm decelerates
+    assert np.all(np.array(h["status"][61:]) == "stopped")
+
+
 def test_cli_writes_the_summary_and_plots(tmp_path):
     out = tmp_path / "run.json"
     png = tmp_path / "run.png"
