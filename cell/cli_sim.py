@@ -58,11 +58,11 @@ def register(subparsers) -> None:
     pts.add_argument("--quiet", action="store_true", help="no progress lines")
     pts.set_defaults(func=_points)
 
-    try:  # the line-servoing loop lives in its own module (issue 6)
+    import importlib.util
+
+    if importlib.util.find_spec("cell.cli_sim_lines") is not None:  # the line-servoing loop (issue 6)
         from cell import cli_sim_lines
-    except ImportError:
-        cli_sim_lines = None
-    if cli_sim_lines is not None:
+
         cli_sim_lines.add_parser(sub)
 
 
