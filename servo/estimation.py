@@ -274,7 +274,10 @@ def decompose_homography(H: np.ndarray, m_ref: np.ndarray, m_ref_star: np.ndarra
     sols = homography_solutions(H)
     if len(sols) == 1:
         return sols
-    keep = [s for s in sols if np.all(m_ref_star @ s[2] > 0) and np.all(m_ref @ (s[0] @ s[2]) > 0)]
+    Rs = np.stack([s[0] for s in sols])
+    ns = np.stack([s[2] for s in sols])
+    front = (m_ref_star @ ns.T > 0).all(0) & (np.einsum("ik,skj,sj->si", m_ref, Rs, ns) > 0).all(1)
+    keep = [s for s, ok in zip(sols, front) if ok]
     return keep or sols  # numerical edge (n nearly parallel to the image plane): keep them all
 
 
@@ -352,7 +355,7 @@ def _collineation(method, p_h, ps_h, ref, info):
         info["epipole_projective"] = e
     if not np.all(np.isfinite(g)) or np.min(np.abs(g)) < 1e-12 * np.max(np.abs(g)):
         raise EstimationError(f"{method}: collineation is singular (diag g = {g}); points too degenerate")
-    return M @ np.diag(g) @ np.linalg.inv(Ms)  # G = M diag(g) M*^-1  (15)
+    return (M * g) @ np.linalg.inv(Ms)  # G = M diag(g) M*^-1  (15)
 
 
 def _homography_for(method, p, p_star, K, ref, info):
@@ -362,6 +365,12 @@ def _homography_for(method, p, p_star, K, ref, info):
     m, ms = p_h @ Kinv.T, ps_h @ Kinv.T
     H = normalise_homography(Kinv @ G @ K, m[ref], ms[ref])  # (32)
     return H, m, ms
+
+
+def _homography_for_fast(p_h, ps_h, m, ms, K, Kinv, ref, info):
+    """_homography_for with the homogeneous and normalised points already at hand (servo loop)."""
+    G = _collineation("hl", p_h, ps_h, ref, info)
+    return normalise_homography(Kinv @ G @ K, m[ref], ms[ref])
 
 
 def _estimate_plane_method(method, p, p_star, K, previous, normal_prior, refine):

@@ -56,23 +56,34 @@ def monomials(g: np.ndarray) -> np.ndarray:
     return np.array([gu * gu * gv, gu * gv * gv, gu * gu * gw, gv * gv * gw, gu * gw * gw, gv * gw * gw, gu * gv * gw])
 
 
+# Eq. (27), corrected and complete: every relation x_a g_b = x_c g_d between the monomials, as
+# rows of A(x) g = 0. Each row: (x index, g column, +1) and (x index, g column, -1).
+_RELATIONS = [
+    # (a, b, c, d): x_a g_b - x_c g_d = 0        common monomial
+    (0, 1, 1, 0),  # x1 gv = x2 gu                 gu^2 gv^2
+    (0, 2, 2, 1),  # x1 gw = x3 gv                 gu^2 gv gw
+    (0, 2, 6, 0),  # x1 gw = x7 gu
+    (1, 2, 3, 0),  # x2 gw = x4 gu                 gu gv^2 gw
+    (1, 2, 6, 1),  # x2 gw = x7 gv
+    (2, 2, 4, 0),  # x3 gw = x5 gu                 gu^2 gw^2
+    (2, 1, 6, 0),  # x3 gv = x7 gu
+    (3, 2, 5, 1),  # x4 gw = x6 gv                 gv^2 gw^2
+    (3, 0, 6, 1),  # x4 gu = x7 gv
+    (4, 1, 5, 0),  # x5 gv = x6 gu                 gu gv gw^2
+    (4, 1, 6, 2),  # x5 gv = x7 gw
+    (5, 0, 6, 2),  # x6 gu = x7 gw
+]
+_REL = np.array(_RELATIONS)
+_ROWS = np.arange(len(_RELATIONS))
+
+
 def g_from_monomials_matrix(x: np.ndarray) -> np.ndarray:
     """The linear system A(x) g = 0 of eq. (27), corrected: every relation x_a g_b = x_c g_d."""
-    x1, x2, x3, x4, x5, x6, x7 = x
-    return np.array([
-        [-x2, x1, 0.0],   # x1 gv = x2 gu   (gu^2 gv^2)
-        [0.0, -x3, x1],   # x1 gw = x3 gv   (gu^2 gv gw)
-        [-x7, 0.0, x1],   # x1 gw = x7 gu
-        [-x4, 0.0, x2],   # x2 gw = x4 gu   (gu gv^2 gw)
-        [0.0, -x7, x2],   # x2 gw = x7 gv
-        [-x5, 0.0, x3],   # x3 gw = x5 gu   (gu^2 gw^2)
-        [-x7, x3, 0.0],   # x3 gv = x7 gu
-        [0.0, -x6, x4],   # x4 gw = x6 gv   (gv^2 gw^2)
-        [x4, -x7, 0.0],   # x4 gu = x7 gv
-        [-x6, x5, 0.0],   # x5 gv = x6 gu   (gu gv gw^2)
-        [0.0, x5, -x7],   # x5 gv = x7 gw
-        [x6, 0.0, -x7],   # x6 gu = x7 gw
-    ])
+    x = np.asarray(x, dtype=float)
+    A = np.zeros((len(_RELATIONS), 3))
+    A[_ROWS, _REL[:, 1]] = x[_REL[:, 0]]
+    A[_ROWS, _REL[:, 3]] = -x[_REL[:, 2]]
+    return A
 
 
 def g_from_monomials(x: np.ndarray) -> np.ndarray:
