@@ -1,0 +1,136 @@
+"""The cell's wire format: round trips and every malformed case raise MessageError."""
+
+import struct
+
+import numpy as np
+import pytest
+
+from cell import messages as m
+
+pytestmark = pytest.mark.timeout(20)
+
+
+def test_frame_round_trip_mono_and_bgr():
+    img = (np.arange(480 * 640) % 251).astype(np.uint8).reshape(480, 640)
+    msg = m.decode(m.encode_frame(7, 123456789, img, 42, "mono8"))
+    assert msg.header.type is m.MsgType.FRAME and msg.header.seq == 7 and msg.header.stamp_ns == 123456789
+    assert msg.body.frame_id == 42 and msg.body.encoding == "mono8"
+    assert np.array_equal(msg.body.image, img)
+    col = np.random.default_rng(0).integers(0, 255, (10, 12, 3), dtype=np.uint8)
+    back = m.decode(m.encode_frame(1, 2, col, 3, "bgr8")).body
+    assert back.encoding == "bgr8" and np.array_equal(back.image, col)
+
+
+def test_features_round_trip_keeps_nan_rows():
+    p = np.array([[1.5, 2.5], [np.nan, np.nan], [100.0, 200.25]])
+    msg = m.decode(m.encode_features(3, 10, p, frame_seq=9))
+    assert msg.body.frame_seq == 9
+    assert np.array_equal(np.isnan(msg.body.points), np.isnan(p))
+    assert np.allclose(msg.body.points[[0, 2]], p[[0, 2]])
+
+
+def test_twist_arm_laser_health_operator_round_trips():
+    tw = np.array([0.01, -0.02, 0.03, 0.1, -0.2, 0.3])
+    b = m.decode(m.encode_twist(5, 6, tw, m.TwistStatus.STOPPED, 1.25, 4, "only 3 marks seen")).body
+    assert np.allclose(b.twist, tw) and b.status is m.TwistStatus.STOPPED and b.error_norm == 1.25
+    assert b.frame_seq == 4 and b.reason == "only 3 marks seen"
+    T = np.eye(4)
+    T[:3, 3] = [0.4, 0.1, 0.5]
+    a = m.decode(m.encode_arm_state(1, 2, T, np.ones(6), "protective_stop", "pstop")).body
+    assert np.allclose(a.T_base_tcp, T) and a.status == "protective_stop" and a.reason == "pstop"
+    assert m.decode(m.encode_laser_cmd(1, 2, True)).body.on is True
+    ls = m.decode(m.encode_laser_state(1, 2, "gone", "vanished")).body
+    assert ls.status == "gone" and ls.reason == "vanished"
+    h = m.decode(m.encode_health(1, 2, {"node": "x", "arr": np.arange(3)})).body
+    assert h.info == {"node": "x", "arr": [0, 1, 2]}
+    o = m.decode(m.encode_operator(1, 2, m.OperatorCommand.STOP, "operator")).body
+    assert o.command is m.OperatorCommand.STOP and o.reason == "operator"
+
+
+def test_encoder_refuses_non_finite_twist():
+    with pytest.raises(ValueError):
+        m.encode_twist(1, 2, [np.nan, 0, 0, 0, 0, 0])
+
+
+def _valid_messages():
+    return {
+        "frame": m.encode_frame(1, 2, np.zeros((4, 5), np.uint8), 1),
+        "features": m.encode_features(1, 2, np.zeros((3, 2))),
+        "twist": m.encode_twist(1, 2, np.zeros(6)),
+        "arm_state": m.encode_arm_state(1, 2, np.eye(4), np.zeros(6)),
+        "laser_cmd": m.encode_laser_cmd(1, 2, False),
+        "laser_state": m.encode_laser_state(1, 2, "off"),
+        "health": m.encode_health(1, 2, {"node": "n"}),
+        "operator": m.encode_operator(1, 2, m.OperatorCommand.ARM),
+    }
+
+
+@pytest.mark.parametrize("name", list(_valid_messages()))
+def test_every_malformed_case_raises_message_error(name):
+    good = _valid_messages()[name]
+    m.decode(good)
+    bad = [
+        b"",  # empty
+        good[:10],  # shorter than the header
+        b"XX" + good[2:],  # bad magic
+        good[:2] + bytes([99]) + good[3:],  # wrong version
+        good[:3] + bytes([200]) + good[4:],  # unknown type
+        good + b"\x00",  # trailing byte: length mismatch
+        good[:-1] if len(good) > m.HEADER_SIZE else good + b"\x00",  # truncated body
+    ]
+    # a header that claims the truncated length: the body decoder must catch it
+    body = good[m.HEADER_SIZE:]
+    if len(body) > 1:
+        short = body[:1]
+        bad.append(struct.pack("<2sBBIQq", b"SC", 1, good[3], len(short), 1, 2) + short)
+    for data in bad:
+        with pytest.raises(m.MessageError):
+            m.decode(data)
+
+
+def test_bad_field_values_are_refused():
+    def with_body(t, body):
+        return struct.pack("<2sBBIQq", b"SC", 1, int(t), len(body), 1, 2) + body
+
+    cases = [
+        with_body(m.MsgType.FRAME, struct.pack("<HHBxxxQ", 4, 5, 9, 1) + bytes(20)),  # unknown encoding
+        with_body(m.MsgType.FRAME, struct.pack("<HHBxxxQ", 4, 5, 0, 1) + bytes(19)),  # wrong image size
+        with_body(m.MsgType.FRAME, struct.pack("<HHBxxxQ", 0, 5, 0, 1)),  # empty image
+        with_body(m.MsgType.FEATURES, struct.pack("<HBxQ", 3, 0, 1) + bytes(16)),  # wrong count
+        with_body(m.MsgType.FEATURES, struct.pack("<HBxQ", 1, 0, 1) + struct.pack("<2d", np.inf, 0)),
+        with_body(m.MsgType.TWIST, struct.pack("<6dBxxxdQ", np.nan, 0, 0, 0, 0, 0, 0, 0.0, 1)),  # NaN twist
+        with_body(m.MsgType.TWIST, struct.pack("<6dBxxxdQ", np.inf, 0, 0, 0, 0, 0, 0, 0.0, 1)),
+        with_body(m.MsgType.TWIST, struct.pack("<6dBxxxdQ", 0, 0, 0, 0, 0, 0, 9, 0.0, 1)),  # bad status
+        with_body(m.MsgType.TWIST, struct.pack("<6dBxxxdQ", 0, 0, 0, 0, 0, 0, 0, 0.0, 1) + b"\xff\xfe"),
+        with_body(m.MsgType.ARM_STATE, struct.pack("<12d6dB", *([0.0] * 18), 99)),
+        with_body(m.MsgType.ARM_STATE, struct.pack("<12d6dB", np.nan, *([0.0] * 17), 0)),
+        with_body(m.MsgType.LASER_CMD, b"\x02"),
+        with_body(m.MsgType.LASER_CMD, b"\x01\x01"),
+        with_body(m.MsgType.LASER_STATE, b"\x09"),
+        with_body(m.MsgType.HEALTH, b"{not json"),
+        with_body(m.MsgType.HEALTH, b"[1, 2]"),
+        with_body(m.MsgType.HEALTH, b"\xff"),
+        with_body(m.MsgType.OPERATOR, b"\x07"),
+        with_body(m.MsgType.OPERATOR, b""),
+    ]
+    for data in cases:
+        with pytest.raises(m.MessageError):
+            m.decode(data)
+
+
+def test_expect_type():
+    with pytest.raises(m.MessageError, match="expected a TWIST"):
+        m.decode(m.encode_laser_cmd(1, 2, True), expect=m.MsgType.TWIST)
+
+
+def test_random_garbage_never_raises_anything_else():
+    rng = np.random.default_rng(3)
+    goods = list(_valid_messages().values())
+    for _ in range(2000):
+        g = bytearray(goods[rng.integers(len(goods))])
+        for _ in range(rng.integers(1, 4)):
+            g[rng.integers(len(g))] = rng.integers(256)
+        try:
+            m.decode(bytes(g))
+        except m.MessageError:
+            pass
