@@ -1,0 +1,111 @@
+"""tracking.lines (moving edges on the trihedron) and tracking.laser_spot against the renderer's
+ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim.scenario import build_world
+from servo.geometry import invert_T, rotation_from_thetau, thetau_from_rotation
+from tracking.laser_spot import EpipolarLine, LaserSpotDetector
+from tracking.lines import TrihedronTracker
+
+
+def _interp(T0, T1, s):
+    D = invert_T(T0) @ T1
+    T = np.eye(4)
+    T[:3, :3] = rotation_from_thetau(s * thetau_from_rotation(D[:3, :3]))
+    T[:3, 3] = s * D[:3, 3]
+    return T0 @ T
+
+
+def _segments(world):
+    gt = world.truth()
+    ends = np.array([world.camera.project((p + ln.length * d)[None])[0]
+                     for ln, p, d in zip(world.scene.lines, gt.lines.points_cam, gt.lines.directions_cam)])
+    return gt, ends
+
+
+def _line_error_px(line, gt_line, J, E):
+    """Max distance of the true segment's end points to the fitted line (px)."""
+    return max(abs(line[:2] @ J + line[2]), abs(line[:2] @ E + line[2]))
+
+
+@pytest.mark.parametrize("name,frames,tol", [("lines_laser_generic", 60, 0.15), ("lines_complex_motion", 60, 0.5),
+                                              ("trihedron_textured_noisy", 40, 0.3)])
+def test_tracker_follows_the_edges_from_goal_to_start(name, frames, tol):
+    world = build_world(name)
+    T_start = world.T_base_camera
+    world.set_camera_pose(world.T_base_goal)
+    gt, ends = _segments(world)
+    rng = np.random.default_rng(0)
+    tr = TrihedronTracker()
+    st = tr.initialise(world.render().image, gt.junction_px + rng.normal(0, 2, 2), ends + rng.normal(0, 3, (3, 2)))
+    assert st.ok, st.reason
+    worst_j = worst_l = 0.0
+    for k in range(1, frames + 1):
+        world.set_camera_pose(_interp(world.T_base_goal, T_start, k / frames))
+        st = tr.update(world.render().image)
+        assert st.ok, (k, st.reason)
+        gt, ends = _segments(world)
+        worst_j = max(worst_j, float(np.linalg.norm(st.junction - gt.junction_px)))
+        for i in range(3):  # each tracked line is the right edge (no swap) and on it
+            worst_l = max(worst_l, _line_error_px(st.lines[i], gt.lines.lines_px[i], gt.junction_px, ends[i]))
+    assert worst_j < 2 * tol and worst_l < 2 * tol + 0.5, (worst_j, worst_l)
+    assert np.linalg.norm(st.junction - gt.junction_px) < tol
+
+
+def test_tracker_reports_a_lost_edge_instead_of_guessing():
+    world = build_world("lines_laser_generic")
+    world.set_camera_pose(world.T_base_goal)
+    gt, ends = _segments(world)
+    tr = TrihedronTracker()
+    img = world.render().image
+    assert tr.initialise(img, gt.junction_px, ends).ok
+    blank = np.full_like(img, 20)
+    st = tr.update(blank)
+    assert not st.ok and "edge" in st.reason and np.all(np.isnan(st.lines))
+    st = tr.update(img)  # the last good state was kept: tracking resumes
+    assert st.ok
+
+
+def test_laser_spot_on_the_epipolar_line_and_absent_spot():
+    world = build_world("lines_laser_generic")
+    T_start = world.T_base_camera
+    gt = world.truth()
+    epi = EpipolarLine(gt.laser.epipolar_line)
+    det = LaserSpotDetector(epi, (640, 480))
+    for k in (0, 40, 80, 120):
+        world.set_camera_pose(_interp(world.T_base_goal, T_start, k / 120))
+        gt = world.truth()
+        r = det.detect(world.render().image)
+        assert gt.laser.visible and r.found and r.confidence > 0.9
+        assert np.linalg.norm(r.pixel - gt.laser.pixel) < 0.6
+        assert abs(r.s - epi.s_of(gt.laser.pixel)) < 0.6
+    world.set_camera_pose(world.T_base_goal)
+    r = det.detect(world.render().image)
+    assert abs(r.s - epi.s_of(world.truth().laser.pixel)) < 0.1  # at the goal: the reference s*
+    world.laser.off()
+    r = det.detect(world.render().image)
+    assert not r.found and r.s is None and r.pixel is None and "no spot" in r.reason
+
+
+def test_spot_off_the_band_is_not_taken():
+    world = build_world("lines_laser_generic")
+    world.set_camera_pose(world.T_base_goal)
+    gt = world.truth()
+    l = gt.laser.epipolar_line.copy()
+    l[2] -= 15.0  # a line 15 px away from the real one
+    det = LaserSpotDetector(EpipolarLine(l), (640, 480))
+    r = det.detect(world.render().image)
+    assert not r.found
+
+
+def test_textured_noisy_laser_off_reports_absent():
+    world = build_world("trihedron_textured_noisy")
+    det = LaserSpotDetector(EpipolarLine(world.truth().laser.epipolar_line), (640, 480))
+    assert det.detect(world.render().image).found
+    world.laser.off()
+    for _ in range(3):
+        assert not det.detect(world.render().image).found

@@ -1,0 +1,127 @@
+"""Laser spot detection constrained to the calibrated laser epipolar line (seed 002, section 4.2).
+
+The spot of a laser rigidly fixed to the camera always lies on one image line (the image of the
+beam). The detector looks only in a narrow band around it: the band is resampled into a straight
+strip (cv2.remap), a morphological top-hat removes the shading of the faces (steps between faces
+are wider than the structuring element), and the strongest residual peak within ``band_px`` of the
+line is the spot. Its sub-pixel position is the weighted centroid of the top-hat response; its
+position along the line is the signed coordinate ``s`` (pixels) from a fixed origin (the foot of
+the perpendicular from the principal point), along a fixed direction. The confidence is the peak
+height over the expected spot contrast, clipped to [0, 1]. No peak over the threshold: ``found``
+False and a reason (never a guess).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+class EpipolarLine:
+    """The laser's image line (a, b, c) (pixels) with a fixed origin and direction for s."""
+
+    def __init__(self, line_px, origin_hint=(320.0, 240.0)) -> None:
+        l = np.asarray(line_px, float).reshape(3)
+        n = float(np.hypot(l[0], l[1]))
+        if not np.isfinite(n) or n == 0.0:
+            raise ValueError(f"EpipolarLine: not a line {line_px}")
+        self.line = l / n
+        a, b, c = self.line
+        d = np.array([-b, a])
+        if d[1] < 0 or (d[1] == 0 and d[0] < 0):  # fixed orientation: downwards in the image
+            d = -d
+        self.direction = d
+        self.normal = np.array([a, b])
+        q = np.asarray(origin_hint, float)
+        self.origin = q - (self.normal @ q + c) * self.normal
+
+    def s_of(self, p) -> float:
+        return float((np.asarray(p, float) - self.origin) @ self.direction)
+
+    def point(self, s: float) -> np.ndarray:
+        return self.origin + s * self.direction
+
+    def distance(self, p) -> float:
+        return float(np.asarray(p, float) @ self.normal + self.line[2])
+
+
+@dataclass(frozen=True)
+class SpotParams:
+    band_px: float = 4.0  # the spot must be within this distance of the line
+    context_px: int = 8  # extra strip width around the band for the top-hat
+    tophat_px: int = 11  # structuring element (> spot diameter, < face widths)
+    min_peak: float = 35.0  # grey levels above the local background (texture + noise reach ~25)
+    expected_peak: float = 50.0  # for the confidence
+    blur_sigma: float = 0.7
+
+
+@dataclass
+class SpotResult:
+    found: bool
+    pixel: np.ndarray | None
+    s: float | None
+    confidence: float
+    peak: float
+    reason: str = ""
+
+
+class LaserSpotDetector:
+    def __init__(self, epipolar: EpipolarLine, image_size: tuple[int, int], params: SpotParams | None = None) -> None:
+        self.epi = epipolar
+        self.p = params or SpotParams()
+        w, h = image_size
+        # the part of the line inside the image: s range
+        ss = []
+        a, b, c = self.epi.line
+        for x in (0.0, w - 1.0):
+            if abs(b) > 1e-12:
+                y = -(a * x + c) / b
+                if 0 <= y <= h - 1:
+                    ss.append(self.epi.s_of([x, y]))
+        for y in (0.0, h - 1.0):
+            if abs(a) > 1e-12:
+                x = -(b * y + c) / a
+                if 0 <= x <= w - 1:
+                    ss.append(self.epi.s_of([x, y]))
+        if len(ss) < 2:
+            raise ValueError("LaserSpotDetector: the epipolar line does not cross the image")
+        self.s_min, self.s_max = min(ss), max(ss)
+        half = int(np.ceil(self.p.band_px)) + self.p.context_px
+        self.offsets = np.arange(-half, half + 1, dtype=np.float32)
+        self.s_samples = np.arange(self.s_min, self.s_max, 1.0, dtype=np.float32)
+        P = (self.epi.origin[None, None, :] + self.s_samples[None, :, None] * self.epi.direction[None, None, :]
+             + self.offsets[:, None, None] * self.epi.normal[None, None, :])
+        self.map_x = P[..., 0].astype(np.float32)
+        self.map_y = P[..., 1].astype(np.float32)
+        self.kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (self.p.tophat_px, self.p.tophat_px))
+
+    def detect(self, image: np.ndarray) -> SpotResult:
+        g = image
+        if g.ndim == 3:
+            g = g[..., 2]  # red channel (bgr8): the spot is red
+        g = g.astype(np.float32)
+        if self.p.blur_sigma > 0:
+            g = cv2.GaussianBlur(g, (0, 0), self.p.blur_sigma)
+        strip = cv2.remap(g, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        top = cv2.morphologyEx(strip, cv2.MORPH_TOPHAT, self.kernel)
+        band = np.abs(self.offsets) <= self.p.band_px
+        tb = np.where(band[:, None], top, 0.0)
+        i, j = np.unravel_index(int(np.argmax(tb)), tb.shape)
+        peak = float(tb[i, j])
+        if peak < self.p.min_peak:
+            return SpotResult(False, None, None, 0.0, peak,
+                              f"no spot in the band (peak {peak:.1f} < {self.p.min_peak:.0f} grey levels)")
+        r = 4
+        i0, i1 = max(0, i - r), min(top.shape[0], i + r + 1)
+        j0, j1 = max(0, j - r), min(top.shape[1], j + r + 1)
+        win = top[i0:i1, j0:j1]
+        wgt = np.clip(win - 0.3 * peak, 0, None)
+        if wgt.sum() <= 0:
+            return SpotResult(False, None, None, 0.0, peak, "degenerate spot window")
+        oi = float((wgt.sum(1) * self.offsets[i0:i1]).sum() / wgt.sum())
+        sj = float((wgt.sum(0) * self.s_samples[j0:j1]).sum() / wgt.sum())
+        px = self.epi.origin + sj * self.epi.direction + oi * self.epi.normal
+        conf = float(np.clip(peak / self.p.expected_peak, 0.0, 1.0))
+        return SpotResult(True, px, self.epi.s_of(px), conf, peak)

@@ -1,0 +1,269 @@
+"""Moving-edges tracking of the three edges of an orthogonal trihedron (seed 002, section 4.3), and
+their junction.
+
+Each edge is a segment from the junction J to its far end E_i (pixels). Every frame, for each edge:
+
+1. prediction: J and E_i extrapolated at constant velocity from the last two frames;
+2. moving edges (as ViSP's vpMeLine): sample points along the predicted segment (away from the
+   junction, where the three edges meet), search along the segment's normal within +-``search_px``
+   for the strongest intensity step **of the taught polarity and strength** (signed gradient along
+   the normal: each edge of the trihedron separates two faces of different shades, so each has its
+   own signed contrast), sub-pixel by a parabola through the peak;
+3. samples whose search window would reach the predicted line of another edge (two edges coming
+   close: the paper's complex motion) are skipped, so one edge's points never feed another's fit;
+4. robust fit: total least squares with Tukey weights (IRLS), then the far end re-estimated by
+   probing the step response along the line beyond and before the old end.
+
+The junction is the least-squares common point of the three fitted lines. An edge with too few
+inliers is reported lost (``TrihedronTrack.ok`` False, a reason): never a guessed line.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from servo.trihedron import junction_from_lines
+
+
+@dataclass(frozen=True)
+class EdgeTrackerParams:
+    search_px: float = 8.0  # half-range of the normal search
+    step_px: float = 0.5
+    samples: int = 40  # sample points per edge
+    skip_junction_px: float = 12.0  # no samples closer than this to the junction
+    end_margin: float = 0.06  # fraction of the length kept clear at the far end
+    min_response_ratio: float = 0.4  # a peak must reach this fraction of the taught step (same sign)
+    min_inliers: int = 8
+    min_inlier_fraction: float = 0.35
+    tukey_c_px: float = 1.5
+    blur_sigma: float = 0.8
+    max_end_step_px: float = 4.0  # the far end moves at most this much beyond its prediction per frame
+
+
+@dataclass
+class TrihedronTrack:
+    ok: bool
+    reason: str
+    lines: np.ndarray  # (3, 3) (a, b, c), a^2 + b^2 = 1, normal oriented: +90 deg from J -> E_i
+    junction: np.ndarray  # (2,)
+    ends: np.ndarray  # (3, 2) far ends (a pixel on each visible half)
+    inliers: np.ndarray  # (3,) inlier counts
+    points: list = field(default_factory=list, repr=False)  # per edge: (m, 2) inlier edge points
+
+
+def _gradients(image: np.ndarray, blur: float) -> tuple[np.ndarray, np.ndarray]:
+    g = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    g = g.astype(np.float32)
+    if blur > 0:
+        g = cv2.GaussianBlur(g, (0, 0), blur)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    return gx, gy
+
+
+def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    h, w = img.shape
+    x = np.clip(x, 0, w - 1.001)
+    y = np.clip(y, 0, h - 1.001)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = x - x0, y - y0
+    return ((1 - fx) * (1 - fy) * img[y0, x0] + fx * (1 - fy) * img[y0, x0 + 1]
+            + (1 - fx) * fy * img[y0 + 1, x0] + fx * fy * img[y0 + 1, x0 + 1])
+
+
+def _line_through(J: np.ndarray, E: np.ndarray) -> np.ndarray:
+    d = (E - J) / np.linalg.norm(E - J)
+    n = np.array([-d[1], d[0]])
+    return np.array([n[0], n[1], -n @ J])
+
+
+def _fit_line(P: np.ndarray, c: float, n_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tukey-weighted total least squares line through points P; normal oriented like n_ref."""
+    w = np.ones(len(P))
+    line = None
+    for _ in range(4):
+        m = (w[:, None] * P).sum(0) / w.sum()
+        Q = P - m
+        C = (w[:, None] * Q).T @ Q
+        evals, evecs = np.linalg.eigh(C)
+        n = evecs[:, 0]
+        if n @ n_ref < 0:
+            n = -n
+        line = np.array([n[0], n[1], -n @ m])
+        r = P @ n + line[2]
+        w = np.where(np.abs(r) < c, (1 - (r / c) ** 2) ** 2, 0.0)
+        if w.sum() < 3:
+            break
+    r = P @ line[:2] + line[2]
+    return line, np.abs(r) < c
+
+
+class TrihedronTracker:
+    """Tracks the three edges from an initial rough junction and far ends (e.g. the operator's
+    clicks at teach time, or a detector), refined on the first image by :meth:`initialise`."""
+
+    def __init__(self, params: EdgeTrackerParams | None = None) -> None:
+        self.p = params or EdgeTrackerParams()
+        self.J = self.E = None
+        self._prev_J = self._prev_E = None
+        self.contrast = None  # (3,) taught signed step (grey levels / px) along each edge's normal
+        self.last: TrihedronTrack | None = None
+
+    # --- one edge ------------------------------------------------------------------------------
+
+    def _measure(self, gx, gy, J, E, i, search, others):
+        p = self.p
+        L = np.linalg.norm(E - J)
+        if L < 3 * p.skip_junction_px:
+            return np.zeros((0, 2)), np.zeros(0)
+        d = (E - J) / L
+        n = np.array([-d[1], d[0]])
+        t = np.linspace(p.skip_junction_px / L, 1.0 - p.end_margin, p.samples)
+        S = J[None] + t[:, None] * L * d[None]  # (m, 2)
+        # skip samples whose search window reaches another edge's predicted line
+        keep = np.ones(len(S), bool)
+        for (Jo, Eo) in others:  # distance to the other edge's segment (not its infinite line)
+            do = Eo - Jo
+            to = np.clip(((S - Jo) @ do) / max(do @ do, 1e-12), 0.0, 1.0)
+            dist = np.linalg.norm(S - (Jo[None] + to[:, None] * do[None]), axis=1)
+            keep &= dist > search + 2.0
+        S = S[keep]
+        if len(S) == 0:
+            return np.zeros((0, 2)), np.zeros(0)
+        k = np.arange(-search, search + 1e-9, p.step_px)
+        X = S[:, None, 0] + k[None, :] * n[0]
+        Y = S[:, None, 1] + k[None, :] * n[1]
+        h, w = gx.shape
+        inside = (X >= 1) & (X <= w - 2) & (Y >= 1) & (Y <= h - 2)
+        g = _bilinear(gx, X.ravel(), Y.ravel()).reshape(X.shape) * n[0] + \
+            _bilinear(gy, X.ravel(), Y.ravel()).reshape(X.shape) * n[1]
+        sign = 1.0 if self.contrast is None else np.sign(self.contrast[i])
+        g = np.where(inside, g * sign, -np.inf)
+        thr = 5.0 if self.contrast is None else p.min_response_ratio * abs(self.contrast[i])
+        if self.contrast is None:  # initialisation: the strongest step
+            j = np.argmax(g, axis=1)
+        else:  # the local maximum of the taught polarity nearest to the prediction (another step
+            # of the same sign nearby, e.g. a silhouette converging on the edge, is not taken)
+            locmax = np.zeros_like(g, dtype=bool)
+            locmax[:, 1:-1] = (g[:, 1:-1] > g[:, :-2]) & (g[:, 1:-1] >= g[:, 2:]) & (g[:, 1:-1] > thr)
+            cost = np.where(locmax, np.abs(k)[None, :], np.inf)
+            j = np.argmin(cost, axis=1)
+        peak = g[np.arange(len(S)), j]
+        ok = (peak > thr) & (j > 0) & (j < len(k) - 1)
+        jj = np.clip(j, 1, len(k) - 2)
+        gm, g0, gp = g[np.arange(len(S)), jj - 1], peak, g[np.arange(len(S)), jj + 1]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            den = gm - 2 * g0 + gp
+            off = np.where(np.isfinite(den) & (den < 0), 0.5 * (gm - gp) / den, 0.0)
+        off = np.clip(np.nan_to_num(off), -0.5, 0.5)
+        pos = k[jj] + off * p.step_px
+        P = S + pos[:, None] * n[None]
+        return P[ok], peak[ok] * sign
+
+    def _update_end(self, gx, gy, line, J, E, i):
+        """Far end: the last point along the line (from 0.5 to 1.3 of the old length) where the
+        step of the taught sign is still present."""
+        d = (E - J) / np.linalg.norm(E - J)
+        L = np.linalg.norm(E - J)
+        n = line[:2]
+        t = np.linspace(0.5 * L, 1.3 * L, 60)
+        S = J[None] + t[:, None] * d[None]
+        h, w = gx.shape
+        inside = (S[:, 0] >= 1) & (S[:, 0] <= w - 2) & (S[:, 1] >= 1) & (S[:, 1] <= h - 2)
+        best = np.zeros(len(S))
+        for off in (-1.0, -0.5, 0.0, 0.5, 1.0):
+            Q = S + off * n[None]
+            g = _bilinear(gx, Q[:, 0], Q[:, 1]) * n[0] + _bilinear(gy, Q[:, 0], Q[:, 1]) * n[1]
+            best = np.maximum(best, g * np.sign(self.contrast[i]))
+        good = inside & (best > 0.5 * abs(self.contrast[i]))
+        if not good.any():
+            return E
+        # the end is the last good sample of the first run of good samples
+        idx = np.flatnonzero(good)
+        runs = np.split(idx, np.flatnonzero(np.diff(idx) > 6) + 1)  # tolerate short dips
+        L_new = float(t[runs[0][-1]])
+        L_new = float(np.clip(L_new, L - self.p.max_end_step_px, L + self.p.max_end_step_px))
+        return J + L_new * d
+
+    # --- public ---------------------------------------------------------------------------------
+
+    def initialise(self, image: np.ndarray, junction_px, ends_px, iterations: int = 4) -> TrihedronTrack:
+        self.J = np.asarray(junction_px, float).reshape(2).copy()
+        self.E = np.asarray(ends_px, float).reshape(3, 2).copy()
+        self.contrast = None
+        gx, gy = _gradients(image, self.p.blur_sigma)
+        # polarity and strength of each edge: median of the strongest |step| along the normal
+        for it in range(iterations):
+            tr = self._track(gx, gy, search=max(self.p.search_px, 15.0) if it == 0 else self.p.search_px,
+                             learn=True)
+            if not tr.ok:
+                return tr
+        self._prev_J, self._prev_E = self.J.copy(), self.E.copy()
+        return tr
+
+    def _track(self, gx, gy, search, learn=False) -> TrihedronTrack:
+        p = self.p
+        lines = np.zeros((3, 3))
+        inl = np.zeros(3, int)
+        pts = []
+        contrast = np.zeros(3)
+        for i in range(3):
+            others = [(self.J, self.E[j]) for j in range(3) if j != i]
+            if learn and self.contrast is None:
+                # unknown polarity: search both signs, keep the stronger
+                self.contrast = np.ones(3)
+                P1, r1 = self._measure(gx, gy, self.J, self.E[i], i, search, others)
+                self.contrast[i] = -1.0
+                P2, r2 = self._measure(gx, gy, self.J, self.E[i], i, search, others)
+                self.contrast = None
+                P, r = (P1, r1) if np.sum(np.abs(r1)) >= np.sum(np.abs(r2)) else (P2, r2)
+            else:
+                P, r = self._measure(gx, gy, self.J, self.E[i], i, search, others)
+            need = max(p.min_inliers, int(p.min_inlier_fraction * p.samples * 0.5))
+            if len(P) < need:
+                return self._lost(f"edge {i}: {len(P)} edge points (need {need})")
+            n_ref = _line_through(self.J, self.E[i])[:2]
+            line, inlier = _fit_line(P, p.tukey_c_px, n_ref)
+            if inlier.sum() < need:
+                return self._lost(f"edge {i}: {int(inlier.sum())} inliers (need {need})")
+            lines[i], inl[i] = line, int(inlier.sum())
+            pts.append(P[inlier])
+            contrast[i] = float(np.median(r[inlier]))
+        J = junction_from_lines(lines)
+        if J is None or not np.all(np.isfinite(J)):
+            return self._lost("the three lines have no common point")
+        if learn:
+            self.contrast = contrast
+        E = np.zeros((3, 2))
+        for i in range(3):
+            # project the old far end on the new line, then re-estimate it along the line
+            Ei = self.E[i] - (lines[i][:2] @ self.E[i] + lines[i][2]) * lines[i][:2]
+            E[i] = self._update_end(gx, gy, lines[i], J, Ei, i) if self.contrast is not None else Ei
+            if np.linalg.norm(E[i] - J) < 3 * p.skip_junction_px:
+                return self._lost(f"edge {i}: segment shorter than {3 * p.skip_junction_px:.0f} px")
+        self.J, self.E = J, E
+        self.last = TrihedronTrack(True, "", lines, J.copy(), E.copy(), inl, pts)
+        return self.last
+
+    def _lost(self, reason: str) -> TrihedronTrack:
+        self.last = TrihedronTrack(False, reason, np.full((3, 3), np.nan), np.full(2, np.nan),
+                                   np.full((3, 2), np.nan), np.zeros(3, int))
+        return self.last
+
+    def update(self, image: np.ndarray) -> TrihedronTrack:
+        if self.J is None or self.contrast is None:
+            raise RuntimeError("TrihedronTracker.update: call initialise first")
+        J0, E0 = self.J.copy(), self.E.copy()
+        if self._prev_J is not None:  # constant-velocity prediction
+            self.J = 2 * J0 - self._prev_J
+            self.E = 2 * E0 - self._prev_E
+        gx, gy = _gradients(image, self.p.blur_sigma)
+        tr = self._track(gx, gy, self.p.search_px)
+        if tr.ok:
+            self._prev_J, self._prev_E = J0, E0
+        else:
+            self.J, self.E = J0, E0  # keep the last good state (the caller stops the arm)
+        return tr
