@@ -5,6 +5,14 @@
     [camera]          kind = "usb" | "oak", source = "/dev/video0", width, height, fps, intrinsics = "cam.yaml"
     [laser]           port = "/dev/ttyUSB0", baudrate = 115200
 
+Optional sections read by ``servocell run`` (cell/runtime.py, docs/runtime.md):
+
+    [zenoh]           mode = "peer", host = "127.0.0.1", base_port = 17447, connect / listen, shared_memory
+    [task]            kind = "points", desired = "taught.json" (real cell), teach_frames, move_away_frames
+    [servo]           z_star, gain, max_linear_speed, max_angular_speed, method, refine, converged_px, ...
+    [runtime]         arm_rate_hz, max_feature_age_s, max_data_age_s, camera_rate_hz, processes, ...
+    [sim]             scenario, emulated arm (the UR controller emulator) and laser (pty firmware)
+
 Every section is optional except [cell]; unknown keys are errors (a typo must not be silently
 ignored next to a robot). Errors name the file, the key and the problem.
 """
@@ -74,11 +82,64 @@ class LaserSection(_Strict):
     timeout_s: float = Field(default=0.2, gt=0)
 
 
+class ZenohSection(_Strict):
+    mode: Literal["peer", "client"] = "peer"
+    host: str = "127.0.0.1"  # loopback mesh: node i listens on tcp/<host>:<base_port + i>
+    base_port: int = Field(default=17447, gt=0, lt=65000)
+    connect: list[str] = []  # explicit endpoints (e.g. a router's); replaces the loopback mesh
+    listen: list[str] = []
+    shared_memory: bool = True
+
+
+class TaskSection(_Strict):
+    kind: Literal["points", "lines"] = "points"
+    desired: str | None = None  # taught marks (JSON list of [x, y] px); the sim teaches at the goal
+    teach_frames: int = Field(default=30, ge=1)
+    move_away_frames: int = Field(default=120, ge=1)
+
+
+class ServoSection(_Strict):
+    z_star: float = Field(default=0.5, gt=0)
+    gain: tuple[float, float, float] = (0.8, 0.8, 1.0)  # adaptive gain: at zero, at infinity, slope
+    max_linear_speed: float = Field(default=0.1, gt=0, le=1.0)
+    max_angular_speed: float = Field(default=0.5, gt=0, le=3.2)
+    method: Literal["hl", "vp", "el"] = "hl"
+    refine: bool = True
+    converged_px: float = Field(default=0.5, gt=0)
+    converged_frames: int = Field(default=20, ge=1)
+    intrinsics: str | None = None  # K_hat file (real cell); the sim uses the scenario's, coarsened
+    focal_error_pct: float = 20.0  # sim: K_hat focal = (1 + pct/100) x true, principal point at the centre
+
+
+class RuntimeSection(_Strict):
+    processes: bool = True  # every node in a spawned process (False: threads of one process)
+    camera_rate_hz: float | None = Field(default=None, gt=0, le=240)
+    arm_rate_hz: float = Field(default=125.0, gt=0, le=500)
+    max_feature_age_s: float = Field(default=0.05, gt=0, le=1.0)  # servo core: older -> zero twist
+    max_data_age_s: float = Field(default=0.06, gt=0, le=1.0)  # arm node: twist data older -> stop
+    twist_timeout_s: float = Field(default=0.05, gt=0, le=1.0)  # arm node: no twist for this long -> stop
+    duration_s: float | None = Field(default=None, gt=0)
+    exit_on_convergence: bool = True
+
+
+class SimSection(_Strict):
+    scenario: str = "pure_rotation"
+    seed: int | None = None
+    emulate_arm: bool = True  # the UR controller emulator, driven through the real ur-rtde driver
+    emulate_laser: bool = True  # the laser firmware emulator on a pty
+    controller_version: str = "5.11.1"
+
+
 class CellConfig(_Strict):
     cell: CellSection
     arm: ArmSection | None = None
     camera: CameraSection | None = None
     laser: LaserSection | None = None
+    zenoh: ZenohSection | None = None
+    task: TaskSection | None = None
+    servo: ServoSection | None = None
+    runtime: RuntimeSection | None = None
+    sim: SimSection | None = None
     source: str = "<dict>"
 
     def resolve(self, path: str | None) -> str | None:

@@ -1,0 +1,174 @@
+"""Zenoh plumbing for the cell: session configuration, key expressions, QoS, liveliness.
+
+- Sessions are peers on explicit endpoints (``tcp/127.0.0.1:PORT`` by default), multicast and
+  gossip scouting off: every node listens on its own endpoint and connects to the others' (a full
+  mesh, explicit). A cell over several hosts uses ``mode = "client"`` and a router
+  (``deploy/zenoh-router.json5``) instead.
+- Key expressions (the cell's public interface) under ``servocell/<cell>/`` (:class:`Keys`).
+- Frames: congestion control DROP, priority DATA, express: a late frame is dropped, never queued,
+  and subscribers keep only the newest (:class:`Latest`). Payloads above 3 kB travel through Zenoh's
+  shared memory between processes of one host (on by default in Zenoh 1.x; ``shared_memory``).
+- Commands (twists, operator, laser): reliable, congestion control BLOCK, priority REAL_TIME
+  (operator) / INTERACTIVE_HIGH (twists, laser), express.
+- Liveliness tokens ``servocell/<cell>/alive/<node>``: every node declares one; the others see a
+  DELETE when its session goes away (crash, kill, close).
+- Always close sessions (:func:`open_session` is a context manager): a session left open with a
+  callback subscriber keeps the interpreter from exiting.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import threading
+from dataclasses import dataclass, field
+
+import zenoh
+
+
+@dataclass
+class BusConfig:
+    """Where the cell's Zenoh sessions listen and connect.
+
+    mode: "peer" (default) or "client". listen / connect: endpoints. For a cell of spawned nodes on
+    one host, :meth:`for_node` gives node i the endpoint ``base_port + i`` and connects it to all
+    others. shared_memory: Zenoh's SHM transport (same-host peers)."""
+
+    cell: str = "sim"
+    mode: str = "peer"
+    host: str = "127.0.0.1"
+    base_port: int = 17447
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    shared_memory: bool = True
+    extra: dict = field(default_factory=dict)  # raw Zenoh config keys (dotted path -> JSON value)
+
+    def endpoint(self, slot: int) -> str:
+        return f"tcp/{self.host}:{self.base_port + slot}"
+
+    def for_node(self, slot: int, n_slots: int) -> "BusConfig":
+        """Node ``slot`` of a one-host mesh of ``n_slots`` sessions."""
+        if self.mode != "peer" or self.listen or self.connect:
+            return self  # explicit endpoints (e.g. a router): every node uses them as given
+        return BusConfig(self.cell, self.mode, self.host, self.base_port, [self.endpoint(slot)],
+                         [self.endpoint(j) for j in range(n_slots) if j != slot], self.shared_memory, dict(self.extra))
+
+    def zenoh_config(self) -> zenoh.Config:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(self.mode))
+        if self.mode != "client":
+            conf.insert_json5("listen/endpoints", json.dumps(self.listen))
+        conf.insert_json5("connect/endpoints", json.dumps(self.connect))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        conf.insert_json5("transport/shared_memory/enabled", "true" if self.shared_memory else "false")
+        for k, v in self.extra.items():
+            conf.insert_json5(k.replace(".", "/"), json.dumps(v))
+        return conf
+
+
+class Keys:
+    """Key expressions of one cell (``servocell/<cell>/...``)."""
+
+    def __init__(self, cell: str, prefix: str = "servocell") -> None:
+        self.root = f"{prefix}/{cell}"
+
+    def frame(self, camera: str) -> str:
+        return f"{self.root}/camera/{camera}/frame"
+
+    def features(self, camera: str) -> str:
+        return f"{self.root}/camera/{camera}/features"
+
+    @property
+    def arm_cmd(self) -> str:
+        return f"{self.root}/arm/cmd"
+
+    @property
+    def arm_state(self) -> str:
+        return f"{self.root}/arm/state"
+
+    @property
+    def laser_cmd(self) -> str:
+        return f"{self.root}/laser/cmd"
+
+    @property
+    def laser_state(self) -> str:
+        return f"{self.root}/laser/state"
+
+    @property
+    def operator(self) -> str:
+        return f"{self.root}/operator"
+
+    def health(self, node: str = "*") -> str:
+        return f"{self.root}/health/{node}"
+
+    def alive(self, node: str = "*") -> str:
+        return f"{self.root}/alive/{node}"
+
+    def all(self) -> str:
+        return f"{self.root}/**"
+
+
+# --- QoS --------------------------------------------------------------------------------------
+
+
+def frame_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Newest-wins: DROP under congestion (never queue a stale frame), express."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                     priority=zenoh.Priority.DATA, express=True)
+
+
+def data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Features, states, health: small, newest matters, DROP, data-high priority."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                     priority=zenoh.Priority.DATA_HIGH, express=True)
+
+
+def command_publisher(session: zenoh.Session, key: str, realtime: bool = False) -> zenoh.Publisher:
+    """Commands: reliable, BLOCK under congestion, high priority (REAL_TIME for the operator)."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                     priority=zenoh.Priority.REAL_TIME if realtime else zenoh.Priority.INTERACTIVE_HIGH,
+                                     express=True, reliability=zenoh.Reliability.RELIABLE)
+
+
+class Latest:
+    """Newest-wins slot for a callback subscriber: the callback stores the payload bytes and wakes
+    the waiting loop; older unread payloads are overwritten (counted in ``overwritten``)."""
+
+    def __init__(self) -> None:
+        self._cv = threading.Condition()
+        self._data: bytes | None = None
+        self._recv_ns = 0
+        self.received = 0
+        self.overwritten = 0
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        import time
+
+        data = sample.payload.to_bytes()
+        with self._cv:
+            if self._data is not None:
+                self.overwritten += 1
+            self._data, self._recv_ns = data, time.monotonic_ns()
+            self.received += 1
+            self._cv.notify_all()
+
+    def take(self, timeout_s: float | None = None) -> tuple[bytes, int] | None:
+        """(payload, arrival monotonic ns) of the newest unread sample, waiting up to timeout_s."""
+        with self._cv:
+            if self._data is None and timeout_s:
+                self._cv.wait(timeout_s)
+            d, t = self._data, self._recv_ns
+            self._data = None
+            return None if d is None else (d, t)
+
+
+@contextlib.contextmanager
+def open_session(cfg: BusConfig):
+    """A Zenoh session that is always closed."""
+    s = zenoh.open(cfg.zenoh_config())
+    try:
+        yield s
+    finally:
+        with contextlib.suppress(Exception):
+            s.close()

@@ -1,0 +1,835 @@
+"""The cell's nodes: camera, tracker, servo core, arm, laser, over Zenoh (cell/bus.py, cell/messages.py).
+
+Each node is built from a picklable spec ``{"kind": ..., **params}`` by :func:`build_node` and run
+by :func:`run_node` until a stop event is set, either in a process of its own (started with the
+``spawn`` method: :func:`node_main`) or in a thread of the caller's process (tests). Every node:
+
+- declares a liveliness token ``.../alive/<node>`` and publishes ``.../health/<node>`` (JSON, 5 Hz):
+  state, reason, counters (received, malformed, published), loop figures (rate, period jitter,
+  deadline misses) and node-specific fields;
+- drops, counts and logs a malformed or wrong-version message; it never crashes on one.
+
+Safety (the arm node is the last line of defence, whatever the servo core does):
+
+- servo core: runs once per features message, and at least every ``period`` s; a features message
+  older than ``max_feature_age_s`` (capture time to now), no features for that long, an operator
+  state other than running, or a law that stops -> a zero twist with the reason;
+- arm node: its own fixed-rate loop (``rate_hz``, 125 by default) streams the newest twist to the
+  Arm; it stops the arm (``Arm.stop()``, once per episode) when the twist is older than
+  ``max_data_age_s`` measured from the *camera capture* the twist was computed from, or arrived
+  more than ``twist_timeout_s`` ago, or the cell is not running; STOP from the operator stops the arm
+  at once from the subscriber callback and latches: only a later ARM re-arms (stop always wins).
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import json
+import logging
+import socket
+import threading
+import time
+
+import numpy as np
+
+from cell import messages as msg
+from cell.bus import BusConfig, Keys, Latest, command_publisher, data_publisher, frame_publisher, open_session
+
+log = logging.getLogger("servocell.nodes")
+
+HEALTH_PERIOD_S = 0.2
+
+
+# --- loop figures ------------------------------------------------------------------------------
+
+
+class LoopStats:
+    """Periods of a loop (rolling), deadline misses, processing times."""
+
+    def __init__(self, period_s: float | None, keep: int = 4000) -> None:
+        self.period_s = period_s
+        self.periods = collections.deque(maxlen=keep)
+        self.busy = collections.deque(maxlen=keep)
+        self.misses = 0
+        self.iterations = 0
+        self._last = None
+
+    def tick(self, t_ns: int) -> None:
+        if self._last is not None:
+            self.periods.append((t_ns - self._last) * 1e-9)
+        self._last = t_ns
+        self.iterations += 1
+
+    def done(self, busy_s: float, budget_s: float | None = None) -> None:
+        self.busy.append(busy_s)
+        b = budget_s if budget_s is not None else self.period_s
+        if b is not None and busy_s > b:
+            self.misses += 1
+
+    def summary(self) -> dict:
+        p = np.array(self.periods)
+        b = np.array(self.busy)
+        out = {"iterations": self.iterations, "deadline_misses": self.misses}
+        if p.size:
+            out.update(rate_hz=float(1.0 / p.mean()) if p.mean() > 0 else 0.0, period_mean_ms=float(p.mean() * 1e3),
+                       jitter_ms=float(p.std() * 1e3), period_max_ms=float(p.max() * 1e3))
+        if b.size:
+            out.update(busy_mean_ms=float(b.mean() * 1e3), busy_p99_ms=float(np.percentile(b, 99) * 1e3))
+        return out
+
+
+class RateLoop:
+    """Sleep until the next deadline of a fixed-rate loop; an iteration that ends after its next
+    deadline is a miss (the schedule is then re-based: no burst of catch-up iterations)."""
+
+    def __init__(self, rate_hz: float, stats: LoopStats) -> None:
+        self.period_ns = int(1e9 / rate_hz)
+        self.stats = stats
+        self.next_ns = time.monotonic_ns()
+
+    def wait(self, stop: threading.Event) -> bool:
+        now = time.monotonic_ns()
+        self.next_ns += self.period_ns
+        if now > self.next_ns:
+            self.stats.misses += 1
+            self.next_ns = now
+        else:
+            stop.wait((self.next_ns - now) * 1e-9)
+        self.stats.tick(time.monotonic_ns())
+        return not stop.is_set()
+
+
+def percentiles_ms(values_ns) -> dict:
+    a = np.asarray(values_ns, dtype=float) * 1e-6
+    if a.size == 0:
+        return {"count": 0}
+    return {"count": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": float(a.max()), "mean_ms": float(a.mean())}
+
+
+# --- the node base ------------------------------------------------------------------------------
+
+
+class Node:
+    kind = "node"
+
+    def __init__(self, name: str, keys: Keys, session) -> None:
+        self.name = name
+        self.keys = keys
+        self.session = session
+        self.counters = collections.Counter()
+        self.state = "starting"
+        self.reason = ""
+        self.stats = LoopStats(None)
+        self._health_pub = data_publisher(session, keys.health(name))
+        self._health_seq = 0
+        self._next_health = 0.0
+        self._token = session.liveliness().declare_token(keys.alive(name))
+        self._subs = []
+        self._pubs_seq = collections.Counter()
+        self._malformed_logged = 0
+
+    # messages
+    def decode(self, data: bytes, expect: msg.MsgType, key: str):
+        try:
+            m = msg.decode(data, expect)
+        except msg.MessageError as exc:
+            self.counters["malformed"] += 1
+            self.counters[f"malformed:{key.rsplit('/', 1)[-1]}"] += 1
+            if self._malformed_logged < 5 or self.counters["malformed"] % 100 == 0:
+                log.warning("%s: dropped a malformed message on %s: %s", self.name, key, exc)
+                self._malformed_logged += 1
+            self.last_malformed = f"{key}: {exc}"
+            return None
+        self.counters["received"] += 1
+        return m
+
+    def next_seq(self, key: str) -> int:
+        self._pubs_seq[key] += 1
+        return self._pubs_seq[key]
+
+    def subscribe(self, key: str, callback) -> None:
+        self._subs.append(self.session.declare_subscriber(key, callback))
+
+    # health
+    def health(self) -> dict:
+        return {"node": self.name, "kind": self.kind, "state": self.state, "reason": self.reason,
+                "counters": dict(self.counters), "loop": self.stats.summary(),
+                "last_malformed": getattr(self, "last_malformed", "")}
+
+    def maybe_health(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if force or now >= self._next_health:
+            self._next_health = now + HEALTH_PERIOD_S
+            self._health_seq += 1
+            with contextlib.suppress(Exception):
+                self._health_pub.put(msg.encode_health(self._health_seq, time.monotonic_ns(), self.health()))
+
+    def run(self, stop: threading.Event) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def close(self) -> None:
+        self.state = "closed"
+        self.maybe_health(force=True)
+        for s in self._subs:
+            with contextlib.suppress(Exception):
+                s.undeclare()
+        with contextlib.suppress(Exception):
+            self._token.undeclare()
+
+
+class OperatorState:
+    """The cell's operator state as each node sees it: idle -> (ARM) running <-> (PAUSE/RESUME)
+    paused; STOP -> stopped, latched until the next ARM. Stop always wins: a RESUME after a STOP does
+    nothing, and a STOP is applied whatever the order of other commands."""
+
+    def __init__(self) -> None:
+        self.value = "idle"
+        self.reason = "not armed yet"
+        self.armed_ns = 0
+        self.lock = threading.Lock()
+
+    def apply(self, command: msg.OperatorCommand, reason: str = "") -> str:
+        with self.lock:
+            if command is msg.OperatorCommand.STOP:
+                self.value, self.reason = "stopped", reason or "operator stop"
+            elif command is msg.OperatorCommand.ARM:
+                self.value, self.reason, self.armed_ns = "running", "", time.monotonic_ns()
+            elif command is msg.OperatorCommand.PAUSE and self.value == "running":
+                self.value, self.reason = "paused", reason or "operator pause"
+            elif command is msg.OperatorCommand.RESUME and self.value == "paused":
+                self.value, self.reason = "running", ""
+            return self.value
+
+
+# --- camera ---------------------------------------------------------------------------------------
+
+
+class SimCellCamera:
+    """The synthetic camera of the simulated cell, on the real arm's motion: before each frame it
+    reads the UR controller emulator's true TCP pose through its control channel (``state``), puts
+    the simulated world's flange there (the emulator has no tool offset: TCP = flange) and renders.
+    The frame is stamped with the monotonic time of that pose reading. Implements drivers.interfaces.Camera."""
+
+    needs_pacing = True
+
+    def __init__(self, scenario: str, emulator_host: str, control_port: int = 30100, name: str = "cam0",
+                 overrides: dict | None = None, seed: int | None = None) -> None:
+        from sim.scenario import build_world
+
+        ov = {"camera": {"timestamps": "monotonic"}}
+        if overrides:
+            ov.update(overrides)
+        self.world = build_world(scenario, ov, seed=seed, auto_advance=False, record_history=False)
+        self.name = name
+        self.fps = self.world.camera.fps if hasattr(self.world.camera, "fps") else 60.0
+        self._addr = (emulator_host, control_port)
+        self._sock = None
+        self._file = None
+
+    @property
+    def intrinsics(self):
+        return self.world.camera.intrinsics
+
+    def start(self) -> None:
+        self._sock = socket.create_connection(self._addr, timeout=2.0)
+        self._file = self._sock.makefile("rwb")
+
+    def stop(self) -> None:
+        with contextlib.suppress(OSError):
+            if self._sock is not None:
+                self._sock.close()
+        self._sock = None
+
+    def true_T_base_tcp(self) -> np.ndarray:
+        self._file.write(b"state\n")
+        self._file.flush()
+        line = self._file.readline()
+        if not line:
+            raise ConnectionError("emulator control channel closed")
+        return np.array(json.loads(line)["T_base_tcp"], float)
+
+    def read(self, timeout_s: float = 1.0):
+        from drivers.interfaces import Frame
+
+        T = self.true_T_base_tcp()
+        stamp = time.monotonic_ns()
+        self.world.arm.set_pose(T)
+        f = self.world.render()
+        return Frame(f.image, stamp, f.frame_id, self.name, f.encoding)
+
+
+class ReplayCamera:
+    """Frames given in advance (a list of images), served at ``fps``, stamped now (bench, tests)."""
+
+    needs_pacing = True
+
+    def __init__(self, images, fps: float = 60.0, name: str = "cam0") -> None:
+        self.images = list(images)
+        self.fps = fps
+        self.name = name
+        self._i = 0
+
+    def start(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+    @property
+    def intrinsics(self):
+        raise AttributeError("no intrinsics")
+
+    def read(self, timeout_s: float = 1.0):
+        from drivers.interfaces import Frame
+
+        img = self.images[self._i % len(self.images)]
+        self._i += 1
+        return Frame(img, time.monotonic_ns(), self._i, self.name, "mono8" if img.ndim == 2 else "bgr8")
+
+
+def make_camera(spec: dict):
+    kind = spec["camera"]
+    if kind == "sim":
+        return SimCellCamera(spec["scenario"], spec["emulator_host"], spec.get("control_port", 30100),
+                             spec.get("name", "cam0"), spec.get("overrides"), spec.get("seed"))
+    if kind == "replay":
+        return ReplayCamera(spec["images"], spec.get("fps", 60.0), spec.get("name", "cam0"))
+    if kind == "usb":
+        from drivers.usb_camera import USBCamera
+
+        return USBCamera(spec["source"], name=spec.get("name", "cam0"), width=spec.get("width"),
+                         height=spec.get("height"), fps=spec.get("fps"), encoding=spec.get("encoding", "mono8"),
+                         intrinsics=spec.get("intrinsics"))
+    if kind == "oak":
+        from drivers.oak_camera import OakCamera
+
+        return OakCamera(name=spec.get("name", "cam0"), socket=spec.get("socket", "CAM_A"),
+                         width=spec.get("width", 640), height=spec.get("height", 480), fps=spec.get("fps", 60.0),
+                         encoding=spec.get("encoding", "mono8"), device_id=spec.get("device_id"))
+    raise ValueError(f"unknown camera kind {kind!r}")
+
+
+class CameraNode(Node):
+    """Reads a Camera and publishes its frames (newest-wins, DROP) on .../camera/<name>/frame."""
+
+    kind = "camera"
+
+    def __init__(self, name, keys, session, camera_spec: dict, rate_hz: float | None = None) -> None:
+        super().__init__(name, keys, session)
+        self.camera_name = camera_spec.get("name", "cam0")
+        self.cam = make_camera(camera_spec)
+        self.rate_hz = rate_hz or getattr(self.cam, "fps", None) or 60.0
+        self.key = keys.frame(self.camera_name)
+        self.pub = frame_publisher(session, self.key)
+        self.stats = LoopStats(1.0 / self.rate_hz)
+
+    def run(self, stop: threading.Event) -> None:
+        self.cam.start()
+        self.state = "running"
+        loop = RateLoop(self.rate_hz, self.stats) if getattr(self.cam, "needs_pacing", False) else None
+        try:
+            while not stop.is_set():
+                if loop is not None:
+                    if not loop.wait(stop):
+                        break
+                t0 = time.perf_counter()
+                try:
+                    f = self.cam.read(0.5)
+                except Exception as exc:  # noqa: BLE001 - a camera error is reported, the node lives on
+                    self.counters["camera_errors"] += 1
+                    self.reason = f"camera error: {exc}"
+                    stop.wait(0.05)
+                    continue
+                if f is None:
+                    self.counters["timeouts"] += 1
+                    self.maybe_health()
+                    continue
+                if loop is None:
+                    self.stats.tick(time.monotonic_ns())
+                self.pub.put(msg.encode_frame(self.next_seq(self.key), f.timestamp_ns, f.image, f.frame_id, f.encoding))
+                self.counters["published"] += 1
+                self.stats.done(time.perf_counter() - t0)
+                self.maybe_health()
+        finally:
+            with contextlib.suppress(Exception):
+                self.cam.stop()
+
+
+# --- tracker --------------------------------------------------------------------------------------
+
+
+class TrackerNode(Node):
+    """Frames -> blobs -> taught marks (tracking.marks) -> .../camera/<name>/features.
+
+    desired: the taught marks (n, 2). start_points: their positions in the first frame (from the
+    teach / move-away procedure); without them the first frame is matched statically (match_marks)."""
+
+    kind = "tracker"
+
+    def __init__(self, name, keys, session, camera: str = "cam0", desired=None, start_points=None,
+                 gate_px: float = 12.0, frame_budget_s: float = 1 / 60) -> None:
+        from tracking.marks import MarkTracker
+
+        super().__init__(name, keys, session)
+        self.tracker = MarkTracker(np.asarray(desired, float), gate_px=gate_px)
+        if start_points is not None:
+            self.tracker.start_at(np.asarray(start_points, float))
+        self.frames = Latest()
+        self.key_in = keys.frame(camera)
+        self.key_out = keys.features(camera)
+        self.subscribe(self.key_in, self.frames)
+        self.pub = data_publisher(session, self.key_out)
+        self.budget = frame_budget_s
+        self.stats = LoopStats(frame_budget_s)
+
+    def run(self, stop: threading.Event) -> None:
+        from tracking.blobs import detect_blobs
+        from tracking.marks import MatchError
+
+        self.state = "running"
+        while not stop.is_set():
+            got = self.frames.take(0.05)
+            self.maybe_health()
+            if got is None:
+                continue
+            m = self.decode(got[0], msg.MsgType.FRAME, self.key_in)
+            if m is None:
+                continue
+            t0 = time.perf_counter()
+            self.stats.tick(time.monotonic_ns())
+            img = m.body.image
+            if m.body.encoding == "bgr8":
+                import cv2
+
+                img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+            blobs = detect_blobs(img).centroids
+            status = 0
+            if not self.tracker.initialised:
+                try:
+                    self.tracker.initialise(blobs)
+                    pts = self.tracker.points.copy()
+                except MatchError as exc:
+                    self.reason = f"initial matching failed: {exc}"
+                    pts, status = np.full(self.tracker.desired.shape, np.nan), 1
+            else:
+                st = self.tracker.update(blobs)
+                pts = st.points
+                if st.lost:
+                    self.counters["lost_events"] += len(st.lost)
+            self.pub.put(msg.encode_features(self.next_seq(self.key_out), m.header.stamp_ns, pts, m.header.seq, status))
+            self.counters["published"] += 1
+            self.counters["frames_overwritten"] = self.frames.overwritten
+            self.stats.done(time.perf_counter() - t0)
+
+
+# --- servo core -------------------------------------------------------------------------------------
+
+
+class ServoNode(Node):
+    """Features -> 2 1/2 D law (servo.two_half_d) -> camera twist on .../arm/cmd (reliable, high priority)."""
+
+    kind = "servo"
+
+    def __init__(self, name, keys, session, camera: str = "cam0", desired=None, K_hat=None,
+                 law: dict | None = None, max_feature_age_s: float = 0.05, rate_hz: float = 60.0) -> None:
+        from servo.control import AdaptiveGain
+        from servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
+
+        super().__init__(name, keys, session)
+        law = dict(law or {})
+        gain = law.pop("gain", (0.8, 0.8, 1.0))
+        self.law = TwoHalfDServo(np.asarray(desired, float), np.asarray(K_hat, float),
+                                 TwoHalfDConfig(gain=AdaptiveGain(*gain), **law))
+        self.max_age_ns = int(max_feature_age_s * 1e9)
+        self.period_s = 1.0 / rate_hz
+        self.features = Latest()
+        self.key_in = keys.features(camera)
+        self.subscribe(self.key_in, self.features)
+        self.op = OperatorState()
+        self.subscribe(keys.operator, self._on_operator)
+        self.pub = command_publisher(session, keys.arm_cmd)
+        self.stats = LoopStats(self.period_s)
+        self.last_data_ns = 0
+        self.law_status = "idle"
+        self.error_px = float("nan")
+        self.converged = False
+        self.zero_reasons = collections.Counter()
+
+    def _on_operator(self, sample) -> None:
+        m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
+        if m is not None:
+            self.op.apply(m.body.command, m.body.reason)
+
+    def _publish(self, stamp_ns: int, twist, status: msg.TwistStatus, frame_seq: int, reason: str) -> None:
+        self.pub.put(msg.encode_twist(self.next_seq(self.keys.arm_cmd), stamp_ns, twist, status, self.error_px,
+                                      frame_seq, reason))
+        self.counters["published"] += 1
+        if status is msg.TwistStatus.STOPPED:
+            self.zero_reasons[reason.split(":")[0]] += 1
+
+    def run(self, stop: threading.Event) -> None:
+        from servo.control import LawStatus
+
+        self.state = "running"
+        while not stop.is_set():
+            got = self.features.take(self.period_s)
+            self.maybe_health()
+            now = time.monotonic_ns()
+            if got is None:
+                if self.last_data_ns and now - self.last_data_ns > self.max_age_ns:
+                    age = (now - self.last_data_ns) * 1e-6
+                    self.reason = f"no fresh features for {age:.0f} ms"
+                    self._publish(self.last_data_ns, np.zeros(6), msg.TwistStatus.STOPPED, 0, self.reason)
+                continue
+            m = self.decode(got[0], msg.MsgType.FEATURES, self.key_in)
+            if m is None:
+                continue
+            t0 = time.perf_counter()
+            self.stats.tick(now)
+            stamp = m.header.stamp_ns
+            self.last_data_ns = max(self.last_data_ns, stamp)
+            age = now - stamp
+            op = self.op.value
+            if age > self.max_age_ns:
+                self.reason = f"stale features: {age * 1e-6:.0f} ms old (limit {self.max_age_ns * 1e-6:.0f} ms)"
+                self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, m.body.frame_seq, self.reason)
+            elif op != "running":
+                self.reason = f"cell {op}: {self.op.reason}"
+                self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, m.body.frame_seq, self.reason)
+            elif m.body.status != 0 or m.body.points.shape != self.law.p_star.shape:
+                self.reason = "tracker not initialised" if m.body.status else "features do not match the taught marks"
+                self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, m.body.frame_seq, self.reason)
+            else:
+                cmd = self.law.step(m.body.points)
+                self.law_status = cmd.status.value
+                self.error_px = float(cmd.info.get("image_error_px", float("nan")))
+                self.converged = cmd.status is LawStatus.CONVERGED
+                if cmd.status is LawStatus.STOPPED:
+                    self.reason = f"law stopped: {cmd.reason}"
+                    self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, m.body.frame_seq, self.reason)
+                elif self.converged:
+                    self.reason = "converged"
+                    self._publish(stamp, np.zeros(6), msg.TwistStatus.CONVERGED, m.body.frame_seq, "converged")
+                else:
+                    self.reason = ""
+                    self._publish(stamp, cmd.twist, msg.TwistStatus.RUNNING, m.body.frame_seq, "")
+            self.stats.done(time.perf_counter() - t0)
+
+    def health(self) -> dict:
+        h = super().health()
+        h.update(operator=self.op.value, law_status=self.law_status, error_px=self.error_px,
+                 converged=self.converged, zero_reasons=dict(self.zero_reasons))
+        return h
+
+
+# --- arm ------------------------------------------------------------------------------------------
+
+
+class NullArm:
+    """An Arm that records what it is told (bench, tests)."""
+
+    def __init__(self) -> None:
+        from drivers.interfaces import ArmLimits
+
+        self.limits = ArmLimits()
+        self.sent = 0
+        self.stops = 0
+
+    def state(self):
+        from drivers.interfaces import ArmState
+
+        return ArmState(time.monotonic_ns(), np.eye(4))
+
+    def enable(self, timeout_s: float = 10.0) -> bool:
+        return True
+
+    def speed_camera(self, twist) -> bool:
+        self.sent += 1
+        return True
+
+    def stop(self) -> None:
+        self.stops += 1
+
+    def close(self) -> None:
+        pass
+
+
+def make_arm(spec: dict):
+    if spec["arm"] == "null":
+        return NullArm()
+    if spec["arm"] == "ur":
+        from drivers.interfaces import ArmLimits
+        from drivers.ur import URArm
+
+        lim = ArmLimits(**spec.get("limits", {}))
+        return URArm(spec["host"], lim, T_tcp_camera=np.asarray(spec["T_tcp_camera"], float),
+                     command=spec.get("command", "speedl"), frequency=spec.get("frequency_hz"),
+                     connect_timeout_s=spec.get("connect_timeout_s", 15.0))
+    raise ValueError(f"unknown arm kind {spec['arm']!r}")
+
+
+class ArmNode(Node):
+    """Streams the newest fresh twist to the Arm at its own rate; stops on stale twists, on pause /
+    stop and on a law that stops; publishes .../arm/state every cycle."""
+
+    kind = "arm"
+
+    def __init__(self, name, keys, session, arm_spec: dict, rate_hz: float = 125.0, max_data_age_s: float = 0.06,
+                 twist_timeout_s: float = 0.05, enable_timeout_s: float = 15.0, watch: list | None = None) -> None:
+        super().__init__(name, keys, session)
+        self.watch = set(watch or [])  # upstream nodes whose loss (liveliness DELETE) stops the cell
+        self.lost_nodes: list[str] = []
+        self.arm = make_arm(arm_spec)
+        self.rate_hz = rate_hz
+        self.max_age_ns = int(max_data_age_s * 1e9)
+        self.twist_timeout_ns = int(twist_timeout_s * 1e9)
+        self.enable_timeout_s = enable_timeout_s
+        self.op = OperatorState()
+        self._lock = threading.Lock()
+        self._twist = None  # (twist, stamp_ns, arrival_ns, seq, status, reason)
+        self._want_enable = False
+        self.subscribe(keys.arm_cmd, self._on_twist)
+        self.subscribe(keys.operator, self._on_operator)
+        self.pub_state = data_publisher(session, keys.arm_state)
+        if self.watch:
+            self._subs.append(session.liveliness().declare_subscriber(keys.alive("*"), self._on_alive))
+        self.stats = LoopStats(1.0 / rate_hz)
+        self.latencies = collections.deque(maxlen=20000)
+        self._last_sent_seq = -1
+        self.moving = False
+        self.stop_events = collections.deque(maxlen=20)
+        self.enabled = False
+        self.arm_status = "unknown"
+
+    def _on_twist(self, sample) -> None:
+        m = self.decode(sample.payload.to_bytes(), msg.MsgType.TWIST, self.keys.arm_cmd)
+        if m is None:
+            return
+        with self._lock:
+            if self._twist is None or m.header.stamp_ns >= self._twist[1]:
+                self._twist = (m.body.twist, m.header.stamp_ns, time.monotonic_ns(), m.header.seq, m.body.status,
+                               m.body.reason)
+
+    def _on_operator(self, sample) -> None:
+        m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
+        if m is None:
+            return
+        v = self.op.apply(m.body.command, m.body.reason)
+        if v == "stopped":
+            self._stop(f"operator stop: {m.body.reason}", None)  # at once, from the callback
+        elif m.body.command is msg.OperatorCommand.ARM:
+            self._want_enable = True
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        node = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.DELETE and node in self.watch:
+            self.lost_nodes.append(node)
+            with self._lock:
+                tw = self._twist
+            self.op.apply(msg.OperatorCommand.STOP, f"node {node} went away")
+            self._stop(f"node {node} went away", tw[1] if tw else None)
+
+    def _stop(self, reason: str, data_ns) -> None:
+        with contextlib.suppress(Exception):
+            self.arm.stop()
+        if self.moving or not self.stop_events or self.stop_events[-1]["reason"] != reason:
+            self.stop_events.append({"t_ns": time.monotonic_ns(), "data_stamp_ns": data_ns, "reason": reason})
+        self.moving = False
+        self.reason = reason
+        self.counters["stops"] += 1
+
+    def run(self, stop: threading.Event) -> None:
+        loop = RateLoop(self.rate_hz, self.stats)
+        self.state = "running"
+        try:
+            while loop.wait(stop):
+                t0 = time.perf_counter()
+                self._cycle()
+                self.stats.done(time.perf_counter() - t0)
+                self.maybe_health()
+        finally:
+            with contextlib.suppress(Exception):
+                self.arm.stop()
+            with contextlib.suppress(Exception):
+                self.arm.close()
+
+    def _cycle(self) -> None:
+        if self._want_enable:
+            self._want_enable = False
+            ok = self.arm.enable(self.enable_timeout_s) if hasattr(self.arm, "enable") else True
+            self.enabled = bool(ok)
+            if not ok:
+                st = self.arm.state()
+                self.op.apply(msg.OperatorCommand.STOP, f"enable failed: {st.status.value} {st.reason}")
+                self._stop(f"enable failed: {st.reason}", None)
+        st = self.arm.state()
+        self.arm_status = st.status.value
+        self.pub_state.put(msg.encode_arm_state(self.next_seq(self.keys.arm_state), st.timestamp_ns, st.T_base_tcp,
+                                                st.tcp_twist, st.status.value, st.reason))
+        now = time.monotonic_ns()
+        with self._lock:
+            tw = self._twist
+        op = self.op.value
+        if op != "running":
+            if self.moving or self.reason != f"cell {op}":
+                self._stop(f"cell {op}", tw[1] if tw else None)
+            return
+        if tw is None:
+            if self.moving:
+                self._stop("no twist yet", None)
+            return
+        twist, stamp, arrival, seq, status, reason = tw
+        if now - stamp > self.max_age_ns:
+            why = f"stale twist: its data is {(now - stamp) * 1e-6:.0f} ms old (limit {self.max_age_ns * 1e-6:.0f} ms)"
+            if self.moving or not self.reason.startswith("stale twist"):
+                self._stop(why, stamp)
+            return
+        if now - arrival > self.twist_timeout_ns:
+            if self.moving or not self.reason.startswith("no twist"):
+                self._stop(f"no twist for {(now - arrival) * 1e-6:.0f} ms", stamp)
+            return
+        if status is not msg.TwistStatus.RUNNING:
+            if self.moving or self.reason != f"law {status.name.lower()}: {reason}":
+                self._stop(f"law {status.name.lower()}: {reason}", stamp)
+            return
+        if not np.all(np.isfinite(twist)):  # decode refuses them already: never send one
+            self._stop("non-finite twist", stamp)
+            return
+        ok = self.arm.speed_camera(twist)
+        if ok:
+            self.moving = True
+            self.reason = ""
+            if seq != self._last_sent_seq:
+                self._last_sent_seq = seq
+                self.latencies.append(time.monotonic_ns() - stamp)
+            self.counters["sent"] += 1
+        else:
+            self.counters["refused"] += 1
+            self.reason = f"arm refused the command: {st.status.value} {st.reason}"
+
+    def health(self) -> dict:
+        h = super().health()
+        h.update(operator=self.op.value, arm_status=self.arm_status, moving=self.moving, enabled=self.enabled,
+                 latency=percentiles_ms(self.latencies), stop_events=list(self.stop_events),
+                 lost_nodes=self.lost_nodes)
+        return h
+
+
+# --- laser ----------------------------------------------------------------------------------------
+
+
+class LaserNode(Node):
+    """Switches the laser on .../laser/cmd (reliable); publishes .../laser/state at 5 Hz."""
+
+    kind = "laser"
+
+    def __init__(self, name, keys, session, port: str, baudrate: int = 115200, rate_hz: float = 5.0) -> None:
+        from drivers.laser import SerialLaser
+
+        super().__init__(name, keys, session)
+        self.laser = SerialLaser(port, baudrate=baudrate)
+        self.rate_hz = rate_hz
+        self._want = None
+        self.subscribe(keys.laser_cmd, self._on_cmd)
+        self.pub = data_publisher(session, keys.laser_state)
+        self.stats = LoopStats(1.0 / rate_hz)
+        self.laser_status = "unknown"
+
+    def _on_cmd(self, sample) -> None:
+        m = self.decode(sample.payload.to_bytes(), msg.MsgType.LASER_CMD, self.keys.laser_cmd)
+        if m is not None:
+            self._want = m.body.on
+
+    def run(self, stop: threading.Event) -> None:
+        self.state = "running"
+        loop = RateLoop(self.rate_hz, self.stats)
+        try:
+            while not stop.is_set():
+                want, self._want = self._want, None
+                if want is not None:
+                    (self.laser.on if want else self.laser.off)()
+                st = self.laser.state()
+                self.laser_status = st.status.value
+                self.pub.put(msg.encode_laser_state(self.next_seq(self.keys.laser_state), st.timestamp_ns,
+                                                    st.status.value, st.reason))
+                self.maybe_health()
+                # wake early for a command
+                end = time.monotonic() + 1.0 / self.rate_hz
+                while not stop.is_set() and self._want is None and time.monotonic() < end:
+                    stop.wait(0.01)
+                self.stats.tick(time.monotonic_ns())
+        finally:
+            with contextlib.suppress(Exception):
+                self.laser.close()
+
+    def health(self) -> dict:
+        h = super().health()
+        h["laser_status"] = self.laser_status
+        return h
+
+
+# --- building and running ----------------------------------------------------------------------------
+
+NODE_CLASSES = {"camera": CameraNode, "tracker": TrackerNode, "servo": ServoNode, "arm": ArmNode, "laser": LaserNode}
+
+
+def build_node(spec: dict, keys: Keys, session) -> Node:
+    spec = dict(spec)
+    kind = spec.pop("kind")
+    name = spec.pop("name")
+    return NODE_CLASSES[kind](name, keys, session, **spec)
+
+
+def run_node(spec: dict, bus: BusConfig, stop: threading.Event, ready=None) -> None:
+    """Open a session, build the node, run it until ``stop``; always close the node and the session."""
+    with open_session(bus) as session:
+        node = build_node(spec, Keys(bus.cell), session)
+        try:
+            node.maybe_health(force=True)
+            if ready is not None:
+                ready.set()
+            node.run(stop)
+        except Exception as exc:  # noqa: BLE001 - reported on health before the session closes
+            node.state, node.reason = "failed", f"{type(exc).__name__}: {exc}"
+            log.exception("node %s failed", spec.get("name"))
+            node.maybe_health(force=True)
+            raise
+        finally:
+            node.close()
+
+
+def node_main(spec: dict, bus: BusConfig, stop, ready=None) -> None:
+    """Entry point of a spawned node process."""
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    try:
+        run_node(spec, bus, stop, ready)
+    except Exception:  # noqa: BLE001 - already logged
+        raise SystemExit(1)
+
+
+class InProcessNode:
+    """A node in a thread of this process (tests): same code, same session handling."""
+
+    def __init__(self, spec: dict, bus: BusConfig) -> None:
+        self.spec = spec
+        self.stop_event = threading.Event()
+        self.ready = threading.Event()
+        self.thread = threading.Thread(target=self._main, args=(bus,), name=f"node-{spec['name']}", daemon=True)
+        self.error = None
+
+    def _main(self, bus) -> None:
+        try:
+            run_node(self.spec, bus, self.stop_event, self.ready)
+        except Exception as exc:  # noqa: BLE001
+            self.error = exc
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self.stop_event.set()
+        self.thread.join(timeout_s)

@@ -1,0 +1,421 @@
+"""The cell runtime: a whole cell from one configuration, its nodes in spawned processes (or threads).
+
+:func:`plan_cell` turns a :class:`cell.config.CellConfig` into node specs (cell/nodes.py), the Zenoh
+configuration, and the resources the runtime owns (in simulation: the UR controller emulator, which
+the real ur-rtde driver in the arm node connects to, and the laser firmware emulator on a pty).
+:class:`Cell` starts the nodes, gives the operator commands (arm, pause, resume, stop), watches
+health and liveliness, and writes the report.
+
+The simulated cell (``[sim]``):
+
+    sim camera node: owns a sim.World; before each frame it reads the emulator's true TCP pose
+        (control channel ``state``), places the flange there (hand-eye from the scenario), renders
+    tracker node -> servo core node -> arm node: drivers.ur.URArm -> ur-rtde -> the UR emulator
+    laser node: drivers.laser.SerialLaser -> the pty of sim.laser_firmware
+
+Teach / move-away (the procedure of cell/sim_points.py): the runtime puts a local copy of the world at
+the goal, teaches the marks (mean of teach_frames renders), moves it to the start pose while a
+tracker follows the marks (the matching), and hands the taught marks and their start positions to
+the tracker and servo nodes; the emulator starts with the TCP at the start pose.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import multiprocessing as mp
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cell import messages as msg
+from cell.bus import BusConfig, Keys, command_publisher, open_session
+from cell.config import CellConfig, ConfigError, RuntimeSection, ServoSection, TaskSection, ZenohSection
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "deploy" / "sim.toml"
+
+
+@dataclass
+class CellPlan:
+    bus: BusConfig
+    specs: list[dict]
+    owned: list = field(default_factory=list)  # objects with close(), closed last
+    truth: dict = field(default_factory=dict)  # sim only: goal pose, hand-eye, emulator
+    runtime: RuntimeSection = field(default_factory=RuntimeSection)
+
+    def close(self) -> None:
+        for o in reversed(self.owned):
+            with contextlib.suppress(Exception):
+                o.close()
+        self.owned.clear()
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    from drivers.ur import _R_to_rotvec
+
+    return _R_to_rotvec(R)
+
+
+def _sim_teach(world, task: TaskSection):
+    """Teach at the goal, move away to the start while tracking (cell/sim_points.py's procedure)."""
+    from cell.sim_points import _interpolate, _teach
+    from tracking.blobs import detect_blobs
+    from tracking.marks import MarkTracker
+
+    T_start = world.T_base_camera
+    world.set_camera_pose(world.T_base_goal)
+    desired = _teach(world, task.teach_frames)
+    if len(desired) < 8:
+        raise ConfigError(f"sim.scenario: only {len(desired)} marks found in the desired image (need 8)")
+    tracker = MarkTracker(desired)
+    tracker.start_at(desired)
+    for k in range(1, task.move_away_frames + 1):
+        world.set_camera_pose(_interpolate(world.T_base_goal, T_start, k / task.move_away_frames))
+        tracker.update(detect_blobs(world.render().image).centroids)
+    world.set_camera_pose(T_start)
+    return desired, tracker.points.copy()
+
+
+def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
+    zen = cfg.zenoh or ZenohSection()
+    rt = cfg.runtime or RuntimeSection()
+    task = cfg.task or TaskSection()
+    servo = cfg.servo or ServoSection()
+    if task.kind != "points":
+        raise ConfigError(f"{cfg.source}: task.kind: '{task.kind}' is not available in the runtime yet (points only)")
+    bus = BusConfig(cfg.cell.name, zen.mode, zen.host, base_port or zen.base_port, list(zen.listen),
+                    list(zen.connect), zen.shared_memory)
+    plan = CellPlan(bus, [], runtime=rt)
+    cam_name = cfg.camera.name if cfg.camera is not None else "cam0"
+    limits = {}
+    if cfg.arm is not None:
+        a = cfg.arm
+        limits = {"max_linear_speed": a.max_linear_speed, "max_angular_speed": a.max_angular_speed,
+                  "workspace_min": tuple(a.workspace_min), "workspace_max": tuple(a.workspace_max),
+                  "command_timeout_s": a.command_timeout_s}
+    law = {"z_star_hat": servo.z_star, "gain": tuple(servo.gain), "max_linear_speed": servo.max_linear_speed,
+           "max_angular_speed": servo.max_angular_speed, "method": servo.method, "refine": servo.refine,
+           "converged_px": servo.converged_px, "converged_frames": servo.converged_frames}
+    try:
+        if cfg.sim is not None:
+            from sim.scenario import build_world
+            from sim.ur_controller import EmulatorProcess
+
+            sc = cfg.sim
+            try:
+                world = build_world(sc.scenario, seed=sc.seed, auto_advance=False, record_history=False)
+            except ValueError as exc:
+                raise ConfigError(f"{cfg.source}: sim.scenario: {exc}") from None
+            intr = world.camera.intrinsics
+            f_hat = 1.0 + servo.focal_error_pct / 100.0
+            K_hat = np.array([[intr.fx * f_hat, 0, intr.width / 2.0], [0, intr.fy * f_hat, intr.height / 2.0],
+                              [0, 0, 1.0]])
+            T_start_tcp = world.arm.T_base_tcp.copy()
+            desired, start_points = _sim_teach(world, task)
+            plan.truth = {"T_base_goal": world.T_base_goal.copy(), "T_flange_camera": world.T_flange_camera.copy(),
+                          "desired": desired, "scenario": sc.scenario}
+            if not sc.emulate_arm:
+                raise ConfigError(f"{cfg.source}: sim.emulate_arm: the simulated camera needs the emulated arm")
+            pose = ",".join(f"{v:.9f}" for v in list(T_start_tcp[:3, 3]) + list(_rotvec(T_start_tcp[:3, :3])))
+            emu = EmulatorProcess(version=sc.controller_version, pose=pose)
+            plan.owned.append(emu)
+            plan.truth["emulator"] = emu
+            camera_spec = {"camera": "sim", "scenario": sc.scenario, "emulator_host": emu.host,
+                           "control_port": emu.control_port, "name": cam_name, "seed": sc.seed}
+            arm_spec = {"arm": "ur", "host": emu.host, "T_tcp_camera": world.T_flange_camera.tolist(), "limits": limits}
+            camera_rate = rt.camera_rate_hz or world.camera.fps
+            laser_port = None
+            if sc.emulate_laser:
+                from sim.laser_firmware import LaserFirmwareEmulator
+
+                fw = LaserFirmwareEmulator().start()
+                plan.owned.append(fw)
+                laser_port = fw.link
+        else:
+            if cfg.camera is None or cfg.arm is None:
+                raise ConfigError(f"{cfg.source}: a real cell needs [camera] and [arm] (or a [sim] section)")
+            if task.desired is None:
+                raise ConfigError(f"{cfg.source}: task.desired: the taught marks file is required on a real cell")
+            p = Path(cfg.resolve(task.desired))
+            try:
+                desired = np.asarray(json.loads(p.read_text()), float)
+            except (OSError, ValueError) as exc:
+                raise ConfigError(f"{cfg.source}: task.desired: cannot read {p}: {exc}") from None
+            start_points = None  # matched on the first frame (tracking.marks.match_marks)
+            if servo.intrinsics is None and cfg.camera.intrinsics is None:
+                raise ConfigError(f"{cfg.source}: servo.intrinsics: K_hat is needed (or camera.intrinsics)")
+            from drivers.camera_calibration import load_intrinsics
+
+            K_hat = load_intrinsics(cfg.resolve(servo.intrinsics or cfg.camera.intrinsics)).K
+            c = cfg.camera
+            camera_spec = {"camera": c.kind, "name": c.name, "width": c.width, "height": c.height, "fps": c.fps,
+                           "encoding": c.encoding, "intrinsics": cfg.resolve(c.intrinsics),
+                           "source": c.source if c.source is not None else 0, "socket": c.socket,
+                           "device_id": c.device_id}
+            hand_eye = Path(cfg.source).parent / "hand_eye.json"
+            if not hand_eye.is_file():
+                raise ConfigError(f"{cfg.source}: arm: hand-eye file {hand_eye} (T_tcp_camera, 4x4 JSON) is missing")
+            arm_spec = {"arm": "ur", "host": cfg.arm.host, "T_tcp_camera": json.loads(hand_eye.read_text()),
+                        "limits": limits, "command": cfg.arm.command, "frequency_hz": cfg.arm.frequency_hz,
+                        "connect_timeout_s": cfg.arm.connect_timeout_s}
+            camera_rate = rt.camera_rate_hz or c.fps
+            laser_port = cfg.laser.port if cfg.laser is not None else None
+        specs = [
+            {"kind": "camera", "name": f"camera_{cam_name}", "camera_spec": camera_spec, "rate_hz": camera_rate},
+            {"kind": "tracker", "name": "tracker", "camera": cam_name, "desired": np.asarray(desired).tolist(),
+             "start_points": None if start_points is None else np.asarray(start_points).tolist(),
+             "frame_budget_s": 1.0 / camera_rate},
+            {"kind": "servo", "name": "servo", "camera": cam_name, "desired": np.asarray(desired).tolist(),
+             "K_hat": np.asarray(K_hat).tolist(), "law": law, "max_feature_age_s": rt.max_feature_age_s,
+             "rate_hz": camera_rate},
+            {"kind": "arm", "name": "arm", "arm_spec": arm_spec, "rate_hz": rt.arm_rate_hz,
+             "max_data_age_s": rt.max_data_age_s, "twist_timeout_s": rt.twist_timeout_s,
+             "watch": [f"camera_{cam_name}", "tracker", "servo"]},
+        ]
+        if laser_port is not None:
+            specs.append({"kind": "laser", "name": "laser", "port": laser_port})
+        plan.specs = specs
+    except BaseException:
+        plan.close()
+        raise
+    return plan
+
+
+class Cell:
+    """A running cell: nodes (spawned processes by default), the operator, the monitor.
+
+    Always close it (``with Cell(plan) as cell:``): stop, join or kill every node, close the session,
+    close the emulators."""
+
+    def __init__(self, plan: CellPlan, processes: bool | None = None) -> None:
+        self.plan = plan
+        self.processes = plan.runtime.processes if processes is None else processes
+        self.keys = Keys(plan.bus.cell)
+        self.n = len(plan.specs)
+        self.health: dict[str, dict] = {}
+        self.alive: set[str] = set()
+        self.events: list[str] = []
+        self.twists = 0
+        self.last_twist: msg.TwistMsg | None = None
+        self.converged_at: float | None = None
+        self._lock = threading.Lock()
+        self._session_cm = None
+        self.session = None
+        self.procs: dict[str, object] = {}
+        self._stops: dict[str, object] = {}
+        self._op_seq = 0
+        self.t0 = time.monotonic()
+
+    # lifecycle
+    def start(self, timeout_s: float = 60.0) -> "Cell":
+        try:
+            return self._start(timeout_s)
+        except BaseException:
+            self.close()
+            raise
+
+    def _start(self, timeout_s: float) -> "Cell":
+        bus0 = self.plan.bus.for_node(0, self.n + 1)
+        self._session_cm = open_session(bus0)
+        self.session = self._session_cm.__enter__()
+        s = self.session
+        self._subs = [
+            s.declare_subscriber(self.keys.health("*"), self._on_health),
+            s.declare_subscriber(self.keys.arm_cmd, self._on_twist),
+            s.liveliness().declare_subscriber(self.keys.alive("*"), self._on_alive, history=True),
+        ]
+        self.op_pub = command_publisher(s, self.keys.operator, realtime=True)
+        ctx = mp.get_context("spawn")
+        from cell.nodes import InProcessNode, node_main
+
+        for i, spec in enumerate(self.plan.specs):
+            bus = self.plan.bus.for_node(i + 1, self.n + 1)
+            if self.processes:
+                stop = ctx.Event()
+                p = ctx.Process(target=node_main, args=(spec, bus, stop), name=f"servocell-{spec['name']}", daemon=False)  # the arm node has a child (URArm)
+                p.start()
+                self.procs[spec["name"]], self._stops[spec["name"]] = p, stop
+            else:
+                n = InProcessNode(spec, bus)
+                n.start()
+                self.procs[spec["name"]] = n
+        end = time.monotonic() + timeout_s
+        names = {sp["name"] for sp in self.plan.specs}
+        while time.monotonic() < end:
+            with self._lock:
+                if names <= self.alive:
+                    break
+            dead = [k for k, p in self.procs.items() if self.processes and not p.is_alive()]
+            if dead:
+                raise RuntimeError(f"node(s) {dead} exited during start-up: {self._reasons(dead)}")
+            time.sleep(0.05)
+        else:
+            raise RuntimeError(f"nodes not up within {timeout_s} s: missing {sorted(names - self.alive)}")
+        return self
+
+    def _reasons(self, names) -> str:
+        return "; ".join(f"{n}: {self.health.get(n, {}).get('reason', '?')}" for n in names)
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.operator(msg.OperatorCommand.STOP, "cell closing")
+            time.sleep(0.05)
+        for name, p in self.procs.items():
+            if self.processes:
+                self._stops[name].set()
+            else:
+                p.stop_event.set()
+        for name, p in self.procs.items():
+            if self.processes:
+                p.join(5.0)
+                if p.is_alive():
+                    p.kill()
+                    p.join(2.0)
+            else:
+                p.stop(5.0)
+        if self._session_cm is not None:
+            with contextlib.suppress(Exception):
+                self._session_cm.__exit__(None, None, None)
+            self._session_cm = None
+        self.plan.close()
+
+    def __enter__(self) -> "Cell":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def kill(self, name: str) -> None:
+        """Kill a node's process (fault injection)."""
+        self.procs[name].kill()
+        self.events.append(f"{time.monotonic() - self.t0:.3f} s: killed {name}")
+
+    # callbacks
+    def _on_health(self, sample) -> None:
+        try:
+            m = msg.decode(sample.payload.to_bytes(), msg.MsgType.HEALTH)
+        except msg.MessageError:
+            return
+        with self._lock:
+            self.health[m.body.info.get("node", "?")] = m.body.info
+
+    def _on_twist(self, sample) -> None:
+        try:
+            m = msg.decode(sample.payload.to_bytes(), msg.MsgType.TWIST)
+        except msg.MessageError:
+            return
+        with self._lock:
+            self.twists += 1
+            self.last_twist = m.body
+            if m.body.status is msg.TwistStatus.CONVERGED and self.converged_at is None:
+                self.converged_at = time.monotonic()
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        node = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.alive.discard(node)
+                self.events.append(f"{time.monotonic() - self.t0:.3f} s: node {node} went away")
+            else:
+                self.alive.add(node)
+
+    # operator
+    def operator(self, command: msg.OperatorCommand, reason: str = "") -> None:
+        self._op_seq += 1
+        self.op_pub.put(msg.encode_operator(self._op_seq, time.monotonic_ns(), command, reason))
+
+    def arm(self) -> None:
+        self.converged_at = None
+        self.operator(msg.OperatorCommand.ARM, "operator")
+
+    def stop(self, reason: str = "operator") -> None:
+        self.operator(msg.OperatorCommand.STOP, reason)
+
+    # truth (sim)
+    def true_errors(self) -> dict:
+        emu = self.plan.truth.get("emulator")
+        if emu is None:
+            return {}
+        from servo.geometry import invert_T, rotation_angle
+
+        T_bt = np.array(emu.state()["T_base_tcp"])
+        T_bc = T_bt @ self.plan.truth["T_flange_camera"]
+        D = invert_T(T_bc) @ self.plan.truth["T_base_goal"]
+        return {"translation_error_m": float(np.linalg.norm(D[:3, 3])),
+                "rotation_error_deg": float(np.degrees(rotation_angle(D[:3, :3])))}
+
+    def node_health(self, name: str) -> dict:
+        with self._lock:
+            return dict(self.health.get(name, {}))
+
+    def wait(self, pred, timeout_s: float, poll_s: float = 0.02) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if pred():
+                return True
+            time.sleep(poll_s)
+        return False
+
+    def wait_running(self, timeout_s: float = 30.0) -> bool:
+        """Wait until the arm node reports the arm enabled and the cell running."""
+        return self.wait(lambda: self.node_health("arm").get("enabled") and
+                         self.node_health("arm").get("operator") == "running", timeout_s)
+
+    # the main job
+    def run(self, duration_s: float | None = None, exit_on_convergence: bool = True, progress=None,
+            enable_timeout_s: float = 30.0) -> dict:
+        self.arm()
+        t_start = time.monotonic()
+        ok = self.wait_running(enable_timeout_s)
+        if not ok:
+            self.events.append(f"arm not enabled within {enable_timeout_s} s: {self.node_health('arm').get('reason')}")
+        next_print = 0.0
+        while ok:
+            now = time.monotonic()
+            if progress is not None and now >= next_print:
+                next_print = now + 0.5
+                progress(self.progress_line())
+            if exit_on_convergence and self.converged_at is not None:
+                break
+            if duration_s is not None and now - t_start > duration_s:
+                break
+            if self.node_health("arm").get("operator") == "stopped":
+                self.events.append(f"cell stopped: {self.node_health('arm').get('reason')}")
+                break
+            time.sleep(0.05)
+        self.stop("run finished")
+        time.sleep(0.3)  # the last health reports
+        return self.report(time.monotonic() - t_start)
+
+    def progress_line(self) -> str:
+        sv, arm = self.node_health("servo"), self.node_health("arm")
+        cam = next((self.node_health(s["name"]) for s in self.plan.specs if s["kind"] == "camera"), {})
+        err = sv.get("error_px")
+        lat = arm.get("latency", {})
+        return (f"[{time.monotonic() - self.t0:6.1f} s] cell {arm.get('operator', '?'):8s} law {sv.get('law_status', '?'):9s} "
+                f"error {err if err is None else f'{err:7.2f}'} px  camera {cam.get('loop', {}).get('rate_hz', 0):5.1f} Hz  "
+                f"servo {sv.get('loop', {}).get('rate_hz', 0):5.1f} Hz  arm {arm.get('loop', {}).get('rate_hz', 0):5.1f} Hz  "
+                f"latency p50 {lat.get('p50_ms', float('nan')):.1f} ms  {arm.get('reason', '')}")
+
+    def report(self, elapsed_s: float) -> dict:
+        with self._lock:
+            health = {k: dict(v) for k, v in self.health.items()}
+        sv, arm = health.get("servo", {}), health.get("arm", {})
+        rep = {
+            "converged": self.converged_at is not None,
+            "elapsed_s": elapsed_s,
+            "final": {"image_error_px": sv.get("error_px"), "law_status": sv.get("law_status"), **self.true_errors()},
+            "loops": {k: v.get("loop", {}) for k, v in health.items()},
+            "deadline_misses": {k: v.get("loop", {}).get("deadline_misses", 0) for k, v in health.items()},
+            "latency": arm.get("latency", {}),
+            "malformed": {k: v.get("counters", {}).get("malformed", 0) for k, v in health.items()},
+            "stop_events": arm.get("stop_events", []),
+            "events": list(self.events),
+            "nodes": health,
+        }
+        return rep
