@@ -1,0 +1,67 @@
+"""``servocell run [--config FILE]``: start a whole cell from one TOML file (deploy/sim.toml by default),
+show its progress, stop on convergence or after ``--duration``, write a JSON report.
+``servocell record`` / ``servocell replay``: the cell's traffic to / from an MCAP file (cell/record.py).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("run", help="run a whole cell (drivers, tracker, servo core) over Zenoh",
+                              description="Start every node of a cell from one configuration (default: "
+                              "deploy/sim.toml, everything simulated) and servo until convergence.")
+    p.add_argument("--config", default=None, help="cell configuration (TOML); default deploy/sim.toml")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of servoing")
+    p.add_argument("--no-exit-on-convergence", action="store_true", help="keep running after convergence")
+    p.add_argument("--report", default=None, help="write a JSON report here at the end")
+    p.add_argument("--threads", action="store_true", help="run the nodes as threads of one process")
+    p.add_argument("--base-port", type=int, default=None, help="first Zenoh port of the loopback mesh")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_run)
+    try:
+        from cell import record  # noqa: F401
+    except ImportError:  # pragma: no cover - record is optional
+        return
+    record.register(subparsers)
+
+
+def _run(args) -> int:
+    from cell.config import ConfigError, load_config
+    from cell.runtime import DEFAULT_CONFIG, Cell, plan_cell
+
+    try:
+        cfg = load_config(args.config or DEFAULT_CONFIG)
+        plan = plan_cell(cfg, base_port=args.base_port)
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        return 2
+    rt = plan.runtime
+    duration = args.duration if args.duration is not None else rt.duration_s
+    exit_conv = rt.exit_on_convergence and not args.no_exit_on_convergence
+    progress = None if args.quiet else (lambda line: print(line, flush=True))
+    print(f"servocell run: cell '{cfg.cell.name}' from {cfg.source}: {len(plan.specs)} nodes "
+          f"({'threads' if args.threads else 'processes'}), Zenoh {plan.bus.mode} on {plan.bus.endpoint(0)}...", flush=True)
+    try:
+        with Cell(plan, processes=False if args.threads else None) as cell:
+            rep = cell.run(duration, exit_conv, progress)
+    except RuntimeError as exc:
+        print(f"servocell run: {exc}", file=sys.stderr)
+        return 1
+    f = rep["final"]
+    lat = rep.get("latency", {})
+    print(f"{'converged' if rep['converged'] else 'NOT converged'} after {rep['elapsed_s']:.1f} s: image error "
+          f"{f.get('image_error_px')} px" + (f", translation {f['translation_error_m'] * 1e3:.2f} mm, rotation "
+                                              f"{f['rotation_error_deg']:.3f} deg" if "translation_error_m" in f else "")
+          + f"; latency capture->arm p50 {lat.get('p50_ms', float('nan')):.1f} ms p99 {lat.get('p99_ms', float('nan')):.1f} ms;"
+          f" deadline misses {rep['deadline_misses']}", flush=True)
+    for e in rep["events"]:
+        print(f"  event: {e}")
+    if args.report:
+        from pathlib import Path
+
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(rep, indent=1, default=str))
+    return 0 if rep["converged"] or not exit_conv else 1

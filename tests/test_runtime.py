@@ -1,0 +1,141 @@
+"""The whole simulated cell over Zenoh, every node in its own spawned process: the synthetic camera on
+the emulated UR's true pose, the tracker, the servo core, the arm node driving the real ur-rtde client
+against the UR controller emulator, the laser node on the pty firmware emulator.
+
+Convergence, malformed messages on every key, operator stop during motion (stop wins over resume),
+killing the tracker or the camera node stops the arm within 100 ms of its last fresh data, and no
+process or session is left behind."""
+
+import multiprocessing as mp
+import os
+import time
+
+import numpy as np
+import pytest
+
+from cell import messages as msg
+from cell.config import config_from_dict, load_config
+from cell.runtime import DEFAULT_CONFIG, Cell, plan_cell
+
+pytestmark = pytest.mark.timeout(90)
+
+_PORT = [30000 + (os.getpid() * 37) % 20000]
+
+
+def _port() -> int:
+    _PORT[0] += 10
+    return _PORT[0]
+
+
+def _cfg(**runtime):
+    base = load_config(DEFAULT_CONFIG).model_dump(exclude_none=True, exclude={"source"})
+    base["runtime"].update(runtime)
+    return config_from_dict(base, str(DEFAULT_CONFIG))
+
+
+def _emu_speed(cell) -> float:
+    tw = np.array(cell.plan.truth["emulator"].state()["tcp_twist"])
+    return float(np.linalg.norm(tw[:3]) + np.linalg.norm(tw[3:]))
+
+
+def _start_moving(cell):
+    cell.arm()
+    assert cell.wait_running(30.0), cell.node_health("arm")
+    assert cell.wait(lambda: _emu_speed(cell) > 0.01, 10.0), cell.node_health("arm")
+
+
+def _no_children_left(cell):
+    for name, p in cell.procs.items():
+        assert not p.is_alive(), f"node {name} still running"
+    assert cell.plan.truth["emulator"].proc.poll() is not None
+    assert cell.session is None or cell._session_cm is None
+
+
+def test_sim_cell_converges_and_survives_malformed_messages_on_every_key():
+    cell = Cell(plan_cell(_cfg(), base_port=_port()))
+    try:
+        cell.start()
+        _start_moving(cell)
+        k = cell.keys
+        good = msg.encode_twist(1, time.monotonic_ns(), np.zeros(6))
+        bad = [b"", b"junk", b"XX" + good[2:], good[:2] + b"\x09" + good[3:], good[:-3], good + b"\x00",
+               msg.encode_laser_cmd(1, 2, True)[:-1] + b"\x05"]
+        keys = [k.frame("cam0"), k.features("cam0"), k.arm_cmd, k.arm_state, k.laser_cmd, k.laser_state,
+                k.operator, k.health("servo"), k.health("arm")]
+        for key in keys:
+            for b in bad:
+                cell.session.put(key, b)
+        # and a well-formed message of the wrong type on each command key
+        for key in (k.arm_cmd, k.operator, k.laser_cmd, k.features("cam0"), k.frame("cam0")):
+            cell.session.put(key, msg.encode_health(1, 2, {"node": "intruder"}))
+        rep = cell.run(duration_s=40.0, exit_on_convergence=True)
+        assert rep["converged"], rep["events"]
+        assert rep["final"]["image_error_px"] < 0.5
+        assert rep["final"]["translation_error_m"] < 0.005 and rep["final"]["rotation_error_deg"] < 0.5
+        names = {s["name"] for s in cell.plan.specs}
+        assert names <= cell.alive, f"a node died: {names - cell.alive}"
+        mal = rep["malformed"]
+        for node in ("tracker", "servo", "arm", "laser"):
+            assert mal[node] > 0, (node, mal)
+        assert rep["latency"]["count"] > 50
+        assert set(rep["loops"]) >= names
+    finally:
+        cell.close()
+    _no_children_left(cell)
+
+
+def test_stop_during_motion_stops_the_arm_and_killing_the_tracker_stops_it_too():
+    cell = Cell(plan_cell(_cfg(), base_port=_port()))
+    try:
+        cell.start()
+        _start_moving(cell)
+        cell.stop("test stop")
+        assert cell.wait(lambda: _emu_speed(cell) < 1e-4, 1.0), "the arm did not stop"
+        cell.operator(msg.OperatorCommand.RESUME, "resume after stop must not move")
+        time.sleep(0.4)
+        assert _emu_speed(cell) < 1e-4, "resume after stop moved the arm (stop must win)"
+        assert cell.node_health("arm")["operator"] == "stopped"
+        # pause / resume
+        _start_moving(cell)
+        cell.operator(msg.OperatorCommand.PAUSE, "test pause")
+        assert cell.wait(lambda: _emu_speed(cell) < 1e-4, 1.0)
+        cell.operator(msg.OperatorCommand.RESUME, "test resume")
+        assert cell.wait(lambda: _emu_speed(cell) > 0.005, 3.0), "resume after pause did not move"
+        # kill the tracker during motion
+        cell.kill("tracker")
+        assert cell.wait(lambda: _emu_speed(cell) < 1e-4, 1.5), "the arm kept moving after the tracker died"
+        assert cell.wait(lambda: any("tracker" in e for e in cell.node_health("arm").get("stop_events", [{}])[-1:]
+                                     for e in [e.get("reason", "")]) or
+                         "tracker" in cell.node_health("arm").get("lost_nodes", []), 2.0)
+        _check_stop_latency(cell, "tracker")
+    finally:
+        cell.close()
+    _no_children_left(cell)
+
+
+def _check_stop_latency(cell, node):
+    h = cell.node_health("arm")
+    assert node in h["lost_nodes"], h
+    ev = [e for e in h["stop_events"] if e["data_stamp_ns"] is not None and
+          (node in e["reason"] or e["reason"].startswith("stale") or e["reason"].startswith("no twist"))]
+    assert ev, h["stop_events"]
+    first = ev[0]
+    assert first["t_ns"] - first["data_stamp_ns"] < 100e6, first
+    assert any(f"node {node} went away" in e for e in cell.events), cell.events
+
+
+def test_killing_the_camera_node_stops_the_arm_within_100_ms_of_its_last_frame():
+    cell = Cell(plan_cell(_cfg(), base_port=_port()))
+    try:
+        cell.start()
+        _start_moving(cell)
+        time.sleep(0.3)
+        cell.kill("camera_cam0")
+        assert cell.wait(lambda: _emu_speed(cell) < 1e-4, 1.5), "the arm kept moving after the camera died"
+        assert cell.wait(lambda: "camera_cam0" in cell.node_health("arm").get("lost_nodes", []), 2.0)
+        _check_stop_latency(cell, "camera_cam0")
+        assert cell.node_health("arm")["operator"] == "stopped"
+    finally:
+        cell.close()
+    _no_children_left(cell)
+    assert not [p for p in mp.active_children() if p.name.startswith("servocell-")]
