@@ -41,17 +41,6 @@ def _progress(frac: float) -> None:
         print(f"\r  collecting spots [{'#' * n}{'.' * (30 - n)}] {frac:4.0%}", end="", file=sys.stderr, flush=True)
 
 
-class _SimMover:
-    def __init__(self, world):
-        self.world = world
-
-    def speed_camera(self, twist):
-        return self.world.speed_camera(twist)
-
-    def stop(self):
-        self.world.arm.stop()
-
-
 def _laser_line(args) -> int:
     from calibration.laser_line import (CalibrationRefused, check_laser_line, collect_spots, default_plan,
                                         fit_laser_line, load_laser_line, plot_fit, save_laser_line)
@@ -74,7 +63,7 @@ def _laser_line(args) -> int:
         print(f"calibrate laser-line: scenario {args.scenario} has no [laser]", file=sys.stderr)
         return 2
     try:
-        spots, retreat = collect_spots(_SimMover(world), world.camera, world.laser,
+        spots, retreat = collect_spots(world, world.camera, world.laser,
                                        default_plan(args.approach, args.retreat, args.speed), args.spot_noise,
                                        progress=_progress)
         print(file=sys.stderr)

@@ -167,7 +167,7 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
             points = points + noise_rng.normal(0.0, cfg.feature_noise_px, points.shape)
         cmd = law.step(points)
         if cmd.status is LawStatus.STOPPED:
-            world.arm.stop()
+            world.stop()
             events.append(f"frame {it}: law stopped: {cmd.reason}")
         else:
             world.speed_camera(cmd.twist)
@@ -186,7 +186,7 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
             progress(it, fe, cmd)
         status, reason = cmd.status, cmd.reason
         if cmd.status is LawStatus.CONVERGED:
-            world.arm.stop()
+            world.stop()
             break
     R, t = world.relative_to_goal()
     twists = np.array(hist["twist"])

@@ -223,6 +223,10 @@ class World:
         """Command a camera-frame twist (what the servo core outputs) through speedL."""
         return self.arm.speed_base(self.camera_twist_to_base(twist_camera))
 
+    def stop(self) -> None:
+        """speedStop: the arm decelerates to rest."""
+        self.arm.stop()
+
     # --- images ------------------------------------------------------------------------------
 
     def render(self) -> Frame:

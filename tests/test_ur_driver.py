@@ -12,6 +12,7 @@ import pytest
 from drivers.interfaces import Arm, ArmLimits, ArmStatus
 from drivers.ur import URArm
 from sim.ur_controller import EmulatorProcess
+from _util import wait_for  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -24,16 +25,6 @@ LIMITS = ArmLimits(max_linear_speed=0.1, max_angular_speed=0.5, max_linear_accel
 # after a restart: DISABLED until enable(); PROGRAM_NOT_RUNNING when a loaded machine stalled the
 # new client past the controller watchdog (which then stopped the program)
 BLOCKED = (ArmStatus.DISABLED, ArmStatus.PROGRAM_NOT_RUNNING)
-
-
-def wait_for(pred, timeout: float, step: float = 0.01):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(step)
-    return pred()
 
 
 def stream(arm: URArm, twist, seconds: float, rate: float = 100.0) -> int:

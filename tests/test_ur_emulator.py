@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from sim.ur_controller import EmulatorProcess
+from _util import wait_for  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -27,16 +28,6 @@ def run_client(code: str, host: str, timeout: float = 20.0) -> dict:
     lines = [ln for ln in res.stdout.splitlines() if ln.startswith("{")]
     assert lines, f"client printed no result (rc {res.returncode}): {res.stdout[-2000:]} {res.stderr[-2000:]}"
     return json.loads(lines[-1])
-
-
-def wait_for(pred, timeout: float, step: float = 0.01):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(step)
-    return pred()
 
 
 @pytest.fixture
