@@ -138,7 +138,7 @@ class LineLawConfig:
     max_angular_speed: float = 0.5
     converged_orientation_deg: float = 0.3
     converged_image: float = 0.0015
-    converged_laser_px: float = 0.3
+    converged_laser_px: float = 0.15
     converged_frames: int = 20
 
     def __post_init__(self) -> None:

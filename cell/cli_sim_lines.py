@@ -1,0 +1,98 @@
+"""``servocell sim lines ...``: visual servoing from lines (seed 002) closed-loop on rendered images.
+
+    servocell sim lines --scenario lines_laser_generic --activation simultaneous --json out/l.json --plot out/l.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _triple(text: str) -> tuple[float, float, float]:
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {text!r}") from None
+    if len(vals) != 3:
+        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {len(vals)}: {text!r}")
+    return vals  # type: ignore[return-value]
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return v
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("lines", help="visual servoing from lines with laser depth control (Andreff, Espiau & Horaud)",
+                       description="Line alignment in binormalized Plücker coordinates on the orthogonal trihedron: "
+                                   "moving-edges tracking, u_i from one image, rotation (43) + translation (49) "
+                                   "+ laser depth (53), sequential or simultaneous activation.")
+    p.add_argument("--scenario", default="lines_laser_generic",
+                   help="scenario name or TOML file with a trihedron scene (default lines_laser_generic)")
+    p.add_argument("--start-translation", type=_triple, metavar="X,Y,Z",
+                   help="start camera centre in the goal camera frame, m (overrides the scenario)")
+    p.add_argument("--start-rotation-deg", type=_triple, metavar="RX,RY,RZ",
+                   help="start camera orientation in the goal frame, theta-u in degrees (overrides the scenario)")
+    p.add_argument("--activation", choices=["sequential", "simultaneous"], default="sequential",
+                   help="rotation then translation then depth (steps), or rotation + translation with a smooth "
+                        "transition and depth after the partial pose (default sequential)")
+    p.add_argument("--no-laser", action="store_true", help="no depth control (the laser is switched off)")
+    p.add_argument("--mu-u", type=_positive, default=0.5, help="rotation gain (default 0.5)")
+    p.add_argument("--mu-h", type=_positive, default=0.5, help="translation gain (default 0.5)")
+    p.add_argument("--mu-l", type=_positive, default=1.0, help="depth gain (default 1.0)")
+    p.add_argument("--translation-law", choices=["trihedron", "general"], default="trihedron",
+                   help="eq. (49) (depth independent, default) or eq. (47) with h_i = 0.5 m")
+    p.add_argument("--max-iterations", type=int, default=1500, help="frame limit (default 1500 = 25 s at 60 Hz)")
+    p.add_argument("--seed", type=int, help="random seed (image noise, the operator's clicks)")
+    p.add_argument("--json", type=Path, required=True, metavar="OUT", help="write the JSON summary here")
+    p.add_argument("--plot", type=Path, metavar="OUT.png", help="write the plots (controls, errors, image trajectory)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_lines)
+
+
+def _lines(args) -> int:
+    from cell.sim_lines import LinesRunConfig, run_lines
+    from sim.scenario import ScenarioError
+
+    if args.max_iterations < 1:
+        print("--max-iterations must be >= 1", file=sys.stderr)
+        return 2
+    cfg = LinesRunConfig(scenario=args.scenario, start_translation=args.start_translation,
+                         start_rotation_deg=args.start_rotation_deg, activation=args.activation,
+                         use_laser=not args.no_laser, mu_u=args.mu_u, mu_h=args.mu_h, mu_l=args.mu_l,
+                         translation_law=args.translation_law, max_iterations=args.max_iterations, seed=args.seed)
+
+    def progress(it, h, cmd):
+        if not args.quiet:
+            le = h["true_laser_error_px"][-1]
+            print(f"  frame {it:5d}  {h['phase'][-1]:11s} orientation {h['true_orientation_error_deg'][-1]:8.3f} deg"
+                  f"  lines {h['true_image_error'][-1]:.2e}  laser {le:7.2f} px  {cmd.status.value}", flush=True)
+
+    try:
+        res = run_lines(cfg, progress=progress)
+    except (ScenarioError, FileNotFoundError, RuntimeError, ValueError) as exc:
+        print(f"servocell sim lines: {exc}", file=sys.stderr)
+        return 2
+    s = res.summary
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(s, indent=1, default=float))
+    le = s["final_laser_error_px"]
+    print(f"{'converged' if s['converged'] else 'NOT converged'} after {s['iterations']} frames: orientation "
+          f"{s['final_orientation_error_deg']:.3f} deg, image lines {s['final_image_line_error']:.2e}, laser "
+          f"{'n/a' if le is None else f'{le:.2f} px'}, translation {s['final_translation_error_m'] * 1000:.1f} mm, "
+          f"rotation {s['final_rotation_error_deg']:.2f} deg, trihedron in view: {s['all_visible']} -> {args.json}")
+    if args.plot:
+        from cell.plots_lines import plot_lines_run
+
+        plot_lines_run(res, args.plot)
+        print(f"plots -> {args.plot}")
+    return 0 if s["converged"] else 1

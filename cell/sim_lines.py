@@ -1,0 +1,252 @@
+"""Visual servoing from lines (seed 002), closed loop on rendered images of the simulated workcell:
+
+    render -> moving-edges tracker (3 edges, junction) -> u_i from one image (section 4.4)
+           -> laser spot on its epipolar band -> line law (43, 49 / 47, 53) -> speedL -> arm moves
+
+The procedure is the workcell's (as cell/sim_points.py): the camera is put at the goal; the
+operator points at the junction and the three edge ends roughly (simulated: the true pixels plus
+``click_noise_px`` of Gaussian noise), the tracker refines them; the desired features (u_i*,
+h_bar_i*, s*) are the mean of ``teach_frames`` frames; k (spot pixels per metre along the junction's
+view line) is measured by jogging the camera +-``k_probe_m`` along that line (section 4.2: "k
+estimated"). The arm is then moved to the start while the tracker follows the edges (frame-to-frame
+tracking is the matching), and the loop runs at the camera's rate in simulated time. The camera is
+calibrated (the paper's assumption). Ground truth is used only for the summary.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from servo.control import LawStatus
+from servo.geometry import make_T, rotation_angle
+from servo.line_laws import LineFeatures, LineLawConfig, LineServo, image_line_error, orientation_error_deg
+from servo.trihedron import trihedron_orientations
+from sim.scenario import build_world
+from tracking.laser_spot import EpipolarLine, LaserSpotDetector
+from tracking.lines import TrihedronTracker
+
+
+VIEW_CHECK_M = 0.10  # the trihedron is "in view" when the junction and these points of the edges are
+
+
+@dataclass
+class LinesRunConfig:
+    scenario: str = "lines_laser_generic"
+    start_translation: tuple[float, float, float] | None = None
+    start_rotation_deg: tuple[float, float, float] | None = None
+    activation: str = "sequential"
+    use_laser: bool = True
+    mu_u: float = 0.5
+    mu_h: float = 0.5
+    mu_l: float = 1.0
+    translation_law: str = "trihedron"
+    max_iterations: int = 1500
+    teach_frames: int = 10
+    move_away_frames: int = 120
+    click_noise_px: float = 2.0
+    k_probe_m: float = 0.01
+    seed: int | None = None
+    max_linear_speed: float = 0.1
+    max_angular_speed: float = 0.5
+    ramp_s: float = 1.0
+    concave: bool = True
+
+
+@dataclass
+class LinesRunResult:
+    summary: dict
+    history: dict = field(repr=False)
+
+
+def _interpolate(T0, T1, s):
+    from cell.sim_points import _interpolate as interp
+
+    return interp(T0, T1, s)
+
+
+def _segments_truth(world):
+    gt = world.truth()
+    ends = np.array([world.camera.project((p + ln.length * d)[None])[0]
+                     for ln, p, d in zip(world.scene.lines, gt.lines.points_cam, gt.lines.directions_cam)])
+    return gt, ends
+
+
+def _truth_features(gt):
+    U = gt.lines.directions_cam
+    hb = np.cross(gt.lines.points_cam, U)
+    hb /= np.linalg.norm(hb, axis=1, keepdims=True)
+    return U, hb
+
+
+def _features(track, K, concave, spot) -> LineFeatures:
+    if not track.ok:
+        return LineFeatures(np.zeros((3, 3)), np.zeros((3, 3)), None, False, f"tracking: {track.reason}")
+    o = trihedron_orientations(track.lines, track.junction, track.ends, K, concave)
+    if not o.ok:
+        return LineFeatures(np.zeros((3, 3)), np.zeros((3, 3)), None, False, f"orientation: {o.reason}")
+    f = LineFeatures(o.u, o.h_bar, o.u_l)
+    if spot is not None and spot.found:
+        f.laser_s, f.laser_confidence = spot.s, spot.confidence
+    return f
+
+
+def run_lines(cfg: LinesRunConfig, progress=None) -> LinesRunResult:
+    overrides: dict = {}
+    if cfg.start_translation is not None or cfg.start_rotation_deg is not None:
+        overrides["start"] = {}
+        if cfg.start_translation is not None:
+            overrides["start"]["translation"] = list(cfg.start_translation)
+        if cfg.start_rotation_deg is not None:
+            overrides["start"]["rotation_deg"] = list(cfg.start_rotation_deg)
+    world = build_world(cfg.scenario, overrides or None, seed=cfg.seed)
+    if not world.scene.lines or len(world.scene.lines) != 3:
+        raise RuntimeError(f"scenario {cfg.scenario}: the scene has no trihedron (3 edges)")
+    K = world.camera.K
+    intr = world.camera.intrinsics
+    use_laser = bool(cfg.use_laser and world.laser is not None)
+    if world.laser is not None:
+        (world.laser.on if use_laser else world.laser.off)()
+    T_start = world.T_base_camera
+    rng = np.random.default_rng(500 + (cfg.seed or 0))
+
+    # --- teach at the goal ----------------------------------------------------------------
+    world.set_camera_pose(world.T_base_goal)
+    gt_goal, ends = _segments_truth(world)
+    tracker = TrihedronTracker()
+    tr = tracker.initialise(world.render().image, gt_goal.junction_px + rng.normal(0, cfg.click_noise_px, 2),
+                            ends + rng.normal(0, cfg.click_noise_px, (3, 2)))
+    if not tr.ok:
+        raise RuntimeError(f"teach: the tracker could not lock on the edges: {tr.reason}")
+    detector = None
+    if use_laser:
+        detector = LaserSpotDetector(EpipolarLine(gt_goal.laser.epipolar_line), (intr.width, intr.height))
+    U_acc, H_acc, s_acc, ul = [], [], [], None
+    for _ in range(cfg.teach_frames):
+        img = world.render().image
+        tr = tracker.update(img)
+        f = _features(tr, K, cfg.concave, detector.detect(img) if detector else None)
+        if not f.valid:
+            raise RuntimeError(f"teach: {f.reason}")
+        U_acc.append(f.u)
+        H_acc.append(f.h_bar)
+        ul = f.u_l
+        if use_laser:
+            if f.laser_s is None:
+                raise RuntimeError("teach: no laser spot at the goal")
+            s_acc.append(f.laser_s)
+    u_star = np.mean(U_acc, axis=0)
+    u_star /= np.linalg.norm(u_star, axis=1, keepdims=True)
+    h_star = np.mean(H_acc, axis=0)
+    h_star /= np.linalg.norm(h_star, axis=1, keepdims=True)
+    s_star = float(np.mean(s_acc)) if use_laser else None
+    k = None
+    if use_laser:  # jog along the junction's view line and watch the spot
+        sp = []
+        for d in (cfg.k_probe_m, -cfg.k_probe_m):
+            world.set_camera_pose(world.T_base_goal @ make_T(None, d * ul))
+            r = detector.detect(world.render().image)
+            if not r.found:
+                raise RuntimeError("teach: laser spot lost while measuring k")
+            sp.append(r.s)
+        k = (sp[0] - sp[1]) / (2 * cfg.k_probe_m)
+        world.set_camera_pose(world.T_base_goal)
+        tracker.update(world.render().image)
+    U_goal, H_goal = _truth_features(gt_goal)
+    s_goal_true = EpipolarLine(gt_goal.laser.epipolar_line).s_of(gt_goal.laser.pixel) if use_laser else None
+
+    # --- move away while tracking ----------------------------------------------------------
+    events: list[str] = []
+    for j in range(1, cfg.move_away_frames + 1):
+        world.set_camera_pose(_interpolate(world.T_base_goal, T_start, j / cfg.move_away_frames))
+        tr = tracker.update(world.render().image)
+        if not tr.ok:
+            raise RuntimeError(f"move-away frame {j}: tracking lost: {tr.reason}")
+    world.set_camera_pose(T_start)
+    world.clear_history()
+
+    law = LineServo(u_star, h_star, s_star, LineLawConfig(
+        mu_u=cfg.mu_u, mu_h=cfg.mu_h, mu_l=cfg.mu_l, activation=cfg.activation, translation_law=cfg.translation_law,
+        use_laser=use_laser, laser_k=k, ramp_s=cfg.ramp_s, max_linear_speed=cfg.max_linear_speed,
+        max_angular_speed=cfg.max_angular_speed))
+
+    keys = ("t", "twist", "phase", "orientation_error_deg", "image_error", "laser_error_px", "true_orientation_error_deg",
+            "true_image_error", "true_laser_error_px", "junction_px", "lines_px", "status", "lyapunov_u", "lyapunov_h")
+    hist = {k_: [] for k_ in keys}
+    all_visible = True
+    min_border = np.inf
+    status, reason = LawStatus.RUNNING, ""
+    t0 = time.perf_counter()
+    it = 0
+    for it in range(1, cfg.max_iterations + 1):
+        frame = world.camera.read()
+        gt = world.truth()
+        # "in view" as tests/test_sim_scenario.py: the junction and the point 10 cm along every edge
+        # (two thirds of it) inside the image
+        pts = np.vstack([gt.junction_px[None],
+                         world.camera.project(gt.lines.points_cam + VIEW_CHECK_M * gt.lines.directions_cam)])
+        border = float(np.min(np.stack([pts[:, 0], intr.width - 1 - pts[:, 0], pts[:, 1], intr.height - 1 - pts[:, 1]])))
+        min_border = min(min_border, border)
+        all_visible &= bool(border >= 0 and np.all(gt.junction_cam[2] > 0))
+        tr = tracker.update(frame.image)
+        spot = detector.detect(frame.image) if detector else None
+        f = _features(tr, K, cfg.concave, spot)
+        cmd = law.step(f, frame.timestamp_ns)
+        if cmd.status is LawStatus.STOPPED:
+            world.arm.stop()
+            events.append(f"frame {it}: law stopped: {cmd.reason}")
+        else:
+            world.speed_camera(cmd.twist)
+        U, H = _truth_features(gt)
+        hist["t"].append(frame.timestamp_ns * 1e-9)
+        hist["twist"].append(cmd.twist)
+        hist["phase"].append(cmd.info.get("phase", "stopped"))
+        hist["orientation_error_deg"].append(cmd.info.get("orientation_error_deg", np.nan))
+        hist["image_error"].append(cmd.info.get("image_error", np.nan))
+        hist["laser_error_px"].append(cmd.info.get("laser_error_px", np.nan))
+        hist["true_orientation_error_deg"].append(orientation_error_deg(U, U_goal))
+        hist["true_image_error"].append(image_line_error(H, H_goal))
+        e_l = np.nan
+        if use_laser and gt.laser.pixel is not None:
+            e_l = EpipolarLine(gt.laser.epipolar_line).s_of(gt.laser.pixel) - s_goal_true
+        hist["true_laser_error_px"].append(e_l)
+        hist["junction_px"].append(gt.junction_px)
+        hist["lines_px"].append(gt.lines.lines_px)
+        hist["status"].append(cmd.status.value)
+        hist["lyapunov_u"].append(cmd.info.get("lyapunov_u", np.nan))
+        hist["lyapunov_h"].append(cmd.info.get("lyapunov_h", np.nan))
+        if progress is not None and it % 60 == 0:
+            progress(it, hist, cmd)
+        status, reason = cmd.status, cmd.reason
+        if cmd.status is not LawStatus.RUNNING:
+            world.arm.stop()
+            break
+    R, t = world.relative_to_goal()
+    gt = world.truth()
+    ul_true = gt.junction_cam / np.linalg.norm(gt.junction_cam)
+    t_perp = t - (t @ ul_true) * ul_true
+    summary = {
+        "scenario": cfg.scenario, "activation": cfg.activation, "laser": use_laser,
+        "gains": {"mu_u": cfg.mu_u, "mu_h": cfg.mu_h, "mu_l": cfg.mu_l}, "translation_law": cfg.translation_law,
+        "converged": status is LawStatus.CONVERGED, "status": status.value, "reason": reason,
+        "iterations": it, "sim_time_s": float(hist["t"][-1] - hist["t"][0]) if hist["t"] else 0.0,
+        "wall_time_s": time.perf_counter() - t0,
+        "final_orientation_error_deg": hist["true_orientation_error_deg"][-1],
+        "final_image_line_error": hist["true_image_error"][-1],
+        "final_laser_error_px": (float(hist["true_laser_error_px"][-1]) if use_laser else None),
+        "final_translation_error_m": float(np.linalg.norm(t)),
+        "final_translation_error_off_view_line_m": float(np.linalg.norm(t_perp)),
+        "final_rotation_error_deg": float(np.degrees(rotation_angle(R))),
+        "all_visible": all_visible, "min_border_distance_px": min_border,
+        "measured_final": {"orientation_error_deg": hist["orientation_error_deg"][-1],
+                           "image_error": hist["image_error"][-1], "laser_error_px": hist["laser_error_px"][-1]},
+        "laser_k_px_per_m": k, "s_star_px": s_star,
+        "phase_switch_frames": {p: hist["phase"].index(p) + 1 for p in ("translation", "depth") if p in hist["phase"]},
+        "events": events[-50:],
+    }
+    summary = {k_: (None if isinstance(v, float) and not np.isfinite(v) else v) for k_, v in summary.items()}
+    out = {k_: np.array(v) for k_, v in hist.items()}
+    out["goal_lines_px"] = gt_goal.lines.lines_px[None]
+    return LinesRunResult(summary, out)

@@ -1,0 +1,56 @@
+"""Closed loop from lines on rendered images (cell/sim_lines.py) and the `servocell sim lines` CLI:
+short runs (small displacements), not timed."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cell.sim_lines import LinesRunConfig, run_lines
+
+
+@pytest.mark.parametrize("activation", ["simultaneous", "sequential"])
+def test_short_rendered_run_converges_with_depth(activation):
+    res = run_lines(LinesRunConfig(scenario="lines_laser_generic", start_translation=(-0.01, 0.01, -0.04),
+                                   start_rotation_deg=(2.0, 1.0, 5.0), activation=activation, max_iterations=700,
+                                   move_away_frames=30, teach_frames=3))
+    s = res.summary
+    assert s["converged"], s
+    assert s["all_visible"]
+    assert abs(s["final_laser_error_px"]) < 0.5
+    assert s["final_orientation_error_deg"] < 0.3 and s["final_image_line_error"] < 3e-3
+    assert s["final_translation_error_m"] < 6e-3 and s["final_rotation_error_deg"] < 0.2
+    ph = list(res.history["phase"])
+    assert "depth" in ph  # depth control came after the partial pose
+    if activation == "sequential":
+        i_t = ph.index("translation")
+        assert i_t > 0 and np.all(res.history["twist"][: i_t, :3] == 0)  # rotation alone first
+    # Theorem 1 on the measured features: L_u decreases (up to tracking noise)
+    Lu = res.history["lyapunov_u"]
+    assert Lu[-1] < 0.01 * Lu[0] and np.all(np.diff(Lu[:90:15]) < 0)
+
+
+def test_cli_writes_the_summary_without_laser(tmp_path):
+    from cell.cli import main
+
+    out = tmp_path / "l.json"
+    png = tmp_path / "l.png"
+    rc = main(["sim", "lines", "--scenario", "lines_pure_translation", "--start-translation", "0.01,0,0",
+               "--no-laser", "--max-iterations", "20", "--quiet", "--json", str(out), "--plot", str(png)])
+    assert rc in (0, 1)
+    s = json.loads(out.read_text())
+    for key in ("converged", "iterations", "final_orientation_error_deg", "final_image_line_error",
+                "final_laser_error_px", "final_translation_error_m", "final_rotation_error_deg", "all_visible"):
+        assert key in s
+    assert s["final_laser_error_px"] is None and s["iterations"] == 20 and png.stat().st_size > 10000
+
+
+def test_cli_rejects_bad_arguments(tmp_path, capsys):
+    from cell.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["sim", "lines", "--start-translation", "1,2", "--json", str(tmp_path / "x.json")])
+    rc = main(["sim", "lines", "--scenario", "no_such_scenario", "--json", str(tmp_path / "x.json")])
+    assert rc == 2 and "servocell sim lines" in capsys.readouterr().err
