@@ -135,22 +135,29 @@ class Latest:
     """Newest-wins slot for a callback subscriber: the callback stores the payload bytes and wakes
     the waiting loop; older unread payloads are overwritten (counted in ``overwritten``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, keep_hops: int = 20000) -> None:
+        import collections
+
         self._cv = threading.Condition()
         self._data: bytes | None = None
         self._recv_ns = 0
         self.received = 0
         self.overwritten = 0
+        self.hops = collections.deque(maxlen=keep_hops)  # publish -> arrival (ns), from the attachment
 
     def __call__(self, sample: zenoh.Sample) -> None:
         import time
 
+        now = time.monotonic_ns()
         data = sample.payload.to_bytes()
+        sent = sent_ns(sample)
         with self._cv:
             if self._data is not None:
                 self.overwritten += 1
-            self._data, self._recv_ns = data, time.monotonic_ns()
+            self._data, self._recv_ns = data, now
             self.received += 1
+            if sent:
+                self.hops.append(now - sent)
             self._cv.notify_all()
 
     def take(self, timeout_s: float | None = None) -> tuple[bytes, int] | None:
@@ -161,6 +168,22 @@ class Latest:
             d, t = self._data, self._recv_ns
             self._data = None
             return None if d is None else (d, t)
+
+
+def put(pub: zenoh.Publisher, data: bytes) -> None:
+    """Publish with the publish time (monotonic ns, 8 bytes little-endian) as the attachment, so each
+    subscriber can measure the hop (same host: same monotonic clock)."""
+    import time
+
+    pub.put(data, attachment=time.monotonic_ns().to_bytes(8, "little", signed=True))
+
+
+def sent_ns(sample: zenoh.Sample) -> int:
+    a = sample.attachment
+    if a is None:
+        return 0
+    b = a.to_bytes()
+    return int.from_bytes(b, "little", signed=True) if len(b) == 8 else 0
 
 
 @contextlib.contextmanager

@@ -34,7 +34,7 @@ import time
 import numpy as np
 
 from cell import messages as msg
-from cell.bus import BusConfig, Keys, Latest, command_publisher, data_publisher, frame_publisher, open_session
+from cell.bus import BusConfig, Keys, Latest, command_publisher, data_publisher, frame_publisher, open_session, put, sent_ns
 
 log = logging.getLogger("servocell.nodes")
 
@@ -80,8 +80,9 @@ class LoopStats:
 
 
 class RateLoop:
-    """Sleep until the next deadline of a fixed-rate loop; an iteration that ends after its next
-    deadline is a miss (the schedule is then re-based: no burst of catch-up iterations)."""
+    """Sleep until the next deadline of a fixed-rate loop. An iteration that starts more than half a
+    period after its deadline is a deadline miss (the schedule is then re-based: no burst of
+    catch-up iterations)."""
 
     def __init__(self, rate_hz: float, stats: LoopStats) -> None:
         self.period_ns = int(1e9 / rate_hz)
@@ -92,8 +93,9 @@ class RateLoop:
         now = time.monotonic_ns()
         self.next_ns += self.period_ns
         if now > self.next_ns:
-            self.stats.misses += 1
-            self.next_ns = now
+            if now - self.next_ns > self.period_ns // 2:
+                self.stats.misses += 1
+                self.next_ns = now
         else:
             stop.wait((self.next_ns - now) * 1e-9)
         self.stats.tick(time.monotonic_ns())
@@ -266,10 +268,12 @@ class ReplayCamera:
     needs_pacing = True
 
     def __init__(self, images, fps: float = 60.0, name: str = "cam0") -> None:
-        self.images = list(images)
+        self.images = images
         self.fps = fps
         self.name = name
         self._i = 0
+        self._k = 0
+        self.playing = False  # holds the first image until the cell runs (set by the camera node)
 
     def start(self) -> None:
         pass
@@ -284,7 +288,9 @@ class ReplayCamera:
     def read(self, timeout_s: float = 1.0):
         from drivers.interfaces import Frame
 
-        img = self.images[self._i % len(self.images)]
+        img = np.asarray(self.images[self._k % len(self.images)])
+        if self.playing:
+            self._k += 1
         self._i += 1
         return Frame(img, time.monotonic_ns(), self._i, self.name, "mono8" if img.ndim == 2 else "bgr8")
 
@@ -295,7 +301,10 @@ def make_camera(spec: dict):
         return SimCellCamera(spec["scenario"], spec["emulator_host"], spec.get("control_port", 30100),
                              spec.get("name", "cam0"), spec.get("overrides"), spec.get("seed"))
     if kind == "replay":
-        return ReplayCamera(spec["images"], spec.get("fps", 60.0), spec.get("name", "cam0"))
+        images = spec.get("images")
+        if images is None:
+            images = np.load(spec["images_path"], mmap_mode="r")
+        return ReplayCamera(images, spec.get("fps", 60.0), spec.get("name", "cam0"))
     if kind == "usb":
         from drivers.usb_camera import USBCamera
 
@@ -324,6 +333,15 @@ class CameraNode(Node):
         self.key = keys.frame(self.camera_name)
         self.pub = frame_publisher(session, self.key)
         self.stats = LoopStats(1.0 / self.rate_hz)
+        self.op = OperatorState()
+        self.subscribe(keys.operator, self._on_operator)
+
+    def _on_operator(self, sample) -> None:
+        m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
+        if m is not None:
+            v = self.op.apply(m.body.command, m.body.reason)
+            if hasattr(self.cam, "playing"):
+                self.cam.playing = v == "running"
 
     def run(self, stop: threading.Event) -> None:
         self.cam.start()
@@ -348,7 +366,7 @@ class CameraNode(Node):
                     continue
                 if loop is None:
                     self.stats.tick(time.monotonic_ns())
-                self.pub.put(msg.encode_frame(self.next_seq(self.key), f.timestamp_ns, f.image, f.frame_id, f.encoding))
+                put(self.pub, msg.encode_frame(self.next_seq(self.key), f.timestamp_ns, f.image, f.frame_id, f.encoding))
                 self.counters["published"] += 1
                 self.stats.done(time.perf_counter() - t0)
                 self.maybe_health()
@@ -418,10 +436,15 @@ class TrackerNode(Node):
                 pts = st.points
                 if st.lost:
                     self.counters["lost_events"] += len(st.lost)
-            self.pub.put(msg.encode_features(self.next_seq(self.key_out), m.header.stamp_ns, pts, m.header.seq, status))
+            put(self.pub, msg.encode_features(self.next_seq(self.key_out), m.header.stamp_ns, pts, m.header.seq, status))
             self.counters["published"] += 1
             self.counters["frames_overwritten"] = self.frames.overwritten
             self.stats.done(time.perf_counter() - t0)
+
+    def health(self) -> dict:
+        h = super().health()
+        h["hop"] = {self.key_in: percentiles_ms(self.frames.hops)}
+        return h
 
 
 # --- servo core -------------------------------------------------------------------------------------
@@ -463,7 +486,7 @@ class ServoNode(Node):
             self.op.apply(m.body.command, m.body.reason)
 
     def _publish(self, stamp_ns: int, twist, status: msg.TwistStatus, frame_seq: int, reason: str) -> None:
-        self.pub.put(msg.encode_twist(self.next_seq(self.keys.arm_cmd), stamp_ns, twist, status, self.error_px,
+        put(self.pub, msg.encode_twist(self.next_seq(self.keys.arm_cmd), stamp_ns, twist, status, self.error_px,
                                       frame_seq, reason))
         self.counters["published"] += 1
         if status is msg.TwistStatus.STOPPED:
@@ -520,7 +543,8 @@ class ServoNode(Node):
     def health(self) -> dict:
         h = super().health()
         h.update(operator=self.op.value, law_status=self.law_status, error_px=self.error_px,
-                 converged=self.converged, zero_reasons=dict(self.zero_reasons))
+                 converged=self.converged, zero_reasons=dict(self.zero_reasons),
+                 hop={self.key_in: percentiles_ms(self.features.hops)})
         return h
 
 
@@ -596,7 +620,10 @@ class ArmNode(Node):
         if self.watch:
             self._subs.append(session.liveliness().declare_subscriber(keys.alive("*"), self._on_alive))
         self.stats = LoopStats(1.0 / rate_hz)
-        self.latencies = collections.deque(maxlen=20000)
+        self.latencies = collections.deque(maxlen=20000)  # capture -> command sent to the Arm
+        self.arrivals = collections.deque(maxlen=20000)  # capture -> twist arrived here
+        self.hops = collections.deque(maxlen=20000)  # servo publish -> twist arrived here
+        self._new_twist = threading.Event()
         self._last_sent_seq = -1
         self.moving = False
         self.stop_events = collections.deque(maxlen=20)
@@ -609,8 +636,13 @@ class ArmNode(Node):
             return
         with self._lock:
             if self._twist is None or m.header.stamp_ns >= self._twist[1]:
-                self._twist = (m.body.twist, m.header.stamp_ns, time.monotonic_ns(), m.header.seq, m.body.status,
-                               m.body.reason)
+                now = time.monotonic_ns()
+                self._twist = (m.body.twist, m.header.stamp_ns, now, m.header.seq, m.body.status, m.body.reason)
+                self.arrivals.append(now - m.header.stamp_ns)
+                sent = sent_ns(sample)
+                if sent:
+                    self.hops.append(now - sent)
+        self._new_twist.set()
 
     def _on_operator(self, sample) -> None:
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
@@ -643,10 +675,19 @@ class ArmNode(Node):
         self.counters["stops"] += 1
 
     def run(self, stop: threading.Event) -> None:
+        """Fixed-rate cycles; a new twist is also forwarded at once (woken early, not a tick)."""
         loop = RateLoop(self.rate_hz, self.stats)
         self.state = "running"
         try:
-            while loop.wait(stop):
+            while not stop.is_set():
+                while True:  # until the next deadline, forwarding new twists as they arrive
+                    left = (loop.next_ns + loop.period_ns - time.monotonic_ns()) * 1e-9
+                    if left <= 0 or stop.is_set() or not self._new_twist.wait(left):
+                        break
+                    self._new_twist.clear()
+                    self._cycle(publish_state=False)
+                if not loop.wait(stop):
+                    break
                 t0 = time.perf_counter()
                 self._cycle()
                 self.stats.done(time.perf_counter() - t0)
@@ -657,7 +698,7 @@ class ArmNode(Node):
             with contextlib.suppress(Exception):
                 self.arm.close()
 
-    def _cycle(self) -> None:
+    def _cycle(self, publish_state: bool = True) -> None:
         if self._want_enable:
             self._want_enable = False
             ok = self.arm.enable(self.enable_timeout_s) if hasattr(self.arm, "enable") else True
@@ -668,8 +709,9 @@ class ArmNode(Node):
                 self._stop(f"enable failed: {st.reason}", None)
         st = self.arm.state()
         self.arm_status = st.status.value
-        self.pub_state.put(msg.encode_arm_state(self.next_seq(self.keys.arm_state), st.timestamp_ns, st.T_base_tcp,
-                                                st.tcp_twist, st.status.value, st.reason))
+        if publish_state:
+            put(self.pub_state, msg.encode_arm_state(self.next_seq(self.keys.arm_state), st.timestamp_ns, st.T_base_tcp,
+                                                     st.tcp_twist, st.status.value, st.reason))
         now = time.monotonic_ns()
         with self._lock:
             tw = self._twist
@@ -714,7 +756,9 @@ class ArmNode(Node):
     def health(self) -> dict:
         h = super().health()
         h.update(operator=self.op.value, arm_status=self.arm_status, moving=self.moving, enabled=self.enabled,
-                 latency=percentiles_ms(self.latencies), stop_events=list(self.stop_events),
+                 latency=percentiles_ms(self.latencies), latency_arrival=percentiles_ms(self.arrivals),
+                 hop={self.keys.arm_cmd: percentiles_ms(self.hops)},
+                 stop_events=list(self.stop_events),
                  lost_nodes=self.lost_nodes)
         return h
 
@@ -754,7 +798,7 @@ class LaserNode(Node):
                     (self.laser.on if want else self.laser.off)()
                 st = self.laser.state()
                 self.laser_status = st.status.value
-                self.pub.put(msg.encode_laser_state(self.next_seq(self.keys.laser_state), st.timestamp_ns,
+                put(self.pub, msg.encode_laser_state(self.next_seq(self.keys.laser_state), st.timestamp_ns,
                                                     st.status.value, st.reason))
                 self.maybe_health()
                 # wake early for a command

@@ -1,0 +1,167 @@
+"""Latency of the cell runtime: frame capture -> features -> twist -> arm command, every node in its
+own spawned process over Zenoh (loopback peers, shared memory on), against the same path called in
+one process (the baseline) in the same run.
+
+    python bench/latency.py [--frames 3000] [--rate 60] [--arm-rate 500] [--json OUT]
+
+Frames: 640x480 mono renders of board12 (the pure_rotation scenario) along a path between the start
+pose and the goal, played back and forth at --rate by a camera node (so the tracker keeps tracking);
+tracker and servo core as in the cell; the arm node drives a NullArm (records commands) at --arm-rate.
+Latency is taken at the arm node, from the frame's capture stamp to the moment the twist computed
+from it is handed to the Arm (``p50_ms`` ...), and to its arrival (``arrival``); ``added`` is the
+distributed figure minus the baseline's at the same percentile (it includes the CPU contention of
+four processes on two cores); ``hops`` are the publish -> arrival times of each key (the publish
+time travels as the Zenoh attachment), ``transport_sum`` their sum: the cost of the bus itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def _frames(n_path: int = 90):
+    from cell.config import TaskSection
+    from cell.runtime import _sim_teach
+    from cell.sim_points import _interpolate
+    from sim.scenario import build_world
+
+    world = build_world("pure_rotation", auto_advance=False, record_history=False)
+    intr = world.camera.intrinsics
+    K_hat = np.array([[intr.fx * 1.2, 0, intr.width / 2], [0, intr.fy * 1.2, intr.height / 2], [0, 0, 1.0]])
+    T_start = world.T_base_camera
+    desired, start_points = _sim_teach(world, TaskSection())
+    imgs = []
+    for k in range(n_path):
+        world.set_camera_pose(_interpolate(T_start, world.T_base_goal, 0.5 * k / n_path))
+        imgs.append(world.render().image)
+    imgs = imgs + imgs[-2:0:-1]  # back and forth: consecutive frames stay close for the tracker
+    return np.array(imgs), desired, start_points, K_hat
+
+
+def _stats(a_ns) -> dict:
+    a = np.asarray(a_ns, float) * 1e-6
+    return {"count": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": float(a.max()), "mean_ms": float(a.mean())}
+
+
+def baseline(imgs, desired, start_points, K_hat, n: int, rate: float, law: dict) -> dict:
+    """The same path in one process: detect -> track -> law -> arm call, paced at the same rate."""
+    from cell.nodes import NullArm
+    from servo.control import AdaptiveGain
+    from servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
+    from tracking.blobs import detect_blobs
+    from tracking.marks import MarkTracker
+
+    law = dict(law)
+    gain = law.pop("gain")
+    tr = MarkTracker(desired)
+    tr.start_at(start_points)
+    servo = TwoHalfDServo(desired, K_hat, TwoHalfDConfig(gain=AdaptiveGain(*gain), **law))
+    arm = NullArm()
+    lat = []
+    period = 1.0 / rate
+    nxt = time.monotonic()
+    for i in range(n):
+        nxt += period
+        time.sleep(max(0.0, nxt - time.monotonic()))
+        t0 = time.monotonic_ns()
+        img = imgs[i % len(imgs)]
+        st = tr.update(detect_blobs(img).centroids)
+        cmd = servo.step(st.points)
+        arm.speed_camera(cmd.twist)
+        lat.append(time.monotonic_ns() - t0)
+    return _stats(lat)
+
+
+def distributed(imgs_path: str, desired, start_points, K_hat, n: int, rate: float, arm_rate: float, law: dict,
+                base_port: int) -> dict:
+    from cell import messages as msg
+    from cell.bus import BusConfig
+    from cell.runtime import Cell, CellPlan
+    from cell.config import RuntimeSection
+
+    specs = [
+        {"kind": "camera", "name": "camera_cam0", "camera_spec": {"camera": "replay", "images_path": imgs_path,
+                                                                "fps": rate, "name": "cam0"}, "rate_hz": rate},
+        {"kind": "tracker", "name": "tracker", "camera": "cam0", "desired": desired.tolist(),
+         "start_points": start_points.tolist(), "frame_budget_s": 1.0 / rate},
+        {"kind": "servo", "name": "servo", "camera": "cam0", "desired": desired.tolist(), "K_hat": K_hat.tolist(),
+         "law": law, "max_feature_age_s": 0.05, "rate_hz": rate},
+        {"kind": "arm", "name": "arm", "arm_spec": {"arm": "null"}, "rate_hz": arm_rate, "max_data_age_s": 0.1,
+         "twist_timeout_s": 0.1, "watch": ["camera_cam0", "tracker", "servo"]},
+    ]
+    plan = CellPlan(BusConfig("bench", base_port=base_port), specs, runtime=RuntimeSection())
+    with Cell(plan) as cell:
+        cell.arm()
+        if not cell.wait_running(20.0):
+            raise RuntimeError(f"arm node not running: {cell.node_health('arm')}")
+        # the camera started before the arm: restart the count on the arm node's figures
+        t_end = time.monotonic() + n / rate + 60.0
+        cell.wait(lambda: cell.node_health("arm").get("latency", {}).get("count", 0) >= n, t_end - time.monotonic(),
+                  poll_s=0.2)
+        time.sleep(0.3)
+        rep = cell.report(0.0)
+        cell.stop("bench done")
+    arm = rep["nodes"].get("arm", {})
+    hops = {}
+    for node in ("tracker", "servo", "arm"):
+        hops.update(rep["nodes"].get(node, {}).get("hop", {}))
+    return {"latency": arm.get("latency", {}), "arrival": arm.get("latency_arrival", {}), "hops": hops,
+            "deadline_misses": rep["deadline_misses"], "loops": rep["loops"], "malformed": rep["malformed"]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--frames", type=int, default=3000)
+    ap.add_argument("--rate", type=float, default=60.0)
+    ap.add_argument("--arm-rate", type=float, default=500.0)
+    ap.add_argument("--base-port", type=int, default=28700)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    imgs, desired, start_points, K_hat = _frames()
+    law = {"z_star_hat": 0.5, "gain": (0.8, 0.8, 1.0), "refine": True}
+    with tempfile.TemporaryDirectory() as d:
+        path = str(Path(d) / "frames.npy")
+        np.save(path, imgs)
+        print(f"{len(imgs)} frames {imgs.shape[2]}x{imgs.shape[1]} mono8, {args.frames} frames at {args.rate} Hz, "
+              f"arm node at {args.arm_rate} Hz", flush=True)
+        base = baseline(imgs, desired, start_points, K_hat, min(args.frames, 1200), args.rate, law)
+        print(f"baseline (one process): p50 {base['p50_ms']:.2f} ms  p99 {base['p99_ms']:.2f} ms  max {base['max_ms']:.2f} ms",
+              flush=True)
+        dist = distributed(path, desired, start_points, K_hat, args.frames, args.rate, args.arm_rate, law, args.base_port)
+    lat = dist["latency"]
+    out = {
+        "frames": lat.get("count", 0), "rate_hz": args.rate, "arm_rate_hz": args.arm_rate,
+        "image": [int(imgs.shape[2]), int(imgs.shape[1])],
+        "p50_ms": lat.get("p50_ms"), "p99_ms": lat.get("p99_ms"), "max_ms": lat.get("max_ms"),
+        "added": {k: lat.get(k, float("nan")) - base[k] for k in ("p50_ms", "p99_ms", "max_ms")},
+        "arrival": dist["arrival"], "hops": dist["hops"],
+        "transport_sum": {k: float(sum(h.get(k, 0.0) for h in dist["hops"].values())) for k in ("p50_ms", "p99_ms")},
+        "baseline": base,
+        "deadline_misses": dist["deadline_misses"], "loops": dist["loops"],
+    }
+    print(f"separate processes over Zenoh: p50 {out['p50_ms']:.2f} ms  p99 {out['p99_ms']:.2f} ms  "
+          f"max {out['max_ms']:.2f} ms  ({out['frames']} frames)")
+    print(f"added by the runtime: p50 {out['added']['p50_ms']:.2f} ms  p99 {out['added']['p99_ms']:.2f} ms  "
+          f"max {out['added']['max_ms']:.2f} ms")
+    for key, h in dist["hops"].items():
+        print(f"  hop {key}: p50 {h.get('p50_ms', float('nan')):.2f} ms  p99 {h.get('p99_ms', float('nan')):.2f} ms  "
+              f"max {h.get('max_ms', float('nan')):.2f} ms")
+    print(f"deadline misses: {out['deadline_misses']}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
