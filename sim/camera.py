@@ -159,6 +159,30 @@ def _signed_area(P: np.ndarray) -> float:
     return 0.5 * float(x[:-1] @ y[1:] - x[1:] @ y[:-1] + x[-1] * y[0] - x[0] * y[-1])
 
 
+CHARUCO_TEXELS = 24  # texels per ChArUco square
+
+
+def charuco_board(t: Texture):
+    """The OpenCV ChArUco board a ``charuco`` texture shows (square side t.cell, metres)."""
+    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, t.dictionary))
+    return cv2.aruco.CharucoBoard(tuple(t.squares), t.cell, t.cell * t.marker_ratio, dictionary)
+
+
+def charuco_raster(t: Texture, width_m: float, height_m: float, face: str) -> tuple[np.ndarray, float]:
+    """Raster (values in [-1, 1], one texel of margin) of a ChArUco board covering a face of
+    width_m x height_m along its plane axes (e1, e2). Rows run along e2 and (e1, e2, normal) is
+    right-handed, so the board image is flipped vertically to be seen unmirrored from the front."""
+    sx, sy = t.squares
+    if abs(width_m - sx * t.cell) > 1e-6 or abs(height_m - sy * t.cell) > 1e-6:
+        raise ValueError(f"face {face}: a {sx}x{sy} ChArUco of {t.cell} m squares needs a "
+                         f"{sx * t.cell:.4f} x {sy * t.cell:.4f} m rectangle, got {width_m:.4f} x {height_m:.4f}")
+    r = t.cell / CHARUCO_TEXELS
+    img = charuco_board(t).generateImage((sx * CHARUCO_TEXELS, sy * CHARUCO_TEXELS))
+    tex = np.ones((img.shape[0] + 2, img.shape[1] + 2), np.float32)
+    tex[1:-1, 1:-1] = img[::-1].astype(np.float32) / 127.5 - 1.0
+    return tex, r
+
+
 class _TextureCache:
     """Per-face texture rasters (values in [-1, 1]) over the face's extent in its plane axes."""
 
@@ -186,7 +210,9 @@ class _TextureCache:
             nb = int(np.ceil((b.max() - b.min()) / r)) + 2
             A = (a.min() + r * (np.arange(na) - 0.5)) / t.cell  # in cells
             B = (b.min() + r * (np.arange(nb) - 0.5)) / t.cell
-            if t.kind == "checker":
+            if t.kind == "charuco":
+                tex, r = charuco_raster(t, a.max() - a.min(), b.max() - b.min(), f.name)
+            elif t.kind == "checker":
                 tex = (((np.floor(A)[None, :] + np.floor(B)[:, None]) % 2) * 2 - 1).astype(np.float32)
             else:
                 u = np.broadcast_to(np.mod(A, 64)[None, :], (nb, na)).astype(np.float32)

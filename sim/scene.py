@@ -137,12 +137,18 @@ class PoseSpec(StrictModel):
 
 
 class TextureSpec(StrictModel):
-    """Procedural texture on a face: ``checker`` squares or smooth ``noise`` (value noise)."""
+    """Procedural texture on a face: ``checker`` squares, smooth ``noise`` (value noise), or a
+    ``charuco`` calibration board (OpenCV's ChArUco: ``squares`` (x, y), square side ``cell``, markers
+    ``marker_ratio`` of a square, from ``dictionary``) covering the face, which must be a rectangle of
+    squares x cell, seen unmirrored from the side its normal points to."""
 
-    kind: Literal["checker", "noise"] = "noise"
+    kind: Literal["checker", "noise", "charuco"] = "noise"
     cell: Annotated[float, Field(gt=0.0)] = 0.01  # m, checker square / noise correlation length
     amplitude: Annotated[float, Field(ge=0.0, le=255.0)] = 40.0  # grey levels around the face grey
     seed: int = 0
+    squares: tuple[int, int] = (7, 5)
+    marker_ratio: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.7
+    dictionary: str = "DICT_4X4_50"
 
 
 class FaceSpec(StrictModel):
@@ -252,6 +258,9 @@ class Texture:
     cell: float
     amplitude: float
     seed: int
+    squares: tuple[int, int] = (7, 5)
+    marker_ratio: float = 0.7
+    dictionary: str = "DICT_4X4_50"
 
 
 @dataclass
@@ -333,7 +342,8 @@ def _unit(v, what: str) -> np.ndarray:
 
 
 def _texture(t: TextureSpec | None) -> Texture | None:
-    return None if t is None else Texture(t.kind, t.cell, t.amplitude, t.seed)
+    return None if t is None else Texture(t.kind, t.cell, t.amplitude, t.seed, tuple(t.squares), t.marker_ratio,
+                                          t.dictionary)
 
 
 def _box_faces(b: BoxSpec) -> list[Face]:
