@@ -20,6 +20,7 @@ def register(subparsers) -> None:
     p.add_argument("--threads", action="store_true", help="run the nodes as threads of one process")
     p.add_argument("--base-port", type=int, default=None, help="first Zenoh port of the loopback mesh")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--record", default=None, help="record the cell's traffic to this MCAP file")
     p.set_defaults(func=_run)
     try:
         from cell import record  # noqa: F401
@@ -45,7 +46,7 @@ def _run(args) -> int:
     print(f"servocell run: cell '{cfg.cell.name}' from {cfg.source}: {len(plan.specs)} nodes "
           f"({'threads' if args.threads else 'processes'}), Zenoh {plan.bus.mode} on {plan.bus.endpoint(0)}...", flush=True)
     try:
-        with Cell(plan, processes=False if args.threads else None) as cell:
+        with Cell(plan, processes=False if args.threads else None, record=args.record) as cell:
             rep = cell.run(duration, exit_conv, progress)
     except RuntimeError as exc:
         print(f"servocell run: {exc}", file=sys.stderr)

@@ -190,8 +190,10 @@ class Cell:
     Always close it (``with Cell(plan) as cell:``): stop, join or kill every node, close the session,
     close the emulators."""
 
-    def __init__(self, plan: CellPlan, processes: bool | None = None) -> None:
+    def __init__(self, plan: CellPlan, processes: bool | None = None, record: str | None = None) -> None:
         self.plan = plan
+        self.record_path = record
+        self.recorder = None
         self.processes = plan.runtime.processes if processes is None else processes
         self.keys = Keys(plan.bus.cell)
         self.n = len(plan.specs)
@@ -228,6 +230,12 @@ class Cell:
             s.liveliness().declare_subscriber(self.keys.alive("*"), self._on_alive, history=True),
         ]
         self.op_pub = command_publisher(s, self.keys.operator, realtime=True)
+        if self.record_path:
+            from cell.record import Recorder
+
+            meta = {"cell": self.plan.bus.cell,
+                    "specs": [sp for sp in self.plan.specs if sp["kind"] in ("tracker", "servo")]}
+            self.recorder = Recorder(s, self.plan.bus.cell, self.record_path, meta)
         ctx = mp.get_context("spawn")
         from cell.nodes import InProcessNode, node_main
 
@@ -276,6 +284,10 @@ class Cell:
                     p.join(2.0)
             else:
                 p.stop(5.0)
+        if self.recorder is not None:
+            with contextlib.suppress(Exception):
+                self.recorder.close()
+            self.recorder = None
         if self._session_cm is not None:
             with contextlib.suppress(Exception):
                 self._session_cm.__exit__(None, None, None)

@@ -139,3 +139,35 @@ def test_killing_the_camera_node_stops_the_arm_within_100_ms_of_its_last_frame()
         cell.close()
     _no_children_left(cell)
     assert not [p for p in mp.active_children() if p.name.startswith("servocell-")]
+
+
+def test_servocell_run_cli_writes_a_report_and_a_recording_that_replays(tmp_path):
+    import argparse
+    import json
+
+    from cell import cli_run
+    from cell.record import read_recording, replay
+
+    parser = argparse.ArgumentParser()
+    cli_run.register(parser.add_subparsers())
+    report, rec = tmp_path / "run.json", tmp_path / "run.mcap"
+    args = parser.parse_args(["run", "--duration", "2.5", "--report", str(report), "--record", str(rec),
+                              "--base-port", str(_port()), "--quiet"])
+    code = args.func(args)
+    rep = json.loads(report.read_text())
+    assert code in (0, 1) and code == (0 if rep["converged"] else 1)
+    for key in ("converged", "final", "loops", "deadline_misses", "latency"):
+        assert key in rep
+    assert rep["latency"]["count"] > 10 and "p50_ms" in rep["latency"]
+    assert rep["final"]["image_error_px"] is not None
+    meta, msgs = read_recording(str(rec))
+    assert {s["kind"] for s in meta["specs"]} == {"tracker", "servo"}
+    topics = {t for t, _, _ in msgs}
+    assert "servocell/sim/camera/cam0/frame" in topics and "servocell/sim/arm/cmd" in topics
+    out = replay(str(rec), base_port=_port())
+    assert out["frames"] > 20 and out["running_twists"]["replayed"] > 10, out
+    # the replayed law sees the same frames: its twists follow the recorded ones
+    assert max(out["mean_abs_difference"]) < 0.02, out
+    for args_bad in (["run", "--config", str(tmp_path / "missing.toml")],):
+        a = parser.parse_args(args_bad)
+        assert a.func(a) == 2

@@ -1,0 +1,235 @@
+"""Recording the cell's traffic to MCAP and replaying it into a tracker and a servo core.
+
+``servocell record --cell NAME --out FILE.mcap [--duration S] [--connect tcp/HOST:PORT]`` subscribes to
+``servocell/<cell>/**`` and writes every message:
+
+- on its key expression as topic, message encoding ``servocell.v1`` (the binary messages of
+  cell/messages.py, unchanged: what replay needs);
+- small messages (features, twists, arm / laser states, health, operator) also decoded as JSON on
+  ``<key>/json`` (schema ``servocell.<TYPE>``, jsonschema), so Foxglove can plot them.
+
+``servocell run --record FILE.mcap`` records the cell it runs and stores the tracker and servo node
+specs (taught marks, K_hat, gains) as MCAP metadata ``servocell.nodes``.
+
+``servocell replay FILE.mcap [--speed 1]`` starts that tracker and servo core (and an arm node on a
+NullArm) in one process on a fresh loopback bus, publishes the recorded frames at their recorded pace
+(capture stamps shifted to now, so the staleness rules hold), and compares the replayed twists with
+the recorded ones.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cell import messages as msg
+
+RAW_ENCODING = "servocell.v1"
+_STAMP_OFFSET = 16  # capture time in the header: <2sBBIQ then q
+
+
+class Recorder:
+    """Writes every sample under ``servocell/<cell>/**`` of a session to an MCAP file (a writer thread)."""
+
+    def __init__(self, session, cell: str, path: str, metadata: dict | None = None) -> None:
+        from mcap.writer import Writer
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "wb")
+        self._w = Writer(self._f)
+        self._w.start(profile="", library="servocell")
+        if metadata:
+            self._w.add_metadata("servocell.nodes", {k: json.dumps(v) for k, v in metadata.items()})
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._q: queue.Queue = queue.Queue(maxsize=2000)
+        self.count = 0
+        self.dropped = 0
+        self._thread = threading.Thread(target=self._write_loop, daemon=True, name="mcap-writer")
+        self._thread.start()
+        self._sub = session.declare_subscriber(f"servocell/{cell}/**", self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        try:
+            self._q.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        except queue.Full:
+            self.dropped += 1
+
+    def _channel(self, topic: str, encoding: str, schema: str | None) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            sid = 0
+            if schema is not None:
+                sid = self._schemas.get(schema)
+                if sid is None:
+                    sid = self._schemas[schema] = self._w.register_schema(schema, "jsonschema", b'{"type": "object"}')
+            cid = self._channels[topic] = self._w.register_channel(topic, encoding, sid)
+        return cid
+
+    def _write_loop(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            key, data, t = item
+            self._w.add_message(self._channel(key, RAW_ENCODING, None), t, data, t)
+            self.count += 1
+            try:
+                m = msg.decode(data)
+            except msg.MessageError:
+                continue
+            if m.header.type is not msg.MsgType.FRAME:
+                doc = {"seq": m.header.seq, "stamp_ns": m.header.stamp_ns, **_jsonable(m.body)}
+                self._w.add_message(self._channel(key + "/json", "json", f"servocell.{m.header.type.name}"), t,
+                                    json.dumps(doc, default=msg._json_default).encode(), t)
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:  # noqa: BLE001
+            pass
+        self._q.put(None)
+        self._thread.join(10.0)
+        self._w.finish()
+        self._f.close()
+
+
+def _jsonable(body) -> dict:
+    out = {}
+    for k, v in vars(body).items():
+        if isinstance(v, np.ndarray):
+            out[k] = np.where(np.isfinite(v), v, None).tolist() if v.dtype.kind == "f" else v.tolist()
+        elif isinstance(v, float) and not np.isfinite(v):
+            out[k] = None
+        else:
+            out[k] = v
+    return out
+
+
+def read_recording(path: str):
+    """(metadata dict, list of (topic, log_time_ns, data)) of the raw servocell channels."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        meta = {}
+        for md in r.iter_metadata():
+            if md.name == "servocell.nodes":
+                meta = {k: json.loads(v) for k, v in md.metadata.items()}
+        f.seek(0)
+        r = make_reader(f)
+        msgs = [(ch.topic, m.log_time, m.data) for _, ch, m in r.iter_messages() if ch.message_encoding == RAW_ENCODING]
+    return meta, msgs
+
+
+def replay(path: str, speed: float = 1.0, base_port: int = 19400, progress=None) -> dict:
+    """Play the recorded frames into a fresh tracker + servo core (+ a NullArm arm node)."""
+    from cell.bus import BusConfig, Keys, command_publisher, frame_publisher, open_session
+    from cell.nodes import InProcessNode
+
+    meta, msgs = read_recording(path)
+    specs = meta.get("specs")
+    if not specs:
+        raise ValueError(f"{path}: no 'servocell.nodes' metadata (record with `servocell run --record`)")
+    cell_name = meta.get("cell", "sim")
+    src = Keys(cell_name)
+    frames = [(t, d) for k, t, d in msgs if k.endswith("/frame")]
+    rec_twists = [msg.decode(d).body for k, t, d in msgs if k == src.arm_cmd and _ok(d)]
+    if not frames:
+        raise ValueError(f"{path}: no frames recorded")
+    cell = "replay"
+    keys = Keys(cell)
+    cam = next(s for s in specs if s["kind"] == "tracker")["camera"]
+    nodes_specs = [s for s in specs if s["kind"] in ("tracker", "servo")]
+    nodes_specs.append({"kind": "arm", "name": "arm", "arm_spec": {"arm": "null"}, "rate_hz": 125.0,
+                        "max_data_age_s": 0.2, "twist_timeout_s": 0.2, "watch": []})
+    bus = BusConfig(cell=cell, base_port=base_port)
+    n = len(nodes_specs) + 1
+    nodes = [InProcessNode(s, bus.for_node(i + 1, n)) for i, s in enumerate(nodes_specs)]
+    twists = []
+    try:
+        with open_session(bus.for_node(0, n)) as s:
+            s.declare_subscriber(keys.arm_cmd, lambda smp: twists.append(msg.decode(smp.payload.to_bytes()).body))
+            fpub = frame_publisher(s, keys.frame(cam))
+            op = command_publisher(s, keys.operator, realtime=True)
+            for nd in nodes:
+                nd.start()
+            for nd in nodes:
+                nd.ready.wait(10.0)
+            time.sleep(0.5)
+            op.put(msg.encode_operator(1, time.monotonic_ns(), msg.OperatorCommand.ARM, "replay"))
+            time.sleep(0.2)
+            t_rec0, t0 = frames[0][0], time.monotonic_ns()
+            for i, (t, d) in enumerate(frames):
+                due = t0 + int((t - t_rec0) / speed)
+                delay = (due - time.monotonic_ns()) * 1e-9
+                if delay > 0:
+                    time.sleep(delay)
+                b = bytearray(d)
+                b[_STAMP_OFFSET:_STAMP_OFFSET + 8] = time.monotonic_ns().to_bytes(8, "little", signed=True)
+                fpub.put(bytes(b))
+                if progress is not None and i % 60 == 0:
+                    progress(f"replayed {i}/{len(frames)} frames, {len(twists)} twists")
+            time.sleep(0.3)
+            op.put(msg.encode_operator(2, time.monotonic_ns(), msg.OperatorCommand.STOP, "replay done"))
+    finally:
+        for nd in nodes:
+            nd.stop()
+    rec = np.array([t.twist for t in rec_twists if t.status is msg.TwistStatus.RUNNING]).reshape(-1, 6)
+    rep = np.array([t.twist for t in twists if t.status is msg.TwistStatus.RUNNING]).reshape(-1, 6)
+    m = min(len(rec), len(rep))
+    return {"frames": len(frames), "recorded_twists": len(rec_twists), "replayed_twists": len(twists),
+            "running_twists": {"recorded": len(rec), "replayed": len(rep)},
+            "mean_abs_difference": np.abs(rec[:m] - rep[:m]).mean(0).tolist() if m else None,
+            "final_status": twists[-1].status.name if twists else None}
+
+
+def _ok(d: bytes) -> bool:
+    try:
+        msg.decode(d, msg.MsgType.TWIST)
+        return True
+    except msg.MessageError:
+        return False
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("record", help="record a running cell's traffic to an MCAP file")
+    p.add_argument("--cell", default="sim", help="cell name (key prefix servocell/<cell>)")
+    p.add_argument("--out", required=True, help="MCAP file to write")
+    p.add_argument("--duration", type=float, default=10.0)
+    p.add_argument("--connect", action="append", default=[], help="endpoint of a cell node or router (repeat)")
+    p.set_defaults(func=_record_cmd)
+    q = subparsers.add_parser("replay", help="play a recording into a tracker and servo core")
+    q.add_argument("file")
+    q.add_argument("--speed", type=float, default=1.0)
+    q.add_argument("--base-port", type=int, default=19400)
+    q.add_argument("--json", default=None)
+    q.set_defaults(func=_replay_cmd)
+
+
+def _record_cmd(args) -> int:
+    from cell.bus import BusConfig, open_session
+
+    if not args.connect:
+        print("servocell record: --connect the endpoint of a cell node or router, e.g. tcp/127.0.0.1:17447")
+        return 2
+    with open_session(BusConfig(cell=args.cell, mode="client", connect=list(args.connect))) as s:
+        rec = Recorder(s, args.cell, args.out)
+        time.sleep(args.duration)
+        rec.close()
+    print(f"recorded {rec.count} messages to {args.out} ({rec.dropped} dropped)")
+    return 0
+
+
+def _replay_cmd(args) -> int:
+    out = replay(args.file, args.speed, args.base_port, progress=print)
+    print(json.dumps(out, indent=1))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return 0
