@@ -54,7 +54,7 @@ def _run(args) -> int:
     f = rep["final"]
     lat = rep.get("latency", {})
     print(f"{'converged' if rep['converged'] else 'NOT converged'} after {rep['elapsed_s']:.1f} s: image error "
-          f"{f.get('image_error_px')} px" + (f", translation {f['translation_error_m'] * 1e3:.2f} mm, rotation "
+          f"{f.get('image_error_px') if f.get('image_error_px') is None else round(f['image_error_px'], 3)} px" + (f", translation {f['translation_error_m'] * 1e3:.2f} mm, rotation "
                                               f"{f['rotation_error_deg']:.3f} deg" if "translation_error_m" in f else "")
           + f"; latency capture->arm p50 {lat.get('p50_ms', float('nan')):.1f} ms p99 {lat.get('p99_ms', float('nan')):.1f} ms;"
           f" deadline misses {rep['deadline_misses']}", flush=True)
