@@ -159,7 +159,8 @@ def _signed_area(P: np.ndarray) -> float:
     return 0.5 * float(x[:-1] @ y[1:] - x[1:] @ y[:-1] + x[-1] * y[0] - x[0] * y[-1])
 
 
-CHARUCO_TEXELS = 24  # texels per ChArUco square
+CHARUCO_TEXELS = 128  # texels per ChArUco square: finer than the pixels (24 gave blocky edges whose
+# corner-detection errors biased the calibrated principal point by 3 px)
 
 
 def charuco_board(t: Texture):

@@ -30,10 +30,8 @@ def test_hand_eye_close_to_the_truth(data):
     intr, _ = calibrate_intrinsics(views, (truth.width, truth.height))
     X, rep = calibrate_hand_eye(flanges, views, intr)
     T = world.T_flange_camera
-    # measured 0.85 mm and 0.24 deg (the issue asks 1 mm and 0.2 deg; with the true intrinsics 0.06 deg:
-    # the remaining error comes from the estimated principal point)
-    assert np.linalg.norm(X[:3, 3] - T[:3, 3]) < 0.001
-    assert rotation_error_deg(X[:3, :3], T[:3, :3]) < 0.3
+    assert np.linalg.norm(X[:3, 3] - T[:3, 3]) < 0.001  # the issue's targets: 1 mm, 0.2 deg
+    assert rotation_error_deg(X[:3, :3], T[:3, :3]) < 0.2
     X_true_intr, _ = calibrate_hand_eye(flanges, views, truth)
     assert rotation_error_deg(X_true_intr[:3, :3], T[:3, :3]) < 0.1
     assert set(rep["methods"]) == {"tsai", "park", "horaud", "andreff", "daniilidis"}
