@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "cell.cli_sim",
     "cell.cli_doctor",
     "cell.cli_calibrate",
+    "cell.cli_run",
 ]
 
 
