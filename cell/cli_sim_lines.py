@@ -49,6 +49,10 @@ def add_parser(sub) -> None:
     p.add_argument("--mu-u", type=_positive, default=0.5, help="rotation gain (default 0.5)")
     p.add_argument("--mu-h", type=_positive, default=0.5, help="translation gain (default 0.5)")
     p.add_argument("--mu-l", type=_positive, default=1.0, help="depth gain (default 1.0)")
+    p.add_argument("--max-linear-speed", type=_positive, default=0.1, metavar="M_S",
+                   help="saturation of |v|, m/s (default 0.1)")
+    p.add_argument("--ramp-s", type=_positive, default=1.0, metavar="S",
+                   help="duration of the smooth transition (simultaneous activation), s (default 1)")
     p.add_argument("--translation-law", choices=["trihedron", "general"], default="trihedron",
                    help="eq. (49) (depth independent, default) or eq. (47) with h_i = 0.5 m")
     p.add_argument("--max-iterations", type=int, default=1500, help="frame limit (default 1500 = 25 s at 60 Hz)")
@@ -69,7 +73,8 @@ def _lines(args) -> int:
     cfg = LinesRunConfig(scenario=args.scenario, start_translation=args.start_translation,
                          start_rotation_deg=args.start_rotation_deg, activation=args.activation,
                          use_laser=not args.no_laser, mu_u=args.mu_u, mu_h=args.mu_h, mu_l=args.mu_l,
-                         translation_law=args.translation_law, max_iterations=args.max_iterations, seed=args.seed)
+                         translation_law=args.translation_law, max_linear_speed=args.max_linear_speed,
+                         ramp_s=args.ramp_s, max_iterations=args.max_iterations, seed=args.seed)
 
     def progress(it, h, cmd):
         if not args.quiet:

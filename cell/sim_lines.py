@@ -29,7 +29,8 @@ from tracking.laser_spot import EpipolarLine, LaserSpotDetector
 from tracking.lines import TrihedronTracker
 
 
-VIEW_CHECK_M = 0.10  # the trihedron is "in view" when the junction and these points of the edges are
+VIEW_CHECK_M = 0.10  # strict view check: the junction and the points this far along every edge in the image
+MIN_EDGE_FRACTION = 0.5  # all_visible: the junction and at least this fraction of every edge in the image
 
 
 @dataclass
@@ -177,19 +178,37 @@ def run_lines(cfg: LinesRunConfig, progress=None) -> LinesRunResult:
     hist = {k_: [] for k_ in keys}
     all_visible = True
     min_border = np.inf
+    worst_view: dict = {}
+    strict_visible = True
+    min_fraction = 1.0
     status, reason = LawStatus.RUNNING, ""
     t0 = time.perf_counter()
     it = 0
     for it in range(1, cfg.max_iterations + 1):
         frame = world.camera.read()
         gt = world.truth()
-        # "in view" as tests/test_sim_scenario.py: the junction and the point 10 cm along every edge
+        # strict, as tests/test_sim_scenario.py: the junction and the point 10 cm along every edge
         # (two thirds of it) inside the image
         pts = np.vstack([gt.junction_px[None],
                          world.camera.project(gt.lines.points_cam + VIEW_CHECK_M * gt.lines.directions_cam)])
         border = float(np.min(np.stack([pts[:, 0], intr.width - 1 - pts[:, 0], pts[:, 1], intr.height - 1 - pts[:, 1]])))
-        min_border = min(min_border, border)
-        all_visible &= bool(border >= 0 and np.all(gt.junction_cam[2] > 0))
+        if border < min_border:
+            min_border = border
+            d_all = np.min(np.stack([pts[:, 0], intr.width - 1 - pts[:, 0], pts[:, 1], intr.height - 1 - pts[:, 1]]), axis=0)
+            worst_view = {"frame": it, "point": ["junction", "edge_x", "edge_y", "edge_z"][int(np.argmin(d_all))],
+                          "pixel": pts[int(np.argmin(d_all))].tolist()}
+        strict_visible &= bool(border >= 0)
+        # in view: the junction inside the image and at least half of every edge's image
+        sfrac = np.linspace(0.0, 1.0, 21)
+        frac = []
+        for ln, p0, d0 in zip(world.scene.lines, gt.lines.points_cam, gt.lines.directions_cam):
+            q = world.camera.project(p0[None] + (sfrac * ln.length)[:, None] * d0[None])
+            frac.append(float(np.mean((q[:, 0] >= 0) & (q[:, 0] <= intr.width - 1) & (q[:, 1] >= 0)
+                                      & (q[:, 1] <= intr.height - 1))))
+        min_fraction = min(min_fraction, min(frac))
+        jb = gt.junction_px
+        all_visible &= bool(gt.junction_cam[2] > 0 and 0 <= jb[0] <= intr.width - 1 and 0 <= jb[1] <= intr.height - 1
+                            and min(frac) >= MIN_EDGE_FRACTION)
         tr = tracker.update(frame.image)
         spot = detector.detect(frame.image) if detector else None
         f = _features(tr, K, cfg.concave, spot)
@@ -239,7 +258,8 @@ def run_lines(cfg: LinesRunConfig, progress=None) -> LinesRunResult:
         "final_translation_error_m": float(np.linalg.norm(t)),
         "final_translation_error_off_view_line_m": float(np.linalg.norm(t_perp)),
         "final_rotation_error_deg": float(np.degrees(rotation_angle(R))),
-        "all_visible": all_visible, "min_border_distance_px": min_border,
+        "all_visible": all_visible, "min_border_distance_px": min_border, "closest_to_border": worst_view,
+        "two_thirds_of_every_edge_in_view": strict_visible, "min_edge_fraction_in_view": min_fraction,
         "measured_final": {"orientation_error_deg": hist["orientation_error_deg"][-1],
                            "image_error": hist["image_error"][-1], "laser_error_px": hist["laser_error_px"][-1]},
         "laser_k_px_per_m": k, "s_star_px": s_star,

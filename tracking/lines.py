@@ -33,7 +33,8 @@ class EdgeTrackerParams:
     search_px: float = 8.0  # half-range of the normal search
     step_px: float = 0.5
     samples: int = 40  # sample points per edge
-    skip_junction_px: float = 12.0  # no samples closer than this to the junction
+    skip_junction_px: float = 8.0  # no samples closer than this to the junction
+    min_length_px: float = 20.0  # a shorter edge image is reported lost (an edge seen end-on)
     end_margin: float = 0.06  # fraction of the length kept clear at the far end
     min_response_ratio: float = 0.4  # a peak must reach this fraction of the taught step (same sign)
     min_inliers: int = 8
@@ -117,7 +118,7 @@ class TrihedronTracker:
     def _measure(self, gx, gy, J, E, i, search, others):
         p = self.p
         L = np.linalg.norm(E - J)
-        if L < 3 * p.skip_junction_px:
+        if L < p.min_length_px:
             return np.zeros((0, 2)), np.zeros(0)
         d = (E - J) / L
         n = np.array([-d[1], d[0]])
@@ -242,8 +243,8 @@ class TrihedronTracker:
             # project the old far end on the new line, then re-estimate it along the line
             Ei = self.E[i] - (lines[i][:2] @ self.E[i] + lines[i][2]) * lines[i][:2]
             E[i] = self._update_end(gx, gy, lines[i], J, Ei, i) if self.contrast is not None else Ei
-            if np.linalg.norm(E[i] - J) < 3 * p.skip_junction_px:
-                return self._lost(f"edge {i}: segment shorter than {3 * p.skip_junction_px:.0f} px")
+            if np.linalg.norm(E[i] - J) < p.min_length_px:
+                return self._lost(f"edge {i}: segment shorter than {p.min_length_px:.0f} px (seen end-on)")
         self.J, self.E = J, E
         self.last = TrihedronTrack(True, "", lines, J.copy(), E.copy(), inl, pts)
         return self.last
