@@ -54,3 +54,27 @@ def test_cli_rejects_bad_arguments(tmp_path, capsys):
         main(["sim", "lines", "--start-translation", "1,2", "--json", str(tmp_path / "x.json")])
     rc = main(["sim", "lines", "--scenario", "no_such_scenario", "--json", str(tmp_path / "x.json")])
     assert rc == 2 and "servocell sim lines" in capsys.readouterr().err
+
+
+def test_spot_lost_during_depth_control_stops_the_arm(monkeypatch):
+    """At the goal the depth phase starts at once; the spot then disappears: the law stops (zero
+    twist, a reason), the loop calls the arm's stop, nothing is NaN."""
+    import cell.sim_lines as sl
+    from tracking.laser_spot import LaserSpotDetector, SpotResult
+
+    calls = {"n": 0}
+
+    class Flaky(LaserSpotDetector):
+        def detect(self, image):
+            calls["n"] += 1
+            if calls["n"] > 5:  # 3 teach frames + 2 probes for k, then gone
+                return SpotResult(False, None, None, 0.0, 0.0, "no spot in the band")
+            return super().detect(image)
+
+    monkeypatch.setattr(sl, "LaserSpotDetector", Flaky)
+    res = sl.run_lines(sl.LinesRunConfig(scenario="lines_laser_generic", start_translation=(0.0, 0.0, 0.0),
+                                         start_rotation_deg=(0.0, 0.0, 0.0), teach_frames=3, move_away_frames=2,
+                                         max_iterations=5))
+    s = res.summary
+    assert not s["converged"] and s["status"] == "stopped" and "laser spot" in s["reason"]
+    assert np.all(res.history["twist"] == 0) and np.all(np.isfinite(res.history["twist"]))
