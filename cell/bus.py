@@ -43,6 +43,30 @@ class BusConfig:
     shared_memory: bool = True
     extra: dict = field(default_factory=dict)  # raw Zenoh config keys (dotted path -> JSON value)
 
+    def with_free_ports(self, n_slots: int, tries: int = 200) -> "BusConfig":
+        """The same mesh moved up to the first ``n_slots`` consecutive free TCP ports from base_port
+        (probed by binding; keep base ports below the ephemeral range, 32768 on Linux)."""
+        import socket
+
+        if self.mode != "peer" or self.listen or self.connect:
+            return self
+        port = self.base_port
+        for _ in range(tries):
+            ok = True
+            for j in range(n_slots):
+                sk = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                try:
+                    sk.bind((self.host, port + j))
+                except OSError:
+                    ok = False
+                    break
+                finally:
+                    sk.close()
+            if ok:
+                return BusConfig(self.cell, self.mode, self.host, port, [], [], self.shared_memory, dict(self.extra))
+            port += n_slots + 1
+        raise OSError(f"no {n_slots} consecutive free ports from {self.base_port} on {self.host}")
+
     def endpoint(self, slot: int) -> str:
         return f"tcp/{self.host}:{self.base_port + slot}"
 

@@ -848,10 +848,24 @@ def run_node(spec: dict, bus: BusConfig, stop: threading.Event, ready=None) -> N
 
 def node_main(spec: dict, bus: BusConfig, stop, ready=None) -> None:
     """Entry point of a spawned node process."""
+    import os
+
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    parent = os.getppid()
+    local_stop = threading.Event()
+
+    def orphan_watch() -> None:  # the runtime died (killed): stop, close the session and the driver
+        while not local_stop.is_set():
+            if stop.is_set() or os.getppid() != parent:
+                local_stop.set()
+                return
+            time.sleep(0.1)
+
+    threading.Thread(target=orphan_watch, daemon=True, name="orphan-watch").start()
     try:
-        run_node(spec, bus, stop, ready)
-    except Exception:  # noqa: BLE001 - already logged
+        run_node(spec, bus, local_stop, ready)
+    except Exception:  # noqa: BLE001 - logged here (a failure to build the node is not logged by run_node)
+        log.exception("node %s ended with an error", spec.get("name"))
         raise SystemExit(1)
 
 

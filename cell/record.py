@@ -149,8 +149,8 @@ def replay(path: str, speed: float = 1.0, base_port: int = 19400, progress=None)
     nodes_specs = [s for s in specs if s["kind"] in ("tracker", "servo")]
     nodes_specs.append({"kind": "arm", "name": "arm", "arm_spec": {"arm": "null"}, "rate_hz": 125.0,
                         "max_data_age_s": 0.2, "twist_timeout_s": 0.2, "watch": []})
-    bus = BusConfig(cell=cell, base_port=base_port)
     n = len(nodes_specs) + 1
+    bus = BusConfig(cell=cell, base_port=base_port).with_free_ports(n)
     nodes = [InProcessNode(s, bus.for_node(i + 1, n)) for i, s in enumerate(nodes_specs)]
     twists = []
     try:
@@ -181,12 +181,15 @@ def replay(path: str, speed: float = 1.0, base_port: int = 19400, progress=None)
     finally:
         for nd in nodes:
             nd.stop()
-    rec = np.array([t.twist for t in rec_twists if t.status is msg.TwistStatus.RUNNING]).reshape(-1, 6)
-    rep = np.array([t.twist for t in twists if t.status is msg.TwistStatus.RUNNING]).reshape(-1, 6)
-    m = min(len(rec), len(rep))
+    # align on the frame each twist was computed from (the frames keep their sequence numbers)
+    rec = {t.frame_seq: t.twist for t in rec_twists if t.status is msg.TwistStatus.RUNNING and t.frame_seq}
+    rep = {t.frame_seq: t.twist for t in twists if t.status is msg.TwistStatus.RUNNING and t.frame_seq}
+    common = sorted(set(rec) & set(rep))
+    diff = np.array([np.abs(rec[k] - rep[k]) for k in common]).reshape(-1, 6)
     return {"frames": len(frames), "recorded_twists": len(rec_twists), "replayed_twists": len(twists),
-            "running_twists": {"recorded": len(rec), "replayed": len(rep)},
-            "mean_abs_difference": np.abs(rec[:m] - rep[:m]).mean(0).tolist() if m else None,
+            "running_twists": {"recorded": len(rec), "replayed": len(rep), "same_frame": len(common)},
+            "mean_abs_difference": diff.mean(0).tolist() if len(diff) else None,
+            "median_abs_difference": np.median(diff, 0).tolist() if len(diff) else None,
             "final_status": twists[-1].status.name if twists else None}
 
 

@@ -15,7 +15,7 @@ from cell.nodes import InProcessNode
 
 pytestmark = pytest.mark.timeout(60)
 
-_PORT = [20000 + (os.getpid() * 53) % 9000]
+_PORT = [12000 + (os.getpid() * 53) % 5000]
 
 
 def _port():

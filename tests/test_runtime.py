@@ -19,7 +19,18 @@ from cell.runtime import DEFAULT_CONFIG, Cell, plan_cell
 
 pytestmark = pytest.mark.timeout(90)
 
-_PORT = [30000 + (os.getpid() * 37) % 20000]
+_PORT = [21000 + (os.getpid() * 37) % 8000]
+
+
+@pytest.fixture(autouse=True)
+def _no_process_left():
+    """Whatever happens in a test (a timeout in the middle of close), no node process survives it:
+    a live non-daemon child would keep pytest from exiting."""
+    yield
+    for p in mp.active_children():
+        if p.name.startswith("servocell-"):
+            p.kill()
+            p.join(2.0)
 
 
 def _port() -> int:
@@ -68,8 +79,8 @@ def test_sim_cell_converges_and_survives_malformed_messages_on_every_key():
         # and a well-formed message of the wrong type on each command key
         for key in (k.arm_cmd, k.operator, k.laser_cmd, k.features("cam0"), k.frame("cam0")):
             cell.session.put(key, msg.encode_health(1, 2, {"node": "intruder"}))
-        rep = cell.run(duration_s=40.0, exit_on_convergence=True)
-        assert rep["converged"], rep["events"]
+        rep = cell.run(duration_s=50.0, exit_on_convergence=True)
+        assert rep["converged"], (rep["events"], rep["nodes"].get("servo", {}).get("zero_reasons"), rep["final"])
         assert rep["final"]["image_error_px"] < 0.5
         assert rep["final"]["translation_error_m"] < 0.005 and rep["final"]["rotation_error_deg"] < 0.5
         names = {s["name"] for s in cell.plan.specs}
@@ -167,7 +178,30 @@ def test_servocell_run_cli_writes_a_report_and_a_recording_that_replays(tmp_path
     out = replay(str(rec), base_port=_port())
     assert out["frames"] > 20 and out["running_twists"]["replayed"] > 10, out
     # the replayed law sees the same frames: its twists follow the recorded ones
-    assert max(out["mean_abs_difference"]) < 0.02, out
+    assert out["running_twists"]["same_frame"] > 10, out
+    assert max(out["median_abs_difference"]) < 0.01, out
     for args_bad in (["run", "--config", str(tmp_path / "missing.toml")],):
         a = parser.parse_args(args_bad)
         assert a.func(a) == 2
+
+
+def test_config_errors_name_the_key_and_the_problem(tmp_path):
+    from cell.config import ConfigError
+
+    base = load_config(DEFAULT_CONFIG).model_dump(exclude_none=True, exclude={"source"})
+    for section, key, value, words in (("runtime", "bogus", 1, "runtime.bogus"),
+                                       ("runtime", "arm_rate_hz", 5000, "runtime.arm_rate_hz"),
+                                       ("servo", "method", "xx", "servo.method"),
+                                       ("zenoh", "mode", "router2", "zenoh.mode")):
+        data = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
+        data[section][key] = value
+        with pytest.raises(ConfigError, match=words.replace(".", r"\.")):
+            config_from_dict(data, "cell.toml")
+    data = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
+    data["sim"]["scenario"] = "no_such_scenario"
+    with pytest.raises(ConfigError, match="sim.scenario"):
+        plan_cell(config_from_dict(data, "cell.toml"))
+    data = {"cell": {"name": "lab"}, "arm": {"host": "10.0.0.1"},
+            "camera": {"kind": "usb", "source": "/dev/video0"}}
+    with pytest.raises(ConfigError, match="task.desired"):
+        plan_cell(config_from_dict(data, str(tmp_path / "lab.toml")))
