@@ -266,7 +266,14 @@ def run_lines(cfg: LinesRunConfig, progress=None) -> LinesRunResult:
         "phase_switch_frames": {p: hist["phase"].index(p) + 1 for p in ("translation", "depth") if p in hist["phase"]},
         "events": events[-50:],
     }
-    summary = {k_: (None if isinstance(v, float) and not np.isfinite(v) else v) for k_, v in summary.items()}
+    def _clean(v):  # JSON has no NaN: unknown values are null
+        if isinstance(v, dict):
+            return {k2: _clean(v2) for k2, v2 in v.items()}
+        if isinstance(v, (float, np.floating)):
+            return float(v) if np.isfinite(v) else None
+        return v
+
+    summary = _clean(summary)
     out = {k_: np.array(v) for k_, v in hist.items()}
     out["goal_lines_px"] = gt_goal.lines.lines_px[None]
     return LinesRunResult(summary, out)

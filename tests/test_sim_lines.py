@@ -40,7 +40,10 @@ def test_cli_writes_the_summary_without_laser(tmp_path):
     rc = main(["sim", "lines", "--scenario", "lines_pure_translation", "--start-translation", "0.01,0,0",
                "--no-laser", "--max-iterations", "20", "--quiet", "--json", str(out), "--plot", str(png)])
     assert rc in (0, 1)
-    s = json.loads(out.read_text())
+    def no_nan(c):
+        raise AssertionError(f"non-JSON constant {c} in the summary")
+
+    s = json.loads(out.read_text(), parse_constant=no_nan)
     for key in ("converged", "iterations", "final_orientation_error_deg", "final_image_line_error",
                 "final_laser_error_px", "final_translation_error_m", "final_rotation_error_deg", "all_visible"):
         assert key in s
