@@ -22,6 +22,13 @@ def register(subparsers) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--record", default=None, help="record the cell's traffic to this MCAP file")
     p.set_defaults(func=_run)
+    o = subparsers.add_parser("operator", help="arm, pause, resume or stop a running cell (stop always wins)")
+    o.add_argument("command", choices=["arm", "pause", "resume", "stop"])
+    o.add_argument("--cell", default="sim", help="cell name (key prefix servocell/<cell>)")
+    o.add_argument("--connect", default="tcp/127.0.0.1:17447",
+                   help="a node's or router's endpoint (servocell run prints the runtime's)")
+    o.add_argument("--reason", default="operator command line")
+    o.set_defaults(func=_operator)
     try:
         from cell import record  # noqa: F401
     except ImportError:  # pragma: no cover - record is optional
@@ -47,6 +54,8 @@ def _run(args) -> int:
           f"({'threads' if args.threads else 'processes'}), Zenoh {plan.bus.mode} on {plan.bus.endpoint(0)}...", flush=True)
     try:
         with Cell(plan, processes=False if args.threads else None, record=args.record) as cell:
+            print(f"nodes up; operator endpoint {cell.plan.bus.endpoint(0)} "
+                  f"(servocell operator stop --cell {cfg.cell.name} --connect {cell.plan.bus.endpoint(0)})", flush=True)
             rep = cell.run(duration, exit_conv, progress)
     except RuntimeError as exc:
         print(f"servocell run: {exc}", file=sys.stderr)
@@ -66,3 +75,21 @@ def _run(args) -> int:
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
         Path(args.report).write_text(json.dumps(rep, indent=1, default=str))
     return 0 if rep["converged"] or not exit_conv else 1
+
+
+def _operator(args) -> int:
+    import time
+
+    from cell import messages as msg
+    from cell.bus import BusConfig, Keys, command_publisher, open_session
+
+    cmd = {"arm": msg.OperatorCommand.ARM, "pause": msg.OperatorCommand.PAUSE, "resume": msg.OperatorCommand.RESUME,
+           "stop": msg.OperatorCommand.STOP}[args.command]
+    with open_session(BusConfig(cell=args.cell, mode="client", connect=[args.connect])) as s:
+        pub = command_publisher(s, Keys(args.cell).operator, realtime=True)
+        time.sleep(0.3)  # let the client's subscriptions be known
+        for _ in range(1 if cmd is msg.OperatorCommand.ARM else 3):  # stop / pause / resume are idempotent
+            pub.put(msg.encode_operator(time.monotonic_ns(), time.monotonic_ns(), cmd, args.reason))
+            time.sleep(0.05)
+    print(f"sent {args.command} to servocell/{args.cell} via {args.connect}")
+    return 0

@@ -100,7 +100,14 @@ def test_stop_during_motion_stops_the_arm_and_killing_the_tracker_stops_it_too()
     try:
         cell.start()
         _start_moving(cell)
-        cell.stop("test stop")
+        import argparse
+
+        from cell import cli_run
+
+        parser = argparse.ArgumentParser()
+        cli_run.register(parser.add_subparsers())
+        a = parser.parse_args(["operator", "stop", "--cell", "sim", "--connect", cell.plan.bus.endpoint(0)])
+        assert a.func(a) == 0  # `servocell operator stop`, from another session
         assert cell.wait(lambda: _emu_speed(cell) < 1e-4, 1.0), "the arm did not stop"
         cell.operator(msg.OperatorCommand.RESUME, "resume after stop must not move")
         time.sleep(0.4)
