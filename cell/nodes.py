@@ -832,6 +832,10 @@ def run_node(spec: dict, bus: BusConfig, stop: threading.Event, ready=None) -> N
     """Open a session, build the node, run it until ``stop``; always close the node and the session."""
     with open_session(bus) as session:
         node = build_node(spec, Keys(bus.cell), session)
+        import gc
+
+        gc.collect()
+        gc.freeze()  # the set-up's objects are never scanned again: shorter collector pauses in the loops
         try:
             node.maybe_health(force=True)
             if ready is not None:
