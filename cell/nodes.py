@@ -614,11 +614,8 @@ class ArmNode(Node):
         self._lock = threading.Lock()
         self._twist = None  # (twist, stamp_ns, arrival_ns, seq, status, reason)
         self._want_enable = False
-        self.subscribe(keys.arm_cmd, self._on_twist)
-        self.subscribe(keys.operator, self._on_operator)
         self.pub_state = data_publisher(session, keys.arm_state)
-        if self.watch:
-            self._subs.append(session.liveliness().declare_subscriber(keys.alive("*"), self._on_alive))
+        self.pub_op = command_publisher(session, keys.operator, realtime=True)  # to broadcast a latched stop
         self.stats = LoopStats(1.0 / rate_hz)
         self.latencies = collections.deque(maxlen=20000)  # capture -> command sent to the Arm
         self.arrivals = collections.deque(maxlen=20000)  # capture -> twist arrived here
@@ -629,6 +626,11 @@ class ArmNode(Node):
         self.stop_events = collections.deque(maxlen=20)
         self.enabled = False
         self.arm_status = "unknown"
+        # subscriptions last: their callbacks may run at once
+        self.subscribe(keys.arm_cmd, self._on_twist)
+        self.subscribe(keys.operator, self._on_operator)
+        if self.watch:
+            self._subs.append(session.liveliness().declare_subscriber(keys.alive("*"), self._on_alive))
 
     def _on_twist(self, sample) -> None:
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.TWIST, self.keys.arm_cmd)
@@ -648,11 +650,21 @@ class ArmNode(Node):
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
         if m is None:
             return
+        prev = self.op.value
         v = self.op.apply(m.body.command, m.body.reason)
         if v == "stopped":
-            self._stop(f"operator stop: {m.body.reason}", None)  # at once, from the callback
-        elif m.body.command is msg.OperatorCommand.ARM:
-            self._want_enable = True
+            if prev != "stopped" or self.moving:
+                self._stop(f"operator stop: {m.body.reason}", None)  # at once, from the callback
+        elif m.body.command is msg.OperatorCommand.ARM and prev != "running":
+            self._want_enable = True  # on the transition only (the runtime repeats the operator state)
+
+    def _latch_stop(self, reason: str, data_ns) -> None:
+        """Stop here and tell the whole cell (an operator STOP with the reason): latched until ARM."""
+        self.op.apply(msg.OperatorCommand.STOP, reason)
+        self._stop(reason, data_ns)
+        with contextlib.suppress(Exception):
+            self.pub_op.put(msg.encode_operator(self.next_seq(self.keys.operator), time.monotonic_ns(),
+                                                msg.OperatorCommand.STOP, f"arm node: {reason}"))
 
     def _on_alive(self, sample) -> None:
         import zenoh
@@ -662,8 +674,7 @@ class ArmNode(Node):
             self.lost_nodes.append(node)
             with self._lock:
                 tw = self._twist
-            self.op.apply(msg.OperatorCommand.STOP, f"node {node} went away")
-            self._stop(f"node {node} went away", tw[1] if tw else None)
+            self._latch_stop(f"node {node} went away", tw[1] if tw else None)
 
     def _stop(self, reason: str, data_ns) -> None:
         with contextlib.suppress(Exception):
@@ -705,8 +716,7 @@ class ArmNode(Node):
             self.enabled = bool(ok)
             if not ok:
                 st = self.arm.state()
-                self.op.apply(msg.OperatorCommand.STOP, f"enable failed: {st.status.value} {st.reason}")
-                self._stop(f"enable failed: {st.reason}", None)
+                self._latch_stop(f"enable failed: {st.status.value} {st.reason}", None)
         st = self.arm.state()
         self.arm_status = st.status.value
         if publish_state:

@@ -231,6 +231,14 @@ class Cell:
             s.liveliness().declare_subscriber(self.keys.alive("*"), self._on_alive, history=True),
         ]
         self.op_pub = command_publisher(s, self.keys.operator, realtime=True)
+        # the operator state is repeated (the newest command seen on the bus, from anyone: a STOP from
+        # another terminal or from the arm node is what gets repeated), so a node whose subscription
+        # was not yet known when a command was sent still gets it
+        self._last_op: tuple | None = None
+        self._subs.append(s.declare_subscriber(self.keys.operator, self._on_operator))
+        self._op_stop = threading.Event()
+        self._op_thread = threading.Thread(target=self._repeat_operator, daemon=True, name="operator-repeat")
+        self._op_thread.start()
         if self.record_path:
             from cell.record import Recorder
 
@@ -272,6 +280,9 @@ class Cell:
         with contextlib.suppress(Exception):
             self.operator(msg.OperatorCommand.STOP, "cell closing")
             time.sleep(0.05)
+        if getattr(self, "_op_stop", None) is not None:
+            self._op_stop.set()
+            self._op_thread.join(2.0)
         for name, p in self.procs.items():
             if self.processes:
                 self._stops[name].set()
@@ -338,6 +349,27 @@ class Cell:
                 self.alive.add(node)
 
     # operator
+    def _on_operator(self, sample) -> None:
+        try:
+            m = msg.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR)
+        except msg.MessageError:
+            return
+        with self._lock:
+            if self._last_op is None or self._last_op[0] is not msg.OperatorCommand.STOP \
+                    or m.body.command is msg.OperatorCommand.ARM:
+                self._last_op = (m.body.command, m.body.reason)  # after a STOP only an ARM replaces it
+            if m.body.command is msg.OperatorCommand.STOP and not m.body.reason.startswith("cell closing"):
+                self.events.append(f"{time.monotonic() - self.t0:.3f} s: stop: {m.body.reason}")
+
+    def _repeat_operator(self, period_s: float = 0.5) -> None:
+        while not self._op_stop.wait(period_s):
+            with self._lock:
+                last = self._last_op
+            if last is not None:
+                with contextlib.suppress(Exception):
+                    self._op_seq += 1
+                    self.op_pub.put(msg.encode_operator(self._op_seq, time.monotonic_ns(), last[0], last[1]))
+
     def operator(self, command: msg.OperatorCommand, reason: str = "") -> None:
         self._op_seq += 1
         self.op_pub.put(msg.encode_operator(self._op_seq, time.monotonic_ns(), command, reason))
