@@ -120,22 +120,24 @@ def test_stop_during_motion_stops_the_arm_and_killing_the_tracker_stops_it_too()
         cell.operator(msg.OperatorCommand.RESUME, "test resume")
         assert cell.wait(lambda: _emu_speed(cell) > 0.005, 3.0), "resume after pause did not move"
         # kill the tracker during motion
+        killed_ns = time.monotonic_ns()
         cell.kill("tracker")
         assert cell.wait(lambda: _emu_speed(cell) < 1e-4, 1.5), "the arm kept moving after the tracker died"
         assert cell.wait(lambda: any("tracker" in e for e in cell.node_health("arm").get("stop_events", [{}])[-1:]
                                      for e in [e.get("reason", "")]) or
                          "tracker" in cell.node_health("arm").get("lost_nodes", []), 2.0)
-        _check_stop_latency(cell, "tracker")
+        _check_stop_latency(cell, "tracker", killed_ns)
     finally:
         cell.close()
     _no_children_left(cell)
 
 
-def _check_stop_latency(cell, node):
+def _check_stop_latency(cell, node, killed_ns):
+    """The first stop after the kill came within 100 ms of the capture time of the newest data the
+    arm node had (its last fresh data)."""
     h = cell.node_health("arm")
     assert node in h["lost_nodes"], h
-    ev = [e for e in h["stop_events"] if e["data_stamp_ns"] is not None and
-          (node in e["reason"] or e["reason"].startswith("stale") or e["reason"].startswith("no twist"))]
+    ev = [e for e in h["stop_events"] if e["t_ns"] >= killed_ns and e["data_stamp_ns"] is not None]
     assert ev, h["stop_events"]
     first = ev[0]
     assert first["t_ns"] - first["data_stamp_ns"] < 100e6, first
@@ -148,10 +150,11 @@ def test_killing_the_camera_node_stops_the_arm_within_100_ms_of_its_last_frame()
         cell.start()
         _start_moving(cell)
         time.sleep(0.3)
+        killed_ns = time.monotonic_ns()
         cell.kill("camera_cam0")
         assert cell.wait(lambda: _emu_speed(cell) < 1e-4, 1.5), "the arm kept moving after the camera died"
         assert cell.wait(lambda: "camera_cam0" in cell.node_health("arm").get("lost_nodes", []), 2.0)
-        _check_stop_latency(cell, "camera_cam0")
+        _check_stop_latency(cell, "camera_cam0", killed_ns)
         assert cell.node_health("arm")["operator"] == "stopped"
     finally:
         cell.close()
