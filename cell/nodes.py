@@ -477,6 +477,7 @@ class ServoNode(Node):
         self.last_data_ns = 0
         self.law_status = "idle"
         self.error_px = float("nan")
+        self.averaged_error_px = float("nan")  # the convergence criterion's (vectors averaged over frames)
         self.converged = False
         self.zero_reasons = collections.Counter()
 
@@ -528,6 +529,7 @@ class ServoNode(Node):
                 cmd = self.law.step(m.body.points)
                 self.law_status = cmd.status.value
                 self.error_px = float(cmd.info.get("image_error_px", float("nan")))
+                self.averaged_error_px = float(cmd.info.get("averaged_image_error_px", float("nan")))
                 self.converged = cmd.status is LawStatus.CONVERGED
                 if cmd.status is LawStatus.STOPPED:
                     self.reason = f"law stopped: {cmd.reason}"
@@ -543,6 +545,7 @@ class ServoNode(Node):
     def health(self) -> dict:
         h = super().health()
         h.update(operator=self.op.value, law_status=self.law_status, error_px=self.error_px,
+                 averaged_error_px=self.averaged_error_px,
                  converged=self.converged, zero_reasons=dict(self.zero_reasons),
                  hop={self.key_in: percentiles_ms(self.features.hops)})
         return h

@@ -355,11 +355,13 @@ class Cell:
         except msg.MessageError:
             return
         with self._lock:
+            new = (m.body.command, m.body.reason)
+            if m.body.command is msg.OperatorCommand.STOP and self._last_op != new \
+                    and not m.body.reason.startswith("cell closing"):
+                self.events.append(f"{time.monotonic() - self.t0:.3f} s: stop: {m.body.reason}")
             if self._last_op is None or self._last_op[0] is not msg.OperatorCommand.STOP \
                     or m.body.command is msg.OperatorCommand.ARM:
-                self._last_op = (m.body.command, m.body.reason)  # after a STOP only an ARM replaces it
-            if m.body.command is msg.OperatorCommand.STOP and not m.body.reason.startswith("cell closing"):
-                self.events.append(f"{time.monotonic() - self.t0:.3f} s: stop: {m.body.reason}")
+                self._last_op = new  # after a STOP only an ARM replaces it
 
     def _repeat_operator(self, period_s: float = 0.5) -> None:
         while not self._op_stop.wait(period_s):
@@ -454,7 +456,8 @@ class Cell:
         rep = {
             "converged": self.converged_at is not None,
             "elapsed_s": elapsed_s,
-            "final": {"image_error_px": sv.get("error_px"), "law_status": sv.get("law_status"), **self.true_errors()},
+            "final": {"image_error_px": sv.get("error_px"), "averaged_image_error_px": sv.get("averaged_error_px"),
+                      "law_status": sv.get("law_status"), **self.true_errors()},
             "loops": {k: v.get("loop", {}) for k, v in health.items()},
             "deadline_misses": {k: v.get("loop", {}).get("deadline_misses", 0) for k, v in health.items()},
             "latency": arm.get("latency", {}),
