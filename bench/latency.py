@@ -84,7 +84,6 @@ def baseline(imgs, desired, start_points, K_hat, n: int, rate: float, law: dict)
 
 def distributed(imgs_path: str, desired, start_points, K_hat, n: int, rate: float, arm_rate: float, law: dict,
                 base_port: int) -> dict:
-    from cell import messages as msg
     from cell.bus import BusConfig
     from cell.runtime import Cell, CellPlan
     from cell.config import RuntimeSection

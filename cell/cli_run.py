@@ -57,6 +57,9 @@ def _run(args) -> int:
             print(f"nodes up; operator endpoint {cell.plan.bus.endpoint(0)} "
                   f"(servocell operator stop --cell {cfg.cell.name} --connect {cell.plan.bus.endpoint(0)})", flush=True)
             rep = cell.run(duration, exit_conv, progress)
+    except ImportError as exc:  # --record needs the mcap package
+        print(f"servocell run: {exc} (pip install mcap for --record)", file=sys.stderr)
+        return 2
     except RuntimeError as exc:
         print(f"servocell run: {exc}", file=sys.stderr)
         return 1

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import enum
 import json
-import math
 import struct
 from dataclasses import dataclass, field
 
@@ -348,6 +347,3 @@ _DECODERS = {MsgType.FRAME: _d_frame, MsgType.FEATURES: _d_features, MsgType.TWI
              MsgType.ARM_STATE: _d_arm, MsgType.LASER_CMD: _d_laser_cmd, MsgType.LASER_STATE: _d_laser_state,
              MsgType.HEALTH: _d_health, MsgType.OPERATOR: _d_operator}
 
-
-def finite(x: float) -> bool:
-    return isinstance(x, (int, float)) and math.isfinite(x)
