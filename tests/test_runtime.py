@@ -81,8 +81,11 @@ def test_sim_cell_converges_and_survives_malformed_messages_on_every_key():
             cell.session.put(key, msg.encode_health(1, 2, {"node": "intruder"}))
         rep = cell.run(duration_s=50.0, exit_on_convergence=True)
         assert rep["converged"], (rep["events"], rep["nodes"].get("servo", {}).get("zero_reasons"), rep["final"])
-        assert rep["final"]["image_error_px"] < 0.5
-        assert rep["final"]["translation_error_m"] < 0.005 and rep["final"]["rotation_error_deg"] < 0.5
+        f = rep["final"]
+        # the convergence criterion's error (vectors averaged over frames) and the true pose error; the
+        # last frame's own error can be larger (the arm still decelerating when the stop arrives)
+        assert f["averaged_image_error_px"] < 0.5, f
+        assert f["translation_error_m"] < 0.005 and f["rotation_error_deg"] < 0.5, f
         names = {s["name"] for s in cell.plan.specs}
         assert names <= cell.alive, f"a node died: {names - cell.alive}"
         mal = rep["malformed"]
