@@ -79,8 +79,8 @@ def _points(args) -> int:
     from cell.sim_points import PointsRunConfig, run_points
     from sim.scenario import ScenarioError
 
-    if args.zstar <= 0:
-        print("--zstar must be > 0 (metres)", file=sys.stderr)
+    if not 0.05 <= args.zstar <= 5.0:
+        print(f"--zstar must be in metres, between 0.05 and 5 (got {args.zstar})", file=sys.stderr)
         return 2
     if args.feature_noise < 0:
         print("--feature-noise must be >= 0", file=sys.stderr)

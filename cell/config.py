@@ -99,7 +99,7 @@ class TaskSection(_Strict):
 
 
 class ServoSection(_Strict):
-    z_star: float = Field(default=0.5, gt=0)
+    z_star: float = Field(default=0.5, ge=0.05, le=5.0)  # m: a value in mm (500) would be refused
     gain: tuple[float, float, float] = (0.8, 0.8, 1.0)  # adaptive gain: at zero, at infinity, slope
     max_linear_speed: float = Field(default=0.1, gt=0, le=1.0)
     max_angular_speed: float = Field(default=0.5, gt=0, le=3.2)

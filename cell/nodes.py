@@ -190,13 +190,20 @@ class OperatorState:
         self.value = "idle"
         self.reason = "not armed yet"
         self.armed_ns = 0
+        self.stop_stamp_ns = -1  # capture stamp of the newest STOP applied
         self.lock = threading.Lock()
 
-    def apply(self, command: msg.OperatorCommand, reason: str = "") -> str:
+    def apply(self, command: msg.OperatorCommand, reason: str = "", stamp_ns: int | None = None) -> str:
+        """Apply a command issued at ``stamp_ns`` (monotonic ns; now if None). An ARM issued before
+        the newest STOP is ignored: a repeated or delayed ARM can never undo a STOP."""
+        stamp = time.monotonic_ns() if stamp_ns is None else int(stamp_ns)
         with self.lock:
             if command is msg.OperatorCommand.STOP:
                 self.value, self.reason = "stopped", reason or "operator stop"
+                self.stop_stamp_ns = max(self.stop_stamp_ns, stamp)
             elif command is msg.OperatorCommand.ARM:
+                if stamp <= self.stop_stamp_ns:
+                    return self.value  # older than the STOP it would undo
                 self.value, self.reason, self.armed_ns = "running", "", time.monotonic_ns()
             elif command is msg.OperatorCommand.PAUSE and self.value == "running":
                 self.value, self.reason = "paused", reason or "operator pause"
@@ -339,7 +346,7 @@ class CameraNode(Node):
     def _on_operator(self, sample) -> None:
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
         if m is not None:
-            v = self.op.apply(m.body.command, m.body.reason)
+            v = self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
             if hasattr(self.cam, "playing"):
                 self.cam.playing = v == "running"
 
@@ -484,7 +491,7 @@ class ServoNode(Node):
     def _on_operator(self, sample) -> None:
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
         if m is not None:
-            self.op.apply(m.body.command, m.body.reason)
+            self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
 
     def _publish(self, stamp_ns: int, twist, status: msg.TwistStatus, frame_seq: int, reason: str) -> None:
         put(self.pub, msg.encode_twist(self.next_seq(self.keys.arm_cmd), stamp_ns, twist, status, self.error_px,
@@ -654,7 +661,7 @@ class ArmNode(Node):
         if m is None:
             return
         prev = self.op.value
-        v = self.op.apply(m.body.command, m.body.reason)
+        v = self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
         if v == "stopped":
             if prev != "stopped" or self.moving:
                 self._stop(f"operator stop: {m.body.reason}", None)  # at once, from the callback
@@ -754,7 +761,10 @@ class ArmNode(Node):
         if not np.all(np.isfinite(twist)):  # decode refuses them already: never send one
             self._stop("non-finite twist", stamp)
             return
-        ok = self.arm.speed_camera(twist)
+        with self.op.lock:  # a STOP applied by the operator callback cannot slip between check and send
+            if self.op.value != "running":
+                return
+            ok = self.arm.speed_camera(twist)
         if ok:
             self.moving = True
             self.reason = ""
@@ -866,6 +876,11 @@ def run_node(spec: dict, bus: BusConfig, stop: threading.Event, ready=None) -> N
 def node_main(spec: dict, bus: BusConfig, stop, ready=None) -> None:
     """Entry point of a spawned node process."""
     import os
+    import signal
+
+    # Ctrl-C reaches the whole process group: the runtime stops the cell in order (arm first);
+    # a node must not die on it halfway (the arm node would leave its driver without a stop)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     parent = os.getppid()

@@ -355,13 +355,15 @@ class Cell:
         except msg.MessageError:
             return
         with self._lock:
-            new = (m.body.command, m.body.reason)
-            if m.body.command is msg.OperatorCommand.STOP and self._last_op != new \
+            new = (m.body.command, m.body.reason, m.header.stamp_ns)
+            if m.body.command is msg.OperatorCommand.STOP and (self._last_op is None or self._last_op[:2] != new[:2]) \
                     and not m.body.reason.startswith("cell closing"):
                 self.events.append(f"{time.monotonic() - self.t0:.3f} s: stop: {m.body.reason}")
             if self._last_op is None or self._last_op[0] is not msg.OperatorCommand.STOP \
                     or m.body.command is msg.OperatorCommand.ARM:
-                self._last_op = new  # after a STOP only an ARM replaces it
+                if self._last_op is None or m.body.command is not msg.OperatorCommand.ARM \
+                        or new[2] > self._last_op[2]:
+                    self._last_op = new  # after a STOP only a newer ARM replaces it
 
     def _repeat_operator(self, period_s: float = 0.5) -> None:
         while not self._op_stop.wait(period_s):
@@ -370,7 +372,8 @@ class Cell:
             if last is not None:
                 with contextlib.suppress(Exception):
                     self._op_seq += 1
-                    self.op_pub.put(msg.encode_operator(self._op_seq, time.monotonic_ns(), last[0], last[1]))
+                    # the original stamp: nodes order commands by it, so a repeat is never "newer"
+                    self.op_pub.put(msg.encode_operator(self._op_seq, last[2], last[0], last[1]))
 
     def operator(self, command: msg.OperatorCommand, reason: str = "") -> None:
         self._op_seq += 1

@@ -122,6 +122,13 @@ RUNTIME_PLAYING = 2
 ROBOT_MODE_RUNNING = 7
 SAFETY_BIT_PROTECTIVE = 1 << 2
 SAFETY_BITS_ESTOP = (1 << 5) | (1 << 6) | (1 << 7)
+# recovery (3), safeguard stop (4), violation (8), fault (9), stopped due to safety (10)
+SAFETY_BITS_OTHER_STOP = (1 << 3) | (1 << 4) | (1 << 8) | (1 << 9) | (1 << 10)
+SAFETY_MODES_OK = (1, 2)  # NORMAL, REDUCED; any other safety mode disarms the driver
+SAFETY_MODE_NAMES = {3: "protective stop", 4: "recovery", 5: "safeguard stop", 6: "system emergency stop",
+                     7: "robot emergency stop", 8: "violation", 9: "fault", 10: "validate joint id",
+                     11: "undefined safety mode", 12: "automatic mode safeguard stop",
+                     13: "system three-position enabling stop"}
 
 STATE_VARIABLES = ["timestamp", "actual_TCP_pose", "actual_TCP_speed", "robot_mode", "safety_mode",
                    "safety_status_bits", "runtime_state", "robot_status_bits"]
@@ -276,6 +283,11 @@ class _ChildConfig:
 def _child_main(cfg: _ChildConfig, cmd: _SharedBlock, state: _SharedBlock, generation: int, parent_pid: int) -> None:
     """Fixed-rate loop around the ur-rtde client. Exit codes: 0 closed, 2 parent gone,
     3 connection lost / state stale, 4 could not connect."""
+    import signal
+
+    # Ctrl-C in the terminal reaches every process of the group: this one must not die on it with
+    # the arm moving; the parent's close() stops the arm and ends this loop in order
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     lim = cfg.limits
     start_ns = time.monotonic_ns()
 
@@ -351,10 +363,16 @@ def _child_main(cfg: _ChildConfig, cmd: _SharedBlock, state: _SharedBlock, gener
         state_age = (now - last_adv) * 1e-9
         # --- health
         status, why_now = None, ""
-        if int(safety_bits) & SAFETY_BITS_ESTOP:
+        if int(safety_bits) & SAFETY_BITS_ESTOP or safety_mode in (6, 7):
             status, why_now = ArmStatus.EMERGENCY_STOP, "emergency stop"
         elif int(safety_bits) & SAFETY_BIT_PROTECTIVE or safety_mode == 3:
             status, why_now = ArmStatus.PROTECTIVE_STOP, "protective stop"
+        elif int(safety_bits) & SAFETY_BITS_OTHER_STOP or (safety_mode not in SAFETY_MODES_OK and safety_mode != 0):
+            # safeguard stop, recovery, violation, fault: the robot may resume by itself when the
+            # cause clears (a light curtain); the driver must not: it waits for enable()
+            status, why_now = ArmStatus.PROTECTIVE_STOP, (
+                f"safety: {SAFETY_MODE_NAMES.get(int(safety_mode), f'safety mode {safety_mode}')}"
+                f" (safety status bits {int(safety_bits):#x})")
         elif state_age > lim.state_timeout_s:
             status, why_now = ArmStatus.STALE, f"RTDE timestamp has not advanced for {state_age:.3f} s"
         elif runtime != RUNTIME_PLAYING:

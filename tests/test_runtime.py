@@ -174,12 +174,9 @@ def test_servocell_run_cli_writes_a_report_and_a_recording_that_replays(tmp_path
 
     parser = argparse.ArgumentParser()
     cli_run.register(parser.add_subparsers())
-    import importlib.util
-
-    have_mcap = importlib.util.find_spec("mcap") is not None  # not in pyproject's dependencies (yet)
     report, rec = tmp_path / "run.json", tmp_path / "run.mcap"
     argv = ["run", "--duration", "2.5", "--report", str(report), "--base-port", str(_port()), "--quiet"]
-    args = parser.parse_args(argv + (["--record", str(rec)] if have_mcap else []))
+    args = parser.parse_args(argv + ["--record", str(rec)])
     code = args.func(args)
     rep = json.loads(report.read_text())
     assert code in (0, 1) and code == (0 if rep["converged"] else 1)
@@ -189,8 +186,6 @@ def test_servocell_run_cli_writes_a_report_and_a_recording_that_replays(tmp_path
     assert rep["final"]["image_error_px"] is not None
     a = parser.parse_args(["run", "--config", str(tmp_path / "missing.toml")])
     assert a.func(a) == 2  # a config error: exit code 2
-    if not have_mcap:
-        return
     meta, msgs = read_recording(str(rec))
     assert {s["kind"] for s in meta["specs"]} == {"tracker", "servo"}
     topics = {t for t, _, _ in msgs}
