@@ -10,15 +10,7 @@ import json
 import sys
 from pathlib import Path
 
-
-def _triple(text: str) -> tuple[float, float, float]:
-    try:
-        vals = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {text!r}") from None
-    if len(vals) != 3:
-        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {len(vals)}: {text!r}")
-    return vals  # type: ignore[return-value]
+from cell.cli_sim import _triple
 
 
 def _positive(text: str) -> float:

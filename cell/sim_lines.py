@@ -24,7 +24,7 @@ from servo.control import LawStatus
 from servo.geometry import make_T, rotation_angle
 from servo.line_laws import LineFeatures, LineLawConfig, LineServo, image_line_error, orientation_error_deg
 from servo.trihedron import trihedron_orientations
-from sim.scenario import build_world
+from sim.scenario import build_world, start_overrides
 from tracking.laser_spot import EpipolarLine, LaserSpotDetector
 from tracking.lines import TrihedronTracker
 
@@ -95,13 +95,7 @@ def _features(track, K, concave, spot) -> LineFeatures:
 
 
 def run_lines(cfg: LinesRunConfig, progress=None) -> LinesRunResult:
-    overrides: dict = {}
-    if cfg.start_translation is not None or cfg.start_rotation_deg is not None:
-        overrides["start"] = {}
-        if cfg.start_translation is not None:
-            overrides["start"]["translation"] = list(cfg.start_translation)
-        if cfg.start_rotation_deg is not None:
-            overrides["start"]["rotation_deg"] = list(cfg.start_rotation_deg)
+    overrides = start_overrides(cfg.start_translation, cfg.start_rotation_deg)
     world = build_world(cfg.scenario, overrides or None, seed=cfg.seed)
     if not world.scene.lines or len(world.scene.lines) != 3:
         raise RuntimeError(f"scenario {cfg.scenario}: the scene has no trihedron (3 edges)")

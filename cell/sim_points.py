@@ -18,7 +18,7 @@ import numpy as np
 from servo.control import AdaptiveGain, LawStatus
 from servo.geometry import intrinsics_matrix, invert_T, rotation_angle, rotation_from_thetau, thetau_from_rotation
 from servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
-from sim.scenario import build_world
+from sim.scenario import build_world, start_overrides
 from tracking.blobs import detect_blobs
 from tracking.marks import MarkTracker, MatchError, match_marks
 
@@ -83,13 +83,7 @@ def _teach(world, frames: int) -> np.ndarray:
 
 
 def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
-    overrides: dict = {}
-    if cfg.start_translation is not None or cfg.start_rotation_deg is not None:
-        overrides["start"] = {}
-        if cfg.start_translation is not None:
-            overrides["start"]["translation"] = list(cfg.start_translation)
-        if cfg.start_rotation_deg is not None:
-            overrides["start"]["rotation_deg"] = list(cfg.start_rotation_deg)
+    overrides = start_overrides(cfg.start_translation, cfg.start_rotation_deg)
     if cfg.noise_sigma is not None:
         overrides["effects"] = {"noise_sigma": cfg.noise_sigma}
     world = build_world(cfg.scenario, overrides or None, seed=cfg.seed)

@@ -224,6 +224,16 @@ def build_world(scenario: Scenario | str | Path, overrides: dict | None = None, 
     return world
 
 
+def start_overrides(translation=None, rotation_deg=None) -> dict:
+    """Scenario overrides for another start pose (start camera centre in the goal frame, m; theta-u, deg)."""
+    start = {}
+    if translation is not None:
+        start["translation"] = list(translation)
+    if rotation_deg is not None:
+        start["rotation_deg"] = list(rotation_deg)
+    return {"start": start} if start else {}
+
+
 def paper_displacement(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
     """(R, t) of the papers' convention X = R X* + t for the start pose (current = start)."""
     T = invert_T(scenario.T_goal_start)
