@@ -11,6 +11,7 @@ import pytest
 from drivers.interfaces import Laser, LaserStatus
 from drivers.laser import SerialLaser
 from sim.laser_firmware import LaserFirmwareEmulator
+from _util import wait_for  # noqa: E402
 
 pytestmark = pytest.mark.timeout(20)
 
@@ -51,16 +52,6 @@ def laser(emu):
     drv = SerialLaser(emu.link, timeout_s=0.1, retries=1, backoff_initial_s=0.02, backoff_max_s=0.16)
     yield drv
     drv.close()
-
-
-def wait_for(pred, timeout_s: float = 3.0, period_s: float = 0.01):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(period_s)
-    return pred()
 
 
 def test_implements_laser_protocol(laser):
@@ -212,7 +203,7 @@ def test_survives_vanished_and_returning_pty(laser, emu, world):
     assert laser.stats["open_failures"] >= 1
     emu.come_back()
     assert emu.port != old_slave or os.path.realpath(emu.link) == emu.port
-    st = wait_for(lambda: laser.state().status is LaserStatus.OFF, timeout_s=3.0)
+    st = wait_for(lambda: laser.state().status is LaserStatus.OFF, 3.0)
     assert st, laser.last_state
     assert laser.on() is True and world.lit
     assert laser.stats["disconnects"] == 1 and laser.stats["opens"] == 2
@@ -236,7 +227,7 @@ def test_backoff_grows_and_is_capped(emu):
         gaps = [b - a for a, b in zip(times, times[1:])]
         assert all(g >= d - 0.002 for g, d in zip(gaps, delays)), (gaps, delays)  # no attempt too early
         emu.come_back()
-        assert wait_for(lambda: drv.state().status is LaserStatus.OFF, timeout_s=2.0)
+        assert wait_for(lambda: drv.state().status is LaserStatus.OFF, 2.0)
         assert drv.reconnect_now() is True
     finally:
         drv.close()
@@ -257,7 +248,7 @@ def test_backoff_resets_after_a_good_open(emu):
                 time.sleep(0.002)
             assert fails == ["0.01", "0.02", "0.04"]
             emu.come_back()
-            assert wait_for(lambda: drv.state().status is LaserStatus.OFF, timeout_s=2.0)
+            assert wait_for(lambda: drv.state().status is LaserStatus.OFF, 2.0)
     finally:
         drv.close()
 
@@ -274,7 +265,7 @@ def test_vanish_during_a_command(emu, world):
         assert drv.last_state.status is LaserStatus.GONE
         emu.come_back()
         emu.normal()
-        assert wait_for(lambda: drv.on(), timeout_s=2.0)
+        assert wait_for(lambda: drv.on(), 2.0)
         assert world.lit
     finally:
         drv.close()
