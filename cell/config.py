@@ -52,7 +52,10 @@ class ArmSection(_Strict):
     max_angular_speed: float = Field(default=1.0, gt=0, le=3.2)
     workspace_min: tuple[float, float, float] = (-1.0, -1.0, -0.2)
     workspace_max: tuple[float, float, float] = (1.0, 1.0, 1.2)
+    max_linear_accel: float = Field(default=1.0, gt=0, le=10.0)  # m/s^2
+    max_angular_accel: float = Field(default=4.0, gt=0, le=40.0)  # rad/s^2
     command_timeout_s: float = Field(default=0.1, gt=0, le=1.0)
+    state_timeout_s: float = Field(default=0.05, gt=0, le=1.0)
     connect_timeout_s: float = Field(default=10.0, gt=0)
 
 

@@ -794,11 +794,12 @@ class LaserNode(Node):
 
     kind = "laser"
 
-    def __init__(self, name, keys, session, port: str, baudrate: int = 115200, rate_hz: float = 5.0) -> None:
+    def __init__(self, name, keys, session, port: str, baudrate: int = 115200, timeout_s: float = 0.2,
+                 rate_hz: float = 5.0) -> None:
         from drivers.laser import SerialLaser
 
         super().__init__(name, keys, session)
-        self.laser = SerialLaser(port, baudrate=baudrate)
+        self.laser = SerialLaser(port, baudrate=baudrate, timeout_s=timeout_s)
         self.rate_hz = rate_hz
         self._want = None
         self.subscribe(keys.laser_cmd, self._on_cmd)

@@ -95,7 +95,8 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
         a = cfg.arm
         limits = {"max_linear_speed": a.max_linear_speed, "max_angular_speed": a.max_angular_speed,
                   "workspace_min": tuple(a.workspace_min), "workspace_max": tuple(a.workspace_max),
-                  "command_timeout_s": a.command_timeout_s}
+                  "command_timeout_s": a.command_timeout_s, "state_timeout_s": a.state_timeout_s,
+                  "max_linear_accel": a.max_linear_accel, "max_angular_accel": a.max_angular_accel}
     law = {"z_star_hat": servo.z_star, "gain": tuple(servo.gain), "max_linear_speed": servo.max_linear_speed,
            "max_angular_speed": servo.max_angular_speed, "method": servo.method, "refine": servo.refine,
            "converged_px": servo.converged_px, "converged_frames": servo.converged_frames}
@@ -176,7 +177,10 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
              "watch": [f"camera_{cam_name}", "tracker", "servo"]},
         ]
         if laser_port is not None:
-            specs.append({"kind": "laser", "name": "laser", "port": laser_port})
+            laser_spec = {"kind": "laser", "name": "laser", "port": laser_port}
+            if cfg.laser is not None:  # every configured key reaches the driver
+                laser_spec.update(baudrate=cfg.laser.baudrate, timeout_s=cfg.laser.timeout_s)
+            specs.append(laser_spec)
         plan.specs = specs
     except BaseException:
         plan.close()
