@@ -57,6 +57,31 @@ class ArmSection(_Strict):
     command_timeout_s: float = Field(default=0.1, gt=0, le=1.0)
     state_timeout_s: float = Field(default=0.05, gt=0, le=1.0)
     connect_timeout_s: float = Field(default=10.0, gt=0)
+    # the camera on the flange: the file `servocell calibrate hand-eye` writes ([hand_eye] translation
+    # (m), rotation_deg (theta-u) of T_flange_camera), relative to this config file
+    hand_eye: str | None = None
+    # the TCP configured on the pendant, as UR writes it: x, y, z (m), rx, ry, rz (rotation vector, rad)
+    tcp_offset: tuple[float, float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def load_hand_eye(path: str | Path):
+    """T_flange_camera (4x4) from a `servocell calibrate hand-eye` file."""
+    import numpy as np
+
+    from servo.geometry import T_from_thetau
+
+    p = Path(path)
+    try:
+        he = tomllib.loads(p.read_text())["hand_eye"]
+        t = [float(v) for v in he["translation"]]
+        r = [float(v) for v in he["rotation_deg"]]
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such hand-eye file (run servocell calibrate hand-eye)") from None
+    except (KeyError, TypeError, ValueError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{p}: not a hand-eye file ([hand_eye] translation, rotation_deg): {exc}") from None
+    if len(t) != 3 or len(r) != 3 or not all(np.isfinite(t + r)):
+        raise ConfigError(f"{p}: hand_eye.translation and rotation_deg must be 3 finite numbers each")
+    return T_from_thetau(t, np.radians(r))
 
 
 class CameraSection(_Strict):

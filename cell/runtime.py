@@ -156,10 +156,16 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
                            "encoding": c.encoding, "intrinsics": cfg.resolve(c.intrinsics),
                            "source": c.source if c.source is not None else 0, "socket": c.socket,
                            "device_id": c.device_id}
-            hand_eye = Path(cfg.source).parent / "hand_eye.json"
-            if not hand_eye.is_file():
-                raise ConfigError(f"{cfg.source}: arm: hand-eye file {hand_eye} (T_tcp_camera, 4x4 JSON) is missing")
-            arm_spec = {"arm": "ur", "host": cfg.arm.host, "T_tcp_camera": json.loads(hand_eye.read_text()),
+            if cfg.arm.hand_eye is None:
+                raise ConfigError(f"{cfg.source}: arm.hand_eye: the hand-eye file is needed on a real cell "
+                                  "(servocell calibrate hand-eye --out hand_eye.toml)")
+            from cell.config import load_hand_eye
+            from drivers.ur import pose_to_T
+            from servo.geometry import invert_T
+
+            T_flange_camera = load_hand_eye(cfg.resolve(cfg.arm.hand_eye))
+            T_tcp_camera = invert_T(pose_to_T(cfg.arm.tcp_offset)) @ T_flange_camera  # camera in the TCP frame
+            arm_spec = {"arm": "ur", "host": cfg.arm.host, "T_tcp_camera": T_tcp_camera.tolist(),
                         "limits": limits, "command": cfg.arm.command, "frequency_hz": cfg.arm.frequency_hz,
                         "connect_timeout_s": cfg.arm.connect_timeout_s}
             camera_rate = rt.camera_rate_hz or c.fps

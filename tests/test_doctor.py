@@ -94,3 +94,31 @@ def test_config_errors_name_the_key(tmp_path):
 def test_example_workcell_config_is_valid():
     cfg = load_config("deploy/workcell.example.toml")
     assert cfg.arm.host and cfg.camera.kind == "usb" and cfg.laser.port
+
+
+def test_real_cell_hand_eye_comes_from_the_calibration_file(tmp_path):
+    from cell.config import load_hand_eye
+    from cell.runtime import plan_cell
+    from servo.geometry import T_from_thetau
+
+    (tmp_path / "hand_eye.toml").write_text("[hand_eye]\ntranslation = [0.03, -0.05, 0.08]\nrotation_deg = [2.0, -3.0, 88.0]\n")
+    T = load_hand_eye(tmp_path / "hand_eye.toml")
+    assert np.allclose(T, T_from_thetau([0.03, -0.05, 0.08], np.radians([2.0, -3.0, 88.0])))
+    (tmp_path / "bad.toml").write_text("[hand_eye]\ntranslation = [0.03]\nrotation_deg = [1, 2, 3]\n")
+    with pytest.raises(ConfigError, match="3 finite numbers"):
+        load_hand_eye(tmp_path / "bad.toml")
+    save_intrinsics(tmp_path / "cam.yaml", CameraIntrinsics(800.0, 800.0, 320.0, 240.0, 640, 480))
+    (tmp_path / "taught.json").write_text("[[1, 2], [3, 4], [5, 6], [7, 8], [9, 10], [11, 12], [13, 14], [15, 16]]")
+    base = ('[cell]\nname = "lab"\n[camera]\nkind = "usb"\nsource = "/dev/video0"\nintrinsics = "cam.yaml"\n'
+            '[task]\ndesired = "taught.json"\n[arm]\nhost = "192.0.2.1"\n')
+    with pytest.raises(ConfigError, match=r"arm\.hand_eye"):
+        plan_cell(config_from_dict(__import__("tomllib").loads(base), str(tmp_path / "cell.toml")))
+    cfg = config_from_dict(__import__("tomllib").loads(base + 'hand_eye = "hand_eye.toml"\ntcp_offset = [0, 0, 0.1, 0, 0, 0]\n'),
+                           str(tmp_path / "cell.toml"))
+    plan = plan_cell(cfg)
+    try:
+        arm = next(s for s in plan.specs if s["kind"] == "arm")["arm_spec"]
+        T_tcp_camera = np.asarray(arm["T_tcp_camera"])
+        assert np.allclose(T_tcp_camera[:3, 3], T[:3, 3] - [0, 0, 0.1])  # camera seen from a TCP 10 cm down the flange
+    finally:
+        plan.close()
