@@ -66,6 +66,20 @@ def register(subparsers) -> None:
         cli_sim_lines.add_parser(sub)
 
 
+def run_and_write(what: str, run, cfg, progress, json_path: Path):
+    """Run a closed loop, write its JSON summary; (result, None) or (None, exit code 2) with the error said."""
+    from sim.scenario import ScenarioError
+
+    try:
+        res = run(cfg, progress=progress)
+    except (ScenarioError, FileNotFoundError, RuntimeError, ValueError) as exc:
+        print(f"servocell sim {what}: {exc}", file=sys.stderr)
+        return None, 2
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(res.summary, indent=1, default=float))
+    return res, None
+
+
 def _list(args) -> int:
     from sim.scenario import list_scenarios, load_scenario
 
@@ -77,7 +91,6 @@ def _list(args) -> int:
 
 def _points(args) -> int:
     from cell.sim_points import PointsRunConfig, run_points
-    from sim.scenario import ScenarioError
 
     if not 0.05 <= args.zstar <= 5.0:
         print(f"--zstar must be in metres, between 0.05 and 5 (got {args.zstar})", file=sys.stderr)
@@ -96,14 +109,10 @@ def _points(args) -> int:
             print(f"  frame {it:5d}  true feature error {fe:8.2f} px  |v| {float((cmd.twist[:3] ** 2).sum() ** 0.5):.4f} m/s"
                   f"  |w| {float((cmd.twist[3:] ** 2).sum() ** 0.5):.4f} rad/s  {cmd.status.value}", flush=True)
 
-    try:
-        res = run_points(cfg, progress=progress)
-    except (ScenarioError, FileNotFoundError, RuntimeError, ValueError) as exc:
-        print(f"servocell sim points: {exc}", file=sys.stderr)
-        return 2
+    res, code = run_and_write("points", run_points, cfg, progress, args.json)
+    if res is None:
+        return code
     s = res.summary
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(s, indent=1, default=float))
     print(f"{'converged' if s['converged'] else 'NOT converged'} after {s['iterations']} frames: "
           f"feature error {s['final_feature_error_px']:.3f} px, translation {s['final_translation_error_m'] * 1000:.1f} mm, "
           f"rotation {s['final_rotation_error_deg']:.2f} deg, all marks visible: {s['all_visible']} "

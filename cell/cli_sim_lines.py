@@ -6,11 +6,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from cell.cli_sim import _triple
+from cell.cli_sim import _triple, run_and_write
 
 
 def _positive(text: str) -> float:
@@ -57,7 +56,6 @@ def add_parser(sub) -> None:
 
 def _lines(args) -> int:
     from cell.sim_lines import LinesRunConfig, run_lines
-    from sim.scenario import ScenarioError
 
     if args.max_iterations < 1:
         print("--max-iterations must be >= 1", file=sys.stderr)
@@ -74,14 +72,10 @@ def _lines(args) -> int:
             print(f"  frame {it:5d}  {h['phase'][-1]:11s} orientation {h['true_orientation_error_deg'][-1]:8.3f} deg"
                   f"  lines {h['true_image_error'][-1]:.2e}  laser {le:7.2f} px  {cmd.status.value}", flush=True)
 
-    try:
-        res = run_lines(cfg, progress=progress)
-    except (ScenarioError, FileNotFoundError, RuntimeError, ValueError) as exc:
-        print(f"servocell sim lines: {exc}", file=sys.stderr)
-        return 2
+    res, code = run_and_write("lines", run_lines, cfg, progress, args.json)
+    if res is None:
+        return code
     s = res.summary
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(s, indent=1, default=float))
     le = s["final_laser_error_px"]
     print(f"{'converged' if s['converged'] else 'NOT converged'} after {s['iterations']} frames: orientation "
           f"{s['final_orientation_error_deg']:.3f} deg, image lines {s['final_image_line_error']:.2e}, laser "

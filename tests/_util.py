@@ -12,3 +12,14 @@ def wait_for(pred, timeout: float, step: float = 0.01):
             return v
         time.sleep(step)
     return pred()
+
+
+def emulator():
+    """Generator for a fixture: a UR controller emulator process on a fresh loopback address, always closed."""
+    from sim.ur_controller import EmulatorProcess
+
+    e = EmulatorProcess()
+    try:
+        yield e
+    finally:
+        e.close()

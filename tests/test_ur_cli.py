@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from cell import cli_arm
-from sim.ur_controller import EmulatorProcess, free_loopback_address
+from sim.ur_controller import free_loopback_address
+from _util import emulator  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -23,11 +24,7 @@ def run(argv: list[str]) -> int:
 
 @pytest.fixture(scope="module")
 def emu():
-    e = EmulatorProcess()
-    try:
-        yield e
-    finally:
-        e.close()
+    yield from emulator()
 
 
 def test_status_prints_pose_and_modes(emu, capsys):

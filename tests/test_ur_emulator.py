@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from sim.ur_controller import EmulatorProcess
-from _util import wait_for  # noqa: E402
+from _util import emulator, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -32,11 +32,7 @@ def run_client(code: str, host: str, timeout: float = 20.0) -> dict:
 
 @pytest.fixture
 def emu():
-    e = EmulatorProcess()
-    try:
-        yield e
-    finally:
-        e.close()
+    yield from emulator()
 
 
 def test_receive_interface_default_outputs_and_rate(emu):
