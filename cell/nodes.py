@@ -219,12 +219,14 @@ class SimCellCamera:
     """The synthetic camera of the simulated cell, on the real arm's motion: before each frame it
     reads the UR controller emulator's true TCP pose through its control channel (``state``), puts
     the simulated world's flange there (the emulator has no tool offset: TCP = flange) and renders.
-    The frame is stamped with the monotonic time of that pose reading. Implements drivers.interfaces.Camera."""
+    The frame is stamped with the monotonic time of that pose reading. The laser spot is drawn while
+    the laser firmware emulator's beam is on (``laser_link``: sim.laser.LaserBeamLink's file; without
+    one the scenario's laser stays as the scenario sets it). Implements drivers.interfaces.Camera."""
 
     needs_pacing = True
 
     def __init__(self, scenario: str, emulator_host: str, control_port: int = 30100, name: str = "cam0",
-                 overrides: dict | None = None, seed: int | None = None) -> None:
+                 overrides: dict | None = None, seed: int | None = None, laser_link: str | None = None) -> None:
         from sim.scenario import build_world
 
         ov = {"camera": {"timestamps": "monotonic"}}
@@ -236,6 +238,11 @@ class SimCellCamera:
         self._addr = (emulator_host, control_port)
         self._sock = None
         self._file = None
+        self._beam = None
+        if laser_link is not None:
+            from sim.laser import LaserBeamLink
+
+            self._beam = LaserBeamLink(laser_link)
 
     @property
     def intrinsics(self):
@@ -250,6 +257,9 @@ class SimCellCamera:
             if self._sock is not None:
                 self._sock.close()
         self._sock = None
+        if self._beam is not None:
+            self._beam.close()
+            self._beam = None
 
     def true_T_base_tcp(self) -> np.ndarray:
         self._file.write(b"state\n")
@@ -265,6 +275,8 @@ class SimCellCamera:
         T = self.true_T_base_tcp()
         stamp = time.monotonic_ns()
         self.world.arm.set_pose(T)
+        if self._beam is not None and self.world.laser is not None:
+            (self.world.laser.on if self._beam.is_on else self.world.laser.off)()
         f = self.world.render()
         return Frame(f.image, stamp, f.frame_id, self.name, f.encoding)
 
@@ -306,7 +318,7 @@ def make_camera(spec: dict):
     kind = spec["camera"]
     if kind == "sim":
         return SimCellCamera(spec["scenario"], spec["emulator_host"], spec.get("control_port", 30100),
-                             spec.get("name", "cam0"), spec.get("overrides"), spec.get("seed"))
+                             spec.get("name", "cam0"), spec.get("overrides"), spec.get("seed"), spec.get("laser_link"))
     if kind == "replay":
         images = spec.get("images")
         if images is None:

@@ -53,12 +53,6 @@ class CellPlan:
         self.owned.clear()
 
 
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    from drivers.ur import _R_to_rotvec
-
-    return _R_to_rotvec(R)
-
-
 def _sim_teach(world, task: TaskSection):
     """Teach at the goal, move away to the start while tracking (cell/sim_points.py's procedure)."""
     from cell.sim_points import _interpolate, _teach
@@ -90,20 +84,13 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
                     list(zen.connect), zen.shared_memory)
     plan = CellPlan(bus, [], runtime=rt)
     cam_name = cfg.camera.name if cfg.camera is not None else "cam0"
-    limits = {}
-    if cfg.arm is not None:
-        a = cfg.arm
-        limits = {"max_linear_speed": a.max_linear_speed, "max_angular_speed": a.max_angular_speed,
-                  "workspace_min": tuple(a.workspace_min), "workspace_max": tuple(a.workspace_max),
-                  "command_timeout_s": a.command_timeout_s, "state_timeout_s": a.state_timeout_s,
-                  "max_linear_accel": a.max_linear_accel, "max_angular_accel": a.max_angular_accel}
     law = {"z_star_hat": servo.z_star, "gain": tuple(servo.gain), "max_linear_speed": servo.max_linear_speed,
            "max_angular_speed": servo.max_angular_speed, "method": servo.method, "refine": servo.refine,
            "converged_px": servo.converged_px, "converged_frames": servo.converged_frames}
     try:
         if cfg.sim is not None:
+            from cell.devices import SimRig
             from sim.scenario import build_world
-            from sim.ur_controller import EmulatorProcess
 
             sc = cfg.sim
             try:
@@ -118,24 +105,16 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
             desired, start_points = _sim_teach(world, task)
             plan.truth = {"T_base_goal": world.T_base_goal.copy(), "T_flange_camera": world.T_flange_camera.copy(),
                           "desired": desired, "scenario": sc.scenario}
-            if not sc.emulate_arm:
-                raise ConfigError(f"{cfg.source}: sim.emulate_arm: the simulated camera needs the emulated arm")
-            pose = ",".join(f"{v:.9f}" for v in list(T_start_tcp[:3, 3]) + list(_rotvec(T_start_tcp[:3, :3])))
-            emu = EmulatorProcess(version=sc.controller_version, pose=pose)
-            plan.owned.append(emu)
-            plan.truth["emulator"] = emu
-            camera_spec = {"camera": "sim", "scenario": sc.scenario, "emulator_host": emu.host,
-                           "control_port": emu.control_port, "name": cam_name, "seed": sc.seed}
-            arm_spec = {"arm": "ur", "host": emu.host, "T_tcp_camera": world.T_flange_camera.tolist(), "limits": limits}
+            rig = SimRig(cfg, T_start_tcp)
+            plan.owned.append(rig)
+            plan.truth["emulator"] = rig.emulator
+            camera_spec = rig.camera_spec(cam_name)
+            arm_spec = rig.arm_spec(world.T_flange_camera)
             camera_rate = rt.camera_rate_hz or world.camera.fps
-            laser_port = None
-            if sc.emulate_laser:
-                from sim.laser_firmware import LaserFirmwareEmulator
-
-                fw = LaserFirmwareEmulator().start()
-                plan.owned.append(fw)
-                laser_port = fw.link
+            laser_port = rig.laser_port
         else:
+            from cell.devices import real_arm_spec, real_camera_spec
+
             if cfg.camera is None or cfg.arm is None:
                 raise ConfigError(f"{cfg.source}: a real cell needs [camera] and [arm] (or a [sim] section)")
             if task.desired is None:
@@ -151,24 +130,9 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
             from drivers.camera_calibration import load_intrinsics
 
             K_hat = load_intrinsics(cfg.resolve(servo.intrinsics or cfg.camera.intrinsics)).K
-            c = cfg.camera
-            camera_spec = {"camera": c.kind, "name": c.name, "width": c.width, "height": c.height, "fps": c.fps,
-                           "encoding": c.encoding, "intrinsics": cfg.resolve(c.intrinsics),
-                           "source": c.source if c.source is not None else 0, "socket": c.socket,
-                           "device_id": c.device_id}
-            if cfg.arm.hand_eye is None:
-                raise ConfigError(f"{cfg.source}: arm.hand_eye: the hand-eye file is needed on a real cell "
-                                  "(servocell calibrate hand-eye --out hand_eye.toml)")
-            from cell.config import load_hand_eye
-            from drivers.ur import pose_to_T
-            from servo.geometry import invert_T
-
-            T_flange_camera = load_hand_eye(cfg.resolve(cfg.arm.hand_eye))
-            T_tcp_camera = invert_T(pose_to_T(cfg.arm.tcp_offset)) @ T_flange_camera  # camera in the TCP frame
-            arm_spec = {"arm": "ur", "host": cfg.arm.host, "T_tcp_camera": T_tcp_camera.tolist(),
-                        "limits": limits, "command": cfg.arm.command, "frequency_hz": cfg.arm.frequency_hz,
-                        "connect_timeout_s": cfg.arm.connect_timeout_s}
-            camera_rate = rt.camera_rate_hz or c.fps
+            camera_spec = real_camera_spec(cfg)
+            arm_spec = real_arm_spec(cfg)
+            camera_rate = rt.camera_rate_hz or cfg.camera.fps
             laser_port = cfg.laser.port if cfg.laser is not None else None
         specs = [
             {"kind": "camera", "name": f"camera_{cam_name}", "camera_spec": camera_spec, "rate_hz": camera_rate},
@@ -183,10 +147,9 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
              "watch": [f"camera_{cam_name}", "tracker", "servo"]},
         ]
         if laser_port is not None:
-            laser_spec = {"kind": "laser", "name": "laser", "port": laser_port}
-            if cfg.laser is not None:  # every configured key reaches the driver
-                laser_spec.update(baudrate=cfg.laser.baudrate, timeout_s=cfg.laser.timeout_s)
-            specs.append(laser_spec)
+            from cell.devices import laser_kwargs
+
+            specs.append({"kind": "laser", "name": "laser", "port": laser_port, **laser_kwargs(cfg)})  # every key
         plan.specs = specs
     except BaseException:
         plan.close()

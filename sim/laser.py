@@ -80,3 +80,59 @@ class SimLaser:
             raise ValueError("SimLaser: ray parallel to the image plane")
         s = (z - self.origin[2]) / self.direction[2]
         return self.origin + s * self.direction
+
+
+
+class LaserBeamLink:
+    """One byte, memory-mapped, between the laser firmware emulator and the simulated camera.
+
+    In the simulated cell the firmware (sim.laser_firmware, in the runtime's process) and the camera
+    that renders the spot (cell/nodes.py SimCellCamera, in the camera node's process) are apart: the
+    firmware switches the beam here (``on()`` / ``off()``: the ``laser`` object it drives) and the
+    camera reads ``is_on`` before each render. So the spot in the image follows what the real driver
+    commanded over the serial line, and nothing else. ``LaserBeamLink()`` creates the link file (its
+    owner removes it on ``close()``); ``LaserBeamLink(path)`` attaches to an existing one."""
+
+    def __init__(self, path: str | None = None) -> None:
+        import mmap
+        import os
+        import tempfile
+
+        self._owner = path is None
+        if self._owner:
+            fd, path = tempfile.mkstemp(prefix="servocell-beam-")
+            os.write(fd, b"\0")
+        else:
+            try:
+                fd = os.open(path, os.O_RDWR)
+            except FileNotFoundError:
+                raise ValueError(f"LaserBeamLink: no laser link {path!r} (is the firmware emulator running?)") from None
+        try:
+            self._map = mmap.mmap(fd, 1)
+        finally:
+            os.close(fd)
+        self.path = path
+
+    def on(self) -> bool:
+        self._map[0] = 1
+        return True
+
+    def off(self) -> bool:
+        self._map[0] = 0
+        return True
+
+    @property
+    def is_on(self) -> bool:
+        return self._map[0] == 1
+
+    def close(self) -> None:
+        import contextlib
+        import os
+
+        if self._map is None:
+            return
+        self._map.close()
+        self._map = None
+        if self._owner:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(self.path)

@@ -145,3 +145,30 @@ def test_no_spot_when_off_behind_or_occluded():
     on = w2.render().image
     w2.laser.off()
     assert np.array_equal(on, w2.render().image)  # hidden spot: not drawn
+
+
+def test_beam_link_carries_the_firmware_switch_to_another_reader():
+    import pytest
+
+    from drivers.laser import SerialLaser
+    from sim.laser import LaserBeamLink
+    from sim.laser_firmware import LaserFirmwareEmulator
+
+    beam = LaserBeamLink()
+    reader = LaserBeamLink(beam.path)  # as the camera node's process attaches
+    try:
+        with LaserFirmwareEmulator(beam) as fw:
+            laser = SerialLaser(fw.link)
+            try:
+                assert not reader.is_on
+                assert laser.on()
+                assert reader.is_on
+                assert laser.off()
+                assert not reader.is_on
+            finally:
+                laser.close()
+    finally:
+        reader.close()
+        beam.close()
+    with pytest.raises(ValueError, match="no laser link"):
+        LaserBeamLink(beam.path)  # removed by its owner

@@ -1,0 +1,216 @@
+"""From a cell configuration to its devices: one place that knows which driver a config means.
+
+Used by the runtime (cell/runtime.py: picklable *specs* the node processes build their drivers from)
+and by the procedures that drive the devices directly (calibration: :func:`open_devices` gives live
+``Arm``, ``Camera`` and ``Laser`` objects, drivers/interfaces.py).
+
+A real cell: drivers.ur.URArm at ``[arm] host``, a USB or OAK camera (``[camera]``), a
+drivers.laser.SerialLaser on ``[laser] port``.
+
+A simulated cell (``[sim]``, :class:`SimRig`): the same real drivers against emulators at their real
+interfaces: the UR controller emulator (sim/ur_controller.py: RTDE, dashboard and script ports on
+loopback) in its own process, the laser firmware emulator (sim/laser_firmware.py) on a pty, and the
+synthetic camera (cell/nodes.py SimCellCamera) rendering the scenario's world where the emulated arm
+really is, with the laser spot drawn only while the firmware's beam is on (sim.laser.LaserBeamLink).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cell.config import CellConfig, ConfigError
+
+
+def arm_limits(cfg: CellConfig) -> dict:
+    """drivers.interfaces.ArmLimits keyword arguments from ``[arm]`` (defaults without one)."""
+    if cfg.arm is None:
+        return {}
+    a = cfg.arm
+    return {"max_linear_speed": a.max_linear_speed, "max_angular_speed": a.max_angular_speed,
+            "workspace_min": tuple(a.workspace_min), "workspace_max": tuple(a.workspace_max),
+            "command_timeout_s": a.command_timeout_s, "state_timeout_s": a.state_timeout_s,
+            "max_linear_accel": a.max_linear_accel, "max_angular_accel": a.max_angular_accel}
+
+
+def real_camera_spec(cfg: CellConfig) -> dict:
+    if cfg.camera is None:
+        raise ConfigError(f"{cfg.source}: [camera]: a real cell needs a camera section (or a [sim] section)")
+    c = cfg.camera
+    return {"camera": c.kind, "name": c.name, "width": c.width, "height": c.height, "fps": c.fps,
+            "encoding": c.encoding, "intrinsics": cfg.resolve(c.intrinsics),
+            "source": c.source if c.source is not None else 0, "socket": c.socket, "device_id": c.device_id}
+
+
+def real_T_tcp_camera(cfg: CellConfig, required: bool = True) -> np.ndarray | None:
+    """The camera in the TCP frame: T_flange_tcp^-1 T_flange_camera, from ``[arm] hand_eye`` (the file
+    ``servocell calibrate hand-eye`` writes) and ``[arm] tcp_offset`` (the pendant's TCP)."""
+    from cell.config import load_hand_eye
+    from drivers.ur import pose_to_T
+    from servo.geometry import invert_T
+
+    if cfg.arm is None:
+        raise ConfigError(f"{cfg.source}: [arm]: a real cell needs an arm section (or a [sim] section)")
+    if cfg.arm.hand_eye is None:
+        if not required:
+            return None
+        raise ConfigError(f"{cfg.source}: arm.hand_eye: the hand-eye file is needed on a real cell "
+                          "(servocell calibrate hand-eye --out hand_eye.toml)")
+    T_flange_camera = load_hand_eye(cfg.resolve(cfg.arm.hand_eye))
+    return invert_T(pose_to_T(cfg.arm.tcp_offset)) @ T_flange_camera
+
+
+def real_arm_spec(cfg: CellConfig, T_tcp_camera: np.ndarray | None = None) -> dict:
+    """URArm parameters; ``T_tcp_camera`` defaults to the configured hand-eye (required then)."""
+    T = real_T_tcp_camera(cfg) if T_tcp_camera is None else np.asarray(T_tcp_camera, float)
+    a = cfg.arm
+    return {"arm": "ur", "host": a.host, "T_tcp_camera": T.tolist(), "limits": arm_limits(cfg),
+            "command": a.command, "frequency_hz": a.frequency_hz, "connect_timeout_s": a.connect_timeout_s}
+
+
+def laser_kwargs(cfg: CellConfig) -> dict:
+    if cfg.laser is None:
+        return {}
+    return {"baudrate": cfg.laser.baudrate, "timeout_s": cfg.laser.timeout_s}
+
+
+class SimRig:
+    """The emulated hardware of a ``[sim]`` cell; always close it.
+
+    emulator: sim.ur_controller.EmulatorProcess with the TCP at ``T_start_tcp`` (base frame);
+    firmware: sim.laser_firmware.LaserFirmwareEmulator on a pty (``laser_port``), its beam linked to
+    the synthetic camera (``beam``)."""
+
+    def __init__(self, cfg: CellConfig, T_start_tcp: np.ndarray, *, laser: bool | None = None) -> None:
+        from drivers.ur import _R_to_rotvec
+        from sim.ur_controller import EmulatorProcess
+
+        sc = cfg.sim
+        if sc is None:
+            raise ConfigError(f"{cfg.source}: [sim]: not a simulated cell")
+        if not sc.emulate_arm:
+            raise ConfigError(f"{cfg.source}: sim.emulate_arm: the simulated camera needs the emulated arm")
+        self.cfg = cfg
+        self.scenario = sc.scenario
+        self.seed = sc.seed
+        self.owned: list = []
+        self.beam = None
+        self.firmware = None
+        T = np.asarray(T_start_tcp, float)
+        pose = ",".join(f"{v:.9f}" for v in list(T[:3, 3]) + list(_R_to_rotvec(T[:3, :3])))
+        try:
+            self.emulator = EmulatorProcess(version=sc.controller_version, pose=pose)
+            self.owned.append(self.emulator)
+            if sc.emulate_laser if laser is None else laser:
+                from sim.laser import LaserBeamLink
+                from sim.laser_firmware import LaserFirmwareEmulator
+
+                self.beam = LaserBeamLink()
+                self.owned.append(self.beam)
+                self.firmware = LaserFirmwareEmulator(self.beam).start()
+                self.owned.append(self.firmware)
+        except BaseException:
+            self.close()
+            raise
+
+    @property
+    def laser_port(self) -> str | None:
+        return self.firmware.link if self.firmware is not None else None
+
+    def camera_spec(self, name: str = "cam0", overrides: dict | None = None) -> dict:
+        return {"camera": "sim", "scenario": self.scenario, "emulator_host": self.emulator.host,
+                "control_port": self.emulator.control_port, "name": name, "seed": self.seed,
+                "laser_link": self.beam.path if self.beam is not None else None, "overrides": overrides}
+
+    def arm_spec(self, T_tcp_camera: np.ndarray) -> dict:
+        return {"arm": "ur", "host": self.emulator.host, "T_tcp_camera": np.asarray(T_tcp_camera, float).tolist(),
+                "limits": arm_limits(self.cfg)}
+
+    def close(self) -> None:
+        for o in reversed(self.owned):
+            with contextlib.suppress(Exception):
+                o.close()
+        self.owned.clear()
+
+
+@dataclass
+class Devices:
+    """Live drivers of a cell (drivers/interfaces.py): ``arm``, ``camera``, ``laser`` (None without
+    one); ``truth`` in simulation only (the scenario's world at its start: goal, hand-eye, laser)."""
+
+    arm: object
+    camera: object
+    laser: object | None
+    truth: dict = field(default_factory=dict)
+    _closers: list = field(default_factory=list, repr=False)
+
+    def close(self) -> None:
+        for c in reversed(self._closers):
+            with contextlib.suppress(Exception):
+                c()
+        self._closers.clear()
+
+    def __enter__(self) -> "Devices":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, laser: bool = True,
+                 enable_timeout_s: float = 15.0) -> Devices:
+    """Open and start the configured arm (enabled), camera and laser.
+
+    ``T_tcp_camera``: the frame the arm's ``speed_camera`` moves (default: the configured hand-eye on
+    a real cell, the scenario's true hand-eye in simulation; the identity moves the TCP itself, as the
+    hand-eye calibration must before it knows the camera)."""
+    from cell.nodes import make_arm, make_camera
+
+    dev = Devices(None, None, None)
+    try:
+        if cfg.sim is not None:
+            from sim.scenario import build_world
+
+            try:
+                world = build_world(cfg.sim.scenario, seed=cfg.sim.seed, auto_advance=False, record_history=False)
+            except ValueError as exc:
+                raise ConfigError(f"{cfg.source}: sim.scenario: {exc}") from None
+            rig = SimRig(cfg, world.arm.T_base_tcp, laser=laser)
+            dev._closers.append(rig.close)
+            dev.truth = {"world": world, "T_flange_camera": world.T_flange_camera.copy(),
+                         "T_base_goal": world.T_base_goal.copy(), "emulator": rig.emulator}
+            cam_spec = rig.camera_spec(cfg.camera.name if cfg.camera is not None else "cam0")
+            arm_spec = rig.arm_spec(world.T_flange_camera if T_tcp_camera is None else T_tcp_camera)
+            laser_port = rig.laser_port
+        else:
+            cam_spec = real_camera_spec(cfg)
+            arm_spec = real_arm_spec(cfg, T_tcp_camera)
+            laser_port = cfg.laser.port if (cfg.laser is not None and laser) else None
+        dev.arm = make_arm(arm_spec)
+        dev._closers.append(dev.arm.close)
+        if hasattr(dev.arm, "enable") and not dev.arm.enable(enable_timeout_s):
+            st = dev.arm.state()
+            raise RuntimeError(f"the arm could not be enabled: {st.status.value} {st.reason}")
+        dev.camera = make_camera(cam_spec)
+        dev.camera.start()
+        dev._closers.append(dev.camera.stop)
+        if laser_port is not None:
+            from drivers.laser import SerialLaser
+
+            dev.laser = SerialLaser(laser_port, **laser_kwargs(cfg))
+            dev._closers.append(dev.laser.close)
+    except BaseException:
+        dev.close()
+        raise
+    return dev
+
+
+def resolve_config(path: str | Path | None) -> CellConfig:
+    """The config at ``path`` (deploy/sim.toml when None)."""
+    from cell.config import load_config
+    from cell.runtime import DEFAULT_CONFIG
+
+    return load_config(path or DEFAULT_CONFIG)
