@@ -94,35 +94,45 @@ def _features(track, K, concave, spot) -> LineFeatures:
     return f
 
 
-def run_lines(cfg: LinesRunConfig, progress=None) -> LinesRunResult:
-    overrides = start_overrides(cfg.start_translation, cfg.start_rotation_deg)
-    world = build_world(cfg.scenario, overrides or None, seed=cfg.seed)
-    if not world.scene.lines or len(world.scene.lines) != 3:
-        raise RuntimeError(f"scenario {cfg.scenario}: the scene has no trihedron (3 edges)")
+@dataclass
+class TaughtLines:
+    """What teaching at the goal gives: the desired features, k, and the tracker and spot detector
+    left locked on the edges and the laser's epipolar band."""
+
+    u_star: np.ndarray  # (3, 3)
+    h_bar_star: np.ndarray  # (3, 3)
+    s_star: float | None  # px along the epipolar line (None without the laser)
+    laser_k: float | None  # px per m along the junction's view line
+    tracker: TrihedronTracker
+    detector: LaserSpotDetector | None
+    epipolar_line: np.ndarray | None  # (a, b, c) px
+    truth: object  # the world's ground truth at the goal
+
+
+def teach_lines(world, teach_frames: int = 10, click_noise_px: float = 2.0, k_probe_m: float = 0.01,
+                concave: bool = True, use_laser: bool = True, rng=None, epipolar_line=None) -> TaughtLines:
+    """At the goal: clicks (true pixels + noise) -> tracker; mean of ``teach_frames`` features; k by a
+    +-``k_probe_m`` jog along the junction's view line. The world is left at the goal.
+    ``epipolar_line``: the laser line to search (a calibration); None: the world's true one."""
+    rng = rng if rng is not None else np.random.default_rng(500)
     K = world.camera.K
     intr = world.camera.intrinsics
-    use_laser = bool(cfg.use_laser and world.laser is not None)
-    if world.laser is not None:
-        (world.laser.on if use_laser else world.laser.off)()
-    T_start = world.T_base_camera
-    rng = np.random.default_rng(500 + (cfg.seed or 0))
-
-    # --- teach at the goal ----------------------------------------------------------------
     world.set_camera_pose(world.T_base_goal)
     gt_goal, ends = _segments_truth(world)
     tracker = TrihedronTracker()
-    tr = tracker.initialise(world.render().image, gt_goal.junction_px + rng.normal(0, cfg.click_noise_px, 2),
-                            ends + rng.normal(0, cfg.click_noise_px, (3, 2)))
+    tr = tracker.initialise(world.render().image, gt_goal.junction_px + rng.normal(0, click_noise_px, 2),
+                            ends + rng.normal(0, click_noise_px, (3, 2)))
     if not tr.ok:
         raise RuntimeError(f"teach: the tracker could not lock on the edges: {tr.reason}")
-    detector = None
+    detector, line = None, None
     if use_laser:
-        detector = LaserSpotDetector(EpipolarLine(gt_goal.laser.epipolar_line), (intr.width, intr.height))
+        line = np.asarray(gt_goal.laser.epipolar_line if epipolar_line is None else epipolar_line, float)
+        detector = LaserSpotDetector(EpipolarLine(line), (intr.width, intr.height))
     U_acc, H_acc, s_acc, ul = [], [], [], None
-    for _ in range(cfg.teach_frames):
+    for _ in range(teach_frames):
         img = world.render().image
         tr = tracker.update(img)
-        f = _features(tr, K, cfg.concave, detector.detect(img) if detector else None)
+        f = _features(tr, K, concave, detector.detect(img) if detector else None)
         if not f.valid:
             raise RuntimeError(f"teach: {f.reason}")
         U_acc.append(f.u)
@@ -140,26 +150,49 @@ def run_lines(cfg: LinesRunConfig, progress=None) -> LinesRunResult:
     k = None
     if use_laser:  # jog along the junction's view line and watch the spot
         sp = []
-        for d in (cfg.k_probe_m, -cfg.k_probe_m):
+        for d in (k_probe_m, -k_probe_m):
             world.set_camera_pose(world.T_base_goal @ make_T(None, d * ul))
             r = detector.detect(world.render().image)
             if not r.found:
                 raise RuntimeError("teach: laser spot lost while measuring k")
             sp.append(r.s)
-        k = (sp[0] - sp[1]) / (2 * cfg.k_probe_m)
+        k = (sp[0] - sp[1]) / (2 * k_probe_m)
         world.set_camera_pose(world.T_base_goal)
         tracker.update(world.render().image)
-    U_goal, H_goal = _truth_features(gt_goal)
-    s_goal_true = EpipolarLine(gt_goal.laser.epipolar_line).s_of(gt_goal.laser.pixel) if use_laser else None
+    return TaughtLines(u_star, h_star, s_star, k, tracker, detector, line, gt_goal)
 
-    # --- move away while tracking ----------------------------------------------------------
-    events: list[str] = []
-    for j in range(1, cfg.move_away_frames + 1):
-        world.set_camera_pose(_interpolate(world.T_base_goal, T_start, j / cfg.move_away_frames))
+
+def move_away_tracking(world, tracker: TrihedronTracker, T_start: np.ndarray, frames: int) -> None:
+    """From the goal to ``T_start`` in ``frames`` steps, the tracker following the edges (the matching)."""
+    for j in range(1, frames + 1):
+        world.set_camera_pose(_interpolate(world.T_base_goal, T_start, j / frames))
         tr = tracker.update(world.render().image)
         if not tr.ok:
             raise RuntimeError(f"move-away frame {j}: tracking lost: {tr.reason}")
     world.set_camera_pose(T_start)
+
+
+def run_lines(cfg: LinesRunConfig, progress=None) -> LinesRunResult:
+    overrides = start_overrides(cfg.start_translation, cfg.start_rotation_deg)
+    world = build_world(cfg.scenario, overrides or None, seed=cfg.seed)
+    if not world.scene.lines or len(world.scene.lines) != 3:
+        raise RuntimeError(f"scenario {cfg.scenario}: the scene has no trihedron (3 edges)")
+    K = world.camera.K
+    intr = world.camera.intrinsics
+    use_laser = bool(cfg.use_laser and world.laser is not None)
+    if world.laser is not None:
+        (world.laser.on if use_laser else world.laser.off)()
+    T_start = world.T_base_camera
+    rng = np.random.default_rng(500 + (cfg.seed or 0))
+
+    taught = teach_lines(world, cfg.teach_frames, cfg.click_noise_px, cfg.k_probe_m, cfg.concave, use_laser, rng)
+    u_star, h_star, s_star, k = taught.u_star, taught.h_bar_star, taught.s_star, taught.laser_k
+    tracker, detector, gt_goal = taught.tracker, taught.detector, taught.truth
+    U_goal, H_goal = _truth_features(gt_goal)
+    s_goal_true = EpipolarLine(gt_goal.laser.epipolar_line).s_of(gt_goal.laser.pixel) if use_laser else None
+
+    events: list[str] = []
+    move_away_tracking(world, tracker, T_start, cfg.move_away_frames)
     world.clear_history()
 
     law = LineServo(u_star, h_star, s_star, LineLawConfig(
