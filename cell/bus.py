@@ -103,6 +103,9 @@ class Keys:
     def features(self, camera: str) -> str:
         return f"{self.root}/camera/{camera}/features"
 
+    def lines(self, camera: str) -> str:
+        return f"{self.root}/camera/{camera}/lines"
+
     @property
     def arm_cmd(self) -> str:
         return f"{self.root}/arm/cmd"

@@ -10,6 +10,7 @@ Optional sections read by ``servocell run`` (cell/runtime.py, docs/runtime.md):
     [zenoh]           mode = "peer", host = "127.0.0.1", base_port = 17447, connect / listen, shared_memory
     [task]            kind = "points", desired = "taught.json" (real cell), teach_frames, move_away_frames
     [servo]           z_star, gain, max_linear_speed, max_angular_speed, method, refine, converged_px, ...
+    [lines]           the lines task: mu_u, mu_h, mu_l, activation, use_laser, laser_line = "laser_line.toml"
     [runtime]         arm_rate_hz, max_feature_age_s, max_data_age_s, camera_rate_hz, processes, ...
     [sim]             scenario, emulated arm (the UR controller emulator) and laser (pty firmware)
 
@@ -121,7 +122,9 @@ class ZenohSection(_Strict):
 
 class TaskSection(_Strict):
     kind: Literal["points", "lines"] = "points"
-    desired: str | None = None  # taught marks (JSON list of [x, y] px); the sim teaches at the goal
+    # real cell: points: the taught marks (JSON list of [x, y] px); lines: the taught features (JSON
+    # object, docs/runtime.md). The sim teaches at the goal.
+    desired: str | None = None
     teach_frames: int = Field(default=30, ge=1)
     move_away_frames: int = Field(default=120, ge=1)
 
@@ -137,6 +140,22 @@ class ServoSection(_Strict):
     converged_frames: int = Field(default=20, ge=1)
     intrinsics: str | None = None  # K_hat file (real cell); the sim uses the scenario's, coarsened
     focal_error_pct: float = 20.0  # sim: K_hat focal = (1 + pct/100) x true, principal point at the centre
+
+
+class LinesSection(_Strict):
+    """The lines task (seed 002): the line law's gains and activation, the laser depth control."""
+
+    mu_u: float = Field(default=0.5, gt=0, le=10)  # rotation gain, 1/s (eq. 43)
+    mu_h: float = Field(default=0.5, gt=0, le=10)  # translation gain (eq. 49 / 47)
+    mu_l: float = Field(default=1.0, gt=0, le=10)  # depth gain with the measured k (eq. 53)
+    activation: Literal["sequential", "simultaneous"] = "sequential"
+    translation_law: Literal["trihedron", "general"] = "trihedron"
+    ramp_s: float = Field(default=1.0, gt=0, le=30)  # simultaneous: smooth transition time
+    use_laser: bool = True  # depth from the laser spot (section 4.2); False: 5 of 6 dof
+    laser_line: str | None = None  # `servocell calibrate laser-line` file; the sim uses the true line without one
+    concave: bool = True  # the trihedron seen from inside (section 4.4 sign rule)
+    click_noise_px: float = Field(default=2.0, ge=0, le=10)  # sim: the operator's clicks on the edges
+    k_probe_m: float = Field(default=0.01, gt=0, le=0.05)  # the +-jog that measures k at teach time
 
 
 class RuntimeSection(_Strict):
@@ -166,6 +185,7 @@ class CellConfig(_Strict):
     zenoh: ZenohSection | None = None
     task: TaskSection | None = None
     servo: ServoSection | None = None
+    lines: LinesSection | None = None
     runtime: RuntimeSection | None = None
     sim: SimSection | None = None
     source: str = "<dict>"

@@ -20,6 +20,10 @@ Every message = a 24-byte header + a body (little-endian)::
     LASER_STATE 6  <B        drivers.interfaces.LaserStatus order; then a UTF-8 reason
     HEALTH      7  JSON (UTF-8 object): node, state, counters, rates, reasons
     OPERATOR    8  <B        0 arm, 1 pause, 2 resume, 3 stop; then a UTF-8 reason
+    LINES       9  <BBxxxxxxQ status (0 tracking, 1 not initialised, 2 lost), flags (bit 0: laser spot
+                   found), frame seq; then 19 float64: junction (2 px), far ends (3 x 2 px), image
+                   lines (3 x (a, b, c), a^2 + b^2 = 1, pixels), laser spot s (px along the epipolar
+                   line), spot confidence (0-1); then a UTF-8 reason (why not tracking)
 
 :func:`decode` raises :class:`MessageError` (a ValueError) naming what is wrong: bad magic, wrong
 version, unknown type, wrong length, bad fields. Nodes catch it, count it and log it.
@@ -54,6 +58,7 @@ class MsgType(enum.IntEnum):
     LASER_STATE = 6
     HEALTH = 7
     OPERATOR = 8
+    LINES = 9
 
 
 class TwistStatus(enum.IntEnum):
@@ -80,6 +85,7 @@ _FEAT = struct.Struct("<HBxQ")
 _TWIST = struct.Struct("<6dBxxxdQ")
 _ARM = struct.Struct("<12d6dB")
 _B = struct.Struct("<B")
+_LINES = struct.Struct("<BBxxxxxxQ19d")
 
 
 @dataclass
@@ -143,6 +149,20 @@ class OperatorMsg:
 
 
 @dataclass
+class LinesMsg:
+    """A trihedron's image (tracking/lines.py) and the laser spot (tracking/laser_spot.py)."""
+
+    junction: np.ndarray  # (2,) px
+    ends: np.ndarray  # (3, 2) px
+    lines: np.ndarray  # (3, 3) (a, b, c) px
+    laser_s: float | None = None  # None: no spot
+    laser_confidence: float = 0.0
+    status: int = 0  # 0 tracking, 1 not initialised, 2 lost
+    frame_seq: int = 0
+    reason: str = ""
+
+
+@dataclass
 class Message:
     header: Header
     body: object
@@ -202,6 +222,18 @@ def encode_health(seq: int, stamp_ns: int, info: dict) -> bytes:
 
 def encode_operator(seq: int, stamp_ns: int, command: OperatorCommand, reason: str = "") -> bytes:
     return _pack(MsgType.OPERATOR, seq, stamp_ns, _B.pack(int(command)) + _reason(reason))
+
+
+def encode_lines(seq: int, stamp_ns: int, junction, ends, lines, laser_s: float | None = None,
+                 laser_confidence: float = 0.0, status: int = 0, frame_seq: int = 0, reason: str = "") -> bytes:
+    vals = np.concatenate([np.asarray(junction, float).reshape(2), np.asarray(ends, float).reshape(6),
+                           np.asarray(lines, float).reshape(9)])
+    found = laser_s is not None and np.isfinite(laser_s)
+    if status == 0 and not np.all(np.isfinite(vals)):
+        raise ValueError("refusing to encode a tracking LINES message with non-finite geometry")
+    return _pack(MsgType.LINES, seq, stamp_ns,
+                 _LINES.pack(int(status), 1 if found else 0, int(frame_seq), *vals,
+                             float(laser_s) if found else float("nan"), float(laser_confidence)) + _reason(reason))
 
 
 def _json_default(o):
@@ -343,7 +375,26 @@ def _d_operator(body) -> OperatorMsg:
     return OperatorMsg(cmd, _text(bytes(body[1:])))
 
 
+def _d_lines(body) -> LinesMsg:
+    _need(body, _LINES.size, "LINES")
+    vals = _LINES.unpack_from(body)
+    status, flags, fseq = vals[:3]
+    if status > 2:
+        raise MessageError(f"LINES: unknown status {status}")
+    if flags > 1:
+        raise MessageError(f"LINES: unknown flags {flags:#x}")
+    g = np.array(vals[3:20])
+    if np.any(np.isinf(g)) or (status == 0 and not np.all(np.isfinite(g))):
+        raise MessageError("LINES: non-finite geometry in a tracking message")
+    s, conf = vals[20], vals[21]
+    if flags & 1 and not (np.isfinite(s) and 0.0 <= conf <= 1.0):
+        raise MessageError(f"LINES: spot found but s={s}, confidence={conf}")
+    return LinesMsg(g[:2], g[2:8].reshape(3, 2), g[8:17].reshape(3, 3), float(s) if flags & 1 else None,
+                    float(conf) if flags & 1 else 0.0, status, fseq, _text(bytes(body[_LINES.size:])))
+
+
 _DECODERS = {MsgType.FRAME: _d_frame, MsgType.FEATURES: _d_features, MsgType.TWIST: _d_twist,
              MsgType.ARM_STATE: _d_arm, MsgType.LASER_CMD: _d_laser_cmd, MsgType.LASER_STATE: _d_laser_state,
-             MsgType.HEALTH: _d_health, MsgType.OPERATOR: _d_operator}
+             MsgType.HEALTH: _d_health, MsgType.OPERATOR: _d_operator,
+             MsgType.LINES: _d_lines}
 

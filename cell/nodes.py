@@ -409,22 +409,43 @@ class TrackerNode(Node):
                  gate_px: float = 12.0, frame_budget_s: float = 1 / 60) -> None:
         from tracking.marks import MarkTracker
 
-        super().__init__(name, keys, session)
+        self._init_io(name, keys, session, camera, keys.features(camera), frame_budget_s)
         self.tracker = MarkTracker(np.asarray(desired, float), gate_px=gate_px)
         if start_points is not None:
             self.tracker.start_at(np.asarray(start_points, float))
+
+    def _init_io(self, name, keys, session, camera: str, key_out: str, frame_budget_s: float) -> None:
+        super().__init__(name, keys, session)
         self.frames = Latest()
         self.key_in = keys.frame(camera)
-        self.key_out = keys.features(camera)
+        self.key_out = key_out
         self.subscribe(self.key_in, self.frames)
         self.pub = data_publisher(session, self.key_out)
         self.budget = frame_budget_s
         self.stats = LoopStats(frame_budget_s)
 
-    def run(self, stop: threading.Event) -> None:
+    def track(self, img: np.ndarray, m) -> bytes:
+        """One frame (mono8) -> the encoded message to publish."""
         from tracking.blobs import detect_blobs
         from tracking.marks import MatchError
 
+        blobs = detect_blobs(img).centroids
+        status = 0
+        if not self.tracker.initialised:
+            try:
+                self.tracker.initialise(blobs)
+                pts = self.tracker.points.copy()
+            except MatchError as exc:
+                self.reason = f"initial matching failed: {exc}"
+                pts, status = np.full(self.tracker.desired.shape, np.nan), 1
+        else:
+            st = self.tracker.update(blobs)
+            pts = st.points
+            if st.lost:
+                self.counters["lost_events"] += len(st.lost)
+        return msg.encode_features(self.next_seq(self.key_out), m.header.stamp_ns, pts, m.header.seq, status)
+
+    def run(self, stop: threading.Event) -> None:
         self.state = "running"
         while not stop.is_set():
             got = self.frames.take(0.05)
@@ -437,33 +458,76 @@ class TrackerNode(Node):
             t0 = time.perf_counter()
             self.stats.tick(time.monotonic_ns())
             img = m.body.image
-            if m.body.encoding == "bgr8":
+            if m.body.encoding == "bgr8" and self.gray_input:
                 import cv2
 
                 img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-            blobs = detect_blobs(img).centroids
-            status = 0
-            if not self.tracker.initialised:
-                try:
-                    self.tracker.initialise(blobs)
-                    pts = self.tracker.points.copy()
-                except MatchError as exc:
-                    self.reason = f"initial matching failed: {exc}"
-                    pts, status = np.full(self.tracker.desired.shape, np.nan), 1
-            else:
-                st = self.tracker.update(blobs)
-                pts = st.points
-                if st.lost:
-                    self.counters["lost_events"] += len(st.lost)
-            put(self.pub, msg.encode_features(self.next_seq(self.key_out), m.header.stamp_ns, pts, m.header.seq, status))
+            put(self.pub, self.track(img, m))
             self.counters["published"] += 1
             self.counters["frames_overwritten"] = self.frames.overwritten
             self.stats.done(time.perf_counter() - t0)
+
+    gray_input = True
 
     def health(self) -> dict:
         h = super().health()
         h["hop"] = {self.key_in: percentiles_ms(self.frames.hops)}
         return h
+
+
+class LinesTrackerNode(TrackerNode):
+    """Frames -> the trihedron's three edges and junction (tracking.lines, moving edges) and the laser
+    spot on its epipolar band (tracking.laser_spot) -> .../camera/<name>/lines.
+
+    junction_px, ends_px: where the edges are in the first frame (the operator's clicks, or the end of
+    the teach / move-away procedure); the tracker locks on them on the first frame. epipolar_line:
+    the laser's image line (a calibration, ``servocell calibrate laser-line``); None: no laser."""
+
+    kind = "tracker"
+    gray_input = False  # the spot detector reads the red channel of a colour frame
+
+    def __init__(self, name, keys, session, camera: str = "cam0", junction_px=None, ends_px=None,
+                 epipolar_line=None, image_size=(640, 480), frame_budget_s: float = 1 / 60) -> None:
+        from tracking.laser_spot import EpipolarLine, LaserSpotDetector
+        from tracking.lines import TrihedronTracker
+
+        self._init_io(name, keys, session, camera, keys.lines(camera), frame_budget_s)
+        if junction_px is None or ends_px is None:
+            raise ValueError("lines tracker: junction_px and ends_px (the edges in the first frame) are required")
+        self.start = (np.asarray(junction_px, float).reshape(2), np.asarray(ends_px, float).reshape(3, 2))
+        self.tracker = TrihedronTracker()
+        self.initialised = False
+        self.detector = None
+        if epipolar_line is not None:
+            self.detector = LaserSpotDetector(EpipolarLine(epipolar_line), tuple(image_size))
+        self.spots_found = 0
+
+    def track(self, img: np.ndarray, m) -> bytes:
+        gray = img
+        if img.ndim == 3:
+            import cv2
+
+            gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        if not self.initialised:
+            tr = self.tracker.initialise(gray, *self.start)
+            self.initialised = tr.ok
+        else:
+            tr = self.tracker.update(gray)
+        s, conf = None, 0.0
+        if self.detector is not None:
+            spot = self.detector.detect(img)
+            if spot.found:
+                s, conf = spot.s, spot.confidence
+                self.counters["spots"] += 1
+        seq, stamp = self.next_seq(self.key_out), m.header.stamp_ns
+        if not tr.ok:
+            self.counters["lost_frames"] += 1
+            self.reason = f"edges {'not locked' if not self.initialised else 'lost'}: {tr.reason}"
+            nan = np.full(9, np.nan)
+            return msg.encode_lines(seq, stamp, nan[:2], nan[:6], nan, s, conf, 1 if not self.initialised else 2,
+                                    m.header.seq, self.reason)
+        self.reason = ""
+        return msg.encode_lines(seq, stamp, tr.junction, tr.ends, tr.lines, s, conf, 0, m.header.seq)
 
 
 # --- servo core -------------------------------------------------------------------------------------
@@ -473,21 +537,27 @@ class ServoNode(Node):
     """Features -> 2 1/2 D law (servo.two_half_d) -> camera twist on .../arm/cmd (reliable, high priority)."""
 
     kind = "servo"
+    msg_type = msg.MsgType.FEATURES
 
     def __init__(self, name, keys, session, camera: str = "cam0", desired=None, K_hat=None,
                  law: dict | None = None, max_feature_age_s: float = 0.05, rate_hz: float = 60.0) -> None:
         from servo.control import AdaptiveGain
         from servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
 
-        super().__init__(name, keys, session)
+        self._init_io(name, keys, session, keys.features(camera), max_feature_age_s, rate_hz)
         law = dict(law or {})
         gain = law.pop("gain", (0.8, 0.8, 1.0))
         self.law = TwoHalfDServo(np.asarray(desired, float), np.asarray(K_hat, float),
                                  TwoHalfDConfig(gain=AdaptiveGain(*gain), **law))
+        self.error_px = float("nan")
+        self.averaged_error_px = float("nan")  # the convergence criterion's (vectors averaged over frames)
+
+    def _init_io(self, name, keys, session, key_in: str, max_feature_age_s: float, rate_hz: float) -> None:
+        super().__init__(name, keys, session)
         self.max_age_ns = int(max_feature_age_s * 1e9)
         self.period_s = 1.0 / rate_hz
         self.features = Latest()
-        self.key_in = keys.features(camera)
+        self.key_in = key_in
         self.subscribe(self.key_in, self.features)
         self.op = OperatorState()
         self.subscribe(keys.operator, self._on_operator)
@@ -495,8 +565,7 @@ class ServoNode(Node):
         self.stats = LoopStats(self.period_s)
         self.last_data_ns = 0
         self.law_status = "idle"
-        self.error_px = float("nan")
-        self.averaged_error_px = float("nan")  # the convergence criterion's (vectors averaged over frames)
+        self.error_norm = float("nan")  # carried by the twist message
         self.converged = False
         self.zero_reasons = collections.Counter()
 
@@ -506,11 +575,21 @@ class ServoNode(Node):
             self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
 
     def _publish(self, stamp_ns: int, twist, status: msg.TwistStatus, frame_seq: int, reason: str) -> None:
-        put(self.pub, msg.encode_twist(self.next_seq(self.keys.arm_cmd), stamp_ns, twist, status, self.error_px,
+        put(self.pub, msg.encode_twist(self.next_seq(self.keys.arm_cmd), stamp_ns, twist, status, self.error_norm,
                                       frame_seq, reason))
         self.counters["published"] += 1
         if status is msg.TwistStatus.STOPPED:
             self.zero_reasons[reason.split(":")[0]] += 1
+
+    def compute(self, m):
+        """One fresh features message, the cell running -> a servo.control.Command (or None and a
+        reason to stop)."""
+        if m.body.status != 0 or m.body.points.shape != self.law.p_star.shape:
+            return None, "tracker not initialised" if m.body.status else "features do not match the taught marks"
+        cmd = self.law.step(m.body.points)
+        self.error_px = self.error_norm = float(cmd.info.get("image_error_px", float("nan")))
+        self.averaged_error_px = float(cmd.info.get("averaged_image_error_px", float("nan")))
+        return cmd, ""
 
     def run(self, stop: threading.Event) -> None:
         from servo.control import LawStatus
@@ -526,7 +605,7 @@ class ServoNode(Node):
                     self.reason = f"no fresh features for {age:.0f} ms"
                     self._publish(self.last_data_ns, np.zeros(6), msg.TwistStatus.STOPPED, 0, self.reason)
                 continue
-            m = self.decode(got[0], msg.MsgType.FEATURES, self.key_in)
+            m = self.decode(got[0], self.msg_type, self.key_in)
             if m is None:
                 continue
             t0 = time.perf_counter()
@@ -535,39 +614,98 @@ class ServoNode(Node):
             self.last_data_ns = max(self.last_data_ns, stamp)
             age = now - stamp
             op = self.op.value
+            fseq = m.body.frame_seq
             if age > self.max_age_ns:
                 self.reason = f"stale features: {age * 1e-6:.0f} ms old (limit {self.max_age_ns * 1e-6:.0f} ms)"
-                self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, m.body.frame_seq, self.reason)
+                self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, self.reason)
             elif op != "running":
                 self.reason = f"cell {op}: {self.op.reason}"
-                self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, m.body.frame_seq, self.reason)
-            elif m.body.status != 0 or m.body.points.shape != self.law.p_star.shape:
-                self.reason = "tracker not initialised" if m.body.status else "features do not match the taught marks"
-                self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, m.body.frame_seq, self.reason)
+                self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, self.reason)
             else:
-                cmd = self.law.step(m.body.points)
-                self.law_status = cmd.status.value
-                self.error_px = float(cmd.info.get("image_error_px", float("nan")))
-                self.averaged_error_px = float(cmd.info.get("averaged_image_error_px", float("nan")))
-                self.converged = cmd.status is LawStatus.CONVERGED
-                if cmd.status is LawStatus.STOPPED:
-                    self.reason = f"law stopped: {cmd.reason}"
-                    self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, m.body.frame_seq, self.reason)
-                elif self.converged:
-                    self.reason = "converged"
-                    self._publish(stamp, np.zeros(6), msg.TwistStatus.CONVERGED, m.body.frame_seq, "converged")
+                cmd, why = self.compute(m)
+                if cmd is None:
+                    self.reason = why
+                    self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, self.reason)
                 else:
-                    self.reason = ""
-                    self._publish(stamp, cmd.twist, msg.TwistStatus.RUNNING, m.body.frame_seq, "")
+                    self.law_status = cmd.status.value
+                    self.converged = cmd.status is LawStatus.CONVERGED
+                    if cmd.status is LawStatus.STOPPED:
+                        self.reason = f"law stopped: {cmd.reason}"
+                        self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, self.reason)
+                    elif self.converged:
+                        self.reason = "converged"
+                        self._publish(stamp, np.zeros(6), msg.TwistStatus.CONVERGED, fseq, "converged")
+                    else:
+                        self.reason = ""
+                        self._publish(stamp, cmd.twist, msg.TwistStatus.RUNNING, fseq, "")
             self.stats.done(time.perf_counter() - t0)
+
+    def errors(self) -> dict:
+        return {"error_px": self.error_px, "averaged_error_px": self.averaged_error_px}
+
+    def error_text(self) -> str:
+        return f"error {self.error_px:7.2f} px"
 
     def health(self) -> dict:
         h = super().health()
-        h.update(operator=self.op.value, law_status=self.law_status, error_px=self.error_px,
-                 averaged_error_px=self.averaged_error_px,
-                 converged=self.converged, zero_reasons=dict(self.zero_reasons),
+        h.update(operator=self.op.value, law_status=self.law_status, converged=self.converged,
+                 zero_reasons=dict(self.zero_reasons), error_text=self.error_text(), **self.errors(),
                  hop={self.key_in: percentiles_ms(self.features.hops)})
         return h
+
+
+class LinesServoNode(ServoNode):
+    """Lines (.../camera/<name>/lines) -> u_i, h_bar_i from one image (servo.trihedron, section 4.4)
+    -> the line law of seed 002 with laser depth control (servo.line_laws: eqs. 43, 49 / 47, 53)
+    -> camera twist on .../arm/cmd.
+
+    u_star, h_bar_star, s_star, laser_k: what teaching at the goal gave (cell/sim_lines.teach_lines);
+    K: the camera matrix (the paper's calibrated camera); law: servo.line_laws.LineLawConfig fields."""
+
+    kind = "servo"
+    msg_type = msg.MsgType.LINES
+
+    def __init__(self, name, keys, session, camera: str = "cam0", u_star=None, h_bar_star=None, s_star=None,
+                 laser_k=None, K=None, law: dict | None = None, concave: bool = True,
+                 max_feature_age_s: float = 0.05, rate_hz: float = 60.0) -> None:
+        from servo.line_laws import LineLawConfig, LineServo
+
+        self._init_io(name, keys, session, keys.lines(camera), max_feature_age_s, rate_hz)
+        cfg = LineLawConfig(laser_k=laser_k, **dict(law or {}))
+        self.law = LineServo(np.asarray(u_star, float), np.asarray(h_bar_star, float), s_star, cfg)
+        self.K = np.asarray(K, float)
+        self.concave = concave
+        self.last_errors = {"orientation_error_deg": float("nan"), "image_line_error": float("nan"),
+                            "laser_error_px": float("nan")}
+        self.phase = "idle"
+
+    def compute(self, m):
+        from servo.line_laws import LineFeatures
+        from servo.trihedron import trihedron_orientations
+
+        b = m.body
+        if b.status != 0:
+            return None, f"lines not tracked: {b.reason}"
+        o = trihedron_orientations(b.lines, b.junction, b.ends, self.K, self.concave)
+        if not o.ok:
+            return None, f"orientation: {o.reason}"
+        f = LineFeatures(o.u, o.h_bar, o.u_l, laser_s=b.laser_s, laser_confidence=b.laser_confidence)
+        cmd = self.law.step(f, m.header.stamp_ns)
+        i = cmd.info
+        self.last_errors = {"orientation_error_deg": float(i.get("orientation_error_deg", np.nan)),
+                            "image_line_error": float(i.get("image_error", np.nan)),
+                            "laser_error_px": float(i.get("laser_error_px", np.nan))}
+        self.phase = i.get("phase", self.phase)
+        self.error_norm = self.last_errors["orientation_error_deg"]
+        return cmd, ""
+
+    def errors(self) -> dict:
+        return {**self.last_errors, "phase": self.phase}
+
+    def error_text(self) -> str:
+        e = self.last_errors
+        return (f"{self.phase:11s} {e['orientation_error_deg']:6.2f} deg  lines {e['image_line_error']:.4f}  "
+                f"spot {e['laser_error_px']:6.2f} px")
 
 
 # --- arm ------------------------------------------------------------------------------------------
@@ -802,19 +940,26 @@ class ArmNode(Node):
 
 
 class LaserNode(Node):
-    """Switches the laser on .../laser/cmd (reliable); publishes .../laser/state at 5 Hz."""
+    """Switches the laser on .../laser/cmd (reliable); publishes .../laser/state at 5 Hz.
+
+    on_while_running: the task needs the beam (lines with depth control): the node switches it on when
+    the cell is armed and off when it stops (and when the node closes)."""
 
     kind = "laser"
 
     def __init__(self, name, keys, session, port: str, baudrate: int = 115200, timeout_s: float = 0.2,
-                 rate_hz: float = 5.0) -> None:
+                 rate_hz: float = 5.0, on_while_running: bool = False) -> None:
         from drivers.laser import SerialLaser
 
         super().__init__(name, keys, session)
         self.laser = SerialLaser(port, baudrate=baudrate, timeout_s=timeout_s)
         self.rate_hz = rate_hz
         self._want = None
+        self.on_while_running = on_while_running
+        self.op = OperatorState()
         self.subscribe(keys.laser_cmd, self._on_cmd)
+        if on_while_running:
+            self.subscribe(keys.operator, self._on_operator)
         self.pub = data_publisher(session, keys.laser_state)
         self.stats = LoopStats(1.0 / rate_hz)
         self.laser_status = "unknown"
@@ -823,6 +968,15 @@ class LaserNode(Node):
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.LASER_CMD, self.keys.laser_cmd)
         if m is not None:
             self._want = m.body.on
+
+    def _on_operator(self, sample) -> None:
+        m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
+        if m is None:
+            return
+        prev = self.op.value
+        v = self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
+        if v != prev and v in ("running", "stopped"):
+            self._want = v == "running"
 
     def run(self, stop: threading.Event) -> None:
         self.state = "running"
@@ -843,6 +997,9 @@ class LaserNode(Node):
                     stop.wait(0.01)
                 self.stats.tick(time.monotonic_ns())
         finally:
+            if self.on_while_running:
+                with contextlib.suppress(Exception):
+                    self.laser.off()
             with contextlib.suppress(Exception):
                 self.laser.close()
 
@@ -855,13 +1012,15 @@ class LaserNode(Node):
 # --- building and running ----------------------------------------------------------------------------
 
 NODE_CLASSES = {"camera": CameraNode, "tracker": TrackerNode, "servo": ServoNode, "arm": ArmNode, "laser": LaserNode}
+LINES_NODE_CLASSES = {"tracker": LinesTrackerNode, "servo": LinesServoNode}  # spec "task": "lines"
 
 
 def build_node(spec: dict, keys: Keys, session) -> Node:
     spec = dict(spec)
     kind = spec.pop("kind")
     name = spec.pop("name")
-    return NODE_CLASSES[kind](name, keys, session, **spec)
+    cls = LINES_NODE_CLASSES[kind] if spec.pop("task", "points") == "lines" else NODE_CLASSES[kind]
+    return cls(name, keys, session, **spec)
 
 
 def run_node(spec: dict, bus: BusConfig, stop: threading.Event, ready=None) -> None:

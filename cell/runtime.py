@@ -33,7 +33,7 @@ import numpy as np
 
 from cell import messages as msg
 from cell.bus import BusConfig, Keys, command_publisher, open_session
-from cell.config import CellConfig, ConfigError, RuntimeSection, ServoSection, TaskSection, ZenohSection
+from cell.config import CellConfig, ConfigError, LinesSection, RuntimeSection, ServoSection, TaskSection, ZenohSection
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "deploy" / "sim.toml"
 
@@ -45,6 +45,7 @@ class CellPlan:
     owned: list = field(default_factory=list)  # objects with close(), closed last
     truth: dict = field(default_factory=dict)  # sim only: goal pose, hand-eye, emulator
     runtime: RuntimeSection = field(default_factory=RuntimeSection)
+    task: str = "points"
 
     def close(self) -> None:
         for o in reversed(self.owned):
@@ -73,20 +74,137 @@ def _sim_teach(world, task: TaskSection):
     return desired, tracker.points.copy()
 
 
+def _points_law(servo: ServoSection) -> dict:
+    return {"z_star_hat": servo.z_star, "gain": tuple(servo.gain), "max_linear_speed": servo.max_linear_speed,
+            "max_angular_speed": servo.max_angular_speed, "method": servo.method, "refine": servo.refine,
+            "converged_px": servo.converged_px, "converged_frames": servo.converged_frames}
+
+
+def _lines_law(lines: LinesSection, servo: ServoSection) -> dict:
+    return {"mu_u": lines.mu_u, "mu_h": lines.mu_h, "mu_l": lines.mu_l, "activation": lines.activation,
+            "translation_law": lines.translation_law, "ramp_s": lines.ramp_s, "use_laser": lines.use_laser,
+            "max_linear_speed": servo.max_linear_speed, "max_angular_speed": servo.max_angular_speed}
+
+
+def _laser_line(cfg: CellConfig, lines: LinesSection):
+    from calibration.laser_line import CalibrationRefused, load_laser_line
+
+    try:
+        return list(load_laser_line(cfg.resolve(lines.laser_line)).line)
+    except CalibrationRefused as exc:
+        raise ConfigError(f"{cfg.source}: lines.laser_line: {exc}") from None
+
+
+def _sim_points(cfg: CellConfig, world, task: TaskSection, servo: ServoSection) -> tuple[dict, dict]:
+    """Teach the marks, move away; K_hat coarsened by servo.focal_error_pct (principal point at the centre)."""
+    intr = world.camera.intrinsics
+    f_hat = 1.0 + servo.focal_error_pct / 100.0
+    K_hat = np.array([[intr.fx * f_hat, 0, intr.width / 2.0], [0, intr.fy * f_hat, intr.height / 2.0], [0, 0, 1.0]])
+    desired, start_points = _sim_teach(world, task)
+    return ({"desired": desired.tolist(), "start_points": np.asarray(start_points).tolist()},
+            {"desired": desired.tolist(), "K_hat": K_hat.tolist(), "law": _points_law(servo)})
+
+
+def _sim_lines(cfg: CellConfig, world, task: TaskSection, servo: ServoSection, lines: LinesSection) -> tuple[dict, dict]:
+    """Teach the trihedron's features at the goal (operator clicks simulated), measure k, move away
+    while tracking (cell/sim_lines.py's procedure). The camera is calibrated (the paper's assumption)."""
+    from cell.sim_lines import move_away_tracking, teach_lines
+
+    if world.scene.lines is None or len(world.scene.lines) != 3:
+        raise ConfigError(f"{cfg.source}: sim.scenario: '{cfg.sim.scenario}' has no trihedron (the lines task needs "
+                          "3 edges: e.g. lines_laser_generic)")
+    if lines.use_laser and world.laser is None:
+        raise ConfigError(f"{cfg.source}: lines.use_laser: scenario '{cfg.sim.scenario}' has no laser")
+    if lines.use_laser and not cfg.sim.emulate_laser:
+        raise ConfigError(f"{cfg.source}: lines.use_laser: needs sim.emulate_laser = true (the beam is switched "
+                          "through the laser driver)")
+    if world.laser is not None:
+        (world.laser.on if lines.use_laser else world.laser.off)()
+    epi = _laser_line(cfg, lines) if (lines.use_laser and lines.laser_line) else None
+    T_start = world.T_base_camera
+    rng = np.random.default_rng(500 + (cfg.sim.seed or 0))
+    try:
+        taught = teach_lines(world, task.teach_frames, lines.click_noise_px, lines.k_probe_m, lines.concave,
+                             lines.use_laser, rng, epi)
+        move_away_tracking(world, taught.tracker, T_start, task.move_away_frames)
+    except RuntimeError as exc:
+        raise ConfigError(f"{cfg.source}: task: teaching the lines failed: {exc}") from None
+    intr = world.camera.intrinsics
+    tracker = {"task": "lines", "junction_px": taught.tracker.J.tolist(), "ends_px": taught.tracker.E.tolist(),
+               "epipolar_line": None if taught.epipolar_line is None else list(taught.epipolar_line),
+               "image_size": [intr.width, intr.height]}
+    servo_spec = {"task": "lines", "u_star": taught.u_star.tolist(), "h_bar_star": taught.h_bar_star.tolist(),
+                  "s_star": taught.s_star, "laser_k": taught.laser_k, "K": world.camera.K.tolist(),
+                  "law": _lines_law(lines, servo), "concave": lines.concave}
+    return tracker, servo_spec
+
+
+def _read_desired(cfg: CellConfig, task: TaskSection):
+    if task.desired is None:
+        raise ConfigError(f"{cfg.source}: task.desired: the taught {'marks' if task.kind == 'points' else 'features'} "
+                          "file is required on a real cell (docs/runtime.md)")
+    p = Path(cfg.resolve(task.desired))
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{cfg.source}: task.desired: cannot read {p}: {exc}") from None
+
+
+def _real_K(cfg: CellConfig, servo: ServoSection) -> np.ndarray:
+    from drivers.camera_calibration import load_intrinsics
+
+    if servo.intrinsics is None and cfg.camera.intrinsics is None:
+        raise ConfigError(f"{cfg.source}: servo.intrinsics: K_hat is needed (or camera.intrinsics)")
+    return load_intrinsics(cfg.resolve(servo.intrinsics or cfg.camera.intrinsics)).K
+
+
+def _real_points(cfg: CellConfig, task: TaskSection, servo: ServoSection) -> tuple[dict, dict]:
+    desired = np.asarray(_read_desired(cfg, task), float)
+    if desired.ndim != 2 or desired.shape[1] != 2 or len(desired) < 4:
+        raise ConfigError(f"{cfg.source}: task.desired: expected a list of at least 4 [x, y] pixels")
+    # start_points None: matched on the first frame (tracking.marks.match_marks)
+    return ({"desired": desired.tolist(), "start_points": None},
+            {"desired": desired.tolist(), "K_hat": _real_K(cfg, servo).tolist(), "law": _points_law(servo)})
+
+
+LINES_DESIRED_KEYS = ("u_star", "h_bar_star", "s_star", "laser_k", "start_junction_px", "start_ends_px")
+
+
+def _real_lines(cfg: CellConfig, task: TaskSection, servo: ServoSection, lines: LinesSection) -> tuple[dict, dict]:
+    d = _read_desired(cfg, task)
+    missing = [k for k in LINES_DESIRED_KEYS if not isinstance(d, dict) or k not in d]
+    if missing:
+        raise ConfigError(f"{cfg.source}: task.desired: a lines task needs the keys {', '.join(missing)}")
+    try:
+        u, h = np.asarray(d["u_star"], float).reshape(3, 3), np.asarray(d["h_bar_star"], float).reshape(3, 3)
+        J, E = np.asarray(d["start_junction_px"], float).reshape(2), np.asarray(d["start_ends_px"], float).reshape(3, 2)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{cfg.source}: task.desired: bad shapes (u_star, h_bar_star 3x3; start_junction_px 2; "
+                          f"start_ends_px 3x2): {exc}") from None
+    if lines.use_laser and lines.laser_line is None:
+        raise ConfigError(f"{cfg.source}: lines.laser_line: the laser's epipolar line file is needed with use_laser "
+                          "(servocell calibrate laser-line --out laser_line.toml)")
+    epi = _laser_line(cfg, lines) if lines.use_laser else None
+    tracker = {"task": "lines", "junction_px": J.tolist(), "ends_px": E.tolist(), "epipolar_line": epi,
+               "image_size": [cfg.camera.width, cfg.camera.height]}
+    servo_spec = {"task": "lines", "u_star": u.tolist(), "h_bar_star": h.tolist(), "s_star": d["s_star"],
+                  "laser_k": d["laser_k"], "K": _real_K(cfg, servo).tolist(), "law": _lines_law(lines, servo),
+                  "concave": lines.concave}
+    return tracker, servo_spec
+
+
 def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
     zen = cfg.zenoh or ZenohSection()
     rt = cfg.runtime or RuntimeSection()
     task = cfg.task or TaskSection()
     servo = cfg.servo or ServoSection()
-    if task.kind != "points":
-        raise ConfigError(f"{cfg.source}: task.kind: '{task.kind}' is not available in the runtime yet (points only)")
+    lines = cfg.lines or LinesSection()
     bus = BusConfig(cfg.cell.name, zen.mode, zen.host, base_port or zen.base_port, list(zen.listen),
                     list(zen.connect), zen.shared_memory)
     plan = CellPlan(bus, [], runtime=rt)
+    plan.task = task.kind
     cam_name = cfg.camera.name if cfg.camera is not None else "cam0"
-    law = {"z_star_hat": servo.z_star, "gain": tuple(servo.gain), "max_linear_speed": servo.max_linear_speed,
-           "max_angular_speed": servo.max_angular_speed, "method": servo.method, "refine": servo.refine,
-           "converged_px": servo.converged_px, "converged_frames": servo.converged_frames}
+    uses_laser = task.kind == "lines" and lines.use_laser
     try:
         if cfg.sim is not None:
             from cell.devices import SimRig
@@ -97,17 +215,17 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
                 world = build_world(sc.scenario, seed=sc.seed, auto_advance=False, record_history=False)
             except ValueError as exc:
                 raise ConfigError(f"{cfg.source}: sim.scenario: {exc}") from None
-            intr = world.camera.intrinsics
-            f_hat = 1.0 + servo.focal_error_pct / 100.0
-            K_hat = np.array([[intr.fx * f_hat, 0, intr.width / 2.0], [0, intr.fy * f_hat, intr.height / 2.0],
-                              [0, 0, 1.0]])
             T_start_tcp = world.arm.T_base_tcp.copy()
-            desired, start_points = _sim_teach(world, task)
+            if task.kind == "points":
+                tracker_spec, servo_spec = _sim_points(cfg, world, task, servo)
+            else:
+                tracker_spec, servo_spec = _sim_lines(cfg, world, task, servo, lines)
             plan.truth = {"T_base_goal": world.T_base_goal.copy(), "T_flange_camera": world.T_flange_camera.copy(),
-                          "desired": desired, "scenario": sc.scenario}
+                          "scenario": sc.scenario}
             rig = SimRig(cfg, T_start_tcp)
             plan.owned.append(rig)
             plan.truth["emulator"] = rig.emulator
+            plan.truth["laser_firmware"] = rig.firmware
             camera_spec = rig.camera_spec(cam_name)
             arm_spec = rig.arm_spec(world.T_flange_camera)
             camera_rate = rt.camera_rate_hz or world.camera.fps
@@ -117,39 +235,31 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
 
             if cfg.camera is None or cfg.arm is None:
                 raise ConfigError(f"{cfg.source}: a real cell needs [camera] and [arm] (or a [sim] section)")
-            if task.desired is None:
-                raise ConfigError(f"{cfg.source}: task.desired: the taught marks file is required on a real cell")
-            p = Path(cfg.resolve(task.desired))
-            try:
-                desired = np.asarray(json.loads(p.read_text()), float)
-            except (OSError, ValueError) as exc:
-                raise ConfigError(f"{cfg.source}: task.desired: cannot read {p}: {exc}") from None
-            start_points = None  # matched on the first frame (tracking.marks.match_marks)
-            if servo.intrinsics is None and cfg.camera.intrinsics is None:
-                raise ConfigError(f"{cfg.source}: servo.intrinsics: K_hat is needed (or camera.intrinsics)")
-            from drivers.camera_calibration import load_intrinsics
-
-            K_hat = load_intrinsics(cfg.resolve(servo.intrinsics or cfg.camera.intrinsics)).K
+            if task.kind == "points":
+                tracker_spec, servo_spec = _real_points(cfg, task, servo)
+            else:
+                tracker_spec, servo_spec = _real_lines(cfg, task, servo, lines)
             camera_spec = real_camera_spec(cfg)
             arm_spec = real_arm_spec(cfg)
             camera_rate = rt.camera_rate_hz or cfg.camera.fps
             laser_port = cfg.laser.port if cfg.laser is not None else None
+            if uses_laser and laser_port is None:
+                raise ConfigError(f"{cfg.source}: [laser]: lines.use_laser needs the laser (port = ...)")
         specs = [
             {"kind": "camera", "name": f"camera_{cam_name}", "camera_spec": camera_spec, "rate_hz": camera_rate},
-            {"kind": "tracker", "name": "tracker", "camera": cam_name, "desired": np.asarray(desired).tolist(),
-             "start_points": None if start_points is None else np.asarray(start_points).tolist(),
-             "frame_budget_s": 1.0 / camera_rate},
-            {"kind": "servo", "name": "servo", "camera": cam_name, "desired": np.asarray(desired).tolist(),
-             "K_hat": np.asarray(K_hat).tolist(), "law": law, "max_feature_age_s": rt.max_feature_age_s,
-             "rate_hz": camera_rate},
+            {"kind": "tracker", "name": "tracker", "camera": cam_name, "frame_budget_s": 1.0 / camera_rate,
+             **tracker_spec},
+            {"kind": "servo", "name": "servo", "camera": cam_name, "max_feature_age_s": rt.max_feature_age_s,
+             "rate_hz": camera_rate, **servo_spec},
             {"kind": "arm", "name": "arm", "arm_spec": arm_spec, "rate_hz": rt.arm_rate_hz,
              "max_data_age_s": rt.max_data_age_s, "twist_timeout_s": rt.twist_timeout_s,
-             "watch": [f"camera_{cam_name}", "tracker", "servo"]},
+             "watch": [f"camera_{cam_name}", "tracker", "servo"] + (["laser"] if uses_laser else [])},
         ]
         if laser_port is not None:
             from cell.devices import laser_kwargs
 
-            specs.append({"kind": "laser", "name": "laser", "port": laser_port, **laser_kwargs(cfg)})  # every key
+            specs.append({"kind": "laser", "name": "laser", "port": laser_port, "on_while_running": uses_laser,
+                          **laser_kwargs(cfg)})  # every configured key reaches the driver
         plan.specs = specs
     except BaseException:
         plan.close()
@@ -418,12 +528,16 @@ class Cell:
     def progress_line(self) -> str:
         sv, arm = self.node_health("servo"), self.node_health("arm")
         cam = next((self.node_health(s["name"]) for s in self.plan.specs if s["kind"] == "camera"), {})
-        err = sv.get("error_px")
         lat = arm.get("latency", {})
         return (f"[{time.monotonic() - self.t0:6.1f} s] cell {arm.get('operator', '?'):8s} law {sv.get('law_status', '?'):9s} "
-                f"error {err if err is None else f'{err:7.2f}'} px  camera {cam.get('loop', {}).get('rate_hz', 0):5.1f} Hz  "
+                f"{sv.get('error_text', 'error ?')}  camera {cam.get('loop', {}).get('rate_hz', 0):5.1f} Hz  "
                 f"servo {sv.get('loop', {}).get('rate_hz', 0):5.1f} Hz  arm {arm.get('loop', {}).get('rate_hz', 0):5.1f} Hz  "
                 f"latency p50 {lat.get('p50_ms', float('nan')):.1f} ms  {arm.get('reason', '')}")
+
+    def _final_errors(self, sv: dict) -> dict:
+        if self.plan.task == "lines":
+            return {k: sv.get(k) for k in ("orientation_error_deg", "image_line_error", "laser_error_px", "phase")}
+        return {"image_error_px": sv.get("error_px"), "averaged_image_error_px": sv.get("averaged_error_px")}
 
     def report(self, elapsed_s: float) -> dict:
         with self._lock:
@@ -432,8 +546,8 @@ class Cell:
         rep = {
             "converged": self.converged_at is not None,
             "elapsed_s": elapsed_s,
-            "final": {"image_error_px": sv.get("error_px"), "averaged_image_error_px": sv.get("averaged_error_px"),
-                      "law_status": sv.get("law_status"), **self.true_errors()},
+            "task": self.plan.task,
+            "final": {**self._final_errors(sv), "law_status": sv.get("law_status"), **self.true_errors()},
             "loops": {k: v.get("loop", {}) for k, v in health.items()},
             "deadline_misses": {k: v.get("loop", {}).get("deadline_misses", 0) for k, v in health.items()},
             "latency": arm.get("latency", {}),

@@ -112,10 +112,31 @@ def test_bad_field_values_are_refused():
         with_body(m.MsgType.HEALTH, b"\xff"),
         with_body(m.MsgType.OPERATOR, b"\x07"),
         with_body(m.MsgType.OPERATOR, b""),
+        with_body(m.MsgType.LINES, struct.pack("<BBxxxxxxQ19d", 3, 0, 1, *([0.0] * 19))),  # bad status
+        with_body(m.MsgType.LINES, struct.pack("<BBxxxxxxQ19d", 0, 4, 1, *([0.0] * 19))),  # bad flags
+        with_body(m.MsgType.LINES, struct.pack("<BBxxxxxxQ19d", 0, 0, 1, np.nan, *([0.0] * 18))),  # NaN tracking
+        with_body(m.MsgType.LINES, struct.pack("<BBxxxxxxQ19d", 2, 0, 1, np.inf, *([0.0] * 18))),  # inf
+        with_body(m.MsgType.LINES, struct.pack("<BBxxxxxxQ19d", 0, 1, 1, *([0.0] * 17), np.nan, 1.0)),  # spot s NaN
+        with_body(m.MsgType.LINES, struct.pack("<BBxxxxxxQ19d", 0, 1, 1, *([0.0] * 17), 3.0, 7.0)),  # confidence > 1
+        with_body(m.MsgType.LINES, struct.pack("<BBxxxxxxQ18d", 0, 0, 1, *([0.0] * 18))),  # short
     ]
     for data in cases:
         with pytest.raises(m.MessageError):
             m.decode(data)
+
+
+def test_lines_round_trip_with_and_without_a_spot():
+    J, E, L = np.array([320.5, 240.25]), np.arange(6.0).reshape(3, 2), np.arange(9.0).reshape(3, 3) / 10
+    d = m.decode(m.encode_lines(5, 99, J, E, L, laser_s=-12.5, laser_confidence=0.75, frame_seq=41))
+    assert d.header.type is m.MsgType.LINES and d.header.stamp_ns == 99
+    b = d.body
+    assert np.array_equal(b.junction, J) and np.array_equal(b.ends, E) and np.array_equal(b.lines, L)
+    assert b.laser_s == -12.5 and b.laser_confidence == 0.75 and b.status == 0 and b.frame_seq == 41
+    nan = np.full(9, np.nan)
+    lost = m.decode(m.encode_lines(6, 100, nan[:2], nan[:6], nan, status=2, reason="edge 1: 3 inliers")).body
+    assert lost.status == 2 and lost.laser_s is None and lost.reason == "edge 1: 3 inliers"
+    with pytest.raises(ValueError, match="non-finite"):
+        m.encode_lines(7, 1, nan[:2], E, L)  # tracking with NaN geometry is refused at the source
 
 
 def test_expect_type():

@@ -1,0 +1,102 @@
+"""The lines task (seed 002) in the whole simulated cell over Zenoh: the lines tracker and the line
+law as node processes, the laser switched on by the laser node through the real serial driver when
+the cell is armed (the synthetic camera draws the spot only while the firmware's beam is on), off at
+the stop; plan errors for a lines task that cannot run."""
+
+import json
+import multiprocessing as mp
+import os
+import time
+
+import numpy as np
+import pytest
+
+from cell import messages as msg
+from cell.config import ConfigError, config_from_dict, load_config
+from cell.runtime import Cell, plan_cell
+
+pytestmark = pytest.mark.timeout(150)
+
+LINES_CONFIG = os.path.join(os.path.dirname(__file__), "..", "deploy", "sim-lines.toml")
+_PORT = [29000 + (os.getpid() * 53) % 6000]
+
+
+def _port() -> int:
+    _PORT[0] += 10
+    return _PORT[0]
+
+
+@pytest.fixture(autouse=True)
+def _no_process_left():
+    yield
+    for p in mp.active_children():
+        if p.name.startswith("servocell-"):
+            p.kill()
+            p.join(2.0)
+
+
+def _cfg(**sections):
+    base = load_config(LINES_CONFIG).model_dump(exclude_none=True, exclude={"source"})
+    for k, v in sections.items():
+        base.setdefault(k, {}).update(v)
+    return config_from_dict(base, os.path.abspath(LINES_CONFIG))
+
+
+def test_lines_cell_converges_with_the_laser_switched_by_the_cell():
+    cell = Cell(plan_cell(_cfg(), base_port=_port()))
+    fw = cell.plan.truth["laser_firmware"]
+    try:
+        cell.start()
+        assert cell.wait(lambda: cell.node_health("tracker").get("counters", {}).get("received", 0) > 15, 20.0)
+        # not armed yet: the beam is off, so no frame shows the spot
+        assert not fw.is_on
+        assert cell.node_health("tracker")["counters"].get("spots", 0) == 0
+        k = cell.keys
+        good = msg.encode_lines(1, time.monotonic_ns(), np.zeros(2), np.zeros((3, 2)), np.zeros((3, 3)))
+        for b in (b"", good[:-5], good[:2] + b"\x07" + good[3:], msg.encode_features(1, 2, np.zeros((3, 2)))):
+            cell.session.put(k.lines("cam0"), b)
+            time.sleep(0.1)  # newest-wins: one at a time, or the next overwrites it before it is read
+        rep = cell.run(duration_s=60.0, exit_on_convergence=True)
+        assert rep["converged"], (rep["events"], rep["final"], rep["nodes"].get("servo", {}).get("zero_reasons"))
+        f = rep["final"]
+        assert rep["task"] == "lines" and f["phase"] == "depth", f
+        assert f["translation_error_m"] < 0.005 and f["rotation_error_deg"] < 0.3, f
+        assert abs(f["laser_error_px"]) < 0.5, f
+        assert fw.switch_count >= 1 and "ON" in " ".join(fw.received).upper()
+        assert cell.node_health("tracker")["counters"]["spots"] > 30
+        assert rep["malformed"]["servo"] >= 3, rep["malformed"]
+        # stopped: the laser node switches the beam off
+        assert cell.wait(lambda: not fw.is_on, 3.0), "the beam stayed on after the stop"
+    finally:
+        cell.close()
+    for name, p in cell.procs.items():
+        assert not p.is_alive(), f"node {name} still running"
+
+
+def test_a_lines_task_on_a_scene_without_a_trihedron_is_refused():
+    cfg = _cfg(sim={"scenario": "pure_rotation"})
+    with pytest.raises(ConfigError, match="sim.scenario.*no trihedron"):
+        plan_cell(cfg)
+
+
+def test_real_lines_cell_names_what_is_missing(tmp_path):
+    cam = tmp_path / "cam.yaml"
+    from drivers.camera_calibration import save_intrinsics
+    from drivers.interfaces import CameraIntrinsics
+
+    save_intrinsics(cam, CameraIntrinsics(800.0, 800.0, 320.0, 240.0, 640, 480))
+    (tmp_path / "he.toml").write_text("[hand_eye]\ntranslation = [0, 0, 0.1]\nrotation_deg = [0, 0, 0]\n")
+    (tmp_path / "taught.json").write_text(json.dumps({"u_star": np.eye(3).tolist(), "s_star": 3.0}))
+    data = {"cell": {"name": "lab"}, "arm": {"host": "192.0.2.1", "hand_eye": "he.toml"},
+            "camera": {"kind": "usb", "source": "/dev/video0", "intrinsics": "cam.yaml"},
+            "laser": {"port": "/dev/ttyUSB0"}, "task": {"kind": "lines", "desired": "taught.json"}}
+    with pytest.raises(ConfigError, match="h_bar_star, laser_k, start_junction_px, start_ends_px"):
+        plan_cell(config_from_dict(data, str(tmp_path / "lab.toml")))
+    (tmp_path / "taught.json").write_text(json.dumps({
+        "u_star": np.eye(3).tolist(), "h_bar_star": np.eye(3).tolist(), "s_star": 3.0, "laser_k": -400.0,
+        "start_junction_px": [320, 240], "start_ends_px": [[400, 240], [320, 100], [250, 300]]}))
+    with pytest.raises(ConfigError, match="lines.laser_line"):
+        plan_cell(config_from_dict(data, str(tmp_path / "lab.toml")))
+    data["lines"] = {"laser_line": "missing.toml"}
+    with pytest.raises(ConfigError, match="lines.laser_line.*no such calibration file"):
+        plan_cell(config_from_dict(data, str(tmp_path / "lab.toml")))
