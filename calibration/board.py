@@ -77,8 +77,14 @@ def calibrate_intrinsics(views: list[BoardView], size: tuple[int, int], min_view
     if not np.isfinite(rms) or rms > max_rms_px:
         raise CalibrationRefused(f"reprojection error {rms:.2f} px rms (max {max_rms_px}): bad detections or a moving board")
     intr = CameraIntrinsics.from_K(K, size[0], size[1], tuple(float(c) for c in dist.ravel()[:5]))
+    residuals = []  # (k, 2) per view: reprojected - detected, px
+    for v, rv, tv in zip(views, rvecs, tvecs):
+        proj, _ = cv2.projectPoints(v.object_points, rv, tv, K, dist)
+        residuals.append(proj.reshape(-1, 2) - v.image_points)
     return intr, {"rms_px": float(rms), "views": len(views), "corners": int(sum(len(v.ids) for v in views)),
-                  "coverage": cov.tolist()}
+                  "coverage": cov.tolist(),
+                  "per_view_rms_px": [float(np.sqrt(np.mean(np.sum(r ** 2, axis=1)))) for r in residuals],
+                  "image_points": [v.image_points for v in views], "residuals_px": residuals}
 
 
 def board_pose(view: BoardView, intr: CameraIntrinsics) -> np.ndarray:
@@ -96,7 +102,8 @@ def calibrate_hand_eye(T_base_flange: list[np.ndarray], views: list[BoardView], 
     """Eye-in-hand: T_flange_camera from the flange poses and the board seen in each view.
 
     Also reports every method's answer and the consistency residual: how much the board's pose in
-    the base frame, T_base_flange T_flange_camera T_camera_board, varies across the views."""
+    the base frame, T_base_flange T_flange_camera T_camera_board, varies across the views (rms
+    deviation from its mean, and each view's)."""
     pairs = [(T, v) for T, v in zip(T_base_flange, views) if v is not None]
     if len(pairs) < min_views:
         raise CalibrationRefused(f"only {len(pairs)} poses with the board seen (need {min_views})")
@@ -115,13 +122,18 @@ def calibrate_hand_eye(T_base_flange: list[np.ndarray], views: list[BoardView], 
         R, t = cv2.calibrateHandEye(*args, method=flag)
         X = make_T(R, t.ravel())
         boards = [T @ X @ B for (T, _), B in zip(pairs, T_cam_board)]
-        ref = boards[0]
-        resid_t = float(np.sqrt(np.mean([np.sum((b[:3, 3] - ref[:3, 3]) ** 2) for b in boards])))
-        resid_r = float(np.degrees(np.sqrt(np.mean([rotation_angle(ref[:3, :3].T @ b[:3, :3]) ** 2 for b in boards]))))
-        results[name] = {"T_flange_camera": X, "board_spread_m": resid_t, "board_spread_deg": resid_r}
+        # the board's mean pose in the base frame (chordal mean of the rotations), each view's deviation
+        U, _, Vt = np.linalg.svd(sum(b[:3, :3] for b in boards))
+        R_mean = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+        t_mean = np.mean([b[:3, 3] for b in boards], axis=0)
+        dev_t = np.array([np.linalg.norm(b[:3, 3] - t_mean) for b in boards])
+        dev_r = np.degrees([rotation_angle(R_mean.T @ b[:3, :3]) for b in boards])
+        results[name] = {"T_flange_camera": X, "board_spread_m": float(np.sqrt(np.mean(dev_t ** 2))),
+                         "board_spread_deg": float(np.sqrt(np.mean(dev_r ** 2))),
+                         "per_view_m": dev_t.tolist(), "per_view_deg": dev_r.tolist()}
     X = results[method]["T_flange_camera"]
     return X, {"method": method, "views": len(pairs), "rotation_spread_deg": float(spread),
-               "methods": {k: {"board_spread_m": v["board_spread_m"], "board_spread_deg": v["board_spread_deg"]}
+               "methods": {k: {key: v[key] for key in ("board_spread_m", "board_spread_deg", "per_view_m", "per_view_deg")}
                            for k, v in results.items()},
                "all": {k: v["T_flange_camera"] for k, v in results.items()}}
 
@@ -170,3 +182,102 @@ def sim_views(scenario: str, n: int, seed: int = 0, progress=None):
         if progress is not None:
             progress((k + 1) / n)
     return views, flanges, board, world
+
+
+def save_hand_eye(path, T_flange_camera: np.ndarray, method: str, source: str = ""):
+    """The ``[hand_eye]`` file cell.config.load_hand_eye reads (translation m, theta-u deg)."""
+    from pathlib import Path
+
+    from servo.geometry import thetau_from_rotation
+
+    X = np.asarray(T_flange_camera, float)
+    tu = np.degrees(thetau_from_rotation(X[:3, :3]))
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(f"# T_flange_camera, servocell calibrate hand-eye ({method}{', ' + source if source else ''})\n[hand_eye]\n"
+                 f"translation = [{X[0, 3]:.6f}, {X[1, 3]:.6f}, {X[2, 3]:.6f}]   # m\n"
+                 f"rotation_deg = [{tu[0]:.5f}, {tu[1]:.5f}, {tu[2]:.5f}]   # theta-u\n")
+    return p
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_intrinsics(report: dict, size: tuple[int, int], path) -> None:
+    """PNG: reprojection rms per view, and the corners over the image (colour: residual, px) with the
+    coverage grid's counts."""
+    from pathlib import Path
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
+    rms = report["per_view_rms_px"]
+    ax[0].bar(np.arange(1, len(rms) + 1), rms, color="tab:blue")
+    ax[0].axhline(report["rms_px"], color="k", lw=1, ls="--", label=f"overall {report['rms_px']:.3f} px")
+    ax[0].set_xlabel("view")
+    ax[0].set_ylabel("reprojection rms (px)")
+    ax[0].set_title(f"reprojection error per view ({report['views']} views, {report['corners']} corners)")
+    ax[0].legend()
+    pts = np.vstack(report["image_points"])
+    err = np.linalg.norm(np.vstack(report["residuals_px"]), axis=1)
+    sc = ax[1].scatter(pts[:, 0], pts[:, 1], c=err, s=4, cmap="viridis")
+    fig.colorbar(sc, ax=ax[1], label="residual (px)")
+    w, h = size
+    cov = np.asarray(report["coverage"])
+    gy, gx = cov.shape
+    for i in range(gy):
+        for j in range(gx):
+            ax[1].text((j + 0.5) * w / gx, (i + 0.5) * h / gy, str(cov[i, j]), ha="center", va="center",
+                       color="r" if cov[i, j] == 0 else "k", fontsize=11, weight="bold")
+    for j in range(1, gx):
+        ax[1].axvline(j * w / gx, color="grey", lw=0.5)
+    for i in range(1, gy):
+        ax[1].axhline(i * h / gy, color="grey", lw=0.5)
+    ax[1].set_xlim(0, w)
+    ax[1].set_ylim(h, 0)
+    ax[1].set_aspect("equal")
+    ax[1].set_title("corners over the image (counts per cell: coverage)")
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def plot_hand_eye(report: dict, path, truth_errors: dict | None = None) -> None:
+    """PNG: each view's deviation of the board pose in the base frame (the chosen method), and the
+    methods compared (board spread; error to the truth in simulation: ``truth_errors`` name ->
+    (m, deg))."""
+    from pathlib import Path
+
+    plt = _pyplot()
+    m = report["methods"][report["method"]]
+    fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
+    k = np.arange(1, len(m["per_view_m"]) + 1)
+    ax[0].bar(k - 0.2, np.asarray(m["per_view_m"]) * 1000, 0.4, label="translation (mm)", color="tab:blue")
+    ax[0].bar(k + 0.2, m["per_view_deg"], 0.4, label="rotation (deg)", color="tab:orange")
+    ax[0].set_xlabel("view")
+    ax[0].set_title(f"board pose in the base frame: deviation per view ({report['method']})")
+    ax[0].legend()
+    names = list(report["methods"])
+    x = np.arange(len(names))
+    ax[1].bar(x - 0.2, [report["methods"][n]["board_spread_m"] * 1000 for n in names], 0.4,
+              label="board spread (mm rms)", color="tab:blue")
+    ax[1].bar(x + 0.2, [report["methods"][n]["board_spread_deg"] for n in names], 0.4,
+              label="board spread (deg rms)", color="tab:orange")
+    if truth_errors:
+        ax[1].plot(x - 0.2, [truth_errors[n][0] * 1000 for n in names], "kv", label="error to truth (mm)")
+        ax[1].plot(x + 0.2, [truth_errors[n][1] for n in names], "k^", label="error to truth (deg)")
+    ax[1].set_xticks(x, names)
+    ax[1].set_title("hand-eye methods compared")
+    ax[1].legend()
+    for a in ax:
+        a.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)

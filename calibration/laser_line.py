@@ -335,3 +335,18 @@ def plot_fit(fit: LineFit, spots: np.ndarray, path: str | Path) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=80)
     plt.close(fig)
+
+
+def max_distance_over_image(fitted: LaserLine, true_line, width: int, height: int) -> float:
+    """Largest distance (px) from the fitted line of the true line's points inside the image."""
+    a, b, c = np.asarray(true_line, float) / math.hypot(true_line[0], true_line[1])
+    if abs(b) > abs(a):
+        u = np.linspace(0, width - 1, 400)
+        v = -(a * u + c) / b
+    else:
+        v = np.linspace(0, height - 1, 400)
+        u = -(b * v + c) / a
+    inside = (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
+    if not inside.any():
+        raise ValueError("the true line does not cross the image")
+    return float(np.abs(fitted.distance(np.stack([u[inside], v[inside]], 1))).max())

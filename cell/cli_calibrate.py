@@ -1,7 +1,18 @@
 """``servocell calibrate ...``: calibration procedures.
 
+On a cell (``--config FILE``: the cell's real drivers, cell.devices.open_devices; a ``[sim]`` config
+runs them against the emulators, and ``--scenario`` then replaces its scenario)::
+
+    servocell calibrate camera     --config deploy/workcell.example.toml --out camera.yaml --plot camera.png
+    servocell calibrate hand-eye   --config deploy/workcell.example.toml --out hand_eye.toml --plot hand_eye.png
+    servocell calibrate laser-line --config deploy/workcell.example.toml --out laser_line.toml --plot laser_line.png
+
+In the simulated world in this process (``--scenario`` alone), or from images (``--images DIR``)::
+
     servocell calibrate laser-line --scenario lines_laser_generic --out laser_line.toml --plot laser_line.png
     servocell calibrate laser-line --scenario lines_laser_generic --check laser_line.toml
+
+Exit codes: 0 done, 1 calibration refused (the reason printed), 2 bad input.
 """
 
 from __future__ import annotations
@@ -9,18 +20,35 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+DEFAULT_BOARD = "7x5:0.03:0.7:DICT_4X4_50"
+
+
+def _source_args(p, what: str) -> None:
+    p.add_argument("--config", type=Path, help="drive the cell of this TOML file (its real drivers; a [sim] config "
+                                               "runs them against the emulators)")
+    p.add_argument("--scenario", help=f"without --config: the simulated world in this process ({what}); with a [sim] "
+                                      "--config: replaces the config's scenario")
+
+
+def _motion_args(p) -> None:
+    p.add_argument("--speed", type=float, help="--config: TCP speed between poses, m/s (default: the arm's limit)")
+    p.add_argument("--angular-speed", type=float, help="--config: rad/s (default: the arm's limit)")
+    p.add_argument("--max-tilt", type=float, default=35.0,
+                   help="--config: tilt of the views about the board's centre, deg (default 35)")
+
 
 def register(subparsers) -> None:
     cal = subparsers.add_parser("calibrate", help="calibrate the laser's epipolar line, the camera, the hand-eye transform",
-                                description="Calibration procedures. They move the arm within the limits given.")
+                                description="Calibration procedures. They move the arm within the limits of the cell's "
+                                            "configuration. Order on a new cell: camera, hand-eye, laser-line.")
     sub = cal.add_subparsers(dest="calibrate_command", metavar="WHAT")
     ll = sub.add_parser("laser-line", help="the laser spot's epipolar line in the image (seed 002, Remark 3)",
                         description="Moves the camera along its view direction (with small lateral and rotational "
                                     "excursions), detects the laser spot in every frame and fits the line robustly. "
-                                    "Refuses to write a poorly conditioned calibration.")
-    src = ll.add_mutually_exclusive_group(required=True)
-    src.add_argument("--scenario", help="run in the simulated workcell (a scenario with a [laser] section)")
-    src.add_argument("--config", help="a real cell (TOML): not available yet in this version; use --scenario")
+                                    "Refuses to write a poorly conditioned calibration. On a cell the camera moves "
+                                    "with the configured hand-eye ([arm] hand_eye), from where the operator put it: "
+                                    "the beam on a surface in view, the target ahead.")
+    _source_args(ll, "a scenario with a [laser] section, e.g. lines_laser_generic")
     ll.add_argument("--out", type=Path, help="write the calibration here (TOML)")
     ll.add_argument("--check", type=Path, help="verify this existing calibration against fresh spots instead")
     ll.add_argument("--plot", type=Path, help="PNG of the spots, the fitted line and the residuals")
@@ -31,86 +59,198 @@ def register(subparsers) -> None:
     ll.set_defaults(func=_laser_line)
 
     cam = sub.add_parser("camera", help="camera intrinsics and distortion from a ChArUco board",
-                         description="Intrinsics from views of a ChArUco board: in simulation the arm visits poses "
-                                     "around the board; or from a folder of images. Prints the coverage of the image "
-                                     "by corners and the reprojection error; writes an OpenCV YAML file.")
-    src = cam.add_mutually_exclusive_group(required=True)
-    src.add_argument("--scenario", help="simulated workcell with a charuco board (e.g. calibration_board)")
-    src.add_argument("--images", type=Path, help="a folder of images (png, jpg) of the board")
-    cam.add_argument("--board", default="7x5:0.03:0.7:DICT_4X4_50",
-                     help="with --images: squares_x x squares_y : square side (m) : marker ratio : dictionary "
-                          "(default 7x5:0.03:0.7:DICT_4X4_50)")
-    cam.add_argument("--views", type=int, default=60, help="simulation: poses to visit (default 60)")
-    cam.add_argument("--seed", type=int, default=0)
+                         description="Intrinsics from views of a ChArUco board: on a cell the arm visits poses around "
+                                     "the board in front of the camera's start pose; or from a folder of images. "
+                                     "Prints the coverage of the image by corners and the reprojection error; writes "
+                                     "an OpenCV YAML file.")
+    _source_args(cam, "a scenario with a charuco board, e.g. calibration_board")
+    cam.add_argument("--images", type=Path, help="a folder of images (png, jpg) of the board")
+    cam.add_argument("--board", default=None,
+                     help="squares_x x squares_y : square side (m) : marker ratio : dictionary (default "
+                          f"{DEFAULT_BOARD}; a simulated cell uses its scenario's board)")
+    cam.add_argument("--views", type=int, help="poses to visit (default 60 with --scenario, 25 with --config)")
+    cam.add_argument("--seed", type=int, default=0, help="the random poses' seed")
     cam.add_argument("--out", type=Path, required=True, help="calibration file (.yaml, .toml or .json)")
+    cam.add_argument("--plot", type=Path, help="PNG of the reprojection error per view and the coverage")
+    _motion_args(cam)
     cam.set_defaults(func=_camera)
 
     he = sub.add_parser("hand-eye", help="eye-in-hand transform T_flange_camera (cv2.calibrateHandEye)",
                         description="The arm visits poses around the board; the board pose in each view and the "
-                                    "flange poses give T_flange_camera. Every OpenCV method is run and compared.")
-    he.add_argument("--scenario", required=True, help="simulated workcell with a charuco board (e.g. calibration_board)")
-    he.add_argument("--intrinsics", type=Path, help="camera calibration file (default: calibrate first, in the same run)")
+                                    "flange poses (the TCP's, less the configured [arm] tcp_offset) give "
+                                    "T_flange_camera. Every OpenCV method is run and compared.")
+    _source_args(he, "a scenario with a charuco board, e.g. calibration_board")
+    he.add_argument("--intrinsics", type=Path, help="camera calibration file (default: the config's [camera] "
+                                                    "intrinsics, else calibrated from the same views)")
+    he.add_argument("--board", default=None, help=f"as for camera (default {DEFAULT_BOARD})")
     he.add_argument("--method", default="park", choices=["tsai", "park", "horaud", "andreff", "daniilidis"])
-    he.add_argument("--views", type=int, default=60)
+    he.add_argument("--views", type=int, help="poses to visit (default 60 with --scenario, 25 with --config)")
     he.add_argument("--seed", type=int, default=0)
     he.add_argument("--out", type=Path, required=True, help="write T_flange_camera here (TOML)")
+    he.add_argument("--plot", type=Path, help="PNG of the residual per view and the methods compared")
+    _motion_args(he)
     he.set_defaults(func=_hand_eye)
 
 
-_last = [-1]
+class _Bar:
+    """A progress bar on stderr: ``bar(fraction, note)``; ``bar.done()`` ends its line."""
+
+    def __init__(self, label: str, width: int = 30) -> None:
+        self.label, self.width, self.last = label, width, None
+
+    def __call__(self, frac: float, note: str = "") -> None:
+        n = int(max(0.0, min(1.0, frac)) * self.width)
+        if (n, note) != self.last:
+            self.last = (n, note)
+            print(f"\r  {self.label} [{'#' * n}{'.' * (self.width - n)}] {frac:4.0%} {note}", end="",
+                  file=sys.stderr, flush=True)
+
+    def done(self) -> None:
+        if self.last is not None:
+            print(file=sys.stderr)
+            self.last = None
 
 
-def _progress(frac: float) -> None:
-    n = int(frac * 30)
-    if n != _last[0]:
-        _last[0] = n
-        print(f"\r  collecting spots [{'#' * n}{'.' * (30 - n)}] {frac:4.0%}", end="", file=sys.stderr, flush=True)
+class _BadInput(Exception):
+    """Exit code 2 with this message."""
+
+
+def _refused(exc) -> int:
+    print(f"\ncalibration refused: {exc}", file=sys.stderr)
+    return 1
+
+
+def _cell_config(args):
+    """The --config file, with --scenario replacing its [sim] scenario."""
+    from cell.config import ConfigError, load_config
+
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        raise _BadInput(str(exc)) from None
+    if args.scenario:
+        if cfg.sim is None:
+            raise _BadInput(f"{args.config}: --scenario replaces the [sim] scenario, and this is a real cell (no [sim])")
+        cfg = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"scenario": args.scenario})})
+    return cfg
+
+
+def _open_devices(cfg, **kw):
+    """cell.devices.open_devices; a device that cannot be opened is bad input, named."""
+    from cell.config import ConfigError
+    from cell.devices import open_devices
+
+    try:
+        return open_devices(cfg, **kw)
+    except ConfigError as exc:
+        raise _BadInput(str(exc)) from None
+    except (RuntimeError, OSError, ValueError) as exc:
+        raise _BadInput(f"{cfg.source}: cannot open the cell's devices: {exc}") from None
+
+
+def _run(fn, args) -> int:
+    from calibration.laser_line import CalibrationRefused
+
+    try:
+        return fn(args)
+    except _BadInput as exc:
+        print(f"\ncalibrate {args.calibrate_command}: {exc}", file=sys.stderr)
+        return 2
+    except CalibrationRefused as exc:
+        return _refused(exc)
+
+
+# --- laser line -------------------------------------------------------------------------------
 
 
 def _laser_line(args) -> int:
-    from calibration.laser_line import (CalibrationRefused, check_laser_line, collect_spots, default_plan,
-                                        fit_laser_line, load_laser_line, plot_fit, save_laser_line)
-
-    if args.config:
-        print("calibrate laser-line --config: driving a real cell is not implemented yet; "
-              "run it in simulation with --scenario", file=sys.stderr)
+    if not args.config and not args.scenario:
+        print("calibrate laser-line: give --config FILE (a cell) or --scenario NAME (the simulated world)", file=sys.stderr)
         return 2
     if not args.out and not args.check:
         print("give --out FILE to calibrate, or --check FILE to verify a calibration", file=sys.stderr)
         return 2
+    return _run(_laser_line_config if args.config else _laser_line_scenario, args)
+
+
+def _laser_line_scenario(args) -> int:
+    from calibration.laser_line import collect_spots, default_plan
     from sim.scenario import ScenarioError, build_world
 
     try:
         world = build_world(args.scenario)
     except (ScenarioError, FileNotFoundError) as exc:
-        print(f"calibrate laser-line: {exc}", file=sys.stderr)
-        return 2
+        raise _BadInput(str(exc)) from None
     if world.laser is None:
-        print(f"calibrate laser-line: scenario {args.scenario} has no [laser]", file=sys.stderr)
-        return 2
+        raise _BadInput(f"scenario {args.scenario} has no [laser]")
+    bar = _Bar("collecting spots")
     try:
         spots, retreat = collect_spots(world, world.camera, world.laser,
                                        default_plan(args.approach, args.retreat, args.speed), args.spot_noise,
-                                       progress=_progress)
-        print(file=sys.stderr)
-        if args.check:
-            res = check_laser_line(load_laser_line(args.check), spots)
-            print(f"{args.check}: {res['spots']} fresh spots, rms {res['rms_px']:.3f} px, max {res['max_px']:.3f} px: "
-                  f"{'OK' if res['ok'] else 'FAILED: recalibrate'}")
-            return 0 if res["ok"] else 1
-        fit = fit_laser_line(spots, retreat)
-    except CalibrationRefused as exc:
-        print(f"\ncalibration refused: {exc}", file=sys.stderr)
-        return 1
+                                       progress=bar)
+    finally:
+        bar.done()
+    true_line = world.truth().laser.epipolar_line
+    size = (world.camera.intrinsics.width, world.camera.intrinsics.height)
+    return _laser_line_result(args, spots, retreat, f"scenario {args.scenario}", true_line, size)
+
+
+def _laser_line_config(args) -> int:
+    import numpy as np
+
+    from calibration.laser_line import collect_spots, default_plan
+    from calibration.live import laser_off_check
+
+    cfg = _cell_config(args)
+    if cfg.sim is None and cfg.laser is None:
+        raise _BadInput(f"{args.config}: [laser]: laser-line needs the laser's serial port")
+    if cfg.sim is None and args.spot_noise:
+        raise _BadInput("--spot-noise adds noise to simulated spots: not on a real cell")
+    with _open_devices(cfg, laser=True) as dev:
+        world = dev.truth.get("world")
+        if world is not None and world.laser is None:
+            raise _BadInput(f"scenario {cfg.sim.scenario} has no [laser]: its camera draws no spot")
+        if dev.laser is None:
+            raise _BadInput(f"{args.config}: no laser (sim.emulate_laser = false?)")
+        laser_off_check(dev.camera, dev.laser)
+        bar = _Bar("collecting spots")
+        try:
+            spots, retreat = collect_spots(dev.arm, dev.camera, dev.laser,
+                                           default_plan(args.approach, args.retreat, args.speed), args.spot_noise,
+                                           rng=np.random.default_rng(), progress=bar)
+        finally:
+            bar.done()
+        true_line = world.truth().laser.epipolar_line if world is not None else None
+        f = dev.camera.read(1.0)
+        size = (f.width, f.height) if f is not None else None
+    return _laser_line_result(args, spots, retreat, f"cell {cfg.cell.name} ({args.config})", true_line, size)
+
+
+def _laser_line_result(args, spots, retreat, source: str, true_line=None, size=None) -> int:
+    from calibration.laser_line import (check_laser_line, fit_laser_line, load_laser_line, max_distance_over_image,
+                                        plot_fit, save_laser_line)
+
+    if args.check:
+        res = check_laser_line(load_laser_line(args.check), spots)
+        print(f"{args.check}: {res['spots']} fresh spots, rms {res['rms_px']:.3f} px, max {res['max_px']:.3f} px: "
+              f"{'OK' if res['ok'] else 'FAILED: recalibrate'}")
+        return 0 if res["ok"] else 1
+    fit = fit_laser_line(spots, retreat)
     n = int(sum(1 for s in spots if s[0] == s[0]))
-    save_laser_line(args.out, fit, n, f"scenario {args.scenario}")
+    save_laser_line(args.out, fit, n, source)
     ll = fit.laser_line
     print(f"line {ll.line[0]:.5f} u + {ll.line[1]:.5f} v + {ll.line[2]:.3f} = 0; {int(fit.inliers.sum())}/{n} inliers, "
           f"rms {fit.rms_px:.3f} px, s in [{fit.s_range_px[0]:.1f}, {fit.s_range_px[1]:.1f}] px -> {args.out}")
+    if true_line is not None and size is not None:
+        print(f"(truth: the fitted line is within {max_distance_over_image(ll, true_line, *size):.3f} px of the "
+              "ray's image over the whole image)")
     if args.plot:
         plot_fit(fit, spots, args.plot)
         print(f"plot -> {args.plot}")
     return 0
+
+
+# --- board views (camera, hand-eye) ------------------------------------------------------------
 
 
 def _parse_board(text: str):
@@ -121,78 +261,213 @@ def _parse_board(text: str):
         sx, sy = (int(v) for v in sq.lower().split("x"))
         return make_board((sx, sy), float(side), float(ratio), dictionary)
     except (ValueError, AttributeError) as exc:
-        raise ValueError(f"--board {text!r}: expected e.g. 7x5:0.03:0.7:DICT_4X4_50 ({exc})") from None
+        raise _BadInput(f"--board {text!r}: expected e.g. {DEFAULT_BOARD} ({exc})") from None
+
+
+def _sim_board(world, scenario: str):
+    from sim.camera import charuco_board
+
+    faces = [f for f in world.scene.faces if f.texture is not None and f.texture.kind == "charuco"]
+    if not faces:
+        raise _BadInput(f"scenario {scenario} has no charuco board")
+    return charuco_board(faces[0].texture)
 
 
 def _sim_views(scenario: str, n: int, seed: int):
     from calibration.board import sim_views
 
-    views, flanges, board, world = sim_views(scenario, n, seed, progress=_progress)
-    print(file=sys.stderr)
-    return views, flanges, board, world
+    bar = _Bar("visiting poses")
+    try:
+        views, flanges, board, world = sim_views(scenario, n, seed, progress=bar)
+    except (ValueError, FileNotFoundError) as exc:
+        raise _BadInput(str(exc)) from None
+    finally:
+        bar.done()
+    return views, flanges, world
+
+
+def _cell_views(args, cfg, dev):
+    """The arm visits --views poses around the board seen from the start pose: BoardData."""
+    import numpy as np
+
+    from calibration.board import detect_board
+    from calibration.laser_line import CalibrationRefused
+    from calibration.live import board_distance, board_poses, board_views, fresh_frame, guess_intrinsics
+    from cell.devices import real_T_tcp_camera
+
+    world = dev.truth.get("world")
+    if world is not None:
+        if args.board:
+            raise _BadInput("--board: a simulated cell shows its scenario's board")
+        board = _sim_board(world, cfg.sim.scenario)
+    else:
+        board = _parse_board(args.board or DEFAULT_BOARD)
+    f = fresh_frame(dev.camera)
+    v0 = detect_board(f.mono(), board)
+    if v0 is None:
+        raise CalibrationRefused("the board is not in view at the start pose: jog the arm so that the camera sees the "
+                                 "whole board, about at the working distance (is --board right?)")
+    d = board_distance(v0, board, guess_intrinsics(dev.camera, f.width, f.height))
+    # the camera on the TCP: the configured hand-eye when recalibrating, else along the TCP's z axis
+    X0 = (real_T_tcp_camera(cfg, required=False) if world is None else None)
+    X0 = np.eye(4) if X0 is None else X0
+    n = args.views or 25
+    targets = board_poses(n, dev.arm.state().T_base_tcp, d, X0, np.random.default_rng(args.seed),
+                          max_tilt_deg=args.max_tilt)
+    print(f"board seen at {d:.3f} m from the start pose; visiting {n} poses", file=sys.stderr)
+    move = {k: v for k, v in (("max_linear_speed", args.speed), ("max_angular_speed", args.angular_speed)) if v}
+    bar = _Bar("visiting poses")
+    try:
+        data = board_views(dev.arm, dev.camera, board, targets, progress=bar, **move)
+    finally:
+        bar.done()
+    for k, why in data.skipped:
+        print(f"  pose {k + 1}: skipped: {why}", file=sys.stderr)
+    print(f"{data.seen} of {n} views show the board", file=sys.stderr)
+    return data
+
+
+def _print_coverage(cov) -> None:
+    print("corners per image cell (a 0 is a part of the image no view covered):\n"
+          + "\n".join(" ".join(f"{c:5d}" for c in row) for row in cov))
 
 
 def _camera(args) -> int:
+    given = [a for a in ("images", "config") if getattr(args, a)] + (["scenario"] if args.scenario and not args.config else [])
+    if len(given) != 1:
+        print("calibrate camera: give one of --config FILE, --scenario NAME, --images DIR", file=sys.stderr)
+        return 2
+    return _run(_camera_run, args)
+
+
+def _camera_run(args) -> int:
     import cv2
 
-    from calibration.board import calibrate_intrinsics, detect_board
-    from calibration.laser_line import CalibrationRefused
+    from calibration.board import calibrate_intrinsics, detect_board, plot_intrinsics
     from drivers.camera_calibration import save_intrinsics
 
-    try:
-        if args.scenario:
-            views, _, _, world = _sim_views(args.scenario, args.views, args.seed)
-            size = (world.camera.intrinsics.width, world.camera.intrinsics.height)
-        else:
-            board = _parse_board(args.board)
-            files = sorted(p for p in args.images.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp"))
-            if not files:
-                print(f"{args.images}: no images", file=sys.stderr)
-                return 2
-            images = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in files]
-            size = (images[0].shape[1], images[0].shape[0])
-            views = [detect_board(im, board) for im in images]
-        intr, rep = calibrate_intrinsics(views, size)
-    except (CalibrationRefused, ValueError) as exc:
-        print(f"calibration refused: {exc}", file=sys.stderr)
-        return 1
+    truth = None
+    if args.config:
+        cfg = _cell_config(args)
+        import numpy as np
+
+        with _open_devices(cfg, T_tcp_camera=np.eye(4), laser=False) as dev:
+            data = _cell_views(args, cfg, dev)
+            if dev.truth:
+                truth = dev.truth["world"].camera.intrinsics
+        views, size = data.views, data.size
+    elif args.scenario:
+        views, _, world = _sim_views(args.scenario, args.views or 60, args.seed)
+        truth = world.camera.intrinsics
+        size = (truth.width, truth.height)
+    else:
+        board = _parse_board(args.board or DEFAULT_BOARD)
+        if not args.images.is_dir():
+            raise _BadInput(f"{args.images}: no such folder")
+        files = sorted(p for p in args.images.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp"))
+        if not files:
+            raise _BadInput(f"{args.images}: no images (png, jpg, bmp)")
+        images = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in files]
+        bad = [p.name for p, im in zip(files, images) if im is None or im.shape != images[0].shape]
+        if images[0] is None or bad:
+            raise _BadInput(f"{args.images}: unreadable or of another size than the first: {', '.join(bad[:5])}")
+        size = (images[0].shape[1], images[0].shape[0])
+        bar = _Bar("detecting the board")
+        views = []
+        for k, im in enumerate(images):
+            views.append(detect_board(im, board))
+            bar((k + 1) / len(images), f"{sum(v is not None for v in views)} views")
+        bar.done()
+    intr, rep = calibrate_intrinsics(views, size)
     save_intrinsics(args.out, intr)
     print(f"fx {intr.fx:.2f} fy {intr.fy:.2f} cx {intr.cx:.2f} cy {intr.cy:.2f} px, distortion "
           f"{[round(c, 5) for c in intr.distortion]}; {rep['views']} views, {rep['corners']} corners, "
-          f"reprojection {rep['rms_px']:.3f} px rms -> {args.out}")
-    print("corners per image cell:\n" + "\n".join(" ".join(f"{c:5d}" for c in row) for row in rep["coverage"]))
-    if args.scenario:
-        t = world.camera.intrinsics
-        print(f"(truth: fx {t.fx} fy {t.fy} cx {t.cx} cy {t.cy}: focal off by {100 * (intr.fx / t.fx - 1):+.2f} %)")
+          f"reprojection {rep['rms_px']:.3f} px rms (worst view {max(rep['per_view_rms_px']):.3f}) -> {args.out}")
+    _print_coverage(rep["coverage"])
+    if truth is not None:
+        t = truth
+        print(f"(truth: fx {t.fx} fy {t.fy} cx {t.cx} cy {t.cy}: focal off by {100 * (intr.fx / t.fx - 1):+.3f} % (fx), "
+              f"{100 * (intr.fy / t.fy - 1):+.3f} % (fy), principal point by {intr.cx - t.cx:+.2f}, {intr.cy - t.cy:+.2f} px)")
+    if args.plot:
+        plot_intrinsics(rep, size, args.plot)
+        print(f"plot -> {args.plot}")
     return 0
 
 
+# --- hand-eye ----------------------------------------------------------------------------------
+
+
 def _hand_eye(args) -> int:
+    if not args.config and not args.scenario:
+        print("calibrate hand-eye: give --config FILE (a cell) or --scenario NAME (the simulated world)", file=sys.stderr)
+        return 2
+    return _run(_hand_eye_run, args)
+
+
+def _intrinsics_for(args, cfg, dev, views, size):
+    """--intrinsics, else the config's [camera] intrinsics, else a real camera's own, else calibrated
+    from these views (in simulation the camera's own are the truth: never used)."""
+    from calibration.board import calibrate_intrinsics
+    from drivers.camera_calibration import load_intrinsics
+
+    path = args.intrinsics or (cfg.resolve(cfg.camera.intrinsics) if cfg is not None and cfg.camera is not None
+                               and cfg.sim is None and cfg.camera.intrinsics else None)
+    if path is not None:
+        try:
+            return load_intrinsics(path), f"from {path}"
+        except (OSError, ValueError) as exc:
+            raise _BadInput(f"{path}: cannot read the intrinsics: {exc}") from None
+    if dev is not None and not dev.truth:
+        try:
+            return dev.camera.intrinsics, "the camera's own"
+        except AttributeError:
+            pass
+    return calibrate_intrinsics(views, size)[0], "calibrated from the same views"
+
+
+def _hand_eye_run(args) -> int:
     import numpy as np
 
-    from calibration.board import calibrate_hand_eye, calibrate_intrinsics
-    from calibration.laser_line import CalibrationRefused
-    from drivers.camera_calibration import load_intrinsics
-    from servo.geometry import rotation_error_deg, thetau_from_rotation
+    from calibration.board import HAND_EYE_METHODS, calibrate_hand_eye, plot_hand_eye, save_hand_eye
+    from servo.geometry import invert_T, rotation_error_deg, thetau_from_rotation
 
-    try:
-        views, flanges, _, world = _sim_views(args.scenario, args.views, args.seed)
+    if args.config:
+        from drivers.ur import pose_to_T
+
+        cfg = _cell_config(args)
+        with _open_devices(cfg, T_tcp_camera=np.eye(4), laser=False) as dev:
+            data = _cell_views(args, cfg, dev)
+            truth = dev.truth.get("T_flange_camera")
+            intr, whence = _intrinsics_for(args, cfg, dev, data.views, data.size)
+        T_flange_tcp = pose_to_T(cfg.arm.tcp_offset) if cfg.arm is not None else np.eye(4)
+        flanges = [T @ invert_T(T_flange_tcp) for T in data.T_base_tcp]
+        views, source = data.views, f"cell {cfg.cell.name}"
+    else:
+        views, flanges, world = _sim_views(args.scenario, args.views or 60, args.seed)
+        truth = world.T_flange_camera
         size = (world.camera.intrinsics.width, world.camera.intrinsics.height)
-        intr = load_intrinsics(args.intrinsics) if args.intrinsics else calibrate_intrinsics(views, size)[0]
-        X, rep = calibrate_hand_eye(flanges, views, intr, method=args.method)
-    except (CalibrationRefused, ValueError) as exc:
-        print(f"calibration refused: {exc}", file=sys.stderr)
-        return 1
+        intr, whence = _intrinsics_for(args, None, None, views, size)
+        source = f"scenario {args.scenario}"
+    print(f"intrinsics: {whence}", file=sys.stderr)
+    X, rep = calibrate_hand_eye(flanges, views, intr, method=args.method)
+    save_hand_eye(args.out, X, args.method, source)
     tu = np.degrees(thetau_from_rotation(X[:3, :3]))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("# T_flange_camera, servocell calibrate hand-eye (" + args.method + ")\n[hand_eye]\n"
-                        f"translation = [{X[0, 3]:.6f}, {X[1, 3]:.6f}, {X[2, 3]:.6f}]   # m\n"
-                        f"rotation_deg = [{tu[0]:.5f}, {tu[1]:.5f}, {tu[2]:.5f}]   # theta-u\n")
     print(f"T_flange_camera: t = {np.round(X[:3, 3] * 1000, 2).tolist()} mm, theta-u = {np.round(tu, 3).tolist()} deg "
           f"({rep['views']} views, rotations spread {rep['rotation_spread_deg']:.0f} deg) -> {args.out}")
-    for name, m in rep["methods"].items():
-        print(f"  {name:10s} board pose spread in the base frame: {m['board_spread_m'] * 1000:.2f} mm, "
-              f"{m['board_spread_deg']:.3f} deg")
-    T = world.T_flange_camera
-    print(f"(truth: off by {np.linalg.norm(X[:3, 3] - T[:3, 3]) * 1000:.2f} mm, {rotation_error_deg(X[:3, :3], T[:3, :3]):.3f} deg)")
+    errors = None
+    if truth is not None:
+        errors = {n: (float(np.linalg.norm(T[:3, 3] - truth[:3, 3])), rotation_error_deg(T[:3, :3], truth[:3, :3]))
+                  for n, T in rep["all"].items()}
+    for name in HAND_EYE_METHODS:
+        m = rep["methods"][name]
+        line = (f"  {name:10s} board pose spread in the base frame: {m['board_spread_m'] * 1000:.2f} mm, "
+                f"{m['board_spread_deg']:.3f} deg")
+        if errors:
+            line += f"; off the truth by {errors[name][0] * 1000:.2f} mm, {errors[name][1]:.3f} deg"
+        print(line + (" <-" if name == args.method else ""))
+    if errors:
+        print(f"(truth: {args.method} off by {errors[args.method][0] * 1000:.2f} mm, {errors[args.method][1]:.3f} deg)")
+    if args.plot:
+        plot_hand_eye(rep, args.plot, errors)
+        print(f"plot -> {args.plot}")
     return 0
