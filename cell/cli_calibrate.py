@@ -212,7 +212,9 @@ def _laser_line_config(args) -> int:
             raise _BadInput(f"scenario {cfg.sim.scenario} has no [laser]: its camera draws no spot")
         if dev.laser is None:
             raise _BadInput(f"{args.config}: no laser (sim.emulate_laser = false?)")
-        laser_off_check(dev.camera, dev.laser)
+        ref = laser_off_check(dev.camera, dev.laser)
+        print(f"laser spot at ({ref['spot_px'][0]:.1f}, {ref['spot_px'][1]:.1f}) px, contrast {ref['contrast_on']:.0f} "
+              f"(brightest spot with the laser off: {ref['contrast_off']:.0f})", file=sys.stderr)
         bar = _Bar("collecting spots")
         try:
             spots, retreat = collect_spots(dev.arm, dev.camera, dev.laser,

@@ -62,4 +62,6 @@ def test_cli_camera_and_hand_eye(tmp_path, capsys):
     assert main(["calibrate", "hand-eye", "--scenario", "calibration_board", "--views", "30", "--intrinsics", str(cam),
                  "--out", str(he)]) == 0
     assert "[hand_eye]" in he.read_text()
-    assert main(["calibrate", "camera", "--scenario", "pure_rotation", "--out", str(cam)]) == 1  # no board
+    capsys.readouterr()
+    assert main(["calibrate", "camera", "--scenario", "pure_rotation", "--out", str(cam)]) == 2  # bad input: no board
+    assert "pure_rotation has no charuco board" in capsys.readouterr().err

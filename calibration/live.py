@@ -1,0 +1,153 @@
+"""Calibration data from a live cell: the arm, camera and laser drivers (cell.devices.open_devices).
+
+    views = board_views(arm, camera, board, tcp_targets)             # camera intrinsics, hand-eye
+    targets = board_poses(n, T_base_tcp_start, distance_m, T_tcp_camera_guess, rng)
+    laser_off_check(camera, laser)                                   # before collecting spots
+
+The arm moves its TCP (T_tcp_camera = identity) with calibration.motion.move_to, stops, and one
+fresh frame is taken at rest with the arm's measured pose. The board poses are planned around the
+start pose, where the operator has put the camera in front of the board: the camera is assumed to
+be at ``T_tcp_camera_guess`` on the TCP (the configured hand-eye when recalibrating, the identity
+before the first one: then the poses pivot on the TCP's z axis); views where the board is not seen
+are skipped and counted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calibration.board import BoardView, board_pose, calibration_poses, detect_board
+from calibration.laser_line import CalibrationRefused, detect_spot
+from calibration.motion import PoseNotReached, in_workspace, move_to, nearest_first
+from drivers.interfaces import CameraIntrinsics
+from servo.geometry import invert_T
+
+
+def fresh_frame(camera, flush: int = 2, timeout_s: float = 1.0):
+    """A frame captured after this call (``flush`` frames are dropped: a camera may hand out one
+    exposed while the arm was still moving)."""
+    f = None
+    for _ in range(flush + 1):
+        f = camera.read(timeout_s=timeout_s)
+        if f is None:
+            raise CalibrationRefused(f"no frame from the camera {getattr(camera, 'name', '')} within {timeout_s} s")
+    return f
+
+
+def guess_intrinsics(camera, width: int, height: int) -> CameraIntrinsics:
+    """The camera's intrinsics if it has them, else a 60-degree guess (enough to plan poses)."""
+    try:
+        intr = camera.intrinsics
+        if intr is not None:
+            return intr
+    except AttributeError:
+        pass
+    f = width / (2 * np.tan(np.radians(30.0)))
+    return CameraIntrinsics(f, f, width / 2, height / 2, width, height)
+
+
+def board_distance(view: BoardView, board, intr: CameraIntrinsics) -> float:
+    """Distance (m) from the camera to the board's centre, by PnP."""
+    sx, sy = board.getChessboardSize()
+    side = board.getSquareLength()
+    T = board_pose(view, intr)
+    return float(np.linalg.norm(T[:3, :3] @ np.array([sx * side / 2, sy * side / 2, 0.0]) + T[:3, 3]))
+
+
+def board_poses(n: int, T_base_tcp_start: np.ndarray, distance_m: float, T_tcp_camera_guess: np.ndarray,
+                rng: np.random.Generator, max_tilt_deg: float = 35.0, max_offset_m: float | None = None,
+                max_roll_deg: float = 40.0) -> list[np.ndarray]:
+    """n TCP targets (base frame) putting the camera around the board seen from the start pose:
+    tilted up to max_tilt_deg about the board's centre (on the camera's axis at distance_m),
+    at 0.8-1.2 x the distance, rolled, aimed off-centre (see calibration.board.calibration_poses)."""
+    X = np.asarray(T_tcp_camera_guess, float)
+    T_base_camera = np.asarray(T_base_tcp_start, float) @ X
+    off = 0.15 * distance_m if max_offset_m is None else max_offset_m
+    cams = calibration_poses(n, T_base_camera, distance_m, rng, max_tilt_deg=max_tilt_deg, distance_range=(0.8, 1.2),
+                             max_roll_deg=max_roll_deg, max_offset_m=off)
+    return [T @ invert_T(X) for T in cams]
+
+
+@dataclass
+class BoardData:
+    """Views of the board (None where it was not seen) and the TCP poses they were taken at."""
+
+    views: list = field(default_factory=list)
+    T_base_tcp: list = field(default_factory=list)
+    size: tuple[int, int] = (0, 0)
+    skipped: list = field(default_factory=list)  # (index, why)
+
+    @property
+    def seen(self) -> int:
+        return sum(v is not None for v in self.views)
+
+
+def board_views(arm, camera, board, tcp_targets: list[np.ndarray], *, progress=None, min_corners: int = 6,
+                **move) -> BoardData:
+    """Visit the targets (nearest first), take a fresh frame at rest at each and detect the board.
+    Targets outside the arm's workspace are skipped (listed in ``skipped``); a target the arm does
+    not reach raises PoseNotReached. ``move``: calibration.motion.move_to's keyword arguments."""
+    data = BoardData()
+    reachable = []
+    for k, T in enumerate(tcp_targets):
+        if in_workspace(arm, T):
+            reachable.append(k)
+        else:
+            data.skipped.append((k, f"TCP at {np.round(T[:3, 3], 3).tolist()} m is outside the workspace"))
+    start = arm.state().T_base_tcp
+    order = [reachable[i] for i in nearest_first(start, [tcp_targets[k] for k in reachable])]
+    try:
+        for j, k in enumerate(order):
+            try:
+                st = move_to(arm, tcp_targets[k], **move)
+            except PoseNotReached as exc:
+                raise PoseNotReached(f"pose {k + 1} of {len(tcp_targets)}: {exc}") from None
+            f = fresh_frame(camera)
+            T = arm.state().T_base_tcp  # at rest: the pose the frame was taken at
+            if np.linalg.norm(T[:3, 3] - st.T_base_tcp[:3, 3]) > 1e-3:
+                raise CalibrationRefused(f"pose {k + 1}: the arm moved while the frame was taken")
+            data.size = (f.width, f.height)
+            v = detect_board(f.mono(), board, min_corners)
+            if v is None:
+                data.skipped.append((k, "board not seen"))
+            data.views.append(v)
+            data.T_base_tcp.append(T)
+            if progress is not None:
+                progress((j + 1) / len(order), f"{data.seen} views")
+    finally:
+        arm.stop()
+    return data
+
+
+def laser_off_check(camera, laser, min_contrast: float = 40.0) -> dict:
+    """The laser off as a background reference, at the start pose: with the laser on, the spot the
+    detector picks (the brightest) must be the laser's: not there with the laser off, and brighter
+    than anything seen with the laser off (a lamp or a reflection would be taken for it). Refuses
+    otherwise; leaves the laser off. Returns the spot and the two contrasts."""
+    if not laser.off():
+        raise CalibrationRefused("the laser did not switch off (check its serial line)")
+    off = fresh_frame(camera).mono()
+    if not laser.on():
+        raise CalibrationRefused("the laser did not switch on (check its serial line)")
+    try:
+        on = fresh_frame(camera).mono()
+    finally:
+        laser.off()
+    det_on, det_off = detect_spot(on, min_contrast), detect_spot(off, min_contrast)
+    if det_on is None:
+        raise CalibrationRefused("with the laser on no spot is seen at the start pose: point the beam at a surface "
+                                 "in view (nearer the target)")
+    u, v = (int(round(c)) for c in det_on[0])
+    gain = float(on[v, u]) - float(off[v, u])
+    if gain < min_contrast:
+        raise CalibrationRefused(f"the brightest spot, at ({u}, {v}) px, is there with the laser off too: a lamp or a "
+                                 "reflection, not the laser; remove it or move the target")
+    c_off = det_off[1] if det_off is not None else 0.0
+    if c_off > 0.8 * det_on[1]:
+        uo, vo = det_off[0]
+        raise CalibrationRefused(f"with the laser off a spot of contrast {c_off:.0f} is seen at ({uo:.0f}, {vo:.0f}) px, "
+                                 f"nearly as bright as the laser's ({det_on[1]:.0f}): it could be taken for the laser's "
+                                 "spot; remove it or move the target")
+    return {"spot_px": det_on[0], "contrast_on": det_on[1], "contrast_off": c_off}
