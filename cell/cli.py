@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "cell.cli_laser",
     "cell.cli_sim",
     "cell.cli_doctor",
+    "cell.cli_teach",
     "cell.cli_calibrate",
     "cell.cli_run",
 ]

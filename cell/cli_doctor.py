@@ -50,6 +50,14 @@ def check_camera(cfg, section, timeout_s: float) -> tuple[bool, str]:
             source = cfg.resolve(source)
         cam = USBCamera(source, name=section.name, width=section.width, height=section.height, fps=section.fps,
                         encoding=section.encoding, intrinsics=cfg.resolve(section.intrinsics))
+    elif section.kind == "sim":
+        from cell.devices import real_camera_spec
+        from cell.nodes import make_camera
+
+        try:
+            cam = make_camera(real_camera_spec(cfg))
+        except (ValueError, OSError) as exc:
+            return False, f"{exc}"
     else:
         from drivers.oak_camera import OakCamera
 

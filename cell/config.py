@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -86,7 +86,10 @@ def load_hand_eye(path: str | Path):
 
 
 class CameraSection(_Strict):
-    kind: Literal["usb", "oak"]
+    # usb, oak: the lab's cameras. sim: the synthetic camera rendering `scenario` where the UR
+    # controller emulator at `emulator` ("HOST" or "HOST:CONTROL_PORT", python -m sim.ur_controller)
+    # really is: a rehearsal of the real-cell path (taught file, hand-eye file, drivers) on emulators
+    kind: Literal["usb", "oak", "sim"]
     name: str = "camera"
     source: str | int | None = None  # usb: index, /dev/videoN, a video file or an image pattern
     device_id: str | None = None  # oak: MX id / IP; None = the first device
@@ -96,6 +99,15 @@ class CameraSection(_Strict):
     fps: float = Field(default=60.0, gt=0)
     encoding: Literal["mono8", "bgr8"] = "mono8"
     intrinsics: str | None = None  # calibration file (usb); oak reads the device's calibration
+    scenario: str | None = None  # sim
+    emulator: str | None = None  # sim
+    laser_link: str | None = None  # sim: the beam flag file of `python -m sim.laser_firmware --beam FILE`
+
+    @model_validator(mode="after")
+    def _sim_needs(self):
+        if self.kind == "sim" and (not self.scenario or not self.emulator):
+            raise ValueError("kind = 'sim' needs scenario and emulator (the UR emulator's host[:control_port])")
+        return self
 
     @field_validator("source")
     @classmethod

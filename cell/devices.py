@@ -40,6 +40,10 @@ def real_camera_spec(cfg: CellConfig) -> dict:
     if cfg.camera is None:
         raise ConfigError(f"{cfg.source}: [camera]: a real cell needs a camera section (or a [sim] section)")
     c = cfg.camera
+    if c.kind == "sim":
+        host, _, port = c.emulator.partition(":")
+        return {"camera": "sim", "scenario": c.scenario, "emulator_host": host, "control_port": int(port or 30100),
+                "name": c.name, "laser_link": cfg.resolve(c.laser_link)}
     return {"camera": c.kind, "name": c.name, "width": c.width, "height": c.height, "fps": c.fps,
             "encoding": c.encoding, "intrinsics": cfg.resolve(c.intrinsics),
             "source": c.source if c.source is not None else 0, "socket": c.socket, "device_id": c.device_id}

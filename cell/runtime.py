@@ -159,11 +159,22 @@ def _real_K(cfg: CellConfig, servo: ServoSection) -> np.ndarray:
 
 
 def _real_points(cfg: CellConfig, task: TaskSection, servo: ServoSection) -> tuple[dict, dict]:
-    desired = np.asarray(_read_desired(cfg, task), float)
-    if desired.ndim != 2 or desired.shape[1] != 2 or len(desired) < 4:
-        raise ConfigError(f"{cfg.source}: task.desired: expected a list of at least 4 [x, y] pixels")
-    # start_points None: matched on the first frame (tracking.marks.match_marks)
-    return ({"desired": desired.tolist(), "start_points": None},
+    d = _read_desired(cfg, task)
+    start = None  # None: the first frame is matched statically (tracking.marks.match_marks)
+    if isinstance(d, dict):  # `servocell teach`'s file
+        if d.get("task", "points") != "points":
+            raise ConfigError(f"{cfg.source}: task.desired: this file was taught for a {d.get('task')} task")
+        d, start = d.get("desired"), d.get("start_points")
+    try:
+        desired = np.asarray(d, float)
+        start = None if start is None else np.asarray(start, float)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{cfg.source}: task.desired: not pixel coordinates: {exc}") from None
+    if desired.ndim != 2 or desired.shape[1] != 2 or len(desired) < 4 or not np.all(np.isfinite(desired)):
+        raise ConfigError(f"{cfg.source}: task.desired: expected a list of at least 4 finite [x, y] pixels")
+    if start is not None and (start.shape != desired.shape or not np.all(np.isfinite(start))):
+        raise ConfigError(f"{cfg.source}: task.desired: start_points must match desired ({len(desired)} finite pixels)")
+    return ({"desired": desired.tolist(), "start_points": None if start is None else start.tolist()},
             {"desired": desired.tolist(), "K_hat": _real_K(cfg, servo).tolist(), "law": _points_law(servo)})
 
 
@@ -172,6 +183,8 @@ LINES_DESIRED_KEYS = ("u_star", "h_bar_star", "s_star", "laser_k", "start_juncti
 
 def _real_lines(cfg: CellConfig, task: TaskSection, servo: ServoSection, lines: LinesSection) -> tuple[dict, dict]:
     d = _read_desired(cfg, task)
+    if isinstance(d, dict) and d.get("task", "lines") != "lines":
+        raise ConfigError(f"{cfg.source}: task.desired: this file was taught for a {d.get('task')} task")
     missing = [k for k in LINES_DESIRED_KEYS if not isinstance(d, dict) or k not in d]
     if missing:
         raise ConfigError(f"{cfg.source}: task.desired: a lines task needs the keys {', '.join(missing)}")

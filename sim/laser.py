@@ -91,16 +91,20 @@ class LaserBeamLink:
     firmware switches the beam here (``on()`` / ``off()``: the ``laser`` object it drives) and the
     camera reads ``is_on`` before each render. So the spot in the image follows what the real driver
     commanded over the serial line, and nothing else. ``LaserBeamLink()`` creates the link file (its
-    owner removes it on ``close()``); ``LaserBeamLink(path)`` attaches to an existing one."""
+    owner removes it on ``close()``; ``create=True`` creates it at ``path``); ``LaserBeamLink(path)``
+    attaches to an existing one."""
 
-    def __init__(self, path: str | None = None) -> None:
+    def __init__(self, path: str | None = None, create: bool = False) -> None:
         import mmap
         import os
         import tempfile
 
-        self._owner = path is None
+        self._owner = path is None or create
         if self._owner:
-            fd, path = tempfile.mkstemp(prefix="servocell-beam-")
+            if path is None:
+                fd, path = tempfile.mkstemp(prefix="servocell-beam-")
+            else:
+                fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
             os.write(fd, b"\0")
         else:
             try:

@@ -343,8 +343,15 @@ def main(argv: list[str] | None = None) -> int:
                                  description="Serve the laser pointer's serial protocol on a pty.")
     ap.add_argument("--link", default="/tmp/servocell-laser",
                     help="stable symlink to the pty slave (default %(default)s)")
+    ap.add_argument("--beam", help="also switch this beam flag file (sim.laser.LaserBeamLink), which a simulated "
+                                   "camera ([camera] kind = 'sim', laser_link) reads to draw the spot")
     args = ap.parse_args(argv)
-    emu = LaserFirmwareEmulator(link=args.link)
+    beam = None
+    if args.beam:
+        from sim.laser import LaserBeamLink
+
+        beam = LaserBeamLink(args.beam, create=True)
+    emu = LaserFirmwareEmulator(beam, link=args.link)
     emu.start()
     print(f"laser firmware emulator on {emu.port}, link {emu.link}; Ctrl-C to stop", flush=True)
     try:
@@ -358,6 +365,8 @@ def main(argv: list[str] | None = None) -> int:
         pass
     finally:
         emu.stop()
+        if beam is not None:
+            beam.close()
     return 0
 
 

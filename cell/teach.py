@@ -1,0 +1,231 @@
+"""Teaching a real cell: the desired features at the goal, then where they are at the start.
+
+    servocell teach --config lab.toml --out taught.json                                  (points)
+    servocell teach --config lab.toml --out taught.json --junction U,V --ends U,V U,V U,V (lines)
+
+The workcell procedure (the one the simulated cell follows, cell/sim_points.py, cell/sim_lines.py):
+
+1. the operator puts the arm at the goal (pendant, freedrive, ``servocell arm jog``);
+2. teach: the desired features are the mean over ``frames`` frames (points: the marks' centroids;
+   lines: the trihedron's u_i*, h_bar_i* from the edges the operator pointed at, and the laser
+   spot's s*); for the lines task k (spot pixels per metre along the junction's view line) is
+   measured by jogging the camera +-``k_probe_m`` along that line;
+3. the operator moves the arm to the start while the tracker follows the features on every frame
+   (frame-to-frame tracking is the matching: no ambiguity whatever the displacement), and says when
+   it is there (Enter); the features' positions in that last frame are the start.
+
+The file (JSON) is what ``[task] desired`` points to; cell/runtime.py reads it. Points:
+``{"task": "points", "desired": [[u, v], ...], "start_points": [[u, v], ...] | null}`` (a bare
+list of [u, v] is accepted too: the first frame is then matched statically). Lines: ``{"task":
+"lines", "u_star", "h_bar_star", "s_star", "laser_k", "start_junction_px", "start_ends_px",
+"goal_junction_px", "goal_ends_px"}``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+
+class TeachError(RuntimeError):
+    """Teaching cannot give trustworthy features: the text says why."""
+
+
+def mean_marks(images, match_px: float = 2.0) -> np.ndarray:
+    """Mean blob centroids over frames of a static scene, in the first frame's order."""
+    from tracking.blobs import detect_blobs
+
+    it = iter(images)
+    first = detect_blobs(next(it)).centroids
+    if len(first) == 0:
+        raise TeachError("no marks in the first frame")
+    acc, count = first.copy(), np.ones(len(first))
+    for img in it:
+        b = detect_blobs(img).centroids
+        if len(b) == 0:
+            continue
+        d = np.linalg.norm(first[:, None] - b[None], axis=2)
+        j = d.argmin(1)
+        ok = d[np.arange(len(first)), j] < match_px
+        acc[ok] += b[j[ok]]
+        count[ok] += 1
+    return acc / count[:, None]
+
+
+def _gray(img: np.ndarray) -> np.ndarray:
+    if img.ndim == 3:
+        import cv2
+
+        return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    return img
+
+
+def _frames(camera, n: int, progress=None):
+    for i in range(n):
+        f = camera.read(1.0)
+        if f is None:
+            raise TeachError(f"the camera gave no frame within 1 s (frame {i + 1} of {n})")
+        if progress is not None:
+            progress(f"teaching: frame {i + 1}/{n}")
+        yield f.image
+
+
+def teach_points(camera, frames: int = 30, min_marks: int = 8, progress=None) -> np.ndarray:
+    """The taught marks (n, 2) px: the mean over ``frames`` frames at the goal."""
+    desired = mean_marks((_gray(im) for im in _frames(camera, frames, progress)))
+    if len(desired) < min_marks:
+        raise TeachError(f"only {len(desired)} marks seen at the goal (the 2 1/2 D law needs {min_marks})")
+    return desired
+
+
+def follow_points(camera, desired: np.ndarray, done: Callable[[], bool], timeout_s: float = 600.0,
+                  progress=None) -> np.ndarray:
+    """Track the taught marks frame to frame while the operator moves the arm, until ``done()``;
+    returns their positions in the last frame. Refuses when marks were lost on the way."""
+    from tracking.blobs import detect_blobs
+    from tracking.marks import MarkTracker
+
+    tracker = MarkTracker(np.asarray(desired, float))
+    tracker.start_at(np.asarray(desired, float))
+    end = time.monotonic() + timeout_s
+    n = 0
+    while not done():
+        if time.monotonic() > end:
+            raise TeachError(f"the operator did not confirm the start within {timeout_s:.0f} s")
+        f = camera.read(1.0)
+        if f is None:
+            raise TeachError("the camera stopped giving frames while moving to the start")
+        st = tracker.update(detect_blobs(_gray(f.image)).centroids)
+        n += 1
+        if progress is not None and n % 15 == 0:
+            seen = int(np.sum(np.all(np.isfinite(st.points), axis=1)))
+            progress(f"following the marks: {seen}/{len(desired)} seen, frame {n}")
+    pts = tracker.points.copy()
+    seen = np.all(np.isfinite(pts), axis=1)
+    if seen.sum() < len(desired):
+        raise TeachError(f"{int(len(desired) - seen.sum())} marks lost on the way to the start: move more slowly, "
+                         "or keep them in view (the start would be matched statically otherwise)")
+    return pts
+
+
+def jog_camera(arm, v_camera: np.ndarray, seconds: float, settle_s: float = 0.3, period_s: float = 0.008) -> None:
+    """Stream a camera twist (m/s, rad/s) for ``seconds``, then stop and let the arm settle."""
+    tw = np.asarray(v_camera, float).reshape(6)
+    t0 = time.monotonic()
+    try:
+        while time.monotonic() - t0 < seconds:
+            if not arm.speed_camera(tw):
+                st = arm.state()
+                raise TeachError(f"the arm refused the jog: {st.status.value} {st.reason}")
+            time.sleep(period_s)
+    finally:
+        arm.stop()
+    time.sleep(settle_s)
+
+
+def _camera_position(arm) -> np.ndarray:
+    T = np.asarray(arm.state().T_base_tcp, float) @ np.asarray(arm.T_tcp_camera, float)
+    return T[:3, 3].copy(), T[:3, :3].copy()
+
+
+def teach_lines(camera, arm, junction_px, ends_px, K: np.ndarray, epipolar_line=None, frames: int = 10,
+                k_probe_m: float = 0.01, jog_speed: float = 0.01, concave: bool = True, progress=None) -> dict:
+    """u*, h_bar*, s* (mean of ``frames``) from the edges the operator pointed at (junction, one pixel
+    on each edge), k from a +-``k_probe_m`` jog along the junction's view line (the displacement
+    measured from the arm's poses, not assumed). Returns the taught dict and the tracker."""
+    from servo.trihedron import trihedron_orientations
+    from tracking.laser_spot import EpipolarLine, LaserSpotDetector
+    from tracking.lines import TrihedronTracker
+
+    f0 = camera.read(1.0)
+    if f0 is None:
+        raise TeachError("the camera gave no frame within 1 s")
+    h, w = f0.image.shape[:2]
+    tracker = TrihedronTracker()
+    tr = tracker.initialise(_gray(f0.image), junction_px, ends_px)
+    if not tr.ok:
+        raise TeachError(f"the edge tracker could not lock on the edges pointed at: {tr.reason}")
+    detector = LaserSpotDetector(EpipolarLine(epipolar_line), (w, h)) if epipolar_line is not None else None
+    U, H, S, ul = [], [], [], None
+    for img in _frames(camera, frames, progress):
+        tr = tracker.update(_gray(img))
+        if not tr.ok:
+            raise TeachError(f"edges lost at the goal: {tr.reason}")
+        o = trihedron_orientations(tr.lines, tr.junction, tr.ends, K, concave)
+        if not o.ok:
+            raise TeachError(f"the edges do not give a trihedron's orientation: {o.reason}")
+        U.append(o.u)
+        H.append(o.h_bar)
+        ul = o.u_l
+        if detector is not None:
+            spot = detector.detect(img)
+            if not spot.found:
+                raise TeachError(f"no laser spot on its epipolar line at the goal: {spot.reason} (is the laser on?)")
+            S.append(spot.s)
+    u_star = np.mean(U, axis=0)
+    u_star /= np.linalg.norm(u_star, axis=1, keepdims=True)
+    h_star = np.mean(H, axis=0)
+    h_star /= np.linalg.norm(h_star, axis=1, keepdims=True)
+    goal_J, goal_E = tracker.J.copy(), tracker.E.copy()
+    out = {"task": "lines", "u_star": u_star.tolist(), "h_bar_star": h_star.tolist(),
+           "s_star": float(np.mean(S)) if S else None, "laser_k": None,
+           "goal_junction_px": goal_J.tolist(), "goal_ends_px": goal_E.tolist()}
+    if detector is not None:
+        if progress is not None:
+            progress(f"measuring k: jogging +-{k_probe_m * 1e3:.0f} mm along the junction's view line")
+        p0, R0 = _camera_position(arm)
+
+        def measure() -> tuple[float, float]:
+            camera.read(1.0)  # a grabbing camera's newest frame may predate the stop: take the next one
+            f = camera.read(1.0)
+            if f is None:
+                raise TeachError("the camera gave no frame while measuring k")
+            spot = detector.detect(f.image)
+            if not spot.found:
+                raise TeachError(f"laser spot lost while measuring k: {spot.reason}")
+            p, _ = _camera_position(arm)
+            return spot.s, float(ul @ (R0.T @ (p - p0)))  # along u_l, in the goal camera frame
+
+        v = np.r_[jog_speed * ul, 0.0, 0.0, 0.0]
+        t = k_probe_m / jog_speed
+        jog_camera(arm, v, t)
+        s1, d1 = measure()
+        jog_camera(arm, -v, 2 * t)
+        s2, d2 = measure()
+        jog_camera(arm, v, t)  # back to the goal
+        if abs(d1 - d2) < 0.5 * k_probe_m:
+            raise TeachError(f"the jog moved the camera only {abs(d1 - d2) * 1e3:.1f} mm along the view line "
+                             f"(asked {2 * k_probe_m * 1e3:.0f} mm)")
+        out["laser_k"] = float((s1 - s2) / (d1 - d2))
+        tracker.update(_gray(camera.read(1.0).image))
+    return out, tracker
+
+
+def follow_lines(camera, tracker, done: Callable[[], bool], timeout_s: float = 600.0, progress=None):
+    """Track the edges frame to frame until ``done()``; the junction and far ends in the last frame."""
+    end = time.monotonic() + timeout_s
+    n = 0
+    while not done():
+        if time.monotonic() > end:
+            raise TeachError(f"the operator did not confirm the start within {timeout_s:.0f} s")
+        f = camera.read(1.0)
+        if f is None:
+            raise TeachError("the camera stopped giving frames while moving to the start")
+        tr = tracker.update(_gray(f.image))
+        if not tr.ok:
+            raise TeachError(f"edges lost on the way to the start: {tr.reason} (move more slowly)")
+        n += 1
+        if progress is not None and n % 15 == 0:
+            progress(f"following the edges: junction at ({tr.junction[0]:.0f}, {tr.junction[1]:.0f}), frame {n}")
+    return tracker.J.copy(), tracker.E.copy()
+
+
+def write_taught(path: str | Path, data: dict) -> Path:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(data, indent=1))
+    return p

@@ -1,0 +1,237 @@
+"""The real-cell path rehearsed on emulators: `servocell teach`'s procedure at the goal and on the way
+to the start, then the cell run from a real-cell config (taught file, hand-eye file, intrinsics file,
+URArm at the emulator's address) with the synthetic camera as its camera ([camera] kind = "sim")."""
+
+import json
+import multiprocessing as mp
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from cell.config import config_from_dict
+from cell.devices import real_camera_spec
+from cell.nodes import make_camera
+from cell.teach import TeachError, follow_points, teach_points, write_taught
+from drivers.camera_calibration import save_intrinsics
+from drivers.interfaces import CameraIntrinsics
+from drivers.ur import URArm, _R_to_rotvec
+from servo.geometry import invert_T, rotation_angle, thetau_from_rotation
+from sim.scenario import build_world
+from sim.ur_controller import EmulatorProcess
+
+pytestmark = pytest.mark.timeout(150)
+
+
+@pytest.fixture(autouse=True)
+def _no_process_left():
+    yield
+    for p in mp.active_children():
+        if p.name.startswith("servocell-"):
+            p.kill()
+            p.join(2.0)
+
+
+def _pose(T) -> str:
+    return ",".join(f"{v:.9f}" for v in list(T[:3, 3]) + list(_R_to_rotvec(T[:3, :3])))
+
+
+def _drive_to(arm: URArm, T_target: np.ndarray, done: threading.Event, timeout_s: float = 20.0) -> None:
+    """The operator, jogging the TCP to a pose (P control on speedL, base frame)."""
+    end = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < end:
+            T = arm.state().T_base_tcp
+            dp = T_target[:3, 3] - T[:3, 3]
+            w = _R_to_rotvec(T_target[:3, :3] @ T[:3, :3].T)
+            if np.linalg.norm(dp) < 5e-4 and np.linalg.norm(w) < 2e-3:
+                break
+            arm.speed_base(np.r_[2.0 * dp, 2.0 * w])
+            time.sleep(0.008)
+    finally:
+        arm.stop()
+        time.sleep(0.3)
+        done.set()
+
+
+def _marks_px(world, T_base_tcp) -> np.ndarray:
+    world.arm.set_pose(T_base_tcp)
+    m = world.truth().marks
+    return np.asarray(m.centroid_px)[np.asarray(m.visible)]
+
+
+def test_real_cell_path_rehearsed_on_emulators_teach_then_run(tmp_path):
+    world = build_world("pure_rotation", auto_advance=False, record_history=False)
+    T_fc = world.T_flange_camera
+    T_goal_tcp = world.T_base_goal @ invert_T(T_fc)
+    T_start_tcp = world.arm.T_base_tcp.copy()
+    intr = world.camera.intrinsics
+    with EmulatorProcess(version="3.15.0", pose=_pose(T_goal_tcp)) as emu:
+        tu = np.degrees(thetau_from_rotation(T_fc[:3, :3]))
+        (tmp_path / "hand_eye.toml").write_text(f"[hand_eye]\ntranslation = {list(map(float, T_fc[:3, 3]))}\n"
+                                                f"rotation_deg = {list(map(float, tu))}\n")
+        # the coarse calibration of the simulated runs: focal 20 % off, principal point at the centre
+        save_intrinsics(tmp_path / "cam.yaml", CameraIntrinsics(intr.fx * 1.2, intr.fy * 1.2, intr.width / 2,
+                                                                intr.height / 2, intr.width, intr.height))
+        data = {"cell": {"name": "rehearsal"},
+                "arm": {"host": emu.host, "hand_eye": "hand_eye.toml", "max_linear_speed": 0.25},
+                "camera": {"kind": "sim", "scenario": "pure_rotation", "emulator": f"{emu.host}:{emu.control_port}",
+                           "intrinsics": "cam.yaml", "fps": 30.0},
+                "task": {"kind": "points", "desired": "taught.json"},
+                "servo": {"converged_px": 0.3},
+                "runtime": {"max_feature_age_s": 0.07, "max_data_age_s": 0.08, "twist_timeout_s": 0.06},
+                "zenoh": {"base_port": 23000 + (os.getpid() * 17) % 5000}}
+        cfg = config_from_dict(data, str(tmp_path / "lab.toml"))
+
+        # teach at the goal, then the operator drives to the start while the marks are followed
+        camera = make_camera(real_camera_spec(cfg))
+        camera.start()
+        arm = URArm(emu.host, T_tcp_camera=T_fc)
+        try:
+            desired = teach_points(camera, frames=10)
+            truth_goal = _marks_px(world, T_goal_tcp)
+            assert len(desired) == len(truth_goal) == 12
+            d = np.linalg.norm(desired[:, None] - truth_goal[None], axis=2).min(1)
+            assert d.max() < 0.1, d
+            assert arm.enable(15.0), arm.state().reason
+            done = threading.Event()
+            op = threading.Thread(target=_drive_to, args=(arm, T_start_tcp, done), daemon=True)
+            op.start()
+            start = follow_points(camera, desired, done.is_set, timeout_s=30.0)
+            op.join(5.0)
+            T_now = np.array(emu.state()["T_base_tcp"])
+            truth_start = _marks_px(world, T_now)
+            # same order as desired: mark i taught at the goal is mark i at the start
+            order = np.linalg.norm(desired[:, None] - truth_goal[None], axis=2).argmin(1)
+            err = np.linalg.norm(start - truth_start[order], axis=1)
+            assert err.max() < 0.2, err
+            assert np.degrees(rotation_angle(T_now[:3, :3].T @ T_goal_tcp[:3, :3])) > 20  # it did move away
+        finally:
+            camera.stop()
+            arm.close()
+        write_taught(tmp_path / "taught.json", {"task": "points", "desired": desired.tolist(),
+                                                "start_points": start.tolist()})
+
+        # the cell from the real-cell config
+        from cell.runtime import Cell, plan_cell
+
+        plan = plan_cell(cfg)
+        tracker = next(s for s in plan.specs if s["kind"] == "tracker")
+        assert np.allclose(tracker["start_points"], start)
+        assert next(s for s in plan.specs if s["kind"] == "arm")["arm_spec"]["host"] == emu.host
+        with Cell(plan) as cell:
+            rep = cell.run(duration_s=50.0)
+        assert rep["converged"], (rep["events"], rep["final"])
+        T_end = np.array(emu.state()["T_base_tcp"]) @ T_fc
+        D = invert_T(T_end) @ world.T_base_goal
+        assert np.linalg.norm(D[:3, 3]) < 0.005 and np.degrees(rotation_angle(D[:3, :3])) < 0.5, D
+
+
+def test_follow_refuses_when_marks_are_lost_and_teach_when_too_few(tmp_path):
+    class Frames:
+        def __init__(self, images):
+            self.images = list(images)
+
+        def read(self, timeout_s=1.0):
+            from drivers.interfaces import Frame
+
+            img = self.images.pop(0) if len(self.images) > 1 else self.images[0]
+            return Frame(img, time.monotonic_ns(), 0, "cam", "mono8")
+
+    world = build_world("pure_rotation", auto_advance=False, record_history=False)
+    world.set_camera_pose(world.T_base_goal)
+    img = world.render().image
+    desired = teach_points(Frames([img] * 3), frames=3)
+    blank = np.zeros_like(img)
+    with pytest.raises(TeachError, match="marks lost on the way"):
+        follow_points(Frames([img, blank, blank]), desired, iter([False, False, True]).__next__)
+    with pytest.raises(TeachError, match="no marks"):
+        teach_points(Frames([blank]), frames=2)
+    crop = img.copy()
+    crop[:, : img.shape[1] // 2] = 0  # half the board: fewer than 8 marks
+    with pytest.raises(TeachError, match="marks seen at the goal"):
+        teach_points(Frames([crop]), frames=2)
+    # the taught file is what the runtime reads
+    p = write_taught(tmp_path / "t.json", {"task": "points", "desired": desired.tolist(), "start_points": None})
+    assert json.loads(p.read_text())["desired"] == desired.tolist()
+
+
+def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
+    from cell.sim_lines import _segments_truth, _truth_features
+    from cell.sim_lines import teach_lines as sim_teach_lines
+    from cell.teach import follow_lines, teach_lines
+    from drivers.laser import SerialLaser
+    from servo.line_laws import orientation_error_deg
+    from sim.laser import LaserBeamLink
+    from sim.laser_firmware import LaserFirmwareEmulator
+
+    world = build_world("lines_laser_generic", auto_advance=False, record_history=False)
+    T_fc = world.T_flange_camera
+    T_goal_tcp = world.T_base_goal @ invert_T(T_fc)
+    T_start_tcp = world.arm.T_base_tcp.copy()
+    world.set_camera_pose(world.T_base_goal)
+    gt, ends_true = _segments_truth(world)
+    U_goal, _ = _truth_features(gt)
+    epi = gt.laser.epipolar_line
+    # the k the simulated cell measures by teleporting the camera (reference for the jog's)
+    ref = sim_teach_lines(build_world("lines_laser_generic", auto_advance=False, record_history=False), 5)
+    rng = np.random.default_rng(3)
+    beam = LaserBeamLink(str(tmp_path / "beam"), create=True)
+    with EmulatorProcess(version="3.15.0", pose=_pose(T_goal_tcp)) as emu, LaserFirmwareEmulator(beam) as fw:
+        tu = np.degrees(thetau_from_rotation(T_fc[:3, :3]))
+        (tmp_path / "hand_eye.toml").write_text(f"[hand_eye]\ntranslation = {list(map(float, T_fc[:3, 3]))}\n"
+                                                f"rotation_deg = {list(map(float, tu))}\n")
+        intr = world.camera.intrinsics
+        save_intrinsics(tmp_path / "cam.yaml", intr)
+        (tmp_path / "laser_line.toml").write_text(
+            f"[laser_line]\nline = {list(map(float, epi))}\norigin_px = [0.0, 0.0]\ndirection = [{-epi[1]}, {epi[0]}]\n")
+        data = {"cell": {"name": "rehearsal_lines"},
+                "arm": {"host": emu.host, "hand_eye": "hand_eye.toml"},
+                "camera": {"kind": "sim", "scenario": "lines_laser_generic", "fps": 30.0,
+                           "emulator": f"{emu.host}:{emu.control_port}", "intrinsics": "cam.yaml", "laser_link": "beam"},
+                "laser": {"port": fw.link},
+                "task": {"kind": "lines", "desired": "taught.json"},
+                "lines": {"laser_line": "laser_line.toml"},
+                "runtime": {"max_feature_age_s": 0.07, "max_data_age_s": 0.08, "twist_timeout_s": 0.06},
+                "zenoh": {"base_port": 24000 + (os.getpid() * 13) % 5000}}
+        cfg = config_from_dict(data, str(tmp_path / "lab.toml"))
+        camera = make_camera(real_camera_spec(cfg))
+        camera.start()
+        arm = URArm(emu.host, T_tcp_camera=T_fc)
+        laser = SerialLaser(fw.link)
+        try:
+            assert arm.enable(15.0), arm.state().reason
+            assert laser.on()
+            taught, tracker = teach_lines(camera, arm, gt.junction_px + rng.normal(0, 2, 2),
+                                          ends_true + rng.normal(0, 2, (3, 2)), world.camera.K,
+                                          epi, frames=5)
+            assert orientation_error_deg(np.array(taught["u_star"]), U_goal) < 0.3
+            assert abs(taught["laser_k"] / ref.laser_k - 1) < 0.05, (taught["laser_k"], ref.laser_k)
+            T_back = np.array(emu.state()["T_base_tcp"])
+            assert np.linalg.norm(T_back[:3, 3] - T_goal_tcp[:3, 3]) < 0.002  # the jog came back
+            done = threading.Event()
+            op = threading.Thread(target=_drive_to, args=(arm, T_start_tcp, done), daemon=True)
+            op.start()
+            J, E = follow_lines(camera, tracker, done.is_set, timeout_s=30.0)
+            op.join(5.0)
+            world.arm.set_pose(np.array(emu.state()["T_base_tcp"]))
+            assert np.linalg.norm(J - world.truth().junction_px) < 1.0
+        finally:
+            laser.off()
+            laser.close()
+            camera.stop()
+            arm.close()
+        taught.update(start_junction_px=J.tolist(), start_ends_px=E.tolist())
+        write_taught(tmp_path / "taught.json", taught)
+
+        from cell.runtime import Cell, plan_cell
+
+        with Cell(plan_cell(cfg)) as cell:
+            rep = cell.run(duration_s=60.0)
+        assert rep["converged"], (rep["events"], rep["final"])
+        T_end = np.array(emu.state()["T_base_tcp"]) @ T_fc
+        D = invert_T(T_end) @ world.T_base_goal
+        assert np.linalg.norm(D[:3, 3]) < 0.005 and np.degrees(rotation_angle(D[:3, :3])) < 0.3, D
+    beam.close()
