@@ -65,8 +65,8 @@ def _run(args) -> int:
         return 1
     f = rep["final"]
     lat = rep.get("latency", {})
-    print(f"{'converged' if rep['converged'] else 'NOT converged'} after {rep['elapsed_s']:.1f} s: image error "
-          f"{f.get('image_error_px') if f.get('image_error_px') is None else round(f['image_error_px'], 3)} px" + (f", translation {f['translation_error_m'] * 1e3:.2f} mm, rotation "
+    print(f"{'converged' if rep['converged'] else 'NOT converged'} after {rep['elapsed_s']:.1f} s: {_measured(rep)}"
+          + (f", translation {f['translation_error_m'] * 1e3:.2f} mm, rotation "
                                               f"{f['rotation_error_deg']:.3f} deg" if "translation_error_m" in f else "")
           + f"; latency capture->arm p50 {lat.get('p50_ms', float('nan')):.1f} ms p99 {lat.get('p99_ms', float('nan')):.1f} ms;"
           f" deadline misses {rep['deadline_misses']}", flush=True)
@@ -78,6 +78,19 @@ def _run(args) -> int:
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
         Path(args.report).write_text(json.dumps(rep, indent=1, default=str))
     return 0 if rep["converged"] or not exit_conv else 1
+
+
+def _num(v, fmt: str) -> str:
+    return "?" if v is None else format(v, fmt)
+
+
+def _measured(rep: dict) -> str:
+    """The servo core's own last errors, in the task's terms."""
+    f = rep["final"]
+    if rep.get("task") == "lines":
+        return (f"orientation {_num(f.get('orientation_error_deg'), '.3f')} deg, image lines "
+                f"{_num(f.get('image_line_error'), '.4f')}, spot {_num(f.get('laser_error_px'), '.2f')} px")
+    return f"image error {_num(f.get('image_error_px'), '.3f')} px"
 
 
 def _operator(args) -> int:

@@ -42,8 +42,8 @@ def _cfg(**sections):
     return config_from_dict(base, os.path.abspath(LINES_CONFIG))
 
 
-def test_lines_cell_converges_with_the_laser_switched_by_the_cell():
-    cell = Cell(plan_cell(_cfg(), base_port=_port()))
+def test_lines_cell_converges_with_the_laser_switched_by_the_cell(tmp_path):
+    cell = Cell(plan_cell(_cfg(), base_port=_port()), record=str(tmp_path / "lines.mcap"))
     fw = cell.plan.truth["laser_firmware"]
     try:
         cell.start()
@@ -71,6 +71,12 @@ def test_lines_cell_converges_with_the_laser_switched_by_the_cell():
         cell.close()
     for name, p in cell.procs.items():
         assert not p.is_alive(), f"node {name} still running"
+    # the recording replays into a fresh lines tracker and servo core: the same twists, frame by frame
+    from cell.record import replay
+
+    out = replay(str(tmp_path / "lines.mcap"), speed=1.0, base_port=_port())
+    assert out["running_twists"]["same_frame"] > 100, out
+    assert max(out["mean_abs_difference"]) < 1e-9, out
 
 
 def test_a_lines_task_on_a_scene_without_a_trihedron_is_refused():
