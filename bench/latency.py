@@ -2,11 +2,12 @@
 own spawned process over Zenoh (loopback peers, shared memory on), against the same path called in
 one process (the baseline) in the same run.
 
-    python bench/latency.py [--frames 3000] [--rate 60] [--arm-rate 500] [--json OUT]
+    python bench/latency.py [--task points|lines] [--frames 3000] [--rate 60] [--arm-rate 500] [--json OUT]
 
-Frames: 640x480 mono renders of board12 (the pure_rotation scenario) along a path between the start
-pose and the goal, played back and forth at --rate by a camera node (so the tracker keeps tracking);
-tracker and servo core as in the cell; the arm node drives a NullArm (records commands) at --arm-rate.
+Frames: 640x480 mono renders along a path between the start pose and the goal, played back and forth
+at --rate by a camera node (so the tracker keeps tracking): board12 (pure_rotation) for the points
+task, the trihedron with the laser spot (lines_laser_generic) for the lines task; tracker and servo
+core as in the cell; the arm node drives a NullArm (records commands) at --arm-rate.
 Latency is taken at the arm node, from the frame's capture stamp to the moment the twist computed
 from it is handed to the Arm (``p50_ms`` ...), and to its arrival (``arrival``); ``added`` is the
 distributed figure minus the baseline's at the same percentile (it includes the CPU contention of
@@ -47,6 +48,62 @@ def _frames(n_path: int = 90):
     return np.array(imgs), desired, start_points, K_hat
 
 
+def _lines_frames(n_path: int = 90):
+    """Trihedron renders (laser on) along half the path start -> goal, and the taught features."""
+    from cell.sim_lines import move_away_tracking, teach_lines
+    from cell.sim_points import _interpolate
+    from sim.scenario import build_world
+
+    world = build_world("lines_laser_generic", auto_advance=False, record_history=False)
+    world.laser.on()
+    T_start = world.T_base_camera
+    taught = teach_lines(world, 10)
+    move_away_tracking(world, taught.tracker, T_start, 120)
+    imgs = []
+    for k in range(n_path):
+        world.set_camera_pose(_interpolate(T_start, world.T_base_goal, 0.5 * k / n_path))
+        imgs.append(world.render().image)
+    imgs = imgs + imgs[-2:0:-1]
+    intr = world.camera.intrinsics
+    tracker = {"task": "lines", "junction_px": taught.tracker.J.tolist(), "ends_px": taught.tracker.E.tolist(),
+               "epipolar_line": list(taught.epipolar_line), "image_size": [intr.width, intr.height]}
+    servo = {"task": "lines", "u_star": taught.u_star.tolist(), "h_bar_star": taught.h_bar_star.tolist(),
+             "s_star": taught.s_star, "laser_k": taught.laser_k, "K": world.camera.K.tolist(), "law": {}}
+    return np.array(imgs), tracker, servo
+
+
+def baseline_lines(imgs, tracker_spec: dict, servo_spec: dict, n: int, rate: float) -> dict:
+    """The lines path in one process: edges + spot -> u_i, h_bar_i -> line law -> arm call."""
+    from cell.nodes import NullArm
+    from servo.line_laws import LineFeatures, LineLawConfig, LineServo
+    from servo.trihedron import trihedron_orientations
+    from tracking.laser_spot import EpipolarLine, LaserSpotDetector
+    from tracking.lines import TrihedronTracker
+
+    tr = TrihedronTracker()
+    tr.initialise(imgs[0], tracker_spec["junction_px"], tracker_spec["ends_px"])
+    det = LaserSpotDetector(EpipolarLine(tracker_spec["epipolar_line"]), tuple(tracker_spec["image_size"]))
+    K = np.asarray(servo_spec["K"])
+    law = LineServo(np.asarray(servo_spec["u_star"]), np.asarray(servo_spec["h_bar_star"]), servo_spec["s_star"],
+                    LineLawConfig(laser_k=servo_spec["laser_k"]))
+    arm = NullArm()
+    lat = []
+    period = 1.0 / rate
+    nxt = time.monotonic()
+    for i in range(n):
+        nxt += period
+        time.sleep(max(0.0, nxt - time.monotonic()))
+        t0 = time.monotonic_ns()
+        img = imgs[i % len(imgs)]
+        t = tr.update(img)
+        spot = det.detect(img)
+        o = trihedron_orientations(t.lines, t.junction, t.ends, K)
+        cmd = law.step(LineFeatures(o.u, o.h_bar, o.u_l, laser_s=spot.s, laser_confidence=spot.confidence), t0)
+        arm.speed_camera(cmd.twist)
+        lat.append(time.monotonic_ns() - t0)
+    return _stats(lat)
+
+
 def _stats(a_ns) -> dict:
     a = np.asarray(a_ns, float) * 1e-6
     return {"count": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
@@ -82,7 +139,7 @@ def baseline(imgs, desired, start_points, K_hat, n: int, rate: float, law: dict)
     return _stats(lat)
 
 
-def distributed(imgs_path: str, desired, start_points, K_hat, n: int, rate: float, arm_rate: float, law: dict,
+def distributed(imgs_path: str, tracker_spec: dict, servo_spec: dict, n: int, rate: float, arm_rate: float,
                 base_port: int) -> dict:
     from cell.bus import BusConfig
     from cell.runtime import Cell, CellPlan
@@ -91,10 +148,8 @@ def distributed(imgs_path: str, desired, start_points, K_hat, n: int, rate: floa
     specs = [
         {"kind": "camera", "name": "camera_cam0", "camera_spec": {"camera": "replay", "images_path": imgs_path,
                                                                 "fps": rate, "name": "cam0"}, "rate_hz": rate},
-        {"kind": "tracker", "name": "tracker", "camera": "cam0", "desired": desired.tolist(),
-         "start_points": start_points.tolist(), "frame_budget_s": 1.0 / rate},
-        {"kind": "servo", "name": "servo", "camera": "cam0", "desired": desired.tolist(), "K_hat": K_hat.tolist(),
-         "law": law, "max_feature_age_s": 0.05, "rate_hz": rate},
+        {"kind": "tracker", "name": "tracker", "camera": "cam0", "frame_budget_s": 1.0 / rate, **tracker_spec},
+        {"kind": "servo", "name": "servo", "camera": "cam0", "max_feature_age_s": 0.05, "rate_hz": rate, **servo_spec},
         {"kind": "arm", "name": "arm", "arm_spec": {"arm": "null"}, "rate_hz": arm_rate, "max_data_age_s": 0.1,
          "twist_timeout_s": 0.1, "watch": ["camera_cam0", "tracker", "servo"]},
     ]
@@ -120,26 +175,36 @@ def distributed(imgs_path: str, desired, start_points, K_hat, n: int, rate: floa
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--task", choices=["points", "lines"], default="points")
     ap.add_argument("--frames", type=int, default=3000)
     ap.add_argument("--rate", type=float, default=60.0)
     ap.add_argument("--arm-rate", type=float, default=500.0)
     ap.add_argument("--base-port", type=int, default=28700)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    imgs, desired, start_points, K_hat = _frames()
-    law = {"z_star_hat": 0.5, "gain": (0.8, 0.8, 1.0), "refine": True}
+    if args.task == "points":
+        imgs, desired, start_points, K_hat = _frames()
+        law = {"z_star_hat": 0.5, "gain": (0.8, 0.8, 1.0), "refine": True}
+        tracker_spec = {"desired": desired.tolist(), "start_points": start_points.tolist()}
+        servo_spec = {"desired": desired.tolist(), "K_hat": K_hat.tolist(), "law": law}
+    else:
+        imgs, tracker_spec, servo_spec = _lines_frames()
     with tempfile.TemporaryDirectory() as d:
         path = str(Path(d) / "frames.npy")
         np.save(path, imgs)
-        print(f"{len(imgs)} frames {imgs.shape[2]}x{imgs.shape[1]} mono8, {args.frames} frames at {args.rate} Hz, "
+        print(f"task {args.task}: {len(imgs)} frames {imgs.shape[2]}x{imgs.shape[1]} mono8, {args.frames} frames at {args.rate} Hz, "
               f"arm node at {args.arm_rate} Hz", flush=True)
-        base = baseline(imgs, desired, start_points, K_hat, min(args.frames, 1200), args.rate, law)
+        nb = min(args.frames, 1200)
+        if args.task == "points":
+            base = baseline(imgs, desired, start_points, K_hat, nb, args.rate, law)
+        else:
+            base = baseline_lines(imgs, tracker_spec, servo_spec, nb, args.rate)
         print(f"baseline (one process): p50 {base['p50_ms']:.2f} ms  p99 {base['p99_ms']:.2f} ms  max {base['max_ms']:.2f} ms",
               flush=True)
-        dist = distributed(path, desired, start_points, K_hat, args.frames, args.rate, args.arm_rate, law, args.base_port)
+        dist = distributed(path, tracker_spec, servo_spec, args.frames, args.rate, args.arm_rate, args.base_port)
     lat = dist["latency"]
     out = {
-        "frames": lat.get("count", 0), "rate_hz": args.rate, "arm_rate_hz": args.arm_rate,
+        "task": args.task, "frames": lat.get("count", 0), "rate_hz": args.rate, "arm_rate_hz": args.arm_rate,
         "image": [int(imgs.shape[2]), int(imgs.shape[1])],
         "p50_ms": lat.get("p50_ms"), "p99_ms": lat.get("p99_ms"), "max_ms": lat.get("max_ms"),
         "added": {k: lat.get(k, float("nan")) - base[k] for k in ("p50_ms", "p99_ms", "max_ms")},

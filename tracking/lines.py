@@ -55,24 +55,43 @@ class TrihedronTrack:
     points: list = field(default_factory=list, repr=False)  # per edge: (m, 2) inlier edge points
 
 
-def _gradients(image: np.ndarray, blur: float) -> tuple[np.ndarray, np.ndarray]:
-    g = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    g = g.astype(np.float32)
-    if blur > 0:
-        g = cv2.GaussianBlur(g, (0, 0), blur)
-    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    return gx, gy
+class _Gradient:
+    """The smoothed image gradient (gx, gy) of a region of interest, sampled bilinearly in full-image
+    pixels. Only the region the edges can reach is filtered (a margin keeps the values there equal
+    to the full image's); both components come from one gather."""
 
+    MARGIN = 8  # > Gaussian radius + Sobel radius + the bilinear neighbour
 
-def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    h, w = img.shape
-    x = np.clip(x, 0, w - 1.001)
-    y = np.clip(y, 0, h - 1.001)
-    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
-    fx, fy = x - x0, y - y0
-    return ((1 - fx) * (1 - fy) * img[y0, x0] + fx * (1 - fy) * img[y0, x0 + 1]
-            + (1 - fx) * fy * img[y0 + 1, x0] + fx * fy * img[y0 + 1, x0 + 1])
+    def __init__(self, image: np.ndarray, blur: float, box=None) -> None:
+        g = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        self.shape = g.shape[:2]
+        h, w = self.shape
+        x0, y0, x1, y1 = 0, 0, w, h
+        if box is not None:
+            m = self.MARGIN
+            x0, y0 = max(0, int(np.floor(box[0])) - m), max(0, int(np.floor(box[1])) - m)
+            x1, y1 = min(w, int(np.ceil(box[2])) + m + 1), min(h, int(np.ceil(box[3])) + m + 1)
+            if x1 - x0 < 2 or y1 - y0 < 2:
+                x0, y0, x1, y1 = 0, 0, w, h
+        self.x0, self.y0 = x0, y0
+        roi = g[y0:y1, x0:x1].astype(np.float32)
+        if blur > 0:
+            roi = cv2.GaussianBlur(roi, (0, 0), blur)
+        gx = cv2.Sobel(roi, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+        gy = cv2.Sobel(roi, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+        self.G = np.dstack([gx, gy])  # (h', w', 2)
+
+    def along(self, x: np.ndarray, y: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """The gradient's component along the unit vector n at full-image pixels (x, y) (bilinear)."""
+        hh, ww = self.G.shape[:2]
+        x = np.clip(np.asarray(x, float) - self.x0, 0, ww - 1.001)
+        y = np.clip(np.asarray(y, float) - self.y0, 0, hh - 1.001)
+        x0, y0 = np.floor(x).astype(np.intp), np.floor(y).astype(np.intp)
+        fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+        G = self.G
+        v = ((1 - fx) * (1 - fy) * G[y0, x0] + fx * (1 - fy) * G[y0, x0 + 1]
+             + (1 - fx) * fy * G[y0 + 1, x0] + fx * fy * G[y0 + 1, x0 + 1])
+        return v @ np.asarray(n, float)
 
 
 def _line_through(J: np.ndarray, E: np.ndarray) -> np.ndarray:
@@ -115,7 +134,7 @@ class TrihedronTracker:
 
     # --- one edge ------------------------------------------------------------------------------
 
-    def _measure(self, gx, gy, J, E, i, search, others):
+    def _measure(self, grad, J, E, i, search, others):
         p = self.p
         L = np.linalg.norm(E - J)
         if L < p.min_length_px:
@@ -137,10 +156,9 @@ class TrihedronTracker:
         k = np.arange(-search, search + 1e-9, p.step_px)
         X = S[:, None, 0] + k[None, :] * n[0]
         Y = S[:, None, 1] + k[None, :] * n[1]
-        h, w = gx.shape
+        h, w = grad.shape
         inside = (X >= 1) & (X <= w - 2) & (Y >= 1) & (Y <= h - 2)
-        g = _bilinear(gx, X.ravel(), Y.ravel()).reshape(X.shape) * n[0] + \
-            _bilinear(gy, X.ravel(), Y.ravel()).reshape(X.shape) * n[1]
+        g = grad.along(X, Y, n)
         sign = 1.0 if self.contrast is None else np.sign(self.contrast[i])
         g = np.where(inside, g * sign, -np.inf)
         thr = 5.0 if self.contrast is None else p.min_response_ratio * abs(self.contrast[i])
@@ -164,7 +182,7 @@ class TrihedronTracker:
         P = S + pos[:, None] * n[None]
         return P[ok], peak[ok] * sign
 
-    def _update_end(self, gx, gy, line, J, E, i):
+    def _update_end(self, grad, line, J, E, i):
         """Far end: the last point along the line (from 0.5 to 1.3 of the old length) where the
         step of the taught sign is still present."""
         d = (E - J) / np.linalg.norm(E - J)
@@ -172,13 +190,10 @@ class TrihedronTracker:
         n = line[:2]
         t = np.linspace(0.5 * L, 1.3 * L, 60)
         S = J[None] + t[:, None] * d[None]
-        h, w = gx.shape
+        h, w = grad.shape
         inside = (S[:, 0] >= 1) & (S[:, 0] <= w - 2) & (S[:, 1] >= 1) & (S[:, 1] <= h - 2)
-        best = np.zeros(len(S))
-        for off in (-1.0, -0.5, 0.0, 0.5, 1.0):
-            Q = S + off * n[None]
-            g = _bilinear(gx, Q[:, 0], Q[:, 1]) * n[0] + _bilinear(gy, Q[:, 0], Q[:, 1]) * n[1]
-            best = np.maximum(best, g * np.sign(self.contrast[i]))
+        Q = S[None] + np.array([-1.0, -0.5, 0.0, 0.5, 1.0])[:, None, None] * n[None, None]  # (5, m, 2)
+        best = np.max(np.maximum(grad.along(Q[..., 0], Q[..., 1], n) * np.sign(self.contrast[i]), 0.0), axis=0)
         good = inside & (best > 0.5 * abs(self.contrast[i]))
         if not good.any():
             return E
@@ -195,17 +210,17 @@ class TrihedronTracker:
         self.J = np.asarray(junction_px, float).reshape(2).copy()
         self.E = np.asarray(ends_px, float).reshape(3, 2).copy()
         self.contrast = None
-        gx, gy = _gradients(image, self.p.blur_sigma)
+        grad = _Gradient(image, self.p.blur_sigma)
         # polarity and strength of each edge: median of the strongest |step| along the normal
         for it in range(iterations):
-            tr = self._track(gx, gy, search=max(self.p.search_px, 15.0) if it == 0 else self.p.search_px,
+            tr = self._track(grad, search=max(self.p.search_px, 15.0) if it == 0 else self.p.search_px,
                              learn=True)
             if not tr.ok:
                 return tr
         self._prev_J, self._prev_E = self.J.copy(), self.E.copy()
         return tr
 
-    def _track(self, gx, gy, search, learn=False) -> TrihedronTrack:
+    def _track(self, grad, search, learn=False) -> TrihedronTrack:
         p = self.p
         lines = np.zeros((3, 3))
         inl = np.zeros(3, int)
@@ -216,13 +231,13 @@ class TrihedronTracker:
             if learn and self.contrast is None:
                 # unknown polarity: search both signs, keep the stronger
                 self.contrast = np.ones(3)
-                P1, r1 = self._measure(gx, gy, self.J, self.E[i], i, search, others)
+                P1, r1 = self._measure(grad, self.J, self.E[i], i, search, others)
                 self.contrast[i] = -1.0
-                P2, r2 = self._measure(gx, gy, self.J, self.E[i], i, search, others)
+                P2, r2 = self._measure(grad, self.J, self.E[i], i, search, others)
                 self.contrast = None
                 P, r = (P1, r1) if np.sum(np.abs(r1)) >= np.sum(np.abs(r2)) else (P2, r2)
             else:
-                P, r = self._measure(gx, gy, self.J, self.E[i], i, search, others)
+                P, r = self._measure(grad, self.J, self.E[i], i, search, others)
             need = max(p.min_inliers, int(p.min_inlier_fraction * p.samples * 0.5))
             if len(P) < need:
                 return self._lost(f"edge {i}: {len(P)} edge points (need {need})")
@@ -242,7 +257,7 @@ class TrihedronTracker:
         for i in range(3):
             # project the old far end on the new line, then re-estimate it along the line
             Ei = self.E[i] - (lines[i][:2] @ self.E[i] + lines[i][2]) * lines[i][:2]
-            E[i] = self._update_end(gx, gy, lines[i], J, Ei, i) if self.contrast is not None else Ei
+            E[i] = self._update_end(grad, lines[i], J, Ei, i) if self.contrast is not None else Ei
             if np.linalg.norm(E[i] - J) < p.min_length_px:
                 return self._lost(f"edge {i}: segment shorter than {p.min_length_px:.0f} px (seen end-on)")
         self.J, self.E = J, E
@@ -254,6 +269,14 @@ class TrihedronTracker:
                                    np.full((3, 2), np.nan), np.zeros(3, int))
         return self.last
 
+    def _reach(self, search: float) -> tuple[float, float, float, float]:
+        """Bounding box (x0, y0, x1, y1) of every pixel a tracking step can sample: the edges from the
+        predicted junction out to 1.3 times their length (the far-end search), widened by the normal
+        search and the junction's possible move."""
+        P = np.vstack([self.J[None], self.J[None] + 1.3 * (self.E - self.J[None])])
+        pad = 3.0 * search + 10.0
+        return (P[:, 0].min() - pad, P[:, 1].min() - pad, P[:, 0].max() + pad, P[:, 1].max() + pad)
+
     def update(self, image: np.ndarray) -> TrihedronTrack:
         if self.J is None or self.contrast is None:
             raise RuntimeError("TrihedronTracker.update: call initialise first")
@@ -261,8 +284,8 @@ class TrihedronTracker:
         if self._prev_J is not None:  # constant-velocity prediction
             self.J = 2 * J0 - self._prev_J
             self.E = 2 * E0 - self._prev_E
-        gx, gy = _gradients(image, self.p.blur_sigma)
-        tr = self._track(gx, gy, self.p.search_px)
+        grad = _Gradient(image, self.p.blur_sigma, self._reach(self.p.search_px))
+        tr = self._track(grad, self.p.search_px)
         if tr.ok:
             self._prev_J, self._prev_E = J0, E0
         else:
