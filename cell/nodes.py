@@ -761,8 +761,10 @@ class ArmNode(Node):
     kind = "arm"
 
     def __init__(self, name, keys, session, arm_spec: dict, rate_hz: float = 125.0, max_data_age_s: float = 0.06,
-                 twist_timeout_s: float = 0.05, enable_timeout_s: float = 15.0, watch: list | None = None) -> None:
+                 twist_timeout_s: float = 0.05, enable_timeout_s: float = 15.0, watch: list | None = None,
+                 priority: str = "normal (in the caller's process)") -> None:
         super().__init__(name, keys, session)
+        self.priority = priority
         self.watch = set(watch or [])  # upstream nodes whose loss (liveliness DELETE) stops the cell
         self.lost_nodes: list[str] = []
         self.arm = make_arm(arm_spec)
@@ -929,6 +931,7 @@ class ArmNode(Node):
     def health(self) -> dict:
         h = super().health()
         h.update(operator=self.op.value, arm_status=self.arm_status, moving=self.moving, enabled=self.enabled,
+                 priority=self.priority,
                  latency=percentiles_ms(self.latencies), latency_arrival=percentiles_ms(self.arrivals),
                  hop={self.keys.arm_cmd: percentiles_ms(self.hops)},
                  stop_events=list(self.stop_events),
@@ -1055,6 +1058,10 @@ def node_main(spec: dict, bus: BusConfig, stop, ready=None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    if spec.get("kind") == "arm":  # the last line of defence gets the CPU first (drivers/realtime.py)
+        from drivers.realtime import raise_priority
+
+        spec = {**spec, "priority": raise_priority()}
     parent = os.getppid()
     local_stop = threading.Event()
 

@@ -288,6 +288,9 @@ def _child_main(cfg: _ChildConfig, cmd: _SharedBlock, state: _SharedBlock, gener
     # Ctrl-C in the terminal reaches every process of the group: this one must not die on it with
     # the arm moving; the parent's close() stops the arm and ends this loop in order
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from drivers.realtime import raise_priority
+
+    raise_priority()  # before ur-rtde starts its threads: they inherit it
     lim = cfg.limits
     start_ns = time.monotonic_ns()
 

@@ -409,3 +409,19 @@ def test_cb3_controller_runs_the_loop_at_125_hz():
             assert true_pose(emu)[0] > 0.4 + 0.01
         finally:
             arm.close()
+
+
+def test_raise_priority_does_what_it_says():
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json, os; from drivers.realtime import raise_priority; before = os.getpriority(os.PRIO_PROCESS, 0); "
+            "r = raise_priority(-5); print(json.dumps([before, r, os.getpriority(os.PRIO_PROCESS, 0)]))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30,
+                         cwd=str(__import__("pathlib").Path(__file__).resolve().parent.parent))
+    before, said, after = json.loads(out.stdout)
+    if said.startswith("nice"):
+        assert after <= -5 and said == f"nice {after}"
+    else:
+        assert said.startswith("normal (") and after == before  # refused: nothing changed, and it says why
