@@ -488,7 +488,7 @@ class LinesTrackerNode(TrackerNode):
 
     def __init__(self, name, keys, session, camera: str = "cam0", junction_px=None, ends_px=None,
                  epipolar_line=None, image_size=(640, 480), frame_budget_s: float = 1 / 60) -> None:
-        from tracking.laser_spot import EpipolarLine, LaserSpotDetector
+        from tracking.laser_spot import EpipolarLine, LaserSpotDetector, SpotTracker
         from tracking.lines import TrihedronTracker
 
         self._init_io(name, keys, session, camera, keys.lines(camera), frame_budget_s)
@@ -497,9 +497,9 @@ class LinesTrackerNode(TrackerNode):
         self.start = (np.asarray(junction_px, float).reshape(2), np.asarray(ends_px, float).reshape(3, 2))
         self.tracker = TrihedronTracker()
         self.initialised = False
-        self.detector = None
+        self.spot = None
         if epipolar_line is not None:
-            self.detector = LaserSpotDetector(EpipolarLine(epipolar_line), tuple(image_size))
+            self.spot = SpotTracker(LaserSpotDetector(EpipolarLine(epipolar_line), tuple(image_size)))
         self.spots_found = 0
 
     def track(self, img: np.ndarray, m) -> bytes:
@@ -514,11 +514,12 @@ class LinesTrackerNode(TrackerNode):
         else:
             tr = self.tracker.update(gray)
         s, conf = None, 0.0
-        if self.detector is not None:
-            spot = self.detector.detect(img)
+        if self.spot is not None:
+            spot = self.spot.update(img)
             if spot.found:
                 s, conf = spot.s, spot.confidence
                 self.counters["spots"] += 1
+            self.counters["spot_jumps_held"] = self.spot.rejected
         seq, stamp = self.next_seq(self.key_out), m.header.stamp_ns
         if not tr.ok:
             self.counters["lost_frames"] += 1

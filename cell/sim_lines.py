@@ -25,7 +25,7 @@ from servo.geometry import make_T, rotation_angle
 from servo.line_laws import LineFeatures, LineLawConfig, LineServo, image_line_error, orientation_error_deg
 from servo.trihedron import trihedron_orientations
 from sim.scenario import build_world, start_overrides
-from tracking.laser_spot import EpipolarLine, LaserSpotDetector
+from tracking.laser_spot import EpipolarLine, LaserSpotDetector, SpotTracker
 from tracking.lines import TrihedronTracker
 
 
@@ -193,6 +193,7 @@ def run_lines(cfg: LinesRunConfig, progress=None) -> LinesRunResult:
 
     events: list[str] = []
     move_away_tracking(world, tracker, T_start, cfg.move_away_frames)
+    spot_tracker = SpotTracker(detector) if detector else None
     world.clear_history()
 
     law = LineServo(u_star, h_star, s_star, LineLawConfig(
@@ -237,7 +238,7 @@ def run_lines(cfg: LinesRunConfig, progress=None) -> LinesRunResult:
         all_visible &= bool(gt.junction_cam[2] > 0 and 0 <= jb[0] <= intr.width - 1 and 0 <= jb[1] <= intr.height - 1
                             and min(frac) >= MIN_EDGE_FRACTION)
         tr = tracker.update(frame.image)
-        spot = detector.detect(frame.image) if detector else None
+        spot = spot_tracker.update(frame.image) if detector else None
         f = _features(tr, K, cfg.concave, spot)
         cmd = law.step(f, frame.timestamp_ns)
         if cmd.status is LawStatus.STOPPED:

@@ -134,6 +134,7 @@ class LineLawConfig:
     partial_pose_done: float = 0.01  # depth starts below this image line error (and rotation_done)
     ramp_s: float = 1.0  # smooth transition duration (s)
     min_laser_confidence: float = 0.5
+    max_laser_dropout_frames: int = 3  # depth phase: frames without a trusted spot before the law stops
     max_linear_speed: float = 0.1
     max_angular_speed: float = 0.5
     converged_orientation_deg: float = 0.3
@@ -150,6 +151,8 @@ class LineLawConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"LineLawConfig.{name} must be finite and > 0, got {v}")
+        if not (isinstance(self.max_laser_dropout_frames, int) and self.max_laser_dropout_frames >= 0):
+            raise ValueError(f"LineLawConfig.max_laser_dropout_frames must be an integer >= 0, got {self.max_laser_dropout_frames}")
         if self.use_laser and (self.laser_k is None or not np.isfinite(self.laser_k) or self.laser_k == 0):
             raise ValueError("LineLawConfig: use_laser needs a finite non-zero laser_k (px per m along the view line)")
 
@@ -176,6 +179,9 @@ class LineServo:
         self._t_depth: int | None = None
         self._window: list[np.ndarray] = []
         self.phase = "rotation"
+        self._dropout = 0  # consecutive depth-phase frames without a trusted spot
+        self._depth_v = np.zeros(3)  # the last depth term (held through a dropout)
+        self._depth_seen = False  # a trusted spot seen under depth control (only then is a dropout held)
 
     def _weights(self, t_ns: int, e_u: float, e_h: float) -> tuple[float, float]:
         c = self.config
@@ -226,12 +232,21 @@ class LineServo:
                 e_s = float(f.laser_s - self.s_star)
             if self._t_depth is not None:
                 if not laser_ok:
-                    why = "absent" if f.laser_s is None else f"confidence {f.laser_confidence:.2f}"
-                    return Command.stop(f"laser spot not trusted ({why}) while depth control is active",
-                                        orientation_error_deg=e_u, image_error=e_h)
-                if f.u_l is None or not np.all(np.isfinite(f.u_l)):
-                    return Command.stop("no junction view line for depth control")
-                v = v + wd * laser_depth_velocity(f.laser_s, self.s_star, c.laser_k, f.u_l, c.mu_l)
+                    # a short dropout (an occluded or rejected spot): the last depth term is held for
+                    # these frames (the spot moves slowly); a longer one stops the law (depth uncontrolled)
+                    self._dropout += 1
+                    if not self._depth_seen or self._dropout > c.max_laser_dropout_frames:
+                        why = "absent" if f.laser_s is None else f"confidence {f.laser_confidence:.2f}"
+                        return Command.stop(f"laser spot not trusted ({why}) for {self._dropout} frames while "
+                                            "depth control is active", orientation_error_deg=e_u, image_error=e_h)
+                    v = v + self._depth_v
+                else:
+                    self._dropout = 0
+                    if f.u_l is None or not np.all(np.isfinite(f.u_l)):
+                        return Command.stop("no junction view line for depth control")
+                    self._depth_seen = True
+                    self._depth_v = wd * laser_depth_velocity(f.laser_s, self.s_star, c.laser_k, f.u_l, c.mu_l)
+                    v = v + self._depth_v
         twist = np.concatenate([v, w])
         if not np.all(np.isfinite(twist)):
             return Command.stop("non-finite command")
@@ -249,6 +264,7 @@ class LineServo:
             converged = (m[-2] < c.converged_orientation_deg and img < c.converged_image
                          and (not c.use_laser or (self._t_depth is not None and abs(m[-1]) < c.converged_laser_px)))
         info = dict(orientation_error_deg=e_u, image_error=e_h, laser_error_px=e_s, phase=self.phase,
+                    laser_dropout_frames=self._dropout,
                     translation_weight=wt, depth_weight=wd, lyapunov_u=lyapunov_u(u, self.u_star),
                     lyapunov_h=lyapunov_h(hb, self.h_bar_star))
         status = LawStatus.CONVERGED if converged else LawStatus.RUNNING

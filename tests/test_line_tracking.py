@@ -109,3 +109,26 @@ def test_textured_noisy_laser_off_reports_absent():
     world.laser.off()
     for _ in range(3):
         assert not det.detect(world.render().image).found
+
+
+def test_spot_tracker_holds_a_jump_until_it_persists():
+    from tracking.laser_spot import SpotResult, SpotTracker
+
+    class Scripted:
+        def __init__(self, s_values):
+            self.s = list(s_values)
+
+        def detect(self, image):
+            s = self.s.pop(0)
+            if s is None:
+                return SpotResult(False, None, None, 0.0, 0.0, "no spot")
+            return SpotResult(True, np.array([s, 0.0]), s, 1.0, 50.0)
+
+    # 10 -> 11 (follows), a one-frame jump to -150 (held), back to 11.5 (follows), then a real move to
+    # -150 seen three frames in a row: accepted on the third
+    tr = SpotTracker(Scripted([10.0, 11.0, -150.0, 11.5, None, -150.0, -150.5, -150.2, -149.9]), jump_px=25.0,
+                     confirm_frames=3)
+    got = [tr.update(None) for _ in range(9)]
+    assert [r.found for r in got] == [True, True, False, True, False, False, False, True, True]
+    assert "jump of -161.0 px" in got[2].reason and got[3].s == 11.5 and got[7].s == -150.2
+    assert tr.rejected == 3

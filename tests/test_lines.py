@@ -372,3 +372,23 @@ def test_missing_laser_spot_stops_only_when_depth_control_needs_it():
     assert cmd.status is LawStatus.STOPPED and "confidence" in cmd.reason
     with pytest.raises(ValueError, match="laser_k"):
         LineLawConfig(use_laser=True, laser_k=None)
+
+
+def test_a_short_spot_dropout_under_depth_control_holds_the_depth_term_then_stops():
+    T_goal = _goal_pose()
+    f_star = _features(T_goal)
+    k = _laser_k(T_goal)
+    law = LineServo(f_star.u, f_star.h_bar, f_star.laser_s, LineLawConfig(laser_k=k, max_laser_dropout_frames=3))
+    f = _features(T_goal)
+    f.laser_s = f_star.laser_s + 5.0  # depth control on at once (at the goal), the spot 5 px off
+    good = law.step(f, 0)
+    assert good.status is LawStatus.RUNNING and abs(good.twist[:3] @ f.u_l) > 1e-4
+    f.laser_s = None
+    for i in range(1, 4):  # three frames without the spot: the last depth term is held
+        cmd = law.step(f, i)
+        assert cmd.status is LawStatus.RUNNING, cmd.reason
+        assert np.allclose(cmd.twist, good.twist) and cmd.info["laser_dropout_frames"] == i
+    cmd = law.step(f, 4)
+    assert cmd.status is LawStatus.STOPPED and "for 4 frames" in cmd.reason and np.all(cmd.twist == 0)
+    with pytest.raises(ValueError, match="max_laser_dropout_frames"):
+        LineLawConfig(laser_k=k, max_laser_dropout_frames=-1)

@@ -125,3 +125,49 @@ class LaserSpotDetector:
         px = self.epi.origin + sj * self.epi.direction + oi * self.epi.normal
         conf = float(np.clip(peak / self.p.expected_peak, 0.0, 1.0))
         return SpotResult(True, px, self.epi.s_of(px), conf, peak)
+
+
+class SpotTracker:
+    """The spot followed over frames: a detection that jumps more than ``jump_px`` along the line
+    from the last accepted one is held back (``found`` False, the reason says so) until it persists,
+    within ``match_px`` of itself, for ``confirm_frames`` frames; then it is accepted (the beam did
+    move to another surface: a real depth discontinuity).
+
+    Why: a bright convex corner of a face against a darker one survives the top-hat like a spot. In
+    the simulated lines_laser_generic run (simultaneous activation) one frame's detection jumped from
+    s = 13 to s = -151 px to such a corner (peak 49 grey levels against the spot's 48) and the depth
+    law answered with a one-frame command at the 0.1 m/s saturation. The spot moves along its line at
+    |k| v: at most ~1 px per frame at the servo speeds, so 25 px is a generous gate."""
+
+    def __init__(self, detector: LaserSpotDetector, jump_px: float = 25.0, confirm_frames: int = 3,
+                 match_px: float = 3.0) -> None:
+        self.detector = detector
+        self.jump_px = float(jump_px)
+        self.confirm_frames = int(confirm_frames)
+        self.match_px = float(match_px)
+        self.reset()
+
+    def reset(self) -> None:
+        self.s_last: float | None = None
+        self._candidate: float | None = None
+        self._count = 0
+        self.rejected = 0
+
+    def update(self, image: np.ndarray) -> SpotResult:
+        r = self.detector.detect(image)
+        if not r.found:
+            return r
+        if self.s_last is None or abs(r.s - self.s_last) <= self.jump_px:
+            self.s_last, self._candidate, self._count = r.s, None, 0
+            return r
+        if self._candidate is not None and abs(r.s - self._candidate) <= self.match_px:
+            self._count += 1
+        else:
+            self._candidate, self._count = r.s, 1
+        if self._count >= self.confirm_frames:
+            self.s_last, self._candidate, self._count = r.s, None, 0
+            return r
+        self.rejected += 1
+        return SpotResult(False, None, None, 0.0, r.peak,
+                          f"jump of {r.s - self.s_last:+.1f} px along the line (gate {self.jump_px:.0f} px): "
+                          f"held until seen {self.confirm_frames} frames")
