@@ -216,13 +216,28 @@ def default_plan(approach_m: float = 0.35, retreat_m: float = 0.3, speed: float 
     return legs
 
 
+def _refused_motion(mover, log, recoveries: list) -> None:
+    """The arm refused a command: recover a communication fault (calibration.motion.recover) while
+    ``recoveries[0]`` > 0, else refuse."""
+    from calibration.motion import recover
+
+    if recoveries[0] > 0 and recover(mover, log):
+        recoveries[0] -= 1
+    else:
+        st = mover.state() if hasattr(mover, "state") else None
+        why = f": {st.status.value} {st.reason}".rstrip() if st is not None and hasattr(st, "status") else ""
+        raise CalibrationRefused(f"the arm refused motion{why}")
+
+
 def collect_spots(mover, camera, laser, plan: list[Excursion], spot_noise_px: float = 0.0,
-                  rng: np.random.Generator | None = None, progress=None) -> tuple[np.ndarray, np.ndarray]:
+                  rng: np.random.Generator | None = None, progress=None, log=None) -> tuple[np.ndarray, np.ndarray]:
     """Run the plan: laser on, stream each leg's camera twist with ``mover.speed_camera`` while reading
-    frames, detect the spot in each. Returns (spots (n, 2) with NaN rows where no spot, retreat (n,):
+    frames, detect the spot in each (an arm refusing motion: see calibration.motion.recover; ``log``
+    says so). Returns (spots (n, 2) with NaN rows where no spot, retreat (n,):
     the accumulated retreat, which grows with the depth). The laser is switched off and the motion
     stopped at the end, whatever happens."""
     rng = rng or np.random.default_rng(0)
+    recoveries = [2]
     spots, retreat = [], []
     acc = 0.0
     total = sum(leg.seconds for leg in plan)
@@ -233,7 +248,8 @@ def collect_spots(mover, camera, laser, plan: list[Excursion], spot_noise_px: fl
         for leg in plan:
             t_end = None
             while True:
-                mover.speed_camera(leg.twist)
+                if mover.speed_camera(leg.twist) is False:
+                    _refused_motion(mover, log, recoveries)
                 f = camera.read(timeout_s=1.0)
                 if f is None:
                     raise CalibrationRefused("no frame from the camera within 1 s")

@@ -14,6 +14,7 @@ are skipped and counted.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,6 +24,40 @@ from calibration.laser_line import CalibrationRefused, detect_spot
 from calibration.motion import PoseNotReached, in_workspace, move_to, nearest_first
 from drivers.interfaces import CameraIntrinsics
 from servo.geometry import invert_T
+
+
+class Paced:
+    """A camera that renders on demand (``needs_pacing``, e.g. the simulated cell's) read at its
+    frame rate, as a real one delivers: the procedures then load the machine as a real camera would
+    (a 2-core machine running the emulators flat out starves the arm's client)."""
+
+    def __init__(self, camera) -> None:
+        self.camera = camera
+        self.name = getattr(camera, "name", "camera")
+        self.period_s = 1.0 / float(getattr(camera, "fps", 30.0) or 30.0)
+        self._next = 0.0
+
+    @property
+    def intrinsics(self):
+        return self.camera.intrinsics
+
+    def start(self) -> None:
+        self.camera.start()
+
+    def stop(self) -> None:
+        self.camera.stop()
+
+    def read(self, timeout_s: float = 1.0):
+        now = time.monotonic()
+        if now < self._next:
+            time.sleep(self._next - now)
+        self._next = max(now, self._next) + self.period_s
+        return self.camera.read(timeout_s)
+
+
+def paced(camera):
+    """``camera``, paced at its frame rate if it needs it (see :class:`Paced`)."""
+    return Paced(camera) if getattr(camera, "needs_pacing", False) else camera
 
 
 def fresh_frame(camera, flush: int = 2, timeout_s: float = 1.0):
@@ -57,7 +92,7 @@ def board_distance(view: BoardView, board, intr: CameraIntrinsics) -> float:
 
 
 def board_poses(n: int, T_base_tcp_start: np.ndarray, distance_m: float, T_tcp_camera_guess: np.ndarray,
-                rng: np.random.Generator, max_tilt_deg: float = 35.0, max_offset_m: float | None = None,
+                rng: np.random.Generator, max_tilt_deg: float = 45.0, max_offset_m: float | None = None,
                 max_roll_deg: float = 40.0) -> list[np.ndarray]:
     """n TCP targets (base frame) putting the camera around the board seen from the start pose:
     tilted up to max_tilt_deg about the board's centre (on the camera's axis at distance_m),
@@ -96,6 +131,11 @@ def board_views(arm, camera, board, tcp_targets: list[np.ndarray], *, progress=N
             reachable.append(k)
         else:
             data.skipped.append((k, f"TCP at {np.round(T[:3, 3], 3).tolist()} m is outside the workspace"))
+    if not reachable:
+        lim = arm.limits
+        raise PoseNotReached(f"none of the {len(tcp_targets)} poses puts the TCP inside the arm's workspace "
+                             f"{list(lim.workspace_min)} .. {list(lim.workspace_max)} m: widen [arm] workspace_min/max "
+                             "or start from another pose")
     start = arm.state().T_base_tcp
     order = [reachable[i] for i in nearest_first(start, [tcp_targets[k] for k in reachable])]
     try:

@@ -24,6 +24,23 @@ class PoseNotReached(CalibrationRefused):
     """The arm could not reach a target pose; the message says why."""
 
 
+SAFETY_STOPS = ("protective_stop", "emergency_stop")
+
+
+def recover(arm, log=None, timeout_s: float = 10.0) -> bool:
+    """After the arm refused motion: re-enable the driver when the cause was a communication fault
+    (a stale state, the control script stopped by the controller's watchdog, a client restart: a
+    loaded machine), never after a protective or emergency stop. Returns True when READY again."""
+    if not (hasattr(arm, "enable") and hasattr(arm, "state")):
+        return False
+    st = arm.state()
+    if st.status.value in SAFETY_STOPS or any(s in st.reason for s in SAFETY_STOPS + ("safety",)):
+        return False
+    if log is not None:
+        log(f"the arm refused motion ({st.status.value}: {st.reason}): a communication fault, re-enabling it")
+    return bool(arm.enable(timeout_s))
+
+
 def pose_error(T_base_tcp: np.ndarray, T_base_target: np.ndarray) -> tuple[float, float]:
     """(distance m, rotation deg) between the TCP and the target."""
     d = float(np.linalg.norm(T_base_target[:3, 3] - T_base_tcp[:3, 3]))
@@ -48,11 +65,12 @@ def _toward(error: np.ndarray, gain: float, v_max: float, accel: float) -> np.nd
 
 def move_to(arm, T_base_target: np.ndarray, *, gain: float = 4.0, max_linear_speed: float = 0.1,
             max_angular_speed: float = 0.5, tol_m: float = 2e-3, tol_deg: float = 0.3,
-            timeout_s: float = 20.0, settle_s: float = 0.15, period_s: float = 0.01):
+            timeout_s: float = 20.0, settle_s: float = 0.15, period_s: float = 0.01, recoveries: int = 1, log=None):
     """Drive the TCP to ``T_base_target`` (4x4, base frame) and stop there; returns the arm state
     once it has been within (tol_m, tol_deg) and at rest for ``settle_s``. Raises PoseNotReached
     (the arm stopped) when the target is outside the workspace, the arm refuses motion, or the
-    pose is not reached within ``timeout_s``."""
+    pose is not reached within ``timeout_s``. A communication fault is recovered ``recoveries``
+    times (see :func:`recover`; ``log``: where to say so)."""
     T_goal = np.asarray(T_base_target, float)
     if not in_workspace(arm, T_goal):
         lim = arm.limits
@@ -61,9 +79,9 @@ def move_to(arm, T_base_target: np.ndarray, *, gain: float = 4.0, max_linear_spe
     v_max = min(max_linear_speed, arm.limits.max_linear_speed)
     w_max = min(max_angular_speed, arm.limits.max_angular_speed)
     # UR's speedL applies one acceleration (m/s^2, and rad/s^2 for the rotation): brake in time with
-    # half of it (the speed along a braking curve sqrt(2 a e), P control near the target)
-    acc_v = 0.5 * arm.limits.max_linear_accel
-    acc_w = 0.5 * min(arm.limits.max_linear_accel, arm.limits.max_angular_accel)
+    # 70 % of it (the speed along a braking curve sqrt(2 a e), P control near the target)
+    acc_v = 0.7 * arm.limits.max_linear_accel
+    acc_w = 0.7 * min(arm.limits.max_linear_accel, arm.limits.max_angular_accel)
     end = time.monotonic() + timeout_s
     reached_since = None
     try:
@@ -87,6 +105,9 @@ def move_to(arm, T_base_target: np.ndarray, *, gain: float = 4.0, max_linear_spe
                 v, w = _toward(e_t, gain, v_max, acc_v), _toward(e_r, gain, w_max, acc_w)
                 if not arm.speed_camera(np.concatenate([v, w])):
                     st = arm.state()
+                    if recoveries > 0 and recover(arm, log):
+                        recoveries -= 1
+                        continue
                     raise PoseNotReached(f"the arm refused motion: {st.status.value} {st.reason}".strip())
             if now > end:
                 raise PoseNotReached(f"pose not reached within {timeout_s:.0f} s: still {d * 1000:.1f} mm, "

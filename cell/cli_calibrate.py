@@ -33,8 +33,8 @@ def _source_args(p, what: str) -> None:
 def _motion_args(p) -> None:
     p.add_argument("--speed", type=float, help="--config: TCP speed between poses, m/s (default: the arm's limit)")
     p.add_argument("--angular-speed", type=float, help="--config: rad/s (default: the arm's limit)")
-    p.add_argument("--max-tilt", type=float, default=35.0,
-                   help="--config: tilt of the views about the board's centre, deg (default 35)")
+    p.add_argument("--max-tilt", type=float, default=45.0,
+                   help="--config: tilt of the views about the board's centre, deg (default 45)")
 
 
 def register(subparsers) -> None:
@@ -56,6 +56,7 @@ def register(subparsers) -> None:
     ll.add_argument("--retreat", type=float, default=0.3, help="then away from it past the start, m (default 0.3)")
     ll.add_argument("--speed", type=float, default=0.05, help="m/s (default 0.05)")
     ll.add_argument("--spot-noise", type=float, default=0.0, help="simulation: noise added to the spot, px")
+    ll.add_argument("--seed", type=int, default=0, help="simulation: the seed of that noise")
     ll.set_defaults(func=_laser_line)
 
     cam = sub.add_parser("camera", help="camera intrinsics and distortion from a ChArUco board",
@@ -109,6 +110,10 @@ class _Bar:
         if self.last is not None:
             print(file=sys.stderr)
             self.last = None
+
+
+def _warn(text: str) -> None:
+    print(f"\n  warning: {text}", file=sys.stderr)
 
 
 class _BadInput(Exception):
@@ -174,6 +179,8 @@ def _laser_line(args) -> int:
 
 
 def _laser_line_scenario(args) -> int:
+    import numpy as np
+
     from calibration.laser_line import collect_spots, default_plan
     from sim.scenario import ScenarioError, build_world
 
@@ -187,7 +194,7 @@ def _laser_line_scenario(args) -> int:
     try:
         spots, retreat = collect_spots(world, world.camera, world.laser,
                                        default_plan(args.approach, args.retreat, args.speed), args.spot_noise,
-                                       progress=bar)
+                                       rng=np.random.default_rng(args.seed), progress=bar)
     finally:
         bar.done()
     true_line = world.truth().laser.epipolar_line
@@ -199,7 +206,7 @@ def _laser_line_config(args) -> int:
     import numpy as np
 
     from calibration.laser_line import collect_spots, default_plan
-    from calibration.live import laser_off_check
+    from calibration.live import laser_off_check, paced
 
     cfg = _cell_config(args)
     if cfg.sim is None and cfg.laser is None:
@@ -212,18 +219,19 @@ def _laser_line_config(args) -> int:
             raise _BadInput(f"scenario {cfg.sim.scenario} has no [laser]: its camera draws no spot")
         if dev.laser is None:
             raise _BadInput(f"{args.config}: no laser (sim.emulate_laser = false?)")
-        ref = laser_off_check(dev.camera, dev.laser)
+        camera = paced(dev.camera)
+        ref = laser_off_check(camera, dev.laser)
         print(f"laser spot at ({ref['spot_px'][0]:.1f}, {ref['spot_px'][1]:.1f}) px, contrast {ref['contrast_on']:.0f} "
               f"(brightest spot with the laser off: {ref['contrast_off']:.0f})", file=sys.stderr)
         bar = _Bar("collecting spots")
         try:
-            spots, retreat = collect_spots(dev.arm, dev.camera, dev.laser,
+            spots, retreat = collect_spots(dev.arm, camera, dev.laser,
                                            default_plan(args.approach, args.retreat, args.speed), args.spot_noise,
-                                           rng=np.random.default_rng(), progress=bar)
+                                           rng=np.random.default_rng(args.seed), progress=bar, log=_warn)
         finally:
             bar.done()
         true_line = world.truth().laser.epipolar_line if world is not None else None
-        f = dev.camera.read(1.0)
+        f = camera.read(1.0)
         size = (f.width, f.height) if f is not None else None
     return _laser_line_result(args, spots, retreat, f"cell {cfg.cell.name} ({args.config})", true_line, size)
 
@@ -294,7 +302,7 @@ def _cell_views(args, cfg, dev):
 
     from calibration.board import detect_board
     from calibration.laser_line import CalibrationRefused
-    from calibration.live import board_distance, board_poses, board_views, fresh_frame, guess_intrinsics
+    from calibration.live import board_distance, board_poses, board_views, fresh_frame, guess_intrinsics, paced
     from cell.devices import real_T_tcp_camera
 
     world = dev.truth.get("world")
@@ -304,12 +312,13 @@ def _cell_views(args, cfg, dev):
         board = _sim_board(world, cfg.sim.scenario)
     else:
         board = _parse_board(args.board or DEFAULT_BOARD)
-    f = fresh_frame(dev.camera)
+    camera = paced(dev.camera)
+    f = fresh_frame(camera)
     v0 = detect_board(f.mono(), board)
     if v0 is None:
         raise CalibrationRefused("the board is not in view at the start pose: jog the arm so that the camera sees the "
                                  "whole board, about at the working distance (is --board right?)")
-    d = board_distance(v0, board, guess_intrinsics(dev.camera, f.width, f.height))
+    d = board_distance(v0, board, guess_intrinsics(camera, f.width, f.height))
     # the camera on the TCP: the configured hand-eye when recalibrating, else along the TCP's z axis
     X0 = (real_T_tcp_camera(cfg, required=False) if world is None else None)
     X0 = np.eye(4) if X0 is None else X0
@@ -320,7 +329,7 @@ def _cell_views(args, cfg, dev):
     move = {k: v for k, v in (("max_linear_speed", args.speed), ("max_angular_speed", args.angular_speed)) if v}
     bar = _Bar("visiting poses")
     try:
-        data = board_views(dev.arm, dev.camera, board, targets, progress=bar, **move)
+        data = board_views(dev.arm, camera, board, targets, progress=bar, log=_warn, **move)
     finally:
         bar.done()
     for k, why in data.skipped:

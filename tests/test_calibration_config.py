@@ -1,0 +1,220 @@
+"""servocell calibrate ... --config: the three procedures end to end through the cell's real drivers
+against the emulators (deploy/calibration-sim.toml), judged against the scenario's ground truth; the
+refusals; calibration.motion.move_to and the laser-off reference on fakes."""
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calibration.laser_line import CalibrationRefused, load_laser_line, max_distance_over_image
+from calibration.live import laser_off_check
+from calibration.motion import PoseNotReached, move_to
+from cell.cli import main
+from cell.config import load_hand_eye
+from drivers.camera_calibration import load_intrinsics
+from drivers.interfaces import ArmLimits, ArmState, ArmStatus, Frame
+from servo.geometry import T_from_thetau, rotation_error_deg
+from sim.scenario import build_world
+
+CONFIG = str(Path(__file__).resolve().parents[1] / "deploy" / "calibration-sim.toml")
+
+
+# --- end to end in simulation ------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def camera_yaml(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cal") / "cam.yaml"
+    code = main(["calibrate", "camera", "--config", CONFIG, "--views", "10", "--out", str(out),
+                 "--plot", str(out.with_suffix(".png"))])
+    assert code == 0
+    return out
+
+
+def test_camera_focal_within_half_a_percent(camera_yaml, capsys):
+    truth = build_world("calibration_board").camera.intrinsics
+    intr = load_intrinsics(camera_yaml)
+    assert abs(intr.fx / truth.fx - 1) < 0.005 and abs(intr.fy / truth.fy - 1) < 0.005
+    assert abs(intr.cx - truth.cx) < 3 and abs(intr.cy - truth.cy) < 3
+    assert abs(intr.distortion[0] - truth.distortion[0]) < 0.03  # k1
+    assert camera_yaml.with_suffix(".png").stat().st_size > 5000
+
+
+def test_hand_eye_within_1_mm_and_0_2_deg(camera_yaml, tmp_path, capsys):
+    out = tmp_path / "he.toml"
+    assert main(["calibrate", "hand-eye", "--config", CONFIG, "--views", "8", "--seed", "1", "--intrinsics",
+                 str(camera_yaml), "--out", str(out), "--plot", str(tmp_path / "he.png")]) == 0
+    X = load_hand_eye(out)  # the file the cell's config points to ([arm] hand_eye)
+    w = build_world("calibration_board")
+    T = w.T_flange_camera
+    assert np.linalg.norm(X[:3, 3] - T[:3, 3]) < 0.001
+    assert rotation_error_deg(X[:3, :3], T[:3, :3]) < 0.2
+    assert "daniilidis" in capsys.readouterr().out  # every method compared
+    assert (tmp_path / "he.png").stat().st_size > 5000
+
+
+def test_laser_line_within_0_3_px_of_the_ray_image(tmp_path, capsys):
+    out = tmp_path / "ll.toml"
+    assert main(["calibrate", "laser-line", "--config", CONFIG, "--scenario", "lines_laser_generic", "--seed", "1",
+                 "--spot-noise", "0.2", "--out", str(out), "--plot", str(tmp_path / "ll.png")]) == 0
+    fitted = load_laser_line(out)
+    w = build_world("lines_laser_generic")
+    true = w.truth().laser.epipolar_line
+    assert max_distance_over_image(fitted, true, w.camera.intrinsics.width, w.camera.intrinsics.height) < 0.3
+    text = capsys.readouterr()
+    assert "of the ray's image" in text.out and "laser off" in text.err
+    assert (tmp_path / "ll.png").stat().st_size > 5000
+
+
+# --- refusals and bad input ----------------------------------------------------------------------
+
+
+def test_refuses_a_scenario_without_laser_or_board(tmp_path, capsys):
+    assert main(["calibrate", "laser-line", "--config", CONFIG, "--out", str(tmp_path / "ll.toml")]) == 2
+    assert "calibration_board has no [laser]" in capsys.readouterr().err
+    assert main(["calibrate", "camera", "--config", CONFIG, "--scenario", "pure_rotation",
+                 "--out", str(tmp_path / "c.yaml")]) == 2
+    assert "pure_rotation has no charuco board" in capsys.readouterr().err
+
+
+def test_refuses_when_the_board_is_not_in_view(tmp_path, capsys):
+    src = (Path(__file__).resolve().parents[1] / "sim" / "scenarios" / "calibration_board.toml").read_text()
+    away = tmp_path / "away.toml"
+    away.write_text(src.replace('rotation_deg = [0.0, 0.0, 0.0]', 'rotation_deg = [0.0, 70.0, 0.0]', 1))
+    assert main(["calibrate", "camera", "--config", CONFIG, "--scenario", str(away), "--out", str(tmp_path / "c.yaml")]) == 1
+    assert "not in view at the start pose" in capsys.readouterr().err
+    assert not (tmp_path / "c.yaml").exists()
+
+
+def test_refuses_poses_outside_the_workspace(tmp_path, capsys):
+    cfg = Path(CONFIG).read_text().replace("max_angular_speed = 1.0\n", "max_angular_speed = 1.0\n"
+                                           "workspace_min = [0.5, -0.1, 0.5]\nworkspace_max = [0.6, 0.0, 0.56]\n")
+    p = tmp_path / "tight.toml"
+    p.write_text(cfg)
+    assert main(["calibrate", "hand-eye", "--config", str(p), "--views", "10", "--out", str(tmp_path / "he.toml")]) == 1
+    err = capsys.readouterr().err
+    assert "inside the arm's workspace [0.5, -0.1, 0.5] .. [0.6, 0.0, 0.56]" in err and "calibration refused" in err
+    assert not (tmp_path / "he.toml").exists()
+
+
+def test_bad_input_is_named(tmp_path, capsys):
+    assert main(["calibrate", "camera", "--config", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "c.yaml")]) == 2
+    assert "no such configuration file" in capsys.readouterr().err
+    real = Path(__file__).resolve().parents[1] / "deploy" / "workcell.example.toml"
+    assert main(["calibrate", "hand-eye", "--config", str(real), "--scenario", "calibration_board",
+                 "--out", str(tmp_path / "he.toml")]) == 2
+    assert "real cell" in capsys.readouterr().err
+    assert main(["calibrate", "camera", "--config", CONFIG, "--images", str(tmp_path), "--out", str(tmp_path / "c.yaml")]) == 2
+    assert main(["calibrate", "camera", "--images", str(tmp_path), "--out", str(tmp_path / "c.yaml")]) == 2
+    assert "no images" in capsys.readouterr().err
+
+
+# --- move_to and the laser-off reference on fakes -------------------------------------------------
+
+
+class FakeArm:
+    """Integrates the commanded TCP twist (TCP frame) in a thread-free way: each state() call advances
+    by the time since the last one. ``stuck``: ignores commands; ``status``: what it reports."""
+
+    def __init__(self, T, limits=ArmLimits(), stuck=False, status=ArmStatus.READY):
+        self.T, self.limits, self.stuck, self.status = np.array(T, float), limits, stuck, status
+        self.twist = np.zeros(6)
+        self.t = time.monotonic()
+        self.stops = 0
+
+    def state(self):
+        now = time.monotonic()
+        dt, self.t = now - self.t, now
+        if not self.stuck:
+            v, w = self.twist[:3], self.twist[3:]
+            self.T = self.T @ T_from_thetau(v * dt, w * dt)  # small step in the TCP frame
+        R = self.T[:3, :3]
+        return ArmState(time.monotonic_ns(), self.T.copy(), np.concatenate([R @ self.twist[:3], R @ self.twist[3:]]),
+                        self.status, "" if self.status is ArmStatus.READY else "fake fault")
+
+    def speed_camera(self, twist):
+        if self.status is not ArmStatus.READY:
+            return False
+        self.state()
+        self.twist = np.asarray(twist, float)
+        return True
+
+    def stop(self):
+        self.state()
+        self.twist = np.zeros(6)
+        self.stops += 1
+
+
+def test_move_to_reaches_a_pose_within_the_limits():
+    arm = FakeArm(np.eye(4), ArmLimits(max_linear_speed=0.3, max_angular_speed=1.0, max_linear_accel=2.0))
+    target = T_from_thetau([0.05, -0.03, 0.04], np.radians([10.0, -5.0, 20.0]))
+    speeds = []
+    orig = arm.speed_camera
+    arm.speed_camera = lambda tw: speeds.append(np.asarray(tw)) or orig(tw)
+    st = move_to(arm, target, tol_m=1e-3, tol_deg=0.2, timeout_s=10.0)
+    assert np.linalg.norm(st.T_base_tcp[:3, 3] - target[:3, 3]) < 1e-3
+    assert rotation_error_deg(st.T_base_tcp[:3, :3], target[:3, :3]) < 0.2
+    sp = np.array(speeds)
+    assert np.linalg.norm(sp[:, :3], axis=1).max() <= 0.3 + 1e-9 and np.linalg.norm(sp[:, 3:], axis=1).max() <= 1.0 + 1e-9
+    assert arm.stops >= 1 and not arm.twist.any()  # at rest at the end
+
+
+def test_move_to_refuses_clearly():
+    target = T_from_thetau([0.05, 0.0, 0.0], np.zeros(3))
+    with pytest.raises(PoseNotReached, match="outside the arm's workspace"):
+        move_to(FakeArm(np.eye(4), ArmLimits(workspace_min=(-0.1, -0.1, -0.1), workspace_max=(0.02, 0.1, 0.1))), target)
+    stuck = FakeArm(np.eye(4), stuck=True)
+    with pytest.raises(PoseNotReached, match="not reached within 1 s: still 50.0 mm"):
+        move_to(stuck, target, timeout_s=1.0)
+    assert not stuck.twist.any()  # stopped
+    with pytest.raises(PoseNotReached, match="refused motion: protective_stop fake fault"):
+        move_to(FakeArm(np.eye(4), status=ArmStatus.PROTECTIVE_STOP), target)
+
+
+class FakeLaser:
+    def __init__(self):
+        self.is_on = False
+
+    def on(self):
+        self.is_on = True
+        return True
+
+    def off(self):
+        self.is_on = False
+        return True
+
+
+class FakeCamera:
+    """A flat grey image, the laser's spot at (200, 150) while the laser is on, and an optional lamp."""
+
+    name = "fake"
+
+    def __init__(self, laser, lamp=None):
+        self.laser, self.lamp, self.k = laser, lamp, 0
+
+    def read(self, timeout_s=1.0):
+        img = np.full((240, 320), 60.0)
+        v, u = np.mgrid[0:240, 0:320]
+        if self.laser.is_on:
+            img += 180 * np.exp(-((u - 200.3) ** 2 + (v - 150.6) ** 2) / 8.0)
+        if self.lamp is not None:
+            img += self.lamp[2] * np.exp(-((u - self.lamp[0]) ** 2 + (v - self.lamp[1]) ** 2) / 8.0)
+        self.k += 1
+        return Frame(np.clip(img, 0, 255).astype(np.uint8), time.monotonic_ns(), self.k)
+
+
+def test_laser_off_reference():
+    laser = FakeLaser()
+    ref = laser_off_check(FakeCamera(laser), laser)
+    assert np.allclose(ref["spot_px"], [200.3, 150.6], atol=0.1) and ref["contrast_off"] == 0 and not laser.is_on
+    with pytest.raises(CalibrationRefused, match="nearly as bright as the laser's"):
+        laser_off_check(FakeCamera(laser, lamp=(50, 50, 170)), laser)
+    with pytest.raises(CalibrationRefused, match="there with the laser off too"):
+        laser_off_check(FakeCamera(laser, lamp=(50, 50, 195)), laser)  # the lamp is the brightest
+    assert not laser.is_on
+    dark = FakeLaser()
+    dark.on = lambda: True  # the beam never lights
+    with pytest.raises(CalibrationRefused, match="no spot is seen"):
+        laser_off_check(FakeCamera(dark), dark)
