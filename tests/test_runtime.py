@@ -143,7 +143,7 @@ def _check_stop_latency(cell, node, killed_ns):
     ev = [e for e in h["stop_events"] if e["t_ns"] >= killed_ns and e["data_stamp_ns"] is not None]
     assert ev, h["stop_events"]
     first = ev[0]
-    assert first["t_ns"] - first["data_stamp_ns"] < 100e6, first
+    assert first["t_ns"] - first["data_stamp_ns"] < 100e6, (first, killed_ns, h["stop_events"], h.get("latency"))
     assert any(f"node {node} went away" in e for e in cell.events), cell.events
 
 
