@@ -11,15 +11,17 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "teach", help="teach the desired features at the goal, then follow them to the start",
         description="With the arm at the goal: the desired features are the mean over --frames frames "
-                    "(points: the marks; lines: the trihedron pointed at with --junction/--ends, and the laser "
+                    "(points: the marks; lines: the trihedron, found in the image or pointed at with "
+                    "--junction/--ends, and the laser "
                     "spot, k measured by a +-1 cm jog along the junction's view line). Then move the arm to the "
                     "start (pendant, freedrive, servocell arm jog) while the tracker follows, and press Enter: "
                     "the file [task] desired points to is written. A [sim] cell teaches itself in servocell run.")
     p.add_argument("--config", required=True, help="the cell (TOML): camera, and for lines the arm, laser, intrinsics")
     p.add_argument("--out", type=Path, required=True, help="the taught file (JSON) for [task] desired")
     p.add_argument("--frames", type=int, default=None, help="frames averaged at the goal (default [task] teach_frames)")
-    p.add_argument("--junction", help="lines: the junction's pixel U,V in the current image")
-    p.add_argument("--ends", nargs=3, metavar="U,V", help="lines: one pixel on each of the three edges, away from the junction")
+    p.add_argument("--junction", help="lines: the junction's pixel U,V in the current image (default: found in the image)")
+    p.add_argument("--ends", nargs=3, metavar="U,V", help="lines: one pixel on each of the three edges, away from the "
+                                                          "junction (with --junction)")
     p.add_argument("--no-follow", action="store_true",
                    help="points only: do not follow to the start (the runtime matches the first frame statically)")
     p.add_argument("--timeout", type=float, default=600.0, help="seconds to wait for the operator at the start")
@@ -65,10 +67,11 @@ def _teach(args) -> int:
         task = cfg.task or TaskSection()
         frames = args.frames or task.teach_frames
         if task.kind == "lines":
-            if not args.junction or not args.ends:
-                raise ValueError("a lines task needs --junction U,V and --ends U,V U,V U,V (the trihedron to teach)")
-            junction = _pixel(args.junction, "--junction")
-            ends = [_pixel(e, "--ends") for e in args.ends]
+            if bool(args.junction) != bool(args.ends):
+                raise ValueError("give both --junction U,V and --ends U,V U,V U,V, or neither (the trihedron is then "
+                                 "found in the image)")
+            junction = _pixel(args.junction, "--junction") if args.junction else None
+            ends = [_pixel(e, "--ends") for e in args.ends] if args.ends else None
         cam_spec = real_camera_spec(cfg)
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -113,8 +116,10 @@ def _teach(args) -> int:
                 if not laser.on():
                     raise TeachError(f"the laser did not switch on: {laser.state().reason}")
             print(f"teaching the trihedron at the goal ({frames} frames) ...", file=sys.stderr)
+            png = args.out.with_suffix(".png")
             out, tracker = teach_lines(camera, arm, junction, ends, K, epi, frames, lines.k_probe_m,
-                                       concave=lines.concave, progress=_say)
+                                       concave=lines.concave, progress=_say, image_path=png)
+            print(f"\nthe taught edges are drawn in {png}: check them", file=sys.stderr)
             print(f"\ntaught; k = {out['laser_k']} px/m" if out["laser_k"] else "\ntaught (no laser)", file=sys.stderr)
             print("now move the arm to the start (the edges are followed); press Enter there", file=sys.stderr)
             J, E = follow_lines(camera, tracker, _enter_pressed().is_set, args.timeout, progress=_say)

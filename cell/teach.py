@@ -132,11 +132,32 @@ def _camera_position(arm) -> np.ndarray:
     return T[:3, 3].copy(), T[:3, :3].copy()
 
 
+def save_detection_image(image: np.ndarray, junction, ends, path: str | Path, segments=None) -> Path:
+    """A colour PNG for the operator to check what was taught: the straight edges found (grey), the
+    trihedron's three edges (green) and junction (red circle)."""
+    import cv2
+
+    img = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image.copy()
+    for sgm in ([] if segments is None else segments):
+        cv2.line(img, tuple(int(round(v)) for v in sgm[:2]), tuple(int(round(v)) for v in sgm[2:]), (160, 160, 160), 1)
+    J = tuple(int(round(v)) for v in junction)
+    for e in ends:
+        cv2.line(img, J, tuple(int(round(v)) for v in e), (0, 200, 0), 2)
+    cv2.circle(img, J, 6, (0, 0, 255), 2)
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(p), img)
+    return p
+
+
 def teach_lines(camera, arm, junction_px, ends_px, K: np.ndarray, epipolar_line=None, frames: int = 10,
-                k_probe_m: float = 0.01, jog_speed: float = 0.01, concave: bool = True, progress=None) -> dict:
+                k_probe_m: float = 0.01, jog_speed: float = 0.01, concave: bool = True, progress=None,
+                image_path: str | Path | None = None) -> dict:
     """u*, h_bar*, s* (mean of ``frames``) from the edges the operator pointed at (junction, one pixel
-    on each edge), k from a +-``k_probe_m`` jog along the junction's view line (the displacement
-    measured from the arm's poses, not assumed). Returns the taught dict and the tracker."""
+    on each edge) or, when ``junction_px`` is None, found in the first frame
+    (tracking.trihedron_detect); k from a +-``k_probe_m`` jog along the junction's view line (the
+    displacement measured from the arm's poses, not assumed). Returns the taught dict and the
+    tracker; ``image_path``: a PNG of the taught edges on the goal image, for the operator."""
     from servo.trihedron import trihedron_orientations
     from tracking.laser_spot import EpipolarLine, LaserSpotDetector
     from tracking.lines import TrihedronTracker
@@ -145,6 +166,15 @@ def teach_lines(camera, arm, junction_px, ends_px, K: np.ndarray, epipolar_line=
     if f0 is None:
         raise TeachError("the camera gave no frame within 1 s")
     h, w = f0.image.shape[:2]
+    found = None
+    if junction_px is None:
+        from tracking.trihedron_detect import find_trihedron
+
+        found = find_trihedron(_gray(f0.image))
+        if not found.ok:
+            raise TeachError(f"the trihedron was not found in the image ({found.reason}): point at it with "
+                             "--junction U,V --ends U,V U,V U,V")
+        junction_px, ends_px = found.junction, found.ends
     tracker = TrihedronTracker()
     tr = tracker.initialise(_gray(f0.image), junction_px, ends_px)
     if not tr.ok:
@@ -171,6 +201,8 @@ def teach_lines(camera, arm, junction_px, ends_px, K: np.ndarray, epipolar_line=
     h_star = np.mean(H, axis=0)
     h_star /= np.linalg.norm(h_star, axis=1, keepdims=True)
     goal_J, goal_E = tracker.J.copy(), tracker.E.copy()
+    if image_path is not None:
+        save_detection_image(img, goal_J, goal_E, image_path, None if found is None else found.segments)
     out = {"task": "lines", "u_star": u_star.tolist(), "h_bar_star": h_star.tolist(),
            "s_star": float(np.mean(S)) if S else None, "laser_k": None,
            "goal_junction_px": goal_J.tolist(), "goal_ends_px": goal_E.tolist()}

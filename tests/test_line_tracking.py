@@ -132,3 +132,30 @@ def test_spot_tracker_holds_a_jump_until_it_persists():
     assert [r.found for r in got] == [True, True, False, True, False, False, False, True, True]
     assert "jump of -161.0 px" in got[2].reason and got[3].s == 11.5 and got[7].s == -150.2
     assert tr.rejected == 3
+
+
+@pytest.mark.parametrize("name", ["lines_laser_generic", "lines_pure_rotation", "lines_pure_translation",
+                                  "lines_complex_motion", "trihedron_textured_noisy"])
+def test_the_trihedron_is_found_without_clicks_at_the_goal(name):
+    from tracking.trihedron_detect import find_trihedron
+
+    w = build_world(name, auto_advance=False, record_history=False)
+    w.set_camera_pose(w.T_base_goal)
+    img = w.render().image
+    d = find_trihedron(img)
+    assert d.ok, d.reason
+    gt = w.truth()
+    assert np.linalg.norm(d.junction - gt.junction_px) < 0.5
+    tr = TrihedronTracker().initialise(img, d.junction, d.ends)
+    assert tr.ok and np.linalg.norm(tr.junction - gt.junction_px) < 0.2
+
+
+def test_trihedron_finder_refuses_scenes_without_one():
+    from tracking.trihedron_detect import find_trihedron
+
+    for name in ("pure_rotation", "calibration_board"):  # board12 squares, a ChArUco board: no Y junction
+        img = build_world(name, auto_advance=False, record_history=False).render().image
+        d = find_trihedron(img)
+        assert not d.ok and "no Y junction" in d.reason and d.junction is None
+    d = find_trihedron(np.zeros((480, 640), np.uint8))
+    assert not d.ok and "straight edges" in d.reason

@@ -177,7 +177,6 @@ def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
     epi = gt.laser.epipolar_line
     # the k the simulated cell measures by teleporting the camera (reference for the jog's)
     ref = sim_teach_lines(build_world("lines_laser_generic", auto_advance=False, record_history=False), 5)
-    rng = np.random.default_rng(3)
     beam = LaserBeamLink(str(tmp_path / "beam"), create=True)
     with EmulatorProcess(version="3.15.0", pose=_pose(T_goal_tcp)) as emu, LaserFirmwareEmulator(beam) as fw:
         tu = np.degrees(thetau_from_rotation(T_fc[:3, :3]))
@@ -204,10 +203,15 @@ def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
         try:
             assert arm.enable(15.0), arm.state().reason
             assert laser.on()
-            taught, tracker = teach_lines(camera, arm, gt.junction_px + rng.normal(0, 2, 2),
-                                          ends_true + rng.normal(0, 2, (3, 2)), world.camera.K,
-                                          epi, frames=5)
-            assert orientation_error_deg(np.array(taught["u_star"]), U_goal) < 0.3
+            # no clicks: the trihedron is found in the goal image (tracking.trihedron_detect)
+            taught, tracker = teach_lines(camera, arm, None, None, world.camera.K, epi, frames=5,
+                                          image_path=tmp_path / "taught.png")
+            assert (tmp_path / "taught.png").stat().st_size > 1000
+            assert np.linalg.norm(np.array(taught["goal_junction_px"]) - gt.junction_px) < 0.2
+            u_star = np.array(taught["u_star"])
+            order = np.abs(u_star @ U_goal.T).argmax(1)  # the finder's edge order is its own
+            assert sorted(order) == [0, 1, 2]
+            assert orientation_error_deg(u_star, U_goal[order]) < 0.3
             assert abs(taught["laser_k"] / ref.laser_k - 1) < 0.05, (taught["laser_k"], ref.laser_k)
             T_back = np.array(emu.state()["T_base_tcp"])
             assert np.linalg.norm(T_back[:3, 3] - T_goal_tcp[:3, 3]) < 0.002  # the jog came back
