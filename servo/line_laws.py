@@ -135,6 +135,7 @@ class LineLawConfig:
     ramp_s: float = 1.0  # smooth transition duration (s)
     min_laser_confidence: float = 0.5
     max_laser_dropout_frames: int = 3  # depth phase: frames without a trusted spot before the law stops
+    max_laser_dropout_s: float = 0.15  # ... and at most this long since the last trusted spot
     max_linear_speed: float = 0.1
     max_angular_speed: float = 0.5
     converged_orientation_deg: float = 0.3
@@ -151,6 +152,8 @@ class LineLawConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"LineLawConfig.{name} must be finite and > 0, got {v}")
+        if not (np.isfinite(self.max_laser_dropout_s) and self.max_laser_dropout_s >= 0):
+            raise ValueError(f"LineLawConfig.max_laser_dropout_s must be finite and >= 0, got {self.max_laser_dropout_s}")
         if not (isinstance(self.max_laser_dropout_frames, int) and self.max_laser_dropout_frames >= 0):
             raise ValueError(f"LineLawConfig.max_laser_dropout_frames must be an integer >= 0, got {self.max_laser_dropout_frames}")
         if self.use_laser and (self.laser_k is None or not np.isfinite(self.laser_k) or self.laser_k == 0):
@@ -182,6 +185,7 @@ class LineServo:
         self._dropout = 0  # consecutive depth-phase frames without a trusted spot
         self._depth_v = np.zeros(3)  # the last depth term (held through a dropout)
         self._depth_seen = False  # a trusted spot seen under depth control (only then is a dropout held)
+        self._t_spot = 0  # time of the last trusted spot under depth control (ns)
 
     def _weights(self, t_ns: int, e_u: float, e_h: float) -> tuple[float, float]:
         c = self.config
@@ -235,7 +239,9 @@ class LineServo:
                     # a short dropout (an occluded or rejected spot): the last depth term is held for
                     # these frames (the spot moves slowly); a longer one stops the law (depth uncontrolled)
                     self._dropout += 1
-                    if not self._depth_seen or self._dropout > c.max_laser_dropout_frames:
+                    gap_s = (int(t_ns) - self._t_spot) * 1e-9 if self._depth_seen else float("inf")
+                    if (not self._depth_seen or self._dropout > c.max_laser_dropout_frames
+                            or gap_s > c.max_laser_dropout_s):
                         why = "absent" if f.laser_s is None else f"confidence {f.laser_confidence:.2f}"
                         return Command.stop(f"laser spot not trusted ({why}) for {self._dropout} frames while "
                                             "depth control is active", orientation_error_deg=e_u, image_error=e_h)
@@ -245,6 +251,7 @@ class LineServo:
                     if f.u_l is None or not np.all(np.isfinite(f.u_l)):
                         return Command.stop("no junction view line for depth control")
                     self._depth_seen = True
+                    self._t_spot = int(t_ns)
                     self._depth_v = wd * laser_depth_velocity(f.laser_s, self.s_star, c.laser_k, f.u_l, c.mu_l)
                     v = v + self._depth_v
         twist = np.concatenate([v, w])

@@ -392,3 +392,11 @@ def test_a_short_spot_dropout_under_depth_control_holds_the_depth_term_then_stop
     assert cmd.status is LawStatus.STOPPED and "for 4 frames" in cmd.reason and np.all(cmd.twist == 0)
     with pytest.raises(ValueError, match="max_laser_dropout_frames"):
         LineLawConfig(laser_k=k, max_laser_dropout_frames=-1)
+    # bounded in time too: one frame without the spot, but 0.2 s after the last one, stops
+    law = LineServo(f_star.u, f_star.h_bar, f_star.laser_s, LineLawConfig(laser_k=k, max_laser_dropout_s=0.15))
+    f.laser_s = f_star.laser_s + 5.0
+    assert law.step(f, 0).status is LawStatus.RUNNING
+    f.laser_s = None
+    assert law.step(f, int(0.1e9)).status is LawStatus.RUNNING
+    cmd = law.step(f, int(0.2e9))
+    assert cmd.status is LawStatus.STOPPED and "laser spot" in cmd.reason
