@@ -191,3 +191,38 @@ def laser_off_check(camera, laser, min_contrast: float = 40.0) -> dict:
                                  f"nearly as bright as the laser's ({det_on[1]:.0f}): it could be taken for the laser's "
                                  "spot; remove it or move the target")
     return {"spot_px": det_on[0], "contrast_on": det_on[1], "contrast_off": c_off}
+
+
+def is_new_view(view: BoardView, accepted: list[BoardView], min_shift_px: float = 25.0) -> bool:
+    """A view unlike every accepted one: its corners (those both saw) moved by more than
+    ``min_shift_px`` on average (fewer than 4 in common: new)."""
+    for a in accepted:
+        common, ia, iv = np.intersect1d(a.ids, view.ids, return_indices=True)
+        if len(common) >= 4 and np.mean(np.linalg.norm(a.image_points[ia] - view.image_points[iv], axis=1)) < min_shift_px:
+            return False
+    return True
+
+
+def manual_views(camera, board, n: int, *, every_s: float = 1.0, duration_s: float = 300.0, min_corners: int = 12,
+                 progress=None, idle_timeout_s: float = 2.0) -> BoardData:
+    """The operator moves the board by hand in front of a still camera: a frame every ``every_s``
+    seconds is kept when the board is seen (``min_corners``) in a new view (see :func:`is_new_view`),
+    until n views, ``duration_s`` seconds, or a camera that stops delivering frames (the end of a file)."""
+    data = BoardData()
+    end = time.monotonic() + duration_s
+    next_t = 0.0
+    while data.seen < n and time.monotonic() < end:
+        f = camera.read(timeout_s=idle_timeout_s)
+        if f is None:
+            break
+        now = time.monotonic()
+        if now < next_t:
+            continue
+        data.size = (f.width, f.height)
+        v = detect_board(f.mono(), board, min_corners)
+        if v is not None and is_new_view(v, [w for w in data.views if w is not None]):
+            data.views.append(v)
+            next_t = now + every_s
+        if progress is not None:
+            progress(data.seen / n, f"{data.seen} views" + ("" if v is not None else " (board not seen)"))
+    return data

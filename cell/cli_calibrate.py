@@ -69,10 +69,15 @@ def register(subparsers) -> None:
     cam.add_argument("--board", default=None,
                      help="squares_x x squares_y : square side (m) : marker ratio : dictionary (default "
                           f"{DEFAULT_BOARD}; a simulated cell uses its scenario's board)")
-    cam.add_argument("--views", type=int, help="poses to visit (default 60 with --scenario, 25 with --config)")
+    cam.add_argument("--views", type=int, help="poses to visit (default 60 with --scenario, 40 with --config)")
     cam.add_argument("--seed", type=int, default=0, help="the random poses' seed")
     cam.add_argument("--out", type=Path, required=True, help="calibration file (.yaml, .toml or .json)")
     cam.add_argument("--plot", type=Path, help="PNG of the reprojection error per view and the coverage")
+    cam.add_argument("--manual", action="store_true",
+                     help="--config (a real cell): the arm stays still and you move the board in front of the camera; "
+                          "a frame is kept every --every seconds when the board is seen in a new view, until --views")
+    cam.add_argument("--every", type=float, default=1.0, help="--manual: seconds between kept frames (default 1)")
+    cam.add_argument("--duration", type=float, default=300.0, help="--manual: give up after this many seconds (default 300)")
     _motion_args(cam)
     cam.set_defaults(func=_camera)
 
@@ -85,7 +90,7 @@ def register(subparsers) -> None:
                                                     "intrinsics, else calibrated from the same views)")
     he.add_argument("--board", default=None, help=f"as for camera (default {DEFAULT_BOARD})")
     he.add_argument("--method", default="park", choices=["tsai", "park", "horaud", "andreff", "daniilidis"])
-    he.add_argument("--views", type=int, help="poses to visit (default 60 with --scenario, 25 with --config)")
+    he.add_argument("--views", type=int, help="poses to visit (default 60 with --scenario, 40 with --config)")
     he.add_argument("--seed", type=int, default=0)
     he.add_argument("--out", type=Path, required=True, help="write T_flange_camera here (TOML)")
     he.add_argument("--plot", type=Path, help="PNG of the residual per view and the methods compared")
@@ -296,6 +301,26 @@ def _sim_views(scenario: str, n: int, seed: int):
     return views, flanges, world
 
 
+def _tcp_camera_guess(cfg):
+    """Where the poses assume the camera is on the TCP: the configured hand-eye when recalibrating,
+    else (no file yet) the TCP frame itself: the views pivot on the TCP's z axis."""
+    import numpy as np
+
+    from cell.config import ConfigError
+    from cell.devices import real_T_tcp_camera
+
+    try:
+        X = real_T_tcp_camera(cfg, required=False)
+    except ConfigError as exc:
+        if "no such hand-eye file" not in str(exc):
+            raise _BadInput(str(exc)) from None
+        X = None
+    if X is None:
+        print("no hand-eye calibration yet: the views pivot about the TCP's z axis", file=sys.stderr)
+        return np.eye(4)
+    return X
+
+
 def _cell_views(args, cfg, dev):
     """The arm visits --views poses around the board seen from the start pose: BoardData."""
     import numpy as np
@@ -303,7 +328,6 @@ def _cell_views(args, cfg, dev):
     from calibration.board import detect_board
     from calibration.laser_line import CalibrationRefused
     from calibration.live import board_distance, board_poses, board_views, fresh_frame, guess_intrinsics, paced
-    from cell.devices import real_T_tcp_camera
 
     world = dev.truth.get("world")
     if world is not None:
@@ -319,10 +343,8 @@ def _cell_views(args, cfg, dev):
         raise CalibrationRefused("the board is not in view at the start pose: jog the arm so that the camera sees the "
                                  "whole board, about at the working distance (is --board right?)")
     d = board_distance(v0, board, guess_intrinsics(camera, f.width, f.height))
-    # the camera on the TCP: the configured hand-eye when recalibrating, else along the TCP's z axis
-    X0 = (real_T_tcp_camera(cfg, required=False) if world is None else None)
-    X0 = np.eye(4) if X0 is None else X0
-    n = args.views or 25
+    X0 = _tcp_camera_guess(cfg) if world is None else np.eye(4)
+    n = args.views or 40
     targets = board_poses(n, dev.arm.state().T_base_tcp, d, X0, np.random.default_rng(args.seed),
                           max_tilt_deg=args.max_tilt)
     print(f"board seen at {d:.3f} m from the start pose; visiting {n} poses", file=sys.stderr)
@@ -338,6 +360,41 @@ def _cell_views(args, cfg, dev):
     return data
 
 
+def _manual_views(args, cfg):
+    """--manual: only the camera is opened (the arm is not touched); a file source is read at the
+    configured fps, as the device would deliver it."""
+    from calibration.live import manual_views
+    from cell.devices import real_camera_spec
+    from cell.nodes import make_camera
+
+    if cfg.sim is not None:
+        raise _BadInput("--manual: someone moves the board in front of a real camera; a [sim] cell's board does not "
+                        "move (drop --manual: the arm visits the poses)")
+    spec = real_camera_spec(cfg)
+    try:
+        if spec["camera"] == "usb" and not str(spec["source"]).startswith("/dev/") and not str(spec["source"]).isdigit():
+            from drivers.usb_camera import USBCamera
+
+            camera = USBCamera(spec["source"], name=spec["name"], fps=spec["fps"], encoding="mono8", pace=True)
+        else:
+            camera = make_camera(spec)
+        camera.start()
+    except (RuntimeError, OSError, ValueError) as exc:
+        raise _BadInput(f"{cfg.source}: cannot open the camera: {exc}") from None
+    n = args.views or 25
+    print(f"move the board in front of the camera: {n} views, one every {args.every:g} s at most, "
+          "each unlike the others (nearer, farther, tilted, in the image's corners)", file=sys.stderr)
+    bar = _Bar("views")
+    try:
+        data = manual_views(camera, _parse_board(args.board or DEFAULT_BOARD), n, every_s=args.every,
+                            duration_s=args.duration, progress=bar)
+    finally:
+        bar.done()
+        camera.stop()
+    print(f"{data.seen} views kept", file=sys.stderr)
+    return data
+
+
 def _print_coverage(cov) -> None:
     print("corners per image cell (a 0 is a part of the image no view covered):\n"
           + "\n".join(" ".join(f"{c:5d}" for c in row) for row in cov))
@@ -347,6 +404,9 @@ def _camera(args) -> int:
     given = [a for a in ("images", "config") if getattr(args, a)] + (["scenario"] if args.scenario and not args.config else [])
     if len(given) != 1:
         print("calibrate camera: give one of --config FILE, --scenario NAME, --images DIR", file=sys.stderr)
+        return 2
+    if args.manual and not args.config:
+        print("calibrate camera: --manual goes with --config FILE (the cell's camera)", file=sys.stderr)
         return 2
     return _run(_camera_run, args)
 
@@ -362,10 +422,16 @@ def _camera_run(args) -> int:
         cfg = _cell_config(args)
         import numpy as np
 
-        with _open_devices(cfg, T_tcp_camera=np.eye(4), laser=False) as dev:
-            data = _cell_views(args, cfg, dev)
-            if dev.truth:
-                truth = dev.truth["world"].camera.intrinsics
+        if cfg.sim is None and cfg.camera is not None and cfg.camera.intrinsics:
+            # the file being calibrated may not exist yet: the camera opens without it
+            cfg = cfg.model_copy(update={"camera": cfg.camera.model_copy(update={"intrinsics": None})})
+        if args.manual:
+            data = _manual_views(args, cfg)
+        else:
+            with _open_devices(cfg, T_tcp_camera=np.eye(4), laser=False) as dev:
+                data = _cell_views(args, cfg, dev)
+                if dev.truth:
+                    truth = dev.truth["world"].camera.intrinsics
         views, size = data.views, data.size
     elif args.scenario:
         views, _, world = _sim_views(args.scenario, args.views or 60, args.seed)

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from calibration.laser_line import CalibrationRefused, load_laser_line, max_distance_over_image
-from calibration.live import laser_off_check
+from calibration.board import BoardView
+from calibration.live import is_new_view, laser_off_check
 from calibration.motion import PoseNotReached, move_to
 from cell.cli import main
 from cell.config import load_hand_eye
@@ -218,3 +219,50 @@ def test_laser_off_reference():
     dark.on = lambda: True  # the beam never lights
     with pytest.raises(CalibrationRefused, match="no spot is seen"):
         laser_off_check(FakeCamera(dark), dark)
+
+
+# --- --manual: the board moved by hand in front of a still camera (a USB camera on an image sequence) ----
+
+
+def test_manual_mode_on_an_image_sequence(tmp_path, capsys):
+    import cv2
+
+    from calibration.board import calibration_poses
+
+    w = build_world("calibration_board")
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    poses = calibration_poses(24, w.T_base_goal, 0.45, np.random.default_rng(5))
+    k, usable = 0, 0
+    board = build_world("calibration_board")  # only for its board
+    from cell.cli_calibrate import _sim_board
+    from calibration.board import detect_board
+
+    board = _sim_board(board, "calibration_board")
+    for T in poses:
+        w.set_camera_pose(T)
+        img = w.render().image
+        v = detect_board(img, board)
+        usable += v is not None and len(v.ids) >= 12  # what manual mode keeps: 12 corners at least
+        for _ in range(2):  # the operator holds each view for two frames: only one is kept
+            cv2.imwrite(str(frames / f"{k:04d}.png"), img)
+            k += 1
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text(f'[cell]\nname = "bench"\n[camera]\nkind = "usb"\nsource = "{frames}/%04d.png"\nfps = 30\n')
+    out = tmp_path / "cam.yaml"
+    assert main(["calibrate", "camera", "--config", str(cfg), "--manual", "--every", "0", "--views", "30",
+                 "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    kept = int(err.split(" views kept")[0].split()[-1])
+    # each new view once (two of them may look alike), the repeated frames never
+    assert usable >= 15 and usable - 2 <= kept <= usable
+    truth = w.camera.intrinsics
+    intr = load_intrinsics(out)
+    assert abs(intr.fx / truth.fx - 1) < 0.005
+    v = detect_board(img, board)
+    assert not is_new_view(v, [v])
+    moved = BoardView(v.object_points, v.image_points + [30.0, 0.0], v.ids)
+    assert is_new_view(moved, [v]) and not is_new_view(moved, [v, moved])
+    # a simulated cell's board does not move
+    assert main(["calibrate", "camera", "--config", CONFIG, "--manual", "--out", str(out)]) == 2
+    assert "board does not move" in capsys.readouterr().err
