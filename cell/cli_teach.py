@@ -18,7 +18,8 @@ def register(subparsers) -> None:
                     "the file [task] desired points to is written. A [sim] cell teaches itself in servocell run.")
     p.add_argument("--config", required=True, help="the cell (TOML): camera, and for lines the arm, laser, intrinsics")
     p.add_argument("--out", type=Path, required=True, help="the taught file (JSON) for [task] desired")
-    p.add_argument("--frames", type=int, default=None, help="frames averaged at the goal (default [task] teach_frames)")
+    p.add_argument("--frames", type=_positive_int, default=None,
+                   help="frames averaged at the goal (default [task] teach_frames)")
     p.add_argument("--junction", help="lines: the junction's pixel U,V in the current image (default: found in the image)")
     p.add_argument("--ends", nargs=3, metavar="U,V", help="lines: one pixel on each of the three edges, away from the "
                                                           "junction (with --junction)")
@@ -26,6 +27,18 @@ def register(subparsers) -> None:
                    help="points only: do not follow to the start (the runtime matches the first frame statically)")
     p.add_argument("--timeout", type=float, default=600.0, help="seconds to wait for the operator at the start")
     p.set_defaults(func=_teach)
+
+
+def _positive_int(text: str) -> int:
+    import argparse
+
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
 
 
 def _pixel(text: str, what: str):
@@ -36,7 +49,19 @@ def _pixel(text: str, what: str):
     return [u, v]
 
 
+def _flush_stdin() -> None:
+    """Forget keys pressed before now (an early Enter must not confirm the next step)."""
+    try:
+        import termios
+
+        if sys.stdin.isatty():
+            termios.tcflush(sys.stdin, termios.TCIFLUSH)
+    except (ImportError, OSError, ValueError):
+        pass
+
+
 def _enter_pressed() -> threading.Event:
+    _flush_stdin()
     ev = threading.Event()
 
     def wait() -> None:
@@ -117,9 +142,23 @@ def _teach(args) -> int:
                     raise TeachError(f"the laser did not switch on: {laser.state().reason}")
             print(f"teaching the trihedron at the goal ({frames} frames) ...", file=sys.stderr)
             png = args.out.with_suffix(".png")
+
+            def confirm(image, J, E, segments) -> None:  # the edges found by the finder, before the k jog
+                from cell.teach import save_detection_image
+
+                save_detection_image(image, J, E, png, segments)
+                print(f"\nfound the trihedron at ({J[0]:.0f}, {J[1]:.0f}): its edges are drawn in {png}. "
+                      "Enter if they are right (the arm then jogs +-1 cm to measure k), Ctrl-C if not", file=sys.stderr)
+                _flush_stdin()
+                sys.stdin.readline()
+
             out, tracker = teach_lines(camera, arm, junction, ends, K, epi, frames, lines.k_probe_m,
-                                       concave=lines.concave, progress=_say, image_path=png)
-            print(f"\nthe taught edges are drawn in {png}: check them", file=sys.stderr)
+                                       concave=lines.concave, progress=_say, image_path=png, confirm=confirm)
+            print(f"\nthe taught edges are drawn in {png}", file=sys.stderr)
+            # let the operator have the arm (pendant jog / freedrive need the control script released)
+            arm.close()
+            if laser is not None:
+                laser.off()
             print(f"\ntaught; k = {out['laser_k']} px/m" if out["laser_k"] else "\ntaught (no laser)", file=sys.stderr)
             print("now move the arm to the start (the edges are followed); press Enter there", file=sys.stderr)
             J, E = follow_lines(camera, tracker, _enter_pressed().is_set, args.timeout, progress=_say)

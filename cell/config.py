@@ -105,8 +105,12 @@ class CameraSection(_Strict):
 
     @model_validator(mode="after")
     def _sim_needs(self):
-        if self.kind == "sim" and (not self.scenario or not self.emulator):
-            raise ValueError("kind = 'sim' needs scenario and emulator (the UR emulator's host[:control_port])")
+        if self.kind == "sim":
+            if not self.scenario or not self.emulator:
+                raise ValueError("kind = 'sim' needs scenario and emulator (the UR emulator's host[:control_port])")
+            port = self.emulator.partition(":")[2]
+            if port and not (port.isdigit() and 0 < int(port) < 65536):
+                raise ValueError(f"emulator: {self.emulator!r}: the control port must be a number 1-65535")
         return self
 
     @field_validator("source")

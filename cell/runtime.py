@@ -153,9 +153,15 @@ def _read_desired(cfg: CellConfig, task: TaskSection):
 def _real_K(cfg: CellConfig, servo: ServoSection) -> np.ndarray:
     from drivers.camera_calibration import load_intrinsics
 
+    from drivers.camera_calibration import CalibrationError
+
     if servo.intrinsics is None and cfg.camera.intrinsics is None:
         raise ConfigError(f"{cfg.source}: servo.intrinsics: K_hat is needed (or camera.intrinsics)")
-    return load_intrinsics(cfg.resolve(servo.intrinsics or cfg.camera.intrinsics)).K
+    key = "servo.intrinsics" if servo.intrinsics else "camera.intrinsics"
+    try:
+        return load_intrinsics(cfg.resolve(servo.intrinsics or cfg.camera.intrinsics)).K
+    except (CalibrationError, OSError) as exc:
+        raise ConfigError(f"{cfg.source}: {key}: {exc}") from None
 
 
 def _real_points(cfg: CellConfig, task: TaskSection, servo: ServoSection) -> tuple[dict, dict]:
@@ -194,16 +200,49 @@ def _real_lines(cfg: CellConfig, task: TaskSection, servo: ServoSection, lines: 
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{cfg.source}: task.desired: bad shapes (u_star, h_bar_star 3x3; start_junction_px 2; "
                           f"start_ends_px 3x2): {exc}") from None
+    bad = ", ".join(k for k, a in (("u_star", u), ("h_bar_star", h), ("start_junction_px", J), ("start_ends_px", E))
+                    if not np.all(np.isfinite(a)))
+    if bad:
+        raise ConfigError(f"{cfg.source}: task.desired: non-finite values in {bad}")
+    if not (np.allclose(np.linalg.norm(u, axis=1), 1, atol=1e-3) and np.allclose(np.linalg.norm(h, axis=1), 1, atol=1e-3)):
+        raise ConfigError(f"{cfg.source}: task.desired: u_star and h_bar_star rows must be unit vectors")
+    size = (cfg.camera.width, cfg.camera.height)
+    pts = np.vstack([J[None], E])
+    if np.any(pts < 0) or np.any(pts[:, 0] > size[0] - 1) or np.any(pts[:, 1] > size[1] - 1):
+        raise ConfigError(f"{cfg.source}: task.desired: start_junction_px / start_ends_px outside the "
+                          f"{size[0]}x{size[1]} image ([camera] width, height)")
     if lines.use_laser and lines.laser_line is None:
         raise ConfigError(f"{cfg.source}: lines.laser_line: the laser's epipolar line file is needed with use_laser "
                           "(servocell calibrate laser-line --out laser_line.toml)")
     epi = _laser_line(cfg, lines) if lines.use_laser else None
     tracker = {"task": "lines", "junction_px": J.tolist(), "ends_px": E.tolist(), "epipolar_line": epi,
-               "image_size": [cfg.camera.width, cfg.camera.height]}
+               "image_size": list(size)}
     servo_spec = {"task": "lines", "u_star": u.tolist(), "h_bar_star": h.tolist(), "s_star": d["s_star"],
                   "laser_k": d["laser_k"], "K": _real_K(cfg, servo).tolist(), "law": _lines_law(lines, servo),
                   "concave": lines.concave}
+    _check_lines_specs(cfg, tracker, servo_spec)
     return tracker, servo_spec
+
+
+def _check_lines_specs(cfg: CellConfig, tracker: dict, servo_spec: dict) -> None:
+    """Build what the lines nodes will build, here: a bad value is a config error, not a node crash."""
+    from servo.line_laws import LineLawConfig, LineServo
+    from tracking.laser_spot import EpipolarLine, LaserSpotDetector
+
+    try:
+        if tracker["epipolar_line"] is not None:
+            LaserSpotDetector(EpipolarLine(tracker["epipolar_line"]), tuple(tracker["image_size"]))
+    except ValueError as exc:
+        raise ConfigError(f"{cfg.source}: lines.laser_line: {exc}") from None
+    try:
+        for k in ("s_star", "laser_k"):
+            v = servo_spec[k]
+            if v is not None and not isinstance(v, (int, float)):
+                raise ValueError(f"{k} must be a number, got {v!r}")
+        LineServo(np.asarray(servo_spec["u_star"]), np.asarray(servo_spec["h_bar_star"]), servo_spec["s_star"],
+                  LineLawConfig(laser_k=servo_spec["laser_k"], **servo_spec["law"]))
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{cfg.source}: task.desired / [lines]: {exc}") from None
 
 
 def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:

@@ -152,12 +152,16 @@ def save_detection_image(image: np.ndarray, junction, ends, path: str | Path, se
 
 def teach_lines(camera, arm, junction_px, ends_px, K: np.ndarray, epipolar_line=None, frames: int = 10,
                 k_probe_m: float = 0.01, jog_speed: float = 0.01, concave: bool = True, progress=None,
-                image_path: str | Path | None = None) -> dict:
+                image_path: str | Path | None = None, confirm: Callable | None = None) -> dict:
     """u*, h_bar*, s* (mean of ``frames``) from the edges the operator pointed at (junction, one pixel
     on each edge) or, when ``junction_px`` is None, found in the first frame
     (tracking.trihedron_detect); k from a +-``k_probe_m`` jog along the junction's view line (the
     displacement measured from the arm's poses, not assumed). Returns the taught dict and the
-    tracker; ``image_path``: a PNG of the taught edges on the goal image, for the operator."""
+    tracker; ``image_path``: a PNG of the taught edges on the goal image, for the operator;
+    ``confirm(image, junction, ends, segments)``: called after the tracker locked on edges it found
+    itself, before anything moves (raise to abort).
+
+    If anything fails during the k jog the camera is driven back to where it was taught."""
     from servo.trihedron import trihedron_orientations
     from tracking.laser_spot import EpipolarLine, LaserSpotDetector
     from tracking.lines import TrihedronTracker
@@ -179,6 +183,10 @@ def teach_lines(camera, arm, junction_px, ends_px, K: np.ndarray, epipolar_line=
     tr = tracker.initialise(_gray(f0.image), junction_px, ends_px)
     if not tr.ok:
         raise TeachError(f"the edge tracker could not lock on the edges pointed at: {tr.reason}")
+    if found is not None and confirm is not None:
+        confirm(f0.image, tr.junction, tr.ends, found.segments)
+    if frames < 1:
+        raise TeachError(f"frames must be >= 1, got {frames}")
     detector = LaserSpotDetector(EpipolarLine(epipolar_line), (w, h)) if epipolar_line is not None else None
     U, H, S, ul = [], [], [], None
     for img in _frames(camera, frames, progress):
@@ -224,17 +232,46 @@ def teach_lines(camera, arm, junction_px, ends_px, K: np.ndarray, epipolar_line=
 
         v = np.r_[jog_speed * ul, 0.0, 0.0, 0.0]
         t = k_probe_m / jog_speed
-        jog_camera(arm, v, t)
-        s1, d1 = measure()
-        jog_camera(arm, -v, 2 * t)
-        s2, d2 = measure()
-        jog_camera(arm, v, t)  # back to the goal
-        if abs(d1 - d2) < 0.5 * k_probe_m:
+        try:
+            jog_camera(arm, v, t)
+            s1, d1 = measure()
+            jog_camera(arm, -v, 2 * t)
+            s2, d2 = measure()
+        finally:
+            return_to(arm, p0, jog_speed)  # back to the taught goal, whatever happened
+        if abs(d1 - d2) < 0.5 * 2 * k_probe_m:
             raise TeachError(f"the jog moved the camera only {abs(d1 - d2) * 1e3:.1f} mm along the view line "
                              f"(asked {2 * k_probe_m * 1e3:.0f} mm)")
         out["laser_k"] = float((s1 - s2) / (d1 - d2))
-        tracker.update(_gray(camera.read(1.0).image))
+        f = camera.read(1.0)
+        if f is None:
+            raise TeachError("the camera gave no frame after measuring k")
+        tracker.update(_gray(f.image))
     return out, tracker
+
+
+def return_to(arm, p0: np.ndarray, speed: float = 0.01, tol_m: float = 2e-4,
+              timeout_s: float = 10.0) -> None:
+    """Drive the camera back to position p0 (base frame) by translation (closed loop on the arm's
+    measured pose, at most ``speed``); raises TeachError if it does not get there."""
+    end = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < end:
+            p, R = _camera_position(arm)
+            e = R.T @ (p0 - p)  # in the camera frame
+            dist = float(np.linalg.norm(e))
+            if dist < tol_m:
+                return
+            v = e * min(2.0, speed / dist)  # P control, saturated
+            if not arm.speed_camera(np.r_[v, 0.0, 0.0, 0.0]):
+                st = arm.state()
+                raise TeachError(f"the arm refused to return to the goal: {st.status.value} {st.reason}")
+            time.sleep(0.008)
+        raise TeachError(f"the camera did not return to the goal within {timeout_s:.0f} s "
+                         f"({dist * 1e3:.1f} mm away): re-teach from the goal")
+    finally:
+        arm.stop()
+        time.sleep(0.2)
 
 
 def follow_lines(camera, tracker, done: Callable[[], bool], timeout_s: float = 600.0, progress=None):

@@ -106,3 +106,65 @@ def test_real_lines_cell_names_what_is_missing(tmp_path):
     data["lines"] = {"laser_line": "missing.toml"}
     with pytest.raises(ConfigError, match="lines.laser_line.*no such calibration file"):
         plan_cell(config_from_dict(data, str(tmp_path / "lab.toml")))
+    (tmp_path / "ll.toml").write_text("[laser_line]\nline = [0.6, -0.8, 28.5]\norigin_px = [0, 0]\ndirection = [0.8, 0.6]\n")
+    data["lines"] = {"laser_line": "ll.toml"}
+    good = json.loads((tmp_path / "taught.json").read_text())
+    # every bad taught value is named at plan time, not a crash of a node later
+    for change, match in (({"laser_k": None}, "laser_k"), ({"laser_k": "abc"}, "laser_k must be a number"),
+                          ({"u_star": [[float("nan"), 0, 0], [0, 1, 0], [0, 0, 1]]}, "non-finite values in u_star"),
+                          ({"h_bar_star": [[2, 0, 0], [0, 1, 0], [0, 0, 1]]}, "unit vectors"),
+                          ({"start_junction_px": [900, 240]}, "outside the 640x480 image")):
+        (tmp_path / "taught.json").write_text(json.dumps({**good, **change}))
+        with pytest.raises(ConfigError, match=match):
+            plan_cell(config_from_dict(data, str(tmp_path / "lab.toml")))
+    (tmp_path / "taught.json").write_text(json.dumps(good))
+    (tmp_path / "ll.toml").write_text("[laser_line]\nline = [1.0, 0.0, 5000.0]\norigin_px = [0, 0]\ndirection = [0, 1]\n")
+    with pytest.raises(ConfigError, match="lines.laser_line.*does not cross the image"):
+        plan_cell(config_from_dict(data, str(tmp_path / "lab.toml")))
+    data["camera"]["intrinsics"] = "nope.yaml"
+    with pytest.raises(ConfigError, match="camera.intrinsics"):
+        plan_cell(config_from_dict(data, str(tmp_path / "lab.toml")))
+    bad_emu = {**data, "camera": {"kind": "sim", "scenario": "pure_rotation", "emulator": "127.0.0.2:abc"}}
+    with pytest.raises(ConfigError, match="control port must be a number"):
+        config_from_dict(bad_emu, str(tmp_path / "lab.toml"))
+
+
+def test_laser_node_follows_the_cell_and_retries_a_lost_off():
+    from cell.bus import BusConfig, Keys, command_publisher, open_session
+    from cell.nodes import InProcessNode
+    from sim.laser_firmware import LaserFirmwareEmulator
+
+    def wait(pred, timeout=3.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if pred():
+                return True
+            time.sleep(0.02)
+        return False
+
+    with LaserFirmwareEmulator() as fw:
+        cfg = BusConfig(cell="lz", base_port=_port()).with_free_ports(2)
+        node = InProcessNode({"kind": "laser", "name": "laser", "port": fw.link, "on_while_running": True},
+                             cfg.for_node(1, 2))
+        keys = Keys("lz")
+        with open_session(cfg.for_node(0, 2)) as s:
+            op = command_publisher(s, keys.operator, realtime=True)
+            cmd = command_publisher(s, keys.laser_cmd)
+            try:
+                node.start()
+                assert node.ready.wait(10)
+                time.sleep(0.5)
+                cmd.put(msg.encode_laser_cmd(1, time.monotonic_ns(), True))  # not running: refused
+                time.sleep(0.5)
+                assert not fw.is_on
+                op.put(msg.encode_operator(1, time.monotonic_ns(), msg.OperatorCommand.ARM))
+                assert wait(lambda: fw.is_on), "ARM did not switch the beam on"
+                fw.go_silent()  # the OFF of the STOP is lost (no reply, nothing done)
+                op.put(msg.encode_operator(2, time.monotonic_ns(), msg.OperatorCommand.STOP, "test"))
+                time.sleep(0.8)
+                assert fw.is_on  # the firmware really did not act
+                fw.normal()
+                assert wait(lambda: not fw.is_on), "the node did not retry the OFF"
+            finally:
+                node.stop()
+        assert node.error is None, node.error

@@ -38,7 +38,7 @@ def _pose(T) -> str:
     return ",".join(f"{v:.9f}" for v in list(T[:3, 3]) + list(_R_to_rotvec(T[:3, :3])))
 
 
-def _drive_to(arm: URArm, T_target: np.ndarray, done: threading.Event, timeout_s: float = 20.0) -> None:
+def _drive_to(arm: URArm, T_target: np.ndarray, done: threading.Event, timeout_s: float = 30.0) -> None:
     """The operator, jogging the TCP to a pose (P control on speedL, base frame)."""
     end = time.monotonic() + timeout_s
     try:
@@ -48,7 +48,10 @@ def _drive_to(arm: URArm, T_target: np.ndarray, done: threading.Event, timeout_s
             w = _R_to_rotvec(T_target[:3, :3] @ T[:3, :3].T)
             if np.linalg.norm(dp) < 5e-4 and np.linalg.norm(w) < 2e-3:
                 break
-            arm.speed_base(np.r_[2.0 * dp, 2.0 * w])
+            v, om = 2.0 * dp, 2.0 * w  # slowly (<= 3 cm/s, 0.25 rad/s): the tracker must follow on a busy machine
+            v *= min(1.0, 0.03 / max(np.linalg.norm(v), 1e-9))
+            om *= min(1.0, 0.25 / max(np.linalg.norm(om), 1e-9))
+            arm.speed_base(np.r_[v, om])
             time.sleep(0.008)
     finally:
         arm.stop()
@@ -99,7 +102,7 @@ def test_real_cell_path_rehearsed_on_emulators_teach_then_run(tmp_path):
             done = threading.Event()
             op = threading.Thread(target=_drive_to, args=(arm, T_start_tcp, done), daemon=True)
             op.start()
-            start = follow_points(camera, desired, done.is_set, timeout_s=30.0)
+            start = follow_points(camera, desired, done.is_set, timeout_s=40.0)
             op.join(5.0)
             T_now = np.array(emu.state()["T_base_tcp"])
             truth_start = _marks_px(world, T_now)
@@ -203,6 +206,19 @@ def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
         try:
             assert arm.enable(15.0), arm.state().reason
             assert laser.on()
+            # a camera that stalls during the k jog: the teach fails, and the arm is back at the goal
+            class Stalling:
+                def __init__(self, cam, after):
+                    self.cam, self.n, self.after = cam, 0, after
+
+                def read(self, timeout_s=1.0):
+                    self.n += 1
+                    return None if self.n > self.after else self.cam.read(timeout_s)
+
+            with pytest.raises(TeachError, match="no frame while measuring k"):
+                teach_lines(Stalling(camera, 7), arm, None, None, world.camera.K, epi, frames=5)
+            T_back = np.array(emu.state()["T_base_tcp"])
+            assert np.linalg.norm(T_back[:3, 3] - T_goal_tcp[:3, 3]) < 0.001, "not returned to the goal"
             # no clicks: the trihedron is found in the goal image (tracking.trihedron_detect)
             taught, tracker = teach_lines(camera, arm, None, None, world.camera.K, epi, frames=5,
                                           image_path=tmp_path / "taught.png")
@@ -218,7 +234,7 @@ def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
             done = threading.Event()
             op = threading.Thread(target=_drive_to, args=(arm, T_start_tcp, done), daemon=True)
             op.start()
-            J, E = follow_lines(camera, tracker, done.is_set, timeout_s=30.0)
+            J, E = follow_lines(camera, tracker, done.is_set, timeout_s=40.0)
             op.join(5.0)
             world.arm.set_pose(np.array(emu.state()["T_base_tcp"]))
             assert np.linalg.norm(J - world.truth().junction_px) < 1.0
