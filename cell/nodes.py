@@ -573,7 +573,13 @@ class ServoNode(Node):
     def _on_operator(self, sample) -> None:
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
         if m is not None:
-            self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
+            prev = self.op.value
+            v = self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
+            if v == "running" and prev != "running" and m.body.command is msg.OperatorCommand.ARM:
+                self.on_arm()
+
+    def on_arm(self) -> None:
+        """A new ARM (not a RESUME): the task starts afresh."""
 
     def _publish(self, stamp_ns: int, twist, status: msg.TwistStatus, frame_seq: int, reason: str) -> None:
         put(self.pub, msg.encode_twist(self.next_seq(self.keys.arm_cmd), stamp_ns, twist, status, self.error_norm,
@@ -679,12 +685,30 @@ class LinesServoNode(ServoNode):
         self.last_errors = {"orientation_error_deg": float("nan"), "image_line_error": float("nan"),
                             "laser_error_px": float("nan")}
         self.phase = "idle"
+        self.latched = ""  # the edges were lost while running: stopped until the next ARM
+        self.pub_op = command_publisher(session, keys.operator, realtime=True)
+
+    def on_arm(self) -> None:
+        # phases, ramps and the convergence window start again; a lost track must be re-armed, since a
+        # re-lock is not checked against the track it lost
+        self.law.reset()
+        self.latched = ""
 
     def compute(self, m):
         from servo.line_laws import LineFeatures
         from servo.trihedron import trihedron_orientations
 
         b = m.body
+        if self.latched:
+            return None, self.latched
+        if b.status == 2:
+            # the whole cell stops (an operator STOP with the reason), so that only a new ARM goes on
+            self.latched = f"lines lost ({b.reason}): re-arm the cell to continue"
+            self.op.apply(msg.OperatorCommand.STOP, self.latched)
+            with contextlib.suppress(Exception):
+                self.pub_op.put(msg.encode_operator(self.next_seq(self.keys.operator), time.monotonic_ns(),
+                                                    msg.OperatorCommand.STOP, f"servo: {self.latched}"))
+            return None, self.latched
         if b.status != 0:
             return None, f"lines not tracked: {b.reason}"
         o = trihedron_orientations(b.lines, b.junction, b.ends, self.K, self.concave)

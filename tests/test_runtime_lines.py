@@ -168,3 +168,56 @@ def test_laser_node_follows_the_cell_and_retries_a_lost_off():
             finally:
                 node.stop()
         assert node.error is None, node.error
+
+
+def test_lines_servo_latches_a_lost_track_until_the_next_arm():
+    from cell.bus import BusConfig, Keys, command_publisher, data_publisher, open_session
+    from cell.nodes import InProcessNode
+    from cell.sim_lines import teach_lines
+    from sim.scenario import build_world
+
+    world = build_world("lines_laser_generic", auto_advance=False, record_history=False)
+    taught = teach_lines(world, 3, use_laser=False)
+    tr = taught.tracker.last
+    spec = {"kind": "servo", "task": "lines", "name": "servo", "camera": "cam0", "u_star": taught.u_star.tolist(),
+            "h_bar_star": taught.h_bar_star.tolist(), "s_star": None, "laser_k": None, "K": world.camera.K.tolist(),
+            "law": {"use_laser": False}, "max_feature_age_s": 0.2, "rate_hz": 30.0}
+    cfg = BusConfig(cell="ls", base_port=_port()).with_free_ports(2)
+    node = InProcessNode(spec, cfg.for_node(1, 2))
+    keys = Keys("ls")
+    twists = []
+    nan = np.full(9, np.nan)
+    with open_session(cfg.for_node(0, 2)) as s:
+        s.declare_subscriber(keys.arm_cmd, lambda smp: twists.append(msg.decode(smp.payload.to_bytes()).body))
+        op = command_publisher(s, keys.operator, realtime=True)
+        pub = data_publisher(s, keys.lines("cam0"))
+
+        def send(status):
+            n0 = len(twists)
+            if status == 0:
+                pub.put(msg.encode_lines(1, time.monotonic_ns(), tr.junction, tr.ends, tr.lines))
+            else:
+                pub.put(msg.encode_lines(1, time.monotonic_ns(), nan[:2], nan[:6], nan, status=2, reason="edge 0 lost"))
+            end = time.monotonic() + 2.0
+            while len(twists) == n0 and time.monotonic() < end:
+                time.sleep(0.01)
+            return twists[-1]
+
+        try:
+            node.start()
+            assert node.ready.wait(10)
+            time.sleep(0.5)
+            op.put(msg.encode_operator(1, time.monotonic_ns(), msg.OperatorCommand.ARM))
+            time.sleep(0.3)
+            # at the goal the law runs (zero error: a RUNNING or CONVERGED status, never STOPPED)
+            assert send(0).status is not msg.TwistStatus.STOPPED
+            lost = send(2)
+            assert lost.status is msg.TwistStatus.STOPPED and "lines lost" in lost.reason
+            back = send(0)  # the edges are back, but the stop holds
+            assert back.status is msg.TwistStatus.STOPPED and "re-arm" in back.reason
+            op.put(msg.encode_operator(2, time.monotonic_ns(), msg.OperatorCommand.ARM))
+            time.sleep(0.3)
+            assert send(0).status is not msg.TwistStatus.STOPPED
+        finally:
+            node.stop()
+    assert node.error is None, node.error

@@ -74,12 +74,21 @@ class _Gradient:
             if x1 - x0 < 2 or y1 - y0 < 2:
                 x0, y0, x1, y1 = 0, 0, w, h
         self.x0, self.y0 = x0, y0
+        m = self.MARGIN
+        # where the values equal the full image's (the crop's own borders are filtered differently);
+        # a sample outside is treated as outside the image
+        self.valid = (1 if x0 == 0 else x0 + m, 1 if y0 == 0 else y0 + m,
+                      w - 2 if x1 == w else x1 - 1 - m, h - 2 if y1 == h else y1 - 1 - m)
         roi = g[y0:y1, x0:x1].astype(np.float32)
         if blur > 0:
             roi = cv2.GaussianBlur(roi, (0, 0), blur)
         gx = cv2.Sobel(roi, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
         gy = cv2.Sobel(roi, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
         self.G = np.dstack([gx, gy])  # (h', w', 2)
+
+    def inside(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        vx0, vy0, vx1, vy1 = self.valid
+        return (x >= vx0) & (x <= vx1) & (y >= vy0) & (y <= vy1)
 
     def along(self, x: np.ndarray, y: np.ndarray, n: np.ndarray) -> np.ndarray:
         """The gradient's component along the unit vector n at full-image pixels (x, y) (bilinear)."""
@@ -156,8 +165,7 @@ class TrihedronTracker:
         k = np.arange(-search, search + 1e-9, p.step_px)
         X = S[:, None, 0] + k[None, :] * n[0]
         Y = S[:, None, 1] + k[None, :] * n[1]
-        h, w = grad.shape
-        inside = (X >= 1) & (X <= w - 2) & (Y >= 1) & (Y <= h - 2)
+        inside = grad.inside(X, Y)
         g = grad.along(X, Y, n)
         sign = 1.0 if self.contrast is None else np.sign(self.contrast[i])
         g = np.where(inside, g * sign, -np.inf)
@@ -190,8 +198,7 @@ class TrihedronTracker:
         n = line[:2]
         t = np.linspace(0.5 * L, 1.3 * L, 60)
         S = J[None] + t[:, None] * d[None]
-        h, w = grad.shape
-        inside = (S[:, 0] >= 1) & (S[:, 0] <= w - 2) & (S[:, 1] >= 1) & (S[:, 1] <= h - 2)
+        inside = grad.inside(S[:, 0], S[:, 1])
         Q = S[None] + np.array([-1.0, -0.5, 0.0, 0.5, 1.0])[:, None, None] * n[None, None]  # (5, m, 2)
         best = np.max(np.maximum(grad.along(Q[..., 0], Q[..., 1], n) * np.sign(self.contrast[i]), 0.0), axis=0)
         good = inside & (best > 0.5 * abs(self.contrast[i]))
