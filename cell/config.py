@@ -172,6 +172,8 @@ class LinesSection(_Strict):
     concave: bool = True  # the trihedron seen from inside (section 4.4 sign rule)
     click_noise_px: float = Field(default=2.0, ge=0, le=10)  # sim: the operator's clicks on the edges
     k_probe_m: float = Field(default=0.01, gt=0, le=0.05)  # the +-jog that measures k at teach time
+    max_laser_dropout_frames: int = Field(default=3, ge=0, le=30)  # depth phase: frames without the spot held
+    max_laser_dropout_s: float = Field(default=0.15, ge=0, le=1.0)  # ... and at most this long
 
 
 class RuntimeSection(_Strict):
