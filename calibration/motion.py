@@ -63,8 +63,8 @@ def _toward(error: np.ndarray, gain: float, v_max: float, accel: float) -> np.nd
     return error / e * min(gain * e, v_max, np.sqrt(2.0 * accel * e))
 
 
-def move_to(arm, T_base_target: np.ndarray, *, gain: float = 4.0, max_linear_speed: float = 0.1,
-            max_angular_speed: float = 0.5, tol_m: float = 2e-3, tol_deg: float = 0.3,
+def move_to(arm, T_base_target: np.ndarray, *, gain: float = 4.0, max_linear_speed: float | None = None,
+            max_angular_speed: float | None = None, tol_m: float = 2e-3, tol_deg: float = 0.3,
             timeout_s: float = 20.0, settle_s: float = 0.15, period_s: float = 0.01, recoveries: int = 1, log=None):
     """Drive the TCP to ``T_base_target`` (4x4, base frame) and stop there; returns the arm state
     once it has been within (tol_m, tol_deg) and at rest for ``settle_s``. Raises PoseNotReached
@@ -76,8 +76,8 @@ def move_to(arm, T_base_target: np.ndarray, *, gain: float = 4.0, max_linear_spe
         lim = arm.limits
         raise PoseNotReached(f"target TCP position {np.round(T_goal[:3, 3], 3).tolist()} m is outside the arm's "
                              f"workspace {list(lim.workspace_min)} .. {list(lim.workspace_max)}")
-    v_max = min(max_linear_speed, arm.limits.max_linear_speed)
-    w_max = min(max_angular_speed, arm.limits.max_angular_speed)
+    v_max = min(max_linear_speed or np.inf, arm.limits.max_linear_speed)  # default: the arm's limits
+    w_max = min(max_angular_speed or np.inf, arm.limits.max_angular_speed)
     # UR's speedL applies one acceleration (m/s^2, and rad/s^2 for the rotation): brake in time with
     # 70 % of it (the speed along a braking curve sqrt(2 a e), P control near the target)
     acc_v = 0.7 * arm.limits.max_linear_accel

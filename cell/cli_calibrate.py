@@ -145,6 +145,24 @@ def _cell_config(args):
     return cfg
 
 
+def _check_scenario(cfg, need: str) -> None:
+    """A [sim] cell's scenario must have what the procedure needs ("laser" or "board"), checked
+    before anything is started."""
+    from sim.scenario import ScenarioError, load_scenario
+
+    if cfg.sim is None:
+        return
+    try:
+        sc = load_scenario(cfg.sim.scenario)
+        faces = sc.load_scene().faces
+    except (ScenarioError, FileNotFoundError, ValueError) as exc:
+        raise _BadInput(f"{cfg.source}: sim.scenario: {exc}") from None
+    if need == "laser" and sc.laser is None:
+        raise _BadInput(f"scenario {cfg.sim.scenario} has no [laser]: its camera draws no spot")
+    if need == "board" and not any(f.texture is not None and f.texture.kind == "charuco" for f in faces):
+        raise _BadInput(f"scenario {cfg.sim.scenario} has no charuco board")
+
+
 def _open_devices(cfg, **kw):
     """cell.devices.open_devices; a device that cannot be opened is bad input, named."""
     from cell.config import ConfigError
@@ -218,10 +236,9 @@ def _laser_line_config(args) -> int:
         raise _BadInput(f"{args.config}: [laser]: laser-line needs the laser's serial port")
     if cfg.sim is None and args.spot_noise:
         raise _BadInput("--spot-noise adds noise to simulated spots: not on a real cell")
+    _check_scenario(cfg, "laser")
     with _open_devices(cfg, laser=True) as dev:
         world = dev.truth.get("world")
-        if world is not None and world.laser is None:
-            raise _BadInput(f"scenario {cfg.sim.scenario} has no [laser]: its camera draws no spot")
         if dev.laser is None:
             raise _BadInput(f"{args.config}: no laser (sim.emulate_laser = false?)")
         camera = paced(dev.camera)
@@ -428,6 +445,7 @@ def _camera_run(args) -> int:
         if args.manual:
             data = _manual_views(args, cfg)
         else:
+            _check_scenario(cfg, "board")
             with _open_devices(cfg, T_tcp_camera=np.eye(4), laser=False) as dev:
                 data = _cell_views(args, cfg, dev)
                 if dev.truth:
@@ -512,6 +530,7 @@ def _hand_eye_run(args) -> int:
         from drivers.ur import pose_to_T
 
         cfg = _cell_config(args)
+        _check_scenario(cfg, "board")
         with _open_devices(cfg, T_tcp_camera=np.eye(4), laser=False) as dev:
             data = _cell_views(args, cfg, dev)
             truth = dev.truth.get("T_flange_camera")
