@@ -250,7 +250,8 @@ def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
 
         with Cell(plan_cell(cfg)) as cell:
             rep = cell.run(duration_s=60.0)
-        assert rep["converged"], (rep["events"], rep["final"])
+        assert rep["converged"], (rep["events"], rep["final"], rep["nodes"].get("servo", {}).get("zero_reasons"),
+                                  rep["latency"], rep["deadline_misses"])
         T_end = np.array(emu.state()["T_base_tcp"]) @ T_fc
         D = invert_T(T_end) @ world.T_base_goal
         assert np.linalg.norm(D[:3, 3]) < 0.005 and np.degrees(rotation_angle(D[:3, :3])) < 0.3, D
