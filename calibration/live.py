@@ -3,6 +3,7 @@
     views = board_views(arm, camera, board, tcp_targets)             # camera intrinsics, hand-eye
     targets = board_poses(n, T_base_tcp_start, distance_m, T_tcp_camera_guess, rng)
     laser_off_check(camera, laser)                                   # before collecting spots
+    views = manual_views(camera, board, n)                           # the board moved by hand (--manual)
 
 The arm moves its TCP (T_tcp_camera = identity) with calibration.motion.move_to, stops, and one
 fresh frame is taken at rest with the arm's measured pose. The board poses are planned around the
