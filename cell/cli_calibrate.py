@@ -69,7 +69,8 @@ def register(subparsers) -> None:
     cam.add_argument("--board", default=None,
                      help="squares_x x squares_y : square side (m) : marker ratio : dictionary (default "
                           f"{DEFAULT_BOARD}; a simulated cell uses its scenario's board)")
-    cam.add_argument("--views", type=int, help="poses to visit (default 60 with --scenario, 40 with --config)")
+    cam.add_argument("--views", type=int, help="poses to visit (default 60 with --scenario, 40 with --config); "
+                                               "--manual: views to keep (default 25)")
     cam.add_argument("--seed", type=int, default=0, help="the random poses' seed")
     cam.add_argument("--out", type=Path, required=True, help="calibration file (.yaml, .toml or .json)")
     cam.add_argument("--plot", type=Path, help="PNG of the reprojection error per view and the coverage")

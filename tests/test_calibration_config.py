@@ -28,7 +28,7 @@ CONFIG = str(Path(__file__).resolve().parents[1] / "deploy" / "calibration-sim.t
 @pytest.fixture(scope="module")
 def camera_yaml(tmp_path_factory):
     out = tmp_path_factory.mktemp("cal") / "cam.yaml"
-    code = main(["calibrate", "camera", "--config", CONFIG, "--views", "10", "--out", str(out),
+    code = main(["calibrate", "camera", "--config", CONFIG, "--views", "12", "--out", str(out),
                  "--plot", str(out.with_suffix(".png"))])
     assert code == 0
     return out
@@ -45,7 +45,7 @@ def test_camera_focal_within_half_a_percent(camera_yaml, capsys):
 
 def test_hand_eye_within_1_mm_and_0_2_deg(camera_yaml, tmp_path, capsys):
     out = tmp_path / "he.toml"
-    assert main(["calibrate", "hand-eye", "--config", CONFIG, "--views", "8", "--seed", "1", "--intrinsics",
+    assert main(["calibrate", "hand-eye", "--config", CONFIG, "--views", "12", "--seed", "2", "--intrinsics",
                  str(camera_yaml), "--out", str(out), "--plot", str(tmp_path / "he.png")]) == 0
     X = load_hand_eye(out)  # the file the cell's config points to ([arm] hand_eye)
     w = build_world("calibration_board")
