@@ -31,6 +31,7 @@ import argparse
 import collections
 import dataclasses
 import json
+import os
 import re
 import socket
 import struct
@@ -814,7 +815,7 @@ class EmulatorProcess:
         self.host = host or free_loopback_address()
         self.control_port = control_port
         args = [sys.executable, "-m", "sim.ur_controller", "--host", self.host, "--version", version,
-                "--control-port", str(control_port), "--pstop-cooldown", str(pstop_cooldown_s)]
+                "--control-port", str(control_port), "--pstop-cooldown", str(pstop_cooldown_s), "--exit-with-parent"]
         if pose:
             args += ["--pose", pose]
         args += extra_args or []
@@ -892,10 +893,21 @@ def main(argv: list[str] | None = None) -> int:
                     help="initial TCP pose x,y,z,rx,ry,rz (base frame, rotation vector)")
     ap.add_argument("--pstop-cooldown", type=float, default=5.0,
                     help="seconds before 'unlock protective stop' is accepted (real controller: 5)")
+    ap.add_argument("--exit-with-parent", action="store_true",
+                    help="exit when the process that started this one dies (EmulatorProcess sets it: no orphans)")
     args = ap.parse_args(argv)
     pose = np.array([float(x) for x in args.pose.split(",")])
     if pose.shape != (6,):
         ap.error("--pose needs 6 comma-separated numbers")
+    if args.exit_with_parent:
+        parent = os.getppid()
+
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(0.5)
+            os._exit(0)
+
+        threading.Thread(target=watch, daemon=True, name="parent-watch").start()
     ctrl = Controller(args.host, args.version, args.control_port, pose, args.pstop_cooldown)
     try:
         ctrl.run()

@@ -222,3 +222,33 @@ def test_second_client_takes_over_a_playing_script(emu):
         """, emu.host)
     assert r2["ok"] and r2["pose"][0] == pytest.approx(0.42, abs=1e-3)
     assert emu.state()["counts"]["scripts"] == 2
+
+
+def test_the_emulator_exits_when_its_parent_dies():
+    """A test process killed mid-run must not leave an emulator serving behind it."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = ("import time; from sim.ur_controller import EmulatorProcess; e = EmulatorProcess(); "
+            "print(e.proc.pid, flush=True); time.sleep(60)")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                              cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    try:
+        emu_pid = int(parent.stdout.readline())
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(5)
+        end = time.monotonic() + 5.0
+        alive = True
+        while alive and time.monotonic() < end:
+            try:
+                os.kill(emu_pid, 0)
+                time.sleep(0.1)
+            except ProcessLookupError:
+                alive = False
+        assert not alive, "the emulator outlived its parent"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
