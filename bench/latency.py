@@ -74,7 +74,6 @@ def _lines_frames(n_path: int = 90):
 
 def baseline_lines(imgs, tracker_spec: dict, servo_spec: dict, n: int, rate: float) -> dict:
     """The lines path in one process: edges + spot -> u_i, h_bar_i -> line law -> arm call."""
-    from cell.nodes import NullArm
     from servo.line_laws import LineFeatures, LineLawConfig, LineServo
     from servo.trihedron import trihedron_orientations
     from tracking.laser_spot import EpipolarLine, LaserSpotDetector
@@ -86,6 +85,19 @@ def baseline_lines(imgs, tracker_spec: dict, servo_spec: dict, n: int, rate: flo
     K = np.asarray(servo_spec["K"])
     law = LineServo(np.asarray(servo_spec["u_star"]), np.asarray(servo_spec["h_bar_star"]), servo_spec["s_star"],
                     LineLawConfig(laser_k=servo_spec["laser_k"]))
+    def step(img, t0):
+        t = tr.update(img)
+        spot = det.detect(img)
+        o = trihedron_orientations(t.lines, t.junction, t.ends, K)
+        return law.step(LineFeatures(o.u, o.h_bar, o.u_l, laser_s=spot.s, laser_confidence=spot.confidence), t0).twist
+
+    return _paced(imgs, n, rate, step)
+
+
+def _paced(imgs, n: int, rate: float, step) -> dict:
+    """Latency of ``step(image, t0_ns) -> twist`` + the arm call, one frame every 1/rate s."""
+    from cell.nodes import NullArm
+
     arm = NullArm()
     lat = []
     period = 1.0 / rate
@@ -94,12 +106,7 @@ def baseline_lines(imgs, tracker_spec: dict, servo_spec: dict, n: int, rate: flo
         nxt += period
         time.sleep(max(0.0, nxt - time.monotonic()))
         t0 = time.monotonic_ns()
-        img = imgs[i % len(imgs)]
-        t = tr.update(img)
-        spot = det.detect(img)
-        o = trihedron_orientations(t.lines, t.junction, t.ends, K)
-        cmd = law.step(LineFeatures(o.u, o.h_bar, o.u_l, laser_s=spot.s, laser_confidence=spot.confidence), t0)
-        arm.speed_camera(cmd.twist)
+        arm.speed_camera(step(imgs[i % len(imgs)], t0))
         lat.append(time.monotonic_ns() - t0)
     return _stats(lat)
 
@@ -112,7 +119,6 @@ def _stats(a_ns) -> dict:
 
 def baseline(imgs, desired, start_points, K_hat, n: int, rate: float, law: dict) -> dict:
     """The same path in one process: detect -> track -> law -> arm call, paced at the same rate."""
-    from cell.nodes import NullArm
     from servo.control import AdaptiveGain
     from servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
     from tracking.blobs import detect_blobs
@@ -123,20 +129,7 @@ def baseline(imgs, desired, start_points, K_hat, n: int, rate: float, law: dict)
     tr = MarkTracker(desired)
     tr.start_at(start_points)
     servo = TwoHalfDServo(desired, K_hat, TwoHalfDConfig(gain=AdaptiveGain(*gain), **law))
-    arm = NullArm()
-    lat = []
-    period = 1.0 / rate
-    nxt = time.monotonic()
-    for i in range(n):
-        nxt += period
-        time.sleep(max(0.0, nxt - time.monotonic()))
-        t0 = time.monotonic_ns()
-        img = imgs[i % len(imgs)]
-        st = tr.update(detect_blobs(img).centroids)
-        cmd = servo.step(st.points)
-        arm.speed_camera(cmd.twist)
-        lat.append(time.monotonic_ns() - t0)
-    return _stats(lat)
+    return _paced(imgs, n, rate, lambda img, t0: servo.step(tr.update(detect_blobs(img).centroids).points).twist)
 
 
 def distributed(imgs_path: str, tracker_spec: dict, servo_spec: dict, n: int, rate: float, arm_rate: float,

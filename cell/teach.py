@@ -82,6 +82,18 @@ def teach_points(camera, frames: int = 30, min_marks: int = 8, progress=None) ->
     return desired
 
 
+def _frames_until(camera, done: Callable[[], bool], timeout_s: float):
+    """Frames while the operator moves the arm, until ``done()``."""
+    end = time.monotonic() + timeout_s
+    while not done():
+        if time.monotonic() > end:
+            raise TeachError(f"the operator did not confirm the start within {timeout_s:.0f} s")
+        f = camera.read(1.0)
+        if f is None:
+            raise TeachError("the camera stopped giving frames while moving to the start")
+        yield _gray(f.image)
+
+
 def follow_points(camera, desired: np.ndarray, done: Callable[[], bool], timeout_s: float = 600.0,
                   progress=None) -> np.ndarray:
     """Track the taught marks frame to frame while the operator moves the arm, until ``done()``;
@@ -91,16 +103,8 @@ def follow_points(camera, desired: np.ndarray, done: Callable[[], bool], timeout
 
     tracker = MarkTracker(np.asarray(desired, float))
     tracker.start_at(np.asarray(desired, float))
-    end = time.monotonic() + timeout_s
-    n = 0
-    while not done():
-        if time.monotonic() > end:
-            raise TeachError(f"the operator did not confirm the start within {timeout_s:.0f} s")
-        f = camera.read(1.0)
-        if f is None:
-            raise TeachError("the camera stopped giving frames while moving to the start")
-        st = tracker.update(detect_blobs(_gray(f.image)).centroids)
-        n += 1
+    for n, img in enumerate(_frames_until(camera, done, timeout_s), 1):
+        st = tracker.update(detect_blobs(img).centroids)
         if progress is not None and n % 15 == 0:
             seen = int(np.sum(np.all(np.isfinite(st.points), axis=1)))
             progress(f"following the marks: {seen}/{len(desired)} seen, frame {n}")
@@ -276,18 +280,10 @@ def return_to(arm, p0: np.ndarray, speed: float = 0.01, tol_m: float = 2e-4,
 
 def follow_lines(camera, tracker, done: Callable[[], bool], timeout_s: float = 600.0, progress=None):
     """Track the edges frame to frame until ``done()``; the junction and far ends in the last frame."""
-    end = time.monotonic() + timeout_s
-    n = 0
-    while not done():
-        if time.monotonic() > end:
-            raise TeachError(f"the operator did not confirm the start within {timeout_s:.0f} s")
-        f = camera.read(1.0)
-        if f is None:
-            raise TeachError("the camera stopped giving frames while moving to the start")
-        tr = tracker.update(_gray(f.image))
+    for n, img in enumerate(_frames_until(camera, done, timeout_s), 1):
+        tr = tracker.update(img)
         if not tr.ok:
             raise TeachError(f"edges lost on the way to the start: {tr.reason} (move more slowly)")
-        n += 1
         if progress is not None and n % 15 == 0:
             progress(f"following the edges: junction at ({tr.junction[0]:.0f}, {tr.junction[1]:.0f}), frame {n}")
     return tracker.J.copy(), tracker.E.copy()

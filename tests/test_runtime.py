@@ -22,17 +22,6 @@ pytestmark = pytest.mark.timeout(90)
 _PORT = [21000 + (os.getpid() * 37) % 8000]
 
 
-@pytest.fixture(autouse=True)
-def _no_process_left():
-    """Whatever happens in a test (a timeout in the middle of close), no node process survives it:
-    a live non-daemon child would keep pytest from exiting."""
-    yield
-    for p in mp.active_children():
-        if p.name.startswith("servocell-"):
-            p.kill()
-            p.join(2.0)
-
-
 def _port() -> int:
     _PORT[0] += 10
     return _PORT[0]

@@ -4,7 +4,6 @@ the cell is armed (the synthetic camera draws the spot only while the firmware's
 the stop; plan errors for a lines task that cannot run."""
 
 import json
-import multiprocessing as mp
 import os
 import time
 
@@ -24,15 +23,6 @@ _PORT = [29000 + (os.getpid() * 53) % 6000]
 def _port() -> int:
     _PORT[0] += 10
     return _PORT[0]
-
-
-@pytest.fixture(autouse=True)
-def _no_process_left():
-    yield
-    for p in mp.active_children():
-        if p.name.startswith("servocell-"):
-            p.kill()
-            p.join(2.0)
 
 
 def _cfg(**sections):

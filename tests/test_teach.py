@@ -3,7 +3,6 @@ to the start, then the cell run from a real-cell config (taught file, hand-eye f
 URArm at the emulator's address) with the synthetic camera as its camera ([camera] kind = "sim")."""
 
 import json
-import multiprocessing as mp
 import os
 import threading
 import time
@@ -23,15 +22,6 @@ from sim.scenario import build_world
 from sim.ur_controller import EmulatorProcess
 
 pytestmark = pytest.mark.timeout(150)
-
-
-@pytest.fixture(autouse=True)
-def _no_process_left():
-    yield
-    for p in mp.active_children():
-        if p.name.startswith("servocell-"):
-            p.kill()
-            p.join(2.0)
 
 
 def _pose(T) -> str:
@@ -59,6 +49,13 @@ def _drive_to(arm: URArm, T_target: np.ndarray, done: threading.Event, timeout_s
         done.set()
 
 
+def _write_hand_eye(path, T_flange_camera) -> None:
+    """The true hand-eye, in the file `servocell calibrate hand-eye` writes."""
+    tu = np.degrees(thetau_from_rotation(T_flange_camera[:3, :3]))
+    path.write_text(f"[hand_eye]\ntranslation = {list(map(float, T_flange_camera[:3, 3]))}\n"
+                    f"rotation_deg = {list(map(float, tu))}\n")
+
+
 def _marks_px(world, T_base_tcp) -> np.ndarray:
     world.arm.set_pose(T_base_tcp)
     m = world.truth().marks
@@ -72,9 +69,7 @@ def test_real_cell_path_rehearsed_on_emulators_teach_then_run(tmp_path):
     T_start_tcp = world.arm.T_base_tcp.copy()
     intr = world.camera.intrinsics
     with EmulatorProcess(version="3.15.0", pose=_pose(T_goal_tcp)) as emu:
-        tu = np.degrees(thetau_from_rotation(T_fc[:3, :3]))
-        (tmp_path / "hand_eye.toml").write_text(f"[hand_eye]\ntranslation = {list(map(float, T_fc[:3, 3]))}\n"
-                                                f"rotation_deg = {list(map(float, tu))}\n")
+        _write_hand_eye(tmp_path / "hand_eye.toml", T_fc)
         # the coarse calibration of the simulated runs: focal 20 % off, principal point at the centre
         save_intrinsics(tmp_path / "cam.yaml", CameraIntrinsics(intr.fx * 1.2, intr.fy * 1.2, intr.width / 2,
                                                                 intr.height / 2, intr.width, intr.height))
@@ -182,9 +177,7 @@ def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
     ref = sim_teach_lines(build_world("lines_laser_generic", auto_advance=False, record_history=False), 5)
     beam = LaserBeamLink(str(tmp_path / "beam"), create=True)
     with EmulatorProcess(version="3.15.0", pose=_pose(T_goal_tcp)) as emu, LaserFirmwareEmulator(beam) as fw:
-        tu = np.degrees(thetau_from_rotation(T_fc[:3, :3]))
-        (tmp_path / "hand_eye.toml").write_text(f"[hand_eye]\ntranslation = {list(map(float, T_fc[:3, 3]))}\n"
-                                                f"rotation_deg = {list(map(float, tu))}\n")
+        _write_hand_eye(tmp_path / "hand_eye.toml", T_fc)
         intr = world.camera.intrinsics
         save_intrinsics(tmp_path / "cam.yaml", intr)
         (tmp_path / "laser_line.toml").write_text(
