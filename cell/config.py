@@ -58,6 +58,7 @@ class ArmSection(_Strict):
     command_timeout_s: float = Field(default=0.1, gt=0, le=1.0)
     state_timeout_s: float = Field(default=0.05, gt=0, le=1.0)
     connect_timeout_s: float = Field(default=10.0, gt=0)
+    watchdog_hz: float = Field(default=10.0, ge=2.0, le=500)  # the controller stops the program without input for 1/f s
     # the camera on the flange: the file `servocell calibrate hand-eye` writes ([hand_eye] translation
     # (m), rotation_deg (theta-u) of T_flange_camera), relative to this config file
     hand_eye: str | None = None

@@ -72,7 +72,8 @@ def real_arm_spec(cfg: CellConfig, T_tcp_camera: np.ndarray | None = None) -> di
     T = real_T_tcp_camera(cfg) if T_tcp_camera is None else np.asarray(T_tcp_camera, float)
     a = cfg.arm
     return {"arm": "ur", "host": a.host, "T_tcp_camera": T.tolist(), "limits": arm_limits(cfg),
-            "command": a.command, "frequency_hz": a.frequency_hz, "connect_timeout_s": a.connect_timeout_s}
+            "command": a.command, "frequency_hz": a.frequency_hz, "connect_timeout_s": a.connect_timeout_s,
+            "watchdog_hz": a.watchdog_hz}
 
 
 def laser_kwargs(cfg: CellConfig) -> dict:
@@ -130,8 +131,11 @@ class SimRig:
                 "laser_link": self.beam.path if self.beam is not None else None, "overrides": overrides}
 
     def arm_spec(self, T_tcp_camera: np.ndarray) -> dict:
-        return {"arm": "ur", "host": self.emulator.host, "T_tcp_camera": np.asarray(T_tcp_camera, float).tolist(),
+        spec = {"arm": "ur", "host": self.emulator.host, "T_tcp_camera": np.asarray(T_tcp_camera, float).tolist(),
                 "limits": arm_limits(self.cfg)}
+        if self.cfg.arm is not None:
+            spec["watchdog_hz"] = self.cfg.arm.watchdog_hz
+        return spec
 
     def close(self) -> None:
         for o in reversed(self.owned):

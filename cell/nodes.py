@@ -329,7 +329,7 @@ def make_camera(spec: dict):
 
         return USBCamera(spec["source"], name=spec.get("name", "cam0"), width=spec.get("width"),
                          height=spec.get("height"), fps=spec.get("fps"), encoding=spec.get("encoding", "mono8"),
-                         intrinsics=spec.get("intrinsics"))
+                         intrinsics=spec.get("intrinsics"), pace=spec.get("pace", True))  # a file plays at fps
     if kind == "oak":
         from drivers.oak_camera import OakCamera
 
@@ -775,7 +775,7 @@ def make_arm(spec: dict):
         lim = ArmLimits(**spec.get("limits", {}))
         return URArm(spec["host"], lim, T_tcp_camera=np.asarray(spec["T_tcp_camera"], float),
                      command=spec.get("command", "speedl"), frequency=spec.get("frequency_hz"),
-                     connect_timeout_s=spec.get("connect_timeout_s", 15.0))
+                     connect_timeout_s=spec.get("connect_timeout_s", 15.0), watchdog_hz=spec.get("watchdog_hz", 10.0))
     raise ValueError(f"unknown arm kind {spec['arm']!r}")
 
 

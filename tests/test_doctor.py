@@ -113,12 +113,20 @@ def test_real_cell_hand_eye_comes_from_the_calibration_file(tmp_path):
             '[task]\ndesired = "taught.json"\n[arm]\nhost = "192.0.2.1"\n')
     with pytest.raises(ConfigError, match=r"arm\.hand_eye"):
         plan_cell(config_from_dict(__import__("tomllib").loads(base), str(tmp_path / "cell.toml")))
-    cfg = config_from_dict(__import__("tomllib").loads(base + 'hand_eye = "hand_eye.toml"\ntcp_offset = [0, 0, 0.1, 0, 0, 0]\n'),
-                           str(tmp_path / "cell.toml"))
+    cfg = config_from_dict(__import__("tomllib").loads(base + 'hand_eye = "hand_eye.toml"\ntcp_offset = [0, 0, 0.1, 0, 0, 0]\n'
+                                                       'watchdog_hz = 25\n'), str(tmp_path / "cell.toml"))
     plan = plan_cell(cfg)
     try:
         arm = next(s for s in plan.specs if s["kind"] == "arm")["arm_spec"]
         T_tcp_camera = np.asarray(arm["T_tcp_camera"])
         assert np.allclose(T_tcp_camera[:3, 3], T[:3, 3] - [0, 0, 0.1])  # camera seen from a TCP 10 cm down the flange
+        from cell.nodes import make_arm
+
+        assert arm["watchdog_hz"] == 25.0
+        ur = make_arm(arm)  # the driver gets it (its client process connects lazily: closed at once)
+        try:
+            assert ur._cfg.watchdog_hz == 25.0
+        finally:
+            ur.close(timeout_s=1.0)
     finally:
         plan.close()
