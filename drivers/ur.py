@@ -688,24 +688,23 @@ class URArm:
         with the measured TCP pose; see :func:`camera_twist_to_base`."""
         if self.T_tcp_camera is None:
             raise ValueError("URArm.speed_camera needs T_tcp_camera (or T_flange_camera) at construction")
-        tw = np.asarray(twist_camera, dtype=float).reshape(6)
-        if not np.all(np.isfinite(tw)):
-            return False
-        st = self.state()
-        if st.status is not ArmStatus.READY:
-            return False
-        return self.speed_base(camera_twist_to_base(tw, st.T_base_tcp, self.T_tcp_camera))
+        return self._speed_in_frame(twist_camera, self.T_tcp_camera)
 
     def speed_tool(self, twist_tool: np.ndarray) -> bool:
         """Stream a TCP twist (v, w) expressed in the TCP (tool) frame, rotated to the base frame with
         the measured TCP pose."""
-        tw = np.asarray(twist_tool, dtype=float).reshape(6)
+        return self._speed_in_frame(twist_tool, np.eye(4))
+
+    def _speed_in_frame(self, twist: np.ndarray, T_tcp_frame: np.ndarray) -> bool:
+        """A twist of the frame T_tcp_frame (in that frame) -> speed_base; refused (False) when
+        non-finite or when the arm is not READY."""
+        tw = np.asarray(twist, dtype=float).reshape(6)
         if not np.all(np.isfinite(tw)):
             return False
         st = self.state()
         if st.status is not ArmStatus.READY:
             return False
-        return self.speed_base(camera_twist_to_base(tw, st.T_base_tcp, np.eye(4)))
+        return self.speed_base(camera_twist_to_base(tw, st.T_base_tcp, T_tcp_frame))
 
     def stop(self) -> None:
         """Decelerate to rest (speedStop / servoStop) and forget the last command."""
