@@ -113,6 +113,9 @@ def percentiles_ms(values_ns) -> dict:
 # --- the node base ------------------------------------------------------------------------------
 
 
+PROCESS_PRIORITY = "normal (in the caller's process)"  # node_main raises it for a spawned node
+
+
 class Node:
     kind = "node"
 
@@ -157,7 +160,7 @@ class Node:
     # health
     def health(self) -> dict:
         return {"node": self.name, "kind": self.kind, "state": self.state, "reason": self.reason,
-                "counters": dict(self.counters), "loop": self.stats.summary(),
+                "priority": PROCESS_PRIORITY, "counters": dict(self.counters), "loop": self.stats.summary(),
                 "last_malformed": getattr(self, "last_malformed", "")}
 
     def maybe_health(self, force: bool = False) -> None:
@@ -754,8 +757,9 @@ class NullArm:
     def enable(self, timeout_s: float = 10.0) -> bool:
         return True
 
-    def speed_camera(self, twist) -> bool:
+    def speed_camera(self, twist, expires_ns: int | None = None) -> bool:
         self.sent += 1
+        self.last_expires_ns = expires_ns
         return True
 
     def stop(self) -> None:
@@ -787,9 +791,8 @@ class ArmNode(Node):
 
     def __init__(self, name, keys, session, arm_spec: dict, rate_hz: float = 125.0, max_data_age_s: float = 0.06,
                  twist_timeout_s: float = 0.05, enable_timeout_s: float = 15.0, watch: list | None = None,
-                 priority: str = "normal (in the caller's process)") -> None:
+                 ) -> None:
         super().__init__(name, keys, session)
-        self.priority = priority
         self.watch = set(watch or [])  # upstream nodes whose loss (liveliness DELETE) stops the cell
         self.lost_nodes: list[str] = []
         self.arm = make_arm(arm_spec)
@@ -811,6 +814,7 @@ class ArmNode(Node):
         self._last_sent_seq = -1
         self.moving = False
         self.stop_events = collections.deque(maxlen=20)
+        self.last_motion = None  # the newest motion command sent: when, and the capture time of its data
         self.enabled = False
         self.arm_status = "unknown"
         # subscriptions last: their callbacks may run at once
@@ -941,10 +945,13 @@ class ArmNode(Node):
         with self.op.lock:  # a STOP applied by the operator callback cannot slip between check and send
             if self.op.value != "running":
                 return
-            ok = self.arm.speed_camera(twist)
+            # the driver itself stops the arm once the data behind this twist is too old, even if this
+            # thread is late (a loaded host): it streams from its own process at the arm's rate
+            ok = self.arm.speed_camera(twist, expires_ns=stamp + self.max_age_ns)
         if ok:
             self.moving = True
             self.reason = ""
+            self.last_motion = {"t_ns": time.monotonic_ns(), "data_stamp_ns": stamp}
             if seq != self._last_sent_seq:
                 self._last_sent_seq = seq
                 self.latencies.append(time.monotonic_ns() - stamp)
@@ -956,10 +963,9 @@ class ArmNode(Node):
     def health(self) -> dict:
         h = super().health()
         h.update(operator=self.op.value, arm_status=self.arm_status, moving=self.moving, enabled=self.enabled,
-                 priority=self.priority,
                  latency=percentiles_ms(self.latencies), latency_arrival=percentiles_ms(self.arrivals),
                  hop={self.keys.arm_cmd: percentiles_ms(self.hops)},
-                 stop_events=list(self.stop_events),
+                 stop_events=list(self.stop_events), last_motion=self.last_motion,
                  lost_nodes=self.lost_nodes)
         return h
 
@@ -1105,10 +1111,12 @@ def node_main(spec: dict, bus: BusConfig, stop, ready=None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
-    if spec.get("kind") == "arm":  # the last line of defence gets the CPU first (drivers/realtime.py)
-        from drivers.realtime import raise_priority
+    # the cell's pipeline gets the CPU before other work on the host, the arm node (the last line of
+    # defence) before the pipeline (drivers/realtime.py); said in every node's health
+    from drivers.realtime import ARM_NICE, PIPELINE_NICE, raise_priority
 
-        spec = {**spec, "priority": raise_priority()}
+    global PROCESS_PRIORITY
+    PROCESS_PRIORITY = raise_priority(ARM_NICE if spec.get("kind") == "arm" else PIPELINE_NICE)
     parent = os.getppid()
     local_stop = threading.Event()
 

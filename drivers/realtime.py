@@ -1,9 +1,11 @@
-"""Scheduling priority for the loops that stream to an arm (the URArm client, the cell's arm node).
+"""Scheduling priority for the cell's processes: the loops that stream to an arm (the URArm client,
+the cell's arm node) first, then the pipeline (camera, tracker, servo core, laser nodes).
 
 On a shared 2-core machine the arm's command stream competes with rendering, tracking and the law;
-a late cycle is a late stop. ur-rtde asks for real-time priority for its own threads when it may; we
+a late cycle is a late stop; and the pipeline competes with whatever else runs on the host: a late
+frame is a stale twist. ur-rtde asks for real-time priority for its own threads when it may; we
 ask the kernel for a higher CFS weight (``nice -10`` by default: about ten times the CPU share of a
-default process under contention) for the whole process, before any thread is started (Linux threads
+default process under contention; the pipeline ``nice -5``, three times) for the whole process, before any thread is started (Linux threads
 inherit it). Without the permission (CAP_SYS_NICE, or root) nothing changes and the caller reports
 it. SCHED_FIFO is not used: a Python process with Zenoh's runtime threads at real-time priority
 could starve the machine.
@@ -13,7 +15,9 @@ from __future__ import annotations
 
 import os
 
-DEFAULT_NICE = -10
+ARM_NICE = -10  # the URArm client process and the arm node
+PIPELINE_NICE = -5  # camera, tracker, servo and laser nodes
+DEFAULT_NICE = ARM_NICE
 
 
 def raise_priority(nice: int = DEFAULT_NICE) -> str:

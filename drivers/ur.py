@@ -22,6 +22,8 @@ Safety behaviour (the driver is the last line of defence):
   component towards a wall of the workspace box is limited to a braking curve (zero outside,
   motion back into the box is allowed); NaN / inf commands are refused;
 - no fresh command for ``command_timeout_s`` -> speedStop (the arm stays READY: a new command moves it);
+  a command may also carry its own expiry (``expires_ns``: when the data it was computed from becomes
+  too old): past it the client process stops the arm at its own rate, whatever the caller's thread does;
   speedStop waits for the controller's answer, so it is used only when the state advanced within the
   last few cycles; otherwise (and while the arm still moves) a zero speedL, which does not wait;
 - received timestamp not advancing for ``state_timeout_s`` -> that stop and status STALE; after
@@ -48,8 +50,8 @@ _STATUSES = list(ArmStatus)
 _CODE = {s: i for i, s in enumerate(_STATUSES)}
 
 # command block (parent -> child)
-C_SEQ, C_TNS, C_TWIST, C_ENABLE, C_STOP, C_REUPLOAD, C_CLOSE = 0, 1, 2, 8, 9, 10, 11
-C_SIZE = 12
+C_SEQ, C_TNS, C_TWIST, C_ENABLE, C_STOP, C_REUPLOAD, C_CLOSE, C_EXPIRES = 0, 1, 2, 8, 9, 10, 11, 12
+C_SIZE = 13
 # state block (child -> parent)
 (S_GEN, S_HEARTBEAT, S_RTDE_TS, S_ADV_NS, S_POSE, S_SPEED) = (0, 1, 2, 3, 4, 10)
 (S_ROBOT_MODE, S_SAFETY_MODE, S_SAFETY_BITS, S_RUNTIME, S_ROBOT_BITS, S_ARMED, S_STATUS, S_SENT,
@@ -393,7 +395,7 @@ def _child_main(cfg: _ChildConfig, cmd: _SharedBlock, state: _SharedBlock, gener
         if got is not None:  # else the parent is mid-write: keep the previous command (it ages out)
             last_cmd = got[0]
         c = last_cmd
-        seq, t_ns = c[C_SEQ], c[C_TNS]
+        seq, t_ns, expires_ns = c[C_SEQ], c[C_TNS], c[C_EXPIRES]
         twist = np.array(c[C_TWIST:C_TWIST + 6])
         enable_req, stop_req, reupload_req, close_req = c[C_ENABLE], c[C_STOP], c[C_REUPLOAD], c[C_CLOSE]
         if close_req:
@@ -430,7 +432,10 @@ def _child_main(cfg: _ChildConfig, cmd: _SharedBlock, state: _SharedBlock, gener
         # --- what to send
         cmd_age = (now - t_ns) * 1e-9
         want = None
-        if armed and seq > 0 and t_ns >= start_ns and cmd_age <= lim.command_timeout_s and np.all(np.isfinite(twist)):
+        # a command runs for a whole cycle: not one that would end after its data is too old
+        expired = expires_ns > 0 and now + period * 1e9 > expires_ns
+        if armed and seq > 0 and t_ns >= start_ns and cmd_age <= lim.command_timeout_s and not expired \
+                and np.all(np.isfinite(twist)):
             want = clamp_twist(twist, lim.max_linear_speed, lim.max_angular_speed)
         if want is None:
             if not stopped:
@@ -670,32 +675,37 @@ class URArm:
         return False
 
     # --- motion ------------------------------------------------------------------------------
-    def speed_base(self, twist_base: np.ndarray) -> bool:
+    def speed_base(self, twist_base: np.ndarray, expires_ns: int | None = None) -> bool:
         """Stream one TCP twist (v, w) in the base frame. Refused (False) unless READY, or if not finite.
         The client process clamps, ramps and limits it to the workspace; it stops the arm when no new
-        command arrives for limits.command_timeout_s."""
+        command arrives for limits.command_timeout_s, or once time.monotonic_ns() passes expires_ns
+        (the moment the data behind the command becomes too old), whichever comes first."""
         tw = np.asarray(twist_base, dtype=float).reshape(6)
         if not np.all(np.isfinite(tw)):
             return False
         if self.state().status is not ArmStatus.READY:
             return False
+        now = time.monotonic_ns()
+        if expires_ns is not None and expires_ns <= now:
+            return False  # already too old: never start a motion from it
         cmd = self._cmd  # written only by this process: reading its own fields needs no protocol
-        cmd.write({C_TWIST: tw, C_TNS: time.monotonic_ns(), C_SEQ: cmd.arr[C_SEQ] + 1})
+        cmd.write({C_TWIST: tw, C_TNS: now, C_EXPIRES: 0 if expires_ns is None else int(expires_ns),
+                   C_SEQ: cmd.arr[C_SEQ] + 1})
         return True
 
-    def speed_camera(self, twist_camera: np.ndarray) -> bool:
+    def speed_camera(self, twist_camera: np.ndarray, expires_ns: int | None = None) -> bool:
         """Stream a camera twist (v, w) expressed in the camera frame (needs T_tcp_camera), converted
-        with the measured TCP pose; see :func:`camera_twist_to_base`."""
+        with the measured TCP pose; see :func:`camera_twist_to_base` and :meth:`speed_base`."""
         if self.T_tcp_camera is None:
             raise ValueError("URArm.speed_camera needs T_tcp_camera (or T_flange_camera) at construction")
-        return self._speed_in_frame(twist_camera, self.T_tcp_camera)
+        return self._speed_in_frame(twist_camera, self.T_tcp_camera, expires_ns)
 
-    def speed_tool(self, twist_tool: np.ndarray) -> bool:
+    def speed_tool(self, twist_tool: np.ndarray, expires_ns: int | None = None) -> bool:
         """Stream a TCP twist (v, w) expressed in the TCP (tool) frame, rotated to the base frame with
         the measured TCP pose."""
-        return self._speed_in_frame(twist_tool, np.eye(4))
+        return self._speed_in_frame(twist_tool, np.eye(4), expires_ns)
 
-    def _speed_in_frame(self, twist: np.ndarray, T_tcp_frame: np.ndarray) -> bool:
+    def _speed_in_frame(self, twist: np.ndarray, T_tcp_frame: np.ndarray, expires_ns: int | None) -> bool:
         """A twist of the frame T_tcp_frame (in that frame) -> speed_base; refused (False) when
         non-finite or when the arm is not READY."""
         tw = np.asarray(twist, dtype=float).reshape(6)
@@ -704,12 +714,12 @@ class URArm:
         st = self.state()
         if st.status is not ArmStatus.READY:
             return False
-        return self.speed_base(camera_twist_to_base(tw, st.T_base_tcp, T_tcp_frame))
+        return self.speed_base(camera_twist_to_base(tw, st.T_base_tcp, T_tcp_frame), expires_ns)
 
     def stop(self) -> None:
         """Decelerate to rest (speedStop / servoStop) and forget the last command."""
         a = self._cmd.arr
-        self._cmd.write({C_TWIST: [0.0] * 6, C_SEQ: a[C_SEQ] + 1, C_TNS: 0, C_STOP: a[C_STOP] + 1})
+        self._cmd.write({C_TWIST: [0.0] * 6, C_SEQ: a[C_SEQ] + 1, C_TNS: 0, C_EXPIRES: 0, C_STOP: a[C_STOP] + 1})
 
     def enable(self, timeout_s: float = 10.0, power_on: bool = False) -> bool:
         """Operator re-enable: unlock a protective stop through the dashboard if needed, restart the

@@ -125,6 +125,10 @@ class World:
         self.events: collections.deque = collections.deque(maxlen=50)
         self.counts: collections.Counter = collections.Counter()
         self.speedl_arrivals: collections.deque = collections.deque(maxlen=200000)
+        # when the program last executed a moving speedL, and the first stop (zero speedL, speedStop,
+        # stopL...) after it: monotonic ns, comparable with the cell's stamps on this host
+        self.last_motion_cmd_ns = 0
+        self.stop_cmd_ns = 0
         self.freeze_mode = ""  # "" | silent | stale
         self.freeze_until = 0.0
         self.frozen_values: dict | None = None
@@ -239,6 +243,10 @@ class World:
             self.arm.limits = dataclasses.replace(self.base_limits, max_linear_accel=a, max_angular_accel=a)
             self.mode, self.servo, self.move = "speed", None, None
             self.arm.speed_base(np.array(d[0:6]))
+            if any(d[0:6]):
+                self.last_motion_cmd_ns = time.monotonic_ns()
+            else:
+                self._mark_stop_cmd()
         elif cmd == CMD_SERVOL:
             self.mode, self.move = "servo", None
             self.servo = (T_from_thetau(d[0:3], d[3:6]), d[8], d[9], d[10])
@@ -252,6 +260,7 @@ class World:
             return not blocking
         elif cmd in (CMD_SPEEDSTOP, CMD_SERVOSTOP, CMD_STOPL, CMD_STOPJ):
             self.halt(d[0])
+            self._mark_stop_cmd()
         elif cmd == CMD_SETWATCHDOG:
             f = d[0]
             self.watchdog_period = 1.0 / f if f > 0 else 0.0
@@ -266,6 +275,10 @@ class World:
         else:
             self.log(f"command {cmd} not emulated (answered done)")
         return True
+
+    def _mark_stop_cmd(self) -> None:
+        if self.stop_cmd_ns < self.last_motion_cmd_ns:
+            self.stop_cmd_ns = time.monotonic_ns()
 
     def motion_cycle(self) -> None:
         arm = self.arm
@@ -351,6 +364,7 @@ class World:
             "robot_mode": self.robot_mode, "safety_mode": self.safety_mode,
             "runtime_state": self.runtime_state, "mode": self.mode,
             "watchdog_period": self.watchdog_period, "watchdog_trips": self.watchdog_trips,
+            "last_motion_cmd_ns": self.last_motion_cmd_ns, "stop_cmd_ns": self.stop_cmd_ns,
             "freeze": self.freeze_mode, "counts": dict(self.counts), "events": list(self.events)[-20:],
             "version": ".".join(map(str, self.version)), "rate_hz": self.rate_hz,
         }
@@ -908,6 +922,9 @@ def main(argv: list[str] | None = None) -> int:
             os._exit(0)
 
         threading.Thread(target=watch, daemon=True, name="parent-watch").start()
+    from drivers.realtime import ARM_NICE, raise_priority
+
+    raise_priority(ARM_NICE)  # it stands for a controller with its own CPU: the host's load should not slow it
     ctrl = Controller(args.host, args.version, args.control_port, pose, args.pstop_cooldown)
     try:
         ctrl.run()

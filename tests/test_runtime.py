@@ -125,14 +125,16 @@ def test_stop_during_motion_stops_the_arm_and_killing_the_tracker_stops_it_too()
 
 
 def _check_stop_latency(cell, node, killed_ns):
-    """The first stop after the kill came within 100 ms of the capture time of the newest data the
-    arm node had (its last fresh data)."""
+    """The controller (the UR emulator) was told to stop within 100 ms of the capture time of the
+    data behind the last motion command the arm node sent (its last fresh data), and the arm node
+    reports the lost node."""
     h = cell.node_health("arm")
     assert node in h["lost_nodes"], h
-    ev = [e for e in h["stop_events"] if e["t_ns"] >= killed_ns and e["data_stamp_ns"] is not None]
-    assert ev, h["stop_events"]
-    first = ev[0]
-    assert first["t_ns"] - first["data_stamp_ns"] < 100e6, (first, killed_ns, h["stop_events"], h.get("latency"))
+    last = h["last_motion"]
+    emu = cell.plan.truth["emulator"].state()
+    assert emu["stop_cmd_ns"] > emu["last_motion_cmd_ns"] > 0, emu
+    stop_after_data_ms = (emu["stop_cmd_ns"] - last["data_stamp_ns"]) * 1e-6
+    assert stop_after_data_ms < 100, (stop_after_data_ms, last, killed_ns, h["stop_events"], h.get("latency"))
     assert any(f"node {node} went away" in e for e in cell.events), cell.events
 
 

@@ -102,6 +102,31 @@ def test_speed_base_moves_as_commanded_and_times_out(ready):
     assert arm.speed_base(np.zeros(6))
 
 
+def test_a_command_past_its_expiry_stops_the_arm_though_it_is_still_streamed(ready):
+    """expires_ns (the moment the data behind the command is too old): the client process stops the
+    arm by then at its own rate while the caller keeps streaming; an already expired command is
+    refused."""
+    emu, arm = ready
+    v = np.array([0.04, 0.0, 0.0, 0.0, 0.0, 0.0])
+    assert not arm.speed_base(v, expires_ns=time.monotonic_ns() - 1)
+    expires = time.monotonic_ns() + int(0.4e9)
+    moving_seen = False
+    while time.monotonic_ns() < expires + 0.3e9:  # fresh commands (command_timeout_s never hit)
+        arm.speed_base(v, expires_ns=expires)
+        moving_seen |= bool(np.linalg.norm(true_twist(emu)) > 0.03)
+        time.sleep(0.01)
+    assert moving_seen
+    st = emu.state()
+    assert np.all(true_twist(emu) == 0.0)
+    assert st["stop_cmd_ns"] > st["last_motion_cmd_ns"] > 0
+    # the stop was commanded by the expiry (one control cycle early at most), not 0.3 s later
+    assert -20e6 < st["stop_cmd_ns"] - expires < 40e6, (st["stop_cmd_ns"] - expires) * 1e-6
+    assert arm.state().status is ArmStatus.READY
+    assert arm.speed_base(v, expires_ns=time.monotonic_ns() + int(0.2e9))  # a fresh one moves again
+    assert wait_for(lambda: np.linalg.norm(true_twist(emu)) > 0.01, 1.0)
+    arm.stop()
+
+
 def test_limits_clamp_speed_and_acceleration(ready):
     emu, arm = ready
     assert arm.speed_base(np.array([1.0, 1.0, 0.0, 0.0, 0.0, 3.0]))  # far above the limits
