@@ -59,11 +59,20 @@ class ArmSection(_Strict):
     state_timeout_s: float = Field(default=0.05, gt=0, le=1.0)
     connect_timeout_s: float = Field(default=10.0, gt=0)
     watchdog_hz: float = Field(default=10.0, ge=2.0, le=500)  # the controller stops the program without input for 1/f s
+    # state not advancing for this long (or the connection dropped): the client process is restarted
+    reconnect_after_s: float = Field(default=1.0, gt=0, le=30.0)
     # the camera on the flange: the file `servocell calibrate hand-eye` writes ([hand_eye] translation
     # (m), rotation_deg (theta-u) of T_flange_camera), relative to this config file
     hand_eye: str | None = None
     # the TCP configured on the pendant, as UR writes it: x, y, z (m), rx, ry, rz (rotation vector, rad)
     tcp_offset: tuple[float, float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    @model_validator(mode="after")
+    def _timeouts_in_order(self):
+        if self.reconnect_after_s <= self.state_timeout_s:
+            raise ValueError(f"reconnect_after_s ({self.reconnect_after_s}) must be longer than state_timeout_s "
+                             f"({self.state_timeout_s}): a stale stream is stopped first, then reconnected")
+        return self
 
 
 def load_hand_eye(path: str | Path):

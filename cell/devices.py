@@ -73,7 +73,7 @@ def real_arm_spec(cfg: CellConfig, T_tcp_camera: np.ndarray | None = None) -> di
     a = cfg.arm
     return {"arm": "ur", "host": a.host, "T_tcp_camera": T.tolist(), "limits": arm_limits(cfg),
             "command": a.command, "frequency_hz": a.frequency_hz, "connect_timeout_s": a.connect_timeout_s,
-            "watchdog_hz": a.watchdog_hz}
+            "watchdog_hz": a.watchdog_hz, "reconnect_after_s": a.reconnect_after_s}
 
 
 def laser_kwargs(cfg: CellConfig) -> dict:
@@ -135,6 +135,7 @@ class SimRig:
                 "limits": arm_limits(self.cfg)}
         if self.cfg.arm is not None:
             spec["watchdog_hz"] = self.cfg.arm.watchdog_hz
+            spec["reconnect_after_s"] = self.cfg.arm.reconnect_after_s
         return spec
 
     def close(self) -> None:

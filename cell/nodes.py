@@ -779,7 +779,8 @@ def make_arm(spec: dict):
         lim = ArmLimits(**spec.get("limits", {}))
         return URArm(spec["host"], lim, T_tcp_camera=np.asarray(spec["T_tcp_camera"], float),
                      command=spec.get("command", "speedl"), frequency=spec.get("frequency_hz"),
-                     connect_timeout_s=spec.get("connect_timeout_s", 15.0), watchdog_hz=spec.get("watchdog_hz", 10.0))
+                     connect_timeout_s=spec.get("connect_timeout_s", 15.0), watchdog_hz=spec.get("watchdog_hz", 10.0),
+                     reconnect_after_s=spec.get("reconnect_after_s", 1.0))
     raise ValueError(f"unknown arm kind {spec['arm']!r}")
 
 

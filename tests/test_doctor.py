@@ -114,7 +114,7 @@ def test_real_cell_hand_eye_comes_from_the_calibration_file(tmp_path):
     with pytest.raises(ConfigError, match=r"arm\.hand_eye"):
         plan_cell(config_from_dict(__import__("tomllib").loads(base), str(tmp_path / "cell.toml")))
     cfg = config_from_dict(__import__("tomllib").loads(base + 'hand_eye = "hand_eye.toml"\ntcp_offset = [0, 0, 0.1, 0, 0, 0]\n'
-                                                       'watchdog_hz = 25\n'), str(tmp_path / "cell.toml"))
+                                                       'watchdog_hz = 25\nreconnect_after_s = 2.5\n'), str(tmp_path / "cell.toml"))
     plan = plan_cell(cfg)
     try:
         arm = next(s for s in plan.specs if s["kind"] == "arm")["arm_spec"]
@@ -125,8 +125,11 @@ def test_real_cell_hand_eye_comes_from_the_calibration_file(tmp_path):
         assert arm["watchdog_hz"] == 25.0
         ur = make_arm(arm)  # the driver gets it (its client process connects lazily: closed at once)
         try:
-            assert ur._cfg.watchdog_hz == 25.0
+            assert ur._cfg.watchdog_hz == 25.0 and ur._cfg.reconnect_after_s == 2.5
         finally:
             ur.close(timeout_s=1.0)
     finally:
         plan.close()
+    with pytest.raises(ConfigError, match=r"reconnect_after_s .* longer than state_timeout_s"):
+        config_from_dict(__import__("tomllib").loads(base + 'state_timeout_s = 0.5\nreconnect_after_s = 0.4\n'),
+                         str(tmp_path / "cell.toml"))

@@ -258,7 +258,8 @@ def test_protective_stop_reported_and_blocks_until_enable(fresh):
     assert np.all(true_twist(emu) == 0.0)
     assert arm.enable(5.0), arm.state().reason  # unlocks through the dashboard, re-uploads the script
     st = emu.state()
-    assert st["safety_mode"] == 1 and st["runtime_state"] == 2 and st["watchdog_period"] > 0
+    # the emulator's events say which script start / setWatchdog came in what order if this fails
+    assert st["safety_mode"] == 1 and st["runtime_state"] == 2 and st["watchdog_period"] > 0, st["events"]
     _moving(emu, arm)
 
 
