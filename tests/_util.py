@@ -23,3 +23,16 @@ def emulator():
         yield e
     finally:
         e.close()
+
+
+def run_summary(rep: dict) -> dict:
+    """What a failed cell run's assertion should show: how long, how late, why it stopped."""
+    import collections
+
+    servo = rep.get("nodes", {}).get("servo", {})
+    reasons = collections.Counter(e["reason"].split(":")[0] for e in rep.get("stop_events", []))
+    return {"elapsed_s": round(rep.get("elapsed_s", 0.0), 1), "final": rep.get("final"), "events": rep.get("events"),
+            "latency": {k: rep.get("latency", {}).get(k) for k in ("p50_ms", "p99_ms", "max_ms")},
+            "stop_reasons": dict(reasons), "zero_reasons": servo.get("zero_reasons"),
+            "rates_hz": {k: v.get("rate_hz") for k, v in rep.get("loops", {}).items()},
+            "priority": {k: v.get("priority") for k, v in rep.get("nodes", {}).items()}}

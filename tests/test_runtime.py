@@ -16,6 +16,7 @@ import pytest
 from cell import messages as msg
 from cell.config import config_from_dict, load_config
 from cell.runtime import DEFAULT_CONFIG, Cell, plan_cell
+from _util import run_summary  # noqa: E402
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -69,7 +70,7 @@ def test_sim_cell_converges_and_survives_malformed_messages_on_every_key():
         for key in (k.arm_cmd, k.operator, k.laser_cmd, k.features("cam0"), k.frame("cam0")):
             cell.session.put(key, msg.encode_health(1, 2, {"node": "intruder"}))
         rep = cell.run(duration_s=50.0, exit_on_convergence=True)
-        assert rep["converged"], (rep["events"], rep["nodes"].get("servo", {}).get("zero_reasons"), rep["final"])
+        assert rep["converged"], run_summary(rep)
         f = rep["final"]
         # the convergence criterion's error (vectors averaged over frames) and the true pose error; the
         # last frame's own error can be larger (the arm still decelerating when the stop arrives)

@@ -13,6 +13,7 @@ import pytest
 from cell import messages as msg
 from cell.config import ConfigError, config_from_dict, load_config
 from cell.runtime import Cell, plan_cell
+from _util import run_summary  # noqa: E402
 
 pytestmark = pytest.mark.timeout(150)
 
@@ -47,7 +48,7 @@ def test_lines_cell_converges_with_the_laser_switched_by_the_cell(tmp_path):
             cell.session.put(k.lines("cam0"), b)
             time.sleep(0.1)  # newest-wins: one at a time, or the next overwrites it before it is read
         rep = cell.run(duration_s=60.0, exit_on_convergence=True)
-        assert rep["converged"], (rep["events"], rep["final"], rep["nodes"].get("servo", {}).get("zero_reasons"))
+        assert rep["converged"], run_summary(rep)
         f = rep["final"]
         assert rep["task"] == "lines" and f["phase"] == "depth", f
         assert f["translation_error_m"] < 0.005 and f["rotation_error_deg"] < 0.3, f

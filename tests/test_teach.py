@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from cell.config import config_from_dict
-from cell.devices import real_camera_spec
-from cell.nodes import make_camera
+from cell.devices import real_arm_spec, real_camera_spec
+from cell.nodes import make_arm, make_camera
 from cell.teach import TeachError, follow_points, teach_points, write_taught
 from drivers.camera_calibration import save_intrinsics
 from drivers.interfaces import CameraIntrinsics
@@ -20,6 +20,7 @@ from drivers.ur import URArm, _R_to_rotvec
 from servo.geometry import invert_T, rotation_angle, thetau_from_rotation
 from sim.scenario import build_world
 from sim.ur_controller import EmulatorProcess
+from _util import run_summary  # noqa: E402
 
 pytestmark = pytest.mark.timeout(150)
 
@@ -74,7 +75,10 @@ def test_real_cell_path_rehearsed_on_emulators_teach_then_run(tmp_path):
         save_intrinsics(tmp_path / "cam.yaml", CameraIntrinsics(intr.fx * 1.2, intr.fy * 1.2, intr.width / 2,
                                                                 intr.height / 2, intr.width, intr.height))
         data = {"cell": {"name": "rehearsal"},
-                "arm": {"host": emu.host, "hand_eye": "hand_eye.toml", "max_linear_speed": 0.25},
+                # the emulated controller shares the 2 cores with the whole cell: a generous stale-state
+                # limit (a real controller has its own CPU; the default 0.05 s is for it)
+                "arm": {"host": emu.host, "hand_eye": "hand_eye.toml", "max_linear_speed": 0.25,
+                        "state_timeout_s": 0.15},
                 "camera": {"kind": "sim", "scenario": "pure_rotation", "emulator": f"{emu.host}:{emu.control_port}",
                            "intrinsics": "cam.yaml", "fps": 30.0},
                 "task": {"kind": "points", "desired": "taught.json"},
@@ -86,7 +90,7 @@ def test_real_cell_path_rehearsed_on_emulators_teach_then_run(tmp_path):
         # teach at the goal, then the operator drives to the start while the marks are followed
         camera = make_camera(real_camera_spec(cfg))
         camera.start()
-        arm = URArm(emu.host, T_tcp_camera=T_fc)
+        arm = make_arm(real_arm_spec(cfg, T_fc))  # the driver as `servocell teach` makes it
         try:
             desired = teach_points(camera, frames=10)
             truth_goal = _marks_px(world, T_goal_tcp)
@@ -121,7 +125,7 @@ def test_real_cell_path_rehearsed_on_emulators_teach_then_run(tmp_path):
         assert next(s for s in plan.specs if s["kind"] == "arm")["arm_spec"]["host"] == emu.host
         with Cell(plan) as cell:
             rep = cell.run(duration_s=50.0)
-        assert rep["converged"], (rep["events"], rep["final"])
+        assert rep["converged"], run_summary(rep)
         T_end = np.array(emu.state()["T_base_tcp"]) @ T_fc
         D = invert_T(T_end) @ world.T_base_goal
         assert np.linalg.norm(D[:3, 3]) < 0.005 and np.degrees(rotation_angle(D[:3, :3])) < 0.5, D
@@ -183,7 +187,7 @@ def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
         (tmp_path / "laser_line.toml").write_text(
             f"[laser_line]\nline = {list(map(float, epi))}\norigin_px = [0.0, 0.0]\ndirection = [{-epi[1]}, {epi[0]}]\n")
         data = {"cell": {"name": "rehearsal_lines"},
-                "arm": {"host": emu.host, "hand_eye": "hand_eye.toml"},
+                "arm": {"host": emu.host, "hand_eye": "hand_eye.toml", "state_timeout_s": 0.15},
                 "camera": {"kind": "sim", "scenario": "lines_laser_generic", "fps": 30.0,
                            "emulator": f"{emu.host}:{emu.control_port}", "intrinsics": "cam.yaml", "laser_link": "beam"},
                 "laser": {"port": fw.link},
@@ -194,7 +198,7 @@ def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
         cfg = config_from_dict(data, str(tmp_path / "lab.toml"))
         camera = make_camera(real_camera_spec(cfg))
         camera.start()
-        arm = URArm(emu.host, T_tcp_camera=T_fc)
+        arm = make_arm(real_arm_spec(cfg, T_fc))  # the driver as `servocell teach` makes it
         laser = SerialLaser(fw.link)
         try:
             assert arm.enable(15.0), arm.state().reason
@@ -243,8 +247,7 @@ def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
 
         with Cell(plan_cell(cfg)) as cell:
             rep = cell.run(duration_s=60.0)
-        assert rep["converged"], (rep["events"], rep["final"], rep["nodes"].get("servo", {}).get("zero_reasons"),
-                                  rep["latency"], rep["deadline_misses"])
+        assert rep["converged"], run_summary(rep)
         T_end = np.array(emu.state()["T_base_tcp"]) @ T_fc
         D = invert_T(T_end) @ world.T_base_goal
         assert np.linalg.norm(D[:3, 3]) < 0.005 and np.degrees(rotation_angle(D[:3, :3])) < 0.3, D
