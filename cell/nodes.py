@@ -918,6 +918,13 @@ class ArmNode(Node):
         with self._lock:
             tw = self._twist
         op = self.op.value
+        if op == "running" and self.enabled and st.status.value != "ready":
+            # the driver disarmed itself (a fault, a stopped program, a stale stream): nothing moves
+            # until an operator enable, so the whole cell stops and says why instead of idling
+            self.enabled = False
+            self._latch_stop(f"arm {st.status.value}: {st.reason}; clear it, then arm the cell again",
+                             tw[1] if tw else None)
+            return
         if op != "running":
             if self.moving or self.reason != f"cell {op}":
                 self._stop(f"cell {op}", tw[1] if tw else None)

@@ -609,4 +609,9 @@ class Cell:
             "events": list(self.events),
             "nodes": health,
         }
+        emu = self.plan.truth.get("emulator")
+        if emu is not None:  # a simulated cell: what the emulated controller saw (program starts, faults)
+            with contextlib.suppress(Exception):
+                st = emu.state()
+                rep["controller"] = {"events": st["events"], "watchdog_trips": st["watchdog_trips"]}
         return rep

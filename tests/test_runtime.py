@@ -112,6 +112,13 @@ def test_stop_during_motion_stops_the_arm_and_killing_the_tracker_stops_it_too()
         assert cell.wait(lambda: _emu_speed(cell) < 1e-4, 1.0)
         cell.operator(msg.OperatorCommand.RESUME, "test resume")
         assert cell.wait(lambda: _emu_speed(cell) > 0.005, 3.0), "resume after pause did not move"
+        # the controller stops the program while the cell runs: the driver disarms, the cell stops
+        # and says why (it does not sit "running" with every command refused)
+        assert cell.plan.truth["emulator"].control("stop_program")["ok"]
+        assert cell.wait(lambda: cell.node_health("arm").get("operator") == "stopped", 2.0), cell.node_health("arm")
+        assert cell.wait(lambda: any("arm program_not_running" in e for e in cell.events), 2.0), cell.events
+        assert cell.wait(lambda: _emu_speed(cell) < 1e-4, 1.0)
+        _start_moving(cell)  # a new ARM re-enables (the driver restarts the program) and the cell moves again
         # kill the tracker during motion
         killed_ns = time.monotonic_ns()
         cell.kill("tracker")
