@@ -11,10 +11,14 @@
 ``servocell run --record FILE.mcap`` records the cell it runs and stores the tracker and servo node
 specs (taught marks, K_hat, gains) as MCAP metadata ``servocell.nodes``.
 
-``servocell replay FILE.mcap [--speed 1]`` starts that tracker and servo core (and an arm node on a
-NullArm) in one process on a fresh loopback bus, publishes the recorded frames at their recorded pace
-(capture stamps shifted to now, so the staleness rules hold), and compares the replayed twists with
-the recorded ones.
+``servocell replay FILE.mcap [--speed S]`` starts that tracker and servo core (and an arm node on a
+NullArm) in one process on a fresh loopback bus, publishes the recorded frames (capture stamps
+shifted to now, so the staleness rules hold) and compares the replayed twists with the recorded
+ones. By default frame by frame: each frame waits for its twist (up to ``FRAME_WAIT_S``) and keeps
+its recorded capture time (shifted by a constant; the staleness limits are off), so every recorded
+frame is processed with the laws' clock of the run: the same twists whatever the desk machine's
+speed. ``--speed S`` > 0 plays them at S x their recorded pace instead, stamped now, newest-wins as
+in the cell (a slow machine then drops frames, as the cell would).
 """
 
 from __future__ import annotations
@@ -128,8 +132,15 @@ def read_recording(path: str):
     return meta, msgs
 
 
-def replay(path: str, speed: float = 1.0, base_port: int = 19400, progress=None) -> dict:
-    """Play the recorded frames into a fresh tracker + servo core (+ a NullArm arm node)."""
+FRAME_WAIT_S = 1.0  # frame by frame: the longest wait for a frame's twist
+OFFLINE_AGE_S = 1e6  # frame by frame: the staleness limits, switched off
+
+
+def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None) -> dict:
+    """Play the recorded frames into a fresh tracker + servo core (+ a NullArm arm node): frame by
+    frame (speed 0: each frame waits for its twist) or at ``speed`` x the recorded pace."""
+    if not (np.isfinite(speed) and speed >= 0.0):
+        raise ValueError(f"replay speed must be 0 (frame by frame) or a positive factor, got {speed}")
     from cell.bus import BusConfig, Keys, command_publisher, frame_publisher, open_session
     from cell.nodes import InProcessNode
 
@@ -146,16 +157,31 @@ def replay(path: str, speed: float = 1.0, base_port: int = 19400, progress=None)
     cell = "replay"
     keys = Keys(cell)
     cam = next(s for s in specs if s["kind"] == "tracker")["camera"]
-    nodes_specs = [s for s in specs if s["kind"] in ("tracker", "servo")]
+    nodes_specs = [dict(s) for s in specs if s["kind"] in ("tracker", "servo")]
+    offline = speed == 0
+    if offline:  # the frames keep their recorded capture times: their age means nothing here
+        for sp in nodes_specs:
+            if sp["kind"] == "servo":
+                sp["max_feature_age_s"] = OFFLINE_AGE_S
     nodes_specs.append({"kind": "arm", "name": "arm", "arm_spec": {"arm": "null"}, "rate_hz": 125.0,
-                        "max_data_age_s": 0.2, "twist_timeout_s": 0.2, "watch": []})
+                        "max_data_age_s": OFFLINE_AGE_S if offline else 0.2,
+                        "twist_timeout_s": OFFLINE_AGE_S if offline else 0.2, "watch": []})
     n = len(nodes_specs) + 1
     bus = BusConfig(cell=cell, base_port=base_port).with_free_ports(n)
     nodes = [InProcessNode(s, bus.for_node(i + 1, n)) for i, s in enumerate(nodes_specs)]
     twists = []
+    answered = threading.Condition()
+    waited_out = 0
+
+    def on_twist(smp) -> None:
+        body = msg.decode(smp.payload.to_bytes()).body
+        with answered:
+            twists.append(body)
+            answered.notify_all()
+
     try:
         with open_session(bus.for_node(0, n)) as s:
-            s.declare_subscriber(keys.arm_cmd, lambda smp: twists.append(msg.decode(smp.payload.to_bytes()).body))
+            s.declare_subscriber(keys.arm_cmd, on_twist)
             fpub = frame_publisher(s, keys.frame(cam))
             op = command_publisher(s, keys.operator, realtime=True)
             for nd in nodes:
@@ -166,14 +192,27 @@ def replay(path: str, speed: float = 1.0, base_port: int = 19400, progress=None)
             op.put(msg.encode_operator(1, time.monotonic_ns(), msg.OperatorCommand.ARM, "replay"))
             time.sleep(0.2)
             t_rec0, t0 = frames[0][0], time.monotonic_ns()
+            stamp0 = msg.decode_header(frames[0][1]).stamp_ns
             for i, (t, d) in enumerate(frames):
-                due = t0 + int((t - t_rec0) / speed)
-                delay = (due - time.monotonic_ns()) * 1e-9
-                if delay > 0:
-                    time.sleep(delay)
+                if speed > 0:
+                    delay = (t0 + int((t - t_rec0) / speed) - time.monotonic_ns()) * 1e-9
+                    if delay > 0:
+                        time.sleep(delay)
+                # frame by frame: the recorded capture times (the laws' clock: the same twists);
+                # paced: shifted to now, so the staleness rules hold as in the cell
+                hdr = msg.decode_header(d)
+                stamp = hdr.stamp_ns + (t0 - stamp0) if offline else time.monotonic_ns()
                 b = bytearray(d)
-                b[_STAMP_OFFSET:_STAMP_OFFSET + 8] = time.monotonic_ns().to_bytes(8, "little", signed=True)
+                b[_STAMP_OFFSET:_STAMP_OFFSET + 8] = int(stamp).to_bytes(8, "little", signed=True)
+                with answered:
+                    n_before = len(twists)
                 fpub.put(bytes(b))
+                if speed == 0:  # wait for the twist computed from this frame (or from a later one)
+                    seq = hdr.seq
+                    with answered:
+                        if not answered.wait_for(lambda: any(tw.frame_seq >= seq for tw in twists[n_before:]),
+                                                 FRAME_WAIT_S):
+                            waited_out += 1
                 if progress is not None and i % 60 == 0:
                     progress(f"replayed {i}/{len(frames)} frames, {len(twists)} twists")
             time.sleep(0.3)
@@ -190,7 +229,8 @@ def replay(path: str, speed: float = 1.0, base_port: int = 19400, progress=None)
             "running_twists": {"recorded": len(rec), "replayed": len(rep), "same_frame": len(common)},
             "mean_abs_difference": diff.mean(0).tolist() if len(diff) else None,
             "median_abs_difference": np.median(diff, 0).tolist() if len(diff) else None,
-            "final_status": twists[-1].status.name if twists else None}
+            "final_status": twists[-1].status.name if twists else None,
+            "frames_without_twist": waited_out if speed == 0 else None}
 
 
 def _ok(d: bytes) -> bool:
@@ -210,7 +250,9 @@ def register(subparsers) -> None:
     p.set_defaults(func=_record_cmd)
     q = subparsers.add_parser("replay", help="play a recording into a tracker and servo core")
     q.add_argument("file")
-    q.add_argument("--speed", type=float, default=1.0)
+    q.add_argument("--speed", type=float, default=0.0,
+                   help="0 (default): frame by frame, every frame waits for its twist; S > 0: S x the recorded "
+                        "pace, newest-wins as in the cell")
     q.add_argument("--base-port", type=int, default=19400)
     q.add_argument("--json", default=None)
     q.set_defaults(func=_replay_cmd)

@@ -189,11 +189,14 @@ def test_servocell_run_cli_writes_a_report_and_a_recording_that_replays(tmp_path
     assert {s["kind"] for s in meta["specs"]} == {"tracker", "servo"}
     topics = {t for t, _, _ in msgs}
     assert "servocell/sim/camera/cam0/frame" in topics and "servocell/sim/arm/cmd" in topics
-    out = replay(str(rec), base_port=_port())
+    out = replay(str(rec), base_port=_port())  # frame by frame, with the recorded capture times
     assert out["frames"] > 20 and out["running_twists"]["replayed"] > 10, out
-    # the replayed law sees the same frames: its twists follow the recorded ones
-    assert out["running_twists"]["same_frame"] > 10, out
-    assert max(out["median_abs_difference"]) < 0.01, out
+    # the replayed law sees every frame the cell servoed on, and computes the same twists
+    assert out["running_twists"]["same_frame"] >= out["running_twists"]["recorded"] - 3, out
+    assert out["frames_without_twist"] <= 3, out
+    assert max(out["mean_abs_difference"]) < 1e-9, out
+    with pytest.raises(ValueError, match="replay speed"):
+        replay(str(rec), speed=float("nan"))
 
 
 def test_config_errors_name_the_key_and_the_problem(tmp_path):

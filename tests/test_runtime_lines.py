@@ -65,8 +65,10 @@ def test_lines_cell_converges_with_the_laser_switched_by_the_cell(tmp_path):
     # the recording replays into a fresh lines tracker and servo core: the same twists, frame by frame
     from cell.record import replay
 
-    out = replay(str(tmp_path / "lines.mcap"), speed=1.0, base_port=_port())
-    assert out["running_twists"]["same_frame"] > 100, out
+    out = replay(str(tmp_path / "lines.mcap"), base_port=_port())  # frame by frame
+    # every frame the cell servoed on is servoed on again (a few at the edges of the run excepted)
+    assert out["running_twists"]["same_frame"] >= out["running_twists"]["recorded"] - 5, out
+    assert out["frames_without_twist"] <= 5, out
     assert max(out["mean_abs_difference"]) < 1e-9, out
 
 
