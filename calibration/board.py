@@ -140,11 +140,12 @@ def calibrate_hand_eye(T_base_flange: list[np.ndarray], views: list[BoardView], 
 
 def calibration_poses(n: int, T_base_goal: np.ndarray, target_distance: float, rng: np.random.Generator,
                       max_tilt_deg: float = 45.0, distance_range=(0.75, 1.25), max_roll_deg: float = 40.0,
-                      max_offset_m: float = 0.12) -> list[np.ndarray]:
+                      max_offset_m: float = 0.12, image_rays: list | None = None) -> list[np.ndarray]:
     """Camera poses around a goal looking at the board centre (on the goal's optical axis at
     target_distance): tilted up to max_tilt_deg, at 0.75-1.25 x the distance, rolled, aimed a bit
     off-centre so the board sweeps the image (coverage for the intrinsics, rotation diversity for
-    the hand-eye)."""
+    the hand-eye). ``image_rays`` (one per pose, camera frame, e.g. K^-1 (u, v, 1)): instead of the
+    random aim, each pose puts the board centre on its ray, i.e. at that point of the image."""
     from servo.geometry import rotation_from_thetau
 
     centre = T_base_goal[:3, :3] @ np.array([0.0, 0.0, target_distance]) + T_base_goal[:3, 3]
@@ -156,6 +157,16 @@ def calibration_poses(n: int, T_base_goal: np.ndarray, target_distance: float, r
         R = T_base_goal[:3, :3] @ rotation_from_thetau(tilt * axis)
         R = R @ rotation_from_thetau(np.array([0.0, 0.0, np.radians(rng.uniform(-max_roll_deg, max_roll_deg))]))
         d = target_distance * rng.uniform(*distance_range)
+        if image_rays is not None:
+            # seen from where the centred pose is (the same line of sight, the same obliquity), the
+            # camera turned (the least rotation) so that the board centre falls on the ray
+            r = np.asarray(image_rays[len(out)], float)
+            r = r / np.linalg.norm(r)
+            axis = np.cross(r, [0.0, 0.0, 1.0])
+            s = float(np.linalg.norm(axis))
+            Q = rotation_from_thetau(axis / s * np.arctan2(s, r[2])) if s > 1e-12 else np.eye(3)
+            out.append(make_T(R @ Q, centre - d * R[:, 2]))
+            continue
         aim = centre + T_base_goal[:3, :3] @ np.array([*rng.uniform(-max_offset_m, max_offset_m, 2), 0.0])
         C = aim - d * R[:, 2]
         out.append(make_T(R, C))

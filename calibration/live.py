@@ -2,6 +2,8 @@
 
     views = board_views(arm, camera, board, tcp_targets)             # camera intrinsics, hand-eye
     targets = board_poses(n, T_base_tcp_start, distance_m, T_tcp_camera_guess, rng)
+    X, centre, _ = rough_hand_eye(data.T_base_tcp, data.views, intr, board)   # from the first views
+    targets = aimed_board_poses(m, T_base_tcp_start, centre, X, intr, board, rng)  # the rest
     laser_off_check(camera, laser)                                   # before collecting spots
     views = manual_views(camera, board, n)                           # the board moved by hand (--manual)
 
@@ -10,7 +12,11 @@ fresh frame is taken at rest with the arm's measured pose. The board poses are p
 start pose, where the operator has put the camera in front of the board: the camera is assumed to
 be at ``T_tcp_camera_guess`` on the TCP (the configured hand-eye when recalibrating, the identity
 before the first one: then the poses pivot on the TCP's z axis); views where the board is not seen
-are skipped and counted.
+are skipped and counted. A camera off the TCP's axis makes those poses pivot about the wrong point
+(the board drifts to one side of the image): the procedures (cell/cli_calibrate.py) plan a first
+part of the views so, then the rest with a first hand-eye and intrinsics from them
+(:func:`rough_hand_eye`, :func:`aimed_board_poses`): about the board's centre, the board near each of
+the image's edges and corners in turn.
 """
 
 from __future__ import annotations
@@ -20,11 +26,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calibration.board import BoardView, board_pose, calibration_poses, detect_board
+from calibration.board import BoardView, board_pose, calibrate_hand_eye, calibration_poses, detect_board
 from calibration.laser_line import CalibrationRefused, detect_spot
 from calibration.motion import PoseNotReached, in_workspace, move_to, nearest_first
 from drivers.interfaces import CameraIntrinsics
-from servo.geometry import invert_T
+from servo.geometry import invert_T, make_T, rotation_from_thetau
 
 
 class Paced:
@@ -103,6 +109,91 @@ def board_poses(n: int, T_base_tcp_start: np.ndarray, distance_m: float, T_tcp_c
     off = 0.15 * distance_m if max_offset_m is None else max_offset_m
     cams = calibration_poses(n, T_base_camera, distance_m, rng, max_tilt_deg=max_tilt_deg, distance_range=(0.8, 1.2),
                              max_roll_deg=max_roll_deg, max_offset_m=off)
+    return [T @ invert_T(X) for T in cams]
+
+
+def board_centre(board) -> np.ndarray:
+    """The board's centre in its own frame (m)."""
+    sx, sy = board.getChessboardSize()
+    side = board.getSquareLength()
+    return np.array([sx * side / 2, sy * side / 2, 0.0])
+
+
+def rough_hand_eye(T_base_tcp: list[np.ndarray], views: list, intr: CameraIntrinsics, board,
+                   max_translation_m: float = 0.5, max_spread_m: float = 0.02,
+                   min_views: int = 6) -> tuple[np.ndarray, np.ndarray, dict]:
+    """A first T_tcp_camera from views planned with a guess (calibration.board.calibrate_hand_eye,
+    cv2.calibrateHandEye with Park's method, on the TCP poses), and the board's centre in the base
+    frame (the median over the views). Raises CalibrationRefused when it cannot be computed or
+    looks absurd: a camera more than ``max_translation_m`` from the TCP, or the board's pose in the
+    base frame spread over more than ``max_spread_m`` (rms) across the views."""
+    X, rep = calibrate_hand_eye(T_base_tcp, views, intr, method="park", min_views=min_views)
+    t = float(np.linalg.norm(X[:3, 3]))
+    if not np.all(np.isfinite(X)) or t > max_translation_m:
+        raise CalibrationRefused(f"the camera would be {t:.2f} m from the TCP (more than {max_translation_m} m)")
+    spread = rep["methods"]["park"]["board_spread_m"]
+    if spread > max_spread_m:
+        raise CalibrationRefused(f"the board's pose in the base frame spreads over {spread * 1000:.0f} mm rms "
+                                 f"(more than {max_spread_m * 1000:.0f} mm)")
+    c = np.append(board_centre(board), 1.0)
+    centres = [(T @ X @ board_pose(v, intr) @ c)[:3] for T, v in zip(T_base_tcp, views) if v is not None]
+    return X, np.median(centres, axis=0), rep
+
+
+def look_at(T_base_camera: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """``T_base_camera`` turned (the least rotation, about its centre) so that its optical axis passes
+    through ``point`` (base frame)."""
+    T = np.asarray(T_base_camera, float)
+    z0 = T[:3, 2]
+    z1 = np.asarray(point, float) - T[:3, 3]
+    z1 = z1 / np.linalg.norm(z1)
+    axis = np.cross(z0, z1)
+    s, c = float(np.linalg.norm(axis)), float(np.dot(z0, z1))
+    R = rotation_from_thetau(axis / s * np.arctan2(s, c)) if s > 1e-12 else np.eye(3)
+    return make_T(R @ T[:3, :3], T[:3, 3])
+
+
+def edge_targets(n: int, intr: CameraIntrinsics, half_extent_px: tuple[float, float],
+                 rng: np.random.Generator, reach: tuple[float, float] = (1.0, 1.3)) -> list[tuple[float, float]]:
+    """n image points (px) for the board's centre, cycling in shuffled rounds through the image's four
+    corners and four edge midpoints: inset from the edge by ``reach`` (random) x the half extent of
+    the board's corners in the image, so its outer corners land near the edge."""
+    w, h = intr.width, intr.height
+    hx, hy = half_extent_px
+    cells = [(i, j) for i in (0, 1, 2) for j in (0, 1, 2) if (i, j) != (1, 1)]
+    out = []
+    while len(out) < n:
+        for k in rng.permutation(len(cells)):
+            i, j = cells[k]
+            au, av = hx * rng.uniform(*reach), hy * rng.uniform(*reach)
+            u = (au, intr.cx, w - au)[i]
+            v = (av, intr.cy, h - av)[j]
+            out.append((float(u), float(v)))
+    return out[:n]
+
+
+def aimed_board_poses(n: int, T_base_tcp_start: np.ndarray, board_centre_base: np.ndarray, T_tcp_camera: np.ndarray,
+                      intr: CameraIntrinsics, board, rng: np.random.Generator, max_tilt_deg: float = 45.0,
+                      max_roll_deg: float = 40.0, distance_range=(0.7, 1.0), reach=(1.0, 1.3)) -> list[np.ndarray]:
+    """n TCP targets (base frame) with a known T_tcp_camera (a first estimate) and the board's centre
+    (base frame): the camera pivots about the board's centre (the start camera pose turned to look
+    at it, at its distance there), tilted and rolled as :func:`board_poses`, at ``distance_range``
+    x the distance; then turned, in place, so that the board lands near each of the image's edges
+    and corners in turn (:func:`edge_targets`, with ``intr`` a first estimate): the coverage of the
+    image, with no view more oblique than the tilt. (In simulation, 40 seeds: nearer than the first
+    views (0.7-1.0 x) and the board kept in the image (``reach`` 1.0-1.3) gave the best focal length
+    and hand-eye; pushing the board past the edges (reach 0.6-1.0) made the principal point worse.)"""
+    X = np.asarray(T_tcp_camera, float)
+    goal = look_at(np.asarray(T_base_tcp_start, float) @ X, board_centre_base)
+    d = float(np.linalg.norm(np.asarray(board_centre_base, float) - goal[:3, 3]))
+    sx, sy = board.getChessboardSize()
+    side = board.getSquareLength()
+    # the board's inner corners span (sx - 2) x (sy - 2) squares
+    half = (intr.fx * (sx - 2) * side / 2 / d, intr.fy * (sy - 2) * side / 2 / d)
+    pts = edge_targets(n, intr, half, rng, reach)
+    rays = [np.array([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, 1.0]) for u, v in pts]
+    cams = calibration_poses(n, goal, d, rng, max_tilt_deg=max_tilt_deg, distance_range=distance_range,
+                             max_roll_deg=max_roll_deg, image_rays=rays)
     return [T @ invert_T(X) for T in cams]
 
 

@@ -35,6 +35,10 @@ def _motion_args(p) -> None:
     p.add_argument("--angular-speed", type=float, help="--config: rad/s (default: the arm's limit)")
     p.add_argument("--max-tilt", type=float, default=45.0,
                    help="--config: tilt of the views about the board's centre, deg (default 45)")
+    p.add_argument("--plan", choices=["two-stage", "guess"], default="two-stage",
+                   help="--config: 'two-stage' (default; from 16 views): half of the views planned with the guessed "
+                        "camera pose on the TCP, then a first hand-eye and intrinsics from them plan the rest about the "
+                        "board's centre and towards the image's edges and corners; 'guess': all of them with the guess")
 
 
 def register(subparsers) -> None:
@@ -363,19 +367,86 @@ def _cell_views(args, cfg, dev):
     d = board_distance(v0, board, guess_intrinsics(camera, f.width, f.height))
     X0 = _tcp_camera_guess(cfg) if world is None else np.eye(4)
     n = args.views or 40
-    targets = board_poses(n, dev.arm.state().T_base_tcp, d, X0, np.random.default_rng(args.seed),
-                          max_tilt_deg=args.max_tilt)
-    print(f"board seen at {d:.3f} m from the start pose; visiting {n} poses", file=sys.stderr)
+    T_start = dev.arm.state().T_base_tcp
+    rng = np.random.default_rng(args.seed)
+    targets = board_poses(n, T_start, d, X0, rng, max_tilt_deg=args.max_tilt)
+    n1 = _first_stage_views(n, args.plan)
+    print(f"board seen at {d:.3f} m from the start pose; visiting {n} poses"
+          + (f", the first {n1} planned with the guessed camera pose" if n1 < n else ""), file=sys.stderr)
     move = {k: v for k, v in (("max_linear_speed", args.speed), ("max_angular_speed", args.angular_speed)) if v}
     bar = _Bar("visiting poses")
     try:
-        data = board_views(dev.arm, camera, board, targets, progress=bar, log=_warn, **move)
+        data = board_views(dev.arm, camera, board, targets[:n1], progress=bar, log=_warn, **move)
     finally:
         bar.done()
+    if n1 < n:
+        rest, note = _second_stage(args, cfg, dev, board, data, T_start, rng, n - n1)
+        print(note, file=sys.stderr)
+        if rest is None:
+            rest = targets[n1:]
+        bar = _Bar("visiting poses")
+        try:
+            more = board_views(dev.arm, camera, board, rest, progress=bar, log=_warn, **move)
+        finally:
+            bar.done()
+        data.views += more.views
+        data.T_base_tcp += more.T_base_tcp
+        data.skipped += [(k + n1, why) for k, why in more.skipped]
+        data.size = more.size if more.size != (0, 0) else data.size
     for k, why in data.skipped:
         print(f"  pose {k + 1}: skipped: {why}", file=sys.stderr)
     print(f"{data.seen} of {n} views show the board", file=sys.stderr)
+    _print_coverage_fraction(data.views, data.size)
     return data
+
+
+def _first_stage_views(n: int, plan: str) -> int:
+    """--plan two-stage: half of the views (at least 10, enough for a first intrinsics and hand-eye)
+    when 6 or more are left for the second stage (16 views or more), else all of them. (Over 40
+    simulated seeds of 40 views, a first third gave a principal point 0.88 px rms off the truth,
+    against 0.75 px with the guess alone; a first half 0.78 px, the coverage 93 % against 85 %.)"""
+    n1 = max(10, -(-n // 2))
+    return n1 if plan == "two-stage" and n - n1 >= 6 else n
+
+
+def _second_stage(args, cfg, dev, board, data, T_start, rng, m: int):
+    """The rest of the views planned with a first estimate from the first views: (TCP targets, the log
+    line), or (None, why) when the estimate cannot be made or looks absurd (the original plan is kept)."""
+    import cv2
+    import numpy as np
+
+    from calibration.laser_line import CalibrationRefused
+    from calibration.live import aimed_board_poses, rough_hand_eye
+    from calibration.motion import in_workspace
+
+    keep = f"keeping the original plan for the last {m} views"
+    try:
+        intr, whence = _intrinsics_for(args, cfg, dev, data.views, data.size, rough=True)
+        if not (0 < intr.cx < data.size[0] and 0 < intr.cy < data.size[1] and 0.8 < intr.fx / intr.fy < 1.25):
+            return None, (f"first intrinsics ({whence}) look wrong (fx {intr.fx:.0f} fy {intr.fy:.0f} cx {intr.cx:.0f} "
+                          f"cy {intr.cy:.0f} px): {keep}")
+        X, centre, _ = rough_hand_eye(data.T_base_tcp, data.views, intr, board)
+    except (CalibrationRefused, np.linalg.LinAlgError, ValueError, cv2.error) as exc:
+        return None, f"no first estimate from the {data.seen} views ({str(exc).strip()}): {keep}"
+    targets = aimed_board_poses(m, T_start, centre, X, intr, board, rng, max_tilt_deg=args.max_tilt)
+    if not any(in_workspace(dev.arm, T) for T in targets):
+        return None, f"the views planned with the first estimate all put the TCP outside the workspace: {keep}"
+    t_mm = np.round(X[:3, 3] * 1000, 1).tolist()
+    return targets, (f"first estimate from {data.seen} views: T_tcp_camera t = {t_mm} mm, "
+                     f"fx {intr.fx:.1f} fy {intr.fy:.1f} px ({whence}); the last {m} views pivot about the board's "
+                     "centre and put it near the image's edges and corners")
+
+
+def _print_coverage_fraction(views, size, grid=(8, 6)) -> float:
+    """The share of a grid's cells over the image holding at least one corner (printed)."""
+    from calibration.board import coverage
+
+    views = [v for v in views if v is not None]
+    if not views:
+        return 0.0
+    frac = float((coverage(views, size, grid) > 0).mean())
+    print(f"coverage: {100 * frac:.0f} % of the image's {grid[0]}x{grid[1]} cells hold a corner")
+    return frac
 
 
 def _manual_views(args, cfg):
@@ -500,14 +571,16 @@ def _hand_eye(args) -> int:
     return _run(_hand_eye_run, args)
 
 
-def _intrinsics_for(args, cfg, dev, views, size):
+def _intrinsics_for(args, cfg, dev, views, size, rough: bool = False):
     """--intrinsics, else the config's [camera] intrinsics, else a real camera's own, else calibrated
-    from these views (in simulation the camera's own are the truth: never used)."""
+    from these views (in simulation the camera's own are the truth: never used). ``rough``: a first
+    estimate to plan views with (the calibration from few views, without its coverage refusal)."""
     from calibration.board import calibrate_intrinsics
     from drivers.camera_calibration import load_intrinsics
 
-    path = args.intrinsics or (cfg.resolve(cfg.camera.intrinsics) if cfg is not None and cfg.camera is not None
-                               and cfg.sim is None and cfg.camera.intrinsics else None)
+    path = getattr(args, "intrinsics", None) or (cfg.resolve(cfg.camera.intrinsics) if cfg is not None
+                                                 and cfg.camera is not None and cfg.sim is None
+                                                 and cfg.camera.intrinsics else None)
     if path is not None:
         try:
             return load_intrinsics(path), f"from {path}"
@@ -515,9 +588,13 @@ def _intrinsics_for(args, cfg, dev, views, size):
             raise _BadInput(f"{path}: cannot read the intrinsics: {exc}") from None
     if dev is not None and not dev.truth:
         try:
-            return dev.camera.intrinsics, "the camera's own"
+            if dev.camera.intrinsics is not None:
+                return dev.camera.intrinsics, "the camera's own"
         except AttributeError:
             pass
+    if rough:
+        intr = calibrate_intrinsics(views, size, min_views=6, min_coverage=0.0, max_rms_px=3.0)[0]
+        return intr, "calibrated from them"
     return calibrate_intrinsics(views, size)[0], "calibrated from the same views"
 
 

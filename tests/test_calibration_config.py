@@ -2,6 +2,8 @@
 against the emulators (deploy/calibration-sim.toml), judged against the scenario's ground truth; the
 refusals; calibration.motion.move_to and the laser-off reference on fakes."""
 
+import contextlib
+import io
 import time
 from pathlib import Path
 
@@ -26,12 +28,30 @@ CONFIG = str(Path(__file__).resolve().parents[1] / "deploy" / "calibration-sim.t
 
 
 @pytest.fixture(scope="module")
-def camera_yaml(tmp_path_factory):
+def camera_run(tmp_path_factory):
+    """22 views (seed 1): 11 planned with the guessed camera pose, 11 with the first estimate from them."""
     out = tmp_path_factory.mktemp("cal") / "cam.yaml"
-    code = main(["calibrate", "camera", "--config", CONFIG, "--views", "12", "--out", str(out),
-                 "--plot", str(out.with_suffix(".png"))])
-    assert code == 0
-    return out
+    buf_out, buf_err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(buf_out), contextlib.redirect_stderr(buf_err):
+        code = main(["calibrate", "camera", "--config", CONFIG, "--views", "22", "--seed", "1", "--out", str(out),
+                     "--plot", str(out.with_suffix(".png"))])
+    assert code == 0, buf_err.getvalue()
+    return out, buf_out.getvalue(), buf_err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def camera_yaml(camera_run):
+    return camera_run[0]
+
+
+def test_camera_two_stage_plan_covers_the_image(camera_run):
+    # the same 22 views planned with the guessed camera pose only (--plan guess) covered 71 % of the
+    # cells (the board drifts to one side: the camera is 6 cm off the TCP's axis), these 88 % (from
+    # the command line, once each)
+    _, out, err = camera_run
+    assert "first estimate from" in err and "the last 11 views pivot about the board's centre" in err
+    cov = float(out.split("coverage: ")[1].split(" %")[0])
+    assert cov >= 80, out
 
 
 def test_camera_focal_within_half_a_percent(camera_yaml, capsys):
@@ -67,6 +87,81 @@ def test_laser_line_within_0_3_px_of_the_ray_image(tmp_path, capsys):
     text = capsys.readouterr()
     assert "of the ray's image" in text.out and "laser off" in text.err
     assert (tmp_path / "ll.png").stat().st_size > 5000
+
+
+def test_aimed_poses_pivot_about_the_board_centre():
+    """The second stage's plan: each view sees the board's centre at the image point planned for it,
+    from 0.7-1.0 x the distance, no more oblique than the tilt."""
+    from calibration.live import aimed_board_poses, edge_targets
+    from cell.cli_calibrate import _parse_board
+    from drivers.interfaces import CameraIntrinsics
+
+    board = _parse_board("7x5:0.03:0.7:DICT_4X4_50")
+    intr = CameraIntrinsics(800.0, 800.0, 322.0, 243.0, 640, 480)
+    X = T_from_thetau([0.03, -0.05, 0.08], np.radians([2.0, -3.0, 88.0]))
+    T_start = T_from_thetau([0.4, 0.1, 0.5], np.radians([180.0, 0.0, 0.0]))
+    cam0 = T_start @ X
+    centre = cam0[:3, :3] @ [0.02, -0.03, 0.45] + cam0[:3, 3]  # not on the start camera's axis
+    d = np.linalg.norm(centre - cam0[:3, 3])
+    targets = aimed_board_poses(16, T_start, centre, X, intr, board, np.random.default_rng(4), max_tilt_deg=45.0)
+    planned = edge_targets(16, intr, (800 * 0.075 / d, 800 * 0.045 / d), np.random.default_rng(4))
+    normal = (cam0[:3, 3] - centre) / d  # the start view, turned to the centre, looks along -normal
+    for T, (u, v) in zip(targets, planned):
+        C = T @ X
+        p = C[:3, :3].T @ (centre - C[:3, 3])
+        assert np.allclose(intr.fx * p[:2] / p[2] + [intr.cx, intr.cy], [u, v], atol=1e-6)
+        dist = np.linalg.norm(p)
+        assert 0.7 * d - 1e-9 <= dist <= d + 1e-9
+        assert np.degrees(np.arccos(np.dot(normal, (C[:3, 3] - centre) / dist))) <= 45.0 + 1e-6
+    us, vs = np.array(planned).T
+    assert us.min() < 0.25 * 640 and us.max() > 0.75 * 640 and vs.min() < 0.25 * 480 and vs.max() > 0.75 * 480
+
+
+def _synthetic_views(X, n=10, seed=0):
+    """Corners (0.1 px of noise) of the 7x5 board seen from n TCP poses with the camera at X on the TCP."""
+    import cv2
+
+    from calibration.board import BoardView, calibration_poses
+    from cell.cli_calibrate import _parse_board
+    from servo.geometry import invert_T, make_T
+
+    board = _parse_board("7x5:0.03:0.7:DICT_4X4_50")
+    obj = np.asarray(board.getChessboardCorners(), float)
+    T_base_board = T_from_thetau([0.3, -0.1, 0.0], np.zeros(3))
+    K = np.array([[800.0, 0, 322], [0, 800, 243], [0, 0, 1]])
+    tcps, views = [], []
+    goal = T_base_board @ make_T(np.eye(3), [*obj.mean(axis=0)[:2], -0.45])  # facing the board, 0.45 m away
+    rng = np.random.default_rng(seed)
+    for cam in calibration_poses(n, goal, 0.45, rng):
+        T_cam_board = invert_T(cam) @ T_base_board
+        img, _ = cv2.projectPoints(obj, cv2.Rodrigues(T_cam_board[:3, :3])[0], T_cam_board[:3, 3], K, np.zeros(5))
+        tcps.append(cam @ invert_T(X))
+        views.append(BoardView(obj.copy(), img.reshape(-1, 2) + rng.normal(0, 0.1, (len(obj), 2)), np.arange(len(obj))))
+    return board, tcps, views, T_base_board
+
+
+def test_rough_hand_eye_and_its_sanity_checks():
+    from calibration.live import BoardData, board_centre, rough_hand_eye
+    from cell.cli_calibrate import _second_stage
+    from drivers.interfaces import CameraIntrinsics
+    from types import SimpleNamespace
+
+    intr = CameraIntrinsics(800.0, 800.0, 322.0, 243.0, 640, 480)
+    X = T_from_thetau([0.03, -0.05, 0.08], np.radians([2.0, -3.0, 88.0]))
+    board, tcps, views, T_base_board = _synthetic_views(X)
+    Xr, centre, _ = rough_hand_eye(tcps, views, intr, board)
+    assert np.allclose(Xr, X, atol=2e-3)
+    assert np.allclose(centre, (T_base_board @ np.append(board_centre(board), 1.0))[:3], atol=2e-3)
+    far = T_from_thetau([0.6, 0.0, 0.3], np.zeros(3))  # a camera 0.67 m from the TCP: absurd
+    board, tcps, views, _ = _synthetic_views(far)
+    with pytest.raises(CalibrationRefused, match="0.67 m from the TCP"):
+        rough_hand_eye(tcps, views, intr, board)
+    # the procedure then keeps the original plan (here: too few views for a first intrinsics)
+    data = BoardData(views=views[:4] + [None] * 6, T_base_tcp=tcps, size=(640, 480))
+    targets, note = _second_stage(SimpleNamespace(intrinsics=None, max_tilt=45.0), None,
+                                  SimpleNamespace(truth={"world": None}), board, data, np.eye(4),
+                                  np.random.default_rng(0), 8)
+    assert targets is None and "keeping the original plan for the last 8 views" in note
 
 
 # --- refusals and bad input ----------------------------------------------------------------------
