@@ -14,15 +14,17 @@ specs (taught marks, K_hat, gains) as MCAP metadata ``servocell.nodes``.
 ``servocell replay FILE.mcap [--speed S]`` starts that tracker and servo core (and an arm node on a
 NullArm) in one process on a fresh loopback bus, publishes the recorded frames (capture stamps
 shifted to now, so the staleness rules hold) and compares the replayed twists with the recorded
-ones. By default frame by frame: each frame waits for its twist (up to ``FRAME_WAIT_S``) and keeps
-its recorded capture time (shifted by a constant; the staleness limits are off), so every recorded
-frame is processed with the laws' clock of the run: the same twists whatever the desk machine's
-speed. ``--speed S`` > 0 plays them at S x their recorded pace instead, stamped now, newest-wins as
+ones. The operator's commands (ARM, PAUSE, STOP) go out where they came in the run. By default
+frame by frame: the frames the recorded tracker processed, each waiting for its twist (up to
+``FRAME_WAIT_S``) and keeping its recorded capture time (shifted by a constant; the staleness limits
+are off), so the replayed tracker and law go through the states of the run, on the laws' clock of
+the run: the same twists whatever the desk machine's speed. ``--speed S`` > 0 plays them at S x their recorded pace instead, stamped now, newest-wins as
 in the cell (a slow machine then drops frames, as the cell would).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import queue
 import threading
@@ -134,6 +136,7 @@ def read_recording(path: str):
 
 FRAME_WAIT_S = 1.0  # frame by frame: the longest wait for a frame's twist
 OFFLINE_AGE_S = 1e6  # frame by frame: the staleness limits, switched off
+OP_SETTLE_S = 0.05  # frame by frame: an operator command is applied before the next frame goes out
 
 
 def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None) -> dict:
@@ -157,6 +160,19 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
     cell = "replay"
     keys = Keys(cell)
     cam = next(s for s in specs if s["kind"] == "tracker")["camera"]
+    # what the recorded tracker processed (newest-wins drops frames on a busy machine): frame by
+    # frame, the replayed tracker gets those frames only, so it goes through the same states
+    tracked = set()
+    for k, _t, d in msgs:
+        if k in (src.features(cam), src.lines(cam)):
+            with contextlib.suppress(msg.MessageError):
+                tracked.add(msg.decode(d).body.frame_seq)
+    servoed = {t.frame_seq for t in rec_twists}
+    n_recorded_frames = len(frames)
+    if speed == 0 and tracked:
+        frames = [(t, d) for t, d in frames if msg.decode_header(d).seq in tracked]
+    ops = [(t, d) for k, t, d in msgs if k == src.operator and _ok(d, msg.MsgType.OPERATOR)]
+    timeline = sorted([(t, False, d) for t, d in frames] + [(t, True, d) for t, d in ops], key=lambda e: (e[0], e[1]))
     nodes_specs = [dict(s) for s in specs if s["kind"] in ("tracker", "servo")]
     offline = speed == 0
     if offline:  # the frames keep their recorded capture times: their age means nothing here
@@ -189,25 +205,34 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
             for nd in nodes:
                 nd.ready.wait(10.0)
             time.sleep(0.5)
-            op.put(msg.encode_operator(1, time.monotonic_ns(), msg.OperatorCommand.ARM, "replay"))
-            time.sleep(0.2)
-            t_rec0, t0 = frames[0][0], time.monotonic_ns()
+            t_rec0, t0 = timeline[0][0], time.monotonic_ns()
             stamp0 = msg.decode_header(frames[0][1]).stamp_ns
-            for i, (t, d) in enumerate(frames):
+            if not ops:  # recorded without the operator's commands: arm at once
+                op.put(msg.encode_operator(1, time.monotonic_ns(), msg.OperatorCommand.ARM, "replay"))
+                time.sleep(0.2)
+            last_op, i = None, 0
+            for t, is_op, d in timeline:
                 if speed > 0:
                     delay = (t0 + int((t - t_rec0) / speed) - time.monotonic_ns()) * 1e-9
                     if delay > 0:
                         time.sleep(delay)
+                hdr = msg.decode_header(d)
                 # frame by frame: the recorded capture times (the laws' clock: the same twists);
                 # paced: shifted to now, so the staleness rules hold as in the cell
-                hdr = msg.decode_header(d)
                 stamp = hdr.stamp_ns + (t0 - stamp0) if offline else time.monotonic_ns()
                 b = bytearray(d)
                 b[_STAMP_OFFSET:_STAMP_OFFSET + 8] = int(stamp).to_bytes(8, "little", signed=True)
+                if is_op:  # the operator's ARM / PAUSE / STOP where they came in the run
+                    op.put(bytes(b))
+                    cmd = msg.decode(d).body.command
+                    if offline and cmd != last_op:
+                        time.sleep(OP_SETTLE_S)  # applied by the nodes before the next frame
+                    last_op = cmd
+                    continue
                 with answered:
                     n_before = len(twists)
                 fpub.put(bytes(b))
-                if speed == 0:  # wait for the twist computed from this frame (or from a later one)
+                if offline:  # wait for the twist computed from this frame (or from a later one)
                     seq = hdr.seq
                     with answered:
                         if not answered.wait_for(lambda: any(tw.frame_seq >= seq for tw in twists[n_before:]),
@@ -215,6 +240,7 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
                             waited_out += 1
                 if progress is not None and i % 60 == 0:
                     progress(f"replayed {i}/{len(frames)} frames, {len(twists)} twists")
+                i += 1
             time.sleep(0.3)
             op.put(msg.encode_operator(2, time.monotonic_ns(), msg.OperatorCommand.STOP, "replay done"))
     finally:
@@ -225,7 +251,11 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
     rep = {t.frame_seq: t.twist for t in twists if t.status is msg.TwistStatus.RUNNING and t.frame_seq}
     common = sorted(set(rec) & set(rep))
     diff = np.array([np.abs(rec[k] - rep[k]) for k in common]).reshape(-1, 6)
-    return {"frames": len(frames), "recorded_twists": len(rec_twists), "replayed_twists": len(twists),
+    return {"frames": n_recorded_frames, "frames_replayed": len(frames),
+            # the recorded servo core skipped these (newest-wins): the replayed one does not, so the
+            # twists after one of them may differ by the law's memory of the previous frame
+            "tracked_not_servoed": len(tracked - servoed) if tracked else None,
+            "recorded_twists": len(rec_twists), "replayed_twists": len(twists),
             "running_twists": {"recorded": len(rec), "replayed": len(rep), "same_frame": len(common)},
             "mean_abs_difference": diff.mean(0).tolist() if len(diff) else None,
             "median_abs_difference": np.median(diff, 0).tolist() if len(diff) else None,
@@ -233,9 +263,9 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
             "frames_without_twist": waited_out if speed == 0 else None}
 
 
-def _ok(d: bytes) -> bool:
+def _ok(d: bytes, mtype: msg.MsgType = msg.MsgType.TWIST) -> bool:
     try:
-        msg.decode(d, msg.MsgType.TWIST)
+        msg.decode(d, mtype)
         return True
     except msg.MessageError:
         return False
