@@ -348,6 +348,9 @@ def _collineation(method, p_h, ps_h, ref, info):
         g, hl_info = vpx.hl_diagonal_collineation(p_h, ps_h, ref)
         info.update(degenerate=hl_info["degenerate"], triples=hl_info["triples"])
         M, Ms = p_h[ref].T, ps_h[ref].T
+        g_alt = hl_info.get("g_degenerate")
+        if g_alt is not None and np.all(np.isfinite(g_alt)) and np.min(np.abs(g_alt)) > 1e-12 * np.max(np.abs(g_alt)):
+            info["G_alternative"] = (M * g_alt) @ np.linalg.inv(Ms)  # nearly degenerate: the closed form's G
     else:
         ref4 = np.append(ref, _fourth_point(p_h[:, :2], ps_h[:, :2], ref))
         info["fourth"] = int(ref4[3])
@@ -364,13 +367,22 @@ def _homography_for(method, p, p_star, K, ref, info):
     Kinv = np.linalg.inv(K)
     m, ms = p_h @ Kinv.T, ps_h @ Kinv.T
     H = normalise_homography(Kinv @ G @ K, m[ref], ms[ref])  # (32)
+    G_alt = info.pop("G_alternative", None)
+    if G_alt is not None:
+        info["H_alternative"] = normalise_homography(Kinv @ G_alt @ K, m[ref], ms[ref])
     return H, m, ms
 
 
-def _homography_for_fast(p_h, ps_h, m, ms, K, Kinv, ref, info):
-    """_homography_for with the homogeneous and normalised points already at hand (servo loop)."""
-    G = _collineation("hl", p_h, ps_h, ref, info)
-    return normalise_homography(Kinv @ G @ K, m[ref], ms[ref])
+def _transfer_rms_px(p, K, H, t, m_star, beta) -> float:
+    """How well (H, t/d*) explains the current image: rms distance (px) between p_j and the image of
+    H m*_j + beta_j t (the virtual parallax relation of _rho_beta, with its least-squares beta_j; zero
+    on the plane). For t -> 0 it tends to H's transfer error, and it never needs the depths, which
+    are unobservable there."""
+    q = m_star @ H.T + beta[:, None] * t
+    if np.any(q[:, 2] <= 0):
+        return float("inf")  # a point behind the camera: impossible
+    proj = (q[:, :2] / q[:, 2:3]) @ K[:2, :2].T + K[:2, 2]
+    return float(np.sqrt(np.mean(np.sum((proj - p) ** 2, axis=1))))
 
 
 def _estimate_plane_method(method, p, p_star, K, previous, normal_prior, refine):
@@ -380,8 +392,33 @@ def _estimate_plane_method(method, p, p_star, K, previous, normal_prior, refine)
     ref = np.asarray(previous.reference) if reuse else choose_reference(p, p_star, scores)
     info = {}
     H, m, ms = _homography_for(method, p, p_star, K, ref, info)
-    cands = decompose_homography(H, m[ref], ms[ref])
+    H_alt = info.pop("H_alternative", None)
+    R, t, n, cands = _solution_for(H, m, ms, p, p_star, K, ref, scores, method, previous, reuse, normal_prior, info)
+    on_plane = np.zeros(p.shape[0], dtype=bool)
+    on_plane[ref] = True
+    rho, beta = _rho_beta(H, R, t, n, m, ms, on_plane)
+    if H_alt is not None:
+        # nearly degenerate (t -> 0): HL's generic g and the closed form's, judged by how well each
+        # solution reprojects every point; the generic one alone sent the arm off at the goal
+        err = _transfer_rms_px(p, K, H, t, ms, beta)
+        alt_info = dict(info)
+        R2, t2, n2, cands2 = _solution_for(H_alt, m, ms, p, p_star, K, ref, scores, method, previous, reuse,
+                                           normal_prior, alt_info)
+        rho2, beta2 = _rho_beta(H_alt, R2, t2, n2, m, ms, on_plane)
+        err2 = _transfer_rms_px(p, K, H_alt, t2, ms, beta2)
+        info["near_degenerate"] = {"generic_rms_px": err, "closed_form_rms_px": err2}
+        if err2 < err:
+            H, R, t, n, cands, rho, beta = H_alt, R2, t2, n2, cands2, rho2, beta2
+            info.update(alt_info, hl_solution="closed form (nearly degenerate)")
+    if refine:
+        R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info)
+    return Displacement(R=R, t=t, n=n, method=method, candidates=cands, reference=np.asarray(ref),
+                        rho_all=rho, r=float(np.linalg.det(H)), H=H, info=info)
 
+
+def _solution_for(H, m, ms, p, p_star, K, ref, scores, method, previous, reuse, normal_prior, info):
+    """The physical solution (R, t/d*, n*) of H, disambiguated (section 4.3), and all candidates."""
+    cands = decompose_homography(H, m[ref], ms[ref])
     if previous is not None and reuse:
         prev = (previous.R, previous.t, previous.n)
         best = min(cands, key=lambda c: _solution_distance(c, prev))
@@ -412,13 +449,7 @@ def _estimate_plane_method(method, p, p_star, K, previous, normal_prior, refine)
             best = max((cands[i0], cands[i1]), key=lambda c: float(c[2] @ normal_prior))
             info["disambiguation"] = "normal_prior"
     R, t, n = best
-    on_plane = np.zeros(p.shape[0], dtype=bool)
-    on_plane[ref] = True
-    rho, beta = _rho_beta(H, R, t, n, m, ms, on_plane)
-    if refine:
-        R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info)
-    return Displacement(R=R, t=t, n=n, method=method, candidates=cands, reference=np.asarray(ref),
-                        rho_all=rho, r=float(np.linalg.det(H)), H=H, info=info)
+    return R, t, n, cands
 
 
 def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info):

@@ -192,27 +192,43 @@ def hl_row_trilinear(pt_i, pt_k, pt_l, ps_i, ps_k, ps_l) -> np.ndarray:
 _DEGENERATE_SIGNS = np.array([1.0, -1.0, -1.0, 1.0, 1.0, -1.0])
 
 
-def solve_diagonal_collineation(N: np.ndarray, degenerate_ratio: float = 1e-9) -> tuple[np.ndarray, dict]:
+def _degenerate_monomials(c: np.ndarray) -> np.ndarray:
+    """x(g) of the degenerate case from the common row c of C (eqs. 28-31)."""
+    if np.min(np.abs(c[:6])) <= 1e-12 * np.max(np.abs(c[:6])):
+        raise np.linalg.LinAlgError("degenerate measurement matrix with a zero coefficient")
+    x = np.append(_DEGENERATE_SIGNS / c[:6], 0.0)
+    x[6] = np.cbrt(x[0] * x[3] * x[4])  # gu gv gw = cbrt(gu^2 gv * gv^2 gw * gw^2 gu)
+    return x
+
+
+def solve_diagonal_collineation(N: np.ndarray, degenerate_ratio: float = 1e-9,
+                                near_degenerate_ratio: float = 1e-4) -> tuple[np.ndarray, dict]:
     """g = (gu, gv, gw) from the 7x7 normal matrix N = C^T C of the measurement matrix (26).
 
     Generic case: x = eigenvector of C^T C with the smallest eigenvalue, then g from eq. (27).
     Degenerate case (object planar or pure rotation: all rows proportional, rank C = 1, detected when
     the second eigenvalue is below ``degenerate_ratio`` times the first): the paper's closed form,
     x(g) ~ signs * 1 / c for the common row c (from eqs. 28-31: the three solution sets meet at g).
+
+    Nearly degenerate (second eigenvalue below ``near_degenerate_ratio`` times the first: near the
+    goal of a servo task, t -> 0): the smallest eigenvector is then fitted to the noise and its g can
+    be far off (a 35 deg, |t/d*| = 0.6 solution seen at 0.25 px from the goal); the closed form's g
+    is returned too, as ``info["g_degenerate"]``, for the caller to judge both against the points.
     """
     evals, evecs = np.linalg.eigh(N)  # ascending
     info = {"eigenvalues": evals, "degenerate": False}
     if evals[-1] <= 0:
         raise np.linalg.LinAlgError("measurement matrix is zero")
     if evals[-2] <= degenerate_ratio * evals[-1]:
-        c = evecs[:, -1]
-        if np.min(np.abs(c[:6])) <= 1e-12 * np.max(np.abs(c[:6])):
-            raise np.linalg.LinAlgError("degenerate measurement matrix with a zero coefficient")
-        x = np.append(_DEGENERATE_SIGNS / c[:6], 0.0)
-        x[6] = np.cbrt(x[0] * x[3] * x[4])  # gu gv gw = cbrt(gu^2 gv * gv^2 gw * gw^2 gu)
+        x = _degenerate_monomials(evecs[:, -1])
         info["degenerate"] = True
     else:
         x = evecs[:, 0]
+        if evals[-2] <= near_degenerate_ratio * evals[-1]:
+            try:
+                info["g_degenerate"] = g_from_monomials(_degenerate_monomials(evecs[:, -1]))
+            except np.linalg.LinAlgError:
+                pass
     return g_from_monomials(x), info
 
 

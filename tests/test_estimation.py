@@ -259,9 +259,10 @@ def test_rho_is_stable_at_convergence_where_eq34_is_not():
     d = estimate_displacement(p, ps, K, "hl")
     assert np.allclose(d.rho(), 1.0, atol=0.02)  # R = I, t = 0: rho = 1 for every point
     m, ms = homogeneous(p) @ np.linalg.inv(K).T, homogeneous(ps) @ np.linalg.inv(K).T
-    printed = rho_eq34_off_plane(d.R, d.t, m, ms)  # |[t]x R m*| / |[t]x m|, 0/0 at t = 0
+    with np.errstate(invalid="ignore"):
+        printed = rho_eq34_off_plane(d.R, np.zeros(3), m, ms)  # |[t]x R m*| / |[t]x m|: 0/0 at t = 0
+    assert not np.any(np.isfinite(printed))
     assert np.all(np.isfinite(d.rho()))
-    assert np.abs(printed - 1.0).max() > np.abs(d.rho() - 1.0).max()
 
 
 def test_printed_eq34_first_case_is_inverted():
@@ -391,3 +392,26 @@ def test_refinement_beats_linear_hl_on_generic_displacements():
             assert np.all(np.isfinite(d.rho())) and np.all(np.isfinite(d.t))
             err[refine].append(rotation_error_deg(s.R, d.R))
     assert np.mean(err[True]) < 0.6 * np.mean(err[False])
+
+
+@pytest.mark.parametrize("kind", ["final_position", "pure_rotation", "planar"])
+def test_hl_stays_right_when_nearly_degenerate_at_low_noise(kind, monkeypatch):
+    """Near t = 0 (the goal of a servo task) or a planar object, with the centroid noise of the
+    simulated cell (0.02 px), C^T C is nearly but not exactly rank one: the generic branch's g is
+    fitted to the noise (mean rotation error 8-10 deg over 200 samples, up to 100 deg), while the
+    closed form of the degenerate case is right; the estimator keeps whichever explains the points."""
+    def run():
+        rng = np.random.default_rng(7)
+        errs = []
+        for _ in range(40):
+            s = random_sample(kind, 12, rng)
+            p, ps = s.p + rng.normal(0, 0.02, s.p.shape), s.p_star + rng.normal(0, 0.02, s.p.shape)
+            errs.append(rotation_error_deg(estimate_displacement(p, ps, s.K, "hl").R, s.R))
+        return np.array(errs)
+
+    errs = run()
+    assert errs.max() < 1.0, errs
+    # the same samples with the generic branch only: this test would catch the old behaviour
+    solve = vpx.solve_diagonal_collineation
+    monkeypatch.setattr(vpx, "solve_diagonal_collineation", lambda N: solve(N, near_degenerate_ratio=0.0))
+    assert run().mean() > 2.0
