@@ -759,7 +759,6 @@ class NullArm:
 
     def speed_camera(self, twist, expires_ns: int | None = None) -> bool:
         self.sent += 1
-        self.last_expires_ns = expires_ns
         return True
 
     def stop(self) -> None:
@@ -791,8 +790,7 @@ class ArmNode(Node):
     kind = "arm"
 
     def __init__(self, name, keys, session, arm_spec: dict, rate_hz: float = 125.0, max_data_age_s: float = 0.06,
-                 twist_timeout_s: float = 0.05, enable_timeout_s: float = 15.0, watch: list | None = None,
-                 ) -> None:
+                 twist_timeout_s: float = 0.05, enable_timeout_s: float = 15.0, watch: list | None = None) -> None:
         super().__init__(name, keys, session)
         self.watch = set(watch or [])  # upstream nodes whose loss (liveliness DELETE) stops the cell
         self.lost_nodes: list[str] = []

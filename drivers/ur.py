@@ -686,8 +686,8 @@ class URArm:
         if self.state().status is not ArmStatus.READY:
             return False
         now = time.monotonic_ns()
-        if expires_ns is not None and expires_ns <= now:
-            return False  # already too old: never start a motion from it
+        if expires_ns is not None and not (math.isfinite(expires_ns) and expires_ns > now):
+            return False  # already too old (or no valid expiry): never start a motion from it
         cmd = self._cmd  # written only by this process: reading its own fields needs no protocol
         cmd.write({C_TWIST: tw, C_TNS: now, C_EXPIRES: 0 if expires_ns is None else int(expires_ns),
                    C_SEQ: cmd.arr[C_SEQ] + 1})

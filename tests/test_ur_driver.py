@@ -109,6 +109,7 @@ def test_a_command_past_its_expiry_stops_the_arm_though_it_is_still_streamed(rea
     emu, arm = ready
     v = np.array([0.04, 0.0, 0.0, 0.0, 0.0, 0.0])
     assert not arm.speed_base(v, expires_ns=time.monotonic_ns() - 1)
+    assert not arm.speed_base(v, expires_ns=float("nan"))
     expires = time.monotonic_ns() + int(0.4e9)
     moving_seen = False
     while time.monotonic_ns() < expires + 0.3e9:  # fresh commands (command_timeout_s never hit)
