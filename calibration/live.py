@@ -92,10 +92,8 @@ def guess_intrinsics(camera, width: int, height: int) -> CameraIntrinsics:
 
 def board_distance(view: BoardView, board, intr: CameraIntrinsics) -> float:
     """Distance (m) from the camera to the board's centre, by PnP."""
-    sx, sy = board.getChessboardSize()
-    side = board.getSquareLength()
     T = board_pose(view, intr)
-    return float(np.linalg.norm(T[:3, :3] @ np.array([sx * side / 2, sy * side / 2, 0.0]) + T[:3, 3]))
+    return float(np.linalg.norm(T[:3, :3] @ board_centre(board) + T[:3, 3]))
 
 
 def board_poses(n: int, T_base_tcp_start: np.ndarray, distance_m: float, T_tcp_camera_guess: np.ndarray,
