@@ -12,14 +12,14 @@
 specs (taught marks, K_hat, gains) as MCAP metadata ``servocell.nodes``.
 
 ``servocell replay FILE.mcap [--speed S]`` starts that tracker and servo core (and an arm node on a
-NullArm) in one process on a fresh loopback bus, publishes the recorded frames (capture stamps
-shifted to now, so the staleness rules hold) and compares the replayed twists with the recorded
-ones. The operator's commands (ARM, PAUSE, STOP) go out where they came in the run. By default
-frame by frame: the frames the recorded tracker processed, each waiting for its twist (up to
-``FRAME_WAIT_S``) and keeping its recorded capture time (shifted by a constant; the staleness limits
-are off), so the replayed tracker and law go through the states of the run, on the laws' clock of
-the run: the same twists whatever the desk machine's speed. ``--speed S`` > 0 plays them at S x their recorded pace instead, stamped now, newest-wins as
-in the cell (a slow machine then drops frames, as the cell would).
+NullArm) in one process on a fresh loopback bus, publishes the recorded frames with the operator's
+commands (ARM, PAUSE, STOP) where they came in the run, and compares the replayed twists with the
+recorded ones. By default frame by frame: the frames the recorded tracker processed, each waiting
+for its twist (up to ``FRAME_WAIT_S``) and keeping its recorded capture time (shifted by a constant;
+the staleness limits are off), so the replayed tracker and law go through the states of the run on
+its own clock: the same twists whatever the desk machine's speed. ``--speed S`` > 0 plays them at
+S x their recorded pace instead, stamped now (the staleness rules hold), newest-wins as in the cell
+(a slow machine then drops frames, as the cell would).
 """
 
 from __future__ import annotations
@@ -169,12 +169,12 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
                 tracked.add(msg.decode(d).body.frame_seq)
     servoed = {t.frame_seq for t in rec_twists}
     n_recorded_frames = len(frames)
-    if speed == 0 and tracked:
+    offline = speed == 0
+    if offline and tracked:
         frames = [(t, d) for t, d in frames if msg.decode_header(d).seq in tracked]
     ops = [(t, d) for k, t, d in msgs if k == src.operator and _ok(d, msg.MsgType.OPERATOR)]
     timeline = sorted([(t, False, d) for t, d in frames] + [(t, True, d) for t, d in ops], key=lambda e: (e[0], e[1]))
     nodes_specs = [dict(s) for s in specs if s["kind"] in ("tracker", "servo")]
-    offline = speed == 0
     if offline:  # the frames keep their recorded capture times: their age means nothing here
         for sp in nodes_specs:
             if sp["kind"] == "servo":
@@ -260,7 +260,7 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
             "mean_abs_difference": diff.mean(0).tolist() if len(diff) else None,
             "median_abs_difference": np.median(diff, 0).tolist() if len(diff) else None,
             "final_status": twists[-1].status.name if twists else None,
-            "frames_without_twist": waited_out if speed == 0 else None}
+            "frames_without_twist": waited_out if offline else None}
 
 
 def _ok(d: bytes, mtype: msg.MsgType = msg.MsgType.TWIST) -> bool:

@@ -343,20 +343,25 @@ def _visibility_violations(sol, H, m, m_star) -> int:
 # --- the estimators --------------------------------------------------------------------------------
 
 
+def _usable_diagonal(g) -> bool:
+    """diag(g) finite and not singular."""
+    return bool(np.all(np.isfinite(g)) and np.min(np.abs(g)) >= 1e-12 * np.max(np.abs(g)))
+
+
 def _collineation(method, p_h, ps_h, ref, info):
     if method == "hl":
         g, hl_info = vpx.hl_diagonal_collineation(p_h, ps_h, ref)
         info.update(degenerate=hl_info["degenerate"], triples=hl_info["triples"])
         M, Ms = p_h[ref].T, ps_h[ref].T
         g_alt = hl_info.get("g_degenerate")
-        if g_alt is not None and np.all(np.isfinite(g_alt)) and np.min(np.abs(g_alt)) > 1e-12 * np.max(np.abs(g_alt)):
+        if g_alt is not None and _usable_diagonal(g_alt):
             info["G_alternative"] = (M * g_alt) @ np.linalg.inv(Ms)  # nearly degenerate: the closed form's G
     else:
         ref4 = np.append(ref, _fourth_point(p_h[:, :2], ps_h[:, :2], ref))
         info["fourth"] = int(ref4[3])
         g, e, M, Ms = vpx.vp_diagonal_collineation(p_h, ps_h, ref4)
         info["epipole_projective"] = e
-    if not np.all(np.isfinite(g)) or np.min(np.abs(g)) < 1e-12 * np.max(np.abs(g)):
+    if not _usable_diagonal(g):
         raise EstimationError(f"{method}: collineation is singular (diag g = {g}); points too degenerate")
     return (M * g) @ np.linalg.inv(Ms)  # G = M diag(g) M*^-1  (15)
 
