@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Reproduce section 5 of Malis & Chaumette (seed 000): accuracy of the displacement estimators.
+"""Reproduce section 5 of Malis & Chaumette ([MC00]): accuracy of the displacement estimators.
 
 Four simulations with 1 px Gaussian noise on both images, random objects and displacements
 (sim/two_view.py): planar object, final position (R = I, t = 0), pure 10 deg rotation, generic
@@ -32,11 +32,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from servo.estimation import EstimationError, estimate_displacement  # noqa: E402
-from servo.geometry import angle_between_deg, rotation_error_deg  # noqa: E402
-from sim.two_view import SCENARIOS, random_sample  # noqa: E402
+from servocell.servo.estimation import EstimationError, estimate_displacement  # noqa: E402
+from servocell.servo.geometry import angle_between_deg, rotation_error_deg  # noqa: E402
+from servocell.sim.two_view import SCENARIOS, random_sample  # noqa: E402
 
 METHODS = ("hl", "hl+ml", "vp", "el", "cv-E", "cv-H")
 # Numbers the paper's text gives (section 5.1, 16 points); the rest is only in its figures.

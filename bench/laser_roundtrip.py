@@ -18,17 +18,15 @@ import sys
 import threading
 import time
 import tty
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import serial  # noqa: E402
 
-from drivers.interfaces import LaserStatus  # noqa: E402
-from drivers.laser import SerialLaser  # noqa: E402
-from sim.laser_firmware import LaserFirmwareEmulator  # noqa: E402
+from servocell.drivers.interfaces import LaserStatus  # noqa: E402
+from servocell.drivers.laser import SerialLaser  # noqa: E402
+from servocell.sim.laser_firmware import LaserFirmwareEmulator  # noqa: E402
 
 LINE = b"1 STATE?\n"
 

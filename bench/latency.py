@@ -26,14 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def _frames(n_path: int = 90):
-    from cell.config import TaskSection
-    from cell.runtime import _sim_teach
-    from cell.sim_points import _interpolate
-    from sim.scenario import build_world
+    from servocell.cell.config import TaskSection
+    from servocell.cell.runtime import _sim_teach
+    from servocell.cell.sim_points import _interpolate
+    from servocell.sim.scenario import build_world
 
     world = build_world("pure_rotation", auto_advance=False, record_history=False)
     intr = world.camera.intrinsics
@@ -50,9 +49,9 @@ def _frames(n_path: int = 90):
 
 def _lines_frames(n_path: int = 90):
     """Trihedron renders (laser on) along half the path start -> goal, and the taught features."""
-    from cell.sim_lines import move_away_tracking, teach_lines
-    from cell.sim_points import _interpolate
-    from sim.scenario import build_world
+    from servocell.cell.sim_lines import move_away_tracking, teach_lines
+    from servocell.cell.sim_points import _interpolate
+    from servocell.sim.scenario import build_world
 
     world = build_world("lines_laser_generic", auto_advance=False, record_history=False)
     world.laser.on()
@@ -74,10 +73,10 @@ def _lines_frames(n_path: int = 90):
 
 def baseline_lines(imgs, tracker_spec: dict, servo_spec: dict, n: int, rate: float) -> dict:
     """The lines path in one process: edges + spot -> u_i, h_bar_i -> line law -> arm call."""
-    from servo.line_laws import LineFeatures, LineLawConfig, LineServo
-    from servo.trihedron import trihedron_orientations
-    from tracking.laser_spot import EpipolarLine, LaserSpotDetector
-    from tracking.lines import TrihedronTracker
+    from servocell.servo.line_laws import LineFeatures, LineLawConfig, LineServo
+    from servocell.servo.trihedron import trihedron_orientations
+    from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
+    from servocell.tracking.lines import TrihedronTracker
 
     tr = TrihedronTracker()
     tr.initialise(imgs[0], tracker_spec["junction_px"], tracker_spec["ends_px"])
@@ -96,7 +95,7 @@ def baseline_lines(imgs, tracker_spec: dict, servo_spec: dict, n: int, rate: flo
 
 def _paced(imgs, n: int, rate: float, step) -> dict:
     """Latency of ``step(image, t0_ns) -> twist`` + the arm call, one frame every 1/rate s."""
-    from cell.nodes import NullArm
+    from servocell.cell.nodes import NullArm
 
     arm = NullArm()
     lat = []
@@ -119,10 +118,10 @@ def _stats(a_ns) -> dict:
 
 def baseline(imgs, desired, start_points, K_hat, n: int, rate: float, law: dict) -> dict:
     """The same path in one process: detect -> track -> law -> arm call, paced at the same rate."""
-    from servo.control import AdaptiveGain
-    from servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
-    from tracking.blobs import detect_blobs
-    from tracking.marks import MarkTracker
+    from servocell.servo.control import AdaptiveGain
+    from servocell.servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
+    from servocell.tracking.blobs import detect_blobs
+    from servocell.tracking.marks import MarkTracker
 
     law = dict(law)
     gain = law.pop("gain")
@@ -134,9 +133,9 @@ def baseline(imgs, desired, start_points, K_hat, n: int, rate: float, law: dict)
 
 def distributed(imgs_path: str, tracker_spec: dict, servo_spec: dict, n: int, rate: float, arm_rate: float,
                 base_port: int) -> dict:
-    from cell.bus import BusConfig
-    from cell.runtime import Cell, CellPlan
-    from cell.config import RuntimeSection
+    from servocell.cell.bus import BusConfig
+    from servocell.cell.runtime import Cell, CellPlan
+    from servocell.cell.config import RuntimeSection
 
     specs = [
         {"kind": "camera", "name": "camera_cam0", "camera_spec": {"camera": "replay", "images_path": imgs_path,

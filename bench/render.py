@@ -18,15 +18,13 @@ import argparse
 import os
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import cv2  # noqa: E402
 
-from sim.scenario import build_world  # noqa: E402
+from servocell.sim.scenario import build_world  # noqa: E402
 
 
 def timeit(fn, n: int) -> tuple[np.ndarray, float]:

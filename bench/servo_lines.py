@@ -1,4 +1,4 @@
-"""Visual servoing from lines (seed 002) on rendered images: the issue's scenarios, one table.
+"""Visual servoing from lines ([AEH01]) on rendered images: the issue's scenarios, one table.
 
     /work/venv/bin/python bench/servo_lines.py                 # all rows, 2 worker processes
     /work/venv/bin/python bench/servo_lines.py --rows sequential,simultaneous --plots docs/servo_lines
@@ -17,11 +17,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 ROWS = {
     # name: (scenario, activation, laser, mu_u, mu_h)
@@ -44,7 +42,7 @@ SWEEP = [(0.5, 0.5, {}), (0.4, 0.5, {}), (0.25, 0.5, {}), (0.1, 0.5, {}), (0.5, 
 def _run(job):
     name, (scenario, activation, laser, mu_u, mu_h, *extra), plots = job
     extra = extra[0] if extra else {}
-    from cell.sim_lines import LinesRunConfig, run_lines
+    from servocell.cell.sim_lines import LinesRunConfig, run_lines
 
     try:
         res = run_lines(LinesRunConfig(scenario=scenario, activation=activation, use_laser=laser, mu_u=mu_u,
@@ -53,7 +51,7 @@ def _run(job):
         return name, {"error": str(exc), "scenario": scenario, "activation": activation, "laser": laser,
                       "gains": {"mu_u": mu_u, "mu_h": mu_h}}
     if plots:
-        from cell.plots_lines import plot_lines_run
+        from servocell.cell.plots_lines import plot_lines_run
 
         plot_lines_run(res, Path(plots) / f"{name}.png")
     s = res.summary

@@ -20,9 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cell.sim_points import PointsRunConfig, run_points  # noqa: E402
+from servocell.cell.sim_points import PointsRunConfig, run_points  # noqa: E402
 
 SCENARIOS = ("pure_rotation", "pure_translation", "generic_displacement", "planar", "large_displacement")
 
@@ -45,7 +44,7 @@ def main(argv=None) -> int:
                                          seed=args.seed))
         s = res.summary
         rows[name] = s
-        from cell.plots import plot_points_run
+        from servocell.cell.plots import plot_points_run
 
         plot_points_run(res, args.out / f"{name}.png")
         print(f"| {name} | {s['converged']} | {s['iterations']} | {s['final_feature_error_px']:.3f} | "

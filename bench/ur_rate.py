@@ -21,7 +21,6 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def stats(periods_ms: np.ndarray) -> dict:
@@ -84,8 +83,8 @@ def raw_urrtde(emu, seconds: float) -> dict:
 
 
 def driver(emu, seconds: float) -> dict:
-    from drivers.interfaces import ArmLimits
-    from drivers.ur import URArm
+    from servocell.drivers.interfaces import ArmLimits
+    from servocell.drivers.ur import URArm
 
     arm = URArm(emu.host, ArmLimits(state_timeout_s=0.1))
     try:
@@ -110,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--version", default="5.11.1", help="emulated controller version (3.x: 125 Hz, 5.x: 500 Hz)")
     args = ap.parse_args(argv)
 
-    from sim.ur_controller import EmulatorProcess
+    from servocell.sim.ur_controller import EmulatorProcess
 
     rate = 125.0 if int(args.version.split(".")[0]) <= 3 else 500.0
     rows = []

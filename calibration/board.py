@@ -15,9 +15,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from calibration.laser_line import CalibrationRefused
-from drivers.interfaces import CameraIntrinsics
-from servo.geometry import make_T, rotation_angle
+from servocell.calibration.laser_line import CalibrationRefused
+from servocell.drivers.interfaces import CameraIntrinsics
+from servocell.servo.geometry import make_T, rotation_angle
 
 HAND_EYE_METHODS = {
     "tsai": cv2.CALIB_HAND_EYE_TSAI, "park": cv2.CALIB_HAND_EYE_PARK, "horaud": cv2.CALIB_HAND_EYE_HORAUD,
@@ -146,7 +146,7 @@ def calibration_poses(n: int, T_base_goal: np.ndarray, target_distance: float, r
     off-centre so the board sweeps the image (coverage for the intrinsics, rotation diversity for
     the hand-eye). ``image_rays`` (one per pose, camera frame, e.g. K^-1 (u, v, 1)): instead of the
     random aim, each pose puts the board centre on its ray, i.e. at that point of the image."""
-    from servo.geometry import rotation_from_thetau
+    from servocell.servo.geometry import rotation_from_thetau
 
     centre = T_base_goal[:3, :3] @ np.array([0.0, 0.0, target_distance]) + T_base_goal[:3, 3]
     out = []
@@ -176,8 +176,8 @@ def calibration_poses(n: int, T_base_goal: np.ndarray, target_distance: float, r
 def sim_views(scenario: str, n: int, seed: int = 0, progress=None):
     """The calibration data collection in the simulated workcell: the arm visits n poses around the
     scenario's ChArUco board; returns (views, flange poses, board, world)."""
-    from sim.camera import charuco_board
-    from sim.scenario import build_world
+    from servocell.sim.camera import charuco_board
+    from servocell.sim.scenario import build_world
 
     world = build_world(scenario)
     faces = [f for f in world.scene.faces if f.texture is not None and f.texture.kind == "charuco"]
@@ -199,7 +199,7 @@ def save_hand_eye(path, T_flange_camera: np.ndarray, method: str, source: str = 
     """The ``[hand_eye]`` file cell.config.load_hand_eye reads (translation m, theta-u deg)."""
     from pathlib import Path
 
-    from servo.geometry import thetau_from_rotation
+    from servocell.servo.geometry import thetau_from_rotation
 
     X = np.asarray(T_flange_camera, float)
     tu = np.degrees(thetau_from_rotation(X[:3, :3]))

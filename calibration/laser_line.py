@@ -1,4 +1,4 @@
-"""Calibration of the laser pointer's epipolar line (seed 002, section 4.2, Remark 3).
+"""Calibration of the laser pointer's epipolar line ([AEH01] section 4.2, Remark 3).
 
 The laser ray is rigid with the camera, so wherever it hits, the spot lies on one image line: the
 image of the ray. "It is straightforward to obtain by recording the image spot position while
@@ -219,7 +219,7 @@ def default_plan(approach_m: float = 0.35, retreat_m: float = 0.3, speed: float 
 def _refused_motion(mover, log, recoveries: list) -> None:
     """The arm refused a command: recover a communication fault (calibration.motion.recover) while
     ``recoveries[0]`` > 0, else refuse."""
-    from calibration.motion import recover
+    from servocell.calibration.motion import recover
 
     if recoveries[0] > 0 and recover(mover, log):
         recoveries[0] -= 1

@@ -26,11 +26,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calibration.board import BoardView, board_pose, calibrate_hand_eye, calibration_poses, detect_board
-from calibration.laser_line import CalibrationRefused, detect_spot
-from calibration.motion import PoseNotReached, in_workspace, move_to, nearest_first
-from drivers.interfaces import CameraIntrinsics
-from servo.geometry import invert_T, make_T, rotation_from_thetau
+from servocell.calibration.board import BoardView, board_pose, calibrate_hand_eye, calibration_poses, detect_board
+from servocell.calibration.laser_line import CalibrationRefused, detect_spot
+from servocell.calibration.motion import PoseNotReached, in_workspace, move_to, nearest_first
+from servocell.drivers.interfaces import CameraIntrinsics
+from servocell.servo.geometry import invert_T, make_T, rotation_from_thetau
 
 
 class Paced:

@@ -16,8 +16,8 @@ import time
 
 import numpy as np
 
-from calibration.laser_line import CalibrationRefused
-from servo.geometry import rotation_angle, thetau_from_rotation
+from servocell.calibration.laser_line import CalibrationRefused
+from servocell.servo.geometry import rotation_angle, thetau_from_rotation
 
 
 class PoseNotReached(CalibrationRefused):

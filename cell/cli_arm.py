@@ -54,7 +54,7 @@ def _fmt(v) -> str:
 
 
 def _status(args: argparse.Namespace) -> int:
-    from drivers.ur import read_status
+    from servocell.drivers.ur import read_status
 
     try:
         s = read_status(args.host, args.timeout)
@@ -75,8 +75,8 @@ def _status(args: argparse.Namespace) -> int:
 def _jog(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from drivers.interfaces import ArmLimits, ArmStatus
-    from drivers.ur import URArm
+    from servocell.drivers.interfaces import ArmLimits, ArmStatus
+    from servocell.drivers.ur import URArm
 
     twist = np.array(_floats(args.twist, 6, "--twist"))
     if not np.all(np.isfinite(twist)):

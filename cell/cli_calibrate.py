@@ -46,7 +46,7 @@ def register(subparsers) -> None:
                                 description="Calibration procedures. They move the arm within the limits of the cell's "
                                             "configuration. Order on a new cell: camera, hand-eye, laser-line.")
     sub = cal.add_subparsers(dest="calibrate_command", metavar="WHAT")
-    ll = sub.add_parser("laser-line", help="the laser spot's epipolar line in the image (seed 002, Remark 3)",
+    ll = sub.add_parser("laser-line", help="the laser spot's epipolar line in the image ([AEH01] Remark 3)",
                         description="Moves the camera along its view direction (with small lateral and rotational "
                                     "excursions), detects the laser spot in every frame and fits the line robustly. "
                                     "Refuses to write a poorly conditioned calibration. On a cell the camera moves "
@@ -137,7 +137,7 @@ def _refused(exc) -> int:
 
 def _cell_config(args):
     """The --config file, with --scenario replacing its [sim] scenario."""
-    from cell.config import ConfigError, load_config
+    from servocell.cell.config import ConfigError, load_config
 
     try:
         cfg = load_config(args.config)
@@ -153,7 +153,7 @@ def _cell_config(args):
 def _check_scenario(cfg, need: str) -> None:
     """A [sim] cell's scenario must have what the procedure needs ("laser" or "board"), checked
     before anything is started."""
-    from sim.scenario import ScenarioError, load_scenario
+    from servocell.sim.scenario import ScenarioError, load_scenario
 
     if cfg.sim is None:
         return
@@ -170,8 +170,8 @@ def _check_scenario(cfg, need: str) -> None:
 
 def _open_devices(cfg, **kw):
     """cell.devices.open_devices; a device that cannot be opened is bad input, named."""
-    from cell.config import ConfigError
-    from cell.devices import open_devices
+    from servocell.cell.config import ConfigError
+    from servocell.cell.devices import open_devices
 
     try:
         return open_devices(cfg, **kw)
@@ -182,7 +182,7 @@ def _open_devices(cfg, **kw):
 
 
 def _run(fn, args) -> int:
-    from calibration.laser_line import CalibrationRefused
+    from servocell.calibration.laser_line import CalibrationRefused
 
     try:
         return fn(args)
@@ -209,8 +209,8 @@ def _laser_line(args) -> int:
 def _laser_line_scenario(args) -> int:
     import numpy as np
 
-    from calibration.laser_line import collect_spots, default_plan
-    from sim.scenario import ScenarioError, build_world
+    from servocell.calibration.laser_line import collect_spots, default_plan
+    from servocell.sim.scenario import ScenarioError, build_world
 
     try:
         world = build_world(args.scenario)
@@ -233,8 +233,8 @@ def _laser_line_scenario(args) -> int:
 def _laser_line_config(args) -> int:
     import numpy as np
 
-    from calibration.laser_line import collect_spots, default_plan
-    from calibration.live import laser_off_check, paced
+    from servocell.calibration.laser_line import collect_spots, default_plan
+    from servocell.calibration.live import laser_off_check, paced
 
     cfg = _cell_config(args)
     if cfg.sim is None and cfg.laser is None:
@@ -264,7 +264,7 @@ def _laser_line_config(args) -> int:
 
 
 def _laser_line_result(args, spots, retreat, source: str, true_line=None, size=None) -> int:
-    from calibration.laser_line import (check_laser_line, fit_laser_line, load_laser_line, max_distance_over_image,
+    from servocell.calibration.laser_line import (check_laser_line, fit_laser_line, load_laser_line, max_distance_over_image,
                                         plot_fit, save_laser_line)
 
     if args.check:
@@ -291,7 +291,7 @@ def _laser_line_result(args, spots, retreat, source: str, true_line=None, size=N
 
 
 def _parse_board(text: str):
-    from calibration.board import make_board
+    from servocell.calibration.board import make_board
 
     try:
         sq, side, ratio, dictionary = text.split(":")
@@ -302,7 +302,7 @@ def _parse_board(text: str):
 
 
 def _sim_board(world, scenario: str):
-    from sim.camera import charuco_board
+    from servocell.sim.camera import charuco_board
 
     faces = [f for f in world.scene.faces if f.texture is not None and f.texture.kind == "charuco"]
     if not faces:
@@ -311,7 +311,7 @@ def _sim_board(world, scenario: str):
 
 
 def _sim_views(scenario: str, n: int, seed: int):
-    from calibration.board import sim_views
+    from servocell.calibration.board import sim_views
 
     bar = _Bar("visiting poses")
     try:
@@ -328,8 +328,8 @@ def _tcp_camera_guess(cfg):
     else (no file yet) the TCP frame itself: the views pivot on the TCP's z axis."""
     import numpy as np
 
-    from cell.config import ConfigError
-    from cell.devices import real_T_tcp_camera
+    from servocell.cell.config import ConfigError
+    from servocell.cell.devices import real_T_tcp_camera
 
     try:
         X = real_T_tcp_camera(cfg, required=False)
@@ -347,9 +347,9 @@ def _cell_views(args, cfg, dev):
     """The arm visits --views poses around the board seen from the start pose: BoardData."""
     import numpy as np
 
-    from calibration.board import detect_board
-    from calibration.laser_line import CalibrationRefused
-    from calibration.live import board_distance, board_poses, board_views, fresh_frame, guess_intrinsics, paced
+    from servocell.calibration.board import detect_board
+    from servocell.calibration.laser_line import CalibrationRefused
+    from servocell.calibration.live import board_distance, board_poses, board_views, fresh_frame, guess_intrinsics, paced
 
     world = dev.truth.get("world")
     if world is not None:
@@ -415,9 +415,9 @@ def _second_stage(args, cfg, dev, board, data, T_start, rng, m: int):
     import cv2
     import numpy as np
 
-    from calibration.laser_line import CalibrationRefused
-    from calibration.live import aimed_board_poses, rough_hand_eye
-    from calibration.motion import in_workspace
+    from servocell.calibration.laser_line import CalibrationRefused
+    from servocell.calibration.live import aimed_board_poses, rough_hand_eye
+    from servocell.calibration.motion import in_workspace
 
     keep = f"keeping the original plan for the last {m} views"
     try:
@@ -439,7 +439,7 @@ def _second_stage(args, cfg, dev, board, data, T_start, rng, m: int):
 
 def _print_coverage_fraction(views, size, grid=(8, 6)) -> float:
     """The share of a grid's cells over the image holding at least one corner (printed)."""
-    from calibration.board import coverage
+    from servocell.calibration.board import coverage
 
     views = [v for v in views if v is not None]
     if not views:
@@ -452,9 +452,9 @@ def _print_coverage_fraction(views, size, grid=(8, 6)) -> float:
 def _manual_views(args, cfg):
     """--manual: only the camera is opened (the arm is not touched); a file source is read at the
     configured fps, as the device would deliver it."""
-    from calibration.live import manual_views
-    from cell.devices import real_camera_spec
-    from cell.nodes import make_camera
+    from servocell.calibration.live import manual_views
+    from servocell.cell.devices import real_camera_spec
+    from servocell.cell.nodes import make_camera
 
     if cfg.sim is not None:
         raise _BadInput("--manual: someone moves the board in front of a real camera; a [sim] cell's board does not "
@@ -462,7 +462,7 @@ def _manual_views(args, cfg):
     spec = real_camera_spec(cfg)
     try:
         if spec["camera"] == "usb" and not str(spec["source"]).startswith("/dev/") and not str(spec["source"]).isdigit():
-            from drivers.usb_camera import USBCamera
+            from servocell.drivers.usb_camera import USBCamera
 
             camera = USBCamera(spec["source"], name=spec["name"], fps=spec["fps"], encoding="mono8", pace=True)
         else:
@@ -503,8 +503,8 @@ def _camera(args) -> int:
 def _camera_run(args) -> int:
     import cv2
 
-    from calibration.board import calibrate_intrinsics, detect_board, plot_intrinsics
-    from drivers.camera_calibration import save_intrinsics
+    from servocell.calibration.board import calibrate_intrinsics, detect_board, plot_intrinsics
+    from servocell.drivers.camera_calibration import save_intrinsics
 
     truth = None
     if args.config:
@@ -575,8 +575,8 @@ def _intrinsics_for(args, cfg, dev, views, size, rough: bool = False):
     """--intrinsics, else the config's [camera] intrinsics, else a real camera's own, else calibrated
     from these views (in simulation the camera's own are the truth: never used). ``rough``: a first
     estimate to plan views with (the calibration from few views, without its coverage refusal)."""
-    from calibration.board import calibrate_intrinsics
-    from drivers.camera_calibration import load_intrinsics
+    from servocell.calibration.board import calibrate_intrinsics
+    from servocell.drivers.camera_calibration import load_intrinsics
 
     path = getattr(args, "intrinsics", None) or (cfg.resolve(cfg.camera.intrinsics) if cfg is not None
                                                  and cfg.camera is not None and cfg.sim is None
@@ -601,11 +601,11 @@ def _intrinsics_for(args, cfg, dev, views, size, rough: bool = False):
 def _hand_eye_run(args) -> int:
     import numpy as np
 
-    from calibration.board import HAND_EYE_METHODS, calibrate_hand_eye, plot_hand_eye, save_hand_eye
-    from servo.geometry import invert_T, rotation_error_deg, thetau_from_rotation
+    from servocell.calibration.board import HAND_EYE_METHODS, calibrate_hand_eye, plot_hand_eye, save_hand_eye
+    from servocell.servo.geometry import invert_T, rotation_error_deg, thetau_from_rotation
 
     if args.config:
-        from drivers.ur import pose_to_T
+        from servocell.drivers.ur import pose_to_T
 
         cfg = _cell_config(args)
         _check_scenario(cfg, "board")

@@ -21,7 +21,7 @@ def register(subparsers) -> None:
 
 
 def check_arm(section, timeout_s: float) -> tuple[bool, str]:
-    from drivers.ur import read_status
+    from servocell.drivers.ur import read_status
 
     try:
         st = read_status(section.host, timeout_s=min(timeout_s, section.connect_timeout_s))
@@ -40,10 +40,10 @@ def check_arm(section, timeout_s: float) -> tuple[bool, str]:
 
 
 def check_camera(cfg, section, timeout_s: float) -> tuple[bool, str]:
-    from drivers.interfaces import CameraError
+    from servocell.drivers.interfaces import CameraError
 
     if section.kind == "usb":
-        from drivers.usb_camera import USBCamera
+        from servocell.drivers.usb_camera import USBCamera
 
         source = section.source if section.source is not None else 0
         if isinstance(source, str) and not source.startswith("/dev/") and "%" not in source:
@@ -51,15 +51,15 @@ def check_camera(cfg, section, timeout_s: float) -> tuple[bool, str]:
         cam = USBCamera(source, name=section.name, width=section.width, height=section.height, fps=section.fps,
                         encoding=section.encoding, intrinsics=cfg.resolve(section.intrinsics))
     elif section.kind == "sim":
-        from cell.devices import real_camera_spec
-        from cell.nodes import make_camera
+        from servocell.cell.devices import real_camera_spec
+        from servocell.cell.nodes import make_camera
 
         try:
             cam = make_camera(real_camera_spec(cfg))
         except (ValueError, OSError) as exc:
             return False, f"{exc}"
     else:
-        from drivers.oak_camera import OakCamera
+        from servocell.drivers.oak_camera import OakCamera
 
         cam = OakCamera(name=section.name, socket=section.socket, width=section.width, height=section.height,
                         fps=section.fps, encoding=section.encoding, device_id=section.device_id,
@@ -94,8 +94,8 @@ def check_camera(cfg, section, timeout_s: float) -> tuple[bool, str]:
 
 
 def check_laser(section, timeout_s: float) -> tuple[bool, str]:
-    from drivers.interfaces import LaserStatus
-    from drivers.laser import SerialLaser
+    from servocell.drivers.interfaces import LaserStatus
+    from servocell.drivers.laser import SerialLaser
 
     laser = SerialLaser(section.port, baudrate=section.baudrate, timeout_s=section.timeout_s, off_on_close=False)
     try:
@@ -109,7 +109,7 @@ def check_laser(section, timeout_s: float) -> tuple[bool, str]:
 
 
 def _doctor(args) -> int:
-    from cell.config import ConfigError, load_config
+    from servocell.cell.config import ConfigError, load_config
 
     try:
         cfg = load_config(args.config)

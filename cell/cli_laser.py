@@ -23,8 +23,8 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from drivers.interfaces import LaserStatus
-    from drivers.laser import SerialLaser
+    from servocell.drivers.interfaces import LaserStatus
+    from servocell.drivers.laser import SerialLaser
 
     laser = SerialLaser(args.port, baudrate=args.baud, timeout_s=args.timeout, settle_s=args.settle,
                         off_on_close=False)

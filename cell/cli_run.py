@@ -30,15 +30,15 @@ def register(subparsers) -> None:
     o.add_argument("--reason", default="operator command line")
     o.set_defaults(func=_operator)
     try:
-        from cell import record  # noqa: F401
+        from servocell.cell import record  # noqa: F401
     except ImportError:  # pragma: no cover - record is optional
         return
     record.register(subparsers)
 
 
 def _run(args) -> int:
-    from cell.config import ConfigError, load_config
-    from cell.runtime import DEFAULT_CONFIG, Cell, plan_cell
+    from servocell.cell.config import ConfigError, load_config
+    from servocell.cell.runtime import DEFAULT_CONFIG, Cell, plan_cell
 
     try:
         cfg = load_config(args.config or DEFAULT_CONFIG)
@@ -96,8 +96,8 @@ def _measured(rep: dict) -> str:
 def _operator(args) -> int:
     import time
 
-    from cell import messages as msg
-    from cell.bus import BusConfig, Keys, command_publisher, open_session
+    from servocell.cell import messages as msg
+    from servocell.cell.bus import BusConfig, Keys, command_publisher, open_session
 
     cmd = {"arm": msg.OperatorCommand.ARM, "pause": msg.OperatorCommand.PAUSE, "resume": msg.OperatorCommand.RESUME,
            "stop": msg.OperatorCommand.STOP}[args.command]

@@ -21,6 +21,7 @@ ignored next to a robot). Errors name the file, the key and the problem.
 from __future__ import annotations
 
 import sys
+from importlib import resources
 from pathlib import Path
 from typing import Literal
 
@@ -30,6 +31,10 @@ if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
+
+
+SHIPPED_CONFIG_DIR = Path(str(resources.files("servocell").joinpath("deploy")))  # package data
+DEFAULT_CONFIG = SHIPPED_CONFIG_DIR / "sim.toml"  # the whole cell in simulation
 
 
 class ConfigError(ValueError):
@@ -79,7 +84,7 @@ def load_hand_eye(path: str | Path):
     """T_flange_camera (4x4) from a `servocell calibrate hand-eye` file."""
     import numpy as np
 
-    from servo.geometry import T_from_thetau
+    from servocell.servo.geometry import T_from_thetau
 
     p = Path(path)
     try:
@@ -97,7 +102,7 @@ def load_hand_eye(path: str | Path):
 
 class CameraSection(_Strict):
     # usb, oak: the lab's cameras. sim: the synthetic camera rendering `scenario` where the UR
-    # controller emulator at `emulator` ("HOST" or "HOST:CONTROL_PORT", python -m sim.ur_controller)
+    # controller emulator at `emulator` ("HOST" or "HOST:CONTROL_PORT", python -m servocell.sim.ur_controller)
     # really is: a rehearsal of the real-cell path (taught file, hand-eye file, drivers) on emulators
     kind: Literal["usb", "oak", "sim"]
     name: str = "camera"
@@ -111,7 +116,7 @@ class CameraSection(_Strict):
     intrinsics: str | None = None  # calibration file (usb); oak reads the device's calibration
     scenario: str | None = None  # sim
     emulator: str | None = None  # sim
-    laser_link: str | None = None  # sim: the beam flag file of `python -m sim.laser_firmware --beam FILE`
+    laser_link: str | None = None  # sim: the beam flag file of `python -m servocell.sim.laser_firmware --beam FILE`
 
     @model_validator(mode="after")
     def _sim_needs(self):
@@ -169,7 +174,7 @@ class ServoSection(_Strict):
 
 
 class LinesSection(_Strict):
-    """The lines task (seed 002): the line law's gains and activation, the laser depth control."""
+    """The lines task ([AEH01]): the line law's gains and activation, the laser depth control."""
 
     mu_u: float = Field(default=0.5, gt=0, le=10)  # rotation gain, 1/s (eq. 43)
     mu_h: float = Field(default=0.5, gt=0, le=10)  # translation gain (eq. 49 / 47)
@@ -234,10 +239,30 @@ def config_from_dict(data: dict, source: str = "<dict>") -> CellConfig:
         raise ConfigError(f"{source}: {problems}") from None
 
 
+def shipped_configs() -> list[str]:
+    """The names of the configurations that ship with servocell (the repository's deploy/ folder)."""
+    return sorted(p.stem for p in SHIPPED_CONFIG_DIR.glob("*.toml"))
+
+
+def shipped_config(name: str) -> Path:
+    """The shipped configuration ``name`` ("sim", "sim-lines", ...; ".toml" optional)."""
+    p = SHIPPED_CONFIG_DIR / (name if name.endswith(".toml") else f"{name}.toml")
+    if not p.is_file():
+        raise ConfigError(f"{name}: no shipped configuration of that name (shipped: {', '.join(shipped_configs())})")
+    return p
+
+
 def load_config(path: str | Path) -> CellConfig:
+    """The cell configuration in the file ``path``; a name without a directory that is no file here
+    ("sim-lines", "deploy/sim-lines.toml" outside the checkout) is looked up among the shipped ones."""
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(f"{p}: no such configuration file")
+        stem = Path(p.name)
+        if p.parent in (Path("."), Path("deploy")) and (SHIPPED_CONFIG_DIR / stem.with_suffix(".toml").name).is_file():
+            p = SHIPPED_CONFIG_DIR / stem.with_suffix(".toml").name
+        else:
+            raise ConfigError(f"{p}: no such configuration file (shipped configurations: "
+                              f"{', '.join(shipped_configs())})")
     try:
         data = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as exc:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cell.config import CellConfig, ConfigError
+from servocell.cell.config import CellConfig, ConfigError
 
 
 def arm_limits(cfg: CellConfig) -> dict:
@@ -52,9 +52,9 @@ def real_camera_spec(cfg: CellConfig) -> dict:
 def real_T_tcp_camera(cfg: CellConfig, required: bool = True) -> np.ndarray | None:
     """The camera in the TCP frame: T_flange_tcp^-1 T_flange_camera, from ``[arm] hand_eye`` (the file
     ``servocell calibrate hand-eye`` writes) and ``[arm] tcp_offset`` (the pendant's TCP)."""
-    from cell.config import load_hand_eye
-    from drivers.ur import pose_to_T
-    from servo.geometry import invert_T
+    from servocell.cell.config import load_hand_eye
+    from servocell.drivers.ur import pose_to_T
+    from servocell.servo.geometry import invert_T
 
     if cfg.arm is None:
         raise ConfigError(f"{cfg.source}: [arm]: a real cell needs an arm section (or a [sim] section)")
@@ -90,8 +90,8 @@ class SimRig:
     the synthetic camera (``beam``)."""
 
     def __init__(self, cfg: CellConfig, T_start_tcp: np.ndarray, *, laser: bool | None = None) -> None:
-        from drivers.ur import _R_to_rotvec
-        from sim.ur_controller import EmulatorProcess
+        from servocell.drivers.ur import _R_to_rotvec
+        from servocell.sim.ur_controller import EmulatorProcess
 
         sc = cfg.sim
         if sc is None:
@@ -110,8 +110,8 @@ class SimRig:
             self.emulator = EmulatorProcess(version=sc.controller_version, pose=pose)
             self.owned.append(self.emulator)
             if sc.emulate_laser if laser is None else laser:
-                from sim.laser import LaserBeamLink
-                from sim.laser_firmware import LaserFirmwareEmulator
+                from servocell.sim.laser import LaserBeamLink
+                from servocell.sim.laser_firmware import LaserFirmwareEmulator
 
                 self.beam = LaserBeamLink()
                 self.owned.append(self.beam)
@@ -176,12 +176,12 @@ def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, las
     ``T_tcp_camera``: the frame the arm's ``speed_camera`` moves (default: the configured hand-eye on
     a real cell, the scenario's true hand-eye in simulation; the identity moves the TCP itself, as the
     hand-eye calibration must before it knows the camera)."""
-    from cell.nodes import make_arm, make_camera
+    from servocell.cell.nodes import make_arm, make_camera
 
     dev = Devices(None, None, None)
     try:
         if cfg.sim is not None:
-            from sim.scenario import build_world
+            from servocell.sim.scenario import build_world
 
             try:
                 world = build_world(cfg.sim.scenario, seed=cfg.sim.seed, auto_advance=False, record_history=False)
@@ -207,7 +207,7 @@ def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, las
         dev.camera.start()
         dev._closers.append(dev.camera.stop)
         if laser_port is not None:
-            from drivers.laser import SerialLaser
+            from servocell.drivers.laser import SerialLaser
 
             dev.laser = SerialLaser(laser_port, **laser_kwargs(cfg))
             dev._closers.append(dev.laser.close)
@@ -219,7 +219,7 @@ def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, las
 
 def resolve_config(path: str | Path | None) -> CellConfig:
     """The config at ``path`` (deploy/sim.toml when None)."""
-    from cell.config import load_config
-    from cell.runtime import DEFAULT_CONFIG
+    from servocell.cell.config import load_config
+    from servocell.cell.runtime import DEFAULT_CONFIG
 
     return load_config(path or DEFAULT_CONFIG)

@@ -33,8 +33,8 @@ import time
 
 import numpy as np
 
-from cell import messages as msg
-from cell.bus import BusConfig, Keys, Latest, command_publisher, data_publisher, frame_publisher, open_session, put, sent_ns
+from servocell.cell import messages as msg
+from servocell.cell.bus import BusConfig, Keys, Latest, command_publisher, data_publisher, frame_publisher, open_session, put, sent_ns
 
 log = logging.getLogger("servocell.nodes")
 
@@ -230,7 +230,7 @@ class SimCellCamera:
 
     def __init__(self, scenario: str, emulator_host: str, control_port: int = 30100, name: str = "cam0",
                  overrides: dict | None = None, seed: int | None = None, laser_link: str | None = None) -> None:
-        from sim.scenario import build_world
+        from servocell.sim.scenario import build_world
 
         ov = {"camera": {"timestamps": "monotonic"}}
         if overrides:
@@ -243,7 +243,7 @@ class SimCellCamera:
         self._file = None
         self._beam = None
         if laser_link is not None:
-            from sim.laser import LaserBeamLink
+            from servocell.sim.laser import LaserBeamLink
 
             self._beam = LaserBeamLink(laser_link)
 
@@ -273,7 +273,7 @@ class SimCellCamera:
         return np.array(json.loads(line)["T_base_tcp"], float)
 
     def read(self, timeout_s: float = 1.0):
-        from drivers.interfaces import Frame
+        from servocell.drivers.interfaces import Frame
 
         T = self.true_T_base_tcp()
         stamp = time.monotonic_ns()
@@ -308,7 +308,7 @@ class ReplayCamera:
         raise AttributeError("no intrinsics")
 
     def read(self, timeout_s: float = 1.0):
-        from drivers.interfaces import Frame
+        from servocell.drivers.interfaces import Frame
 
         img = np.asarray(self.images[self._k % len(self.images)])
         if self.playing:
@@ -328,13 +328,13 @@ def make_camera(spec: dict):
             images = np.load(spec["images_path"], mmap_mode="r")
         return ReplayCamera(images, spec.get("fps", 60.0), spec.get("name", "cam0"))
     if kind == "usb":
-        from drivers.usb_camera import USBCamera
+        from servocell.drivers.usb_camera import USBCamera
 
         return USBCamera(spec["source"], name=spec.get("name", "cam0"), width=spec.get("width"),
                          height=spec.get("height"), fps=spec.get("fps"), encoding=spec.get("encoding", "mono8"),
                          intrinsics=spec.get("intrinsics"), pace=spec.get("pace", True))  # a file plays at fps
     if kind == "oak":
-        from drivers.oak_camera import OakCamera
+        from servocell.drivers.oak_camera import OakCamera
 
         return OakCamera(name=spec.get("name", "cam0"), socket=spec.get("socket", "CAM_A"),
                          width=spec.get("width", 640), height=spec.get("height", 480), fps=spec.get("fps", 60.0),
@@ -410,7 +410,7 @@ class TrackerNode(Node):
 
     def __init__(self, name, keys, session, camera: str = "cam0", desired=None, start_points=None,
                  gate_px: float = 12.0, frame_budget_s: float = 1 / 60) -> None:
-        from tracking.marks import MarkTracker
+        from servocell.tracking.marks import MarkTracker
 
         self._init_io(name, keys, session, camera, keys.features(camera), frame_budget_s)
         self.tracker = MarkTracker(np.asarray(desired, float), gate_px=gate_px)
@@ -429,8 +429,8 @@ class TrackerNode(Node):
 
     def track(self, img: np.ndarray, m) -> bytes:
         """One frame (mono8) -> the encoded message to publish."""
-        from tracking.blobs import detect_blobs
-        from tracking.marks import MatchError
+        from servocell.tracking.blobs import detect_blobs
+        from servocell.tracking.marks import MatchError
 
         blobs = detect_blobs(img).centroids
         status = 0
@@ -491,8 +491,8 @@ class LinesTrackerNode(TrackerNode):
 
     def __init__(self, name, keys, session, camera: str = "cam0", junction_px=None, ends_px=None,
                  epipolar_line=None, image_size=(640, 480), frame_budget_s: float = 1 / 60) -> None:
-        from tracking.laser_spot import EpipolarLine, LaserSpotDetector, SpotTracker
-        from tracking.lines import TrihedronTracker
+        from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector, SpotTracker
+        from servocell.tracking.lines import TrihedronTracker
 
         self._init_io(name, keys, session, camera, keys.lines(camera), frame_budget_s)
         if junction_px is None or ends_px is None:
@@ -545,8 +545,8 @@ class ServoNode(Node):
 
     def __init__(self, name, keys, session, camera: str = "cam0", desired=None, K_hat=None,
                  law: dict | None = None, max_feature_age_s: float = 0.05, rate_hz: float = 60.0) -> None:
-        from servo.control import AdaptiveGain
-        from servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
+        from servocell.servo.control import AdaptiveGain
+        from servocell.servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
 
         self._init_io(name, keys, session, keys.features(camera), max_feature_age_s, rate_hz)
         law = dict(law or {})
@@ -602,7 +602,7 @@ class ServoNode(Node):
         return cmd, ""
 
     def run(self, stop: threading.Event) -> None:
-        from servo.control import LawStatus
+        from servocell.servo.control import LawStatus
 
         self.state = "running"
         while not stop.is_set():
@@ -666,7 +666,7 @@ class ServoNode(Node):
 
 class LinesServoNode(ServoNode):
     """Lines (.../camera/<name>/lines) -> u_i, h_bar_i from one image (servo.trihedron, section 4.4)
-    -> the line law of seed 002 with laser depth control (servo.line_laws: eqs. 43, 49 / 47, 53)
+    -> the line law of [AEH01] with laser depth control (servo.line_laws: eqs. 43, 49 / 47, 53)
     -> camera twist on .../arm/cmd.
 
     u_star, h_bar_star, s_star, laser_k: what teaching at the goal gave (cell/sim_lines.teach_lines);
@@ -678,7 +678,7 @@ class LinesServoNode(ServoNode):
     def __init__(self, name, keys, session, camera: str = "cam0", u_star=None, h_bar_star=None, s_star=None,
                  laser_k=None, K=None, law: dict | None = None, concave: bool = True,
                  max_feature_age_s: float = 0.05, rate_hz: float = 60.0) -> None:
-        from servo.line_laws import LineLawConfig, LineServo
+        from servocell.servo.line_laws import LineLawConfig, LineServo
 
         self._init_io(name, keys, session, keys.lines(camera), max_feature_age_s, rate_hz)
         cfg = LineLawConfig(laser_k=laser_k, **dict(law or {}))
@@ -698,8 +698,8 @@ class LinesServoNode(ServoNode):
         self.latched = ""
 
     def compute(self, m):
-        from servo.line_laws import LineFeatures
-        from servo.trihedron import trihedron_orientations
+        from servocell.servo.line_laws import LineFeatures
+        from servocell.servo.trihedron import trihedron_orientations
 
         b = m.body
         if self.latched:
@@ -743,14 +743,14 @@ class NullArm:
     """An Arm that records what it is told (bench, tests)."""
 
     def __init__(self) -> None:
-        from drivers.interfaces import ArmLimits
+        from servocell.drivers.interfaces import ArmLimits
 
         self.limits = ArmLimits()
         self.sent = 0
         self.stops = 0
 
     def state(self):
-        from drivers.interfaces import ArmState
+        from servocell.drivers.interfaces import ArmState
 
         return ArmState(time.monotonic_ns(), np.eye(4))
 
@@ -772,8 +772,8 @@ def make_arm(spec: dict):
     if spec["arm"] == "null":
         return NullArm()
     if spec["arm"] == "ur":
-        from drivers.interfaces import ArmLimits
-        from drivers.ur import URArm
+        from servocell.drivers.interfaces import ArmLimits
+        from servocell.drivers.ur import URArm
 
         lim = ArmLimits(**spec.get("limits", {}))
         return URArm(spec["host"], lim, T_tcp_camera=np.asarray(spec["T_tcp_camera"], float),
@@ -992,7 +992,7 @@ class LaserNode(Node):
 
     def __init__(self, name, keys, session, port: str, baudrate: int = 115200, timeout_s: float = 0.2,
                  rate_hz: float = 5.0, on_while_running: bool = False) -> None:
-        from drivers.laser import SerialLaser
+        from servocell.drivers.laser import SerialLaser
 
         super().__init__(name, keys, session)
         self.laser = SerialLaser(port, baudrate=baudrate, timeout_s=timeout_s)
@@ -1036,7 +1036,7 @@ class LaserNode(Node):
                 self._set_target(v == "running")
 
     def run(self, stop: threading.Event) -> None:
-        from drivers.interfaces import LaserStatus
+        from servocell.drivers.interfaces import LaserStatus
 
         self.state = "running"
         try:
@@ -1119,7 +1119,7 @@ def node_main(spec: dict, bus: BusConfig, stop, ready=None) -> None:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     # the cell's pipeline gets the CPU before other work on the host, the arm node (the last line of
     # defence) before the pipeline (drivers/realtime.py); said in every node's health
-    from drivers.realtime import ARM_NICE, PIPELINE_NICE, raise_priority
+    from servocell.drivers.realtime import ARM_NICE, PIPELINE_NICE, raise_priority
 
     global PROCESS_PRIORITY
     PROCESS_PRIORITY = raise_priority(ARM_NICE if spec.get("kind") == "arm" else PIPELINE_NICE)

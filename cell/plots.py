@@ -1,4 +1,4 @@
-"""Plots of closed-loop runs, like the papers' figures (seed 000, Figs. 11-15)."""
+"""Plots of closed-loop runs, like the papers' figures ([MC00] Figs. 11-15)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Plots of closed-loop line-servoing runs, like seed 002's Figures 8-13 and 16-22: rotation and
+"""Plots of closed-loop line-servoing runs, like [AEH01]'s Figures 8-13 and 16-22: rotation and
 translation controls, the three errors (orientation, image lines, laser spot) and the trihedron's
 image trajectory (junction path, start / end / desired edges)."""
 

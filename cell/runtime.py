@@ -31,11 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from cell import messages as msg
-from cell.bus import BusConfig, Keys, command_publisher, open_session
-from cell.config import CellConfig, ConfigError, LinesSection, RuntimeSection, ServoSection, TaskSection, ZenohSection
+from servocell.cell import messages as msg
+from servocell.cell.bus import BusConfig, Keys, command_publisher, open_session
+from servocell.cell.config import DEFAULT_CONFIG, CellConfig, ConfigError, LinesSection, RuntimeSection, ServoSection, TaskSection, ZenohSection
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "deploy" / "sim.toml"
 
 
 @dataclass
@@ -56,9 +55,9 @@ class CellPlan:
 
 def _sim_teach(world, task: TaskSection):
     """Teach at the goal, move away to the start while tracking (cell/sim_points.py's procedure)."""
-    from cell.sim_points import _interpolate, _teach
-    from tracking.blobs import detect_blobs
-    from tracking.marks import MarkTracker
+    from servocell.cell.sim_points import _interpolate, _teach
+    from servocell.tracking.blobs import detect_blobs
+    from servocell.tracking.marks import MarkTracker
 
     T_start = world.T_base_camera
     world.set_camera_pose(world.T_base_goal)
@@ -88,7 +87,7 @@ def _lines_law(lines: LinesSection, servo: ServoSection) -> dict:
 
 
 def _laser_line(cfg: CellConfig, lines: LinesSection):
-    from calibration.laser_line import CalibrationRefused, load_laser_line
+    from servocell.calibration.laser_line import CalibrationRefused, load_laser_line
 
     try:
         return list(load_laser_line(cfg.resolve(lines.laser_line)).line)
@@ -109,7 +108,7 @@ def _sim_points(cfg: CellConfig, world, task: TaskSection, servo: ServoSection) 
 def _sim_lines(cfg: CellConfig, world, task: TaskSection, servo: ServoSection, lines: LinesSection) -> tuple[dict, dict]:
     """Teach the trihedron's features at the goal (operator clicks simulated), measure k, move away
     while tracking (cell/sim_lines.py's procedure). The camera is calibrated (the paper's assumption)."""
-    from cell.sim_lines import move_away_tracking, teach_lines
+    from servocell.cell.sim_lines import move_away_tracking, teach_lines
 
     if world.scene.lines is None or len(world.scene.lines) != 3:
         raise ConfigError(f"{cfg.source}: sim.scenario: '{cfg.sim.scenario}' has no trihedron (the lines task needs "
@@ -152,9 +151,9 @@ def _read_desired(cfg: CellConfig, task: TaskSection):
 
 
 def _real_K(cfg: CellConfig, servo: ServoSection) -> np.ndarray:
-    from drivers.camera_calibration import load_intrinsics
+    from servocell.drivers.camera_calibration import load_intrinsics
 
-    from drivers.camera_calibration import CalibrationError
+    from servocell.drivers.camera_calibration import CalibrationError
 
     if servo.intrinsics is None and cfg.camera.intrinsics is None:
         raise ConfigError(f"{cfg.source}: servo.intrinsics: K_hat is needed (or camera.intrinsics)")
@@ -227,8 +226,8 @@ def _real_lines(cfg: CellConfig, task: TaskSection, servo: ServoSection, lines: 
 
 def _check_lines_specs(cfg: CellConfig, tracker: dict, servo_spec: dict) -> None:
     """Build what the lines nodes will build, here: a bad value is a config error, not a node crash."""
-    from servo.line_laws import LineLawConfig, LineServo
-    from tracking.laser_spot import EpipolarLine, LaserSpotDetector
+    from servocell.servo.line_laws import LineLawConfig, LineServo
+    from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
 
     try:
         if tracker["epipolar_line"] is not None:
@@ -260,8 +259,8 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
     uses_laser = task.kind == "lines" and lines.use_laser
     try:
         if cfg.sim is not None:
-            from cell.devices import SimRig
-            from sim.scenario import build_world
+            from servocell.cell.devices import SimRig
+            from servocell.sim.scenario import build_world
 
             sc = cfg.sim
             try:
@@ -284,7 +283,7 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
             camera_rate = rt.camera_rate_hz or world.camera.fps
             laser_port = rig.laser_port
         else:
-            from cell.devices import real_arm_spec, real_camera_spec
+            from servocell.cell.devices import real_arm_spec, real_camera_spec
 
             if cfg.camera is None or cfg.arm is None:
                 raise ConfigError(f"{cfg.source}: a real cell needs [camera] and [arm] (or a [sim] section)")
@@ -309,7 +308,7 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
              "watch": [f"camera_{cam_name}", "tracker", "servo"] + (["laser"] if uses_laser else [])},
         ]
         if laser_port is not None:
-            from cell.devices import laser_kwargs
+            from servocell.cell.devices import laser_kwargs
 
             specs.append({"kind": "laser", "name": "laser", "port": laser_port, "on_while_running": uses_laser,
                           **laser_kwargs(cfg)})  # every configured key reaches the driver
@@ -376,13 +375,13 @@ class Cell:
         self._op_thread = threading.Thread(target=self._repeat_operator, daemon=True, name="operator-repeat")
         self._op_thread.start()
         if self.record_path:
-            from cell.record import Recorder
+            from servocell.cell.record import Recorder
 
             meta = {"cell": self.plan.bus.cell,
                     "specs": [sp for sp in self.plan.specs if sp["kind"] in ("tracker", "servo")]}
             self.recorder = Recorder(s, self.plan.bus.cell, self.record_path, meta)
         ctx = mp.get_context("spawn")
-        from cell.nodes import InProcessNode, node_main
+        from servocell.cell.nodes import InProcessNode, node_main
 
         for i, spec in enumerate(self.plan.specs):
             bus = self.plan.bus.for_node(i + 1, self.n + 1)
@@ -527,7 +526,7 @@ class Cell:
         emu = self.plan.truth.get("emulator")
         if emu is None:
             return {}
-        from servo.geometry import invert_T, rotation_angle
+        from servocell.servo.geometry import invert_T, rotation_angle
 
         T_bt = np.array(emu.state()["T_base_tcp"])
         T_bc = T_bt @ self.plan.truth["T_flange_camera"]

@@ -1,4 +1,4 @@
-"""Visual servoing from lines (seed 002), closed loop on rendered images of the simulated workcell:
+"""Visual servoing from lines ([AEH01]), closed loop on rendered images of the simulated workcell:
 
     render -> moving-edges tracker (3 edges, junction) -> u_i from one image (section 4.4)
            -> laser spot on its epipolar band -> line law (43, 49 / 47, 53) -> speedL -> arm moves
@@ -20,13 +20,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from servo.control import LawStatus
-from servo.geometry import make_T, rotation_angle
-from servo.line_laws import LineFeatures, LineLawConfig, LineServo, image_line_error, orientation_error_deg
-from servo.trihedron import trihedron_orientations
-from sim.scenario import build_world, start_overrides
-from tracking.laser_spot import EpipolarLine, LaserSpotDetector, SpotTracker
-from tracking.lines import TrihedronTracker
+from servocell.servo.control import LawStatus
+from servocell.servo.geometry import make_T, rotation_angle
+from servocell.servo.line_laws import LineFeatures, LineLawConfig, LineServo, image_line_error, orientation_error_deg
+from servocell.servo.trihedron import trihedron_orientations
+from servocell.sim.scenario import build_world, start_overrides
+from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector, SpotTracker
+from servocell.tracking.lines import TrihedronTracker
 
 
 VIEW_CHECK_M = 0.10  # strict view check: the junction and the points this far along every edge in the image
@@ -63,7 +63,7 @@ class LinesRunResult:
 
 
 def _interpolate(T0, T1, s):
-    from cell.sim_points import _interpolate as interp
+    from servocell.cell.sim_points import _interpolate as interp
 
     return interp(T0, T1, s)
 

@@ -15,12 +15,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from servo.control import AdaptiveGain, LawStatus
-from servo.geometry import intrinsics_matrix, invert_T, rotation_angle, rotation_from_thetau, thetau_from_rotation
-from servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
-from sim.scenario import build_world, start_overrides
-from tracking.blobs import detect_blobs
-from tracking.marks import MarkTracker, MatchError, match_marks
+from servocell.servo.control import AdaptiveGain, LawStatus
+from servocell.servo.geometry import intrinsics_matrix, invert_T, rotation_angle, rotation_from_thetau, thetau_from_rotation
+from servocell.servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
+from servocell.sim.scenario import build_world, start_overrides
+from servocell.tracking.blobs import detect_blobs
+from servocell.tracking.marks import MarkTracker, MatchError, match_marks
 
 
 @dataclass

@@ -37,7 +37,7 @@ class TeachError(RuntimeError):
 
 def mean_marks(images, match_px: float = 2.0) -> np.ndarray:
     """Mean blob centroids over frames of a static scene, in the first frame's order."""
-    from tracking.blobs import detect_blobs
+    from servocell.tracking.blobs import detect_blobs
 
     it = iter(images)
     first = detect_blobs(next(it)).centroids
@@ -98,8 +98,8 @@ def follow_points(camera, desired: np.ndarray, done: Callable[[], bool], timeout
                   progress=None) -> np.ndarray:
     """Track the taught marks frame to frame while the operator moves the arm, until ``done()``;
     returns their positions in the last frame. Refuses when marks were lost on the way."""
-    from tracking.blobs import detect_blobs
-    from tracking.marks import MarkTracker
+    from servocell.tracking.blobs import detect_blobs
+    from servocell.tracking.marks import MarkTracker
 
     tracker = MarkTracker(np.asarray(desired, float))
     tracker.start_at(np.asarray(desired, float))
@@ -166,9 +166,9 @@ def teach_lines(camera, arm, junction_px, ends_px, K: np.ndarray, epipolar_line=
     itself, before anything moves (raise to abort).
 
     If anything fails during the k jog the camera is driven back to where it was taught."""
-    from servo.trihedron import trihedron_orientations
-    from tracking.laser_spot import EpipolarLine, LaserSpotDetector
-    from tracking.lines import TrihedronTracker
+    from servocell.servo.trihedron import trihedron_orientations
+    from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
+    from servocell.tracking.lines import TrihedronTracker
 
     f0 = camera.read(1.0)
     if f0 is None:
@@ -176,7 +176,7 @@ def teach_lines(camera, arm, junction_px, ends_px, K: np.ndarray, epipolar_line=
     h, w = f0.image.shape[:2]
     found = None
     if junction_px is None:
-        from tracking.trihedron_detect import find_trihedron
+        from servocell.tracking.trihedron_detect import find_trihedron
 
         found = find_trihedron(_gray(f0.image))
         if not found.ok:

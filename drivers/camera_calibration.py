@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.interfaces import CameraIntrinsics
+from servocell.drivers.interfaces import CameraIntrinsics
 
 try:
     import tomllib

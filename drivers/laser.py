@@ -28,7 +28,7 @@ except ImportError:  # not POSIX
     class _TermiosError(Exception):  # type: ignore[no-redef]
         pass
 
-from drivers.interfaces import LaserState, LaserStatus
+from servocell.drivers.interfaces import LaserState, LaserStatus
 
 log = logging.getLogger(__name__)
 

@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.interfaces import CameraIntrinsics, Frame
-from drivers.interfaces import CameraError, IntrinsicsUnavailable
+from servocell.drivers.interfaces import CameraIntrinsics, Frame
+from servocell.drivers.interfaces import CameraError, IntrinsicsUnavailable
 
 log = logging.getLogger(__name__)
 

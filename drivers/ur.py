@@ -44,7 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.interfaces import ArmLimits, ArmState, ArmStatus, clamp_twist
+from servocell.drivers.interfaces import ArmLimits, ArmState, ArmStatus, clamp_twist
 
 _STATUSES = list(ArmStatus)
 _CODE = {s: i for i, s in enumerate(_STATUSES)}
@@ -290,7 +290,7 @@ def _child_main(cfg: _ChildConfig, cmd: _SharedBlock, state: _SharedBlock, gener
     # Ctrl-C in the terminal reaches every process of the group: this one must not die on it with
     # the arm moving; the parent's close() stops the arm and ends this loop in order
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from drivers.realtime import raise_priority
+    from servocell.drivers.realtime import raise_priority
 
     raise_priority()  # before ur-rtde starts its threads: they inherit it
     lim = cfg.limits

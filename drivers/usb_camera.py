@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drivers.interfaces import CameraError, CameraIntrinsics, Frame, IntrinsicsUnavailable  # noqa: F401 (re-exported)
+from servocell.drivers.interfaces import CameraError, CameraIntrinsics, Frame, IntrinsicsUnavailable  # noqa: F401 (re-exported)
 
 
 log = logging.getLogger(__name__)
@@ -88,7 +88,7 @@ class USBCamera:
         if isinstance(intrinsics, CameraIntrinsics):
             self._intrinsics = intrinsics
         elif intrinsics is not None:
-            from drivers.camera_calibration import load_intrinsics
+            from servocell.drivers.camera_calibration import load_intrinsics
 
             self._intrinsics = load_intrinsics(intrinsics)  # CalibrationError names the file
         self._cap: cv2.VideoCapture | None = None

@@ -1,4 +1,4 @@
-"""Camera displacement between the current and the desired image (seed 000, sections 3-4).
+"""Camera displacement between the current and the desired image ([MC00] sections 3-4).
 
     estimate_displacement(p, p_star, K, method="hl", previous=None) -> Displacement
 
@@ -27,8 +27,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from servo import virtual_parallax as vpx
-from servo.geometry import cross3, homogeneous, rotation_angle, skew
+from servocell.servo import virtual_parallax as vpx
+from servocell.servo.geometry import cross3, homogeneous, rotation_angle, skew
 
 METHODS = ("hl", "vp", "el")
 MIN_POINTS = 8
@@ -80,7 +80,7 @@ class Displacement:
 
     @property
     def thetau(self) -> np.ndarray:
-        from servo.geometry import thetau_from_rotation
+        from servocell.servo.geometry import thetau_from_rotation
 
         return thetau_from_rotation(self.R)
 
@@ -460,7 +460,7 @@ def _solution_for(H, m, ms, p, p_star, K, ref, scores, method, previous, reuse, 
 def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info):
     """Maximum-likelihood refinement (servo.refine) of an hl / vp solution, re-expressed on the same
     virtual plane: n* and d* from the refined reference points, t/d*, H = R + t n*^T, rho."""
-    from servo.refine import refine_two_view
+    from servocell.servo.refine import refine_two_view
 
     # start: units with d* = 1, so t = t/d* and 1/Z*_j = n*^T m*_j + beta_j (virtual parallax)
     w0 = np.maximum(ms @ n + beta, 1e-3 * max(float(np.median(ms @ n)), 1e-6))

@@ -1,4 +1,4 @@
-"""Control laws from lines in binormalized Plücker coordinates (seed 002, sections 3 and 4.2).
+"""Control laws from lines in binormalized Plücker coordinates ([AEH01] sections 3 and 4.2).
 
 Our twist (v, w) is the camera frame's velocity in the camera frame; the paper's screw is
 (V, Omega) = -(v, w) (servo/lines.py). With that sign flip the paper's laws read:
@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from servo.control import Command, LawStatus, saturate_twist
+from servocell.servo.control import Command, LawStatus, saturate_twist
 
 
 # --- the laws as pure functions ----------------------------------------------------------------
@@ -162,7 +162,7 @@ class LineLawConfig:
 
 @dataclass
 class LineServo:
-    """The line law of seed 002 with its activation logic. ``step(features, t_ns)`` -> Command."""
+    """The line law of [AEH01] with its activation logic. ``step(features, t_ns)`` -> Command."""
 
     u_star: np.ndarray
     h_bar_star: np.ndarray

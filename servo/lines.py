@@ -1,4 +1,4 @@
-"""3D lines in binormalized Plücker coordinates (Andreff, Espiau & Horaud, seed 002, section 2).
+"""3D lines in binormalized Plücker coordinates (Andreff, Espiau & Horaud [AEH01], section 2).
 
 A 3D line L through a point P with unit direction u (camera frame):
 
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from servo.geometry import skew
+from servocell.servo.geometry import skew
 
 DEGENERATE_H = 1e-9  # |h| (m) under which a line is taken to pass through the optical centre
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from servo.geometry import rotation_from_thetau
+from servocell.servo.geometry import rotation_from_thetau
 
 
 def _project(q: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Line orientations of an orthogonal trihedron from one image (seed 002, section 4.4).
+"""Line orientations of an orthogonal trihedron from one image ([AEH01] section 4.4).
 
 Inputs: the three image lines (pixels), the junction (their common point) and, for each line, one
 pixel on its *visible* half (e.g. the far end of the tracked segment). With u_l the unit view line
@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from servo.lines import normal_from_image_line
+from servocell.servo.lines import normal_from_image_line
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""2 1/2 D visual servoing from points (Malis & Chaumette, seed 000, section 2).
+"""2 1/2 D visual servoing from points (Malis & Chaumette [MC00], section 2).
 
 Task function (2):   e = [x - x*, y - y*, log rho, theta u]
   x, y: normalised coordinates of the reference point (coarse intrinsics K_hat),
@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from servo.control import AdaptiveGain, Command, ConstantGain, ConvergenceCriterion, LawStatus, saturate_twist
-from servo.estimation import Displacement, EstimationError, estimate_displacement
-from servo.geometry import normalise, skew, thetau_from_rotation
+from servocell.servo.control import AdaptiveGain, Command, ConstantGain, ConvergenceCriterion, LawStatus, saturate_twist
+from servocell.servo.estimation import Displacement, EstimationError, estimate_displacement
+from servocell.servo.geometry import normalise, skew, thetau_from_rotation
 
 MIN_POINTS = 8
 

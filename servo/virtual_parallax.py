@@ -1,7 +1,7 @@
 """Collineation of a virtual plane from point matches: HL (Malis & Chaumette, section 4.2) and
 VP (Boufama & Mohr, section 3.2.2 of the same paper).
 
-Notation follows seed 000: pixels p (current image) and p* (desired image), p ~ G p* for points of
+Notation follows [MC00]: pixels p (current image) and p* (desired image), p ~ G p* for points of
 the virtual plane pi through three reference points. After the change of projective coordinates
 p~ = M^-1 p, p~* = M*^-1 p* with M = [p1 p2 p3], M* = [p1* p2* p3*] the collineation is diagonal:
 

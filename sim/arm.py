@@ -18,8 +18,8 @@ import collections
 
 import numpy as np
 
-from drivers.interfaces import ArmLimits, ArmState, ArmStatus, clamp_twist
-from servo.geometry import make_T, rotation_from_thetau
+from servocell.drivers.interfaces import ArmLimits, ArmState, ArmStatus, clamp_twist
+from servocell.servo.geometry import make_T, rotation_from_thetau
 
 
 def _limit_change(current: np.ndarray, target: np.ndarray, max_step: float) -> np.ndarray:

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from drivers.interfaces import CameraIntrinsics, Frame
-from sim.scene import Face, Mark, Scene, Texture
+from servocell.drivers.interfaces import CameraIntrinsics, Frame
+from servocell.sim.scene import Face, Mark, Scene, Texture
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 The ray is ``X(s) = origin + s * direction`` (s >= 0) in the *camera frame*. Because the origin is not
 the optical centre, the image of the spot moves along a fixed line as the depth of the hit surface
-changes: the image of the ray, the "laser epipolar line" of seed 002 (section 4.2). In homogeneous
+changes: the image of the ray, the "laser epipolar line" of [AEH01] (section 4.2). In homogeneous
 pixels it is the line through K o and K d (the image of the origin and the vanishing point of the
 ray): l ~ (K o) x (K d) ~ K^-T (o x d).
 
@@ -16,8 +16,8 @@ from typing import Callable
 
 import numpy as np
 
-from drivers.interfaces import LaserState, LaserStatus
-from sim.camera import image_line
+from servocell.drivers.interfaces import LaserState, LaserStatus
+from servocell.sim.camera import image_line
 
 
 class SimLaser:

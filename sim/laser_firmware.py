@@ -14,7 +14,7 @@ as udev does with ``/dev/serial/by-id/...`` for a real USB device. Fault injecti
 - ``come_back()``: a new pty, the link re-pointed to it, a boot banner (the cable is plugged back);
 - ``normal()``: back to correct, prompt answers.
 
-Run ``python -m sim.laser_firmware --link /tmp/servocell-laser`` to serve it by hand.
+Run ``python -m servocell.sim.laser_firmware --link /tmp/servocell-laser`` to serve it by hand.
 """
 
 from __future__ import annotations
@@ -339,7 +339,7 @@ class LaserFirmwareEmulator:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m sim.laser_firmware",
+    ap = argparse.ArgumentParser(prog="python -m servocell.sim.laser_firmware",
                                  description="Serve the laser pointer's serial protocol on a pty.")
     ap.add_argument("--link", default="/tmp/servocell-laser",
                     help="stable symlink to the pty slave (default %(default)s)")
@@ -348,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     beam = None
     if args.beam:
-        from sim.laser import LaserBeamLink
+        from servocell.sim.laser import LaserBeamLink
 
         beam = LaserBeamLink(args.beam, create=True)
     emu = LaserFirmwareEmulator(beam, link=args.link)

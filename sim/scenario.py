@@ -14,22 +14,23 @@ The papers' displacement (X = R X* + t, current from desired) is its inverse: T_
 from __future__ import annotations
 
 import copy
+from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BeforeValidator, Field, ValidationError, field_validator
 
-from drivers.interfaces import ArmLimits, CameraIntrinsics
-from servo.geometry import T_from_thetau, invert_T
-from sim.arm import SimArm
-from sim.camera import ImageEffects, SyntheticCamera
-from sim.laser import SimLaser
-from sim.scene import (PoseSpec, Scene, SceneError, StrictModel, Vec3, format_validation_error, read_toml,
+from servocell.drivers.interfaces import ArmLimits, CameraIntrinsics
+from servocell.servo.geometry import T_from_thetau, invert_T
+from servocell.sim.arm import SimArm
+from servocell.sim.camera import ImageEffects, SyntheticCamera
+from servocell.sim.laser import SimLaser
+from servocell.sim.scene import (SCENES_DIR, PoseSpec, Scene, SceneError, StrictModel, Vec3, format_validation_error, read_toml,
                        resolve, scene_from_dict)
-from sim.world import World
+from servocell.sim.world import World
 
-SCENARIOS_DIR = Path(__file__).resolve().parent / "scenarios"
+SCENARIOS_DIR = Path(str(resources.files("servocell.sim").joinpath("scenarios")))  # package data
 
 ScenarioError = SceneError  # same exception type for scene and scenario files
 
@@ -140,7 +141,7 @@ class Scenario(StrictModel):
             cand = Path(self.source).parent / p
             if cand.is_file():
                 p = cand
-        path = resolve(p, Path(__file__).resolve().parent / "scenes", "scene")
+        path = resolve(p, SCENES_DIR, "scene")
         data = read_toml(path)
         if self.goal is not None:
             data = dict(data)

@@ -4,8 +4,8 @@ A scene is what the camera can see, with exact ground truth, all in the *object 
 
 - ``faces``: opaque planar convex polygons (a board, the blocks that raise marks, the three faces of
   a trihedron, a background plane), each with a grey level and an optional procedural texture;
-- ``marks``: flat discs (centre, unit normal, radius, grey), the white marks of seed 000;
-- ``lines``: 3D line segments whose images are ground truth (the trihedron edges of seed 002);
+- ``marks``: flat discs (centre, unit normal, radius, grey), the white marks of [MC00];
+- ``lines``: 3D line segments whose images are ground truth (the trihedron edges of [AEH01]);
 - ``junction``: optional 3D point where the lines meet (the trihedron corner);
 - ``goal``: the desired camera pose in the object frame (``T_object_camera``).
 
@@ -17,6 +17,7 @@ combine explicit primitives (``[[face]]``, ``[[box]]``, ``[[mark]]``) with param
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -28,9 +29,9 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
-from servo.geometry import make_T, rotation_from_thetau
+from servocell.servo.geometry import make_T, rotation_from_thetau
 
-SCENES_DIR = Path(__file__).resolve().parent / "scenes"
+SCENES_DIR = Path(str(resources.files("servocell.sim").joinpath("scenes")))  # package data
 
 
 class SceneError(ValueError):
@@ -205,7 +206,7 @@ class TrihedronSpec(StrictModel):
     """Three orthogonal square faces meeting at ``corner`` along the object axes.
 
     concave = true: the faces are x=0, y=0, z=0 over [0, edge]^2 (the camera looks into the corner,
-    as at the inner corner of a ship part to be welded, seed 002 section 4.1); concave = false: the
+    as at the inner corner of a ship part to be welded, [AEH01] section 4.1); concave = false: the
     faces of the cube [-edge, 0]^3 that meet at the corner (a convex corner seen from outside).
     Edges: the x, y, z axes from the corner. ``greys`` are those of the faces normal to x, y, z."""
 

@@ -1,4 +1,4 @@
-"""Random two-view point scenes for the estimation experiments of seed 000, section 5.
+"""Random two-view point scenes for the estimation experiments of [MC00], section 5.
 
 Each sample is an object (3D points in the desired camera frame F*), a displacement (R, t) with
 X = R X* + t, and the pixel projections in both images. Scenarios follow the paper:
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from servo.geometry import intrinsics_matrix, project, rotation_from_thetau
+from servocell.servo.geometry import intrinsics_matrix, project, rotation_from_thetau
 
 SCENARIOS = ("planar", "final_position", "pure_rotation", "generic")
 # The camera of the experiments (the paper does not give one): a 768 x 576 CCIR camera with an

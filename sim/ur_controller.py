@@ -3,7 +3,7 @@
 Run as its own process (the ur-rtde constructors hold the GIL, so a client in the same process
 would deadlock)::
 
-    python -m sim.ur_controller --host 127.0.0.2 [--version 5.11.1] [--control-port 30100]
+    python -m servocell.sim.ur_controller --host 127.0.0.2 [--version 5.11.1] [--control-port 30100]
 
 Serves on ``--host``:
 - RTDE (TCP 30004): protocol version, controller version, output / input recipes (``NOT_FOUND`` for
@@ -41,11 +41,11 @@ import time
 
 import numpy as np
 
-from drivers.interfaces import ArmLimits, ArmStatus
-from drivers.ur import _R_to_rotvec
-from servo.geometry import T_from_thetau, thetau_from_rotation
-from sim import rtde_protocol as rp
-from sim.arm import SimArm
+from servocell.drivers.interfaces import ArmLimits, ArmStatus
+from servocell.drivers.ur import _R_to_rotvec
+from servocell.servo.geometry import T_from_thetau, thetau_from_rotation
+from servocell.sim import rtde_protocol as rp
+from servocell.sim.arm import SimArm
 
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT, CONTROL_PORT = 30004, 29999, 30003, 30100
 
@@ -817,7 +817,7 @@ def free_loopback_address(first: int = 20) -> str:
 
 
 class EmulatorProcess:
-    """``python -m sim.ur_controller`` in a subprocess, with its control channel.
+    """``python -m servocell.sim.ur_controller`` in a subprocess, with its control channel.
 
     Always close it (``with EmulatorProcess(...) as emu:`` or ``try/finally emu.close()``)."""
 
@@ -828,7 +828,7 @@ class EmulatorProcess:
 
         self.host = host or free_loopback_address()
         self.control_port = control_port
-        args = [sys.executable, "-m", "sim.ur_controller", "--host", self.host, "--version", version,
+        args = [sys.executable, "-m", "servocell.sim.ur_controller", "--host", self.host, "--version", version,
                 "--control-port", str(control_port), "--pstop-cooldown", str(pstop_cooldown_s), "--exit-with-parent"]
         if pose:
             args += ["--pose", pose]
@@ -836,11 +836,7 @@ class EmulatorProcess:
         import tempfile
 
         self._log = tempfile.TemporaryFile("w+")
-        import os
-
-        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # run from any directory
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join([root] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
-        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, text=True, env=env)
+        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, text=True)
         self._sock = None
         end = time.monotonic() + timeout_s
         try:
@@ -898,7 +894,7 @@ class EmulatorProcess:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m sim.ur_controller", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m servocell.sim.ur_controller", description=__doc__.split("\n\n")[0])
     ap.add_argument("--host", default="127.0.0.2", help="loopback address to serve on (one per emulator)")
     ap.add_argument("--version", default="5.11.1", help="controller version; 3.x gives a CB3 at 125 Hz, "
                     "5.x an e-Series at 500 Hz (default 5.11.1)")
@@ -922,7 +918,7 @@ def main(argv: list[str] | None = None) -> int:
             os._exit(0)
 
         threading.Thread(target=watch, daemon=True, name="parent-watch").start()
-    from drivers.realtime import ARM_NICE, raise_priority
+    from servocell.drivers.realtime import ARM_NICE, raise_priority
 
     raise_priority(ARM_NICE)  # it stands for a controller with its own CPU: the host's load should not slow it
     ctrl = Controller(args.host, args.version, args.control_port, pose, args.pstop_cooldown)

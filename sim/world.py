@@ -19,12 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.interfaces import Frame
-from servo.geometry import invert_T, relative_pose, skew
-from sim.arm import SimArm
-from sim.camera import SpotSpec, SyntheticCamera, _plane_axes, image_line
-from sim.laser import SimLaser
-from sim.scene import Face, Scene
+from servocell.drivers.interfaces import Frame
+from servocell.servo.geometry import invert_T, relative_pose, skew
+from servocell.sim.arm import SimArm
+from servocell.sim.camera import SpotSpec, SyntheticCamera, _plane_axes, image_line
+from servocell.sim.laser import SimLaser
+from servocell.sim.scene import Face, Scene
 
 
 @dataclass(frozen=True)

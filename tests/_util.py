@@ -16,7 +16,7 @@ def wait_for(pred, timeout: float, step: float = 0.01):
 
 def emulator():
     """Generator for a fixture: a UR controller emulator process on a fresh loopback address, always closed."""
-    from sim.ur_controller import EmulatorProcess
+    from servocell.sim.ur_controller import EmulatorProcess
 
     e = EmulatorProcess()
     try:

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from cell import messages as msg
-from cell.bus import BusConfig, Keys, Latest, command_publisher, open_session, put
-from cell.nodes import InProcessNode
+from servocell.cell import messages as msg
+from servocell.cell.bus import BusConfig, Keys, Latest, command_publisher, open_session, put
+from servocell.cell.nodes import InProcessNode
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -4,10 +4,10 @@ and the refusals on degenerate data."""
 import numpy as np
 import pytest
 
-from calibration.board import calibrate_hand_eye, calibrate_intrinsics, coverage, sim_views
-from calibration.laser_line import CalibrationRefused
-from cell.cli import main
-from servo.geometry import rotation_error_deg
+from servocell.calibration.board import calibrate_hand_eye, calibrate_intrinsics, coverage, sim_views
+from servocell.calibration.laser_line import CalibrationRefused
+from servocell.cell.cli import main
+from servocell.servo.geometry import rotation_error_deg
 
 
 @pytest.fixture(scope="module")

@@ -10,16 +10,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calibration.laser_line import CalibrationRefused, load_laser_line, max_distance_over_image
-from calibration.board import BoardView
-from calibration.live import is_new_view, laser_off_check
-from calibration.motion import PoseNotReached, move_to
-from cell.cli import main
-from cell.config import load_hand_eye
-from drivers.camera_calibration import load_intrinsics
-from drivers.interfaces import ArmLimits, ArmState, ArmStatus, Frame
-from servo.geometry import T_from_thetau, rotation_error_deg
-from sim.scenario import build_world
+from servocell.calibration.laser_line import CalibrationRefused, load_laser_line, max_distance_over_image
+from servocell.calibration.board import BoardView
+from servocell.calibration.live import is_new_view, laser_off_check
+from servocell.calibration.motion import PoseNotReached, move_to
+from servocell.cell.cli import main
+from servocell.cell.config import load_hand_eye
+from servocell.drivers.camera_calibration import load_intrinsics
+from servocell.drivers.interfaces import ArmLimits, ArmState, ArmStatus, Frame
+from servocell.servo.geometry import T_from_thetau, rotation_error_deg
+from servocell.sim.scenario import build_world
 
 CONFIG = str(Path(__file__).resolve().parents[1] / "deploy" / "calibration-sim.toml")
 
@@ -92,9 +92,9 @@ def test_laser_line_within_0_3_px_of_the_ray_image(tmp_path, capsys):
 def test_aimed_poses_pivot_about_the_board_centre():
     """The second stage's plan: each view sees the board's centre at the image point planned for it,
     from 0.7-1.0 x the distance, no more oblique than the tilt."""
-    from calibration.live import aimed_board_poses, edge_targets
-    from cell.cli_calibrate import _parse_board
-    from drivers.interfaces import CameraIntrinsics
+    from servocell.calibration.live import aimed_board_poses, edge_targets
+    from servocell.cell.cli_calibrate import _parse_board
+    from servocell.drivers.interfaces import CameraIntrinsics
 
     board = _parse_board("7x5:0.03:0.7:DICT_4X4_50")
     intr = CameraIntrinsics(800.0, 800.0, 322.0, 243.0, 640, 480)
@@ -121,9 +121,9 @@ def _synthetic_views(X, n=10, seed=0):
     """Corners (0.1 px of noise) of the 7x5 board seen from n TCP poses with the camera at X on the TCP."""
     import cv2
 
-    from calibration.board import BoardView, calibration_poses
-    from cell.cli_calibrate import _parse_board
-    from servo.geometry import invert_T, make_T
+    from servocell.calibration.board import BoardView, calibration_poses
+    from servocell.cell.cli_calibrate import _parse_board
+    from servocell.servo.geometry import invert_T, make_T
 
     board = _parse_board("7x5:0.03:0.7:DICT_4X4_50")
     obj = np.asarray(board.getChessboardCorners(), float)
@@ -141,9 +141,9 @@ def _synthetic_views(X, n=10, seed=0):
 
 
 def test_rough_hand_eye_and_its_sanity_checks():
-    from calibration.live import BoardData, board_centre, rough_hand_eye
-    from cell.cli_calibrate import _second_stage
-    from drivers.interfaces import CameraIntrinsics
+    from servocell.calibration.live import BoardData, board_centre, rough_hand_eye
+    from servocell.cell.cli_calibrate import _second_stage
+    from servocell.drivers.interfaces import CameraIntrinsics
     from types import SimpleNamespace
 
     intr = CameraIntrinsics(800.0, 800.0, 322.0, 243.0, 640, 480)
@@ -322,7 +322,7 @@ def test_laser_off_reference():
 def test_manual_mode_on_an_image_sequence(tmp_path, capsys):
     import cv2
 
-    from calibration.board import calibration_poses
+    from servocell.calibration.board import calibration_poses
 
     w = build_world("calibration_board")
     frames = tmp_path / "frames"
@@ -330,8 +330,8 @@ def test_manual_mode_on_an_image_sequence(tmp_path, capsys):
     poses = calibration_poses(24, w.T_base_goal, 0.45, np.random.default_rng(5))
     k, usable = 0, 0
     board = build_world("calibration_board")  # only for its board
-    from cell.cli_calibrate import _sim_board
-    from calibration.board import detect_board
+    from servocell.cell.cli_calibrate import _sim_board
+    from servocell.calibration.board import detect_board
 
     board = _sim_board(board, "calibration_board")
     for T in poses:

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.camera_calibration import CalibrationError, load_intrinsics, save_intrinsics
-from drivers.interfaces import CameraIntrinsics
+from servocell.drivers.camera_calibration import CalibrationError, load_intrinsics, save_intrinsics
+from servocell.drivers.interfaces import CameraIntrinsics
 
 pytestmark = pytest.mark.timeout(20)
 

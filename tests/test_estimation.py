@@ -6,11 +6,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from servo import virtual_parallax as vpx
-from servo.estimation import EstimationError, decompose_homography, estimate_displacement, rho_eq34_off_plane
-from servo.geometry import (angle_between_deg, homogeneous, intrinsics_matrix, project, rotation_error_deg,
+from servocell.servo import virtual_parallax as vpx
+from servocell.servo.estimation import EstimationError, decompose_homography, estimate_displacement, rho_eq34_off_plane
+from servocell.servo.geometry import (angle_between_deg, homogeneous, intrinsics_matrix, project, rotation_error_deg,
                             rotation_from_thetau, skew)
-from sim.two_view import K_DEFAULT, random_sample
+from servocell.sim.two_view import K_DEFAULT, random_sample
 
 K = intrinsics_matrix(800.0, 790.0, 330.0, 235.0)
 
@@ -234,7 +234,7 @@ def test_servo_like_sequence_never_jumps_with_noise():
     Xs, _, R0, t0 = _scene(rng, max_rot_deg=25)
     ps = project(Xs, K)
     prev = None
-    from servo.geometry import thetau_from_rotation
+    from servocell.servo.geometry import thetau_from_rotation
     tu0 = thetau_from_rotation(R0)
     for s in np.linspace(1.0, 0.0, 30):
         R, t = rotation_from_thetau(s * tu0), s * t0

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from servo import geometry as g
+from servocell.servo import geometry as g
 
 vec3 = st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3).map(np.array)
 

@@ -8,9 +8,9 @@ import time
 
 import pytest
 
-from drivers.interfaces import Laser, LaserStatus
-from drivers.laser import SerialLaser
-from sim.laser_firmware import LaserFirmwareEmulator
+from servocell.drivers.interfaces import Laser, LaserStatus
+from servocell.drivers.laser import SerialLaser
+from servocell.sim.laser_firmware import LaserFirmwareEmulator
 from _util import wait_for  # noqa: E402
 
 pytestmark = pytest.mark.timeout(20)

@@ -6,8 +6,8 @@ import argparse
 
 import pytest
 
-from cell import cli_laser
-from sim.laser_firmware import LaserFirmwareEmulator
+from servocell.cell import cli_laser
+from servocell.sim.laser_firmware import LaserFirmwareEmulator
 
 pytestmark = pytest.mark.timeout(20)
 

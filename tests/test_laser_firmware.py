@@ -9,7 +9,7 @@ import time
 import pytest
 import serial
 
-from sim.laser_firmware import LaserFirmwareEmulator
+from servocell.sim.laser_firmware import LaserFirmwareEmulator
 
 pytestmark = pytest.mark.timeout(20)
 
@@ -103,7 +103,7 @@ def test_manual_mode_runs(tmp_path):
     import sys
 
     link = tmp_path / "laser"
-    p = subprocess.Popen([sys.executable, "-m", "sim.laser_firmware", "--link", str(link)],
+    p = subprocess.Popen([sys.executable, "-m", "servocell.sim.laser_firmware", "--link", str(link)],
                          stdout=subprocess.PIPE, text=True, cwd=os.path.dirname(os.path.dirname(__file__)))
     try:
         ready = select.select([p.stdout], [], [], 10)[0]

@@ -4,10 +4,10 @@ projection, and the fitter's refusals on degenerate data."""
 import numpy as np
 import pytest
 
-from calibration.laser_line import (CalibrationRefused, LaserLine, check_laser_line, collect_spots, default_plan,
+from servocell.calibration.laser_line import (CalibrationRefused, LaserLine, check_laser_line, collect_spots, default_plan,
                                     fit_laser_line, load_laser_line, save_laser_line)
-from cell.cli import main
-from sim.scenario import build_world
+from servocell.cell.cli import main
+from servocell.sim.scenario import build_world
 
 
 def _max_gap_over_image(fitted: LaserLine, true_line, width=640, height=480) -> float:

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.scenario import build_world
-from servo.geometry import invert_T, rotation_from_thetau, thetau_from_rotation
-from tracking.laser_spot import EpipolarLine, LaserSpotDetector
-from tracking.lines import TrihedronTracker
+from servocell.sim.scenario import build_world
+from servocell.servo.geometry import invert_T, rotation_from_thetau, thetau_from_rotation
+from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
+from servocell.tracking.lines import TrihedronTracker
 
 
 def _interp(T0, T1, s):
@@ -112,7 +112,7 @@ def test_textured_noisy_laser_off_reports_absent():
 
 
 def test_spot_tracker_holds_a_jump_until_it_persists():
-    from tracking.laser_spot import SpotResult, SpotTracker
+    from servocell.tracking.laser_spot import SpotResult, SpotTracker
 
     class Scripted:
         def __init__(self, s_values):
@@ -137,7 +137,7 @@ def test_spot_tracker_holds_a_jump_until_it_persists():
 @pytest.mark.parametrize("name", ["lines_laser_generic", "lines_pure_rotation", "lines_pure_translation",
                                   "lines_complex_motion", "trihedron_textured_noisy"])
 def test_the_trihedron_is_found_without_clicks_at_the_goal(name):
-    from tracking.trihedron_detect import find_trihedron
+    from servocell.tracking.trihedron_detect import find_trihedron
 
     w = build_world(name, auto_advance=False, record_history=False)
     w.set_camera_pose(w.T_base_goal)
@@ -151,7 +151,7 @@ def test_the_trihedron_is_found_without_clicks_at_the_goal(name):
 
 
 def test_trihedron_finder_refuses_scenes_without_one():
-    from tracking.trihedron_detect import find_trihedron
+    from servocell.tracking.trihedron_detect import find_trihedron
 
     for name in ("pure_rotation", "calibration_board"):  # board12 squares, a ChArUco board: no Y junction
         img = build_world(name, auto_advance=False, record_history=False).render().image

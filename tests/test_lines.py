@@ -7,17 +7,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from servo.control import LawStatus
-from servo.geometry import T_from_thetau, invert_T, rotation_angle
-from servo.line_laws import (LineFeatures, LineLawConfig, LineServo, epsilons, laser_depth_velocity, lyapunov_h,
+from servocell.servo.control import LawStatus
+from servocell.servo.geometry import T_from_thetau, invert_T, rotation_angle
+from servocell.servo.line_laws import (LineFeatures, LineLawConfig, LineServo, epsilons, laser_depth_velocity, lyapunov_h,
                              lyapunov_u, rotation_control, single_line_control, smooth_transition,
                              translation_control_general, translation_control_trihedron)
-from servo.lines import (binormalized, image_line_from_normal, interaction_matrix, interaction_matrix_paper,
+from servocell.servo.lines import (binormalized, image_line_from_normal, interaction_matrix, interaction_matrix_paper,
                          line_from_image, line_from_point_direction, normal_from_image_line, plucker_from_points,
                          transform_line)
-from servo.trihedron import junction_from_lines, paper_printed_cos2, trihedron_orientations
-from sim.camera import image_line
-from sim.scenario import load_scenario
+from servocell.servo.trihedron import junction_from_lines, paper_printed_cos2, trihedron_orientations
+from servocell.sim.camera import image_line
+from servocell.sim.scenario import load_scenario
 
 K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
 EDGE = 0.15
@@ -88,7 +88,7 @@ def test_line_through_the_optical_centre_is_a_clear_state():
 
 
 def _goal_pose():
-    from sim.scene import load_scene
+    from servocell.sim.scene import load_scene
 
     return load_scene("trihedron").T_object_goal  # T_object_camera at the goal
 

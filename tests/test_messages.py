@@ -5,7 +5,7 @@ import struct
 import numpy as np
 import pytest
 
-from cell import messages as m
+from servocell.cell import messages as m
 
 pytestmark = pytest.mark.timeout(20)
 

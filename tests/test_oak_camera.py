@@ -19,10 +19,10 @@ import pytest  # noqa: E402
 
 dai = pytest.importorskip("depthai")
 
-from drivers.interfaces import Camera, CameraIntrinsics  # noqa: E402
-from drivers.oak_camera import (OakCamera, distortion_from_depthai, intrinsics_from_calibration,  # noqa: E402
+from servocell.drivers.interfaces import Camera, CameraIntrinsics  # noqa: E402
+from servocell.drivers.oak_camera import (OakCamera, distortion_from_depthai, intrinsics_from_calibration,  # noqa: E402
                                 intrinsics_from_transformation, scale_intrinsics)
-from drivers.usb_camera import CameraError  # noqa: E402
+from servocell.drivers.usb_camera import CameraError  # noqa: E402
 
 pytestmark = pytest.mark.timeout(30)
 

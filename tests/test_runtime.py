@@ -13,9 +13,9 @@ import time
 import numpy as np
 import pytest
 
-from cell import messages as msg
-from cell.config import config_from_dict, load_config
-from cell.runtime import DEFAULT_CONFIG, Cell, plan_cell
+from servocell.cell import messages as msg
+from servocell.cell.config import config_from_dict, load_config
+from servocell.cell.runtime import DEFAULT_CONFIG, Cell, plan_cell
 from _util import run_summary  # noqa: E402
 
 pytestmark = pytest.mark.timeout(90)
@@ -95,7 +95,7 @@ def test_stop_during_motion_stops_the_arm_and_killing_the_tracker_stops_it_too()
         _start_moving(cell)
         import argparse
 
-        from cell import cli_run
+        from servocell.cell import cli_run
 
         parser = argparse.ArgumentParser()
         cli_run.register(parser.add_subparsers())
@@ -168,8 +168,8 @@ def test_servocell_run_cli_writes_a_report_and_a_recording_that_replays(tmp_path
     import argparse
     import json
 
-    from cell import cli_run
-    from cell.record import read_recording, replay
+    from servocell.cell import cli_run
+    from servocell.cell.record import read_recording, replay
 
     parser = argparse.ArgumentParser()
     cli_run.register(parser.add_subparsers())
@@ -200,7 +200,7 @@ def test_servocell_run_cli_writes_a_report_and_a_recording_that_replays(tmp_path
 
 
 def test_config_errors_name_the_key_and_the_problem(tmp_path):
-    from cell.config import ConfigError
+    from servocell.cell.config import ConfigError
 
     base = load_config(DEFAULT_CONFIG).model_dump(exclude_none=True, exclude={"source"})
     for section, key, value, words in (("runtime", "bogus", 1, "runtime.bogus"),

@@ -1,4 +1,4 @@
-"""The lines task (seed 002) in the whole simulated cell over Zenoh: the lines tracker and the line
+"""The lines task ([AEH01]) in the whole simulated cell over Zenoh: the lines tracker and the line
 law as node processes, the laser switched on by the laser node through the real serial driver when
 the cell is armed (the synthetic camera draws the spot only while the firmware's beam is on), off at
 the stop; plan errors for a lines task that cannot run."""
@@ -10,9 +10,9 @@ import time
 import numpy as np
 import pytest
 
-from cell import messages as msg
-from cell.config import ConfigError, config_from_dict, load_config
-from cell.runtime import Cell, plan_cell
+from servocell.cell import messages as msg
+from servocell.cell.config import ConfigError, config_from_dict, load_config
+from servocell.cell.runtime import Cell, plan_cell
 from _util import run_summary  # noqa: E402
 
 pytestmark = pytest.mark.timeout(150)
@@ -63,7 +63,7 @@ def test_lines_cell_converges_with_the_laser_switched_by_the_cell(tmp_path):
     for name, p in cell.procs.items():
         assert not p.is_alive(), f"node {name} still running"
     # the recording replays into a fresh lines tracker and servo core: the same twists, frame by frame
-    from cell.record import replay
+    from servocell.cell.record import replay
 
     out = replay(str(tmp_path / "lines.mcap"), base_port=_port())  # frame by frame
     # every frame the cell servoed on is servoed on again (a few at the edges of the run excepted)
@@ -80,8 +80,8 @@ def test_a_lines_task_on_a_scene_without_a_trihedron_is_refused():
 
 def test_real_lines_cell_names_what_is_missing(tmp_path):
     cam = tmp_path / "cam.yaml"
-    from drivers.camera_calibration import save_intrinsics
-    from drivers.interfaces import CameraIntrinsics
+    from servocell.drivers.camera_calibration import save_intrinsics
+    from servocell.drivers.interfaces import CameraIntrinsics
 
     save_intrinsics(cam, CameraIntrinsics(800.0, 800.0, 320.0, 240.0, 640, 480))
     (tmp_path / "he.toml").write_text("[hand_eye]\ntranslation = [0, 0, 0.1]\nrotation_deg = [0, 0, 0]\n")
@@ -123,9 +123,9 @@ def test_real_lines_cell_names_what_is_missing(tmp_path):
 
 
 def test_laser_node_follows_the_cell_and_retries_a_lost_off():
-    from cell.bus import BusConfig, Keys, command_publisher, open_session
-    from cell.nodes import InProcessNode
-    from sim.laser_firmware import LaserFirmwareEmulator
+    from servocell.cell.bus import BusConfig, Keys, command_publisher, open_session
+    from servocell.cell.nodes import InProcessNode
+    from servocell.sim.laser_firmware import LaserFirmwareEmulator
 
     def wait(pred, timeout=3.0):
         end = time.monotonic() + timeout
@@ -164,10 +164,10 @@ def test_laser_node_follows_the_cell_and_retries_a_lost_off():
 
 
 def test_lines_servo_latches_a_lost_track_until_the_next_arm():
-    from cell.bus import BusConfig, Keys, command_publisher, data_publisher, open_session
-    from cell.nodes import InProcessNode
-    from cell.sim_lines import teach_lines
-    from sim.scenario import build_world
+    from servocell.cell.bus import BusConfig, Keys, command_publisher, data_publisher, open_session
+    from servocell.cell.nodes import InProcessNode
+    from servocell.cell.sim_lines import teach_lines
+    from servocell.sim.scenario import build_world
 
     world = build_world("lines_laser_generic", auto_advance=False, record_history=False)
     taught = teach_lines(world, 3, use_laser=False)

@@ -7,10 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.interfaces import Laser, LaserStatus
-from servo.geometry import T_from_thetau
-from sim.laser import SimLaser
-from sim.scenario import build_world
+from servocell.drivers.interfaces import Laser, LaserStatus
+from servocell.servo.geometry import T_from_thetau
+from servocell.sim.laser import SimLaser
+from servocell.sim.scenario import build_world
 
 
 def spot_centroid(world) -> np.ndarray:
@@ -150,9 +150,9 @@ def test_no_spot_when_off_behind_or_occluded():
 def test_beam_link_carries_the_firmware_switch_to_another_reader():
     import pytest
 
-    from drivers.laser import SerialLaser
-    from sim.laser import LaserBeamLink
-    from sim.laser_firmware import LaserFirmwareEmulator
+    from servocell.drivers.laser import SerialLaser
+    from servocell.sim.laser import LaserBeamLink
+    from servocell.sim.laser_firmware import LaserFirmwareEmulator
 
     beam = LaserBeamLink()
     reader = LaserBeamLink(beam.path)  # as the camera node's process attaches

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from cell.sim_lines import LinesRunConfig, run_lines
+from servocell.cell.sim_lines import LinesRunConfig, run_lines
 
 
 @pytest.mark.parametrize("activation", ["simultaneous", "sequential"])
@@ -33,7 +33,7 @@ def test_short_rendered_run_converges_with_depth(activation):
 
 
 def test_cli_writes_the_summary_without_laser(tmp_path):
-    from cell.cli import main
+    from servocell.cell.cli import main
 
     out = tmp_path / "l.json"
     png = tmp_path / "l.png"
@@ -51,7 +51,7 @@ def test_cli_writes_the_summary_without_laser(tmp_path):
 
 
 def test_cli_rejects_bad_arguments(tmp_path, capsys):
-    from cell.cli import main
+    from servocell.cell.cli import main
 
     with pytest.raises(SystemExit):
         main(["sim", "lines", "--start-translation", "1,2", "--json", str(tmp_path / "x.json")])
@@ -62,8 +62,8 @@ def test_cli_rejects_bad_arguments(tmp_path, capsys):
 def test_spot_lost_during_depth_control_stops_the_arm(monkeypatch):
     """At the goal the depth phase starts at once; the spot then disappears: the law stops (zero
     twist, a reason), the loop calls the arm's stop, nothing is NaN."""
-    import cell.sim_lines as sl
-    from tracking.laser_spot import LaserSpotDetector, SpotResult
+    import servocell.cell.sim_lines as sl
+    from servocell.tracking.laser_spot import LaserSpotDetector, SpotResult
 
     calls = {"n": 0}
 

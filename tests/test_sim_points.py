@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from cell.cli import main
-from cell.sim_points import PointsRunConfig, run_points
+from servocell.cell.cli import main
+from servocell.cell.sim_points import PointsRunConfig, run_points
 
 
 def test_pure_translation_converges_on_rendered_images():

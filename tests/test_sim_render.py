@@ -6,12 +6,12 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.interfaces import Camera, CameraIntrinsics, Frame
-from servo.geometry import T_from_thetau
-from sim.camera import ImageEffects, SyntheticCamera, disc_image_conic
-from sim.scenario import build_world
-from sim.scene import load_scene
-from sim.world import World
+from servocell.drivers.interfaces import Camera, CameraIntrinsics, Frame
+from servocell.servo.geometry import T_from_thetau
+from servocell.sim.camera import ImageEffects, SyntheticCamera, disc_image_conic
+from servocell.sim.scenario import build_world
+from servocell.sim.scene import load_scene
+from servocell.sim.world import World
 
 
 def _without_marks(world: World) -> np.ndarray:
@@ -299,7 +299,7 @@ def test_monotonic_timestamps_option():
 
 def test_convex_trihedron_edges():
     import tomllib
-    from sim.scene import SCENES_DIR, scene_from_dict
+    from servocell.sim.scene import SCENES_DIR, scene_from_dict
     data = tomllib.loads((SCENES_DIR / "trihedron.toml").read_text())
     data["trihedron"]["concave"] = False
     scene = scene_from_dict(data, "convex.toml")

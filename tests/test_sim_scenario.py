@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim.scenario import SCENARIOS_DIR, ScenarioError, build_world, list_scenarios, load_scenario, scenario_from_dict
-from sim.scene import SceneError, list_scenes, load_scene, scene_from_dict
+from servocell.sim.scenario import SCENARIOS_DIR, ScenarioError, build_world, list_scenarios, load_scenario, scenario_from_dict
+from servocell.sim.scene import SceneError, list_scenes, load_scene, scene_from_dict
 
 PAPER_POINTS = ["pure_rotation", "pure_translation", "generic_displacement", "large_displacement", "planar"]
 PAPER_LINES = ["lines_pure_translation", "lines_pure_rotation", "lines_complex_motion", "lines_laser_generic"]
@@ -170,7 +170,7 @@ def test_any_wrong_vector_length_is_reported_with_its_key(key, n):
 
 
 def test_goal_override_and_scene_path_relative_to_the_scenario(tmp_path):
-    from sim.scene import SCENES_DIR
+    from servocell.sim.scene import SCENES_DIR
     (tmp_path / "my_board.toml").write_text((SCENES_DIR / "planar.toml").read_text().replace(
         'name = "planar"', 'name = "my_board"'))
     p = write(tmp_path, GOOD.replace('scene = "board12"', 'scene = "my_board.toml"') + textwrap.dedent("""

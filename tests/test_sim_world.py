@@ -7,10 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.interfaces import ArmLimits
-from servo.geometry import T_from_thetau, invert_T, rotation_angle, thetau_from_rotation
-from sim.arm import SimArm
-from sim.scenario import build_world, paper_displacement
+from servocell.drivers.interfaces import ArmLimits
+from servocell.servo.geometry import T_from_thetau, invert_T, rotation_angle, thetau_from_rotation
+from servocell.sim.arm import SimArm
+from servocell.sim.scenario import build_world, paper_displacement
 
 
 def test_constant_twist_matches_trapezoidal_profile():
@@ -168,7 +168,7 @@ def test_paper_scenarios_encode_the_papers_numbers():
 
 
 def test_speed_refused_when_faulted():
-    from drivers.interfaces import Arm, ArmStatus
+    from servocell.drivers.interfaces import Arm, ArmStatus
     w = build_world("pure_rotation")
     assert isinstance(w.arm, Arm)
     w.arm.fault(ArmStatus.PROTECTIVE_STOP, "test")

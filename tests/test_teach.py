@@ -10,16 +10,16 @@ import time
 import numpy as np
 import pytest
 
-from cell.config import config_from_dict
-from cell.devices import real_arm_spec, real_camera_spec
-from cell.nodes import make_arm, make_camera
-from cell.teach import TeachError, follow_points, teach_points, write_taught
-from drivers.camera_calibration import save_intrinsics
-from drivers.interfaces import CameraIntrinsics
-from drivers.ur import URArm, _R_to_rotvec
-from servo.geometry import invert_T, rotation_angle, thetau_from_rotation
-from sim.scenario import build_world
-from sim.ur_controller import EmulatorProcess
+from servocell.cell.config import config_from_dict
+from servocell.cell.devices import real_arm_spec, real_camera_spec
+from servocell.cell.nodes import make_arm, make_camera
+from servocell.cell.teach import TeachError, follow_points, teach_points, write_taught
+from servocell.drivers.camera_calibration import save_intrinsics
+from servocell.drivers.interfaces import CameraIntrinsics
+from servocell.drivers.ur import URArm, _R_to_rotvec
+from servocell.servo.geometry import invert_T, rotation_angle, thetau_from_rotation
+from servocell.sim.scenario import build_world
+from servocell.sim.ur_controller import EmulatorProcess
 from _util import run_summary  # noqa: E402
 
 pytestmark = pytest.mark.timeout(150)
@@ -117,7 +117,7 @@ def test_real_cell_path_rehearsed_on_emulators_teach_then_run(tmp_path):
                                                 "start_points": start.tolist()})
 
         # the cell from the real-cell config
-        from cell.runtime import Cell, plan_cell
+        from servocell.cell.runtime import Cell, plan_cell
 
         plan = plan_cell(cfg)
         tracker = next(s for s in plan.specs if s["kind"] == "tracker")
@@ -137,7 +137,7 @@ def test_follow_refuses_when_marks_are_lost_and_teach_when_too_few(tmp_path):
             self.images = list(images)
 
         def read(self, timeout_s=1.0):
-            from drivers.interfaces import Frame
+            from servocell.drivers.interfaces import Frame
 
             img = self.images.pop(0) if len(self.images) > 1 else self.images[0]
             return Frame(img, time.monotonic_ns(), 0, "cam", "mono8")
@@ -161,13 +161,13 @@ def test_follow_refuses_when_marks_are_lost_and_teach_when_too_few(tmp_path):
 
 
 def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
-    from cell.sim_lines import _segments_truth, _truth_features
-    from cell.sim_lines import teach_lines as sim_teach_lines
-    from cell.teach import follow_lines, teach_lines
-    from drivers.laser import SerialLaser
-    from servo.line_laws import orientation_error_deg
-    from sim.laser import LaserBeamLink
-    from sim.laser_firmware import LaserFirmwareEmulator
+    from servocell.cell.sim_lines import _segments_truth, _truth_features
+    from servocell.cell.sim_lines import teach_lines as sim_teach_lines
+    from servocell.cell.teach import follow_lines, teach_lines
+    from servocell.drivers.laser import SerialLaser
+    from servocell.servo.line_laws import orientation_error_deg
+    from servocell.sim.laser import LaserBeamLink
+    from servocell.sim.laser_firmware import LaserFirmwareEmulator
 
     world = build_world("lines_laser_generic", auto_advance=False, record_history=False)
     T_fc = world.T_flange_camera
@@ -243,7 +243,7 @@ def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
         taught.update(start_junction_px=J.tolist(), start_ends_px=E.tolist())
         write_taught(tmp_path / "taught.json", taught)
 
-        from cell.runtime import Cell, plan_cell
+        from servocell.cell.runtime import Cell, plan_cell
 
         with Cell(plan_cell(cfg)) as cell:
             rep = cell.run(duration_s=60.0)

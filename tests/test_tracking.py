@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
 
-from servo.control import ConvergenceCriterion
-from servo.geometry import invert_T, T_from_thetau
-from sim.scenario import build_world
-from tracking.blobs import BlobParams, detect_blobs
-from tracking.marks import MarkTracker, MatchError, match_marks
+from servocell.servo.control import ConvergenceCriterion
+from servocell.servo.geometry import invert_T, T_from_thetau
+from servocell.sim.scenario import build_world
+from servocell.tracking.blobs import BlobParams, detect_blobs
+from servocell.tracking.marks import MarkTracker, MatchError, match_marks
 
 
 def _errors(found, truth):
@@ -79,7 +79,7 @@ def test_tracker_follows_a_motion_and_reports_lost_and_refound():
     ids = np.linalg.norm(desired[:, None] - w.truth().marks.centroid_px[None], axis=2).argmin(1)
     tr = MarkTracker(desired)
     tr.start_at(desired)
-    from cell.sim_points import _interpolate
+    from servocell.cell.sim_points import _interpolate
 
     for k in range(1, 61):
         w.set_camera_pose(_interpolate(w.T_base_goal, T_start, k / 60))

@@ -4,10 +4,10 @@ calibration errors, kinematic closed loops, and the safe stops."""
 import numpy as np
 import pytest
 
-from servo.control import AdaptiveGain, ConstantGain, LawStatus, saturate_twist
-from servo.geometry import (intrinsics_matrix, invert_T, make_T, project, rotation_error_deg, rotation_from_thetau,
+from servocell.servo.control import AdaptiveGain, ConstantGain, LawStatus, saturate_twist
+from servocell.servo.geometry import (intrinsics_matrix, invert_T, make_T, project, rotation_error_deg, rotation_from_thetau,
                             T_from_thetau, thetau_from_rotation, transform_points)
-from servo.two_half_d import (L_v, L_v_inv, L_w, TwoHalfDConfig, TwoHalfDServo, interaction_inverse_hat,
+from servocell.servo.two_half_d import (L_v, L_v_inv, L_w, TwoHalfDConfig, TwoHalfDServo, interaction_inverse_hat,
                               interaction_matrix, task_error)
 
 K_TRUE = intrinsics_matrix(800.0, 800.0, 331.0, 247.0)

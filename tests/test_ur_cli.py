@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from cell import cli_arm
-from sim.ur_controller import free_loopback_address
+from servocell.cell import cli_arm
+from servocell.sim.ur_controller import free_loopback_address
 from _util import emulator  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)

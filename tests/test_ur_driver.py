@@ -9,9 +9,9 @@ import time
 import numpy as np
 import pytest
 
-from drivers.interfaces import Arm, ArmLimits, ArmStatus
-from drivers.ur import URArm
-from sim.ur_controller import EmulatorProcess
+from servocell.drivers.interfaces import Arm, ArmLimits, ArmStatus
+from servocell.drivers.ur import URArm
+from servocell.sim.ur_controller import EmulatorProcess
 from _util import wait_for  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
@@ -372,8 +372,8 @@ def test_silent_stream_stops_reports_and_restarts(fresh):
 
 PARENT = """
 import sys, time, numpy as np
-from drivers.interfaces import ArmLimits
-from drivers.ur import URArm
+from servocell.drivers.interfaces import ArmLimits
+from servocell.drivers.ur import URArm
 if __name__ == "__main__":
     arm = URArm(sys.argv[1], ArmLimits(state_timeout_s=0.15))
     assert arm.enable(15.0), arm.state().reason
@@ -391,9 +391,7 @@ def test_client_process_ends_when_its_parent_dies(tmp_path):
     script = tmp_path / "parent.py"
     script.write_text(PARENT)
     with EmulatorProcess() as emu:
-        repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-        env = dict(os.environ, PYTHONPATH=repo)
-        p = subprocess.Popen([sys.executable, str(script), emu.host], stdout=subprocess.PIPE, text=True, env=env)
+        p = subprocess.Popen([sys.executable, str(script), emu.host], stdout=subprocess.PIPE, text=True, cwd=tmp_path)
         child = None
         try:
             child = int(p.stdout.readline())
@@ -443,7 +441,7 @@ def test_raise_priority_does_what_it_says():
     import subprocess
     import sys
 
-    code = ("import json, os; from drivers.realtime import raise_priority; before = os.getpriority(os.PRIO_PROCESS, 0); "
+    code = ("import json, os; from servocell.drivers.realtime import raise_priority; before = os.getpriority(os.PRIO_PROCESS, 0); "
             "r = raise_priority(-5); print(json.dumps([before, r, os.getpriority(os.PRIO_PROCESS, 0)]))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30,
                          cwd=str(__import__("pathlib").Path(__file__).resolve().parent.parent))

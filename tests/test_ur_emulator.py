@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from sim.ur_controller import EmulatorProcess
+from servocell.sim.ur_controller import EmulatorProcess
 from _util import emulator, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
@@ -185,7 +185,7 @@ def test_without_watchdog_a_dead_client_leaves_the_arm_moving(emu):
 
 
 def test_dashboard_and_protective_stop(emu):
-    from drivers.ur import Dashboard
+    from servocell.drivers.ur import Dashboard
 
     with Dashboard(emu.host) as db:
         assert "Dashboard" in db.banner
@@ -232,7 +232,7 @@ def test_the_emulator_exits_when_its_parent_dies():
     import sys
     import time
 
-    code = ("import time; from sim.ur_controller import EmulatorProcess; e = EmulatorProcess(); "
+    code = ("import time; from servocell.sim.ur_controller import EmulatorProcess; e = EmulatorProcess(); "
             "print(e.proc.pid, flush=True); time.sleep(60)")
     parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
                               cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from drivers.ur import _R_to_rotvec, _rotvec_to_R, camera_twist_to_base, limit_workspace, pose_to_T, ramp
-from servo.geometry import invert_T, make_T, skew, thetau_from_rotation, twist_adjoint
+from servocell.drivers.ur import _R_to_rotvec, _rotvec_to_R, camera_twist_to_base, limit_workspace, pose_to_T, ramp
+from servocell.servo.geometry import invert_T, make_T, skew, thetau_from_rotation, twist_adjoint
 
 pytestmark = pytest.mark.timeout(30)
 

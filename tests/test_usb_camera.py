@@ -14,9 +14,9 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.camera_calibration import CalibrationError, save_intrinsics
-from drivers.interfaces import Camera, CameraIntrinsics, Frame
-from drivers.usb_camera import CameraError, USBCamera
+from servocell.drivers.camera_calibration import CalibrationError, save_intrinsics
+from servocell.drivers.interfaces import Camera, CameraIntrinsics, Frame
+from servocell.drivers.usb_camera import CameraError, USBCamera
 
 pytestmark = pytest.mark.timeout(30)
 

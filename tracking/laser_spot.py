@@ -1,4 +1,4 @@
-"""Laser spot detection constrained to the calibrated laser epipolar line (seed 002, section 4.2).
+"""Laser spot detection constrained to the calibrated laser epipolar line ([AEH01] section 4.2).
 
 The spot of a laser rigidly fixed to the camera always lies on one image line (the image of the
 beam). The detector looks only in a narrow band around it: the band is resampled into a straight

@@ -1,4 +1,4 @@
-"""Moving-edges tracking of the three edges of an orthogonal trihedron (seed 002, section 4.3), and
+"""Moving-edges tracking of the three edges of an orthogonal trihedron ([AEH01] section 4.3), and
 their junction.
 
 Each edge is a segment from the junction J to its far end E_i (pixels). Every frame, for each edge:
@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from servo.trihedron import junction_from_lines
+from servocell.servo.trihedron import junction_from_lines
 
 
 @dataclass(frozen=True)
