@@ -30,8 +30,8 @@ import numpy as np
 
 def _frames(n_path: int = 90):
     from servocell.cell.config import TaskSection
-    from servocell.cell.runtime import _sim_teach
-    from servocell.cell.sim_points import _interpolate
+    from servocell.cell.runtime.plan import _sim_teach
+    from servocell.cell.loops.points import _interpolate
     from servocell.sim.scenario import build_world
 
     world = build_world("pure_rotation", auto_advance=False, record_history=False)
@@ -49,8 +49,8 @@ def _frames(n_path: int = 90):
 
 def _lines_frames(n_path: int = 90):
     """Trihedron renders (laser on) along half the path start -> goal, and the taught features."""
-    from servocell.cell.sim_lines import move_away_tracking, teach_lines
-    from servocell.cell.sim_points import _interpolate
+    from servocell.cell.loops.lines import move_away_tracking, teach_lines
+    from servocell.cell.loops.points import _interpolate
     from servocell.sim.scenario import build_world
 
     world = build_world("lines_laser_generic", auto_advance=False, record_history=False)
@@ -95,7 +95,7 @@ def baseline_lines(imgs, tracker_spec: dict, servo_spec: dict, n: int, rate: flo
 
 def _paced(imgs, n: int, rate: float, step) -> dict:
     """Latency of ``step(image, t0_ns) -> twist`` + the arm call, one frame every 1/rate s."""
-    from servocell.cell.nodes import NullArm
+    from servocell.cell.runtime.nodes import NullArm
 
     arm = NullArm()
     lat = []
@@ -133,8 +133,9 @@ def baseline(imgs, desired, start_points, K_hat, n: int, rate: float, law: dict)
 
 def distributed(imgs_path: str, tracker_spec: dict, servo_spec: dict, n: int, rate: float, arm_rate: float,
                 base_port: int) -> dict:
-    from servocell.cell.bus import BusConfig
-    from servocell.cell.runtime import Cell, CellPlan
+    from servocell.cell.runtime.bus import BusConfig
+    from servocell.cell.runtime.supervisor import Cell
+    from servocell.cell.runtime.plan import CellPlan
     from servocell.cell.config import RuntimeSection
 
     specs = [

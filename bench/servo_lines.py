@@ -42,7 +42,7 @@ SWEEP = [(0.5, 0.5, {}), (0.4, 0.5, {}), (0.25, 0.5, {}), (0.1, 0.5, {}), (0.5, 
 def _run(job):
     name, (scenario, activation, laser, mu_u, mu_h, *extra), plots = job
     extra = extra[0] if extra else {}
-    from servocell.cell.sim_lines import LinesRunConfig, run_lines
+    from servocell.cell.loops.lines import LinesRunConfig, run_lines
 
     try:
         res = run_lines(LinesRunConfig(scenario=scenario, activation=activation, use_laser=laser, mu_u=mu_u,
@@ -51,7 +51,7 @@ def _run(job):
         return name, {"error": str(exc), "scenario": scenario, "activation": activation, "laser": laser,
                       "gains": {"mu_u": mu_u, "mu_h": mu_h}}
     if plots:
-        from servocell.cell.plots_lines import plot_lines_run
+        from servocell.cell.loops.plots_lines import plot_lines_run
 
         plot_lines_run(res, Path(plots) / f"{name}.png")
     s = res.summary

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 
-from servocell.cell.sim_points import PointsRunConfig, run_points  # noqa: E402
+from servocell.cell.loops.points import PointsRunConfig, run_points  # noqa: E402
 
 SCENARIOS = ("pure_rotation", "pure_translation", "generic_displacement", "planar", "large_displacement")
 
@@ -44,7 +44,7 @@ def main(argv=None) -> int:
                                          seed=args.seed))
         s = res.summary
         rows[name] = s
-        from servocell.cell.plots import plot_points_run
+        from servocell.cell.loops.plots import plot_points_run
 
         plot_points_run(res, args.out / f"{name}.png")
         print(f"| {name} | {s['converged']} | {s['iterations']} | {s['final_feature_error_px']:.3f} | "

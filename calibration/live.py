@@ -13,7 +13,7 @@ start pose, where the operator has put the camera in front of the board: the cam
 be at ``T_tcp_camera_guess`` on the TCP (the configured hand-eye when recalibrating, the identity
 before the first one: then the poses pivot on the TCP's z axis); views where the board is not seen
 are skipped and counted. A camera off the TCP's axis makes those poses pivot about the wrong point
-(the board drifts to one side of the image): the procedures (cell/cli_calibrate.py) plan a first
+(the board drifts to one side of the image): the procedures (cell/cli/calibrate.py) plan a first
 part of the views so, then the rest with a first hand-eye and intrinsics from them
 (:func:`rough_hand_eye`, :func:`aimed_board_poses`): about the board's centre, the board near each of
 the image's edges and corners in turn.

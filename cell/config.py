@@ -5,7 +5,7 @@
     [camera]          kind = "usb" | "oak", source = "/dev/video0", width, height, fps, intrinsics = "cam.yaml"
     [laser]           port = "/dev/ttyUSB0", baudrate = 115200
 
-Optional sections read by ``servocell run`` (cell/runtime.py, docs/runtime.md):
+Optional sections read by ``servocell run`` (cell/runtime/plan.py, docs/runtime.md):
 
     [zenoh]           mode = "peer", host = "127.0.0.1", base_port = 17447, connect / listen, shared_memory
     [task]            kind = "points", desired = "taught.json" (real cell), teach_frames, move_away_frames

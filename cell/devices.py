@@ -1,6 +1,6 @@
 """From a cell configuration to its devices: one place that knows which driver a config means.
 
-Used by the runtime (cell/runtime.py: picklable *specs* the node processes build their drivers from)
+Used by the runtime (cell/runtime/plan.py: picklable *specs* the node processes build their drivers from)
 and by the procedures that drive the devices directly (calibration: :func:`open_devices` gives live
 ``Arm``, ``Camera`` and ``Laser`` objects, drivers/interfaces.py).
 
@@ -10,7 +10,7 @@ drivers.laser.SerialLaser on ``[laser] port``.
 A simulated cell (``[sim]``, :class:`SimRig`): the same real drivers against emulators at their real
 interfaces: the UR controller emulator (sim/ur_controller.py: RTDE, dashboard and script ports on
 loopback) in its own process, the laser firmware emulator (sim/laser_firmware.py) on a pty, and the
-synthetic camera (cell/nodes.py SimCellCamera) rendering the scenario's world where the emulated arm
+synthetic camera (cell/runtime/nodes.py SimCellCamera) rendering the scenario's world where the emulated arm
 really is, with the laser spot drawn only while the firmware's beam is on (sim.laser.LaserBeamLink).
 """
 
@@ -176,7 +176,7 @@ def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, las
     ``T_tcp_camera``: the frame the arm's ``speed_camera`` moves (default: the configured hand-eye on
     a real cell, the scenario's true hand-eye in simulation; the identity moves the TCP itself, as the
     hand-eye calibration must before it knows the camera)."""
-    from servocell.cell.nodes import make_arm, make_camera
+    from servocell.cell.runtime.nodes import make_arm, make_camera
 
     dev = Devices(None, None, None)
     try:
@@ -220,6 +220,6 @@ def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, las
 def resolve_config(path: str | Path | None) -> CellConfig:
     """The config at ``path`` (deploy/sim.toml when None)."""
     from servocell.cell.config import load_config
-    from servocell.cell.runtime import DEFAULT_CONFIG
+    from servocell.cell.config import DEFAULT_CONFIG
 
     return load_config(path or DEFAULT_CONFIG)

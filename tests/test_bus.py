@@ -1,4 +1,4 @@
-"""The bus (cell/bus.py) and the servo core / arm nodes in one process (threads), no hardware:
+"""The bus (cell/runtime/bus.py) and the servo core / arm nodes in one process (threads), no hardware:
 QoS and newest-wins, liveliness, a router relaying clients (deploy/zenoh-router.json5), the servo
 core's zero twist on stale features, the arm node's staleness and operator rules."""
 
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from servocell.cell import messages as msg
-from servocell.cell.bus import BusConfig, Keys, Latest, command_publisher, open_session, put
-from servocell.cell.nodes import InProcessNode
+from servocell.cell.runtime import messages as msg
+from servocell.cell.runtime.bus import BusConfig, Keys, Latest, command_publisher, open_session, put
+from servocell.cell.runtime.nodes import InProcessNode
 
 pytestmark = pytest.mark.timeout(60)
 

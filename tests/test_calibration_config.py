@@ -93,7 +93,7 @@ def test_aimed_poses_pivot_about_the_board_centre():
     """The second stage's plan: each view sees the board's centre at the image point planned for it,
     from 0.7-1.0 x the distance, no more oblique than the tilt."""
     from servocell.calibration.live import aimed_board_poses, edge_targets
-    from servocell.cell.cli_calibrate import _parse_board
+    from servocell.cell.cli.calibrate import _parse_board
     from servocell.drivers.interfaces import CameraIntrinsics
 
     board = _parse_board("7x5:0.03:0.7:DICT_4X4_50")
@@ -122,7 +122,7 @@ def _synthetic_views(X, n=10, seed=0):
     import cv2
 
     from servocell.calibration.board import BoardView, calibration_poses
-    from servocell.cell.cli_calibrate import _parse_board
+    from servocell.cell.cli.calibrate import _parse_board
     from servocell.servo.geometry import invert_T, make_T
 
     board = _parse_board("7x5:0.03:0.7:DICT_4X4_50")
@@ -142,7 +142,7 @@ def _synthetic_views(X, n=10, seed=0):
 
 def test_rough_hand_eye_and_its_sanity_checks():
     from servocell.calibration.live import BoardData, board_centre, rough_hand_eye
-    from servocell.cell.cli_calibrate import _second_stage
+    from servocell.cell.cli.calibrate import _second_stage
     from servocell.drivers.interfaces import CameraIntrinsics
     from types import SimpleNamespace
 
@@ -330,7 +330,7 @@ def test_manual_mode_on_an_image_sequence(tmp_path, capsys):
     poses = calibration_poses(24, w.T_base_goal, 0.45, np.random.default_rng(5))
     k, usable = 0, 0
     board = build_world("calibration_board")  # only for its board
-    from servocell.cell.cli_calibrate import _sim_board
+    from servocell.cell.cli.calibrate import _sim_board
     from servocell.calibration.board import detect_board
 
     board = _sim_board(board, "calibration_board")

@@ -6,7 +6,7 @@ import argparse
 
 import pytest
 
-from servocell.cell import cli_laser
+from servocell.cell.cli import laser as cli_laser
 from servocell.sim.laser_firmware import LaserFirmwareEmulator
 
 pytestmark = pytest.mark.timeout(20)

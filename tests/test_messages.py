@@ -5,7 +5,7 @@ import struct
 import numpy as np
 import pytest
 
-from servocell.cell import messages as m
+from servocell.cell.runtime import messages as m
 
 pytestmark = pytest.mark.timeout(20)
 

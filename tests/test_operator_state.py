@@ -1,8 +1,8 @@
 """The operator state every node keeps: stop always wins, and a repeated or delayed ARM issued
 before a STOP can never undo it."""
 
-from servocell.cell import messages as msg
-from servocell.cell.nodes import OperatorState
+from servocell.cell.runtime import messages as msg
+from servocell.cell.runtime.nodes import OperatorState
 
 ARM, STOP, PAUSE, RESUME = (msg.OperatorCommand.ARM, msg.OperatorCommand.STOP, msg.OperatorCommand.PAUSE,
                             msg.OperatorCommand.RESUME)

@@ -13,9 +13,11 @@ import time
 import numpy as np
 import pytest
 
-from servocell.cell import messages as msg
+from servocell.cell.runtime import messages as msg
 from servocell.cell.config import config_from_dict, load_config
-from servocell.cell.runtime import DEFAULT_CONFIG, Cell, plan_cell
+from servocell.cell.config import DEFAULT_CONFIG
+from servocell.cell.runtime.supervisor import Cell
+from servocell.cell.runtime.plan import plan_cell
 from _util import run_summary  # noqa: E402
 
 pytestmark = pytest.mark.timeout(90)
@@ -95,7 +97,7 @@ def test_stop_during_motion_stops_the_arm_and_killing_the_tracker_stops_it_too()
         _start_moving(cell)
         import argparse
 
-        from servocell.cell import cli_run
+        from servocell.cell.cli import run as cli_run
 
         parser = argparse.ArgumentParser()
         cli_run.register(parser.add_subparsers())
@@ -168,8 +170,8 @@ def test_servocell_run_cli_writes_a_report_and_a_recording_that_replays(tmp_path
     import argparse
     import json
 
-    from servocell.cell import cli_run
-    from servocell.cell.record import read_recording, replay
+    from servocell.cell.cli import run as cli_run
+    from servocell.cell.runtime.record import read_recording, replay
 
     parser = argparse.ArgumentParser()
     cli_run.register(parser.add_subparsers())

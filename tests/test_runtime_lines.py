@@ -10,9 +10,10 @@ import time
 import numpy as np
 import pytest
 
-from servocell.cell import messages as msg
+from servocell.cell.runtime import messages as msg
 from servocell.cell.config import ConfigError, config_from_dict, load_config
-from servocell.cell.runtime import Cell, plan_cell
+from servocell.cell.runtime.supervisor import Cell
+from servocell.cell.runtime.plan import plan_cell
 from _util import run_summary  # noqa: E402
 
 pytestmark = pytest.mark.timeout(150)
@@ -63,7 +64,7 @@ def test_lines_cell_converges_with_the_laser_switched_by_the_cell(tmp_path):
     for name, p in cell.procs.items():
         assert not p.is_alive(), f"node {name} still running"
     # the recording replays into a fresh lines tracker and servo core: the same twists, frame by frame
-    from servocell.cell.record import replay
+    from servocell.cell.runtime.record import replay
 
     out = replay(str(tmp_path / "lines.mcap"), base_port=_port())  # frame by frame
     # every frame the cell servoed on is servoed on again (a few at the edges of the run excepted)
@@ -123,8 +124,8 @@ def test_real_lines_cell_names_what_is_missing(tmp_path):
 
 
 def test_laser_node_follows_the_cell_and_retries_a_lost_off():
-    from servocell.cell.bus import BusConfig, Keys, command_publisher, open_session
-    from servocell.cell.nodes import InProcessNode
+    from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, open_session
+    from servocell.cell.runtime.nodes import InProcessNode
     from servocell.sim.laser_firmware import LaserFirmwareEmulator
 
     def wait(pred, timeout=3.0):
@@ -164,9 +165,9 @@ def test_laser_node_follows_the_cell_and_retries_a_lost_off():
 
 
 def test_lines_servo_latches_a_lost_track_until_the_next_arm():
-    from servocell.cell.bus import BusConfig, Keys, command_publisher, data_publisher, open_session
-    from servocell.cell.nodes import InProcessNode
-    from servocell.cell.sim_lines import teach_lines
+    from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, data_publisher, open_session
+    from servocell.cell.runtime.nodes import InProcessNode
+    from servocell.cell.loops.lines import teach_lines
     from servocell.sim.scenario import build_world
 
     world = build_world("lines_laser_generic", auto_advance=False, record_history=False)

@@ -1,4 +1,4 @@
-"""Closed loop from lines on rendered images (cell/sim_lines.py) and the `servocell sim lines` CLI:
+"""Closed loop from lines on rendered images (cell/loops/lines.py) and the `servocell sim lines` CLI:
 short runs (small displacements), not timed."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from servocell.cell.sim_lines import LinesRunConfig, run_lines
+from servocell.cell.loops.lines import LinesRunConfig, run_lines
 
 
 @pytest.mark.parametrize("activation", ["simultaneous", "sequential"])
@@ -62,7 +62,7 @@ def test_cli_rejects_bad_arguments(tmp_path, capsys):
 def test_spot_lost_during_depth_control_stops_the_arm(monkeypatch):
     """At the goal the depth phase starts at once; the spot then disappears: the law stops (zero
     twist, a reason), the loop calls the arm's stop, nothing is NaN."""
-    import servocell.cell.sim_lines as sl
+    import servocell.cell.loops.lines as sl
     from servocell.tracking.laser_spot import LaserSpotDetector, SpotResult
 
     calls = {"n": 0}

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from servocell.cell.cli import main
-from servocell.cell.sim_points import PointsRunConfig, run_points
+from servocell.cell.loops.points import PointsRunConfig, run_points
 
 
 def test_pure_translation_converges_on_rendered_images():

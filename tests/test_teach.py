@@ -12,8 +12,8 @@ import pytest
 
 from servocell.cell.config import config_from_dict
 from servocell.cell.devices import real_arm_spec, real_camera_spec
-from servocell.cell.nodes import make_arm, make_camera
-from servocell.cell.teach import TeachError, follow_points, teach_points, write_taught
+from servocell.cell.runtime.nodes import make_arm, make_camera
+from servocell.cell.procedures.teach import TeachError, follow_points, teach_points, write_taught
 from servocell.drivers.camera_calibration import save_intrinsics
 from servocell.drivers.interfaces import CameraIntrinsics
 from servocell.drivers.ur import URArm, _R_to_rotvec
@@ -117,7 +117,8 @@ def test_real_cell_path_rehearsed_on_emulators_teach_then_run(tmp_path):
                                                 "start_points": start.tolist()})
 
         # the cell from the real-cell config
-        from servocell.cell.runtime import Cell, plan_cell
+        from servocell.cell.runtime.supervisor import Cell
+        from servocell.cell.runtime.plan import plan_cell
 
         plan = plan_cell(cfg)
         tracker = next(s for s in plan.specs if s["kind"] == "tracker")
@@ -161,9 +162,9 @@ def test_follow_refuses_when_marks_are_lost_and_teach_when_too_few(tmp_path):
 
 
 def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
-    from servocell.cell.sim_lines import _segments_truth, _truth_features
-    from servocell.cell.sim_lines import teach_lines as sim_teach_lines
-    from servocell.cell.teach import follow_lines, teach_lines
+    from servocell.cell.loops.lines import _segments_truth, _truth_features
+    from servocell.cell.loops.lines import teach_lines as sim_teach_lines
+    from servocell.cell.procedures.teach import follow_lines, teach_lines
     from servocell.drivers.laser import SerialLaser
     from servocell.servo.line_laws import orientation_error_deg
     from servocell.sim.laser import LaserBeamLink
@@ -243,7 +244,9 @@ def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
         taught.update(start_junction_px=J.tolist(), start_ends_px=E.tolist())
         write_taught(tmp_path / "taught.json", taught)
 
-        from servocell.cell.runtime import Cell, plan_cell
+        from servocell.cell.runtime.supervisor import Cell
+
+        from servocell.cell.runtime.plan import plan_cell
 
         with Cell(plan_cell(cfg)) as cell:
             rep = cell.run(duration_s=60.0)

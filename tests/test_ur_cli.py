@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from servocell.cell import cli_arm
+from servocell.cell.cli import arm as cli_arm
 from servocell.sim.ur_controller import free_loopback_address
 from _util import emulator  # noqa: E402
 

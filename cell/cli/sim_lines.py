@@ -9,7 +9,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from servocell.cell.cli_sim import _triple, run_and_write
+from servocell.cell.cli.sim import _triple, run_and_write
 
 
 def _positive(text: str) -> float:
@@ -55,7 +55,7 @@ def add_parser(sub) -> None:
 
 
 def _lines(args) -> int:
-    from servocell.cell.sim_lines import LinesRunConfig, run_lines
+    from servocell.cell.loops.lines import LinesRunConfig, run_lines
 
     if args.max_iterations < 1:
         print("--max-iterations must be >= 1", file=sys.stderr)
@@ -82,7 +82,7 @@ def _lines(args) -> int:
           f"{'n/a' if le is None else f'{le:.2f} px'}, translation {s['final_translation_error_m'] * 1000:.1f} mm, "
           f"rotation {s['final_rotation_error_deg']:.2f} deg, trihedron in view: {s['all_visible']} -> {args.json}")
     if args.plot:
-        from servocell.cell.plots_lines import plot_lines_run
+        from servocell.cell.loops.plots_lines import plot_lines_run
 
         plot_lines_run(res, args.plot)
         print(f"plots -> {args.plot}")

@@ -1,4 +1,4 @@
-"""The cell's nodes: camera, tracker, servo core, arm, laser, over Zenoh (cell/bus.py, cell/messages.py).
+"""The cell's nodes: camera, tracker, servo core, arm, laser, over Zenoh (cell/runtime/bus.py, cell/runtime/messages.py).
 
 Each node is built from a picklable spec ``{"kind": ..., **params}`` by :func:`build_node` and run
 by :func:`run_node` until a stop event is set, either in a process of its own (started with the
@@ -33,8 +33,8 @@ import time
 
 import numpy as np
 
-from servocell.cell import messages as msg
-from servocell.cell.bus import BusConfig, Keys, Latest, command_publisher, data_publisher, frame_publisher, open_session, put, sent_ns
+from servocell.cell.runtime import messages as msg
+from servocell.cell.runtime.bus import BusConfig, Keys, Latest, command_publisher, data_publisher, frame_publisher, open_session, put, sent_ns
 
 log = logging.getLogger("servocell.nodes")
 

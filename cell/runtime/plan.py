@@ -1,10 +1,7 @@
-"""The cell runtime: a whole cell from one configuration, its nodes in spawned processes (or threads).
-
-:func:`plan_cell` turns a :class:`cell.config.CellConfig` into node specs (cell/nodes.py), the Zenoh
-configuration, and the resources the runtime owns (in simulation: the UR controller emulator, which
-the real ur-rtde driver in the arm node connects to, and the laser firmware emulator on a pty).
-:class:`Cell` starts the nodes, gives the operator commands (arm, pause, resume, stop), watches
-health and liveliness, and writes the report.
+"""Planning a cell: a :class:`servocell.cell.config.CellConfig` -> node specs
+(servocell.cell.runtime.nodes), the Zenoh configuration, and the resources the runtime owns (in
+simulation: the UR controller emulator, which the real ur-rtde driver in the arm node connects to,
+and the laser firmware emulator on a pty). :class:`servocell.cell.runtime.supervisor.Cell` runs a plan.
 
 The simulated cell (``[sim]``):
 
@@ -13,27 +10,24 @@ The simulated cell (``[sim]``):
     tracker node -> servo core node -> arm node: drivers.ur.URArm -> ur-rtde -> the UR emulator
     laser node: drivers.laser.SerialLaser -> the pty of sim.laser_firmware
 
-Teach / move-away (the procedure of cell/sim_points.py): the runtime puts a local copy of the world at
-the goal, teaches the marks (mean of teach_frames renders), moves it to the start pose while a
-tracker follows the marks (the matching), and hands the taught marks and their start positions to
-the tracker and servo nodes; the emulator starts with the TCP at the start pose.
+Teach / move-away (the procedure of servocell.cell.procedures.teach): a local copy of the world is put
+at the goal, the marks taught (mean of teach_frames renders), moved to the start pose while a tracker
+follows the marks (the matching); the taught marks and their start positions go to the tracker and
+servo nodes; the emulator starts with the TCP at the start pose.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
-import multiprocessing as mp
-import threading
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from servocell.cell import messages as msg
-from servocell.cell.bus import BusConfig, Keys, command_publisher, open_session
-from servocell.cell.config import DEFAULT_CONFIG, CellConfig, ConfigError, LinesSection, RuntimeSection, ServoSection, TaskSection, ZenohSection
+from servocell.cell.runtime.bus import BusConfig
+from servocell.cell.config import CellConfig, ConfigError, LinesSection, RuntimeSection, ServoSection, TaskSection, ZenohSection
+
 
 
 
@@ -54,8 +48,8 @@ class CellPlan:
 
 
 def _sim_teach(world, task: TaskSection):
-    """Teach at the goal, move away to the start while tracking (cell/sim_points.py's procedure)."""
-    from servocell.cell.sim_points import _interpolate, _teach
+    """Teach at the goal, move away to the start while tracking (cell/loops/points.py's procedure)."""
+    from servocell.cell.loops.points import _interpolate, _teach
     from servocell.tracking.blobs import detect_blobs
     from servocell.tracking.marks import MarkTracker
 
@@ -107,8 +101,8 @@ def _sim_points(cfg: CellConfig, world, task: TaskSection, servo: ServoSection) 
 
 def _sim_lines(cfg: CellConfig, world, task: TaskSection, servo: ServoSection, lines: LinesSection) -> tuple[dict, dict]:
     """Teach the trihedron's features at the goal (operator clicks simulated), measure k, move away
-    while tracking (cell/sim_lines.py's procedure). The camera is calibrated (the paper's assumption)."""
-    from servocell.cell.sim_lines import move_away_tracking, teach_lines
+    while tracking (cell/loops/lines.py's procedure). The camera is calibrated (the paper's assumption)."""
+    from servocell.cell.loops.lines import move_away_tracking, teach_lines
 
     if world.scene.lines is None or len(world.scene.lines) != 3:
         raise ConfigError(f"{cfg.source}: sim.scenario: '{cfg.sim.scenario}' has no trihedron (the lines task needs "
@@ -317,300 +311,3 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
         plan.close()
         raise
     return plan
-
-
-class Cell:
-    """A running cell: nodes (spawned processes by default), the operator, the monitor.
-
-    Always close it (``with Cell(plan) as cell:``): stop, join or kill every node, close the session,
-    close the emulators."""
-
-    def __init__(self, plan: CellPlan, processes: bool | None = None, record: str | None = None) -> None:
-        self.plan = plan
-        self.record_path = record
-        self.recorder = None
-        self.processes = plan.runtime.processes if processes is None else processes
-        self.keys = Keys(plan.bus.cell)
-        self.n = len(plan.specs)
-        self.health: dict[str, dict] = {}
-        self.alive: set[str] = set()
-        self.events: list[str] = []
-        self.twists = 0
-        self.last_twist: msg.TwistMsg | None = None
-        self.converged_at: float | None = None
-        self._lock = threading.Lock()
-        self._session_cm = None
-        self.session = None
-        self.procs: dict[str, object] = {}
-        self._stops: dict[str, object] = {}
-        self._op_seq = 0
-        self.t0 = time.monotonic()
-
-    # lifecycle
-    def start(self, timeout_s: float = 60.0) -> "Cell":
-        try:
-            return self._start(timeout_s)
-        except BaseException:
-            self.close()
-            raise
-
-    def _start(self, timeout_s: float) -> "Cell":
-        self.plan.bus = self.plan.bus.with_free_ports(self.n + 1)
-        bus0 = self.plan.bus.for_node(0, self.n + 1)
-        self._session_cm = open_session(bus0)
-        self.session = self._session_cm.__enter__()
-        s = self.session
-        self._subs = [
-            s.declare_subscriber(self.keys.health("*"), self._on_health),
-            s.declare_subscriber(self.keys.arm_cmd, self._on_twist),
-            s.liveliness().declare_subscriber(self.keys.alive("*"), self._on_alive, history=True),
-        ]
-        self.op_pub = command_publisher(s, self.keys.operator, realtime=True)
-        # the operator state is repeated (the newest command seen on the bus, from anyone: a STOP from
-        # another terminal or from the arm node is what gets repeated), so a node whose subscription
-        # was not yet known when a command was sent still gets it
-        self._last_op: tuple | None = None
-        self._subs.append(s.declare_subscriber(self.keys.operator, self._on_operator))
-        self._op_stop = threading.Event()
-        self._op_thread = threading.Thread(target=self._repeat_operator, daemon=True, name="operator-repeat")
-        self._op_thread.start()
-        if self.record_path:
-            from servocell.cell.record import Recorder
-
-            meta = {"cell": self.plan.bus.cell,
-                    "specs": [sp for sp in self.plan.specs if sp["kind"] in ("tracker", "servo")]}
-            self.recorder = Recorder(s, self.plan.bus.cell, self.record_path, meta)
-        ctx = mp.get_context("spawn")
-        from servocell.cell.nodes import InProcessNode, node_main
-
-        for i, spec in enumerate(self.plan.specs):
-            bus = self.plan.bus.for_node(i + 1, self.n + 1)
-            if self.processes:
-                stop = ctx.Event()
-                p = ctx.Process(target=node_main, args=(spec, bus, stop), name=f"servocell-{spec['name']}", daemon=False)  # the arm node has a child (URArm)
-                p.start()
-                self.procs[spec["name"]], self._stops[spec["name"]] = p, stop
-            else:
-                n = InProcessNode(spec, bus)
-                n.start()
-                self.procs[spec["name"]] = n
-        end = time.monotonic() + timeout_s
-        names = {sp["name"] for sp in self.plan.specs}
-        while time.monotonic() < end:
-            with self._lock:
-                if names <= self.alive:
-                    break
-            dead = [k for k, p in self.procs.items() if self.processes and not p.is_alive()]
-            if dead:
-                raise RuntimeError(f"node(s) {dead} exited during start-up: {self._reasons(dead)}")
-            time.sleep(0.05)
-        else:
-            raise RuntimeError(f"nodes not up within {timeout_s} s: missing {sorted(names - self.alive)}")
-        return self
-
-    def _reasons(self, names) -> str:
-        return "; ".join(f"{n}: {self.health.get(n, {}).get('reason', '?')}" for n in names)
-
-    def close(self) -> None:
-        with contextlib.suppress(Exception):
-            self.operator(msg.OperatorCommand.STOP, "cell closing")
-            time.sleep(0.05)
-        if getattr(self, "_op_stop", None) is not None:
-            self._op_stop.set()
-            self._op_thread.join(2.0)
-        for name, p in self.procs.items():
-            if self.processes:
-                self._stops[name].set()
-            else:
-                p.stop_event.set()
-        for name, p in self.procs.items():
-            if self.processes:
-                p.join(5.0)
-                if p.is_alive():
-                    p.kill()
-                    p.join(2.0)
-            else:
-                p.stop(5.0)
-        if self.recorder is not None:
-            with contextlib.suppress(Exception):
-                self.recorder.close()
-            self.recorder = None
-        if self._session_cm is not None:
-            with contextlib.suppress(Exception):
-                self._session_cm.__exit__(None, None, None)
-            self._session_cm = None
-        self.plan.close()
-
-    def __enter__(self) -> "Cell":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def kill(self, name: str) -> None:
-        """Kill a node's process (fault injection)."""
-        self.procs[name].kill()
-        self.events.append(f"{time.monotonic() - self.t0:.3f} s: killed {name}")
-
-    # callbacks
-    def _on_health(self, sample) -> None:
-        try:
-            m = msg.decode(sample.payload.to_bytes(), msg.MsgType.HEALTH)
-        except msg.MessageError:
-            return
-        with self._lock:
-            self.health[m.body.info.get("node", "?")] = m.body.info
-
-    def _on_twist(self, sample) -> None:
-        try:
-            m = msg.decode(sample.payload.to_bytes(), msg.MsgType.TWIST)
-        except msg.MessageError:
-            return
-        with self._lock:
-            self.twists += 1
-            self.last_twist = m.body
-            if m.body.status is msg.TwistStatus.CONVERGED and self.converged_at is None:
-                self.converged_at = time.monotonic()
-
-    def _on_alive(self, sample) -> None:
-        import zenoh
-
-        node = str(sample.key_expr).rsplit("/", 1)[-1]
-        with self._lock:
-            if sample.kind == zenoh.SampleKind.DELETE:
-                self.alive.discard(node)
-                self.events.append(f"{time.monotonic() - self.t0:.3f} s: node {node} went away")
-            else:
-                self.alive.add(node)
-
-    # operator
-    def _on_operator(self, sample) -> None:
-        try:
-            m = msg.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR)
-        except msg.MessageError:
-            return
-        with self._lock:
-            new = (m.body.command, m.body.reason, m.header.stamp_ns)
-            if m.body.command is msg.OperatorCommand.STOP and (self._last_op is None or self._last_op[:2] != new[:2]) \
-                    and not m.body.reason.startswith("cell closing"):
-                self.events.append(f"{time.monotonic() - self.t0:.3f} s: stop: {m.body.reason}")
-            if self._last_op is None or self._last_op[0] is not msg.OperatorCommand.STOP \
-                    or m.body.command is msg.OperatorCommand.ARM:
-                if self._last_op is None or m.body.command is not msg.OperatorCommand.ARM \
-                        or new[2] > self._last_op[2]:
-                    self._last_op = new  # after a STOP only a newer ARM replaces it
-
-    def _repeat_operator(self, period_s: float = 0.5) -> None:
-        while not self._op_stop.wait(period_s):
-            with self._lock:
-                last = self._last_op
-            if last is not None:
-                with contextlib.suppress(Exception):
-                    self._op_seq += 1
-                    # the original stamp: nodes order commands by it, so a repeat is never "newer"
-                    self.op_pub.put(msg.encode_operator(self._op_seq, last[2], last[0], last[1]))
-
-    def operator(self, command: msg.OperatorCommand, reason: str = "") -> None:
-        self._op_seq += 1
-        self.op_pub.put(msg.encode_operator(self._op_seq, time.monotonic_ns(), command, reason))
-
-    def arm(self) -> None:
-        self.converged_at = None
-        self.operator(msg.OperatorCommand.ARM, "operator")
-
-    def stop(self, reason: str = "operator") -> None:
-        self.operator(msg.OperatorCommand.STOP, reason)
-
-    # truth (sim)
-    def true_errors(self) -> dict:
-        emu = self.plan.truth.get("emulator")
-        if emu is None:
-            return {}
-        from servocell.servo.geometry import invert_T, rotation_angle
-
-        T_bt = np.array(emu.state()["T_base_tcp"])
-        T_bc = T_bt @ self.plan.truth["T_flange_camera"]
-        D = invert_T(T_bc) @ self.plan.truth["T_base_goal"]
-        return {"translation_error_m": float(np.linalg.norm(D[:3, 3])),
-                "rotation_error_deg": float(np.degrees(rotation_angle(D[:3, :3])))}
-
-    def node_health(self, name: str) -> dict:
-        with self._lock:
-            return dict(self.health.get(name, {}))
-
-    def wait(self, pred, timeout_s: float, poll_s: float = 0.02) -> bool:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            if pred():
-                return True
-            time.sleep(poll_s)
-        return False
-
-    def wait_running(self, timeout_s: float = 30.0) -> bool:
-        """Wait until the arm node reports the arm enabled and the cell running."""
-        return self.wait(lambda: self.node_health("arm").get("enabled") and
-                         self.node_health("arm").get("operator") == "running", timeout_s)
-
-    # the main job
-    def run(self, duration_s: float | None = None, exit_on_convergence: bool = True, progress=None,
-            enable_timeout_s: float = 30.0) -> dict:
-        self.arm()
-        t_start = time.monotonic()
-        ok = self.wait_running(enable_timeout_s)
-        if not ok:
-            self.events.append(f"arm not enabled within {enable_timeout_s} s: {self.node_health('arm').get('reason')}")
-        next_print = 0.0
-        while ok:
-            now = time.monotonic()
-            if progress is not None and now >= next_print:
-                next_print = now + 0.5
-                progress(self.progress_line())
-            if exit_on_convergence and self.converged_at is not None:
-                break
-            if duration_s is not None and now - t_start > duration_s:
-                break
-            if self.node_health("arm").get("operator") == "stopped":
-                self.events.append(f"cell stopped: {self.node_health('arm').get('reason')}")
-                break
-            time.sleep(0.05)
-        self.stop("run finished")
-        time.sleep(0.3)  # the last health reports
-        return self.report(time.monotonic() - t_start)
-
-    def progress_line(self) -> str:
-        sv, arm = self.node_health("servo"), self.node_health("arm")
-        cam = next((self.node_health(s["name"]) for s in self.plan.specs if s["kind"] == "camera"), {})
-        lat = arm.get("latency", {})
-        return (f"[{time.monotonic() - self.t0:6.1f} s] cell {arm.get('operator', '?'):8s} law {sv.get('law_status', '?'):9s} "
-                f"{sv.get('error_text', 'error ?')}  camera {cam.get('loop', {}).get('rate_hz', 0):5.1f} Hz  "
-                f"servo {sv.get('loop', {}).get('rate_hz', 0):5.1f} Hz  arm {arm.get('loop', {}).get('rate_hz', 0):5.1f} Hz  "
-                f"latency p50 {lat.get('p50_ms', float('nan')):.1f} ms  {arm.get('reason', '')}")
-
-    def _final_errors(self, sv: dict) -> dict:
-        if self.plan.task == "lines":
-            return {k: sv.get(k) for k in ("orientation_error_deg", "image_line_error", "laser_error_px", "phase")}
-        return {"image_error_px": sv.get("error_px"), "averaged_image_error_px": sv.get("averaged_error_px")}
-
-    def report(self, elapsed_s: float) -> dict:
-        with self._lock:
-            health = {k: dict(v) for k, v in self.health.items()}
-        sv, arm = health.get("servo", {}), health.get("arm", {})
-        rep = {
-            "converged": self.converged_at is not None,
-            "elapsed_s": elapsed_s,
-            "task": self.plan.task,
-            "final": {**self._final_errors(sv), "law_status": sv.get("law_status"), **self.true_errors()},
-            "loops": {k: v.get("loop", {}) for k, v in health.items()},
-            "deadline_misses": {k: v.get("loop", {}).get("deadline_misses", 0) for k, v in health.items()},
-            "latency": arm.get("latency", {}),
-            "malformed": {k: v.get("counters", {}).get("malformed", 0) for k, v in health.items()},
-            "stop_events": arm.get("stop_events", []),
-            "events": list(self.events),
-            "nodes": health,
-        }
-        emu = self.plan.truth.get("emulator")
-        if emu is not None:  # a simulated cell: what the emulated controller saw (program starts, faults)
-            with contextlib.suppress(Exception):
-                st = emu.state()
-                rep["controller"] = {"events": st["events"], "watchdog_trips": st["watchdog_trips"]}
-        return rep

@@ -60,8 +60,8 @@ def register(subparsers) -> None:
 
     import importlib.util
 
-    if importlib.util.find_spec("servocell.cell.cli_sim_lines") is not None:  # the line-servoing loop (issue 6)
-        from servocell.cell import cli_sim_lines
+    if importlib.util.find_spec("servocell.cell.cli.sim_lines") is not None:  # the line-servoing loop (issue 6)
+        from servocell.cell.cli import sim_lines as cli_sim_lines
 
         cli_sim_lines.add_parser(sub)
 
@@ -90,7 +90,7 @@ def _list(args) -> int:
 
 
 def _points(args) -> int:
-    from servocell.cell.sim_points import PointsRunConfig, run_points
+    from servocell.cell.loops.points import PointsRunConfig, run_points
 
     if not 0.05 <= args.zstar <= 5.0:
         print(f"--zstar must be in metres, between 0.05 and 5 (got {args.zstar})", file=sys.stderr)
@@ -118,7 +118,7 @@ def _points(args) -> int:
           f"rotation {s['final_rotation_error_deg']:.2f} deg, all marks visible: {s['all_visible']} "
           f"(closest to the border {s['min_border_distance_px']:.0f} px) -> {args.json}")
     if args.plot:
-        from servocell.cell.plots import plot_points_run
+        from servocell.cell.loops.plots import plot_points_run
 
         plot_points_run(res, args.plot)
         print(f"plots -> {args.plot}")

@@ -16,13 +16,13 @@ import servocell
 
 # Command-group modules, each with register(subparsers). Add new groups here.
 COMMAND_MODULES = [
-    "servocell.cell.cli_arm",
-    "servocell.cell.cli_laser",
-    "servocell.cell.cli_sim",
-    "servocell.cell.cli_doctor",
-    "servocell.cell.cli_teach",
-    "servocell.cell.cli_calibrate",
-    "servocell.cell.cli_run",
+    "servocell.cell.cli.arm",
+    "servocell.cell.cli.laser",
+    "servocell.cell.cli.sim",
+    "servocell.cell.cli.doctor",
+    "servocell.cell.cli.teach",
+    "servocell.cell.cli.calibrate",
+    "servocell.cell.cli.run",
 ]
 
 

@@ -1,6 +1,6 @@
 """``servocell run [--config FILE]``: start a whole cell from one TOML file (deploy/sim.toml by default),
 show its progress, stop on convergence or after ``--duration``, write a JSON report.
-``servocell record`` / ``servocell replay``: the cell's traffic to / from an MCAP file (cell/record.py).
+``servocell record`` / ``servocell replay``: the cell's traffic to / from an MCAP file (cell/runtime/record.py).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def register(subparsers) -> None:
     o.add_argument("--reason", default="operator command line")
     o.set_defaults(func=_operator)
     try:
-        from servocell.cell import record  # noqa: F401
+        from servocell.cell.runtime import record  # noqa: F401
     except ImportError:  # pragma: no cover - record is optional
         return
     record.register(subparsers)
@@ -38,7 +38,9 @@ def register(subparsers) -> None:
 
 def _run(args) -> int:
     from servocell.cell.config import ConfigError, load_config
-    from servocell.cell.runtime import DEFAULT_CONFIG, Cell, plan_cell
+    from servocell.cell.config import DEFAULT_CONFIG
+    from servocell.cell.runtime.supervisor import Cell
+    from servocell.cell.runtime.plan import plan_cell
 
     try:
         cfg = load_config(args.config or DEFAULT_CONFIG)
@@ -96,8 +98,8 @@ def _measured(rep: dict) -> str:
 def _operator(args) -> int:
     import time
 
-    from servocell.cell import messages as msg
-    from servocell.cell.bus import BusConfig, Keys, command_publisher, open_session
+    from servocell.cell.runtime import messages as msg
+    from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, open_session
 
     cmd = {"arm": msg.OperatorCommand.ARM, "pause": msg.OperatorCommand.PAUSE, "resume": msg.OperatorCommand.RESUME,
            "stop": msg.OperatorCommand.STOP}[args.command]

@@ -4,7 +4,7 @@
 ``servocell/<cell>/**`` and writes every message:
 
 - on its key expression as topic, message encoding ``servocell.v1`` (the binary messages of
-  cell/messages.py, unchanged: what replay needs);
+  cell/runtime/messages.py, unchanged: what replay needs);
 - small messages (features, twists, arm / laser states, health, operator) also decoded as JSON on
   ``<key>/json`` (schema ``servocell.<TYPE>``, jsonschema), so Foxglove can plot them.
 
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from servocell.cell import messages as msg
+from servocell.cell.runtime import messages as msg
 
 RAW_ENCODING = "servocell.v1"
 _STAMP_OFFSET = 16  # capture time in the header: <2sBBIQ then q
@@ -144,8 +144,8 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
     frame (speed 0: each frame waits for its twist) or at ``speed`` x the recorded pace."""
     if not (np.isfinite(speed) and speed >= 0.0):
         raise ValueError(f"replay speed must be 0 (frame by frame) or a positive factor, got {speed}")
-    from servocell.cell.bus import BusConfig, Keys, command_publisher, frame_publisher, open_session
-    from servocell.cell.nodes import InProcessNode
+    from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, frame_publisher, open_session
+    from servocell.cell.runtime.nodes import InProcessNode
 
     meta, msgs = read_recording(path)
     specs = meta.get("specs")
@@ -289,7 +289,7 @@ def register(subparsers) -> None:
 
 
 def _record_cmd(args) -> int:
-    from servocell.cell.bus import BusConfig, open_session
+    from servocell.cell.runtime.bus import BusConfig, open_session
 
     if not args.connect:
         print("servocell record: --connect the endpoint of a cell node or router, e.g. tcp/127.0.0.1:17447")

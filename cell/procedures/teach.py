@@ -3,7 +3,7 @@
     servocell teach --config lab.toml --out taught.json                                  (points)
     servocell teach --config lab.toml --out taught.json --junction U,V --ends U,V U,V U,V (lines)
 
-The workcell procedure (the one the simulated cell follows, cell/sim_points.py, cell/sim_lines.py):
+The workcell procedure (the one the simulated cell follows, cell/loops/points.py, cell/loops/lines.py):
 
 1. the operator puts the arm at the goal (pendant, freedrive, ``servocell arm jog``);
 2. teach: the desired features are the mean over ``frames`` frames (points: the marks' centroids;
@@ -14,7 +14,7 @@ The workcell procedure (the one the simulated cell follows, cell/sim_points.py, 
    (frame-to-frame tracking is the matching: no ambiguity whatever the displacement), and says when
    it is there (Enter); the features' positions in that last frame are the start.
 
-The file (JSON) is what ``[task] desired`` points to; cell/runtime.py reads it. Points:
+The file (JSON) is what ``[task] desired`` points to; cell/runtime/plan.py reads it. Points:
 ``{"task": "points", "desired": [[u, v], ...], "start_points": [[u, v], ...] | null}`` (a bare
 list of [u, v] is accepted too: the first frame is then matched statically). Lines: ``{"task":
 "lines", "u_star", "h_bar_star", "s_star", "laser_k", "start_junction_px", "start_ends_px",

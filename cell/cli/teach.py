@@ -1,4 +1,4 @@
-"""``servocell teach``: teach a real cell's goal, then its start (cell/teach.py)."""
+"""``servocell teach``: teach a real cell's goal, then its start (cell/procedures/teach.py)."""
 
 from __future__ import annotations
 
@@ -81,8 +81,8 @@ def _say(text: str) -> None:
 def _teach(args) -> int:
     from servocell.cell.config import ConfigError, LinesSection, ServoSection, TaskSection, load_config
     from servocell.cell.devices import real_arm_spec, real_camera_spec
-    from servocell.cell.nodes import make_arm, make_camera
-    from servocell.cell.teach import TeachError, follow_lines, follow_points, teach_lines, teach_points, write_taught
+    from servocell.cell.runtime.nodes import make_arm, make_camera
+    from servocell.cell.procedures.teach import TeachError, follow_lines, follow_points, teach_lines, teach_points, write_taught
 
     try:
         cfg = load_config(args.config)
@@ -115,7 +115,7 @@ def _teach(args) -> int:
                 out["start_points"] = follow_points(camera, desired, _enter_pressed().is_set, args.timeout,
                                                     progress=_say).tolist()
         else:
-            from servocell.cell.runtime import _laser_line, _real_K
+            from servocell.cell.runtime.plan import _laser_line, _real_K
 
             lines = cfg.lines or LinesSection()
             K = _real_K(cfg, cfg.servo or ServoSection())
@@ -144,7 +144,7 @@ def _teach(args) -> int:
             png = args.out.with_suffix(".png")
 
             def confirm(image, J, E, segments) -> None:  # the edges found by the finder, before the k jog
-                from servocell.cell.teach import save_detection_image
+                from servocell.cell.procedures.teach import save_detection_image
 
                 save_detection_image(image, J, E, png, segments)
                 print(f"\nfound the trihedron at ({J[0]:.0f}, {J[1]:.0f}): its edges are drawn in {png}. "

@@ -3,7 +3,7 @@
     render -> moving-edges tracker (3 edges, junction) -> u_i from one image (section 4.4)
            -> laser spot on its epipolar band -> line law (43, 49 / 47, 53) -> speedL -> arm moves
 
-The procedure is the workcell's (as cell/sim_points.py): the camera is put at the goal; the
+The procedure is the workcell's (as cell/loops/points.py): the camera is put at the goal; the
 operator points at the junction and the three edge ends roughly (simulated: the true pixels plus
 ``click_noise_px`` of Gaussian noise), the tracker refines them; the desired features (u_i*,
 h_bar_i*, s*) are the mean of ``teach_frames`` frames; k (spot pixels per metre along the junction's
@@ -63,7 +63,7 @@ class LinesRunResult:
 
 
 def _interpolate(T0, T1, s):
-    from servocell.cell.sim_points import _interpolate as interp
+    from servocell.cell.loops.points import _interpolate as interp
 
     return interp(T0, T1, s)
 
