@@ -135,3 +135,17 @@ def test_no_import_cycles_between_modules():
         if not state.get(n):
             visit(n, [])
     assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+def test_pyproject_lists_every_subpackage():
+    """pyproject.toml names each package of the mapping; a new folder with an __init__.py that is not
+    listed would be missing from the wheel (the editable install finds it anyway)."""
+    from servocell.cell.config import tomllib
+
+    listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {"servocell"}
+    for folder in FOLDERS:
+        for init in (REPO / folder).rglob("__init__.py"):
+            rel = init.parent.relative_to(REPO)
+            found.add(".".join(("servocell",) + rel.parts))
+    assert listed == found, f"missing from pyproject: {sorted(found - listed)}; listed but absent: {sorted(listed - found)}"
