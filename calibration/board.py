@@ -11,13 +11,14 @@ poor coverage of the image, a large reprojection error, poses without rotation d
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from servocell.calibration.laser_line import CalibrationRefused
+from servocell.calibration.errors import CalibrationRefused
 from servocell.drivers.interfaces import CameraIntrinsics
-from servocell.servo.geometry import make_T, rotation_angle
+from servocell.servo.geometry import make_T, rotation_angle, rotation_from_thetau, thetau_from_rotation
 
 HAND_EYE_METHODS = {
     "tsai": cv2.CALIB_HAND_EYE_TSAI, "park": cv2.CALIB_HAND_EYE_PARK, "horaud": cv2.CALIB_HAND_EYE_HORAUD,
@@ -146,8 +147,6 @@ def calibration_poses(n: int, T_base_goal: np.ndarray, target_distance: float, r
     off-centre so the board sweeps the image (coverage for the intrinsics, rotation diversity for
     the hand-eye). ``image_rays`` (one per pose, camera frame, e.g. K^-1 (u, v, 1)): instead of the
     random aim, each pose puts the board centre on its ray, i.e. at that point of the image."""
-    from servocell.servo.geometry import rotation_from_thetau
-
     centre = T_base_goal[:3, :3] @ np.array([0.0, 0.0, target_distance]) + T_base_goal[:3, 3]
     out = []
     for _ in range(n):
@@ -173,34 +172,8 @@ def calibration_poses(n: int, T_base_goal: np.ndarray, target_distance: float, r
     return out
 
 
-def sim_views(scenario: str, n: int, seed: int = 0, progress=None):
-    """The calibration data collection in the simulated workcell: the arm visits n poses around the
-    scenario's ChArUco board; returns (views, flange poses, board, world)."""
-    from servocell.sim.camera import charuco_board
-    from servocell.sim.scenario import build_world
-
-    world = build_world(scenario)
-    faces = [f for f in world.scene.faces if f.texture is not None and f.texture.kind == "charuco"]
-    if not faces:
-        raise ValueError(f"scenario {scenario} has no charuco board")
-    board = charuco_board(faces[0].texture)
-    dist = float(np.linalg.norm(world.T_camera_object[:3, 3]))
-    views, flanges = [], []
-    for k, T in enumerate(calibration_poses(n, world.T_base_goal, dist, np.random.default_rng(seed))):
-        world.set_camera_pose(T)
-        views.append(detect_board(world.render().image, board))
-        flanges.append(world.arm.T_base_tcp.copy())
-        if progress is not None:
-            progress((k + 1) / n)
-    return views, flanges, board, world
-
-
 def save_hand_eye(path, T_flange_camera: np.ndarray, method: str, source: str = ""):
     """The ``[hand_eye]`` file cell.config.load_hand_eye reads (translation m, theta-u deg)."""
-    from pathlib import Path
-
-    from servocell.servo.geometry import thetau_from_rotation
-
     X = np.asarray(T_flange_camera, float)
     tu = np.degrees(thetau_from_rotation(X[:3, :3]))
     p = Path(path)
@@ -223,8 +196,6 @@ def _pyplot():
 def plot_intrinsics(report: dict, size: tuple[int, int], path) -> None:
     """PNG: reprojection rms per view, and the corners over the image (colour: residual, px) with the
     coverage grid's counts."""
-    from pathlib import Path
-
     plt = _pyplot()
     fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
     rms = report["per_view_rms_px"]
@@ -263,8 +234,6 @@ def plot_hand_eye(report: dict, path, truth_errors: dict | None = None) -> None:
     """PNG: each view's deviation of the board pose in the base frame (the chosen method), and the
     methods compared (board spread; error to the truth in simulation: ``truth_errors`` name ->
     (m, deg))."""
-    from pathlib import Path
-
     plt = _pyplot()
     m = report["methods"][report["method"]]
     fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))

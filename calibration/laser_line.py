@@ -27,14 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
+from servocell.calibration.errors import CalibrationRefused
+from servocell.calibration.motion import recover
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
-
-
-class CalibrationRefused(ValueError):
-    """The data cannot support a trustworthy calibration; the message says why."""
 
 
 @dataclass(frozen=True)
@@ -219,8 +218,6 @@ def default_plan(approach_m: float = 0.35, retreat_m: float = 0.3, speed: float 
 def _refused_motion(mover, log, recoveries: list) -> None:
     """The arm refused a command: recover a communication fault (calibration.motion.recover) while
     ``recoveries[0]`` > 0, else refuse."""
-    from servocell.calibration.motion import recover
-
     if recoveries[0] > 0 and recover(mover, log):
         recoveries[0] -= 1
     else:

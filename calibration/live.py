@@ -27,7 +27,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from servocell.calibration.board import BoardView, board_pose, calibrate_hand_eye, calibration_poses, detect_board
-from servocell.calibration.laser_line import CalibrationRefused, detect_spot
+from servocell.calibration.errors import CalibrationRefused
+from servocell.calibration.laser_line import detect_spot
 from servocell.calibration.motion import PoseNotReached, in_workspace, move_to, nearest_first
 from servocell.drivers.interfaces import CameraIntrinsics
 from servocell.servo.geometry import invert_T, make_T, rotation_from_thetau

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from servocell.calibration.laser_line import CalibrationRefused
+from servocell.calibration.errors import CalibrationRefused
 from servocell.servo.geometry import rotation_angle, thetau_from_rotation
 
 

@@ -4,8 +4,9 @@ and the refusals on degenerate data."""
 import numpy as np
 import pytest
 
-from servocell.calibration.board import calibrate_hand_eye, calibrate_intrinsics, coverage, sim_views
-from servocell.calibration.laser_line import CalibrationRefused
+from servocell.calibration.board import calibrate_hand_eye, calibrate_intrinsics, coverage
+from servocell.sim.calibration_views import sim_views
+from servocell.calibration.errors import CalibrationRefused
 from servocell.cell.cli import main
 from servocell.servo.geometry import rotation_error_deg
 

@@ -10,7 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from servocell.calibration.laser_line import CalibrationRefused, load_laser_line, max_distance_over_image
+from servocell.calibration.errors import CalibrationRefused
+
+from servocell.calibration.laser_line import load_laser_line, max_distance_over_image
 from servocell.calibration.board import BoardView
 from servocell.calibration.live import is_new_view, laser_off_check
 from servocell.calibration.motion import PoseNotReached, move_to

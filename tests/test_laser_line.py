@@ -4,8 +4,9 @@ projection, and the fitter's refusals on degenerate data."""
 import numpy as np
 import pytest
 
-from servocell.calibration.laser_line import (CalibrationRefused, LaserLine, check_laser_line, collect_spots, default_plan,
-                                    fit_laser_line, load_laser_line, save_laser_line)
+from servocell.calibration.errors import CalibrationRefused
+
+from servocell.calibration.laser_line import (LaserLine, check_laser_line, collect_spots, default_plan, fit_laser_line, load_laser_line, save_laser_line)
 from servocell.cell.cli import main
 from servocell.sim.scenario import build_world
 

@@ -182,7 +182,7 @@ def _open_devices(cfg, **kw):
 
 
 def _run(fn, args) -> int:
-    from servocell.calibration.laser_line import CalibrationRefused
+    from servocell.calibration.errors import CalibrationRefused
 
     try:
         return fn(args)
@@ -311,7 +311,7 @@ def _sim_board(world, scenario: str):
 
 
 def _sim_views(scenario: str, n: int, seed: int):
-    from servocell.calibration.board import sim_views
+    from servocell.sim.calibration_views import sim_views
 
     bar = _Bar("visiting poses")
     try:
@@ -348,7 +348,7 @@ def _cell_views(args, cfg, dev):
     import numpy as np
 
     from servocell.calibration.board import detect_board
-    from servocell.calibration.laser_line import CalibrationRefused
+    from servocell.calibration.errors import CalibrationRefused
     from servocell.calibration.live import board_distance, board_poses, board_views, fresh_frame, guess_intrinsics, paced
 
     world = dev.truth.get("world")
@@ -415,7 +415,7 @@ def _second_stage(args, cfg, dev, board, data, T_start, rng, m: int):
     import cv2
     import numpy as np
 
-    from servocell.calibration.laser_line import CalibrationRefused
+    from servocell.calibration.errors import CalibrationRefused
     from servocell.calibration.live import aimed_board_poses, rough_hand_eye
     from servocell.calibration.motion import in_workspace
 

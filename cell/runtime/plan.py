@@ -81,7 +81,8 @@ def _lines_law(lines: LinesSection, servo: ServoSection) -> dict:
 
 
 def _laser_line(cfg: CellConfig, lines: LinesSection):
-    from servocell.calibration.laser_line import CalibrationRefused, load_laser_line
+    from servocell.calibration.errors import CalibrationRefused
+    from servocell.calibration.laser_line import load_laser_line
 
     try:
         return list(load_laser_line(cfg.resolve(lines.laser_line)).line)
