@@ -12,6 +12,10 @@ truth; ``gone()`` emulates the device disappearing (on/off then fail, state GONE
 
 from __future__ import annotations
 
+import contextlib
+import mmap
+import os
+import tempfile
 from typing import Callable
 
 import numpy as np
@@ -95,10 +99,6 @@ class LaserBeamLink:
     attaches to an existing one."""
 
     def __init__(self, path: str | None = None, create: bool = False) -> None:
-        import mmap
-        import os
-        import tempfile
-
         self._owner = path is None or create
         if self._owner:
             if path is None:
@@ -130,9 +130,6 @@ class LaserBeamLink:
         return self._map[0] == 1
 
     def close(self) -> None:
-        import contextlib
-        import os
-
         if self._map is None:
             return
         self._map.close()

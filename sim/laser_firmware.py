@@ -31,6 +31,8 @@ import time
 import tty
 from dataclasses import dataclass
 
+from servocell.sim.laser import LaserBeamLink
+
 FIRMWARE_NAME = "servocell-laser-emu"
 FIRMWARE_VERSION = "1.0.0"
 MAX_LINE = 64  # bytes, without the terminator
@@ -348,8 +350,6 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     beam = None
     if args.beam:
-        from servocell.sim.laser import LaserBeamLink
-
         beam = LaserBeamLink(args.beam, create=True)
     emu = LaserFirmwareEmulator(beam, link=args.link)
     emu.start()
