@@ -1,7 +1,12 @@
 """The ``servocell`` command.
 
-Each command group lives in its own module exposing ``register(subparsers)``; the module is
-imported here, its heavy dependencies are imported only when its command runs.
+COMMANDS is the table of the command groups: each names the module whose ``register(subparsers)``
+adds it, and its one-line help in ``servocell --help``. A command module imports its heavy
+dependencies (OpenCV, Zenoh, ur-rtde, matplotlib) only when its command runs.
+
+Results go to stdout; diagnostics (progress, what is being done, warnings) through ``logging``
+(the "servocell" loggers) to stderr, at the level of ``--log-level``; errors the user must see
+(a bad configuration, a refused command) to stderr with a non-zero exit code.
 """
 
 from __future__ import annotations
@@ -11,19 +16,47 @@ import importlib
 import logging
 import re
 import sys
+from dataclasses import dataclass
 
 import servocell
 
-# Command-group modules, each with register(subparsers). Add new groups here.
-COMMAND_MODULES = [
-    "servocell.cell.cli.arm",
-    "servocell.cell.cli.laser",
-    "servocell.cell.cli.sim",
-    "servocell.cell.cli.doctor",
-    "servocell.cell.cli.teach",
-    "servocell.cell.cli.calibrate",
-    "servocell.cell.cli.run",
-]
+
+@dataclass(frozen=True)
+class Command:
+    name: str    # servocell NAME ...
+    module: str  # the module whose register(subparsers) adds it
+    help: str    # its line in `servocell --help`
+
+
+# In the order of `servocell --help` (a module's commands together, in the order it adds them).
+COMMANDS = (
+    Command("arm", "servocell.cell.cli.arm", "UR arm: status and jog (real controller or emulator)"),
+    Command("laser", "servocell.cell.cli.laser", "switch or query the laser pointer over its serial line"),
+    Command("sim", "servocell.cell.cli.sim", "run a servo task closed-loop in the simulated workcell"),
+    Command("doctor", "servocell.cell.cli.doctor", "check every device of a cell configuration (nothing moves)"),
+    Command("teach", "servocell.cell.cli.teach",
+            "teach the desired features at the goal, then follow them to the start"),
+    Command("calibrate", "servocell.cell.cli.calibrate",
+            "calibrate the laser's epipolar line, the camera, the hand-eye transform"),
+    Command("run", "servocell.cell.cli.run", "run a whole cell (drivers, tracker, servo core) over Zenoh"),
+    Command("operator", "servocell.cell.cli.run", "arm, pause, resume or stop a running cell (stop always wins)"),
+    Command("record", "servocell.cell.runtime.record", "record a running cell's traffic to an MCAP file"),
+    Command("replay", "servocell.cell.runtime.record", "play a recording into a tracker and servo core"),
+)
+
+
+class _ModuleSubparsers:
+    """The subparsers as one module's register() sees them: it may add only its own commands of
+    COMMANDS, and each gets its help line from there."""
+
+    def __init__(self, subparsers: argparse._SubParsersAction, module: str) -> None:
+        self._subparsers, self._module = subparsers, module
+
+    def add_parser(self, name: str, **kwargs) -> argparse.ArgumentParser:
+        cmd = next((c for c in COMMANDS if c.name == name), None)
+        if cmd is None or cmd.module != self._module:
+            raise RuntimeError(f"{self._module} adds the command {name!r}, which COMMANDS does not give it")
+        return self._subparsers.add_parser(name, **{**kwargs, "help": cmd.help})
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,11 +66,15 @@ def build_parser() -> argparse.ArgumentParser:
         "Runs on the workcell, or fully simulated.",
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {servocell.__version__}")
-    parser.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"],
-                        help="diagnostics on stderr through logging (results go to stdout); default warning")
+    parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"],
+                        help="diagnostics on stderr through logging (results go to stdout); default info: "
+                             "progress and what is being done")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+    for module in dict.fromkeys(c.module for c in COMMANDS):
+        importlib.import_module(module).register(_ModuleSubparsers(sub, module))
+    missing = [c.name for c in COMMANDS if c.name not in sub.choices]
+    if missing:
+        raise RuntimeError(f"COMMANDS: {', '.join(missing)} not added by their modules")
     return parser
 
 
@@ -70,11 +107,44 @@ def glue_negative_values(argv: list[str], parser: argparse.ArgumentParser) -> li
     return out
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes to sys.stderr as it is when a record is emitted (redirected, or captured in tests)."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
+
+
+class _Formatter(logging.Formatter):
+    """INFO lines as they are (progress, what is being done); the other levels with their level and logger."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        text = super().format(record)
+        return text if record.levelno == logging.INFO else f"{record.levelname.lower()}: {record.name}: {text}"
+
+
+def configure_logging(level: str) -> None:
+    """The "servocell" loggers to stderr at ``level`` (a handler of a previous call is replaced)."""
+    logger = logging.getLogger("servocell")
+    for h in [h for h in logger.handlers if isinstance(h, _StderrHandler)]:
+        logger.removeHandler(h)
+    handler = _StderrHandler()
+    handler.setFormatter(_Formatter("%(message)s"))
+    logger.addHandler(handler)
+    logger.setLevel(getattr(logging, level.upper()))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(glue_negative_values(sys.argv[1:] if argv is None else list(argv), parser))
-    logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(args.log_level)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

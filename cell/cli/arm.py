@@ -9,13 +9,21 @@ The jog twist is the TCP twist in the base frame (m/s, rad/s), clamped by the dr
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
 
+import numpy as np
+
+from servocell.cell.cli.args import vector
+from servocell.drivers.interfaces import ArmLimits, ArmStatus
+from servocell.drivers.ur import URArm, read_status
+
+log = logging.getLogger(__name__)
+
 
 def register(subparsers) -> None:
-    arm = subparsers.add_parser("arm", help="UR arm: status and jog (real controller or emulator)",
-                                description="Talk to a UR controller through RTDE.")
+    arm = subparsers.add_parser("arm", description="Talk to a UR controller through RTDE.")
     sub = arm.add_subparsers(dest="arm_command", metavar="ARM_COMMAND")
 
     st = sub.add_parser("status", help="print pose, robot mode, safety and program state")
@@ -25,28 +33,21 @@ def register(subparsers) -> None:
 
     jog = sub.add_parser("jog", help="stream a base-frame TCP twist for some seconds, then stop")
     jog.add_argument("--host", required=True, help="controller address")
-    jog.add_argument("--twist", required=True, help="vx,vy,vz,wx,wy,wz in the base frame (m/s, rad/s)")
+    jog.add_argument("--twist", type=vector("VX,VY,VZ,WX,WY,WZ"), required=True, metavar="VX,VY,VZ,WX,WY,WZ",
+                     help="the TCP twist in the base frame (m/s, rad/s)")
     jog.add_argument("--seconds", type=float, required=True, help="how long to move")
     jog.add_argument("--max-linear-speed", type=float, default=0.05, help="m/s (default 0.05)")
     jog.add_argument("--max-angular-speed", type=float, default=0.2, help="rad/s (default 0.2)")
     jog.add_argument("--max-linear-accel", type=float, default=0.5, help="m/s^2 (default 0.5)")
     jog.add_argument("--max-angular-accel", type=float, default=1.0, help="rad/s^2 (default 1.0)")
-    jog.add_argument("--workspace-min", default="-1,-1,-0.2", help="x,y,z of the workspace box's lower corner")
-    jog.add_argument("--workspace-max", default="1,1,1.2", help="x,y,z of the workspace box's upper corner")
+    jog.add_argument("--workspace-min", type=vector("X,Y,Z"), default="-1,-1,-0.2", metavar="X,Y,Z",
+                     help="the workspace box's lower corner, m (default -1,-1,-0.2)")
+    jog.add_argument("--workspace-max", type=vector("X,Y,Z"), default="1,1,1.2", metavar="X,Y,Z",
+                     help="the workspace box's upper corner, m (default 1,1,1.2)")
     jog.add_argument("--command", choices=("speedl", "servol"), default="speedl")
     jog.add_argument("--connect-timeout", type=float, default=15.0)
     jog.set_defaults(func=_jog)
     arm.set_defaults(func=lambda a: (arm.print_help(), 2)[1])
-
-
-def _floats(text: str, n: int, what: str) -> list[float]:
-    try:
-        vals = [float(x) for x in text.split(",")]
-    except ValueError:
-        vals = []
-    if len(vals) != n:
-        raise SystemExit(f"servocell arm: {what} needs {n} comma-separated numbers, got {text!r}")
-    return vals
 
 
 def _fmt(v) -> str:
@@ -54,8 +55,7 @@ def _fmt(v) -> str:
 
 
 def _status(args: argparse.Namespace) -> int:
-    from servocell.drivers.ur import read_status
-
+    log.info("reading the status of %s", args.host)
     try:
         s = read_status(args.host, args.timeout)
     except ConnectionError as e:
@@ -73,21 +73,14 @@ def _status(args: argparse.Namespace) -> int:
 
 
 def _jog(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from servocell.drivers.interfaces import ArmLimits, ArmStatus
-    from servocell.drivers.ur import URArm
-
-    twist = np.array(_floats(args.twist, 6, "--twist"))
-    if not np.all(np.isfinite(twist)):
-        raise SystemExit("servocell arm jog: --twist must be finite")
+    twist = np.array(args.twist)
     if not (args.seconds > 0 and np.isfinite(args.seconds)):
         raise SystemExit("servocell arm jog: --seconds must be > 0")
     limits = ArmLimits(max_linear_speed=args.max_linear_speed, max_angular_speed=args.max_angular_speed,
                        max_linear_accel=args.max_linear_accel, max_angular_accel=args.max_angular_accel,
-                       workspace_min=tuple(_floats(args.workspace_min, 3, "--workspace-min")),
-                       workspace_max=tuple(_floats(args.workspace_max, 3, "--workspace-max")),
+                       workspace_min=args.workspace_min, workspace_max=args.workspace_max,
                        command_timeout_s=0.1, state_timeout_s=0.1)
+    log.info("connecting to %s", args.host)
     arm = URArm(args.host, limits, command=args.command, connect_timeout_s=args.connect_timeout)
     try:
         if not arm.wait_connected(args.connect_timeout):
@@ -110,8 +103,8 @@ def _jog(args: argparse.Namespace) -> int:
                 break
             if time.monotonic() >= next_print:
                 st = arm.state()
-                print(f"  t={time.monotonic() - t0:5.2f} s  position {_fmt(st.T_base_tcp[:3, 3])}  "
-                      f"speed {_fmt(st.tcp_twist)}", flush=True)
+                log.info("  t=%5.2f s  position %s  speed %s", time.monotonic() - t0, _fmt(st.T_base_tcp[:3, 3]),
+                         _fmt(st.tcp_twist))
                 next_print += 0.5
             time.sleep(0.01)
         arm.stop()

@@ -17,15 +17,28 @@ Exit codes: 0 done, 1 calibration refused (the reason printed), 2 bad input.
 
 from __future__ import annotations
 
+import logging
 import sys
 from pathlib import Path
+
+import numpy as np
+
+from servocell.calibration.laser_line import (CalibrationRefused, check_laser_line, collect_spots, default_plan,
+                                              fit_laser_line, load_laser_line, max_distance_over_image, plot_fit,
+                                              save_laser_line)
+from servocell.cell.cli.args import add_config, add_output, add_seed, load_cell_config
+from servocell.cell.config import ConfigError
+from servocell.cell.devices import open_devices, real_camera_spec, real_T_tcp_camera
+from servocell.drivers.camera_calibration import load_intrinsics, save_intrinsics
+from servocell.drivers.ur import pose_to_T
+
+log = logging.getLogger(__name__)
 
 DEFAULT_BOARD = "7x5:0.03:0.7:DICT_4X4_50"
 
 
 def _source_args(p, what: str) -> None:
-    p.add_argument("--config", type=Path, help="drive the cell of this TOML file (its real drivers; a [sim] config "
-                                               "runs them against the emulators)")
+    add_config(p, help="drive this cell (its real drivers; a [sim] config runs them against the emulators)")
     p.add_argument("--scenario", help=f"without --config: the simulated world in this process ({what}); with a [sim] "
                                       "--config: replaces the config's scenario")
 
@@ -42,8 +55,7 @@ def _motion_args(p) -> None:
 
 
 def register(subparsers) -> None:
-    cal = subparsers.add_parser("calibrate", help="calibrate the laser's epipolar line, the camera, the hand-eye transform",
-                                description="Calibration procedures. They move the arm within the limits of the cell's "
+    cal = subparsers.add_parser("calibrate", description="Calibration procedures. They move the arm within the limits of the cell's "
                                             "configuration. Order on a new cell: camera, hand-eye, laser-line.")
     sub = cal.add_subparsers(dest="calibrate_command", metavar="WHAT")
     ll = sub.add_parser("laser-line", help="the laser spot's epipolar line in the image ([AEH01] Remark 3)",
@@ -53,14 +65,14 @@ def register(subparsers) -> None:
                                     "with the configured hand-eye ([arm] hand_eye), from where the operator put it: "
                                     "the beam on a surface in view, the target ahead.")
     _source_args(ll, "a scenario with a [laser] section, e.g. lines_laser_generic")
-    ll.add_argument("--out", type=Path, help="write the calibration here (TOML)")
+    add_output(ll, "--out", "write the calibration here (TOML)", metavar="OUT.toml")
     ll.add_argument("--check", type=Path, help="verify this existing calibration against fresh spots instead")
-    ll.add_argument("--plot", type=Path, help="PNG of the spots, the fitted line and the residuals")
+    add_output(ll, "--plot", "PNG of the spots, the fitted line and the residuals")
     ll.add_argument("--approach", type=float, default=0.35, help="travel towards the target first, m (default 0.35)")
     ll.add_argument("--retreat", type=float, default=0.3, help="then away from it past the start, m (default 0.3)")
     ll.add_argument("--speed", type=float, default=0.05, help="m/s (default 0.05)")
     ll.add_argument("--spot-noise", type=float, default=0.0, help="simulation: noise added to the spot, px")
-    ll.add_argument("--seed", type=int, default=0, help="simulation: the seed of that noise")
+    add_seed(ll, "simulation: that noise", default=0)
     ll.set_defaults(func=_laser_line)
 
     cam = sub.add_parser("camera", help="camera intrinsics and distortion from a ChArUco board",
@@ -75,9 +87,9 @@ def register(subparsers) -> None:
                           f"{DEFAULT_BOARD}; a simulated cell uses its scenario's board)")
     cam.add_argument("--views", type=int, help="poses to visit (default 60 with --scenario, 40 with --config); "
                                                "--manual: views to keep (default 25)")
-    cam.add_argument("--seed", type=int, default=0, help="the random poses' seed")
-    cam.add_argument("--out", type=Path, required=True, help="calibration file (.yaml, .toml or .json)")
-    cam.add_argument("--plot", type=Path, help="PNG of the reprojection error per view and the coverage")
+    add_seed(cam, "the random poses", default=0)
+    add_output(cam, "--out", "calibration file (.yaml, .toml or .json)", required=True)
+    add_output(cam, "--plot", "PNG of the reprojection error per view and the coverage")
     cam.add_argument("--manual", action="store_true",
                      help="--config (a real cell): the arm stays still and you move the board in front of the camera; "
                           "a frame is kept every --every seconds when the board is seen in a new view, until --views")
@@ -96,34 +108,35 @@ def register(subparsers) -> None:
     he.add_argument("--board", default=None, help=f"as for camera (default {DEFAULT_BOARD})")
     he.add_argument("--method", default="park", choices=["tsai", "park", "horaud", "andreff", "daniilidis"])
     he.add_argument("--views", type=int, help="poses to visit (default 60 with --scenario, 40 with --config)")
-    he.add_argument("--seed", type=int, default=0)
-    he.add_argument("--out", type=Path, required=True, help="write T_flange_camera here (TOML)")
-    he.add_argument("--plot", type=Path, help="PNG of the residual per view and the methods compared")
+    add_seed(he, "the random poses", default=0)
+    add_output(he, "--out", "write T_flange_camera here (TOML)", required=True, metavar="OUT.toml")
+    add_output(he, "--plot", "PNG of the residual per view and the methods compared")
     _motion_args(he)
     he.set_defaults(func=_hand_eye)
 
 
 class _Bar:
-    """A progress bar on stderr: ``bar(fraction, note)``; ``bar.done()`` ends its line."""
+    """A progress bar on stderr, drawn when this module logs at INFO (--log-level): ``bar(fraction,
+    note)``; ``bar.warn(text)`` logs a warning under it; ``bar.done()`` ends its line."""
 
     def __init__(self, label: str, width: int = 30) -> None:
         self.label, self.width, self.last = label, width, None
 
     def __call__(self, frac: float, note: str = "") -> None:
         n = int(max(0.0, min(1.0, frac)) * self.width)
-        if (n, note) != self.last:
+        if (n, note) != self.last and log.isEnabledFor(logging.INFO):
             self.last = (n, note)
             print(f"\r  {self.label} [{'#' * n}{'.' * (self.width - n)}] {frac:4.0%} {note}", end="",
                   file=sys.stderr, flush=True)
+
+    def warn(self, text: str) -> None:
+        self.done()
+        log.warning(text)
 
     def done(self) -> None:
         if self.last is not None:
             print(file=sys.stderr)
             self.last = None
-
-
-def _warn(text: str) -> None:
-    print(f"\n  warning: {text}", file=sys.stderr)
 
 
 class _BadInput(Exception):
@@ -137,10 +150,8 @@ def _refused(exc) -> int:
 
 def _cell_config(args):
     """The --config file, with --scenario replacing its [sim] scenario."""
-    from servocell.cell.config import ConfigError, load_config
-
     try:
-        cfg = load_config(args.config)
+        cfg = load_cell_config(args.config)
     except ConfigError as exc:
         raise _BadInput(str(exc)) from None
     if args.scenario:
@@ -153,7 +164,7 @@ def _cell_config(args):
 def _check_scenario(cfg, need: str) -> None:
     """A [sim] cell's scenario must have what the procedure needs ("laser" or "board"), checked
     before anything is started."""
-    from servocell.sim.scenario import ScenarioError, load_scenario
+    from servocell.sim.scenario import ScenarioError, load_scenario  # OpenCV
 
     if cfg.sim is None:
         return
@@ -170,9 +181,6 @@ def _check_scenario(cfg, need: str) -> None:
 
 def _open_devices(cfg, **kw):
     """cell.devices.open_devices; a device that cannot be opened is bad input, named."""
-    from servocell.cell.config import ConfigError
-    from servocell.cell.devices import open_devices
-
     try:
         return open_devices(cfg, **kw)
     except ConfigError as exc:
@@ -182,8 +190,6 @@ def _open_devices(cfg, **kw):
 
 
 def _run(fn, args) -> int:
-    from servocell.calibration.laser_line import CalibrationRefused
-
     try:
         return fn(args)
     except _BadInput as exc:
@@ -207,10 +213,7 @@ def _laser_line(args) -> int:
 
 
 def _laser_line_scenario(args) -> int:
-    import numpy as np
-
-    from servocell.calibration.laser_line import collect_spots, default_plan
-    from servocell.sim.scenario import ScenarioError, build_world
+    from servocell.sim.scenario import ScenarioError, build_world  # OpenCV
 
     try:
         world = build_world(args.scenario)
@@ -231,10 +234,7 @@ def _laser_line_scenario(args) -> int:
 
 
 def _laser_line_config(args) -> int:
-    import numpy as np
-
-    from servocell.calibration.laser_line import collect_spots, default_plan
-    from servocell.calibration.live import laser_off_check, paced
+    from servocell.calibration.live import laser_off_check, paced  # OpenCV
 
     cfg = _cell_config(args)
     if cfg.sim is None and cfg.laser is None:
@@ -248,13 +248,13 @@ def _laser_line_config(args) -> int:
             raise _BadInput(f"{args.config}: no laser (sim.emulate_laser = false?)")
         camera = paced(dev.camera)
         ref = laser_off_check(camera, dev.laser)
-        print(f"laser spot at ({ref['spot_px'][0]:.1f}, {ref['spot_px'][1]:.1f}) px, contrast {ref['contrast_on']:.0f} "
-              f"(brightest spot with the laser off: {ref['contrast_off']:.0f})", file=sys.stderr)
+        log.info(f"laser spot at ({ref['spot_px'][0]:.1f}, {ref['spot_px'][1]:.1f}) px, contrast {ref['contrast_on']:.0f} "
+                 f"(brightest spot with the laser off: {ref['contrast_off']:.0f})")
         bar = _Bar("collecting spots")
         try:
             spots, retreat = collect_spots(dev.arm, camera, dev.laser,
                                            default_plan(args.approach, args.retreat, args.speed), args.spot_noise,
-                                           rng=np.random.default_rng(args.seed), progress=bar, log=_warn)
+                                           rng=np.random.default_rng(args.seed), progress=bar, log=bar.warn)
         finally:
             bar.done()
         true_line = world.truth().laser.epipolar_line if world is not None else None
@@ -264,9 +264,6 @@ def _laser_line_config(args) -> int:
 
 
 def _laser_line_result(args, spots, retreat, source: str, true_line=None, size=None) -> int:
-    from servocell.calibration.laser_line import (check_laser_line, fit_laser_line, load_laser_line, max_distance_over_image,
-                                        plot_fit, save_laser_line)
-
     if args.check:
         res = check_laser_line(load_laser_line(args.check), spots)
         print(f"{args.check}: {res['spots']} fresh spots, rms {res['rms_px']:.3f} px, max {res['max_px']:.3f} px: "
@@ -291,7 +288,7 @@ def _laser_line_result(args, spots, retreat, source: str, true_line=None, size=N
 
 
 def _parse_board(text: str):
-    from servocell.calibration.board import make_board
+    from servocell.calibration.board import make_board  # OpenCV
 
     try:
         sq, side, ratio, dictionary = text.split(":")
@@ -302,7 +299,7 @@ def _parse_board(text: str):
 
 
 def _sim_board(world, scenario: str):
-    from servocell.sim.camera import charuco_board
+    from servocell.sim.camera import charuco_board  # OpenCV
 
     faces = [f for f in world.scene.faces if f.texture is not None and f.texture.kind == "charuco"]
     if not faces:
@@ -311,7 +308,7 @@ def _sim_board(world, scenario: str):
 
 
 def _sim_views(scenario: str, n: int, seed: int):
-    from servocell.calibration.board import sim_views
+    from servocell.calibration.board import sim_views  # OpenCV
 
     bar = _Bar("visiting poses")
     try:
@@ -326,11 +323,6 @@ def _sim_views(scenario: str, n: int, seed: int):
 def _tcp_camera_guess(cfg):
     """Where the poses assume the camera is on the TCP: the configured hand-eye when recalibrating,
     else (no file yet) the TCP frame itself: the views pivot on the TCP's z axis."""
-    import numpy as np
-
-    from servocell.cell.config import ConfigError
-    from servocell.cell.devices import real_T_tcp_camera
-
     try:
         X = real_T_tcp_camera(cfg, required=False)
     except ConfigError as exc:
@@ -338,18 +330,15 @@ def _tcp_camera_guess(cfg):
             raise _BadInput(str(exc)) from None
         X = None
     if X is None:
-        print("no hand-eye calibration yet: the views pivot about the TCP's z axis", file=sys.stderr)
+        log.info("no hand-eye calibration yet: the views pivot about the TCP's z axis")
         return np.eye(4)
     return X
 
 
 def _cell_views(args, cfg, dev):
     """The arm visits --views poses around the board seen from the start pose: BoardData."""
-    import numpy as np
-
-    from servocell.calibration.board import detect_board
-    from servocell.calibration.laser_line import CalibrationRefused
-    from servocell.calibration.live import board_distance, board_poses, board_views, fresh_frame, guess_intrinsics, paced
+    from servocell.calibration.board import detect_board  # OpenCV
+    from servocell.calibration.live import board_distance, board_poses, board_views, fresh_frame, guess_intrinsics, paced  # OpenCV
 
     world = dev.truth.get("world")
     if world is not None:
@@ -371,22 +360,22 @@ def _cell_views(args, cfg, dev):
     rng = np.random.default_rng(args.seed)
     targets = board_poses(n, T_start, d, X0, rng, max_tilt_deg=args.max_tilt)
     n1 = _first_stage_views(n, args.plan)
-    print(f"board seen at {d:.3f} m from the start pose; visiting {n} poses"
-          + (f", the first {n1} planned with the guessed camera pose" if n1 < n else ""), file=sys.stderr)
+    log.info(f"board seen at {d:.3f} m from the start pose; visiting {n} poses"
+             + (f", the first {n1} planned with the guessed camera pose" if n1 < n else ""))
     move = {k: v for k, v in (("max_linear_speed", args.speed), ("max_angular_speed", args.angular_speed)) if v}
     bar = _Bar("visiting poses")
     try:
-        data = board_views(dev.arm, camera, board, targets[:n1], progress=bar, log=_warn, **move)
+        data = board_views(dev.arm, camera, board, targets[:n1], progress=bar, log=bar.warn, **move)
     finally:
         bar.done()
     if n1 < n:
         rest, note = _second_stage(args, cfg, dev, board, data, T_start, rng, n - n1)
-        print(note, file=sys.stderr)
+        log.info(note)
         if rest is None:
             rest = targets[n1:]
         bar = _Bar("visiting poses")
         try:
-            more = board_views(dev.arm, camera, board, rest, progress=bar, log=_warn, **move)
+            more = board_views(dev.arm, camera, board, rest, progress=bar, log=bar.warn, **move)
         finally:
             bar.done()
         data.views += more.views
@@ -394,8 +383,8 @@ def _cell_views(args, cfg, dev):
         data.skipped += [(k + n1, why) for k, why in more.skipped]
         data.size = more.size if more.size != (0, 0) else data.size
     for k, why in data.skipped:
-        print(f"  pose {k + 1}: skipped: {why}", file=sys.stderr)
-    print(f"{data.seen} of {n} views show the board", file=sys.stderr)
+        log.info(f"  pose {k + 1}: skipped: {why}")
+    log.info(f"{data.seen} of {n} views show the board")
     _print_coverage_fraction(data.views, data.size)
     return data
 
@@ -412,12 +401,10 @@ def _first_stage_views(n: int, plan: str) -> int:
 def _second_stage(args, cfg, dev, board, data, T_start, rng, m: int):
     """The rest of the views planned with a first estimate from the first views: (TCP targets, the log
     line), or (None, why) when the estimate cannot be made or looks absurd (the original plan is kept)."""
-    import cv2
-    import numpy as np
+    import cv2  # OpenCV
 
-    from servocell.calibration.laser_line import CalibrationRefused
-    from servocell.calibration.live import aimed_board_poses, rough_hand_eye
-    from servocell.calibration.motion import in_workspace
+    from servocell.calibration.live import aimed_board_poses, rough_hand_eye  # OpenCV
+    from servocell.calibration.motion import in_workspace  # SciPy
 
     keep = f"keeping the original plan for the last {m} views"
     try:
@@ -439,7 +426,7 @@ def _second_stage(args, cfg, dev, board, data, T_start, rng, m: int):
 
 def _print_coverage_fraction(views, size, grid=(8, 6)) -> float:
     """The share of a grid's cells over the image holding at least one corner (printed)."""
-    from servocell.calibration.board import coverage
+    from servocell.calibration.board import coverage  # OpenCV
 
     views = [v for v in views if v is not None]
     if not views:
@@ -452,9 +439,8 @@ def _print_coverage_fraction(views, size, grid=(8, 6)) -> float:
 def _manual_views(args, cfg):
     """--manual: only the camera is opened (the arm is not touched); a file source is read at the
     configured fps, as the device would deliver it."""
-    from servocell.calibration.live import manual_views
-    from servocell.cell.devices import real_camera_spec
-    from servocell.cell.runtime.nodes import make_camera
+    from servocell.calibration.live import manual_views  # OpenCV
+    from servocell.cell.runtime.nodes import make_camera  # Zenoh
 
     if cfg.sim is not None:
         raise _BadInput("--manual: someone moves the board in front of a real camera; a [sim] cell's board does not "
@@ -462,7 +448,7 @@ def _manual_views(args, cfg):
     spec = real_camera_spec(cfg)
     try:
         if spec["camera"] == "usb" and not str(spec["source"]).startswith("/dev/") and not str(spec["source"]).isdigit():
-            from servocell.drivers.usb_camera import USBCamera
+            from servocell.drivers.usb_camera import USBCamera  # OpenCV
 
             camera = USBCamera(spec["source"], name=spec["name"], fps=spec["fps"], encoding="mono8", pace=True)
         else:
@@ -480,7 +466,7 @@ def _manual_views(args, cfg):
     finally:
         bar.done()
         camera.stop()
-    print(f"{data.seen} views kept", file=sys.stderr)
+    log.info(f"{data.seen} views kept")
     return data
 
 
@@ -501,16 +487,13 @@ def _camera(args) -> int:
 
 
 def _camera_run(args) -> int:
-    import cv2
+    import cv2  # OpenCV
 
-    from servocell.calibration.board import calibrate_intrinsics, detect_board, plot_intrinsics
-    from servocell.drivers.camera_calibration import save_intrinsics
+    from servocell.calibration.board import calibrate_intrinsics, detect_board, plot_intrinsics  # OpenCV
 
     truth = None
     if args.config:
         cfg = _cell_config(args)
-        import numpy as np
-
         if cfg.sim is None and cfg.camera is not None and cfg.camera.intrinsics:
             # the file being calibrated may not exist yet: the camera opens without it
             cfg = cfg.model_copy(update={"camera": cfg.camera.model_copy(update={"intrinsics": None})})
@@ -575,8 +558,7 @@ def _intrinsics_for(args, cfg, dev, views, size, rough: bool = False):
     """--intrinsics, else the config's [camera] intrinsics, else a real camera's own, else calibrated
     from these views (in simulation the camera's own are the truth: never used). ``rough``: a first
     estimate to plan views with (the calibration from few views, without its coverage refusal)."""
-    from servocell.calibration.board import calibrate_intrinsics
-    from servocell.drivers.camera_calibration import load_intrinsics
+    from servocell.calibration.board import calibrate_intrinsics  # OpenCV
 
     path = getattr(args, "intrinsics", None) or (cfg.resolve(cfg.camera.intrinsics) if cfg is not None
                                                  and cfg.camera is not None and cfg.sim is None
@@ -599,14 +581,10 @@ def _intrinsics_for(args, cfg, dev, views, size, rough: bool = False):
 
 
 def _hand_eye_run(args) -> int:
-    import numpy as np
-
-    from servocell.calibration.board import HAND_EYE_METHODS, calibrate_hand_eye, plot_hand_eye, save_hand_eye
-    from servocell.servo.geometry import invert_T, rotation_error_deg, thetau_from_rotation
+    from servocell.calibration.board import HAND_EYE_METHODS, calibrate_hand_eye, plot_hand_eye, save_hand_eye  # OpenCV
+    from servocell.servo.geometry import invert_T, rotation_error_deg, thetau_from_rotation  # SciPy
 
     if args.config:
-        from servocell.drivers.ur import pose_to_T
-
         cfg = _cell_config(args)
         _check_scenario(cfg, "board")
         with _open_devices(cfg, T_tcp_camera=np.eye(4), laser=False) as dev:
@@ -622,7 +600,7 @@ def _hand_eye_run(args) -> int:
         size = (world.camera.intrinsics.width, world.camera.intrinsics.height)
         intr, whence = _intrinsics_for(args, None, None, views, size)
         source = f"scenario {args.scenario}"
-    print(f"intrinsics: {whence}", file=sys.stderr)
+    log.info(f"intrinsics: {whence}")
     X, rep = calibrate_hand_eye(flanges, views, intr, method=args.method)
     save_hand_eye(args.out, X, args.method, source)
     tu = np.degrees(thetau_from_rotation(X[:3, :3]))

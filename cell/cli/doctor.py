@@ -8,21 +8,29 @@ identity and state.
 
 from __future__ import annotations
 
+import logging
 import sys
 import time
 
+from servocell.cell.cli.args import add_config, load_cell_config
+from servocell.cell.config import ConfigError
+from servocell.cell.devices import real_camera_spec
+from servocell.drivers.interfaces import CameraError, LaserStatus
+from servocell.drivers.laser import SerialLaser
+from servocell.drivers.oak_camera import OakCamera
+from servocell.drivers.ur import read_status
+
+log = logging.getLogger(__name__)
+
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("doctor", help="check every device of a cell configuration (nothing moves)",
-                              description=__doc__.split("\n\n")[1] if __doc__ else None)
-    p.add_argument("--config", required=True, help="cell configuration (TOML), e.g. deploy/workcell.example.toml")
+    p = subparsers.add_parser("doctor", description=__doc__.split("\n\n")[1] if __doc__ else None)
+    add_config(p, required=True, help="the cell to check, e.g. deploy/workcell.example.toml")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds allowed per device (default 10)")
     p.set_defaults(func=_doctor)
 
 
 def check_arm(section, timeout_s: float) -> tuple[bool, str]:
-    from servocell.drivers.ur import read_status
-
     try:
         st = read_status(section.host, timeout_s=min(timeout_s, section.connect_timeout_s))
     except ConnectionError as exc:
@@ -40,10 +48,8 @@ def check_arm(section, timeout_s: float) -> tuple[bool, str]:
 
 
 def check_camera(cfg, section, timeout_s: float) -> tuple[bool, str]:
-    from servocell.drivers.interfaces import CameraError
-
     if section.kind == "usb":
-        from servocell.drivers.usb_camera import USBCamera
+        from servocell.drivers.usb_camera import USBCamera  # OpenCV
 
         source = section.source if section.source is not None else 0
         if isinstance(source, str) and not source.startswith("/dev/") and "%" not in source:
@@ -51,16 +57,13 @@ def check_camera(cfg, section, timeout_s: float) -> tuple[bool, str]:
         cam = USBCamera(source, name=section.name, width=section.width, height=section.height, fps=section.fps,
                         encoding=section.encoding, intrinsics=cfg.resolve(section.intrinsics))
     elif section.kind == "sim":
-        from servocell.cell.devices import real_camera_spec
-        from servocell.cell.runtime.nodes import make_camera
+        from servocell.cell.runtime.nodes import make_camera  # Zenoh
 
         try:
             cam = make_camera(real_camera_spec(cfg))
         except (ValueError, OSError) as exc:
             return False, f"{exc}"
     else:
-        from servocell.drivers.oak_camera import OakCamera
-
         cam = OakCamera(name=section.name, socket=section.socket, width=section.width, height=section.height,
                         fps=section.fps, encoding=section.encoding, device_id=section.device_id,
                         search_timeout_s=min(timeout_s, 5.0))
@@ -94,9 +97,6 @@ def check_camera(cfg, section, timeout_s: float) -> tuple[bool, str]:
 
 
 def check_laser(section, timeout_s: float) -> tuple[bool, str]:
-    from servocell.drivers.interfaces import LaserStatus
-    from servocell.drivers.laser import SerialLaser
-
     laser = SerialLaser(section.port, baudrate=section.baudrate, timeout_s=section.timeout_s, off_on_close=False)
     try:
         ident = laser.identify()
@@ -109,10 +109,8 @@ def check_laser(section, timeout_s: float) -> tuple[bool, str]:
 
 
 def _doctor(args) -> int:
-    from servocell.cell.config import ConfigError, load_config
-
     try:
-        cfg = load_config(args.config)
+        cfg = load_cell_config(args.config)
     except ConfigError as exc:
         print(f"config: {exc}", file=sys.stderr)
         return 2
@@ -129,6 +127,7 @@ def _doctor(args) -> int:
     all_ok = True
     print(f"cell {cfg.cell.name} ({args.config})")
     for name, fn in checks:
+        log.info("checking the %s ...", name)
         try:
             ok, msg = fn()
         except Exception as exc:  # noqa: BLE001 - a doctor reports, it does not crash

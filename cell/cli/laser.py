@@ -5,11 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 
+from servocell.drivers.interfaces import LaserStatus
+from servocell.drivers.laser import SerialLaser
+
 
 def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
-        "laser", help="switch or query the laser pointer over its serial line",
-        description="Switch or query the laser pointer (protocol: docs/laser-protocol.md). "
+        "laser", description="Switch or query the laser pointer (protocol: docs/laser-protocol.md). "
         "Exit status 0 if the device acknowledged, 1 otherwise.")
     p.add_argument("action", choices=("on", "off", "status"))
     p.add_argument("--port", required=True,
@@ -23,9 +25,6 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from servocell.drivers.interfaces import LaserStatus
-    from servocell.drivers.laser import SerialLaser
-
     laser = SerialLaser(args.port, baudrate=args.baud, timeout_s=args.timeout, settle_s=args.settle,
                         off_on_close=False)
     try:

@@ -6,44 +6,44 @@ show its progress, stop on convergence or after ``--duration``, write a JSON rep
 from __future__ import annotations
 
 import json
+import logging
 import sys
+import time
+
+from servocell.cell.cli.args import add_config, add_output, add_quiet, load_cell_config
+from servocell.cell.config import DEFAULT_CONFIG, ConfigError
+from servocell.cell.runtime import messages as msg
+
+log = logging.getLogger(__name__)
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("run", help="run a whole cell (drivers, tracker, servo core) over Zenoh",
-                              description="Start every node of a cell from one configuration (default: "
+    p = subparsers.add_parser("run", description="Start every node of a cell from one configuration (default: "
                               "deploy/sim.toml, everything simulated) and servo until convergence.")
-    p.add_argument("--config", default=None, help="cell configuration (TOML); default deploy/sim.toml")
+    add_config(p, help="the cell to run (default sim: deploy/sim.toml)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of servoing")
     p.add_argument("--no-exit-on-convergence", action="store_true", help="keep running after convergence")
-    p.add_argument("--report", default=None, help="write a JSON report here at the end")
+    add_output(p, "--report", "write a JSON report here at the end")
     p.add_argument("--threads", action="store_true", help="run the nodes as threads of one process")
     p.add_argument("--base-port", type=int, default=None, help="first Zenoh port of the loopback mesh")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
-    p.add_argument("--record", default=None, help="record the cell's traffic to this MCAP file")
+    add_quiet(p)
+    add_output(p, "--record", "record the cell's traffic to this MCAP file", metavar="OUT.mcap")
     p.set_defaults(func=_run)
-    o = subparsers.add_parser("operator", help="arm, pause, resume or stop a running cell (stop always wins)")
+    o = subparsers.add_parser("operator")
     o.add_argument("command", choices=["arm", "pause", "resume", "stop"])
     o.add_argument("--cell", default="sim", help="cell name (key prefix servocell/<cell>)")
     o.add_argument("--connect", default="tcp/127.0.0.1:17447",
                    help="a node's or router's endpoint (servocell run prints the runtime's)")
     o.add_argument("--reason", default="operator command line")
     o.set_defaults(func=_operator)
-    try:
-        from servocell.cell.runtime import record  # noqa: F401
-    except ImportError:  # pragma: no cover - record is optional
-        return
-    record.register(subparsers)
 
 
 def _run(args) -> int:
-    from servocell.cell.config import ConfigError, load_config
-    from servocell.cell.config import DEFAULT_CONFIG
-    from servocell.cell.runtime.supervisor import Cell
-    from servocell.cell.runtime.plan import plan_cell
+    from servocell.cell.runtime.plan import plan_cell  # Zenoh
+    from servocell.cell.runtime.supervisor import Cell  # Zenoh
 
     try:
-        cfg = load_config(args.config or DEFAULT_CONFIG)
+        cfg = load_cell_config(args.config or DEFAULT_CONFIG)
         plan = plan_cell(cfg, base_port=args.base_port)
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
@@ -51,13 +51,14 @@ def _run(args) -> int:
     rt = plan.runtime
     duration = args.duration if args.duration is not None else rt.duration_s
     exit_conv = rt.exit_on_convergence and not args.no_exit_on_convergence
-    progress = None if args.quiet else (lambda line: print(line, flush=True))
-    print(f"servocell run: cell '{cfg.cell.name}' from {cfg.source}: {len(plan.specs)} nodes "
-          f"({'threads' if args.threads else 'processes'}), Zenoh {plan.bus.mode} on {plan.bus.endpoint(0)}...", flush=True)
+    progress = None if args.quiet else log.info
+    log.info(f"servocell run: cell '{cfg.cell.name}' from {cfg.source}: {len(plan.specs)} nodes "
+             f"({'threads' if args.threads else 'processes'}), Zenoh {plan.bus.mode} on {plan.bus.endpoint(0)}...")
+    record = str(args.record) if args.record else None
     try:
-        with Cell(plan, processes=False if args.threads else None, record=args.record) as cell:
-            print(f"nodes up; operator endpoint {cell.plan.bus.endpoint(0)} "
-                  f"(servocell operator stop --cell {cfg.cell.name} --connect {cell.plan.bus.endpoint(0)})", flush=True)
+        with Cell(plan, processes=False if args.threads else None, record=record) as cell:
+            log.info(f"nodes up; operator endpoint {cell.plan.bus.endpoint(0)} "
+                     f"(servocell operator stop --cell {cfg.cell.name} --connect {cell.plan.bus.endpoint(0)})")
             rep = cell.run(duration, exit_conv, progress)
     except ImportError as exc:  # --record needs the mcap package
         print(f"servocell run: {exc} (pip install mcap for --record)", file=sys.stderr)
@@ -75,10 +76,8 @@ def _run(args) -> int:
     for e in rep["events"]:
         print(f"  event: {e}")
     if args.report:
-        from pathlib import Path
-
-        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.report).write_text(json.dumps(rep, indent=1, default=str))
+        args.report.write_text(json.dumps(rep, indent=1, default=str))
+        print(f"report -> {args.report}")
     return 0 if rep["converged"] or not exit_conv else 1
 
 
@@ -96,10 +95,7 @@ def _measured(rep: dict) -> str:
 
 
 def _operator(args) -> int:
-    import time
-
-    from servocell.cell.runtime import messages as msg
-    from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, open_session
+    from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, open_session  # Zenoh
 
     cmd = {"arm": msg.OperatorCommand.ARM, "pause": msg.OperatorCommand.PAUSE, "resume": msg.OperatorCommand.RESUME,
            "stop": msg.OperatorCommand.STOP}[args.command]

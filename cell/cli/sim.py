@@ -6,25 +6,19 @@
 
 from __future__ import annotations
 
-import argparse
-import json
+import logging
 import sys
-from pathlib import Path
 
+from servocell.cell.cli import sim_lines
+from servocell.cell.cli.args import add_output, add_quiet, add_seed, vector
+from servocell.cell.cli.closed_loop import run_and_write
+from servocell.cell.loops.plots import plot_points_run
 
-def _triple(text: str) -> tuple[float, float, float]:
-    try:
-        vals = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {text!r}") from None
-    if len(vals) != 3:
-        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {len(vals)}: {text!r}")
-    return vals  # type: ignore[return-value]
+log = logging.getLogger(__name__)
 
 
 def register(subparsers) -> None:
-    sim = subparsers.add_parser("sim", help="run a servo task closed-loop in the simulated workcell",
-                                description="Closed loops on rendered images: render -> track -> estimate -> "
+    sim = subparsers.add_parser("sim", description="Closed loops on rendered images: render -> track -> estimate -> "
                                             "control -> move the simulated arm. Ground truth is used only for the summary.")
     sub = sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
     sub.add_parser("list", help="list the shipped scenarios").set_defaults(func=_list)
@@ -34,9 +28,9 @@ def register(subparsers) -> None:
                                      "displacement estimate, coarse calibration and a rough Z*.")
     pts.add_argument("--scenario", default="generic_displacement",
                      help="scenario name (see `servocell sim list`) or a TOML file (default generic_displacement)")
-    pts.add_argument("--start-translation", type=_triple, metavar="X,Y,Z",
+    pts.add_argument("--start-translation", type=vector("X,Y,Z"), metavar="X,Y,Z",
                      help="start camera centre in the goal camera frame, m (overrides the scenario)")
-    pts.add_argument("--start-rotation-deg", type=_triple, metavar="RX,RY,RZ",
+    pts.add_argument("--start-rotation-deg", type=vector("RX,RY,RZ"), metavar="RX,RY,RZ",
                      help="start camera orientation in the goal frame, theta-u in degrees (overrides the scenario)")
     pts.add_argument("--focal-error", type=float, default=20.0, metavar="PCT",
                      help="coarse calibration: focal length off by PCT %% (default 20); the principal point is "
@@ -48,40 +42,21 @@ def register(subparsers) -> None:
                      help="the paper's linear estimate only (default: HL followed by the ML refinement of servo.refine)")
     pts.add_argument("--feature-noise", type=float, default=0.2, metavar="PX",
                      help="Gaussian noise added to the measured mark centroids, px (default 0.2)")
-    pts.add_argument("--seed", type=int, help="random seed (image and feature noise)")
+    add_seed(pts, "image and feature noise")
     pts.add_argument("--max-iterations", type=int, default=1500, help="frame limit (default 1500 = 25 s at 60 Hz)")
     pts.add_argument("--matching", choices=["track", "static"], default="track",
                      help="how marks are matched to the taught ones: 'track' follows them while the arm moves "
                           "from the goal to the start (default), 'static' matches the start image directly")
-    pts.add_argument("--json", type=Path, required=True, metavar="OUT", help="write the JSON summary here")
-    pts.add_argument("--plot", type=Path, metavar="OUT.png", help="write the plots (velocities, estimates, image trajectories)")
-    pts.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_output(pts, "--json", "write the JSON summary here", required=True)
+    add_output(pts, "--plot", "write the plots (velocities, estimates, image trajectories)")
+    add_quiet(pts)
     pts.set_defaults(func=_points)
 
-    import importlib.util
-
-    if importlib.util.find_spec("servocell.cell.cli.sim_lines") is not None:  # the line-servoing loop (issue 6)
-        from servocell.cell.cli import sim_lines as cli_sim_lines
-
-        cli_sim_lines.add_parser(sub)
-
-
-def run_and_write(what: str, run, cfg, progress, json_path: Path):
-    """Run a closed loop, write its JSON summary; (result, None) or (None, exit code 2) with the error said."""
-    from servocell.sim.scenario import ScenarioError
-
-    try:
-        res = run(cfg, progress=progress)
-    except (ScenarioError, FileNotFoundError, RuntimeError, ValueError) as exc:
-        print(f"servocell sim {what}: {exc}", file=sys.stderr)
-        return None, 2
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(res.summary, indent=1, default=float))
-    return res, None
+    sim_lines.add_parser(sub)
 
 
 def _list(args) -> int:
-    from servocell.sim.scenario import list_scenarios, load_scenario
+    from servocell.sim.scenario import list_scenarios, load_scenario  # OpenCV
 
     for name in list_scenarios():
         sc = load_scenario(name)
@@ -90,7 +65,7 @@ def _list(args) -> int:
 
 
 def _points(args) -> int:
-    from servocell.cell.loops.points import PointsRunConfig, run_points
+    from servocell.cell.loops.points import PointsRunConfig, run_points  # OpenCV
 
     if not 0.05 <= args.zstar <= 5.0:
         print(f"--zstar must be in metres, between 0.05 and 5 (got {args.zstar})", file=sys.stderr)
@@ -106,8 +81,8 @@ def _points(args) -> int:
 
     def progress(it, fe, cmd):
         if not args.quiet:
-            print(f"  frame {it:5d}  true feature error {fe:8.2f} px  |v| {float((cmd.twist[:3] ** 2).sum() ** 0.5):.4f} m/s"
-                  f"  |w| {float((cmd.twist[3:] ** 2).sum() ** 0.5):.4f} rad/s  {cmd.status.value}", flush=True)
+            log.info(f"  frame {it:5d}  true feature error {fe:8.2f} px  |v| {float((cmd.twist[:3] ** 2).sum() ** 0.5):.4f} m/s"
+                     f"  |w| {float((cmd.twist[3:] ** 2).sum() ** 0.5):.4f} rad/s  {cmd.status.value}")
 
     res, code = run_and_write("points", run_points, cfg, progress, args.json)
     if res is None:
@@ -118,8 +93,6 @@ def _points(args) -> int:
           f"rotation {s['final_rotation_error_deg']:.2f} deg, all marks visible: {s['all_visible']} "
           f"(closest to the border {s['min_border_distance_px']:.0f} px) -> {args.json}")
     if args.plot:
-        from servocell.cell.loops.plots import plot_points_run
-
         plot_points_run(res, args.plot)
         print(f"plots -> {args.plot}")
     return 0 if s["converged"] else 1

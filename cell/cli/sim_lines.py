@@ -6,10 +6,14 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
-from pathlib import Path
 
-from servocell.cell.cli.sim import _triple, run_and_write
+from servocell.cell.cli.args import add_output, add_quiet, add_seed, vector
+from servocell.cell.cli.closed_loop import run_and_write
+from servocell.cell.loops.plots_lines import plot_lines_run
+
+log = logging.getLogger(__name__)
 
 
 def _positive(text: str) -> float:
@@ -29,9 +33,9 @@ def add_parser(sub) -> None:
                                    "+ laser depth (53), sequential or simultaneous activation.")
     p.add_argument("--scenario", default="lines_laser_generic",
                    help="scenario name or TOML file with a trihedron scene (default lines_laser_generic)")
-    p.add_argument("--start-translation", type=_triple, metavar="X,Y,Z",
+    p.add_argument("--start-translation", type=vector("X,Y,Z"), metavar="X,Y,Z",
                    help="start camera centre in the goal camera frame, m (overrides the scenario)")
-    p.add_argument("--start-rotation-deg", type=_triple, metavar="RX,RY,RZ",
+    p.add_argument("--start-rotation-deg", type=vector("RX,RY,RZ"), metavar="RX,RY,RZ",
                    help="start camera orientation in the goal frame, theta-u in degrees (overrides the scenario)")
     p.add_argument("--activation", choices=["sequential", "simultaneous"], default="sequential",
                    help="rotation then translation then depth (steps), or rotation + translation with a smooth "
@@ -47,15 +51,15 @@ def add_parser(sub) -> None:
     p.add_argument("--translation-law", choices=["trihedron", "general"], default="trihedron",
                    help="eq. (49) (depth independent, default) or eq. (47) with h_i = 0.5 m")
     p.add_argument("--max-iterations", type=int, default=1500, help="frame limit (default 1500 = 25 s at 60 Hz)")
-    p.add_argument("--seed", type=int, help="random seed (image noise, the operator's clicks)")
-    p.add_argument("--json", type=Path, required=True, metavar="OUT", help="write the JSON summary here")
-    p.add_argument("--plot", type=Path, metavar="OUT.png", help="write the plots (controls, errors, image trajectory)")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_seed(p, "image noise, the operator's clicks")
+    add_output(p, "--json", "write the JSON summary here", required=True)
+    add_output(p, "--plot", "write the plots (controls, errors, image trajectory)")
+    add_quiet(p)
     p.set_defaults(func=_lines)
 
 
 def _lines(args) -> int:
-    from servocell.cell.loops.lines import LinesRunConfig, run_lines
+    from servocell.cell.loops.lines import LinesRunConfig, run_lines  # OpenCV
 
     if args.max_iterations < 1:
         print("--max-iterations must be >= 1", file=sys.stderr)
@@ -69,8 +73,8 @@ def _lines(args) -> int:
     def progress(it, h, cmd):
         if not args.quiet:
             le = h["true_laser_error_px"][-1]
-            print(f"  frame {it:5d}  {h['phase'][-1]:11s} orientation {h['true_orientation_error_deg'][-1]:8.3f} deg"
-                  f"  lines {h['true_image_error'][-1]:.2e}  laser {le:7.2f} px  {cmd.status.value}", flush=True)
+            log.info(f"  frame {it:5d}  {h['phase'][-1]:11s} orientation {h['true_orientation_error_deg'][-1]:8.3f} deg"
+                     f"  lines {h['true_image_error'][-1]:.2e}  laser {le:7.2f} px  {cmd.status.value}")
 
     res, code = run_and_write("lines", run_lines, cfg, progress, args.json)
     if res is None:
@@ -82,8 +86,6 @@ def _lines(args) -> int:
           f"{'n/a' if le is None else f'{le:.2f} px'}, translation {s['final_translation_error_m'] * 1000:.1f} mm, "
           f"rotation {s['final_rotation_error_deg']:.2f} deg, trihedron in view: {s['all_visible']} -> {args.json}")
     if args.plot:
-        from servocell.cell.loops.plots_lines import plot_lines_run
-
         plot_lines_run(res, args.plot)
         print(f"plots -> {args.plot}")
     return 0 if s["converged"] else 1

@@ -1,0 +1,21 @@
+"""What ``servocell sim points`` and ``servocell sim lines`` share: run a closed loop, write its summary."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def run_and_write(what: str, run, cfg, progress, json_path: Path):
+    """Run a closed loop, write its JSON summary; (result, None) or (None, exit code 2) with the error said."""
+    from servocell.sim.scenario import ScenarioError  # OpenCV
+
+    try:
+        res = run(cfg, progress=progress)
+    except (ScenarioError, FileNotFoundError, RuntimeError, ValueError) as exc:
+        print(f"servocell sim {what}: {exc}", file=sys.stderr)
+        return None, 2
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(res.summary, indent=1, default=float))
+    return res, None
