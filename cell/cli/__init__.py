@@ -78,9 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-# A value such as "-0.1,0.07,-0.08" (a numeric list with a negative first value) or "-1e-3" that
-# argparse would take for an option: it is glued to the option before it ("--opt=-0.1,...").
-_NEGATIVE_VALUE = re.compile(r"^-(\d|\.\d)[\d.eE+\-]*(,[\s\d.eE+\-]*)*$")
+# A value such as "-0.1,0.07,-0.08" (a numeric list with a negative first value), "-1e-3" or "-inf"
+# that argparse would take for an option: it is glued to the option before it ("--opt=-0.1,..."),
+# whose type then says what is wrong with it, if anything.
+_NUMBER = r"(?:\d[\d.eE+\-]*|\.\d[\d.eE+\-]*|inf(?:inity)?|nan)"
+_NEGATIVE_VALUE = re.compile(rf"^-{_NUMBER}(?:,\s*[+-]?{_NUMBER}?\s*)*$", re.IGNORECASE)
 
 
 def _options_taking_a_value(parser: argparse.ArgumentParser) -> set[str]:
