@@ -257,9 +257,9 @@ def load_config(path: str | Path) -> CellConfig:
     ("sim-lines", "deploy/sim-lines.toml" outside the checkout) is looked up among the shipped ones."""
     p = Path(path)
     if not p.is_file():
-        stem = Path(p.name)
-        if p.parent in (Path("."), Path("deploy")) and (SHIPPED_CONFIG_DIR / stem.with_suffix(".toml").name).is_file():
-            p = SHIPPED_CONFIG_DIR / stem.with_suffix(".toml").name
+        name = p.name if p.name.endswith(".toml") else f"{p.name}.toml"  # "workcell.example" too
+        if p.parent in (Path("."), Path("deploy")) and (SHIPPED_CONFIG_DIR / name).is_file():
+            p = SHIPPED_CONFIG_DIR / name
         else:
             raise ConfigError(f"{p}: no such configuration file (shipped configurations: "
                               f"{', '.join(shipped_configs())})")

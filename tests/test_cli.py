@@ -224,9 +224,10 @@ def test_console_script_works_outside_the_checkout(tmp_path):
     assert r.returncode == 2 and all(name in r.stderr for name in shipped_configs())
 
 
-def test_a_shipped_config_by_its_name(tmp_path, monkeypatch, caplog):
+@pytest.mark.parametrize("name", shipped_configs())
+def test_every_shipped_config_by_its_name_from_any_folder(name, tmp_path, monkeypatch, caplog):
     monkeypatch.chdir(tmp_path)
     with caplog.at_level(logging.DEBUG, logger="servocell"):
-        cfg = load_cell_config("sim-lines")
-    assert cfg.cell.name and Path(cfg.source).name == "sim-lines.toml" and Path(cfg.source).is_file()
-    assert f"configuration sim-lines: {cfg.source}" in caplog.text
+        cfg = load_cell_config(name)
+    assert cfg.cell.name and Path(cfg.source).name == f"{name}.toml" and Path(cfg.source).is_file()
+    assert f"configuration {name}: {cfg.source}" in caplog.text

@@ -8,7 +8,8 @@ from pathlib import Path
 
 
 def run_and_write(what: str, run, cfg, progress, json_path: Path):
-    """Run a closed loop, write its JSON summary; (result, None) or (None, exit code 2) with the error said."""
+    """Run a closed loop, write its JSON summary to ``json_path`` (its folder made by args.output_file);
+    (result, None) or (None, exit code 2) with the error said."""
     from servocell.sim.scenario import ScenarioError  # OpenCV
 
     try:
@@ -16,6 +17,5 @@ def run_and_write(what: str, run, cfg, progress, json_path: Path):
     except (ScenarioError, FileNotFoundError, RuntimeError, ValueError) as exc:
         print(f"servocell sim {what}: {exc}", file=sys.stderr)
         return None, 2
-    json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(res.summary, indent=1, default=float))
     return res, None
