@@ -2,7 +2,7 @@
 
 COMMANDS is the table of the command groups: each names the module whose ``register(subparsers)``
 adds it, and its one-line help in ``servocell --help``. A command module imports its heavy
-dependencies (OpenCV, Zenoh, ur-rtde, matplotlib) only when its command runs.
+dependencies (OpenCV, Zenoh, ur-rtde, matplotlib; SciPy: 0.7 s to import) only when its command runs.
 
 Results go to stdout; diagnostics (progress, what is being done, warnings) through ``logging``
 (the "servocell" loggers) to stderr, at the level of ``--log-level``; errors the user must see
