@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from servocell.drivers.interfaces import Arm, Camera, Laser
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
@@ -216,7 +218,7 @@ def default_plan(approach_m: float = 0.35, retreat_m: float = 0.3, speed: float 
     return legs
 
 
-def _refused_motion(mover, log, recoveries: list) -> None:
+def _refused_motion(mover: Arm, log, recoveries: list) -> None:
     """The arm refused a command: recover a communication fault (calibration.motion.recover) while
     ``recoveries[0]`` > 0, else refuse."""
     from servocell.calibration.motion import recover
@@ -224,14 +226,14 @@ def _refused_motion(mover, log, recoveries: list) -> None:
     if recoveries[0] > 0 and recover(mover, log):
         recoveries[0] -= 1
     else:
-        st = mover.state() if hasattr(mover, "state") else None
-        why = f": {st.status.value} {st.reason}".rstrip() if st is not None and hasattr(st, "status") else ""
-        raise CalibrationRefused(f"the arm refused motion{why}")
+        st = mover.state()
+        raise CalibrationRefused(f"the arm refused motion: {st.status.value} {st.reason}".rstrip())
 
 
-def collect_spots(mover, camera, laser, plan: list[Excursion], spot_noise_px: float = 0.0,
+def collect_spots(mover: Arm, camera: Camera, laser: Laser, plan: list[Excursion], spot_noise_px: float = 0.0,
                   rng: np.random.Generator | None = None, progress=None, log=None) -> tuple[np.ndarray, np.ndarray]:
-    """Run the plan: laser on, stream each leg's camera twist with ``mover.speed_camera`` while reading
+    """Run the plan: laser on, stream each leg's camera twist with ``mover.speed_camera`` (an Arm; in
+    simulation the world's arm, whose camera is the world's) while reading
     frames, detect the spot in each (an arm refusing motion: see calibration.motion.recover; ``log``
     says so). Returns (spots (n, 2) with NaN rows where no spot, retreat (n,):
     the accumulated retreat, which grows with the depth). The laser is switched off and the motion

@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 from servocell.calibration.laser_line import CalibrationRefused
+from servocell.drivers.interfaces import Arm
 from servocell.servo.geometry import rotation_angle, thetau_from_rotation
 
 
@@ -27,12 +28,10 @@ class PoseNotReached(CalibrationRefused):
 SAFETY_STOPS = ("protective_stop", "emergency_stop")
 
 
-def recover(arm, log=None, timeout_s: float = 10.0) -> bool:
+def recover(arm: Arm, log=None, timeout_s: float = 10.0) -> bool:
     """After the arm refused motion: re-enable the driver when the cause was a communication fault
     (a stale state, the control script stopped by the controller's watchdog, a client restart: a
     loaded machine), never after a protective or emergency stop. Returns True when READY again."""
-    if not (hasattr(arm, "enable") and hasattr(arm, "state")):
-        return False
     st = arm.state()
     if st.status.value in SAFETY_STOPS or any(s in st.reason for s in SAFETY_STOPS + ("safety",)):
         return False
@@ -47,7 +46,7 @@ def pose_error(T_base_tcp: np.ndarray, T_base_target: np.ndarray) -> tuple[float
     return d, float(np.degrees(rotation_angle(T_base_tcp[:3, :3].T @ T_base_target[:3, :3])))
 
 
-def in_workspace(arm, T_base_target: np.ndarray, margin_m: float = 0.0) -> bool:
+def in_workspace(arm: Arm, T_base_target: np.ndarray, margin_m: float = 0.0) -> bool:
     lo = np.asarray(arm.limits.workspace_min, float) + margin_m
     hi = np.asarray(arm.limits.workspace_max, float) - margin_m
     p = np.asarray(T_base_target, float)[:3, 3]
@@ -63,7 +62,7 @@ def _toward(error: np.ndarray, gain: float, v_max: float, accel: float) -> np.nd
     return error / e * min(gain * e, v_max, np.sqrt(2.0 * accel * e))
 
 
-def move_to(arm, T_base_target: np.ndarray, *, gain: float = 4.0, max_linear_speed: float | None = None,
+def move_to(arm: Arm, T_base_target: np.ndarray, *, gain: float = 4.0, max_linear_speed: float | None = None,
             max_angular_speed: float | None = None, tol_m: float = 2e-3, tol_deg: float = 0.3,
             timeout_s: float = 20.0, settle_s: float = 0.15, period_s: float = 0.01, recoveries: int = 1, log=None):
     """Drive the TCP to ``T_base_target`` (4x4, base frame) and stop there; returns the arm state

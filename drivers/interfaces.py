@@ -113,14 +113,22 @@ class Camera(Protocol):
 
     name: str
 
-    def start(self) -> None: ...
+    def start(self) -> None:
+        """Open the device and start capturing."""
+        ...
 
-    def stop(self) -> None: ...
+    def stop(self) -> None:
+        """Stop capturing (``start`` may be called again). Idempotent."""
+        ...
 
     def read(self, timeout_s: float = 1.0) -> Frame | None: ...
 
     @property
     def intrinsics(self) -> CameraIntrinsics: ...
+
+    def close(self) -> None:
+        """Release the device for good. Idempotent."""
+        ...
 
 
 # --- arm -----------------------------------------------------------------------
@@ -192,18 +200,35 @@ def clamp_twist(twist: np.ndarray, max_linear: float, max_angular: float) -> np.
 
 @runtime_checkable
 class Arm(Protocol):
-    """An arm that follows TCP twists (v, w) expressed in the base frame, as UR's speedL does."""
+    """An arm that follows TCP twists (v, w), as UR's speedL does. What the cell runtime calls.
+
+    ``expires_ns`` (monotonic ns): when the data a command was computed from becomes too old; the
+    arm stops by itself once it passes (None: only the arm's own command timeout applies)."""
 
     limits: ArmLimits
 
     def state(self) -> ArmState: ...
 
-    def speed_base(self, twist_base: np.ndarray) -> bool:
-        """Stream one twist command (base frame); returns False if refused (not READY)."""
+    def speed_base(self, twist_base: np.ndarray, expires_ns: int | None = None) -> bool:
+        """Stream one TCP twist in the base frame; returns False if refused (not READY, not finite,
+        already expired)."""
+        ...
+
+    def speed_camera(self, twist_camera: np.ndarray, expires_ns: int | None = None) -> bool:
+        """Stream one camera twist in the camera frame (converted with the measured TCP pose and the
+        arm's camera mounting); returns False if refused, as :meth:`speed_base`."""
         ...
 
     def stop(self) -> None:
         """Decelerate to rest (speedStop)."""
+        ...
+
+    def enable(self, timeout_s: float) -> bool:
+        """Operator (re-)enable; True once READY."""
+        ...
+
+    def close(self) -> None:
+        """Stop the arm and release the connection. Idempotent."""
         ...
 
 

@@ -221,6 +221,10 @@ class OakCamera:
         """Stop the pipeline and close the device. Idempotent."""
         self._close()
 
+    def close(self) -> None:
+        """Release the device for good (the same as :meth:`stop`: nothing else is held)."""
+        self._close()
+
     def read(self, timeout_s: float = 1.0) -> Frame | None:
         """The newest frame newer than the last returned, within ``timeout_s``; None on timeout or
         once the stream has ended."""

@@ -19,7 +19,6 @@ import os
 import sys
 import threading
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -161,6 +160,10 @@ class USBCamera:
         with self._cond:
             self._latest = None  # stopped: nothing is fresh any more
             self._cond.notify_all()
+
+    def close(self) -> None:
+        """Release the device for good (the same as :meth:`stop`: nothing else is held)."""
+        self.stop()
 
     def read(self, timeout_s: float = 1.0) -> Frame | None:
         """The newest frame newer than the last one returned, waiting up to ``timeout_s``;

@@ -1,17 +1,19 @@
-"""Small geometry toolbox: rotations <-> theta-u, skew matrices, SE(3) helpers, projection.
+"""Small geometry toolbox: rotations <-> theta-u, skew matrices, SE(3) helpers, UR poses, twists
+between frames, projection. numpy only (the arm driver's real-time loop uses it).
 
 Conventions (see README):
 - ``T_a_b`` is the 4x4 pose of frame b in frame a: ``X_a = T_a_b @ X_b``.
 - Current camera frame F, desired F*: ``X = R X* + t``.
 - Pixels p, normalised points m = K^-1 p.
-
-Rotation conversions go through scipy's ``Rotation`` (stable near 0 and pi).
+- A rotation vector theta u (UR's axis-angle ``rx, ry, rz``) has theta in [0, pi].
+- A twist (v, w) of a frame: v the velocity of its origin, w the angular velocity.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -34,13 +36,37 @@ def unskew(S: np.ndarray) -> np.ndarray:
 
 
 def rotation_from_thetau(thetau: np.ndarray) -> np.ndarray:
-    """Rotation matrix R = exp([theta u]x) (Rodrigues)."""
-    return Rotation.from_rotvec(np.asarray(thetau, dtype=float).reshape(3)).as_matrix()
+    """Rotation matrix R = exp([theta u]x) = I + sin(theta) [u]x + (1 - cos(theta)) [u]x^2 (Rodrigues)."""
+    r = np.asarray(thetau, dtype=float).reshape(3)
+    th = math.sqrt(float(r @ r))
+    if th < 1e-8:  # second order: exact to double precision
+        K = skew(r)
+        return np.eye(3) + K + 0.5 * (K @ K)
+    K = skew(r / th)
+    return np.eye(3) + math.sin(th) * K + (1.0 - math.cos(th)) * (K @ K)
 
 
 def thetau_from_rotation(R: np.ndarray) -> np.ndarray:
-    """theta u with theta in [0, pi] such that R = exp([theta u]x)."""
-    return Rotation.from_matrix(project_to_so3(R)).as_rotvec()
+    """theta u with theta in [0, pi] such that R = exp([theta u]x) (R projected to SO(3) first).
+
+    R = c I + s [u]x + (1 - c) u u^T with c = cos(theta), s = sin(theta): the antisymmetric part
+    gives s u, theta = atan2(s, c) is accurate everywhere; near pi, where s u vanishes, the axis
+    comes from the symmetric part (1 - c) u u^T, its sign from s u."""
+    R = project_to_so3(R)
+    c = (np.trace(R) - 1.0) / 2.0
+    su = unskew(R)
+    s = float(np.linalg.norm(su))
+    th = math.atan2(s, c)
+    if th < 1e-6:
+        return su  # theta u = s u to third order
+    if th < 2.0:
+        return su * (th / s)
+    S = ((R + R.T) / 2.0 - c * np.eye(3)) / (1.0 - c)  # = u u^T
+    k = int(np.argmax(np.diag(S)))
+    u = S[:, k] / math.sqrt(S[k, k])
+    if u @ su < 0:
+        u = -u
+    return u * th
 
 
 def project_to_so3(R: np.ndarray) -> np.ndarray:
@@ -106,15 +132,41 @@ def transform_points(T: np.ndarray, X: np.ndarray) -> np.ndarray:
     return X @ T[:3, :3].T + T[:3, 3]
 
 
-def twist_adjoint(T_a_b: np.ndarray) -> np.ndarray:
-    """6x6 adjoint mapping a twist (v, w) of a frame expressed in b to frame a's axes
-    for the same moving point: v_a = R v_b + [t]x R w_b, w_a = R w_b."""
-    R, t = T_a_b[:3, :3], T_a_b[:3, 3]
-    A = np.zeros((6, 6))
-    A[:3, :3] = R
-    A[:3, 3:] = skew(t) @ R
-    A[3:, 3:] = R
-    return A
+def T_from_ur_pose(pose) -> np.ndarray:
+    """UR pose (x, y, z, rx, ry, rz): position and rotation vector -> 4x4."""
+    p = np.asarray(pose, dtype=float)
+    if p.shape != (6,):
+        raise ValueError(f"T_from_ur_pose: a UR pose has 6 numbers (x, y, z, rx, ry, rz), got shape {p.shape}")
+    return T_from_thetau(p[:3], p[3:])
+
+
+def ur_pose_from_T(T: np.ndarray) -> np.ndarray:
+    """4x4 -> UR pose (x, y, z, rx, ry, rz), the rotation vector's angle in [0, pi]."""
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4):
+        raise ValueError(f"ur_pose_from_T: needs a 4x4 transform, got shape {T.shape}")
+    return np.concatenate([T[:3, 3], thetau_from_rotation(T[:3, :3])])
+
+
+def camera_twist_to_base(twist_camera: np.ndarray, T_base_tcp: np.ndarray, T_tcp_camera: np.ndarray) -> np.ndarray:
+    """TCP twist in base axes (what speedL takes) that moves a camera rigidly mounted at
+    ``T_tcp_camera`` with the twist (v_c, w_c) given in camera axes.
+
+    With R_bt, R_tc the rotations of T_base_tcp, T_tcp_camera and t_tc the camera origin in the
+    TCP frame:
+
+        w_b   = R_bt R_tc w_c                          (same rigid body, new axes)
+        v_tcp = R_bt (R_tc v_c + t_tc x (R_tc w_c))    (v_tcp = v_cam + w x (p_tcp - p_cam))
+
+    i.e. diag(R_bt, R_bt) Ad(T_tcp_camera) (v_c, w_c). With T_tcp_camera = I: a TCP twist in TCP
+    axes rotated to base axes."""
+    tw = np.asarray(twist_camera, dtype=float).reshape(6)
+    R_bt = np.asarray(T_base_tcp, dtype=float)[:3, :3]
+    T_tc = np.asarray(T_tcp_camera, dtype=float)
+    R_tc, t_tc = T_tc[:3, :3], T_tc[:3, 3]
+    w_t = R_tc @ tw[3:]
+    v_t = R_tc @ tw[:3] + cross3(t_tc, w_t)
+    return np.concatenate([R_bt @ v_t, R_bt @ w_t])
 
 
 def relative_pose(T_w_current: np.ndarray, T_w_desired: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -279,6 +279,9 @@ class SyntheticCamera:
     def stop(self) -> None:
         self._running = False
 
+    def close(self) -> None:
+        self._running = False
+
     def bind(self, world) -> None:
         """Attach the world whose view ``read`` captures (World does this)."""
         self._world = world

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from servocell.drivers.interfaces import Frame
-from servocell.servo.geometry import invert_T, relative_pose, skew
+from servocell.servo.geometry import camera_twist_to_base, invert_T, relative_pose
 from servocell.sim.arm import SimArm
 from servocell.sim.camera import SpotSpec, SyntheticCamera, _plane_axes, image_line
 from servocell.sim.laser import SimLaser
@@ -127,6 +127,7 @@ class World:
         self.arm = arm or SimArm()
         self.T_flange_camera = np.eye(4) if T_flange_camera is None else np.asarray(T_flange_camera, float).copy()
         self.T_base_object = np.eye(4) if T_base_object is None else np.asarray(T_base_object, float).copy()
+        self.arm.T_tcp_camera = self.T_flange_camera  # the arm's speed_camera moves this camera
         self.laser = laser
         if laser is not None:
             laser.clock = lambda: self.arm.time_ns
@@ -210,18 +211,13 @@ class World:
 
     def camera_twist_to_base(self, twist_camera: np.ndarray) -> np.ndarray:
         """Flange (TCP) twist in the base frame that moves the camera with twist (v, w) given in
-        the camera frame: w_b = R_bc w, v_flange = R_bc v + w_b x (p_flange - p_camera)."""
-        tw = np.asarray(twist_camera, float).reshape(6)
-        Tbc = self.T_base_camera
-        R = Tbc[:3, :3]
-        w_b = R @ tw[3:]
-        v_cam = R @ tw[:3]
-        r = self.arm.T_base_tcp[:3, 3] - Tbc[:3, 3]
-        return np.concatenate([v_cam + skew(w_b) @ r, w_b])
+        the camera frame (see :func:`servo.geometry.camera_twist_to_base`)."""
+        return camera_twist_to_base(twist_camera, self.arm.T_base_tcp, self.T_flange_camera)
 
-    def speed_camera(self, twist_camera: np.ndarray) -> bool:
-        """Command a camera-frame twist (what the servo core outputs) through speedL."""
-        return self.arm.speed_base(self.camera_twist_to_base(twist_camera))
+    def speed_camera(self, twist_camera: np.ndarray, expires_ns: int | None = None) -> bool:
+        """Command a camera-frame twist (what the servo core outputs) through speedL; ``expires_ns``
+        on the simulated clock (see :meth:`sim.arm.SimArm.speed_base`)."""
+        return self.arm.speed_base(self.camera_twist_to_base(twist_camera), expires_ns)
 
     def stop(self) -> None:
         """speedStop: the arm decelerates to rest."""

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
 
 from servocell.servo import geometry as g
 
@@ -44,27 +45,84 @@ def test_invert_T_and_relative_pose():
         assert np.allclose(X_c, X_d @ R.T + t)  # X = R X* + t
 
 
-def test_twist_adjoint_matches_finite_differences():
-    """A frame b moving with twist (v_b, w_b) expressed in b: the same motion seen from a fixed a."""
-    rng = np.random.default_rng(1)
-    T_a_b = g.T_from_thetau(rng.normal(size=3), rng.normal(size=3))
-    twist_b = rng.normal(size=6)
-    dt = 1e-7
-    # b moves: T_a_b(t) = T_a_b @ exp(twist_b dt) (body-frame twist)
-    dT = g.make_T(g.rotation_from_thetau(twist_b[3:] * dt), twist_b[:3] * dt)
-    T1 = T_a_b @ dT
-    v_a = (T1[:3, 3] - T_a_b[:3, 3]) / dt
-    w_a = g.unskew((T1[:3, :3] - T_a_b[:3, :3]) @ T_a_b[:3, :3].T) / dt
-    # the adjoint gives the spatial twist in a: the angular velocity, and the velocity of the point
-    # rigidly attached to b that passes through a's origin: v(0) = v_p - w x p
-    A = g.twist_adjoint(T_a_b)
-    tw_a = A @ twist_b
-    assert np.allclose(tw_a[3:], w_a, atol=1e-5)
-    p = T_a_b[:3, 3]
-    # the velocity of b's origin, expressed in a, is R v_b
-    assert np.allclose(T_a_b[:3, :3] @ twist_b[:3], v_a, atol=1e-5)
-    # adjoint's linear part = velocity of the point of b coinciding with a's origin
-    assert np.allclose(tw_a[:3], v_a - np.cross(w_a, p), atol=1e-5)
+def _moved_by_body_twist(T: np.ndarray, twist: np.ndarray, dt: float) -> np.ndarray:
+    """T exp(dt [twist]^): the frame moved by a twist (v, w) given in its own axes (exact SE(3)
+    exponential, with scipy for the rotation: independent of the code under test)."""
+    v, w = twist[:3] * dt, twist[3:] * dt
+    th = np.linalg.norm(w)
+    K = g.skew(w / th)
+    V = np.eye(3) + (1 - np.cos(th)) / th * K + (th - np.sin(th)) / th * K @ K
+    return T @ g.make_T(Rotation.from_rotvec(w).as_matrix(), V @ v)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_camera_twist_to_base_matches_finite_differences(seed):
+    """The camera moves with its twist; the TCP follows rigidly: its finite-difference velocity and
+    angular velocity in base axes are what speedL must be given."""
+    rng = np.random.default_rng(seed)
+    T_base_tcp = g.make_T(Rotation.random(random_state=seed).as_matrix(), rng.uniform(-0.5, 0.5, 3))
+    T_tcp_cam = g.make_T(Rotation.random(random_state=seed + 100).as_matrix(), rng.uniform(-0.2, 0.2, 3))
+    twist_c = rng.normal(size=6) * np.array([0.1, 0.1, 0.1, 0.5, 0.5, 0.5])
+    dt = 1e-6
+    T_base_tcp_dt = _moved_by_body_twist(T_base_tcp @ T_tcp_cam, twist_c, dt) @ g.invert_T(T_tcp_cam)
+    v_fd = (T_base_tcp_dt[:3, 3] - T_base_tcp[:3, 3]) / dt
+    w_fd = Rotation.from_matrix(T_base_tcp_dt[:3, :3] @ T_base_tcp[:3, :3].T).as_rotvec() / dt
+    tw = g.camera_twist_to_base(twist_c, T_base_tcp, T_tcp_cam)
+    assert np.allclose(tw[:3], v_fd, atol=1e-6)
+    assert np.allclose(tw[3:], w_fd, atol=1e-6)
+
+
+def test_camera_twist_to_base_of_an_offset_camera_spinning():
+    # camera 0.1 m along the TCP z axis, spinning about its own x axis: the TCP swings around it
+    tw = g.camera_twist_to_base([0, 0, 0, 1.0, 0, 0], np.eye(4), g.make_T(np.eye(3), [0, 0, 0.1]))
+    assert np.allclose(tw, [0, 0.1, 0, 1.0, 0, 0])  # v_tcp = t_tc x w
+    # identity mounting: the TCP twist in TCP axes rotated to base axes
+    T_base_tcp = g.T_from_thetau([0.3, 0.0, 0.2], [0.0, 0.0, np.pi / 2])
+    assert np.allclose(g.camera_twist_to_base([1.0, 0, 0, 0, 0, 2.0], T_base_tcp, np.eye(4)), [0, 1.0, 0, 0, 0, 2.0])
+
+
+NEAR_PI = [[0, np.pi, 0], [0.0, 3.14159, 0.0], np.array([1, 1, 0]) / np.sqrt(2) * (np.pi - 1e-10),
+           np.array([1, -2, 3]) / np.sqrt(14) * (np.pi - 1e-4), [np.pi - 1e-7, 0, 0], [0, 0, 2.0], [0, 0, 2.0 + 1e-9]]
+NEAR_ZERO = [[0, 0, 0], [1e-9, 0, 0], [1e-7, -2e-7, 3e-8], [0, 0, 1e-6], [0.3, -0.2, 0.1]]
+
+
+@pytest.mark.parametrize("r", NEAR_ZERO + NEAR_PI)
+def test_rotation_vector_conversions_match_scipy(r):
+    r = np.asarray(r, float)
+    R_ref = Rotation.from_rotvec(r).as_matrix()
+    assert np.allclose(g.rotation_from_thetau(r), R_ref, atol=1e-14)
+    back = g.thetau_from_rotation(R_ref)
+    assert np.allclose(g.rotation_from_thetau(back), R_ref, atol=1e-12)
+    assert np.linalg.norm(back) <= np.pi + 1e-12
+    ref = Rotation.from_matrix(R_ref).as_rotvec()
+    # at exactly pi, u and -u are the same rotation; else the vector is unique
+    assert np.allclose(back, ref, atol=1e-9) or (np.isclose(np.linalg.norm(ref), np.pi) and np.allclose(back, -ref, atol=1e-9))
+
+
+@given(st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4))
+@settings(max_examples=200, deadline=None)
+def test_thetau_from_rotation_matches_scipy_for_any_rotation(q):
+    q = np.asarray(q)
+    if np.linalg.norm(q) < 1e-3:
+        return
+    R = Rotation.from_quat(q).as_matrix()
+    back = g.thetau_from_rotation(R)
+    assert np.allclose(g.rotation_from_thetau(back), R, atol=1e-9)
+    ref = Rotation.from_matrix(R).as_rotvec()
+    if np.linalg.norm(ref) < np.pi - 1e-6:
+        assert np.allclose(back, ref, atol=1e-8)
+
+
+def test_ur_pose_round_trip_and_bad_input():
+    T = g.T_from_ur_pose([0.1, 0.2, 0.3, 0, 0, np.pi / 2])
+    assert np.allclose(T[:3, 3], [0.1, 0.2, 0.3]) and np.allclose(T[:3, :3] @ [1, 0, 0], [0, 1, 0])
+    pose = np.array([0.4, 0.0, 0.4, 0.0, 3.14159, 0.0])  # the emulator's start pose, near pi
+    assert np.allclose(g.ur_pose_from_T(g.T_from_ur_pose(pose)), pose, atol=1e-12)
+    assert np.allclose(g.T_from_ur_pose(pose)[:3, :3], Rotation.from_rotvec(pose[3:]).as_matrix(), atol=1e-14)
+    with pytest.raises(ValueError, match="6 numbers"):
+        g.T_from_ur_pose([0.1, 0.2, 0.3])
+    with pytest.raises(ValueError, match="4x4"):
+        g.ur_pose_from_T(np.eye(3))
 
 
 def test_project_and_normalise_are_inverse():

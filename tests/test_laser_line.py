@@ -27,7 +27,7 @@ def _max_gap_over_image(fitted: LaserLine, true_line, width=640, height=480) -> 
 def test_calibration_in_simulation_is_within_0_3_px_of_the_ray_image(tmp_path):
     w = build_world("lines_laser_generic")
     true = w.truth().laser.epipolar_line
-    spots, retreat = collect_spots(w, w.camera, w.laser, default_plan(), spot_noise_px=0.2,
+    spots, retreat = collect_spots(w.arm, w.camera, w.laser, default_plan(), spot_noise_px=0.2,
                                    rng=np.random.default_rng(3))
     assert not w.laser.is_on  # switched off at the end
     fit = fit_laser_line(spots, retreat)

@@ -16,7 +16,7 @@ from servocell.cell.runtime.nodes import make_arm, make_camera
 from servocell.cell.procedures.teach import TeachError, follow_points, teach_points, write_taught
 from servocell.drivers.camera_calibration import save_intrinsics
 from servocell.drivers.interfaces import CameraIntrinsics
-from servocell.drivers.ur import URArm, _R_to_rotvec
+from servocell.drivers.ur import URArm
 from servocell.servo.geometry import invert_T, rotation_angle, thetau_from_rotation
 from servocell.sim.scenario import build_world
 from servocell.sim.ur_controller import EmulatorProcess
@@ -26,7 +26,7 @@ pytestmark = pytest.mark.timeout(150)
 
 
 def _pose(T) -> str:
-    return ",".join(f"{v:.9f}" for v in list(T[:3, 3]) + list(_R_to_rotvec(T[:3, :3])))
+    return ",".join(f"{v:.9f}" for v in list(T[:3, 3]) + list(thetau_from_rotation(T[:3, :3])))
 
 
 def _drive_to(arm: URArm, T_target: np.ndarray, done: threading.Event, timeout_s: float = 30.0) -> None:
@@ -36,7 +36,7 @@ def _drive_to(arm: URArm, T_target: np.ndarray, done: threading.Event, timeout_s
         while time.monotonic() < end:
             T = arm.state().T_base_tcp
             dp = T_target[:3, 3] - T[:3, 3]
-            w = _R_to_rotvec(T_target[:3, :3] @ T[:3, :3].T)
+            w = thetau_from_rotation(T_target[:3, :3] @ T[:3, :3].T)
             if np.linalg.norm(dp) < 5e-4 and np.linalg.norm(w) < 2e-3:
                 break
             v, om = 2.0 * dp, 2.0 * w  # slowly (<= 3 cm/s, 0.25 rad/s): the tracker must follow on a busy machine
