@@ -45,6 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from servocell.drivers.interfaces import ArmLimits, ArmState, ArmStatus, clamp_twist
+from servocell.servo.geometry import T_from_ur_pose, camera_twist_to_base, rotation_from_thetau, ur_pose_from_T
 
 _STATUSES = list(ArmStatus)
 _CODE = {s: i for i, s in enumerate(_STATUSES)}
@@ -136,67 +137,7 @@ STATE_VARIABLES = ["timestamp", "actual_TCP_pose", "actual_TCP_speed", "robot_mo
                    "safety_status_bits", "runtime_state", "robot_status_bits"]
 
 
-# --- kinematics -------------------------------------------------------------------------------
-
-
-def camera_twist_to_base(twist_camera: np.ndarray, T_base_tcp: np.ndarray, T_tcp_camera: np.ndarray) -> np.ndarray:
-    """TCP twist in the base frame (what speedL takes) from a camera twist in the camera frame.
-
-    With R_bt, R_tc the rotations of T_base_tcp, T_tcp_camera and t_tc the camera origin in the
-    TCP frame, for a camera twist (v_c, w_c) (velocity of the camera origin and angular velocity,
-    both in camera axes):
-
-        w_b   = R_bt R_tc w_c                                   (same rigid body, new axes)
-        v_tcp = R_bt (R_tc v_c + t_tc x (R_tc w_c))             (v_tcp = v_cam + w x (p_tcp - p_cam))
-
-    i.e. twist_base = diag(R_bt, R_bt) Ad(T_tcp_camera) twist_camera.
-    """
-    tw = np.asarray(twist_camera, dtype=float).reshape(6)
-    R_bt = np.asarray(T_base_tcp, dtype=float)[:3, :3]
-    R_tc, t_tc = np.asarray(T_tcp_camera, dtype=float)[:3, :3], np.asarray(T_tcp_camera, dtype=float)[:3, 3]
-    w_t = R_tc @ tw[3:]
-    v_t = R_tc @ tw[:3] + np.cross(t_tc, w_t)
-    return np.concatenate([R_bt @ v_t, R_bt @ w_t])
-
-
-def _rotvec_to_R(r: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(r))
-    if th < 1e-12:
-        return np.eye(3)
-    k = r / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * (K @ K)
-
-
-def _R_to_rotvec(R: np.ndarray) -> np.ndarray:
-    """Rotation vector of R, numpy only (no scipy import inside the real-time loop).
-
-    R = c I + s [u]x + (1 - c) u u^T: the antisymmetric part gives s u, the symmetric part
-    (1 - c) u u^T (used near pi, where s u vanishes); theta = atan2(s, c) is accurate everywhere."""
-    R = np.asarray(R, dtype=float)
-    c = (np.trace(R) - 1.0) / 2.0
-    su = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
-    s = float(np.linalg.norm(su))
-    th = math.atan2(s, c)
-    if th < 1e-6:
-        return su
-    if th < 2.0:
-        return su * (th / s)
-    S = ((R + R.T) / 2.0 - c * np.eye(3)) / (1.0 - c)  # = u u^T
-    k = int(np.argmax(np.diag(S)))
-    u = S[:, k] / math.sqrt(S[k, k])
-    if u @ su < 0:
-        u = -u
-    return u * th
-
-
-def pose_to_T(pose) -> np.ndarray:
-    """UR pose [x, y, z, rx, ry, rz] (rotation vector) -> 4x4."""
-    p = np.asarray(pose, dtype=float).reshape(6)
-    T = np.eye(4)
-    T[:3, :3] = _rotvec_to_R(p[3:])
-    T[:3, 3] = p[:3]
-    return T
+# --- motion limits ----------------------------------------------------------------------------
 
 
 def limit_workspace(twist: np.ndarray, position: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -452,12 +393,12 @@ def _child_main(cfg: _ChildConfig, cmd: _SharedBlock, state: _SharedBlock, gener
             want = limit_workspace(want, pose[:3], lo, hi, 0.5 * lim.max_linear_accel)
             out = ramp(sent, want, lim.max_linear_accel * period, lim.max_angular_accel * period)
             if cfg.command == "servol":
-                T_meas = pose_to_T(pose)
+                T_meas = T_from_ur_pose(pose)
                 if servo_T is None or np.linalg.norm(servo_T[:3, 3] - T_meas[:3, 3]) > 0.05:
                     servo_T = T_meas
                 servo_T[:3, 3] += out[:3] * period
-                servo_T[:3, :3] = _rotvec_to_R(out[3:] * period) @ servo_T[:3, :3]
-                target = list(servo_T[:3, 3]) + list(_R_to_rotvec(servo_T[:3, :3]))
+                servo_T[:3, :3] = rotation_from_thetau(out[3:] * period) @ servo_T[:3, :3]
+                target = list(ur_pose_from_T(servo_T))
                 ctl.servoL(target, 0.5, 0.5, period, cfg.servo_lookahead_s, cfg.servo_gain)
             else:
                 ctl.speedL(list(out), lim.max_linear_accel, 0.0)
@@ -624,7 +565,7 @@ class URArm:
     def state(self) -> ArmState:
         s, why = self._snapshot()
         now = time.monotonic_ns()
-        T = pose_to_T(s[S_POSE:S_POSE + 6])
+        T = T_from_ur_pose(s[S_POSE:S_POSE + 6])
         twist = np.array(s[S_SPEED:S_SPEED + 6])
         ts = int(s[S_ADV_NS])
 

@@ -37,36 +37,48 @@ def unskew(S: np.ndarray) -> np.ndarray:
 
 def rotation_from_thetau(thetau: np.ndarray) -> np.ndarray:
     """Rotation matrix R = exp([theta u]x) = I + sin(theta) [u]x + (1 - cos(theta)) [u]x^2 (Rodrigues)."""
-    r = np.asarray(thetau, dtype=float).reshape(3)
-    th = math.sqrt(float(r @ r))
-    if th < 1e-8:  # second order: exact to double precision
-        K = skew(r)
-        return np.eye(3) + K + 0.5 * (K @ K)
-    K = skew(r / th)
-    return np.eye(3) + math.sin(th) * K + (1.0 - math.cos(th)) * (K @ K)
+    x, y, z = (float(c) for c in np.asarray(thetau, dtype=float).reshape(3))
+    th = math.sqrt(x * x + y * y + z * z)
+    if th < 1e-8:  # second order, exact to double precision: sin(th)/th = 1, (1 - cos(th))/th^2 = 1/2
+        a, b = 1.0, 0.5
+    else:
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
+    # I + a [r]x + b [r]x^2, with [r]x^2 = r r^T - |r|^2 I
+    return np.array([[1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+                     [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+                     [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)]])
 
 
 def thetau_from_rotation(R: np.ndarray) -> np.ndarray:
-    """theta u with theta in [0, pi] such that R = exp([theta u]x) (R projected to SO(3) first).
+    """theta u with theta in [0, pi] such that R = exp([theta u]x) (a matrix that is not a rotation
+    to 1e-9 is projected to SO(3) first).
 
     R = c I + s [u]x + (1 - c) u u^T with c = cos(theta), s = sin(theta): the antisymmetric part
     gives s u, theta = atan2(s, c) is accurate everywhere; near pi, where s u vanishes, the axis
     comes from the symmetric part (1 - c) u u^T, its sign from s u."""
-    R = project_to_so3(R)
-    c = (np.trace(R) - 1.0) / 2.0
-    su = unskew(R)
-    s = float(np.linalg.norm(su))
+    R = np.asarray(R, dtype=float)
+    if R.shape != (3, 3):
+        raise ValueError(f"thetau_from_rotation: needs a 3x3 matrix, got shape {R.shape}")
+    if np.abs(R.T @ R - _I3).max() > 1e-9 or float(R[0] @ cross3(R[1], R[2])) < 0:  # not orthonormal, det < 0
+        R = project_to_so3(R)
+    c = (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2.0
+    su = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
+    s = math.sqrt(float(su @ su))
     th = math.atan2(s, c)
     if th < 1e-6:
         return su  # theta u = s u to third order
     if th < 2.0:
         return su * (th / s)
-    S = ((R + R.T) / 2.0 - c * np.eye(3)) / (1.0 - c)  # = u u^T
+    S = ((R + R.T) / 2.0 - c * _I3) / (1.0 - c)  # = u u^T
     k = int(np.argmax(np.diag(S)))
     u = S[:, k] / math.sqrt(S[k, k])
     if u @ su < 0:
         u = -u
     return u * th
+
+
+_I3 = np.eye(3)
+_I3.flags.writeable = False
 
 
 def project_to_so3(R: np.ndarray) -> np.ndarray:

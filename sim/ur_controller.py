@@ -42,8 +42,7 @@ import time
 import numpy as np
 
 from servocell.drivers.interfaces import ArmLimits, ArmStatus
-from servocell.drivers.ur import _R_to_rotvec
-from servocell.servo.geometry import T_from_thetau, thetau_from_rotation
+from servocell.servo.geometry import T_from_ur_pose, thetau_from_rotation, ur_pose_from_T
 from servocell.sim import rtde_protocol as rp
 from servocell.sim.arm import SimArm
 
@@ -101,7 +100,7 @@ class World:
         # the controller's own limits (hardware), not the driver's
         self.base_limits = ArmLimits(max_linear_speed=3.0, max_angular_speed=3.14, max_linear_accel=10.0,
                                      max_angular_accel=10.0, workspace_min=(-10, -10, -10), workspace_max=(10, 10, 10))
-        self.arm = SimArm(T_from_thetau(pose[:3], pose[3:]), limits=self.base_limits)
+        self.arm = SimArm(T_from_ur_pose(pose), limits=self.base_limits)
         self.pstop_cooldown_s = pstop_cooldown_s
         self.t0 = time.monotonic()
         self.timestamp = 0.0
@@ -198,8 +197,7 @@ class World:
         return bits
 
     def tcp_pose(self) -> list[float]:
-        T = self.arm.T_base_tcp
-        return list(T[:3, 3]) + list(_R_to_rotvec(T[:3, :3]))
+        return list(ur_pose_from_T(self.arm.T_base_tcp))
 
     # --- inputs ------------------------------------------------------------------------------
     def apply_inputs(self, values: dict) -> None:
@@ -249,13 +247,13 @@ class World:
                 self._mark_stop_cmd()
         elif cmd == CMD_SERVOL:
             self.mode, self.move = "servo", None
-            self.servo = (T_from_thetau(d[0:3], d[3:6]), d[8], d[9], d[10])
+            self.servo = (T_from_ur_pose(d[0:6]), d[8], d[9], d[10])
         elif cmd == CMD_MOVEL:
             v = d[6] if d[6] > 0 else 0.25
             a = d[7] if d[7] > 0 else 1.2
             blocking = self.in_int[1] == 0
             self.mode, self.servo = "move", None
-            self.move = (T_from_thetau(d[0:3], d[3:6]), v, a, blocking)
+            self.move = (T_from_ur_pose(d[0:6]), v, a, blocking)
             self.log(f"moveL to {d[0:6]}")
             return not blocking
         elif cmd in (CMD_SPEEDSTOP, CMD_SERVOSTOP, CMD_STOPL, CMD_STOPJ):
@@ -697,7 +695,7 @@ class Controller:
             if vals.shape != (6,):
                 return {"ok": False, "error": "set_pose x y z rx ry rz"}
             with w.lock:
-                w.arm.set_pose(T_from_thetau(vals[:3], vals[3:]))
+                w.arm.set_pose(T_from_ur_pose(vals))
             return {"ok": True}
         if cmd == "cmd_stats":
             with w.lock:
