@@ -34,6 +34,7 @@ Safety behaviour (the driver is the last line of defence):
 
 from __future__ import annotations
 
+import enum
 import math
 import multiprocessing as mp
 import os
@@ -121,20 +122,210 @@ class _SharedBlock:
                 time.sleep(0.0002)
         return None
 
-RUNTIME_PLAYING = 2
-ROBOT_MODE_RUNNING = 7
-SAFETY_BIT_PROTECTIVE = 1 << 2
-SAFETY_BITS_ESTOP = (1 << 5) | (1 << 6) | (1 << 7)
-# recovery (3), safeguard stop (4), violation (8), fault (9), stopped due to safety (10)
-SAFETY_BITS_OTHER_STOP = (1 << 3) | (1 << 4) | (1 << 8) | (1 << 9) | (1 << 10)
-SAFETY_MODES_OK = (1, 2)  # NORMAL, REDUCED; any other safety mode disarms the driver
-SAFETY_MODE_NAMES = {3: "protective stop", 4: "recovery", 5: "safeguard stop", 6: "system emergency stop",
-                     7: "robot emergency stop", 8: "violation", 9: "fault", 10: "validate joint id",
-                     11: "undefined safety mode", 12: "automatic mode safeguard stop",
-                     13: "system three-position enabling stop"}
+# --- what the controller reports: UR's published codes ------------------------------------------
+
+
+class RobotMode(enum.IntEnum):
+    """RTDE ``robot_mode``."""
+
+    NO_CONTROLLER = -1
+    DISCONNECTED = 0
+    CONFIRM_SAFETY = 1
+    BOOTING = 2
+    POWER_OFF = 3
+    POWER_ON = 4
+    IDLE = 5
+    BACKDRIVE = 6
+    RUNNING = 7
+    UPDATING_FIRMWARE = 8
+
+
+class SafetyMode(enum.IntEnum):
+    """RTDE ``safety_mode`` (1..11); ``safety_status`` also reports 12 and 13 on e-Series 5.x."""
+
+    NORMAL = 1
+    REDUCED = 2
+    PROTECTIVE_STOP = 3
+    RECOVERY = 4
+    SAFEGUARD_STOP = 5
+    SYSTEM_EMERGENCY_STOP = 6
+    ROBOT_EMERGENCY_STOP = 7
+    VIOLATION = 8
+    FAULT = 9
+    VALIDATE_JOINT_ID = 10
+    UNDEFINED_SAFETY_MODE = 11
+    AUTOMATIC_MODE_SAFEGUARD_STOP = 12
+    SYSTEM_THREE_POSITION_ENABLING_STOP = 13
+
+
+class RuntimeState(enum.IntEnum):
+    """RTDE ``runtime_state``: the state of the program (ur-rtde's control script)."""
+
+    STOPPING = 0
+    STOPPED = 1
+    PLAYING = 2
+    PAUSING = 3
+    PAUSED = 4
+    RESUMING = 5
+
+
+class SafetyStatusBit(enum.IntFlag):
+    """RTDE ``safety_status_bits``."""
+
+    NORMAL_MODE = 1 << 0
+    REDUCED_MODE = 1 << 1
+    PROTECTIVE_STOPPED = 1 << 2
+    RECOVERY_MODE = 1 << 3
+    SAFEGUARD_STOPPED = 1 << 4
+    SYSTEM_EMERGENCY_STOPPED = 1 << 5
+    ROBOT_EMERGENCY_STOPPED = 1 << 6
+    EMERGENCY_STOPPED = 1 << 7
+    VIOLATION = 1 << 8
+    FAULT = 1 << 9
+    STOPPED_DUE_TO_SAFETY = 1 << 10
+
+
+SAFETY_BITS_ESTOP = (SafetyStatusBit.SYSTEM_EMERGENCY_STOPPED | SafetyStatusBit.ROBOT_EMERGENCY_STOPPED
+                     | SafetyStatusBit.EMERGENCY_STOPPED)
+SAFETY_BITS_OTHER_STOP = (SafetyStatusBit.RECOVERY_MODE | SafetyStatusBit.SAFEGUARD_STOPPED | SafetyStatusBit.VIOLATION
+                          | SafetyStatusBit.FAULT | SafetyStatusBit.STOPPED_DUE_TO_SAFETY)
+SAFETY_MODES_OK = (SafetyMode.NORMAL, SafetyMode.REDUCED)  # any other safety mode disarms the driver
+SAFETY_MODES_ESTOP = (SafetyMode.SYSTEM_EMERGENCY_STOP, SafetyMode.ROBOT_EMERGENCY_STOP)
 
 STATE_VARIABLES = ["timestamp", "actual_TCP_pose", "actual_TCP_speed", "robot_mode", "safety_mode",
                    "safety_status_bits", "runtime_state", "robot_status_bits"]
+
+
+def _safety_mode_name(mode: int) -> str:
+    try:
+        return SafetyMode(mode).name.lower().replace("_", " ")
+    except ValueError:
+        return f"safety mode {mode}"
+
+
+# --- the client loop's decisions (pure) --------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ControllerVerdict:
+    """The controller's health this cycle. READY: healthy (the driver moves it once enabled); any
+    other status disarms the driver until the next enable()."""
+
+    status: ArmStatus
+    reason: str = ""
+
+    @property
+    def healthy(self) -> bool:
+        return self.status is ArmStatus.READY
+
+
+def classify_controller(robot_mode: int, safety_mode: int, safety_status_bits: int, runtime_state: int,
+                        state_age_s: float, state_timeout_s: float) -> ControllerVerdict:
+    """Health from what the RTDE receive interface reports, the worst cause first: emergency stop,
+    protective stop, any other safety stop, stale state (the RTDE timestamp has not advanced for
+    ``state_age_s`` > ``state_timeout_s``), control program not running, robot mode not RUNNING.
+    Safety mode 0 (not reported yet) is not a fault."""
+    bits = int(safety_status_bits)
+    if bits & SAFETY_BITS_ESTOP or safety_mode in SAFETY_MODES_ESTOP:
+        return ControllerVerdict(ArmStatus.EMERGENCY_STOP, "emergency stop")
+    if bits & SafetyStatusBit.PROTECTIVE_STOPPED or safety_mode == SafetyMode.PROTECTIVE_STOP:
+        return ControllerVerdict(ArmStatus.PROTECTIVE_STOP, "protective stop")
+    if bits & SAFETY_BITS_OTHER_STOP or (safety_mode not in SAFETY_MODES_OK and safety_mode != 0):
+        # safeguard stop, recovery, violation, fault: the robot may resume by itself when the cause
+        # clears (a light curtain); the driver must not: it waits for enable()
+        return ControllerVerdict(ArmStatus.PROTECTIVE_STOP, f"safety: {_safety_mode_name(int(safety_mode))}"
+                                                            f" (safety status bits {bits:#x})")
+    if not state_age_s <= state_timeout_s:
+        return ControllerVerdict(ArmStatus.STALE, f"RTDE timestamp has not advanced for {state_age_s:.3f} s")
+    if runtime_state != RuntimeState.PLAYING:
+        return ControllerVerdict(ArmStatus.PROGRAM_NOT_RUNNING,
+                                 f"control program not running (runtime_state {runtime_state})")
+    if robot_mode != RobotMode.RUNNING:
+        return ControllerVerdict(ArmStatus.DISABLED, f"robot mode {robot_mode} (not RUNNING)")
+    return ControllerVerdict(ArmStatus.READY)
+
+
+@dataclass(frozen=True)
+class Command:
+    """The newest command from the parent: ``seq`` counts commands (0: none yet), ``t_ns`` when it
+    was given, ``twist`` the TCP twist (base frame), ``expires_ns`` when its data becomes too old
+    (0: no expiry); times in monotonic ns."""
+
+    seq: float
+    t_ns: float
+    twist: np.ndarray
+    expires_ns: float = 0.0
+
+
+@dataclass(frozen=True)
+class SentSoFar:
+    """What the loop sent before: the last speed, whether a stop followed it, and how many zero
+    speeds have been repeated since."""
+
+    twist: np.ndarray
+    stopped: bool
+    stop_cycles: int
+
+
+class Send(enum.Enum):
+    SPEED = "speed"  # speedL / servoL the decision's twist
+    STOP = "stop"  # the first stop after motion, or a repeated zero speed while the arm settles
+    NOTHING = "nothing"  # at rest: only kick the controller's watchdog
+
+
+@dataclass(frozen=True)
+class Decision:
+    send: Send
+    twist: np.ndarray  # zero unless SPEED
+    why: str = ""  # why not SPEED
+
+
+STOP_REPEATS = 10  # zero speeds repeated after a stop: the controller samples its inputs once a cycle
+
+
+def _refusal(verdict: ControllerVerdict, armed: bool, command: Command, now_ns: int, limits: ArmLimits,
+             period_s: float, client_start_ns: int) -> str:
+    """Why the command must not move the arm this cycle ("" when it may)."""
+    if not verdict.healthy:
+        return verdict.reason
+    if not armed:
+        return "not enabled"
+    if not command.seq > 0:
+        return "no command"
+    if not command.t_ns >= client_start_ns:
+        return "command from before this client process"
+    if not (now_ns - command.t_ns) * 1e-9 <= limits.command_timeout_s:
+        return "no fresh command (command_timeout_s)"
+    # a command runs for a whole cycle: not one that would end after its data is too old
+    if command.expires_ns != 0 and not now_ns + period_s * 1e9 <= command.expires_ns:
+        return "command expired"
+    if not np.all(np.isfinite(command.twist)):
+        return "non-finite twist"
+    return ""
+
+
+def decide_command(verdict: ControllerVerdict, armed: bool, command: Command, now_ns: int, limits: ArmLimits, *,
+                   period_s: float, client_start_ns: int, tcp_pose: np.ndarray, tcp_speed: np.ndarray,
+                   sent: SentSoFar) -> Decision:
+    """What to send this cycle. SPEED only when the controller is healthy, the driver armed and the
+    command fresh (given after this client started, within ``command_timeout_s``, valid for the whole
+    cycle before ``expires_ns``) and finite; its twist is clamped to the speed limits, limited towards
+    the walls of the workspace box and ramped from the last one with the accelerations. Otherwise
+    STOP while the arm has not been stopped, in the first STOP_REPEATS cycles after a stop, or while
+    it still moves; else NOTHING."""
+    why = _refusal(verdict, armed, command, now_ns, limits, period_s, client_start_ns)
+    if not why:
+        want = clamp_twist(command.twist, limits.max_linear_speed, limits.max_angular_speed)
+        want = limit_workspace(want, np.asarray(tcp_pose, float)[:3], np.asarray(limits.workspace_min, float),
+                               np.asarray(limits.workspace_max, float), 0.5 * limits.max_linear_accel)
+        out = ramp(np.asarray(sent.twist, float), want, limits.max_linear_accel * period_s,
+                   limits.max_angular_accel * period_s)
+        # within the limits whatever the previous twist was (a ramp from a twist within them stays within)
+        return Decision(Send.SPEED, clamp_twist(out, limits.max_linear_speed, limits.max_angular_speed))
+    moving = not float(np.abs(np.asarray(tcp_speed, float)).max()) <= 1e-4
+    if not sent.stopped or sent.stop_cycles < STOP_REPEATS or moving:
+        return Decision(Send.STOP, np.zeros(6), why)
+    return Decision(Send.NOTHING, np.zeros(6), why)
 
 
 # --- motion limits ----------------------------------------------------------------------------
@@ -224,8 +415,8 @@ class _ChildConfig:
 
 
 def _child_main(cfg: _ChildConfig, cmd: _SharedBlock, state: _SharedBlock, generation: int, parent_pid: int) -> None:
-    """Fixed-rate loop around the ur-rtde client. Exit codes: 0 closed, 2 parent gone,
-    3 connection lost / state stale, 4 could not connect."""
+    """The client process: connect, then run the fixed-rate loop. Exit codes: 0 closed, 2 parent
+    gone, 3 connection lost / state stale, 4 could not connect."""
     import signal
 
     # Ctrl-C in the terminal reaches every process of the group: this one must not die on it with
@@ -234,201 +425,225 @@ def _child_main(cfg: _ChildConfig, cmd: _SharedBlock, state: _SharedBlock, gener
     from servocell.drivers.realtime import raise_priority
 
     raise_priority()  # before ur-rtde starts its threads: they inherit it
-    lim = cfg.limits
     start_ns = time.monotonic_ns()
-
-    why_now = ""
     state.write({S_GEN: generation, S_CONNECTED: 0, S_ARMED: 0, S_STATUS: _CODE[ArmStatus.DISCONNECTED],
                  S_HEARTBEAT: start_ns, S_BUSY_UNTIL: start_ns + cfg.connect_timeout_s * 1e9}, "connecting")
-    c0 = None
-    while c0 is None:
-        c0 = cmd.read()
-    c = c0[0]
-    enable_seen, stop_seen, reupload_seen = c[C_ENABLE], c[C_STOP], c[C_REUPLOAD]
-    last_cmd = c
+    first = None
+    while first is None:
+        first = cmd.read()
     try:
-        freq = cfg.frequency or (125.0 if controller_major_version(cfg.host) <= 3 else 500.0)
-        import rtde_control
-        import rtde_receive
-
-        rcv = rtde_receive.RTDEReceiveInterface(cfg.host, freq, STATE_VARIABLES)
-        flags = cfg.ur_flags
-        if flags is None and cfg.verbose:
-            flags = int(rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT) | int(
-                rtde_control.RTDEControlInterface.FLAG_VERBOSE)
-        if flags is None:
-            ctl = rtde_control.RTDEControlInterface(cfg.host, freq)
-        else:
-            ctl = rtde_control.RTDEControlInterface(cfg.host, freq, flags)
-        ctl.setWatchdog(cfg.watchdog_hz)
+        rcv, ctl, freq = _connect(cfg)
     except Exception as e:  # noqa: BLE001 - reported through shared memory, then exit
         state.write({S_BUSY_UNTIL: 0}, f"cannot connect to {cfg.host}: {e}")
         os._exit(4)
-
-    period = 1.0 / freq
-    lo, hi = np.asarray(lim.workspace_min, float), np.asarray(lim.workspace_max, float)
-    sent = np.zeros(6)
-    stopped = True  # no motion commanded since the last stop
-    armed = False
-    last_ts, last_adv = -1.0, time.monotonic_ns()
-    servo_T = None
-    overruns = 0
-    cycles = 0
-    watchdog_pending = False
-    why = "disabled: call enable()"
-    deadline = time.monotonic()
     state.write({S_FREQ: freq, S_CONNECTED: 1, S_BUSY_UNTIL: 0, S_HEARTBEAT: time.monotonic_ns()})
+    _ClientLoop(cfg, rcv, ctl, freq, cmd, state, first[0], start_ns, parent_pid).run()
 
-    stop_cycles = [0]  # cycles since the last stop
 
-    def do_stop(fresh: bool) -> None:
-        nonlocal stopped, servo_T
-        if fresh:
-            if cfg.command == "servol":
-                ctl.servoStop(lim.max_linear_accel)
+def _connect(cfg: _ChildConfig):
+    """(RTDE receive interface, control interface, loop frequency), the controller watchdog armed."""
+    freq = cfg.frequency or (125.0 if controller_major_version(cfg.host) <= 3 else 500.0)
+    import rtde_control
+    import rtde_receive
+
+    rcv = rtde_receive.RTDEReceiveInterface(cfg.host, freq, STATE_VARIABLES)
+    flags = cfg.ur_flags
+    if flags is None and cfg.verbose:
+        flags = int(rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT) | int(
+            rtde_control.RTDEControlInterface.FLAG_VERBOSE)
+    if flags is None:
+        ctl = rtde_control.RTDEControlInterface(cfg.host, freq)
+    else:
+        ctl = rtde_control.RTDEControlInterface(cfg.host, freq, flags)
+    ctl.setWatchdog(cfg.watchdog_hz)
+    return rcv, ctl, freq
+
+
+@dataclass(frozen=True)
+class _Reading:
+    """One cycle's RTDE state, with the monotonic time it was read and when its timestamp last advanced."""
+
+    now_ns: int
+    timestamp: float
+    advanced_ns: int
+    pose: np.ndarray
+    speed: np.ndarray
+    robot_mode: int
+    safety_mode: int
+    safety_bits: int
+    runtime: int
+    robot_bits: int
+
+    @property
+    def age_s(self) -> float:
+        return (self.now_ns - self.advanced_ns) * 1e-9
+
+
+class _ClientLoop:
+    """Each cycle: read the controller, classify its health, handle the parent's requests (close,
+    re-upload, enable, stop), decide what to send, send it, publish the state, then wait for the
+    next period. Its attributes are the loop's memory."""
+
+    def __init__(self, cfg: _ChildConfig, rcv, ctl, freq: float, cmd: _SharedBlock, state: _SharedBlock,
+                 first_cmd: list, start_ns: int, parent_pid: int) -> None:
+        self.cfg, self.lim, self.rcv, self.ctl = cfg, cfg.limits, rcv, ctl
+        self.cmd, self.state, self.start_ns, self.parent_pid = cmd, state, start_ns, parent_pid
+        self.period = 1.0 / freq
+        self.last_cmd = first_cmd
+        # request counters already handled
+        self.enable_seen, self.stop_seen = first_cmd[C_ENABLE], first_cmd[C_STOP]
+        self.reupload_seen = first_cmd[C_REUPLOAD]
+        self.sent = SentSoFar(np.zeros(6), stopped=True, stop_cycles=0)
+        self.armed = False
+        self.why = "disabled: call enable()"  # the reason published while the controller is healthy
+        self.last_ts, self.last_adv = -1.0, time.monotonic_ns()
+        self.servo_T: np.ndarray | None = None
+        self.watchdog_pending = False
+        self.overruns = self.cycles = 0
+
+    def run(self) -> None:
+        deadline = time.monotonic()
+        while True:
+            if not self.cycle():
+                continue  # re-read the state at once after a blocking call
+            deadline += self.period
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
             else:
-                ctl.speedStop(lim.max_linear_accel)
-        else:  # a zero speedL does not wait for an answer
-            ctl.speedL([0.0] * 6, lim.max_linear_accel, 0.0)
-        sent[:] = 0.0
-        servo_T = None
-        stopped = True
-        stop_cycles[0] = 0
+                self.overruns += 1
+                if delay < -5 * self.period:
+                    deadline = time.monotonic()
 
-    while True:
-        cycles += 1
-        now = time.monotonic_ns()
-        ts = rcv.getTimestamp()
-        pose = np.asarray(rcv.getActualTCPPose(), float)
-        speed = np.asarray(rcv.getActualTCPSpeed(), float)
-        robot_mode, safety_mode = rcv.getRobotMode(), rcv.getSafetyMode()
-        safety_bits, runtime = rcv.getSafetyStatusBits(), rcv.getRuntimeState()
-        robot_bits = rcv.getRobotStatus()
-        if ts != last_ts:
-            last_ts, last_adv = ts, now
-        state_age = (now - last_adv) * 1e-9
-        # --- health
-        status, why_now = None, ""
-        if int(safety_bits) & SAFETY_BITS_ESTOP or safety_mode in (6, 7):
-            status, why_now = ArmStatus.EMERGENCY_STOP, "emergency stop"
-        elif int(safety_bits) & SAFETY_BIT_PROTECTIVE or safety_mode == 3:
-            status, why_now = ArmStatus.PROTECTIVE_STOP, "protective stop"
-        elif int(safety_bits) & SAFETY_BITS_OTHER_STOP or (safety_mode not in SAFETY_MODES_OK and safety_mode != 0):
-            # safeguard stop, recovery, violation, fault: the robot may resume by itself when the
-            # cause clears (a light curtain); the driver must not: it waits for enable()
-            status, why_now = ArmStatus.PROTECTIVE_STOP, (
-                f"safety: {SAFETY_MODE_NAMES.get(int(safety_mode), f'safety mode {safety_mode}')}"
-                f" (safety status bits {int(safety_bits):#x})")
-        elif state_age > lim.state_timeout_s:
-            status, why_now = ArmStatus.STALE, f"RTDE timestamp has not advanced for {state_age:.3f} s"
-        elif runtime != RUNTIME_PLAYING:
-            status, why_now = ArmStatus.PROGRAM_NOT_RUNNING, f"control program not running (runtime_state {runtime})"
-        elif robot_mode != ROBOT_MODE_RUNNING:
-            status, why_now = ArmStatus.DISABLED, f"robot mode {robot_mode} (not RUNNING)"
+    def cycle(self) -> bool:
+        """One cycle; False when it ended early after a blocking call (no wait before the next)."""
+        self.cycles += 1
+        r = self.read()
+        verdict = classify_controller(r.robot_mode, r.safety_mode, r.safety_bits, r.runtime, r.age_s,
+                                      self.lim.state_timeout_s)
         # speedStop / servoStop wait for the controller's "done" (up to 300 s in ur-rtde): use them only
         # when the state advanced within the last few cycles, else stop with a zero speedL (no wait)
-        fresh = state_age <= min(lim.state_timeout_s, 3.5 * period)
-        if status is not None and armed:
-            armed = False
-            why = f"disabled after {status.value}: {why_now}"
-        # --- commands from the parent
-        got = cmd.read(tries=50)
+        fresh = r.age_s <= min(self.lim.state_timeout_s, 3.5 * self.period)
+        if not verdict.healthy and self.armed:
+            self.armed = False
+            self.why = f"disabled after {verdict.status.value}: {verdict.reason}"
+        got = self.cmd.read(tries=50)
         if got is not None:  # else the parent is mid-write: keep the previous command (it ages out)
-            last_cmd = got[0]
-        c = last_cmd
-        seq, t_ns, expires_ns = c[C_SEQ], c[C_TNS], c[C_EXPIRES]
-        twist = np.array(c[C_TWIST:C_TWIST + 6])
-        enable_req, stop_req, reupload_req, close_req = c[C_ENABLE], c[C_STOP], c[C_REUPLOAD], c[C_CLOSE]
-        if close_req:
+            self.last_cmd = got[0]
+        if not self.handle_requests(self.last_cmd, r, verdict, fresh):
+            return False
+        c = self.last_cmd
+        command = Command(c[C_SEQ], c[C_TNS], np.array(c[C_TWIST:C_TWIST + 6]), c[C_EXPIRES])
+        d = decide_command(verdict, self.armed, command, r.now_ns, self.lim, period_s=self.period,
+                           client_start_ns=self.start_ns, tcp_pose=r.pose, tcp_speed=r.speed, sent=self.sent)
+        self.act(d, r, fresh)
+        self.publish(r, verdict)
+        self.check_links(r, fresh)
+        return True
+
+    def read(self) -> _Reading:
+        rcv = self.rcv
+        now = time.monotonic_ns()
+        ts = rcv.getTimestamp()
+        if ts != self.last_ts:
+            self.last_ts, self.last_adv = ts, now
+        return _Reading(now, ts, self.last_adv, np.asarray(rcv.getActualTCPPose(), float),
+                        np.asarray(rcv.getActualTCPSpeed(), float), rcv.getRobotMode(), rcv.getSafetyMode(),
+                        rcv.getSafetyStatusBits(), rcv.getRuntimeState(), rcv.getRobotStatus())
+
+    def handle_requests(self, c: list, r: _Reading, verdict: ControllerVerdict, fresh: bool) -> bool:
+        """Close (exits), re-upload the script, re-arm the watchdog, enable, stop. False after the
+        blocking setWatchdog: the cycle ends there."""
+        if c[C_CLOSE]:
             try:
-                if not stopped:
-                    do_stop(fresh)
-                ctl.stopScript()
-                ctl.disconnect()
-                rcv.disconnect()
+                if not self.sent.stopped:
+                    self.stop(fresh)
+                self.ctl.stopScript()
+                self.ctl.disconnect()
+                self.rcv.disconnect()
             finally:
                 os._exit(0)
-        if reupload_req != reupload_seen:
-            reupload_seen = reupload_req
-            if runtime != RUNTIME_PLAYING and state_age <= lim.state_timeout_s \
-                    and status in (ArmStatus.PROGRAM_NOT_RUNNING, None):
-                state.write({S_BUSY_UNTIL: time.monotonic_ns() + 3e9})
-                ctl.reuploadScript()
-                watchdog_pending = True
-                state.write({S_BUSY_UNTIL: 0})
-        if watchdog_pending and runtime == RUNTIME_PLAYING and fresh:  # setWatchdog waits for "done"
-            ctl.setWatchdog(cfg.watchdog_hz)
-            watchdog_pending = False
-            continue  # re-read the state after a blocking call
-        if enable_req != enable_seen:
-            enable_seen = enable_req
-            if status is None and not watchdog_pending:
-                armed, why = True, ""
+        if c[C_REUPLOAD] != self.reupload_seen:
+            self.reupload_seen = c[C_REUPLOAD]
+            if r.runtime != RuntimeState.PLAYING and r.age_s <= self.lim.state_timeout_s \
+                    and verdict.status in (ArmStatus.PROGRAM_NOT_RUNNING, ArmStatus.READY):
+                self.state.write({S_BUSY_UNTIL: time.monotonic_ns() + 3e9})
+                self.ctl.reuploadScript()
+                self.watchdog_pending = True
+                self.state.write({S_BUSY_UNTIL: 0})
+        if self.watchdog_pending and r.runtime == RuntimeState.PLAYING and fresh:  # setWatchdog waits for "done"
+            self.ctl.setWatchdog(self.cfg.watchdog_hz)
+            self.watchdog_pending = False
+            return False
+        if c[C_ENABLE] != self.enable_seen:
+            self.enable_seen = c[C_ENABLE]
+            if verdict.healthy and not self.watchdog_pending:
+                self.armed, self.why = True, ""
             else:
-                why = f"enable refused: {why_now}"
-        if stop_req != stop_seen:
-            stop_seen = stop_req
-            if not stopped:
-                do_stop(fresh)
-        # --- what to send
-        cmd_age = (now - t_ns) * 1e-9
-        want = None
-        # a command runs for a whole cycle: not one that would end after its data is too old
-        expired = expires_ns > 0 and now + period * 1e9 > expires_ns
-        if armed and seq > 0 and t_ns >= start_ns and cmd_age <= lim.command_timeout_s and not expired \
-                and np.all(np.isfinite(twist)):
-            want = clamp_twist(twist, lim.max_linear_speed, lim.max_angular_speed)
-        if want is None:
-            if not stopped:
-                do_stop(fresh)
-            elif stop_cycles[0] < 10 or float(np.abs(speed).max()) > 1e-4:
+                self.why = f"enable refused: {verdict.reason}"
+        if c[C_STOP] != self.stop_seen:
+            self.stop_seen = c[C_STOP]
+            if not self.sent.stopped:
+                self.stop(fresh)
+        return True
+
+    def act(self, d: Decision, r: _Reading, fresh: bool) -> None:
+        ctl, lim = self.ctl, self.lim
+        if d.send is Send.SPEED:
+            if self.cfg.command == "servol":
+                T_meas = T_from_ur_pose(r.pose)
+                if self.servo_T is None or np.linalg.norm(self.servo_T[:3, 3] - T_meas[:3, 3]) > 0.05:
+                    self.servo_T = T_meas
+                self.servo_T[:3, 3] += d.twist[:3] * self.period
+                self.servo_T[:3, :3] = rotation_from_thetau(d.twist[3:] * self.period) @ self.servo_T[:3, :3]
+                ctl.servoL(list(ur_pose_from_T(self.servo_T)), 0.5, 0.5, self.period, self.cfg.servo_lookahead_s,
+                           self.cfg.servo_gain)
+            else:
+                ctl.speedL(list(d.twist), lim.max_linear_accel, 0.0)
+            self.sent = SentSoFar(d.twist, stopped=False, stop_cycles=0)
+        elif d.send is Send.STOP:
+            if not self.sent.stopped:
+                self.stop(fresh)
+            else:
                 # The controller samples its input registers once a cycle: a zero speedL followed at once
                 # by another package can be lost. Repeat it while the arm still moves (also kicks the
                 # watchdog).
-                stop_cycles[0] += 1
+                self.sent = SentSoFar(self.sent.twist, stopped=True, stop_cycles=self.sent.stop_cycles + 1)
                 ctl.speedL([0.0] * 6, lim.max_linear_accel, 0.0)
-            else:
-                ctl.kickWatchdog()
         else:
-            want = limit_workspace(want, pose[:3], lo, hi, 0.5 * lim.max_linear_accel)
-            out = ramp(sent, want, lim.max_linear_accel * period, lim.max_angular_accel * period)
-            if cfg.command == "servol":
-                T_meas = T_from_ur_pose(pose)
-                if servo_T is None or np.linalg.norm(servo_T[:3, 3] - T_meas[:3, 3]) > 0.05:
-                    servo_T = T_meas
-                servo_T[:3, 3] += out[:3] * period
-                servo_T[:3, :3] = rotation_from_thetau(out[3:] * period) @ servo_T[:3, :3]
-                target = list(ur_pose_from_T(servo_T))
-                ctl.servoL(target, 0.5, 0.5, period, cfg.servo_lookahead_s, cfg.servo_gain)
-            else:
-                ctl.speedL(list(out), lim.max_linear_accel, 0.0)
-            sent = out
-            stopped = False
-        # --- publish
-        status_code = _CODE[status] if status is not None else _CODE[ArmStatus.READY if armed else ArmStatus.DISABLED]
-        state.write({S_HEARTBEAT: time.monotonic_ns(), S_RTDE_TS: ts, S_ADV_NS: last_adv, S_POSE: pose,
-                     S_SPEED: speed, S_ROBOT_MODE: robot_mode, S_SAFETY_MODE: safety_mode,
-                     S_SAFETY_BITS: safety_bits, S_RUNTIME: runtime, S_ROBOT_BITS: robot_bits,
-                     S_ARMED: 1 if armed else 0, S_STATUS: status_code, S_SENT: sent, S_OVERRUNS: overruns,
-                     S_CYCLES: cycles, S_ENABLE_ACK: enable_seen}, why_now if status is not None else why)
-        # --- lost connection / parent gone
-        if state_age > cfg.reconnect_after_s or not rcv.isConnected():
-            state.write({S_CONNECTED: 0}, f"connection lost (state not advancing for {state_age:.2f} s); "
-                        "restarting client")
+            ctl.kickWatchdog()
+
+    def stop(self, fresh: bool) -> None:
+        """speedStop / servoStop when the state is fresh, else a zero speedL (it does not wait)."""
+        ctl, a = self.ctl, self.lim.max_linear_accel
+        if fresh:
+            (ctl.servoStop if self.cfg.command == "servol" else ctl.speedStop)(a)
+        else:
+            ctl.speedL([0.0] * 6, a, 0.0)
+        self.sent = SentSoFar(np.zeros(6), stopped=True, stop_cycles=0)
+        self.servo_T = None
+
+    def publish(self, r: _Reading, verdict: ControllerVerdict) -> None:
+        if verdict.healthy:
+            status, text = (ArmStatus.READY if self.armed else ArmStatus.DISABLED), self.why
+        else:
+            status, text = verdict.status, verdict.reason
+        self.state.write({S_HEARTBEAT: time.monotonic_ns(), S_RTDE_TS: r.timestamp, S_ADV_NS: r.advanced_ns,
+                          S_POSE: r.pose, S_SPEED: r.speed, S_ROBOT_MODE: r.robot_mode, S_SAFETY_MODE: r.safety_mode,
+                          S_SAFETY_BITS: r.safety_bits, S_RUNTIME: r.runtime, S_ROBOT_BITS: r.robot_bits,
+                          S_ARMED: 1 if self.armed else 0, S_STATUS: _CODE[status], S_SENT: self.sent.twist,
+                          S_OVERRUNS: self.overruns, S_CYCLES: self.cycles, S_ENABLE_ACK: self.enable_seen}, text)
+
+    def check_links(self, r: _Reading, fresh: bool) -> None:
+        """Exit when the connection is lost (3) or the parent is gone (2, after stopping the arm)."""
+        if r.age_s > self.cfg.reconnect_after_s or not self.rcv.isConnected():
+            self.state.write({S_CONNECTED: 0}, f"connection lost (state not advancing for {r.age_s:.2f} s); "
+                             "restarting client")
             os._exit(3)
-        if os.getppid() != parent_pid:
-            if not stopped:
-                do_stop(fresh)
+        if os.getppid() != self.parent_pid:
+            if not self.sent.stopped:
+                self.stop(fresh)
             os._exit(2)
-        # --- wait for the next period
-        deadline += period
-        delay = deadline - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-        else:
-            overruns += 1
-            if delay < -5 * period:
-                deadline = time.monotonic()
 
 
 # --- the parent-side driver -------------------------------------------------------------------
@@ -674,7 +889,8 @@ class URArm:
         try:
             if info["safety_status_bits"] & SAFETY_BITS_ESTOP:
                 return False
-            if info["safety_status_bits"] & SAFETY_BIT_PROTECTIVE or info["safety_mode"] == 3:
+            if (info["safety_status_bits"] & SafetyStatusBit.PROTECTIVE_STOPPED
+                    or info["safety_mode"] == SafetyMode.PROTECTIVE_STOP):
                 with Dashboard(self.host) as db:
                     while time.monotonic() < end:
                         reply = db.send("unlock protective stop")
@@ -682,20 +898,20 @@ class URArm:
                             break
                         time.sleep(0.2)
                     db.send("close safety popup")
-                if not self._wait(lambda i: not (i["safety_status_bits"] & SAFETY_BIT_PROTECTIVE), end):
+                if not self._wait(lambda i: not (i["safety_status_bits"] & SafetyStatusBit.PROTECTIVE_STOPPED), end):
                     return False
-            if power_on and info["robot_mode"] != ROBOT_MODE_RUNNING:
+            if power_on and info["robot_mode"] != RobotMode.RUNNING:
                 with Dashboard(self.host) as db:
                     db.send("power on")
                     time.sleep(0.5)
                     db.send("brake release")
-                if not self._wait(lambda i: i["robot_mode"] == ROBOT_MODE_RUNNING, end):
+                if not self._wait(lambda i: i["robot_mode"] == RobotMode.RUNNING, end):
                     return False
         except OSError:
             return False
-        if self.controller_info()["runtime_state"] != RUNTIME_PLAYING:
+        if self.controller_info()["runtime_state"] != RuntimeState.PLAYING:
             self._cmd.add(C_REUPLOAD)
-            if not self._wait(lambda i: i["runtime_state"] == RUNTIME_PLAYING, end):
+            if not self._wait(lambda i: i["runtime_state"] == RuntimeState.PLAYING, end):
                 return False
             time.sleep(0.05)  # let the child arm the watchdog again
         while time.monotonic() < end:

@@ -42,24 +42,16 @@ import time
 import numpy as np
 
 from servocell.drivers.interfaces import ArmLimits, ArmStatus
+from servocell.drivers.ur import RobotMode, RuntimeState, SafetyMode, SafetyStatusBit
 from servocell.servo.geometry import T_from_ur_pose, thetau_from_rotation, ur_pose_from_T
 from servocell.sim import rtde_protocol as rp
 from servocell.sim.arm import SimArm
 
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT, CONTROL_PORT = 30004, 29999, 30003, 30100
 
-# robot_mode
-ROBOT_MODE_POWER_OFF, ROBOT_MODE_IDLE, ROBOT_MODE_RUNNING = 3, 5, 7
-ROBOT_MODE_NAMES = {-1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING", 3: "POWER_OFF",
-                    4: "POWER_ON", 5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING"}
-# safety_mode
-SAFETY_NORMAL, SAFETY_PROTECTIVE_STOP, SAFETY_SYSTEM_EMERGENCY_STOP = 1, 3, 7
-SAFETY_MODE_NAMES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
-                     6: "SYSTEM_EMERGENCY_STOP", 7: "ROBOT_EMERGENCY_STOP", 8: "VIOLATION", 9: "FAULT"}
-SAFETY_MODE_NAMES[7] = "SYSTEM_EMERGENCY_STOP"  # what we report for an injected e-stop
-# runtime_state
-RUNTIME_STOPPED, RUNTIME_PLAYING = 1, 2
-RUNTIME_NAMES = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED", 5: "RESUMING"}
+# the controller's codes: drivers.ur's RobotMode, SafetyMode, RuntimeState, SafetyStatusBit (UR's published values)
+ESTOP_MODE = SafetyMode.ROBOT_EMERGENCY_STOP  # an injected emergency stop: the pendant's button
+
 
 # command ids of the ur-rtde control script
 CMD_MOVEL, CMD_SPEEDL, CMD_SPEEDSTOP, CMD_SERVOSTOP, CMD_SERVOL = 3, 10, 15, 16, 24
@@ -80,6 +72,14 @@ _OUT_INT_NAMES = [f"output_int_register_{i}" for i in range(48)]
 _OUT_DOUBLE_NAMES = [f"output_double_register_{i}" for i in range(48)]
 
 
+def _name(codes, value: int) -> str:
+    """The name of a controller code, as the dashboard prints it (the number if unknown)."""
+    try:
+        return codes(value).name
+    except ValueError:
+        return str(value)
+
+
 def _parse_version(s: str) -> tuple[int, int, int, int]:
     parts = [int(p) for p in s.split(".")]
     parts += [0] * (4 - len(parts))
@@ -88,8 +88,8 @@ def _parse_version(s: str) -> tuple[int, int, int, int]:
     return tuple(parts[:4])  # type: ignore[return-value]
 
 
-class World:
-    """Controller state. Every access holds ``lock``."""
+class ControllerState:
+    """The emulated controller: its modes, registers, program and arm. Every access holds ``lock``."""
 
     def __init__(self, version: tuple[int, int, int, int], pose: np.ndarray, pstop_cooldown_s: float,
                  rate_hz: float) -> None:
@@ -104,9 +104,9 @@ class World:
         self.pstop_cooldown_s = pstop_cooldown_s
         self.t0 = time.monotonic()
         self.timestamp = 0.0
-        self.robot_mode = ROBOT_MODE_RUNNING
-        self.safety_mode = SAFETY_NORMAL
-        self.runtime_state = RUNTIME_STOPPED
+        self.robot_mode = RobotMode.RUNNING
+        self.safety_mode = SafetyMode.NORMAL
+        self.runtime_state = RuntimeState.STOPPED
         self.pstop_time = 0.0
         self.estop = False
         self.in_int = [0] * 48
@@ -145,18 +145,18 @@ class World:
         self.mode, self.servo, self.move = "idle", None, None
 
     def stop_program(self, why: str) -> None:
-        if self.runtime_state == RUNTIME_PLAYING:
+        if self.runtime_state == RuntimeState.PLAYING:
             self.log(f"program stopped: {why}")
-        self.runtime_state = RUNTIME_STOPPED
+        self.runtime_state = RuntimeState.STOPPED
         self.executing = False
         self.watchdog_period = 0.0
         self.halt()
 
     def start_program(self) -> bool:
-        if self.safety_mode != SAFETY_NORMAL or self.robot_mode != ROBOT_MODE_RUNNING:
+        if self.safety_mode != SafetyMode.NORMAL or self.robot_mode != RobotMode.RUNNING:
             self.log("program not started: robot not ready")
             return False
-        self.runtime_state = RUNTIME_PLAYING
+        self.runtime_state = RuntimeState.PLAYING
         self.executing = False
         self.watchdog_period = 0.0
         self.out_int[:3] = [1, 0, 0]
@@ -165,7 +165,7 @@ class World:
         return True
 
     def protective_stop(self, why: str) -> None:
-        self.safety_mode = SAFETY_PROTECTIVE_STOP
+        self.safety_mode = SafetyMode.PROTECTIVE_STOP
         self.pstop_time = time.monotonic()
         self.arm.fault(ArmStatus.PROTECTIVE_STOP, why)
         self.stop_program(f"protective stop ({why})")
@@ -173,26 +173,26 @@ class World:
 
     def emergency_stop(self) -> None:
         self.estop = True
-        self.safety_mode = SAFETY_SYSTEM_EMERGENCY_STOP
+        self.safety_mode = ESTOP_MODE
         self.arm.fault(ArmStatus.EMERGENCY_STOP, "emergency stop")
         self.stop_program("emergency stop")
-        self.robot_mode = ROBOT_MODE_POWER_OFF
+        self.robot_mode = RobotMode.POWER_OFF
 
     def safety_status_bits(self) -> int:
-        bits = 0
-        if self.safety_mode == SAFETY_NORMAL:
-            bits |= 1 << 0
-        if self.safety_mode == SAFETY_PROTECTIVE_STOP:
-            bits |= 1 << 2
+        bits = SafetyStatusBit(0)
+        if self.safety_mode == SafetyMode.NORMAL:
+            bits |= SafetyStatusBit.NORMAL_MODE
+        if self.safety_mode == SafetyMode.PROTECTIVE_STOP:
+            bits |= SafetyStatusBit.PROTECTIVE_STOPPED
         if self.estop:
-            bits |= (1 << 5) | (1 << 7)
-        return bits
+            bits |= SafetyStatusBit.ROBOT_EMERGENCY_STOPPED | SafetyStatusBit.EMERGENCY_STOPPED
+        return int(bits)
 
     def robot_status_bits(self) -> int:
         bits = 0
-        if self.robot_mode >= ROBOT_MODE_IDLE:
+        if self.robot_mode >= RobotMode.IDLE:
             bits |= 1 << 0
-        if self.runtime_state == RUNTIME_PLAYING:
+        if self.runtime_state == RuntimeState.PLAYING:
             bits |= 1 << 1
         return bits
 
@@ -214,12 +214,12 @@ class World:
 
     # --- the control script's main loop, one controller cycle ----------------------------------
     def script_cycle(self) -> None:
-        if self.runtime_state != RUNTIME_PLAYING:
+        if self.runtime_state != RuntimeState.PLAYING:
             return
         cmd = self.in_int[0]
         if cmd in RT_COMMANDS:
             self.process(cmd)
-            if self.runtime_state == RUNTIME_PLAYING:
+            if self.runtime_state == RuntimeState.PLAYING:
                 self.out_int[0] = 1
         elif cmd == 0:
             if self.mode == "move" and self.move is not None and self.move[3]:
@@ -229,7 +229,7 @@ class World:
         elif not self.executing:
             self.executing = True
             done = self.process(cmd)
-            if done and self.runtime_state == RUNTIME_PLAYING:
+            if done and self.runtime_state == RuntimeState.PLAYING:
                 self.out_int[0] = 2
 
     def process(self, cmd: int) -> bool:
@@ -319,7 +319,7 @@ class World:
         if self.freeze_mode and self.freeze_until and now >= self.freeze_until:
             self.freeze_mode, self.frozen_values = "", None
             self.log("stream unfrozen")
-        if self.watchdog_period and self.runtime_state == RUNTIME_PLAYING \
+        if self.watchdog_period and self.runtime_state == RuntimeState.PLAYING \
                 and now - self.last_input_time > self.watchdog_period:
             self.watchdog_trips += 1
             self.stop_program(f"RTDE watchdog: no input for {now - self.last_input_time:.3f} s")
@@ -336,7 +336,7 @@ class World:
             "actual_TCP_pose": pose, "target_TCP_pose": pose,
             "actual_TCP_speed": tw, "target_TCP_speed": tw,
             "actual_q": Q_CONST, "target_q": Q_CONST,
-            "joint_mode": (255,) * 6 if self.robot_mode == ROBOT_MODE_RUNNING else (253,) * 6,
+            "joint_mode": (255,) * 6 if self.robot_mode == RobotMode.RUNNING else (253,) * 6,
             "joint_temperatures": (30.0,) * 6,
             "robot_mode": self.robot_mode,
             "safety_mode": self.safety_mode,
@@ -345,7 +345,7 @@ class World:
             "robot_status_bits": self.robot_status_bits(),
             "safety_status_bits": self.safety_status_bits(),
             "speed_scaling": 1.0, "target_speed_fraction": 1.0,
-            "actual_main_voltage": 48.0, "actual_robot_voltage": 48.0 if self.robot_mode >= 5 else 0.0,
+            "actual_main_voltage": 48.0, "actual_robot_voltage": 48.0 if self.robot_mode >= RobotMode.IDLE else 0.0,
             "actual_execution_time": 0.3,
             "payload": 0.0, "payload_cog": (0.0, 0.0, 0.0), "actual_tool_accelerometer": (0.0, 0.0, 9.81),
         })
@@ -424,7 +424,7 @@ class RTDEConnection:
         self.enqueue(rp.pack(ptype, payload))
 
     def _reader(self) -> None:
-        world = self.ctrl.world
+        cs = self.ctrl.state
         try:
             while self.alive:
                 size, ptype = rp.HEADER.unpack(self._recv_exact(3))
@@ -433,18 +433,18 @@ class RTDEConnection:
                     recipe = self.inputs.get(payload[0]) if payload else None
                     if recipe is not None:
                         values = recipe.unpack_inputs(payload[1:])
-                        with world.lock:
-                            world.apply_inputs(values)
+                        with cs.lock:
+                            cs.apply_inputs(values)
                 elif ptype == rp.REQUEST_PROTOCOL_VERSION:
                     self._reply(ptype, b"\x01")
                 elif ptype == rp.GET_URCONTROL_VERSION:
-                    self._reply(ptype, struct.pack(">4I", *world.version))
+                    self._reply(ptype, struct.pack(">4I", *cs.version))
                 elif ptype == rp.SETUP_OUTPUTS:
                     freq = struct.unpack(">d", payload[:8])[0]
                     recipe = rp.Recipe(1, rp.parse_names(payload[8:]), rp.OUTPUTS)
                     if recipe.valid:
                         self.output = recipe
-                        self.decimation = max(1, int(round(world.rate_hz / freq))) if freq > 0 else 1
+                        self.decimation = max(1, int(round(cs.rate_hz / freq))) if freq > 0 else 1
                     self._reply(ptype, recipe.types_reply())
                 elif ptype == rp.SETUP_INPUTS:
                     rid = len(self.inputs) + 1
@@ -473,7 +473,7 @@ class Controller:
         self.host = host
         v = _parse_version(version)
         self.rate_hz = 125.0 if v[0] <= 3 else 500.0
-        self.world = World(v, pose, pstop_cooldown_s, self.rate_hz)
+        self.state = ControllerState(v, pose, pstop_cooldown_s, self.rate_hz)
         self.polyscope = f"URSoftware {v[0]}.{v[1]}.{v[2]}.{v[3]} (Dec 14 2026)"
         self.rtde_conns: list[RTDEConnection] = []
         self.other_socks: list[socket.socket] = []
@@ -495,7 +495,7 @@ class Controller:
                     c, _ = s.accept()
                 except OSError:
                     return
-                if port != self.control_port and time.monotonic() < self.world.refuse_until:
+                if port != self.control_port and time.monotonic() < self.state.refuse_until:
                     c.close()
                     continue
                 c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -524,7 +524,7 @@ class Controller:
 
     # --- dashboard ---------------------------------------------------------------------------
     def _dashboard_reply(self, line: str) -> str | None:
-        w = self.world
+        w = self.state
         cmd = line.strip()
         low = cmd.lower()
         with w.lock:
@@ -537,33 +537,33 @@ class Controller:
             if low == "is in remote control":
                 return "true"
             if low == "robotmode":
-                return f"Robotmode: {ROBOT_MODE_NAMES.get(w.robot_mode, str(w.robot_mode))}"
+                return f"Robotmode: {_name(RobotMode, w.robot_mode)}"
             if low == "safetystatus":
-                return f"Safetystatus: {SAFETY_MODE_NAMES.get(w.safety_mode, str(w.safety_mode))}"
+                return f"Safetystatus: {_name(SafetyMode, w.safety_mode)}"
             if low == "safetymode":
-                return f"Safetymode: {SAFETY_MODE_NAMES.get(w.safety_mode, str(w.safety_mode))}"
+                return f"Safetymode: {_name(SafetyMode, w.safety_mode)}"
             if low == "programstate":
-                return f"{RUNTIME_NAMES.get(w.runtime_state, '?')} rtde_control"
+                return f"{_name(RuntimeState, w.runtime_state)} rtde_control"
             if low == "running":
-                return f"Program running: {'true' if w.runtime_state == RUNTIME_PLAYING else 'false'}"
+                return f"Program running: {'true' if w.runtime_state == RuntimeState.PLAYING else 'false'}"
             if low == "stop":
                 # "Stopped" also when nothing plays: ur-rtde sends stopScript, then this, and throws
                 # on any other reply
                 w.stop_program("dashboard stop")
                 return "Stopped"
             if low == "play":
-                if w.script_uploaded and w.runtime_state != RUNTIME_PLAYING and w.start_program():
+                if w.script_uploaded and w.runtime_state != RuntimeState.PLAYING and w.start_program():
                     return "Starting program"
                 return "Failed to execute: play"
             if low == "pause":
                 return "Failed to execute: pause"
             if low == "unlock protective stop":
-                if w.safety_mode != SAFETY_PROTECTIVE_STOP:
+                if w.safety_mode != SafetyMode.PROTECTIVE_STOP:
                     return "Protective stop releasing"
                 if time.monotonic() - w.pstop_time < w.pstop_cooldown_s:
                     return ("Cannot unlock protective stop until 5s after occurrence. Always inspect cause of "
                             "protective stop before unlocking")
-                w.safety_mode = SAFETY_NORMAL
+                w.safety_mode = SafetyMode.NORMAL
                 w.arm.enable()
                 w.log("protective stop unlocked")
                 return "Protective stop releasing"
@@ -574,16 +574,16 @@ class Controller:
             if low == "power on":
                 if w.estop:
                     return "Failed to execute: power on"
-                if w.robot_mode < ROBOT_MODE_IDLE:
-                    w.robot_mode = ROBOT_MODE_IDLE
+                if w.robot_mode < RobotMode.IDLE:
+                    w.robot_mode = RobotMode.IDLE
                 return "Powering on"
             if low == "power off":
                 w.stop_program("power off")
-                w.robot_mode = ROBOT_MODE_POWER_OFF
+                w.robot_mode = RobotMode.POWER_OFF
                 return "Powering off"
             if low == "brake release":
-                if w.robot_mode == ROBOT_MODE_IDLE:
-                    w.robot_mode = ROBOT_MODE_RUNNING
+                if w.robot_mode == RobotMode.IDLE:
+                    w.robot_mode = RobotMode.RUNNING
                     w.arm.enable()
                 return "Brake releasing"
             if low.startswith("popup"):
@@ -628,10 +628,10 @@ class Controller:
                 if e is None:
                     continue
                 buf = buf[e.end():]
-                w = self.world
+                w = self.state
                 with w.lock:
                     w.counts["scripts"] += 1
-                    if w.runtime_state == RUNTIME_PLAYING:
+                    if w.runtime_state == RuntimeState.PLAYING:
                         w.stop_program("new program uploaded")
                     w.script_uploaded = True
                     w.start_program()
@@ -646,7 +646,7 @@ class Controller:
         if not parts:
             return {"ok": False, "error": "empty"}
         cmd, args = parts[0], parts[1:]
-        w = self.world
+        w = self.state
         if cmd == "state":
             with w.lock:
                 return {"ok": True, **w.public_state()}
@@ -683,7 +683,7 @@ class Controller:
         if cmd == "release_emergency_stop":
             with w.lock:
                 w.estop = False
-                w.safety_mode = SAFETY_NORMAL
+                w.safety_mode = SafetyMode.NORMAL
                 w.arm.enable()
             return {"ok": True}
         if cmd == "stop_program":
@@ -748,11 +748,11 @@ class Controller:
         self.listeners = [self._listen(RTDE_PORT, self._on_rtde), self._listen(DASHBOARD_PORT, self._on_dashboard),
                           self._listen(SCRIPT_PORT, self._on_script),
                           self._listen(self.control_port, self._on_control)]
-        print(f"ur_controller ready on {self.host} (version {'.'.join(map(str, self.world.version))}, "
+        print(f"ur_controller ready on {self.host} (version {'.'.join(map(str, self.state.version))}, "
               f"{self.rate_hz:.0f} Hz, control port {self.control_port})", flush=True)
         period = 1.0 / self.rate_hz
         deadline = time.monotonic()
-        w = self.world
+        w = self.state
         while self.running:
             with self.conn_lock:
                 conns = [c for c in self.rtde_conns if c.alive and c.started and c.output is not None
