@@ -66,6 +66,42 @@ def test_command_latency():
     assert arm.twist[0] > 0
 
 
+def test_sim_arm_is_an_arm_expiry_refusals_and_enable():
+    from servocell.drivers.interfaces import Arm, ArmStatus
+    arm = SimArm(limits=ArmLimits(max_linear_accel=10.0), start_time_ns=1_000_000_000)
+    assert isinstance(arm, Arm)
+    assert not arm.speed_base(np.array([np.nan, 0, 0, 0, 0, 0]))
+    assert not arm.speed_base(np.array([0.1, 0, 0, 0, 0, 0]), expires_ns=arm.time_ns)  # already too old
+    assert arm.speed_base(np.array([0.1, 0, 0, 0, 0, 0]), expires_ns=arm.time_ns + 50_000_000)
+    for _ in range(20):  # 40 ms: moving at 0.1 m/s
+        arm.step(0.002)
+    assert arm.twist[0] == pytest.approx(0.1)
+    for _ in range(30):  # past the expiry: it decelerates to rest by itself
+        arm.step(0.002)
+    assert np.allclose(arm.twist, 0)
+    arm.fault(ArmStatus.PROTECTIVE_STOP, "test")
+    assert not arm.speed_camera(np.array([0.1, 0, 0, 0, 0, 0]))
+    assert arm.enable(1.0) and arm.state().status is ArmStatus.READY
+    arm.close()
+
+
+def test_sim_arm_speed_camera_moves_its_camera():
+    """speed_camera with the camera 0.1 m along the TCP z: spinning about the camera's own axis
+    leaves the camera centre in place (the same conversion as the world's)."""
+    T_tcp_camera = T_from_thetau([0, 0, 0.1], [0.3, 0, 0])
+    arm = SimArm(limits=ArmLimits(max_angular_accel=100.0), T_tcp_camera=T_tcp_camera)
+    T0 = arm.T_base_tcp @ T_tcp_camera
+    for _ in range(200):
+        assert arm.speed_camera(np.array([0, 0, 0, 0, 0, 0.5]))
+        arm.step(0.001)
+    T_base_cam = arm.T_base_tcp @ T_tcp_camera
+    assert np.allclose(T_base_cam[:3, 3], T0[:3, 3], atol=1e-4)
+    # about the camera's own z axis, 0.5 rad/s for 0.2 s less the 5 ms ramp
+    assert np.allclose(thetau_from_rotation(T0[:3, :3].T @ T_base_cam[:3, :3]), [0, 0, 0.1 - 0.5 * 0.005 / 2], atol=2e-3)
+    w = build_world("pure_rotation")
+    assert np.allclose(w.arm.T_tcp_camera, w.T_flange_camera)
+
+
 def test_camera_twist_rotates_about_the_camera_centre():
     """A pure rotation about the optical axis (closed loop at 500 Hz, re-commanded every step)
     turns the camera on the spot although the camera is 10 cm off the flange."""
