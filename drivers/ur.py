@@ -9,6 +9,11 @@ Layout::
     child (with back-off); after a restart the         speedL (or servoL) / speedStop,
     arm is DISABLED until enable()                     kick the controller watchdog
 
+The child's loop (``_ClientLoop``) is built on two pure functions: :func:`classify_controller`
+(the controller's health from the RTDE state) and :func:`decide_command` (speed, stop or nothing
+this cycle); the controller's codes are :class:`RobotMode`, :class:`SafetyMode`,
+:class:`RuntimeState` and :class:`SafetyStatusBit`.
+
 Why a child process: when the connection drops, ur-rtde's RTDEControlInterface reconnects on its
 own and has been seen to kill its process with SIGSEGV; its constructors also hold the GIL.
 Health is judged by the freshness of the received RTDE timestamp, never by return values
