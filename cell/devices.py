@@ -53,7 +53,7 @@ def real_T_tcp_camera(cfg: CellConfig, required: bool = True) -> np.ndarray | No
     """The camera in the TCP frame: T_flange_tcp^-1 T_flange_camera, from ``[arm] hand_eye`` (the file
     ``servocell calibrate hand-eye`` writes) and ``[arm] tcp_offset`` (the pendant's TCP)."""
     from servocell.cell.config import load_hand_eye
-    from servocell.drivers.ur import pose_to_T
+    from servocell.servo.geometry import T_from_ur_pose
     from servocell.servo.geometry import invert_T
 
     if cfg.arm is None:
@@ -64,7 +64,7 @@ def real_T_tcp_camera(cfg: CellConfig, required: bool = True) -> np.ndarray | No
         raise ConfigError(f"{cfg.source}: arm.hand_eye: the hand-eye file is needed on a real cell "
                           "(servocell calibrate hand-eye --out hand_eye.toml)")
     T_flange_camera = load_hand_eye(cfg.resolve(cfg.arm.hand_eye))
-    return invert_T(pose_to_T(cfg.arm.tcp_offset)) @ T_flange_camera
+    return invert_T(T_from_ur_pose(cfg.arm.tcp_offset)) @ T_flange_camera
 
 
 def real_arm_spec(cfg: CellConfig, T_tcp_camera: np.ndarray | None = None) -> dict:
@@ -90,7 +90,7 @@ class SimRig:
     the synthetic camera (``beam``)."""
 
     def __init__(self, cfg: CellConfig, T_start_tcp: np.ndarray, *, laser: bool | None = None) -> None:
-        from servocell.drivers.ur import _R_to_rotvec
+        from servocell.servo.geometry import ur_pose_from_T
         from servocell.sim.ur_controller import EmulatorProcess
 
         sc = cfg.sim
@@ -105,7 +105,7 @@ class SimRig:
         self.beam = None
         self.firmware = None
         T = np.asarray(T_start_tcp, float)
-        pose = ",".join(f"{v:.9f}" for v in list(T[:3, 3]) + list(_R_to_rotvec(T[:3, :3])))
+        pose = ",".join(f"{v:.9f}" for v in ur_pose_from_T(T))
         try:
             self.emulator = EmulatorProcess(version=sc.controller_version, pose=pose)
             self.owned.append(self.emulator)

@@ -30,8 +30,9 @@ from servocell.calibration.laser_line import (check_laser_line, collect_spots, d
 from servocell.cell.cli.args import add_config, add_output, add_seed, load_cell_config
 from servocell.cell.config import ConfigError
 from servocell.cell.devices import open_devices, real_camera_spec, real_T_tcp_camera
+from servocell.calibration.motion import in_workspace
 from servocell.drivers.camera_calibration import load_intrinsics, save_intrinsics
-from servocell.drivers.ur import pose_to_T
+from servocell.servo.geometry import T_from_ur_pose, invert_T, rotation_error_deg, thetau_from_rotation
 
 log = logging.getLogger(__name__)
 
@@ -224,7 +225,7 @@ def _laser_line_scenario(args) -> int:
         raise _BadInput(f"scenario {args.scenario} has no [laser]")
     bar = _Bar("collecting spots")
     try:
-        spots, retreat = collect_spots(world, world.camera, world.laser,
+        spots, retreat = collect_spots(world.arm, world.camera, world.laser,
                                        default_plan(args.approach, args.retreat, args.speed), args.spot_noise,
                                        rng=np.random.default_rng(args.seed), progress=bar)
     finally:
@@ -405,7 +406,6 @@ def _second_stage(args, cfg, dev, board, data, T_start, rng, m: int):
     import cv2  # OpenCV
 
     from servocell.calibration.live import aimed_board_poses, rough_hand_eye  # OpenCV
-    from servocell.calibration.motion import in_workspace  # SciPy
 
     keep = f"keeping the original plan for the last {m} views"
     try:
@@ -583,7 +583,6 @@ def _intrinsics_for(args, cfg, dev, views, size, rough: bool = False):
 
 def _hand_eye_run(args) -> int:
     from servocell.calibration.board import HAND_EYE_METHODS, calibrate_hand_eye, plot_hand_eye, save_hand_eye  # OpenCV
-    from servocell.servo.geometry import invert_T, rotation_error_deg, thetau_from_rotation  # SciPy
 
     if args.config:
         cfg = _cell_config(args)
@@ -592,7 +591,7 @@ def _hand_eye_run(args) -> int:
             data = _cell_views(args, cfg, dev)
             truth = dev.truth.get("T_flange_camera")
             intr, whence = _intrinsics_for(args, cfg, dev, data.views, data.size)
-        T_flange_tcp = pose_to_T(cfg.arm.tcp_offset) if cfg.arm is not None else np.eye(4)
+        T_flange_tcp = T_from_ur_pose(cfg.arm.tcp_offset) if cfg.arm is not None else np.eye(4)
         flanges = [T @ invert_T(T_flange_tcp) for T in data.T_base_tcp]
         views, source = data.views, f"cell {cfg.cell.name}"
     else:
