@@ -11,6 +11,10 @@ Optional sections read by ``servocell run`` (cell/runtime/plan.py, docs/runtime.
     [task]            kind = "points", desired = "taught.json" (real cell), teach_frames, move_away_frames
     [servo]           z_star, gain, max_linear_speed, max_angular_speed, method, refine, converged_px, ...
     [lines]           the lines task: mu_u, mu_h, mu_l, activation, use_laser, laser_line = "laser_line.toml"
+
+The law sections' defaults are those of servo/params.py (TwoHalfDParams, LineLawParams) and the
+[arm] limits' those of drivers.interfaces.ArmLimits; the sections produce these dataclasses
+(``ServoSection.params()``, ``LinesSection.params(servo)``, ``ArmSection.limits()``).
     [runtime]         arm_rate_hz, max_feature_age_s, max_data_age_s, camera_rate_hz, processes, ...
     [sim]             scenario, emulated arm (the UR controller emulator) and laser (pty firmware)
 
@@ -27,6 +31,10 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from servocell.drivers.interfaces import ArmLimits
+from servocell.servo.control import AdaptiveGain
+from servocell.servo.params import LineLawParams, TwoHalfDParams
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
@@ -39,6 +47,11 @@ DEFAULT_CONFIG = SHIPPED_CONFIG_DIR / "sim.toml"  # the whole cell in simulation
 
 class ConfigError(ValueError):
     """A bad cell configuration; the message names the file and the key."""
+
+
+ARM_LIMITS = ArmLimits()  # the defaults of [arm]'s limits
+POINTS_LAW = TwoHalfDParams()  # the defaults of [servo]
+LINES_LAW = LineLawParams()  # the defaults of [lines]' law keys
 
 
 class _Strict(BaseModel):
@@ -54,14 +67,15 @@ class ArmSection(_Strict):
     host: str = Field(min_length=1)
     command: Literal["speedl", "servol"] = "speedl"
     frequency_hz: float | None = Field(default=None, gt=0, le=500)
-    max_linear_speed: float = Field(default=0.25, gt=0, le=1.0)
-    max_angular_speed: float = Field(default=1.0, gt=0, le=3.2)
-    workspace_min: tuple[float, float, float] = (-1.0, -1.0, -0.2)
-    workspace_max: tuple[float, float, float] = (1.0, 1.0, 1.2)
-    max_linear_accel: float = Field(default=1.0, gt=0, le=10.0)  # m/s^2
-    max_angular_accel: float = Field(default=4.0, gt=0, le=40.0)  # rad/s^2
-    command_timeout_s: float = Field(default=0.1, gt=0, le=1.0)
-    state_timeout_s: float = Field(default=0.05, gt=0, le=1.0)
+    # the driver's limits (drivers.interfaces.ArmLimits)
+    max_linear_speed: float = Field(default=ARM_LIMITS.max_linear_speed, gt=0, le=1.0)  # m/s
+    max_angular_speed: float = Field(default=ARM_LIMITS.max_angular_speed, gt=0, le=3.2)  # rad/s
+    workspace_min: tuple[float, float, float] = ARM_LIMITS.workspace_min  # m, base frame
+    workspace_max: tuple[float, float, float] = ARM_LIMITS.workspace_max
+    max_linear_accel: float = Field(default=ARM_LIMITS.max_linear_accel, gt=0, le=10.0)  # m/s^2
+    max_angular_accel: float = Field(default=ARM_LIMITS.max_angular_accel, gt=0, le=40.0)  # rad/s^2
+    command_timeout_s: float = Field(default=ARM_LIMITS.command_timeout_s, gt=0, le=1.0)
+    state_timeout_s: float = Field(default=ARM_LIMITS.state_timeout_s, gt=0, le=1.0)
     connect_timeout_s: float = Field(default=10.0, gt=0)
     watchdog_hz: float = Field(default=10.0, ge=2.0, le=500)  # the controller stops the program without input for 1/f s
     # state not advancing for this long (or the connection dropped): the client process is restarted
@@ -77,7 +91,15 @@ class ArmSection(_Strict):
         if self.reconnect_after_s <= self.state_timeout_s:
             raise ValueError(f"reconnect_after_s ({self.reconnect_after_s}) must be longer than state_timeout_s "
                              f"({self.state_timeout_s}): a stale stream is stopped first, then reconnected")
+        self.limits()  # e.g. workspace_min < workspace_max
         return self
+
+    def limits(self) -> ArmLimits:
+        """The limits the arm driver enforces."""
+        return ArmLimits(max_linear_speed=self.max_linear_speed, max_angular_speed=self.max_angular_speed,
+                         max_linear_accel=self.max_linear_accel, max_angular_accel=self.max_angular_accel,
+                         workspace_min=tuple(self.workspace_min), workspace_max=tuple(self.workspace_max),
+                         command_timeout_s=self.command_timeout_s, state_timeout_s=self.state_timeout_s)
 
 
 def load_hand_eye(path: str | Path):
@@ -161,34 +183,60 @@ class TaskSection(_Strict):
 
 
 class ServoSection(_Strict):
-    z_star: float = Field(default=0.5, ge=0.05, le=5.0)  # m: a value in mm (500) would be refused
-    gain: tuple[float, float, float] = (0.8, 0.8, 1.0)  # adaptive gain: at zero, at infinity, slope
-    max_linear_speed: float = Field(default=0.1, gt=0, le=1.0)
-    max_angular_speed: float = Field(default=0.5, gt=0, le=3.2)
-    method: Literal["hl", "vp", "el"] = "hl"
-    refine: bool = True
-    converged_px: float = Field(default=0.5, gt=0)
-    converged_frames: int = Field(default=20, ge=1)
+    """[servo]: the 2 1/2 D law ([MC00]; servo.params.TwoHalfDParams: units, equations, defaults) and
+    the servo core's speed limits (the lines law is saturated by them too)."""
+
+    z_star: float = Field(default=POINTS_LAW.z_star_hat, ge=0.05, le=5.0)  # m: a value in mm (500) would be refused
+    gain: tuple[float, float, float] = POINTS_LAW.spec()["gain"]  # adaptive gain: at zero, at infinity, slope
+    max_linear_speed: float = Field(default=POINTS_LAW.max_linear_speed, gt=0, le=1.0)
+    max_angular_speed: float = Field(default=POINTS_LAW.max_angular_speed, gt=0, le=3.2)
+    method: Literal["hl", "vp", "el"] = POINTS_LAW.method
+    refine: bool = POINTS_LAW.refine
+    converged_px: float = Field(default=POINTS_LAW.converged_px, gt=0)
+    converged_frames: int = Field(default=POINTS_LAW.converged_frames, ge=1)
     intrinsics: str | None = None  # K_hat file (real cell); the sim uses the scenario's, coarsened
     focal_error_pct: float = 20.0  # sim: K_hat focal = (1 + pct/100) x true, principal point at the centre
 
+    @model_validator(mode="after")
+    def _law(self):
+        self.params()  # e.g. gain at zero below gain at infinity
+        return self
+
+    def params(self) -> TwoHalfDParams:
+        """The law's parameters (the keys not in [servo] keep TwoHalfDParams' defaults)."""
+        return TwoHalfDParams(z_star_hat=self.z_star, gain=AdaptiveGain(*self.gain), method=self.method,
+                              refine=self.refine, max_linear_speed=self.max_linear_speed,
+                              max_angular_speed=self.max_angular_speed, converged_px=self.converged_px,
+                              converged_frames=self.converged_frames)
+
 
 class LinesSection(_Strict):
-    """The lines task ([AEH01]): the line law's gains and activation, the laser depth control."""
+    """The lines task ([AEH01]): the line law's gains and activation (servo.params.LineLawParams: units,
+    equations, defaults), the laser depth control, and how the features are taught."""
 
-    mu_u: float = Field(default=0.5, gt=0, le=10)  # rotation gain, 1/s (eq. 43)
-    mu_h: float = Field(default=0.5, gt=0, le=10)  # translation gain (eq. 49 / 47)
-    mu_l: float = Field(default=1.0, gt=0, le=10)  # depth gain with the measured k (eq. 53)
-    activation: Literal["sequential", "simultaneous"] = "sequential"
-    translation_law: Literal["trihedron", "general"] = "trihedron"
-    ramp_s: float = Field(default=1.0, gt=0, le=30)  # simultaneous: smooth transition time
-    use_laser: bool = True  # depth from the laser spot (section 4.2); False: 5 of 6 dof
+    mu_u: float = Field(default=LINES_LAW.mu_u, gt=0, le=10)  # rotation gain, 1/s (eq. 43)
+    mu_h: float = Field(default=LINES_LAW.mu_h, gt=0, le=10)  # translation gain (eq. 49 / 47)
+    mu_l: float = Field(default=LINES_LAW.mu_l, gt=0, le=10)  # depth gain with the measured k (eq. 53)
+    activation: Literal["sequential", "simultaneous"] = LINES_LAW.activation
+    translation_law: Literal["trihedron", "general"] = LINES_LAW.translation_law
+    ramp_s: float = Field(default=LINES_LAW.ramp_s, gt=0, le=30)  # simultaneous: smooth transition time
+    use_laser: bool = LINES_LAW.use_laser  # depth from the laser spot (section 4.2); False: 5 of 6 dof
     laser_line: str | None = None  # `servocell calibrate laser-line` file; the sim uses the true line without one
     concave: bool = True  # the trihedron seen from inside (section 4.4 sign rule)
     click_noise_px: float = Field(default=2.0, ge=0, le=10)  # sim: the operator's clicks on the edges
     k_probe_m: float = Field(default=0.01, gt=0, le=0.05)  # the +-jog that measures k at teach time
-    max_laser_dropout_frames: int = Field(default=3, ge=0, le=30)  # depth phase: frames without the spot held
-    max_laser_dropout_s: float = Field(default=0.15, ge=0, le=1.0)  # ... and at most this long
+    # depth phase: frames without the spot held, and at most this long
+    max_laser_dropout_frames: int = Field(default=LINES_LAW.max_laser_dropout_frames, ge=0, le=30)
+    max_laser_dropout_s: float = Field(default=LINES_LAW.max_laser_dropout_s, ge=0, le=1.0)
+
+    def params(self, servo: ServoSection, laser_k: float | None = None) -> LineLawParams:
+        """The law's parameters, saturated by [servo]'s speed limits; ``laser_k``: the k measured at
+        teach time (the law needs it with use_laser)."""
+        return LineLawParams(mu_u=self.mu_u, mu_h=self.mu_h, mu_l=self.mu_l, activation=self.activation,
+                             translation_law=self.translation_law, ramp_s=self.ramp_s, use_laser=self.use_laser,
+                             laser_k=laser_k, max_laser_dropout_frames=self.max_laser_dropout_frames,
+                             max_laser_dropout_s=self.max_laser_dropout_s,
+                             max_linear_speed=servo.max_linear_speed, max_angular_speed=servo.max_angular_speed)
 
 
 class RuntimeSection(_Strict):

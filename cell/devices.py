@@ -17,7 +17,7 @@ really is, with the laser spot drawn only while the firmware's beam is on (sim.l
 from __future__ import annotations
 
 import contextlib
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -27,13 +27,7 @@ from servocell.cell.config import CellConfig, ConfigError
 
 def arm_limits(cfg: CellConfig) -> dict:
     """drivers.interfaces.ArmLimits keyword arguments from ``[arm]`` (defaults without one)."""
-    if cfg.arm is None:
-        return {}
-    a = cfg.arm
-    return {"max_linear_speed": a.max_linear_speed, "max_angular_speed": a.max_angular_speed,
-            "workspace_min": tuple(a.workspace_min), "workspace_max": tuple(a.workspace_max),
-            "command_timeout_s": a.command_timeout_s, "state_timeout_s": a.state_timeout_s,
-            "max_linear_accel": a.max_linear_accel, "max_angular_accel": a.max_angular_accel}
+    return {} if cfg.arm is None else asdict(cfg.arm.limits())
 
 
 def real_camera_spec(cfg: CellConfig) -> dict:

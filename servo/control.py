@@ -1,6 +1,7 @@
 """Pieces shared by the control laws: gains, twist saturation, convergence, the command type.
 
-Everything here is pure (no I/O, no clocks): a law maps features to a :class:`Command`.
+Everything here is pure (no I/O, no clocks): a law maps features to a :class:`Command`. The laws'
+parameters and their defaults are in servo.params.
 """
 
 from __future__ import annotations
@@ -13,7 +14,9 @@ import numpy as np
 
 @dataclass(frozen=True)
 class ConstantGain:
-    value: float = 0.5
+    """lambda of the laws ([MC00] eq. 9), 1/s, whatever the error."""
+
+    value: float
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.value) and self.value > 0):
@@ -29,9 +32,9 @@ class AdaptiveGain:
     l0 at zero error (fast final convergence), linf for large errors (no violent start), slope0 the
     slope at zero."""
 
-    at_zero: float = 1.0
-    at_infinity: float = 0.2
-    slope_at_zero: float = 5.0
+    at_zero: float
+    at_infinity: float
+    slope_at_zero: float
 
     def __post_init__(self) -> None:
         for name in ("at_zero", "at_infinity", "slope_at_zero"):
@@ -87,7 +90,7 @@ class ConvergenceCriterion:
     norm over the features below ``threshold``. A mean of norms would never go below the noise floor
     (about 1.25 sigma for Gaussian noise of sigma per axis)."""
 
-    def __init__(self, threshold: float, frames: int = 5) -> None:
+    def __init__(self, threshold: float, frames: int) -> None:
         if not (np.isfinite(threshold) and threshold > 0) or frames < 1:
             raise ValueError(f"ConvergenceCriterion: need threshold > 0 and frames >= 1, got {threshold}, {frames}")
         self.threshold = float(threshold)

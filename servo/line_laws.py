@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from servocell.servo.control import Command, LawStatus, saturate_twist
+from servocell.servo.params import LineLawParams
 
 
 # --- the laws as pure functions ----------------------------------------------------------------
@@ -120,60 +121,29 @@ class LineFeatures:
     laser_confidence: float = 0.0
 
 
-@dataclass
-class LineLawConfig:
-    mu_u: float = 0.5  # rotation gain (1/s): small-error rate 2 mu_u for three orthogonal lines
-    mu_h: float = 0.5  # translation gain
-    mu_l: float = 1.0  # depth gain (1/s with the measured k)
-    activation: str = "sequential"  # or "simultaneous"
-    translation_law: str = "trihedron"  # eq. (49); "general": eq. (47) with h_hat
-    h_hat: float | tuple = 0.5  # depth estimates for eq. (47), m
-    use_laser: bool = True
-    laser_k: float | None = None  # ds/dd (px/m) along u_l; required with use_laser
-    rotation_done_deg: float = 2.0  # sequential: translation starts below this orientation error
-    partial_pose_done: float = 0.01  # depth starts below this image line error (and rotation_done)
-    ramp_s: float = 1.0  # smooth transition duration (s)
-    min_laser_confidence: float = 0.5
-    max_laser_dropout_frames: int = 3  # depth phase: frames without a trusted spot before the law stops
-    max_laser_dropout_s: float = 0.15  # ... and at most this long since the last trusted spot
-    max_linear_speed: float = 0.1
-    max_angular_speed: float = 0.5
-    converged_orientation_deg: float = 0.3
-    converged_image: float = 0.0015
-    converged_laser_px: float = 0.15
-    converged_frames: int = 20
-
-    def __post_init__(self) -> None:
-        if self.activation not in ("sequential", "simultaneous"):
-            raise ValueError(f"LineLawConfig.activation must be 'sequential' or 'simultaneous', got {self.activation!r}")
-        if self.translation_law not in ("trihedron", "general"):
-            raise ValueError(f"LineLawConfig.translation_law must be 'trihedron' or 'general', got {self.translation_law!r}")
-        for name in ("mu_u", "mu_h", "mu_l", "ramp_s", "max_linear_speed", "max_angular_speed"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"LineLawConfig.{name} must be finite and > 0, got {v}")
-        if not (np.isfinite(self.max_laser_dropout_s) and self.max_laser_dropout_s >= 0):
-            raise ValueError(f"LineLawConfig.max_laser_dropout_s must be finite and >= 0, got {self.max_laser_dropout_s}")
-        if not (isinstance(self.max_laser_dropout_frames, int) and self.max_laser_dropout_frames >= 0):
-            raise ValueError(f"LineLawConfig.max_laser_dropout_frames must be an integer >= 0, got {self.max_laser_dropout_frames}")
-        if self.use_laser and (self.laser_k is None or not np.isfinite(self.laser_k) or self.laser_k == 0):
-            raise ValueError("LineLawConfig: use_laser needs a finite non-zero laser_k (px per m along the view line)")
+# the law's parameters are servo.params.LineLawParams (one definition, with the defaults); the
+# older name stays for its callers
+LineLawConfig = LineLawParams
 
 
 @dataclass
 class LineServo:
-    """The line law of [AEH01] with its activation logic. ``step(features, t_ns)`` -> Command."""
+    """The line law of [AEH01] with its activation logic. ``step(features, t_ns)`` -> Command.
+    ``config``: servo.params.LineLawParams (with the measured laser_k when use_laser)."""
 
     u_star: np.ndarray
     h_bar_star: np.ndarray
     s_star: float | None = None
-    config: LineLawConfig = field(default_factory=LineLawConfig)
+    config: LineLawParams = field(default_factory=LineLawParams)
 
     def __post_init__(self) -> None:
         self.u_star = np.asarray(self.u_star, float).reshape(-1, 3)
         self.h_bar_star = np.asarray(self.h_bar_star, float).reshape(-1, 3)
         if self.config.use_laser and (self.s_star is None or not np.isfinite(self.s_star)):
             raise ValueError("LineServo: use_laser needs the desired spot position s_star")
+        if self.config.use_laser and self.config.laser_k is None:
+            raise ValueError("LineServo: use_laser needs laser_k, the measured px per m along the view line "
+                             "(LineLawParams.laser_k)")
         self.reset()
 
     def reset(self) -> None:

@@ -16,13 +16,12 @@ Control law (9)-(10):     v = -lambda L_hat^-1 e,
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
-from servocell.servo.control import AdaptiveGain, Command, ConstantGain, ConvergenceCriterion, LawStatus, saturate_twist
+from servocell.servo.control import Command, ConvergenceCriterion, LawStatus, saturate_twist
 from servocell.servo.estimation import Displacement, EstimationError, estimate_displacement
 from servocell.servo.geometry import normalise, skew, thetau_from_rotation
+from servocell.servo.params import TwoHalfDParams
 
 MIN_POINTS = 8
 
@@ -93,33 +92,9 @@ def control_twist(e: np.ndarray, x: float, y: float, rho: float, z_star_hat: flo
 # --- the law, frame after frame ---------------------------------------------------------------
 
 
-@dataclass
-class TwoHalfDConfig:
-    z_star_hat: float = 0.5  # operator's approximate depth of the reference point at the goal (m)
-    method: str = "hl"  # "hl", "vp" or "el"
-    refine: bool = False  # ML refinement of the estimate (servo.refine), not in the paper
-    reference: str = "centroid"  # "fixed" or "centroid" (nearest the marks' centre of gravity)
-    reference_index: int | None = None  # for "fixed"; default: nearest the centroid at teach time
-    gain: ConstantGain | AdaptiveGain = field(default_factory=lambda: AdaptiveGain(0.8, 0.3, 4.0))
-    max_linear_speed: float = 0.1  # m/s, the saturation keeps the twist's direction
-    max_angular_speed: float = 0.5  # rad/s
-    switch_blend_frames: int = 10  # a reference-point change is blended over this many frames
-    converged_px: float = 0.5  # mean image error of the marks (px), averaged as vectors ...
-    converged_frames: int = 10  # ... over this many frames (see servo.control.ConvergenceCriterion)
-
-    def __post_init__(self) -> None:
-        if not (np.isfinite(self.z_star_hat) and self.z_star_hat > 0):
-            raise ValueError(f"z_star_hat must be finite and > 0 (metres), got {self.z_star_hat}")
-        if self.method not in ("hl", "vp", "el"):
-            raise ValueError(f"method must be hl, vp or el, got {self.method!r}")
-        if self.reference not in ("fixed", "centroid"):
-            raise ValueError(f"reference must be 'fixed' or 'centroid', got {self.reference!r}")
-        for name in ("max_linear_speed", "max_angular_speed", "converged_px"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be finite and > 0, got {v}")
-        if self.switch_blend_frames < 0 or self.converged_frames < 1:
-            raise ValueError("switch_blend_frames must be >= 0 and converged_frames >= 1")
+# the law's parameters are servo.params.TwoHalfDParams (one definition, with the defaults); the
+# older name stays for its callers
+TwoHalfDConfig = TwoHalfDParams
 
 
 class TwoHalfDServo:
@@ -127,11 +102,11 @@ class TwoHalfDServo:
 
     ``points`` passed to step: (n, 2) pixels in the same order as the taught marks, NaN rows for
     marks that are not seen this frame. Lost marks are left out of the estimation; below 8 seen
-    marks the law stops (zero twist, with the reason).
+    marks the law stops (zero twist, with the reason). ``config``: servo.params.TwoHalfDParams.
     """
 
-    def __init__(self, desired_points_px: np.ndarray, K_hat: np.ndarray, config: TwoHalfDConfig | None = None):
-        self.config = config or TwoHalfDConfig()
+    def __init__(self, desired_points_px: np.ndarray, K_hat: np.ndarray, config: TwoHalfDParams | None = None):
+        self.config = config or TwoHalfDParams()
         p_star = np.asarray(desired_points_px, dtype=float)
         if p_star.ndim != 2 or p_star.shape[1] != 2 or p_star.shape[0] < MIN_POINTS:
             raise ValueError(f"teach: need an (n >= {MIN_POINTS}, 2) array of desired marks, got shape {p_star.shape}")

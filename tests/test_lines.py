@@ -370,8 +370,10 @@ def test_missing_laser_spot_stops_only_when_depth_control_needs_it():
     f.laser_s, f.laser_confidence = 3.0, 0.1
     cmd = law.step(f, 1)
     assert cmd.status is LawStatus.STOPPED and "confidence" in cmd.reason
+    with pytest.raises(ValueError, match="laser_k"):  # k is measured at teach time: the law needs it
+        LineServo(f_star.u, f_star.h_bar, f_star.laser_s, LineLawConfig(use_laser=True, laser_k=None))
     with pytest.raises(ValueError, match="laser_k"):
-        LineLawConfig(use_laser=True, laser_k=None)
+        LineLawConfig(laser_k=0.0)
 
 
 def test_a_short_spot_dropout_under_depth_control_holds_the_depth_term_then_stops():

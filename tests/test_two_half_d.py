@@ -6,7 +6,7 @@ import pytest
 
 from servocell.servo.control import AdaptiveGain, ConstantGain, LawStatus, saturate_twist
 from servocell.servo.geometry import (intrinsics_matrix, invert_T, make_T, project, rotation_error_deg, rotation_from_thetau,
-                            T_from_thetau, thetau_from_rotation, transform_points)
+                            T_from_thetau, transform_points)
 from servocell.servo.two_half_d import (L_v, L_v_inv, L_w, TwoHalfDConfig, TwoHalfDServo, interaction_inverse_hat,
                               interaction_matrix, task_error)
 
@@ -239,7 +239,7 @@ def test_gains_and_saturation():
     assert (g(h) - g(0.0)) / h == pytest.approx(-5.0, rel=1e-4)
     assert ConstantGain(0.3)(123.0) == 0.3
     with pytest.raises(ValueError):
-        AdaptiveGain(at_zero=0.1, at_infinity=0.2)
+        AdaptiveGain(at_zero=0.1, at_infinity=0.2, slope_at_zero=5.0)
     tw = np.array([0.3, 0.0, 0.4, 0.0, 2.0, 0.0])
     s = saturate_twist(tw, 0.1, 1.0)
     assert np.linalg.norm(s[:3]) == pytest.approx(0.1) and np.allclose(np.cross(s[:3], tw[:3]), 0)

@@ -23,6 +23,9 @@ def _triple(text: str) -> tuple[float, float, float]:
 
 
 def register(subparsers) -> None:
+    from servocell.servo.params import TwoHalfDParams
+
+    law = TwoHalfDParams()  # the law's defaults
     sim = subparsers.add_parser("sim", help="run a servo task closed-loop in the simulated workcell",
                                 description="Closed loops on rendered images: render -> track -> estimate -> "
                                             "control -> move the simulated arm. Ground truth is used only for the summary.")
@@ -41,11 +44,13 @@ def register(subparsers) -> None:
     pts.add_argument("--focal-error", type=float, default=20.0, metavar="PCT",
                      help="coarse calibration: focal length off by PCT %% (default 20); the principal point is "
                           "always taken at the image centre")
-    pts.add_argument("--zstar", type=float, default=0.5, metavar="Z",
-                     help="operator's guess of the reference point's depth at the goal, m (default 0.5)")
-    pts.add_argument("--method", choices=["hl", "vp", "el"], default="hl", help="displacement estimator (default hl)")
-    pts.add_argument("--no-refine", dest="refine", action="store_false",
-                     help="the paper's linear estimate only (default: HL followed by the ML refinement of servo.refine)")
+    pts.add_argument("--zstar", type=float, default=law.z_star_hat, metavar="Z",
+                     help=f"operator's guess of the reference point's depth at the goal, m (default {law.z_star_hat})")
+    pts.add_argument("--method", choices=["hl", "vp", "el"], default=law.method,
+                     help=f"displacement estimator (default {law.method})")
+    pts.add_argument("--refine", action=argparse.BooleanOptionalAction, default=law.refine,
+                     help="the ML refinement of servo.refine after the displacement estimate; --no-refine: the "
+                          f"paper's linear estimate only (default: {'--refine' if law.refine else '--no-refine'})")
     pts.add_argument("--feature-noise", type=float, default=0.2, metavar="PX",
                      help="Gaussian noise added to the measured mark centroids, px (default 0.2)")
     pts.add_argument("--seed", type=int, help="random seed (image and feature noise)")

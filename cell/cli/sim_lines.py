@@ -23,6 +23,9 @@ def _positive(text: str) -> float:
 
 
 def add_parser(sub) -> None:
+    from servocell.servo.params import LineLawParams
+
+    law = LineLawParams()  # the law's defaults
     p = sub.add_parser("lines", help="visual servoing from lines with laser depth control (Andreff, Espiau & Horaud)",
                        description="Line alignment in binormalized Plücker coordinates on the orthogonal trihedron: "
                                    "moving-edges tracking, u_i from one image, rotation (43) + translation (49) "
@@ -33,19 +36,19 @@ def add_parser(sub) -> None:
                    help="start camera centre in the goal camera frame, m (overrides the scenario)")
     p.add_argument("--start-rotation-deg", type=_triple, metavar="RX,RY,RZ",
                    help="start camera orientation in the goal frame, theta-u in degrees (overrides the scenario)")
-    p.add_argument("--activation", choices=["sequential", "simultaneous"], default="sequential",
+    p.add_argument("--activation", choices=["sequential", "simultaneous"], default=law.activation,
                    help="rotation then translation then depth (steps), or rotation + translation with a smooth "
-                        "transition and depth after the partial pose (default sequential)")
+                        f"transition and depth after the partial pose (default {law.activation})")
     p.add_argument("--no-laser", action="store_true", help="no depth control (the laser is switched off)")
-    p.add_argument("--mu-u", type=_positive, default=0.5, help="rotation gain (default 0.5)")
-    p.add_argument("--mu-h", type=_positive, default=0.5, help="translation gain (default 0.5)")
-    p.add_argument("--mu-l", type=_positive, default=1.0, help="depth gain (default 1.0)")
-    p.add_argument("--max-linear-speed", type=_positive, default=0.1, metavar="M_S",
-                   help="saturation of |v|, m/s (default 0.1)")
-    p.add_argument("--ramp-s", type=_positive, default=1.0, metavar="S",
-                   help="duration of the smooth transition (simultaneous activation), s (default 1)")
-    p.add_argument("--translation-law", choices=["trihedron", "general"], default="trihedron",
-                   help="eq. (49) (depth independent, default) or eq. (47) with h_i = 0.5 m")
+    p.add_argument("--mu-u", type=_positive, default=law.mu_u, help=f"rotation gain (default {law.mu_u})")
+    p.add_argument("--mu-h", type=_positive, default=law.mu_h, help=f"translation gain (default {law.mu_h})")
+    p.add_argument("--mu-l", type=_positive, default=law.mu_l, help=f"depth gain (default {law.mu_l})")
+    p.add_argument("--max-linear-speed", type=_positive, default=law.max_linear_speed, metavar="M_S",
+                   help=f"saturation of |v|, m/s (default {law.max_linear_speed})")
+    p.add_argument("--ramp-s", type=_positive, default=law.ramp_s, metavar="S",
+                   help=f"duration of the smooth transition (simultaneous activation), s (default {law.ramp_s})")
+    p.add_argument("--translation-law", choices=["trihedron", "general"], default=law.translation_law,
+                   help=f"eq. (49) (depth independent) or eq. (47) with h_i = {law.h_hat} m (default {law.translation_law})")
     p.add_argument("--max-iterations", type=int, default=1500, help="frame limit (default 1500 = 25 s at 60 Hz)")
     p.add_argument("--seed", type=int, help="random seed (image noise, the operator's clicks)")
     p.add_argument("--json", type=Path, required=True, metavar="OUT", help="write the JSON summary here")

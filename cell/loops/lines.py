@@ -23,6 +23,7 @@ import numpy as np
 from servocell.servo.control import LawStatus
 from servocell.servo.geometry import make_T, rotation_angle
 from servocell.servo.line_laws import LineFeatures, LineLawConfig, LineServo, image_line_error, orientation_error_deg
+from servocell.servo.params import LineLawParams
 from servocell.servo.trihedron import trihedron_orientations
 from servocell.sim.scenario import build_world, start_overrides
 from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector, SpotTracker
@@ -33,26 +34,29 @@ VIEW_CHECK_M = 0.10  # strict view check: the junction and the points this far a
 MIN_EDGE_FRACTION = 0.5  # all_visible: the junction and at least this fraction of every edge in the image
 
 
+LAW = LineLawParams()  # the law's defaults (servo/params.py)
+
+
 @dataclass
 class LinesRunConfig:
     scenario: str = "lines_laser_generic"
     start_translation: tuple[float, float, float] | None = None
     start_rotation_deg: tuple[float, float, float] | None = None
-    activation: str = "sequential"
-    use_laser: bool = True
-    mu_u: float = 0.5
-    mu_h: float = 0.5
-    mu_l: float = 1.0
-    translation_law: str = "trihedron"
+    activation: str = LAW.activation
+    use_laser: bool = LAW.use_laser
+    mu_u: float = LAW.mu_u
+    mu_h: float = LAW.mu_h
+    mu_l: float = LAW.mu_l
+    translation_law: str = LAW.translation_law
     max_iterations: int = 1500
     teach_frames: int = 10
     move_away_frames: int = 120
     click_noise_px: float = 2.0
     k_probe_m: float = 0.01
     seed: int | None = None
-    max_linear_speed: float = 0.1
-    max_angular_speed: float = 0.5
-    ramp_s: float = 1.0
+    max_linear_speed: float = LAW.max_linear_speed
+    max_angular_speed: float = LAW.max_angular_speed
+    ramp_s: float = LAW.ramp_s
     concave: bool = True
 
 

@@ -17,10 +17,14 @@ import numpy as np
 
 from servocell.servo.control import AdaptiveGain, LawStatus
 from servocell.servo.geometry import intrinsics_matrix, invert_T, rotation_angle, rotation_from_thetau, thetau_from_rotation
+from servocell.servo.params import TwoHalfDParams
 from servocell.servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
 from servocell.sim.scenario import build_world, start_overrides
 from servocell.tracking.blobs import detect_blobs
 from servocell.tracking.marks import MarkTracker, MatchError, match_marks
+
+
+LAW = TwoHalfDParams()  # the law's defaults (servo/params.py; why: docs/servo-points.md)
 
 
 @dataclass
@@ -29,22 +33,19 @@ class PointsRunConfig:
     start_translation: tuple[float, float, float] | None = None  # m, start camera centre in the goal frame
     start_rotation_deg: tuple[float, float, float] | None = None  # theta-u, deg
     focal_error_pct: float = 20.0  # K_hat focal = (1 + pct/100) x true focal; principal point at the image centre
-    z_star: float = 0.5  # operator's guess of the reference point's depth at the goal (m)
-    method: str = "hl"
-    refine: bool = False
+    z_star: float = LAW.z_star_hat  # operator's guess of the reference point's depth at the goal (m)
+    method: str = LAW.method
+    refine: bool = LAW.refine
     seed: int | None = None
     max_iterations: int = 1500
     teach_frames: int = 30
     move_away_frames: int = 120
     matching: str = "track"  # "track": follow the marks while moving away; "static": match at the start
-    # adaptive gain (at zero, at infinity, slope at zero). Constant 0.8 here: near the goal the
-    # estimate's noise times the gain is the command's jitter; a gain of 2 at zero error left the
-    # marks jittering by ~1 px at 0.2 px noise (docs/servo-points.md)
-    gain: tuple[float, float, float] = (0.8, 0.8, 1.0)
-    max_linear_speed: float = 0.1
-    max_angular_speed: float = 0.5
-    converged_px: float = 0.3  # averaged measured error (vectors over converged_frames): margin for the 0.5 px goal
-    converged_frames: int = 20
+    gain: tuple[float, float, float] = LAW.spec()["gain"]  # adaptive gain (at zero, at infinity, slope at zero)
+    max_linear_speed: float = LAW.max_linear_speed
+    max_angular_speed: float = LAW.max_angular_speed
+    converged_px: float = LAW.converged_px  # averaged measured error (vectors over converged_frames)
+    converged_frames: int = LAW.converged_frames
     noise_sigma: float | None = None  # override of the scenario's pixel noise (grey levels)
     feature_noise_px: float = 0.0  # Gaussian noise added to the tracked centroids (the papers' "image noise")
     occlude_from_frame: int | None = None  # fault injection: from this frame on, the blobs of ...

@@ -68,16 +68,11 @@ def _sim_teach(world, task: TaskSection):
 
 
 def _points_law(servo: ServoSection) -> dict:
-    return {"z_star_hat": servo.z_star, "gain": tuple(servo.gain), "max_linear_speed": servo.max_linear_speed,
-            "max_angular_speed": servo.max_angular_speed, "method": servo.method, "refine": servo.refine,
-            "converged_px": servo.converged_px, "converged_frames": servo.converged_frames}
+    return servo.params().spec()
 
 
 def _lines_law(lines: LinesSection, servo: ServoSection) -> dict:
-    return {"mu_u": lines.mu_u, "mu_h": lines.mu_h, "mu_l": lines.mu_l, "activation": lines.activation,
-            "translation_law": lines.translation_law, "ramp_s": lines.ramp_s, "use_laser": lines.use_laser,
-            "max_laser_dropout_frames": lines.max_laser_dropout_frames, "max_laser_dropout_s": lines.max_laser_dropout_s,
-            "max_linear_speed": servo.max_linear_speed, "max_angular_speed": servo.max_angular_speed}
+    return lines.params(servo).spec()
 
 
 def _laser_line(cfg: CellConfig, lines: LinesSection):
