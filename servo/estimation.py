@@ -237,9 +237,8 @@ def homography_solutions(H: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np
     Faugeras-Lustman's SVD construction, in the form of Ma, Soatto, Kosecka & Sastry (2004, sec. 5.3):
     H^T H = V diag(s1^2, 1, s3^2) V^T; the unit vectors u1, u2 of the plane spanned by v1, v3 that H
     keeps at unit length give the two normals n = v2 x u, R = [Hv2, Hu, Hv2 x Hu][v2, u, v2 x u]^T,
-    t = (H - R) n; the other two solutions are (R, -t, -n). (OpenCV's decomposeHomographyMat was
-    found to return non-orthonormal R for some exact homographies, e.g. a planar object seen from a
-    tilted camera; see tests/test_estimation.py.)
+    t = (H - R) n; the other two solutions are (R, -t, -n) (not OpenCV's decomposeHomographyMat:
+    docs/estimation.md).
     If s1 = s3 = 1 the motion is a pure rotation: t = 0 and n is undefined (the optical axis is
     returned for n).
     """

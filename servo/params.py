@@ -91,7 +91,7 @@ class TwoHalfDParams:
     # converged: the image error x - x* of eq. (2) in pixels, averaged as vectors over
     # converged_frames frames, has a mean norm over the marks below converged_px
     # (servo.control.ConvergenceCriterion)
-    converged_px: float = 0.5
+    converged_px: float = 0.3
     converged_frames: int = 20
 
     def __post_init__(self) -> None:
@@ -129,7 +129,9 @@ class LineLawParams:
     """[AEH01] sections 3 and 4.2: rotation (43), translation (49) or (47), laser depth (53), with the
     activation of section 3.2 (servo.line_laws)."""
 
-    mu_u: float = 0.5  # 1/s, rotation gain of eq. (43): w = -mu_u sum u_i x u_i*
+    # 1/s, rotation gain of eq. (43): w = -mu_u sum u_i x u_i* (small-error rate 2 mu_u for three
+    # orthogonal lines)
+    mu_u: float = 0.5
     mu_h: float = 0.5  # 1/s, translation gain of eq. (49) / (47): v = mu_h sum eps_i h_bar_i (/ h_i)
     mu_l: float = 1.0  # 1/s with the measured k, depth gain of eq. (53): v_l = -(mu_l / k)(s - s*) u_l
     # "sequential": translation switched on (Heaviside, eq. 40) below rotation_done_deg, depth below

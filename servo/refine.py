@@ -10,8 +10,9 @@ the paper's "NL" family), which we solve by Levenberg-Marquardt started from HL'
     residuals: K (m*_j) - p*_j        (desired image, 2 per point)
                K pi(R m*_j + w_j t) - p_j   (current image, 2 per point; pi(q) = q / q_z)
 
-The Jacobian is small and dense (4n x (6 + 3n)); a BLAS normal-equation solve is faster here than
-a Schur complement in numpy for the point counts of a servo task (8-64). In degenerate configurations (t -> 0) the depths become unobservable; the damping then
+The Jacobian is small and dense (4n x (6 + 3n)) and is solved through its normal equations
+(docs/estimation.md says why not a Schur complement). In degenerate configurations (t -> 0) the
+depths become unobservable; the damping then
 keeps them at their starting values while R stays well determined -- unlike the epipolar constraint,
 the reprojection error does not vanish for every R when t = 0.
 """

@@ -109,6 +109,12 @@ def test_loop_eigenvalues_positive_under_calibration_errors(z_star_hat):
         assert np.all(np.linalg.eigvals(M).real > 0), np.linalg.eigvals(M)
 
 
+# The kinematic loop feeds 0.1 px of noise straight to the law (no blob detection, no tracker): its
+# final true error settles at 0.3-0.5 px (docs/servo-points.md, "Limits measured"), above the
+# default converged_px made for the rendered loops, so these runs stop at 0.5 px over 10 frames.
+KINEMATIC_CONVERGENCE = {"converged_px": 0.5, "converged_frames": 10}
+
+
 def run_kinematic_loop(X_w, start_twist_offset, config, K_true=K_TRUE, K_hat=K_HAT, noise_px=0.1, dt=0.04,
                        iterations=600, seed=0, size=(640, 480), teach_frames=30):
     """Perfect arm: the camera follows the commanded twist exactly. The desired image is taught as
@@ -148,7 +154,8 @@ def run_kinematic_loop(X_w, start_twist_offset, config, K_true=K_TRUE, K_hat=K_H
 def test_kinematic_loop_converges_with_coarse_calibration(start, method):
     rng = np.random.default_rng(4)
     X_w = _board(rng)
-    out = run_kinematic_loop(X_w, start, TwoHalfDConfig(z_star_hat=0.5, method=method, reference="centroid"))
+    out = run_kinematic_loop(X_w, start, TwoHalfDConfig(z_star_hat=0.5, method=method, reference="centroid",
+                                                         **KINEMATIC_CONVERGENCE))
     assert out["status"] is LawStatus.CONVERGED, out["reason"]
     assert out["true_feature_error_px"] < 0.5
     assert out["pose_error_m"] < 0.01 and out["rot_error_deg"] < 1.0
@@ -159,7 +166,8 @@ def test_planar_object_converges():
     rng = np.random.default_rng(5)
     X_w = rng.uniform(-0.1, 0.1, (12, 3))
     X_w[:, 2] = 0.6
-    out = run_kinematic_loop(X_w, [0.05, -0.05, 0.1, 10.0, -15.0, 25.0], TwoHalfDConfig(z_star_hat=0.5))
+    out = run_kinematic_loop(X_w, [0.05, -0.05, 0.1, 10.0, -15.0, 25.0],
+                             TwoHalfDConfig(z_star_hat=0.5, **KINEMATIC_CONVERGENCE))
     assert out["status"] is LawStatus.CONVERGED, out["reason"]
 
 
