@@ -73,7 +73,11 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
     if args.sweep:
-        jobs = [(f"complex_mu_u{u}_mu_h{h}_vmax{e.get('max_linear_speed', 0.1)}_ramp{e.get('ramp_s', 1.0)}",
+        from servocell.servo.params import LineLawParams
+
+        law = LineLawParams()
+        jobs = [(f"complex_mu_u{u}_mu_h{h}_vmax{e.get('max_linear_speed', law.max_linear_speed)}"
+                 f"_ramp{e.get('ramp_s', law.ramp_s)}",
                  ("lines_complex_motion", "simultaneous", False, u, h, e), args.plots) for u, h, e in SWEEP]
     else:
         names = args.rows.split(",") if args.rows else list(ROWS)
