@@ -11,15 +11,15 @@ Optional sections read by ``servocell run`` (cell/runtime/plan.py, docs/runtime.
     [task]            kind = "points", desired = "taught.json" (real cell), teach_frames, move_away_frames
     [servo]           z_star, gain, max_linear_speed, max_angular_speed, method, refine, converged_px, ...
     [lines]           the lines task: mu_u, mu_h, mu_l, activation, use_laser, laser_line = "laser_line.toml"
-
-The law sections' defaults are those of servo/params.py (TwoHalfDParams, LineLawParams) and the
-[arm] limits' those of drivers.interfaces.ArmLimits; the sections produce these dataclasses
-(``ServoSection.params()``, ``LinesSection.params(servo)``, ``ArmSection.limits()``).
     [runtime]         arm_rate_hz, max_feature_age_s, max_data_age_s, camera_rate_hz, processes, ...
     [sim]             scenario, emulated arm (the UR controller emulator) and laser (pty firmware)
 
 Every section is optional except [cell]; unknown keys are errors (a typo must not be silently
 ignored next to a robot). Errors name the file, the key and the problem.
+
+The law sections' defaults are those of servo/params.py (TwoHalfDParams, LineLawParams) and the
+[arm] limits' those of drivers.interfaces.ArmLimits; the sections produce these dataclasses
+(``ServoSection.params()``, ``LinesSection.params(servo)``, ``ArmSection.limits()``).
 """
 
 from __future__ import annotations
