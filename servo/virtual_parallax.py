@@ -212,8 +212,8 @@ def solve_diagonal_collineation(N: np.ndarray, degenerate_ratio: float = 1e-9,
 
     Nearly degenerate (second eigenvalue below ``near_degenerate_ratio`` times the first: near the
     goal of a servo task, t -> 0): the smallest eigenvector is then fitted to the noise and its g can
-    be far off (a 35 deg, |t/d*| = 0.6 solution seen at 0.25 px from the goal); the closed form's g
-    is returned too, as ``info["g_degenerate"]``, for the caller to judge both against the points.
+    be far off (docs/estimation.md, "Nearly degenerate configurations"); the closed form's g is
+    returned too, as ``info["g_degenerate"]``, for the caller to judge both against the points.
     """
     evals, evecs = np.linalg.eigh(N)  # ascending
     info = {"eigenvalues": evals, "degenerate": False}
