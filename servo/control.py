@@ -1,4 +1,5 @@
-"""Pieces shared by the control laws: gains, twist saturation, convergence, the command type.
+"""Pieces shared by the control laws: twist saturation, convergence, the command type (the gains are
+servo.params.ConstantGain and AdaptiveGain, importable from here too).
 
 Everything here is pure (no I/O, no clocks): a law maps features to a :class:`Command`. The laws'
 parameters and their defaults are in servo.params.
@@ -11,44 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class ConstantGain:
-    """lambda of the laws ([MC00] eq. 9), 1/s, whatever the error."""
-
-    value: float
-
-    def __post_init__(self) -> None:
-        if not (np.isfinite(self.value) and self.value > 0):
-            raise ValueError(f"gain must be finite and > 0, got {self.value}")
-
-    def __call__(self, error_norm: float) -> float:
-        return self.value
-
-
-@dataclass(frozen=True)
-class AdaptiveGain:
-    """lambda(|e|) = (l0 - linf) exp(-slope0 |e| / (l0 - linf)) + linf, as ViSP's vpAdaptiveGain:
-    l0 at zero error (fast final convergence), linf for large errors (no violent start), slope0 the
-    slope at zero."""
-
-    at_zero: float
-    at_infinity: float
-    slope_at_zero: float
-
-    def __post_init__(self) -> None:
-        for name in ("at_zero", "at_infinity", "slope_at_zero"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"AdaptiveGain.{name} must be finite and > 0, got {v}")
-        if self.at_zero < self.at_infinity:
-            raise ValueError(f"AdaptiveGain: at_zero ({self.at_zero}) must be >= at_infinity ({self.at_infinity})")
-
-    def __call__(self, error_norm: float) -> float:
-        a = self.at_zero - self.at_infinity
-        if a == 0.0:
-            return self.at_infinity
-        return float(a * np.exp(-self.slope_at_zero * error_norm / a) + self.at_infinity)
+from servocell.servo.params import AdaptiveGain, ConstantGain  # noqa: F401  (the gains of the laws, here too)
 
 
 def saturate_twist(twist: np.ndarray, max_linear: float, max_angular: float) -> np.ndarray:

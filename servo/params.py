@@ -1,5 +1,6 @@
 """The parameters of the control laws, with their defaults: the one place each default is written.
 
+    ConstantGain, AdaptiveGain   lambda of [MC00] eq. (9)
     ServoSpeedLimits   the saturation of every law's twist (servo.control.saturate_twist)
     TwoHalfDParams     2 1/2 D servoing from points, [MC00] (servo.two_half_d.TwoHalfDServo)
     LineLawParams      servoing from lines with laser depth control, [AEH01] (servo.line_laws.LineServo)
@@ -10,6 +11,7 @@ single-process loops (cell/loops/points.py, lines.py) and the ``servocell sim`` 
 from them; tests/test_params.py checks it. Why the defaults are what they are: docs/servo-points.md
 ("Defaults and why") and docs/servo-lines.md.
 
+This module needs only the standard library (the CLI builds its argument defaults from it).
 Every dataclass is frozen and checks itself: a bad value (negative gain, non-finite number,
 inverted range, unknown option) raises ValueError naming the field. ``spec()`` gives the plain,
 picklable dict the runtime's node specs carry; ``from_spec`` rebuilds the dataclass from it.
@@ -20,7 +22,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 
-from servocell.servo.control import AdaptiveGain, ConstantGain
 
 
 def _positive(obj, *names: str) -> None:
@@ -47,6 +48,41 @@ def _choice(obj, name: str, options: tuple[str, ...]) -> None:
     v = getattr(obj, name)
     if v not in options:
         raise ValueError(f"{type(obj).__name__}.{name} must be one of {', '.join(options)}, got {v!r}")
+
+
+@dataclass(frozen=True)
+class ConstantGain:
+    """lambda of [MC00] eq. (9), 1/s, whatever the error."""
+
+    value: float
+
+    def __post_init__(self) -> None:
+        _positive(self, "value")
+
+    def __call__(self, error_norm: float) -> float:
+        return self.value
+
+
+@dataclass(frozen=True)
+class AdaptiveGain:
+    """lambda(|e|) of [MC00] eq. (9), 1/s: (l0 - linf) exp(-slope0 |e| / (l0 - linf)) + linf, as
+    ViSP's vpAdaptiveGain: l0 at zero error (fast final convergence), linf for large errors (no
+    violent start), slope0 the slope at zero."""
+
+    at_zero: float
+    at_infinity: float
+    slope_at_zero: float
+
+    def __post_init__(self) -> None:
+        _positive(self, "at_zero", "at_infinity", "slope_at_zero")
+        if self.at_zero < self.at_infinity:
+            raise ValueError(f"AdaptiveGain: at_zero ({self.at_zero}) must be >= at_infinity ({self.at_infinity})")
+
+    def __call__(self, error_norm: float) -> float:
+        a = self.at_zero - self.at_infinity
+        if a == 0.0:
+            return self.at_infinity
+        return float(a * math.exp(-self.slope_at_zero * error_norm / a) + self.at_infinity)
 
 
 @dataclass(frozen=True)
