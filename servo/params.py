@@ -21,26 +21,30 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
+from numbers import Integral, Real
 
+
+def _is_number(v) -> bool:
+    return isinstance(v, Real) and not isinstance(v, bool)
 
 
 def _positive(obj, *names: str) -> None:
     for name in names:
         v = getattr(obj, name)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+        if not (_is_number(v) and math.isfinite(v) and v > 0):
             raise ValueError(f"{type(obj).__name__}.{name} must be a finite number > 0, got {v!r}")
 
 
 def _non_negative(obj, *names: str) -> None:
     for name in names:
         v = getattr(obj, name)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+        if not (_is_number(v) and math.isfinite(v) and v >= 0):
             raise ValueError(f"{type(obj).__name__}.{name} must be a finite number >= 0, got {v!r}")
 
 
 def _count(obj, name: str, minimum: int) -> None:
     v = getattr(obj, name)
-    if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+    if isinstance(v, bool) or not isinstance(v, Integral) or v < minimum:
         raise ValueError(f"{type(obj).__name__}.{name} must be an integer >= {minimum}, got {v!r}")
 
 
@@ -175,7 +179,7 @@ class LineLawParams:
     # transition over ramp_s), depth likewise once the partial pose is obtained (section 4.5)
     activation: str = "sequential"
     translation_law: str = "trihedron"  # eq. (49), depth independent; "general": eq. (47) with h_hat
-    h_hat: float | tuple = 0.5  # m, the line depths h_i of eq. (47) ("general" only)
+    h_hat: float | tuple = 0.5  # m, the line depths h_i of eq. (47), one or one per line ("general" only)
     use_laser: bool = True  # depth from the laser spot, eq. (53); False: 5 of 6 dof
     # k of eq. (53), px per m of camera motion along u_l: measured at teach time (the sign is ours);
     # required by the law with use_laser (servo.line_laws.LineServo), not a default
@@ -208,12 +212,14 @@ class LineLawParams:
         _count(self, "converged_frames", 1)
         if not isinstance(self.use_laser, bool):
             raise ValueError(f"LineLawParams.use_laser must be true or false, got {self.use_laser!r}")
-        h = self.h_hat if isinstance(self.h_hat, tuple) else (self.h_hat,)
-        if not h or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0)
-                        for v in h):
+        try:
+            h = (self.h_hat,) if _is_number(self.h_hat) else tuple(self.h_hat)
+        except TypeError:
+            h = ()
+        if not h or not all(_is_number(v) and math.isfinite(v) and v > 0 for v in h):
             raise ValueError(f"LineLawParams.h_hat must be finite depths > 0 (m), got {self.h_hat!r}")
-        if self.laser_k is not None and (isinstance(self.laser_k, bool) or not isinstance(self.laser_k, (int, float))
-                                         or not math.isfinite(self.laser_k) or self.laser_k == 0):
+        if self.laser_k is not None and not (_is_number(self.laser_k) and math.isfinite(self.laser_k)
+                                             and self.laser_k != 0):
             raise ValueError(f"LineLawParams.laser_k must be a finite non-zero number (px per m), got {self.laser_k!r}")
 
     def spec(self) -> dict:
