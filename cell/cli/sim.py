@@ -13,11 +13,13 @@ from servocell.cell.cli import sim_lines
 from servocell.cell.cli.args import add_output, add_quiet, add_seed, vector
 from servocell.cell.cli.closed_loop import run_and_write
 from servocell.cell.loops.plots import plot_points_run
+from servocell.servo.params import TwoHalfDParams
 
 log = logging.getLogger(__name__)
 
 
 def register(subparsers) -> None:
+    law = TwoHalfDParams()  # the law's defaults
     sim = subparsers.add_parser("sim", description="Closed loops on rendered images: render -> track -> estimate -> "
                                             "control -> move the simulated arm. Ground truth is used only for the summary.")
     sub = sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
@@ -35,11 +37,13 @@ def register(subparsers) -> None:
     pts.add_argument("--focal-error", type=float, default=20.0, metavar="PCT",
                      help="coarse calibration: focal length off by PCT %% (default 20); the principal point is "
                           "always taken at the image centre")
-    pts.add_argument("--zstar", type=float, default=0.5, metavar="Z",
-                     help="operator's guess of the reference point's depth at the goal, m (default 0.5)")
-    pts.add_argument("--method", choices=["hl", "vp", "el"], default="hl", help="displacement estimator (default hl)")
-    pts.add_argument("--no-refine", dest="refine", action="store_false",
-                     help="the paper's linear estimate only (default: HL followed by the ML refinement of servo.refine)")
+    pts.add_argument("--zstar", type=float, default=law.z_star_hat, metavar="Z",
+                     help=f"operator's guess of the reference point's depth at the goal, m (default {law.z_star_hat})")
+    pts.add_argument("--method", choices=["hl", "vp", "el"], default=law.method,
+                     help=f"displacement estimator (default {law.method})")
+    pts.add_argument("--refine", action=argparse.BooleanOptionalAction, default=law.refine,
+                     help="the ML refinement of servo.refine after the displacement estimate; --no-refine: the "
+                          f"paper's linear estimate only (default: {'--refine' if law.refine else '--no-refine'})")
     pts.add_argument("--feature-noise", type=float, default=0.2, metavar="PX",
                      help="Gaussian noise added to the measured mark centroids, px (default 0.2)")
     add_seed(pts, "image and feature noise")
