@@ -111,8 +111,9 @@ def test_loop_eigenvalues_positive_under_calibration_errors(z_star_hat):
 
 # The kinematic loop feeds 0.1 px of noise straight to the law (no blob detection, no tracker): its
 # final true error settles at 0.3-0.5 px (docs/servo-points.md, "Limits measured"), above the
-# default converged_px made for the rendered loops, so these runs stop at 0.5 px over 10 frames.
-KINEMATIC_CONVERGENCE = {"converged_px": 0.5, "converged_frames": 10}
+# default converged_px made for the rendered loops, so these runs stop at 0.4 px over 10 frames (at
+# 0.5 px the true error at the stop reached 0.505 px for hl from the pure rotation: no margin).
+KINEMATIC_CONVERGENCE = {"converged_px": 0.4, "converged_frames": 10}
 
 
 def run_kinematic_loop(X_w, start_twist_offset, config, K_true=K_TRUE, K_hat=K_HAT, noise_px=0.1, dt=0.04,

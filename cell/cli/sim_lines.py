@@ -12,6 +12,7 @@ import sys
 from servocell.cell.cli.args import add_output, add_quiet, add_seed, vector
 from servocell.cell.cli.closed_loop import run_and_write
 from servocell.cell.loops.plots_lines import plot_lines_run
+from servocell.servo.params import LineLawParams
 
 log = logging.getLogger(__name__)
 
@@ -27,8 +28,6 @@ def _positive(text: str) -> float:
 
 
 def add_parser(sub) -> None:
-    from servocell.servo.params import LineLawParams
-
     law = LineLawParams()  # the law's defaults
     p = sub.add_parser("lines", help="visual servoing from lines with laser depth control (Andreff, Espiau & Horaud)",
                        description="Line alignment in binormalized Plücker coordinates on the orthogonal trihedron: "
