@@ -95,7 +95,7 @@ def baseline_lines(imgs, tracker_spec: dict, servo_spec: dict, n: int, rate: flo
 
 def _paced(imgs, n: int, rate: float, step) -> dict:
     """Latency of ``step(image, t0_ns) -> twist`` + the arm call, one frame every 1/rate s."""
-    from servocell.cell.runtime.nodes import NullArm
+    from servocell.sim.devices.null_arm import NullArm
 
     arm = NullArm()
     lat = []

@@ -1,7 +1,7 @@
 """From a cell configuration to its devices: one place that knows which driver a config means.
 
-Used by the runtime (cell/runtime/plan.py: picklable *specs* the node processes build their drivers from)
-and by the procedures that drive the devices directly (calibration: :func:`open_devices` gives live
+Used by the runtime (cell/runtime/plan.py: picklable *specs* the node processes build their drivers from
+with :func:`make_camera` / :func:`make_arm`) and by the procedures that drive the devices directly (calibration: :func:`open_devices` gives live
 ``Arm``, ``Camera`` and ``Laser`` objects, drivers/interfaces.py).
 
 A real cell: drivers.ur.URArm at ``[arm] host``, a USB or OAK camera (``[camera]``), a
@@ -10,7 +10,7 @@ drivers.laser.SerialLaser on ``[laser] port``.
 A simulated cell (``[sim]``, :class:`SimRig`): the same real drivers against emulators at their real
 interfaces: the UR controller emulator (sim/ur_controller.py: RTDE, dashboard and script ports on
 loopback) in its own process, the laser firmware emulator (sim/laser_firmware.py) on a pty, and the
-synthetic camera (cell/runtime/nodes.py SimCellCamera) rendering the scenario's world where the emulated arm
+synthetic camera (sim/devices/cell_camera.py SimCellCamera) rendering the scenario's world where the emulated arm
 really is, with the laser spot drawn only while the firmware's beam is on (sim.laser.LaserBeamLink).
 """
 
@@ -23,6 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from servocell.cell.config import CellConfig, ConfigError
+from servocell.drivers.interfaces import ArmLimits
+from servocell.sim.devices.cell_camera import SimCellCamera
+from servocell.sim.devices.null_arm import NullArm
+from servocell.sim.devices.replay_camera import ReplayCamera
 
 
 def arm_limits(cfg: CellConfig) -> dict:
@@ -74,6 +78,47 @@ def real_arm_spec(cfg: CellConfig, T_tcp_camera: np.ndarray | None = None) -> di
     return {"arm": "ur", "host": a.host, "T_tcp_camera": T.tolist(), "limits": arm_limits(cfg),
             "command": a.command, "frequency_hz": a.frequency_hz, "connect_timeout_s": a.connect_timeout_s,
             "watchdog_hz": a.watchdog_hz, "reconnect_after_s": a.reconnect_after_s}
+
+
+def make_camera(spec: dict):
+    """The Camera a camera spec (real_camera_spec, SimRig.camera_spec, or ``{"camera": "replay", ...}``) means."""
+    kind = spec["camera"]
+    if kind == "sim":
+        return SimCellCamera(spec["scenario"], spec["emulator_host"], spec.get("control_port", 30100),
+                             spec.get("name", "cam0"), spec.get("overrides"), spec.get("seed"), spec.get("laser_link"))
+    if kind == "replay":
+        images = spec.get("images")
+        if images is None:
+            images = np.load(spec["images_path"], mmap_mode="r")
+        return ReplayCamera(images, spec.get("fps", 60.0), spec.get("name", "cam0"))
+    if kind == "usb":
+        from servocell.drivers.usb_camera import USBCamera
+
+        return USBCamera(spec["source"], name=spec.get("name", "cam0"), width=spec.get("width"),
+                         height=spec.get("height"), fps=spec.get("fps"), encoding=spec.get("encoding", "mono8"),
+                         intrinsics=spec.get("intrinsics"), pace=spec.get("pace", True))  # a file plays at fps
+    if kind == "oak":
+        from servocell.drivers.oak_camera import OakCamera
+
+        return OakCamera(name=spec.get("name", "cam0"), socket=spec.get("socket", "CAM_A"),
+                         width=spec.get("width", 640), height=spec.get("height", 480), fps=spec.get("fps", 60.0),
+                         encoding=spec.get("encoding", "mono8"), device_id=spec.get("device_id"))
+    raise ValueError(f"unknown camera kind {kind!r}")
+
+
+def make_arm(spec: dict):
+    """The Arm an arm spec (real_arm_spec, SimRig.arm_spec, or ``{"arm": "null"}``) means."""
+    if spec["arm"] == "null":
+        return NullArm()
+    if spec["arm"] == "ur":
+        from servocell.drivers.ur import URArm
+
+        lim = ArmLimits(**spec.get("limits", {}))
+        return URArm(spec["host"], lim, T_tcp_camera=np.asarray(spec["T_tcp_camera"], float),
+                     command=spec.get("command", "speedl"), frequency=spec.get("frequency_hz"),
+                     connect_timeout_s=spec.get("connect_timeout_s", 15.0), watchdog_hz=spec.get("watchdog_hz", 10.0),
+                     reconnect_after_s=spec.get("reconnect_after_s", 1.0))
+    raise ValueError(f"unknown arm kind {spec['arm']!r}")
 
 
 def laser_kwargs(cfg: CellConfig) -> dict:
@@ -176,8 +221,6 @@ def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, las
     ``T_tcp_camera``: the frame the arm's ``speed_camera`` moves (default: the configured hand-eye on
     a real cell, the scenario's true hand-eye in simulation; the identity moves the TCP itself, as the
     hand-eye calibration must before it knows the camera)."""
-    from servocell.cell.runtime.nodes import make_arm, make_camera
-
     dev = Devices(None, None, None)
     try:
         if cfg.sim is not None:

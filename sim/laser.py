@@ -87,7 +87,7 @@ class LaserBeamLink:
     """One byte, memory-mapped, between the laser firmware emulator and the simulated camera.
 
     In the simulated cell the firmware (sim.laser_firmware, in the runtime's process) and the camera
-    that renders the spot (cell/runtime/nodes.py SimCellCamera, in the camera node's process) are apart: the
+    that renders the spot (sim/devices/cell_camera.py SimCellCamera, in the camera node's process) are apart: the
     firmware switches the beam here (``on()`` / ``off()``: the ``laser`` object it drives) and the
     camera reads ``is_on`` before each render. So the spot in the image follows what the real driver
     commanded over the serial line, and nothing else. ``LaserBeamLink()`` creates the link file (its

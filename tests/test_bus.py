@@ -11,7 +11,7 @@ import zenoh
 
 from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import BusConfig, Keys, Latest, command_publisher, open_session, put
-from servocell.cell.runtime.nodes import InProcessNode
+from servocell.cell.runtime.nodes.run import InProcessNode
 
 pytestmark = pytest.mark.timeout(60)
 

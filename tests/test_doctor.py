@@ -120,7 +120,7 @@ def test_real_cell_hand_eye_comes_from_the_calibration_file(tmp_path):
         arm = next(s for s in plan.specs if s["kind"] == "arm")["arm_spec"]
         T_tcp_camera = np.asarray(arm["T_tcp_camera"])
         assert np.allclose(T_tcp_camera[:3, 3], T[:3, 3] - [0, 0, 0.1])  # camera seen from a TCP 10 cm down the flange
-        from servocell.cell.runtime.nodes import make_arm
+        from servocell.cell.devices import make_arm
 
         assert arm["watchdog_hz"] == 25.0
         ur = make_arm(arm)  # the driver gets it (its client process connects lazily: closed at once)

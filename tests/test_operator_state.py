@@ -2,7 +2,7 @@
 before a STOP can never undo it."""
 
 from servocell.cell.runtime import messages as msg
-from servocell.cell.runtime.nodes import OperatorState
+from servocell.cell.runtime.nodes.base import OperatorState
 
 ARM, STOP, PAUSE, RESUME = (msg.OperatorCommand.ARM, msg.OperatorCommand.STOP, msg.OperatorCommand.PAUSE,
                             msg.OperatorCommand.RESUME)

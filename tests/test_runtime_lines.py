@@ -125,7 +125,7 @@ def test_real_lines_cell_names_what_is_missing(tmp_path):
 
 def test_laser_node_follows_the_cell_and_retries_a_lost_off():
     from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, open_session
-    from servocell.cell.runtime.nodes import InProcessNode
+    from servocell.cell.runtime.nodes.run import InProcessNode
     from servocell.sim.laser_firmware import LaserFirmwareEmulator
 
     def wait(pred, timeout=3.0):
@@ -166,7 +166,7 @@ def test_laser_node_follows_the_cell_and_retries_a_lost_off():
 
 def test_lines_servo_latches_a_lost_track_until_the_next_arm():
     from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, data_publisher, open_session
-    from servocell.cell.runtime.nodes import InProcessNode
+    from servocell.cell.runtime.nodes.run import InProcessNode
     from servocell.cell.loops.lines import teach_lines
     from servocell.sim.scenario import build_world
 

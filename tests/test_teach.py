@@ -12,7 +12,7 @@ import pytest
 
 from servocell.cell.config import config_from_dict
 from servocell.cell.devices import real_arm_spec, real_camera_spec
-from servocell.cell.runtime.nodes import make_arm, make_camera
+from servocell.cell.devices import make_arm, make_camera
 from servocell.cell.procedures.teach import TeachError, follow_points, teach_points, write_taught
 from servocell.drivers.camera_calibration import save_intrinsics
 from servocell.drivers.interfaces import CameraIntrinsics

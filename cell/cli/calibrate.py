@@ -454,7 +454,7 @@ def _manual_views(args, cfg):
     configured fps, as the device would deliver it."""
     from servocell.calibration.live import manual_views
     from servocell.cell.devices import real_camera_spec
-    from servocell.cell.runtime.nodes import make_camera
+    from servocell.cell.devices import make_camera
 
     if cfg.sim is not None:
         raise _BadInput("--manual: someone moves the board in front of a real camera; a [sim] cell's board does not "

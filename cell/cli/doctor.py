@@ -52,7 +52,7 @@ def check_camera(cfg, section, timeout_s: float) -> tuple[bool, str]:
                         encoding=section.encoding, intrinsics=cfg.resolve(section.intrinsics))
     elif section.kind == "sim":
         from servocell.cell.devices import real_camera_spec
-        from servocell.cell.runtime.nodes import make_camera
+        from servocell.cell.devices import make_camera
 
         try:
             cam = make_camera(real_camera_spec(cfg))

@@ -81,7 +81,7 @@ def _say(text: str) -> None:
 def _teach(args) -> int:
     from servocell.cell.config import ConfigError, LinesSection, ServoSection, TaskSection, load_config
     from servocell.cell.devices import real_arm_spec, real_camera_spec
-    from servocell.cell.runtime.nodes import make_arm, make_camera
+    from servocell.cell.devices import make_arm, make_camera
     from servocell.cell.procedures.teach import TeachError, follow_lines, follow_points, teach_lines, teach_points, write_taught
 
     try:

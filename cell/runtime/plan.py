@@ -1,5 +1,5 @@
 """Planning a cell: a :class:`servocell.cell.config.CellConfig` -> node specs
-(servocell.cell.runtime.nodes), the Zenoh configuration, and the resources the runtime owns (in
+(servocell.cell.runtime.nodes: one module per node), the Zenoh configuration, and the resources the runtime owns (in
 simulation: the UR controller emulator, which the real ur-rtde driver in the arm node connects to,
 and the laser firmware emulator on a pty). :class:`servocell.cell.runtime.supervisor.Cell` runs a plan.
 

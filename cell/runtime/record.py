@@ -145,7 +145,7 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
     if not (np.isfinite(speed) and speed >= 0.0):
         raise ValueError(f"replay speed must be 0 (frame by frame) or a positive factor, got {speed}")
     from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, frame_publisher, open_session
-    from servocell.cell.runtime.nodes import InProcessNode
+    from servocell.cell.runtime.nodes.run import InProcessNode
 
     meta, msgs = read_recording(path)
     specs = meta.get("specs")

@@ -81,7 +81,7 @@ class Cell:
                     "specs": [sp for sp in self.plan.specs if sp["kind"] in ("tracker", "servo")]}
             self.recorder = Recorder(s, self.plan.bus.cell, self.record_path, meta)
         ctx = mp.get_context("spawn")
-        from servocell.cell.runtime.nodes import InProcessNode, node_main
+        from servocell.cell.runtime.nodes.run import InProcessNode, node_main
 
         for i, spec in enumerate(self.plan.specs):
             bus = self.plan.bus.for_node(i + 1, self.n + 1)

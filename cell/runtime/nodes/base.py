@@ -1,0 +1,193 @@
+"""The node base: loop figures (LoopStats, RateLoop), the Node every node derives from (health,
+liveliness, malformed-message handling) and the operator state each node keeps (OperatorState)."""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import logging
+import threading
+import time
+
+import numpy as np
+
+from servocell.cell.runtime import messages as msg
+from servocell.cell.runtime.bus import Keys, data_publisher
+
+log = logging.getLogger("servocell.nodes")
+
+HEALTH_PERIOD_S = 0.2
+
+
+# --- loop figures ------------------------------------------------------------------------------
+
+
+class LoopStats:
+    """Periods of a loop (rolling), deadline misses, processing times."""
+
+    def __init__(self, period_s: float | None, keep: int = 4000) -> None:
+        self.period_s = period_s
+        self.periods = collections.deque(maxlen=keep)
+        self.busy = collections.deque(maxlen=keep)
+        self.misses = 0
+        self.iterations = 0
+        self._last = None
+
+    def tick(self, t_ns: int) -> None:
+        if self._last is not None:
+            self.periods.append((t_ns - self._last) * 1e-9)
+        self._last = t_ns
+        self.iterations += 1
+
+    def done(self, busy_s: float, budget_s: float | None = None) -> None:
+        self.busy.append(busy_s)
+        b = budget_s if budget_s is not None else self.period_s
+        if b is not None and busy_s > b:
+            self.misses += 1
+
+    def summary(self) -> dict:
+        p = np.array(self.periods)
+        b = np.array(self.busy)
+        out = {"iterations": self.iterations, "deadline_misses": self.misses}
+        if p.size:
+            out.update(rate_hz=float(1.0 / p.mean()) if p.mean() > 0 else 0.0, period_mean_ms=float(p.mean() * 1e3),
+                       jitter_ms=float(p.std() * 1e3), period_max_ms=float(p.max() * 1e3))
+        if b.size:
+            out.update(busy_mean_ms=float(b.mean() * 1e3), busy_p99_ms=float(np.percentile(b, 99) * 1e3))
+        return out
+
+
+class RateLoop:
+    """Sleep until the next deadline of a fixed-rate loop. An iteration that starts more than half a
+    period after its deadline is a deadline miss (the schedule is then re-based: no burst of
+    catch-up iterations)."""
+
+    def __init__(self, rate_hz: float, stats: LoopStats) -> None:
+        self.period_ns = int(1e9 / rate_hz)
+        self.stats = stats
+        self.next_ns = time.monotonic_ns()
+
+    def wait(self, stop: threading.Event) -> bool:
+        now = time.monotonic_ns()
+        self.next_ns += self.period_ns
+        if now > self.next_ns:
+            if now - self.next_ns > self.period_ns // 2:
+                self.stats.misses += 1
+                self.next_ns = now
+        else:
+            stop.wait((self.next_ns - now) * 1e-9)
+        self.stats.tick(time.monotonic_ns())
+        return not stop.is_set()
+
+
+def percentiles_ms(values_ns) -> dict:
+    a = np.asarray(values_ns, dtype=float) * 1e-6
+    if a.size == 0:
+        return {"count": 0}
+    return {"count": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": float(a.max()), "mean_ms": float(a.mean())}
+
+
+# --- the node base ------------------------------------------------------------------------------
+
+
+PROCESS_PRIORITY = "normal (in the caller's process)"  # node_main raises it for a spawned node
+
+
+class Node:
+    kind = "node"
+
+    def __init__(self, name: str, keys: Keys, session) -> None:
+        self.name = name
+        self.keys = keys
+        self.session = session
+        self.counters = collections.Counter()
+        self.state = "starting"
+        self.reason = ""
+        self.stats = LoopStats(None)
+        self._health_pub = data_publisher(session, keys.health(name))
+        self._health_seq = 0
+        self._next_health = 0.0
+        self._token = session.liveliness().declare_token(keys.alive(name))
+        self._subs = []
+        self._pubs_seq = collections.Counter()
+        self._malformed_logged = 0
+
+    # messages
+    def decode(self, data: bytes, expect: msg.MsgType, key: str):
+        try:
+            m = msg.decode(data, expect)
+        except msg.MessageError as exc:
+            self.counters["malformed"] += 1
+            self.counters[f"malformed:{key.rsplit('/', 1)[-1]}"] += 1
+            if self._malformed_logged < 5 or self.counters["malformed"] % 100 == 0:
+                log.warning("%s: dropped a malformed message on %s: %s", self.name, key, exc)
+                self._malformed_logged += 1
+            self.last_malformed = f"{key}: {exc}"
+            return None
+        self.counters["received"] += 1
+        return m
+
+    def next_seq(self, key: str) -> int:
+        self._pubs_seq[key] += 1
+        return self._pubs_seq[key]
+
+    def subscribe(self, key: str, callback) -> None:
+        self._subs.append(self.session.declare_subscriber(key, callback))
+
+    # health
+    def health(self) -> dict:
+        return {"node": self.name, "kind": self.kind, "state": self.state, "reason": self.reason,
+                "priority": PROCESS_PRIORITY, "counters": dict(self.counters), "loop": self.stats.summary(),
+                "last_malformed": getattr(self, "last_malformed", "")}
+
+    def maybe_health(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if force or now >= self._next_health:
+            self._next_health = now + HEALTH_PERIOD_S
+            self._health_seq += 1
+            with contextlib.suppress(Exception):
+                self._health_pub.put(msg.encode_health(self._health_seq, time.monotonic_ns(), self.health()))
+
+    def run(self, stop: threading.Event) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def close(self) -> None:
+        self.state = "closed"
+        self.maybe_health(force=True)
+        for s in self._subs:
+            with contextlib.suppress(Exception):
+                s.undeclare()
+        with contextlib.suppress(Exception):
+            self._token.undeclare()
+
+
+class OperatorState:
+    """The cell's operator state as each node sees it: idle -> (ARM) running <-> (PAUSE/RESUME)
+    paused; STOP -> stopped, latched until the next ARM. Stop always wins: a RESUME after a STOP does
+    nothing, and a STOP is applied whatever the order of other commands."""
+
+    def __init__(self) -> None:
+        self.value = "idle"
+        self.reason = "not armed yet"
+        self.armed_ns = 0
+        self.stop_stamp_ns = -1  # capture stamp of the newest STOP applied
+        self.lock = threading.Lock()
+
+    def apply(self, command: msg.OperatorCommand, reason: str = "", stamp_ns: int | None = None) -> str:
+        """Apply a command issued at ``stamp_ns`` (monotonic ns; now if None). An ARM issued before
+        the newest STOP is ignored: a repeated or delayed ARM can never undo a STOP."""
+        stamp = time.monotonic_ns() if stamp_ns is None else int(stamp_ns)
+        with self.lock:
+            if command is msg.OperatorCommand.STOP:
+                self.value, self.reason = "stopped", reason or "operator stop"
+                self.stop_stamp_ns = max(self.stop_stamp_ns, stamp)
+            elif command is msg.OperatorCommand.ARM:
+                if stamp <= self.stop_stamp_ns:
+                    return self.value  # older than the STOP it would undo
+                self.value, self.reason, self.armed_ns = "running", "", time.monotonic_ns()
+            elif command is msg.OperatorCommand.PAUSE and self.value == "running":
+                self.value, self.reason = "paused", reason or "operator pause"
+            elif command is msg.OperatorCommand.RESUME and self.value == "paused":
+                self.value, self.reason = "running", ""
+            return self.value

@@ -1,0 +1,106 @@
+"""Building and running a node from its spec: in a spawned process (node_main) or a thread (InProcessNode)."""
+
+from __future__ import annotations
+
+import gc
+import logging
+import os
+import signal
+import threading
+import time
+
+from servocell.cell.runtime.bus import BusConfig, Keys, open_session
+from servocell.cell.runtime.nodes import base
+from servocell.cell.runtime.nodes.arm import ArmNode
+from servocell.cell.runtime.nodes.base import Node
+from servocell.cell.runtime.nodes.camera import CameraNode
+from servocell.cell.runtime.nodes.laser import LaserNode
+from servocell.cell.runtime.nodes.servo import LinesServoNode, ServoNode
+from servocell.cell.runtime.nodes.tracker import LinesTrackerNode, TrackerNode
+from servocell.drivers.realtime import ARM_NICE, PIPELINE_NICE, raise_priority
+
+log = logging.getLogger("servocell.nodes")
+
+NODE_CLASSES = {"camera": CameraNode, "tracker": TrackerNode, "servo": ServoNode, "arm": ArmNode, "laser": LaserNode}
+LINES_NODE_CLASSES = {"tracker": LinesTrackerNode, "servo": LinesServoNode}  # spec "task": "lines"
+
+
+def build_node(spec: dict, keys: Keys, session) -> Node:
+    spec = dict(spec)
+    kind = spec.pop("kind")
+    name = spec.pop("name")
+    cls = LINES_NODE_CLASSES[kind] if spec.pop("task", "points") == "lines" else NODE_CLASSES[kind]
+    return cls(name, keys, session, **spec)
+
+
+def run_node(spec: dict, bus: BusConfig, stop: threading.Event, ready=None) -> None:
+    """Open a session, build the node, run it until ``stop``; always close the node and the session."""
+    with open_session(bus) as session:
+        node = build_node(spec, Keys(bus.cell), session)
+
+        gc.collect()
+        gc.freeze()  # the set-up's objects are never scanned again: shorter collector pauses in the loops
+        try:
+            node.maybe_health(force=True)
+            if ready is not None:
+                ready.set()
+            node.run(stop)
+        except Exception as exc:  # noqa: BLE001 - reported on health before the session closes
+            node.state, node.reason = "failed", f"{type(exc).__name__}: {exc}"
+            log.exception("node %s failed", spec.get("name"))
+            node.maybe_health(force=True)
+            raise
+        finally:
+            node.close()
+
+
+def node_main(spec: dict, bus: BusConfig, stop, ready=None) -> None:
+    """Entry point of a spawned node process."""
+    # Ctrl-C reaches the whole process group: the runtime stops the cell in order (arm first);
+    # a node must not die on it halfway (the arm node would leave its driver without a stop)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    # the cell's pipeline gets the CPU before other work on the host, the arm node (the last line of
+    # defence) before the pipeline (drivers/realtime.py); said in every node's health
+    base.PROCESS_PRIORITY = raise_priority(ARM_NICE if spec.get("kind") == "arm" else PIPELINE_NICE)
+    parent = os.getppid()
+    local_stop = threading.Event()
+
+    def orphan_watch() -> None:  # the runtime died (killed): stop, close the session and the driver
+        while not local_stop.is_set():
+            if stop.is_set() or os.getppid() != parent:
+                local_stop.set()
+                return
+            time.sleep(0.1)
+
+    threading.Thread(target=orphan_watch, daemon=True, name="orphan-watch").start()
+    try:
+        run_node(spec, bus, local_stop, ready)
+    except Exception:  # noqa: BLE001 - logged here (a failure to build the node is not logged by run_node)
+        log.exception("node %s ended with an error", spec.get("name"))
+        raise SystemExit(1)
+
+
+class InProcessNode:
+    """A node in a thread of this process (tests): same code, same session handling."""
+
+    def __init__(self, spec: dict, bus: BusConfig) -> None:
+        self.spec = spec
+        self.stop_event = threading.Event()
+        self.ready = threading.Event()
+        self.thread = threading.Thread(target=self._main, args=(bus,), name=f"node-{spec['name']}", daemon=True)
+        self.error = None
+
+    def _main(self, bus) -> None:
+        try:
+            run_node(self.spec, bus, self.stop_event, self.ready)
+        except Exception as exc:  # noqa: BLE001
+            self.error = exc
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self.stop_event.set()
+        self.thread.join(timeout_s)

@@ -1,0 +1,207 @@
+"""The servo cores: features -> the 2 1/2 D law (points) or the line law (lines) -> camera twist."""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import threading
+import time
+
+import numpy as np
+
+from servocell.cell.runtime import messages as msg
+from servocell.cell.runtime.bus import Latest, command_publisher, put
+from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorState, percentiles_ms
+from servocell.servo.control import AdaptiveGain, LawStatus
+from servocell.servo.line_laws import LineFeatures, LineLawConfig, LineServo
+from servocell.servo.trihedron import trihedron_orientations
+from servocell.servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
+
+
+class ServoNode(Node):
+    """Features -> 2 1/2 D law (servo.two_half_d) -> camera twist on .../arm/cmd (reliable, high priority)."""
+
+    kind = "servo"
+    msg_type = msg.MsgType.FEATURES
+
+    def __init__(self, name, keys, session, camera: str = "cam0", desired=None, K_hat=None,
+                 law: dict | None = None, max_feature_age_s: float = 0.05, rate_hz: float = 60.0) -> None:
+        self._init_io(name, keys, session, keys.features(camera), max_feature_age_s, rate_hz)
+        law = dict(law or {})
+        gain = law.pop("gain", (0.8, 0.8, 1.0))
+        self.law = TwoHalfDServo(np.asarray(desired, float), np.asarray(K_hat, float),
+                                 TwoHalfDConfig(gain=AdaptiveGain(*gain), **law))
+        self.error_px = float("nan")
+        self.averaged_error_px = float("nan")  # the convergence criterion's (vectors averaged over frames)
+
+    def _init_io(self, name, keys, session, key_in: str, max_feature_age_s: float, rate_hz: float) -> None:
+        super().__init__(name, keys, session)
+        self.max_age_ns = int(max_feature_age_s * 1e9)
+        self.period_s = 1.0 / rate_hz
+        self.features = Latest()
+        self.key_in = key_in
+        self.subscribe(self.key_in, self.features)
+        self.op = OperatorState()
+        self.subscribe(keys.operator, self._on_operator)
+        self.pub = command_publisher(session, keys.arm_cmd)
+        self.stats = LoopStats(self.period_s)
+        self.last_data_ns = 0
+        self.law_status = "idle"
+        self.error_norm = float("nan")  # carried by the twist message
+        self.converged = False
+        self.zero_reasons = collections.Counter()
+
+    def _on_operator(self, sample) -> None:
+        m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
+        if m is not None:
+            prev = self.op.value
+            v = self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
+            if v == "running" and prev != "running" and m.body.command is msg.OperatorCommand.ARM:
+                self.on_arm()
+
+    def on_arm(self) -> None:
+        """A new ARM (not a RESUME): the task starts afresh."""
+
+    def _publish(self, stamp_ns: int, twist, status: msg.TwistStatus, frame_seq: int, reason: str) -> None:
+        put(self.pub, msg.encode_twist(self.next_seq(self.keys.arm_cmd), stamp_ns, twist, status, self.error_norm,
+                                      frame_seq, reason))
+        self.counters["published"] += 1
+        if status is msg.TwistStatus.STOPPED:
+            self.zero_reasons[reason.split(":")[0]] += 1
+
+    def compute(self, m):
+        """One fresh features message, the cell running -> a servo.control.Command (or None and a
+        reason to stop)."""
+        if m.body.status != 0 or m.body.points.shape != self.law.p_star.shape:
+            return None, "tracker not initialised" if m.body.status else "features do not match the taught marks"
+        cmd = self.law.step(m.body.points)
+        self.error_px = self.error_norm = float(cmd.info.get("image_error_px", float("nan")))
+        self.averaged_error_px = float(cmd.info.get("averaged_image_error_px", float("nan")))
+        return cmd, ""
+
+    def run(self, stop: threading.Event) -> None:
+        self.state = "running"
+        while not stop.is_set():
+            got = self.features.take(self.period_s)
+            self.maybe_health()
+            now = time.monotonic_ns()
+            if got is None:
+                if self.last_data_ns and now - self.last_data_ns > self.max_age_ns:
+                    age = (now - self.last_data_ns) * 1e-6
+                    self.reason = f"no fresh features for {age:.0f} ms"
+                    self._publish(self.last_data_ns, np.zeros(6), msg.TwistStatus.STOPPED, 0, self.reason)
+                continue
+            m = self.decode(got[0], self.msg_type, self.key_in)
+            if m is None:
+                continue
+            t0 = time.perf_counter()
+            self.stats.tick(now)
+            stamp = m.header.stamp_ns
+            self.last_data_ns = max(self.last_data_ns, stamp)
+            age = now - stamp
+            op = self.op.value
+            fseq = m.body.frame_seq
+            if age > self.max_age_ns:
+                self.reason = f"stale features: {age * 1e-6:.0f} ms old (limit {self.max_age_ns * 1e-6:.0f} ms)"
+                self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, self.reason)
+            elif op != "running":
+                self.reason = f"cell {op}: {self.op.reason}"
+                self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, self.reason)
+            else:
+                cmd, why = self.compute(m)
+                if cmd is None:
+                    self.reason = why
+                    self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, self.reason)
+                else:
+                    self.law_status = cmd.status.value
+                    self.converged = cmd.status is LawStatus.CONVERGED
+                    if cmd.status is LawStatus.STOPPED:
+                        self.reason = f"law stopped: {cmd.reason}"
+                        self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, self.reason)
+                    elif self.converged:
+                        self.reason = "converged"
+                        self._publish(stamp, np.zeros(6), msg.TwistStatus.CONVERGED, fseq, "converged")
+                    else:
+                        self.reason = ""
+                        self._publish(stamp, cmd.twist, msg.TwistStatus.RUNNING, fseq, "")
+            self.stats.done(time.perf_counter() - t0)
+
+    def errors(self) -> dict:
+        return {"error_px": self.error_px, "averaged_error_px": self.averaged_error_px}
+
+    def error_text(self) -> str:
+        return f"error {self.error_px:7.2f} px"
+
+    def health(self) -> dict:
+        h = super().health()
+        h.update(operator=self.op.value, law_status=self.law_status, converged=self.converged,
+                 zero_reasons=dict(self.zero_reasons), error_text=self.error_text(), **self.errors(),
+                 hop={self.key_in: percentiles_ms(self.features.hops)})
+        return h
+
+
+class LinesServoNode(ServoNode):
+    """Lines (.../camera/<name>/lines) -> u_i, h_bar_i from one image (servo.trihedron, section 4.4)
+    -> the line law of [AEH01] with laser depth control (servo.line_laws: eqs. 43, 49 / 47, 53)
+    -> camera twist on .../arm/cmd.
+
+    u_star, h_bar_star, s_star, laser_k: what teaching at the goal gave (cell/sim_lines.teach_lines);
+    K: the camera matrix (the paper's calibrated camera); law: servo.line_laws.LineLawConfig fields."""
+
+    kind = "servo"
+    msg_type = msg.MsgType.LINES
+
+    def __init__(self, name, keys, session, camera: str = "cam0", u_star=None, h_bar_star=None, s_star=None,
+                 laser_k=None, K=None, law: dict | None = None, concave: bool = True,
+                 max_feature_age_s: float = 0.05, rate_hz: float = 60.0) -> None:
+        self._init_io(name, keys, session, keys.lines(camera), max_feature_age_s, rate_hz)
+        cfg = LineLawConfig(laser_k=laser_k, **dict(law or {}))
+        self.law = LineServo(np.asarray(u_star, float), np.asarray(h_bar_star, float), s_star, cfg)
+        self.K = np.asarray(K, float)
+        self.concave = concave
+        self.last_errors = {"orientation_error_deg": float("nan"), "image_line_error": float("nan"),
+                            "laser_error_px": float("nan")}
+        self.phase = "idle"
+        self.latched = ""  # the edges were lost while running: stopped until the next ARM
+        self.pub_op = command_publisher(session, keys.operator, realtime=True)
+
+    def on_arm(self) -> None:
+        # phases, ramps and the convergence window start again; a lost track must be re-armed, since a
+        # re-lock is not checked against the track it lost
+        self.law.reset()
+        self.latched = ""
+
+    def compute(self, m):
+        b = m.body
+        if self.latched:
+            return None, self.latched
+        if b.status == 2:
+            # the whole cell stops (an operator STOP with the reason), so that only a new ARM goes on
+            self.latched = f"lines lost ({b.reason}): re-arm the cell to continue"
+            self.op.apply(msg.OperatorCommand.STOP, self.latched)
+            with contextlib.suppress(Exception):
+                self.pub_op.put(msg.encode_operator(self.next_seq(self.keys.operator), time.monotonic_ns(),
+                                                    msg.OperatorCommand.STOP, f"servo: {self.latched}"))
+            return None, self.latched
+        if b.status != 0:
+            return None, f"lines not tracked: {b.reason}"
+        o = trihedron_orientations(b.lines, b.junction, b.ends, self.K, self.concave)
+        if not o.ok:
+            return None, f"orientation: {o.reason}"
+        f = LineFeatures(o.u, o.h_bar, o.u_l, laser_s=b.laser_s, laser_confidence=b.laser_confidence)
+        cmd = self.law.step(f, m.header.stamp_ns)
+        i = cmd.info
+        self.last_errors = {"orientation_error_deg": float(i.get("orientation_error_deg", np.nan)),
+                            "image_line_error": float(i.get("image_error", np.nan)),
+                            "laser_error_px": float(i.get("laser_error_px", np.nan))}
+        self.phase = i.get("phase", self.phase)
+        self.error_norm = self.last_errors["orientation_error_deg"]
+        return cmd, ""
+
+    def errors(self) -> dict:
+        return {**self.last_errors, "phase": self.phase}
+
+    def error_text(self) -> str:
+        e = self.last_errors
+        return (f"{self.phase:11s} {e['orientation_error_deg']:6.2f} deg  lines {e['image_line_error']:.4f}  "
+                f"spot {e['laser_error_px']:6.2f} px")

@@ -1,0 +1,139 @@
+"""The tracker nodes: frames -> marks (points) or the trihedron's edges and the laser spot (lines)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import cv2
+import numpy as np
+
+from servocell.cell.runtime import messages as msg
+from servocell.cell.runtime.bus import Latest, data_publisher, put
+from servocell.cell.runtime.nodes.base import LoopStats, Node, percentiles_ms
+from servocell.tracking.blobs import detect_blobs
+from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector, SpotTracker
+from servocell.tracking.lines import TrihedronTracker
+from servocell.tracking.marks import MarkTracker, MatchError
+
+
+class TrackerNode(Node):
+    """Frames -> blobs -> taught marks (tracking.marks) -> .../camera/<name>/features.
+
+    desired: the taught marks (n, 2). start_points: their positions in the first frame (from the
+    teach / move-away procedure); without them the first frame is matched statically (match_marks)."""
+
+    kind = "tracker"
+
+    def __init__(self, name, keys, session, camera: str = "cam0", desired=None, start_points=None,
+                 gate_px: float = 12.0, frame_budget_s: float = 1 / 60) -> None:
+        self._init_io(name, keys, session, camera, keys.features(camera), frame_budget_s)
+        self.tracker = MarkTracker(np.asarray(desired, float), gate_px=gate_px)
+        if start_points is not None:
+            self.tracker.start_at(np.asarray(start_points, float))
+
+    def _init_io(self, name, keys, session, camera: str, key_out: str, frame_budget_s: float) -> None:
+        super().__init__(name, keys, session)
+        self.frames = Latest()
+        self.key_in = keys.frame(camera)
+        self.key_out = key_out
+        self.subscribe(self.key_in, self.frames)
+        self.pub = data_publisher(session, self.key_out)
+        self.budget = frame_budget_s
+        self.stats = LoopStats(frame_budget_s)
+
+    def track(self, img: np.ndarray, m) -> bytes:
+        """One frame (mono8) -> the encoded message to publish."""
+        blobs = detect_blobs(img).centroids
+        status = 0
+        if not self.tracker.initialised:
+            try:
+                self.tracker.initialise(blobs)
+                pts = self.tracker.points.copy()
+            except MatchError as exc:
+                self.reason = f"initial matching failed: {exc}"
+                pts, status = np.full(self.tracker.desired.shape, np.nan), 1
+        else:
+            st = self.tracker.update(blobs)
+            pts = st.points
+            if st.lost:
+                self.counters["lost_events"] += len(st.lost)
+        return msg.encode_features(self.next_seq(self.key_out), m.header.stamp_ns, pts, m.header.seq, status)
+
+    def run(self, stop: threading.Event) -> None:
+        self.state = "running"
+        while not stop.is_set():
+            got = self.frames.take(0.05)
+            self.maybe_health()
+            if got is None:
+                continue
+            m = self.decode(got[0], msg.MsgType.FRAME, self.key_in)
+            if m is None:
+                continue
+            t0 = time.perf_counter()
+            self.stats.tick(time.monotonic_ns())
+            img = m.body.image
+            if m.body.encoding == "bgr8" and self.gray_input:
+                img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+            put(self.pub, self.track(img, m))
+            self.counters["published"] += 1
+            self.counters["frames_overwritten"] = self.frames.overwritten
+            self.stats.done(time.perf_counter() - t0)
+
+    gray_input = True
+
+    def health(self) -> dict:
+        h = super().health()
+        h["hop"] = {self.key_in: percentiles_ms(self.frames.hops)}
+        return h
+
+
+class LinesTrackerNode(TrackerNode):
+    """Frames -> the trihedron's three edges and junction (tracking.lines, moving edges) and the laser
+    spot on its epipolar band (tracking.laser_spot) -> .../camera/<name>/lines.
+
+    junction_px, ends_px: where the edges are in the first frame (the operator's clicks, or the end of
+    the teach / move-away procedure); the tracker locks on them on the first frame. epipolar_line:
+    the laser's image line (a calibration, ``servocell calibrate laser-line``); None: no laser."""
+
+    kind = "tracker"
+    gray_input = False  # the spot detector reads the red channel of a colour frame
+
+    def __init__(self, name, keys, session, camera: str = "cam0", junction_px=None, ends_px=None,
+                 epipolar_line=None, image_size=(640, 480), frame_budget_s: float = 1 / 60) -> None:
+        self._init_io(name, keys, session, camera, keys.lines(camera), frame_budget_s)
+        if junction_px is None or ends_px is None:
+            raise ValueError("lines tracker: junction_px and ends_px (the edges in the first frame) are required")
+        self.start = (np.asarray(junction_px, float).reshape(2), np.asarray(ends_px, float).reshape(3, 2))
+        self.tracker = TrihedronTracker()
+        self.initialised = False
+        self.spot = None
+        if epipolar_line is not None:
+            self.spot = SpotTracker(LaserSpotDetector(EpipolarLine(epipolar_line), tuple(image_size)))
+        self.spots_found = 0
+
+    def track(self, img: np.ndarray, m) -> bytes:
+        gray = img
+        if img.ndim == 3:
+            gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        if not self.initialised:
+            tr = self.tracker.initialise(gray, *self.start)
+            self.initialised = tr.ok
+        else:
+            tr = self.tracker.update(gray)
+        s, conf = None, 0.0
+        if self.spot is not None:
+            spot = self.spot.update(img)
+            if spot.found:
+                s, conf = spot.s, spot.confidence
+                self.counters["spots"] += 1
+            self.counters["spot_jumps_held"] = self.spot.rejected
+        seq, stamp = self.next_seq(self.key_out), m.header.stamp_ns
+        if not tr.ok:
+            self.counters["lost_frames"] += 1
+            self.reason = f"edges {'not locked' if not self.initialised else 'lost'}: {tr.reason}"
+            nan = np.full(9, np.nan)
+            return msg.encode_lines(seq, stamp, nan[:2], nan[:6], nan, s, conf, 1 if not self.initialised else 2,
+                                    m.header.seq, self.reason)
+        self.reason = ""
+        return msg.encode_lines(seq, stamp, tr.junction, tr.ends, tr.lines, s, conf, 0, m.header.seq)
