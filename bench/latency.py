@@ -140,7 +140,8 @@ def distributed(imgs_path: str, tracker_spec: dict, servo_spec: dict, n: int, ra
 
     specs = [
         {"kind": "camera", "name": "camera_cam0", "camera_spec": {"camera": "replay", "images_path": imgs_path,
-                                                                "fps": rate, "name": "cam0"}, "rate_hz": rate},
+                                                                "name": "cam0"}, "rate_hz": rate,
+         "paced": True, "hold_until_running": True},
         {"kind": "tracker", "name": "tracker", "camera": "cam0", "frame_budget_s": 1.0 / rate, **tracker_spec},
         {"kind": "servo", "name": "servo", "camera": "cam0", "max_feature_age_s": 0.05, "rate_hz": rate, **servo_spec},
         {"kind": "arm", "name": "arm", "arm_spec": {"arm": "null"}, "rate_hz": arm_rate, "max_data_age_s": 0.1,

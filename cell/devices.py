@@ -90,7 +90,7 @@ def make_camera(spec: dict):
         images = spec.get("images")
         if images is None:
             images = np.load(spec["images_path"], mmap_mode="r")
-        return ReplayCamera(images, spec.get("fps", 60.0), spec.get("name", "cam0"))
+        return ReplayCamera(images, spec.get("name", "cam0"))
     if kind == "usb":
         from servocell.drivers.usb_camera import USBCamera
 
@@ -104,6 +104,15 @@ def make_camera(spec: dict):
                          width=spec.get("width", 640), height=spec.get("height", 480), fps=spec.get("fps", 60.0),
                          encoding=spec.get("encoding", "mono8"), device_id=spec.get("device_id"))
     raise ValueError(f"unknown camera kind {kind!r}")
+
+
+PACED_CAMERAS = ("sim", "replay")  # they give a frame at once on every read: the reader sets the rate
+
+
+def camera_is_paced(spec: dict) -> bool:
+    """True when the camera a spec means gives a frame on every read (the camera node then reads
+    it at its rate), False when it streams at its own (a USB or OAK camera: read blocks until the next)."""
+    return spec["camera"] in PACED_CAMERAS
 
 
 def make_arm(spec: dict):
@@ -243,7 +252,7 @@ def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, las
             laser_port = cfg.laser.port if (cfg.laser is not None and laser) else None
         dev.arm = make_arm(arm_spec)
         dev._closers.append(dev.arm.close)
-        if hasattr(dev.arm, "enable") and not dev.arm.enable(enable_timeout_s):
+        if not dev.arm.enable(enable_timeout_s):
             st = dev.arm.state()
             raise RuntimeError(f"the arm could not be enabled: {st.status.value} {st.reason}")
         dev.camera = make_camera(cam_spec)

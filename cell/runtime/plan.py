@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from servocell.cell.runtime.bus import BusConfig
+from servocell.cell.devices import camera_is_paced
 from servocell.cell.config import CellConfig, ConfigError, LinesSection, RuntimeSection, ServoSection, TaskSection, ZenohSection
 
 
@@ -292,7 +293,8 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
             if uses_laser and laser_port is None:
                 raise ConfigError(f"{cfg.source}: [laser]: lines.use_laser needs the laser (port = ...)")
         specs = [
-            {"kind": "camera", "name": f"camera_{cam_name}", "camera_spec": camera_spec, "rate_hz": camera_rate},
+            {"kind": "camera", "name": f"camera_{cam_name}", "camera_spec": camera_spec, "rate_hz": camera_rate,
+             "paced": camera_is_paced(camera_spec)},
             {"kind": "tracker", "name": "tracker", "camera": cam_name, "frame_budget_s": 1.0 / camera_rate,
              **tracker_spec},
             {"kind": "servo", "name": "servo", "camera": cam_name, "max_feature_age_s": rt.max_feature_age_s,

@@ -44,6 +44,8 @@ class Cell:
         self.procs: dict[str, object] = {}
         self._stops: dict[str, object] = {}
         self._op_seq = 0
+        self._op_stop: threading.Event | None = None
+        self._op_thread: threading.Thread | None = None
         self.t0 = time.monotonic()
 
     # lifecycle
@@ -115,7 +117,7 @@ class Cell:
         with contextlib.suppress(Exception):
             self.operator(msg.OperatorCommand.STOP, "cell closing")
             time.sleep(0.05)
-        if getattr(self, "_op_stop", None) is not None:
+        if self._op_stop is not None:
             self._op_stop.set()
             self._op_thread.join(2.0)
         for name, p in self.procs.items():

@@ -20,9 +20,8 @@ class SimCellCamera:
     the simulated world's flange there (the emulator has no tool offset: TCP = flange) and renders.
     The frame is stamped with the monotonic time of that pose reading. The laser spot is drawn while
     the laser firmware emulator's beam is on (``laser_link``: sim.laser.LaserBeamLink's file; without
-    one the scenario's laser stays as the scenario sets it). Implements drivers.interfaces.Camera."""
-
-    needs_pacing = True
+    one the scenario's laser stays as the scenario sets it). It renders a frame at once on every read:
+    whoever reads it paces it (at ``fps``, the scenario's). Implements drivers.interfaces.Camera."""
 
     def __init__(self, scenario: str, emulator_host: str, control_port: int = 30100, name: str = "cam0",
                  overrides: dict | None = None, seed: int | None = None, laser_link: str | None = None) -> None:
@@ -31,7 +30,7 @@ class SimCellCamera:
             ov.update(overrides)
         self.world = build_world(scenario, ov, seed=seed, auto_advance=False, record_history=False)
         self.name = name
-        self.fps = self.world.camera.fps if hasattr(self.world.camera, "fps") else 60.0
+        self.fps = self.world.camera.fps
         self._addr = (emulator_host, control_port)
         self._sock = None
         self._file = None
@@ -56,6 +55,9 @@ class SimCellCamera:
             self._beam.close()
             self._beam = None
 
+    def close(self) -> None:
+        self.stop()
+
     def true_T_base_tcp(self) -> np.ndarray:
         self._file.write(b"state\n")
         self._file.flush()
@@ -64,7 +66,7 @@ class SimCellCamera:
             raise ConnectionError("emulator control channel closed")
         return np.array(json.loads(line)["T_base_tcp"], float)
 
-    def read(self, timeout_s: float = 1.0):
+    def read(self, timeout_s: float = 1.0) -> Frame:
         T = self.true_T_base_tcp()
         stamp = time.monotonic_ns()
         self.world.arm.set_pose(T)

@@ -6,21 +6,20 @@ import time
 
 import numpy as np
 
-from servocell.drivers.interfaces import Frame
+from servocell.drivers.interfaces import CameraIntrinsics, Frame, IntrinsicsUnavailable
 
 
 class ReplayCamera:
-    """Frames given in advance (a list of images), served at ``fps``, stamped now (bench, tests)."""
+    """Frames given in advance (a list of images), one per read, in a loop, stamped now (bench,
+    tests). It gives a frame at once on every read: whoever reads it paces it. Implements
+    drivers.interfaces.Camera (without intrinsics)."""
 
-    needs_pacing = True
-
-    def __init__(self, images, fps: float = 60.0, name: str = "cam0") -> None:
+    def __init__(self, images, name: str = "cam0") -> None:
+        if len(images) == 0:
+            raise ValueError("ReplayCamera: no images")
         self.images = images
-        self.fps = fps
         self.name = name
         self._i = 0
-        self._k = 0
-        self.playing = False  # holds the first image until the cell runs (set by the camera node)
 
     def start(self) -> None:
         pass
@@ -28,13 +27,14 @@ class ReplayCamera:
     def stop(self) -> None:
         pass
 
-    @property
-    def intrinsics(self):
-        raise AttributeError("no intrinsics")
+    def close(self) -> None:
+        pass
 
-    def read(self, timeout_s: float = 1.0):
-        img = np.asarray(self.images[self._k % len(self.images)])
-        if self.playing:
-            self._k += 1
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        raise IntrinsicsUnavailable(f"{self.name}: a replay camera has no intrinsics")
+
+    def read(self, timeout_s: float = 1.0) -> Frame:
+        img = np.asarray(self.images[self._i % len(self.images)])
         self._i += 1
         return Frame(img, time.monotonic_ns(), self._i, self.name, "mono8" if img.ndim == 2 else "bgr8")

@@ -133,7 +133,7 @@ class ArmNode(Node):
     def _cycle(self, publish_state: bool = True) -> None:
         if self._want_enable:
             self._want_enable = False
-            ok = self.arm.enable(self.enable_timeout_s) if hasattr(self.arm, "enable") else True
+            ok = self.arm.enable(self.enable_timeout_s)
             self.enabled = bool(ok)
             if not ok:
                 st = self.arm.state()

@@ -112,6 +112,7 @@ class Node:
         self._subs = []
         self._pubs_seq = collections.Counter()
         self._malformed_logged = 0
+        self.last_malformed = ""
 
     # messages
     def decode(self, data: bytes, expect: msg.MsgType, key: str):
@@ -139,7 +140,7 @@ class Node:
     def health(self) -> dict:
         return {"node": self.name, "kind": self.kind, "state": self.state, "reason": self.reason,
                 "priority": PROCESS_PRIORITY, "counters": dict(self.counters), "loop": self.stats.summary(),
-                "last_malformed": getattr(self, "last_malformed", "")}
+                "last_malformed": self.last_malformed}
 
     def maybe_health(self, force: bool = False) -> None:
         now = time.monotonic()

@@ -13,15 +13,25 @@ from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorState, Ra
 
 
 class CameraNode(Node):
-    """Reads a Camera and publishes its frames (newest-wins, DROP) on .../camera/<name>/frame."""
+    """Reads a Camera and publishes its frames (newest-wins, DROP) on .../camera/<name>/frame.
+
+    rate_hz: the camera's frame rate (the loop figures' period). paced: the camera gives a frame on
+    every read (sim, replay: cell/devices.camera_is_paced), so the node reads it at ``rate_hz``;
+    otherwise each read waits for the camera's next frame. hold_until_running: until the cell runs
+    (and while it is paused or stopped) the newest frame is published again, stamped now, instead of
+    a new one (a replay of a recorded path starts where it starts, not where it got while idle)."""
 
     kind = "camera"
 
-    def __init__(self, name, keys, session, camera_spec: dict, rate_hz: float | None = None) -> None:
+    def __init__(self, name, keys, session, camera_spec: dict, rate_hz: float, paced: bool = False,
+                 hold_until_running: bool = False) -> None:
         super().__init__(name, keys, session)
         self.camera_name = camera_spec.get("name", "cam0")
         self.cam = make_camera(camera_spec)
-        self.rate_hz = rate_hz or getattr(self.cam, "fps", None) or 60.0
+        self.rate_hz = rate_hz
+        self.paced = paced
+        self.hold_until_running = hold_until_running
+        self._held = None  # the newest frame read (hold_until_running)
         self.key = keys.frame(self.camera_name)
         self.pub = frame_publisher(session, self.key)
         self.stats = LoopStats(1.0 / self.rate_hz)
@@ -31,14 +41,22 @@ class CameraNode(Node):
     def _on_operator(self, sample) -> None:
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
         if m is not None:
-            v = self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
-            if hasattr(self.cam, "playing"):
-                self.cam.playing = v == "running"
+            self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
+
+    def _next_frame(self):
+        if self.hold_until_running and self._held is not None and self.op.value != "running":
+            f = self._held
+            return f.image, time.monotonic_ns(), f.frame_id, f.encoding
+        f = self.cam.read(0.5)
+        if f is None:
+            return None
+        self._held = f
+        return f.image, f.timestamp_ns, f.frame_id, f.encoding
 
     def run(self, stop: threading.Event) -> None:
         self.cam.start()
         self.state = "running"
-        loop = RateLoop(self.rate_hz, self.stats) if getattr(self.cam, "needs_pacing", False) else None
+        loop = RateLoop(self.rate_hz, self.stats) if self.paced else None
         try:
             while not stop.is_set():
                 if loop is not None:
@@ -46,7 +64,7 @@ class CameraNode(Node):
                         break
                 t0 = time.perf_counter()
                 try:
-                    f = self.cam.read(0.5)
+                    f = self._next_frame()
                 except Exception as exc:  # noqa: BLE001 - a camera error is reported, the node lives on
                     self.counters["camera_errors"] += 1
                     self.reason = f"camera error: {exc}"
@@ -58,10 +76,13 @@ class CameraNode(Node):
                     continue
                 if loop is None:
                     self.stats.tick(time.monotonic_ns())
-                put(self.pub, msg.encode_frame(self.next_seq(self.key), f.timestamp_ns, f.image, f.frame_id, f.encoding))
+                image, stamp_ns, frame_id, encoding = f
+                put(self.pub, msg.encode_frame(self.next_seq(self.key), stamp_ns, image, frame_id, encoding))
                 self.counters["published"] += 1
                 self.stats.done(time.perf_counter() - t0)
                 self.maybe_health()
         finally:
             with contextlib.suppress(Exception):
                 self.cam.stop()
+            with contextlib.suppress(Exception):
+                self.cam.close()
