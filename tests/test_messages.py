@@ -88,6 +88,22 @@ def test_every_malformed_case_raises_message_error(name):
             m.decode(data)
 
 
+def test_status_bytes_keep_their_wire_values():
+    # recordings made before the enums decode to the same statuses: the numbers are the format
+    assert [int(v) for v in m.FeatureStatus] == [0, 1] and [v.name for v in m.FeatureStatus] == ["TRACKING", "NOT_INITIALISED"]
+    assert [int(v) for v in m.LineStatus] == [0, 1, 2] and [v.name for v in m.LineStatus] == ["TRACKING", "NOT_INITIALISED", "LOST"]
+    assert [int(v) for v in m.TwistStatus] == [0, 1, 2]
+    header = struct.Struct("<2sBBIQq")
+    old = struct.pack("<HBxQ", 1, 1, 7) + struct.pack("<2d", np.nan, np.nan)  # a tracker not yet initialised
+    f = m.decode(header.pack(b"SC", 1, int(m.MsgType.FEATURES), len(old), 1, 2) + old).body
+    assert f.status is m.FeatureStatus.NOT_INITIALISED and f.frame_seq == 7
+    raw = m.encode_features(1, 2, np.zeros((1, 2)), 3, m.FeatureStatus.NOT_INITIALISED)
+    assert raw[header.size + 2] == 1  # the status byte
+    lost = struct.pack("<BBxxxxxxQ19d", 2, 0, 9, *([np.nan] * 19))
+    b = m.decode(header.pack(b"SC", 1, int(m.MsgType.LINES), len(lost), 1, 2) + lost).body
+    assert b.status is m.LineStatus.LOST
+
+
 def test_bad_field_values_are_refused():
     def with_body(t, body):
         return struct.pack("<2sBBIQq", b"SC", 1, int(t), len(body), 1, 2) + body
@@ -98,6 +114,7 @@ def test_bad_field_values_are_refused():
         with_body(m.MsgType.FRAME, struct.pack("<HHBxxxQ", 0, 5, 0, 1)),  # empty image
         with_body(m.MsgType.FEATURES, struct.pack("<HBxQ", 3, 0, 1) + bytes(16)),  # wrong count
         with_body(m.MsgType.FEATURES, struct.pack("<HBxQ", 1, 0, 1) + struct.pack("<2d", np.inf, 0)),
+        with_body(m.MsgType.FEATURES, struct.pack("<HBxQ", 1, 2, 1) + bytes(16)),  # bad status
         with_body(m.MsgType.TWIST, struct.pack("<6dBxxxdQ", np.nan, 0, 0, 0, 0, 0, 0, 0.0, 1)),  # NaN twist
         with_body(m.MsgType.TWIST, struct.pack("<6dBxxxdQ", np.inf, 0, 0, 0, 0, 0, 0, 0.0, 1)),
         with_body(m.MsgType.TWIST, struct.pack("<6dBxxxdQ", 0, 0, 0, 0, 0, 0, 9, 0.0, 1)),  # bad status
@@ -131,10 +148,11 @@ def test_lines_round_trip_with_and_without_a_spot():
     assert d.header.type is m.MsgType.LINES and d.header.stamp_ns == 99
     b = d.body
     assert np.array_equal(b.junction, J) and np.array_equal(b.ends, E) and np.array_equal(b.lines, L)
-    assert b.laser_s == -12.5 and b.laser_confidence == 0.75 and b.status == 0 and b.frame_seq == 41
+    assert b.laser_s == -12.5 and b.laser_confidence == 0.75 and b.status is m.LineStatus.TRACKING and b.frame_seq == 41
     nan = np.full(9, np.nan)
-    lost = m.decode(m.encode_lines(6, 100, nan[:2], nan[:6], nan, status=2, reason="edge 1: 3 inliers")).body
-    assert lost.status == 2 and lost.laser_s is None and lost.reason == "edge 1: 3 inliers"
+    lost = m.decode(m.encode_lines(6, 100, nan[:2], nan[:6], nan, status=m.LineStatus.LOST,
+                                   reason="edge 1: 3 inliers")).body
+    assert lost.status is m.LineStatus.LOST and lost.laser_s is None and lost.reason == "edge 1: 3 inliers"
     with pytest.raises(ValueError, match="non-finite"):
         m.encode_lines(7, 1, nan[:2], E, L)  # tracking with NaN geometry is refused at the source
 

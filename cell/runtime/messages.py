@@ -8,7 +8,7 @@ Every message = a 24-byte header + a body (little-endian)::
 
     FRAME       1  <HHBxxxQ  width, height, encoding (0 mono8, 1 bgr8), frame_id; then the raw image
                    bytes, row-major (h*w or h*w*3)
-    FEATURES    2  <HBxQ     n points, status (0 tracking, 1 not initialised), frame seq; then n x 2
+    FEATURES    2  <HBxQ     n points, status (FeatureStatus: 0 tracking, 1 not initialised), frame seq; then n x 2
                    float64 pixels, NaN rows for marks not seen this frame
     TWIST       3  <6dBxxxdQ camera twist (v, w) in the camera frame (m/s, rad/s), law status
                    (0 running, 1 converged, 2 stopped), error norm (px, NaN if none), frame seq;
@@ -20,7 +20,7 @@ Every message = a 24-byte header + a body (little-endian)::
     LASER_STATE 6  <B        drivers.interfaces.LaserStatus order; then a UTF-8 reason
     HEALTH      7  JSON (UTF-8 object): node, state, counters, rates, reasons
     OPERATOR    8  <B        0 arm, 1 pause, 2 resume, 3 stop; then a UTF-8 reason
-    LINES       9  <BBxxxxxxQ status (0 tracking, 1 not initialised, 2 lost), flags (bit 0: laser spot
+    LINES       9  <BBxxxxxxQ status (LineStatus: 0 tracking, 1 not initialised, 2 lost), flags (bit 0: laser spot
                    found), frame seq; then 19 float64: junction (2 px), far ends (3 x 2 px), image
                    lines (3 x (a, b, c), a^2 + b^2 = 1, pixels), laser spot s (px along the epipolar
                    line), spot confidence (0-1); then a UTF-8 reason (why not tracking)
@@ -67,6 +67,21 @@ class TwistStatus(enum.IntEnum):
     STOPPED = 2
 
 
+class FeatureStatus(enum.IntEnum):
+    """A FEATURES message's status byte (the values are the wire's: never renumber)."""
+
+    TRACKING = 0
+    NOT_INITIALISED = 1
+
+
+class LineStatus(enum.IntEnum):
+    """A LINES message's status byte (the values are the wire's: never renumber)."""
+
+    TRACKING = 0
+    NOT_INITIALISED = 1
+    LOST = 2
+
+
 class OperatorCommand(enum.IntEnum):
     ARM = 0
     PAUSE = 1
@@ -106,7 +121,7 @@ class FrameMsg:
 class FeaturesMsg:
     points: np.ndarray  # (n, 2) px, NaN rows unseen
     frame_seq: int = 0
-    status: int = 0
+    status: FeatureStatus = FeatureStatus.TRACKING
 
 
 @dataclass
@@ -157,7 +172,7 @@ class LinesMsg:
     lines: np.ndarray  # (3, 3) (a, b, c) px
     laser_s: float | None = None  # None: no spot
     laser_confidence: float = 0.0
-    status: int = 0  # 0 tracking, 1 not initialised, 2 lost
+    status: LineStatus = LineStatus.TRACKING
     frame_seq: int = 0
     reason: str = ""
 
@@ -187,9 +202,11 @@ def encode_frame(seq: int, stamp_ns: int, image: np.ndarray, frame_id: int, enco
     return _pack(MsgType.FRAME, seq, stamp_ns, _FRAME.pack(w, h, code, int(frame_id)) + img.tobytes())
 
 
-def encode_features(seq: int, stamp_ns: int, points: np.ndarray, frame_seq: int = 0, status: int = 0) -> bytes:
+def encode_features(seq: int, stamp_ns: int, points: np.ndarray, frame_seq: int = 0,
+                    status: FeatureStatus = FeatureStatus.TRACKING) -> bytes:
     p = np.ascontiguousarray(points, dtype="<f8").reshape(-1, 2)
-    return _pack(MsgType.FEATURES, seq, stamp_ns, _FEAT.pack(len(p), status, int(frame_seq)) + p.tobytes())
+    return _pack(MsgType.FEATURES, seq, stamp_ns, _FEAT.pack(len(p), int(FeatureStatus(status)), int(frame_seq))
+                 + p.tobytes())
 
 
 def encode_twist(seq: int, stamp_ns: int, twist, status: TwistStatus = TwistStatus.RUNNING,
@@ -225,11 +242,13 @@ def encode_operator(seq: int, stamp_ns: int, command: OperatorCommand, reason: s
 
 
 def encode_lines(seq: int, stamp_ns: int, junction, ends, lines, laser_s: float | None = None,
-                 laser_confidence: float = 0.0, status: int = 0, frame_seq: int = 0, reason: str = "") -> bytes:
+                 laser_confidence: float = 0.0, status: LineStatus = LineStatus.TRACKING, frame_seq: int = 0,
+                 reason: str = "") -> bytes:
+    status = LineStatus(status)
     vals = np.concatenate([np.asarray(junction, float).reshape(2), np.asarray(ends, float).reshape(6),
                            np.asarray(lines, float).reshape(9)])
     found = laser_s is not None and np.isfinite(laser_s)
-    if status == 0 and not np.all(np.isfinite(vals)):
+    if status is LineStatus.TRACKING and not np.all(np.isfinite(vals)):
         raise ValueError("refusing to encode a tracking LINES message with non-finite geometry")
     return _pack(MsgType.LINES, seq, stamp_ns,
                  _LINES.pack(int(status), 1 if found else 0, int(frame_seq), *vals,
@@ -311,10 +330,14 @@ def _d_features(body) -> FeaturesMsg:
     n, status, fseq = _FEAT.unpack_from(body)
     if len(body) - _FEAT.size != n * 16:
         raise MessageError(f"FEATURES: {len(body) - _FEAT.size} point bytes for {n} points (need {n * 16})")
+    try:
+        st = FeatureStatus(status)
+    except ValueError:
+        raise MessageError(f"FEATURES: unknown status {status}") from None
     p = np.frombuffer(body, "<f8", 2 * n, _FEAT.size).reshape(n, 2).astype(float)
     if np.any(np.isinf(p)):
         raise MessageError("FEATURES: infinite coordinate (unseen marks are NaN)")
-    return FeaturesMsg(p, fseq, status)
+    return FeaturesMsg(p, fseq, st)
 
 
 def _d_twist(body) -> TwistMsg:
@@ -378,13 +401,15 @@ def _d_operator(body) -> OperatorMsg:
 def _d_lines(body) -> LinesMsg:
     _need(body, _LINES.size, "LINES")
     vals = _LINES.unpack_from(body)
-    status, flags, fseq = vals[:3]
-    if status > 2:
-        raise MessageError(f"LINES: unknown status {status}")
+    code, flags, fseq = vals[:3]
+    try:
+        status = LineStatus(code)
+    except ValueError:
+        raise MessageError(f"LINES: unknown status {code}") from None
     if flags > 1:
         raise MessageError(f"LINES: unknown flags {flags:#x}")
     g = np.array(vals[3:20])
-    if np.any(np.isinf(g)) or (status == 0 and not np.all(np.isfinite(g))):
+    if np.any(np.isinf(g)) or (status is LineStatus.TRACKING and not np.all(np.isfinite(g))):
         raise MessageError("LINES: non-finite geometry in a tracking message")
     s, conf = vals[20], vals[21]
     if flags & 1 and not (np.isfinite(s) and 0.0 <= conf <= 1.0):

@@ -14,6 +14,7 @@ import numpy as np
 
 from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import Keys, command_publisher, open_session
+from servocell.cell.runtime.nodes.base import OperatorMode
 
 
 from servocell.cell.runtime.plan import CellPlan
@@ -251,7 +252,7 @@ class Cell:
     def wait_running(self, timeout_s: float = 30.0) -> bool:
         """Wait until the arm node reports the arm enabled and the cell running."""
         return self.wait(lambda: self.node_health("arm").get("enabled") and
-                         self.node_health("arm").get("operator") == "running", timeout_s)
+                         self.node_health("arm").get("operator") == OperatorMode.RUNNING, timeout_s)
 
     # the main job
     def run(self, duration_s: float | None = None, exit_on_convergence: bool = True, progress=None,
@@ -271,7 +272,7 @@ class Cell:
                 break
             if duration_s is not None and now - t_start > duration_s:
                 break
-            if self.node_health("arm").get("operator") == "stopped":
+            if self.node_health("arm").get("operator") == OperatorMode.STOPPED:
                 self.events.append(f"cell stopped: {self.node_health('arm').get('reason')}")
                 break
             time.sleep(0.05)

@@ -13,7 +13,7 @@ import zenoh
 from servocell.cell.devices import make_arm
 from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import command_publisher, data_publisher, put, sent_ns
-from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorState, RateLoop, percentiles_ms
+from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorMode, OperatorState, RateLoop, percentiles_ms
 
 
 class ArmNode(Node):
@@ -73,12 +73,12 @@ class ArmNode(Node):
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
         if m is None:
             return
-        prev = self.op.value
+        prev = self.op.mode
         v = self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
-        if v == "stopped":
-            if prev != "stopped" or self.moving:
+        if v is OperatorMode.STOPPED:
+            if prev is not OperatorMode.STOPPED or self.moving:
                 self._stop(f"operator stop: {m.body.reason}", None)  # at once, from the callback
-        elif m.body.command is msg.OperatorCommand.ARM and prev != "running":
+        elif m.body.command is msg.OperatorCommand.ARM and prev is not OperatorMode.RUNNING:
             self._want_enable = True  # on the transition only (the runtime repeats the operator state)
 
     def _latch_stop(self, reason: str, data_ns) -> None:
@@ -146,15 +146,15 @@ class ArmNode(Node):
         now = time.monotonic_ns()
         with self._lock:
             tw = self._twist
-        op = self.op.value
-        if op == "running" and self.enabled and st.status.value != "ready":
+        op = self.op.mode
+        if op is OperatorMode.RUNNING and self.enabled and st.status.value != "ready":
             # the driver disarmed itself (a fault, a stopped program, a stale stream): nothing moves
             # until an operator enable, so the whole cell stops and says why instead of idling
             self.enabled = False
             self._latch_stop(f"arm {st.status.value}: {st.reason}; clear it, then arm the cell again",
                              tw[1] if tw else None)
             return
-        if op != "running":
+        if op is not OperatorMode.RUNNING:
             if self.moving or self.reason != f"cell {op}":
                 self._stop(f"cell {op}", tw[1] if tw else None)
             return
@@ -180,7 +180,7 @@ class ArmNode(Node):
             self._stop("non-finite twist", stamp)
             return
         with self.op.lock:  # a STOP applied by the operator callback cannot slip between check and send
-            if self.op.value != "running":
+            if self.op.mode is not OperatorMode.RUNNING:
                 return
             # the driver itself stops the arm once the data behind this twist is too old, even if this
             # thread is late (a loaded host): it streams from its own process at the arm's rate
@@ -199,7 +199,7 @@ class ArmNode(Node):
 
     def health(self) -> dict:
         h = super().health()
-        h.update(operator=self.op.value, arm_status=self.arm_status, moving=self.moving, enabled=self.enabled,
+        h.update(operator=self.op.mode, arm_status=self.arm_status, moving=self.moving, enabled=self.enabled,
                  latency=percentiles_ms(self.latencies), latency_arrival=percentiles_ms(self.arrivals),
                  hop={self.keys.arm_cmd: percentiles_ms(self.hops)},
                  stop_events=list(self.stop_events), last_motion=self.last_motion,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import enum
 import logging
 import threading
 import time
@@ -163,32 +164,44 @@ class Node:
             self._token.undeclare()
 
 
+class OperatorMode(str, enum.Enum):
+    """The cell's operator state (a str: health reports and compares it as its value)."""
+
+    IDLE = "idle"
+    RUNNING = "running"
+    PAUSED = "paused"
+    STOPPED = "stopped"
+
+    def __str__(self) -> str:  # "running" in f-strings on every Python version
+        return self.value
+
+
 class OperatorState:
     """The cell's operator state as each node sees it: idle -> (ARM) running <-> (PAUSE/RESUME)
     paused; STOP -> stopped, latched until the next ARM. Stop always wins: a RESUME after a STOP does
     nothing, and a STOP is applied whatever the order of other commands."""
 
     def __init__(self) -> None:
-        self.value = "idle"
+        self.mode = OperatorMode.IDLE
         self.reason = "not armed yet"
         self.armed_ns = 0
         self.stop_stamp_ns = -1  # capture stamp of the newest STOP applied
         self.lock = threading.Lock()
 
-    def apply(self, command: msg.OperatorCommand, reason: str = "", stamp_ns: int | None = None) -> str:
+    def apply(self, command: msg.OperatorCommand, reason: str = "", stamp_ns: int | None = None) -> OperatorMode:
         """Apply a command issued at ``stamp_ns`` (monotonic ns; now if None). An ARM issued before
         the newest STOP is ignored: a repeated or delayed ARM can never undo a STOP."""
         stamp = time.monotonic_ns() if stamp_ns is None else int(stamp_ns)
         with self.lock:
             if command is msg.OperatorCommand.STOP:
-                self.value, self.reason = "stopped", reason or "operator stop"
+                self.mode, self.reason = OperatorMode.STOPPED, reason or "operator stop"
                 self.stop_stamp_ns = max(self.stop_stamp_ns, stamp)
             elif command is msg.OperatorCommand.ARM:
                 if stamp <= self.stop_stamp_ns:
-                    return self.value  # older than the STOP it would undo
-                self.value, self.reason, self.armed_ns = "running", "", time.monotonic_ns()
-            elif command is msg.OperatorCommand.PAUSE and self.value == "running":
-                self.value, self.reason = "paused", reason or "operator pause"
-            elif command is msg.OperatorCommand.RESUME and self.value == "paused":
-                self.value, self.reason = "running", ""
-            return self.value
+                    return self.mode  # older than the STOP it would undo
+                self.mode, self.reason, self.armed_ns = OperatorMode.RUNNING, "", time.monotonic_ns()
+            elif command is msg.OperatorCommand.PAUSE and self.mode is OperatorMode.RUNNING:
+                self.mode, self.reason = OperatorMode.PAUSED, reason or "operator pause"
+            elif command is msg.OperatorCommand.RESUME and self.mode is OperatorMode.PAUSED:
+                self.mode, self.reason = OperatorMode.RUNNING, ""
+            return self.mode

@@ -9,7 +9,7 @@ import time
 from servocell.cell.devices import make_camera
 from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import frame_publisher, put
-from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorState, RateLoop
+from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorMode, OperatorState, RateLoop
 
 
 class CameraNode(Node):
@@ -44,7 +44,7 @@ class CameraNode(Node):
             self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
 
     def _next_frame(self):
-        if self.hold_until_running and self._held is not None and self.op.value != "running":
+        if self.hold_until_running and self._held is not None and self.op.mode is not OperatorMode.RUNNING:
             f = self._held
             return f.image, time.monotonic_ns(), f.frame_id, f.encoding
         f = self.cam.read(0.5)

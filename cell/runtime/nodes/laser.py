@@ -8,7 +8,7 @@ import time
 
 from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import data_publisher, put
-from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorState
+from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorMode, OperatorState
 from servocell.drivers.interfaces import LaserStatus
 from servocell.drivers.laser import SerialLaser
 
@@ -50,9 +50,9 @@ class LaserNode(Node):
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.LASER_CMD, self.keys.laser_cmd)
         if m is None:
             return
-        if m.body.on and self.on_while_running and self.op.value != "running":
+        if m.body.on and self.on_while_running and self.op.mode is not OperatorMode.RUNNING:
             self.counters["refused_on"] += 1
-            self.reason = f"laser/cmd ON refused: the cell is {self.op.value} (the task switches the beam)"
+            self.reason = f"laser/cmd ON refused: the cell is {self.op.mode} (the task switches the beam)"
             return
         self._set_target(m.body.on)
 
@@ -61,11 +61,11 @@ class LaserNode(Node):
         if m is None:
             return
         v = self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
-        if v in ("running", "stopped", "idle"):  # every repeat re-asserts it (a lost OFF is sent again)
+        if v is not OperatorMode.PAUSED:  # every repeat re-asserts it (a lost OFF is sent again)
             with self._lock:
-                changed = self._target != (v == "running")
+                changed = self._target != (v is OperatorMode.RUNNING)
             if changed:
-                self._set_target(v == "running")
+                self._set_target(v is OperatorMode.RUNNING)
 
     def run(self, stop: threading.Event) -> None:
         self.state = "running"

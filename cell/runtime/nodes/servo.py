@@ -11,7 +11,7 @@ import numpy as np
 
 from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import Latest, command_publisher, put
-from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorState, percentiles_ms
+from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorMode, OperatorState, percentiles_ms
 from servocell.servo.control import AdaptiveGain, LawStatus
 from servocell.servo.line_laws import LineFeatures, LineLawConfig, LineServo
 from servocell.servo.trihedron import trihedron_orientations
@@ -54,9 +54,9 @@ class ServoNode(Node):
     def _on_operator(self, sample) -> None:
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
         if m is not None:
-            prev = self.op.value
+            prev = self.op.mode
             v = self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
-            if v == "running" and prev != "running" and m.body.command is msg.OperatorCommand.ARM:
+            if v is OperatorMode.RUNNING and prev is not OperatorMode.RUNNING and m.body.command is msg.OperatorCommand.ARM:
                 self.on_arm()
 
     def on_arm(self) -> None:
@@ -72,8 +72,10 @@ class ServoNode(Node):
     def compute(self, m):
         """One fresh features message, the cell running -> a servo.control.Command (or None and a
         reason to stop)."""
-        if m.body.status != 0 or m.body.points.shape != self.law.p_star.shape:
-            return None, "tracker not initialised" if m.body.status else "features do not match the taught marks"
+        if m.body.status is not msg.FeatureStatus.TRACKING:
+            return None, "tracker not initialised"
+        if m.body.points.shape != self.law.p_star.shape:
+            return None, "features do not match the taught marks"
         cmd = self.law.step(m.body.points)
         self.error_px = self.error_norm = float(cmd.info.get("image_error_px", float("nan")))
         self.averaged_error_px = float(cmd.info.get("averaged_image_error_px", float("nan")))
@@ -99,12 +101,12 @@ class ServoNode(Node):
             stamp = m.header.stamp_ns
             self.last_data_ns = max(self.last_data_ns, stamp)
             age = now - stamp
-            op = self.op.value
+            op = self.op.mode
             fseq = m.body.frame_seq
             if age > self.max_age_ns:
                 self.reason = f"stale features: {age * 1e-6:.0f} ms old (limit {self.max_age_ns * 1e-6:.0f} ms)"
                 self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, self.reason)
-            elif op != "running":
+            elif op is not OperatorMode.RUNNING:
                 self.reason = f"cell {op}: {self.op.reason}"
                 self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, self.reason)
             else:
@@ -134,7 +136,7 @@ class ServoNode(Node):
 
     def health(self) -> dict:
         h = super().health()
-        h.update(operator=self.op.value, law_status=self.law_status, converged=self.converged,
+        h.update(operator=self.op.mode, law_status=self.law_status, converged=self.converged,
                  zero_reasons=dict(self.zero_reasons), error_text=self.error_text(), **self.errors(),
                  hop={self.key_in: percentiles_ms(self.features.hops)})
         return h
@@ -175,7 +177,7 @@ class LinesServoNode(ServoNode):
         b = m.body
         if self.latched:
             return None, self.latched
-        if b.status == 2:
+        if b.status is msg.LineStatus.LOST:
             # the whole cell stops (an operator STOP with the reason), so that only a new ARM goes on
             self.latched = f"lines lost ({b.reason}): re-arm the cell to continue"
             self.op.apply(msg.OperatorCommand.STOP, self.latched)
@@ -183,7 +185,7 @@ class LinesServoNode(ServoNode):
                 self.pub_op.put(msg.encode_operator(self.next_seq(self.keys.operator), time.monotonic_ns(),
                                                     msg.OperatorCommand.STOP, f"servo: {self.latched}"))
             return None, self.latched
-        if b.status != 0:
+        if b.status is not msg.LineStatus.TRACKING:
             return None, f"lines not tracked: {b.reason}"
         o = trihedron_orientations(b.lines, b.junction, b.ends, self.K, self.concave)
         if not o.ok:

@@ -45,14 +45,14 @@ class TrackerNode(Node):
     def track(self, img: np.ndarray, m) -> bytes:
         """One frame (mono8) -> the encoded message to publish."""
         blobs = detect_blobs(img).centroids
-        status = 0
+        status = msg.FeatureStatus.TRACKING
         if not self.tracker.initialised:
             try:
                 self.tracker.initialise(blobs)
                 pts = self.tracker.points.copy()
             except MatchError as exc:
                 self.reason = f"initial matching failed: {exc}"
-                pts, status = np.full(self.tracker.desired.shape, np.nan), 1
+                pts, status = np.full(self.tracker.desired.shape, np.nan), msg.FeatureStatus.NOT_INITIALISED
         else:
             st = self.tracker.update(blobs)
             pts = st.points
@@ -133,7 +133,9 @@ class LinesTrackerNode(TrackerNode):
             self.counters["lost_frames"] += 1
             self.reason = f"edges {'not locked' if not self.initialised else 'lost'}: {tr.reason}"
             nan = np.full(9, np.nan)
-            return msg.encode_lines(seq, stamp, nan[:2], nan[:6], nan, s, conf, 1 if not self.initialised else 2,
+            return msg.encode_lines(seq, stamp, nan[:2], nan[:6], nan, s, conf,
+                                    msg.LineStatus.LOST if self.initialised else msg.LineStatus.NOT_INITIALISED,
                                     m.header.seq, self.reason)
         self.reason = ""
-        return msg.encode_lines(seq, stamp, tr.junction, tr.ends, tr.lines, s, conf, 0, m.header.seq)
+        return msg.encode_lines(seq, stamp, tr.junction, tr.ends, tr.lines, s, conf, msg.LineStatus.TRACKING,
+                               m.header.seq)
