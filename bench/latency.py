@@ -136,16 +136,16 @@ def distributed(imgs_path: str, tracker_spec: dict, servo_spec: dict, n: int, ra
     from servocell.cell.runtime.bus import BusConfig
     from servocell.cell.runtime.supervisor import Cell
     from servocell.cell.runtime.plan import CellPlan
+    from servocell.cell.runtime.specs import ArmNodeSpec, CameraNodeSpec, ServoNodeSpec, TrackerNodeSpec
     from servocell.cell.config import RuntimeSection
 
     specs = [
-        {"kind": "camera", "name": "camera_cam0", "camera_spec": {"camera": "replay", "images_path": imgs_path,
-                                                                "name": "cam0"}, "rate_hz": rate,
-         "paced": True, "hold_until_running": True},
-        {"kind": "tracker", "name": "tracker", "camera": "cam0", "frame_budget_s": 1.0 / rate, **tracker_spec},
-        {"kind": "servo", "name": "servo", "camera": "cam0", "max_feature_age_s": 0.05, "rate_hz": rate, **servo_spec},
-        {"kind": "arm", "name": "arm", "arm_spec": {"arm": "null"}, "rate_hz": arm_rate, "max_data_age_s": 0.1,
-         "twist_timeout_s": 0.1, "watch": ["camera_cam0", "tracker", "servo"]},
+        CameraNodeSpec({"camera": "replay", "images_path": imgs_path, "name": "cam0"}, rate, paced=True,
+                       hold_until_running=True),
+        TrackerNodeSpec(camera="cam0", frame_budget_s=1.0 / rate, **tracker_spec),
+        ServoNodeSpec(camera="cam0", max_feature_age_s=0.05, rate_hz=rate, **servo_spec),
+        ArmNodeSpec({"arm": "null"}, rate_hz=arm_rate, max_data_age_s=0.1, twist_timeout_s=0.1,
+                    watch=("camera_cam0", "tracker", "servo")),
     ]
     plan = CellPlan(BusConfig("bench", base_port=base_port), specs, runtime=RuntimeSection())
     with Cell(plan) as cell:

@@ -12,6 +12,7 @@ import zenoh
 from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import BusConfig, Keys, Latest, command_publisher, open_session, put
 from servocell.cell.runtime.nodes.run import InProcessNode
+from servocell.cell.runtime.specs import ArmNodeSpec, ServoNodeSpec
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -85,10 +86,9 @@ def test_servo_and_arm_nodes_in_process_staleness_and_stop_wins():
     desired, K = _board()
     cfg = BusConfig(cell="t", base_port=port)
     specs = [
-        {"kind": "servo", "name": "servo", "camera": "cam0", "desired": desired.tolist(), "K_hat": K.tolist(),
-         "law": {"z_star_hat": 0.6}, "max_feature_age_s": 0.05, "rate_hz": 60.0},
-        {"kind": "arm", "name": "arm", "arm_spec": {"arm": "null"}, "rate_hz": 125.0, "max_data_age_s": 0.06,
-         "twist_timeout_s": 0.05, "watch": ["servo"]},
+        ServoNodeSpec(camera="cam0", desired=desired.tolist(), K_hat=K.tolist(), law={"z_star_hat": 0.6},
+                      max_feature_age_s=0.05, rate_hz=60.0),
+        ArmNodeSpec({"arm": "null"}, rate_hz=125.0, max_data_age_s=0.06, twist_timeout_s=0.05, watch=("servo",)),
     ]
     nodes = [InProcessNode(s, cfg.for_node(i + 1, 3)) for i, s in enumerate(specs)]
     keys = Keys("t")

@@ -117,7 +117,7 @@ def test_real_cell_hand_eye_comes_from_the_calibration_file(tmp_path):
                                                        'watchdog_hz = 25\nreconnect_after_s = 2.5\n'), str(tmp_path / "cell.toml"))
     plan = plan_cell(cfg)
     try:
-        arm = next(s for s in plan.specs if s["kind"] == "arm")["arm_spec"]
+        arm = next(s for s in plan.specs if s.kind == "arm").arm_spec
         T_tcp_camera = np.asarray(arm["T_tcp_camera"])
         assert np.allclose(T_tcp_camera[:3, 3], T[:3, 3] - [0, 0, 0.1])  # camera seen from a TCP 10 cm down the flange
         from servocell.cell.devices import make_arm

@@ -78,7 +78,7 @@ def test_sim_cell_converges_and_survives_malformed_messages_on_every_key():
         # last frame's own error can be larger (the arm still decelerating when the stop arrives)
         assert f["averaged_image_error_px"] < 0.5, f
         assert f["translation_error_m"] < 0.005 and f["rotation_error_deg"] < 0.5, f
-        names = {s["name"] for s in cell.plan.specs}
+        names = {s.name for s in cell.plan.specs}
         assert names <= cell.alive, f"a node died: {names - cell.alive}"
         mal = rep["malformed"]
         for node in ("tracker", "servo", "arm", "laser"):

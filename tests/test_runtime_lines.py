@@ -14,6 +14,7 @@ from servocell.cell.runtime import messages as msg
 from servocell.cell.config import ConfigError, config_from_dict, load_config
 from servocell.cell.runtime.supervisor import Cell
 from servocell.cell.runtime.plan import plan_cell
+from servocell.cell.runtime.specs import LaserNodeSpec, ServoNodeSpec
 from _util import run_summary  # noqa: E402
 
 pytestmark = pytest.mark.timeout(150)
@@ -138,8 +139,7 @@ def test_laser_node_follows_the_cell_and_retries_a_lost_off():
 
     with LaserFirmwareEmulator() as fw:
         cfg = BusConfig(cell="lz", base_port=_port()).with_free_ports(2)
-        node = InProcessNode({"kind": "laser", "name": "laser", "port": fw.link, "on_while_running": True},
-                             cfg.for_node(1, 2))
+        node = InProcessNode(LaserNodeSpec(fw.link, on_while_running=True), cfg.for_node(1, 2))
         keys = Keys("lz")
         with open_session(cfg.for_node(0, 2)) as s:
             op = command_publisher(s, keys.operator, realtime=True)
@@ -173,9 +173,9 @@ def test_lines_servo_latches_a_lost_track_until_the_next_arm():
     world = build_world("lines_laser_generic", auto_advance=False, record_history=False)
     taught = teach_lines(world, 3, use_laser=False)
     tr = taught.tracker.last
-    spec = {"kind": "servo", "task": "lines", "name": "servo", "camera": "cam0", "u_star": taught.u_star.tolist(),
-            "h_bar_star": taught.h_bar_star.tolist(), "s_star": None, "laser_k": None, "K": world.camera.K.tolist(),
-            "law": {"use_laser": False}, "max_feature_age_s": 0.2, "rate_hz": 30.0}
+    spec = ServoNodeSpec(task="lines", camera="cam0", u_star=taught.u_star.tolist(), h_bar_star=taught.h_bar_star.tolist(),
+                         s_star=None, laser_k=None, K=world.camera.K.tolist(), law={"use_laser": False},
+                         max_feature_age_s=0.2, rate_hz=30.0)
     cfg = BusConfig(cell="ls", base_port=_port()).with_free_ports(2)
     node = InProcessNode(spec, cfg.for_node(1, 2))
     keys = Keys("ls")

@@ -121,9 +121,9 @@ def test_real_cell_path_rehearsed_on_emulators_teach_then_run(tmp_path):
         from servocell.cell.runtime.plan import plan_cell
 
         plan = plan_cell(cfg)
-        tracker = next(s for s in plan.specs if s["kind"] == "tracker")
-        assert np.allclose(tracker["start_points"], start)
-        assert next(s for s in plan.specs if s["kind"] == "arm")["arm_spec"]["host"] == emu.host
+        tracker = next(s for s in plan.specs if s.kind == "tracker")
+        assert np.allclose(tracker.start_points, start)
+        assert next(s for s in plan.specs if s.kind == "arm").arm_spec["host"] == emu.host
         with Cell(plan) as cell:
             rep = cell.run(duration_s=50.0)
         assert rep["converged"], run_summary(rep)

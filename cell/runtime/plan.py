@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from servocell.cell.runtime.bus import BusConfig
+from servocell.cell.runtime.specs import ArmNodeSpec, CameraNodeSpec, LaserNodeSpec, NodeSpec, ServoNodeSpec, TrackerNodeSpec
 from servocell.cell.devices import camera_is_paced
 from servocell.cell.config import CellConfig, ConfigError, LinesSection, RuntimeSection, ServoSection, TaskSection, ZenohSection
 
@@ -35,7 +36,7 @@ from servocell.cell.config import CellConfig, ConfigError, LinesSection, Runtime
 @dataclass
 class CellPlan:
     bus: BusConfig
-    specs: list[dict]
+    specs: list[NodeSpec]
     owned: list = field(default_factory=list)  # objects with close(), closed last
     truth: dict = field(default_factory=dict)  # sim only: goal pose, hand-eye, emulator
     runtime: RuntimeSection = field(default_factory=RuntimeSection)
@@ -127,7 +128,7 @@ def _sim_lines(cfg: CellConfig, world, task: TaskSection, servo: ServoSection, l
     intr = world.camera.intrinsics
     tracker = {"task": "lines", "junction_px": taught.tracker.J.tolist(), "ends_px": taught.tracker.E.tolist(),
                "epipolar_line": None if taught.epipolar_line is None else list(taught.epipolar_line),
-               "image_size": [intr.width, intr.height]}
+               "image_size": (intr.width, intr.height)}
     servo_spec = {"task": "lines", "u_star": taught.u_star.tolist(), "h_bar_star": taught.h_bar_star.tolist(),
                   "s_star": taught.s_star, "laser_k": taught.laser_k, "K": world.camera.K.tolist(),
                   "law": _lines_law(lines, servo), "concave": lines.concave}
@@ -211,7 +212,7 @@ def _real_lines(cfg: CellConfig, task: TaskSection, servo: ServoSection, lines: 
                           "(servocell calibrate laser-line --out laser_line.toml)")
     epi = _laser_line(cfg, lines) if lines.use_laser else None
     tracker = {"task": "lines", "junction_px": J.tolist(), "ends_px": E.tolist(), "epipolar_line": epi,
-               "image_size": list(size)}
+               "image_size": tuple(size)}
     servo_spec = {"task": "lines", "u_star": u.tolist(), "h_bar_star": h.tolist(), "s_star": d["s_star"],
                   "laser_k": d["laser_k"], "K": _real_K(cfg, servo).tolist(), "law": _lines_law(lines, servo),
                   "concave": lines.concave}
@@ -293,21 +294,18 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
             if uses_laser and laser_port is None:
                 raise ConfigError(f"{cfg.source}: [laser]: lines.use_laser needs the laser (port = ...)")
         specs = [
-            {"kind": "camera", "name": f"camera_{cam_name}", "camera_spec": camera_spec, "rate_hz": camera_rate,
-             "paced": camera_is_paced(camera_spec)},
-            {"kind": "tracker", "name": "tracker", "camera": cam_name, "frame_budget_s": 1.0 / camera_rate,
-             **tracker_spec},
-            {"kind": "servo", "name": "servo", "camera": cam_name, "max_feature_age_s": rt.max_feature_age_s,
-             "rate_hz": camera_rate, **servo_spec},
-            {"kind": "arm", "name": "arm", "arm_spec": arm_spec, "rate_hz": rt.arm_rate_hz,
-             "max_data_age_s": rt.max_data_age_s, "twist_timeout_s": rt.twist_timeout_s,
-             "watch": [f"camera_{cam_name}", "tracker", "servo"] + (["laser"] if uses_laser else [])},
+            CameraNodeSpec(camera_spec, camera_rate, paced=camera_is_paced(camera_spec), name=f"camera_{cam_name}"),
+            TrackerNodeSpec(camera=cam_name, frame_budget_s=1.0 / camera_rate, **tracker_spec),
+            ServoNodeSpec(camera=cam_name, max_feature_age_s=rt.max_feature_age_s, rate_hz=camera_rate, **servo_spec),
+            ArmNodeSpec(arm_spec, rate_hz=rt.arm_rate_hz, max_data_age_s=rt.max_data_age_s,
+                        twist_timeout_s=rt.twist_timeout_s,
+                        watch=(f"camera_{cam_name}", "tracker", "servo") + (("laser",) if uses_laser else ())),
         ]
         if laser_port is not None:
             from servocell.cell.devices import laser_kwargs
 
-            specs.append({"kind": "laser", "name": "laser", "port": laser_port, "on_while_running": uses_laser,
-                          **laser_kwargs(cfg)})  # every configured key reaches the driver
+            specs.append(LaserNodeSpec(laser_port, on_while_running=uses_laser,
+                                       **laser_kwargs(cfg)))  # every configured key reaches the driver
         plan.specs = specs
     except BaseException:
         plan.close()

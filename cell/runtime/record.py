@@ -25,6 +25,7 @@ S x their recorded pace instead, stamped now (the staleness rules hold), newest-
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import queue
 import threading
@@ -34,6 +35,9 @@ from pathlib import Path
 import numpy as np
 
 from servocell.cell.runtime import messages as msg
+from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, frame_publisher, open_session
+from servocell.cell.runtime.nodes.run import InProcessNode
+from servocell.cell.runtime.specs import ArmNodeSpec, spec_from_dict
 
 RAW_ENCODING = "servocell.v1"
 _STAMP_OFFSET = 16  # capture time in the header: <2sBBIQ then q
@@ -144,8 +148,6 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
     frame (speed 0: each frame waits for its twist) or at ``speed`` x the recorded pace."""
     if not (np.isfinite(speed) and speed >= 0.0):
         raise ValueError(f"replay speed must be 0 (frame by frame) or a positive factor, got {speed}")
-    from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, frame_publisher, open_session
-    from servocell.cell.runtime.nodes.run import InProcessNode
 
     meta, msgs = read_recording(path)
     specs = meta.get("specs")
@@ -159,7 +161,11 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
         raise ValueError(f"{path}: no frames recorded")
     cell = "replay"
     keys = Keys(cell)
-    cam = next(s for s in specs if s["kind"] == "tracker")["camera"]
+    try:
+        node_specs = [spec_from_dict(s) for s in specs if s.get("kind") in ("tracker", "servo")]
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: the recorded node specs: {exc}") from None
+    cam = next(s for s in node_specs if s.kind == "tracker").camera
     # what the recorded tracker processed (newest-wins drops frames on a busy machine): frame by
     # frame, the replayed tracker gets those frames only, so it goes through the same states
     tracked = set()
@@ -174,14 +180,12 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
         frames = [(t, d) for t, d in frames if msg.decode_header(d).seq in tracked]
     ops = [(t, d) for k, t, d in msgs if k == src.operator and _ok(d, msg.MsgType.OPERATOR)]
     timeline = sorted([(t, False, d) for t, d in frames] + [(t, True, d) for t, d in ops], key=lambda e: (e[0], e[1]))
-    nodes_specs = [dict(s) for s in specs if s["kind"] in ("tracker", "servo")]
+    nodes_specs = list(node_specs)
     if offline:  # the frames keep their recorded capture times: their age means nothing here
-        for sp in nodes_specs:
-            if sp["kind"] == "servo":
-                sp["max_feature_age_s"] = OFFLINE_AGE_S
-    nodes_specs.append({"kind": "arm", "name": "arm", "arm_spec": {"arm": "null"}, "rate_hz": 125.0,
-                        "max_data_age_s": OFFLINE_AGE_S if offline else 0.2,
-                        "twist_timeout_s": OFFLINE_AGE_S if offline else 0.2, "watch": []})
+        nodes_specs = [dataclasses.replace(sp, max_feature_age_s=OFFLINE_AGE_S) if sp.kind == "servo" else sp
+                       for sp in nodes_specs]
+    nodes_specs.append(ArmNodeSpec({"arm": "null"}, rate_hz=125.0, max_data_age_s=OFFLINE_AGE_S if offline else 0.2,
+                                   twist_timeout_s=OFFLINE_AGE_S if offline else 0.2))
     n = len(nodes_specs) + 1
     bus = BusConfig(cell=cell, base_port=base_port).with_free_ports(n)
     nodes = [InProcessNode(s, bus.for_node(i + 1, n)) for i, s in enumerate(nodes_specs)]
@@ -289,8 +293,6 @@ def register(subparsers) -> None:
 
 
 def _record_cmd(args) -> int:
-    from servocell.cell.runtime.bus import BusConfig, open_session
-
     if not args.connect:
         print("servocell record: --connect the endpoint of a cell node or router, e.g. tcp/127.0.0.1:17447")
         return 2

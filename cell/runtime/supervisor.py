@@ -15,6 +15,7 @@ import numpy as np
 from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import Keys, command_publisher, open_session
 from servocell.cell.runtime.nodes.base import OperatorMode
+from servocell.cell.runtime.specs import spec_to_dict
 
 
 from servocell.cell.runtime.plan import CellPlan
@@ -81,7 +82,7 @@ class Cell:
             from servocell.cell.runtime.record import Recorder
 
             meta = {"cell": self.plan.bus.cell,
-                    "specs": [sp for sp in self.plan.specs if sp["kind"] in ("tracker", "servo")]}
+                    "specs": [spec_to_dict(sp) for sp in self.plan.specs if sp.kind in ("tracker", "servo")]}
             self.recorder = Recorder(s, self.plan.bus.cell, self.record_path, meta)
         ctx = mp.get_context("spawn")
         from servocell.cell.runtime.nodes.run import InProcessNode, node_main
@@ -90,15 +91,15 @@ class Cell:
             bus = self.plan.bus.for_node(i + 1, self.n + 1)
             if self.processes:
                 stop = ctx.Event()
-                p = ctx.Process(target=node_main, args=(spec, bus, stop), name=f"servocell-{spec['name']}", daemon=False)  # the arm node has a child (URArm)
+                p = ctx.Process(target=node_main, args=(spec, bus, stop), name=f"servocell-{spec.name}", daemon=False)  # the arm node has a child (URArm)
                 p.start()
-                self.procs[spec["name"]], self._stops[spec["name"]] = p, stop
+                self.procs[spec.name], self._stops[spec.name] = p, stop
             else:
                 n = InProcessNode(spec, bus)
                 n.start()
-                self.procs[spec["name"]] = n
+                self.procs[spec.name] = n
         end = time.monotonic() + timeout_s
-        names = {sp["name"] for sp in self.plan.specs}
+        names = {sp.name for sp in self.plan.specs}
         while time.monotonic() < end:
             with self._lock:
                 if names <= self.alive:
@@ -282,7 +283,7 @@ class Cell:
 
     def progress_line(self) -> str:
         sv, arm = self.node_health("servo"), self.node_health("arm")
-        cam = next((self.node_health(s["name"]) for s in self.plan.specs if s["kind"] == "camera"), {})
+        cam = next((self.node_health(s.name) for s in self.plan.specs if s.kind == "camera"), {})
         lat = arm.get("latency", {})
         return (f"[{time.monotonic() - self.t0:6.1f} s] cell {arm.get('operator', '?'):8s} law {sv.get('law_status', '?'):9s} "
                 f"{sv.get('error_text', 'error ?')}  camera {cam.get('loop', {}).get('rate_hz', 0):5.1f} Hz  "

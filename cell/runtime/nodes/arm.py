@@ -12,8 +12,9 @@ import zenoh
 
 from servocell.cell.devices import make_arm
 from servocell.cell.runtime import messages as msg
-from servocell.cell.runtime.bus import command_publisher, data_publisher, put, sent_ns
+from servocell.cell.runtime.bus import Keys, command_publisher, data_publisher, put, sent_ns
 from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorMode, OperatorState, RateLoop, percentiles_ms
+from servocell.cell.runtime.specs import ArmNodeSpec
 
 
 class ArmNode(Node):
@@ -22,16 +23,15 @@ class ArmNode(Node):
 
     kind = "arm"
 
-    def __init__(self, name, keys, session, arm_spec: dict, rate_hz: float = 125.0, max_data_age_s: float = 0.06,
-                 twist_timeout_s: float = 0.05, enable_timeout_s: float = 15.0, watch: list | None = None) -> None:
-        super().__init__(name, keys, session)
-        self.watch = set(watch or [])  # upstream nodes whose loss (liveliness DELETE) stops the cell
+    def __init__(self, spec: ArmNodeSpec, keys: Keys, session) -> None:
+        super().__init__(spec.name, keys, session)
+        self.watch = set(spec.watch)  # upstream nodes whose loss (liveliness DELETE) stops the cell
         self.lost_nodes: list[str] = []
-        self.arm = make_arm(arm_spec)
-        self.rate_hz = rate_hz
-        self.max_age_ns = int(max_data_age_s * 1e9)
-        self.twist_timeout_ns = int(twist_timeout_s * 1e9)
-        self.enable_timeout_s = enable_timeout_s
+        self.arm = make_arm(spec.arm_spec)
+        self.rate_hz = rate_hz = spec.rate_hz
+        self.max_age_ns = int(spec.max_data_age_s * 1e9)
+        self.twist_timeout_ns = int(spec.twist_timeout_s * 1e9)
+        self.enable_timeout_s = spec.enable_timeout_s
         self.op = OperatorState()
         self._lock = threading.Lock()
         self._twist = None  # (twist, stamp_ns, arrival_ns, seq, status, reason)

@@ -8,14 +8,15 @@ import time
 
 from servocell.cell.devices import make_camera
 from servocell.cell.runtime import messages as msg
-from servocell.cell.runtime.bus import frame_publisher, put
+from servocell.cell.runtime.bus import Keys, frame_publisher, put
 from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorMode, OperatorState, RateLoop
+from servocell.cell.runtime.specs import CameraNodeSpec
 
 
 class CameraNode(Node):
     """Reads a Camera and publishes its frames (newest-wins, DROP) on .../camera/<name>/frame.
 
-    rate_hz: the camera's frame rate (the loop figures' period). paced: the camera gives a frame on
+    The spec (CameraNodeSpec): rate_hz: the camera's frame rate (the loop figures' period). paced: the camera gives a frame on
     every read (sim, replay: cell/devices.camera_is_paced), so the node reads it at ``rate_hz``;
     otherwise each read waits for the camera's next frame. hold_until_running: until the cell runs
     (and while it is paused or stopped) the newest frame is published again, stamped now, instead of
@@ -23,14 +24,13 @@ class CameraNode(Node):
 
     kind = "camera"
 
-    def __init__(self, name, keys, session, camera_spec: dict, rate_hz: float, paced: bool = False,
-                 hold_until_running: bool = False) -> None:
-        super().__init__(name, keys, session)
-        self.camera_name = camera_spec.get("name", "cam0")
-        self.cam = make_camera(camera_spec)
-        self.rate_hz = rate_hz
-        self.paced = paced
-        self.hold_until_running = hold_until_running
+    def __init__(self, spec: CameraNodeSpec, keys: Keys, session) -> None:
+        super().__init__(spec.name, keys, session)
+        self.camera_name = spec.camera_spec.get("name", "cam0")
+        self.cam = make_camera(spec.camera_spec)
+        self.rate_hz = spec.rate_hz
+        self.paced = spec.paced
+        self.hold_until_running = spec.hold_until_running
         self._held = None  # the newest frame read (hold_until_running)
         self.key = keys.frame(self.camera_name)
         self.pub = frame_publisher(session, self.key)

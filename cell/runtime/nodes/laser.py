@@ -7,8 +7,9 @@ import threading
 import time
 
 from servocell.cell.runtime import messages as msg
-from servocell.cell.runtime.bus import data_publisher, put
+from servocell.cell.runtime.bus import Keys, data_publisher, put
 from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorMode, OperatorState
+from servocell.cell.runtime.specs import LaserNodeSpec
 from servocell.drivers.interfaces import LaserStatus
 from servocell.drivers.laser import SerialLaser
 
@@ -24,12 +25,11 @@ class LaserNode(Node):
 
     kind = "laser"
 
-    def __init__(self, name, keys, session, port: str, baudrate: int = 115200, timeout_s: float = 0.2,
-                 rate_hz: float = 5.0, on_while_running: bool = False) -> None:
-        super().__init__(name, keys, session)
-        self.laser = SerialLaser(port, baudrate=baudrate, timeout_s=timeout_s)
-        self.rate_hz = rate_hz
-        self.on_while_running = on_while_running
+    def __init__(self, spec: LaserNodeSpec, keys: Keys, session) -> None:
+        super().__init__(spec.name, keys, session)
+        self.laser = SerialLaser(spec.port, baudrate=spec.baudrate, timeout_s=spec.timeout_s)
+        self.rate_hz = rate_hz = spec.rate_hz
+        self.on_while_running = on_while_running = spec.on_while_running
         self._lock = threading.Lock()
         self._target: bool | None = False if on_while_running else None  # None: no wish yet
         self._changed = threading.Event()

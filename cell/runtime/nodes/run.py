@@ -17,23 +17,30 @@ from servocell.cell.runtime.nodes.camera import CameraNode
 from servocell.cell.runtime.nodes.laser import LaserNode
 from servocell.cell.runtime.nodes.servo import LinesServoNode, ServoNode
 from servocell.cell.runtime.nodes.tracker import LinesTrackerNode, TrackerNode
+from servocell.cell.runtime.specs import ArmNodeSpec, CameraNodeSpec, LaserNodeSpec, NodeSpec, ServoNodeSpec, TrackerNodeSpec
 from servocell.drivers.realtime import ARM_NICE, PIPELINE_NICE, raise_priority
 
 log = logging.getLogger("servocell.nodes")
 
-NODE_CLASSES = {"camera": CameraNode, "tracker": TrackerNode, "servo": ServoNode, "arm": ArmNode, "laser": LaserNode}
-LINES_NODE_CLASSES = {"tracker": LinesTrackerNode, "servo": LinesServoNode}  # spec "task": "lines"
+NODE_CLASSES = {CameraNodeSpec: CameraNode, ArmNodeSpec: ArmNode, LaserNodeSpec: LaserNode}
+TASK_NODE_CLASSES = {(TrackerNodeSpec, "points"): TrackerNode, (TrackerNodeSpec, "lines"): LinesTrackerNode,
+                     (ServoNodeSpec, "points"): ServoNode, (ServoNodeSpec, "lines"): LinesServoNode}
 
 
-def build_node(spec: dict, keys: Keys, session) -> Node:
-    spec = dict(spec)
-    kind = spec.pop("kind")
-    name = spec.pop("name")
-    cls = LINES_NODE_CLASSES[kind] if spec.pop("task", "points") == "lines" else NODE_CLASSES[kind]
-    return cls(name, keys, session, **spec)
+def node_class(spec: NodeSpec) -> type[Node]:
+    if isinstance(spec, (TrackerNodeSpec, ServoNodeSpec)):
+        return TASK_NODE_CLASSES[type(spec), spec.task]
+    try:
+        return NODE_CLASSES[type(spec)]
+    except KeyError:
+        raise TypeError(f"not a node spec: {spec!r}") from None
 
 
-def run_node(spec: dict, bus: BusConfig, stop: threading.Event, ready=None) -> None:
+def build_node(spec: NodeSpec, keys: Keys, session) -> Node:
+    return node_class(spec)(spec, keys, session)
+
+
+def run_node(spec: NodeSpec, bus: BusConfig, stop: threading.Event, ready=None) -> None:
     """Open a session, build the node, run it until ``stop``; always close the node and the session."""
     with open_session(bus) as session:
         node = build_node(spec, Keys(bus.cell), session)
@@ -47,14 +54,14 @@ def run_node(spec: dict, bus: BusConfig, stop: threading.Event, ready=None) -> N
             node.run(stop)
         except Exception as exc:  # noqa: BLE001 - reported on health before the session closes
             node.state, node.reason = "failed", f"{type(exc).__name__}: {exc}"
-            log.exception("node %s failed", spec.get("name"))
+            log.exception("node %s failed", spec.name)
             node.maybe_health(force=True)
             raise
         finally:
             node.close()
 
 
-def node_main(spec: dict, bus: BusConfig, stop, ready=None) -> None:
+def node_main(spec: NodeSpec, bus: BusConfig, stop, ready=None) -> None:
     """Entry point of a spawned node process."""
     # Ctrl-C reaches the whole process group: the runtime stops the cell in order (arm first);
     # a node must not die on it halfway (the arm node would leave its driver without a stop)
@@ -63,7 +70,7 @@ def node_main(spec: dict, bus: BusConfig, stop, ready=None) -> None:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     # the cell's pipeline gets the CPU before other work on the host, the arm node (the last line of
     # defence) before the pipeline (drivers/realtime.py); said in every node's health
-    base.PROCESS_PRIORITY = raise_priority(ARM_NICE if spec.get("kind") == "arm" else PIPELINE_NICE)
+    base.PROCESS_PRIORITY = raise_priority(ARM_NICE if spec.kind == "arm" else PIPELINE_NICE)
     parent = os.getppid()
     local_stop = threading.Event()
 
@@ -78,18 +85,18 @@ def node_main(spec: dict, bus: BusConfig, stop, ready=None) -> None:
     try:
         run_node(spec, bus, local_stop, ready)
     except Exception:  # noqa: BLE001 - logged here (a failure to build the node is not logged by run_node)
-        log.exception("node %s ended with an error", spec.get("name"))
+        log.exception("node %s ended with an error", spec.name)
         raise SystemExit(1)
 
 
 class InProcessNode:
     """A node in a thread of this process (tests): same code, same session handling."""
 
-    def __init__(self, spec: dict, bus: BusConfig) -> None:
+    def __init__(self, spec: NodeSpec, bus: BusConfig) -> None:
         self.spec = spec
         self.stop_event = threading.Event()
         self.ready = threading.Event()
-        self.thread = threading.Thread(target=self._main, args=(bus,), name=f"node-{spec['name']}", daemon=True)
+        self.thread = threading.Thread(target=self._main, args=(bus,), name=f"node-{spec.name}", daemon=True)
         self.error = None
 
     def _main(self, bus) -> None:

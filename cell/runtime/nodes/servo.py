@@ -10,8 +10,9 @@ import time
 import numpy as np
 
 from servocell.cell.runtime import messages as msg
-from servocell.cell.runtime.bus import Latest, command_publisher, put
+from servocell.cell.runtime.bus import Keys, Latest, command_publisher, put
 from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorMode, OperatorState, percentiles_ms
+from servocell.cell.runtime.specs import ServoNodeSpec
 from servocell.servo.control import AdaptiveGain, LawStatus
 from servocell.servo.line_laws import LineFeatures, LineLawConfig, LineServo
 from servocell.servo.trihedron import trihedron_orientations
@@ -24,20 +25,21 @@ class ServoNode(Node):
     kind = "servo"
     msg_type = msg.MsgType.FEATURES
 
-    def __init__(self, name, keys, session, camera: str = "cam0", desired=None, K_hat=None,
-                 law: dict | None = None, max_feature_age_s: float = 0.05, rate_hz: float = 60.0) -> None:
-        self._init_io(name, keys, session, keys.features(camera), max_feature_age_s, rate_hz)
-        law = dict(law or {})
+    def __init__(self, spec: ServoNodeSpec, keys: Keys, session) -> None:
+        if spec.desired is None or spec.K_hat is None:
+            raise ValueError("points servo: desired (the taught marks) and K_hat are required")
+        self._init_io(spec, keys, session, keys.features(spec.camera))
+        law = dict(spec.law)
         gain = law.pop("gain", (0.8, 0.8, 1.0))
-        self.law = TwoHalfDServo(np.asarray(desired, float), np.asarray(K_hat, float),
+        self.law = TwoHalfDServo(np.asarray(spec.desired, float), np.asarray(spec.K_hat, float),
                                  TwoHalfDConfig(gain=AdaptiveGain(*gain), **law))
         self.error_px = float("nan")
         self.averaged_error_px = float("nan")  # the convergence criterion's (vectors averaged over frames)
 
-    def _init_io(self, name, keys, session, key_in: str, max_feature_age_s: float, rate_hz: float) -> None:
-        super().__init__(name, keys, session)
-        self.max_age_ns = int(max_feature_age_s * 1e9)
-        self.period_s = 1.0 / rate_hz
+    def _init_io(self, spec: ServoNodeSpec, keys: Keys, session, key_in: str) -> None:
+        super().__init__(spec.name, keys, session)
+        self.max_age_ns = int(spec.max_feature_age_s * 1e9)
+        self.period_s = 1.0 / spec.rate_hz
         self.features = Latest()
         self.key_in = key_in
         self.subscribe(self.key_in, self.features)
@@ -153,14 +155,14 @@ class LinesServoNode(ServoNode):
     kind = "servo"
     msg_type = msg.MsgType.LINES
 
-    def __init__(self, name, keys, session, camera: str = "cam0", u_star=None, h_bar_star=None, s_star=None,
-                 laser_k=None, K=None, law: dict | None = None, concave: bool = True,
-                 max_feature_age_s: float = 0.05, rate_hz: float = 60.0) -> None:
-        self._init_io(name, keys, session, keys.lines(camera), max_feature_age_s, rate_hz)
-        cfg = LineLawConfig(laser_k=laser_k, **dict(law or {}))
-        self.law = LineServo(np.asarray(u_star, float), np.asarray(h_bar_star, float), s_star, cfg)
-        self.K = np.asarray(K, float)
-        self.concave = concave
+    def __init__(self, spec: ServoNodeSpec, keys: Keys, session) -> None:
+        if spec.u_star is None or spec.h_bar_star is None or spec.K is None:
+            raise ValueError("lines servo: u_star, h_bar_star (taught) and K are required")
+        self._init_io(spec, keys, session, keys.lines(spec.camera))
+        cfg = LineLawConfig(laser_k=spec.laser_k, **spec.law)
+        self.law = LineServo(np.asarray(spec.u_star, float), np.asarray(spec.h_bar_star, float), spec.s_star, cfg)
+        self.K = np.asarray(spec.K, float)
+        self.concave = spec.concave
         self.last_errors = {"orientation_error_deg": float("nan"), "image_line_error": float("nan"),
                             "laser_error_px": float("nan")}
         self.phase = "idle"

@@ -9,8 +9,9 @@ import cv2
 import numpy as np
 
 from servocell.cell.runtime import messages as msg
-from servocell.cell.runtime.bus import Latest, data_publisher, put
+from servocell.cell.runtime.bus import Keys, Latest, data_publisher, put
 from servocell.cell.runtime.nodes.base import LoopStats, Node, percentiles_ms
+from servocell.cell.runtime.specs import TrackerNodeSpec
 from servocell.tracking.blobs import detect_blobs
 from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector, SpotTracker
 from servocell.tracking.lines import TrihedronTracker
@@ -25,17 +26,19 @@ class TrackerNode(Node):
 
     kind = "tracker"
 
-    def __init__(self, name, keys, session, camera: str = "cam0", desired=None, start_points=None,
-                 gate_px: float = 12.0, frame_budget_s: float = 1 / 60) -> None:
-        self._init_io(name, keys, session, camera, keys.features(camera), frame_budget_s)
-        self.tracker = MarkTracker(np.asarray(desired, float), gate_px=gate_px)
-        if start_points is not None:
-            self.tracker.start_at(np.asarray(start_points, float))
+    def __init__(self, spec: TrackerNodeSpec, keys: Keys, session) -> None:
+        if spec.desired is None:
+            raise ValueError("points tracker: desired (the taught marks) is required")
+        self._init_io(spec, keys, session, keys.features(spec.camera))
+        self.tracker = MarkTracker(np.asarray(spec.desired, float), gate_px=spec.gate_px)
+        if spec.start_points is not None:
+            self.tracker.start_at(np.asarray(spec.start_points, float))
 
-    def _init_io(self, name, keys, session, camera: str, key_out: str, frame_budget_s: float) -> None:
-        super().__init__(name, keys, session)
+    def _init_io(self, spec: TrackerNodeSpec, keys: Keys, session, key_out: str) -> None:
+        super().__init__(spec.name, keys, session)
+        frame_budget_s = spec.frame_budget_s
         self.frames = Latest()
-        self.key_in = keys.frame(camera)
+        self.key_in = keys.frame(spec.camera)
         self.key_out = key_out
         self.subscribe(self.key_in, self.frames)
         self.pub = data_publisher(session, self.key_out)
@@ -99,12 +102,12 @@ class LinesTrackerNode(TrackerNode):
     kind = "tracker"
     gray_input = False  # the spot detector reads the red channel of a colour frame
 
-    def __init__(self, name, keys, session, camera: str = "cam0", junction_px=None, ends_px=None,
-                 epipolar_line=None, image_size=(640, 480), frame_budget_s: float = 1 / 60) -> None:
-        self._init_io(name, keys, session, camera, keys.lines(camera), frame_budget_s)
-        if junction_px is None or ends_px is None:
+    def __init__(self, spec: TrackerNodeSpec, keys: Keys, session) -> None:
+        if spec.junction_px is None or spec.ends_px is None:
             raise ValueError("lines tracker: junction_px and ends_px (the edges in the first frame) are required")
-        self.start = (np.asarray(junction_px, float).reshape(2), np.asarray(ends_px, float).reshape(3, 2))
+        self._init_io(spec, keys, session, keys.lines(spec.camera))
+        self.start = (np.asarray(spec.junction_px, float).reshape(2), np.asarray(spec.ends_px, float).reshape(3, 2))
+        epipolar_line, image_size = spec.epipolar_line, spec.image_size
         self.tracker = TrihedronTracker()
         self.initialised = False
         self.spot = None
