@@ -30,18 +30,19 @@ import numpy as np
 
 def _frames(n_path: int = 90):
     from servocell.cell.config import TaskSection
-    from servocell.cell.runtime.plan import _sim_teach
-    from servocell.cell.loops.points import _interpolate
+    from servocell.cell.procedures.sim_teach import teach_points_in_world
+    from servocell.sim.devices.world_camera import interpolate_pose
     from servocell.sim.scenario import build_world
 
     world = build_world("pure_rotation", auto_advance=False, record_history=False)
     intr = world.camera.intrinsics
     K_hat = np.array([[intr.fx * 1.2, 0, intr.width / 2], [0, intr.fy * 1.2, intr.height / 2], [0, 0, 1.0]])
     T_start = world.T_base_camera
-    desired, start_points = _sim_teach(world, TaskSection())
+    task = TaskSection()
+    desired, start_points = teach_points_in_world(world, task.teach_frames, task.move_away_frames)
     imgs = []
     for k in range(n_path):
-        world.set_camera_pose(_interpolate(T_start, world.T_base_goal, 0.5 * k / n_path))
+        world.set_camera_pose(interpolate_pose(T_start, world.T_base_goal, 0.5 * k / n_path))
         imgs.append(world.render().image)
     imgs = imgs + imgs[-2:0:-1]  # back and forth: consecutive frames stay close for the tracker
     return np.array(imgs), desired, start_points, K_hat
@@ -49,18 +50,18 @@ def _frames(n_path: int = 90):
 
 def _lines_frames(n_path: int = 90):
     """Trihedron renders (laser on) along half the path start -> goal, and the taught features."""
-    from servocell.cell.loops.lines import move_away_tracking, teach_lines
-    from servocell.cell.loops.points import _interpolate
+    from servocell.cell.procedures.sim_teach import move_away_lines, teach_lines_in_world
+    from servocell.sim.devices.world_camera import interpolate_pose
     from servocell.sim.scenario import build_world
 
     world = build_world("lines_laser_generic", auto_advance=False, record_history=False)
     world.laser.on()
     T_start = world.T_base_camera
-    taught = teach_lines(world, 10)
-    move_away_tracking(world, taught.tracker, T_start, 120)
+    taught = teach_lines_in_world(world, 10)
+    move_away_lines(world, taught.tracker, T_start, 120)
     imgs = []
     for k in range(n_path):
-        world.set_camera_pose(_interpolate(T_start, world.T_base_goal, 0.5 * k / n_path))
+        world.set_camera_pose(interpolate_pose(T_start, world.T_base_goal, 0.5 * k / n_path))
         imgs.append(world.render().image)
     imgs = imgs + imgs[-2:0:-1]
     intr = world.camera.intrinsics

@@ -22,7 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from servocell.cell.config import CellConfig, ConfigError
+from servocell.calibration.laser_line import CalibrationRefused, load_laser_line
+from servocell.cell.config import CellConfig, ConfigError, LinesSection, ServoSection
+from servocell.drivers.camera_calibration import CalibrationError, load_intrinsics
 from servocell.drivers.interfaces import ArmLimits
 from servocell.sim.devices.cell_camera import SimCellCamera
 from servocell.sim.devices.null_arm import NullArm
@@ -130,6 +132,25 @@ def make_arm(spec: dict):
     raise ValueError(f"unknown arm kind {spec['arm']!r}")
 
 
+def laser_epipolar_line(cfg: CellConfig, lines: LinesSection) -> list[float]:
+    """The laser's image line (a, b, c) px from ``lines.laser_line`` (``servocell calibrate laser-line``)."""
+    try:
+        return list(load_laser_line(cfg.resolve(lines.laser_line)).line)
+    except CalibrationRefused as exc:
+        raise ConfigError(f"{cfg.source}: lines.laser_line: {exc}") from None
+
+
+def camera_matrix(cfg: CellConfig, servo: ServoSection) -> np.ndarray:
+    """The camera matrix the law uses on a real cell: ``servo.intrinsics``, else ``camera.intrinsics``."""
+    if servo.intrinsics is None and cfg.camera.intrinsics is None:
+        raise ConfigError(f"{cfg.source}: servo.intrinsics: K_hat is needed (or camera.intrinsics)")
+    key = "servo.intrinsics" if servo.intrinsics else "camera.intrinsics"
+    try:
+        return load_intrinsics(cfg.resolve(servo.intrinsics or cfg.camera.intrinsics)).K
+    except (CalibrationError, OSError) as exc:
+        raise ConfigError(f"{cfg.source}: {key}: {exc}") from None
+
+
 def laser_kwargs(cfg: CellConfig) -> dict:
     if cfg.laser is None:
         return {}
@@ -223,9 +244,10 @@ class Devices:
         self.close()
 
 
-def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, laser: bool = True,
+def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, arm: bool = True, laser: bool = True,
                  enable_timeout_s: float = 15.0) -> Devices:
-    """Open and start the configured arm (enabled), camera and laser.
+    """Open and start the configured arm (enabled), camera and laser; ``arm`` / ``laser`` False:
+    without it (``Devices.arm`` / ``.laser`` None: an operator teaching marks keeps the pendant).
 
     ``T_tcp_camera``: the frame the arm's ``speed_camera`` moves (default: the configured hand-eye on
     a real cell, the scenario's true hand-eye in simulation; the identity moves the TCP itself, as the
@@ -248,13 +270,14 @@ def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, las
             laser_port = rig.laser_port
         else:
             cam_spec = real_camera_spec(cfg)
-            arm_spec = real_arm_spec(cfg, T_tcp_camera)
+            arm_spec = real_arm_spec(cfg, T_tcp_camera) if arm else None
             laser_port = cfg.laser.port if (cfg.laser is not None and laser) else None
-        dev.arm = make_arm(arm_spec)
-        dev._closers.append(dev.arm.close)
-        if not dev.arm.enable(enable_timeout_s):
-            st = dev.arm.state()
-            raise RuntimeError(f"the arm could not be enabled: {st.status.value} {st.reason}")
+        if arm:
+            dev.arm = make_arm(arm_spec)
+            dev._closers.append(dev.arm.close)
+            if not dev.arm.enable(enable_timeout_s):
+                st = dev.arm.state()
+                raise RuntimeError(f"the arm could not be enabled: {st.status.value} {st.reason}")
         dev.camera = make_camera(cam_spec)
         dev.camera.start()
         dev._closers.append(dev.camera.stop)

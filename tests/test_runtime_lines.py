@@ -167,11 +167,11 @@ def test_laser_node_follows_the_cell_and_retries_a_lost_off():
 def test_lines_servo_latches_a_lost_track_until_the_next_arm():
     from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, data_publisher, open_session
     from servocell.cell.runtime.nodes.run import InProcessNode
-    from servocell.cell.loops.lines import teach_lines
+    from servocell.cell.procedures.sim_teach import teach_lines_in_world
     from servocell.sim.scenario import build_world
 
     world = build_world("lines_laser_generic", auto_advance=False, record_history=False)
-    taught = teach_lines(world, 3, use_laser=False)
+    taught = teach_lines_in_world(world, 3, use_laser=False)
     tr = taught.tracker.last
     spec = ServoNodeSpec(task="lines", camera="cam0", u_star=taught.u_star.tolist(), h_bar_star=taught.h_bar_star.tolist(),
                          s_star=None, laser_k=None, K=world.camera.K.tolist(), law={"use_laser": False},

@@ -67,12 +67,10 @@ def test_spot_lost_during_depth_control_stops_the_arm(monkeypatch):
 
     calls = {"n": 0}
 
-    class Flaky(LaserSpotDetector):
+    class Flaky(LaserSpotDetector):  # the loop's detector (teaching had its own: the spot was there)
         def detect(self, image):
             calls["n"] += 1
-            if calls["n"] > 5:  # 3 teach frames + 2 probes for k, then gone
-                return SpotResult(False, None, None, 0.0, 0.0, "no spot in the band")
-            return super().detect(image)
+            return SpotResult(False, None, None, 0.0, 0.0, "no spot in the band")
 
     monkeypatch.setattr(sl, "LaserSpotDetector", Flaky)
     res = sl.run_lines(sl.LinesRunConfig(scenario="lines_laser_generic", start_translation=(0.0, 0.0, 0.0),
@@ -81,3 +79,4 @@ def test_spot_lost_during_depth_control_stops_the_arm(monkeypatch):
     s = res.summary
     assert not s["converged"] and s["status"] == "stopped" and "laser spot" in s["reason"]
     assert np.all(res.history["twist"] == 0) and np.all(np.isfinite(res.history["twist"]))
+    assert calls["n"] >= 1 and s["laser_k_px_per_m"] is not None  # k was measured, the spot lost in the loop

@@ -162,9 +162,9 @@ def test_follow_refuses_when_marks_are_lost_and_teach_when_too_few(tmp_path):
 
 
 def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
-    from servocell.cell.loops.lines import _segments_truth, _truth_features
-    from servocell.cell.loops.lines import teach_lines as sim_teach_lines
-    from servocell.cell.procedures.teach import follow_lines, teach_lines
+    from servocell.cell.loops.lines import _truth_features
+    from servocell.cell.procedures.sim_teach import segments_truth, teach_lines_in_world
+    from servocell.cell.procedures.teach import ArmJog, follow_lines, teach_lines
     from servocell.drivers.laser import SerialLaser
     from servocell.servo.line_laws import orientation_error_deg
     from servocell.sim.laser import LaserBeamLink
@@ -175,11 +175,11 @@ def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
     T_goal_tcp = world.T_base_goal @ invert_T(T_fc)
     T_start_tcp = world.arm.T_base_tcp.copy()
     world.set_camera_pose(world.T_base_goal)
-    gt, ends_true = _segments_truth(world)
+    gt, ends_true = segments_truth(world)
     U_goal, _ = _truth_features(gt)
     epi = gt.laser.epipolar_line
     # the k the simulated cell measures by teleporting the camera (reference for the jog's)
-    ref = sim_teach_lines(build_world("lines_laser_generic", auto_advance=False, record_history=False), 5)
+    ref = teach_lines_in_world(build_world("lines_laser_generic", auto_advance=False, record_history=False), 5)
     beam = LaserBeamLink(str(tmp_path / "beam"), create=True)
     with EmulatorProcess(version="3.15.0", pose=_pose(T_goal_tcp)) as emu, LaserFirmwareEmulator(beam) as fw:
         _write_hand_eye(tmp_path / "hand_eye.toml", T_fc)
@@ -214,11 +214,12 @@ def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
                     return None if self.n > self.after else self.cam.read(timeout_s)
 
             with pytest.raises(TeachError, match="no frame while measuring k"):
-                teach_lines(Stalling(camera, 7), arm, None, None, world.camera.K, epi, frames=5)
+                stalling = Stalling(camera, 7)
+                teach_lines(stalling, ArmJog(arm, stalling), None, None, world.camera.K, epi, frames=5)
             T_back = np.array(emu.state()["T_base_tcp"])
             assert np.linalg.norm(T_back[:3, 3] - T_goal_tcp[:3, 3]) < 0.001, "not returned to the goal"
             # no clicks: the trihedron is found in the goal image (tracking.trihedron_detect)
-            taught, tracker = teach_lines(camera, arm, None, None, world.camera.K, epi, frames=5,
+            taught, tracker = teach_lines(camera, ArmJog(arm, camera), None, None, world.camera.K, epi, frames=5,
                                           image_path=tmp_path / "taught.png")
             assert (tmp_path / "taught.png").stat().st_size > 1000
             assert np.linalg.norm(np.array(taught["goal_junction_px"]) - gt.junction_px) < 0.2

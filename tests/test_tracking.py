@@ -79,7 +79,7 @@ def test_tracker_follows_a_motion_and_reports_lost_and_refound():
     ids = np.linalg.norm(desired[:, None] - w.truth().marks.centroid_px[None], axis=2).argmin(1)
     tr = MarkTracker(desired)
     tr.start_at(desired)
-    from servocell.cell.loops.points import _interpolate
+    from servocell.sim.devices.world_camera import interpolate_pose as _interpolate
 
     for k in range(1, 61):
         w.set_camera_pose(_interpolate(w.T_base_goal, T_start, k / 60))

@@ -3,8 +3,8 @@
     render -> moving-edges tracker (3 edges, junction) -> u_i from one image (section 4.4)
            -> laser spot on its epipolar band -> line law (43, 49 / 47, 53) -> speedL -> arm moves
 
-The procedure is the workcell's (as cell/loops/points.py): the camera is put at the goal; the
-operator points at the junction and the three edge ends roughly (simulated: the true pixels plus
+The procedure is the workcell's (cell/procedures/teach.py, the operator simulated:
+cell/procedures/sim_teach.py): the camera is put at the goal; the operator points at the junction and the three edge ends roughly (simulated: the true pixels plus
 ``click_noise_px`` of Gaussian noise), the tracker refines them; the desired features (u_i*,
 h_bar_i*, s*) are the mean of ``teach_frames`` frames; k (spot pixels per metre along the junction's
 view line) is measured by jogging the camera +-``k_probe_m`` along that line (section 4.2: "k
@@ -21,12 +21,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from servocell.servo.control import LawStatus
-from servocell.servo.geometry import make_T, rotation_angle
+from servocell.cell.procedures.sim_teach import move_away_lines, teach_lines_in_world
+from servocell.cell.procedures.teach import TeachError
+from servocell.servo.geometry import rotation_angle
 from servocell.servo.line_laws import LineFeatures, LineLawConfig, LineServo, image_line_error, orientation_error_deg
 from servocell.servo.trihedron import trihedron_orientations
 from servocell.sim.scenario import build_world, start_overrides
 from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector, SpotTracker
-from servocell.tracking.lines import TrihedronTracker
 
 
 VIEW_CHECK_M = 0.10  # strict view check: the junction and the points this far along every edge in the image
@@ -62,19 +63,6 @@ class LinesRunResult:
     history: dict = field(repr=False)
 
 
-def _interpolate(T0, T1, s):
-    from servocell.cell.loops.points import _interpolate as interp
-
-    return interp(T0, T1, s)
-
-
-def _segments_truth(world):
-    gt = world.truth()
-    ends = np.array([world.camera.project((p + ln.length * d)[None])[0]
-                     for ln, p, d in zip(world.scene.lines, gt.lines.points_cam, gt.lines.directions_cam)])
-    return gt, ends
-
-
 def _truth_features(gt):
     U = gt.lines.directions_cam
     hb = np.cross(gt.lines.points_cam, U)
@@ -94,84 +82,6 @@ def _features(track, K, concave, spot) -> LineFeatures:
     return f
 
 
-@dataclass
-class TaughtLines:
-    """What teaching at the goal gives: the desired features, k, and the tracker and spot detector
-    left locked on the edges and the laser's epipolar band."""
-
-    u_star: np.ndarray  # (3, 3)
-    h_bar_star: np.ndarray  # (3, 3)
-    s_star: float | None  # px along the epipolar line (None without the laser)
-    laser_k: float | None  # px per m along the junction's view line
-    tracker: TrihedronTracker
-    detector: LaserSpotDetector | None
-    epipolar_line: np.ndarray | None  # (a, b, c) px
-    truth: object  # the world's ground truth at the goal
-
-
-def teach_lines(world, teach_frames: int = 10, click_noise_px: float = 2.0, k_probe_m: float = 0.01,
-                concave: bool = True, use_laser: bool = True, rng=None, epipolar_line=None) -> TaughtLines:
-    """At the goal: clicks (true pixels + noise) -> tracker; mean of ``teach_frames`` features; k by a
-    +-``k_probe_m`` jog along the junction's view line. The world is left at the goal.
-    ``epipolar_line``: the laser line to search (a calibration); None: the world's true one."""
-    rng = rng if rng is not None else np.random.default_rng(500)
-    K = world.camera.K
-    intr = world.camera.intrinsics
-    world.set_camera_pose(world.T_base_goal)
-    gt_goal, ends = _segments_truth(world)
-    tracker = TrihedronTracker()
-    tr = tracker.initialise(world.render().image, gt_goal.junction_px + rng.normal(0, click_noise_px, 2),
-                            ends + rng.normal(0, click_noise_px, (3, 2)))
-    if not tr.ok:
-        raise RuntimeError(f"teach: the tracker could not lock on the edges: {tr.reason}")
-    detector, line = None, None
-    if use_laser:
-        line = np.asarray(gt_goal.laser.epipolar_line if epipolar_line is None else epipolar_line, float)
-        detector = LaserSpotDetector(EpipolarLine(line), (intr.width, intr.height))
-    U_acc, H_acc, s_acc, ul = [], [], [], None
-    for _ in range(teach_frames):
-        img = world.render().image
-        tr = tracker.update(img)
-        f = _features(tr, K, concave, detector.detect(img) if detector else None)
-        if not f.valid:
-            raise RuntimeError(f"teach: {f.reason}")
-        U_acc.append(f.u)
-        H_acc.append(f.h_bar)
-        ul = f.u_l
-        if use_laser:
-            if f.laser_s is None:
-                raise RuntimeError("teach: no laser spot at the goal")
-            s_acc.append(f.laser_s)
-    u_star = np.mean(U_acc, axis=0)
-    u_star /= np.linalg.norm(u_star, axis=1, keepdims=True)
-    h_star = np.mean(H_acc, axis=0)
-    h_star /= np.linalg.norm(h_star, axis=1, keepdims=True)
-    s_star = float(np.mean(s_acc)) if use_laser else None
-    k = None
-    if use_laser:  # jog along the junction's view line and watch the spot
-        sp = []
-        for d in (k_probe_m, -k_probe_m):
-            world.set_camera_pose(world.T_base_goal @ make_T(None, d * ul))
-            r = detector.detect(world.render().image)
-            if not r.found:
-                raise RuntimeError("teach: laser spot lost while measuring k")
-            sp.append(r.s)
-        k = (sp[0] - sp[1]) / (2 * k_probe_m)
-        world.set_camera_pose(world.T_base_goal)
-        tracker.update(world.render().image)
-    return TaughtLines(u_star, h_star, s_star, k, tracker, detector, line, gt_goal)
-
-
-def move_away_tracking(world, tracker: TrihedronTracker, T_start: np.ndarray, frames: int) -> None:
-    """From the goal to ``T_start`` in ``frames`` steps, the tracker following the edges (the matching)."""
-    for j in range(1, frames + 1):
-        world.set_camera_pose(_interpolate(world.T_base_goal, T_start, j / frames))
-        tr = tracker.update(world.render().image)
-        if not tr.ok:
-            raise RuntimeError(f"move-away frame {j}: tracking lost: {tr.reason}")
-    world.set_camera_pose(T_start)
-
-
 def run_lines(cfg: LinesRunConfig, progress=None) -> LinesRunResult:
     overrides = start_overrides(cfg.start_translation, cfg.start_rotation_deg)
     world = build_world(cfg.scenario, overrides or None, seed=cfg.seed)
@@ -185,14 +95,22 @@ def run_lines(cfg: LinesRunConfig, progress=None) -> LinesRunResult:
     T_start = world.T_base_camera
     rng = np.random.default_rng(500 + (cfg.seed or 0))
 
-    taught = teach_lines(world, cfg.teach_frames, cfg.click_noise_px, cfg.k_probe_m, cfg.concave, use_laser, rng)
+    try:
+        taught = teach_lines_in_world(world, cfg.teach_frames, cfg.click_noise_px, cfg.k_probe_m, cfg.concave,
+                                      use_laser, rng)
+    except TeachError as exc:
+        raise RuntimeError(f"teach: {exc}") from None
     u_star, h_star, s_star, k = taught.u_star, taught.h_bar_star, taught.s_star, taught.laser_k
-    tracker, detector, gt_goal = taught.tracker, taught.detector, taught.truth
+    tracker, gt_goal = taught.tracker, taught.truth
+    detector = LaserSpotDetector(EpipolarLine(taught.epipolar_line), (intr.width, intr.height)) if use_laser else None
     U_goal, H_goal = _truth_features(gt_goal)
     s_goal_true = EpipolarLine(gt_goal.laser.epipolar_line).s_of(gt_goal.laser.pixel) if use_laser else None
 
     events: list[str] = []
-    move_away_tracking(world, tracker, T_start, cfg.move_away_frames)
+    try:
+        move_away_lines(world, tracker, T_start, cfg.move_away_frames)
+    except TeachError as exc:
+        raise RuntimeError(f"move-away: {exc}") from None
     spot_tracker = SpotTracker(detector) if detector else None
     world.clear_history()
 

@@ -2,9 +2,10 @@
 
     render -> detect blobs -> track marks -> estimate (HL) -> 2 1/2 D law -> speedL -> arm moves
 
-The procedure is the workcell's: the camera is put at the goal and the desired marks are taught
-(mean of ``teach_frames`` frames); the arm is then moved to the start pose while the tracker follows
-the marks (as an operator jogging the arm away would), which gives the matching; then the loop runs
+The procedure is the workcell's (cell/procedures/teach.py, on the world: sim/devices/world_camera.py):
+the camera is put at the goal and the desired marks are taught (mean of ``teach_frames`` frames);
+the arm is then moved to the start pose while the tracker follows the marks (as an operator jogging
+the arm away would), which gives the matching; then the loop runs
 until the law converges or ``max_iterations`` frames. Ground truth is only used for the summary.
 """
 
@@ -16,11 +17,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from servocell.servo.control import AdaptiveGain, LawStatus
-from servocell.servo.geometry import intrinsics_matrix, invert_T, rotation_angle, rotation_from_thetau, thetau_from_rotation
+from servocell.cell.procedures.teach import TeachError, teach_points, track_points
+from servocell.servo.geometry import intrinsics_matrix, rotation_angle
 from servocell.servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
 from servocell.sim.scenario import build_world, start_overrides
 from servocell.tracking.blobs import detect_blobs
-from servocell.tracking.marks import MarkTracker, MatchError, match_marks
+from servocell.sim.devices.world_camera import WorldCamera, straight_path
+from servocell.tracking.marks import MarkTracker, MatchError
 
 
 @dataclass
@@ -57,31 +60,6 @@ class PointsRunResult:
     history: dict = field(repr=False)
 
 
-def _interpolate(T0: np.ndarray, T1: np.ndarray, s: float) -> np.ndarray:
-    """Pose a fraction s of the way from T0 to T1 (screw-free: rotation by theta-u, translation linear)."""
-    D = invert_T(T0) @ T1
-    T = np.eye(4)
-    T[:3, :3] = rotation_from_thetau(s * thetau_from_rotation(D[:3, :3]))
-    T[:3, 3] = s * D[:3, 3]
-    return T0 @ T
-
-
-def _teach(world, frames: int) -> np.ndarray:
-    """Mean blob centroids over ``frames`` renders at the goal (the scene is static)."""
-    first = detect_blobs(world.render().image).centroids
-    acc, count = first.copy(), np.ones(len(first))
-    for _ in range(frames - 1):
-        b = detect_blobs(world.render().image).centroids
-        if len(b) == 0:
-            continue
-        d = np.linalg.norm(first[:, None] - b[None], axis=2)
-        j = d.argmin(1)
-        ok = d[np.arange(len(first)), j] < 2.0
-        acc[ok] += b[j[ok]]
-        count[ok] += 1
-    return acc / count[:, None]
-
-
 def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
     overrides = start_overrides(cfg.start_translation, cfg.start_rotation_deg)
     if cfg.noise_sigma is not None:
@@ -95,10 +73,10 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
     # teach at the goal
     world.set_camera_pose(world.T_base_goal)
     truth_goal = world.truth()
-    desired = _teach(world, cfg.teach_frames)
-    n = len(desired)
-    if n < 8:
-        raise RuntimeError(f"teach: only {n} marks found in the desired image (need 8)")
+    try:
+        desired = teach_points(WorldCamera(world), cfg.teach_frames)
+    except TeachError as exc:
+        raise RuntimeError(f"teach: {exc}") from None
     # which scene mark each taught blob is (for the ground-truth summary only)
     gt_ids = np.linalg.norm(desired[:, None] - truth_goal.marks.centroid_px[None], axis=2).argmin(1)
     goal_px = truth_goal.marks.centroid_px[gt_ids]
@@ -109,12 +87,13 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
     tracker = MarkTracker(desired)
     tracker.start_at(desired)
     events: list[str] = []
-    if cfg.matching == "track":
-        for k in range(1, cfg.move_away_frames + 1):
-            world.set_camera_pose(_interpolate(world.T_base_goal, T_start, k / cfg.move_away_frames))
-            st = tracker.update(detect_blobs(world.render().image).centroids)
+    if cfg.matching == "track":  # the operator moves the arm away, the tracker follows (teach.track_points)
+        def note_lost(k: int, st) -> None:
             if st.lost:
                 events.append(f"move-away frame {k}: lost {st.lost}")
+
+        cam = WorldCamera(world, straight_path(world.T_base_goal, T_start, cfg.move_away_frames))
+        track_points(cam, tracker, cam.at_end, on_frame=note_lost)
     else:
         world.set_camera_pose(T_start)
         blobs = detect_blobs(world.render().image).centroids

@@ -1,9 +1,13 @@
-"""Teaching a real cell: the desired features at the goal, then where they are at the start.
+"""Teaching a cell: the desired features at the goal, then where they are at the start; one
+procedure for points, one for lines, written against the Camera and Arm interfaces
+(drivers/interfaces.py). A real cell runs it with its drivers (``servocell teach``,
+cell/cli/teach.py); the simulated ones with a World seen as a camera and the operator simulated
+(cell/procedures/sim_teach.py: the single-process loops, the simulated cell).
 
     servocell teach --config lab.toml --out taught.json                                  (points)
     servocell teach --config lab.toml --out taught.json --junction U,V --ends U,V U,V U,V (lines)
 
-The workcell procedure (the one the simulated cell follows, cell/loops/points.py, cell/loops/lines.py):
+The workcell procedure:
 
 1. the operator puts the arm at the goal (pendant, freedrive, ``servocell arm jog``);
 2. teach: the desired features are the mean over ``frames`` frames (points: the marks' centroids;
@@ -26,9 +30,16 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Protocol
 
+import cv2
 import numpy as np
+
+from servocell.servo.trihedron import trihedron_orientations
+from servocell.tracking.blobs import detect_blobs
+from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
+from servocell.tracking.lines import TrihedronTracker
+from servocell.tracking.marks import MarkTracker
 
 
 class TeachError(RuntimeError):
@@ -37,8 +48,6 @@ class TeachError(RuntimeError):
 
 def mean_marks(images, match_px: float = 2.0) -> np.ndarray:
     """Mean blob centroids over frames of a static scene, in the first frame's order."""
-    from servocell.tracking.blobs import detect_blobs
-
     it = iter(images)
     first = detect_blobs(next(it)).centroids
     if len(first) == 0:
@@ -58,8 +67,6 @@ def mean_marks(images, match_px: float = 2.0) -> np.ndarray:
 
 def _gray(img: np.ndarray) -> np.ndarray:
     if img.ndim == 3:
-        import cv2
-
         return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     return img
 
@@ -94,20 +101,26 @@ def _frames_until(camera, done: Callable[[], bool], timeout_s: float):
         yield _gray(f.image)
 
 
+def track_points(camera, tracker: MarkTracker, done: Callable[[], bool], timeout_s: float = 600.0,
+                 progress=None, on_frame: Callable | None = None) -> None:
+    """Update ``tracker`` frame to frame until ``done()`` (the operator moving the arm: the tracking
+    is the matching). ``on_frame(n, state)``: called after each frame (tracking.marks.TrackState)."""
+    for n, img in enumerate(_frames_until(camera, done, timeout_s), 1):
+        st = tracker.update(detect_blobs(img).centroids)
+        if on_frame is not None:
+            on_frame(n, st)
+        if progress is not None and n % 15 == 0:
+            seen = int(np.sum(np.all(np.isfinite(st.points), axis=1)))
+            progress(f"following the marks: {seen}/{len(tracker.desired)} seen, frame {n}")
+
+
 def follow_points(camera, desired: np.ndarray, done: Callable[[], bool], timeout_s: float = 600.0,
                   progress=None) -> np.ndarray:
     """Track the taught marks frame to frame while the operator moves the arm, until ``done()``;
     returns their positions in the last frame. Refuses when marks were lost on the way."""
-    from servocell.tracking.blobs import detect_blobs
-    from servocell.tracking.marks import MarkTracker
-
     tracker = MarkTracker(np.asarray(desired, float))
     tracker.start_at(np.asarray(desired, float))
-    for n, img in enumerate(_frames_until(camera, done, timeout_s), 1):
-        st = tracker.update(detect_blobs(img).centroids)
-        if progress is not None and n % 15 == 0:
-            seen = int(np.sum(np.all(np.isfinite(st.points), axis=1)))
-            progress(f"following the marks: {seen}/{len(desired)} seen, frame {n}")
+    track_points(camera, tracker, done, timeout_s, progress)
     pts = tracker.points.copy()
     seen = np.all(np.isfinite(pts), axis=1)
     if seen.sum() < len(desired):
@@ -136,6 +149,46 @@ def _camera_position(arm) -> np.ndarray:
     return T[:3, 3].copy(), T[:3, :3].copy()
 
 
+class CameraJog(Protocol):
+    """The k probe's jog: the camera moved along a direction of the goal camera frame."""
+
+    def offset(self, direction: np.ndarray, d: float) -> float:
+        """Move the camera to ``d`` m along ``direction`` from the goal; the offset reached (measured)."""
+        ...
+
+    def back(self) -> None:
+        """Back to the goal."""
+        ...
+
+
+class ArmJog:
+    """CameraJog on a real arm: speed_camera jogs at ``speed`` (m/s), the offset measured from the
+    arm's poses (not assumed), back to the goal by :func:`return_to`. ``camera``: a grabbing camera's
+    newest frame may predate the stop, so one frame is dropped after each jog."""
+
+    def __init__(self, arm, camera, speed: float = 0.01) -> None:
+        self.arm, self.camera, self.speed = arm, camera, speed
+        self._goal = None  # camera position and rotation at the first jog
+        self._at = 0.0  # the offset asked last
+
+    def offset(self, direction: np.ndarray, d: float) -> float:
+        if self._goal is None:
+            self._goal = _camera_position(self.arm)
+        u = np.asarray(direction, float)
+        step = d - self._at
+        jog_camera(self.arm, np.r_[np.sign(step) * self.speed * u, 0.0, 0.0, 0.0], abs(step) / self.speed)
+        self._at = d
+        self.camera.read(1.0)  # the frame that may predate the stop
+        p0, R0 = self._goal
+        p, _ = _camera_position(self.arm)
+        return float(u @ (R0.T @ (p - p0)))  # along u, in the goal camera frame
+
+    def back(self) -> None:
+        if self._goal is not None:
+            return_to(self.arm, self._goal[0], self.speed)
+            self._at = 0.0
+
+
 def save_detection_image(image: np.ndarray, junction, ends, path: str | Path, segments=None) -> Path:
     """A colour PNG for the operator to check what was taught: the straight edges found (grey), the
     trihedron's three edges (green) and junction (red circle)."""
@@ -154,29 +207,27 @@ def save_detection_image(image: np.ndarray, junction, ends, path: str | Path, se
     return p
 
 
-def teach_lines(camera, arm, junction_px, ends_px, K: np.ndarray, epipolar_line=None, frames: int = 10,
-                k_probe_m: float = 0.01, jog_speed: float = 0.01, concave: bool = True, progress=None,
-                image_path: str | Path | None = None, confirm: Callable | None = None) -> dict:
+def teach_lines(camera, jog: CameraJog | None, junction_px, ends_px, K: np.ndarray, epipolar_line=None,
+                frames: int = 10, k_probe_m: float = 0.01, concave: bool = True, progress=None,
+                image_path: str | Path | None = None, confirm: Callable | None = None):
     """u*, h_bar*, s* (mean of ``frames``) from the edges the operator pointed at (junction, one pixel
     on each edge) or, when ``junction_px`` is None, found in the first frame
-    (tracking.trihedron_detect); k from a +-``k_probe_m`` jog along the junction's view line (the
-    displacement measured from the arm's poses, not assumed). Returns the taught dict and the
-    tracker; ``image_path``: a PNG of the taught edges on the goal image, for the operator;
+    (tracking.trihedron_detect); with the laser (``epipolar_line``: its image line) k, the spot's
+    pixels per metre along the junction's view line, from a +-``k_probe_m`` jog along that line
+    (``jog``: :class:`ArmJog` on a real arm; the offsets are the ones it reached). Returns the taught
+    dict (the file's keys, :func:`write_taught`) and the tracker, locked on the edges at the goal.
+    ``image_path``: a PNG of the taught edges on the goal image, for the operator;
     ``confirm(image, junction, ends, segments)``: called after the tracker locked on edges it found
     itself, before anything moves (raise to abort).
 
-    If anything fails during the k jog the camera is driven back to where it was taught."""
-    from servocell.servo.trihedron import trihedron_orientations
-    from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
-    from servocell.tracking.lines import TrihedronTracker
-
+    If anything fails during the k jog the camera is driven back to the goal."""
     f0 = camera.read(1.0)
     if f0 is None:
         raise TeachError("the camera gave no frame within 1 s")
     h, w = f0.image.shape[:2]
     found = None
     if junction_px is None:
-        from servocell.tracking.trihedron_detect import find_trihedron
+        from servocell.tracking.trihedron_detect import find_trihedron  # the finder: only when nobody pointed
 
         found = find_trihedron(_gray(f0.image))
         if not found.ok:
@@ -191,6 +242,8 @@ def teach_lines(camera, arm, junction_px, ends_px, K: np.ndarray, epipolar_line=
         confirm(f0.image, tr.junction, tr.ends, found.segments)
     if frames < 1:
         raise TeachError(f"frames must be >= 1, got {frames}")
+    if epipolar_line is not None and jog is None:
+        raise TeachError("measuring k needs a jog (the arm) with the laser")
     detector = LaserSpotDetector(EpipolarLine(epipolar_line), (w, h)) if epipolar_line is not None else None
     U, H, S, ul = [], [], [], None
     for img in _frames(camera, frames, progress):
@@ -221,28 +274,22 @@ def teach_lines(camera, arm, junction_px, ends_px, K: np.ndarray, epipolar_line=
     if detector is not None:
         if progress is not None:
             progress(f"measuring k: jogging +-{k_probe_m * 1e3:.0f} mm along the junction's view line")
-        p0, R0 = _camera_position(arm)
 
-        def measure() -> tuple[float, float]:
-            camera.read(1.0)  # a grabbing camera's newest frame may predate the stop: take the next one
+        def spot_at(d: float) -> tuple[float, float]:
+            reached = jog.offset(ul, d)
             f = camera.read(1.0)
             if f is None:
                 raise TeachError("the camera gave no frame while measuring k")
             spot = detector.detect(f.image)
             if not spot.found:
                 raise TeachError(f"laser spot lost while measuring k: {spot.reason}")
-            p, _ = _camera_position(arm)
-            return spot.s, float(ul @ (R0.T @ (p - p0)))  # along u_l, in the goal camera frame
+            return spot.s, reached
 
-        v = np.r_[jog_speed * ul, 0.0, 0.0, 0.0]
-        t = k_probe_m / jog_speed
         try:
-            jog_camera(arm, v, t)
-            s1, d1 = measure()
-            jog_camera(arm, -v, 2 * t)
-            s2, d2 = measure()
+            s1, d1 = spot_at(k_probe_m)
+            s2, d2 = spot_at(-k_probe_m)
         finally:
-            return_to(arm, p0, jog_speed)  # back to the taught goal, whatever happened
+            jog.back()  # back to the taught goal, whatever happened
         if abs(d1 - d2) < 0.5 * 2 * k_probe_m:
             raise TeachError(f"the jog moved the camera only {abs(d1 - d2) * 1e3:.1f} mm along the view line "
                              f"(asked {2 * k_probe_m * 1e3:.0f} mm)")

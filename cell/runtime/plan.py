@@ -1,5 +1,5 @@
 """Planning a cell: a :class:`servocell.cell.config.CellConfig` -> node specs
-(servocell.cell.runtime.nodes: one module per node), the Zenoh configuration, and the resources the runtime owns (in
+(cell/runtime/specs.py, for cell/runtime/nodes/: one module per node), the Zenoh configuration, and the resources the runtime owns (in
 simulation: the UR controller emulator, which the real ur-rtde driver in the arm node connects to,
 and the laser firmware emulator on a pty). :class:`servocell.cell.runtime.supervisor.Cell` runs a plan.
 
@@ -10,24 +10,29 @@ The simulated cell (``[sim]``):
     tracker node -> servo core node -> arm node: drivers.ur.URArm -> ur-rtde -> the UR emulator
     laser node: drivers.laser.SerialLaser -> the pty of sim.laser_firmware
 
-Teach / move-away (the procedure of servocell.cell.procedures.teach): a local copy of the world is put
-at the goal, the marks taught (mean of teach_frames renders), moved to the start pose while a tracker
-follows the marks (the matching); the taught marks and their start positions go to the tracker and
-servo nodes; the emulator starts with the TCP at the start pose.
+Planning only builds: the specs, the bus, the emulators (the TCP at the scenario's start pose).
+A simulated cell teaches itself when it starts (:meth:`CellPlan.prepare`, called by the supervisor:
+cell/procedures/sim_teach.py on a local copy of the world: put at the goal, the features taught,
+moved to the start pose while a tracker follows them, the matching); the taught data goes to the
+tracker and servo specs then. A real cell reads what ``servocell teach`` wrote (``[task] desired``).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
+from servocell.cell.procedures.sim_teach import move_away_lines, teach_lines_in_world, teach_points_in_world
+from servocell.cell.procedures.teach import TeachError
 from servocell.cell.runtime.bus import BusConfig
 from servocell.cell.runtime.specs import ArmNodeSpec, CameraNodeSpec, LaserNodeSpec, NodeSpec, ServoNodeSpec, TrackerNodeSpec
-from servocell.cell.devices import camera_is_paced
+from servocell.cell.devices import camera_is_paced, camera_matrix, laser_epipolar_line
 from servocell.cell.config import CellConfig, ConfigError, LinesSection, RuntimeSection, ServoSection, TaskSection, ZenohSection
 
 
@@ -41,32 +46,24 @@ class CellPlan:
     truth: dict = field(default_factory=dict)  # sim only: goal pose, hand-eye, emulator
     runtime: RuntimeSection = field(default_factory=RuntimeSection)
     task: str = "points"
+    # a simulated cell teaches itself when it starts: the procedure -> the taught fields of the
+    # nodes it concerns, by node name (run once by prepare)
+    teach: Callable[[], dict[str, dict]] | None = None
+
+    def prepare(self) -> None:
+        """Run the teach procedure, if any, and hand the taught data to the tracker and servo specs
+        (the supervisor calls it when the cell starts; raises teach.TeachError)."""
+        if self.teach is None:
+            return
+        taught = self.teach()
+        self.specs = [dataclasses.replace(sp, **taught[sp.name]) if sp.name in taught else sp for sp in self.specs]
+        self.teach = None
 
     def close(self) -> None:
         for o in reversed(self.owned):
             with contextlib.suppress(Exception):
                 o.close()
         self.owned.clear()
-
-
-def _sim_teach(world, task: TaskSection):
-    """Teach at the goal, move away to the start while tracking (cell/loops/points.py's procedure)."""
-    from servocell.cell.loops.points import _interpolate, _teach
-    from servocell.tracking.blobs import detect_blobs
-    from servocell.tracking.marks import MarkTracker
-
-    T_start = world.T_base_camera
-    world.set_camera_pose(world.T_base_goal)
-    desired = _teach(world, task.teach_frames)
-    if len(desired) < 8:
-        raise ConfigError(f"sim.scenario: only {len(desired)} marks found in the desired image (need 8)")
-    tracker = MarkTracker(desired)
-    tracker.start_at(desired)
-    for k in range(1, task.move_away_frames + 1):
-        world.set_camera_pose(_interpolate(world.T_base_goal, T_start, k / task.move_away_frames))
-        tracker.update(detect_blobs(world.render().image).centroids)
-    world.set_camera_pose(T_start)
-    return desired, tracker.points.copy()
 
 
 def _points_law(servo: ServoSection) -> dict:
@@ -82,30 +79,29 @@ def _lines_law(lines: LinesSection, servo: ServoSection) -> dict:
             "max_linear_speed": servo.max_linear_speed, "max_angular_speed": servo.max_angular_speed}
 
 
-def _laser_line(cfg: CellConfig, lines: LinesSection):
-    from servocell.calibration.laser_line import CalibrationRefused, load_laser_line
-
-    try:
-        return list(load_laser_line(cfg.resolve(lines.laser_line)).line)
-    except CalibrationRefused as exc:
-        raise ConfigError(f"{cfg.source}: lines.laser_line: {exc}") from None
-
-
-def _sim_points(cfg: CellConfig, world, task: TaskSection, servo: ServoSection) -> tuple[dict, dict]:
-    """Teach the marks, move away; K_hat coarsened by servo.focal_error_pct (principal point at the centre)."""
+def _sim_points(cfg: CellConfig, world, task: TaskSection, servo: ServoSection) -> tuple[dict, dict, Callable]:
+    """The points nodes' fields; K_hat coarsened by servo.focal_error_pct (principal point at the
+    centre). The teach (the marks at the goal, followed to the start) runs when the cell starts."""
     intr = world.camera.intrinsics
     f_hat = 1.0 + servo.focal_error_pct / 100.0
     K_hat = np.array([[intr.fx * f_hat, 0, intr.width / 2.0], [0, intr.fy * f_hat, intr.height / 2.0], [0, 0, 1.0]])
-    desired, start_points = _sim_teach(world, task)
-    return ({"desired": desired.tolist(), "start_points": np.asarray(start_points).tolist()},
-            {"desired": desired.tolist(), "K_hat": K_hat.tolist(), "law": _points_law(servo)})
+
+    def teach() -> dict[str, dict]:
+        try:
+            desired, start_points = teach_points_in_world(world, task.teach_frames, task.move_away_frames)
+        except TeachError as exc:
+            raise TeachError(f"{cfg.source}: sim.scenario '{cfg.sim.scenario}': teaching the marks failed: {exc}") from None
+        return {"tracker": {"desired": desired.tolist(), "start_points": start_points.tolist()},
+                "servo": {"desired": desired.tolist()}}
+
+    return {}, {"K_hat": K_hat.tolist(), "law": _points_law(servo)}, teach
 
 
-def _sim_lines(cfg: CellConfig, world, task: TaskSection, servo: ServoSection, lines: LinesSection) -> tuple[dict, dict]:
-    """Teach the trihedron's features at the goal (operator clicks simulated), measure k, move away
-    while tracking (cell/loops/lines.py's procedure). The camera is calibrated (the paper's assumption)."""
-    from servocell.cell.loops.lines import move_away_tracking, teach_lines
-
+def _sim_lines(cfg: CellConfig, world, task: TaskSection, servo: ServoSection,
+               lines: LinesSection) -> tuple[dict, dict, Callable]:
+    """The lines nodes' fields (the camera is calibrated: the paper's assumption). The teach (the
+    trihedron's features at the goal, the operator's clicks simulated, k measured, followed to the
+    start) runs when the cell starts."""
     if world.scene.lines is None or len(world.scene.lines) != 3:
         raise ConfigError(f"{cfg.source}: sim.scenario: '{cfg.sim.scenario}' has no trihedron (the lines task needs "
                           "3 edges: e.g. lines_laser_generic)")
@@ -116,23 +112,27 @@ def _sim_lines(cfg: CellConfig, world, task: TaskSection, servo: ServoSection, l
                           "through the laser driver)")
     if world.laser is not None:
         (world.laser.on if lines.use_laser else world.laser.off)()
-    epi = _laser_line(cfg, lines) if (lines.use_laser and lines.laser_line) else None
+    epi = laser_epipolar_line(cfg, lines) if (lines.use_laser and lines.laser_line) else None
     T_start = world.T_base_camera
-    rng = np.random.default_rng(500 + (cfg.sim.seed or 0))
-    try:
-        taught = teach_lines(world, task.teach_frames, lines.click_noise_px, lines.k_probe_m, lines.concave,
-                             lines.use_laser, rng, epi)
-        move_away_tracking(world, taught.tracker, T_start, task.move_away_frames)
-    except RuntimeError as exc:
-        raise ConfigError(f"{cfg.source}: task: teaching the lines failed: {exc}") from None
+
+    def teach() -> dict[str, dict]:
+        rng = np.random.default_rng(500 + (cfg.sim.seed or 0))
+        try:
+            taught = teach_lines_in_world(world, task.teach_frames, lines.click_noise_px, lines.k_probe_m,
+                                          lines.concave, lines.use_laser, rng, epi)
+            move_away_lines(world, taught.tracker, T_start, task.move_away_frames)
+        except TeachError as exc:
+            raise TeachError(f"{cfg.source}: task: teaching the lines failed: {exc}") from None
+        return {"tracker": {"junction_px": taught.tracker.J.tolist(), "ends_px": taught.tracker.E.tolist(),
+                            "epipolar_line": None if taught.epipolar_line is None else list(taught.epipolar_line)},
+                "servo": {"u_star": taught.u_star.tolist(), "h_bar_star": taught.h_bar_star.tolist(),
+                          "s_star": taught.s_star, "laser_k": taught.laser_k}}
+
     intr = world.camera.intrinsics
-    tracker = {"task": "lines", "junction_px": taught.tracker.J.tolist(), "ends_px": taught.tracker.E.tolist(),
-               "epipolar_line": None if taught.epipolar_line is None else list(taught.epipolar_line),
-               "image_size": (intr.width, intr.height)}
-    servo_spec = {"task": "lines", "u_star": taught.u_star.tolist(), "h_bar_star": taught.h_bar_star.tolist(),
-                  "s_star": taught.s_star, "laser_k": taught.laser_k, "K": world.camera.K.tolist(),
-                  "law": _lines_law(lines, servo), "concave": lines.concave}
-    return tracker, servo_spec
+    tracker = {"task": "lines", "image_size": (intr.width, intr.height)}
+    servo_spec = {"task": "lines", "K": world.camera.K.tolist(), "law": _lines_law(lines, servo),
+                  "concave": lines.concave}
+    return tracker, servo_spec, teach
 
 
 def _read_desired(cfg: CellConfig, task: TaskSection):
@@ -144,20 +144,6 @@ def _read_desired(cfg: CellConfig, task: TaskSection):
         return json.loads(p.read_text())
     except (OSError, ValueError) as exc:
         raise ConfigError(f"{cfg.source}: task.desired: cannot read {p}: {exc}") from None
-
-
-def _real_K(cfg: CellConfig, servo: ServoSection) -> np.ndarray:
-    from servocell.drivers.camera_calibration import load_intrinsics
-
-    from servocell.drivers.camera_calibration import CalibrationError
-
-    if servo.intrinsics is None and cfg.camera.intrinsics is None:
-        raise ConfigError(f"{cfg.source}: servo.intrinsics: K_hat is needed (or camera.intrinsics)")
-    key = "servo.intrinsics" if servo.intrinsics else "camera.intrinsics"
-    try:
-        return load_intrinsics(cfg.resolve(servo.intrinsics or cfg.camera.intrinsics)).K
-    except (CalibrationError, OSError) as exc:
-        raise ConfigError(f"{cfg.source}: {key}: {exc}") from None
 
 
 def _real_points(cfg: CellConfig, task: TaskSection, servo: ServoSection) -> tuple[dict, dict]:
@@ -177,7 +163,7 @@ def _real_points(cfg: CellConfig, task: TaskSection, servo: ServoSection) -> tup
     if start is not None and (start.shape != desired.shape or not np.all(np.isfinite(start))):
         raise ConfigError(f"{cfg.source}: task.desired: start_points must match desired ({len(desired)} finite pixels)")
     return ({"desired": desired.tolist(), "start_points": None if start is None else start.tolist()},
-            {"desired": desired.tolist(), "K_hat": _real_K(cfg, servo).tolist(), "law": _points_law(servo)})
+            {"desired": desired.tolist(), "K_hat": camera_matrix(cfg, servo).tolist(), "law": _points_law(servo)})
 
 
 LINES_DESIRED_KEYS = ("u_star", "h_bar_star", "s_star", "laser_k", "start_junction_px", "start_ends_px")
@@ -210,11 +196,11 @@ def _real_lines(cfg: CellConfig, task: TaskSection, servo: ServoSection, lines: 
     if lines.use_laser and lines.laser_line is None:
         raise ConfigError(f"{cfg.source}: lines.laser_line: the laser's epipolar line file is needed with use_laser "
                           "(servocell calibrate laser-line --out laser_line.toml)")
-    epi = _laser_line(cfg, lines) if lines.use_laser else None
+    epi = laser_epipolar_line(cfg, lines) if lines.use_laser else None
     tracker = {"task": "lines", "junction_px": J.tolist(), "ends_px": E.tolist(), "epipolar_line": epi,
                "image_size": tuple(size)}
     servo_spec = {"task": "lines", "u_star": u.tolist(), "h_bar_star": h.tolist(), "s_star": d["s_star"],
-                  "laser_k": d["laser_k"], "K": _real_K(cfg, servo).tolist(), "law": _lines_law(lines, servo),
+                  "laser_k": d["laser_k"], "K": camera_matrix(cfg, servo).tolist(), "law": _lines_law(lines, servo),
                   "concave": lines.concave}
     _check_lines_specs(cfg, tracker, servo_spec)
     return tracker, servo_spec
@@ -265,9 +251,9 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
                 raise ConfigError(f"{cfg.source}: sim.scenario: {exc}") from None
             T_start_tcp = world.arm.T_base_tcp.copy()
             if task.kind == "points":
-                tracker_spec, servo_spec = _sim_points(cfg, world, task, servo)
+                tracker_spec, servo_spec, plan.teach = _sim_points(cfg, world, task, servo)
             else:
-                tracker_spec, servo_spec = _sim_lines(cfg, world, task, servo, lines)
+                tracker_spec, servo_spec, plan.teach = _sim_lines(cfg, world, task, servo, lines)
             plan.truth = {"T_base_goal": world.T_base_goal.copy(), "T_flange_camera": world.T_flange_camera.copy(),
                           "scenario": sc.scenario}
             rig = SimRig(cfg, T_start_tcp)

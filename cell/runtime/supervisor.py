@@ -59,6 +59,7 @@ class Cell:
             raise
 
     def _start(self, timeout_s: float) -> "Cell":
+        self.plan.prepare()  # a simulated cell teaches itself first (the taught data goes to its nodes)
         self.plan.bus = self.plan.bus.with_free_ports(self.n + 1)
         bus0 = self.plan.bus.for_node(0, self.n + 1)
         self._session_cm = open_session(bus0)
