@@ -23,12 +23,21 @@ from pathlib import Path
 import numpy as np
 
 from servocell.calibration.laser_line import CalibrationRefused, load_laser_line
-from servocell.cell.config import CellConfig, ConfigError, LinesSection, ServoSection
+from servocell.cell.config import DEFAULT_CONFIG, CellConfig, ConfigError, LinesSection, ServoSection, load_config, load_hand_eye
 from servocell.drivers.camera_calibration import CalibrationError, load_intrinsics
 from servocell.drivers.interfaces import ArmLimits
+from servocell.drivers.laser import SerialLaser
+from servocell.drivers.oak_camera import OakCamera  # depthai is imported when an OAK camera starts
+from servocell.drivers.ur import URArm, _R_to_rotvec, pose_to_T
+from servocell.drivers.usb_camera import USBCamera
+from servocell.servo.geometry import invert_T
 from servocell.sim.devices.cell_camera import SimCellCamera
 from servocell.sim.devices.null_arm import NullArm
 from servocell.sim.devices.replay_camera import ReplayCamera
+from servocell.sim.laser import LaserBeamLink
+from servocell.sim.laser_firmware import LaserFirmwareEmulator
+from servocell.sim.scenario import build_world
+from servocell.sim.ur_controller import EmulatorProcess
 
 
 def arm_limits(cfg: CellConfig) -> dict:
@@ -58,10 +67,6 @@ def real_camera_spec(cfg: CellConfig) -> dict:
 def real_T_tcp_camera(cfg: CellConfig, required: bool = True) -> np.ndarray | None:
     """The camera in the TCP frame: T_flange_tcp^-1 T_flange_camera, from ``[arm] hand_eye`` (the file
     ``servocell calibrate hand-eye`` writes) and ``[arm] tcp_offset`` (the pendant's TCP)."""
-    from servocell.cell.config import load_hand_eye
-    from servocell.drivers.ur import pose_to_T
-    from servocell.servo.geometry import invert_T
-
     if cfg.arm is None:
         raise ConfigError(f"{cfg.source}: [arm]: a real cell needs an arm section (or a [sim] section)")
     if cfg.arm.hand_eye is None:
@@ -94,14 +99,10 @@ def make_camera(spec: dict):
             images = np.load(spec["images_path"], mmap_mode="r")
         return ReplayCamera(images, spec.get("name", "cam0"))
     if kind == "usb":
-        from servocell.drivers.usb_camera import USBCamera
-
         return USBCamera(spec["source"], name=spec.get("name", "cam0"), width=spec.get("width"),
                          height=spec.get("height"), fps=spec.get("fps"), encoding=spec.get("encoding", "mono8"),
                          intrinsics=spec.get("intrinsics"), pace=spec.get("pace", True))  # a file plays at fps
     if kind == "oak":
-        from servocell.drivers.oak_camera import OakCamera
-
         return OakCamera(name=spec.get("name", "cam0"), socket=spec.get("socket", "CAM_A"),
                          width=spec.get("width", 640), height=spec.get("height", 480), fps=spec.get("fps", 60.0),
                          encoding=spec.get("encoding", "mono8"), device_id=spec.get("device_id"))
@@ -122,8 +123,6 @@ def make_arm(spec: dict):
     if spec["arm"] == "null":
         return NullArm()
     if spec["arm"] == "ur":
-        from servocell.drivers.ur import URArm
-
         lim = ArmLimits(**spec.get("limits", {}))
         return URArm(spec["host"], lim, T_tcp_camera=np.asarray(spec["T_tcp_camera"], float),
                      command=spec.get("command", "speedl"), frequency=spec.get("frequency_hz"),
@@ -165,9 +164,6 @@ class SimRig:
     the synthetic camera (``beam``)."""
 
     def __init__(self, cfg: CellConfig, T_start_tcp: np.ndarray, *, laser: bool | None = None) -> None:
-        from servocell.drivers.ur import _R_to_rotvec
-        from servocell.sim.ur_controller import EmulatorProcess
-
         sc = cfg.sim
         if sc is None:
             raise ConfigError(f"{cfg.source}: [sim]: not a simulated cell")
@@ -185,9 +181,6 @@ class SimRig:
             self.emulator = EmulatorProcess(version=sc.controller_version, pose=pose)
             self.owned.append(self.emulator)
             if sc.emulate_laser if laser is None else laser:
-                from servocell.sim.laser import LaserBeamLink
-                from servocell.sim.laser_firmware import LaserFirmwareEmulator
-
                 self.beam = LaserBeamLink()
                 self.owned.append(self.beam)
                 self.firmware = LaserFirmwareEmulator(self.beam).start()
@@ -255,8 +248,6 @@ def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, arm
     dev = Devices(None, None, None)
     try:
         if cfg.sim is not None:
-            from servocell.sim.scenario import build_world
-
             try:
                 world = build_world(cfg.sim.scenario, seed=cfg.sim.seed, auto_advance=False, record_history=False)
             except ValueError as exc:
@@ -282,8 +273,6 @@ def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, arm
         dev.camera.start()
         dev._closers.append(dev.camera.stop)
         if laser_port is not None:
-            from servocell.drivers.laser import SerialLaser
-
             dev.laser = SerialLaser(laser_port, **laser_kwargs(cfg))
             dev._closers.append(dev.laser.close)
     except BaseException:
@@ -294,7 +283,4 @@ def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, arm
 
 def resolve_config(path: str | Path | None) -> CellConfig:
     """The config at ``path`` (deploy/sim.toml when None)."""
-    from servocell.cell.config import load_config
-    from servocell.cell.config import DEFAULT_CONFIG
-
     return load_config(path or DEFAULT_CONFIG)

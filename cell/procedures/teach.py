@@ -40,6 +40,7 @@ from servocell.tracking.blobs import detect_blobs
 from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
 from servocell.tracking.lines import TrihedronTracker
 from servocell.tracking.marks import MarkTracker
+from servocell.tracking.trihedron_detect import find_trihedron
 
 
 class TeachError(RuntimeError):
@@ -192,8 +193,6 @@ class ArmJog:
 def save_detection_image(image: np.ndarray, junction, ends, path: str | Path, segments=None) -> Path:
     """A colour PNG for the operator to check what was taught: the straight edges found (grey), the
     trihedron's three edges (green) and junction (red circle)."""
-    import cv2
-
     img = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image.copy()
     for sgm in ([] if segments is None else segments):
         cv2.line(img, tuple(int(round(v)) for v in sgm[:2]), tuple(int(round(v)) for v in sgm[2:]), (160, 160, 160), 1)
@@ -227,8 +226,6 @@ def teach_lines(camera, jog: CameraJog | None, junction_px, ends_px, K: np.ndarr
     h, w = f0.image.shape[:2]
     found = None
     if junction_px is None:
-        from servocell.tracking.trihedron_detect import find_trihedron  # the finder: only when nobody pointed
-
         found = find_trihedron(_gray(f0.image))
         if not found.ok:
             raise TeachError(f"the trihedron was not found in the image ({found.reason}): point at it with "

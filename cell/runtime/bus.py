@@ -18,9 +18,12 @@
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
+import socket
 import threading
+import time
 from dataclasses import dataclass, field
 
 import zenoh
@@ -46,8 +49,6 @@ class BusConfig:
     def with_free_ports(self, n_slots: int, tries: int = 200) -> "BusConfig":
         """The same mesh moved up to the first ``n_slots`` consecutive free TCP ports from base_port
         (probed by binding; keep base ports below the ephemeral range, 32768 on Linux)."""
-        import socket
-
         if self.mode != "peer" or self.listen or self.connect:
             return self
         port = self.base_port
@@ -163,8 +164,6 @@ class Latest:
     the waiting loop; older unread payloads are overwritten (counted in ``overwritten``)."""
 
     def __init__(self, keep_hops: int = 20000) -> None:
-        import collections
-
         self._cv = threading.Condition()
         self._data: bytes | None = None
         self._recv_ns = 0
@@ -173,8 +172,6 @@ class Latest:
         self.hops = collections.deque(maxlen=keep_hops)  # publish -> arrival (ns), from the attachment
 
     def __call__(self, sample: zenoh.Sample) -> None:
-        import time
-
         now = time.monotonic_ns()
         data = sample.payload.to_bytes()
         sent = sent_ns(sample)
@@ -200,8 +197,6 @@ class Latest:
 def put(pub: zenoh.Publisher, data: bytes) -> None:
     """Publish with the publish time (monotonic ns, 8 bytes little-endian) as the attachment, so each
     subscriber can measure the hop (same host: same monotonic clock)."""
-    import time
-
     pub.put(data, attachment=time.monotonic_ns().to_bytes(8, "little", signed=True))
 
 

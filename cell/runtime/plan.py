@@ -28,12 +28,16 @@ from typing import Callable
 
 import numpy as np
 
+from servocell.cell.config import CellConfig, ConfigError, LinesSection, RuntimeSection, ServoSection, TaskSection, ZenohSection
+from servocell.cell.devices import (SimRig, camera_is_paced, camera_matrix, laser_epipolar_line, laser_kwargs,
+                                    real_arm_spec, real_camera_spec)
 from servocell.cell.procedures.sim_teach import move_away_lines, teach_lines_in_world, teach_points_in_world
 from servocell.cell.procedures.teach import TeachError
 from servocell.cell.runtime.bus import BusConfig
 from servocell.cell.runtime.specs import ArmNodeSpec, CameraNodeSpec, LaserNodeSpec, NodeSpec, ServoNodeSpec, TrackerNodeSpec
-from servocell.cell.devices import camera_is_paced, camera_matrix, laser_epipolar_line
-from servocell.cell.config import CellConfig, ConfigError, LinesSection, RuntimeSection, ServoSection, TaskSection, ZenohSection
+from servocell.servo.line_laws import LineLawConfig, LineServo
+from servocell.sim.scenario import build_world
+from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
 
 
 
@@ -208,9 +212,6 @@ def _real_lines(cfg: CellConfig, task: TaskSection, servo: ServoSection, lines: 
 
 def _check_lines_specs(cfg: CellConfig, tracker: dict, servo_spec: dict) -> None:
     """Build what the lines nodes will build, here: a bad value is a config error, not a node crash."""
-    from servocell.servo.line_laws import LineLawConfig, LineServo
-    from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
-
     try:
         if tracker["epipolar_line"] is not None:
             LaserSpotDetector(EpipolarLine(tracker["epipolar_line"]), tuple(tracker["image_size"]))
@@ -241,9 +242,6 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
     uses_laser = task.kind == "lines" and lines.use_laser
     try:
         if cfg.sim is not None:
-            from servocell.cell.devices import SimRig
-            from servocell.sim.scenario import build_world
-
             sc = cfg.sim
             try:
                 world = build_world(sc.scenario, seed=sc.seed, auto_advance=False, record_history=False)
@@ -265,8 +263,6 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
             camera_rate = rt.camera_rate_hz or world.camera.fps
             laser_port = rig.laser_port
         else:
-            from servocell.cell.devices import real_arm_spec, real_camera_spec
-
             if cfg.camera is None or cfg.arm is None:
                 raise ConfigError(f"{cfg.source}: a real cell needs [camera] and [arm] (or a [sim] section)")
             if task.kind == "points":
@@ -288,8 +284,6 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
                         watch=(f"camera_{cam_name}", "tracker", "servo") + (("laser",) if uses_laser else ())),
         ]
         if laser_port is not None:
-            from servocell.cell.devices import laser_kwargs
-
             specs.append(LaserNodeSpec(laser_port, on_while_running=uses_laser,
                                        **laser_kwargs(cfg)))  # every configured key reaches the driver
         plan.specs = specs

@@ -11,14 +11,16 @@ import threading
 import time
 
 import numpy as np
+import zenoh
 
 from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import Keys, command_publisher, open_session
 from servocell.cell.runtime.nodes.base import OperatorMode
-from servocell.cell.runtime.specs import spec_to_dict
-
-
+from servocell.cell.runtime.nodes.run import InProcessNode, node_main
 from servocell.cell.runtime.plan import CellPlan
+from servocell.cell.runtime.record import Recorder
+from servocell.cell.runtime.specs import spec_to_dict
+from servocell.servo.geometry import invert_T, rotation_angle
 
 
 class Cell:
@@ -80,13 +82,10 @@ class Cell:
         self._op_thread = threading.Thread(target=self._repeat_operator, daemon=True, name="operator-repeat")
         self._op_thread.start()
         if self.record_path:
-            from servocell.cell.runtime.record import Recorder
-
             meta = {"cell": self.plan.bus.cell,
                     "specs": [spec_to_dict(sp) for sp in self.plan.specs if sp.kind in ("tracker", "servo")]}
             self.recorder = Recorder(s, self.plan.bus.cell, self.record_path, meta)
         ctx = mp.get_context("spawn")
-        from servocell.cell.runtime.nodes.run import InProcessNode, node_main
 
         for i, spec in enumerate(self.plan.specs):
             bus = self.plan.bus.for_node(i + 1, self.n + 1)
@@ -178,8 +177,6 @@ class Cell:
                 self.converged_at = time.monotonic()
 
     def _on_alive(self, sample) -> None:
-        import zenoh
-
         node = str(sample.key_expr).rsplit("/", 1)[-1]
         with self._lock:
             if sample.kind == zenoh.SampleKind.DELETE:
@@ -231,8 +228,6 @@ class Cell:
         emu = self.plan.truth.get("emulator")
         if emu is None:
             return {}
-        from servocell.servo.geometry import invert_T, rotation_angle
-
         T_bt = np.array(emu.state()["T_base_tcp"])
         T_bc = T_bt @ self.plan.truth["T_flange_camera"]
         D = invert_T(T_bc) @ self.plan.truth["T_base_goal"]
