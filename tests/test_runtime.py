@@ -6,6 +6,7 @@ Convergence, malformed messages on every key, operator stop during motion (stop 
 killing the tracker or the camera node stops the arm within 100 ms of its last fresh data, and no
 process or session is left behind."""
 
+import json
 import multiprocessing as mp
 import os
 import time
@@ -168,7 +169,6 @@ def test_killing_the_camera_node_stops_the_arm_within_100_ms_of_its_last_frame()
 
 def test_servocell_run_cli_writes_a_report_and_a_recording_that_replays(tmp_path):
     import argparse
-    import json
 
     from servocell.cell.cli import run as cli_run
     from servocell.cell.runtime.record import read_recording, replay
@@ -221,3 +221,44 @@ def test_config_errors_name_the_key_and_the_problem(tmp_path):
             "camera": {"kind": "usb", "source": "/dev/video0"}}
     with pytest.raises(ConfigError, match="task.desired"):
         plan_cell(config_from_dict(data, str(tmp_path / "lab.toml")))
+
+
+def test_planning_only_builds_the_teach_runs_when_the_cell_is_prepared():
+    import pickle
+
+    plan = plan_cell(_cfg(), base_port=_port())
+    try:
+        tracker, servo = (next(s for s in plan.specs if s.kind == k) for k in ("tracker", "servo"))
+        # nothing taught yet: the specs say what the nodes are, the taught marks come at start
+        assert tracker.desired is None and tracker.start_points is None and servo.desired is None
+        assert servo.K_hat is not None and plan.teach is not None
+        plan.prepare()
+        tracker, servo = (next(s for s in plan.specs if s.kind == k) for k in ("tracker", "servo"))
+        assert len(tracker.desired) >= 8 and servo.desired == tracker.desired
+        assert np.all(np.isfinite(tracker.start_points))
+        assert not np.allclose(tracker.start_points, tracker.desired)  # followed to the start: they moved
+        assert plan.teach is None
+        assert pickle.loads(pickle.dumps(plan.specs)) == plan.specs  # what a spawned node gets
+    finally:
+        plan.close()
+
+
+def test_node_specs_as_recorded_and_as_old_recordings_wrote_them():
+    from servocell.cell.runtime.specs import ArmNodeSpec, ServoNodeSpec, TrackerNodeSpec, spec_from_dict, spec_to_dict
+
+    sp = TrackerNodeSpec(task="lines", junction_px=[1.0, 2.0], ends_px=[[0, 1], [2, 3], [4, 5]], image_size=(640, 480))
+    d = json.loads(json.dumps(spec_to_dict(sp)))
+    assert d["kind"] == "tracker" and spec_from_dict(d) == sp
+    arm = ArmNodeSpec({"arm": "null"}, watch=("servo",))
+    assert spec_from_dict(json.loads(json.dumps(spec_to_dict(arm)))) == arm
+    # a recording made when specs were dicts: no task (points), the same keys
+    old = {"kind": "servo", "name": "servo", "camera": "cam0", "max_feature_age_s": 0.05, "rate_hz": 60.0,
+           "desired": [[1.0, 2.0]] * 4, "K_hat": np.eye(3).tolist(), "law": {"z_star_hat": 0.5}}
+    assert spec_from_dict(old) == ServoNodeSpec(desired=[[1.0, 2.0]] * 4, K_hat=np.eye(3).tolist(),
+                                                law={"z_star_hat": 0.5})
+    with pytest.raises(ValueError, match="unknown field.*gain_px"):
+        spec_from_dict({**old, "gain_px": 1})
+    with pytest.raises(ValueError, match="unknown kind 'camra'"):
+        spec_from_dict({"kind": "camra"})
+    with pytest.raises(ValueError, match="task must be one of points, lines"):
+        ServoNodeSpec(task="line")

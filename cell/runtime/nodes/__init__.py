@@ -2,9 +2,9 @@
 one module per node (base.py: the Node, camera.py, tracker.py, servo.py, arm.py, laser.py; run.py:
 building and running one).
 
-Each node is built from a picklable spec ``{"kind": ..., **params}`` by :func:`build_node` and run
-by :func:`run_node` until a stop event is set, either in a process of its own (started with the
-``spawn`` method: :func:`node_main`) or in a thread of the caller's process (tests). Every node:
+Each node is built from its spec (a frozen dataclass, cell/runtime/specs.py) by run.build_node and
+run by run.run_node until a stop event is set, either in a process of its own (started with the
+``spawn`` method: run.node_main) or in a thread of the caller's process (tests). Every node:
 
 - declares a liveliness token ``.../alive/<node>`` and publishes ``.../health/<node>`` (JSON, 5 Hz):
   state, reason, counters (received, malformed, published), loop figures (rate, period jitter,

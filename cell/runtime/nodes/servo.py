@@ -149,7 +149,7 @@ class LinesServoNode(ServoNode):
     -> the line law of [AEH01] with laser depth control (servo.line_laws: eqs. 43, 49 / 47, 53)
     -> camera twist on .../arm/cmd.
 
-    u_star, h_bar_star, s_star, laser_k: what teaching at the goal gave (cell/sim_lines.teach_lines);
+    u_star, h_bar_star, s_star, laser_k: what teaching at the goal gave (cell/procedures/teach.py teach_lines);
     K: the camera matrix (the paper's calibrated camera); law: servo.line_laws.LineLawConfig fields."""
 
     kind = "servo"
