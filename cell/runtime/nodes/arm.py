@@ -28,7 +28,7 @@ class ArmNode(Node):
         self.watch = set(spec.watch)  # upstream nodes whose loss (liveliness DELETE) stops the cell
         self.lost_nodes: list[str] = []
         self.arm = make_arm(spec.arm_spec)
-        self.rate_hz = rate_hz = spec.rate_hz
+        self.rate_hz = spec.rate_hz
         self.max_age_ns = int(spec.max_data_age_s * 1e9)
         self.twist_timeout_ns = int(spec.twist_timeout_s * 1e9)
         self.enable_timeout_s = spec.enable_timeout_s
@@ -38,7 +38,7 @@ class ArmNode(Node):
         self._want_enable = False
         self.pub_state = data_publisher(session, keys.arm_state)
         self.pub_op = command_publisher(session, keys.operator, realtime=True)  # to broadcast a latched stop
-        self.stats = LoopStats(1.0 / rate_hz)
+        self.stats = LoopStats(1.0 / spec.rate_hz)
         self.latencies = collections.deque(maxlen=20000)  # capture -> command sent to the Arm
         self.arrivals = collections.deque(maxlen=20000)  # capture -> twist arrived here
         self.hops = collections.deque(maxlen=20000)  # servo publish -> twist arrived here

@@ -28,17 +28,17 @@ class LaserNode(Node):
     def __init__(self, spec: LaserNodeSpec, keys: Keys, session) -> None:
         super().__init__(spec.name, keys, session)
         self.laser = SerialLaser(spec.port, baudrate=spec.baudrate, timeout_s=spec.timeout_s)
-        self.rate_hz = rate_hz = spec.rate_hz
-        self.on_while_running = on_while_running = spec.on_while_running
+        self.rate_hz = spec.rate_hz
+        self.on_while_running = spec.on_while_running
         self._lock = threading.Lock()
-        self._target: bool | None = False if on_while_running else None  # None: no wish yet
+        self._target: bool | None = False if spec.on_while_running else None  # None: no wish yet
         self._changed = threading.Event()
         self.op = OperatorState()
         self.subscribe(keys.laser_cmd, self._on_cmd)
-        if on_while_running:
+        if spec.on_while_running:
             self.subscribe(keys.operator, self._on_operator)
         self.pub = data_publisher(session, keys.laser_state)
-        self.stats = LoopStats(1.0 / rate_hz)
+        self.stats = LoopStats(1.0 / spec.rate_hz)
         self.laser_status = "unknown"
 
     def _set_target(self, on: bool) -> None:

@@ -36,14 +36,13 @@ class TrackerNode(Node):
 
     def _init_io(self, spec: TrackerNodeSpec, keys: Keys, session, key_out: str) -> None:
         super().__init__(spec.name, keys, session)
-        frame_budget_s = spec.frame_budget_s
         self.frames = Latest()
         self.key_in = keys.frame(spec.camera)
         self.key_out = key_out
         self.subscribe(self.key_in, self.frames)
         self.pub = data_publisher(session, self.key_out)
-        self.budget = frame_budget_s
-        self.stats = LoopStats(frame_budget_s)
+        self.budget = spec.frame_budget_s
+        self.stats = LoopStats(spec.frame_budget_s)
 
     def track(self, img: np.ndarray, m) -> bytes:
         """One frame (mono8) -> the encoded message to publish."""
@@ -107,12 +106,11 @@ class LinesTrackerNode(TrackerNode):
             raise ValueError("lines tracker: junction_px and ends_px (the edges in the first frame) are required")
         self._init_io(spec, keys, session, keys.lines(spec.camera))
         self.start = (np.asarray(spec.junction_px, float).reshape(2), np.asarray(spec.ends_px, float).reshape(3, 2))
-        epipolar_line, image_size = spec.epipolar_line, spec.image_size
         self.tracker = TrihedronTracker()
         self.initialised = False
         self.spot = None
-        if epipolar_line is not None:
-            self.spot = SpotTracker(LaserSpotDetector(EpipolarLine(epipolar_line), tuple(image_size)))
+        if spec.epipolar_line is not None:
+            self.spot = SpotTracker(LaserSpotDetector(EpipolarLine(spec.epipolar_line), tuple(spec.image_size)))
         self.spots_found = 0
 
     def track(self, img: np.ndarray, m) -> bytes:
