@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from servocell.servo.control import LawStatus
 from servocell.cell.procedures.sim_teach import move_away_lines, teach_lines_in_world
 from servocell.cell.procedures.teach import TeachError
+from servocell.servo.control import LawStatus
 from servocell.servo.geometry import rotation_angle
 from servocell.servo.line_laws import LineFeatures, LineLawConfig, LineServo, image_line_error, orientation_error_deg
 from servocell.servo.trihedron import trihedron_orientations

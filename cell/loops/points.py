@@ -16,13 +16,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from servocell.servo.control import AdaptiveGain, LawStatus
 from servocell.cell.procedures.teach import TeachError, teach_points, track_points
+from servocell.servo.control import AdaptiveGain, LawStatus
 from servocell.servo.geometry import intrinsics_matrix, rotation_angle
 from servocell.servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
+from servocell.sim.devices.world_camera import WorldCamera, straight_path
 from servocell.sim.scenario import build_world, start_overrides
 from servocell.tracking.blobs import detect_blobs
-from servocell.sim.devices.world_camera import WorldCamera, straight_path
 from servocell.tracking.marks import MarkTracker, MatchError
 
 
