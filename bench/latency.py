@@ -30,18 +30,19 @@ import numpy as np
 
 def _frames(n_path: int = 90):
     from servocell.cell.config import TaskSection
-    from servocell.cell.runtime.plan import _sim_teach
-    from servocell.cell.loops.points import _interpolate
+    from servocell.cell.procedures.sim_teach import teach_points_in_world
+    from servocell.sim.devices.world_camera import interpolate_pose
     from servocell.sim.scenario import build_world
 
     world = build_world("pure_rotation", auto_advance=False, record_history=False)
     intr = world.camera.intrinsics
     K_hat = np.array([[intr.fx * 1.2, 0, intr.width / 2], [0, intr.fy * 1.2, intr.height / 2], [0, 0, 1.0]])
     T_start = world.T_base_camera
-    desired, start_points = _sim_teach(world, TaskSection())
+    task = TaskSection()
+    desired, start_points = teach_points_in_world(world, task.teach_frames, task.move_away_frames)
     imgs = []
     for k in range(n_path):
-        world.set_camera_pose(_interpolate(T_start, world.T_base_goal, 0.5 * k / n_path))
+        world.set_camera_pose(interpolate_pose(T_start, world.T_base_goal, 0.5 * k / n_path))
         imgs.append(world.render().image)
     imgs = imgs + imgs[-2:0:-1]  # back and forth: consecutive frames stay close for the tracker
     return np.array(imgs), desired, start_points, K_hat
@@ -49,18 +50,18 @@ def _frames(n_path: int = 90):
 
 def _lines_frames(n_path: int = 90):
     """Trihedron renders (laser on) along half the path start -> goal, and the taught features."""
-    from servocell.cell.loops.lines import move_away_tracking, teach_lines
-    from servocell.cell.loops.points import _interpolate
+    from servocell.cell.procedures.sim_teach import move_away_lines, teach_lines_in_world
+    from servocell.sim.devices.world_camera import interpolate_pose
     from servocell.sim.scenario import build_world
 
     world = build_world("lines_laser_generic", auto_advance=False, record_history=False)
     world.laser.on()
     T_start = world.T_base_camera
-    taught = teach_lines(world, 10)
-    move_away_tracking(world, taught.tracker, T_start, 120)
+    taught = teach_lines_in_world(world, 10)
+    move_away_lines(world, taught.tracker, T_start, 120)
     imgs = []
     for k in range(n_path):
-        world.set_camera_pose(_interpolate(T_start, world.T_base_goal, 0.5 * k / n_path))
+        world.set_camera_pose(interpolate_pose(T_start, world.T_base_goal, 0.5 * k / n_path))
         imgs.append(world.render().image)
     imgs = imgs + imgs[-2:0:-1]
     intr = world.camera.intrinsics
@@ -95,7 +96,7 @@ def baseline_lines(imgs, tracker_spec: dict, servo_spec: dict, n: int, rate: flo
 
 def _paced(imgs, n: int, rate: float, step) -> dict:
     """Latency of ``step(image, t0_ns) -> twist`` + the arm call, one frame every 1/rate s."""
-    from servocell.cell.runtime.nodes import NullArm
+    from servocell.sim.devices.null_arm import NullArm
 
     arm = NullArm()
     lat = []
@@ -136,15 +137,16 @@ def distributed(imgs_path: str, tracker_spec: dict, servo_spec: dict, n: int, ra
     from servocell.cell.runtime.bus import BusConfig
     from servocell.cell.runtime.supervisor import Cell
     from servocell.cell.runtime.plan import CellPlan
+    from servocell.cell.runtime.specs import ArmNodeSpec, CameraNodeSpec, ServoNodeSpec, TrackerNodeSpec
     from servocell.cell.config import RuntimeSection
 
     specs = [
-        {"kind": "camera", "name": "camera_cam0", "camera_spec": {"camera": "replay", "images_path": imgs_path,
-                                                                "fps": rate, "name": "cam0"}, "rate_hz": rate},
-        {"kind": "tracker", "name": "tracker", "camera": "cam0", "frame_budget_s": 1.0 / rate, **tracker_spec},
-        {"kind": "servo", "name": "servo", "camera": "cam0", "max_feature_age_s": 0.05, "rate_hz": rate, **servo_spec},
-        {"kind": "arm", "name": "arm", "arm_spec": {"arm": "null"}, "rate_hz": arm_rate, "max_data_age_s": 0.1,
-         "twist_timeout_s": 0.1, "watch": ["camera_cam0", "tracker", "servo"]},
+        CameraNodeSpec({"camera": "replay", "images_path": imgs_path, "name": "cam0"}, rate, paced=True,
+                       hold_until_running=True),
+        TrackerNodeSpec(camera="cam0", frame_budget_s=1.0 / rate, **tracker_spec),
+        ServoNodeSpec(camera="cam0", max_feature_age_s=0.05, rate_hz=rate, **servo_spec),
+        ArmNodeSpec({"arm": "null"}, rate_hz=arm_rate, max_data_age_s=0.1, twist_timeout_s=0.1,
+                    watch=("camera_cam0", "tracker", "servo")),
     ]
     plan = CellPlan(BusConfig("bench", base_port=base_port), specs, runtime=RuntimeSection())
     with Cell(plan) as cell:

@@ -1,7 +1,7 @@
 """From a cell configuration to its devices: one place that knows which driver a config means.
 
-Used by the runtime (cell/runtime/plan.py: picklable *specs* the node processes build their drivers from)
-and by the procedures that drive the devices directly (calibration: :func:`open_devices` gives live
+Used by the runtime (cell/runtime/plan.py: picklable *specs* the node processes build their drivers from
+with :func:`make_camera` / :func:`make_arm`) and by the procedures that drive the devices directly (calibration: :func:`open_devices` gives live
 ``Arm``, ``Camera`` and ``Laser`` objects, drivers/interfaces.py).
 
 A real cell: drivers.ur.URArm at ``[arm] host``, a USB or OAK camera (``[camera]``), a
@@ -10,7 +10,7 @@ drivers.laser.SerialLaser on ``[laser] port``.
 A simulated cell (``[sim]``, :class:`SimRig`): the same real drivers against emulators at their real
 interfaces: the UR controller emulator (sim/ur_controller.py: RTDE, dashboard and script ports on
 loopback) in its own process, the laser firmware emulator (sim/laser_firmware.py) on a pty, and the
-synthetic camera (cell/runtime/nodes.py SimCellCamera) rendering the scenario's world where the emulated arm
+synthetic camera (sim/devices/cell_camera.py SimCellCamera) rendering the scenario's world where the emulated arm
 really is, with the laser spot drawn only while the firmware's beam is on (sim.laser.LaserBeamLink).
 """
 
@@ -22,7 +22,23 @@ from pathlib import Path
 
 import numpy as np
 
-from servocell.cell.config import CellConfig, ConfigError
+from servocell.calibration.errors import CalibrationRefused
+from servocell.calibration.laser_line import load_laser_line
+from servocell.cell.config import DEFAULT_CONFIG, CellConfig, ConfigError, LinesSection, ServoSection, load_config, load_hand_eye
+from servocell.drivers.camera_calibration import CalibrationError, load_intrinsics
+from servocell.drivers.interfaces import ArmLimits
+from servocell.drivers.laser import SerialLaser
+from servocell.drivers.oak_camera import OakCamera  # depthai is imported when an OAK camera starts
+from servocell.drivers.ur import URArm
+from servocell.drivers.usb_camera import USBCamera
+from servocell.servo.geometry import T_from_ur_pose, invert_T, ur_pose_from_T
+from servocell.sim.devices.cell_camera import SimCellCamera
+from servocell.sim.devices.null_arm import NullArm
+from servocell.sim.devices.replay_camera import ReplayCamera
+from servocell.sim.laser import LaserBeamLink
+from servocell.sim.laser_firmware import LaserFirmwareEmulator
+from servocell.sim.scenario import build_world
+from servocell.sim.ur_controller import EmulatorProcess
 
 
 def arm_limits(cfg: CellConfig) -> dict:
@@ -46,10 +62,6 @@ def real_camera_spec(cfg: CellConfig) -> dict:
 def real_T_tcp_camera(cfg: CellConfig, required: bool = True) -> np.ndarray | None:
     """The camera in the TCP frame: T_flange_tcp^-1 T_flange_camera, from ``[arm] hand_eye`` (the file
     ``servocell calibrate hand-eye`` writes) and ``[arm] tcp_offset`` (the pendant's TCP)."""
-    from servocell.cell.config import load_hand_eye
-    from servocell.servo.geometry import T_from_ur_pose
-    from servocell.servo.geometry import invert_T
-
     if cfg.arm is None:
         raise ConfigError(f"{cfg.source}: [arm]: a real cell needs an arm section (or a [sim] section)")
     if cfg.arm.hand_eye is None:
@@ -70,6 +82,69 @@ def real_arm_spec(cfg: CellConfig, T_tcp_camera: np.ndarray | None = None) -> di
             "watchdog_hz": a.watchdog_hz, "reconnect_after_s": a.reconnect_after_s}
 
 
+def make_camera(spec: dict):
+    """The Camera a camera spec (real_camera_spec, SimRig.camera_spec, or ``{"camera": "replay", ...}``) means."""
+    kind = spec["camera"]
+    if kind == "sim":
+        return SimCellCamera(spec["scenario"], spec["emulator_host"], spec.get("control_port", 30100),
+                             spec.get("name", "cam0"), spec.get("overrides"), spec.get("seed"), spec.get("laser_link"))
+    if kind == "replay":
+        images = spec.get("images")
+        if images is None:
+            images = np.load(spec["images_path"], mmap_mode="r")
+        return ReplayCamera(images, spec.get("name", "cam0"))
+    if kind == "usb":
+        return USBCamera(spec["source"], name=spec.get("name", "cam0"), width=spec.get("width"),
+                         height=spec.get("height"), fps=spec.get("fps"), encoding=spec.get("encoding", "mono8"),
+                         intrinsics=spec.get("intrinsics"), pace=spec.get("pace", True))  # a file plays at fps
+    if kind == "oak":
+        return OakCamera(name=spec.get("name", "cam0"), socket=spec.get("socket", "CAM_A"),
+                         width=spec.get("width", 640), height=spec.get("height", 480), fps=spec.get("fps", 60.0),
+                         encoding=spec.get("encoding", "mono8"), device_id=spec.get("device_id"))
+    raise ValueError(f"unknown camera kind {kind!r}")
+
+
+PACED_CAMERAS = ("sim", "replay")  # they give a frame at once on every read: the reader sets the rate
+
+
+def camera_is_paced(spec: dict) -> bool:
+    """True when the camera a spec means gives a frame on every read (the camera node then reads
+    it at its rate), False when it streams at its own (a USB or OAK camera: read blocks until the next)."""
+    return spec["camera"] in PACED_CAMERAS
+
+
+def make_arm(spec: dict):
+    """The Arm an arm spec (real_arm_spec, SimRig.arm_spec, or ``{"arm": "null"}``) means."""
+    if spec["arm"] == "null":
+        return NullArm()
+    if spec["arm"] == "ur":
+        lim = ArmLimits(**spec.get("limits", {}))
+        return URArm(spec["host"], lim, T_tcp_camera=np.asarray(spec["T_tcp_camera"], float),
+                     command=spec.get("command", "speedl"), frequency=spec.get("frequency_hz"),
+                     connect_timeout_s=spec.get("connect_timeout_s", 15.0), watchdog_hz=spec.get("watchdog_hz", 10.0),
+                     reconnect_after_s=spec.get("reconnect_after_s", 1.0))
+    raise ValueError(f"unknown arm kind {spec['arm']!r}")
+
+
+def laser_epipolar_line(cfg: CellConfig, lines: LinesSection) -> list[float]:
+    """The laser's image line (a, b, c) px from ``lines.laser_line`` (``servocell calibrate laser-line``)."""
+    try:
+        return list(load_laser_line(cfg.resolve(lines.laser_line)).line)
+    except CalibrationRefused as exc:
+        raise ConfigError(f"{cfg.source}: lines.laser_line: {exc}") from None
+
+
+def camera_matrix(cfg: CellConfig, servo: ServoSection) -> np.ndarray:
+    """The camera matrix the law uses on a real cell: ``servo.intrinsics``, else ``camera.intrinsics``."""
+    if servo.intrinsics is None and cfg.camera.intrinsics is None:
+        raise ConfigError(f"{cfg.source}: servo.intrinsics: K_hat is needed (or camera.intrinsics)")
+    key = "servo.intrinsics" if servo.intrinsics else "camera.intrinsics"
+    try:
+        return load_intrinsics(cfg.resolve(servo.intrinsics or cfg.camera.intrinsics)).K
+    except (CalibrationError, OSError) as exc:
+        raise ConfigError(f"{cfg.source}: {key}: {exc}") from None
+
+
 def laser_kwargs(cfg: CellConfig) -> dict:
     if cfg.laser is None:
         return {}
@@ -84,9 +159,6 @@ class SimRig:
     the synthetic camera (``beam``)."""
 
     def __init__(self, cfg: CellConfig, T_start_tcp: np.ndarray, *, laser: bool | None = None) -> None:
-        from servocell.servo.geometry import ur_pose_from_T
-        from servocell.sim.ur_controller import EmulatorProcess
-
         sc = cfg.sim
         if sc is None:
             raise ConfigError(f"{cfg.source}: [sim]: not a simulated cell")
@@ -104,9 +176,6 @@ class SimRig:
             self.emulator = EmulatorProcess(version=sc.controller_version, pose=pose)
             self.owned.append(self.emulator)
             if sc.emulate_laser if laser is None else laser:
-                from servocell.sim.laser import LaserBeamLink
-                from servocell.sim.laser_firmware import LaserFirmwareEmulator
-
                 self.beam = LaserBeamLink()
                 self.owned.append(self.beam)
                 self.firmware = LaserFirmwareEmulator(self.beam).start()
@@ -163,20 +232,17 @@ class Devices:
         self.close()
 
 
-def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, laser: bool = True,
+def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, arm: bool = True, laser: bool = True,
                  enable_timeout_s: float = 15.0) -> Devices:
-    """Open and start the configured arm (enabled), camera and laser.
+    """Open and start the configured arm (enabled), camera and laser; ``arm`` / ``laser`` False:
+    without it (``Devices.arm`` / ``.laser`` None: an operator teaching marks keeps the pendant).
 
     ``T_tcp_camera``: the frame the arm's ``speed_camera`` moves (default: the configured hand-eye on
     a real cell, the scenario's true hand-eye in simulation; the identity moves the TCP itself, as the
     hand-eye calibration must before it knows the camera)."""
-    from servocell.cell.runtime.nodes import make_arm, make_camera
-
     dev = Devices(None, None, None)
     try:
         if cfg.sim is not None:
-            from servocell.sim.scenario import build_world
-
             try:
                 world = build_world(cfg.sim.scenario, seed=cfg.sim.seed, auto_advance=False, record_history=False)
             except ValueError as exc:
@@ -190,19 +256,18 @@ def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, las
             laser_port = rig.laser_port
         else:
             cam_spec = real_camera_spec(cfg)
-            arm_spec = real_arm_spec(cfg, T_tcp_camera)
+            arm_spec = real_arm_spec(cfg, T_tcp_camera) if arm else None
             laser_port = cfg.laser.port if (cfg.laser is not None and laser) else None
-        dev.arm = make_arm(arm_spec)
-        dev._closers.append(dev.arm.close)
-        if hasattr(dev.arm, "enable") and not dev.arm.enable(enable_timeout_s):
-            st = dev.arm.state()
-            raise RuntimeError(f"the arm could not be enabled: {st.status.value} {st.reason}")
+        if arm:
+            dev.arm = make_arm(arm_spec)
+            dev._closers.append(dev.arm.close)
+            if not dev.arm.enable(enable_timeout_s):
+                st = dev.arm.state()
+                raise RuntimeError(f"the arm could not be enabled: {st.status.value} {st.reason}")
         dev.camera = make_camera(cam_spec)
         dev.camera.start()
         dev._closers.append(dev.camera.stop)
         if laser_port is not None:
-            from servocell.drivers.laser import SerialLaser
-
             dev.laser = SerialLaser(laser_port, **laser_kwargs(cfg))
             dev._closers.append(dev.laser.close)
     except BaseException:
@@ -213,7 +278,4 @@ def open_devices(cfg: CellConfig, *, T_tcp_camera: np.ndarray | None = None, las
 
 def resolve_config(path: str | Path | None) -> CellConfig:
     """The config at ``path`` (deploy/sim.toml when None)."""
-    from servocell.cell.config import load_config
-    from servocell.cell.config import DEFAULT_CONFIG
-
     return load_config(path or DEFAULT_CONFIG)

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from servocell.servo import virtual_parallax as vpx
 from servocell.servo.estimation import EstimationError, decompose_homography, estimate_displacement, rho_eq34_off_plane
 from servocell.servo.geometry import (angle_between_deg, homogeneous, intrinsics_matrix, project, rotation_error_deg,
-                            rotation_from_thetau, skew)
+                            rotation_from_thetau)
 from servocell.sim.two_view import K_DEFAULT, random_sample
 
 K = intrinsics_matrix(800.0, 790.0, 330.0, 235.0)

@@ -441,7 +441,7 @@ def _manual_views(args, cfg):
     """--manual: only the camera is opened (the arm is not touched); a file source is read at the
     configured fps, as the device would deliver it."""
     from servocell.calibration.live import manual_views  # OpenCV
-    from servocell.cell.runtime.nodes import make_camera  # Zenoh
+    from servocell.cell.devices import make_camera
 
     if cfg.sim is not None:
         raise _BadInput("--manual: someone moves the board in front of a real camera; a [sim] cell's board does not "

@@ -57,7 +57,7 @@ def check_camera(cfg, section, timeout_s: float) -> tuple[bool, str]:
         cam = USBCamera(source, name=section.name, width=section.width, height=section.height, fps=section.fps,
                         encoding=section.encoding, intrinsics=cfg.resolve(section.intrinsics))
     elif section.kind == "sim":
-        from servocell.cell.runtime.nodes import make_camera  # Zenoh
+        from servocell.cell.devices import make_camera
 
         try:
             cam = make_camera(real_camera_spec(cfg))

@@ -11,12 +11,16 @@ import threading
 import time
 
 import numpy as np
+import zenoh
 
 from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import Keys, command_publisher, open_session
-
-
+from servocell.cell.runtime.nodes.base import OperatorMode
+from servocell.cell.runtime.nodes.run import InProcessNode, node_main
 from servocell.cell.runtime.plan import CellPlan
+from servocell.cell.runtime.record import Recorder
+from servocell.cell.runtime.specs import spec_to_dict
+from servocell.servo.geometry import invert_T, rotation_angle
 
 
 class Cell:
@@ -44,6 +48,8 @@ class Cell:
         self.procs: dict[str, object] = {}
         self._stops: dict[str, object] = {}
         self._op_seq = 0
+        self._op_stop: threading.Event | None = None
+        self._op_thread: threading.Thread | None = None
         self.t0 = time.monotonic()
 
     # lifecycle
@@ -55,6 +61,7 @@ class Cell:
             raise
 
     def _start(self, timeout_s: float) -> "Cell":
+        self.plan.prepare()  # a simulated cell teaches itself first (the taught data goes to its nodes)
         self.plan.bus = self.plan.bus.with_free_ports(self.n + 1)
         bus0 = self.plan.bus.for_node(0, self.n + 1)
         self._session_cm = open_session(bus0)
@@ -75,27 +82,24 @@ class Cell:
         self._op_thread = threading.Thread(target=self._repeat_operator, daemon=True, name="operator-repeat")
         self._op_thread.start()
         if self.record_path:
-            from servocell.cell.runtime.record import Recorder
-
             meta = {"cell": self.plan.bus.cell,
-                    "specs": [sp for sp in self.plan.specs if sp["kind"] in ("tracker", "servo")]}
+                    "specs": [spec_to_dict(sp) for sp in self.plan.specs if sp.kind in ("tracker", "servo")]}
             self.recorder = Recorder(s, self.plan.bus.cell, self.record_path, meta)
         ctx = mp.get_context("spawn")
-        from servocell.cell.runtime.nodes import InProcessNode, node_main
 
         for i, spec in enumerate(self.plan.specs):
             bus = self.plan.bus.for_node(i + 1, self.n + 1)
             if self.processes:
                 stop = ctx.Event()
-                p = ctx.Process(target=node_main, args=(spec, bus, stop), name=f"servocell-{spec['name']}", daemon=False)  # the arm node has a child (URArm)
+                p = ctx.Process(target=node_main, args=(spec, bus, stop), name=f"servocell-{spec.name}", daemon=False)  # the arm node has a child (URArm)
                 p.start()
-                self.procs[spec["name"]], self._stops[spec["name"]] = p, stop
+                self.procs[spec.name], self._stops[spec.name] = p, stop
             else:
                 n = InProcessNode(spec, bus)
                 n.start()
-                self.procs[spec["name"]] = n
+                self.procs[spec.name] = n
         end = time.monotonic() + timeout_s
-        names = {sp["name"] for sp in self.plan.specs}
+        names = {sp.name for sp in self.plan.specs}
         while time.monotonic() < end:
             with self._lock:
                 if names <= self.alive:
@@ -115,7 +119,7 @@ class Cell:
         with contextlib.suppress(Exception):
             self.operator(msg.OperatorCommand.STOP, "cell closing")
             time.sleep(0.05)
-        if getattr(self, "_op_stop", None) is not None:
+        if self._op_stop is not None:
             self._op_stop.set()
             self._op_thread.join(2.0)
         for name, p in self.procs.items():
@@ -173,8 +177,6 @@ class Cell:
                 self.converged_at = time.monotonic()
 
     def _on_alive(self, sample) -> None:
-        import zenoh
-
         node = str(sample.key_expr).rsplit("/", 1)[-1]
         with self._lock:
             if sample.kind == zenoh.SampleKind.DELETE:
@@ -226,8 +228,6 @@ class Cell:
         emu = self.plan.truth.get("emulator")
         if emu is None:
             return {}
-        from servocell.servo.geometry import invert_T, rotation_angle
-
         T_bt = np.array(emu.state()["T_base_tcp"])
         T_bc = T_bt @ self.plan.truth["T_flange_camera"]
         D = invert_T(T_bc) @ self.plan.truth["T_base_goal"]
@@ -249,7 +249,7 @@ class Cell:
     def wait_running(self, timeout_s: float = 30.0) -> bool:
         """Wait until the arm node reports the arm enabled and the cell running."""
         return self.wait(lambda: self.node_health("arm").get("enabled") and
-                         self.node_health("arm").get("operator") == "running", timeout_s)
+                         self.node_health("arm").get("operator") == OperatorMode.RUNNING, timeout_s)
 
     # the main job
     def run(self, duration_s: float | None = None, exit_on_convergence: bool = True, progress=None,
@@ -269,7 +269,7 @@ class Cell:
                 break
             if duration_s is not None and now - t_start > duration_s:
                 break
-            if self.node_health("arm").get("operator") == "stopped":
+            if self.node_health("arm").get("operator") == OperatorMode.STOPPED:
                 self.events.append(f"cell stopped: {self.node_health('arm').get('reason')}")
                 break
             time.sleep(0.05)
@@ -279,7 +279,7 @@ class Cell:
 
     def progress_line(self) -> str:
         sv, arm = self.node_health("servo"), self.node_health("arm")
-        cam = next((self.node_health(s["name"]) for s in self.plan.specs if s["kind"] == "camera"), {})
+        cam = next((self.node_health(s.name) for s in self.plan.specs if s.kind == "camera"), {})
         lat = arm.get("latency", {})
         return (f"[{time.monotonic() - self.t0:6.1f} s] cell {arm.get('operator', '?'):8s} law {sv.get('law_status', '?'):9s} "
                 f"{sv.get('error_text', 'error ?')}  camera {cam.get('loop', {}).get('rate_hz', 0):5.1f} Hz  "
