@@ -86,8 +86,8 @@ def test_the_table_lists_exactly_the_command_modules_that_exist():
     in_cli = {f"servocell.cell.cli.{m.name}" for m in pkgutil.iter_modules(cli.__path__)}
     with_register = {m for m in in_cli if hasattr(importlib.import_module(m), "register")}
     modules = {c.module for c in COMMANDS}
-    # every command module of cli/ is in the table, the table's other one is the runtime's recorder
-    assert with_register <= modules and modules - with_register == {"servocell.cell.runtime.record"}
+    # every command module of cli/ is in the table, and the table names no module outside cli/
+    assert with_register == modules
     for m in modules:
         assert callable(importlib.import_module(m).register), m
     assert len({c.name for c in COMMANDS}) == len(COMMANDS)

@@ -29,7 +29,6 @@ from servocell.calibration.laser_line import (check_laser_line, collect_spots, d
                                               save_laser_line)
 from servocell.cell.cli.args import add_config, add_output, add_seed, load_cell_config
 from servocell.cell.config import ConfigError
-from servocell.cell.devices import open_devices, real_camera_spec, real_T_tcp_camera
 from servocell.calibration.motion import in_workspace
 from servocell.drivers.camera_calibration import load_intrinsics, save_intrinsics
 from servocell.servo.geometry import T_from_ur_pose, invert_T, rotation_error_deg, thetau_from_rotation
@@ -183,6 +182,8 @@ def _check_scenario(cfg, need: str) -> None:
 
 def _open_devices(cfg, **kw):
     """cell.devices.open_devices; a device that cannot be opened is bad input, named."""
+    from servocell.cell.devices import open_devices  # OpenCV, Zenoh: the drivers
+
     try:
         return open_devices(cfg, **kw)
     except ConfigError as exc:
@@ -325,6 +326,8 @@ def _sim_views(scenario: str, n: int, seed: int):
 def _tcp_camera_guess(cfg):
     """Where the poses assume the camera is on the TCP: the configured hand-eye when recalibrating,
     else (no file yet) the TCP frame itself: the views pivot on the TCP's z axis."""
+    from servocell.cell.devices import real_T_tcp_camera  # OpenCV, Zenoh: the drivers
+
     try:
         X = real_T_tcp_camera(cfg, required=False)
     except ConfigError as exc:
@@ -441,7 +444,7 @@ def _manual_views(args, cfg):
     """--manual: only the camera is opened (the arm is not touched); a file source is read at the
     configured fps, as the device would deliver it."""
     from servocell.calibration.live import manual_views  # OpenCV
-    from servocell.cell.devices import make_camera
+    from servocell.cell.devices import make_camera, real_camera_spec  # OpenCV, Zenoh: the drivers
 
     if cfg.sim is not None:
         raise _BadInput("--manual: someone moves the board in front of a real camera; a [sim] cell's board does not "

@@ -14,7 +14,6 @@ import time
 
 from servocell.cell.cli.args import add_config, load_cell_config
 from servocell.cell.config import ConfigError
-from servocell.cell.devices import real_camera_spec
 from servocell.drivers.interfaces import CameraError, LaserStatus
 from servocell.drivers.laser import SerialLaser
 from servocell.drivers.oak_camera import OakCamera
@@ -57,7 +56,7 @@ def check_camera(cfg, section, timeout_s: float) -> tuple[bool, str]:
         cam = USBCamera(source, name=section.name, width=section.width, height=section.height, fps=section.fps,
                         encoding=section.encoding, intrinsics=cfg.resolve(section.intrinsics))
     elif section.kind == "sim":
-        from servocell.cell.devices import make_camera
+        from servocell.cell.devices import make_camera, real_camera_spec  # OpenCV, Zenoh: the drivers
 
         try:
             cam = make_camera(real_camera_spec(cfg))
