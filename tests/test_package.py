@@ -1,5 +1,5 @@
 """The package as installed: one import namespace (servocell.*), defaults found as package data, no
-import-path edits, and a module graph without cycles."""
+import-path edits, and a module graph without cycles (function-local imports included)."""
 
 from __future__ import annotations
 
@@ -77,29 +77,17 @@ def test_shipped_defaults_are_package_data_found_by_name():
     assert "board12" in list_scenes() and "generic_displacement" in list_scenarios()
 
 
-def _module_level_imports(path: Path, module: str) -> set[str]:
-    """servocell modules imported at module level by the file (not in functions, not under TYPE_CHECKING)."""
-    tree = ast.parse(path.read_text())
-    package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
+def _imports(path: Path) -> set[str]:
+    """servocell modules the file imports, at module level or inside a function (a function-local
+    import hides a dependency; it must not hide a cycle either)."""
     out: set[str] = set()
-    for node in tree.body:
-        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
-            continue
-        stmts = node.body + node.orelse if isinstance(node, (ast.If, ast.Try)) else [node]
-        if isinstance(node, ast.Try):
-            stmts += [s for h in node.handlers for s in h.body]
-        for st in stmts:
-            if isinstance(st, ast.Import):
-                out |= {a.name for a in st.names if a.name.startswith("servocell.")}
-            elif isinstance(st, ast.ImportFrom):
-                base = st.module or ""
-                if st.level:
-                    parts = package.split(".")
-                    base = ".".join(parts[: len(parts) - st.level + 1] + ([base] if base else []))
-                if base.startswith("servocell"):
-                    for a in st.names:
-                        sub = f"{base}.{a.name}"
-                        out.add(sub if importlib.util.find_spec(base) and _is_module(sub) else base)
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.startswith("servocell.")}
+        elif isinstance(node, ast.ImportFrom) and not node.level and (node.module or "").startswith("servocell"):
+            for a in node.names:
+                sub = f"{node.module}.{a.name}"
+                out.add(sub if _is_module(sub) else node.module)
     return out
 
 
@@ -114,7 +102,7 @@ def test_no_import_cycles_between_modules():
     graph: dict[str, set[str]] = {}
     for name in _modules():
         spec = importlib.util.find_spec(name)
-        graph[name] = {m for m in _module_level_imports(Path(spec.origin), name) if m != name}
+        graph[name] = {m for m in _imports(Path(spec.origin)) if m != name}
     # a package's __init__ importing its own submodules is not a cycle of concern; drop parent edges
     for name, deps in graph.items():
         graph[name] = {d for d in deps if not name.startswith(d + ".")}
