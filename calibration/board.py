@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from servocell.calibration.errors import CalibrationRefused
+from servocell.drivers.files import write_atomic
 from servocell.drivers.interfaces import CameraIntrinsics
 from servocell.servo.geometry import make_T, rotation_angle, rotation_from_thetau, thetau_from_rotation
 
@@ -176,12 +177,9 @@ def save_hand_eye(path, T_flange_camera: np.ndarray, method: str, source: str = 
     """The ``[hand_eye]`` file cell.config.load_hand_eye reads (translation m, theta-u deg)."""
     X = np.asarray(T_flange_camera, float)
     tu = np.degrees(thetau_from_rotation(X[:3, :3]))
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(f"# T_flange_camera, servocell calibrate hand-eye ({method}{', ' + source if source else ''})\n[hand_eye]\n"
+    return write_atomic(path, f"# T_flange_camera, servocell calibrate hand-eye ({method}{', ' + source if source else ''})\n[hand_eye]\n"
                  f"translation = [{X[0, 3]:.6f}, {X[1, 3]:.6f}, {X[2, 3]:.6f}]   # m\n"
                  f"rotation_deg = [{tu[0]:.5f}, {tu[1]:.5f}, {tu[2]:.5f}]   # theta-u\n")
-    return p
 
 
 def _pyplot():

@@ -29,6 +29,7 @@ import numpy as np
 
 from servocell.calibration.errors import CalibrationRefused
 from servocell.calibration.motion import recover
+from servocell.drivers.files import write_atomic
 from servocell.drivers.interfaces import Arm, Camera, Laser
 
 if sys.version_info >= (3, 11):
@@ -282,26 +283,34 @@ def save_laser_line(path: str | Path, fit: LineFit, spots: int, source: str = ""
             f"direction = [{ll.direction[0]:.9f}, {ll.direction[1]:.9f}]   # s grows with the spot's depth\n"
             f"s_min_px = {fit.s_range_px[0]:.3f}\ns_max_px = {fit.s_range_px[1]:.3f}\n"
             f"rms_px = {fit.rms_px:.4f}\ninliers = {int(fit.inliers.sum())}\nspots = {spots}\n")
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(text)
-    return p
+    return write_atomic(path, text)
 
 
 def load_laser_line(path: str | Path) -> LaserLine:
+    """The [laser_line] file save_laser_line writes: line, origin_px, direction required, finite."""
     p = Path(path)
     try:
         data = tomllib.loads(p.read_text())["laser_line"]
-        line = tuple(float(v) for v in data["line"])
-        origin = tuple(float(v) for v in data["origin_px"])
-        direction = tuple(float(v) for v in data["direction"])
+        line = _numbers(data["line"], 3)
+        origin = _numbers(data["origin_px"], 2)
+        direction = _numbers(data["direction"], 2)
     except FileNotFoundError:
         raise CalibrationRefused(f"{p}: no such calibration file") from None
-    except (KeyError, TypeError, ValueError, tomllib.TOMLDecodeError) as exc:
-        raise CalibrationRefused(f"{p}: not a laser-line calibration ([laser_line] line, origin_px, direction): {exc}") from None
-    if len(line) != 3 or len(origin) != 2 or len(direction) != 2 or abs(math.hypot(line[0], line[1]) - 1) > 1e-6:
-        raise CalibrationRefused(f"{p}: line must be [a, b, c] with a^2 + b^2 = 1, origin_px and direction 2 numbers")
+    except (KeyError, TypeError, ValueError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise CalibrationRefused(f"{p}: not a laser-line calibration ([laser_line] line = [a, b, c], "
+                                 f"origin_px = [u, v], direction = [du, dv], finite numbers): {exc}") from None
+    if abs(math.hypot(line[0], line[1]) - 1) > 1e-6:
+        raise CalibrationRefused(f"{p}: line must be [a, b, c] with a^2 + b^2 = 1, got {list(line)}")
     return LaserLine(line, origin, direction)  # type: ignore[arg-type]
+
+
+def _numbers(values, n: int) -> tuple[float, ...]:
+    """``n`` finite numbers (not strings, not booleans) as floats; ValueError otherwise."""
+    if not isinstance(values, list) or len(values) != n:
+        raise ValueError(f"expected a list of {n} numbers, got {values!r}")
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
+        raise ValueError(f"expected {n} finite numbers, got {values!r}")
+    return tuple(float(v) for v in values)
 
 
 def check_laser_line(ll: LaserLine, spots_px: np.ndarray, max_rms_px: float = 0.5) -> dict:

@@ -111,14 +111,15 @@ def load_hand_eye(path: str | Path):
     p = Path(path)
     try:
         he = tomllib.loads(p.read_text())["hand_eye"]
-        t = [float(v) for v in he["translation"]]
-        r = [float(v) for v in he["rotation_deg"]]
+        t, r = he["translation"], he["rotation_deg"]
     except FileNotFoundError:
         raise ConfigError(f"{p}: no such hand-eye file (run servocell calibrate hand-eye)") from None
-    except (KeyError, TypeError, ValueError, tomllib.TOMLDecodeError) as exc:
+    except (KeyError, TypeError, ValueError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise ConfigError(f"{p}: not a hand-eye file ([hand_eye] translation, rotation_deg): {exc}") from None
-    if len(t) != 3 or len(r) != 3 or not all(np.isfinite(t + r)):
-        raise ConfigError(f"{p}: hand_eye.translation and rotation_deg must be 3 finite numbers each")
+    if not all(isinstance(v, list) and len(v) == 3 and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v) for v in (t, r)):
+        raise ConfigError(f"{p}: hand_eye.translation and rotation_deg must be 3 finite numbers each, "
+                          f"got {t!r} and {r!r}")
     return T_from_thetau(t, np.radians(r))
 
 

@@ -9,7 +9,10 @@ Formats, chosen by the file's extension:
 - ``.toml`` / ``.json``: a plain table ``fx, fy, cx, cy, width, height, distortion = [...]``, at the
   top level or under ``[camera]``.
 
-Errors are ``CalibrationError`` (a ``ValueError``) naming the file and the missing or bad key.
+Every key is required (a file without its distortion is refused, not read as distortion-free), the
+matrices' shapes and the values' finiteness checked; errors are ``CalibrationError`` (a
+``ValueError``) naming the file and the missing or bad key, OpenCV's parse errors included. Files are
+written whole or not at all (drivers.files.write_atomic): a kill mid-write leaves the old file.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from servocell.drivers.files import replacing, write_atomic
 from servocell.drivers.interfaces import CameraIntrinsics
 
 try:
@@ -71,35 +75,33 @@ def save_intrinsics(path: str | os.PathLike, intrinsics: CameraIntrinsics, fmt: 
     """Write ``intrinsics`` to ``path`` in the format given by its extension (or ``fmt``)."""
     path = Path(path)
     kind = _fmt(path, fmt)
-    path.parent.mkdir(parents=True, exist_ok=True)
     if kind == "opencv":
         import cv2
 
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE | (
-            cv2.FILE_STORAGE_FORMAT_XML if path.suffix.lower() == ".xml" or fmt == "xml"
-            else cv2.FILE_STORAGE_FORMAT_YAML))
-        if not fs.isOpened():
-            raise CalibrationError(f"{path}: cannot open for writing")
-        fs.write("image_width", int(intrinsics.width))
-        fs.write("image_height", int(intrinsics.height))
-        fs.write("camera_matrix", intrinsics.K)
-        fs.write("distortion_coefficients", np.asarray(intrinsics.distortion, float).reshape(1, -1))
-        fs.release()
+        with replacing(path) as tmp:
+            fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE | (
+                cv2.FILE_STORAGE_FORMAT_XML if path.suffix.lower() == ".xml" or fmt == "xml"
+                else cv2.FILE_STORAGE_FORMAT_YAML))
+            if not fs.isOpened():
+                raise CalibrationError(f"{path}: cannot open for writing")
+            fs.write("image_width", int(intrinsics.width))
+            fs.write("image_height", int(intrinsics.height))
+            fs.write("camera_matrix", intrinsics.K)
+            fs.write("distortion_coefficients", np.asarray(intrinsics.distortion, float).reshape(1, -1))
+            fs.release()
         return path
     table = {"fx": intrinsics.fx, "fy": intrinsics.fy, "cx": intrinsics.cx, "cy": intrinsics.cy,
              "width": intrinsics.width, "height": intrinsics.height,
              "distortion": list(intrinsics.distortion)}
     if kind == "json":
-        path.write_text(json.dumps({"camera": table}, indent=2) + "\n", encoding="utf-8")
-    else:
-        lines = ["# camera intrinsics (pixels); distortion = OpenCV k1, k2, p1, p2[, k3[, k4, k5, k6]]",
-                 "[camera]"]
-        for k in ("fx", "fy", "cx", "cy"):
-            lines.append(f"{k} = {float(table[k])!r}")
-        lines += [f"width = {int(table['width'])}", f"height = {int(table['height'])}",
-                  "distortion = [" + ", ".join(repr(float(c)) for c in table["distortion"]) + "]"]
-        path.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    return path
+        return write_atomic(path, json.dumps({"camera": table}, indent=2) + "\n")
+    lines = ["# camera intrinsics (pixels); distortion = OpenCV k1, k2, p1, p2[, k3[, k4, k5, k6]]",
+             "[camera]"]
+    for k in ("fx", "fy", "cx", "cy"):
+        lines.append(f"{k} = {float(table[k])!r}")
+    lines += [f"width = {int(table['width'])}", f"height = {int(table['height'])}",
+              "distortion = [" + ", ".join(repr(float(c)) for c in table["distortion"]) + "]"]
+    return write_atomic(path, "\n".join(lines) + "\n")
 
 
 # --- plain TOML / JSON --------------------------------------------------------------
@@ -123,15 +125,20 @@ def _from_plain(path: Path, data: dict[str, Any]) -> CameraIntrinsics:
             raise CalibrationError(f"{path}: key {key!r} is not finite: {v!r}")
         return float(v)
 
-    dist = data.get("distortion", [0.0] * 5)
+    values = [num("fx"), num("fy"), num("cx"), num("cy"), num("width", True), num("height", True)]
+    if "distortion" not in data:
+        raise CalibrationError(f"{path}: missing key 'distortion' (OpenCV k1, k2, p1, p2[, k3[, k4, k5, k6]]; "
+                               "write [0, 0, 0, 0, 0] for a lens without distortion)")
+    dist = data["distortion"]
     if not isinstance(dist, list) or not all(isinstance(c, (int, float)) and not isinstance(c, bool)
                                             for c in dist):
         raise CalibrationError(f"{path}: key 'distortion' must be a list of numbers, got {dist!r}")
-    return _build(path, num("fx"), num("fy"), num("cx"), num("cy"), num("width", True),
-                  num("height", True), [float(c) for c in dist])
+    return _build(path, *values, [float(c) for c in dist])
 
 
 def _build(path: Path, fx, fy, cx, cy, width, height, dist) -> CameraIntrinsics:
+    if not all(math.isfinite(c) for c in dist):
+        raise CalibrationError(f"{path}: distortion coefficients are not finite: {dist}")
     if len(dist) > 8 and not any(dist[8:]):
         dist = dist[:8]  # trailing zero thin-prism / tilt terms carry no information
     if len(dist) == 8 and not any(dist[5:]):
@@ -151,30 +158,37 @@ def _load_opencv(path: Path) -> CameraIntrinsics:
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except (cv2.error, SystemError) as exc:  # the constructor may wrap cv2.error in a SystemError
-        cause = exc.__cause__ or exc
-        msg = getattr(cause, "err", None) or str(cause).strip().splitlines()[-1]
-        raise CalibrationError(f"{path}: not a valid OpenCV YAML/XML file: {msg}") from exc
+        raise CalibrationError(f"{path}: not a valid OpenCV YAML/XML file: {_cv_message(exc.__cause__ or exc)}") from None
     if not fs.isOpened():
         raise CalibrationError(f"{path}: cannot be read by cv2.FileStorage")
     try:
+        width = _integer(fs, path, "image_width")
+        height = _integer(fs, path, "image_height")
         K = _matrix(fs, path, "camera_matrix")
         if K.shape != (3, 3):
             raise CalibrationError(f"{path}: key 'camera_matrix' must be 3x3, got {K.shape[0]}x{K.shape[1]}")
         if not np.all(np.isfinite(K)) or K[2, 2] == 0:
             raise CalibrationError(f"{path}: key 'camera_matrix' is not a valid camera matrix: {K.tolist()}")
         K = K / K[2, 2]
-        d_node = fs.getNode("distortion_coefficients")
-        dist = [0.0] * 5 if d_node.empty() else _matrix(fs, path, "distortion_coefficients").ravel().tolist()
+        dist = _matrix(fs, path, "distortion_coefficients")
+        if min(dist.shape) != 1:
+            raise CalibrationError(f"{path}: key 'distortion_coefficients' must be 1xN or Nx1, "
+                                   f"got {dist.shape[0]}x{dist.shape[1]}")
+        dist = dist.ravel().tolist()
         if len(dist) not in (4, 5, 8, 12, 14):
             raise CalibrationError(f"{path}: key 'distortion_coefficients' needs 4, 5 or 8 values, got {len(dist)}")
         if len(dist) > 8 and any(dist[8:]):
             raise CalibrationError(f"{path}: key 'distortion_coefficients': thin-prism/tilt terms "
                                    "(values 9..14) are not supported")
-        width = _integer(fs, path, "image_width")
-        height = _integer(fs, path, "image_height")
+    except cv2.error as exc:  # a node that does not parse as what it claims (a cut matrix, ...)
+        raise CalibrationError(f"{path}: not a valid OpenCV calibration file: {_cv_message(exc)}") from None
     finally:
         fs.release()
     return _build(path, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), width, height, dist)
+
+
+def _cv_message(exc: BaseException) -> str:
+    return getattr(exc, "err", None) or (str(exc).strip().splitlines() or [type(exc).__name__])[-1]
 
 
 def _matrix(fs, path: Path, key: str) -> np.ndarray:
@@ -183,22 +197,27 @@ def _matrix(fs, path: Path, key: str) -> np.ndarray:
         raise CalibrationError(f"{path}: missing key {key!r}")
     if node.isMap():  # ROS camera_info layout: {rows, cols, data: [...]}
         rows, cols, data = node.getNode("rows"), node.getNode("cols"), node.getNode("data")
-        if data.empty() or not data.isSeq():
-            raise CalibrationError(f"{path}: key {key!r} is a map without a 'data' list")
-        vals = [data.at(i).real() for i in range(data.size())]
-        r = int(rows.real()) if not rows.empty() else 1
-        c = int(cols.real()) if not cols.empty() else len(vals) // max(r, 1)
+        if data.empty() or not data.isSeq() or rows.empty() or cols.empty():
+            raise CalibrationError(f"{path}: key {key!r} is a map without its rows, cols and 'data' list")
+        vals = _numbers(data, path, key)
+        r, c = int(rows.real()), int(cols.real())
         if r * c != len(vals):
             raise CalibrationError(f"{path}: key {key!r}: rows*cols = {r}x{c} but {len(vals)} values")
         return np.asarray(vals, float).reshape(r, c)
     if node.isSeq():
-        vals = [node.at(i).real() for i in range(node.size())]
-        arr = np.asarray(vals, float)
+        arr = np.asarray(_numbers(node, path, key), float)
         return arr.reshape(3, 3) if key == "camera_matrix" and arr.size == 9 else arr.reshape(1, -1)
     m = node.mat()
     if m is None:
         raise CalibrationError(f"{path}: key {key!r} is not a matrix")
     return np.asarray(m, float).reshape(m.shape[0], -1)
+
+
+def _numbers(seq, path: Path, key: str) -> list[float]:
+    items = [seq.at(i) for i in range(seq.size())]
+    if not all(n.isInt() or n.isReal() for n in items):  # .real() of a string is 0
+        raise CalibrationError(f"{path}: key {key!r}: every value must be a number")
+    return [n.real() for n in items]
 
 
 def _integer(fs, path: Path, key: str) -> int:

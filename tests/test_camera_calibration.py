@@ -65,9 +65,12 @@ distortion_coefficients:
     assert got.distortion == (-0.1, 0.02, 0.0, 0.0, 0.0)
 
 
-def test_plain_toml_top_level_and_default_distortion(tmp_path):
+def test_plain_toml_top_level_and_distortion_required(tmp_path):
     p = tmp_path / "c.toml"
     p.write_text("fx = 500\nfy = 501.5\ncx = 320\ncy = 240\nwidth = 640\nheight = 480\n")
+    with pytest.raises(CalibrationError, match=r"c\.toml: missing key 'distortion'"):
+        load_intrinsics(p)  # a cut file must not read as a lens without distortion
+    p.write_text("fx = 500\nfy = 501.5\ncx = 320\ncy = 240\nwidth = 640\nheight = 480\ndistortion = [0, 0, 0, 0]\n")
     got = load_intrinsics(p)
     assert got.fx == 500.0 and got.fy == 501.5 and not got.has_distortion
 
@@ -141,7 +144,7 @@ def test_bad_or_missing_key_json(tmp_path, table, key):
 
 def test_invalid_values_rejected_with_file_name(tmp_path):
     p = tmp_path / "c.toml"
-    p.write_text("fx = -5\nfy = 1\ncx = 1\ncy = 1\nwidth = 10\nheight = 10\n")
+    p.write_text("fx = -5\nfy = 1\ncx = 1\ncy = 1\nwidth = 10\nheight = 10\ndistortion = [0, 0, 0, 0]\n")
     with pytest.raises(CalibrationError, match=r"c\.toml: .*focal lengths must be > 0"):
         load_intrinsics(p)
 
