@@ -15,7 +15,10 @@ Optional sections read by ``servocell run`` (cell/runtime/plan.py, docs/runtime.
     [sim]             scenario, emulated arm (the UR controller emulator) and laser (pty firmware)
 
 Every section is optional except [cell]; unknown keys are errors (a typo must not be silently
-ignored next to a robot). Errors name the file, the key and the problem.
+ignored next to a robot). Every value a node would crash on is refused here, before anything starts
+(no infinity or NaN anywhere, gains and rates > 0, the laws' parameters through servo/params.py,
+an emulator version the emulator knows, the workspace box in order), and a real arm (an [arm]
+without an emulating [sim]) must arm a controller watchdog of at least MIN_REAL_WATCHDOG_HZ. Errors name the file, the key and the problem.
 
 The law sections' defaults are those of servo/params.py (TwoHalfDParams, LineLawParams) and the
 [arm] limits' those of drivers.interfaces.ArmLimits; the sections produce these dataclasses
@@ -49,13 +52,19 @@ class ConfigError(ValueError):
     """A bad cell configuration; the message names the file and the key."""
 
 
+# a real controller stops the program after 1/watchdog_hz s without input: at the speed limit the
+# arm travels max_linear_speed * (1/watchdog_hz + its stop time) after the client dies (docs/ur.md)
+MIN_REAL_WATCHDOG_HZ = 10.0
+EMULATED_CONTROLLERS = {3: "CB3, 125 Hz", 5: "e-Series, 500 Hz"}  # major version -> what sim.ur_controller emulates
+
+
 ARM_LIMITS = ArmLimits()  # the defaults of [arm]'s limits
 POINTS_LAW = TwoHalfDParams()  # the defaults of [servo]
 LINES_LAW = LineLawParams()  # the defaults of [lines]' law keys
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # inf and nan are never a setting
 
 
 class CellSection(_Strict):
@@ -196,11 +205,22 @@ class ServoSection(_Strict):
     converged_px: float = Field(default=POINTS_LAW.converged_px, gt=0)
     converged_frames: int = Field(default=POINTS_LAW.converged_frames, ge=1)
     intrinsics: str | None = None  # K_hat file (real cell); the sim uses the scenario's, coarsened
-    focal_error_pct: float = 20.0  # sim: K_hat focal = (1 + pct/100) x true, principal point at the centre
+    # sim: K_hat focal = (1 + pct/100) x true, principal point at the centre (-100: a zero focal length)
+    focal_error_pct: float = Field(default=20.0, gt=-100.0)
+
+    @field_validator("gain")
+    @classmethod
+    def _gain(cls, v):
+        AdaptiveGain(*v)  # each > 0, at zero >= at infinity ([MC00] eq. 9; servo/params.py)
+        return v
 
     @model_validator(mode="after")
     def _law(self):
-        self.params()  # e.g. gain at zero below gain at infinity
+        try:
+            self.params()  # every check of servo.params.TwoHalfDParams
+        except ValueError as exc:  # named by the [servo] key, not the dataclass field
+            raise ValueError(str(exc).replace("TwoHalfDParams.z_star_hat", "z_star")
+                             .replace("TwoHalfDParams.", "")) from None
         return self
 
     def params(self) -> TwoHalfDParams:
@@ -258,6 +278,15 @@ class SimSection(_Strict):
     emulate_laser: bool = True  # the laser firmware emulator on a pty
     controller_version: str = "5.11.1"
 
+    @field_validator("controller_version")
+    @classmethod
+    def _version(cls, v: str) -> str:
+        parts = v.split(".")
+        if not (2 <= len(parts) <= 4 and all(p.isdigit() for p in parts)) or int(parts[0]) not in EMULATED_CONTROLLERS:
+            known = ", ".join(f"{major}.x.y ({what})" for major, what in EMULATED_CONTROLLERS.items())
+            raise ValueError(f"{v!r} is not a controller version the emulator knows: {known}, e.g. \"5.11.1\"")
+        return v
+
 
 class CellConfig(_Strict):
     cell: CellSection
@@ -272,6 +301,22 @@ class CellConfig(_Strict):
     sim: SimSection | None = None
     source: str = "<dict>"
 
+    @model_validator(mode="after")
+    def _whole_cell(self):
+        if self.lines is not None:
+            try:
+                self.lines.params(self.servo or ServoSection())  # every check of servo.params.LineLawParams
+            except ValueError as exc:
+                raise ValueError(f"lines: {str(exc).replace('LineLawParams.', '')}") from None
+        if self.real_arm:
+            _check_real_arm(self.arm)
+        return self
+
+    @property
+    def real_arm(self) -> bool:
+        """An [arm] that is a real controller (no [sim] emulating it)."""
+        return self.arm is not None and (self.sim is None or not self.sim.emulate_arm)
+
     def resolve(self, path: str | None) -> str | None:
         """A path from the file, relative to the file's folder."""
         if path is None:
@@ -280,11 +325,29 @@ class CellConfig(_Strict):
         return str(p if p.is_absolute() or self.source.startswith("<") else Path(self.source).parent / p)
 
 
+def _check_real_arm(arm: ArmSection) -> None:
+    """What a real arm must have that an emulated one may do without: a controller watchdog that stops
+    it quickly after its client died (the default workspace box, drivers.interfaces.ArmLimits, stops
+    at the base's plane; a box reaching lower must be written in [arm])."""
+    if arm.watchdog_hz < MIN_REAL_WATCHDOG_HZ:
+        travel = arm.max_linear_speed * (1.0 / arm.watchdog_hz + arm.max_linear_speed / arm.max_linear_accel)
+        raise ValueError(f"arm.watchdog_hz = {arm.watchdog_hz:g}: a real arm needs >= {MIN_REAL_WATCHDOG_HZ:g} Hz "
+                         f"(after a dead client it would move {1.0 / arm.watchdog_hz:.2f} s, up to {travel * 1000:.0f} mm "
+                         f"at max_linear_speed = {arm.max_linear_speed:g} m/s; docs/ur.md)")
+
+
+def _problem(error: dict) -> str:
+    """One pydantic error as "section.key: what is wrong" (a whole-cell check names its key itself)."""
+    msg = error["msg"].removeprefix("Value error, ")
+    where = ".".join(str(p) for p in error["loc"])
+    return f"{where}: {msg}" if where else msg
+
+
 def config_from_dict(data: dict, source: str = "<dict>") -> CellConfig:
     try:
         return CellConfig.model_validate({**data, "source": source})
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+        problems = "; ".join(_problem(e) for e in exc.errors())
         raise ConfigError(f"{source}: {problems}") from None
 
 

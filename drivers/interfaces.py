@@ -154,7 +154,8 @@ class ArmLimits:
     max_angular_speed: float = 1.0  # rad/s
     max_linear_accel: float = 1.0  # m/s^2
     max_angular_accel: float = 4.0  # rad/s^2
-    workspace_min: tuple[float, float, float] = (-1.0, -1.0, -0.2)  # m, base frame, TCP position
+    # m, base frame, TCP position; the default box stops at the base's plane (z = 0), never below it
+    workspace_min: tuple[float, float, float] = (-1.0, -1.0, 0.0)
     workspace_max: tuple[float, float, float] = (1.0, 1.0, 1.2)
     command_timeout_s: float = 0.1  # stop if no fresh command for this long
     state_timeout_s: float = 0.05  # stop if the received state stops advancing for this long
