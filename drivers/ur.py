@@ -339,8 +339,11 @@ def decide_command(verdict: ControllerVerdict, armed: bool, command: Command, no
 def limit_workspace(twist: np.ndarray, position: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                     brake_accel: float) -> np.ndarray:
     """Limit each linear component moving towards a wall of the box [lo, hi] to the braking curve
-    sqrt(2 a d) (d = distance to that wall; 0 on or beyond it). Motion back into the box is kept."""
+    sqrt(2 a d) (d = distance to that wall; 0 on or beyond it). Motion back into the box is kept.
+    A position that is not finite (a corrupt pose: nowhere to measure the walls from) gives zero."""
     out = np.array(twist, dtype=float)
+    if not np.all(np.isfinite(np.asarray(position, dtype=float))):
+        return np.zeros_like(out)
     for i in range(3):
         if out[i] > 0:
             out[i] = min(out[i], math.sqrt(2 * brake_accel * max(hi[i] - position[i], 0.0)))

@@ -450,3 +450,18 @@ def test_raise_priority_does_what_it_says():
         assert after <= -5 and said == f"nice {after}"
     else:
         assert said.startswith("normal (") and after == before  # refused: nothing changed, and it says why
+
+
+@pytest.mark.parametrize("position", [[0.3, 0.0, np.nan], [np.inf, 0.0, 0.4], [0.3, -np.inf, 0.4]])
+def test_no_workspace_motion_from_a_pose_that_is_not_finite(position):
+    from servocell.drivers.ur import limit_workspace
+
+    lo, hi = np.array(LIMITS.workspace_min), np.array(LIMITS.workspace_max)
+    out = limit_workspace(np.array([0.0, 0.0, -0.25, 0.0, 0.0, 0.1]), np.array(position), lo, hi, 0.5)
+    assert np.array_equal(out, np.zeros(6))  # not -0.25: a nan wall distance must not disable the limit
+    inside = limit_workspace(np.array([0.0, 0.0, -0.25, 0.0, 0.0, 0.1]), np.array([0.3, 0.0, 0.4]), lo, hi, 0.5)
+    assert inside[2] == -0.25  # a finite pose far from the walls: the command as asked
+
+
+def test_the_default_workspace_box_stops_at_the_base_plane():
+    assert ArmLimits().workspace_min[2] >= 0.0  # z >= 0 in the base frame: never below the robot's base
