@@ -103,6 +103,14 @@ class ArmSection(_Strict):
         self.limits()  # e.g. workspace_min < workspace_max
         return self
 
+    def worst_case_travel_m(self) -> float:
+        """How far the TCP can travel after its RTDE client dies at the speed limit (a bound):
+        v (1/watchdog_hz + v / a), v = max_linear_speed, a = max_linear_accel: the controller's
+        watchdog stops the program after 1/watchdog_hz s without input, then the arm decelerates
+        (at a, or faster: the bound counts the stop time at full speed). docs/ur.md."""
+        v = self.max_linear_speed
+        return v * (1.0 / self.watchdog_hz + v / self.max_linear_accel)
+
     def limits(self) -> ArmLimits:
         """The limits the arm driver enforces."""
         return ArmLimits(max_linear_speed=self.max_linear_speed, max_angular_speed=self.max_angular_speed,
@@ -330,7 +338,7 @@ def _check_real_arm(arm: ArmSection) -> None:
     it quickly after its client died (the default workspace box, drivers.interfaces.ArmLimits, stops
     at the base's plane; a box reaching lower must be written in [arm])."""
     if arm.watchdog_hz < MIN_REAL_WATCHDOG_HZ:
-        travel = arm.max_linear_speed * (1.0 / arm.watchdog_hz + arm.max_linear_speed / arm.max_linear_accel)
+        travel = arm.worst_case_travel_m()
         raise ValueError(f"arm.watchdog_hz = {arm.watchdog_hz:g}: a real arm needs >= {MIN_REAL_WATCHDOG_HZ:g} Hz "
                          f"(after a dead client it would move {1.0 / arm.watchdog_hz:.2f} s, up to {travel * 1000:.0f} mm "
                          f"at max_linear_speed = {arm.max_linear_speed:g} m/s; docs/ur.md)")

@@ -98,3 +98,12 @@ def test_the_default_workspace_box_does_not_reach_below_the_base():
     assert lim.workspace_min[2] >= 0.0
     assert set(config_from_dict({"cell": {"name": "x"}, "sim": {"controller_version": "3.15.0"},
                                  "arm": {"host": "emulator"}}).arm.limits().workspace_min) == {-1.0, 0.0}
+
+
+@pytest.mark.parametrize("name", shipped_configs())
+def test_each_shipped_config_states_its_worst_case_travel(name):
+    """The comment next to watchdog_hz gives d_max = v (1/watchdog_hz + v/a) at the file's limits."""
+    cfg = load_config(shipped_config(name))
+    mm = cfg.arm.worst_case_travel_m() * 1000
+    assert f"= {mm:.0f} mm" in shipped_config(name).read_text()
+    assert not cfg.real_arm or cfg.arm.watchdog_hz >= MIN_REAL_WATCHDOG_HZ
