@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+from servocell.drivers.files import write_atomic
+
 
 def run_and_write(what: str, run, cfg, progress, json_path: Path):
     """Run a closed loop, write its JSON summary to ``json_path`` (its folder made by args.output_file);
@@ -17,5 +19,5 @@ def run_and_write(what: str, run, cfg, progress, json_path: Path):
     except (ScenarioError, FileNotFoundError, RuntimeError, ValueError) as exc:
         print(f"servocell sim {what}: {exc}", file=sys.stderr)
         return None, 2
-    json_path.write_text(json.dumps(res.summary, indent=1, default=float))
+    write_atomic(json_path, json.dumps(res.summary, indent=1, default=float))
     return res, None

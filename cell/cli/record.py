@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import json
 import time
-from pathlib import Path
+
+from servocell.drivers.files import write_atomic
 
 
 def register(subparsers) -> None:
@@ -47,5 +48,5 @@ def _replay_cmd(args) -> int:
     out = replay(args.file, args.speed, args.base_port, progress=print)
     print(json.dumps(out, indent=1))
     if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1))
+        write_atomic(args.json, json.dumps(out, indent=1))
     return 0

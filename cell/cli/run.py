@@ -13,6 +13,7 @@ import time
 from servocell.cell.cli.args import add_config, add_output, add_quiet, load_cell_config
 from servocell.cell.config import DEFAULT_CONFIG, ConfigError
 from servocell.cell.runtime import messages as msg
+from servocell.drivers.files import write_atomic
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +77,7 @@ def _run(args) -> int:
     for e in rep["events"]:
         print(f"  event: {e}")
     if args.report:
-        args.report.write_text(json.dumps(rep, indent=1, default=str))
+        write_atomic(args.report, json.dumps(rep, indent=1, default=str))
         print(f"report -> {args.report}")
     return 0 if rep["converged"] or not exit_conv else 1
 

@@ -34,7 +34,7 @@ from typing import Callable, Protocol
 
 import cv2
 import numpy as np
-
+from servocell.drivers.files import write_atomic
 from servocell.servo.trihedron import trihedron_orientations
 from servocell.tracking.blobs import detect_blobs
 from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
@@ -336,5 +336,5 @@ def follow_lines(camera, tracker, done: Callable[[], bool], timeout_s: float = 6
 def write_taught(path: str | Path, data: dict) -> Path:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(data, indent=1))
+    write_atomic(p, json.dumps(data, indent=1))
     return p
