@@ -237,8 +237,9 @@ def homography_solutions(H: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np
     Faugeras-Lustman's SVD construction, in the form of Ma, Soatto, Kosecka & Sastry (2004, sec. 5.3):
     H^T H = V diag(s1^2, 1, s3^2) V^T; the unit vectors u1, u2 of the plane spanned by v1, v3 that H
     keeps at unit length give the two normals n = v2 x u, R = [Hv2, Hu, Hv2 x Hu][v2, u, v2 x u]^T,
-    t = (H - R) n; the other two solutions are (R, -t, -n) (not OpenCV's decomposeHomographyMat:
-    docs/estimation.md).
+    t = (H - R) n; the other two solutions are (R, -t, -n). On exact homographies it gives the same
+    four solutions as OpenCV's decomposeHomographyMat (tests/test_estimation.py cross-checks them);
+    it is kept for its sigma_2 normalisation and the pure-rotation case, and to avoid the K round trip.
     If s1 = s3 = 1 the motion is a pure rotation: t = 0 and n is undefined (the optical axis is
     returned for n).
     """

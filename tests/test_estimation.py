@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from servocell.servo import virtual_parallax as vpx
 from servocell.servo.estimation import EstimationError, decompose_homography, estimate_displacement, rho_eq34_off_plane
 from servocell.servo.geometry import (angle_between_deg, homogeneous, intrinsics_matrix, project, rotation_error_deg,
-                            rotation_from_thetau, skew)
+                            rotation_from_thetau)
 from servocell.sim.two_view import K_DEFAULT, random_sample
 
 K = intrinsics_matrix(800.0, 790.0, 330.0, 235.0)
@@ -415,3 +415,50 @@ def test_hl_stays_right_when_nearly_degenerate_at_low_noise(kind, monkeypatch):
     solve = vpx.solve_diagonal_collineation
     monkeypatch.setattr(vpx, "solve_diagonal_collineation", lambda N: solve(N, near_degenerate_ratio=0.0))
     assert run().mean() > 2.0
+
+
+# --- cross-check against OpenCV ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("planar_tilted", [False, True])
+def test_decomposition_matches_opencv_on_exact_poses(planar_tilted):
+    """homography_solutions gives the same four (R, t/d*, n*) as cv2.decomposeHomographyMat for exact
+    homographies of physical poses (random poses, and planar objects seen from a tilted camera), and
+    OpenCV's rotations are orthonormal there (an earlier claim of docs/estimation.md that they were
+    not did not reproduce)."""
+    import cv2
+
+    from servocell.servo.estimation import homography_solutions, normalise_homography
+
+    rng = np.random.default_rng(31 + planar_tilted)
+    checked = 0
+    while checked < 60:
+        Xs, X, R, t = _scene(rng, planar=True, n=4, max_rot_deg=50.0 if planar_tilted else 30.0)
+        if planar_tilted:  # tilt the object's plane: n* away from the optical axis
+            Rt = rotation_from_thetau(np.radians(rng.uniform(-50, 50, 3)))
+            c = np.array([0.0, 0.0, 0.6])
+            Xs = (Xs - c) @ Rt.T + c
+            X = Xs @ R.T + t
+            if X[:, 2].min() < 0.15 or Xs[:, 2].min() < 0.15:
+                continue
+        n_star = np.cross(Xs[1] - Xs[0], Xs[2] - Xs[0])
+        n_star /= np.linalg.norm(n_star)
+        if n_star @ Xs[0] < 0:
+            n_star = -n_star
+        d_star = float(n_star @ Xs[0])
+        m, ms = X / X[:, 2:3], Xs / Xs[:, 2:3]
+        H = normalise_homography(R + np.outer(t, n_star) / d_star, m, ms)
+        ours = homography_solutions(H)
+        G = K @ H @ np.linalg.inv(K)
+        _, Rs, ts, ns = cv2.decomposeHomographyMat(G, K)
+        assert len(Rs) == len(ours) == 4
+        for Rc in Rs:
+            assert np.abs(Rc @ Rc.T - np.eye(3)).max() < 1e-6
+        for Ro, to, no in ours:
+            # OpenCV's normal can come with the opposite sign convention for (t, n): compare t n^T too
+            dist = [rotation_error_deg(Ro, Rc) + np.abs(np.outer(to, no) - np.outer(tc.ravel(), nc.ravel())).max()
+                    for Rc, tc, nc in zip(Rs, ts, ns)]
+            assert min(dist) < 1e-5, dist
+        # the true pose is among them
+        assert min(rotation_error_deg(R, Ro) + np.linalg.norm(to - t / d_star) for Ro, to, _ in ours) < 1e-5
+        checked += 1
