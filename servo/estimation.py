@@ -44,6 +44,9 @@ TOP_TRIPLES = 512
 EXTRA_PLANES = 3
 AMBIGUITY_RATIO = 1.0
 AMBIGUITY_RAD = 1e-6
+# The refinement keeps the rotation-only model (t = 0) unless the general one explains the points
+# better at this level of the F-test (_refine_plane_solution).
+ROTATION_MODEL_LEVEL = 0.99
 
 
 class EstimationError(ValueError):
@@ -457,14 +460,30 @@ def _solution_for(H, m, ms, p, p_star, K, ref, scores, method, previous, reuse, 
     return R, t, n, cands
 
 
+@functools.lru_cache(maxsize=128)
+def _rotation_model_threshold(n: int) -> float:
+    """F quantile of the test between the rotation-only and the general two-view model (n points)."""
+    from scipy.stats import f as f_dist
+
+    return float(f_dist.ppf(ROTATION_MODEL_LEVEL, n + 2, n - 5))
+
+
 def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info):
     """Maximum-likelihood refinement (servo.refine) of an hl / vp solution, re-expressed on the same
-    virtual plane: n* and d* from the refined reference points, t/d*, H = R + t n*^T, rho."""
+    virtual plane: n* and d* from the refined reference points, t/d*, H = R + t n*^T, rho.
+
+    Model selection (not in the paper): the rotation-only model (t = 0) is fitted too, and kept when
+    the general model does not explain the points significantly better (F-test at
+    ROTATION_MODEL_LEVEL): the general model's cost drops by (n + 2) degrees of freedom
+    (t, and one depth per point, less the scale), F = ((c_rot - c_gen) / (n + 2)) / (c_gen / (n - 5)).
+    Near the goal (t below what the noise resolves) the general model fits the noise with t and the
+    depths, and its R pays for it (the rotation / translation ambiguity); the rotation-only model
+    estimates R from every point with 3 unknowns."""
     from servocell.servo.refine import refine_two_view
 
     # start: units with d* = 1, so t = t/d* and 1/Z*_j = n*^T m*_j + beta_j (virtual parallax)
     w0 = np.maximum(ms @ n + beta, 1e-3 * max(float(np.median(ms @ n)), 1e-6))
-    R, t_s, ms_r, w, rinfo = refine_two_view(p, p_star, K, R, t, w0)
+    R_g, t_s, ms_r, w, rinfo = refine_two_view(p, p_star, K, R, t, w0)
     X_ref = ms_r[ref] / w[ref, None]
     n_new = cross3(X_ref[1] - X_ref[0], X_ref[2] - X_ref[0])
     n_new /= np.linalg.norm(n_new)
@@ -472,10 +491,21 @@ def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info):
         n_new = -n_new
     d_star = float(n_new @ X_ref[0])
     t_d = t_s / d_star
-    H = R + np.outer(t_d, n_new)
-    rho = (ms_r @ R.T + w[:, None] * t_s)[:, 2]  # Z_j / Z*_j = (R m*_j + w_j t)_z
-    info.update(refined=True, refine_rms_px=rinfo["rms_px"], refine_iterations=rinfo["iterations"])
-    return R, t_d, n_new, H, rho
+    npts = p.shape[0]
+    R_r, _, ms_rot, _, rot_info = refine_two_view(p, p_star, K, R_g, np.zeros(3), w, translation=False)
+    c_gen, c_rot = rinfo["cost"], rot_info["cost"]
+    F = ((c_rot - c_gen) / (npts + 2)) / max(c_gen / (npts - 5), 1e-300)
+    info.update(refined=True, refine_rms_px=rinfo["rms_px"], refine_iterations=rinfo["iterations"],
+                refine_reason=rinfo["reason"], rotation_model_F=float(F),
+                rotation_model_rms_px=rot_info["rms_px"])
+    if F < _rotation_model_threshold(npts):
+        info.update(model="rotation", refine_rms_px=rot_info["rms_px"])
+        rho = (ms_rot @ R_r.T)[:, 2]  # t = 0: Z_j / Z*_j = (R m*_j)_z
+        return R_r, np.zeros(3), n_new, R_r.copy(), rho
+    info["model"] = "general"
+    H = R_g + np.outer(t_d, n_new)
+    rho = (ms_r @ R_g.T + w[:, None] * t_s)[:, 2]  # Z_j / Z*_j = (R m*_j + w_j t)_z
+    return R_g, t_d, n_new, H, rho
 
 
 def _hartley_normaliser(p: np.ndarray) -> np.ndarray:

@@ -54,7 +54,7 @@ def test_plane_methods_exact_without_noise(seed, planar, method):
     d_star = float(d.n @ P[0])
     assert np.allclose(P @ d.n, d_star, atol=1e-9)  # the 3 reference points are on the plane n*
     assert np.allclose(d.t * d_star, t, atol=1e-6)
-    assert d.r == pytest.approx(1.0 + float(d.n @ R.T @ d.t), rel=1e-9)  # eq. (35), with R^T
+    assert d.r == pytest.approx(1.0 + float(d.n @ R.T @ d.t), rel=1e-7)  # eq. (35), with R^T (nearly degenerate draws: see _check_exact)
 
 
 @given(seed=st.integers(0, 2**32 - 1))
@@ -462,3 +462,111 @@ def test_decomposition_matches_opencv_on_exact_poses(planar_tilted):
         # the true pose is among them
         assert min(rotation_error_deg(R, Ro) + np.linalg.norm(to - t / d_star) for Ro, to, _ in ours) < 1e-5
         checked += 1
+
+
+# --- the refinement's convergence, against scipy ------------------------------------------------
+
+
+def _hl_start(p, ps, K):
+    """HL's solution and the refinement's start of servo.estimation (d* = 1 units)."""
+    from servocell.servo.estimation import _rho_beta
+
+    d = estimate_displacement(p, ps, K, "hl")
+    Kinv = np.linalg.inv(K)
+    m, ms = homogeneous(p) @ Kinv.T, homogeneous(ps) @ Kinv.T
+    _, beta = _rho_beta(d.H, d.R, d.t, d.n, m, ms)
+    w0 = np.maximum(ms @ d.n + beta, 1e-3 * max(float(np.median(ms @ d.n)), 1e-6))
+    return d, w0
+
+
+def test_refinement_jacobian_blocks_match_finite_differences():
+    from servocell.servo.refine import _blocks, _residuals
+
+    rng = np.random.default_rng(40)
+    s = random_sample("generic", 10, rng)
+    Kinv = np.linalg.inv(s.K)
+    ms = homogeneous(s.p_star + rng.normal(0, 2, s.p.shape)) @ Kinv.T
+    w = 1.0 / s.X_star[:, 2] * rng.uniform(0.8, 1.2, 10)
+    K2, c = s.K[:2, :2], s.K[:2, 2]
+    q, rc, _ = _residuals(s.R, s.t, ms, w, s.p, s.p_star, K2, c)
+    A, B = _blocks(s.R, s.t, ms, w, q, K2, True)
+    eps = 1e-7
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps
+        R2, t2 = rotation_from_thetau(d[:3]) @ s.R, s.t + d[3:]
+        num = (_residuals(R2, t2, ms, w, s.p, s.p_star, K2, c)[1] - rc) / eps
+        assert np.allclose(num, A[:, :, k], rtol=1e-4, atol=1e-3), k
+    for k in range(3):
+        ms2, w2 = ms.copy(), w.copy()
+        if k < 2:
+            ms2[:, k] += eps
+        else:
+            w2 += eps
+        num = (_residuals(s.R, s.t, ms2, w2, s.p, s.p_star, K2, c)[1] - rc) / eps
+        assert np.allclose(num, B[:, :, k], rtol=1e-4, atol=1e-2), k
+
+
+def test_refinement_converges_to_scipys_cost():
+    """From HL's start on generic scenes at 1 px: the cost within 1 % of scipy's least_squares (trf,
+    analytic Jacobian, positive depths) in at least 95 % of the runs (here 19 of 20), every run
+    stopped by a convergence test, not the iteration cap (bench/estimation.py: the full figure)."""
+    from servocell.servo.refine import refine_two_view, refine_two_view_scipy
+
+    rng = np.random.default_rng(41)
+    ratios = []
+    for _ in range(20):
+        s = random_sample("generic", 16, rng)
+        p, ps = s.p + rng.normal(0, 1, s.p.shape), s.p_star + rng.normal(0, 1, s.p.shape)
+        d, w0 = _hl_start(p, ps, s.K)
+        *_, info = refine_two_view(p, ps, s.K, d.R, d.t, w0)
+        *_, ref = refine_two_view_scipy(p, ps, s.K, d.R, d.t, w0)
+        assert info["converged"] and info["reason"] != "max_iterations", info
+        ratios.append(info["cost"] / ref["cost"])
+    assert np.sum(np.array(ratios) <= 1.01) >= 19, ratios
+
+
+def test_refinement_rejects_bad_depths_and_keeps_them_positive():
+    from servocell.servo.refine import refine_two_view
+
+    rng = np.random.default_rng(42)
+    s = random_sample("generic", 12, rng)
+    with pytest.raises(ValueError, match="inv_depth must be positive"):
+        refine_two_view(s.p, s.p_star, s.K, s.R, s.t, np.r_[-1.0, np.ones(11)])
+    p, ps = s.p + rng.normal(0, 3, s.p.shape), s.p_star + rng.normal(0, 3, s.p.shape)
+    R, t, ms, w, info = refine_two_view(p, ps, s.K, np.eye(3), s.t * 0.1, np.full(12, 0.2))
+    assert np.all(w > 0) and np.all((ms @ R.T + w[:, None] * t)[:, 2] > 0) and info["converged"]
+
+
+@pytest.mark.parametrize("kind", ["final_position", "pure_rotation"])
+def test_default_estimator_beats_the_dlt_homography_near_the_goal(kind):
+    """At t = 0 the refinement keeps the rotation-only model (F-test) and its R is at least as good as
+    the nearest rotation of OpenCV's DLT homography (bench/estimation.py: the full tables)."""
+    import cv2
+
+    rng = np.random.default_rng(43)
+    ours, dlt, models = [], [], []
+    for _ in range(25):
+        s = random_sample(kind, 16, rng)
+        p, ps = s.p + rng.normal(0, 1, s.p.shape), s.p_star + rng.normal(0, 1, s.p.shape)
+        d = estimate_displacement(p, ps, s.K, "hl", refine=True)
+        models.append(d.info["model"])
+        ours.append(rotation_error_deg(s.R, d.R))
+        G, _ = cv2.findHomography(ps, p, 0)
+        U, _, Vt = np.linalg.svd(np.linalg.inv(s.K) @ G @ s.K)
+        dlt.append(rotation_error_deg(s.R, U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt))
+    assert models.count("rotation") >= 20, models
+    assert np.mean(ours) <= np.mean(dlt), (np.mean(ours), np.mean(dlt))
+
+
+def test_default_estimator_keeps_the_general_model_for_generic_displacements():
+    rng = np.random.default_rng(44)
+    ours, el = [], []
+    for _ in range(25):
+        s = random_sample("generic", 16, rng)
+        p, ps = s.p + rng.normal(0, 1, s.p.shape), s.p_star + rng.normal(0, 1, s.p.shape)
+        d = estimate_displacement(p, ps, s.K, "hl", refine=True)
+        assert d.info["model"] == "general"
+        ours.append(rotation_error_deg(s.R, d.R))
+        el.append(rotation_error_deg(s.R, estimate_displacement(p, ps, s.K, "el").R))
+    assert np.mean(ours) <= np.mean(el) and np.median(ours) <= np.median(el)
