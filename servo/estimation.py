@@ -47,6 +47,10 @@ AMBIGUITY_RAD = 1e-6
 # The refinement keeps the rotation-only model (t = 0) unless the general one explains the points
 # better at this level of the F-test (_refine_plane_solution).
 ROTATION_MODEL_LEVEL = 0.99
+# With previous=, the refinement starts from the previous frame's solution; it falls back to HL
+# when its rms reprojection error exceeds twice the previous one plus this (px).
+WARM_RMS_MARGIN_PX = 0.5
+WARM_DEPTH_RANGE = 3.0
 
 
 class EstimationError(ValueError):
@@ -394,6 +398,10 @@ def _transfer_rms_px(p, K, H, t, m_star, beta) -> float:
 
 
 def _estimate_plane_method(method, p, p_star, K, previous, normal_prior, refine):
+    if refine and previous is not None:
+        d = _warm_refinement(p, p_star, K, previous, method)
+        if d is not None:
+            return d
     reuse = previous is not None and previous.reference is not None and previous.method == method \
         and np.max(previous.reference) < p.shape[0]
     scores = None if reuse else reference_scores(p, p_star)
@@ -469,35 +477,49 @@ def _rotation_model_threshold(n: int) -> float:
 
 
 def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info):
-    """Maximum-likelihood refinement (servo.refine) of an hl / vp solution, re-expressed on the same
-    virtual plane: n* and d* from the refined reference points, t/d*, H = R + t n*^T, rho.
+    """Maximum-likelihood refinement (servo.refine) of an hl / vp solution, started from it (d* = 1
+    units, so t = t/d* and 1/Z*_j = n*^T m*_j + beta_j, the virtual parallax), then re-expressed on the
+    same virtual plane (:func:`_ml_solution`)."""
+    w0 = np.maximum(ms @ n + beta, 1e-3 * max(float(np.median(ms @ n)), 1e-6))
+    return _ml_solution(p, p_star, K, ref, n, (R, t, None, w0), None, info)
 
-    Model selection (not in the paper): the rotation-only model (t = 0) is fitted too, and kept when
-    the general model does not explain the points significantly better (F-test at
-    ROTATION_MODEL_LEVEL): the general model's cost drops by (n + 2) degrees of freedom
-    (t, and one depth per point, less the scale), F = ((c_rot - c_gen) / (n + 2)) / (c_gen / (n - 5)).
-    Near the goal (t below what the noise resolves) the general model fits the noise with t and the
-    depths, and its R pays for it (the rotation / translation ambiguity); the rotation-only model
-    estimates R from every point with 3 unknowns."""
+
+def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info):
+    """Fit the general and the rotation-only two-view models (servo.refine) and keep one; returns
+    (R, t/d*, n*, H, rho) on the virtual plane of the reference points ``ref``.
+
+    general_start: (R, t, m* or None, w); rotation_start: (R, m*) or None (then from the general fit).
+    The refined state of both is left in info["ml_state"] (the next frame's start, with previous=).
+
+    Model selection (not in the paper): the rotation-only model (t = 0) is kept when the general model
+    does not explain the points significantly better (F-test at ROTATION_MODEL_LEVEL): the general
+    model's cost drops by (n + 2) degrees of freedom (t, and one depth per point, less the scale),
+    F = ((c_rot - c_gen) / (n + 2)) / (c_gen / (n - 5)). Near the goal (t below what the noise
+    resolves) the general model fits the noise with t and the depths, and its R pays for it (the
+    rotation / translation ambiguity); the rotation-only model estimates R from every point with 3
+    unknowns."""
     from servocell.servo.refine import refine_two_view
 
-    # start: units with d* = 1, so t = t/d* and 1/Z*_j = n*^T m*_j + beta_j (virtual parallax)
-    w0 = np.maximum(ms @ n + beta, 1e-3 * max(float(np.median(ms @ n)), 1e-6))
-    R_g, t_s, ms_r, w, rinfo = refine_two_view(p, p_star, K, R, t, w0)
+    R0, t0, ms0, w0 = general_start
+    R_g, t_s, ms_r, w, rinfo = refine_two_view(p, p_star, K, R0, t0, w0, m_star=ms0)
     X_ref = ms_r[ref] / w[ref, None]
     n_new = cross3(X_ref[1] - X_ref[0], X_ref[2] - X_ref[0])
     n_new /= np.linalg.norm(n_new)
-    if n_new @ n < 0:
+    if n_new @ n_hint < 0:
         n_new = -n_new
     d_star = float(n_new @ X_ref[0])
     t_d = t_s / d_star
     npts = p.shape[0]
-    R_r, _, ms_rot, _, rot_info = refine_two_view(p, p_star, K, R_g, np.zeros(3), w, translation=False)
+    Rr0, msr0 = rotation_start if rotation_start is not None else (R_g, None)
+    R_r, _, ms_rot, _, rot_info = refine_two_view(p, p_star, K, Rr0, np.zeros(3), w, translation=False,
+                                                  m_star=msr0)
     c_gen, c_rot = rinfo["cost"], rot_info["cost"]
     F = ((c_rot - c_gen) / (npts + 2)) / max(c_gen / (npts - 5), 1e-300)
     info.update(refined=True, refine_rms_px=rinfo["rms_px"], refine_iterations=rinfo["iterations"],
                 refine_reason=rinfo["reason"], rotation_model_F=float(F),
-                rotation_model_rms_px=rot_info["rms_px"])
+                rotation_model_rms_px=rot_info["rms_px"], rotation_model_iterations=rot_info["iterations"],
+                ml_state={"general": (R_g, t_s, ms_r, w), "rotation": (R_r, ms_rot),
+                          "rms_px": rinfo["rms_px"]})
     if F < _rotation_model_threshold(npts):
         info.update(model="rotation", refine_rms_px=rot_info["rms_px"])
         rho = (ms_rot @ R_r.T)[:, 2]  # t = 0: Z_j / Z*_j = (R m*_j)_z
@@ -506,6 +528,30 @@ def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info):
     H = R_g + np.outer(t_d, n_new)
     rho = (ms_r @ R_g.T + w[:, None] * t_s)[:, 2]  # Z_j / Z*_j = (R m*_j + w_j t)_z
     return R_g, t_d, n_new, H, rho
+
+
+def _warm_refinement(p, p_star, K, previous, method):
+    """The servo-loop path (previous= a refined estimate on the same points): the ML fit started from
+    the previous frame's refined state; HL is not recomputed (the previous solution is a closer start
+    than HL's, and the desired image does not change). None if the fit is much worse than the
+    previous frame's (the full path then runs)."""
+    state = previous.info.get("ml_state")
+    if (state is None or previous.method != method or previous.reference is None
+            or state["general"][2].shape[0] != p.shape[0]):
+        return None
+    info = {"disambiguation": "previous", "warm_start": True}
+    ref = np.asarray(previous.reference)
+    R0, t0, ms0, w0 = state["general"]
+    # near the goal the depths are unobservable (t -> 0) and would random-walk from frame to frame to
+    # the bounds (points at infinity or at the optical centre), a bad start once t grows again:
+    # they restart within WARM_DEPTH_RANGE of their median
+    med = float(np.median(w0))
+    w0 = np.clip(w0, med / WARM_DEPTH_RANGE, med * WARM_DEPTH_RANGE)
+    R, t, n, H, rho = _ml_solution(p, p_star, K, ref, previous.n, (R0, t0, ms0, w0), state["rotation"], info)
+    if not np.isfinite(info["refine_rms_px"]) or info["ml_state"]["rms_px"] > 2.0 * state["rms_px"] + WARM_RMS_MARGIN_PX:
+        return None
+    return Displacement(R=R, t=t, n=n, method=method, candidates=[(R, t, n)], reference=ref,
+                        rho_all=rho, r=float(np.linalg.det(H)), H=H, info=info)
 
 
 def _hartley_normaliser(p: np.ndarray) -> np.ndarray:

@@ -20,7 +20,9 @@ the damped normal equations by the Schur complement over the b_j (Hartley & Ziss
 vectorised over the points (batched 3 x 3 inverses). Damping is Marquardt's (lambda times the
 diagonal) with Nielsen's update (lambda *= max(1/3, 1 - (2 rho - 1)^3) after a step whose gain ratio
 rho is positive, lambda *= nu, nu *= 2 after a rejected one); a step that puts a point behind either
-camera (w_j <= 0 or (R m*_j + w_j t)_z <= 0) is rejected. Iterations stop on convergence: relative
+camera ((R m*_j + w_j t)_z <= 0) is rejected; the inverse depths are kept positive by projection
+(w_j >= W_FLOOR times their median; a depth at the floor that the gradient pushes out is frozen for
+the step, an active set). Iterations stop on convergence: relative
 cost decrease below ``ftol``, step below ``xtol``, or gradient below ``gtol`` (``max_iterations`` is a
 safety cap, reported in ``info["reason"]``).
 
@@ -45,6 +47,8 @@ from servocell.servo.geometry import rotation_from_thetau
 # Lower bound of the damping: keeps the normal equations regular along the scale gauge (t -> s t,
 # w -> w / s leaves every residual unchanged).
 LAMBDA_MIN = 1e-10
+# Lower bound of the inverse depths, relative to their median at the start (projected steps).
+W_FLOOR = 1e-4
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -84,7 +88,7 @@ def _blocks(R, t, ms, w, q, K2, translation):
 
 def refine_two_view(p: np.ndarray, p_star: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
                     inv_depth: np.ndarray, translation: bool = True, max_iterations: int = 200,
-                    ftol: float = 1e-10, xtol: float = 1e-10, gtol: float = 1e-10, m_star=None):
+                    ftol: float = 1e-5, xtol: float = 1e-8, gtol: float = 1e-10, m_star=None):
     """Minimise the reprojection error in both images over (R, t, m*_j, w_j) (module docstring).
 
     p, p_star: (n, 2) pixels; R, t: start (t in any scale, w in the matching scale: X* = m* / w);
@@ -106,6 +110,10 @@ def refine_two_view(p: np.ndarray, p_star: np.ndarray, K: np.ndarray, R: np.ndar
     if translation and not np.all(w > 0):
         raise ValueError(f"refine_two_view: inv_depth must be positive, got min {w.min()}")
     na, nb = (6, 3) if translation else (3, 2)
+    # positive depths: w_j >= w_floor (a point at 10^4 times the median depth is at infinity)
+    w_median = float(np.median(w))
+    w_floor = W_FLOOR * w_median if translation else 0.0
+    w = np.maximum(w, w_floor)
     # desired-image rows: d(K m*)/d(x*, y*) = K2, nothing else; their normal-matrix block is constant
     DtD = np.zeros((nb, nb))
     DtD[:2, :2] = K2.T @ K2
@@ -124,6 +132,15 @@ def refine_two_view(p: np.ndarray, p_star: np.ndarray, K: np.ndarray, R: np.ndar
             g_a = np.einsum("nia,ni->a", A, r_cur)
             g_b = np.einsum("nia,ni->na", B, r_cur)
             g_b[:, :2] += r_des @ K2
+            if translation:
+                # active bound (projected LM): a depth at its floor that the gradient pushes further
+                # out is frozen for this step; it is released as soon as the gradient turns
+                active = (w <= w_floor * (1.0 + 1e-9)) & (g_b[:, 2] > 0)
+                if active.any():
+                    W[active, :, 2] = 0.0
+                    V[active, 2, :] = V[active, :, 2] = 0.0
+                    V[active, 2, 2] = 1.0
+                    g_b[active, 2] = 0.0
             dU = np.diagonal(U).copy()
             dV = np.diagonal(V, axis1=1, axis2=2).copy()
             floor = 1e-12 * max(float(dU.max()), float(dV.max()), 1e-300)
@@ -157,9 +174,15 @@ def refine_two_view(p: np.ndarray, p_star: np.ndarray, K: np.ndarray, R: np.ndar
         t_new = t + da[3:6] if translation else t
         ms_new = ms.copy()
         ms_new[:, :2] += db[:, :2]
-        w_new = w + db[:, 2] if translation else w
+        if translation:
+            w_new = np.maximum(w + db[:, 2], w_floor)  # projected on w >= w_floor
+            # the scale gauge (t -> s t, w -> w / s changes no residual) fixed: median w kept
+            s_gauge = float(np.median(w_new)) / w_median
+            w_new, t_new = w_new / s_gauge, t_new * s_gauge
+        else:
+            w_new = w
         q_new, rc_new, rd_new = _residuals(R_new, t_new, ms_new, w_new, p, p_star, K2, c)
-        feasible = np.all(q_new[:, 2] > 0) and (not translation or np.all(w_new > 0))
+        feasible = bool(np.all(q_new[:, 2] > 0))
         cost_new = float((rc_new ** 2).sum() + (rd_new ** 2).sum()) if feasible else np.inf
         gain = (cost - cost_new) / pred if pred > 0 else -1.0
         if feasible and gain > 0:
