@@ -6,18 +6,21 @@ Four simulations with 1 px Gaussian noise on both images, random objects and dis
 displacement; for 8 to 30 points; for the methods
 
     hl     the paper's HL (virtual-plane homography, servo.estimation)
-    hl+ml  HL followed by the maximum-likelihood refinement (servo.refine; not in the paper)
+    hl+ml  the servo's default: HL followed by the maximum-likelihood refinement (servo.refine; not
+           in the paper), the rotation-only model kept when the general one is not significantly better
     vp     virtual parallax (Boufama & Mohr)
     el     normalised eight-point + essential matrix
     cv-E   OpenCV findEssentialMat (5-point, RANSAC) + recoverPose
     cv-H   OpenCV findHomography (all points, least squares) + decomposeHomographyMat
+    cv-H-R OpenCV findHomography, the nearest rotation to K^-1 G K (the baseline at t = 0)
 
 Prints a table of mean / std / max rotation error (deg, angle of R R_hat^T) and translation
 direction error (deg), the paper's figures where the text gives them, the timing of each method
 (median microseconds per call on 16 points, same run), and writes figures like the paper's
 Figures 6-9 (PNG) and a JSON file with every number.
 
-    python bench/estimation.py                 # 200 samples per point count (about a minute)
+    python bench/estimation.py --samples 30 --refine-scenes 30 --points 8,16 --no-plots  # quick look
+    python bench/estimation.py                 # 200 samples per point count
     python bench/estimation.py --samples 2000  # closer to the paper's 10000
 """
 
@@ -37,7 +40,7 @@ from servocell.servo.estimation import EstimationError, estimate_displacement  #
 from servocell.servo.geometry import angle_between_deg, rotation_error_deg  # noqa: E402
 from servocell.sim.two_view import SCENARIOS, random_sample  # noqa: E402
 
-METHODS = ("hl", "hl+ml", "vp", "el", "cv-E", "cv-H")
+METHODS = ("hl", "hl+ml", "vp", "el", "cv-E", "cv-H", "cv-H-R")
 # Numbers the paper's text gives (section 5.1, 16 points); the rest is only in its figures.
 PAPER = {("planar", "hl"): (6.0, 15.0), ("planar", "el"): (18.0, 40.0)}
 
@@ -65,7 +68,17 @@ def _cv_homography(p, p_star, K):
     return Rs[best], ts[best].ravel()
 
 
+def _cv_homography_rotation(p, p_star, K):
+    G, _ = cv2.findHomography(p_star, p, 0)
+    if G is None:
+        raise EstimationError("findHomography failed")
+    U, _, Vt = np.linalg.svd(np.linalg.inv(K) @ G @ K)
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt, np.zeros(3)
+
+
 def run_method(method, p, p_star, K):
+    if method == "cv-H-R":
+        return _cv_homography_rotation(p, p_star, K)
     if method == "cv-E":
         return _cv_essential(p, p_star, K)
     if method == "cv-H":
@@ -77,7 +90,7 @@ def run_method(method, p, p_star, K):
     return d.R, d.t
 
 
-def accuracy(samples: int, points: list[int], noise: float, seed: int, progress=True) -> dict:
+def accuracy(samples: int, points: list[int], noise: float, seed: int, progress=True, methods=METHODS) -> dict:
     """errors[scenario][method][n] = {'rot': [...], 'trans': [...], 'failures': k}"""
     rng = np.random.default_rng(seed)
     out: dict = {}
@@ -85,23 +98,23 @@ def accuracy(samples: int, points: list[int], noise: float, seed: int, progress=
     done = 0
     t0 = time.perf_counter()
     for kind in SCENARIOS:
-        out[kind] = {m: {} for m in METHODS}
+        out[kind] = {m: {} for m in methods}
         for n in points:
-            acc = {m: {"rot": [], "trans": [], "failures": 0} for m in METHODS}
+            acc = {m: {"rot": [], "trans": [], "failures": 0} for m in methods}
             for _ in range(samples):
                 s = random_sample(kind, n, rng)
                 p = s.p + rng.normal(0.0, noise, s.p.shape)
                 ps = s.p_star + rng.normal(0.0, noise, s.p.shape)
-                for m in METHODS:
+                for m in methods:
                     try:
                         R, t = run_method(m, p, ps, s.K)
                     except (EstimationError, cv2.error):
                         acc[m]["failures"] += 1
                         continue
                     acc[m]["rot"].append(rotation_error_deg(s.R, R))
-                    if np.linalg.norm(s.t) > 0 and np.linalg.norm(t) > 1e-12:
+                    if np.linalg.norm(s.t) > 0 and np.linalg.norm(t) > 1e-12 and m != "cv-H-R":
                         acc[m]["trans"].append(angle_between_deg(s.t, t))
-            for m in METHODS:
+            for m in methods:
                 out[kind][m][n] = acc[m]
             done += 1
             if progress:
@@ -121,27 +134,33 @@ def _stats(v):
 
 
 def timing(n: int, seed: int, repeats: int) -> dict:
-    """Median microseconds per call, all methods on the same generic samples, interleaved."""
+    """Median microseconds per call, all methods on the same generic samples, interleaved. The servo
+    loop's call gets ``previous`` = the estimate of the frame before (same scene, fresh noise)."""
     rng = np.random.default_rng(seed)
-    cases = []
+    cases, prevs, prevs_ml = [], [], []
     for _ in range(20):
         s = random_sample("generic", n, rng)
-        cases.append((s.p + rng.normal(0, 1, s.p.shape), s.p_star + rng.normal(0, 1, s.p.shape), s.K))
-    prevs = [estimate_displacement(p, ps, K, "hl") for p, ps, K in cases]
+        ps = s.p_star + rng.normal(0, 1, s.p.shape)
+        before = s.p + rng.normal(0, 1, s.p.shape)
+        cases.append((s.p + rng.normal(0, 1, s.p.shape), ps, s.K))
+        prevs.append(estimate_displacement(before, ps, s.K, "hl"))
+        prevs_ml.append(estimate_displacement(before, ps, s.K, "hl", refine=True))
 
     def cv_8point(p, ps, K):
         F, _ = cv2.findFundamentalMat(ps, p, cv2.FM_8POINT)
         cv2.recoverPose(K.T @ F @ K, ps, p, K)
 
     fns = {
-        "cv 8-point + recoverPose (baseline)": lambda i: cv_8point(*cases[i]),
+        BASELINE: lambda i: cv_8point(*cases[i]),
+        DEFAULT_FIRST: lambda i: estimate_displacement(*cases[i], "hl", refine=True),
+        DEFAULT_LOOP: lambda i: estimate_displacement(*cases[i], "hl", previous=prevs_ml[i], refine=True),
         "hl (first call: 4 planes for disambiguation)": lambda i: estimate_displacement(*cases[i], "hl"),
         "hl (servo loop: previous=)": lambda i: estimate_displacement(*cases[i], "hl", previous=prevs[i]),
-        "hl+ml (servo loop: previous=, refine=True)": lambda i: estimate_displacement(*cases[i], "hl", previous=prevs[i], refine=True),
         "vp": lambda i: estimate_displacement(*cases[i], "vp"),
         "el": lambda i: estimate_displacement(*cases[i], "el"),
         "cv-E": lambda i: _cv_essential(*cases[i]),
         "cv-H": lambda i: _cv_homography(*cases[i]),
+        "cv-H-R": lambda i: _cv_homography_rotation(*cases[i]),
     }
     times = {k: [] for k in fns}
     for r in range(repeats):
@@ -153,13 +172,78 @@ def timing(n: int, seed: int, repeats: int) -> dict:
     return {k: float(np.median(v)) for k, v in times.items()}
 
 
+BASELINE = "cv 8-point + recoverPose (baseline)"
+DEFAULT_FIRST = "hl+ml, the default (first call)"
+DEFAULT_LOOP = "hl+ml, the default (servo loop: previous=)"
+
+
+def refinement_convergence(scenes: int, seed: int, noise: float = 1.0) -> dict:
+    """servo.refine from HL's start against scipy's least_squares (trf, analytic Jacobian, w >= 0) on
+    generic scenes: cost ratio, iterations, stop reasons."""
+    from servocell.servo.estimation import _rho_beta
+    from servocell.servo.geometry import homogeneous
+    from servocell.servo.refine import refine_two_view, refine_two_view_scipy
+
+    rng = np.random.default_rng(seed + 1)
+    ratios, iters, reasons, rot_gap = [], [], {}, []
+    for _ in range(scenes):
+        s = random_sample("generic", 16, rng)
+        p, ps = s.p + rng.normal(0, noise, s.p.shape), s.p_star + rng.normal(0, noise, s.p.shape)
+        d = estimate_displacement(p, ps, s.K, "hl")
+        Kinv = np.linalg.inv(s.K)
+        m, ms = homogeneous(p) @ Kinv.T, homogeneous(ps) @ Kinv.T
+        _, beta = _rho_beta(d.H, d.R, d.t, d.n, m, ms)
+        w0 = np.maximum(ms @ d.n + beta, 1e-3 * max(float(np.median(ms @ d.n)), 1e-6))
+        R1, *_, a = refine_two_view(p, ps, s.K, d.R, d.t, w0)
+        R2, *_, b = refine_two_view_scipy(p, ps, s.K, d.R, d.t, w0)
+        ratios.append(a["cost"] / b["cost"])
+        iters.append(a["iterations"])
+        reasons[a["reason"]] = reasons.get(a["reason"], 0) + 1
+        rot_gap.append(rotation_error_deg(s.R, R1) - rotation_error_deg(s.R, R2))
+    r = np.array(ratios)
+    return {"scenes": scenes, "within_1pct": float(np.mean(r <= 1.01)), "worst_ratio": float(r.max()),
+            "better_than_scipy_by_1pct": float(np.mean(r < 0.99)), "iterations_median": float(np.median(iters)),
+            "iterations_max": int(max(iters)), "reasons": reasons,
+            "rotation_error_minus_scipy_mean_deg": float(np.mean(rot_gap))}
+
+
+def default_table(samples: int, noise: float, seed: int, n: int = 16) -> dict:
+    """Rotation error (deg) of hl, the default (hl+ml), cv-H-R and el in the four scenarios."""
+    res = accuracy(samples, [n], noise, seed, progress=False, methods=("hl", "hl+ml", "cv-H-R", "el"))
+    return {kind: {m: res[kind][m][n]["rot"] for m in ("hl", "hl+ml", "cv-H-R", "el")} for kind in SCENARIOS}
+
+
+def print_default_table(tables: dict) -> list[str]:
+    """The issue's table at each noise level, and the verdict on each target."""
+    verdicts = []
+    for noise, tab in tables.items():
+        print(f"\n### {noise} px noise: rotation error mean (median), deg, 16 points\n")
+        print("| scenario | hl | hl+ml (default) | cv-H-R (OpenCV DLT homography, nearest rotation) | el |")
+        print("|---|---|---|---|---|")
+        for kind in SCENARIOS:
+            cells = [f"{np.mean(tab[kind][m]):.3f} ({np.median(tab[kind][m]):.3f})" if tab[kind][m] else "n/a"
+                     for m in ("hl", "hl+ml", "cv-H-R", "el")]
+            print(f"| {kind} | " + " | ".join(cells) + " |")
+        mean = {k: {m: float(np.mean(v)) for m, v in tab[k].items() if v} for k in tab}
+        med = {k: {m: float(np.median(v)) for m, v in tab[k].items() if v} for k in tab}
+        for kind in ("final_position", "pure_rotation"):
+            r = mean[kind]["hl+ml"] / mean[kind]["cv-H-R"]
+            verdicts.append(f"{noise} px, {kind}: default / cv-H-R = {r:.2f} (target <= 1.2: {'met' if r <= 1.2 else 'MISSED'})")
+        g = mean["generic"]["hl+ml"] <= mean["generic"]["el"] and med["generic"]["hl+ml"] <= med["generic"]["el"]
+        verdicts.append(f"{noise} px, generic: default {mean['generic']['hl+ml']:.3f} (median {med['generic']['hl+ml']:.3f}) "
+                        f"vs el {mean['generic']['el']:.3f} ({med['generic']['el']:.3f}) (target <= el: {'met' if g else 'MISSED'})")
+        verdicts.append(f"{noise} px, planar: default {mean['planar']['hl+ml']:.3f} (target < 6, the paper's HL: "
+                        f"{'met' if mean['planar']['hl+ml'] < 6 else 'MISSED'})")
+    return verdicts
+
+
 def plot(results: dict, points: list[int], out_dir: Path) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    markers = {"hl": "o", "hl+ml": "*", "vp": "s", "el": "^", "cv-E": "v", "cv-H": "D"}
+    markers = {"hl": "o", "hl+ml": "*", "vp": "s", "el": "^", "cv-E": "v", "cv-H": "D", "cv-H-R": "x"}
     files = []
     titles = {"planar": "Fig. 6: planar object", "final_position": "Fig. 7: final position (R=I, t=0)",
               "pure_rotation": "Fig. 8: pure 10 deg rotation", "generic": "Fig. 9: generic displacement"}
@@ -193,6 +277,10 @@ def main(argv=None) -> int:
     ap.add_argument("--points", default="8,10,12,16,20,25,30", help="point counts (default 8,10,12,16,20,25,30)")
     ap.add_argument("--noise", type=float, default=1.0, help="image noise standard deviation, px (default 1)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--table-noise", default="1,0.2,0.05",
+                    help="noise levels (px) of the default-estimator table (default 1,0.2,0.05)")
+    ap.add_argument("--refine-scenes", type=int, default=200,
+                    help="generic scenes of the refinement-vs-scipy comparison (default 200)")
     ap.add_argument("--timing-repeats", type=int, default=400, help="calls per method for the timing (default 400)")
     ap.add_argument("--out", type=Path, default=Path("out/bench"), help="folder for figures and JSON (default out/bench)")
     ap.add_argument("--no-plots", action="store_true")
@@ -205,6 +293,12 @@ def main(argv=None) -> int:
         ap.error("--points: every count must be >= 8 (the methods need 8 points)")
     if args.samples < 1:
         ap.error("--samples must be >= 1")
+    try:
+        table_noise = [float(v) for v in args.table_noise.split(",")]
+    except ValueError:
+        ap.error(f"--table-noise must be comma-separated numbers, got {args.table_noise!r}")
+    if args.refine_scenes < 1:
+        ap.error("--refine-scenes must be >= 1")
     args.out.mkdir(parents=True, exist_ok=True)
 
     print(f"accuracy: {args.samples} samples x {len(points)} point counts x {len(SCENARIOS)} scenarios, "
@@ -238,16 +332,42 @@ def main(argv=None) -> int:
         ratios[kind] = row
         print(f"| {kind} | " + " | ".join(f"{v:.1f}" for v in row) + " |")
 
+    print(f"\n## The default estimator against the baselines ({args.samples} samples per case)", flush=True)
+    tables = {noise: default_table(args.samples, noise, args.seed) for noise in table_noise}
+    verdicts = print_default_table(tables)
+
+    print(f"\n## The refinement against scipy's least_squares ({args.refine_scenes} generic scenes, 1 px, "
+          "from HL's start)\n", flush=True)
+    conv = refinement_convergence(args.refine_scenes, args.seed)
+    print(f"cost within 1 % of scipy's: {100 * conv['within_1pct']:.1f} % (target >= 95 %); more than 1 % below "
+          f"it: {100 * conv['better_than_scipy_by_1pct']:.1f} %; worst ratio {conv['worst_ratio']:.3f}; "
+          f"iterations median {conv['iterations_median']:.0f}, max {conv['iterations_max']}; stopped by {conv['reasons']}; "
+          f"rotation error minus scipy's, mean {conv['rotation_error_minus_scipy_mean_deg']:+.3f} deg")
+    verdicts.append(f"refinement: {100 * conv['within_1pct']:.1f} % within 1 % of scipy "
+                    f"(target >= 95 %: {'met' if conv['within_1pct'] >= 0.95 else 'MISSED'}); "
+                    f"iteration cap hit {conv['reasons'].get('max_iterations', 0)} times")
+
     print(f"\n## Time per call (median of {args.timing_repeats}, same run)\n", flush=True)
     times = {n: timing(n, args.seed, args.timing_repeats) for n in (16, 64)}
     print("| method | 16 points (us) | 64 points (us) | 16 points vs baseline |")
     print("|---|---|---|---|")
-    base = times[16]["cv 8-point + recoverPose (baseline)"]
+    base = times[16][BASELINE]
     for k in times[16]:
         print(f"| {k} | {times[16][k]:.0f} | {times[64][k]:.0f} | {times[16][k] / base:.2f}x |")
+    loop, first, loop64 = times[16][DEFAULT_LOOP], times[16][DEFAULT_FIRST], times[64][DEFAULT_LOOP]
+    verdicts.append(f"speed: servo-loop call {loop:.0f} us vs baseline {base:.0f} us = {loop / base:.2f}x "
+                    f"(target <= 1: {'met' if loop <= base else 'MISSED'}); first call {first / base:.2f}x "
+                    f"(target <= 2: {'met' if first <= 2 * base else 'MISSED'}); 64 points in the loop "
+                    f"{loop64:.0f} us (target < 1000: {'met' if loop64 < 1000 else 'MISSED'})")
+    print("\n## Targets (issue 16)\n")
+    for v in verdicts:
+        print(f"- {v}")
 
     summary = {"args": {k: str(v) for k, v in vars(args).items()}, "table_at_points": n_ref, "table": table,
                "el_over_hl_rotation": ratios, "points": points, "timing_us": {str(k): v for k, v in times.items()},
+               "default_tables": {str(k): {kind: {m: _stats(v) for m, v in t.items()} for kind, t in tab.items()}
+                                  for k, tab in tables.items()},
+               "refinement_vs_scipy": conv, "targets": verdicts,
                "per_point_count": {kind: {m: {str(n): {"rot": _stats(res[kind][m][n]["rot"]),
                                                          "trans": _stats(res[kind][m][n]["trans"]),
                                                          "failures": res[kind][m][n]["failures"]}
