@@ -48,8 +48,11 @@ AMBIGUITY_RAD = 1e-6
 # better at this level of the F-test (_refine_plane_solution).
 ROTATION_MODEL_LEVEL = 0.99
 # With previous=, the refinement starts from the previous frame's solution; it falls back to HL
-# when its rms reprojection error exceeds twice the previous one plus this (px).
-WARM_RMS_MARGIN_PX = 0.5
+# when its rms reprojection error exceeds WARM_RMS_RATIO times the previous one plus
+# WARM_RMS_MARGIN_PX (a warm fit stuck away from the minimum; the noise alone changes the rms of 8-30
+# points by well under 50 % from frame to frame).
+WARM_RMS_RATIO = 1.5
+WARM_RMS_MARGIN_PX = 0.05
 WARM_DEPTH_RANGE = 3.0
 
 
@@ -548,7 +551,7 @@ def _warm_refinement(p, p_star, K, previous, method):
     med = float(np.median(w0))
     w0 = np.clip(w0, med / WARM_DEPTH_RANGE, med * WARM_DEPTH_RANGE)
     R, t, n, H, rho = _ml_solution(p, p_star, K, ref, previous.n, (R0, t0, ms0, w0), state["rotation"], info)
-    if not np.isfinite(info["refine_rms_px"]) or info["ml_state"]["rms_px"] > 2.0 * state["rms_px"] + WARM_RMS_MARGIN_PX:
+    if not np.isfinite(info["refine_rms_px"]) or info["ml_state"]["rms_px"] > WARM_RMS_RATIO * state["rms_px"] + WARM_RMS_MARGIN_PX:
         return None
     return Displacement(R=R, t=t, n=n, method=method, candidates=[(R, t, n)], reference=ref,
                         rho_all=rho, r=float(np.linalg.det(H)), H=H, info=info)

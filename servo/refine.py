@@ -21,7 +21,7 @@ vectorised over the points (batched 3 x 3 inverses). Damping is Marquardt's (lam
 diagonal) with Nielsen's update (lambda *= max(1/3, 1 - (2 rho - 1)^3) after a step whose gain ratio
 rho is positive, lambda *= nu, nu *= 2 after a rejected one); a step that puts a point behind either
 camera ((R m*_j + w_j t)_z <= 0) is rejected; the inverse depths are kept positive by projection
-(w_j >= W_FLOOR times their median; a depth at the floor that the gradient pushes out is frozen for
+(w_j >= W_FLOOR times their geometric mean; a depth at the floor that the gradient pushes out is frozen for
 the step, an active set). Iterations stop on convergence: relative
 cost decrease below ``ftol``, step below ``xtol``, or gradient below ``gtol`` (``max_iterations`` is a
 safety cap, reported in ``info["reason"]``).
@@ -47,7 +47,7 @@ from servocell.servo.geometry import rotation_from_thetau
 # Lower bound of the damping: keeps the normal equations regular along the scale gauge (t -> s t,
 # w -> w / s leaves every residual unchanged).
 LAMBDA_MIN = 1e-10
-# Lower bound of the inverse depths, relative to their median at the start (projected steps).
+# Lower bound of the inverse depths, relative to their geometric mean (projected steps).
 W_FLOOR = 1e-4
 
 
@@ -110,9 +110,9 @@ def refine_two_view(p: np.ndarray, p_star: np.ndarray, K: np.ndarray, R: np.ndar
     if translation and not np.all(w > 0):
         raise ValueError(f"refine_two_view: inv_depth must be positive, got min {w.min()}")
     na, nb = (6, 3) if translation else (3, 2)
-    # positive depths: w_j >= w_floor (a point at 10^4 times the median depth is at infinity)
-    w_median = float(np.median(w))
-    w_floor = W_FLOOR * w_median if translation else 0.0
+    # positive depths: w_j >= w_floor (a point at 10^4 times the mean depth is at infinity)
+    w_scale = float(np.exp(np.log(w).mean())) if translation else 1.0  # geometric mean
+    w_floor = W_FLOOR * w_scale if translation else 0.0
     w = np.maximum(w, w_floor)
     # desired-image rows: d(K m*)/d(x*, y*) = K2, nothing else; their normal-matrix block is constant
     DtD = np.zeros((nb, nb))
@@ -126,11 +126,14 @@ def refine_two_view(p: np.ndarray, p_star: np.ndarray, K: np.ndarray, R: np.ndar
     for it in range(1, max_iterations + 1):
         if need_blocks:
             A, B = _blocks(R, t, ms, w, q, K2, translation)
-            U = np.einsum("nia,nib->ab", A, A)
-            W = np.einsum("nia,nib->nab", A, B)
-            V = np.einsum("nia,nib->nab", B, B) + DtD
-            g_a = np.einsum("nia,ni->a", A, r_cur)
-            g_b = np.einsum("nia,ni->na", B, r_cur)
+            A_flat = A.reshape(2 * n, na)
+            U = A_flat.T @ A_flat
+            At = A.transpose(0, 2, 1)
+            Bt = B.transpose(0, 2, 1)
+            W = At @ B
+            V = Bt @ B + DtD
+            g_a = A_flat.T @ r_cur.ravel()
+            g_b = (Bt @ r_cur[:, :, None])[:, :, 0]
             g_b[:, :2] += r_des @ K2
             if translation:
                 # active bound (projected LM): a depth at its floor that the gradient pushes further
@@ -157,8 +160,8 @@ def refine_two_view(p: np.ndarray, p_star: np.ndarray, K: np.ndarray, R: np.ndar
         try:
             Vinv = np.linalg.inv(Vd)
             WVinv = W @ Vinv  # (n, na, nb)
-            S = U + np.diag(lam * dU) - np.einsum("nab,ncb->ac", WVinv, W)
-            rhs = -g_a + np.einsum("nab,nb->a", WVinv, g_b)
+            S = U + np.diag(lam * dU) - WVinv.transpose(1, 0, 2).reshape(na, -1) @ W.transpose(1, 0, 2).reshape(na, -1).T
+            rhs = (WVinv @ g_b[:, :, None]).sum(0)[:, 0] - g_a
             da = np.linalg.solve(S, rhs)
         except np.linalg.LinAlgError:  # singular to rounding (the scale gauge, t -> 0): more damping
             lam, nu = lam * nu, nu * 2.0
@@ -166,7 +169,7 @@ def refine_two_view(p: np.ndarray, p_star: np.ndarray, K: np.ndarray, R: np.ndar
                 reason = "no_decrease"
                 break
             continue
-        db = -np.einsum("nab,nb->na", Vinv, g_b + np.einsum("nab,a->nb", W, da))
+        db = -(Vinv @ (g_b + (da @ W))[:, :, None])[:, :, 0]
         # predicted decrease of the linear model: -delta.g + lambda delta^T D delta (delta solves the
         # damped equations)
         pred = -(da @ g_a + (db * g_b).sum()) + lam * (da @ (dU * da) + (db * dV * db).sum())
@@ -176,13 +179,14 @@ def refine_two_view(p: np.ndarray, p_star: np.ndarray, K: np.ndarray, R: np.ndar
         ms_new[:, :2] += db[:, :2]
         if translation:
             w_new = np.maximum(w + db[:, 2], w_floor)  # projected on w >= w_floor
-            # the scale gauge (t -> s t, w -> w / s changes no residual) fixed: median w kept
-            s_gauge = float(np.median(w_new)) / w_median
+            # the scale gauge (t -> s t, w -> w / s changes no residual) fixed: the geometric mean
+            # of w kept
+            s_gauge = float(np.exp(np.log(w_new).mean())) / w_scale
             w_new, t_new = w_new / s_gauge, t_new * s_gauge
         else:
             w_new = w
         q_new, rc_new, rd_new = _residuals(R_new, t_new, ms_new, w_new, p, p_star, K2, c)
-        feasible = bool(np.all(q_new[:, 2] > 0))
+        feasible = bool((q_new[:, 2] > 0).all())
         cost_new = float((rc_new ** 2).sum() + (rd_new ** 2).sum()) if feasible else np.inf
         gain = (cost - cost_new) / pred if pred > 0 else -1.0
         if feasible and gain > 0:
@@ -197,7 +201,7 @@ def refine_two_view(p: np.ndarray, p_star: np.ndarray, K: np.ndarray, R: np.ndar
             if decrease <= ftol * cost or cost <= 1e-24 * n:
                 reason = "ftol"
                 break
-            if step <= xtol * (size + xtol):
+            if step <= xtol * (size + xtol) and lam <= 1e-2:  # a small step only when barely damped
                 reason = "xtol"
                 break
         else:
