@@ -570,3 +570,24 @@ def test_default_estimator_keeps_the_general_model_for_generic_displacements():
         ours.append(rotation_error_deg(s.R, d.R))
         el.append(rotation_error_deg(s.R, estimate_displacement(p, ps, s.K, "el").R))
     assert np.mean(ours) <= np.mean(el) and np.median(ours) <= np.median(el)
+
+
+def test_servo_loop_warm_start_agrees_with_the_full_path_and_falls_back():
+    """previous= a refined estimate: the ML fit starts from it (HL not recomputed) and ends where the
+    full path (HL + refinement) ends; a previous estimate of another scene is not used as a start."""
+    rng = np.random.default_rng(45)
+    s = random_sample("generic", 16, rng)
+    ps = s.p_star + rng.normal(0, 0.2, s.p.shape)
+    prev = estimate_displacement(s.p + rng.normal(0, 0.2, s.p.shape), ps, s.K, "hl", refine=True)
+    for _ in range(5):
+        p = s.p + rng.normal(0, 0.2, s.p.shape)
+        warm = estimate_displacement(p, ps, s.K, "hl", previous=prev, refine=True)
+        full = estimate_displacement(p, ps, s.K, "hl", refine=True)
+        assert warm.info["warm_start"] and "warm_start" not in full.info
+        assert rotation_error_deg(warm.R, full.R) < 0.05
+        assert abs(warm.info["refine_rms_px"] - full.info["refine_rms_px"]) < 0.01
+        assert np.array_equal(warm.reference, prev.reference)
+        prev = warm
+    other = random_sample("generic", 16, rng)
+    d = estimate_displacement(other.p, other.p_star, other.K, "hl", previous=prev, refine=True)
+    assert "warm_start" not in d.info  # the full path ran (its branch is still the one nearest previous)
