@@ -523,14 +523,14 @@ def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info)
                 rotation_model_rms_px=rot_info["rms_px"], rotation_model_iterations=rot_info["iterations"],
                 ml_state={"general": (R_g, t_s, ms_r, w), "rotation": (R_r, ms_rot),
                           "rms_px": rinfo["rms_px"]})
-    if F < _rotation_model_threshold(npts):
-        info.update(model="rotation", refine_rms_px=rot_info["rms_px"])
-        rho = (ms_rot @ R_r.T)[:, 2]  # t = 0: Z_j / Z*_j = (R m*_j)_z
-        return R_r, np.zeros(3), n_new, R_r.copy(), rho
-    info["model"] = "general"
-    H = R_g + np.outer(t_d, n_new)
     rho = (ms_r @ R_g.T + w[:, None] * t_s)[:, 2]  # Z_j / Z*_j = (R m*_j + w_j t)_z
-    return R_g, t_d, n_new, H, rho
+    if F < _rotation_model_threshold(npts):
+        # R from the rotation-only model; t and rho stay the general model's: the servo's depth
+        # error (log rho, eq. 2) must not vanish because t is below what the rotation test resolves
+        info.update(model="rotation", refine_rms_px=rot_info["rms_px"])
+        return R_r, t_d, n_new, R_r + np.outer(t_d, n_new), rho
+    info["model"] = "general"
+    return R_g, t_d, n_new, R_g + np.outer(t_d, n_new), rho
 
 
 def _warm_refinement(p, p_star, K, previous, method):

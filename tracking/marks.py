@@ -17,6 +17,12 @@ position carried along by the frame-to-frame homography of the seen marks; blobs
 predictions by the Hungarian algorithm with a gate, and a blob that is the best match of two marks
 within an ambiguity ratio is given to neither (no silent swaps). Unassigned marks are reported
 lost; a lost mark is re-found when a blob appears at its predicted position.
+
+Merged marks: two marks close in the image make one blob whose centroid is neither mark. A blob whose
+area is above MERGED_AREA_RATIO times the median area of the blobs is taken as such a merge
+(:func:`merged_blobs`): at teach time it is not taught (the loops call it), and while tracking it is
+given to no mark (``MarkTracker.update(blobs, areas)``; those marks are reported in ``merged`` and
+left out of the frame, so the estimate never sees a merged centroid).
 """
 
 from __future__ import annotations
@@ -27,6 +33,18 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import ConvexHull, QhullError
+
+
+# A blob larger than this many times the median blob area is two (or more) marks merged.
+MERGED_AREA_RATIO = 1.6
+
+
+def merged_blobs(areas: np.ndarray, ratio: float = MERGED_AREA_RATIO) -> np.ndarray:
+    """(n,) bool: the blobs whose area is above ``ratio`` times the median area (merged marks)."""
+    a = np.asarray(areas, dtype=float).reshape(-1)
+    if a.size < 3:
+        return np.zeros(a.size, dtype=bool)
+    return a > ratio * float(np.median(a))
 
 
 class MatchError(RuntimeError):
@@ -144,6 +162,7 @@ class TrackState:
     lost: list[int] = field(default_factory=list)  # lost this frame
     refound: list[int] = field(default_factory=list)  # re-found this frame
     ambiguous: list[int] = field(default_factory=list)  # left out this frame: two marks claimed one blob
+    merged: list[int] = field(default_factory=list)  # left out this frame: their blob is a merge of marks
 
 
 class MarkTracker:
@@ -202,10 +221,17 @@ class MarkTracker:
             if H is not None and np.all(np.isfinite(self.last_known[lost])):
                 self.last_known[lost] = cv2.perspectiveTransform(self.last_known[lost][None], H)[0]
 
-    def update(self, blobs: np.ndarray) -> TrackState:
+    def update(self, blobs: np.ndarray, areas: np.ndarray | None = None) -> TrackState:
+        """Assign the blobs (centroids, px) to the marks. areas (optional, one per blob): a blob
+        that is a merge of marks (merged_blobs) is given to no mark; the marks it would have gone to
+        are reported in ``merged``."""
         if not self.initialised:
             raise RuntimeError("MarkTracker.update before initialise")
         blobs = np.asarray(blobs, float).reshape(-1, 2)
+        if areas is not None and len(areas) != len(blobs):
+            raise ValueError(f"MarkTracker.update: {len(areas)} areas for {len(blobs)} blobs")
+        is_merged = merged_blobs(areas) if areas is not None else np.zeros(len(blobs), dtype=bool)
+        merged: list[int] = []
         was = np.all(np.isfinite(self.points), axis=1)
         pred = self._predict()
         new = np.full((self.n, 2), np.nan)
@@ -217,6 +243,9 @@ class MarkTracker:
             r, c = linear_sum_assignment(np.minimum(D, 10 * self.gate_px))
             for i, j in zip(r, c):
                 if D[i, j] >= self.gate_px:
+                    continue
+                if is_merged[j]:
+                    merged.append(int(i))
                     continue
                 others = np.delete(D[:, j], i)
                 if others.size and others.min() < self.ambiguity_ratio * D[i, j]:
@@ -231,4 +260,4 @@ class MarkTracker:
         self.points = new
         self.last_known[now] = new[now]
         return TrackState(new.copy(), now, lost=np.flatnonzero(was & ~now).tolist(),
-                          refound=np.flatnonzero(~was & now).tolist(), ambiguous=ambiguous)
+                          refound=np.flatnonzero(~was & now).tolist(), ambiguous=ambiguous, merged=merged)

@@ -21,7 +21,7 @@ from servocell.servo.params import TwoHalfDParams
 from servocell.servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
 from servocell.sim.scenario import build_world, start_overrides
 from servocell.tracking.blobs import detect_blobs
-from servocell.tracking.marks import MarkTracker, MatchError, match_marks
+from servocell.tracking.marks import MarkTracker, MatchError, match_marks, merged_blobs
 
 
 LAW = TwoHalfDParams()  # the law's defaults (servo/params.py; why: docs/servo-points.md)
@@ -68,8 +68,10 @@ def _interpolate(T0: np.ndarray, T1: np.ndarray, s: float) -> np.ndarray:
 
 
 def _teach(world, frames: int) -> np.ndarray:
-    """Mean blob centroids over ``frames`` renders at the goal (the scene is static)."""
-    first = detect_blobs(world.render().image).centroids
+    """Mean blob centroids over ``frames`` renders at the goal (the scene is static); blobs that are
+    merged marks (tracking.marks.merged_blobs) are not taught."""
+    b0 = detect_blobs(world.render().image)
+    first = b0.centroids[~merged_blobs(b0.areas)]
     acc, count = first.copy(), np.ones(len(first))
     for _ in range(frames - 1):
         b = detect_blobs(world.render().image).centroids
@@ -113,7 +115,8 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
     if cfg.matching == "track":
         for k in range(1, cfg.move_away_frames + 1):
             world.set_camera_pose(_interpolate(world.T_base_goal, T_start, k / cfg.move_away_frames))
-            st = tracker.update(detect_blobs(world.render().image).centroids)
+            b = detect_blobs(world.render().image)
+            st = tracker.update(b.centroids, b.areas)
             if st.lost:
                 events.append(f"move-away frame {k}: lost {st.lost}")
     else:
@@ -148,13 +151,14 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
         w, h = intr.width, intr.height
         border = np.min(np.stack([px[:, 0], w - 1 - px[:, 0], px[:, 1], h - 1 - px[:, 1]]))
         min_border = min(min_border, float(border))
-        blobs = detect_blobs(frame.image).centroids
+        detected = detect_blobs(frame.image)
+        blobs, areas = detected.centroids, detected.areas
         if cfg.occlude_from_frame is not None and it >= cfg.occlude_from_frame and len(blobs):
             hide = [int(np.linalg.norm(blobs - tracker.last_known[j], axis=1).argmin()) for j in cfg.occluded_marks
                     if np.all(np.isfinite(tracker.last_known[j]))]
-            blobs = np.delete(blobs, hide, axis=0)
-        state = tracker.update(blobs)
-        for kind in ("lost", "refound", "ambiguous"):
+            blobs, areas = np.delete(blobs, hide, axis=0), np.delete(areas, hide)
+        state = tracker.update(blobs, areas)
+        for kind in ("lost", "refound", "ambiguous", "merged"):
             if getattr(state, kind):
                 events.append(f"frame {it}: {kind} {getattr(state, kind)}")
         points = state.points
