@@ -119,3 +119,25 @@ def test_convergence_criterion_averages_noise_out_but_not_bias():
     crit = ConvergenceCriterion(0.2, frames=20)
     hits = [crit.update(rng.normal(0, 0.3, (12, 2)) + [0.3, 0.0]) for _ in range(40)]  # a 0.3 px offset
     assert not any(hits)
+
+
+def test_merged_blobs_are_taught_and_given_to_no_mark():
+    """A blob twice the usual area is two marks merged: its centroid is neither mark, so no mark
+    gets it (reported in ``merged``); the next frame where the marks are apart they are re-found."""
+    from servocell.tracking.marks import merged_blobs
+
+    assert merged_blobs([100, 110, 95, 230, 105]).tolist() == [False, False, False, True, False]
+    assert not merged_blobs([100, 200]).any()  # too few blobs to know the usual area
+    desired = np.array([[100.0, 100.0], [200.0, 100.0], [300.0, 100.0], [150.0, 200.0]])
+    tr = MarkTracker(desired)
+    tr.start_at(desired)
+    # marks 1 and 2 (moved together) make one big blob midway
+    blobs = np.array([[100.0, 100.0], [204.0, 100.0], [150.0, 200.0]])
+    st = tr.update(blobs, np.array([100.0, 240.0, 105.0]))
+    assert st.merged == [1]
+    assert np.isnan(st.points[1]).all() and np.isnan(st.points[2]).all()
+    assert np.allclose(st.points[[0, 3]], desired[[0, 3]])
+    st = tr.update(desired, np.full(4, 100.0))
+    assert st.tracked.all() and sorted(st.refound) == [1, 2]
+    with pytest.raises(ValueError, match="3 areas for 4 blobs"):
+        tr.update(desired, np.full(3, 100.0))
