@@ -54,6 +54,11 @@ ROTATION_MODEL_LEVEL = 0.99
 WARM_RMS_RATIO = 1.5
 WARM_RMS_MARGIN_PX = 0.05
 WARM_DEPTH_RANGE = 3.0
+# In the servo loop the rotation-only fit is skipped while the last F was above ROTATION_SKIP_FACTOR
+# times the threshold (far from the goal: the general model wins by far), refitted at least every
+# ROTATION_REFIT_FRAMES frames; F falls by at most a few percent per frame at servo rates.
+ROTATION_SKIP_FACTOR = 30.0
+ROTATION_REFIT_FRAMES = 10
 
 
 class EstimationError(ValueError):
@@ -487,7 +492,7 @@ def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info):
     return _ml_solution(p, p_star, K, ref, n, (R, t, None, w0), None, info)
 
 
-def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info):
+def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info, carried_F=None):
     """Fit the general and the rotation-only two-view models (servo.refine) and keep one; returns
     (R, t/d*, n*, H, rho) on the virtual plane of the reference points ``ref``.
 
@@ -514,10 +519,17 @@ def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info)
     t_d = t_s / d_star
     npts = p.shape[0]
     Rr0, msr0 = rotation_start if rotation_start is not None else (R_g, None)
-    R_r, _, ms_rot, _, rot_info = refine_two_view(p, p_star, K, Rr0, np.zeros(3), w, translation=False,
-                                                  m_star=msr0)
-    c_gen, c_rot = rinfo["cost"], rot_info["cost"]
-    F = ((c_rot - c_gen) / (npts + 2)) / max(c_gen / (npts - 5), 1e-300)
+    if carried_F is not None:
+        # the servo loop far from the goal: the last F was far above the threshold, the rotation fit
+        # is skipped (its state carried) for at most ROTATION_REFIT_FRAMES frames
+        R_r, ms_rot, F = Rr0, msr0, carried_F
+        rot_info = {"rms_px": float("nan"), "iterations": 0}
+    else:
+        R_r, _, ms_rot, _, rot_info = refine_two_view(p, p_star, K, Rr0, np.zeros(3), w, translation=False,
+                                                      m_star=msr0)
+        c_gen, c_rot = rinfo["cost"], rot_info["cost"]
+        F = ((c_rot - c_gen) / (npts + 2)) / max(c_gen / (npts - 5), 1e-300)
+    info["rotation_model_carried"] = carried_F is not None
     info.update(refined=True, refine_rms_px=rinfo["rms_px"], refine_iterations=rinfo["iterations"],
                 refine_reason=rinfo["reason"], rotation_model_F=float(F),
                 rotation_model_rms_px=rot_info["rms_px"], rotation_model_iterations=rot_info["iterations"],
@@ -550,7 +562,14 @@ def _warm_refinement(p, p_star, K, previous, method):
     # they restart within WARM_DEPTH_RANGE of their median
     med = float(np.median(w0))
     w0 = np.clip(w0, med / WARM_DEPTH_RANGE, med * WARM_DEPTH_RANGE)
-    R, t, n, H, rho = _ml_solution(p, p_star, K, ref, previous.n, (R0, t0, ms0, w0), state["rotation"], info)
+    carried = None
+    F_prev, age = previous.info.get("rotation_model_F"), previous.info.get("rotation_model_age", 0)
+    if F_prev is not None and F_prev > ROTATION_SKIP_FACTOR * _rotation_model_threshold(p.shape[0]) \
+            and age < ROTATION_REFIT_FRAMES:
+        carried = F_prev
+    R, t, n, H, rho = _ml_solution(p, p_star, K, ref, previous.n, (R0, t0, ms0, w0), state["rotation"], info,
+                                   carried_F=carried)
+    info["rotation_model_age"] = age + 1 if carried is not None else 0
     if not np.isfinite(info["refine_rms_px"]) or info["ml_state"]["rms_px"] > WARM_RMS_RATIO * state["rms_px"] + WARM_RMS_MARGIN_PX:
         return None
     return Displacement(R=R, t=t, n=n, method=method, candidates=[(R, t, n)], reference=ref,

@@ -591,3 +591,19 @@ def test_servo_loop_warm_start_agrees_with_the_full_path_and_falls_back():
     other = random_sample("generic", 16, rng)
     d = estimate_displacement(other.p, other.p_star, other.K, "hl", previous=prev, refine=True)
     assert "warm_start" not in d.info  # the full path ran (its branch is still the one nearest previous)
+
+
+def test_servo_loop_skips_the_rotation_fit_far_from_the_goal_and_refits_it():
+    from servocell.servo.estimation import ROTATION_REFIT_FRAMES
+
+    rng = np.random.default_rng(46)
+    s = random_sample("generic", 16, rng)
+    ps = s.p_star + rng.normal(0, 0.2, s.p.shape)
+    d = estimate_displacement(s.p + rng.normal(0, 0.2, s.p.shape), ps, s.K, "hl", refine=True)
+    carried = []
+    for _ in range(ROTATION_REFIT_FRAMES + 2):
+        d = estimate_displacement(s.p + rng.normal(0, 0.2, s.p.shape), ps, s.K, "hl", previous=d, refine=True)
+        assert d.info["model"] == "general"
+        carried.append(d.info["rotation_model_carried"])
+    assert carried[:ROTATION_REFIT_FRAMES] == [True] * ROTATION_REFIT_FRAMES
+    assert carried[ROTATION_REFIT_FRAMES] is False  # refitted after ROTATION_REFIT_FRAMES frames
