@@ -54,7 +54,7 @@ def test_plane_methods_exact_without_noise(seed, planar, method):
     d_star = float(d.n @ P[0])
     assert np.allclose(P @ d.n, d_star, atol=1e-9)  # the 3 reference points are on the plane n*
     assert np.allclose(d.t * d_star, t, atol=1e-6)
-    assert d.r == pytest.approx(1.0 + float(d.n @ R.T @ d.t), rel=1e-9)  # eq. (35), with R^T
+    assert d.r == pytest.approx(1.0 + float(d.n @ R.T @ d.t), rel=1e-7)  # eq. (35), with R^T (nearly degenerate draws: see _check_exact)
 
 
 @given(seed=st.integers(0, 2**32 - 1))
@@ -415,3 +415,195 @@ def test_hl_stays_right_when_nearly_degenerate_at_low_noise(kind, monkeypatch):
     solve = vpx.solve_diagonal_collineation
     monkeypatch.setattr(vpx, "solve_diagonal_collineation", lambda N: solve(N, near_degenerate_ratio=0.0))
     assert run().mean() > 2.0
+
+
+# --- cross-check against OpenCV ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("planar_tilted", [False, True])
+def test_decomposition_matches_opencv_on_exact_poses(planar_tilted):
+    """homography_solutions gives the same four (R, t/d*, n*) as cv2.decomposeHomographyMat for exact
+    homographies of physical poses (random poses, and planar objects seen from a tilted camera), and
+    OpenCV's rotations are orthonormal there (an earlier claim of docs/estimation.md that they were
+    not did not reproduce)."""
+    import cv2
+
+    from servocell.servo.estimation import homography_solutions, normalise_homography
+
+    rng = np.random.default_rng(31 + planar_tilted)
+    checked = 0
+    while checked < 60:
+        Xs, X, R, t = _scene(rng, planar=True, n=4, max_rot_deg=50.0 if planar_tilted else 30.0)
+        if planar_tilted:  # tilt the object's plane: n* away from the optical axis
+            Rt = rotation_from_thetau(np.radians(rng.uniform(-50, 50, 3)))
+            c = np.array([0.0, 0.0, 0.6])
+            Xs = (Xs - c) @ Rt.T + c
+            X = Xs @ R.T + t
+            if X[:, 2].min() < 0.15 or Xs[:, 2].min() < 0.15:
+                continue
+        n_star = np.cross(Xs[1] - Xs[0], Xs[2] - Xs[0])
+        n_star /= np.linalg.norm(n_star)
+        if n_star @ Xs[0] < 0:
+            n_star = -n_star
+        d_star = float(n_star @ Xs[0])
+        m, ms = X / X[:, 2:3], Xs / Xs[:, 2:3]
+        H = normalise_homography(R + np.outer(t, n_star) / d_star, m, ms)
+        ours = homography_solutions(H)
+        G = K @ H @ np.linalg.inv(K)
+        _, Rs, ts, ns = cv2.decomposeHomographyMat(G, K)
+        assert len(Rs) == len(ours) == 4
+        for Rc in Rs:
+            assert np.abs(Rc @ Rc.T - np.eye(3)).max() < 1e-6
+        for Ro, to, no in ours:
+            # OpenCV's normal can come with the opposite sign convention for (t, n): compare t n^T too
+            dist = [rotation_error_deg(Ro, Rc) + np.abs(np.outer(to, no) - np.outer(tc.ravel(), nc.ravel())).max()
+                    for Rc, tc, nc in zip(Rs, ts, ns)]
+            assert min(dist) < 1e-5, dist
+        # the true pose is among them
+        assert min(rotation_error_deg(R, Ro) + np.linalg.norm(to - t / d_star) for Ro, to, _ in ours) < 1e-5
+        checked += 1
+
+
+# --- the refinement's convergence, against scipy ------------------------------------------------
+
+
+def _hl_start(p, ps, K):
+    """HL's solution and the refinement's start of servo.estimation (d* = 1 units)."""
+    from servocell.servo.estimation import _rho_beta
+
+    d = estimate_displacement(p, ps, K, "hl")
+    Kinv = np.linalg.inv(K)
+    m, ms = homogeneous(p) @ Kinv.T, homogeneous(ps) @ Kinv.T
+    _, beta = _rho_beta(d.H, d.R, d.t, d.n, m, ms)
+    w0 = np.maximum(ms @ d.n + beta, 1e-3 * max(float(np.median(ms @ d.n)), 1e-6))
+    return d, w0
+
+
+def test_refinement_jacobian_blocks_match_finite_differences():
+    from servocell.servo.refine import _blocks, _residuals
+
+    rng = np.random.default_rng(40)
+    s = random_sample("generic", 10, rng)
+    Kinv = np.linalg.inv(s.K)
+    ms = homogeneous(s.p_star + rng.normal(0, 2, s.p.shape)) @ Kinv.T
+    w = 1.0 / s.X_star[:, 2] * rng.uniform(0.8, 1.2, 10)
+    K2, c = s.K[:2, :2], s.K[:2, 2]
+    q, rc, _ = _residuals(s.R, s.t, ms, w, s.p, s.p_star, K2, c)
+    A, B = _blocks(s.R, s.t, ms, w, q, K2, True)
+    eps = 1e-7
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps
+        R2, t2 = rotation_from_thetau(d[:3]) @ s.R, s.t + d[3:]
+        num = (_residuals(R2, t2, ms, w, s.p, s.p_star, K2, c)[1] - rc) / eps
+        assert np.allclose(num, A[:, :, k], rtol=1e-4, atol=1e-3), k
+    for k in range(3):
+        ms2, w2 = ms.copy(), w.copy()
+        if k < 2:
+            ms2[:, k] += eps
+        else:
+            w2 += eps
+        num = (_residuals(s.R, s.t, ms2, w2, s.p, s.p_star, K2, c)[1] - rc) / eps
+        assert np.allclose(num, B[:, :, k], rtol=1e-4, atol=1e-2), k
+
+
+def test_refinement_converges_to_scipys_cost():
+    """From HL's start on generic scenes at 1 px: the cost within 1 % of scipy's least_squares (trf,
+    analytic Jacobian, positive depths) in at least 95 % of the runs (here 19 of 20), every run
+    stopped by a convergence test, not the iteration cap (bench/estimation.py: the full figure)."""
+    from servocell.servo.refine import refine_two_view, refine_two_view_scipy
+
+    rng = np.random.default_rng(41)
+    ratios = []
+    for _ in range(20):
+        s = random_sample("generic", 16, rng)
+        p, ps = s.p + rng.normal(0, 1, s.p.shape), s.p_star + rng.normal(0, 1, s.p.shape)
+        d, w0 = _hl_start(p, ps, s.K)
+        *_, info = refine_two_view(p, ps, s.K, d.R, d.t, w0)
+        *_, ref = refine_two_view_scipy(p, ps, s.K, d.R, d.t, w0)
+        assert info["converged"] and info["reason"] != "max_iterations", info
+        ratios.append(info["cost"] / ref["cost"])
+    assert np.sum(np.array(ratios) <= 1.01) >= 19, ratios
+
+
+def test_refinement_rejects_bad_depths_and_keeps_them_positive():
+    from servocell.servo.refine import refine_two_view
+
+    rng = np.random.default_rng(42)
+    s = random_sample("generic", 12, rng)
+    with pytest.raises(ValueError, match="inv_depth must be positive"):
+        refine_two_view(s.p, s.p_star, s.K, s.R, s.t, np.r_[-1.0, np.ones(11)])
+    p, ps = s.p + rng.normal(0, 3, s.p.shape), s.p_star + rng.normal(0, 3, s.p.shape)
+    R, t, ms, w, info = refine_two_view(p, ps, s.K, np.eye(3), s.t * 0.1, np.full(12, 0.2))
+    assert np.all(w > 0) and np.all((ms @ R.T + w[:, None] * t)[:, 2] > 0) and info["converged"]
+
+
+@pytest.mark.parametrize("kind", ["final_position", "pure_rotation"])
+def test_default_estimator_beats_the_dlt_homography_near_the_goal(kind):
+    """At t = 0 the refinement keeps the rotation-only model (F-test) and its R is at least as good as
+    the nearest rotation of OpenCV's DLT homography (bench/estimation.py: the full tables)."""
+    import cv2
+
+    rng = np.random.default_rng(43)
+    ours, dlt, models = [], [], []
+    for _ in range(25):
+        s = random_sample(kind, 16, rng)
+        p, ps = s.p + rng.normal(0, 1, s.p.shape), s.p_star + rng.normal(0, 1, s.p.shape)
+        d = estimate_displacement(p, ps, s.K, "hl", refine=True)
+        models.append(d.info["model"])
+        ours.append(rotation_error_deg(s.R, d.R))
+        G, _ = cv2.findHomography(ps, p, 0)
+        U, _, Vt = np.linalg.svd(np.linalg.inv(s.K) @ G @ s.K)
+        dlt.append(rotation_error_deg(s.R, U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt))
+    assert models.count("rotation") >= 20, models
+    assert np.mean(ours) <= np.mean(dlt), (np.mean(ours), np.mean(dlt))
+
+
+def test_default_estimator_keeps_the_general_model_for_generic_displacements():
+    rng = np.random.default_rng(44)
+    ours, el = [], []
+    for _ in range(25):
+        s = random_sample("generic", 16, rng)
+        p, ps = s.p + rng.normal(0, 1, s.p.shape), s.p_star + rng.normal(0, 1, s.p.shape)
+        d = estimate_displacement(p, ps, s.K, "hl", refine=True)
+        assert d.info["model"] == "general"
+        ours.append(rotation_error_deg(s.R, d.R))
+        el.append(rotation_error_deg(s.R, estimate_displacement(p, ps, s.K, "el").R))
+    assert np.mean(ours) <= np.mean(el) and np.median(ours) <= np.median(el)
+
+
+def test_servo_loop_warm_start_agrees_with_the_full_path_and_falls_back():
+    """previous= a refined estimate: the ML fit starts from it (HL not recomputed) and ends where the
+    full path (HL + refinement) ends; a previous estimate of another scene is not used as a start."""
+    rng = np.random.default_rng(45)
+    s = random_sample("generic", 16, rng)
+    ps = s.p_star + rng.normal(0, 0.2, s.p.shape)
+    prev = estimate_displacement(s.p + rng.normal(0, 0.2, s.p.shape), ps, s.K, "hl", refine=True)
+    for _ in range(5):
+        p = s.p + rng.normal(0, 0.2, s.p.shape)
+        warm = estimate_displacement(p, ps, s.K, "hl", previous=prev, refine=True)
+        full = estimate_displacement(p, ps, s.K, "hl", refine=True)
+        assert warm.info["warm_start"] and "warm_start" not in full.info
+        assert rotation_error_deg(warm.R, full.R) < 0.05
+        assert abs(warm.info["refine_rms_px"] - full.info["refine_rms_px"]) < 0.01
+        assert np.array_equal(warm.reference, prev.reference)
+        prev = warm
+    other = random_sample("generic", 16, rng)
+    d = estimate_displacement(other.p, other.p_star, other.K, "hl", previous=prev, refine=True)
+    assert "warm_start" not in d.info  # the full path ran (its branch is still the one nearest previous)
+
+
+def test_servo_loop_skips_the_rotation_fit_far_from_the_goal_and_refits_it():
+    from servocell.servo.estimation import ROTATION_REFIT_FRAMES
+
+    rng = np.random.default_rng(46)
+    s = random_sample("generic", 16, rng)
+    ps = s.p_star + rng.normal(0, 0.2, s.p.shape)
+    d = estimate_displacement(s.p + rng.normal(0, 0.2, s.p.shape), ps, s.K, "hl", refine=True)
+    carried = []
+    for _ in range(ROTATION_REFIT_FRAMES + 2):
+        d = estimate_displacement(s.p + rng.normal(0, 0.2, s.p.shape), ps, s.K, "hl", previous=d, refine=True)
+        assert d.info["model"] == "general"
+        carried.append(d.info["rotation_model_carried"])
+    assert carried[:ROTATION_REFIT_FRAMES] == [True] * ROTATION_REFIT_FRAMES
+    assert carried[ROTATION_REFIT_FRAMES] is False  # refitted after ROTATION_REFIT_FRAMES frames

@@ -127,13 +127,14 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
         w, h = intr.width, intr.height
         border = np.min(np.stack([px[:, 0], w - 1 - px[:, 0], px[:, 1], h - 1 - px[:, 1]]))
         min_border = min(min_border, float(border))
-        blobs = detect_blobs(frame.image).centroids
+        detected = detect_blobs(frame.image)
+        blobs, areas = detected.centroids, detected.areas
         if cfg.occlude_from_frame is not None and it >= cfg.occlude_from_frame and len(blobs):
             hide = [int(np.linalg.norm(blobs - tracker.last_known[j], axis=1).argmin()) for j in cfg.occluded_marks
                     if np.all(np.isfinite(tracker.last_known[j]))]
-            blobs = np.delete(blobs, hide, axis=0)
-        state = tracker.update(blobs)
-        for kind in ("lost", "refound", "ambiguous"):
+            blobs, areas = np.delete(blobs, hide, axis=0), np.delete(areas, hide)
+        state = tracker.update(blobs, areas)
+        for kind in ("lost", "refound", "ambiguous", "merged"):
             if getattr(state, kind):
                 events.append(f"frame {it}: {kind} {getattr(state, kind)}")
         points = state.points

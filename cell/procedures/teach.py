@@ -39,7 +39,7 @@ from servocell.servo.trihedron import trihedron_orientations
 from servocell.tracking.blobs import detect_blobs
 from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
 from servocell.tracking.lines import TrihedronTracker
-from servocell.tracking.marks import MarkTracker
+from servocell.tracking.marks import MarkTracker, merged_blobs
 from servocell.tracking.trihedron_detect import find_trihedron
 
 
@@ -48,9 +48,11 @@ class TeachError(RuntimeError):
 
 
 def mean_marks(images, match_px: float = 2.0) -> np.ndarray:
-    """Mean blob centroids over frames of a static scene, in the first frame's order."""
+    """Mean blob centroids over frames of a static scene, in the first frame's order; blobs that are
+    merged marks (tracking.marks.merged_blobs) are not taught."""
     it = iter(images)
-    first = detect_blobs(next(it)).centroids
+    b0 = detect_blobs(next(it))
+    first = b0.centroids[~merged_blobs(b0.areas)]
     if len(first) == 0:
         raise TeachError("no marks in the first frame")
     acc, count = first.copy(), np.ones(len(first))
@@ -107,7 +109,8 @@ def track_points(camera, tracker: MarkTracker, done: Callable[[], bool], timeout
     """Update ``tracker`` frame to frame until ``done()`` (the operator moving the arm: the tracking
     is the matching). ``on_frame(n, state)``: called after each frame (tracking.marks.TrackState)."""
     for n, img in enumerate(_frames_until(camera, done, timeout_s), 1):
-        st = tracker.update(detect_blobs(img).centroids)
+        b = detect_blobs(img)
+        st = tracker.update(b.centroids, b.areas)
         if on_frame is not None:
             on_frame(n, st)
         if progress is not None and n % 15 == 0:

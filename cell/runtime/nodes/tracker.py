@@ -46,7 +46,8 @@ class TrackerNode(Node):
 
     def track(self, img: np.ndarray, m) -> bytes:
         """One frame (mono8) -> the encoded message to publish."""
-        blobs = detect_blobs(img).centroids
+        detected = detect_blobs(img)
+        blobs = detected.centroids
         status = msg.FeatureStatus.TRACKING
         if not self.tracker.initialised:
             try:
@@ -56,7 +57,7 @@ class TrackerNode(Node):
                 self.reason = f"initial matching failed: {exc}"
                 pts, status = np.full(self.tracker.desired.shape, np.nan), msg.FeatureStatus.NOT_INITIALISED
         else:
-            st = self.tracker.update(blobs)
+            st = self.tracker.update(blobs, detected.areas)
             pts = st.points
             if st.lost:
                 self.counters["lost_events"] += len(st.lost)
