@@ -137,3 +137,32 @@ def test_pyproject_lists_every_subpackage():
             rel = init.parent.relative_to(REPO)
             found.add(".".join(("servocell",) + rel.parts))
     assert listed == found, f"missing from pyproject: {sorted(found - listed)}; listed but absent: {sorted(listed - found)}"
+
+
+def _resolves(dotted: str) -> bool:
+    parts = dotted.split(".")
+    for k in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:k]))
+        except ImportError:
+            continue
+        try:
+            for attr in parts[k:]:
+                obj = getattr(obj, attr)
+        except AttributeError:
+            return False
+        return True
+    return False
+
+
+def test_the_docs_name_modules_and_objects_that_exist():
+    """Every `servocell.x.y` the README and docs/ name is importable (a module, or an attribute of
+    one): a moved or renamed piece of code leaves no stale name behind. The message encoding
+    `servocell.v1` and the recording's metadata name `servocell.nodes` are names, not code."""
+    not_code = {"servocell.v1", "servocell.nodes"}
+    stale = []
+    for doc in [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]:
+        for m in __import__("re").finditer(r"`(servocell(?:\.[A-Za-z_][A-Za-z0-9_]*)+)", doc.read_text()):
+            if m.group(1) not in not_code and not _resolves(m.group(1)):
+                stale.append(f"{doc.name}: {m.group(1)}")
+    assert not stale, stale
