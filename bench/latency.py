@@ -26,14 +26,26 @@ from pathlib import Path
 
 import numpy as np
 
+from servocell.cell.config import RuntimeSection, TaskSection
+from servocell.cell.procedures.sim_teach import move_away_lines, teach_lines_in_world, teach_points_in_world
+from servocell.cell.runtime.bus import BusConfig
+from servocell.cell.runtime.plan import CellPlan
+from servocell.cell.runtime.specs import ArmNodeSpec, CameraNodeSpec, ServoNodeSpec, TrackerNodeSpec
+from servocell.cell.runtime.supervisor import Cell
+from servocell.servo.line_laws import LineFeatures, LineLawConfig, LineServo
+from servocell.servo.params import TwoHalfDParams
+from servocell.servo.trihedron import trihedron_orientations
+from servocell.servo.two_half_d import TwoHalfDServo
+from servocell.sim.devices.null_arm import NullArm
+from servocell.sim.devices.world_camera import interpolate_pose
+from servocell.sim.scenario import build_world
+from servocell.tracking.blobs import detect_blobs
+from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
+from servocell.tracking.lines import TrihedronTracker
+from servocell.tracking.marks import MarkTracker
 
 
 def _frames(n_path: int = 90):
-    from servocell.cell.config import TaskSection
-    from servocell.cell.procedures.sim_teach import teach_points_in_world
-    from servocell.sim.devices.world_camera import interpolate_pose
-    from servocell.sim.scenario import build_world
-
     world = build_world("pure_rotation", auto_advance=False, record_history=False)
     intr = world.camera.intrinsics
     K_hat = np.array([[intr.fx * 1.2, 0, intr.width / 2], [0, intr.fy * 1.2, intr.height / 2], [0, 0, 1.0]])
@@ -50,10 +62,6 @@ def _frames(n_path: int = 90):
 
 def _lines_frames(n_path: int = 90):
     """Trihedron renders (laser on) along half the path start -> goal, and the taught features."""
-    from servocell.cell.procedures.sim_teach import move_away_lines, teach_lines_in_world
-    from servocell.sim.devices.world_camera import interpolate_pose
-    from servocell.sim.scenario import build_world
-
     world = build_world("lines_laser_generic", auto_advance=False, record_history=False)
     world.laser.on()
     T_start = world.T_base_camera
@@ -74,11 +82,6 @@ def _lines_frames(n_path: int = 90):
 
 def baseline_lines(imgs, tracker_spec: dict, servo_spec: dict, n: int, rate: float) -> dict:
     """The lines path in one process: edges + spot -> u_i, h_bar_i -> line law -> arm call."""
-    from servocell.servo.line_laws import LineFeatures, LineLawConfig, LineServo
-    from servocell.servo.trihedron import trihedron_orientations
-    from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
-    from servocell.tracking.lines import TrihedronTracker
-
     tr = TrihedronTracker()
     tr.initialise(imgs[0], tracker_spec["junction_px"], tracker_spec["ends_px"])
     det = LaserSpotDetector(EpipolarLine(tracker_spec["epipolar_line"]), tuple(tracker_spec["image_size"]))
@@ -96,8 +99,6 @@ def baseline_lines(imgs, tracker_spec: dict, servo_spec: dict, n: int, rate: flo
 
 def _paced(imgs, n: int, rate: float, step) -> dict:
     """Latency of ``step(image, t0_ns) -> twist`` + the arm call, one frame every 1/rate s."""
-    from servocell.sim.devices.null_arm import NullArm
-
     arm = NullArm()
     lat = []
     period = 1.0 / rate
@@ -119,27 +120,14 @@ def _stats(a_ns) -> dict:
 
 def baseline(imgs, desired, start_points, K_hat, n: int, rate: float, law: dict) -> dict:
     """The same path in one process: detect -> track -> law -> arm call, paced at the same rate."""
-    from servocell.servo.control import AdaptiveGain
-    from servocell.servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
-    from servocell.tracking.blobs import detect_blobs
-    from servocell.tracking.marks import MarkTracker
-
-    law = dict(law)
-    gain = law.pop("gain")
     tr = MarkTracker(desired)
     tr.start_at(start_points)
-    servo = TwoHalfDServo(desired, K_hat, TwoHalfDConfig(gain=AdaptiveGain(*gain), **law))
+    servo = TwoHalfDServo(desired, K_hat, TwoHalfDParams.from_spec(law))
     return _paced(imgs, n, rate, lambda img, t0: servo.step(tr.update(detect_blobs(img).centroids).points).twist)
 
 
 def distributed(imgs_path: str, tracker_spec: dict, servo_spec: dict, n: int, rate: float, arm_rate: float,
                 base_port: int) -> dict:
-    from servocell.cell.runtime.bus import BusConfig
-    from servocell.cell.runtime.supervisor import Cell
-    from servocell.cell.runtime.plan import CellPlan
-    from servocell.cell.runtime.specs import ArmNodeSpec, CameraNodeSpec, ServoNodeSpec, TrackerNodeSpec
-    from servocell.cell.config import RuntimeSection
-
     specs = [
         CameraNodeSpec({"camera": "replay", "images_path": imgs_path, "name": "cam0"}, rate, paced=True,
                        hold_until_running=True),
@@ -179,7 +167,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.task == "points":
         imgs, desired, start_points, K_hat = _frames()
-        law = {"z_star_hat": 0.5, "gain": (0.8, 0.8, 1.0), "refine": True}
+        law = TwoHalfDParams(z_star_hat=0.5).spec()  # the law's defaults (servo/params.py)
         tracker_spec = {"desired": desired.tolist(), "start_points": start_points.tolist()}
         servo_spec = {"desired": desired.tolist(), "K_hat": K_hat.tolist(), "law": law}
     else:

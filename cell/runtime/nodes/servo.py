@@ -13,10 +13,11 @@ from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import Keys, Latest, command_publisher, put
 from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorMode, OperatorState, percentiles_ms
 from servocell.cell.runtime.specs import ServoNodeSpec
-from servocell.servo.control import AdaptiveGain, LawStatus
-from servocell.servo.line_laws import LineFeatures, LineLawConfig, LineServo
+from servocell.servo.control import LawStatus
+from servocell.servo.line_laws import LineFeatures, LineServo
+from servocell.servo.params import LineLawParams, TwoHalfDParams
 from servocell.servo.trihedron import trihedron_orientations
-from servocell.servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
+from servocell.servo.two_half_d import TwoHalfDServo
 
 
 class ServoNode(Node):
@@ -29,10 +30,8 @@ class ServoNode(Node):
         if spec.desired is None or spec.K_hat is None:
             raise ValueError("points servo: desired (the taught marks) and K_hat are required")
         self._init_io(spec, keys, session, keys.features(spec.camera))
-        law = dict(spec.law)
-        gain = law.pop("gain", (0.8, 0.8, 1.0))
         self.law = TwoHalfDServo(np.asarray(spec.desired, float), np.asarray(spec.K_hat, float),
-                                 TwoHalfDConfig(gain=AdaptiveGain(*gain), **law))
+                                 TwoHalfDParams.from_spec(spec.law))
         self.error_px = float("nan")
         self.averaged_error_px = float("nan")  # the convergence criterion's (vectors averaged over frames)
 
@@ -150,7 +149,7 @@ class LinesServoNode(ServoNode):
     -> camera twist on .../arm/cmd.
 
     u_star, h_bar_star, s_star, laser_k: what teaching at the goal gave (cell/procedures/teach.py teach_lines);
-    K: the camera matrix (the paper's calibrated camera); law: servo.line_laws.LineLawConfig fields."""
+    K: the camera matrix (the paper's calibrated camera); law: servocell.servo.params.LineLawParams.spec()."""
 
     kind = "servo"
     msg_type = msg.MsgType.LINES
@@ -159,7 +158,7 @@ class LinesServoNode(ServoNode):
         if spec.u_star is None or spec.h_bar_star is None or spec.K is None:
             raise ValueError("lines servo: u_star, h_bar_star (taught) and K are required")
         self._init_io(spec, keys, session, keys.lines(spec.camera))
-        cfg = LineLawConfig(laser_k=spec.laser_k, **spec.law)
+        cfg = LineLawParams.from_spec(spec.law, spec.laser_k)
         self.law = LineServo(np.asarray(spec.u_star, float), np.asarray(spec.h_bar_star, float), spec.s_star, cfg)
         self.K = np.asarray(spec.K, float)
         self.concave = spec.concave
