@@ -93,6 +93,11 @@ for _i in range(48):
     OUTPUTS[f"output_double_register_{_i}"] = "DOUBLE"
 for _i in range(64, 128):
     OUTPUTS[f"output_bit_register_{_i}"] = "BOOL"
+for _i in range(48):  # the controller also outputs its input registers (read back)
+    OUTPUTS[f"input_int_register_{_i}"] = "INT32"
+    OUTPUTS[f"input_double_register_{_i}"] = "DOUBLE"
+OUTPUTS["input_bit_registers0_to_31"] = "UINT32"
+OUTPUTS["input_bit_registers32_to_63"] = "UINT32"
 
 # --- controller inputs (name -> RTDE type) -----------------------------------------------------
 INPUTS: dict[str, str] = {

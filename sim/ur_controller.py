@@ -45,6 +45,7 @@ from servocell.drivers.interfaces import ArmLimits, ArmStatus
 from servocell.drivers.ur import RobotMode, RuntimeState, SafetyMode, SafetyStatusBit
 from servocell.servo.geometry import T_from_ur_pose, thetau_from_rotation, ur_pose_from_T
 from servocell.sim import rtde_protocol as rp
+from servocell.sim import ur_kinematics as urk
 from servocell.sim.arm import SimArm
 
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT, CONTROL_PORT = 30004, 29999, 30003, 30100
@@ -53,13 +54,26 @@ RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT, CONTROL_PORT = 30004, 29999, 30003, 3010
 ESTOP_MODE = SafetyMode.ROBOT_EMERGENCY_STOP  # an injected emergency stop: the pendant's button
 
 
-# command ids of the ur-rtde control script
-CMD_MOVEL, CMD_SPEEDL, CMD_SPEEDSTOP, CMD_SERVOSTOP, CMD_SERVOL = 3, 10, 15, 16, 24
+# command ids of the ur-rtde control script (ur_rtde/rtde.h RobotCommand::Type)
+CMD_MOVEJ, CMD_MOVEJ_IK, CMD_MOVEL, CMD_MOVEL_FK, CMD_ZERO_FT, CMD_SPEEDJ, CMD_SPEEDL, CMD_SERVOJ = 1, 2, 3, 4, 8, 9, 10, 11
+CMD_SPEEDSTOP, CMD_SERVOSTOP, CMD_SERVOL, CMD_MOVE_PATH = 15, 16, 24, 45
 CMD_PSTOP, CMD_STOPL, CMD_STOPJ, CMD_SETWATCHDOG, CMD_STOPSCRIPT = 31, 33, 34, 35, 255
-RT_COMMANDS = {24, 11, 9, 10, 6, 25, 26, 27, 38, 58}  # processed every cycle, answered "ready"
-
-Q_CONST = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
-
+RT_COMMANDS = {24, 11, 9, 10, 6, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71}  # processed every cycle, answered "ready"
+# answered from the kinematic model: FK, IK, safety limits, poseTrans, TCP, payload, isSteady, flange pose,
+# step time, joint history, target waypoint, Jacobian
+KINEMATICS_COMMANDS = {43, 44, 30, 46, 60, 61, 36, 37, 39, 29, 40, 17, 65, 47, 58, 26, 27, 28, 70}
+# refused: the program stops with this reason, the ur-rtde call returns False
+REFUSED = {6: "forceMode", 7: "forceModeStop", 12: "servoC", 18: "teachMode", 19: "endTeachMode",
+           20: "forceModeSetDamping", 21: "forceModeSetGainScaling", 25: "toolContact", 38: "getJointTorques",
+           41: "jogStart", 42: "jogStop", 51: "moveUntilContact", 52: "freedriveMode", 53: "endFreedriveMode",
+           54: "getFreedriveStatus", 55: "setExternalForceTorque", 56: "ftRtdeInputEnable",
+           57: "enableExternalFtSensor", 59: "setGravity", 62: "startContactDetection",
+           63: "stopContactDetection", 64: "readContactDetection", 66: "directTorque", 67: "getMassMatrix",
+           68: "getCoriolisAndCentrifugalTorques", 69: "getTargetJointAccelerations",
+           71: "getJacobianTimeDerivative"}
+JOINT_MODES = ("speedj", "servoj", "movej", "stopj")
+SINGULARITY_SIGMA = 0.005  # smallest singular value of the Jacobian below which Cartesian motion stops
+HOME_Q = (np.pi, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0)  # the start q: the IK solution nearest this
 
 def _default_value(rtde_type: str):
     f = rp.TYPE_FORMATS[rtde_type]
@@ -70,6 +84,8 @@ def _default_value(rtde_type: str):
 _DEFAULT_OUTPUTS = {name: _default_value(t) for name, t in rp.OUTPUTS.items()}
 _OUT_INT_NAMES = [f"output_int_register_{i}" for i in range(48)]
 _OUT_DOUBLE_NAMES = [f"output_double_register_{i}" for i in range(48)]
+_IN_INT_NAMES = [f"input_int_register_{i}" for i in range(48)]
+_IN_DOUBLE_NAMES = [f"input_double_register_{i}" for i in range(48)]
 
 
 def _name(codes, value: int) -> str:
@@ -89,18 +105,33 @@ def _parse_version(s: str) -> tuple[int, int, int, int]:
 
 
 class ControllerState:
-    """The emulated controller: its modes, registers, program and arm. Every access holds ``lock``."""
+    """The emulated controller: its modes, registers, program and arm. Every access holds ``lock``.
+
+    The arm is joint-space truth: ``q`` (and ``qd``) of a UR model; the TCP is the forward kinematics
+    of q times the TCP offset. Cartesian commands (speedL, servoL, moveL) drive a Cartesian reference
+    (a :class:`sim.arm.SimArm` with the command's acceleration) which the joints follow through the
+    Jacobian, one Newton step per cycle, as the controller's own inverse kinematics does."""
 
     def __init__(self, version: tuple[int, int, int, int], pose: np.ndarray, pstop_cooldown_s: float,
-                 rate_hz: float) -> None:
+                 rate_hz: float, model_name: str = "UR5e") -> None:
         self.lock = threading.RLock()
         self.version = version
         self.rate_hz = rate_hz
         self.dt = 1.0 / rate_hz
+        self.model = urk.model(model_name)
+        self.T_flange_tcp = np.eye(4)
+        q0 = urk.inverse_nearest(self.model, T_from_ur_pose(pose), HOME_Q)
+        if q0 is None:
+            raise ValueError(f"start pose {list(pose)} is out of reach of a {model_name}")
+        self.q = q0
+        self.qd = np.zeros(6)
+        self._kin_key = None
+        self._ref_moving = self._ref_was_moving = False
+        self.q_history: collections.deque = collections.deque([q0.copy()], maxlen=1000)
         # the controller's own limits (hardware), not the driver's
         self.base_limits = ArmLimits(max_linear_speed=3.0, max_angular_speed=3.14, max_linear_accel=10.0,
                                      max_angular_accel=10.0, workspace_min=(-10, -10, -10), workspace_max=(10, 10, 10))
-        self.arm = SimArm(T_from_ur_pose(pose), limits=self.base_limits)
+        self.arm = SimArm(self.fk(), limits=self.base_limits)
         self.pstop_cooldown_s = pstop_cooldown_s
         self.t0 = time.monotonic()
         self.timestamp = 0.0
@@ -113,11 +144,26 @@ class ControllerState:
         self.in_double = [0.0] * 48
         self.out_int = [0] * 48
         self.out_double = [0.0] * 48
+        self.in_bits = 0  # input_bit_registers 0..63
+        self.reg = 0  # the control script's register offset (24 with FLAG_UPPER_RANGE_REGISTERS)
         self.script_uploaded = False
+        self.path_program: list[tuple] = []  # the uploaded script's movePath entries
         self.executing = False
-        self.mode = "idle"  # idle | speed | servo | move
+        self.mode = "idle"  # idle | speed | servo | move (Cartesian) | speedj | servoj | movej | stopj
         self.servo = None  # (pose T, time, lookahead, gain)
-        self.move = None  # (T target, v, a)
+        self.move = None  # (T target, v, a, blend radius)
+        self.jtarget = None  # speedj: (qd, a); servoj: (q, lookahead); movej: (q, v, a, blend); stopj: a
+        self.path: list[tuple] = []  # movePath entries still to run
+        self.sync_pending = False  # a synchronous command waits for its motion to end
+        self.async_running = False
+        self.async_op_id = 0
+        self.async_wr_count = 0
+        self.payload = (0.0, (0.0, 0.0, 0.0), (0.0,) * 6)  # mass, cog, inertia
+        self.slider = 1.0  # speed slider fraction: scales the time of every motion
+        self.std_do = self.conf_do = self.tool_do = 0
+        self.analog_out = [0.0, 0.0]
+        self.digital_in = 0  # standard 0-7, configurable 8-15, tool 16-17 (set from the control port)
+        self.analog_in = [0.0, 0.0]
         self.watchdog_period = 0.0  # 0 = not armed
         self.last_input_time = time.monotonic()
         self.watchdog_trips = 0
@@ -133,24 +179,62 @@ class ControllerState:
         self.frozen_values: dict | None = None
         self.refuse_until = 0.0
 
+    # --- kinematics --------------------------------------------------------------------------
+    def _kin(self) -> tuple:
+        """(T_base_tcp, Jacobian) of the current q and TCP, computed once per change of either."""
+        key = (self.q, self.T_flange_tcp)
+        if self._kin_key is None or self._kin_key[0] is not key[0] or self._kin_key[1] is not key[1]:
+            frames = urk.joint_frames(self.model, self.q)
+            T = frames[-1] @ self.T_flange_tcp
+            Z = np.array([f[:3, 2] for f in frames[:6]])  # joint axes (rows)
+            R = T[:3, 3] - np.array([f[:3, 3] for f in frames[:6]])  # joint origin -> TCP
+            V = np.stack([Z[:, 1] * R[:, 2] - Z[:, 2] * R[:, 1], Z[:, 2] * R[:, 0] - Z[:, 0] * R[:, 2],
+                          Z[:, 0] * R[:, 1] - Z[:, 1] * R[:, 0]])  # z_i x (p - o_i), as columns
+            J = np.vstack([V, Z.T])
+            self._kin_key, self._kin_val = key, (T, J, list(ur_pose_from_T(T)))
+        return self._kin_val
+
+    def fk(self, q=None, T_flange_tcp=None) -> np.ndarray:
+        if q is None and T_flange_tcp is None:
+            return self._kin()[0].copy()
+        return urk.forward(self.model, self.q if q is None else q,
+                           self.T_flange_tcp if T_flange_tcp is None else T_flange_tcp)
+
+    def ik(self, T_base_tcp: np.ndarray, q_near=None, T_flange_tcp=None) -> np.ndarray | None:
+        tcp = self.T_flange_tcp if T_flange_tcp is None else T_flange_tcp
+        return urk.inverse_nearest(self.model, T_base_tcp @ np.linalg.inv(tcp), self.q if q_near is None else q_near)
+
+    def set_q(self, q: np.ndarray) -> None:
+        """Teleport the joints (the Cartesian reference follows, at rest)."""
+        self.q, self.qd = np.asarray(q, dtype=float).copy(), np.zeros(6)
+        self.arm.set_pose(self.fk())
+
     # --- helpers (lock held) -----------------------------------------------------------------
     def log(self, msg: str) -> None:
         self.events.append(f"{self.timestamp:.3f} {msg}")
+        if msg.startswith(("refused", "program stopped", "protective stop")):
+            print(f"ur_controller: {msg}", file=sys.stderr, flush=True)
 
     def halt(self, decel: float | None = None) -> None:
-        """Bring the arm to rest with a deceleration (m/s^2 and rad/s^2)."""
+        """Bring the arm to rest with a deceleration (m/s^2 and rad/s^2; rad/s^2 per joint in joint modes)."""
         a = float(decel) if decel and decel > 0 else self.base_limits.max_linear_accel
-        self.arm.limits = dataclasses.replace(self.base_limits, max_linear_accel=a, max_angular_accel=a)
-        self.arm.stop()
-        self.mode, self.servo, self.move = "idle", None, None
+        if self.mode in JOINT_MODES and np.any(self.qd):
+            self.mode, self.jtarget = "stopj", a
+        else:
+            self.arm.limits = dataclasses.replace(self.base_limits, max_linear_accel=a, max_angular_accel=a)
+            self.arm.stop()
+            self.mode = "idle"
+        self.servo, self.move, self.path = None, None, []
 
     def stop_program(self, why: str) -> None:
         if self.runtime_state == RuntimeState.PLAYING:
             self.log(f"program stopped: {why}")
         self.runtime_state = RuntimeState.STOPPED
         self.executing = False
+        self.sync_pending = False
         self.watchdog_period = 0.0
         self.halt()
+        self.finish_async()
 
     def start_program(self) -> bool:
         if self.safety_mode != SafetyMode.NORMAL or self.robot_mode != RobotMode.RUNNING:
@@ -158,16 +242,28 @@ class ControllerState:
             return False
         self.runtime_state = RuntimeState.PLAYING
         self.executing = False
+        self.sync_pending = False
         self.watchdog_period = 0.0
-        self.out_int[:3] = [1, 0, 0]
+        self.out_int[self.reg:self.reg + 3] = [1, 0, 0]
+        self.async_running = True
+        self.finish_async()  # the script's reset_async_progress()
         self.halt()
         self.log("program playing")
         return True
+
+    def refuse(self, what: str) -> None:
+        """A command the emulator does not emulate: the program stops (as on a script error), so the
+        ur-rtde call returns False (a real-time command: the next call does)."""
+        self.counts["refused"] += 1
+        self.log(f"refused: {what} is not emulated")
+        self.stop_program(f"{what} is not emulated")
 
     def protective_stop(self, why: str) -> None:
         self.safety_mode = SafetyMode.PROTECTIVE_STOP
         self.pstop_time = time.monotonic()
         self.arm.fault(ArmStatus.PROTECTIVE_STOP, why)
+        self.qd = np.zeros(6)
+        self.arm.set_pose(self.fk())
         self.stop_program(f"protective stop ({why})")
         self.log(f"protective stop: {why}")
 
@@ -175,6 +271,8 @@ class ControllerState:
         self.estop = True
         self.safety_mode = ESTOP_MODE
         self.arm.fault(ArmStatus.EMERGENCY_STOP, "emergency stop")
+        self.qd = np.zeros(6)
+        self.arm.set_pose(self.fk())
         self.stop_program("emergency stop")
         self.robot_mode = RobotMode.POWER_OFF
 
@@ -197,7 +295,47 @@ class ControllerState:
         return bits
 
     def tcp_pose(self) -> list[float]:
-        return list(ur_pose_from_T(self.arm.T_base_tcp))
+        return list(self._kin()[2])
+
+    def tcp_twist(self) -> np.ndarray:
+        if self.mode in JOINT_MODES:
+            return self._kin()[1] @ self.qd * self.slider
+        return self.arm.twist * self.slider
+
+    # --- async operations (the script's write_async_progress_register) -------------------------
+    def write_async(self, value: int) -> None:
+        """value >= 0: running, with that progress (0 starts a new operation); < 0: finished."""
+        self.async_wr_count = self.async_wr_count + 1 if self.async_wr_count < 127 else 0
+        if value == 0:
+            self.async_op_id = self.async_op_id + 1 if self.async_op_id < 127 else 0
+        reg = self.async_wr_count * 65536 + self.async_op_id * 16777216
+        if value >= 0:
+            reg += min(value, 32767) + 32768
+        self.out_int[self.reg + 2] = reg
+
+    def start_motion(self, asynchronous: bool) -> bool:
+        """A move command begins: returns True when the command is done at once (async)."""
+        self.finish_async()  # the script's stop_async_move()
+        if asynchronous:
+            self.async_running = True
+            self.write_async(0)
+        self.sync_pending = not asynchronous
+        return asynchronous
+
+    def finish_async(self) -> None:
+        if self.async_running:
+            self.async_running = False
+            self.write_async(-1)
+
+    def finish_motion(self) -> None:
+        """The running move (or path, or stop) reached its end."""
+        if self.path:
+            self.next_path_entry()
+            return
+        if self.sync_pending:
+            self.sync_pending = False
+            self.out_int[self.reg] = 2
+        self.finish_async()
 
     # --- inputs ------------------------------------------------------------------------------
     def apply_inputs(self, values: dict) -> None:
@@ -209,56 +347,121 @@ class ControllerState:
                 self.in_int[int(name.rsplit("_", 1)[1])] = int(v)
             elif name.startswith("input_double_register_"):
                 self.in_double[int(name.rsplit("_", 1)[1])] = float(v)
-        if values.get("input_int_register_0") == CMD_SPEEDL:
+        masked = (("standard_digital_output", "std_do"), ("configurable_digital_output", "conf_do"),
+                  ("tool_digital_output", "tool_do"))
+        for name, attr in masked:
+            mask = values.get(name + "_mask", 0)
+            if mask:
+                setattr(self, attr, (getattr(self, attr) & ~mask) | (values.get(name, 0) & mask))
+        amask = values.get("standard_analog_output_mask", 0)
+        for i in range(2):
+            if amask & (1 << i):
+                self.analog_out[i] = float(values.get(f"standard_analog_output_{i}", 0.0))
+        if values.get("speed_slider_mask", 0) & 1:
+            f = float(values.get("speed_slider_fraction", 1.0))
+            if np.isfinite(f):
+                self.slider = min(1.0, max(0.0, f))
+                self.log(f"speed slider {self.slider:.2f}")
+        for k, name in ((0, "input_bit_registers0_to_31"), (32, "input_bit_registers32_to_63")):
+            if name in values:
+                self.in_bits = (self.in_bits & ~(0xFFFFFFFF << k)) | (int(values[name]) << k)
+        if values.get(f"input_int_register_{self.reg}") == CMD_SPEEDL:
             self.speedl_arrivals.append(now)
 
     # --- the control script's main loop, one controller cycle ----------------------------------
     def script_cycle(self) -> None:
-        if self.runtime_state != RuntimeState.PLAYING:
-            return
-        cmd = self.in_int[0]
+        if self.runtime_state != RuntimeState.PLAYING or self.sync_pending:
+            return  # a synchronous move is executing: the script is inside process_cmd
+        cmd = self.in_int[self.reg]
         if cmd in RT_COMMANDS:
             self.process(cmd)
             if self.runtime_state == RuntimeState.PLAYING:
-                self.out_int[0] = 1
+                self.out_int[self.reg] = 1
         elif cmd == 0:
-            if self.mode == "move" and self.move is not None and self.move[3]:
-                return  # a blocking moveL is still executing
             self.executing = False
-            self.out_int[0] = 1
+            self.out_int[self.reg] = 1
         elif not self.executing:
             self.executing = True
             done = self.process(cmd)
             if done and self.runtime_state == RuntimeState.PLAYING:
-                self.out_int[0] = 2
+                self.out_int[self.reg] = 2
+
+    def _out_doubles(self, values) -> None:
+        for i, v in enumerate(values):
+            self.out_double[self.reg + i] = float(v)
 
     def process(self, cmd: int) -> bool:
         """Execute one command; returns True when it is done at once."""
-        d = self.in_double
+        r = self.reg
+        d = self.in_double[r:r + 24]
+        async_flag = self.in_int[r + 1] == 1
         self.counts[f"cmd_{cmd}"] += 1
         if cmd == CMD_SPEEDL:
             a = d[6] if d[6] > 0 else 0.25
             self.arm.limits = dataclasses.replace(self.base_limits, max_linear_accel=a, max_angular_accel=a)
-            self.mode, self.servo, self.move = "speed", None, None
+            self._enter_cartesian("speed")
             self.arm.speed_base(np.array(d[0:6]))
             if any(d[0:6]):
                 self.last_motion_cmd_ns = time.monotonic_ns()
             else:
                 self._mark_stop_cmd()
         elif cmd == CMD_SERVOL:
-            self.mode, self.move = "servo", None
+            self._enter_cartesian("servo")
             self.servo = (T_from_ur_pose(d[0:6]), d[8], d[9], d[10])
-        elif cmd == CMD_MOVEL:
+        elif cmd in (CMD_MOVEL, CMD_MOVEL_FK):
             v = d[6] if d[6] > 0 else 0.25
             a = d[7] if d[7] > 0 else 1.2
-            blocking = self.in_int[1] == 0
-            self.mode, self.servo = "move", None
-            self.move = (T_from_ur_pose(d[0:6]), v, a, blocking)
-            self.log(f"moveL to {d[0:6]}")
-            return not blocking
-        elif cmd in (CMD_SPEEDSTOP, CMD_SERVOSTOP, CMD_STOPL, CMD_STOPJ):
+            T_t = T_from_ur_pose(d[0:6]) if cmd == CMD_MOVEL else self.fk(np.array(d[0:6]))
+            if not self._reachable(T_t, "moveL"):
+                return False
+            self.path = []
+            done = self.start_motion(async_flag)
+            self._enter_cartesian("move")
+            self.move = (T_t, v, a, 0.0)
+            self.log(f"moveL to {list(ur_pose_from_T(T_t))}")
+            return done
+        elif cmd in (CMD_MOVEJ, CMD_MOVEJ_IK):
+            v = d[6] if d[6] > 0 else 1.05
+            a = d[7] if d[7] > 0 else 1.4
+            q_t = np.array(d[0:6]) if cmd == CMD_MOVEJ else self.ik(T_from_ur_pose(d[0:6]))
+            if q_t is None:
+                self.stop_program("moveJ_IK: inverse kinematics failed (no solution)")
+                return False
+            if not urk.within_joint_limits(self.model, q_t):
+                self.stop_program(f"moveJ: target {list(q_t)} outside the joint limits")
+                return False
+            self.path = []
+            done = self.start_motion(async_flag)
+            self.mode, self.jtarget, self.servo, self.move = "movej", (q_t, v, a, 0.0), None, None
+            self.log(f"moveJ to {list(q_t)}")
+            return done
+        elif cmd == CMD_MOVE_PATH:
+            if not self.path_program:
+                self.stop_program("movePath: no path in the uploaded script")
+                return False
+            done = self.start_motion(async_flag)
+            self.path = list(self.path_program)
+            self.next_path_entry()
+            return done
+        elif cmd == CMD_SPEEDJ:
+            a = d[6] if d[6] > 0 else 0.5
+            if self.mode not in ("speedj", "movej", "stopj", "servoj"):
+                self.qd = np.zeros(6)  # from a Cartesian mode: the joints start from rest
+            self.mode, self.jtarget, self.servo, self.move, self.path = "speedj", (np.array(d[0:6]), a), None, None, []
+        elif cmd == CMD_SERVOJ:
+            if self.mode not in JOINT_MODES:
+                self.qd = np.zeros(6)
+            self.mode, self.servo, self.move, self.path = "servoj", None, None, []
+            self.jtarget = (np.array(d[0:6]), max(d[9], 2 * self.dt))
+        elif cmd in (CMD_SPEEDSTOP, CMD_SERVOSTOP):
             self.halt(d[0])
             self._mark_stop_cmd()
+        elif cmd in (CMD_STOPL, CMD_STOPJ):
+            moving = self.mode != "idle" or np.any(self.arm.twist) or np.any(self.qd)
+            self.halt(d[0])
+            self._mark_stop_cmd()
+            if moving:
+                return self.start_motion(async_flag)
         elif cmd == CMD_SETWATCHDOG:
             f = d[0]
             self.watchdog_period = 1.0 / f if f > 0 else 0.0
@@ -270,15 +473,118 @@ class ControllerState:
         elif cmd == CMD_STOPSCRIPT:
             self.stop_program("stopScript")
             return False
+        elif cmd in KINEMATICS_COMMANDS:
+            return self.kinematics_command(cmd, d)
+        elif cmd == CMD_ZERO_FT:
+            self.log("zeroFtSensor: the emulated F/T sensor reads zero")
         else:
-            self.log(f"command {cmd} not emulated (answered done)")
+            self.refuse(REFUSED.get(cmd, f"command {cmd}"))
+            return False
         return True
+
+    def _reachable(self, T_t: np.ndarray, what: str) -> bool:
+        if self.ik(T_t) is None:
+            self.stop_program(f"{what}: target {list(ur_pose_from_T(T_t))} is out of reach (inverse kinematics failed)")
+            return False
+        return True
+
+    def kinematics_command(self, cmd: int, d: list) -> bool:
+        r = self.reg
+        if cmd == 43:  # getForwardKinematics()
+            self._out_doubles(self.tcp_pose())
+        elif cmd == 44:  # getForwardKinematics(q, tcp_offset)
+            self._out_doubles(ur_pose_from_T(self.fk(np.array(d[0:6]), T_from_ur_pose(d[6:12]))))
+        elif cmd in (30, 46, 60, 61):  # getInverseKinematics / ...HasSolution (pose[, q_near, errors])
+            q_near = np.array(d[6:12]) if cmd in (30, 61) else self.q
+            q = self.ik(T_from_ur_pose(d[0:6]), q_near)
+            if cmd in (60, 61):
+                self.out_int[r + 1] = int(q is not None)
+            elif q is None:
+                self.stop_program(f"get_inverse_kin: no solution for {d[0:6]}")
+                return False
+            else:
+                self._out_doubles(q)
+        elif cmd == 36:  # isPoseWithinSafetyLimits: reachable with the joints within their limits
+            self.out_int[r + 1] = int(self.ik(T_from_ur_pose(d[0:6])) is not None)
+        elif cmd == 37:  # isJointsWithinSafetyLimits
+            self.out_int[r + 1] = int(urk.within_joint_limits(self.model, d[0:6]))
+        elif cmd == 39:  # poseTrans(p_from, p_from_to)
+            self._out_doubles(ur_pose_from_T(T_from_ur_pose(d[0:6]) @ T_from_ur_pose(d[6:12])))
+        elif cmd == 29:  # setTcp: the flange stays, the TCP moves
+            self.T_flange_tcp = T_from_ur_pose(d[0:6])
+            self.halt()
+            self.arm.set_pose(self.fk())
+            self.log(f"TCP offset {d[0:6]}")
+        elif cmd == 40:  # getTCPOffset
+            self._out_doubles(ur_pose_from_T(self.T_flange_tcp))
+        elif cmd == 17:  # setPayload(mass, cog)
+            self.payload = (d[0], tuple(d[1:4]), self.payload[2])
+        elif cmd == 65:  # setTargetPayload(mass, cog, inertia)
+            self.payload = (d[0], tuple(d[1:4]), tuple(d[4:10]))
+        elif cmd == 47:  # isSteady
+            self.out_int[r + 1] = int(self.mode in ("idle",) and not np.any(self.qd) and not np.any(self.arm.twist))
+        elif cmd == 58:  # getActualToolFlangePose
+            self._out_doubles(ur_pose_from_T(self.fk(T_flange_tcp=np.eye(4))))
+        elif cmd == 26:  # getStepTime
+            self.out_double[r] = self.dt
+        elif cmd == 27:  # getActualJointPositionsHistory(steps)
+            steps = max(0, self.in_int[r + 1])
+            h = self.q_history
+            self._out_doubles(h[max(0, len(h) - 1 - steps)])
+        elif cmd == 28:  # getTargetWaypoint
+            if self.mode == "move" and self.move is not None:
+                self._out_doubles(ur_pose_from_T(self.move[0]))
+            elif self.mode == "movej" and self.jtarget is not None:
+                self._out_doubles(ur_pose_from_T(self.fk(self.jtarget[0])))
+            else:
+                self._out_doubles(self.tcp_pose())
+        elif cmd == 70:  # getJacobian: column-major, registers 0-23 and 36-47 (as the script writes them)
+            flat = urk.jacobian(self.model, self.q, self.T_flange_tcp).T.reshape(-1)
+            for i, v in enumerate(flat):
+                self.out_double[r + (i if i < 24 else i + 12)] = float(v)
+        return True
+
+    def _enter_cartesian(self, mode: str) -> None:
+        if self.mode in JOINT_MODES:  # the Cartesian reference starts where the joints are, at rest
+            self.qd = np.zeros(6)
+            self.arm.set_pose(self.fk())
+            self.jtarget = None
+        self.path = [] if mode != "move" else self.path
+        self.mode, self.servo, self.move = mode, None, None
 
     def _mark_stop_cmd(self) -> None:
         if self.stop_cmd_ns < self.last_motion_cmd_ns:
             self.stop_cmd_ns = time.monotonic_ns()
 
-    def motion_cycle(self) -> None:
+    # --- movePath: the entries ur-rtde injected into the uploaded script -----------------------
+    def next_path_entry(self) -> None:
+        index, kind, is_pose, vals, a, v, blend = self.path.pop(0)
+        self.write_async(index)  # the injected signal_async_progress(i)
+        blend = blend if self.path else 0.0
+        vals = np.array(vals)
+        if kind == "movej":
+            q_t = self.ik(T_from_ur_pose(vals)) if is_pose else vals
+            if q_t is None:
+                self.stop_program(f"movePath entry {index}: inverse kinematics failed")
+                return
+            self.mode, self.jtarget, self.move = "movej", (q_t, v, a, blend), None
+        else:  # movel, movep: linear in Cartesian space
+            T_t = T_from_ur_pose(vals) if is_pose else self.fk(vals)
+            if not self._reachable(T_t, f"movePath entry {index}"):
+                return
+            if self.mode in JOINT_MODES:
+                self.arm.set_pose(self.fk())
+            self.mode, self.move, self.jtarget = "move", (T_t, v, a, blend), None
+
+    # --- motion, one controller cycle ----------------------------------------------------------
+    def motion_cycle(self, dt: float) -> None:
+        if self.mode in JOINT_MODES:
+            self.joint_cycle(dt)
+        else:
+            self.cartesian_cycle(dt)
+        self.q_history.append(self.q)
+
+    def cartesian_cycle(self, dt: float) -> None:
         arm = self.arm
         if self.mode == "servo" and self.servo is not None:
             T_t, _t, lookahead, gain = self.servo
@@ -289,16 +595,20 @@ class ControllerState:
             arm.limits = self.base_limits
             arm.speed_base(np.concatenate([v, w]))
         elif self.mode == "move" and self.move is not None:
-            T_t, vmax, a, blocking = self.move
+            T_t, vmax, a, blend = self.move
             T = arm.T_base_tcp
             dp = T_t[:3, 3] - T[:3, 3]
             dr = thetau_from_rotation(T_t[:3, :3] @ T[:3, :3].T)
             dist, ang = float(np.linalg.norm(dp)), float(np.linalg.norm(dr))
+            if blend > 0 and dist < blend:
+                self.finish_motion()  # blend: on to the next entry without stopping
+                return
             if dist < 5e-4 and ang < 5e-3:
                 arm.set_pose(T_t)
                 self.mode, self.move = "idle", None
-                self.out_int[0] = 2 if blocking else self.out_int[0]
+                self._track(dt)
                 self.log("moveL done")
+                self.finish_motion()
                 return
             arm.limits = dataclasses.replace(self.base_limits, max_linear_accel=a, max_angular_accel=a)
             s = min(vmax, 0.9 * np.sqrt(2 * a * dist))
@@ -310,6 +620,89 @@ class ControllerState:
                 v = np.zeros(3)
                 w = dr / ang * min(1.0, 0.9 * np.sqrt(2 * a * ang))
             arm.speed_base(np.concatenate([v, w]))
+        elif self.mode == "idle" and self.sync_pending and not np.any(arm.twist):
+            self.finish_motion()  # a synchronous stopL ended
+        arm.step(dt)
+        moving = bool(np.any(arm.twist))
+        self._ref_moving, self._ref_was_moving = moving or self._ref_was_moving, moving  # this or the last step
+        self._track(dt)
+
+    def _track(self, dt: float) -> None:
+        """The joints follow the Cartesian reference: one Newton step q += J^-1 e per cycle."""
+        if self.mode == "idle" and not self._ref_moving and not np.any(self.qd):
+            return  # at rest: the joints are where the reference is
+        T_ref = self.arm.T_base_tcp
+        T, J, _ = self._kin()
+        e = np.concatenate([T_ref[:3, 3] - T[:3, 3], thetau_from_rotation(T_ref[:3, :3] @ T[:3, :3].T)])
+        if not np.any(np.abs(e) > 1e-12):
+            self.qd = np.zeros(6)
+            return
+        sigma = urk.singularity_measure(J)
+        if sigma < SINGULARITY_SIGMA:
+            self.qd = np.zeros(6)
+            self.arm.set_pose(T)
+            self.stop_program(f"close to a singularity (smallest singular value of the Jacobian {sigma:.4f})")
+            return
+        dq = np.linalg.solve(J, e)
+        self._advance(self.q + dq, dq / dt)
+
+    def _advance(self, q_new: np.ndarray, qd: np.ndarray) -> None:
+        """Accept the new joint values unless they break a limit (then a protective stop, as a UR)."""
+        m = self.model
+        if not np.all(np.isfinite(q_new)):
+            self.protective_stop("joint position not finite")
+            return
+        over = np.abs(qd) > np.array(m.max_joint_speed) * 1.001
+        if np.any(over):
+            i = int(np.argmax(over))
+            self.protective_stop(f"joint {i} speed limit ({abs(qd[i]):.2f} > {m.max_joint_speed[i]:.2f} rad/s)")
+            return
+        out = np.abs(q_new) > np.array(m.joint_limit)
+        if np.any(out):
+            self.protective_stop(f"joint {int(np.argmax(out))} position limit")
+            return
+        self.q, self.qd = q_new, qd
+
+    def joint_cycle(self, dt: float) -> None:
+        m = self.model
+        vmax = np.array(m.max_joint_speed)
+        a = 40.0
+        if self.mode == "speedj":
+            qd_t, a = self.jtarget
+            target = np.clip(qd_t, -vmax, vmax)
+        elif self.mode == "servoj":
+            q_t, tau = self.jtarget
+            target = np.clip((q_t - self.q) / tau, -vmax, vmax)
+        elif self.mode == "movej":
+            q_t, v, a, blend = self.jtarget
+            dq = q_t - self.q
+            L = float(np.max(np.abs(dq)))
+            if blend > 0 and float(np.linalg.norm(self.fk(q_t)[:3, 3] - self.fk()[:3, 3])) < blend:
+                self.finish_motion()
+                return
+            if L < 1e-6:
+                self.q, self.qd = q_t.copy(), np.zeros(6)
+                self.mode, self.jtarget = "idle", None
+                self.arm.set_pose(self.fk())
+                self.log("moveJ done")
+                self.finish_motion()
+                return
+            s = min(v, 0.95 * np.sqrt(2 * a * L), L / dt)  # the leading joint: braking curve
+            target = np.clip(dq / L * s, -vmax, vmax)
+            a = max(a, s / dt) if s == L / dt else a  # the last step lands on the target
+        else:  # stopj
+            a = self.jtarget
+            target = np.zeros(6)
+            if not np.any(self.qd):
+                self.mode, self.jtarget = "idle", None
+                self.arm.set_pose(self.fk())
+                if self.sync_pending or self.async_running:
+                    self.finish_motion()
+                return
+        qd = self.qd + np.clip(target - self.qd, -a * dt, a * dt)
+        self._advance(self.q + qd * dt, qd)
+        if self.runtime_state == RuntimeState.PLAYING or self.mode in JOINT_MODES:
+            self.arm.set_pose(self.fk())
 
     def tick(self) -> None:
         now = time.monotonic()
@@ -324,41 +717,57 @@ class ControllerState:
             self.watchdog_trips += 1
             self.stop_program(f"RTDE watchdog: no input for {now - self.last_input_time:.3f} s")
         self.script_cycle()
-        self.motion_cycle()
-        self.arm.step(dt)
+        if self.slider > 0:
+            self.motion_cycle(dt * self.slider)  # the speed slider scales the time of every motion
 
     def output_values(self) -> dict:
         pose = self.tcp_pose()
-        tw = list(self.arm.twist)
+        tw = list(self.tcp_twist())
+        q = tuple(self.q)
+        qd = tuple(self.qd * self.slider)
         vals = dict(_DEFAULT_OUTPUTS)
         vals.update({
             "timestamp": self.timestamp,
             "actual_TCP_pose": pose, "target_TCP_pose": pose,
             "actual_TCP_speed": tw, "target_TCP_speed": tw,
-            "actual_q": Q_CONST, "target_q": Q_CONST,
+            "actual_q": q, "target_q": q, "actual_qd": qd, "target_qd": qd,
             "joint_mode": (255,) * 6 if self.robot_mode == RobotMode.RUNNING else (253,) * 6,
             "joint_temperatures": (30.0,) * 6,
+            "actual_joint_voltage": (48.0,) * 6 if self.robot_mode >= RobotMode.IDLE else (0.0,) * 6,
             "robot_mode": self.robot_mode,
             "safety_mode": self.safety_mode,
             "safety_status": self.safety_mode,
             "runtime_state": self.runtime_state,
             "robot_status_bits": self.robot_status_bits(),
             "safety_status_bits": self.safety_status_bits(),
-            "speed_scaling": 1.0, "target_speed_fraction": 1.0,
+            "speed_scaling": self.slider, "target_speed_fraction": self.slider,
             "actual_main_voltage": 48.0, "actual_robot_voltage": 48.0 if self.robot_mode >= RobotMode.IDLE else 0.0,
             "actual_execution_time": 0.3,
-            "payload": 0.0, "payload_cog": (0.0, 0.0, 0.0), "actual_tool_accelerometer": (0.0, 0.0, 9.81),
+            "actual_digital_output_bits": self.std_do | (self.conf_do << 8) | ((self.tool_do & 3) << 16),
+            "actual_digital_input_bits": self.digital_in,
+            "standard_analog_output0": self.analog_out[0], "standard_analog_output1": self.analog_out[1],
+            "standard_analog_input0": self.analog_in[0], "standard_analog_input1": self.analog_in[1],
+            "payload": self.payload[0], "payload_cog": self.payload[1], "payload_inertia": self.payload[2],
+            "actual_tool_accelerometer": (0.0, 0.0, 9.81),
+            "input_bit_registers0_to_31": self.in_bits & 0xFFFFFFFF,
+            "input_bit_registers32_to_63": self.in_bits >> 32,
         })
         vals.update(zip(_OUT_INT_NAMES, self.out_int))
         vals.update(zip(_OUT_DOUBLE_NAMES, self.out_double))
+        vals.update(zip(_IN_INT_NAMES, self.in_int))
+        vals.update(zip(_IN_DOUBLE_NAMES, self.in_double))
         return vals
 
     def public_state(self) -> dict:
         return {
             "timestamp": self.timestamp,
             "tcp_pose": self.tcp_pose(),
-            "tcp_twist": list(self.arm.twist),
-            "T_base_tcp": self.arm.T_base_tcp.tolist(),
+            "tcp_twist": list(self.tcp_twist()),
+            "T_base_tcp": self.fk().tolist(),
+            "q": list(self.q), "qd": list(self.qd), "model": self.model.name,
+            "T_flange_tcp": self.T_flange_tcp.tolist(), "slider": self.slider,
+            "digital_out": self.std_do | (self.conf_do << 8) | (self.tool_do << 16),
+            "analog_out": list(self.analog_out), "payload": self.payload[0],
             "robot_mode": self.robot_mode, "safety_mode": self.safety_mode,
             "runtime_state": self.runtime_state, "mode": self.mode,
             "watchdog_period": self.watchdog_period, "watchdog_trips": self.watchdog_trips,
@@ -366,6 +775,21 @@ class ControllerState:
             "freeze": self.freeze_mode, "counts": dict(self.counts), "events": list(self.events)[-20:],
             "version": ".".join(map(str, self.version)), "rate_hz": self.rate_hz,
         }
+
+
+_PATH_ENTRY = re.compile(r"signal_async_progress\((\d+)\)\s*(movej|movel|movep)\((p?)\[([^\]]*)\],\s*a=([^,]+),\s*v=([^,]+),"
+                         r"\s*r=([^)]+)\)")
+
+
+def parse_move_path(program: bytes) -> list[tuple]:
+    """The movePath entries ur-rtde injects into exec_move_path(): (index, kind, is_pose, values, a, v, r)."""
+    text = program.decode("ascii", "replace")
+    start = text.find("def exec_move_path():")
+    if start < 0:
+        return []
+    body = text[start:text.find("\n    end", start)]
+    return [(int(i), kind, p == "p", [float(x) for x in vals.split(",")], float(a), float(v), float(r))
+            for i, kind, p, vals, a, v, r in _PATH_ENTRY.findall(body)]
 
 
 class RTDEConnection:
@@ -469,11 +893,12 @@ class RTDEConnection:
 
 class Controller:
     def __init__(self, host: str, version: str, control_port: int, pose: np.ndarray,
-                 pstop_cooldown_s: float) -> None:
+                 pstop_cooldown_s: float, model_name: str | None = None) -> None:
         self.host = host
         v = _parse_version(version)
         self.rate_hz = 125.0 if v[0] <= 3 else 500.0
-        self.state = ControllerState(v, pose, pstop_cooldown_s, self.rate_hz)
+        model_name = model_name or ("UR5" if v[0] <= 3 else "UR5e")
+        self.state = ControllerState(v, pose, pstop_cooldown_s, self.rate_hz, model_name)
         self.polyscope = f"URSoftware {v[0]}.{v[1]}.{v[2]}.{v[3]} (Dec 14 2026)"
         self.rtde_conns: list[RTDEConnection] = []
         self.other_socks: list[socket.socket] = []
@@ -533,7 +958,9 @@ class Controller:
             if low == "get serial number":
                 return "20265500042"
             if low == "get robot model":
-                return "UR5"
+                return w.model.name.rstrip("e")
+            if low == "get loaded program":
+                return "Loaded program: <unnamed>" if w.script_uploaded else "No program loaded"
             if low == "is in remote control":
                 return "true"
             if low == "robotmode":
@@ -627,12 +1054,20 @@ class Controller:
                 e = self._END.search(buf, m.end())
                 if e is None:
                     continue
-                buf = buf[e.end():]
+                program, buf = buf[m.start():e.end()], buf[e.end():]
                 w = self.state
                 with w.lock:
                     w.counts["scripts"] += 1
                     if w.runtime_state == RuntimeState.PLAYING:
                         w.stop_program("new program uploaded")
+                    if b"rtde_cmd()" not in program:
+                        # not ur-rtde's control script (sendCustomScript...): URScript is not interpreted
+                        w.counts["refused"] += 1
+                        w.log("refused: custom URScript program is not emulated (not played)")
+                        continue
+                    m_reg = re.search(rb"reg_offset_int\s*=\s*(\d+)", program)
+                    w.reg = int(m_reg.group(1)) if m_reg else 0
+                    w.path_program = parse_move_path(program)
                     w.script_uploaded = True
                     w.start_program()
         except OSError:
@@ -695,7 +1130,30 @@ class Controller:
             if vals.shape != (6,):
                 return {"ok": False, "error": "set_pose x y z rx ry rz"}
             with w.lock:
-                w.arm.set_pose(T_from_ur_pose(vals))
+                q = w.ik(T_from_ur_pose(vals))
+                if q is None:
+                    return {"ok": False, "error": f"pose {list(vals)} is out of reach of a {w.model.name}"}
+                w.set_q(q)
+            return {"ok": True, "q": list(q)}
+        if cmd == "set_q":
+            vals = np.array([float(a) for a in args])
+            with w.lock:
+                if not urk.within_joint_limits(w.model, vals):
+                    return {"ok": False, "error": "set_q needs 6 joint values within the joint limits"}
+                w.set_q(vals)
+            return {"ok": True}
+        if cmd == "set_digital_input":  # index 0-7 standard, 8-15 configurable, 16-17 tool
+            if len(args) != 2 or not 0 <= int(args[0]) < 18:
+                return {"ok": False, "error": "set_digital_input index(0-17) 0|1"}
+            with w.lock:
+                bit = 1 << int(args[0])
+                w.digital_in = (w.digital_in | bit) if int(args[1]) else (w.digital_in & ~bit)
+            return {"ok": True}
+        if cmd == "set_analog_input":
+            if len(args) != 2 or args[0] not in ("0", "1"):
+                return {"ok": False, "error": "set_analog_input 0|1 value"}
+            with w.lock:
+                w.analog_in[int(args[0])] = float(args[1])
             return {"ok": True}
         if cmd == "cmd_stats":
             with w.lock:
@@ -814,6 +1272,19 @@ def free_loopback_address(first: int = 20) -> str:
     raise RuntimeError("no free loopback address for an emulator")
 
 
+def model_reaching(version: str, pose: str | None) -> str:
+    """The generation's default arm (UR5e for 5.x, UR5 for 3.x), or the first larger one of that generation
+    (UR10e, UR20 / UR10) that reaches the start pose ``x,y,z,rx,ry,rz`` (the simulated cells' scenes are
+    laid out for a 1.3 m arm); the default when none does (the emulator then says why it cannot start)."""
+    names = ("UR5", "UR10") if _parse_version(version)[0] <= 3 else ("UR5e", "UR10e", "UR20")
+    if pose:
+        T = T_from_ur_pose([float(x) for x in pose.split(",")])
+        for name in names:
+            if urk.inverse_nearest(urk.model(name), T, HOME_Q) is not None:
+                return name
+    return names[0]
+
+
 class EmulatorProcess:
     """``python -m servocell.sim.ur_controller`` in a subprocess, with its control channel.
 
@@ -821,13 +1292,15 @@ class EmulatorProcess:
 
     def __init__(self, host: str | None = None, version: str = "5.11.1", pstop_cooldown_s: float = 0.2,
                  pose: str | None = None, control_port: int = CONTROL_PORT, timeout_s: float = 10.0,
-                 extra_args: list[str] | None = None) -> None:
+                 extra_args: list[str] | None = None, model: str | None = None) -> None:
         import subprocess
 
         self.host = host or free_loopback_address()
         self.control_port = control_port
+        self.model = model or model_reaching(version, pose)
         args = [sys.executable, "-m", "servocell.sim.ur_controller", "--host", self.host, "--version", version,
-                "--control-port", str(control_port), "--pstop-cooldown", str(pstop_cooldown_s), "--exit-with-parent"]
+                "--control-port", str(control_port), "--pstop-cooldown", str(pstop_cooldown_s), "--exit-with-parent",
+                "--model", self.model]
         if pose:
             args += ["--pose", pose]
         args += extra_args or []
@@ -899,6 +1372,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--control-port", type=int, default=CONTROL_PORT, help="test control channel port")
     ap.add_argument("--pose", default="0.4,0.0,0.4,0.0,3.14159,0.0",
                     help="initial TCP pose x,y,z,rx,ry,rz (base frame, rotation vector)")
+    ap.add_argument("--model", default=None, choices=sorted(urk.MODELS),
+                    help="the arm (DH parameters, joint limits); default UR5e for 5.x, UR5 for 3.x")
     ap.add_argument("--pstop-cooldown", type=float, default=5.0,
                     help="seconds before 'unlock protective stop' is accepted (real controller: 5)")
     ap.add_argument("--exit-with-parent", action="store_true",
@@ -919,7 +1394,10 @@ def main(argv: list[str] | None = None) -> int:
     from servocell.drivers.realtime import ARM_NICE, raise_priority
 
     raise_priority(ARM_NICE)  # it stands for a controller with its own CPU: the host's load should not slow it
-    ctrl = Controller(args.host, args.version, args.control_port, pose, args.pstop_cooldown)
+    try:
+        ctrl = Controller(args.host, args.version, args.control_port, pose, args.pstop_cooldown, args.model)
+    except ValueError as e:
+        ap.error(str(e))
     try:
         ctrl.run()
     except KeyboardInterrupt:

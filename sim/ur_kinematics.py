@@ -1,0 +1,183 @@
+"""Kinematics of the Universal Robots arms: published DH parameters, forward kinematics, Jacobian and
+the analytic inverse kinematics (up to 8 solutions), as the controller computes them.
+
+Standard DH (Denavit-Hartenberg), one transform per joint i = 1..6::
+
+    T_{i-1,i} = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i),   alpha = (pi/2, 0, 0, pi/2, -pi/2, 0)
+
+with ``d = (d1, 0, 0, d4, d5, d6)`` and ``a = (0, a2, a3, 0, 0, 0)`` from UR's "DH parameters for
+calculations of kinematics and dynamics" page. ``T_base_flange = T01 ... T56``; the TCP is
+``T_base_tcp = T_base_flange @ T_flange_tcp`` (the TCP offset, ``setTcp``).
+
+The inverse kinematics is the closed form of Hawkins ("Analytic inverse kinematics for the
+Universal Robots UR-5/UR-10 arms", 2013): q1 from the wrist centre, q5 from q1, q6 from q1 and q5,
+then q2, q3, q4 as a planar 3R arm; every candidate is checked by forward kinematics.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
+TWO_PI = 2 * math.pi
+
+
+@dataclass(frozen=True)
+class URModel:
+    """One arm: DH lengths (m), joint position limits (rad, symmetric) and joint speed limits (rad/s)."""
+
+    name: str
+    d1: float
+    a2: float
+    a3: float
+    d4: float
+    d5: float
+    d6: float
+    max_joint_speed: tuple[float, ...]  # rad/s, base .. wrist 3
+    joint_limit: tuple[float, ...] = (TWO_PI,) * 6  # |q_i| <= limit (UR: +-360 deg on every joint)
+
+    @property
+    def d(self) -> tuple[float, ...]:
+        return (self.d1, 0.0, 0.0, self.d4, self.d5, self.d6)
+
+    @property
+    def a(self) -> tuple[float, ...]:
+        return (0.0, self.a2, self.a3, 0.0, 0.0, 0.0)
+
+    @property
+    def reach(self) -> float:
+        return abs(self.a2) + abs(self.a3) + self.d5 + self.d6
+
+
+_D = math.radians
+_S180, _S120 = _D(180), _D(120)
+MODELS: dict[str, URModel] = {m.name: m for m in (
+    URModel("UR3", 0.1519, -0.24365, -0.21325, 0.11235, 0.08535, 0.0819, (_S180,) * 3 + (_D(360),) * 3),
+    URModel("UR5", 0.089159, -0.425, -0.39225, 0.10915, 0.09465, 0.0823, (_S180,) * 6),
+    URModel("UR10", 0.1273, -0.612, -0.5723, 0.163941, 0.1157, 0.0922, (_S120,) * 2 + (_S180,) * 4),
+    URModel("UR3e", 0.15185, -0.24355, -0.2132, 0.13105, 0.08535, 0.0921, (_S180,) * 3 + (_D(360),) * 3),
+    URModel("UR5e", 0.1625, -0.425, -0.3922, 0.1333, 0.0997, 0.0996, (_S180,) * 6),
+    URModel("UR10e", 0.1807, -0.6127, -0.57155, 0.17415, 0.11985, 0.11655, (_S120,) * 2 + (_S180,) * 4),
+    URModel("UR16e", 0.1807, -0.4784, -0.36, 0.17415, 0.11985, 0.11655, (_S120,) * 2 + (_S180,) * 4),
+    URModel("UR20", 0.2363, -0.862, -0.7287, 0.201, 0.1593, 0.1543, (_S120,) * 2 + (_D(150),) + (_D(210),) * 3),
+    URModel("UR30", 0.2363, -0.637, -0.5037, 0.201, 0.1593, 0.1543, (_S120,) * 2 + (_D(150),) + (_D(210),) * 3),
+)}
+
+
+def model(name: str) -> URModel:
+    try:
+        return MODELS[name]
+    except KeyError:
+        raise ValueError(f"unknown UR model {name!r}; known: {', '.join(MODELS)}") from None
+
+
+def _dh(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
+    ct, st, ca, sa = math.cos(theta), math.sin(theta), math.cos(alpha), math.sin(alpha)
+    return np.array([[ct, -st * ca, st * sa, a * ct],
+                     [st, ct * ca, -ct * sa, a * st],
+                     [0.0, sa, ca, d],
+                     [0.0, 0.0, 0.0, 1.0]])
+
+
+def joint_frames(m: URModel, q) -> list[np.ndarray]:
+    """T_base_i for i = 0..6 (T_base_0 = identity, T_base_6 = the flange)."""
+    frames = [np.eye(4)]
+    for qi, d, a, al in zip(q, m.d, m.a, ALPHA):
+        frames.append(frames[-1] @ _dh(float(qi), d, a, al))
+    return frames
+
+
+def forward(m: URModel, q, T_flange_tcp: np.ndarray | None = None) -> np.ndarray:
+    """T_base_tcp (T_base_flange when no TCP offset is given)."""
+    T = joint_frames(m, q)[-1]
+    return T if T_flange_tcp is None else T @ T_flange_tcp
+
+
+def jacobian(m: URModel, q, T_flange_tcp: np.ndarray | None = None) -> np.ndarray:
+    """Geometric Jacobian at the TCP in the base frame: (v, w) = J qd; column i = (z_i x (p - p_i), z_i)."""
+    frames = joint_frames(m, q)
+    p = (frames[-1] if T_flange_tcp is None else frames[-1] @ T_flange_tcp)[:3, 3]
+    Z = np.array([f[:3, 2] for f in frames[:6]])  # joint axes (rows)
+    return np.vstack([np.cross(Z, p - np.array([f[:3, 3] for f in frames[:6]])).T, Z.T])
+
+
+def _wrap(x: float) -> float:
+    return (x + math.pi) % TWO_PI - math.pi
+
+
+def inverse_all(m: URModel, T_base_flange: np.ndarray, q6_default: float = 0.0) -> list[np.ndarray]:
+    """Every joint solution in [-pi, pi) reaching ``T_base_flange`` (up to 8, checked by forward kinematics).
+
+    At a wrist singularity (sin q5 = 0) q6 is free: ``q6_default`` is used."""
+    T = np.asarray(T_base_flange, dtype=float)
+    d1, a2, a3, d4, d5, d6 = m.d1, m.a2, m.a3, m.d4, m.d5, m.d6
+    p05 = T[:3, 3] - d6 * T[:3, 2]  # the wrist centre (origin of frame 5)
+    r = math.hypot(p05[0], p05[1])
+    if r < abs(d4) or r < 1e-12:
+        return []
+    phi1 = math.atan2(p05[1], p05[0])
+    phi2 = math.acos(max(-1.0, min(1.0, d4 / r)))
+    out: list[np.ndarray] = []
+    for q1 in (phi1 + phi2 + math.pi / 2, phi1 - phi2 + math.pi / 2):
+        s1, c1 = math.sin(q1), math.cos(q1)
+        c5 = (T[0, 3] * s1 - T[1, 3] * c1 - d4) / d6
+        if abs(c5) > 1.0 + 1e-9:
+            continue
+        for q5 in (math.acos(max(-1.0, min(1.0, c5))), -math.acos(max(-1.0, min(1.0, c5)))):
+            s5 = math.sin(q5)
+            if abs(s5) < 1e-9:
+                q6 = q6_default
+            else:
+                sg = 1.0 if s5 > 0 else -1.0
+                q6 = math.atan2(-sg * (T[0, 1] * s1 - T[1, 1] * c1), sg * (T[0, 0] * s1 - T[1, 0] * c1))
+            T01 = _dh(q1, d1, 0.0, ALPHA[0])
+            T45 = _dh(q5, d5, 0.0, ALPHA[4])
+            T56 = _dh(q6, d6, 0.0, ALPHA[5])
+            T14 = np.linalg.inv(T01) @ T @ np.linalg.inv(T45 @ T56)
+            # planar 3R: frame 3's origin, seen from frame 1
+            p13 = T14 @ np.array([0.0, -d4, 0.0, 1.0]) - np.array([0.0, 0.0, 0.0, 1.0])
+            n13 = float(np.linalg.norm(p13[:3]))
+            c3 = (n13 ** 2 - a2 ** 2 - a3 ** 2) / (2 * a2 * a3)
+            if abs(c3) > 1.0 + 1e-9 or n13 < 1e-12:
+                continue
+            for q3 in (math.acos(max(-1.0, min(1.0, c3))), -math.acos(max(-1.0, min(1.0, c3)))):
+                q2 = -math.atan2(p13[1], -p13[0]) + math.asin(max(-1.0, min(1.0, a3 * math.sin(q3) / n13)))
+                T12 = _dh(q2, 0.0, a2, ALPHA[1])
+                T23 = _dh(q3, 0.0, a3, ALPHA[2])
+                T34 = np.linalg.inv(T12 @ T23) @ T14
+                q4 = math.atan2(T34[1, 0], T34[0, 0])
+                q = np.array([_wrap(x) for x in (q1, q2, q3, q4, q5, q6)])
+                Tq = forward(m, q)
+                if np.abs(Tq[:3, 3] - T[:3, 3]).max() < 1e-6 and np.abs(Tq[:3, :3] - T[:3, :3]).max() < 1e-6:
+                    out.append(q)
+    return out
+
+
+def inverse_nearest(m: URModel, T_base_flange: np.ndarray, q_near) -> np.ndarray | None:
+    """The solution nearest ``q_near`` (each joint shifted by whole turns towards it, within the joint
+    limits), or None when the pose is out of reach."""
+    q_near = np.asarray(q_near, dtype=float)
+    best, best_d = None, math.inf
+    lim = np.array(m.joint_limit)
+    for q in inverse_all(m, T_base_flange, q6_default=float(q_near[5])):
+        q = q + TWO_PI * np.round((q_near - q) / TWO_PI)  # nearest whole-turn copy of each joint
+        q = np.where(q > lim, q - TWO_PI, np.where(q < -lim, q + TWO_PI, q))
+        if np.any(np.abs(q) > lim):
+            continue
+        dist = float(np.sum((q - q_near) ** 2))
+        if dist < best_d:
+            best, best_d = q, dist
+    return best
+
+
+def within_joint_limits(m: URModel, q) -> bool:
+    q = np.asarray(q, dtype=float)
+    return q.shape == (6,) and bool(np.all(np.isfinite(q))) and bool(np.all(np.abs(q) <= np.array(m.joint_limit)))
+
+
+def singularity_measure(J: np.ndarray) -> float:
+    """The smallest singular value of the Jacobian's (m/rad, rad/rad) blocks: 0 at a singularity."""
+    return float(np.linalg.svd(J, compute_uv=False)[-1])
