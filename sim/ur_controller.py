@@ -48,6 +48,7 @@ from servocell.sim import rtde_protocol as rp
 from servocell.sim import ur_kinematics as urk
 from servocell.sim.arm import SimArm
 
+_QUICKACK = getattr(socket, "TCP_QUICKACK", None)
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT, CONTROL_PORT = 30004, 29999, 30003, 30100
 
 # the controller's codes: drivers.ur's RobotMode, SafetyMode, RuntimeState, SafetyStatusBit (UR's published values)
@@ -71,8 +72,10 @@ REFUSED = {6: "forceMode", 7: "forceModeStop", 12: "servoC", 18: "teachMode", 19
            63: "stopContactDetection", 64: "readContactDetection", 66: "directTorque", 67: "getMassMatrix",
            68: "getCoriolisAndCentrifugalTorques", 69: "getTargetJointAccelerations",
            71: "getJacobianTimeDerivative"}
+QUIET_STOPS = ("stopScript", "dashboard stop", "new program uploaded", "injected", "power off")
 JOINT_MODES = ("speedj", "servoj", "movej", "stopj")
 SINGULARITY_SIGMA = 0.005  # smallest singular value of the Jacobian below which Cartesian motion stops
+COMFORT_SIGMA = 0.2  # EmulatorProcess picks a larger arm when the start pose is closer than this to a singularity
 HOME_Q = (np.pi, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0)  # the start q: the IK solution nearest this
 
 def _default_value(rtde_type: str):
@@ -86,6 +89,10 @@ _OUT_INT_NAMES = [f"output_int_register_{i}" for i in range(48)]
 _OUT_DOUBLE_NAMES = [f"output_double_register_{i}" for i in range(48)]
 _IN_INT_NAMES = [f"input_int_register_{i}" for i in range(48)]
 _IN_DOUBLE_NAMES = [f"input_double_register_{i}" for i in range(48)]
+
+
+def _fmt(values) -> str:
+    return "[" + ", ".join(f"{float(x):.4f}" for x in values) + "]"
 
 
 def _name(codes, value: int) -> str:
@@ -212,8 +219,9 @@ class ControllerState:
     # --- helpers (lock held) -----------------------------------------------------------------
     def log(self, msg: str) -> None:
         self.events.append(f"{self.timestamp:.3f} {msg}")
-        if msg.startswith(("refused", "program stopped", "protective stop")):
-            print(f"ur_controller: {msg}", file=sys.stderr, flush=True)
+        if msg.startswith(("refused", "protective stop")) or (
+                msg.startswith("program stopped") and not msg.endswith(QUIET_STOPS)):
+            print(f"ur_controller: {msg}", file=sys.stderr, flush=True)  # say why, where the user looks
 
     def halt(self, decel: float | None = None) -> None:
         """Bring the arm to rest with a deceleration (m/s^2 and rad/s^2; rad/s^2 per joint in joint modes)."""
@@ -418,7 +426,7 @@ class ControllerState:
             done = self.start_motion(async_flag)
             self._enter_cartesian("move")
             self.move = (T_t, v, a, 0.0)
-            self.log(f"moveL to {list(ur_pose_from_T(T_t))}")
+            self.log(f"moveL to {_fmt(ur_pose_from_T(T_t))}")
             return done
         elif cmd in (CMD_MOVEJ, CMD_MOVEJ_IK):
             v = d[6] if d[6] > 0 else 1.05
@@ -428,12 +436,12 @@ class ControllerState:
                 self.stop_program("moveJ_IK: inverse kinematics failed (no solution)")
                 return False
             if not urk.within_joint_limits(self.model, q_t):
-                self.stop_program(f"moveJ: target {list(q_t)} outside the joint limits")
+                self.stop_program(f"moveJ: target {_fmt(q_t)} outside the joint limits")
                 return False
             self.path = []
             done = self.start_motion(async_flag)
             self.mode, self.jtarget, self.servo, self.move = "movej", (q_t, v, a, 0.0), None, None
-            self.log(f"moveJ to {list(q_t)}")
+            self.log(f"moveJ to {_fmt(q_t)}")
             return done
         elif cmd == CMD_MOVE_PATH:
             if not self.path_program:
@@ -484,7 +492,7 @@ class ControllerState:
 
     def _reachable(self, T_t: np.ndarray, what: str) -> bool:
         if self.ik(T_t) is None:
-            self.stop_program(f"{what}: target {list(ur_pose_from_T(T_t))} is out of reach (inverse kinematics failed)")
+            self.stop_program(f"{what}: target {_fmt(ur_pose_from_T(T_t))} is out of reach (inverse kinematics failed)")
             return False
         return True
 
@@ -500,7 +508,7 @@ class ControllerState:
             if cmd in (60, 61):
                 self.out_int[r + 1] = int(q is not None)
             elif q is None:
-                self.stop_program(f"get_inverse_kin: no solution for {d[0:6]}")
+                self.stop_program(f"get_inverse_kin: no solution for {_fmt(d[0:6])}")
                 return False
             else:
                 self._out_doubles(q)
@@ -514,7 +522,7 @@ class ControllerState:
             self.T_flange_tcp = T_from_ur_pose(d[0:6])
             self.halt()
             self.arm.set_pose(self.fk())
-            self.log(f"TCP offset {d[0:6]}")
+            self.log(f"TCP offset {_fmt(d[0:6])}")
         elif cmd == 40:  # getTCPOffset
             self._out_doubles(ur_pose_from_T(self.T_flange_tcp))
         elif cmd == 17:  # setPayload(mass, cog)
@@ -842,6 +850,11 @@ class RTDEConnection:
             if not chunk:
                 raise ConnectionError("closed")
             buf += chunk
+        if _QUICKACK is not None:  # acknowledge at once: a client without TCP_NODELAY (ur-rtde's IO
+            try:                   # interface) holds its next small package until our ACK (Nagle)
+                self.sock.setsockopt(socket.IPPROTO_TCP, _QUICKACK, 1)
+            except OSError:
+                pass
         return buf
 
     def _reply(self, ptype: int, payload: bytes = b"") -> None:
@@ -1273,14 +1286,18 @@ def free_loopback_address(first: int = 20) -> str:
 
 
 def model_reaching(version: str, pose: str | None) -> str:
-    """The generation's default arm (UR5e for 5.x, UR5 for 3.x), or the first larger one of that generation
-    (UR10e, UR20 / UR10) that reaches the start pose ``x,y,z,rx,ry,rz`` (the simulated cells' scenes are
-    laid out for a 1.3 m arm); the default when none does (the emulator then says why it cannot start)."""
-    names = ("UR5", "UR10") if _parse_version(version)[0] <= 3 else ("UR5e", "UR10e", "UR20")
+    """The arm for an emulator started at ``pose`` (x,y,z,rx,ry,rz): the generation's default (UR5e for 5.x,
+    UR5 for 3.x), or the first larger arm (UR10e / UR10, then UR20) that holds the start pose comfortably
+    inside its workspace (smallest singular value of the Jacobian >= COMFORT_SIGMA); servocell's simulated
+    scenes are laid out around 1 m from the base, beyond a UR5's reach. The default when none does (the
+    emulator then says why it cannot start)."""
+    names = ("UR5", "UR10", "UR20") if _parse_version(version)[0] <= 3 else ("UR5e", "UR10e", "UR20")
     if pose:
         T = T_from_ur_pose([float(x) for x in pose.split(",")])
         for name in names:
-            if urk.inverse_nearest(urk.model(name), T, HOME_Q) is not None:
+            m = urk.model(name)
+            q = urk.inverse_nearest(m, T, HOME_Q)
+            if q is not None and urk.singularity_measure(urk.jacobian(m, q)) >= COMFORT_SIGMA:
                 return name
     return names[0]
 
