@@ -7,6 +7,10 @@ Three loops at the same rate in the same run, each for --seconds:
 For the two RTDE loops the periods are those between speedL packages as they arrive at the
 emulator (what the controller sees). Figures: mean / std / p99 / max period in ms, rate in Hz.
 
+Then the emulator's own cost: its controller cycle period (p99, max) and the CPU share of its
+process (CPU seconds per wall second, 1.0 = one core), idle with a receive client, and while a
+ur-rtde client streams speedL (Cartesian: Jacobian tracking every cycle) or speedJ.
+
     python bench/ur_rate.py [--seconds 5] [--version 5.11.1]
 """
 
@@ -50,7 +54,7 @@ c.setWatchdog(10.0)
 end = time.monotonic() + {seconds}
 while time.monotonic() < end:
     t0 = c.initPeriod()
-    c.speedL([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], 1.0, 0.0)
+    {command}
     c.waitPeriod(t0)
 c.speedStop(1.0)
 c.stopScript()
@@ -65,8 +69,13 @@ def emulator_stats(emu) -> dict:
             "p99_ms": r["p99_ms"], "max_ms": r["max_ms"]}
 
 
-def raw_urrtde(emu, seconds: float) -> dict:
-    src = textwrap.dedent(RAW_CLIENT.format(host=emu.host, seconds=seconds))
+SPEEDL_ZERO = "c.speedL([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], 1.0, 0.0)"
+SPEEDL_MOVING = "c.speedL([0.01, 0.0, 0.0, 0.0, 0.0, 0.02], 1.0, 0.0)"
+SPEEDJ_MOVING = "c.speedJ([0.02, -0.02, 0.02, 0.0, 0.0, 0.02], 1.0, 0.0)"
+
+
+def raw_urrtde(emu, seconds: float, command: str = SPEEDL_ZERO, cycle: bool = False) -> dict:
+    src = textwrap.dedent(RAW_CLIENT.format(host=emu.host, seconds=seconds, command=command))
     proc = subprocess.Popen([sys.executable, "-c", src])
     try:
         # measure only the streaming part: reset once the first speedL packages arrive
@@ -74,6 +83,9 @@ def raw_urrtde(emu, seconds: float) -> dict:
         while emu.control("cmd_stats").get("count", 0) < 10 and time.monotonic() < end:
             time.sleep(0.01)
         emu.control("reset_stats")
+        if cycle:
+            time.sleep(seconds * 0.8)  # while streaming
+            return emu.control("cycle_stats")
         proc.wait(seconds + 20)
         return emulator_stats(emu)
     finally:
@@ -103,6 +115,25 @@ def driver(emu, seconds: float) -> dict:
         arm.close()
 
 
+IDLE_RECEIVER = """
+import time, rtde_receive
+r = rtde_receive.RTDEReceiveInterface({host!r})
+time.sleep({seconds})
+"""
+
+
+def idle_cycle(emu, seconds: float) -> dict:
+    proc = subprocess.Popen([sys.executable, "-c", IDLE_RECEIVER.format(host=emu.host, seconds=seconds + 5)])
+    try:
+        time.sleep(2.0)  # connected and streaming
+        emu.control("reset_stats")
+        time.sleep(seconds)
+        return emu.control("cycle_stats")
+    finally:
+        proc.kill()
+        proc.wait(5)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=5.0, help="duration of each loop (default 5)")
@@ -117,6 +148,12 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(("baseline sleep loop", baseline(rate, args.seconds)))
         rows.append(("ur-rtde initPeriod/waitPeriod", raw_urrtde(emu, args.seconds)))
         rows.append(("URArm (drivers.ur)", driver(emu, args.seconds)))
+    cycles = []
+    with EmulatorProcess(version=args.version) as emu:
+        cycles.append(("idle, one receive client", idle_cycle(emu, args.seconds)))
+        cycles.append(("ur-rtde speedL (moving)", raw_urrtde(emu, args.seconds, SPEEDL_MOVING, cycle=True)))
+    with EmulatorProcess(version=args.version) as emu:
+        cycles.append(("ur-rtde speedJ (moving)", raw_urrtde(emu, args.seconds, SPEEDJ_MOVING, cycle=True)))
     print(f"target rate {rate:.0f} Hz (period {1e3 / rate:.3f} ms), {args.seconds:.1f} s per loop, "
           f"emulator {args.version}, {os.cpu_count()} CPUs")
     print(f"{'loop':32s} {'n':>6s} {'rate Hz':>8s} {'mean ms':>8s} {'std ms':>7s} {'p99 ms':>7s} {'max ms':>7s}")
@@ -124,6 +161,11 @@ def main(argv: list[str] | None = None) -> int:
         extra = f"  (client loop overruns: {s['overruns']})" if "overruns" in s else ""
         print(f"{name:32s} {s['n']:6d} {s['rate_hz']:8.1f} {s['mean_ms']:8.3f} {s['std_ms']:7.3f} "
               f"{s['p99_ms']:7.3f} {s['max_ms']:7.3f}{extra}")
+    print(f"\nthe emulator's own controller cycle (target period {1e3 / rate:.3f} ms) and its CPU share")
+    print(f"{'while':32s} {'cycles':>7s} {'mean ms':>8s} {'p99 ms':>7s} {'max ms':>7s} {'CPU %':>6s}")
+    for name, c in cycles:
+        print(f"{name:32s} {c['cycles']:7d} {c.get('mean_ms', float('nan')):8.3f} {c.get('p99_ms', float('nan')):7.3f} "
+              f"{c.get('max_ms', float('nan')):7.3f} {100 * c['cpu_share']:6.1f}")
     return 0
 
 

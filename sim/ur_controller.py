@@ -31,6 +31,7 @@ import argparse
 import collections
 import dataclasses
 import json
+import math
 import os
 import re
 import socket
@@ -91,6 +92,15 @@ _IN_INT_NAMES = [f"input_int_register_{i}" for i in range(48)]
 _IN_DOUBLE_NAMES = [f"input_double_register_{i}" for i in range(48)]
 
 
+def _small_rotation_vector(R: np.ndarray) -> np.ndarray:
+    """theta u of a rotation far from pi (the cycle's tracking error): from its antisymmetric part."""
+    su = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = float(np.sqrt(su @ su))
+    if s < 1e-12:
+        return su
+    return su * (math.atan2(s, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)) / s)
+
+
 def _fmt(values) -> str:
     return "[" + ", ".join(f"{float(x):.4f}" for x in values) + "]"
 
@@ -133,6 +143,7 @@ class ControllerState:
         self.q = q0
         self.qd = np.zeros(6)
         self._kin_key = None
+        self._accel_limits: dict = {}
         self._ref_moving = self._ref_was_moving = False
         self.q_history: collections.deque = collections.deque([q0.copy()], maxlen=1000)
         # the controller's own limits (hardware), not the driver's
@@ -191,14 +202,11 @@ class ControllerState:
         """(T_base_tcp, Jacobian) of the current q and TCP, computed once per change of either."""
         key = (self.q, self.T_flange_tcp)
         if self._kin_key is None or self._kin_key[0] is not key[0] or self._kin_key[1] is not key[1]:
-            frames = urk.joint_frames(self.model, self.q)
-            T = frames[-1] @ self.T_flange_tcp
-            Z = np.array([f[:3, 2] for f in frames[:6]])  # joint axes (rows)
-            R = T[:3, 3] - np.array([f[:3, 3] for f in frames[:6]])  # joint origin -> TCP
-            V = np.stack([Z[:, 1] * R[:, 2] - Z[:, 2] * R[:, 1], Z[:, 2] * R[:, 0] - Z[:, 0] * R[:, 2],
-                          Z[:, 0] * R[:, 1] - Z[:, 1] * R[:, 0]])  # z_i x (p - o_i), as columns
-            J = np.vstack([V, Z.T])
-            self._kin_key, self._kin_val = key, (T, J, list(ur_pose_from_T(T)))
+            F = urk.joint_frames(self.model, self.q)
+            T = F[6] @ self.T_flange_tcp
+            J = urk.jacobian_from_frames(F, T[:3, 3])
+            pose = T[:3, 3].tolist() + urk.rotation_vector(T[:3, :3])
+            self._kin_key, self._kin_val = key, (T, J, pose)
         return self._kin_val
 
     def fk(self, q=None, T_flange_tcp=None) -> np.ndarray:
@@ -222,6 +230,15 @@ class ControllerState:
         if msg.startswith(("refused", "protective stop")) or (
                 msg.startswith("program stopped") and not msg.endswith(QUIET_STOPS)):
             print(f"ur_controller: {msg}", file=sys.stderr, flush=True)  # say why, where the user looks
+
+    def accel_limits(self, a: float) -> ArmLimits:
+        """The controller's limits with this acceleration (m/s^2 and rad/s^2), built once per value."""
+        lim = self._accel_limits.get(a)
+        if lim is None:
+            if len(self._accel_limits) > 64:
+                self._accel_limits.clear()
+            lim = self._accel_limits[a] = dataclasses.replace(self.base_limits, max_linear_accel=a, max_angular_accel=a)
+        return lim
 
     def halt(self, decel: float | None = None) -> None:
         """Bring the arm to rest with a deceleration (m/s^2 and rad/s^2; rad/s^2 per joint in joint modes)."""
@@ -405,8 +422,7 @@ class ControllerState:
         async_flag = self.in_int[r + 1] == 1
         self.counts[f"cmd_{cmd}"] += 1
         if cmd == CMD_SPEEDL:
-            a = d[6] if d[6] > 0 else 0.25
-            self.arm.limits = dataclasses.replace(self.base_limits, max_linear_accel=a, max_angular_accel=a)
+            self.arm.limits = self.accel_limits(d[6] if d[6] > 0 else 0.25)
             self._enter_cartesian("speed")
             self.arm.speed_base(np.array(d[0:6]))
             if any(d[0:6]):
@@ -618,7 +634,7 @@ class ControllerState:
                 self.log("moveL done")
                 self.finish_motion()
                 return
-            arm.limits = dataclasses.replace(self.base_limits, max_linear_accel=a, max_angular_accel=a)
+            arm.limits = self.accel_limits(a)
             s = min(vmax, 0.9 * np.sqrt(2 * a * dist))
             if dist > 1e-6:
                 v = dp / dist * s
@@ -641,7 +657,7 @@ class ControllerState:
             return  # at rest: the joints are where the reference is
         T_ref = self.arm.T_base_tcp
         T, J, _ = self._kin()
-        e = np.concatenate([T_ref[:3, 3] - T[:3, 3], thetau_from_rotation(T_ref[:3, :3] @ T[:3, :3].T)])
+        e = np.concatenate([T_ref[:3, 3] - T[:3, 3], _small_rotation_vector(T_ref[:3, :3] @ T[:3, :3].T)])
         if not np.any(np.abs(e) > 1e-12):
             self.qd = np.zeros(6)
             return
@@ -919,6 +935,8 @@ class Controller:
         self.running = True
         self.control_port = control_port
         self.ticks = 0
+        self.tick_times: collections.deque = collections.deque(maxlen=20000)  # cycle start times
+        self.cpu_mark = (time.monotonic(), time.process_time())
 
     # --- listeners ---------------------------------------------------------------------------
     def _listen(self, port: int, handler) -> socket.socket:
@@ -1181,7 +1199,18 @@ class Controller:
             with w.lock:
                 w.speedl_arrivals.clear()
                 w.counts.clear()
+            self.tick_times.clear()
+            self.cpu_mark = (time.monotonic(), time.process_time())
             return {"ok": True}
+        if cmd == "cycle_stats":  # the controller's own cycle: periods and CPU share since reset_stats
+            t = np.array(self.tick_times)
+            wall0, cpu0 = self.cpu_mark
+            out = {"ok": True, "cycles": int(t.size),
+                   "cpu_share": (time.process_time() - cpu0) / max(time.monotonic() - wall0, 1e-9)}
+            if t.size > 2:
+                p = np.diff(t) * 1e3
+                out.update(mean_ms=float(p.mean()), p99_ms=float(np.percentile(p, 99)), max_ms=float(p.max()))
+            return out
         if cmd == "quit":
             self.running = False
             return {"ok": True}
@@ -1225,6 +1254,7 @@ class Controller:
         deadline = time.monotonic()
         w = self.state
         while self.running:
+            self.tick_times.append(time.monotonic())
             with self.conn_lock:
                 conns = [c for c in self.rtde_conns if c.alive and c.started and c.output is not None
                          and (self.ticks + 1) % c.decimation == 0]

@@ -16,6 +16,7 @@ then q2, q3, q4 as a planar 3R arm; every candidate is checked by forward kinema
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -82,12 +83,57 @@ def _dh(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
                      [0.0, 0.0, 0.0, 1.0]])
 
 
-def joint_frames(m: URModel, q) -> list[np.ndarray]:
-    """T_base_i for i = 0..6 (T_base_0 = identity, T_base_6 = the flange)."""
-    frames = [np.eye(4)]
-    for qi, d, a, al in zip(q, m.d, m.a, ALPHA):
-        frames.append(frames[-1] @ _dh(float(qi), d, a, al))
-    return frames
+@functools.lru_cache(maxsize=None)
+def _dh_constants(m: URModel) -> tuple:
+    return (np.array(m.d), np.array(m.a), np.cos(ALPHA), np.sin(ALPHA))
+
+
+def joint_frames(m: URModel, q) -> np.ndarray:
+    """T_base_i for i = 0..6 as one (7, 4, 4) array (T_base_0 = identity, T_base_6 = the flange)."""
+    d, a, ca, sa = _dh_constants(m)
+    q = np.asarray(q, dtype=float)
+    ct, st = np.cos(q), np.sin(q)
+    A = np.zeros((6, 4, 4))  # the six DH transforms at once
+    A[:, 0, 0], A[:, 0, 1], A[:, 0, 2], A[:, 0, 3] = ct, -st * ca, st * sa, a * ct
+    A[:, 1, 0], A[:, 1, 1], A[:, 1, 2], A[:, 1, 3] = st, ct * ca, -ct * sa, a * st
+    A[:, 2, 1], A[:, 2, 2], A[:, 2, 3], A[:, 3, 3] = sa, ca, d, 1.0
+    F = np.empty((7, 4, 4))
+    F[0] = np.eye(4)
+    for i in range(6):
+        np.matmul(F[i], A[i], out=F[i + 1])
+    return F
+
+
+def jacobian_from_frames(F: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Column i = (z_i x (p - o_i), z_i), z_i and o_i the axis and origin of joint i+1 (frame i)."""
+    Z, R = F[:6, :3, 2], p - F[:6, :3, 3]
+    V = np.stack([Z[:, 1] * R[:, 2] - Z[:, 2] * R[:, 1], Z[:, 2] * R[:, 0] - Z[:, 0] * R[:, 2],
+                  Z[:, 0] * R[:, 1] - Z[:, 1] * R[:, 0]])
+    return np.vstack([V, Z.T])
+
+
+def rotation_vector(R: np.ndarray) -> list[float]:
+    """theta u (theta in [0, pi]) of a proper rotation matrix (forward kinematics output): as
+    servo.geometry.thetau_from_rotation without its projection to SO(3), in plain floats."""
+    r = R.tolist()
+    c = (r[0][0] + r[1][1] + r[2][2] - 1.0) / 2.0
+    sx, sy, sz = (r[2][1] - r[1][2]) / 2.0, (r[0][2] - r[2][0]) / 2.0, (r[1][0] - r[0][1]) / 2.0
+    s = math.sqrt(sx * sx + sy * sy + sz * sz)
+    th = math.atan2(s, c)
+    if th < 1e-6:
+        return [sx, sy, sz]
+    if th < 2.0:
+        k = th / s
+        return [sx * k, sy * k, sz * k]
+    # near pi: the axis from the symmetric part (1 - c) u u^T, its sign from s u
+    diag = [(r[i][i] - c) / (1.0 - c) for i in range(3)]
+    k = max(range(3), key=lambda i: diag[i])
+    u = [((r[i][k] + r[k][i]) / 2.0 - (c if i == k else 0.0)) / (1.0 - c) for i in range(3)]
+    n = math.sqrt(u[k])
+    u = [x / n for x in u]
+    if u[0] * sx + u[1] * sy + u[2] * sz < 0:
+        u = [-x for x in u]
+    return [x * th for x in u]
 
 
 def forward(m: URModel, q, T_flange_tcp: np.ndarray | None = None) -> np.ndarray:
@@ -98,10 +144,9 @@ def forward(m: URModel, q, T_flange_tcp: np.ndarray | None = None) -> np.ndarray
 
 def jacobian(m: URModel, q, T_flange_tcp: np.ndarray | None = None) -> np.ndarray:
     """Geometric Jacobian at the TCP in the base frame: (v, w) = J qd; column i = (z_i x (p - p_i), z_i)."""
-    frames = joint_frames(m, q)
-    p = (frames[-1] if T_flange_tcp is None else frames[-1] @ T_flange_tcp)[:3, 3]
-    Z = np.array([f[:3, 2] for f in frames[:6]])  # joint axes (rows)
-    return np.vstack([np.cross(Z, p - np.array([f[:3, 3] for f in frames[:6]])).T, Z.T])
+    F = joint_frames(m, q)
+    p = (F[6] if T_flange_tcp is None else F[6] @ T_flange_tcp)[:3, 3]
+    return jacobian_from_frames(F, p)
 
 
 def _wrap(x: float) -> float:
