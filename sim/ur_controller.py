@@ -1096,7 +1096,8 @@ class Controller:
                         w.counts["refused"] += 1
                         w.log("refused: custom URScript program is not emulated (not played)")
                         continue
-                    m_reg = re.search(rb"reg_offset_int\s*=\s*(\d+)", program)
+                    m_reg = re.search(rb"reg_offset_int\s*=\s*(?:#[^\n]*\n)?\s*(\d+)", program)  # ur-rtde injects the
+                    # number after the comment: "reg_offset_int = # int register offset\n24"
                     w.reg = int(m_reg.group(1)) if m_reg else 0
                     w.path_program = parse_move_path(program)
                     w.script_uploaded = True

@@ -252,3 +252,141 @@ def test_the_emulator_exits_when_its_parent_dies():
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+# --- the ur-rtde surface beyond servocell's driver: joints, kinematics, IO, async, refusals ----------
+
+
+def _fk(model: str, q, tcp=None):
+    from servocell.sim import ur_kinematics as urk
+
+    return urk.forward(urk.model(model), np.asarray(q), tcp)
+
+
+def test_joint_space_truth_and_kinematics_calls(emu):
+    from servocell.servo.geometry import T_from_ur_pose, ur_pose_from_T
+
+    r = run_client("""
+        r = rtde_receive.RTDEReceiveInterface(host)
+        c = rtde_control.RTDEControlInterface(host)
+        q = r.getActualQ(); tcp = r.getActualTCPPose()
+        out = {"q": q, "tcp": tcp, "fk": c.getForwardKinematics(),
+               "fk_args": c.getForwardKinematics(q, [0, 0, 0.1, 0, 0, 0]),
+               "ik": c.getInverseKinematics(tcp), "ik_near": c.getInverseKinematics(tcp, [x + 0.05 for x in q]),
+               "has": c.getInverseKinematicsHasSolution(tcp),
+               "has_far": c.getInverseKinematicsHasSolution([3.0, 0, 0.4, 0, 3.14159, 0]),
+               "pose_ok": c.isPoseWithinSafetyLimits(tcp), "pose_far": c.isPoseWithinSafetyLimits([3.0, 0, 0.4, 0, 3.14, 0]),
+               "joints_ok": c.isJointsWithinSafetyLimits(q), "joints_bad": c.isJointsWithinSafetyLimits([7.0, 0, 0, 0, 0, 0]),
+               "trans": c.poseTrans([0.1, 0.2, 0.3, 0, 0, 1.5707963], [0.1, 0, 0, 0, 0, 0]),
+               "steady": c.isSteady()}
+        c.getActualToolFlangePose(); time.sleep(0.02)  # a real-time query: ur-rtde reads the registers at once,
+        out["flange"] = c.getActualToolFlangePose()   # the answer comes with the next cycle (as on a robot)
+        out["set_tcp"] = c.setTcp([0.0, 0.0, 0.1, 0.0, 0.0, 0.0])
+        time.sleep(0.05)
+        out["tcp_offset"] = c.getTCPOffset(); out["tcp_after"] = r.getActualTCPPose(); out["q_after"] = r.getActualQ()
+        out["payload_ok"] = c.setPayload(1.5, [0.0, 0.01, 0.05])
+        time.sleep(0.05)
+        out["payload"] = r.getPayload(); out["cog"] = r.getPayloadCog()
+        print(json.dumps(out))
+        c.stopScript()
+        """, emu.host)
+    q = np.array(r["q"])
+    T = _fk("UR5e", q)
+    assert np.allclose(ur_pose_from_T(T), r["tcp"], atol=1e-9)  # the TCP is FK(q)
+    assert np.allclose(r["tcp"], [0.4, 0.0, 0.4, 0.0, 3.14159, 0.0], atol=1e-9)  # the start pose is kept
+    assert np.allclose(r["fk"], r["tcp"], atol=1e-9)
+    assert np.allclose(T_from_ur_pose(r["fk_args"]), T @ T_from_ur_pose([0, 0, 0.1, 0, 0, 0]), atol=1e-9)
+    assert np.allclose(r["ik"], q, atol=1e-6) and np.allclose(r["ik_near"], q, atol=1e-6)
+    assert r["has"] and not r["has_far"] and r["pose_ok"] and not r["pose_far"]
+    assert r["joints_ok"] and not r["joints_bad"] and r["steady"]
+    assert np.allclose(r["trans"][:3], [0.1, 0.3, 0.3], atol=1e-6)  # 0.1 along the rotated x axis (= base y)
+    assert np.allclose(r["flange"], r["tcp"], atol=1e-9)  # no TCP offset yet
+    # setTcp: the flange stays, the TCP moves 0.1 m along the tool z (pointing down)
+    assert r["set_tcp"] and np.allclose(r["tcp_offset"], [0, 0, 0.1, 0, 0, 0])
+    assert np.allclose(r["q_after"], q) and r["tcp_after"][2] == pytest.approx(0.3, abs=1e-5)
+    assert r["payload_ok"] and r["payload"] == pytest.approx(1.5) and np.allclose(r["cog"], [0, 0.01, 0.05])
+
+
+def test_movej_sync_async_progress_and_stopj(emu):
+    r = run_client("""
+        r = rtde_receive.RTDEReceiveInterface(host)
+        c = rtde_control.RTDEControlInterface(host)
+        q0 = r.getActualQ()
+        q1 = list(q0); q1[0] += 0.3; q1[5] -= 0.2
+        ok_sync = c.moveJ(q1, 1.0, 2.0)
+        after_sync = r.getActualQ()
+        idle = c.getAsyncOperationProgress()
+        q2 = list(q1); q2[0] -= 0.6
+        ok_async = c.moveJ(q2, 0.5, 1.0, True)
+        time.sleep(0.3)
+        running, progress = c.getAsyncOperationProgressEx().isAsyncOperationRunning(), c.getAsyncOperationProgress()
+        moving_qd = r.getActualQd()
+        c.stopJ(2.0)  # returns nothing
+        time.sleep(0.05)
+        print(json.dumps({"q0": q0, "q1": q1, "ok_sync": ok_sync, "after_sync": after_sync, "idle": idle,
+                          "ok_async": ok_async, "running": running, "progress": progress, "qd": moving_qd,
+                          "after_stop": r.getActualQ(), "running_after": c.getAsyncOperationProgressEx().isAsyncOperationRunning(),
+                          "qd_after": r.getActualQd(), "tcp": r.getActualTCPPose()}))
+        c.stopScript()
+        """, emu.host)
+    assert r["ok_sync"] and np.allclose(r["after_sync"], r["q1"], atol=1e-9)
+    assert r["idle"] < 0  # no async operation running: -1 / -2
+    assert r["ok_async"] and r["running"] and r["progress"] == 0
+    assert r["qd"][0] < -0.1 and abs(r["qd"][0]) <= 0.5 + 1e-9 and r["qd"][1] == 0.0  # the speed limit holds
+    assert not r["running_after"] and np.allclose(r["qd_after"], 0.0)
+    moved = r["after_stop"][0] - r["q1"][0]
+    assert -0.6 < moved < -0.05  # stopped on the way
+    from servocell.servo.geometry import ur_pose_from_T
+
+    assert np.allclose(ur_pose_from_T(_fk("UR5e", r["after_stop"])), r["tcp"], atol=1e-9)
+
+
+def test_io_speed_slider_and_upper_range_registers(emu):
+    assert emu.control("set_digital_input 3 1")["ok"]
+    r = run_client("""
+        import rtde_io
+        r = rtde_receive.RTDEReceiveInterface(host)
+        io = rtde_io.RTDEIOInterface(host)
+        io.setStandardDigitalOut(2, True); io.setConfigurableDigitalOut(1, True); io.setToolDigitalOut(1, True)
+        io.setAnalogOutputVoltage(0, 0.4)
+        io.setSpeedSlider(0.3)
+        time.sleep(0.05)
+        out = {"do2": r.getDigitalOutState(2), "do7": r.getDigitalOutState(7), "conf1": r.getDigitalOutState(9),
+               "tool1": r.getDigitalOutState(17), "ao0": r.getStandardAnalogOutput0(), "di3": r.getDigitalInState(3),
+               "di4": r.getDigitalInState(4), "scaling": r.getSpeedScaling()}
+        F = rtde_control.RTDEControlInterface
+        c = F(host, 500.0, F.FLAG_UPLOAD_SCRIPT | F.FLAG_UPPER_RANGE_REGISTERS)  # ur_flags replace the default
+        p0 = r.getActualTCPPose()
+        for i in range(150):
+            t0 = c.initPeriod(); c.speedL([0.05, 0, 0, 0, 0, 0], 5.0, 0.0); c.waitPeriod(t0)
+        out["speed"] = r.getActualTCPSpeed()
+        out["stop"] = c.speedStop(10.0)
+        out["movel"] = c.moveL([p0[0], p0[1] + 0.02, p0[2], p0[3], p0[4], p0[5]], 0.25, 1.2)
+        out["y"] = r.getActualTCPPose()[1] - p0[1]
+        print(json.dumps(out))
+        io.setSpeedSlider(1.0)
+        c.stopScript()
+        """, emu.host)
+    assert r["do2"] and not r["do7"] and r["conf1"] and r["tool1"] and r["ao0"] == pytest.approx(0.4)
+    assert r["di3"] and not r["di4"] and r["scaling"] == pytest.approx(0.3)
+    assert r["speed"][0] == pytest.approx(0.3 * 0.05, abs=1e-6)  # the slider scales speedL
+    assert r["stop"] and r["movel"], emu.state()["events"]
+    assert r["y"] == pytest.approx(0.02, abs=1e-3)  # commands on registers 24..
+    assert emu.state()["counts"].get("refused", 0) == 0
+
+
+@pytest.mark.parametrize("call", ["c.teachMode()", "c.jogStart([0, 0, 0.01, 0, 0, 0])",
+                                  "c.moveUntilContact([0, 0, -0.01, 0, 0, 0])", "c.freedriveMode()"])
+def test_commands_not_emulated_are_refused_loudly(emu, call):
+    r = run_client(f"""
+        c = rtde_control.RTDEControlInterface(host)
+        try:
+            ok = {call}
+        except RuntimeError as e:
+            ok = repr(e)
+        print(json.dumps({{"ok": ok, "running": c.isProgramRunning()}}))
+        """, emu.host)
+    assert r["ok"] is not True and not r["running"]
+    name = call[2:call.index("(")]
+    assert any(f"refused: {name} is not emulated" in e for e in emu.state()["events"])
+    assert f"refused: {name} is not emulated" in emu.output()
