@@ -482,6 +482,8 @@ class ControllerState:
             self._mark_stop_cmd()
         elif cmd in (CMD_STOPL, CMD_STOPJ):
             moving = self.mode != "idle" or np.any(self.arm.twist) or np.any(self.qd)
+            self.log(f"{'stopL' if cmd == CMD_STOPL else 'stopJ'} at {float(np.linalg.norm(self.tcp_twist()[:3])):.4f} m/s, "
+                     f"joints {_fmt(self.qd * self.slider)} rad/s")
             self.halt(d[0])
             self._mark_stop_cmd()
             if moving:
@@ -625,6 +627,7 @@ class ControllerState:
             dr = thetau_from_rotation(T_t[:3, :3] @ T[:3, :3].T)
             dist, ang = float(np.linalg.norm(dp)), float(np.linalg.norm(dr))
             if blend > 0 and dist < blend:
+                self.log(f"blend ({blend} m) into the next path entry")
                 self.finish_motion()  # blend: on to the next entry without stopping
                 return
             if dist < 5e-4 and ang < 5e-3:
@@ -702,6 +705,7 @@ class ControllerState:
             dq = q_t - self.q
             L = float(np.max(np.abs(dq)))
             if blend > 0 and float(np.linalg.norm(self.fk(q_t)[:3, 3] - self.fk()[:3, 3])) < blend:
+                self.log(f"blend ({blend} m) into the next path entry")
                 self.finish_motion()
                 return
             if L < 1e-6:
