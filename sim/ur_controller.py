@@ -994,8 +994,26 @@ class Controller:
                 return "20265500042"
             if low == "get robot model":
                 return w.model.name.rstrip("e")
-            if low == "get loaded program":
-                return "Loaded program: <unnamed>" if w.script_uploaded else "No program loaded"
+            if low == "get loaded program":  # an uploaded script is not a loaded program (as on a robot)
+                return "No program loaded"
+            if low.startswith("load "):
+                return f"File not found: {cmd[5:].strip()}"  # the emulator has no programs on disk
+            if low == "isprogramsaved":
+                return "false"
+            if low.startswith("addtolog "):
+                return "Added log message"
+            if low == "restart safety":
+                if w.estop:
+                    return "Failed to execute: restart safety"
+                w.stop_program("restart safety")
+                w.safety_mode = SafetyMode.NORMAL
+                w.robot_mode = RobotMode.POWER_OFF  # the controller restarts safety with the arm powered off
+                w.log("safety restarted: robot powered off")
+                return "Restarting safety"
+            if low == "shutdown":
+                w.stop_program("shutdown")
+                w.robot_mode = RobotMode.POWER_OFF
+                return "Shutting down"
             if low == "is in remote control":
                 return "true"
             if low == "robotmode":

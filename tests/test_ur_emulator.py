@@ -390,3 +390,28 @@ def test_commands_not_emulated_are_refused_loudly(emu, call):
     name = call[2:call.index("(")]
     assert any(f"refused: {name} is not emulated" in e for e in emu.state()["events"])
     assert f"refused: {name} is not emulated" in emu.output()
+
+
+def test_dashboard_answers_and_emergency_stop_status(emu):
+    from servocell.drivers.ur import Dashboard, SafetyMode, SafetyStatusBit
+
+    with Dashboard(emu.host) as db:
+        assert db.send("get robot model") == "UR5"  # a UR5e
+        assert db.send("get loaded program") == "No program loaded"
+        assert db.send("load /programs/x.urp") == "File not found: /programs/x.urp"
+        assert emu.control("emergency_stop")["ok"]
+        assert db.send("safetystatus") == "Safetystatus: ROBOT_EMERGENCY_STOP"
+        assert db.send("power on") == "Failed to execute: power on"
+        assert db.send("restart safety") == "Failed to execute: restart safety"
+        r = run_client("""
+            r = rtde_receive.RTDEReceiveInterface(host)
+            print(json.dumps({"mode": r.getSafetyMode(), "bits": r.getSafetyStatusBits(), "robot": r.getRobotMode()}))
+            """, emu.host)
+        assert r["mode"] == SafetyMode.ROBOT_EMERGENCY_STOP and r["robot"] == 3
+        assert r["bits"] == SafetyStatusBit.ROBOT_EMERGENCY_STOPPED | SafetyStatusBit.EMERGENCY_STOPPED
+        assert emu.control("release_emergency_stop")["ok"]
+        assert db.send("power on") == "Powering on" and db.send("brake release") == "Brake releasing"
+        assert db.send("robotmode") == "Robotmode: RUNNING"
+        assert emu.control("protective_stop")["ok"]
+        assert db.send("restart safety") == "Restarting safety"
+        assert db.send("safetystatus") == "Safetystatus: NORMAL" and db.send("robotmode") == "Robotmode: POWER_OFF"
