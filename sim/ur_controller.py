@@ -74,6 +74,7 @@ REFUSED = {6: "forceMode", 7: "forceModeStop", 12: "servoC", 18: "teachMode", 19
            68: "getCoriolisAndCentrifugalTorques", 69: "getTargetJointAccelerations",
            71: "getJacobianTimeDerivative"}
 QUIET_STOPS = ("stopScript", "dashboard stop", "new program uploaded", "injected", "power off")
+CUSTOM_SCRIPT_HOLD_S = 6.0  # > ur-rtde's 5 s wait for its control script after a custom one
 JOINT_MODES = ("speedj", "servoj", "movej", "stopj")
 SINGULARITY_SIGMA = 0.005  # smallest singular value of the Jacobian below which Cartesian motion stops
 COMFORT_SIGMA = 0.2  # EmulatorProcess picks a larger arm when the start pose is closer than this to a singularity
@@ -196,6 +197,7 @@ class ControllerState:
         self.freeze_until = 0.0
         self.frozen_values: dict | None = None
         self.refuse_until = 0.0
+        self.hold_uploads_until = 0.0  # after a refused custom script (see Controller._script)
 
     # --- kinematics --------------------------------------------------------------------------
     def _kin(self) -> tuple:
@@ -1114,9 +1116,18 @@ class Controller:
                     if w.runtime_state == RuntimeState.PLAYING:
                         w.stop_program("new program uploaded")
                     if b"rtde_cmd()" not in program:
-                        # not ur-rtde's control script (sendCustomScript...): URScript is not interpreted
+                        # not ur-rtde's control script (sendCustomScript...): URScript is not interpreted.
+                        # ur-rtde waits (600 s) for the custom script's "done" and nothing else, then
+                        # re-uploads its control script and raises when that does not run within 5 s:
+                        # answer "done" and hold the re-upload for 6 s, so the call raises instead of hanging
                         w.counts["refused"] += 1
-                        w.log("refused: custom URScript program is not emulated (not played)")
+                        w.log("refused: custom URScript program is not emulated (not played; the next control "
+                              "script upload is held for 6 s so that the ur-rtde call raises)")
+                        w.out_int[w.reg] = 2
+                        w.hold_uploads_until = time.monotonic() + CUSTOM_SCRIPT_HOLD_S
+                        continue
+                    if time.monotonic() < w.hold_uploads_until:
+                        w.log("program not started: a refused custom script is being reported")
                         continue
                     m_reg = re.search(rb"reg_offset_int\s*=\s*(?:#[^\n]*\n)?\s*(\d+)", program)  # ur-rtde injects the
                     # number after the comment: "reg_offset_int = # int register offset\n24"

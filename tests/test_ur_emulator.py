@@ -415,3 +415,17 @@ def test_dashboard_answers_and_emergency_stop_status(emu):
         assert emu.control("protective_stop")["ok"]
         assert db.send("restart safety") == "Restarting safety"
         assert db.send("safetystatus") == "Safetystatus: NORMAL" and db.send("robotmode") == "Robotmode: POWER_OFF"
+
+
+def test_custom_script_is_refused_and_the_call_raises(emu):
+    r = run_client("""
+        c = rtde_control.RTDEControlInterface(host)
+        t0 = time.monotonic()
+        try:
+            ok = c.sendCustomScriptFunction("f", "textmsg(1)")
+        except RuntimeError as e:
+            ok = repr(e)
+        print(json.dumps({"ok": ok}))
+        """, emu.host, timeout=40.0)
+    assert r["ok"] is not True and "control script" in r["ok"]
+    assert "refused: custom URScript program is not emulated" in emu.output()
