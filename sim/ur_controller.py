@@ -51,6 +51,7 @@ from servocell.sim.arm import SimArm
 
 _QUICKACK = getattr(socket, "TCP_QUICKACK", None)
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT, CONTROL_PORT = 30004, 29999, 30003, 30100
+PRIMARY_PORT, SECONDARY_PORT = 30001, 30002  # accept programs as the script port (no state stream)
 
 # the controller's codes: drivers.ur's RobotMode, SafetyMode, RuntimeState, SafetyStatusBit (UR's published values)
 ESTOP_MODE = SafetyMode.ROBOT_EMERGENCY_STOP  # an injected emergency stop: the pendant's button
@@ -1093,6 +1094,24 @@ class Controller:
     _END = re.compile(rb"^end[ \t\r]*$", re.M)
     _DEF = re.compile(rb"^(def|sec) [A-Za-z_]\w*\(\)\s*:", re.M)
 
+    _STOP_LINE = re.compile(r"^(halt|stop[lj]\(\s*([0-9.eE+-]+)?.*\))\s*$")
+
+    def _script_line(self, line: str) -> None:
+        """A one-line program: as on the controller it replaces the running program; halt / stopj(a) /
+        stopl(a) stop it (the arm decelerates); any other statement is refused (not interpreted)."""
+        if not line or line.startswith("#"):
+            return
+        w = self.state
+        m = self._STOP_LINE.match(line)
+        if m:
+            w.stop_program(f"script line {line!r}")
+            if m.group(2):
+                w.halt(float(m.group(2)))
+            return
+        w.counts["refused"] += 1
+        w.stop_program(f"script line {line!r}")
+        w.log(f"refused: script line {line!r} is not emulated (URScript is not interpreted)")
+
     def _script(self, c: socket.socket) -> None:
         buf = b""
         try:
@@ -1104,7 +1123,10 @@ class Controller:
                 m = self._DEF.search(buf)
                 if m is None:
                     if b"\n" in buf and not buf.lstrip().startswith((b"def", b"sec")):
-                        buf = b""  # single-line script commands: accepted, not interpreted
+                        lines, buf = buf.decode("ascii", "replace").splitlines(), b""
+                        with self.state.lock:
+                            for line in (ln.strip() for ln in lines):
+                                self._script_line(line)
                     continue
                 e = self._END.search(buf, m.end())
                 if e is None:
@@ -1280,7 +1302,8 @@ class Controller:
     # --- the controller tick -----------------------------------------------------------------
     def run(self) -> None:
         self.listeners = [self._listen(RTDE_PORT, self._on_rtde), self._listen(DASHBOARD_PORT, self._on_dashboard),
-                          self._listen(SCRIPT_PORT, self._on_script),
+                          self._listen(SCRIPT_PORT, self._on_script), self._listen(PRIMARY_PORT, self._on_script),
+                          self._listen(SECONDARY_PORT, self._on_script),
                           self._listen(self.control_port, self._on_control)]
         print(f"ur_controller ready on {self.host} (version {'.'.join(map(str, self.state.version))}, "
               f"{self.rate_hz:.0f} Hz, control port {self.control_port})", flush=True)

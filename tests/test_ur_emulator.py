@@ -429,3 +429,20 @@ def test_custom_script_is_refused_and_the_call_raises(emu):
         """, emu.host, timeout=40.0)
     assert r["ok"] is not True and "control script" in r["ok"]
     assert "refused: custom URScript program is not emulated" in emu.output()
+
+
+def test_primary_and_secondary_ports_take_programs_and_refuse_other_lines(emu):
+    import socket
+
+    from servocell.sim.ur_controller import PRIMARY_PORT, SECONDARY_PORT
+
+    with socket.create_connection((emu.host, SECONDARY_PORT), timeout=5) as s:
+        s.sendall(b"def prog():\n  rtde_cmd()\nend\n")  # ur-rtde's control script stands for any program
+        assert wait_for(lambda: emu.state()["runtime_state"] == 2, 5.0)
+        s.sendall(b"halt\n")
+        assert wait_for(lambda: emu.state()["runtime_state"] == 1, 5.0)
+    with socket.create_connection((emu.host, PRIMARY_PORT), timeout=5) as s:
+        s.sendall(b"set_standard_digital_out(1, True)\n")
+        assert wait_for(lambda: any("is not emulated" in e for e in emu.state()["events"]), 5.0)
+    assert "refused: script line 'set_standard_digital_out(1, True)'" in emu.output()
+    assert emu.state()["digital_out"] == 0
