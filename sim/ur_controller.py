@@ -208,7 +208,8 @@ class ControllerState:
             F = urk.joint_frames(self.model, self.q)
             T = F[6] @ self.T_flange_tcp
             J = urk.jacobian_from_frames(F, T[:3, 3])
-            pose = T[:3, 3].tolist() + urk.rotation_vector(T[:3, :3])
+            # to 1e-12 (and no -0.0): FK of the IK of a round pose gives it back, not 1e-17 beside it
+            pose = [round(x, 12) + 0.0 for x in T[:3, 3].tolist() + urk.rotation_vector(T[:3, :3])]
             self._kin_key, self._kin_val = key, (T, J, pose)
         return self._kin_val
 
