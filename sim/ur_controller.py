@@ -145,6 +145,8 @@ class ControllerState:
         self.q = q0
         self.qd = np.zeros(6)
         self._kin_key = None
+        self._vmax = np.array(self.model.max_joint_speed) * 1.001  # what _advance accepts
+        self._qmax = np.array(self.model.joint_limit)
         self._accel_limits: dict = {}
         self._ref_moving = self._ref_was_moving = False
         self.q_history: collections.deque = collections.deque([q0.copy()], maxlen=1000)
@@ -680,10 +682,13 @@ class ControllerState:
     def _advance(self, q_new: np.ndarray, qd: np.ndarray) -> None:
         """Accept the new joint values unless they break a limit (then a protective stop, as a UR)."""
         m = self.model
-        if not np.all(np.isfinite(q_new)):
-            self.protective_stop("joint position not finite")
+        if np.all(np.abs(qd) <= self._vmax) and np.all(np.abs(q_new) <= self._qmax):  # False for NaN
+            self.q, self.qd = q_new, qd
             return
-        over = np.abs(qd) > np.array(m.max_joint_speed) * 1.001
+        if not (np.all(np.isfinite(q_new)) and np.all(np.isfinite(qd))):
+            self.protective_stop("joint position or speed not finite")
+            return
+        over = np.abs(qd) > self._vmax
         if np.any(over):
             i = int(np.argmax(over))
             self.protective_stop(f"joint {i} speed limit ({abs(qd[i]):.2f} > {m.max_joint_speed[i]:.2f} rad/s)")

@@ -446,3 +446,66 @@ def test_primary_and_secondary_ports_take_programs_and_refuse_other_lines(emu):
         assert wait_for(lambda: any("is not emulated" in e for e in emu.state()["events"]), 5.0)
     assert "refused: script line 'set_standard_digital_out(1, True)'" in emu.output()
     assert emu.state()["digital_out"] == 0
+
+
+# --- the controller model in-process (no sockets): singularities, limits, never a NaN ----------------
+
+
+def _playing_controller(q=None):
+    from servocell.drivers.ur import RuntimeState
+    from servocell.sim.ur_controller import ControllerState
+
+    c = ControllerState((5, 11, 1, 0), np.array([0.4, 0.0, 0.4, 0.0, 3.14159, 0.0]), 0.2, 500.0)
+    if q is not None:
+        c.set_q(np.array(q))
+    c.runtime_state = RuntimeState.PLAYING
+    return c
+
+
+def _command(c, cmd: int, doubles, ints=()):
+    c.in_int[0] = 0  # as ur-rtde: the "clear" command between two commands
+    c.script_cycle()
+    c.in_int[0], c.in_int[1:1 + len(ints)] = cmd, list(ints)
+    c.in_double[:len(doubles)] = list(doubles)
+
+
+def _run(c, seconds: float) -> None:
+    for _ in range(int(seconds / c.dt)):
+        c.script_cycle()
+        c.motion_cycle(c.dt)
+        assert np.all(np.isfinite(c.q)) and np.all(np.isfinite(c.qd))
+
+
+def test_cartesian_motion_into_a_singularity_stops_the_program():
+    c = _playing_controller([np.pi, -1.2, 0.5, -1.2, -1.57, 0.0])
+    p = np.array(c.tcp_pose()[:3])
+    out = np.r_[p[:2] / np.linalg.norm(p[:2]), 0.0]
+    _command(c, 10, list(0.2 * out) + [0, 0, 0, 1.0])  # speedL radially outward: the elbow stretches
+    _run(c, 3.0)
+    assert c.runtime_state == 1  # stopped before the arm is straight, with the reason
+    assert any("close to a singularity" in e or "speed limit" in e for e in c.events), list(c.events)
+    assert not np.any(c.qd) and abs(c.q[2]) > 1e-3
+
+
+def test_joint_limit_is_a_protective_stop_naming_the_joint():
+    from servocell.drivers.ur import SafetyMode
+
+    c = _playing_controller([6.2, -1.6, 1.6, -1.6, -1.57, 0.0])
+    _command(c, 9, [0.5, 0, 0, 0, 0, 0, 2.0])  # speedJ on the base, towards +2 pi
+    _run(c, 0.5)
+    assert c.safety_mode == SafetyMode.PROTECTIVE_STOP and c.q[0] <= 2 * np.pi
+    assert any("joint 0 position limit" in e for e in c.events)
+
+
+def test_speedj_respects_the_joint_speed_limit_and_movej_lands_exactly():
+    c = _playing_controller()
+    _command(c, 9, [10.0, 0, 0, 0, 0, 0, 40.0])  # more than the UR5e's 180 deg/s
+    _run(c, 0.5)
+    assert c.qd[0] == pytest.approx(np.pi)
+    _command(c, 15, [20.0])  # speedStop
+    _run(c, 0.3)
+    target = c.q + [0.4, -0.3, 0.2, 0.1, 0.0, -0.5]
+    _command(c, 1, list(target) + [1.0, 1.4], ints=[1])  # async moveJ
+    _run(c, 3.0)
+    assert np.allclose(c.q, target, atol=1e-12) and not np.any(c.qd)
+    assert c.out_int[2] & 32768 == 0  # the async operation ended
