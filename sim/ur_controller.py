@@ -78,6 +78,7 @@ QUIET_STOPS = ("stopScript", "dashboard stop", "new program uploaded", "injected
 CUSTOM_SCRIPT_HOLD_S = 6.0  # > ur-rtde's 5 s wait for its control script after a custom one
 JOINT_MODES = ("speedj", "servoj", "movej", "stopj")
 SINGULARITY_SIGMA = 0.005  # smallest singular value of the Jacobian below which Cartesian motion stops
+SIGMA_EVERY = 5  # cycles between two singular value checks (10 ms at 500 Hz)
 COMFORT_SIGMA = 0.2  # EmulatorProcess picks a larger arm when the start pose is closer than this to a singularity
 HOME_Q = (np.pi, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0)  # the start q: the IK solution nearest this
 
@@ -145,6 +146,8 @@ class ControllerState:
         self.q = q0
         self.qd = np.zeros(6)
         self._kin_key = None
+        self._outputs = dict(_DEFAULT_OUTPUTS)  # updated in place every cycle (copied when frozen)
+        self._sigma_countdown = 0
         self._vmax = np.array(self.model.max_joint_speed) * 1.001  # what _advance accepts
         self._qmax = np.array(self.model.joint_limit)
         self._accel_limits: dict = {}
@@ -670,7 +673,10 @@ class ControllerState:
         if not np.any(np.abs(e) > 1e-12):
             self.qd = np.zeros(6)
             return
-        sigma = urk.singularity_measure(J)
+        self._sigma_countdown -= 1
+        sigma = urk.singularity_measure(J) if self._sigma_countdown <= 0 else SINGULARITY_SIGMA
+        if self._sigma_countdown <= 0:
+            self._sigma_countdown = SIGMA_EVERY  # an SVD every few cycles; the joint speed limit every cycle
         if sigma < SINGULARITY_SIGMA:
             self.qd = np.zeros(6)
             self.arm.set_pose(T)
@@ -762,7 +768,7 @@ class ControllerState:
         tw = list(self.tcp_twist())
         q = tuple(self.q)
         qd = tuple(self.qd * self.slider)
-        vals = dict(_DEFAULT_OUTPUTS)
+        vals = self._outputs
         vals.update({
             "timestamp": self.timestamp,
             "actual_TCP_pose": pose, "target_TCP_pose": pose,
@@ -1328,7 +1334,7 @@ class Controller:
                     pass  # nobody to send to this tick
                 elif w.freeze_mode == "stale":
                     if w.frozen_values is None:
-                        w.frozen_values = w.output_values()
+                        w.frozen_values = dict(w.output_values())
                     values = w.frozen_values
                 elif not w.freeze_mode:
                     values = w.output_values()

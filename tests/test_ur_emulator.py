@@ -314,6 +314,7 @@ def test_movej_sync_async_progress_and_stopj(emu):
         q0 = r.getActualQ()
         q1 = list(q0); q1[0] += 0.3; q1[5] -= 0.2
         ok_sync = c.moveJ(q1, 1.0, 2.0)
+        time.sleep(0.05)  # the receive interface's own stream: a few packages behind the control's "done"
         after_sync = r.getActualQ()
         idle = c.getAsyncOperationProgress()
         q2 = list(q1); q2[0] -= 0.6
