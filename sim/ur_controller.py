@@ -683,6 +683,15 @@ class ControllerState:
             self.stop_program(f"close to a singularity (smallest singular value of the Jacobian {sigma:.4f})")
             return
         dq = np.linalg.solve(J, e)
+        ratio = float(np.max(np.abs(dq) / (dt * self._vmax)))
+        if ratio > 1.0:
+            # the joints cannot follow (near a singularity): slow down as the controller does, the
+            # joints at their speed limit and the Cartesian reference restarted from rest at the TCP
+            dq = dq / (ratio * 1.0001)  # just inside the limit _advance checks
+            self._advance(self.q + dq, dq / dt)
+            self.arm.set_pose(self.fk())
+            self.counts["joint_speed_scaled"] += 1
+            return
         self._advance(self.q + dq, dq / dt)
 
     def _advance(self, q_new: np.ndarray, qd: np.ndarray) -> None:

@@ -484,7 +484,8 @@ def test_cartesian_motion_into_a_singularity_stops_the_program():
     _command(c, 10, list(0.2 * out) + [0, 0, 0, 1.0])  # speedL radially outward: the elbow stretches
     _run(c, 3.0)
     assert c.runtime_state == 1  # stopped before the arm is straight, with the reason
-    assert any("close to a singularity" in e or "speed limit" in e for e in c.events), list(c.events)
+    assert any("close to a singularity" in e for e in c.events), list(c.events)  # slowed first, then stopped
+    assert c.counts["joint_speed_scaled"] > 0
     assert not np.any(c.qd) and abs(c.q[2]) > 1e-3
 
 
