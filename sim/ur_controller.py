@@ -10,19 +10,25 @@ Serves on ``--host``:
   unknown names), start / pause, data packages at the controller rate (500 Hz for 5.x, 125 Hz for
   3.x) or the lower frequency a client asks for;
 - dashboard (TCP 29999): the commands ur-rtde and an operator use (see ``_dashboard_reply``);
-- script port (TCP 30003): accepts an uploaded ``def ...(): ... end`` program and "plays" it. The
-  uploaded ur-rtde control script is not interpreted: the emulator implements its command handshake
-  on ``input_int_register_0`` / ``output_int_register_0`` (1 ready, 2 done) for speedL, servoL,
-  moveL, stopL, speedStop, servoStop, setWatchdog, triggerProtectiveStop and stopScript;
+- script port (TCP 30003; also 30001 / 30002): plays ur-rtde's uploaded control script by implementing
+  its command handshake on the registers at the script's offset (0, or 24 with
+  FLAG_UPPER_RANGE_REGISTERS): input_int_register_0 = command id, output_int_register_0 = 1 ready /
+  2 done, answers in output_int_register_1 / output_double_register_0.., the async progress word in
+  output_int_register_2. Joint and Cartesian motion, movePath, the kinematics calls, setTcp / payload,
+  the watchdog, protective stop and stopScript are emulated; force, contact, jog, teach / freedrive and
+  dynamics commands are refused (the program stops, so the ur-rtde call returns False); any other
+  program (URScript) is refused (docs/ur.md has the table);
 - a control channel for tests (TCP ``--control-port``, one text line per command, one JSON line
   back): ``state``, ``drop_connection [s]``, ``freeze_stream [s] [silent|stale]``, ``unfreeze``,
   ``protective_stop``, ``emergency_stop``, ``release_emergency_stop``, ``stop_program``,
-  ``set_pose x y z rx ry rz``, ``cmd_stats``, ``reset_stats``, ``quit``.
+  ``set_pose x y z rx ry rz``, ``set_q q1..q6``, ``set_digital_input i 0|1``, ``set_analog_input i v``,
+  ``cmd_stats``, ``cycle_stats``, ``reset_stats``, ``quit``.
 
-The arm is a :class:`sim.arm.SimArm` (a kinematic TCP model), stepped in real time by the
-controller tick. Joint values are not modelled (``actual_q`` is a constant).
-When the controller-side watchdog (``setWatchdog``) sees no input package for longer than its
-period, the program is stopped and the arm brought to rest, as on the real controller.
+The arm is joint-space truth: q of a UR model (``--model``, sim/ur_kinematics.py), the TCP its forward
+kinematics times the TCP offset; Cartesian commands drive a Cartesian reference (a
+:class:`sim.arm.SimArm`) which the joints follow through the Jacobian, stepped in real time by the
+controller tick. When the controller-side watchdog (``setWatchdog``) sees no input package for longer
+than its period, the program is stopped and the arm brought to rest, as on the real controller.
 """
 
 from __future__ import annotations
