@@ -35,3 +35,17 @@ def raise_priority(nice: int = DEFAULT_NICE) -> str:
     except OSError as exc:
         return f"normal (nice {current}: {exc})"
     return f"nice {os.getpriority(os.PRIO_PROCESS, 0)}"
+
+
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def single_threaded_blas() -> None:
+    """One BLAS thread for this process and its children, unless the user chose otherwise; takes
+    effect only where numpy is not loaded yet (call it first). The cell's compute is small matrices
+    on a loop's thread: a BLAS pool per process spins on the cores the other nodes need (the latency
+    bench's capture -> arm p50: 51 ms with the pools, 15 ms without), and its threads sum in another
+    order, so a replay in one process no longer reproduced the twists of the cell's processes
+    (up to 7e-4 apart, exact on one thread)."""
+    for var in BLAS_THREAD_VARS:
+        os.environ.setdefault(var, "1")

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy.special import fdtri  # at import: scipy.stats took 0.7 s in the servo loop's first step
 
 from servocell.servo import virtual_parallax as vpx
 from servocell.servo.geometry import cross3, homogeneous, rotation_angle, skew
@@ -479,9 +480,7 @@ def _solution_for(H, m, ms, p, p_star, K, ref, scores, method, previous, reuse, 
 @functools.lru_cache(maxsize=128)
 def _rotation_model_threshold(n: int) -> float:
     """F quantile of the test between the rotation-only and the general two-view model (n points)."""
-    from scipy.stats import f as f_dist
-
-    return float(f_dist.ppf(ROTATION_MODEL_LEVEL, n + 2, n - 5))
+    return float(fdtri(n + 2, n - 5, ROTATION_MODEL_LEVEL))  # the F distribution's quantile
 
 
 def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info):

@@ -2,7 +2,11 @@
 
 import multiprocessing as mp
 
-import pytest
+from servocell.drivers.realtime import single_threaded_blas
+
+single_threaded_blas()  # as the servocell command does, before numpy loads (drivers.realtime says why)
+
+import pytest  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

@@ -118,7 +118,7 @@ def test_servo_and_arm_nodes_in_process_staleness_and_stop_wins():
             for _ in range(10):
                 send(time.monotonic_ns())
                 time.sleep(0.016)
-            assert any(t.status is msg.TwistStatus.RUNNING and np.linalg.norm(t.twist) > 0 for t in twists)
+            assert any(t.status is msg.TwistStatus.RUNNING and np.linalg.norm(t.twist) > 0 for t in twists), (twists[-3:], health.get("servo"))
             assert _wait(lambda: health["arm"].get("counters", {}).get("sent", 0) > 0)
             # stale features (captured 200 ms ago): zero twist and the reason
             twists.clear()

@@ -196,7 +196,10 @@ def test_servocell_run_cli_writes_a_report_and_a_recording_that_replays(tmp_path
     # the replayed law sees every frame the cell servoed on, and computes the same twists
     assert out["running_twists"]["same_frame"] >= out["running_twists"]["recorded"] - 3, out
     assert out["frames_without_twist"] <= 3, out
-    assert max(out["mean_abs_difference"]) < 1e-9, out
+    # one BLAS thread in the recording's processes and in this one (conftest, as the servocell
+    # command: drivers.realtime.single_threaded_blas): the same twists to 1e-6 (measured: 0 to 3.6e-8,
+    # the warm-started ML fit stops on a cost change); with a BLAS pool they were up to 7e-4 apart
+    assert max(out["mean_abs_difference"]) < 1e-6, out
     with pytest.raises(ValueError, match="replay speed"):
         replay(str(rec), speed=float("nan"))
 

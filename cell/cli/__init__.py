@@ -19,6 +19,7 @@ import sys
 from dataclasses import dataclass
 
 import servocell
+from servocell.drivers.realtime import single_threaded_blas
 
 
 @dataclass(frozen=True)
@@ -144,6 +145,7 @@ def configure_logging(level: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    single_threaded_blas()  # before any command loads numpy (drivers.realtime says why)
     parser = build_parser()
     args = parser.parse_args(glue_negative_values(sys.argv[1:] if argv is None else list(argv), parser))
     configure_logging(args.log_level)

@@ -182,8 +182,8 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
     timeline = sorted([(t, False, d) for t, d in frames] + [(t, True, d) for t, d in ops], key=lambda e: (e[0], e[1]))
     nodes_specs = list(node_specs)
     if offline:  # the frames keep their recorded capture times: their age means nothing here
-        nodes_specs = [dataclasses.replace(sp, max_feature_age_s=OFFLINE_AGE_S) if sp.kind == "servo" else sp
-                       for sp in nodes_specs]
+        nodes_specs = [dataclasses.replace(sp, max_feature_age_s=OFFLINE_AGE_S, only_frames=frozenset(servoed) or None)
+                       if sp.kind == "servo" else sp for sp in nodes_specs]
     nodes_specs.append(ArmNodeSpec({"arm": "null"}, rate_hz=125.0, max_data_age_s=OFFLINE_AGE_S if offline else 0.2,
                                    twist_timeout_s=OFFLINE_AGE_S if offline else 0.2))
     n = len(nodes_specs) + 1

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
-import os
 import threading
 import time
 
@@ -18,13 +17,11 @@ from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import Keys, command_publisher, open_session
 from servocell.cell.runtime.nodes.base import OperatorMode
 from servocell.cell.runtime.nodes.run import InProcessNode, node_main
+from servocell.drivers.realtime import single_threaded_blas
 from servocell.cell.runtime.plan import CellPlan
 from servocell.cell.runtime.record import Recorder
 from servocell.cell.runtime.specs import spec_to_dict
 from servocell.servo.geometry import invert_T, rotation_angle
-
-
-BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 class Cell:
@@ -90,12 +87,7 @@ class Cell:
                     "specs": [spec_to_dict(sp) for sp in self.plan.specs if sp.kind in ("tracker", "servo")]}
             self.recorder = Recorder(s, self.plan.bus.cell, self.record_path, meta)
         ctx = mp.get_context("spawn")
-        # Each node computes on one thread: the cell's parallelism is its processes. A BLAS thread
-        # pool per node (OpenBLAS spins its threads) made five processes fight over two cores: the
-        # latency bench's capture -> arm p50 went 13 -> 51 ms with the refinement's matrix products.
-        # Spawned children read these when numpy loads; a value the user set is kept.
-        for var in BLAS_THREAD_VARS:
-            os.environ.setdefault(var, "1")
+        single_threaded_blas()  # each node computes on one thread: the cell's parallelism is its processes
         for i, spec in enumerate(self.plan.specs):
             bus = self.plan.bus.for_node(i + 1, self.n + 1)
             if self.processes:
