@@ -21,3 +21,13 @@ def run_and_write(what: str, run, cfg, progress, json_path: Path):
         return None, 2
     write_atomic(json_path, json.dumps(res.summary, indent=1, default=float))
     return res, None
+
+
+def finish(res, outcome: str, plot, plot_path: Path | None) -> int:
+    """Print the run's one-line ``outcome``, draw its plots with ``plot(res, path)`` when asked; the
+    exit code: 0 when it converged, 1 when not."""
+    print(outcome)
+    if plot_path:
+        plot(res, plot_path)
+        print(f"plots -> {plot_path}")
+    return 0 if res.summary["converged"] else 1

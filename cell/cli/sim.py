@@ -12,7 +12,7 @@ import sys
 
 from servocell.cell.cli import sim_lines
 from servocell.cell.cli.args import add_output, add_quiet, add_seed, vector
-from servocell.cell.cli.closed_loop import run_and_write
+from servocell.cell.cli.closed_loop import finish, run_and_write
 from servocell.cell.loops.plots import plot_points_run
 from servocell.servo.params import TwoHalfDParams
 
@@ -93,11 +93,8 @@ def _points(args) -> int:
     if res is None:
         return code
     s = res.summary
-    print(f"{'converged' if s['converged'] else 'NOT converged'} after {s['iterations']} frames: "
-          f"feature error {s['final_feature_error_px']:.3f} px, translation {s['final_translation_error_m'] * 1000:.1f} mm, "
-          f"rotation {s['final_rotation_error_deg']:.2f} deg, all marks visible: {s['all_visible']} "
-          f"(closest to the border {s['min_border_distance_px']:.0f} px) -> {args.json}")
-    if args.plot:
-        plot_points_run(res, args.plot)
-        print(f"plots -> {args.plot}")
-    return 0 if s["converged"] else 1
+    return finish(res, f"{'converged' if s['converged'] else 'NOT converged'} after {s['iterations']} frames: "
+                  f"feature error {s['final_feature_error_px']:.3f} px, translation {s['final_translation_error_m'] * 1000:.1f} mm, "
+                  f"rotation {s['final_rotation_error_deg']:.2f} deg, all marks visible: {s['all_visible']} "
+                  f"(closest to the border {s['min_border_distance_px']:.0f} px) -> {args.json}",
+                  plot_points_run, args.plot)

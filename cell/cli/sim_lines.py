@@ -10,7 +10,7 @@ import logging
 import sys
 
 from servocell.cell.cli.args import add_output, add_quiet, add_seed, vector
-from servocell.cell.cli.closed_loop import run_and_write
+from servocell.cell.cli.closed_loop import finish, run_and_write
 from servocell.cell.loops.plots_lines import plot_lines_run
 from servocell.servo.params import LineLawParams
 
@@ -83,11 +83,8 @@ def _lines(args) -> int:
         return code
     s = res.summary
     le = s["final_laser_error_px"]
-    print(f"{'converged' if s['converged'] else 'NOT converged'} after {s['iterations']} frames: orientation "
-          f"{s['final_orientation_error_deg']:.3f} deg, image lines {s['final_image_line_error']:.2e}, laser "
-          f"{'n/a' if le is None else f'{le:.2f} px'}, translation {s['final_translation_error_m'] * 1000:.1f} mm, "
-          f"rotation {s['final_rotation_error_deg']:.2f} deg, trihedron in view: {s['all_visible']} -> {args.json}")
-    if args.plot:
-        plot_lines_run(res, args.plot)
-        print(f"plots -> {args.plot}")
-    return 0 if s["converged"] else 1
+    return finish(res, f"{'converged' if s['converged'] else 'NOT converged'} after {s['iterations']} frames: orientation "
+                  f"{s['final_orientation_error_deg']:.3f} deg, image lines {s['final_image_line_error']:.2e}, laser "
+                  f"{'n/a' if le is None else f'{le:.2f} px'}, translation {s['final_translation_error_m'] * 1000:.1f} mm, "
+                  f"rotation {s['final_rotation_error_deg']:.2f} deg, trihedron in view: {s['all_visible']} -> {args.json}",
+                  plot_lines_run, args.plot)
