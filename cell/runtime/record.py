@@ -174,6 +174,7 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
             with contextlib.suppress(msg.MessageError):
                 tracked.add(msg.decode(d).body.frame_seq)
     servoed = {t.frame_seq for t in rec_twists}
+    stepped = {t.frame_seq for t in rec_twists if _law_stepped(t)}
     n_recorded_frames = len(frames)
     offline = speed == 0
     if offline and tracked:
@@ -182,7 +183,7 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
     timeline = sorted([(t, False, d) for t, d in frames] + [(t, True, d) for t, d in ops], key=lambda e: (e[0], e[1]))
     nodes_specs = list(node_specs)
     if offline:  # the frames keep their recorded capture times: their age means nothing here
-        nodes_specs = [dataclasses.replace(sp, max_feature_age_s=OFFLINE_AGE_S, only_frames=frozenset(servoed) or None)
+        nodes_specs = [dataclasses.replace(sp, max_feature_age_s=OFFLINE_AGE_S, law_frames=frozenset(stepped))
                        if sp.kind == "servo" else sp for sp in nodes_specs]
     nodes_specs.append(ArmNodeSpec({"arm": "null"}, rate_hz=125.0, max_data_age_s=OFFLINE_AGE_S if offline else 0.2,
                                    twist_timeout_s=OFFLINE_AGE_S if offline else 0.2))
@@ -265,6 +266,13 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
             "median_abs_difference": np.median(diff, 0).tolist() if len(diff) else None,
             "final_status": twists[-1].status.name if twists else None,
             "frames_without_twist": waited_out if offline else None}
+
+
+def _law_stepped(t) -> bool:
+    """Did the recorded servo core step its law on this twist's frame? (servocell.cell.runtime.nodes.servo:
+    running, converged, or stopped by the law itself; not a stale, late or pre-ARM frame.)"""
+    return bool(t.frame_seq) and (t.status in (msg.TwistStatus.RUNNING, msg.TwistStatus.CONVERGED)
+                                  or t.reason.startswith("law stopped"))
 
 
 def _ok(d: bytes, mtype: msg.MsgType = msg.MsgType.TWIST) -> bool:

@@ -85,10 +85,11 @@ class ServoNodeSpec:
     laser_k: float | None = None
     K: list | None = None
     concave: bool = True
-    # a replay (cell/runtime/record.replay): the frames the recorded servo core ran on. A features
-    # message of another frame gets a zero twist, not a law step, as the recorded core's newest-wins
-    # left it aside: the law goes through the recorded states (its memory of the previous frame).
-    only_frames: frozenset | None = None
+    # a frame-by-frame replay (cell/runtime/record.replay): the frames on which the recorded law
+    # stepped. Those step the law whatever their age and the operator's state, every other frame gets
+    # a zero twist: the law goes through the recorded states (its memory of the previous frame), though
+    # the recorded core left frames aside as stale, late (newest-wins) or before the ARM.
+    law_frames: frozenset | None = None
 
     def __post_init__(self) -> None:
         _check_task(self)

@@ -38,7 +38,7 @@ class ServoNode(Node):
     def _init_io(self, spec: ServoNodeSpec, keys: Keys, session, key_in: str) -> None:
         super().__init__(spec.name, keys, session)
         self.max_age_ns = int(spec.max_feature_age_s * 1e9)
-        self.only_frames = spec.only_frames
+        self.law_frames = spec.law_frames
         self.period_s = 1.0 / spec.rate_hz
         self.features = Latest()
         self.key_in = key_in
@@ -105,12 +105,13 @@ class ServoNode(Node):
             age = now - stamp
             op = self.op.mode
             fseq = m.body.frame_seq
-            if self.only_frames is not None and fseq not in self.only_frames:
-                self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, "replay: not servoed in the recording")
-            elif age > self.max_age_ns:
+            replayed = self.law_frames is not None
+            if replayed and fseq not in self.law_frames:
+                self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, "replay: no law step in the recording")
+            elif not replayed and age > self.max_age_ns:
                 self.reason = f"stale features: {age * 1e-6:.0f} ms old (limit {self.max_age_ns * 1e-6:.0f} ms)"
                 self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, self.reason)
-            elif op is not OperatorMode.RUNNING:
+            elif not replayed and op is not OperatorMode.RUNNING:
                 self.reason = f"cell {op}: {self.op.reason}"
                 self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, self.reason)
             else:
