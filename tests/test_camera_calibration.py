@@ -154,3 +154,30 @@ def test_bad_toml(tmp_path):
     p.write_text("fx = = 1\n")
     with pytest.raises(CalibrationError, match=r"c\.toml: not valid TOML"):
         load_intrinsics(p)
+
+
+# --- distortion_model (ROS camera_info) ----------------------------------------------------------
+
+ROS_HEAD = """image_width: 640
+image_height: 480
+camera_name: flange
+camera_matrix:
+  rows: 3
+  cols: 3
+  data: [610.0, 0.0, 320.0, 0.0, 612.0, 240.0, 0.0, 0.0, 1.0]
+"""
+
+
+def _ros(tmp_path, model: str, coeffs, name="ros.yaml"):
+    p = tmp_path / name
+    p.write_text(ROS_HEAD + f"distortion_model: {model}\ndistortion_coefficients:\n  rows: 1\n"
+                 f"  cols: {len(coeffs)}\n  data: [{', '.join(str(c) for c in coeffs)}]\n")
+    return p
+
+
+def test_equidistant_camera_info_is_refused_naming_the_model_and_the_file(tmp_path):
+    # a fisheye (k1..k4 of cv2.fisheye) file: read as plumb_bob's k1, k2, p1, p2 it would be a wrong
+    # lens model with no error at all
+    p = _ros(tmp_path, "equidistant", [-0.013, 0.0021, -0.0005, 0.0001], name="fisheye.yaml")
+    with pytest.raises(CalibrationError, match=r"fisheye\.yaml: .*distortion_model 'equidistant'"):
+        load_intrinsics(p)
