@@ -5,7 +5,15 @@ Formats, chosen by the file's extension:
 - ``.yaml`` / ``.yml`` / ``.xml``: OpenCV ``cv2.FileStorage`` with ``camera_matrix`` (3x3),
   ``distortion_coefficients`` (1xN or Nx1, N = 4, 5 or 8), ``image_width``, ``image_height``, as
   written by OpenCV's calibration sample. The ROS ``camera_info`` YAML layout (the same keys, with the
-  matrices as ``{rows, cols, data}`` maps) is read too.
+  matrices as ``{rows, cols, data}`` maps, plus ``camera_name``, ``distortion_model``,
+  ``rectification_matrix`` 3x3 and ``projection_matrix`` 3x4) is read too, and written with
+  ``fmt="ros"`` (:func:`camera_info_yaml`).
+- ``distortion_model`` (either layout; optional, as in ROS's own parser, which takes a file without it
+  for plumb_bob): ``plumb_bob`` needs exactly 5 coefficients (k1 k2 p1 p2 k3), ``rational_polynomial``
+  exactly 8 (k1 k2 p1 p2 k3 k4 k5 k6). ``equidistant`` (the fisheye model of cv2.fisheye, k1..k4) is
+  refused: ``CameraIntrinsics`` and everything that uses it (the tracker, the board calibration, the
+  simulated camera) are OpenCV's radial-tangential model, and fisheye k1..k4 read as k1 k2 p1 p2
+  would be a wrong lens without an error. Any other model is refused too, naming it.
 - ``.toml`` / ``.json``: a plain table ``fx, fy, cx, cy, width, height, distortion = [...]``, at the
   top level or under ``[camera]``.
 
@@ -20,6 +28,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +44,12 @@ except ModuleNotFoundError:  # Python 3.10
 
 OPENCV_SUFFIXES = (".yaml", ".yml", ".xml")
 PLAIN_SUFFIXES = (".toml", ".json")
+ROS_SUFFIXES = (".yaml", ".yml")
+
+# ROS sensor_msgs/CameraInfo distortion models servocell can hold -> their number of coefficients
+DISTORTION_MODELS = {"plumb_bob": 5, "rational_polynomial": 8}
+_MODEL_COEFFS = {"plumb_bob": "k1, k2, p1, p2, k3", "rational_polynomial": "k1, k2, p1, p2, k3, k4, k5, k6"}
+_CAMERA_NAME = re.compile(r"^[A-Za-z0-9_./-]+$")
 
 
 class CalibrationError(ValueError):
@@ -42,6 +57,10 @@ class CalibrationError(ValueError):
 
 
 def _fmt(path: Path, fmt: str | None) -> str:
+    if fmt is not None and fmt.lower() == "ros":
+        if path.suffix.lower() not in ROS_SUFFIXES:
+            raise CalibrationError(f"{path}: a ROS camera_info file is YAML: name it .yaml or .yml")
+        return "ros"
     suffix = (fmt or path.suffix).lower()
     if not suffix.startswith("."):
         suffix = "." + suffix
@@ -54,12 +73,13 @@ def _fmt(path: Path, fmt: str | None) -> str:
 
 
 def load_intrinsics(path: str | os.PathLike, fmt: str | None = None) -> CameraIntrinsics:
-    """Read intrinsics from ``path`` (format from the extension, or ``fmt``: yaml, xml, toml, json)."""
+    """Read intrinsics from ``path`` (format from the extension, or ``fmt``: yaml, xml, toml, json,
+    ros; a ``.yaml`` file may be in either the OpenCV or the ROS camera_info layout)."""
     path = Path(path)
     kind = _fmt(path, fmt)
     if not path.is_file():
         raise CalibrationError(f"{path}: calibration file not found")
-    if kind == "opencv":
+    if kind in ("opencv", "ros"):
         return _load_opencv(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -71,10 +91,14 @@ def load_intrinsics(path: str | os.PathLike, fmt: str | None = None) -> CameraIn
     return _from_plain(path, data)
 
 
-def save_intrinsics(path: str | os.PathLike, intrinsics: CameraIntrinsics, fmt: str | None = None) -> Path:
-    """Write ``intrinsics`` to ``path`` in the format given by its extension (or ``fmt``)."""
+def save_intrinsics(path: str | os.PathLike, intrinsics: CameraIntrinsics, fmt: str | None = None,
+                    camera_name: str = "camera") -> Path:
+    """Write ``intrinsics`` to ``path`` in the format given by its extension (or ``fmt``; ``"ros"``: a
+    ROS camera_info YAML naming the camera ``camera_name``), atomically."""
     path = Path(path)
     kind = _fmt(path, fmt)
+    if kind == "ros":
+        return write_atomic(path, camera_info_yaml(intrinsics, camera_name))
     if kind == "opencv":
         import cv2
 
@@ -102,6 +126,39 @@ def save_intrinsics(path: str | os.PathLike, intrinsics: CameraIntrinsics, fmt: 
     lines += [f"width = {int(table['width'])}", f"height = {int(table['height'])}",
               "distortion = [" + ", ".join(repr(float(c)) for c in table["distortion"]) + "]"]
     return write_atomic(path, "\n".join(lines) + "\n")
+
+
+def ros_distortion(intrinsics: CameraIntrinsics) -> tuple[str, list[float]]:
+    """(distortion_model, coefficients) of ``intrinsics`` as ROS writes them: 4 or 5 coefficients are
+    plumb_bob (k3 = 0 added to 4), 8 are rational_polynomial."""
+    d = [float(c) for c in intrinsics.distortion]
+    if len(d) == 8:
+        return "rational_polynomial", d
+    return "plumb_bob", (d + [0.0])[:5]
+
+
+def camera_info_yaml(intrinsics: CameraIntrinsics, camera_name: str = "camera") -> str:
+    """The ROS camera_info YAML of a monocular camera (the layout of camera_calibration_parsers):
+    K, D and its distortion_model, R = I, and P = [K | 0] (the rectified image keeps K: a consumer
+    that rectifies with P sees the pixels this K describes)."""
+    if not _CAMERA_NAME.match(camera_name or ""):
+        raise CalibrationError(f"camera_name {camera_name!r}: use letters, digits and _ . / - only")
+    model, d = ros_distortion(intrinsics)
+    K = intrinsics.K
+    P = np.hstack([K, np.zeros((3, 1))])
+    values = [*K.ravel().tolist(), *d, *P.ravel().tolist()]
+    if not all(math.isfinite(v) for v in values):
+        raise CalibrationError(f"camera {camera_name}: non-finite intrinsics or distortion: {values}")
+
+    def matrix(name: str, m: np.ndarray) -> str:
+        m = np.atleast_2d(np.asarray(m, float))
+        data = ", ".join(repr(float(v)) for v in m.ravel())
+        return f"{name}:\n  rows: {m.shape[0]}\n  cols: {m.shape[1]}\n  data: [{data}]\n"
+
+    return (f"image_width: {int(intrinsics.width)}\nimage_height: {int(intrinsics.height)}\n"
+            f"camera_name: {camera_name}\n" + matrix("camera_matrix", K)
+            + f"distortion_model: {model}\n" + matrix("distortion_coefficients", np.asarray(d).reshape(1, -1))
+            + matrix("rectification_matrix", np.eye(3)) + matrix("projection_matrix", P))
 
 
 # --- plain TOML / JSON --------------------------------------------------------------
@@ -170,6 +227,7 @@ def _load_opencv(path: Path) -> CameraIntrinsics:
         if not np.all(np.isfinite(K)) or K[2, 2] == 0:
             raise CalibrationError(f"{path}: key 'camera_matrix' is not a valid camera matrix: {K.tolist()}")
         K = K / K[2, 2]
+        model = _distortion_model(fs, path)
         dist = _matrix(fs, path, "distortion_coefficients")
         if min(dist.shape) != 1:
             raise CalibrationError(f"{path}: key 'distortion_coefficients' must be 1xN or Nx1, "
@@ -177,14 +235,44 @@ def _load_opencv(path: Path) -> CameraIntrinsics:
         dist = dist.ravel().tolist()
         if len(dist) not in (4, 5, 8, 12, 14):
             raise CalibrationError(f"{path}: key 'distortion_coefficients' needs 4, 5 or 8 values, got {len(dist)}")
+        if model is not None and len(dist) != DISTORTION_MODELS[model]:
+            raise CalibrationError(f"{path}: distortion_model '{model}' has {DISTORTION_MODELS[model]} coefficients "
+                                   f"({_MODEL_COEFFS[model]}), but key 'distortion_coefficients' has {len(dist)}")
         if len(dist) > 8 and any(dist[8:]):
             raise CalibrationError(f"{path}: key 'distortion_coefficients': thin-prism/tilt terms "
                                    "(values 9..14) are not supported")
+        for key, shape in (("rectification_matrix", (3, 3)), ("projection_matrix", (3, 4))):
+            if not fs.getNode(key).empty():  # ROS camera_info: not used (a monocular camera), but not broken
+                m = _matrix(fs, path, key)
+                if m.shape != shape or not np.all(np.isfinite(m)):
+                    raise CalibrationError(f"{path}: key {key!r} must be {shape[0]}x{shape[1]} finite numbers, "
+                                           f"got {m.shape[0]}x{m.shape[1]}")
     except cv2.error as exc:  # a node that does not parse as what it claims (a cut matrix, ...)
         raise CalibrationError(f"{path}: not a valid OpenCV calibration file: {_cv_message(exc)}") from None
     finally:
         fs.release()
     return _build(path, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), width, height, dist)
+
+
+def _distortion_model(fs, path: Path) -> str | None:
+    """The file's ``distortion_model`` (None without one); a model servocell cannot hold is refused."""
+    node = fs.getNode("distortion_model")
+    if node.empty():
+        return None
+    if not node.isString():
+        raise CalibrationError(f"{path}: key 'distortion_model' must be a name (plumb_bob, rational_polynomial)")
+    model = node.string().strip()
+    if model in DISTORTION_MODELS:
+        return model
+    if model == "equidistant":
+        raise CalibrationError(
+            f"{path}: distortion_model 'equidistant' (the fisheye model of cv2.fisheye, k1..k4) is not supported: "
+            "servocell's cameras, tracker and calibration use OpenCV's radial-tangential model (plumb_bob: 5 "
+            "coefficients, rational_polynomial: 8); read as plumb_bob its k1..k4 would be a wrong lens. Recalibrate "
+            "with a pinhole model (servocell calibrate camera) or use a lens that it fits")
+    known = ", ".join(f"{m} ({n} coefficients)" for m, n in DISTORTION_MODELS.items())
+    raise CalibrationError(f"{path}: unknown distortion_model {model!r} (servocell reads {known}; "
+                           "equidistant is refused)")
 
 
 def _cv_message(exc: BaseException) -> str:
