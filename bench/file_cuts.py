@@ -8,6 +8,8 @@ the first two.
 Measured (issue 14): the loaders before the change loaded 2 cuts of the OpenCV YAML with the
 distortion silently zero and raised a raw cv2.error at 48, and loaded 4 cuts of the TOML intrinsics
 with a wrong height and zero distortion; now every cut of every format is refused or identical.
+The ROS camera_info YAML writer (issue 17): 509 cuts, 504 refused, 5 identical (cut at the end of
+the distortion, of the rectification matrix or of the whole file, with or without its newline), 0 wrong.
 
 tests/test_files.py runs the same count and asserts no wrong load and no raw exception.
 """
@@ -54,6 +56,9 @@ def formats(folder: Path):
         p = folder / f"camera{suffix}"
         save_intrinsics(p, INTRINSICS)
         out.append((f"intrinsics {suffix}", p, load_intrinsics))
+    p = folder / "camera_info.yaml"
+    save_intrinsics(p, INTRINSICS, fmt="ros", camera_name="bench")
+    out.append(("intrinsics ROS .yaml", p, load_intrinsics))
     p = folder / "hand_eye.toml"
     save_hand_eye(p, T_FLANGE_CAMERA, "tsai", "bench")
     out.append(("hand-eye .toml", p, load_hand_eye))
@@ -87,7 +92,7 @@ def main() -> None:
         for name, path, load in formats(Path(tmp)):
             c = cut_outcomes(path, load)
             rest = ", ".join(f"{k} {v}" for k, v in sorted(c.items()) if k.startswith("raw"))
-            print(f"{name:18s} {sum(c.values()):5d} cuts: refused {c['refused']:4d}, identical {c['identical']:3d}, "
+            print(f"{name:20s} {sum(c.values()):5d} cuts: refused {c['refused']:4d}, identical {c['identical']:3d}, "
                   f"WRONG {c['wrong']:3d}{', ' + rest if rest else ''}")
 
 

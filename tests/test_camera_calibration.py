@@ -181,3 +181,116 @@ def test_equidistant_camera_info_is_refused_naming_the_model_and_the_file(tmp_pa
     p = _ros(tmp_path, "equidistant", [-0.013, 0.0021, -0.0005, 0.0001], name="fisheye.yaml")
     with pytest.raises(CalibrationError, match=r"fisheye\.yaml: .*distortion_model 'equidistant'"):
         load_intrinsics(p)
+
+
+def test_plumb_bob_needs_5_coefficients_and_rational_polynomial_8(tmp_path):
+    with pytest.raises(CalibrationError, match=r"pb\.yaml: distortion_model 'plumb_bob' has 5 coefficients .* has 8"):
+        load_intrinsics(_ros(tmp_path, "plumb_bob", [0.1, -0.2, 0.0, 0.0, 0.3, 0.01, 0.02, 0.03], "pb.yaml"))
+    with pytest.raises(CalibrationError, match=r"pb4\.yaml: distortion_model 'plumb_bob' has 5 .* has 4"):
+        load_intrinsics(_ros(tmp_path, "plumb_bob", [0.1, -0.2, 0.0, 0.0], "pb4.yaml"))
+    with pytest.raises(CalibrationError, match=r"rp\.yaml: distortion_model 'rational_polynomial' has 8 .* has 5"):
+        load_intrinsics(_ros(tmp_path, "rational_polynomial", [0.1, -0.2, 0.0, 0.0, 0.3], "rp.yaml"))
+    got = load_intrinsics(_ros(tmp_path, "rational_polynomial", [0.1, -0.2, 0.001, 0.002, 0.3, 0.01, 0.02, 0.03]))
+    assert got.distortion == (0.1, -0.2, 0.001, 0.002, 0.3, 0.01, 0.02, 0.03)
+    # the rational model with k4..k6 = 0 is the same lens as plumb_bob: held as 5 coefficients
+    got = load_intrinsics(_ros(tmp_path, "rational_polynomial", [0.1, -0.2, 0.001, 0.002, 0.3, 0, 0, 0]))
+    assert got.distortion == (0.1, -0.2, 0.001, 0.002, 0.3)
+
+
+def test_an_unknown_distortion_model_is_refused_naming_it(tmp_path):
+    with pytest.raises(CalibrationError, match=r"fov\.yaml: unknown distortion_model 'fov'.*plumb_bob"):
+        load_intrinsics(_ros(tmp_path, "fov", [0.9], "fov.yaml"))
+
+
+def test_an_opencv_file_with_a_distortion_model_is_checked_too(tmp_path):
+    p = tmp_path / "cv.yaml"
+    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", 640)
+    fs.write("image_height", 480)
+    fs.write("camera_matrix", INTR.K)
+    fs.write("distortion_model", "equidistant")
+    fs.write("distortion_coefficients", np.array([[0.01, 0.002, 0.0003, 0.00004]]))
+    fs.release()
+    with pytest.raises(CalibrationError, match=r"cv\.yaml: distortion_model 'equidistant'"):
+        load_intrinsics(p)
+
+
+@pytest.mark.parametrize("intr", [
+    INTR,
+    CameraIntrinsics(500.0, 501.0, 320.5, 240.25, 640, 480, (0.1, -0.2, 0.0, 0.0, 0.3, 0.01, 0.02, 0.03)),
+    CameraIntrinsics(800.0, 800.0, 640.0, 360.0, 1280, 720, (-0.05, 0.01, 0.0, 0.0)),
+], ids=["plumb_bob", "rational_polynomial", "4-coefficients"])
+def test_ros_camera_info_round_trip(tmp_path, intr):
+    p = save_intrinsics(tmp_path / "cam.yaml", intr, fmt="ros", camera_name="flange_cam")
+    text = p.read_text()
+    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+    model = fs.getNode("distortion_model").string()
+    data = fs.getNode("projection_matrix").getNode("data")
+    P = np.array([data.at(i).real() for i in range(data.size())]).reshape(3, 4)
+    name = fs.getNode("camera_name").string()
+    fs.release()
+    assert name == "flange_cam"
+    assert model == ("rational_polynomial" if len(intr.distortion) == 8 else "plumb_bob")
+    assert "camera_matrix:\n  rows: 3\n  cols: 3\n  data: [" in text  # the ROS layout, not !!opencv-matrix
+    assert "opencv-matrix" not in text and not text.startswith("%YAML")
+    assert np.allclose(P, np.hstack([intr.K, np.zeros((3, 1))]))
+    got = load_intrinsics(p)
+    assert np.array_equal(got.K, intr.K) and (got.width, got.height) == (intr.width, intr.height)
+    d = list(intr.distortion) + [0.0] * (5 - len(intr.distortion))  # ROS plumb_bob has k3
+    assert got.distortion == tuple(d)
+
+
+def test_ros_format_is_yaml_only_and_names_are_checked(tmp_path):
+    with pytest.raises(CalibrationError, match=r"cam\.xml: a ROS camera_info file is YAML"):
+        save_intrinsics(tmp_path / "cam.xml", INTR, fmt="ros")
+    with pytest.raises(CalibrationError, match="camera_name 'my cam: 1'"):
+        save_intrinsics(tmp_path / "cam.yaml", INTR, fmt="ros", camera_name="my cam: 1")
+    assert not (tmp_path / "cam.yaml").exists()
+
+
+# the layout camera_calibration_parsers (ROS) writes: padded, multi-line flow sequences, "0." numbers
+ROS_WRITER_FILE = """image_width: 1280
+image_height: 720
+camera_name: narrow_stereo/left
+camera_matrix:
+  rows: 3
+  cols: 3
+  data: [ 921.3705,    0.     ,  641.2208 ,
+            0.     ,  919.8842,  362.9716,
+            0.     ,    0.     ,    1.     ]
+distortion_model: plumb_bob
+distortion_coefficients:
+  rows: 1
+  cols: 5
+  data: [-0.291734, 0.083119, 0.000912, -0.000344, 0.000000]
+rectification_matrix:
+  rows: 3
+  cols: 3
+  data: [ 1.,  0.,  0.,
+          0.,  1.,  0.,
+          0.,  0.,  1.]
+projection_matrix:
+  rows: 3
+  cols: 4
+  data: [ 850.11  ,    0.     ,  640.5   ,    0.     ,
+            0.     ,  880.2   ,  360.1   ,    0.     ,
+            0.     ,    0.     ,    1.     ,    0.     ]
+"""
+
+
+def test_a_camera_info_written_by_a_ros_style_writer_loads(tmp_path):
+    p = tmp_path / "left.yaml"
+    p.write_text(ROS_WRITER_FILE)
+    got = load_intrinsics(p)
+    assert (got.fx, got.fy, got.cx, got.cy, got.width, got.height) == (921.3705, 919.8842, 641.2208, 362.9716,
+                                                                        1280, 720)
+    assert got.distortion == (-0.291734, 0.083119, 0.000912, -0.000344, 0.0)
+    # K, not P: the raw image's camera (P is the rectified image's)
+    assert got.fx != 850.11
+
+
+def test_a_broken_projection_matrix_is_refused(tmp_path):
+    p = tmp_path / "badp.yaml"
+    p.write_text(ROS_WRITER_FILE.replace("  rows: 3\n  cols: 4\n", "  rows: 4\n  cols: 3\n"))
+    with pytest.raises(CalibrationError, match=r"badp\.yaml: key 'projection_matrix' must be 3x4"):
+        load_intrinsics(p)

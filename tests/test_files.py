@@ -66,10 +66,11 @@ def test_every_calibration_writer_goes_through_the_atomic_rename(tmp_path, monke
     real_replace = os.replace
     monkeypatch.setattr(files.os, "replace", lambda a, b: (renamed.append(Path(b).name), real_replace(a, b)))
     FILE_CUTS.formats(tmp_path)
-    assert renamed == ["camera.yaml", "camera.xml", "camera.toml", "camera.json", "hand_eye.toml", "laser_line.toml"]
+    assert renamed == ["camera.yaml", "camera.xml", "camera.toml", "camera.json", "camera_info.yaml",
+                       "hand_eye.toml", "laser_line.toml"]
 
 
-@pytest.mark.parametrize("index", range(6))
+@pytest.mark.parametrize("index", range(7))
 def test_a_file_cut_at_any_byte_is_refused_or_loads_identically(tmp_path, index):
     name, path, load = FILE_CUTS.formats(tmp_path)[index]
     seen = FILE_CUTS.cut_outcomes(path, load)
