@@ -61,6 +61,10 @@ def _fmt(path: Path, fmt: str | None) -> str:
         if path.suffix.lower() not in ROS_SUFFIXES:
             raise CalibrationError(f"{path}: a ROS camera_info file is YAML: name it .yaml or .yml")
         return "ros"
+    if fmt is not None and fmt.lower() == "opencv":
+        if path.suffix.lower() not in OPENCV_SUFFIXES:
+            raise CalibrationError(f"{path}: an OpenCV calibration file is {', '.join(OPENCV_SUFFIXES)}")
+        return "opencv"
     suffix = (fmt or path.suffix).lower()
     if not suffix.startswith("."):
         suffix = "." + suffix

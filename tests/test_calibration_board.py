@@ -8,6 +8,7 @@ from servocell.calibration.board import calibrate_hand_eye, calibrate_intrinsics
 from servocell.sim.calibration_views import sim_views
 from servocell.calibration.errors import CalibrationRefused
 from servocell.cell.cli import main
+from servocell.drivers.camera_calibration import load_intrinsics
 from servocell.servo.geometry import rotation_error_deg
 
 
@@ -58,7 +59,14 @@ def test_refusals(data):
 def test_cli_camera_and_hand_eye(tmp_path, capsys):
     cam = tmp_path / "cam.yaml"
     assert main(["calibrate", "camera", "--scenario", "calibration_board", "--views", "30", "--out", str(cam)]) == 0
-    assert cam.exists() and "corners per image cell" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert cam.exists() and "corners per image cell" in out
+    # a .yaml --out: the OpenCV file there and the ROS camera_info beside it (--format both), the same camera
+    ros = tmp_path / "cam.ros.yaml"
+    assert f"{cam} (OpenCV), {ros} (ROS camera_info)" in out
+    assert "opencv-matrix" in cam.read_text() and "distortion_model: plumb_bob" in ros.read_text()
+    assert load_intrinsics(ros) == load_intrinsics(cam)
+    assert "camera_name: camera\n" in ros.read_text()
     he = tmp_path / "he.toml"
     assert main(["calibrate", "hand-eye", "--scenario", "calibration_board", "--views", "30", "--intrinsics", str(cam),
                  "--out", str(he)]) == 0
@@ -66,3 +74,29 @@ def test_cli_camera_and_hand_eye(tmp_path, capsys):
     capsys.readouterr()
     assert main(["calibrate", "camera", "--scenario", "pure_rotation", "--out", str(cam)]) == 2  # bad input: no board
     assert "pure_rotation has no charuco board" in capsys.readouterr().err
+
+
+
+@pytest.mark.parametrize("out, fmt, words", [
+    ("c.toml", "ros", "--format ros is for a .yaml --out"),
+    ("c.xml", "ros", "a ROS camera_info file is YAML"),
+    ("c.ini", None, "use a .yaml, .yml, .xml, .toml or .json name"),
+])
+def test_cli_camera_output_format_is_checked_before_anything_runs(tmp_path, capsys, out, fmt, words):
+    argv = ["calibrate", "camera", "--scenario", "calibration_board", "--out", str(tmp_path / out)]
+    assert main(argv + (["--format", fmt] if fmt else [])) == 2
+    err = capsys.readouterr().err
+    assert words in err and "visiting" not in err  # refused before the views were collected
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_intrinsics_outputs():
+    from pathlib import Path
+
+    from servocell.cell.cli.calibrate import intrinsics_outputs
+
+    assert intrinsics_outputs(Path("d/cam.yaml"), None) == [(Path("d/cam.yaml"), "opencv"), (Path("d/cam.ros.yaml"), "ros")]
+    assert intrinsics_outputs(Path("cam.yml"), "ros") == [(Path("cam.yml"), "ros")]
+    assert intrinsics_outputs(Path("cam.yaml"), "opencv") == [(Path("cam.yaml"), "opencv")]
+    assert intrinsics_outputs(Path("cam.xml"), None) == [(Path("cam.xml"), "opencv")]
+    assert intrinsics_outputs(Path("cam.json"), None) == [(Path("cam.json"), "json")]

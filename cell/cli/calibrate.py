@@ -18,6 +18,7 @@ Exit codes: 0 done, 1 calibration refused (the reason printed), 2 bad input.
 from __future__ import annotations
 
 import logging
+import re
 import sys
 from pathlib import Path
 
@@ -36,6 +37,7 @@ from servocell.servo.geometry import T_from_ur_pose, invert_T, rotation_error_de
 log = logging.getLogger(__name__)
 
 DEFAULT_BOARD = "7x5:0.03:0.7:DICT_4X4_50"
+INTRINSICS_FORMATS = ("opencv", "ros", "both")
 
 
 def _source_args(p, what: str) -> None:
@@ -80,7 +82,7 @@ def register(subparsers) -> None:
                          description="Intrinsics from views of a ChArUco board: on a cell the arm visits poses around "
                                      "the board in front of the camera's start pose; or from a folder of images. "
                                      "Prints the coverage of the image by corners and the reprojection error; writes "
-                                     "an OpenCV YAML file.")
+                                     "an OpenCV YAML file and a ROS camera_info YAML next to it (--format).")
     _source_args(cam, "a scenario with a charuco board, e.g. calibration_board")
     cam.add_argument("--images", type=Path, help="a folder of images (png, jpg) of the board")
     cam.add_argument("--board", default=None,
@@ -89,7 +91,12 @@ def register(subparsers) -> None:
     cam.add_argument("--views", type=int, help="poses to visit (default 60 with --scenario, 40 with --config); "
                                                "--manual: views to keep (default 25)")
     add_seed(cam, "the random poses", default=0)
-    add_output(cam, "--out", "calibration file (.yaml, .toml or .json)", required=True)
+    add_output(cam, "--out", "calibration file (.yaml, .xml, .toml or .json)", required=True)
+    cam.add_argument("--format", choices=INTRINSICS_FORMATS, default=None,
+                     help="a .yaml --out: 'opencv' (cv2.FileStorage, OpenCV's calibration sample), 'ros' (ROS "
+                          "camera_info: camera_name, distortion_model, R, P), or 'both' (the default for .yaml: the "
+                          "OpenCV file at --out and the ROS one beside it, OUT.ros.yaml); .xml is OpenCV's, "
+                          ".toml / .json servocell's plain table. Every file is written whole or not at all")
     add_output(cam, "--plot", "PNG of the reprojection error per view and the coverage")
     cam.add_argument("--manual", action="store_true",
                      help="--config (a real cell): the arm stays still and you move the board in front of the camera; "
@@ -487,7 +494,32 @@ def _camera(args) -> int:
     if args.manual and not args.config:
         print("calibrate camera: --manual goes with --config FILE (the cell's camera)", file=sys.stderr)
         return 2
+    try:
+        args.outputs = intrinsics_outputs(args.out, args.format)  # checked before the arm moves
+    except ValueError as exc:
+        print(f"calibrate camera: {exc}", file=sys.stderr)
+        return 2
     return _run(_camera_run, args)
+
+
+def intrinsics_outputs(out: Path, fmt: str | None) -> list[tuple[Path, str]]:
+    """The files ``calibrate camera --out OUT --format FMT`` writes: (path, save_intrinsics format)."""
+    suffix = out.suffix.lower()
+    if suffix in (".yaml", ".yml"):
+        fmt = fmt or "both"
+        if fmt == "both":
+            return [(out, "opencv"), (out.with_suffix(".ros" + out.suffix), "ros")]
+        return [(out, fmt)]
+    if suffix == ".xml":
+        if fmt in (None, "opencv"):
+            return [(out, "opencv")]
+        raise ValueError(f"--format {fmt}: a ROS camera_info file is YAML: give --out a .yaml name ({out} is XML)")
+    if suffix in (".toml", ".json"):
+        if fmt is not None:
+            raise ValueError(f"--format {fmt} is for a .yaml --out ({out} is servocell's plain {suffix[1:].upper()} "
+                             "table)")
+        return [(out, suffix[1:])]
+    raise ValueError(f"--out {out}: use a .yaml, .yml, .xml, .toml or .json name")
 
 
 def _camera_run(args) -> int:
@@ -495,7 +527,7 @@ def _camera_run(args) -> int:
 
     from servocell.calibration.board import calibrate_intrinsics, detect_board, plot_intrinsics  # OpenCV
 
-    truth = None
+    truth = cfg = None
     if args.config:
         cfg = _cell_config(args)
         if cfg.sim is None and cfg.camera is not None and cfg.camera.intrinsics:
@@ -533,10 +565,16 @@ def _camera_run(args) -> int:
             bar((k + 1) / len(images), f"{sum(v is not None for v in views)} views")
         bar.done()
     intr, rep = calibrate_intrinsics(views, size)
-    save_intrinsics(args.out, intr)
+    camera_name = re.sub(r"[^A-Za-z0-9_]", "_", cfg.camera.name if cfg is not None and cfg.camera is not None
+                         else "camera") or "camera"
+    written = []
+    for path, fmt in args.outputs:
+        save_intrinsics(path, intr, fmt=fmt, camera_name=camera_name)
+        written.append(f"{path} ({'ROS camera_info' if fmt == 'ros' else fmt.upper() if fmt != 'opencv' else 'OpenCV'})")
     print(f"fx {intr.fx:.2f} fy {intr.fy:.2f} cx {intr.cx:.2f} cy {intr.cy:.2f} px, distortion "
           f"{[round(c, 5) for c in intr.distortion]}; {rep['views']} views, {rep['corners']} corners, "
-          f"reprojection {rep['rms_px']:.3f} px rms (worst view {max(rep['per_view_rms_px']):.3f}) -> {args.out}")
+          f"reprojection {rep['rms_px']:.3f} px rms (worst view {max(rep['per_view_rms_px']):.3f}) -> "
+          + ", ".join(written))
     _print_coverage(rep["coverage"])
     if truth is not None:
         t = truth
