@@ -2,7 +2,9 @@
 
     [cell]            name = "lab"
     [arm]             kind = "ur", host = "192.168.1.10", command = "speedl", frequency_hz = 500
-    [camera]          kind = "usb" | "oak", source = "/dev/video0", width, height, fps, intrinsics = "cam.yaml"
+    [camera]          kind = "usb" | "oak", source = "/dev/video0", width, height, fps, intrinsics = "cam.yaml",
+                      settings: fourcc, buffer_size, gain (usb); exposure_s, auto_exposure, autofocus, focus
+                      (usb, oak); iso (oak): a key on a kind it does not apply to is an error
     [laser]           port = "/dev/ttyUSB0", baudrate = 115200
 
 Optional sections read by ``servocell run`` (cell/runtime/plan.py, docs/runtime.md):
@@ -140,6 +142,18 @@ def load_hand_eye(path: str | Path):
     return T_from_thetau(t, np.radians(r))
 
 
+# the [camera] settings and the kinds of camera each applies to (any other kind: an error naming the key)
+CAMERA_SETTING_KINDS = {
+    "fourcc": ("usb",), "buffer_size": ("usb",), "gain": ("usb",),
+    "auto_exposure": ("usb", "oak"), "exposure_s": ("usb", "oak"), "iso": ("oak",),
+    "autofocus": ("usb", "oak"), "focus": ("usb", "oak"),
+}
+_SETTING_HINTS = {("gain", "oak"): " (an OAK's sensitivity is iso, with exposure_s)",
+                  ("iso", "usb"): " (a USB camera's sensitivity is gain)"}
+MIN_EXPOSURE_S = {"usb": 1e-4, "oak": 1e-6}
+KNOWN_FOURCCS = ("MJPG", "YUYV", "YUY2", "UYVY", "GREY", "Y800", "Y16 ", "NV12", "H264", "RGB3", "BGR3")
+
+
 class CameraSection(_Strict):
     # usb, oak: the lab's cameras. sim: the synthetic camera rendering `scenario` where the UR
     # controller emulator at `emulator` ("HOST" or "HOST:CONTROL_PORT", python -m servocell.sim.ur_controller)
@@ -153,10 +167,43 @@ class CameraSection(_Strict):
     height: int = Field(default=480, gt=0)
     fps: float = Field(default=60.0, gt=0)
     encoding: Literal["mono8", "bgr8"] = "mono8"
-    intrinsics: str | None = None  # calibration file (usb); oak reads the device's calibration
+    intrinsics: str | None = None  # calibration file (usb); oak: without it, from the device (frames' transformation, calibration)
     scenario: str | None = None  # sim
     emulator: str | None = None  # sim
     laser_link: str | None = None  # sim: the beam flag file of `python -m servocell.sim.laser_firmware --beam FILE`
+    # the camera's settings (docs/cameras.md; which kind each applies to: CAMERA_SETTING_KINDS). Unset:
+    # the device keeps its own. `servocell doctor` prints what the device accepted.
+    fourcc: str | None = None  # usb: pixel format, e.g. "MJPG" (compressed: the high rates over USB 2), "YUYV"
+    buffer_size: int | None = Field(default=None, ge=1, le=10)  # usb: V4L2 buffers (OpenCV's at most 10; driver's default 1)
+    gain: float | None = Field(default=None, ge=0)  # usb: V4L2 gain, in the device's units (doctor shows its answer)
+    auto_exposure: bool | None = None  # usb, oak: true: the camera's auto exposure; false: hold the exposure it has
+    exposure_s: float | None = Field(default=None, gt=0)  # usb, oak: a fixed exposure time, s (auto exposure off)
+    iso: int | None = Field(default=None, ge=100, le=1600)  # oak: the sensitivity that goes with exposure_s
+    autofocus: bool | None = None  # usb, oak: true: continuous autofocus; false: the lens stays where it is
+    focus: int | None = Field(default=None, ge=0)  # usb: V4L2 focus_absolute (device units); oak: lens position 0-255 (focus lock)
+
+    @field_validator(*CAMERA_SETTING_KINDS)
+    @classmethod
+    def _setting_applies(cls, v, info):
+        kind = info.data.get("kind")  # absent when kind itself was refused
+        name = info.field_name
+        kinds = CAMERA_SETTING_KINDS[name]
+        if kind is not None and kind not in kinds:
+            which = " or ".join(repr(k) for k in kinds)
+            raise ValueError(f"applies to a camera of kind = {which} only, and this one is kind = {kind!r}"
+                             + _SETTING_HINTS.get((name, kind), ""))
+        if name == "exposure_s" and kind in MIN_EXPOSURE_S and v < MIN_EXPOSURE_S[kind]:
+            raise ValueError(f"{v:g} s is shorter than {'a USB' if kind == 'usb' else 'an OAK'} camera can expose "
+                             f"({MIN_EXPOSURE_S[kind]:g} s: "
+                             + ("V4L2's exposure_time_absolute counts 100 us)" if kind == "usb" else "1 us)"))
+        if name == "focus" and kind == "oak" and v > 255:
+            raise ValueError(f"{v} is not an OAK lens position (0-255)")
+        if name == "fourcc":
+            if not (len(v) == 4 and v.isascii() and v.isprintable()):
+                raise ValueError(f"{v!r} is not a FOURCC: 4 characters, e.g. 'MJPG', 'YUYV', 'GREY' ('Y16 ' with its space)")
+            if v != v.upper() and v.upper() in KNOWN_FOURCCS:
+                raise ValueError(f"{v!r}: V4L2 pixel formats are case-sensitive: did you mean {v.upper()!r}?")
+        return v
 
     @model_validator(mode="after")
     def _sim_needs(self):
@@ -167,6 +214,27 @@ class CameraSection(_Strict):
             if port and not (port.isdigit() and 0 < int(port) < 65536):
                 raise ValueError(f"emulator: {self.emulator!r}: the control port must be a number 1-65535")
         return self
+
+    @model_validator(mode="after")
+    def _settings_agree(self):
+        if self.exposure_s is not None:
+            if self.auto_exposure:
+                raise ValueError(f"exposure_s = {self.exposure_s:g} is a fixed exposure and auto_exposure = true asks "
+                                 "for the camera's own: drop one of them")
+            if self.exposure_s > 1.0 / self.fps:
+                raise ValueError(f"exposure_s = {self.exposure_s:g} is longer than a frame at fps = {self.fps:g} "
+                                 f"({1.0 / self.fps:.4g} s): the camera would lower its frame rate")
+        if self.kind == "oak" and (self.exposure_s is None) != (self.iso is None):
+            given, missing = ("exposure_s", "iso") if self.iso is None else ("iso", "exposure_s")
+            raise ValueError(f"{given} needs {missing} on an OAK camera: depthai's manual exposure sets the exposure "
+                             "time and the ISO together (setManualExposure(us, iso)): give both")
+        if self.focus is not None and self.autofocus:
+            raise ValueError(f"focus = {self.focus} fixes the lens and autofocus = true moves it: drop one of them")
+        return self
+
+    def settings(self) -> dict:
+        """The settings this section asks of the camera (the keys given), for cell.devices.make_camera."""
+        return {k: getattr(self, k) for k in CAMERA_SETTING_KINDS if getattr(self, k) is not None}
 
     @field_validator("source")
     @classmethod

@@ -54,9 +54,12 @@ def real_camera_spec(cfg: CellConfig) -> dict:
         host, _, port = c.emulator.partition(":")
         return {"camera": "sim", "scenario": c.scenario, "emulator_host": host, "control_port": int(port or 30100),
                 "name": c.name, "laser_link": cfg.resolve(c.laser_link)}
+    source = c.source if c.source is not None else 0
+    if isinstance(source, str) and not source.isdigit() and not source.startswith("/dev/"):
+        source = cfg.resolve(source)  # a video file or an image pattern, relative to the config file
     return {"camera": c.kind, "name": c.name, "width": c.width, "height": c.height, "fps": c.fps,
             "encoding": c.encoding, "intrinsics": cfg.resolve(c.intrinsics),
-            "source": c.source if c.source is not None else 0, "socket": c.socket, "device_id": c.device_id}
+            "source": source, "socket": c.socket, "device_id": c.device_id, "settings": c.settings()}
 
 
 def real_T_tcp_camera(cfg: CellConfig, required: bool = True) -> np.ndarray | None:
@@ -93,14 +96,17 @@ def make_camera(spec: dict):
         if images is None:
             images = np.load(spec["images_path"], mmap_mode="r")
         return ReplayCamera(images, spec.get("name", "cam0"))
+    settings = dict(spec.get("settings") or {})  # [camera]'s settings (CameraSection.settings): the driver's arguments
     if kind == "usb":
         return USBCamera(spec["source"], name=spec.get("name", "cam0"), width=spec.get("width"),
                          height=spec.get("height"), fps=spec.get("fps"), encoding=spec.get("encoding", "mono8"),
-                         intrinsics=spec.get("intrinsics"), pace=spec.get("pace", True))  # a file plays at fps
+                         intrinsics=spec.get("intrinsics"), pace=spec.get("pace", True), **settings)  # a file plays at fps
     if kind == "oak":
+        extra = {} if spec.get("search_timeout_s") is None else {"search_timeout_s": spec["search_timeout_s"]}
         return OakCamera(name=spec.get("name", "cam0"), socket=spec.get("socket", "CAM_A"),
                          width=spec.get("width", 640), height=spec.get("height", 480), fps=spec.get("fps", 60.0),
-                         encoding=spec.get("encoding", "mono8"), device_id=spec.get("device_id"))
+                         encoding=spec.get("encoding", "mono8"), device_id=spec.get("device_id"),
+                         intrinsics=spec.get("intrinsics"), **extra, **settings)
     raise ValueError(f"unknown camera kind {kind!r}")
 
 

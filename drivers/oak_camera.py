@@ -7,9 +7,16 @@ host queue of size 1 that drops old frames (newest wins). Timestamps come from
 monotonic clock (the same clock as ``time.monotonic_ns()``); ``frame_id`` is the device's sequence
 number, so gaps are frames the host did not take.
 
-Intrinsics come from the device's calibration (EEPROM), converted for the output size and resize
-mode by ``intrinsics_from_calibration`` (a pure function, testable with a ``dai.CalibrationHandler``
-built on the host).
+Intrinsics: given (``intrinsics=``), else those of the first frame's ``getTransformation()``
+(DepthAI 3 tracks every crop and scale from the calibrated sensor to the output, a sensor mode that
+crops the sensor included: :func:`intrinsics_from_frame`), else, when no frame comes within
+``FIRST_FRAME_TIMEOUT_S`` of the start or it carries no calibrated transformation, the device's
+calibration (EEPROM) converted for the output size and resize mode by ``intrinsics_from_calibration``
+(both pure, testable with objects built on the host). ``intrinsics_source`` says which.
+
+Settings (exposure_s with iso, auto_exposure, autofocus, focus) go in the Camera node's
+``initialControl`` (:func:`apply_initial_control`); each frame reports the exposure time, ISO and
+lens position the device used, which ``accepted`` and ``setting_differences`` compare with the asked.
 
 ``replay=`` swaps the device camera for a host-only ``ReplayVideo`` node (``dai.Pipeline(False)``),
 so the queue -> Frame path runs without a device (tests, offline runs).
@@ -35,6 +42,9 @@ from servocell.drivers.interfaces import CameraError, IntrinsicsUnavailable
 log = logging.getLogger(__name__)
 
 RESIZE_MODES = ("crop", "stretch", "letterbox")
+FIRST_FRAME_TIMEOUT_S = 3.0  # start() waits this long for the frame whose transformation gives the intrinsics
+ISO_RANGE = (100, 1600)  # depthai's CameraControl.setManualExposure: "usual range 100..1600"
+LENS_RANGE = (0, 255)  # CameraControl.setManualFocus
 
 
 def _dai():
@@ -133,6 +143,92 @@ def intrinsics_from_transformation(transformation) -> CameraIntrinsics:
         raise CameraError(f"frame transformation has no usable intrinsics: {exc}") from exc
 
 
+def intrinsics_from_frame(msg) -> CameraIntrinsics | None:
+    """The intrinsics of an ``ImgFrame`` from its ``getTransformation()`` (DepthAI 3), or None when it
+    has none that describes a calibrated camera for this image: no such method (DepthAI 2), an invalid
+    transformation, one of another size than the image, or an uncalibrated one (an identity camera
+    matrix: a host-made or replayed frame). A calibrated one with a model ``CameraIntrinsics`` cannot
+    hold raises CameraError (intrinsics_from_transformation)."""
+    get = getattr(msg, "getTransformation", None)
+    if get is None:
+        return None
+    t = get()
+    if t is None or not t.isValid():
+        return None
+    w, h = (int(v) for v in t.getSize())
+    if (w, h) != (int(msg.getWidth()), int(msg.getHeight())):
+        return None
+    K = np.asarray(t.getIntrinsicMatrix(), float)
+    if K.shape != (3, 3) or np.allclose(K, np.eye(3)):
+        return None
+    return intrinsics_from_transformation(t)
+
+
+def apply_initial_control(ctrl, *, exposure_s: float | None = None, iso: int | None = None,
+                          auto_exposure: bool | None = None, autofocus: bool | None = None,
+                          focus: int | None = None) -> list[str]:
+    """Put the settings in a ``dai.CameraControl`` (a Camera node's ``initialControl``); returns what
+    was set, in words. exposure_s with iso: manual exposure (``setManualExposure(us, iso)``);
+    auto_exposure True: auto exposure, False: auto exposure locked where it is; focus: autofocus off,
+    the lens at that position (focus lock); autofocus True: continuous, False: off (the lens stays)."""
+    dai = _dai()
+    done = []
+    if (exposure_s is None) != (iso is None):
+        raise ValueError("exposure_s and iso go together (setManualExposure(us, iso))")
+    if exposure_s is not None:
+        us = int(round(exposure_s * 1e6))
+        ctrl.setManualExposure(us, int(iso))
+        done.append(f"manual exposure {us} us at ISO {int(iso)}")
+    elif auto_exposure is True:
+        ctrl.setAutoExposureEnable()
+        done.append("auto exposure")
+    elif auto_exposure is False:
+        ctrl.setAutoExposureLock(True)
+        done.append("auto exposure locked")
+    if focus is not None:
+        ctrl.setAutoFocusMode(dai.CameraControl.AutoFocusMode.OFF)
+        ctrl.setManualFocus(int(focus))
+        done.append(f"focus locked at lens position {int(focus)}")
+    elif autofocus is True:
+        ctrl.setAutoFocusMode(dai.CameraControl.AutoFocusMode.CONTINUOUS_VIDEO)
+        done.append("continuous autofocus")
+    elif autofocus is False:
+        ctrl.setAutoFocusMode(dai.CameraControl.AutoFocusMode.OFF)
+        done.append("autofocus off")
+    return done
+
+
+def reported_settings(msg) -> dict[str, object]:
+    """What an ``ImgFrame`` says the sensor used: exposure_s, iso, focus (lens position)."""
+    return {"exposure_s": msg.getExposureTime().total_seconds(), "iso": int(msg.getSensitivity()),
+            "focus": int(msg.getLensPosition())}
+
+
+def setting_differences(asked: dict, reported: dict | None) -> list[str]:
+    """The asked settings that the frames do not show, in words (auto_exposure and autofocus are not
+    reported by a frame: not compared)."""
+    out = []
+    compared = {k: v for k, v in asked.items() if k in ("exposure_s", "iso", "focus")}
+    if not compared:
+        return out
+    if reported is None:
+        return [f"{', '.join(compared)}: no frame yet to read them back from"]
+    for key, want in compared.items():
+        have = reported[key]
+        if key == "exposure_s":
+            same = abs(have - want) <= max(10e-6, 0.02 * want)
+            show = f"asked {want * 1e3:.3g} ms, the frames report {have * 1e3:.3g} ms"
+        elif key == "iso":
+            same = abs(have - want) <= 0.05 * want
+            show = f"asked {want}, the frames report {have}"
+        else:
+            same = abs(have - want) <= 1
+            show = f"asked lens position {want}, the frames report {have}"
+        if not same:
+            out.append(f"{key}: {show}")
+    return out
+
+
 def _ns(td: datetime.timedelta) -> int:
     return (td.days * 86_400 + td.seconds) * 1_000_000_000 + td.microseconds * 1_000
 
@@ -146,7 +242,12 @@ class OakCamera:
     resize_mode: how the output is cut from the sensor view: "crop", "stretch" or "letterbox".
     device_id: a device's id or IP to open a given one; None: the first found.
     search_timeout_s: how long to look for a device before CameraError.
-    intrinsics: override (else from the device's calibration; needed for replay).
+    intrinsics: override, a ``CameraIntrinsics`` or a calibration file (else the first frame's
+      transformation, else the device's calibration; a replay has none without it).
+    exposure_s, iso: a manual exposure (seconds, ISO 100-1600: both or neither); auto_exposure: True
+      auto, False locked where the auto exposure put it; focus: lens position 0-255 (autofocus off:
+      focus lock); autofocus: True continuous, False off. Through the Camera node's initialControl;
+      a replay has no sensor: they are not applied there.
     replay: path of a video to replay host-only instead of a device camera.
     loop: loop the replay.
     """
@@ -154,14 +255,30 @@ class OakCamera:
     def __init__(self, *, name: str = "oak", socket: str = "CAM_A", width: int = 1280, height: int = 800,
                  fps: float = 30.0, encoding: str = "bgr8", resize_mode: str = "crop",
                  device_id: str | None = None, search_timeout_s: float = 3.0,
-                 intrinsics: CameraIntrinsics | None = None, replay: str | os.PathLike | None = None,
-                 loop: bool = False):
+                 intrinsics: CameraIntrinsics | str | os.PathLike | None = None,
+                 replay: str | os.PathLike | None = None, loop: bool = False, exposure_s: float | None = None,
+                 iso: int | None = None, auto_exposure: bool | None = None, autofocus: bool | None = None,
+                 focus: int | None = None):
         if encoding not in ("bgr8", "mono8"):
             raise ValueError(f"OakCamera: encoding must be 'bgr8' or 'mono8', got {encoding!r}")
         if resize_mode not in RESIZE_MODES:
             raise ValueError(f"OakCamera: resize_mode must be one of {RESIZE_MODES}, got {resize_mode!r}")
         if not (width > 0 and height > 0 and fps > 0):
             raise ValueError(f"OakCamera: need width, height, fps > 0, got {width}x{height} @ {fps}")
+        if (exposure_s is None) != (iso is None):
+            raise ValueError("OakCamera: exposure_s and iso go together (depthai's setManualExposure(us, iso))")
+        if exposure_s is not None and not (1e-6 <= exposure_s <= 1.0 / fps):
+            raise ValueError(f"OakCamera: exposure_s must be within 1 us and a frame (1/fps = {1.0 / fps:.4g} s), "
+                             f"got {exposure_s}")
+        if iso is not None and not ISO_RANGE[0] <= iso <= ISO_RANGE[1]:
+            raise ValueError(f"OakCamera: iso must be within {ISO_RANGE[0]}-{ISO_RANGE[1]}, got {iso}")
+        if focus is not None and not LENS_RANGE[0] <= focus <= LENS_RANGE[1]:
+            raise ValueError(f"OakCamera: focus (lens position) must be within {LENS_RANGE[0]}-{LENS_RANGE[1]}, "
+                             f"got {focus}")
+        if exposure_s is not None and auto_exposure:
+            raise ValueError("OakCamera: exposure_s is a manual exposure: it contradicts auto_exposure=True")
+        if focus is not None and autofocus:
+            raise ValueError("OakCamera: focus locks the lens: it contradicts autofocus=True")
         self.name = name
         self.socket = socket
         self.width, self.height, self.fps = int(width), int(height), float(fps)
@@ -171,7 +288,18 @@ class OakCamera:
         self.search_timeout_s = float(search_timeout_s)
         self.replay = Path(replay) if replay is not None else None
         self.loop = loop
+        if intrinsics is not None and not isinstance(intrinsics, CameraIntrinsics):
+            from servocell.drivers.camera_calibration import load_intrinsics
+
+            intrinsics = load_intrinsics(intrinsics)  # CalibrationError names the file
         self._intrinsics = intrinsics
+        self._given_intrinsics = intrinsics
+        self.intrinsics_source = "given" if intrinsics is not None else "none yet"
+        self.settings = {k: v for k, v in (("exposure_s", exposure_s), ("iso", iso), ("auto_exposure", auto_exposure),
+                                           ("autofocus", autofocus), ("focus", focus)) if v is not None}
+        self.applied: list[str] = []  # what went in the initialControl, in words
+        self._reported: dict | None = None  # the newest frame's exposure, ISO, lens position
+        self._pending = None  # the frame start() read for its transformation, until read() takes it
         self._pipeline = None
         self._device = None
         self._queue = None
@@ -195,6 +323,25 @@ class OakCamera:
     def running(self) -> bool:
         return self._pipeline is not None and not self._ended
 
+    @property
+    def accepted(self) -> dict[str, object]:
+        """What the newest frame reports the sensor used (exposure_s, iso, focus); {} before a frame."""
+        return dict(self._reported or {})
+
+    @property
+    def setting_differences(self) -> list[str]:
+        """The asked settings the frames do not show, in words (a replay: not applied)."""
+        if self.replay is not None and self.settings:
+            return [f"{', '.join(self.settings)}: not applied: a replay has no sensor"]
+        return setting_differences(self.settings, self._reported)
+
+    @property
+    def info(self) -> dict[str, object]:
+        return {"device": self.device_info, "asked": dict(self.settings), "applied": list(self.applied),
+                "accepted": self.accepted, "differences": self.setting_differences,
+                "intrinsics": self.intrinsics_source,
+                "timestamps": "device time of the exposure's middle, mapped by DepthAI to the host's monotonic clock"}
+
     def start(self) -> None:
         """Build and start the pipeline. Raises CameraError (no device, bad file, bad settings)."""
         if self._pipeline is not None:
@@ -208,6 +355,8 @@ class OakCamera:
                 pipeline, out = self._build_device(dai, frame_type)
             self._queue = out.createOutputQueue(maxSize=1, blocking=False)
             pipeline.start()
+            if self._given_intrinsics is None:
+                self._intrinsics_from_first_frame()
         except CameraError:
             self._close()
             raise
@@ -231,10 +380,36 @@ class OakCamera:
         with self._read_lock:
             return self._read(timeout_s)
 
+    def _intrinsics_from_first_frame(self) -> None:
+        """Wait for the first frame; its transformation gives the intrinsics when it has a calibrated
+        one (else those of the calibration stay). The frame is kept for the first read()."""
+        try:
+            msg = self._queue.get(datetime.timedelta(seconds=FIRST_FRAME_TIMEOUT_S))
+        except Exception as exc:  # MessageQueue.QueueException: closed (a replay that ended already)
+            log.warning("%s: no first frame (%s): intrinsics from the %s", self.name, exc, self.intrinsics_source)
+            return
+        if msg is None:
+            log.warning("%s: no frame within %.0f s of the start: intrinsics from the %s", self.name,
+                        FIRST_FRAME_TIMEOUT_S, self.intrinsics_source)
+            return
+        intr = intrinsics_from_frame(msg)
+        if intr is not None:
+            self._intrinsics = intr
+            self.intrinsics_source = "the frames' transformation (ImgFrame.getTransformation)"
+        self._pending = msg
+
     def _read(self, timeout_s: float) -> Frame | None:
         q = self._queue
         if q is None or self._ended:
             return None
+        if self._pending is not None:  # the first frame, unless a newer one came meanwhile
+            msg, self._pending = self._pending, None
+            newer = q.tryGet()
+            msg = newer if newer is not None else msg
+            seq = int(msg.getSequenceNum())
+            if seq > self._last_id:
+                self._last_id = seq
+                return self._to_frame(dai_msg=msg, seq=seq)
         deadline = time.monotonic() + max(0.0, timeout_s)
         while True:
             remaining = deadline - time.monotonic()
@@ -266,6 +441,11 @@ class OakCamera:
     # --- internals ------------------------------------------------------------------
 
     def _to_frame(self, dai_msg, seq: int) -> Frame:
+        if self.replay is None:
+            try:
+                self._reported = reported_settings(dai_msg)
+            except (AttributeError, RuntimeError):
+                pass
         img = dai_msg.getCvFrame()
         if self.encoding == "mono8" and img.ndim == 3:
             import cv2
@@ -296,6 +476,8 @@ class OakCamera:
         node.setLoop(self.loop)
         self._pipeline = pipeline
         self.device_info = f"replay {path}"
+        if self._given_intrinsics is None:
+            self.intrinsics_source = "none (a replay has no calibration: pass intrinsics=)"
         return pipeline, node.out
 
     def _build_device(self, dai, frame_type):
@@ -325,11 +507,13 @@ class OakCamera:
             self.device_info = f"{self._device.getDeviceName()} {self._device.getDeviceId()}"
         except Exception:
             self.device_info = "OAK"
-        if self._intrinsics is None:
+        if self._given_intrinsics is None:
             self.calibration = self._device.readCalibration()
             self._intrinsics = intrinsics_from_calibration(self.calibration, sock, self.width, self.height,
                                                            self.resize_mode)
+            self.intrinsics_source = f"the device's calibration, scaled to {self.width}x{self.height} ({self.resize_mode})"
         cam = pipeline.create(dai.node.Camera).build(sock)
+        self.applied = apply_initial_control(cam.initialControl, **self.settings)
         mode = {"crop": dai.ImgResizeMode.CROP, "stretch": dai.ImgResizeMode.STRETCH,
                 "letterbox": dai.ImgResizeMode.LETTERBOX}[self.resize_mode]
         out = cam.requestOutput((self.width, self.height), type=frame_type, resizeMode=mode, fps=self.fps)
@@ -351,4 +535,5 @@ class OakCamera:
             except Exception:
                 pass
         self._queue = None
+        self._pending = None
         self._ended = True

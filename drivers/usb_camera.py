@@ -3,8 +3,19 @@ same code path.
 
 ``USBCamera`` implements ``drivers.interfaces.Camera``. A grab thread reads continuously and keeps
 only the newest frame, so a slow consumer never gets a stale one (V4L2 queues 4 buffers by default).
-Each frame is stamped with ``time.monotonic_ns()`` as soon as ``grab()`` returns, and numbered by a
-counter of captured frames (gaps in the ids a consumer sees = frames it did not take).
+Frames are numbered by a counter of captured frames (gaps in the ids a consumer sees = frames it did
+not take) and stamped on the ``time.monotonic_ns()`` clock:
+
+- a V4L2 device: with the driver's buffer time, ``CAP_PROP_POS_MSEC`` (OpenCV's V4L2 backend returns
+  the dequeued ``v4l2_buffer.timestamp`` in ms, which Linux takes on CLOCK_MONOTONIC, the clock of
+  ``time.monotonic_ns()``), when it is plausible (:func:`buffer_time_ns`: not 0, not in the future,
+  not older than ``MAX_BUFFER_AGE_NS``, increasing); else, frame by frame, the grab time;
+- a file, or another backend: the grab time (``time.monotonic_ns()`` as soon as ``grab()`` returns):
+  their ``CAP_PROP_POS_MSEC`` is a position in the stream, not a clock.
+
+``timestamps`` (and ``info``) says which the frames got. Device settings (fourcc, exposure, gain,
+focus, buffers) are set in the order V4L2 needs and read back with ``cap.get``: ``accepted`` holds
+what the device reports, ``setting_differences`` what differs from what was asked.
 
 Sources: a device index (``0``), a device path (``/dev/video0``, ``/dev/v4l/by-id/...``), a video
 file (``run.avi``) or an image-sequence pattern (``frames/%04d.png``, read with ``cv2.CAP_IMAGES``).
@@ -15,6 +26,7 @@ A file is read as fast as the grab thread can go unless ``pace=True``, which pac
 from __future__ import annotations
 
 import logging
+import math
 import os
 import sys
 import threading
@@ -29,10 +41,67 @@ from servocell.drivers.interfaces import CameraError, CameraIntrinsics, Frame, I
 log = logging.getLogger(__name__)
 
 
+# a buffer time older than this at grab time is not taken for one (another clock, a stale value)
+MAX_BUFFER_AGE_NS = 2_000_000_000
+_FUTURE_TOLERANCE_NS = 1_000_000  # CAP_PROP_POS_MSEC is a double of ms: allow rounding, not a clock ahead
+
+
+def buffer_time_ns(pos_msec: float, grab_ns: int, previous_ns: int | None,
+                   max_age_ns: int = MAX_BUFFER_AGE_NS) -> int | None:
+    """The monotonic time (ns) of a frame from its V4L2 buffer timestamp (``CAP_PROP_POS_MSEC``, ms on
+    CLOCK_MONOTONIC), or None when it is not plausible: 0 or negative (OpenCV before the first
+    frame, a driver that does not stamp), not finite, after ``grab_ns`` (when ``grab()`` returned;
+    another clock, e.g. CLOCK_REALTIME on old kernels), older than ``max_age_ns``, or not after the
+    previous frame's (``previous_ns``: the property did not move)."""
+    try:
+        ms = float(pos_msec)
+    except (TypeError, ValueError):
+        return None
+    if not math.isfinite(ms) or ms <= 0.0:
+        return None
+    t = int(round(ms * 1e6))
+    if t > grab_ns + _FUTURE_TOLERANCE_NS or grab_ns - t > max_age_ns:
+        return None
+    t = min(t, grab_ns)
+    if previous_ns is not None and t <= previous_ns:
+        return None
+    return t
+
+
 def _fourcc_str(v: float) -> str:
-    i = int(v)
+    """A FOURCC from ``cap.get(CAP_PROP_FOURCC)``; "" for none (0, -1: not supported)."""
+    i = int(v) if math.isfinite(v) else 0
+    if i <= 0:
+        return ""
     s = "".join(chr((i >> (8 * k)) & 0xFF) for k in range(4))
-    return s if s.isprintable() else ""
+    return s if s.isascii() and s.isprintable() else ""
+
+
+V4L2_MANUAL, V4L2_AUTO = 1, 3  # V4L2_CID_EXPOSURE_AUTO: V4L2_EXPOSURE_MANUAL, V4L2_EXPOSURE_APERTURE_PRIORITY
+
+
+def _auto_exposure(v: float) -> bool:
+    """V4L2_CID_EXPOSURE_AUTO read back: 0 (auto) and 3 (aperture priority) expose by themselves; 1
+    (manual) and 2 (shutter priority) hold the exposure time."""
+    return int(v) in (0, 3)
+
+
+def _same_setting(key: str, want, have) -> bool:
+    if key in ("fourcc", "auto_exposure", "autofocus", "buffer_size"):
+        return want == have
+    if key == "exposure_s":  # V4L2 counts 100 us: half a unit, or 2 % of a long exposure
+        return abs(float(have) - float(want)) <= max(0.5e-4, 0.02 * float(want))
+    return abs(float(have) - float(want)) <= 0.5  # gain, focus: device units
+
+
+def _show(key: str, v) -> str:
+    if key == "exposure_s":
+        return f"{float(v):.4g} s"
+    if key == "fourcc":
+        return repr(v) if v else "none"
+    if isinstance(v, bool):
+        return "on" if v else "off"
+    return f"{v:g}" if isinstance(v, float) else str(v)
 
 
 class USBCamera:
@@ -42,13 +111,18 @@ class USBCamera:
     width, height, fps: requested capture settings (devices); ``fps`` also sets the pacing of files.
     fourcc: e.g. "MJPG", "YUYV", "GREY" (devices; set before the size, as V4L2 wants).
     exposure_s: manual exposure time in seconds (V4L2 ``exposure_time_absolute``, 100 us units;
-      switches auto exposure off); ``auto_exposure=True`` switches it on instead.
+      switches auto exposure off); ``auto_exposure=True`` switches it on instead, ``False`` (without
+      ``exposure_s``) switches it off, holding the exposure the device has.
+    gain: V4L2 ``gain`` (``CAP_PROP_GAIN``), in the device's units.
+    autofocus: V4L2 ``focus_automatic_continuous`` (``CAP_PROP_AUTOFOCUS``); ``focus``: V4L2
+      ``focus_absolute`` (``CAP_PROP_FOCUS``, device units; switches autofocus off).
     encoding: "bgr8" or "mono8" for the frames returned.
     intrinsics: a ``CameraIntrinsics`` or the path of a calibration file
       (``drivers.camera_calibration``); its size must match the frames.
     pace: pace a file at ``fps`` (default: False: files are read unpaced).
     loop: restart a file at its end.
     buffer_size: CAP_PROP_BUFFERSIZE for devices (the grab thread keeps only the newest anyway).
+    The settings apply to devices; a file ignores them (``setting_differences`` says so).
     reopen_after_s: a device whose reads keep failing this long (unplugged, USB reset) is released
       and re-opened with the same settings, retrying with a back-off doubling up to
       ``reopen_backoff_max_s``; meanwhile ``read()`` times out and ``last_error`` says why.
@@ -57,7 +131,8 @@ class USBCamera:
     def __init__(self, source: int | str | os.PathLike, *, name: str = "usb_camera",
                  width: int | None = None, height: int | None = None, fps: float | None = None,
                  fourcc: str | None = None, exposure_s: float | None = None,
-                 auto_exposure: bool | None = None, encoding: str = "bgr8",
+                 auto_exposure: bool | None = None, gain: float | None = None,
+                 autofocus: bool | None = None, focus: float | None = None, encoding: str = "bgr8",
                  intrinsics: CameraIntrinsics | str | os.PathLike | None = None,
                  pace: bool = False, loop: bool = False, buffer_size: int | None = 1,
                  api_preference: int | None = None, reopen_after_s: float = 1.0,
@@ -68,12 +143,25 @@ class USBCamera:
             raise ValueError(f"USBCamera: fourcc must be 4 characters, got {fourcc!r}")
         if fps is not None and not fps > 0:
             raise ValueError(f"USBCamera: fps must be > 0, got {fps}")
+        for key, v in (("exposure_s", exposure_s), ("gain", gain), ("focus", focus)):
+            if v is not None and not (math.isfinite(v) and (v > 0 if key == "exposure_s" else v >= 0)):
+                raise ValueError(f"USBCamera: {key} must be finite and {'> 0' if key == 'exposure_s' else '>= 0'}, "
+                                 f"got {v}")
+        if exposure_s is not None and auto_exposure:
+            raise ValueError("USBCamera: exposure_s is a manual exposure: it contradicts auto_exposure=True")
+        if focus is not None and autofocus:
+            raise ValueError("USBCamera: focus fixes the lens: it contradicts autofocus=True")
+        if buffer_size is not None and buffer_size < 1:
+            raise ValueError(f"USBCamera: buffer_size must be >= 1, got {buffer_size}")
         self.name = name
         self.source = source
         self.width, self.height, self.fps = width, height, fps
         self.fourcc = fourcc
         self.exposure_s = exposure_s
         self.auto_exposure = auto_exposure
+        self.gain = gain
+        self.autofocus = autofocus
+        self.focus = focus
         self.encoding = encoding
         self.pace = pace
         self.loop = loop
@@ -100,7 +188,14 @@ class USBCamera:
         self._ended = False
         self.last_error: str | None = None
         self.actual: dict[str, object] = {}  # what the backend reports after configuration
+        self.accepted: dict[str, object] = {}  # the asked settings as the device reports them (cv2 get)
+        self.setting_differences: list[str] = []  # asked vs accepted, in words
         self.frames_captured = 0
+        self.buffer_stamped = 0  # frames stamped with the device's buffer time
+        self.grab_stamped = 0  # frames stamped with the grab time
+        self._last_buffer_ns: int | None = None
+        self._last_stamp_ns = 0
+        self._grab_reason = ""  # why the frames are stamped at grab time
 
     # --- Camera protocol -----------------------------------------------------------
 
@@ -110,6 +205,35 @@ class USBCamera:
             raise IntrinsicsUnavailable(f"{self.name}: no intrinsics: pass intrinsics= (a CameraIntrinsics or a "
                               "calibration file) to USBCamera")
         return self._intrinsics
+
+    def asked(self) -> dict[str, object]:
+        """The device settings asked for (None: left as the device has them), in the [camera] keys."""
+        want_auto = self.auto_exposure if self.auto_exposure is not None else (
+            False if self.exposure_s is not None else None)
+        want_af = self.autofocus if self.autofocus is not None else (False if self.focus is not None else None)
+        asked = {"fourcc": self.fourcc, "buffer_size": self.buffer_size, "auto_exposure": want_auto,
+                 "exposure_s": self.exposure_s, "gain": self.gain, "autofocus": want_af, "focus": self.focus}
+        return {k: v for k, v in asked.items() if v is not None}
+
+    @property
+    def timestamps(self) -> str:
+        """Which time the frames carry (device buffer time or grab time), and why."""
+        if self.buffer_stamped == 0 and self.grab_stamped == 0:
+            return "no frame yet"
+        buf = ("device buffer time (V4L2 buffer timestamp through CAP_PROP_POS_MSEC, CLOCK_MONOTONIC)"
+               if self.buffer_stamped else "")
+        grab = f"grab time (time.monotonic_ns() when grab() returned: {self._grab_reason})" if self.grab_stamped else ""
+        if buf and grab:
+            return f"{buf} for {self.buffer_stamped} frames, {grab} for {self.grab_stamped}"
+        return buf or grab
+
+    @property
+    def info(self) -> dict[str, object]:
+        """What the backend reports (size, fps, fourcc, backend), the settings asked and accepted, how
+        they differ, and the timestamps' source."""
+        return {**self.actual, "source": self._describe(), "is_device": self._kind == "device",
+                "asked": self.asked(), "accepted": dict(self.accepted),
+                "differences": list(self.setting_differences), "timestamps": self.timestamps}
 
     @property
     def is_file(self) -> bool:
@@ -227,12 +351,18 @@ class USBCamera:
             self._api, str(self._api))
 
     def _configure(self, cap: cv2.VideoCapture) -> None:
+        refused: set[str] = set()
+
+        def put(key: str, prop: int, value: float) -> None:
+            if not cap.set(prop, value):
+                refused.add(key)
+
+        asked = self.asked()
         if self._kind == "device":
             if self.buffer_size is not None:
-                cap.set(cv2.CAP_PROP_BUFFERSIZE, self.buffer_size)
+                put("buffer_size", cv2.CAP_PROP_BUFFERSIZE, self.buffer_size)
             if self.fourcc is not None:  # before the size: V4L2 picks sizes per format
-                if not cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self.fourcc)):
-                    log.warning("%s: fourcc %s refused", self.name, self.fourcc)
+                put("fourcc", cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self.fourcc))
                 if self.fourcc in ("GREY", "Y800", "Y16 "):
                     cap.set(cv2.CAP_PROP_CONVERT_RGB, 0)
             if self.width is not None:
@@ -241,17 +371,25 @@ class USBCamera:
                 cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
             if self.fps is not None:
                 cap.set(cv2.CAP_PROP_FPS, self.fps)
-            if self.auto_exposure is True:
-                cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 3)  # V4L2_EXPOSURE_APERTURE_PRIORITY
-            elif self.exposure_s is not None or self.auto_exposure is False:
-                cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)  # V4L2_EXPOSURE_MANUAL
-                if self.exposure_s is not None:
-                    cap.set(cv2.CAP_PROP_EXPOSURE, self.exposure_s * 1e4)  # 100 us units
+            # the mode first: a UVC camera refuses exposure_time_absolute while in auto exposure
+            if asked.get("auto_exposure") is not None:
+                put("auto_exposure", cv2.CAP_PROP_AUTO_EXPOSURE, V4L2_AUTO if asked["auto_exposure"] else V4L2_MANUAL)
+            if self.exposure_s is not None:
+                put("exposure_s", cv2.CAP_PROP_EXPOSURE, self.exposure_s * 1e4)  # 100 us units
+            if self.gain is not None:
+                put("gain", cv2.CAP_PROP_GAIN, self.gain)
+            if asked.get("autofocus") is not None:  # before the focus: it is inactive under autofocus
+                put("autofocus", cv2.CAP_PROP_AUTOFOCUS, 1 if asked["autofocus"] else 0)
+            if self.focus is not None:
+                put("focus", cv2.CAP_PROP_FOCUS, self.focus)
         w = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
         h = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         self.actual = {"width": w, "height": h, "fps": float(cap.get(cv2.CAP_PROP_FPS)),
                        "fourcc": _fourcc_str(cap.get(cv2.CAP_PROP_FOURCC)),
                        "backend": cap.getBackendName()}
+        self.accepted, self.setting_differences = self._read_back(cap, asked, refused)
+        for d in self.setting_differences:
+            log.warning("%s: %s", self.name, d)
         if self._kind == "device":
             for key, want in (("width", self.width), ("height", self.height)):
                 if want is not None and self.actual[key] != want:
@@ -262,6 +400,39 @@ class USBCamera:
         elif (self.width is not None and self.width != w) or (self.height is not None and self.height != h):
             raise CameraError(f"{self.name}: {self._describe()} is {w}x{h}, asked for "
                               f"{self.width}x{self.height} (files are not resized)")
+
+    def _read_back(self, cap: cv2.VideoCapture, asked: dict, refused: set[str]) -> tuple[dict, list[str]]:
+        """The asked settings as the device reports them, and the differences in words."""
+        if not asked:
+            return {}, []
+        if self._kind != "device":
+            named = [k for k in asked if k != "buffer_size"]  # the driver's own default: a file has no buffers
+            return {}, ([f"{', '.join(named)}: not applied: {self._describe()} is not a camera device"] if named else [])
+        got: dict[str, object] = {}
+        for key in asked:
+            if key == "fourcc":
+                got[key] = _fourcc_str(cap.get(cv2.CAP_PROP_FOURCC))
+            elif key == "buffer_size":
+                got[key] = int(cap.get(cv2.CAP_PROP_BUFFERSIZE))
+            elif key == "auto_exposure":
+                got[key] = _auto_exposure(cap.get(cv2.CAP_PROP_AUTO_EXPOSURE))
+            elif key == "exposure_s":
+                got[key] = float(cap.get(cv2.CAP_PROP_EXPOSURE)) * 1e-4
+            elif key == "gain":
+                got[key] = float(cap.get(cv2.CAP_PROP_GAIN))
+            elif key == "autofocus":
+                got[key] = bool(cap.get(cv2.CAP_PROP_AUTOFOCUS))
+            elif key == "focus":
+                got[key] = float(cap.get(cv2.CAP_PROP_FOCUS))
+        diffs = []
+        for key, want in asked.items():
+            have = got[key]
+            if not _same_setting(key, want, have):
+                what = "refused it (cv2 set returned False) and reports" if key in refused else "reports"
+                diffs.append(f"{key}: asked {_show(key, want)}, the device {what} {_show(key, have)}")
+            elif key in refused:
+                diffs.append(f"{key}: the device refused it (cv2 set returned False) but reports {_show(key, have)}")
+        return got, diffs
 
     def _check_intrinsics_size(self) -> None:
         intr = self._intrinsics
@@ -310,6 +481,35 @@ class USBCamera:
         log.warning("%s: %s re-opened", self.name, self._describe())
         return True
 
+    def _stamp(self, cap: cv2.VideoCapture, grab_ns: int) -> int:
+        """The frame's time: the device's buffer time where it is one (module docstring), else ``grab_ns``."""
+        t = None
+        if self._kind != "device":
+            if not self._grab_reason:
+                self._grab_reason = (f"{self._describe()}: its CAP_PROP_POS_MSEC is a position in the file, "
+                                     "not a clock")
+        elif self.actual.get("backend") != "V4L2":
+            if not self._grab_reason:
+                self._grab_reason = (f"the {self.actual.get('backend')} backend's CAP_PROP_POS_MSEC is not the V4L2 "
+                                     "buffer time")
+        else:
+            pos = cap.get(cv2.CAP_PROP_POS_MSEC)
+            t = buffer_time_ns(pos, grab_ns, self._last_buffer_ns)
+            if t is None:
+                self._grab_reason = (f"CAP_PROP_POS_MSEC = {pos:.3f} ms is not a plausible buffer time on the "
+                                     f"monotonic clock (0, ahead of it, more than {MAX_BUFFER_AGE_NS / 1e9:g} s old "
+                                     "or not increasing)")
+            else:
+                self._last_buffer_ns = t
+        if t is None:
+            self.grab_stamped += 1
+            t = grab_ns
+        else:
+            self.buffer_stamped += 1
+        t = max(t, self._last_stamp_ns + 1)  # strictly increasing, whichever source stamped the last one
+        self._last_stamp_ns = t
+        return t
+
     def _grab_loop(self) -> None:
         cap = self._cap
         assert cap is not None
@@ -329,6 +529,8 @@ class USBCamera:
                 t_ns = time.monotonic_ns()
                 if ok:
                     ok, img = cap.retrieve()
+                    if ok and img is not None:
+                        t_ns = self._stamp(cap, t_ns)
                 if not ok or img is None:
                     if self.is_file:
                         if self.loop and self.frames_captured > 0:

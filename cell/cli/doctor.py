@@ -1,7 +1,10 @@
 """``servocell doctor --config FILE``: probe every configured device and say plainly what is wrong.
 
-Each check prints one line, ``OK`` or ``FAIL``, with what it found (versions, rates, intrinsics) or
-why it failed and what to try. Exit code 0 when everything is OK, 1 otherwise, 2 for a bad config.
+Each check prints one line, ``OK``, ``WARN`` or ``FAIL``, with what it found (versions, rates,
+intrinsics) or why it failed and what to try; the camera's adds what the device accepted of the
+[camera] settings (read back from the device: cv2 get, the OAK's frames), where its intrinsics and
+timestamps come from, and a warning for each setting that differs from what was asked (``WARN``).
+Exit code 0 when every check is OK or WARN, 1 otherwise, 2 for a bad config.
 Nothing moves: the arm is only read (no control script is uploaded), the laser is only asked its
 identity and state.
 """
@@ -16,7 +19,6 @@ from servocell.cell.cli.args import add_config, load_cell_config
 from servocell.cell.config import ConfigError
 from servocell.drivers.interfaces import CameraError, LaserStatus
 from servocell.drivers.laser import SerialLaser
-from servocell.drivers.oak_camera import OakCamera
 from servocell.drivers.ur import read_status
 
 log = logging.getLogger(__name__)
@@ -46,26 +48,18 @@ def check_arm(section, timeout_s: float) -> tuple[bool, str]:
     return (not problems), info + ("" if not problems else "; " + "; ".join(problems))
 
 
-def check_camera(cfg, section, timeout_s: float) -> tuple[bool, str]:
-    if section.kind == "usb":
-        from servocell.drivers.usb_camera import USBCamera  # OpenCV
+def check_camera(cfg, section, timeout_s: float):
+    """(ok, summary, detail lines, warnings): frames, rate and intrinsics; the settings the device
+    accepted (read back) and the timestamps' source; a warning per setting that differs from the asked."""
+    from servocell.cell.devices import make_camera, real_camera_spec  # OpenCV, Zenoh: the drivers
 
-        source = section.source if section.source is not None else 0
-        if isinstance(source, str) and not source.startswith("/dev/") and "%" not in source:
-            source = cfg.resolve(source)
-        cam = USBCamera(source, name=section.name, width=section.width, height=section.height, fps=section.fps,
-                        encoding=section.encoding, intrinsics=cfg.resolve(section.intrinsics))
-    elif section.kind == "sim":
-        from servocell.cell.devices import make_camera, real_camera_spec  # OpenCV, Zenoh: the drivers
-
-        try:
-            cam = make_camera(real_camera_spec(cfg))
-        except (ValueError, OSError) as exc:
-            return False, f"{exc}"
-    else:
-        cam = OakCamera(name=section.name, socket=section.socket, width=section.width, height=section.height,
-                        fps=section.fps, encoding=section.encoding, device_id=section.device_id,
-                        search_timeout_s=min(timeout_s, 5.0))
+    try:
+        spec = real_camera_spec(cfg)
+        if spec["camera"] == "oak":
+            spec["search_timeout_s"] = min(timeout_s, 5.0)
+        cam = make_camera(spec)
+    except (ValueError, OSError) as exc:  # CalibrationError (a ValueError) names the file
+        return False, f"{exc}"
     try:
         cam.start()
     except (CameraError, OSError, ValueError) as exc:
@@ -88,11 +82,51 @@ def check_camera(cfg, section, timeout_s: float) -> tuple[bool, str]:
         except AttributeError:
             intr, ok_size = "no intrinsics (set camera.intrinsics to a calibration file)", False
         msg = f"{f.width}x{f.height} {f.encoding}, {rate:.1f} frames/s measured (asked {section.fps:g}), {intr}"
+        details, warnings = camera_report(cam)
         if not ok_size:
-            return False, msg + "; the intrinsics are missing or for another image size"
-        return True, msg
+            return False, msg + "; the intrinsics are missing or for another image size", details, warnings
+        return True, msg, details, warnings
     finally:
         cam.stop()
+
+
+def _show(key: str, v) -> str:
+    if key == "exposure_s":
+        return f"{float(v) * 1e3:.3g} ms"
+    if isinstance(v, bool):
+        return "on" if v else "off"
+    if key == "fourcc":
+        return repr(v) if v else "none"
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def camera_report(cam) -> tuple[list[str], list[str]]:
+    """What a camera driver says about itself: detail lines (the settings the device accepted, where
+    the intrinsics and the timestamps come from) and warnings (asked settings the device differs on)."""
+    info = getattr(cam, "info", None)
+    if not isinstance(info, dict):
+        return [], []
+    details = []
+    accepted = info.get("accepted") or {}
+    if "backend" in info:  # USB: what the backend reports, then the settings asked
+        fps = float(info.get("fps") or 0.0)
+        head = (f"{info.get('backend')} backend, {info.get('fourcc') or 'no fourcc'}, {info.get('width')}x{info.get('height')}"
+                + (f" @ {fps:g} fps" if fps > 0 else ""))
+        if info.get("is_device"):
+            details.append("device: " + head + ("; accepted: " + ", ".join(f"{k} {_show(k, v)}" for k, v in accepted.items())
+                                               if accepted else ""))
+        else:
+            details.append(f"source: {info.get('source')} ({head})")
+    else:  # OAK: what went in the initialControl, what the frames report
+        if info.get("device"):
+            details.append(f"device: {info['device']}" + (f"; set: {', '.join(info['applied'])}" if info.get("applied") else ""))
+        if accepted:
+            details.append("the frames report: " + ", ".join(f"{k} {_show(k, v)}" for k, v in accepted.items()))
+    if info.get("intrinsics"):
+        details.append(f"intrinsics: {info['intrinsics']}")
+    if info.get("timestamps"):
+        details.append(f"timestamps: {info['timestamps']}")
+    return details, list(info.get("differences") or [])
 
 
 def check_laser(section, timeout_s: float) -> tuple[bool, str]:
@@ -128,9 +162,15 @@ def _doctor(args) -> int:
     for name, fn in checks:
         log.info("checking the %s ...", name)
         try:
-            ok, msg = fn()
+            ok, msg, *more = fn()  # (ok, summary[, detail lines, warnings])
         except Exception as exc:  # noqa: BLE001 - a doctor reports, it does not crash
-            ok, msg = False, f"unexpected error: {type(exc).__name__}: {exc}"
+            ok, msg, more = False, f"unexpected error: {type(exc).__name__}: {exc}", []
+        details, warnings = (list(more) + [[], []])[:2]
         all_ok &= ok
-        print(f"  {'OK  ' if ok else 'FAIL'} {name:7s} {msg}", flush=True)
+        status = "FAIL" if not ok else "WARN" if warnings else "OK  "
+        print(f"  {status} {name:7s} {msg}", flush=True)
+        for line in details:
+            print(f"  {'':4s} {'':7s} {line}")
+        for line in warnings:
+            print(f"  {'':4s} {'':7s} warning: {line}")
     return 0 if all_ok else 1
