@@ -34,7 +34,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, field_validator, model_validator
 
 from servocell.drivers.interfaces import ArmLimits
 from servocell.servo.control import AdaptiveGain
@@ -176,10 +176,10 @@ class CameraSection(_Strict):
     fourcc: str | None = None  # usb: pixel format, e.g. "MJPG" (compressed: the high rates over USB 2), "YUYV"
     buffer_size: int | None = Field(default=None, ge=1, le=10)  # usb: V4L2 buffers (OpenCV's at most 10; driver's default 1)
     gain: float | None = Field(default=None, ge=0)  # usb: V4L2 gain, in the device's units (doctor shows its answer)
-    auto_exposure: bool | None = None  # usb, oak: true: the camera's auto exposure; false: hold the exposure it has
+    auto_exposure: StrictBool | None = None  # usb, oak: true: the camera's auto exposure; false: hold the exposure it has
     exposure_s: float | None = Field(default=None, gt=0)  # usb, oak: a fixed exposure time, s (auto exposure off)
     iso: int | None = Field(default=None, ge=100, le=1600)  # oak: the sensitivity that goes with exposure_s
-    autofocus: bool | None = None  # usb, oak: true: continuous autofocus; false: the lens stays where it is
+    autofocus: StrictBool | None = None  # usb, oak: true: continuous autofocus; false: the lens stays where it is
     focus: int | None = Field(default=None, ge=0)  # usb: V4L2 focus_absolute (device units); oak: lens position 0-255 (focus lock)
 
     @field_validator(*CAMERA_SETTING_KINDS)

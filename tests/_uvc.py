@@ -65,6 +65,8 @@ class EmulatedUVC:
 
     clock = "monotonic"  # "monotonic" | "realtime" | "none"
     latency_s = 0.004  # start of frame -> buffer dequeued
+    initial_auto_exposure = 3  # the modes the device opens in (what it kept from its last user)
+    initial_autofocus = 1
     last: "EmulatedUVC | None" = None
 
     def __init__(self, *args):
@@ -81,8 +83,8 @@ class EmulatedUVC:
         self.format, self.size, self.fps = "YUYV", (640, 480), 30.0
         self.buffers = 4
         self.ctrl = {cv2.CAP_PROP_EXPOSURE: 156, cv2.CAP_PROP_GAIN: 0, cv2.CAP_PROP_FOCUS: 0}
-        self.auto_exposure = 3
-        self.autofocus = 1
+        self.auto_exposure = self.initial_auto_exposure
+        self.autofocus = self.initial_autofocus
         self._n = 0
         self._pos_msec = 0.0
         self._next_t = time.monotonic()

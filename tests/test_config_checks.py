@@ -17,6 +17,9 @@ except ModuleNotFoundError:  # Python 3.10
 SIM = tomllib.loads(shipped_config("sim").read_text())
 SIM_LINES = tomllib.loads(shipped_config("sim-lines").read_text())
 REAL = {"cell": {"name": "lab"}, "arm": {"host": "192.0.2.1"}}
+USB = {"cell": {"name": "lab"}, "camera": {"kind": "usb", "source": "/dev/video0", "fps": 60}}
+OAK = {"cell": {"name": "lab"}, "camera": {"kind": "oak", "fps": 30}}
+SIM_CAMERA = {"cell": {"name": "lab"}, "camera": {"kind": "sim", "scenario": "pure_rotation", "emulator": "127.0.0.1"}}
 
 
 def _with(base: dict, section: str, key: str, value) -> dict:
@@ -54,6 +57,27 @@ BAD = [  # (base, section, key, value, words in the error besides the key)
     (REAL, "laser", "timeout_s", math.inf, "finite"),
     (REAL, "arm", "watchdog_hz", 4.0, "10"),
     (REAL, "arm", "watchdog_hz", 9.9, "10"),
+    # [camera] settings (issue 17): names, ranges, the kind each applies to, their agreement
+    (OAK, "camera", "fourcc", "MJPG", "kind = 'usb' only, and this one is kind = 'oak'"),
+    (OAK, "camera", "gain", 8.0, "kind = 'usb' only"),
+    (OAK, "camera", "buffer_size", 2, "kind = 'usb' only"),
+    (USB, "camera", "iso", 400, "kind = 'oak' only, and this one is kind = 'usb'"),
+    (SIM_CAMERA, "camera", "exposure_s", 0.005, "kind = 'usb' or 'oak' only, and this one is kind = 'sim'"),
+    (USB, "camera", "fourcc", "MJPEG", "not a FOURCC"),
+    (USB, "camera", "fourcc", "mjpg", "did you mean 'MJPG'"),
+    (USB, "camera", "exposure_s", 0.00005, "V4L2's exposure_time_absolute counts 100 us"),
+    (USB, "camera", "exposure_s", 0.02, "longer than a frame at fps = 60"),
+    (USB, "camera", "exposure_s", -0.01, "greater than 0"),
+    (USB, "camera", "exposure_s", math.inf, "finite"),
+    (USB, "camera", "gain", -1.0, "greater than or equal to 0"),
+    (USB, "camera", "buffer_size", 11, "less than or equal to 10"),
+    (USB, "camera", "focus", -5, "greater than or equal to 0"),
+    (OAK, "camera", "focus", 256, "lens position (0-255)"),
+    (OAK, "camera", "iso", 50, "greater than or equal to 100"),
+    (OAK, "camera", "iso", 400, "needs exposure_s"),
+    (OAK, "camera", "exposure_s", 0.005, "needs iso"),
+    (OAK, "camera", "auto_exposure", "yes", "boolean"),  # true / false, not a word
+    (USB, "camera", "autofocus", 1, "boolean"),
 ]
 
 
@@ -107,3 +131,32 @@ def test_each_shipped_config_states_its_worst_case_travel(name):
     mm = cfg.arm.worst_case_travel_m() * 1000
     assert f"= {mm:.0f} mm" in shipped_config(name).read_text()
     assert not cfg.real_arm or cfg.arm.watchdog_hz >= MIN_REAL_WATCHDOG_HZ
+
+
+@pytest.mark.parametrize("camera, words", [
+    ({"exposure_s": 0.005, "auto_exposure": True}, "auto_exposure = true"),
+    ({"focus": 40, "autofocus": True}, "autofocus = true"),
+])
+def test_camera_settings_that_contradict_each_other_are_refused(camera, words):
+    with pytest.raises(ConfigError, match=r"^cell\.toml: camera: ") as e:
+        config_from_dict({**USB, "camera": {**USB["camera"], **camera}}, "cell.toml")
+    assert words in str(e.value)
+
+
+def test_camera_settings_that_fit_are_what_make_camera_gets():
+    from servocell.cell.devices import real_camera_spec
+
+    usb = {"fourcc": "MJPG", "buffer_size": 2, "gain": 16.0, "exposure_s": 0.005, "autofocus": False, "focus": 40}
+    cfg = config_from_dict({"cell": {"name": "lab"}, "camera": {**USB["camera"], **usb}})
+    assert cfg.camera.settings() == usb and real_camera_spec(cfg)["settings"] == usb
+    oak = {"exposure_s": 0.01, "iso": 800, "focus": 120, "auto_exposure": False}
+    with pytest.raises(ConfigError, match="auto_exposure = true"):  # false holds the exposure: fine; true contradicts
+        config_from_dict({"cell": {"name": "lab"}, "camera": {**OAK["camera"], **oak, "auto_exposure": True}})
+    assert config_from_dict({"cell": {"name": "lab"}, "camera": {**OAK["camera"], **oak}}).camera.settings() == oak
+    assert config_from_dict(USB).camera.settings() == {}  # nothing asked: the device keeps its own
+
+
+def test_the_example_workcell_sets_mjpg_and_a_fixed_exposure():
+    cam = load_config(shipped_config("workcell.example")).camera
+    assert cam.kind == "usb" and cam.fourcc == "MJPG"
+    assert cam.exposure_s is not None and cam.exposure_s < 1.0 / cam.fps and not cam.auto_exposure

@@ -133,3 +133,59 @@ def test_real_cell_hand_eye_comes_from_the_calibration_file(tmp_path):
     with pytest.raises(ConfigError, match=r"reconnect_after_s .* longer than state_timeout_s"):
         config_from_dict(__import__("tomllib").loads(base + 'state_timeout_s = 0.5\nreconnect_after_s = 0.4\n'),
                          str(tmp_path / "cell.toml"))
+
+
+def test_doctor_prints_what_the_camera_accepted_and_warns_on_differences(tmp_path, capsys, monkeypatch):
+    # the device side of the USB driver against the emulated UVC camera (tests/_uvc.py: no V4L2 device here)
+    from _uvc import EmulatedUVC
+
+    monkeypatch.setattr(cv2, "VideoCapture", EmulatedUVC)
+    save_intrinsics(tmp_path / "cam.yaml", CameraIntrinsics(500.0, 500.0, 320.0, 240.0, 640, 480))
+    cfg = _write(tmp_path, """
+[cell]
+name = "ci"
+[camera]
+kind = "usb"
+source = "/dev/video0"
+width = 640
+height = 480
+fps = 60
+intrinsics = "cam.yaml"
+fourcc = "MJPG"
+exposure_s = 0.005
+gain = 20
+focus = 123
+""")
+    code = main(["doctor", "--config", str(cfg), "--timeout", "10"])
+    out = capsys.readouterr().out
+    assert code == 0, out  # a setting the device rounds is a warning, not a failure
+    assert "WARN camera  640x480 mono8" in out
+    assert ("device: V4L2 backend, MJPG, 640x480 @ 60 fps; accepted: fourcc 'MJPG', buffer_size 1, auto_exposure off, "
+            "exposure_s 5 ms, gain 20, autofocus off, focus 125") in out
+    assert "timestamps: device buffer time (V4L2 buffer timestamp through CAP_PROP_POS_MSEC" in out
+    assert "warning: focus: asked 123, the device reports 125" in out
+    assert out.count("warning:") == 1
+
+
+def test_doctor_says_a_file_does_not_take_camera_settings(tmp_path, capsys):
+    pattern = _frames(tmp_path / "frames")
+    save_intrinsics(tmp_path / "cam.yaml", CameraIntrinsics(300.0, 300.0, 160.0, 120.0, 320, 240))
+    cfg = _write(tmp_path, f"""
+[cell]
+name = "ci"
+[camera]
+kind = "usb"
+source = "{pattern}"
+width = 320
+height = 240
+fps = 30
+intrinsics = "cam.yaml"
+fourcc = "MJPG"
+exposure_s = 0.01
+""")
+    code = main(["doctor", "--config", str(cfg), "--timeout", "10"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "WARN camera" in out and "source: image sequence" in out
+    assert "warning: fourcc, auto_exposure, exposure_s: not applied: image sequence" in out
+    assert "timestamps: grab time" in out and "position in the file" in out

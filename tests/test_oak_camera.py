@@ -8,6 +8,7 @@ path as the device camera.
 
 from __future__ import annotations
 
+import datetime
 import os
 import time
 
@@ -20,8 +21,10 @@ import pytest  # noqa: E402
 dai = pytest.importorskip("depthai")
 
 from servocell.drivers.interfaces import Camera, CameraIntrinsics  # noqa: E402
-from servocell.drivers.oak_camera import (OakCamera, distortion_from_depthai, intrinsics_from_calibration,  # noqa: E402
-                                intrinsics_from_transformation, scale_intrinsics)
+from servocell.drivers.oak_camera import (OakCamera, apply_initial_control, distortion_from_depthai,  # noqa: E402
+                                          intrinsics_from_calibration, intrinsics_from_frame,
+                                          intrinsics_from_transformation, reported_settings, scale_intrinsics,
+                                          setting_differences)
 from servocell.drivers.usb_camera import CameraError  # noqa: E402
 
 pytestmark = pytest.mark.timeout(30)
@@ -103,6 +106,127 @@ def test_missing_socket_in_calibration_is_clear():
 def test_bad_socket_name():
     with pytest.raises(CameraError, match="unknown board socket 'CAM_Z'"):
         intrinsics_from_calibration(calib(), "CAM_Z")
+
+
+# --- intrinsics from a frame's transformation (DepthAI 3) -----------------------------------
+
+
+def host_frame(w=640, h=480, transformation=None):
+    f = dai.ImgFrame()
+    f.setCvFrame(np.zeros((h, w, 3), np.uint8), dai.ImgFrame.Type.BGR888i)
+    if transformation is not None:
+        f.setTransformation(transformation)
+    return f
+
+
+def crop_640x480(model=dai.CameraModel.Perspective, dist=D14):
+    t = dai.ImgTransformation(1920, 1080, K0, model, dist)
+    t.addCrop(240, 0, 1440, 1080)  # what the device does for a 4:3 output of a 16:9 sensor (crop mode)
+    t.addScale(640 / 1440, 480 / 1080)
+    return t
+
+
+def test_intrinsics_from_a_frames_transformation():
+    intr = intrinsics_from_frame(host_frame(transformation=crop_640x480()))
+    assert intr is not None and (intr.width, intr.height) == (640, 480)
+    assert np.allclose(intr.K, intrinsics_from_calibration(calib(), "CAM_A", 640, 480, "crop").K, atol=1e-3)
+    assert intr.distortion == pytest.approx((0.1, -0.2, 0.001, 0.002, 0.05))
+    # a sensor mode that crops the sensor further (here 10 % on each side): the frame knows, the
+    # calibration-based scaling does not
+    t = dai.ImgTransformation(1920, 1080, K0, dai.CameraModel.Perspective, D14)
+    t.addCrop(192, 108, 1536, 864)
+    t.addCrop(192, 0, 1152, 864)
+    t.addScale(640 / 1152, 480 / 864)
+    cropped = intrinsics_from_frame(host_frame(transformation=t))
+    assert cropped.fx == pytest.approx(1000.0 * 640 / 1152, rel=1e-5)
+    assert not np.allclose(cropped.K, intr.K, atol=1.0)
+
+
+def test_a_frame_without_a_calibrated_transformation_gives_none():
+    assert intrinsics_from_frame(host_frame()) is None  # no transformation set: invalid
+    t = dai.ImgTransformation(640, 480)  # valid, but an identity camera matrix (a replayed frame's)
+    assert intrinsics_from_frame(host_frame(transformation=t)) is None
+    assert intrinsics_from_frame(host_frame(320, 240, transformation=crop_640x480())) is None  # another image's
+    with pytest.raises(CameraError, match="Fisheye"):
+        intrinsics_from_frame(host_frame(transformation=crop_640x480(dai.CameraModel.Fisheye, [0.1, 0, 0, 0])))
+
+
+# --- settings: the initial control, what the frames report ------------------------------------
+
+
+def test_initial_control_manual_exposure_and_focus_lock():
+    c = dai.CameraControl()
+    done = apply_initial_control(c, exposure_s=0.005, iso=400, focus=130)
+    assert c.getExposureTime() == datetime.timedelta(milliseconds=5) and c.getSensitivity() == 400
+    assert c.getCommand(dai.CameraControl.Command.AE_MANUAL)
+    assert c.autoFocusMode == dai.CameraControl.AutoFocusMode.OFF and c.getCommand(dai.CameraControl.Command.AF_MODE)
+    assert c.getLensPosition() == 130 and c.getCommand(dai.CameraControl.Command.MOVE_LENS)
+    assert done == ["manual exposure 5000 us at ISO 400", "focus locked at lens position 130"]
+
+
+@pytest.mark.parametrize("kwargs, command, check", [
+    ({"auto_exposure": True}, "AE_AUTO", lambda c: True),
+    ({"auto_exposure": False}, "AE_LOCK", lambda c: c.aeLockMode),
+    ({"autofocus": True}, "AF_MODE", lambda c: c.autoFocusMode == dai.CameraControl.AutoFocusMode.CONTINUOUS_VIDEO),
+    ({"autofocus": False}, "AF_MODE", lambda c: c.autoFocusMode == dai.CameraControl.AutoFocusMode.OFF),
+])
+def test_initial_control_modes(kwargs, command, check):
+    c = dai.CameraControl()
+    assert len(apply_initial_control(c, **kwargs)) == 1
+    assert c.getCommand(getattr(dai.CameraControl.Command, command)) and check(c)
+    assert not c.getCommand(dai.CameraControl.Command.AE_MANUAL)
+
+
+def test_nothing_asked_leaves_the_control_alone():
+    c = dai.CameraControl()
+    assert apply_initial_control(c) == [] and c.cmdMask == dai.CameraControl().cmdMask
+
+
+def test_reported_settings_and_differences():
+    f = host_frame()
+    cam = f.cam
+    cam.exposureTimeUs, cam.sensitivityIso, cam.lensPosition = 4990, 400, 131
+    f.cam = cam
+    rep = reported_settings(f)
+    assert rep == {"exposure_s": pytest.approx(0.00499), "iso": 400, "focus": 131}
+    assert setting_differences({"exposure_s": 0.005, "iso": 400, "focus": 130}, rep) == []  # within a step
+    diffs = setting_differences({"exposure_s": 0.008, "iso": 800, "focus": 200, "autofocus": False}, rep)
+    assert diffs == ["exposure_s: asked 8 ms, the frames report 4.99 ms", "iso: asked 800, the frames report 400",
+                     "focus: asked lens position 200, the frames report 131"]
+    assert setting_differences({"exposure_s": 0.008, "iso": 800}, None) == [
+        "exposure_s, iso: no frame yet to read them back from"]
+    assert setting_differences({"auto_exposure": True}, rep) == []  # not reported by a frame
+
+
+def test_settings_are_checked():
+    with pytest.raises(ValueError, match="exposure_s and iso go together"):
+        OakCamera(exposure_s=0.005)
+    with pytest.raises(ValueError, match="iso must be within 100-1600"):
+        OakCamera(exposure_s=0.005, iso=3200)
+    with pytest.raises(ValueError, match=r"within 1 us and a frame \(1/fps = 0.03333 s\)"):
+        OakCamera(exposure_s=0.05, iso=400, fps=30.0)
+    with pytest.raises(ValueError, match="lens position"):
+        OakCamera(focus=256)
+    with pytest.raises(ValueError, match="contradicts autofocus"):
+        OakCamera(focus=100, autofocus=True)
+
+
+def test_the_camera_section_reaches_the_oak_driver_through_make_camera(tmp_path):
+    from servocell.cell.config import config_from_dict
+    from servocell.cell.devices import make_camera, real_camera_spec
+    from servocell.drivers.camera_calibration import save_intrinsics
+
+    intr = CameraIntrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
+    save_intrinsics(tmp_path / "oak.yaml", intr)
+    cfg = config_from_dict({"cell": {"name": "lab"}, "camera": {
+        "kind": "oak", "socket": "CAM_B", "fps": 30, "exposure_s": 0.01, "iso": 800, "focus": 90,
+        "intrinsics": "oak.yaml"}}, str(tmp_path / "cell.toml"))
+    spec = real_camera_spec(cfg)
+    spec["search_timeout_s"] = 0.5
+    cam = make_camera(spec)
+    assert isinstance(cam, OakCamera)
+    assert cam.settings == {"exposure_s": 0.01, "iso": 800, "focus": 90} and cam.socket == "CAM_B"
+    assert cam.search_timeout_s == 0.5 and cam.intrinsics == intr and cam.intrinsics_source == "given"
 
 
 # --- no device ----------------------------------------------------------------------
@@ -209,6 +333,23 @@ def test_replay_read_timeout(mp4):
         assert 0.08 <= time.monotonic() - t < 0.4
         nxt = cam.read(2.0)
         assert nxt is not None and nxt.frame_id > first.frame_id
+
+
+def test_replay_without_intrinsics_gives_its_first_frame_first_and_no_settings(mp4):
+    # start() reads the first frame for its transformation (a replayed frame's is uncalibrated: no
+    # intrinsics from it), and the first read() hands it out unless a newer one came meanwhile
+    cam = OakCamera(replay=mp4, width=W, height=H, fps=5.0, exposure_s=0.01, iso=400)
+    with cam:
+        assert cam._pending is not None  # noqa: SLF001
+        first = cam.read(2.0)
+        second = cam.read(2.0)
+        assert first is not None and second is not None and second.frame_id > first.frame_id
+        assert decode(first.image) == first.frame_id and first.frame_id <= 1  # 5 fps: the first, or the next
+        with pytest.raises(CameraError, match="a replay has none"):
+            _ = cam.intrinsics
+        assert cam.intrinsics_source.startswith("none (a replay has no calibration")
+        assert cam.setting_differences == ["exposure_s, iso: not applied: a replay has no sensor"]
+        assert cam.accepted == {} and cam.applied == []
 
 
 def test_replay_missing_file(tmp_path):
