@@ -401,3 +401,16 @@ def test_device_calibration_matches_frame_transformation():
         # differs when the sensor mode crops the sensor: report, do not hide
         assert np.allclose(from_frame.K, cam.intrinsics.K, rtol=0.05), (from_frame.K, cam.intrinsics.K)
     assert depthai.__version__.startswith("3.")
+
+
+@pytest.mark.hardware
+@needs_device
+def test_device_takes_the_initial_control_and_its_frames_give_the_intrinsics():
+    with OakCamera(socket="CAM_A", width=640, height=480, fps=30.0, exposure_s=0.008, iso=400, focus=120,
+                   search_timeout_s=5) as cam:
+        for _ in range(15):  # a few frames for the control to settle
+            assert cam.read(3.0) is not None
+        assert cam.applied == ["manual exposure 8000 us at ISO 400", "focus locked at lens position 120"]
+        # a fixed-focus CAM_A (some OAK models) reports another lens position: that is what doctor warns about
+        assert not [d for d in cam.setting_differences if not d.startswith("focus")], cam.accepted
+        assert cam.intrinsics_source.startswith("the frames' transformation"), cam.intrinsics_source

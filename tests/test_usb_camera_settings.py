@@ -253,3 +253,26 @@ def test_a_relative_file_source_is_next_to_the_config_file(tmp_path, video):
         cfg = config_from_dict({"cell": {"name": "lab"}, "camera": {"kind": "usb", "source": source}},
                                str(tmp_path / "cell.toml"))
         assert real_camera_spec(cfg)["source"] == source
+
+
+# --- a real UVC camera ------------------------------------------------------------------------------
+
+HARDWARE = __import__("os").environ.get("SERVOCELL_HARDWARE") == "1"
+
+
+@pytest.mark.hardware
+@pytest.mark.skipif(not HARDWARE, reason="needs a UVC camera (SERVOCELL_USB_CAMERA, default 0): "
+                    "set SERVOCELL_HARDWARE=1")
+def test_real_device_buffer_timestamps_and_read_back():
+    import os
+
+    src = os.environ.get("SERVOCELL_USB_CAMERA", "0")
+    with USBCamera(src, width=640, height=480, fps=30.0, fourcc="MJPG", exposure_s=0.01) as cam:
+        fs = frames(cam, 10)
+        f = cam.read(2.0)
+        # the buffer time: before the read returned, and not older than a few frames at 30 fps
+        assert f is not None and 0 < time.monotonic_ns() - f.timestamp_ns < 200_000_000
+    assert cam.timestamps.startswith("device buffer time"), cam.timestamps
+    assert all(b.timestamp_ns > a.timestamp_ns for a, b in zip(fs, fs[1:]))
+    assert set(cam.accepted) >= {"fourcc", "exposure_s", "auto_exposure"}, cam.accepted
+    print(cam.info)  # what this camera took (-s to see it)
