@@ -5,7 +5,8 @@ one output at the requested size, fps and type (BGR888i for bgr8, GRAY8 for mono
 host queue of size 1 that drops old frames (newest wins). Timestamps come from
 ``ImgFrame.getTimestamp(CameraExposureOffset.MIDDLE)``, which DepthAI already maps to the host's
 monotonic clock (the same clock as ``time.monotonic_ns()``); ``frame_id`` is the device's sequence
-number, so gaps are frames the host did not take.
+number, so gaps are frames the host did not take (after a stop and a start, which restart the
+device's numbering, it continues from the last id: ids never go back).
 
 Intrinsics: given (``intrinsics=``), else those of the first frame's ``getTransformation()``
 (DepthAI 3 tracks every crop and scale from the calibrated sensor to the output, a sensor mode that
@@ -303,7 +304,9 @@ class OakCamera:
         self._pipeline = None
         self._device = None
         self._queue = None
-        self._last_id = -1
+        self._last_id = -1  # the last frame_id handed out
+        self._last_seq = -1  # the last device sequence number handed out, in this pipeline
+        self._id_base = 0  # frame_id = _id_base + the device's sequence number
         self._ended = False
         self._read_lock = threading.Lock()
         self.calibration = None  # dai.CalibrationHandler once started on a device
@@ -354,6 +357,7 @@ class OakCamera:
             else:
                 pipeline, out = self._build_device(dai, frame_type)
             self._queue = out.createOutputQueue(maxSize=1, blocking=False)
+            self._id_base, self._last_seq = self._last_id + 1, -1  # a new pipeline numbers from 0 again
             pipeline.start()
             if self._given_intrinsics is None:
                 self._intrinsics_from_first_frame()
@@ -404,12 +408,14 @@ class OakCamera:
             return None
         if self._pending is not None:  # the first frame, unless a newer one came meanwhile
             msg, self._pending = self._pending, None
-            newer = q.tryGet()
+            try:
+                newer = q.tryGet()
+            except Exception:  # noqa: BLE001 - closed: the pending frame is still the newest
+                newer = None
             msg = newer if newer is not None else msg
             seq = int(msg.getSequenceNum())
-            if seq > self._last_id:
-                self._last_id = seq
-                return self._to_frame(dai_msg=msg, seq=seq)
+            if seq > self._last_seq:
+                return self._hand_out(msg, seq)
         deadline = time.monotonic() + max(0.0, timeout_s)
         while True:
             remaining = deadline - time.monotonic()
@@ -425,11 +431,14 @@ class OakCamera:
             if msg is None:
                 return None
             seq = int(msg.getSequenceNum())
-            if seq <= self._last_id:  # cannot happen with a FIFO, but never hand out a stale frame
+            if seq <= self._last_seq:  # cannot happen with a FIFO, but never hand out a stale frame
                 continue
-            frame = self._to_frame(dai_msg=msg, seq=seq)
-            self._last_id = seq
-            return frame
+            return self._hand_out(msg, seq)
+
+    def _hand_out(self, msg, seq: int) -> Frame:
+        frame = self._to_frame(dai_msg=msg, seq=self._id_base + seq)
+        self._last_seq, self._last_id = seq, frame.frame_id
+        return frame
 
     def __enter__(self) -> "OakCamera":
         self.start()

@@ -352,6 +352,18 @@ def test_replay_without_intrinsics_gives_its_first_frame_first_and_no_settings(m
         assert cam.accepted == {} and cam.applied == []
 
 
+def test_replay_restart_continues_the_ids(mp4):
+    # a new pipeline numbers its frames from 0 again: without the offset every frame after a restart
+    # would look older than the last one handed out, and be skipped
+    cam = OakCamera(replay=mp4, width=W, height=H, fps=30.0, intrinsics=CameraIntrinsics(300.0, 300.0, 160.0, 120.0, W, H))
+    with cam:
+        a = [cam.read(2.0) for _ in range(5)]
+    with cam:
+        b = cam.read(2.0)
+    assert all(f is not None for f in a) and b is not None
+    assert b.frame_id > a[-1].frame_id and decode(b.image) == b.frame_id - (a[-1].frame_id + 1)
+
+
 def test_replay_missing_file(tmp_path):
     with pytest.raises(CameraError, match=r"replay file .*nope\.mp4' not found"):
         OakCamera(replay=tmp_path / "nope.mp4").start()

@@ -38,6 +38,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_BOARD = "7x5:0.03:0.7:DICT_4X4_50"
 INTRINSICS_FORMATS = ("opencv", "ros", "both")
+FORMAT_NAMES = {"opencv": "OpenCV", "ros": "ROS camera_info", "toml": "TOML", "json": "JSON"}
 
 
 def _source_args(p, what: str) -> None:
@@ -570,7 +571,7 @@ def _camera_run(args) -> int:
     written = []
     for path, fmt in args.outputs:
         save_intrinsics(path, intr, fmt=fmt, camera_name=camera_name)
-        written.append(f"{path} ({'ROS camera_info' if fmt == 'ros' else fmt.upper() if fmt != 'opencv' else 'OpenCV'})")
+        written.append(f"{path} ({FORMAT_NAMES[fmt]})")
     print(f"fx {intr.fx:.2f} fy {intr.fy:.2f} cx {intr.cx:.2f} cy {intr.cy:.2f} px, distortion "
           f"{[round(c, 5) for c in intr.distortion]}; {rep['views']} views, {rep['corners']} corners, "
           f"reprojection {rep['rms_px']:.3f} px rms (worst view {max(rep['per_view_rms_px']):.3f}) -> "
