@@ -20,6 +20,12 @@ the staleness limits are off), so the replayed tracker and law go through the st
 its own clock: the same twists whatever the desk machine's speed. ``--speed S`` > 0 plays them at
 S x their recorded pace instead, stamped now (the staleness rules hold), newest-wins as in the cell
 (a slow machine then drops frames, as the cell would).
+
+A recording survives its recorder: SIGINT / SIGTERM stop ``servocell run`` / ``servocell record`` the
+normal way (the file gets its summary); a SIGKILL loses what the writer held in memory (chunks close
+at ``Recorder.CHUNK_BYTES`` and at least every ``Recorder.FLUSH_PERIOD_S``), and ``read_recording`` /
+replay read the rest with a warning saying how much is there (cell/runtime/recording_file.py, which
+also repairs such a file: ``servocell recording repair``).
 """
 
 from __future__ import annotations
@@ -27,6 +33,8 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import logging
+import os
 import queue
 import threading
 import time
@@ -39,12 +47,23 @@ from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, frame
 from servocell.cell.runtime.nodes.run import InProcessNode
 from servocell.cell.runtime.specs import ArmNodeSpec, spec_from_dict
 
+log = logging.getLogger(__name__)
+
 RAW_ENCODING = "servocell.v1"
 _STAMP_OFFSET = 16  # capture time in the header: <2sBBIQ then q
 
 
 class Recorder:
-    """Writes every sample under ``servocell/<cell>/**`` of a session to an MCAP file (a writer thread)."""
+    """Writes every sample under ``servocell/<cell>/**`` of a session to an MCAP file (a writer thread).
+
+    Killed (SIGKILL, power cut), it loses at most what it held in memory: a chunk is closed and
+    handed to the operating system when it reaches ``CHUNK_BYTES`` (about 0.13 s of the simulated
+    cell's 640 x 480 frames at 30 Hz) and at the latest ``FLUSH_PERIOD_S`` after its first message,
+    so the chunks already on the disk are whole; ``read_recording`` reads them back and
+    ``servocell recording repair`` makes the file complete again."""
+
+    CHUNK_BYTES = 1024 * 1024  # uncompressed; the mcap writer's default
+    FLUSH_PERIOD_S = 0.25  # the longest a message waits in memory before its chunk goes to the file
 
     def __init__(self, session, cell: str, path: str, metadata: dict | None = None) -> None:
         from mcap.writer import Writer
@@ -52,7 +71,8 @@ class Recorder:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.path, "wb")
-        self._w = Writer(self._f)
+        self._w = Writer(self._f, chunk_size=self.CHUNK_BYTES)
+        self._closed = False
         self._w.start(profile="", library="servocell")
         if metadata:
             self._w.add_metadata("servocell.nodes", {k: json.dumps(v) for k, v in metadata.items()})
@@ -83,10 +103,22 @@ class Recorder:
         return cid
 
     def _write_loop(self) -> None:
+        pending_since = None  # monotonic time of the oldest message not yet in the file
         while True:
-            item = self._q.get()
+            timeout = None if pending_since is None else max(0.0, pending_since + self.FLUSH_PERIOD_S - time.monotonic())
+            try:
+                item = self._q.get(timeout=timeout)
+            except queue.Empty:
+                item = ()
+            if pending_since is not None and time.monotonic() - pending_since >= self.FLUSH_PERIOD_S:
+                self._w.flush()  # the chunk in progress to the file, whole (not fsync'd: a kill cannot undo it)
+                pending_since = None
             if item is None:
                 return
+            if not item:
+                continue
+            if pending_since is None:
+                pending_since = time.monotonic()
             key, data, t = item
             self._w.add_message(self._channel(key, RAW_ENCODING, None), t, data, t)
             self.count += 1
@@ -100,14 +132,25 @@ class Recorder:
                                     json.dumps(doc, default=msg._json_default).encode(), t)
 
     def close(self) -> None:
+        """Stop recording and finish the file (summary, footer), fsync'd. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
         try:
             self._sub.undeclare()
         except Exception:  # noqa: BLE001
             pass
         self._q.put(None)
         self._thread.join(10.0)
-        self._w.finish()
-        self._f.close()
+        if self._thread.is_alive():  # the writer is stuck: do not write the end under it
+            raise RuntimeError(f"{self.path}: the MCAP writer thread did not finish within 10 s; the file has "
+                               f"no summary (servocell recording repair {self.path})")
+        try:
+            self._w.finish()
+            self._f.flush()
+            os.fsync(self._f.fileno())
+        finally:
+            self._f.close()
 
 
 def _jsonable(body) -> dict:
@@ -123,19 +166,41 @@ def _jsonable(body) -> dict:
 
 
 def read_recording(path: str):
-    """(metadata dict, list of (topic, log_time_ns, data)) of the raw servocell channels."""
-    from mcap.reader import make_reader
+    """(metadata dict, list of (topic, log_time_ns, data)) of the raw servocell channels.
 
-    with open(path, "rb") as f:
-        r = make_reader(f)
-        meta = {}
-        for md in r.iter_metadata():
-            if md.name == "servocell.nodes":
-                meta = {k: json.loads(v) for k, v in md.metadata.items()}
-        f.seek(0)
-        r = make_reader(f)
-        msgs = [(ch.topic, m.log_time, m.data) for _, ch, m in r.iter_messages() if ch.message_encoding == RAW_ENCODING]
+    A file whose writer was killed (no summary, no footer) is read up to its last complete record
+    (cell/runtime/recording_file.py), with a warning that says so: the messages and the time span
+    recovered, and what was lost."""
+    meta, msgs, _info = _read_recording(path)
     return meta, msgs
+
+
+def _read_recording(path: str):
+    """read_recording, and the file's RecordingFile (what it holds, whole or truncated)."""
+    from mcap.records import Channel, Message, Metadata
+
+    from servocell.cell.runtime.recording_file import read_records
+
+    info, records = read_records(path)  # NotMcapError / RecordingError: not an MCAP file at all
+    meta, msgs = {}, []
+    topics: dict[int, str] = {}
+    for rec in records:  # every complete record, whether the file has its summary or not
+        if isinstance(rec, Message):
+            if rec.channel_id in topics:
+                msgs.append((topics[rec.channel_id], rec.log_time, rec.data))
+        elif isinstance(rec, Channel):
+            if rec.message_encoding == RAW_ENCODING:
+                topics[rec.id] = rec.topic
+        elif isinstance(rec, Metadata) and rec.name == "servocell.nodes":
+            try:
+                meta = {k: json.loads(v) for k, v in rec.metadata.items()}
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"{path}: the 'servocell.nodes' metadata is not JSON: {exc}") from None
+    msgs.sort(key=lambda m: m[1])  # log time order, as mcap's make_reader gives them (stable: file order on ties)
+    if info.truncated or info.skipped_chunks:
+        log.warning("%s (%d of the messages on servocell.v1 channels; `servocell recording repair %s` writes "
+                    "a complete copy)", info.describe(), len(msgs), path)
+    return meta, msgs, info
 
 
 FRAME_WAIT_S = 1.0  # frame by frame: the longest wait for a frame's twist
@@ -149,7 +214,7 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
     if not (np.isfinite(speed) and speed >= 0.0):
         raise ValueError(f"replay speed must be 0 (frame by frame) or a positive factor, got {speed}")
 
-    meta, msgs = read_recording(path)
+    meta, msgs, rec_info = _read_recording(path)  # a truncated file: what it holds, with a warning
     specs = meta.get("specs")
     if not specs:
         raise ValueError(f"{path}: no 'servocell.nodes' metadata (record with `servocell run --record`)")
@@ -256,7 +321,9 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
     rep = {t.frame_seq: t.twist for t in twists if t.status is msg.TwistStatus.RUNNING and t.frame_seq}
     common = sorted(set(rec) & set(rep))
     diff = np.array([np.abs(rec[k] - rep[k]) for k in common]).reshape(-1, 6)
-    return {"frames": n_recorded_frames, "frames_replayed": len(frames),
+    return {"recording": {"complete": rec_info.complete, "messages": rec_info.messages, "span_s": rec_info.span_s,
+                          "truncated": rec_info.describe() if rec_info.truncated else None},
+            "frames": n_recorded_frames, "frames_replayed": len(frames),
             # the recorded servo core skipped these (newest-wins): the replayed one does not, so the
             # twists after one of them may differ by the law's memory of the previous frame
             "tracked_not_servoed": len(tracked - servoed) if tracked else None,
