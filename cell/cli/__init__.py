@@ -43,6 +43,8 @@ COMMANDS = (
     Command("operator", "servocell.cell.cli.run", "arm, pause, resume or stop a running cell (stop always wins)"),
     Command("record", "servocell.cell.cli.record", "record a running cell's traffic to an MCAP file"),
     Command("replay", "servocell.cell.cli.record", "play a recording into a tracker and servo core"),
+    Command("recording", "servocell.cell.cli.record",
+            "check or repair an MCAP recording whose writer was killed (no summary, no footer)"),
 )
 
 

@@ -1,12 +1,15 @@
-"""``servocell record --connect ENDPOINT --out FILE.mcap`` (a running cell's traffic) and ``servocell
-replay FILE.mcap`` (a recording played into a tracker and servo core); the work is in
-servocell.cell.runtime.record."""
+"""``servocell record --connect ENDPOINT --out FILE.mcap`` (a running cell's traffic), ``servocell
+replay FILE.mcap`` (a recording played into a tracker and servo core) and ``servocell recording
+check|repair FILE.mcap`` (a recording whose writer was killed: what it holds, and a complete copy);
+the work is in servocell.cell.runtime.record and servocell.cell.runtime.recording_file."""
 
 from __future__ import annotations
 
 import json
+import sys
 import time
 
+from servocell.cell.cli.signals import StopSignals, exit_code, signal_name
 from servocell.drivers.files import write_atomic
 
 
@@ -14,7 +17,9 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("record", help="record a running cell's traffic to an MCAP file")
     p.add_argument("--cell", default="sim", help="cell name (key prefix servocell/<cell>)")
     p.add_argument("--out", required=True, help="MCAP file to write")
-    p.add_argument("--duration", type=float, default=10.0)
+    p.add_argument("--duration", type=float, default=10.0,
+                   help="seconds to record (default 10); SIGINT / SIGTERM end it early, the file complete "
+                        "(exit code 130 / 143)")
     p.add_argument("--connect", action="append", default=[], help="endpoint of a cell node or router (repeat)")
     p.set_defaults(func=_record_cmd)
     q = subparsers.add_parser("replay", help="play a recording into a tracker and servo core")
@@ -25,6 +30,31 @@ def register(subparsers) -> None:
     q.add_argument("--base-port", type=int, default=19400)
     q.add_argument("--json", default=None)
     q.set_defaults(func=_replay_cmd)
+    r = subparsers.add_parser(
+        "recording", description="An MCAP recording whose writer was killed (SIGKILL, power cut) has no summary "
+        "and no footer: the standard readers refuse it, although every chunk it finished is whole. `check` says "
+        "what a file holds (exit code 0: complete, 1: truncated, 2: not an MCAP file); `repair` rewrites the "
+        "complete records of a truncated file into a complete MCAP file.")
+    rs = r.add_subparsers(dest="recording_command", metavar="ACTION", required=True)
+    c = rs.add_parser("check", help="complete or truncated: messages, channels, time span, what was lost",
+                      description="Walk the file from its start and say what it holds: complete (summary and "
+                      "footer) or truncated, its messages, channels and time span, and what was lost. Exit "
+                      "code 0: complete; 1: truncated or with undecodable chunks (repair it); 2: not an MCAP file.")
+    c.add_argument("file", help="the MCAP file")
+    c.add_argument("--json", action="store_true", help="print the findings as JSON")
+    c.set_defaults(func=_check_cmd)
+    rp = rs.add_parser("repair", help="rewrite a truncated recording into a complete MCAP file",
+                       description="Rewrite IN (a recording whose writer was killed) into a complete MCAP file: "
+                       "its header, schemas, channels, metadata, attachments and the messages of every complete "
+                       "chunk, with a summary and a footer, so any MCAP reader (mcap make_reader, Foxglove, "
+                       "servocell replay) opens it. Written to a temporary file next to OUT, checked with the "
+                       "standard reader, then renamed: OUT is whole or untouched. IN is never modified unless "
+                       "--in-place.")
+    rp.add_argument("file", metavar="IN", help="the recording to repair")
+    rp.add_argument("-o", "--out", default=None, metavar="OUT.mcap",
+                    help="where to write the repaired copy (default IN's name with .repaired.mcap)")
+    rp.add_argument("--in-place", action="store_true", help="replace IN itself by the repaired file (atomically)")
+    rp.set_defaults(func=_repair_cmd)
 
 
 def _record_cmd(args) -> int:
@@ -34,11 +64,22 @@ def _record_cmd(args) -> int:
     if not args.connect:
         print("servocell record: --connect the endpoint of a cell node or router, e.g. tcp/127.0.0.1:17447")
         return 2
-    with open_session(BusConfig(cell=args.cell, mode="client", connect=list(args.connect))) as s:
+    with StopSignals() as stop, open_session(BusConfig(cell=args.cell, mode="client",
+                                                       connect=list(args.connect))) as s:
+        stop.request_mode()  # a signal ends the recording early: the loop below sees it
         rec = Recorder(s, args.cell, args.out)
-        time.sleep(args.duration)
-        rec.close()
+        try:
+            end = time.monotonic() + args.duration
+            while not stop.requested and time.monotonic() < end:
+                time.sleep(0.05)
+        finally:
+            stop.finishing()
+            rec.close()
     print(f"recorded {rec.count} messages to {args.out} ({rec.dropped} dropped)")
+    if stop.signum is not None:
+        print(f"servocell record: stopped by {signal_name(stop.signum)}, the recording is complete: exit code "
+              f"{exit_code(stop.signum)}", file=sys.stderr)
+        return exit_code(stop.signum)
     return 0
 
 
@@ -49,4 +90,31 @@ def _replay_cmd(args) -> int:
     print(json.dumps(out, indent=1))
     if args.json:
         write_atomic(args.json, json.dumps(out, indent=1))
+    return 0
+
+
+def _check_cmd(args) -> int:
+    from servocell.cell.runtime.recording_file import RecordingError, inspect_recording
+
+    try:
+        info = inspect_recording(args.file)
+    except RecordingError as exc:
+        print(f"servocell recording check: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(info.as_dict(), indent=1) if args.json else info.describe())
+    return 0 if info.complete and not info.skipped_chunks else 1
+
+
+def _repair_cmd(args) -> int:
+    from servocell.cell.runtime.recording_file import RecordingError, repair_recording, repaired_name
+
+    out = args.out if args.out is not None else (args.file if args.in_place else repaired_name(args.file))
+    try:
+        info = repair_recording(args.file, out, in_place=args.in_place)
+    except RecordingError as exc:
+        print(f"servocell recording repair: {exc}", file=sys.stderr)
+        return 2
+    print(info.describe())
+    print(f"repaired -> {out}: {info.messages} messages on {info.channels} channels, {info.schemas} schemas, "
+          f"{info.metadata} metadata records, {info.span_s:.2f} s, with its summary and footer")
     return 0

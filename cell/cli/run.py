@@ -11,11 +11,14 @@ import sys
 import time
 
 from servocell.cell.cli.args import add_config, add_output, add_quiet, load_cell_config
+from servocell.cell.cli.signals import Interrupted, StopSignals, exit_code, signal_name
 from servocell.cell.config import DEFAULT_CONFIG, ConfigError
 from servocell.cell.runtime import messages as msg
 from servocell.drivers.files import write_atomic
 
 log = logging.getLogger(__name__)
+
+STOP_GRACE_S = 5.0  # after a signal, the longest the run's loop may take to end before the cell is closed at once
 
 
 def register(subparsers) -> None:
@@ -56,17 +59,42 @@ def _run(args) -> int:
     log.info(f"servocell run: cell '{cfg.cell.name}' from {cfg.source}: {len(plan.specs)} nodes "
              f"({'threads' if args.threads else 'processes'}), Zenoh {plan.bus.mode} on {plan.bus.endpoint(0)}...")
     record = str(args.record) if args.record else None
-    try:
-        with Cell(plan, processes=False if args.threads else None, record=record) as cell:
-            log.info(f"nodes up; operator endpoint {cell.plan.bus.endpoint(0)} "
-                     f"(servocell operator stop --cell {cfg.cell.name} --connect {cell.plan.bus.endpoint(0)})")
-            rep = cell.run(duration, exit_conv, progress)
-    except ImportError as exc:  # --record needs the mcap package
-        print(f"servocell run: {exc} (pip install mcap for --record)", file=sys.stderr)
-        return 2
-    except RuntimeError as exc:
-        print(f"servocell run: {exc}", file=sys.stderr)
-        return 1
+    with StopSignals() as stop:  # SIGINT / SIGTERM: the stop of the end of --duration (cli/signals.py)
+        try:
+            with Cell(plan, processes=False if args.threads else None, record=record) as cell:
+                log.info(f"nodes up; operator endpoint {cell.plan.bus.endpoint(0)} "
+                         f"(servocell operator stop --cell {cfg.cell.name} --connect {cell.plan.bus.endpoint(0)})")
+                stop.request_mode(lambda signum: _stop_on_signal(cell, signum), grace_s=STOP_GRACE_S)
+                rep = cell.run(duration, exit_conv, progress)
+                stop.finishing()  # closing the cell and the recording, the report: a signal waits for them
+        except Interrupted as exc:  # the cell and its recording are closed (Cell.close on the way out)
+            print(f"servocell run: {exc}; the cell is stopped and closed{_recording_state(record)}; no report",
+                  file=sys.stderr)
+            return exc.exit_code
+        except ImportError as exc:  # --record needs the mcap package
+            print(f"servocell run: {exc} (pip install mcap for --record)", file=sys.stderr)
+            return 2
+        except RuntimeError as exc:
+            print(f"servocell run: {exc}", file=sys.stderr)
+            return 1
+        return _finish(args, rep, exit_conv, stop.signum)
+
+
+def _stop_on_signal(cell, signum: int) -> bool:
+    """A signal while the cell runs: the operator STOP the end of --duration sends (the run's loop ends
+    on it, as on any operator stop), True; False while the arm is still being enabled (cell.run then
+    waits for it to run: the cell is closed at once instead)."""
+    from servocell.cell.runtime.nodes.base import OperatorMode
+
+    arm = cell.node_health("arm")
+    mode = arm.get("operator")
+    if mode == OperatorMode.STOPPED or (arm.get("enabled") and mode in (OperatorMode.RUNNING, OperatorMode.PAUSED)):
+        cell.stop(f"{signal_name(signum)} received")
+        return True
+    return False
+
+
+def _finish(args, rep: dict, exit_conv: bool, signum: int | None) -> int:
     f = rep["final"]
     lat = rep.get("latency", {})
     print(f"{'converged' if rep['converged'] else 'NOT converged'} after {rep['elapsed_s']:.1f} s: {_measured(rep)}"
@@ -79,7 +107,22 @@ def _run(args) -> int:
     if args.report:
         write_atomic(args.report, json.dumps(rep, indent=1, default=str))
         print(f"report -> {args.report}")
+    if signum is not None:
+        print(f"servocell run: stopped by {signal_name(signum)}{_recording_state(args.record)}: exit code "
+              f"{exit_code(signum)}", file=sys.stderr)
+        return exit_code(signum)
     return 0 if rep["converged"] or not exit_conv else 1
+
+
+def _recording_state(record) -> str:
+    """", the recording F is complete" (summary and footer written) or what to do about it."""
+    from servocell.cell.runtime.recording_file import has_footer
+
+    if not record:
+        return ""
+    if has_footer(record):
+        return f", the recording {record} is complete"
+    return f", the recording {record} has no footer (servocell recording repair {record})"
 
 
 def _num(v, fmt: str) -> str:

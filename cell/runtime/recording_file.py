@@ -148,15 +148,23 @@ def read_records(path: str | os.PathLike) -> tuple[RecordingFile, Iterator]:
     if head != MAGIC:
         what = "it is empty" if not head else f"it starts with {head!r}, an MCAP file with {MAGIC!r}"
         raise NotMcapError(f"{path}: not an MCAP file ({what})")
-    if size >= 2 * len(MAGIC) + _FOOTER_RECORD:
+    return info, _records(path, info, has_footer(path))
+
+
+def has_footer(path: str | os.PathLike) -> bool:
+    """Does the file end with an MCAP footer record and the closing magic (a writer that finished)?
+    Reads the last 37 bytes only."""
+    try:
         with open(path, "rb") as f:
+            size = f.seek(0, io.SEEK_END)
+            if size < 2 * len(MAGIC) + _FOOTER_RECORD:
+                return False
             f.seek(size - len(MAGIC) - _FOOTER_RECORD)
             tail = f.read()
-        footer_ok = tail[-len(MAGIC):] == MAGIC and tail[0] == _OP_FOOTER \
-            and struct.unpack_from("<Q", tail, 1)[0] == _FOOTER_RECORD - 9
-    else:
-        footer_ok = False
-    return info, _records(path, info, footer_ok)
+    except OSError:
+        return False
+    return tail[-len(MAGIC):] == MAGIC and tail[0] == _OP_FOOTER \
+        and struct.unpack_from("<Q", tail, 1)[0] == _FOOTER_RECORD - 9
 
 
 def _records(path: str, info: RecordingFile, footer_ok: bool) -> Iterator:
