@@ -76,6 +76,7 @@ class Recorder:
         self._w.start(profile="", library="servocell")
         if metadata:
             self._w.add_metadata("servocell.nodes", {k: json.dumps(v) for k, v in metadata.items()})
+        self._f.flush()  # an MCAP file from the start: a kill now leaves the header and the node specs
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._q: queue.Queue = queue.Queue(maxsize=2000)
