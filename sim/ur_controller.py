@@ -1514,6 +1514,11 @@ def main(argv: list[str] | None = None) -> int:
     if pose.shape != (6,):
         ap.error("--pose needs 6 comma-separated numbers")
     if args.exit_with_parent:
+        # a Ctrl-C reaches the whole process group: the parent (servocell run) stops the cell in order,
+        # arm first, and this controller must still answer while it does (it goes with the parent)
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         parent = os.getppid()
 
         def watch() -> None:

@@ -322,17 +322,21 @@ class _Run:
     def __init__(self, tmp_path: Path, *extra: str) -> None:
         self.record = tmp_path / "run.mcap"
         self.report = tmp_path / "run.json"
-        self.proc = subprocess.Popen(
+        self.proc = subprocess.Popen(  # a process group of its own, as a command started from a terminal
             [*SERVOCELL, "run", "--duration", "20", "--record", str(self.record), "--report", str(self.report),
-             "--base-port", str(_port()), *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             "--base-port", str(_port()), *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            start_new_session=True)
         self.err: list[str] = []
+        self.out: list[str] = []
         self.running = threading.Event()
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
+        self._readers = [threading.Thread(target=self._read, args=(self.proc.stderr, self.err), daemon=True),
+                         threading.Thread(target=self._read, args=(self.proc.stdout, self.out), daemon=True)]
+        for r in self._readers:
+            r.start()
 
-    def _read(self) -> None:
-        for line in self.proc.stderr:
-            self.err.append(line)
+    def _read(self, stream, lines: list[str]) -> None:
+        for line in stream:
+            lines.append(line)
             if "cell running" in line:
                 self.running.set()
 
@@ -353,13 +357,14 @@ class _Run:
 
     def finish(self, timeout: float = 30.0) -> tuple[int, str, str]:
         try:
-            out, _ = self.proc.communicate(timeout=timeout)
+            self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            out, _ = self.proc.communicate()
+            self.proc.wait()
             pytest.fail("servocell run did not exit: " + "".join(self.err[-30:]))
-        self._reader.join(5.0)
-        return self.proc.returncode, out, "".join(self.err)
+        for r in self._readers:
+            r.join(5.0)
+        return self.proc.returncode, "".join(self.out), "".join(self.err)
 
 
 def _alive(pid: int) -> bool:
@@ -418,22 +423,30 @@ def test_a_sigkilled_recording_is_recovered_repaired_and_replayed(tmp_path, capl
     assert max(out["mean_abs_difference"]) < 1e-6, out
 
 
-def test_sigterm_stops_the_cell_as_its_duration_would_and_closes_the_recording(tmp_path):
+@pytest.mark.parametrize("name, group", [("SIGTERM", False), ("SIGINT", True)],
+                         ids=["SIGTERM to the runtime", "SIGINT to the process group (Ctrl-C)"])
+def test_a_signal_stops_the_cell_as_its_duration_would_and_closes_the_recording(tmp_path, name, group):
     from servocell.cell.runtime import messages as msg
     from servocell.cell.runtime.record import read_recording
 
+    signum = getattr(signal, name)
     run = _Run(tmp_path)
     run.wait_running()
     time.sleep(1.5)
     children = run.descendants()
-    run.proc.send_signal(signal.SIGTERM)
+    if group:  # a terminal's Ctrl-C: every process of the group, the nodes and the UR emulator too
+        os.killpg(run.proc.pid, signum)
+    else:
+        run.proc.send_signal(signum)
     code, out, err = run.finish()
-    assert code == 143, err[-3000:]
-    assert "SIGTERM received: stopping as at the end of --duration" in err
-    assert f"stopped by SIGTERM, the recording {run.record} is complete: exit code 143" in err
-    assert "NOT converged" in out or "converged" in out  # the run's outcome line, as at the end of --duration
+    assert code == 128 + signum == {"SIGTERM": 143, "SIGINT": 130}[name], err[-3000:]
+    assert f"{name} received: stopping as at the end of --duration" in err
+    assert f"stopped by {name}, the recording {run.record} is complete: exit code {128 + signum}" in err
+    assert "Traceback" not in err, err[-3000:]
+    assert "converged after" in out  # the run's outcome line, as at the end of --duration
     rep = json.loads(run.report.read_text())
-    assert any("SIGTERM received" in e for e in rep["events"]), rep["events"]
+    assert any(f"{name} received" in e for e in rep["events"]), rep["events"]
+    assert "translation_error_m" in rep["final"]  # the emulator answered to the end (Ctrl-C: it ignores it)
     assert not [p for p in children if _alive(p)]  # every node and the emulator closed by the run itself
 
     with open(run.record, "rb") as f:  # complete: the standard reader and its summary
@@ -446,4 +459,4 @@ def test_sigterm_stops_the_cell_as_its_duration_would_and_closes_the_recording(t
     assert max(speeds) > 1e-3  # it moved ...
     assert max(speeds[-10:]) < 1e-9  # ... and is at rest at the end of the recording
     stops = [msg.decode(d).body.reason for k, _, d in msgs if k.endswith("/operator")]
-    assert "SIGTERM received" in stops
+    assert f"{name} received" in stops
