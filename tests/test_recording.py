@@ -206,6 +206,8 @@ def test_repair_never_overwrites_its_input_unless_told(tmp_path, capsys):
     assert main(["recording", "check", str(cut)]) == 1
     assert main(["recording", "repair", str(cut), "-o", str(cut)]) == 2
     assert "--in-place" in capsys.readouterr().err and cut.read_bytes() == before
+    assert main(["recording", "repair", str(cut), "-o", str(tmp_path / "x.mcap"), "--in-place"]) == 2
+    assert "in place" in capsys.readouterr().err and not (tmp_path / "x.mcap").exists()
     assert main(["recording", "repair", str(cut)]) == 0  # default: next to it, .repaired.mcap
     fixed = tmp_path / "cut.repaired.mcap"
     assert cut.read_bytes() == before and has_footer(fixed)
@@ -460,3 +462,31 @@ def test_a_signal_stops_the_cell_as_its_duration_would_and_closes_the_recording(
     assert max(speeds[-10:]) < 1e-9  # ... and is at rest at the end of the recording
     stops = [msg.decode(d).body.reason for k, _, d in msgs if k.endswith("/operator")]
     assert f"{name} received" in stops
+
+
+def test_servocell_record_ends_on_sigterm_with_a_complete_file(tmp_path):
+    from servocell.cell.runtime import messages as msg
+    from servocell.cell.runtime.bus import BusConfig, data_publisher, open_session
+
+    bus = BusConfig(cell="sim", base_port=_port()).with_free_ports(1).for_node(0, 1)
+    out = tmp_path / "rec.mcap"
+    with open_session(bus) as s:
+        pub = data_publisher(s, "servocell/sim/arm/state")
+        p = subprocess.Popen([*SERVOCELL, "record", "--cell", "sim", "--connect", bus.endpoint(0), "--out", str(out),
+                              "--duration", "60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            def published_and_on_disk() -> bool:  # the recorder's chunks reach the file while it records
+                pub.put(msg.encode_arm_state(0, time.monotonic_ns(), np.eye(4), np.zeros(6)))
+                return out.exists() and out.stat().st_size > 0 and inspect_recording(out).messages > 20
+            assert _sleep_until(published_and_on_disk, 20.0), p.stderr.read() if p.poll() is not None else "no data"
+            p.send_signal(signal.SIGTERM)
+            stdout, stderr = p.communicate(timeout=20)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    assert p.returncode == 143, stderr
+    assert "stopped by SIGTERM, the recording is complete: exit code 143" in stderr
+    with open(out, "rb") as f:
+        n = make_reader(f).get_summary().statistics.message_count
+    assert n > 20 and f"recorded {n // 2} messages" in stdout  # each arm state: raw and JSON

@@ -19,6 +19,7 @@ import sys
 from dataclasses import dataclass
 
 import servocell
+from servocell.cell.cli.signals import Interrupted
 from servocell.drivers.realtime import single_threaded_blas
 
 
@@ -159,6 +160,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Interrupted as exc:  # SIGINT / SIGTERM of a long command (cli/signals.py), not handled by it
+        print(f"interrupted: {exc}", file=sys.stderr)
+        return exc.exit_code
 
 
 if __name__ == "__main__":

@@ -23,7 +23,11 @@ STOP_GRACE_S = 5.0  # after a signal, the longest the run's loop may take to end
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("run", description="Start every node of a cell from one configuration (default: "
-                              "deploy/sim.toml, everything simulated) and servo until convergence.")
+                              "deploy/sim.toml, everything simulated) and servo until convergence. SIGINT (Ctrl-C) "
+                              "or SIGTERM stops the cell as the end of --duration does (the arm stopped, the report "
+                              "and a complete recording written) and exits 130 / 143; a second one stops at once. "
+                              "Exit codes: 0 converged (or not asked to), 1 not converged, 2 configuration error, "
+                              "130 / 143 stopped by SIGINT / SIGTERM.")
     add_config(p, help="the cell to run (default sim: deploy/sim.toml)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of servoing")
     p.add_argument("--no-exit-on-convergence", action="store_true", help="keep running after convergence")
@@ -31,7 +35,8 @@ def register(subparsers) -> None:
     p.add_argument("--threads", action="store_true", help="run the nodes as threads of one process")
     p.add_argument("--base-port", type=int, default=None, help="first Zenoh port of the loopback mesh")
     add_quiet(p)
-    add_output(p, "--record", "record the cell's traffic to this MCAP file", metavar="OUT.mcap")
+    add_output(p, "--record", "record the cell's traffic to this MCAP file (a SIGKILLed run loses under a second "
+               "of it: `servocell recording repair` completes the file)", metavar="OUT.mcap")
     p.set_defaults(func=_run)
     o = subparsers.add_parser("operator")
     o.add_argument("command", choices=["arm", "pause", "resume", "stop"])

@@ -296,11 +296,13 @@ def repair_recording(src: str | os.PathLike, dst: str | os.PathLike | None = Non
 
     src = Path(src)
     dst = Path(dst) if dst is not None else (src if in_place else repaired_name(src))
-    same = dst.exists() and src.exists() and os.path.samefile(src, dst)
+    info, records = read_records(src)  # not readable, not MCAP: said before anything else
+    same = dst.exists() and os.path.samefile(src, dst)
     if same and not in_place:
-        raise RecordingError(f"{dst} is the recording being repaired: choose another output, or pass in_place "
-                             f"(--in-place) to replace it")
-    info, records = read_records(src)
+        raise RecordingError(f"{dst} is the recording being repaired: choose another output, or --in-place "
+                             f"to replace it")
+    if in_place and not same:
+        raise RecordingError(f"in place: the output {dst} must be the recording {src} itself (or leave it out)")
     if dst.exists() and dst.is_dir():
         raise RecordingError(f"{dst} is a directory, not a file to write")
     with replacing(dst) as tmp:
