@@ -103,7 +103,7 @@ def measure(mode: str, kills: int, seed: int = 0) -> dict:
         for k in range(kills):
             path = Path(tmp) / f"{mode}{k}.mcap"
             if mode == "run":
-                t_kill = _kill_run(path, 26500 + 20 * k + (os.getpid() % 50) * 200, rnd.uniform(0.5, 3.0))
+                t_kill = _kill_run(path, 26500 + (os.getpid() % 20) * 100 + 20 * k, rnd.uniform(0.5, 3.0))
             else:
                 t_kill = _kill_small(path, rnd.uniform(1.0, 4.0))
             info = inspect_recording(path)

@@ -13,7 +13,6 @@ import json
 import logging
 import os
 import signal
-import struct
 import subprocess
 import sys
 import threading
@@ -124,7 +123,7 @@ def test_every_cut_recovers_exactly_the_complete_chunks_and_repairs(tmp_path, co
         assert info.messages == last and not info.complete and info.truncated
         assert info.data_end <= cut and "TRUNCATED" in info.describe()
         lost_chunks_said += info.lost_chunk_log_times is not None
-        if cut < data_end and cut % 5 == 0:  # the repaired file: what the standard reader opens
+        if cut < data_end and (cut % 23 == 0 or cut in ends):  # the repaired file: what the standard reader opens
             out = repair_recording(cut_path, tmp_path / "fixed.mcap")
             assert out.messages == last
             assert _standard(tmp_path / "fixed.mcap") == got
@@ -386,7 +385,7 @@ def test_a_sigkilled_recording_is_recovered_repaired_and_replayed(tmp_path, capl
     children = run.descendants()
     t_kill = time.time_ns()  # the recorder's log times are time.time_ns() at arrival
     run.proc.kill()
-    code, _, err = run.finish()
+    code, _, _ = run.finish()
     assert code == -signal.SIGKILL
     # the killed runtime's nodes and emulator see it gone and exit (their orphan watches)
     assert _sleep_until(lambda: not [p for p in children if _alive(p)], 15.0), [p for p in children if _alive(p)]

@@ -29,8 +29,8 @@ import datetime
 import io
 import os
 import struct
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 from servocell.drivers.files import replacing
 
