@@ -19,6 +19,7 @@ import sys
 from dataclasses import dataclass
 
 import servocell
+from servocell.cell.cli.signals import Interrupted
 from servocell.drivers.realtime import single_threaded_blas
 
 
@@ -43,6 +44,8 @@ COMMANDS = (
     Command("operator", "servocell.cell.cli.run", "arm, pause, resume or stop a running cell (stop always wins)"),
     Command("record", "servocell.cell.cli.record", "record a running cell's traffic to an MCAP file"),
     Command("replay", "servocell.cell.cli.record", "play a recording into a tracker and servo core"),
+    Command("recording", "servocell.cell.cli.record",
+            "check or repair an MCAP recording whose writer was killed (no summary, no footer)"),
 )
 
 
@@ -157,6 +160,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Interrupted as exc:  # SIGINT / SIGTERM of a long command (cli/signals.py), not handled by it
+        print(f"interrupted: {exc}", file=sys.stderr)
+        return exc.exit_code
 
 
 if __name__ == "__main__":
