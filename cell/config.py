@@ -257,6 +257,39 @@ class ZenohSection(_Strict):
     connect: list[str] = []  # explicit endpoints (e.g. a router's); replaces the loopback mesh
     listen: list[str] = []
     shared_memory: bool = True
+    # "mtls" (default): every session authenticates with the cell's certificates and enforces the
+    # cell's access control (cell/runtime/security.py); "none": plain TCP, anyone who reaches an
+    # endpoint may command the arm -- loopback only, for comparisons (bench/latency.py)
+    security: Literal["mtls", "none"] = "mtls"
+    # the cell's keys (`servocell keys init --cell NAME DIR`; relative to this file); none on a
+    # one-host cell: ephemeral keys for each run
+    keys: str | None = None
+
+    @model_validator(mode="after")
+    def _endpoints_are_authenticated(self):
+        from servocell.cell.runtime.security import is_loopback  # no Zenoh, no cryptography
+
+        hosts = [self.host] + [_endpoint_host(e) for e in (*self.connect, *self.listen)]
+        remote = [h for h in hosts if not is_loopback(h)]
+        if self.security == "none":
+            if remote:
+                raise ValueError(f"security = \"none\" with an endpoint that is not loopback ({remote[0]}): "
+                                 "anyone on that network could command the arm; set security = \"mtls\" and "
+                                 "keys = DIR (servocell keys init --cell NAME DIR)")
+            return self
+        if (remote or self.mode == "client") and self.keys is None:
+            raise ValueError(f"a cell reached over the network ({', '.join(remote) or 'mode = client'}) needs its "
+                             "keys for mTLS: add keys = \"DIR\" (create them with servocell keys init --cell NAME DIR)")
+        for e in (*self.connect, *self.listen):
+            if not e.startswith("tls/"):
+                raise ValueError(f"endpoint {e!r}: with security = \"mtls\" every endpoint is tls/HOST:PORT")
+        return self
+
+
+def _endpoint_host(endpoint: str) -> str:
+    """The host of a Zenoh endpoint such as tls/192.168.1.20:7447 or tcp/[::1]:7447."""
+    addr = endpoint.split("/", 1)[-1].split("#", 1)[0]
+    return addr.rsplit(":", 1)[0] if ":" in addr else addr
 
 
 class TaskSection(_Strict):

@@ -98,7 +98,7 @@ def test_servo_and_arm_nodes_in_process_staleness_and_stop_wins():
         s.declare_subscriber(keys.health("*"), lambda smp: health.__setitem__(
             *(lambda h: (h["node"], h))(msg.decode(smp.payload.to_bytes()).body.info)))
         feat = s.declare_publisher(keys.features("cam0"))
-        op = command_publisher(s, keys.operator, realtime=True)
+        op = command_publisher(s, keys.operator_of("operator"), realtime=True)
         try:
             for n in nodes:
                 n.start()
@@ -128,7 +128,7 @@ def test_servo_and_arm_nodes_in_process_staleness_and_stop_wins():
             # nothing more: the arm node stops on its own
             assert _wait(lambda: not health["arm"].get("moving") and health["arm"]["stop_events"])
             # malformed features and commands: counted, survived
-            for key in (keys.features("cam0"), keys.arm_cmd, keys.operator):
+            for key in (keys.features("cam0"), keys.arm_cmd, keys.operator_of("operator")):
                 s.put(key, b"garbage")
             assert _wait(lambda: health["servo"]["counters"].get("malformed", 0) >= 2
                          and health["arm"]["counters"].get("malformed", 0) >= 2)

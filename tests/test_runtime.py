@@ -65,12 +65,12 @@ def test_sim_cell_converges_and_survives_malformed_messages_on_every_key():
         bad = [b"", b"junk", b"XX" + good[2:], good[:2] + b"\x09" + good[3:], good[:-3], good + b"\x00",
                msg.encode_laser_cmd(1, 2, True)[:-1] + b"\x05"]
         keys = [k.frame("cam0"), k.features("cam0"), k.arm_cmd, k.arm_state, k.laser_cmd, k.laser_state,
-                k.operator, k.health("servo"), k.health("arm")]
+                k.operator_of("operator"), k.health("servo"), k.health("arm")]
         for key in keys:
             for b in bad:
                 cell.session.put(key, b)
         # and a well-formed message of the wrong type on each command key
-        for key in (k.arm_cmd, k.operator, k.laser_cmd, k.features("cam0"), k.frame("cam0")):
+        for key in (k.arm_cmd, k.operator_of("operator"), k.laser_cmd, k.features("cam0"), k.frame("cam0")):
             cell.session.put(key, msg.encode_health(1, 2, {"node": "intruder"}))
         rep = cell.run(duration_s=50.0, exit_on_convergence=True)
         assert rep["converged"], run_summary(rep)

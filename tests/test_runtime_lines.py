@@ -142,7 +142,7 @@ def test_laser_node_follows_the_cell_and_retries_a_lost_off():
         node = InProcessNode(LaserNodeSpec(fw.link, on_while_running=True), cfg.for_node(1, 2))
         keys = Keys("lz")
         with open_session(cfg.for_node(0, 2)) as s:
-            op = command_publisher(s, keys.operator, realtime=True)
+            op = command_publisher(s, keys.operator_of("operator"), realtime=True)
             cmd = command_publisher(s, keys.laser_cmd)
             try:
                 node.start()
@@ -183,7 +183,7 @@ def test_lines_servo_latches_a_lost_track_until_the_next_arm():
     nan = np.full(9, np.nan)
     with open_session(cfg.for_node(0, 2)) as s:
         s.declare_subscriber(keys.arm_cmd, lambda smp: twists.append(msg.decode(smp.payload.to_bytes()).body))
-        op = command_publisher(s, keys.operator, realtime=True)
+        op = command_publisher(s, keys.operator_of("operator"), realtime=True)
         pub = data_publisher(s, keys.lines("cam0"))
 
         def send(status):

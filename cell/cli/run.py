@@ -43,6 +43,10 @@ def register(subparsers) -> None:
     o.add_argument("--cell", default="sim", help="cell name (key prefix servocell/<cell>)")
     o.add_argument("--connect", default="tcp/127.0.0.1:17447",
                    help="a node's or router's endpoint (servocell run prints the runtime's)")
+    o.add_argument("--keys", default=None, metavar="DIR",
+                   help="the cell's keys (`servocell keys init`; servocell run prints an ephemeral cell's): "
+                        "needed for a tls/ endpoint")
+    o.add_argument("--identity", default="operator", help="who sends it: an operator identity of the cell's keys")
     o.add_argument("--reason", default="operator command line")
     o.set_defaults(func=_operator)
 
@@ -67,8 +71,10 @@ def _run(args) -> int:
     with StopSignals() as stop:  # SIGINT / SIGTERM: the stop of the end of --duration (cli/signals.py)
         try:
             with Cell(plan, processes=False if args.threads else None, record=record) as cell:
-                log.info(f"nodes up; operator endpoint {cell.plan.bus.endpoint(0)} "
-                         f"(servocell operator stop --cell {cfg.cell.name} --connect {cell.plan.bus.endpoint(0)})")
+                keys = f" --keys {cell.cell_keys.directory}" if cell.cell_keys is not None else ""
+                log.info(f"nodes up ({cell.security_summary()['transport']}); operator endpoint "
+                         f"{cell.plan.bus.endpoint(0)} (servocell operator stop --cell {cfg.cell.name} "
+                         f"--connect {cell.plan.bus.endpoint(0)}{keys})")
                 stop.request_mode(lambda signum: _stop_on_signal(cell, signum), grace_s=STOP_GRACE_S)
                 rep = cell.run(duration, exit_conv, progress)
                 stop.finishing()  # closing the cell and the recording, the report: a signal waits for them
@@ -145,14 +151,30 @@ def _measured(rep: dict) -> str:
 
 def _operator(args) -> int:
     from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, open_session  # Zenoh
+    from servocell.cell.runtime.security import CellKeys, SecurityError
 
     cmd = {"arm": msg.OperatorCommand.ARM, "pause": msg.OperatorCommand.PAUSE, "resume": msg.OperatorCommand.RESUME,
            "stop": msg.OperatorCommand.STOP}[args.command]
-    with open_session(BusConfig(cell=args.cell, mode="client", connect=[args.connect])) as s:
-        pub = command_publisher(s, Keys(args.cell).operator, realtime=True)
-        time.sleep(0.3)  # let the client's subscriptions be known
-        for _ in range(1 if cmd is msg.OperatorCommand.ARM else 3):  # stop / pause / resume are idempotent
-            pub.put(msg.encode_operator(time.monotonic_ns(), time.monotonic_ns(), cmd, args.reason))
-            time.sleep(0.05)
-    print(f"sent {args.command} to servocell/{args.cell} via {args.connect}")
+    tls = None
+    if args.connect.startswith("tls/") or args.keys:
+        if not args.keys:
+            print(f"servocell operator: {args.connect} is a tls/ endpoint: give the cell's keys with --keys DIR",
+                  file=sys.stderr)
+            return 2
+        try:
+            tls = CellKeys.load(args.keys, args.cell).identity(args.identity)
+        except SecurityError as exc:
+            print(f"servocell operator: {exc}", file=sys.stderr)
+            return 2
+    try:
+        with open_session(BusConfig(cell=args.cell, mode="client", connect=[args.connect], tls=tls)) as s:
+            pub = command_publisher(s, Keys(args.cell).operator_of(args.identity), realtime=True)
+            time.sleep(0.3)  # let the client's subscriptions be known
+            for _ in range(1 if cmd is msg.OperatorCommand.ARM else 3):  # stop / pause / resume are idempotent
+                pub.put(msg.encode_operator(time.monotonic_ns(), time.monotonic_ns(), cmd, args.reason))
+                time.sleep(0.05)
+    except Exception as exc:  # noqa: BLE001 - zenoh.ZError: refused (credentials) or nobody there
+        print(f"servocell operator: no session with {args.connect}: {exc}", file=sys.stderr)
+        return 1
+    print(f"sent {args.command} to servocell/{args.cell} via {args.connect} as {args.identity}")
     return 0

@@ -12,6 +12,9 @@
   (operator) / INTERACTIVE_HIGH (twists, laser), express.
 - Liveliness tokens ``servocell/<cell>/alive/<node>``: every node declares one; the others see a
   DELETE when its session goes away (crash, kill, close).
+- Security (cell/runtime/security.py): with ``tls`` set, every endpoint is ``tls/``, each session
+  presents its identity's certificate and requires the peer's (mutual TLS, the cell's CA), and
+  enforces ``acl`` (Zenoh access control by certificate common name, deny by default).
 - Always close sessions (:func:`open_session` is a context manager): a session left open with a
   callback subscriber keeps the interpreter from exiting.
 """
@@ -24,9 +27,12 @@ import json
 import socket
 import threading
 import time
+import dataclasses
 from dataclasses import dataclass, field
 
 import zenoh
+
+from servocell.cell.runtime.security import TlsIdentity
 
 
 @dataclass
@@ -45,6 +51,20 @@ class BusConfig:
     connect: list[str] = field(default_factory=list)
     shared_memory: bool = True
     extra: dict = field(default_factory=dict)  # raw Zenoh config keys (dotted path -> JSON value)
+    tls: TlsIdentity | None = None  # mutual TLS as this identity (security.CellKeys.identity)
+    acl: dict | None = None  # Zenoh access_control (security.access_control)
+    # the cell asks for mTLS + ACL: the supervisor gives every session its identity when it starts
+    # (keys_dir: the cell's keys; None: ephemeral ones for this run, one host only)
+    secure: bool = False
+    keys_dir: str | None = None
+
+    @property
+    def identity(self) -> str:
+        """Who this session is on the bus: its certificate's name (``anonymous`` without TLS)."""
+        return self.tls.identity if self.tls is not None else "anonymous"
+
+    def as_identity(self, tls: TlsIdentity | None) -> "BusConfig":
+        return dataclasses.replace(self, tls=tls)
 
     def with_free_ports(self, n_slots: int, tries: int = 200) -> "BusConfig":
         """The same mesh moved up to the first ``n_slots`` consecutive free TCP ports from base_port
@@ -64,19 +84,30 @@ class BusConfig:
                 finally:
                     sk.close()
             if ok:
-                return BusConfig(self.cell, self.mode, self.host, port, [], [], self.shared_memory, dict(self.extra))
+                return dataclasses.replace(self, base_port=port, listen=[], connect=[], extra=dict(self.extra))
             port += n_slots + 1
         raise OSError(f"no {n_slots} consecutive free ports from {self.base_port} on {self.host}")
 
+    @property
+    def scheme(self) -> str:
+        return "tls" if self.tls is not None or self.secure else "tcp"
+
+    def joining(self, n_slots: int, tls: TlsIdentity | None) -> "BusConfig":
+        """A session that joins a running one-host mesh of ``n_slots`` sessions without listening
+        (an operator's or a monitor's), as identity ``tls``."""
+        if self.mode != "peer" or self.listen or self.connect:
+            return dataclasses.replace(self, tls=tls)
+        return dataclasses.replace(self, tls=tls, listen=[], connect=[self.endpoint(j) for j in range(n_slots)])
+
     def endpoint(self, slot: int) -> str:
-        return f"tcp/{self.host}:{self.base_port + slot}"
+        return f"{self.scheme}/{self.host}:{self.base_port + slot}"
 
     def for_node(self, slot: int, n_slots: int) -> "BusConfig":
         """Node ``slot`` of a one-host mesh of ``n_slots`` sessions."""
         if self.mode != "peer" or self.listen or self.connect:
             return self  # explicit endpoints (e.g. a router): every node uses them as given
-        return BusConfig(self.cell, self.mode, self.host, self.base_port, [self.endpoint(slot)],
-                         [self.endpoint(j) for j in range(n_slots) if j != slot], self.shared_memory, dict(self.extra))
+        return dataclasses.replace(self, listen=[self.endpoint(slot)], extra=dict(self.extra),
+                                   connect=[self.endpoint(j) for j in range(n_slots) if j != slot])
 
     def zenoh_config(self) -> zenoh.Config:
         conf = zenoh.Config()
@@ -87,6 +118,10 @@ class BusConfig:
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "false")
         conf.insert_json5("transport/shared_memory/enabled", "true" if self.shared_memory else "false")
+        if self.tls is not None:
+            conf.insert_json5("transport/link/tls", json.dumps(self.tls.zenoh_tls()))
+        if self.acl is not None:
+            conf.insert_json5("access_control", json.dumps(self.acl))
         for k, v in self.extra.items():
             conf.insert_json5(k.replace(".", "/"), json.dumps(v))
         return conf
@@ -125,7 +160,12 @@ class Keys:
 
     @property
     def operator(self) -> str:
-        return f"{self.root}/operator"
+        """Every operator command (subscribe): ``operator/<identity>``, one key per sender."""
+        return f"{self.root}/operator/*"
+
+    def operator_of(self, identity: str) -> str:
+        """Where ``identity`` publishes its operator commands (the ACL lets it put there only)."""
+        return f"{self.root}/operator/{identity}"
 
     def health(self, node: str = "*") -> str:
         return f"{self.root}/health/{node}"

@@ -229,8 +229,10 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
     task = cfg.task or TaskSection()
     servo = cfg.servo or ServoSection()
     lines = cfg.lines or LinesSection()
+    keys_dir = cfg.resolve(str(Path(zen.keys).expanduser())) if zen.keys is not None else None
     bus = BusConfig(cfg.cell.name, zen.mode, zen.host, base_port or zen.base_port, list(zen.listen),
-                    list(zen.connect), zen.shared_memory)
+                    list(zen.connect), zen.shared_memory, secure=zen.security == "mtls",
+                    keys_dir=keys_dir)
     plan = CellPlan(bus, [], runtime=rt)
     plan.task = task.kind
     cam_name = cfg.camera.name if cfg.camera is not None else "cam0"

@@ -245,7 +245,7 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
     offline = speed == 0
     if offline and tracked:
         frames = [(t, d) for t, d in frames if msg.decode_header(d).seq in tracked]
-    ops = [(t, d) for k, t, d in msgs if k == src.operator and _ok(d, msg.MsgType.OPERATOR)]
+    ops = [(t, d) for k, t, d in msgs if _is_operator_key(src, k) and _ok(d, msg.MsgType.OPERATOR)]
     timeline = sorted([(t, False, d) for t, d in frames] + [(t, True, d) for t, d in ops], key=lambda e: (e[0], e[1]))
     nodes_specs = list(node_specs)
     if offline:  # the frames keep their recorded capture times: their age means nothing here
@@ -270,14 +270,16 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
         with open_session(bus.for_node(0, n)) as s:
             s.declare_subscriber(keys.arm_cmd, on_twist)
             fpub = frame_publisher(s, keys.frame(cam))
-            op = command_publisher(s, keys.operator, realtime=True)
+            op = command_publisher(s, keys.operator_of("runtime"), realtime=True)
             for nd in nodes:
                 nd.start()
             for nd in nodes:
                 nd.ready.wait(10.0)
             time.sleep(0.5)
             t_rec0, t0 = timeline[0][0], time.monotonic_ns()
-            stamp0 = msg.decode_header(frames[0][1]).stamp_ns
+            # frame by frame, the recorded stamps moved so that the newest is now: none is in the
+            # future (the nodes refuse those), the differences between them are the recorded ones
+            stamp_shift = t0 - max(msg.decode_header(d).stamp_ns for _t, _o, d in timeline)
             if not ops:  # recorded without the operator's commands: arm at once
                 op.put(msg.encode_operator(1, time.monotonic_ns(), msg.OperatorCommand.ARM, "replay"))
                 time.sleep(0.2)
@@ -290,7 +292,7 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
                 hdr = msg.decode_header(d)
                 # frame by frame: the recorded capture times (the laws' clock: the same twists);
                 # paced: shifted to now, so the staleness rules hold as in the cell
-                stamp = hdr.stamp_ns + (t0 - stamp0) if offline else time.monotonic_ns()
+                stamp = hdr.stamp_ns + stamp_shift if offline else time.monotonic_ns()
                 b = bytearray(d)
                 b[_STAMP_OFFSET:_STAMP_OFFSET + 8] = int(stamp).to_bytes(8, "little", signed=True)
                 if is_op:  # the operator's ARM / PAUSE / STOP where they came in the run
@@ -334,6 +336,11 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
             "median_abs_difference": np.median(diff, 0).tolist() if len(diff) else None,
             "final_status": twists[-1].status.name if twists else None,
             "frames_without_twist": waited_out if offline else None}
+
+
+def _is_operator_key(keys: Keys, key: str) -> bool:
+    """operator/<identity> (and the single operator key of recordings made before identities)."""
+    return key == f"{keys.root}/operator" or key.startswith(f"{keys.root}/operator/")
 
 
 def _law_stepped(t) -> bool:

@@ -6,7 +6,9 @@ resume, stop), watches health and liveliness, and writes the report.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import multiprocessing as mp
+import shutil
 import threading
 import time
 
@@ -14,7 +16,9 @@ import numpy as np
 import zenoh
 
 from servocell.cell.runtime import messages as msg
-from servocell.cell.runtime.bus import Keys, command_publisher, open_session
+from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, open_session
+from servocell.cell.runtime.security import (CellKeys, SecurityError, access_control, ephemeral_keys, may_arm,
+                                             operator_source)
 from servocell.cell.runtime.nodes.base import OperatorMode
 from servocell.cell.runtime.nodes.run import InProcessNode, node_main
 from servocell.drivers.realtime import single_threaded_blas
@@ -22,6 +26,9 @@ from servocell.cell.runtime.plan import CellPlan
 from servocell.cell.runtime.record import Recorder
 from servocell.cell.runtime.specs import spec_to_dict
 from servocell.servo.geometry import invert_T, rotation_angle
+
+
+RUNTIME = "runtime"  # the supervisor's identity on the bus
 
 
 class Cell:
@@ -49,9 +56,14 @@ class Cell:
         self.procs: dict[str, object] = {}
         self._stops: dict[str, object] = {}
         self._op_seq = 0
+        self._seen_ops: set = set()
+        self._node_names = {sp.name for sp in plan.specs}
         self._op_stop: threading.Event | None = None
         self._op_thread: threading.Thread | None = None
         self.t0 = time.monotonic()
+        self.cell_keys: CellKeys | None = None
+        self._ephemeral = False
+        self.operator_log: list[dict] = []  # every operator command seen: when, from whom, what
 
     # lifecycle
     def start(self, timeout_s: float = 60.0) -> "Cell":
@@ -63,7 +75,7 @@ class Cell:
 
     def _start(self, timeout_s: float) -> "Cell":
         self.plan.prepare()  # a simulated cell teaches itself first (the taught data goes to its nodes)
-        self.plan.bus = self.plan.bus.with_free_ports(self.n + 1)
+        self.plan.bus = self._secured(self.plan.bus.with_free_ports(self.n + 1))
         bus0 = self.plan.bus.for_node(0, self.n + 1)
         self._session_cm = open_session(bus0)
         self.session = self._session_cm.__enter__()
@@ -73,11 +85,13 @@ class Cell:
             s.declare_subscriber(self.keys.arm_cmd, self._on_twist),
             s.liveliness().declare_subscriber(self.keys.alive("*"), self._on_alive, history=True),
         ]
-        self.op_pub = command_publisher(s, self.keys.operator, realtime=True)
-        # the operator state is repeated (the newest command seen on the bus, from anyone: a STOP from
-        # another terminal or from the arm node is what gets repeated), so a node whose subscription
-        # was not yet known when a command was sent still gets it
-        self._last_op: tuple | None = None
+        self.op_pub = command_publisher(s, self.keys.operator_of(RUNTIME), realtime=True)
+        # the runtime repeats its own operator state (its own commands, and a STOP it saw: from a node,
+        # from an operator) so that a node whose subscription was not yet known when a command went out
+        # still gets it; a repeat keeps its sequence number and stamp, so a node never applies it twice.
+        # An operator's command from outside the mesh (servocell operator, connected to the runtime
+        # only) is relayed as the runtime's own.
+        self._repeat: tuple | None = None  # (seq, stamp_ns, command, reason)
         self._subs.append(s.declare_subscriber(self.keys.operator, self._on_operator))
         self._op_stop = threading.Event()
         self._op_thread = threading.Thread(target=self._repeat_operator, daemon=True, name="operator-repeat")
@@ -89,7 +103,7 @@ class Cell:
         ctx = mp.get_context("spawn")
         single_threaded_blas()  # each node computes on one thread: the cell's parallelism is its processes
         for i, spec in enumerate(self.plan.specs):
-            bus = self.plan.bus.for_node(i + 1, self.n + 1)
+            bus = self.plan.bus.for_node(i + 1, self.n + 1).as_identity(self._identity(spec.name))
             if self.processes:
                 stop = ctx.Event()
                 p = ctx.Process(target=node_main, args=(spec, bus, stop), name=f"servocell-{spec.name}", daemon=False)  # the arm node has a child (URArm)
@@ -112,6 +126,33 @@ class Cell:
         else:
             raise RuntimeError(f"nodes not up within {timeout_s} s: missing {sorted(names - self.alive)}")
         return self
+
+    def _secured(self, bus: BusConfig) -> BusConfig:
+        """A secure cell's bus: its keys (the configured directory, or ephemeral ones for this run),
+        the ACL of its identities, and the runtime's own identity."""
+        if not bus.secure:
+            return bus
+        names = [sp.name for sp in self.plan.specs]
+        if bus.keys_dir is None:
+            self.cell_keys = ephemeral_keys(bus.cell, [RUNTIME, "operator", "monitor", *names])
+            self._ephemeral = True
+        else:
+            self.cell_keys = CellKeys.load(bus.keys_dir, bus.cell)
+        idents = self.cell_keys.identities()
+        missing = sorted(set([RUNTIME, *names]) - set(idents))
+        if missing:
+            raise SecurityError(f"{self.cell_keys.directory}: no certificate for {', '.join(missing)} "
+                                f"(`servocell keys add --cell {bus.cell} {self.cell_keys.directory} NAME`)")
+        bus = dataclasses.replace(bus, acl=access_control(bus.cell, idents))
+        return bus.as_identity(self.cell_keys.identity(RUNTIME))
+
+    def _identity(self, name: str):
+        return self.cell_keys.identity(name) if self.cell_keys is not None else None
+
+    def join_config(self, identity: str = "operator") -> BusConfig:
+        """The bus configuration of a session that joins this running cell as ``identity`` (a test's
+        operator or monitor; an insecure cell: anonymous)."""
+        return self.plan.bus.joining(self.n + 1, self._identity(identity))
 
     def _reasons(self, names) -> str:
         return "; ".join(f"{n}: {self.health.get(n, {}).get('reason', '?')}" for n in names)
@@ -145,6 +186,8 @@ class Cell:
                 self._session_cm.__exit__(None, None, None)
             self._session_cm = None
         self.plan.close()
+        if self._ephemeral and self.cell_keys is not None:
+            shutil.rmtree(self.cell_keys.directory, ignore_errors=True)
 
     def __enter__(self) -> "Cell":
         return self.start()
@@ -163,8 +206,9 @@ class Cell:
             m = msg.decode(sample.payload.to_bytes(), msg.MsgType.HEALTH)
         except msg.MessageError:
             return
+        node = str(sample.key_expr).rsplit("/", 1)[-1]  # the key, which only that node may put on (ACL)
         with self._lock:
-            self.health[m.body.info.get("node", "?")] = m.body.info
+            self.health[node] = m.body.info
 
     def _on_twist(self, sample) -> None:
         try:
@@ -192,30 +236,41 @@ class Cell:
             m = msg.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR)
         except msg.MessageError:
             return
+        source = operator_source(str(sample.key_expr))
+        if source == RUNTIME:
+            return  # its own (a session does not hear itself through the ACL: never trust that)
+        cmd, reason = m.body.command, m.body.reason
+        t = time.monotonic() - self.t0
         with self._lock:
-            new = (m.body.command, m.body.reason, m.header.stamp_ns)
-            if m.body.command is msg.OperatorCommand.STOP and (self._last_op is None or self._last_op[:2] != new[:2]) \
-                    and not m.body.reason.startswith("cell closing"):
-                self.events.append(f"{time.monotonic() - self.t0:.3f} s: stop: {m.body.reason}")
-            if self._last_op is None or self._last_op[0] is not msg.OperatorCommand.STOP \
-                    or m.body.command is msg.OperatorCommand.ARM:
-                if self._last_op is None or m.body.command is not msg.OperatorCommand.ARM \
-                        or new[2] > self._last_op[2]:
-                    self._last_op = new  # after a STOP only a newer ARM replaces it
+            key = (source, m.header.seq, m.header.stamp_ns)
+            if key in self._seen_ops:
+                return
+            self._seen_ops.add(key)
+            self.operator_log.append({"t_s": round(t, 3), "source": source, "command": cmd.name, "reason": reason})
+            if cmd in (msg.OperatorCommand.ARM, msg.OperatorCommand.RESUME) and not may_arm(source):
+                self.events.append(f"{t:.3f} s: refused {cmd.name} from {source} (not an operator identity)")
+                return
+            if cmd is msg.OperatorCommand.STOP and not reason.startswith("cell closing"):
+                self.events.append(f"{t:.3f} s: stop ({source}): {reason}")
+        if source not in self._node_names:  # from outside the mesh: relayed as the runtime's own
+            self.operator(cmd, f"{reason} (from {source})")
+        elif cmd is msg.OperatorCommand.STOP:  # a node's stop reached the mesh: repeat it for late ones
+            self.operator(cmd, f"{reason} (from {source})")
 
     def _repeat_operator(self, period_s: float = 0.5) -> None:
         while not self._op_stop.wait(period_s):
             with self._lock:
-                last = self._last_op
+                last = self._repeat
             if last is not None:
                 with contextlib.suppress(Exception):
-                    self._op_seq += 1
-                    # the original stamp: nodes order commands by it, so a repeat is never "newer"
-                    self.op_pub.put(msg.encode_operator(self._op_seq, last[2], last[0], last[1]))
+                    self.op_pub.put(msg.encode_operator(*last))
 
     def operator(self, command: msg.OperatorCommand, reason: str = "") -> None:
-        self._op_seq += 1
-        self.op_pub.put(msg.encode_operator(self._op_seq, time.monotonic_ns(), command, reason))
+        with self._lock:
+            self._op_seq += 1
+            self._repeat = (self._op_seq, time.monotonic_ns(), command, reason)
+            last = self._repeat
+        self.op_pub.put(msg.encode_operator(*last))
 
     def arm(self) -> None:
         self.converged_at = None
@@ -234,6 +289,18 @@ class Cell:
         D = invert_T(T_bc) @ self.plan.truth["T_base_goal"]
         return {"translation_error_m": float(np.linalg.norm(D[:3, 3])),
                 "rotation_error_deg": float(np.degrees(rotation_angle(D[:3, :3])))}
+
+    def security_summary(self) -> dict:
+        b = self.plan.bus
+        out = {"transport": "mTLS, cell CA" if b.tls is not None else "tcp, unauthenticated",
+               "access_control": "by certificate name, deny by default" if b.acl is not None else "none",
+               "keys": None if self.cell_keys is None else
+               ("ephemeral (this run)" if self._ephemeral else str(self.cell_keys.directory))}
+        refused = {k: v.get("operator_refused") for k, v in self.health.items() if v.get("operator_refused")}
+        future = {k: v.get("counters", {}).get("future_stamp", 0) for k, v in self.health.items()}
+        out["operator_refused"] = refused
+        out["future_stamps_refused"] = {k: v for k, v in future.items() if v}
+        return out
 
     def node_health(self, name: str) -> dict:
         with self._lock:
@@ -307,6 +374,10 @@ class Cell:
             "malformed": {k: v.get("counters", {}).get("malformed", 0) for k, v in health.items()},
             "stop_events": arm.get("stop_events", []),
             "events": list(self.events),
+            # provenance: who sent each operator command (the key operator/<identity>, which the ACL
+            # lets only that identity put on); twists on arm/cmd can only come from the servo core
+            "operator_commands": list(self.operator_log),
+            "security": self.security_summary(),
             "nodes": health,
         }
         emu = self.plan.truth.get("emulator")

@@ -37,7 +37,7 @@ class ArmNode(Node):
         self._twist = None  # (twist, stamp_ns, arrival_ns, seq, status, reason)
         self._want_enable = False
         self.pub_state = data_publisher(session, keys.arm_state)
-        self.pub_op = command_publisher(session, keys.operator, realtime=True)  # to broadcast a latched stop
+        self.pub_op = command_publisher(session, keys.operator_of(spec.name), realtime=True)  # to broadcast a latched stop
         self.stats = LoopStats(1.0 / spec.rate_hz)
         self.latencies = collections.deque(maxlen=20000)  # capture -> command sent to the Arm
         self.arrivals = collections.deque(maxlen=20000)  # capture -> twist arrived here
@@ -59,14 +59,16 @@ class ArmNode(Node):
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.TWIST, self.keys.arm_cmd)
         if m is None:
             return
+        now = time.monotonic_ns()
+        # newest by arrival (a sender's stamp orders nothing); the data's age is the stricter of its
+        # capture stamp and its arrival (decode refused stamps beyond MAX_FUTURE_NS ahead)
+        stamp = min(m.header.stamp_ns, now)
         with self._lock:
-            if self._twist is None or m.header.stamp_ns >= self._twist[1]:
-                now = time.monotonic_ns()
-                self._twist = (m.body.twist, m.header.stamp_ns, now, m.header.seq, m.body.status, m.body.reason)
-                self.arrivals.append(now - m.header.stamp_ns)
-                sent = sent_ns(sample)
-                if sent:
-                    self.hops.append(now - sent)
+            self._twist = (m.body.twist, stamp, now, m.header.seq, m.body.status, m.body.reason)
+            self.arrivals.append(now - stamp)
+            sent = sent_ns(sample)
+            if sent:
+                self.hops.append(now - sent)
         self._new_twist.set()
 
     def _on_operator(self, sample) -> None:
@@ -74,11 +76,14 @@ class ArmNode(Node):
         if m is None:
             return
         prev = self.op.mode
-        v = self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
+        v = self.op.apply_message(m, str(sample.key_expr))
+        if m.body.command in (msg.OperatorCommand.ARM, msg.OperatorCommand.STOP) and v is not prev:
+            with self._lock:  # a new run starts from no twist: nothing received before it can move the arm
+                self._twist = None
         if v is OperatorMode.STOPPED:
             if prev is not OperatorMode.STOPPED or self.moving:
-                self._stop(f"operator stop: {m.body.reason}", None)  # at once, from the callback
-        elif m.body.command is msg.OperatorCommand.ARM and prev is not OperatorMode.RUNNING:
+                self._stop(f"operator stop ({self.op.source}): {m.body.reason}", None)  # at once, from the callback
+        elif v is OperatorMode.RUNNING and m.body.command is msg.OperatorCommand.ARM and prev is not OperatorMode.RUNNING:
             self._want_enable = True  # on the transition only (the runtime repeats the operator state)
 
     def _latch_stop(self, reason: str, data_ns) -> None:
@@ -86,7 +91,7 @@ class ArmNode(Node):
         self.op.apply(msg.OperatorCommand.STOP, reason)
         self._stop(reason, data_ns)
         with contextlib.suppress(Exception):
-            self.pub_op.put(msg.encode_operator(self.next_seq(self.keys.operator), time.monotonic_ns(),
+            self.pub_op.put(msg.encode_operator(self.next_seq("operator"), time.monotonic_ns(),
                                                 msg.OperatorCommand.STOP, f"arm node: {reason}"))
 
     def _on_alive(self, sample) -> None:

@@ -14,10 +14,15 @@ import numpy as np
 
 from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import Keys, data_publisher
+from servocell.cell.runtime.security import may_arm, operator_source
 
 log = logging.getLogger("servocell.nodes")
 
 HEALTH_PERIOD_S = 0.2
+# A message stamped later than its arrival by more than this is refused (counted "future_stamp"):
+# every stamp is the monotonic clock of this host, taken at capture or at sending, so a future stamp
+# is a forgery or a clock of another host, and it must not make stale data look fresh.
+MAX_FUTURE_NS = 2_000_000
 
 
 # --- loop figures ------------------------------------------------------------------------------
@@ -127,6 +132,13 @@ class Node:
                 self._malformed_logged += 1
             self.last_malformed = f"{key}: {exc}"
             return None
+        ahead = m.header.stamp_ns - time.monotonic_ns()
+        if ahead > MAX_FUTURE_NS:
+            self.counters["future_stamp"] += 1
+            self.last_malformed = f"{key}: stamped {ahead * 1e-6:.1f} ms in the future (refused beyond {MAX_FUTURE_NS * 1e-6:g} ms)"
+            if self.counters["future_stamp"] <= 5 or self.counters["future_stamp"] % 100 == 0:
+                log.warning("%s: refused %s", self.name, self.last_malformed)
+            return None
         self.counters["received"] += 1
         return m
 
@@ -141,7 +153,13 @@ class Node:
     def health(self) -> dict:
         return {"node": self.name, "kind": self.kind, "state": self.state, "reason": self.reason,
                 "priority": PROCESS_PRIORITY, "counters": dict(self.counters), "loop": self.stats.summary(),
-                "last_malformed": self.last_malformed}
+                "last_malformed": self.last_malformed, **self._operator_health()}
+
+    def _operator_health(self) -> dict:
+        op = getattr(self, "op", None)
+        if op is None:
+            return {}
+        return {"operator_source": op.source, "operator_refused": [list(r) for r in op.refused]}
 
     def maybe_health(self, force: bool = False) -> None:
         now = time.monotonic()
@@ -179,29 +197,52 @@ class OperatorMode(str, enum.Enum):
 class OperatorState:
     """The cell's operator state as each node sees it: idle -> (ARM) running <-> (PAUSE/RESUME)
     paused; STOP -> stopped, latched until the next ARM. Stop always wins: a RESUME after a STOP does
-    nothing, and a STOP is applied whatever the order of other commands."""
+    nothing.
+
+    Commands are ordered by their arrival here, never by the sender's clock (a stamp is no
+    authority: a STOP stamped 2^63-1 must not outlive the next ARM). A command seen before from the
+    same source (the same sequence number and stamp: the runtime repeating its state for late
+    subscribers) is not applied again. An ARM or RESUME counts only from an arming identity
+    (security.may_arm: the runtime, an operator); from any other source it is refused and counted."""
 
     def __init__(self) -> None:
         self.mode = OperatorMode.IDLE
         self.reason = "not armed yet"
         self.armed_ns = 0
-        self.stop_stamp_ns = -1  # capture stamp of the newest STOP applied
+        self.source = ""  # who sent the command now in force
+        self.refused: collections.deque = collections.deque(maxlen=20)  # (source, command, reason)
+        self.duplicates = 0
+        self._seen: dict[str, collections.deque] = {}
         self.lock = threading.Lock()
 
-    def apply(self, command: msg.OperatorCommand, reason: str = "", stamp_ns: int | None = None) -> OperatorMode:
-        """Apply a command issued at ``stamp_ns`` (monotonic ns; now if None). An ARM issued before
-        the newest STOP is ignored: a repeated or delayed ARM can never undo a STOP."""
-        stamp = time.monotonic_ns() if stamp_ns is None else int(stamp_ns)
+    def apply(self, command: msg.OperatorCommand, reason: str = "", source: str | None = None,
+              seq: int | None = None, stamp_ns: int | None = None) -> OperatorMode:
+        """Apply a command that arrived now. ``source``: the sending identity (the operator key's last
+        part; None: this node itself); ``seq``, ``stamp_ns``: the message's, to recognise a repeat."""
         with self.lock:
+            if source is not None:
+                if seq is not None:
+                    seen = self._seen.setdefault(source, collections.deque(maxlen=64))
+                    if (seq, stamp_ns) in seen:
+                        self.duplicates += 1
+                        return self.mode
+                    seen.append((seq, stamp_ns))
+                if command in (msg.OperatorCommand.ARM, msg.OperatorCommand.RESUME) and not may_arm(source):
+                    self.refused.append((source, command.name, reason))
+                    return self.mode
             if command is msg.OperatorCommand.STOP:
                 self.mode, self.reason = OperatorMode.STOPPED, reason or "operator stop"
-                self.stop_stamp_ns = max(self.stop_stamp_ns, stamp)
             elif command is msg.OperatorCommand.ARM:
-                if stamp <= self.stop_stamp_ns:
-                    return self.mode  # older than the STOP it would undo
                 self.mode, self.reason, self.armed_ns = OperatorMode.RUNNING, "", time.monotonic_ns()
             elif command is msg.OperatorCommand.PAUSE and self.mode is OperatorMode.RUNNING:
                 self.mode, self.reason = OperatorMode.PAUSED, reason or "operator pause"
             elif command is msg.OperatorCommand.RESUME and self.mode is OperatorMode.PAUSED:
                 self.mode, self.reason = OperatorMode.RUNNING, ""
+            else:
+                return self.mode
+            self.source = source or "self"
             return self.mode
+
+    def apply_message(self, m, key: str) -> OperatorMode:
+        """Apply a decoded OPERATOR message that arrived on ``key`` (operator/<identity>)."""
+        return self.apply(m.body.command, m.body.reason, operator_source(key), m.header.seq, m.header.stamp_ns)

@@ -41,7 +41,7 @@ class CameraNode(Node):
     def _on_operator(self, sample) -> None:
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
         if m is not None:
-            self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
+            self.op.apply_message(m, str(sample.key_expr))
 
     def _next_frame(self):
         if self.hold_until_running and self._held is not None and self.op.mode is not OperatorMode.RUNNING:

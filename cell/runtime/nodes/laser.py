@@ -60,7 +60,7 @@ class LaserNode(Node):
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
         if m is None:
             return
-        v = self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
+        v = self.op.apply_message(m, str(sample.key_expr))
         if v is not OperatorMode.PAUSED:  # every repeat re-asserts it (a lost OFF is sent again)
             with self._lock:
                 changed = self._target != (v is OperatorMode.RUNNING)

@@ -57,7 +57,7 @@ class ServoNode(Node):
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
         if m is not None:
             prev = self.op.mode
-            v = self.op.apply(m.body.command, m.body.reason, m.header.stamp_ns)
+            v = self.op.apply_message(m, str(sample.key_expr))
             if v is OperatorMode.RUNNING and prev is not OperatorMode.RUNNING and m.body.command is msg.OperatorCommand.ARM:
                 self.on_arm()
 
@@ -170,7 +170,7 @@ class LinesServoNode(ServoNode):
                             "laser_error_px": float("nan")}
         self.phase = "idle"
         self.latched = ""  # the edges were lost while running: stopped until the next ARM
-        self.pub_op = command_publisher(session, keys.operator, realtime=True)
+        self.pub_op = command_publisher(session, keys.operator_of(spec.name), realtime=True)
 
     def on_arm(self) -> None:
         # phases, ramps and the convergence window start again; a lost track must be re-armed, since a
@@ -187,7 +187,7 @@ class LinesServoNode(ServoNode):
             self.latched = f"lines lost ({b.reason}): re-arm the cell to continue"
             self.op.apply(msg.OperatorCommand.STOP, self.latched)
             with contextlib.suppress(Exception):
-                self.pub_op.put(msg.encode_operator(self.next_seq(self.keys.operator), time.monotonic_ns(),
+                self.pub_op.put(msg.encode_operator(self.next_seq("operator"), time.monotonic_ns(),
                                                     msg.OperatorCommand.STOP, f"servo: {self.latched}"))
             return None, self.latched
         if b.status is not msg.LineStatus.TRACKING:
