@@ -31,9 +31,10 @@ def _port() -> int:
     return _PORT[0]
 
 
-def _cfg(**runtime):
+def _cfg(security="mtls", **runtime):
     base = load_config(DEFAULT_CONFIG).model_dump(exclude_none=True, exclude={"source"})
     base["runtime"].update(runtime)
+    base["zenoh"]["security"] = security
     return config_from_dict(base, str(DEFAULT_CONFIG))
 
 
@@ -56,7 +57,9 @@ def _no_children_left(cell):
 
 
 def test_sim_cell_converges_and_survives_malformed_messages_on_every_key():
-    cell = Cell(plan_cell(_cfg(), base_port=_port()))
+    # an unauthenticated cell (security = "none"), so that one session may put on every key: what
+    # a node does with bytes it cannot decode (in a secure cell only the key's owner could send them)
+    cell = Cell(plan_cell(_cfg(security="none"), base_port=_port()))
     try:
         cell.start()
         _start_moving(cell)
@@ -102,7 +105,8 @@ def test_stop_during_motion_stops_the_arm_and_killing_the_tracker_stops_it_too()
 
         parser = argparse.ArgumentParser()
         cli_run.register(parser.add_subparsers())
-        a = parser.parse_args(["operator", "stop", "--cell", "sim", "--connect", cell.plan.bus.endpoint(0)])
+        a = parser.parse_args(["operator", "stop", "--cell", "sim", "--connect", cell.plan.bus.endpoint(0),
+                               "--keys", str(cell.cell_keys.directory)])
         assert a.func(a) == 0  # `servocell operator stop`, from another session
         assert cell.wait(lambda: _emu_speed(cell) < 1e-4, 1.0), "the arm did not stop"
         cell.operator(msg.OperatorCommand.RESUME, "resume after stop must not move")
