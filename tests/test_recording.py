@@ -448,7 +448,8 @@ def test_a_signal_stops_the_cell_as_its_duration_would_and_closes_the_recording(
     rep = json.loads(run.report.read_text())
     assert any(f"{name} received" in e for e in rep["events"]), rep["events"]
     assert "translation_error_m" in rep["final"]  # the emulator answered to the end (Ctrl-C: it ignores it)
-    assert not [p for p in children if _alive(p)]  # every node and the emulator closed by the run itself
+    # every node and the emulator closed by the run itself (a loaded machine may take a moment to reap)
+    assert _sleep_until(lambda: not [p for p in children if _alive(p)], 5.0), [p for p in children if _alive(p)]
 
     with open(run.record, "rb") as f:  # complete: the standard reader and its summary
         r = make_reader(f)
@@ -459,7 +460,7 @@ def test_a_signal_stops_the_cell_as_its_duration_would_and_closes_the_recording(
     speeds = [float(np.linalg.norm(msg.decode(d).body.tcp_twist)) for k, _, d in msgs if k.endswith("/arm/state")]
     assert max(speeds) > 1e-3  # it moved ...
     assert max(speeds[-10:]) < 1e-9  # ... and is at rest at the end of the recording
-    stops = [msg.decode(d).body.reason for k, _, d in msgs if k.endswith("/operator")]
+    stops = [msg.decode(d).body.reason for k, _, d in msgs if "/operator/" in k]
     assert f"{name} received" in stops
 
 

@@ -36,7 +36,9 @@ def _cfg(**sections):
 
 
 def test_lines_cell_converges_with_the_laser_switched_by_the_cell(tmp_path):
-    cell = Cell(plan_cell(_cfg(), base_port=_port()), record=str(tmp_path / "lines.mcap"))
+    # unauthenticated (security = "none"), so that the runtime's session may put malformed lines: what
+    # the servo core does with them (in a secure cell only the tracker may put on that key)
+    cell = Cell(plan_cell(_cfg(zenoh={"security": "none"}), base_port=_port()), record=str(tmp_path / "lines.mcap"))
     fw = cell.plan.truth["laser_firmware"]
     try:
         cell.start()

@@ -103,3 +103,33 @@ def add_seed(p: argparse.ArgumentParser, what: str, *, default: int | None = Non
 def add_quiet(p: argparse.ArgumentParser) -> None:
     """``--quiet``: no progress lines (they are logged at INFO otherwise)."""
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def add_cell_identity(p: argparse.ArgumentParser, identity: str) -> None:
+    """--keys DIR and --identity NAME: who a command joins a secure cell as (cell/runtime/security.py)."""
+    p.add_argument("--keys", default=None, metavar="DIR",
+                   help="the cell's keys (`servocell keys init`; servocell run prints an ephemeral cell's): "
+                        "needed for a tls/ endpoint")
+    p.add_argument("--identity", default=identity,
+                   help=f"who this session is in the cell's keys (default {identity})")
+
+
+class JoinError(ValueError):
+    """A command cannot join the cell as asked (no keys for a tls/ endpoint, unreadable keys)."""
+
+
+def client_bus(args, connect: list[str]):
+    """The BusConfig of a client session joining cell ``args.cell`` at ``connect`` as ``args.identity``
+    (mutual TLS with ``args.keys`` when given or when an endpoint is tls/); raises JoinError."""
+    from servocell.cell.runtime.bus import BusConfig  # Zenoh
+    from servocell.cell.runtime.security import CellKeys, SecurityError
+
+    tls = None
+    if args.keys or any(e.startswith("tls/") for e in connect):
+        if not args.keys:
+            raise JoinError(f"{', '.join(connect)}: a tls/ endpoint: give the cell's keys with --keys DIR")
+        try:
+            tls = CellKeys.load(args.keys, args.cell).identity(args.identity)
+        except SecurityError as exc:
+            raise JoinError(str(exc)) from None
+    return BusConfig(cell=args.cell, mode="client", connect=list(connect), tls=tls)

@@ -9,6 +9,7 @@ import json
 import sys
 import time
 
+from servocell.cell.cli.args import JoinError, add_cell_identity, client_bus
 from servocell.cell.cli.signals import StopSignals, exit_code, signal_name
 from servocell.drivers.files import write_atomic
 
@@ -21,6 +22,7 @@ def register(subparsers) -> None:
                    help="seconds to record (default 10); SIGINT / SIGTERM end it early, the file complete "
                         "(exit code 130 / 143)")
     p.add_argument("--connect", action="append", default=[], help="endpoint of a cell node or router (repeat)")
+    add_cell_identity(p, "monitor")
     p.set_defaults(func=_record_cmd)
     q = subparsers.add_parser("replay", help="play a recording into a tracker and servo core")
     q.add_argument("file")
@@ -58,14 +60,18 @@ def register(subparsers) -> None:
 
 
 def _record_cmd(args) -> int:
-    from servocell.cell.runtime.bus import BusConfig, open_session  # Zenoh
+    from servocell.cell.runtime.bus import open_session  # Zenoh
     from servocell.cell.runtime.record import Recorder
 
     if not args.connect:
         print("servocell record: --connect the endpoint of a cell node or router, e.g. tcp/127.0.0.1:17447")
         return 2
-    with StopSignals() as stop, open_session(BusConfig(cell=args.cell, mode="client",
-                                                       connect=list(args.connect))) as s:
+    try:
+        bus = client_bus(args, list(args.connect))
+    except JoinError as exc:
+        print(f"servocell record: {exc}", file=sys.stderr)
+        return 2
+    with StopSignals() as stop, open_session(bus) as s:
         stop.request_mode()  # a signal ends the recording early: the loop below sees it
         rec = Recorder(s, args.cell, args.out)
         try:

@@ -10,7 +10,8 @@ import logging
 import sys
 import time
 
-from servocell.cell.cli.args import add_config, add_output, add_quiet, load_cell_config
+from servocell.cell.cli.args import (JoinError, add_cell_identity, add_config, add_output, add_quiet, client_bus,
+                                     load_cell_config)
 from servocell.cell.cli.signals import Interrupted, StopSignals, exit_code, signal_name
 from servocell.cell.config import DEFAULT_CONFIG, ConfigError
 from servocell.cell.runtime import messages as msg
@@ -43,10 +44,7 @@ def register(subparsers) -> None:
     o.add_argument("--cell", default="sim", help="cell name (key prefix servocell/<cell>)")
     o.add_argument("--connect", default="tcp/127.0.0.1:17447",
                    help="a node's or router's endpoint (servocell run prints the runtime's)")
-    o.add_argument("--keys", default=None, metavar="DIR",
-                   help="the cell's keys (`servocell keys init`; servocell run prints an ephemeral cell's): "
-                        "needed for a tls/ endpoint")
-    o.add_argument("--identity", default="operator", help="who sends it: an operator identity of the cell's keys")
+    add_cell_identity(o, "operator")
     o.add_argument("--reason", default="operator command line")
     o.set_defaults(func=_operator)
 
@@ -150,24 +148,17 @@ def _measured(rep: dict) -> str:
 
 
 def _operator(args) -> int:
-    from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, open_session  # Zenoh
-    from servocell.cell.runtime.security import CellKeys, SecurityError
+    from servocell.cell.runtime.bus import Keys, command_publisher, open_session  # Zenoh
 
     cmd = {"arm": msg.OperatorCommand.ARM, "pause": msg.OperatorCommand.PAUSE, "resume": msg.OperatorCommand.RESUME,
            "stop": msg.OperatorCommand.STOP}[args.command]
-    tls = None
-    if args.connect.startswith("tls/") or args.keys:
-        if not args.keys:
-            print(f"servocell operator: {args.connect} is a tls/ endpoint: give the cell's keys with --keys DIR",
-                  file=sys.stderr)
-            return 2
-        try:
-            tls = CellKeys.load(args.keys, args.cell).identity(args.identity)
-        except SecurityError as exc:
-            print(f"servocell operator: {exc}", file=sys.stderr)
-            return 2
     try:
-        with open_session(BusConfig(cell=args.cell, mode="client", connect=[args.connect], tls=tls)) as s:
+        bus = client_bus(args, [args.connect])
+    except JoinError as exc:
+        print(f"servocell operator: {exc}", file=sys.stderr)
+        return 2
+    try:
+        with open_session(bus) as s:
             pub = command_publisher(s, Keys(args.cell).operator_of(args.identity), realtime=True)
             time.sleep(0.3)  # let the client's subscriptions be known
             for _ in range(1 if cmd is msg.OperatorCommand.ARM else 3):  # stop / pause / resume are idempotent

@@ -253,9 +253,9 @@ class Cell:
             if cmd is msg.OperatorCommand.STOP and not reason.startswith("cell closing"):
                 self.events.append(f"{t:.3f} s: stop ({source}): {reason}")
         if source not in self._node_names:  # from outside the mesh: relayed as the runtime's own
-            self.operator(cmd, f"{reason} (from {source})")
+            self.operator(cmd, f"{reason} (from {source})", event=False)
         elif cmd is msg.OperatorCommand.STOP:  # a node's stop reached the mesh: repeat it for late ones
-            self.operator(cmd, f"{reason} (from {source})")
+            self.operator(cmd, f"{reason} (from {source})", event=False)
 
     def _repeat_operator(self, period_s: float = 0.5) -> None:
         while not self._op_stop.wait(period_s):
@@ -265,8 +265,10 @@ class Cell:
                 with contextlib.suppress(Exception):
                     self.op_pub.put(msg.encode_operator(*last))
 
-    def operator(self, command: msg.OperatorCommand, reason: str = "") -> None:
+    def operator(self, command: msg.OperatorCommand, reason: str = "", event: bool = True) -> None:
         with self._lock:
+            if event and command is msg.OperatorCommand.STOP and not reason.startswith("cell closing"):
+                self.events.append(f"{time.monotonic() - self.t0:.3f} s: stop: {reason}")
             self._op_seq += 1
             self._repeat = (self._op_seq, time.monotonic_ns(), command, reason)
             last = self._repeat

@@ -232,7 +232,7 @@ class OperatorState:
                     return self.mode
             if command is msg.OperatorCommand.STOP:
                 self.mode, self.reason = OperatorMode.STOPPED, reason or "operator stop"
-            elif command is msg.OperatorCommand.ARM:
+            elif command is msg.OperatorCommand.ARM and self.mode is not OperatorMode.RUNNING:
                 self.mode, self.reason, self.armed_ns = OperatorMode.RUNNING, "", time.monotonic_ns()
             elif command is msg.OperatorCommand.PAUSE and self.mode is OperatorMode.RUNNING:
                 self.mode, self.reason = OperatorMode.PAUSED, reason or "operator pause"
