@@ -1,8 +1,10 @@
 """Latency of the cell runtime: frame capture -> features -> twist -> arm command, every node in its
 own spawned process over Zenoh (loopback peers, shared memory on), against the same path called in
-one process (the baseline) in the same run.
+one process (the baseline) in the same run; the bus with mTLS and access control (the default cell's,
+ephemeral keys) and without, one after the other in the same run (--security both, the default).
 
-    python bench/latency.py [--task points|lines] [--frames 3000] [--rate 60] [--arm-rate 500] [--json OUT]
+    python bench/latency.py [--task points|lines] [--frames 3000] [--rate 60] [--arm-rate 500]
+                            [--security both|mtls|none] [--json OUT]
 
 Frames: 640x480 mono renders along a path between the start pose and the goal, played back and forth
 at --rate by a camera node (so the tracker keeps tracking): board12 (pure_rotation) for the points
@@ -127,7 +129,7 @@ def baseline(imgs, desired, start_points, K_hat, n: int, rate: float, law: dict)
 
 
 def distributed(imgs_path: str, tracker_spec: dict, servo_spec: dict, n: int, rate: float, arm_rate: float,
-                base_port: int) -> dict:
+                base_port: int, secure: bool = True) -> dict:
     specs = [
         CameraNodeSpec({"camera": "replay", "images_path": imgs_path, "name": "cam0"}, rate, paced=True,
                        hold_until_running=True),
@@ -136,7 +138,7 @@ def distributed(imgs_path: str, tracker_spec: dict, servo_spec: dict, n: int, ra
         ArmNodeSpec({"arm": "null"}, rate_hz=arm_rate, max_data_age_s=0.1, twist_timeout_s=0.1,
                     watch=("camera_cam0", "tracker", "servo")),
     ]
-    plan = CellPlan(BusConfig("bench", base_port=base_port), specs, runtime=RuntimeSection())
+    plan = CellPlan(BusConfig("bench", base_port=base_port, secure=secure), specs, runtime=RuntimeSection())
     with Cell(plan) as cell:
         cell.arm()
         if not cell.wait_running(20.0):
@@ -156,6 +158,20 @@ def distributed(imgs_path: str, tracker_spec: dict, servo_spec: dict, n: int, ra
             "deadline_misses": rep["deadline_misses"], "loops": rep["loops"], "malformed": rep["malformed"]}
 
 
+def _print_run(mode: str, dist: dict, base: dict) -> None:
+    lat = dist["latency"]
+    added = {k: lat.get(k, float("nan")) - base[k] for k in ("p50_ms", "p99_ms", "max_ms")}
+    print(f"[{mode}] separate processes over Zenoh: p50 {lat.get('p50_ms', float('nan')):.2f} ms  "
+          f"p99 {lat.get('p99_ms', float('nan')):.2f} ms  max {lat.get('max_ms', float('nan')):.2f} ms  "
+          f"({lat.get('count', 0)} frames)")
+    print(f"[{mode}] added by the runtime: p50 {added['p50_ms']:.2f} ms  p99 {added['p99_ms']:.2f} ms  "
+          f"max {added['max_ms']:.2f} ms")
+    for key, h in dist["hops"].items():
+        print(f"[{mode}]   hop {key}: p50 {h.get('p50_ms', float('nan')):.2f} ms  p99 {h.get('p99_ms', float('nan')):.2f} ms  "
+              f"max {h.get('max_ms', float('nan')):.2f} ms")
+    print(f"[{mode}] deadline misses: {dist['deadline_misses']}", flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--task", choices=["points", "lines"], default="points")
@@ -163,6 +179,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=60.0)
     ap.add_argument("--arm-rate", type=float, default=500.0)
     ap.add_argument("--base-port", type=int, default=28700)
+    ap.add_argument("--security", choices=["both", "mtls", "none"], default="both",
+                    help="the bus with mTLS + access control (the default cell's), without, or both in turn "
+                         "(the difference is printed)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     if args.task == "points":
@@ -184,26 +203,31 @@ def main(argv=None) -> int:
             base = baseline_lines(imgs, tracker_spec, servo_spec, nb, args.rate)
         print(f"baseline (one process): p50 {base['p50_ms']:.2f} ms  p99 {base['p99_ms']:.2f} ms  max {base['max_ms']:.2f} ms",
               flush=True)
-        dist = distributed(path, tracker_spec, servo_spec, args.frames, args.rate, args.arm_rate, args.base_port)
+        modes = {"both": ["none", "mtls"], "mtls": ["mtls"], "none": ["none"]}[args.security]
+        runs = {}
+        for i, mode in enumerate(modes):
+            runs[mode] = distributed(path, tracker_spec, servo_spec, args.frames, args.rate, args.arm_rate,
+                                     args.base_port + 20 * i, secure=mode == "mtls")
+            _print_run(mode, runs[mode], base)
+    dist = runs[modes[-1]]
     lat = dist["latency"]
     out = {
         "task": args.task, "frames": lat.get("count", 0), "rate_hz": args.rate, "arm_rate_hz": args.arm_rate,
-        "image": [int(imgs.shape[2]), int(imgs.shape[1])],
+        "image": [int(imgs.shape[2]), int(imgs.shape[1])], "security": modes[-1],
         "p50_ms": lat.get("p50_ms"), "p99_ms": lat.get("p99_ms"), "max_ms": lat.get("max_ms"),
         "added": {k: lat.get(k, float("nan")) - base[k] for k in ("p50_ms", "p99_ms", "max_ms")},
         "arrival": dist["arrival"], "hops": dist["hops"],
         "transport_sum": {k: float(sum(h.get(k, 0.0) for h in dist["hops"].values())) for k in ("p50_ms", "p99_ms")},
         "baseline": base,
         "deadline_misses": dist["deadline_misses"], "loops": dist["loops"],
+        "runs": {m: {"latency": r["latency"], "hops": r["hops"], "deadline_misses": r["deadline_misses"]}
+                 for m, r in runs.items()},
     }
-    print(f"separate processes over Zenoh: p50 {out['p50_ms']:.2f} ms  p99 {out['p99_ms']:.2f} ms  "
-          f"max {out['max_ms']:.2f} ms  ({out['frames']} frames)")
-    print(f"added by the runtime: p50 {out['added']['p50_ms']:.2f} ms  p99 {out['added']['p99_ms']:.2f} ms  "
-          f"max {out['added']['max_ms']:.2f} ms")
-    for key, h in dist["hops"].items():
-        print(f"  hop {key}: p50 {h.get('p50_ms', float('nan')):.2f} ms  p99 {h.get('p99_ms', float('nan')):.2f} ms  "
-              f"max {h.get('max_ms', float('nan')):.2f} ms")
-    print(f"deadline misses: {out['deadline_misses']}")
+    if len(runs) == 2:
+        a, b = runs["none"]["latency"], runs["mtls"]["latency"]
+        out["mtls_minus_none"] = {k: b.get(k, float("nan")) - a.get(k, float("nan")) for k in ("p50_ms", "p99_ms")}
+        print(f"mTLS + access control minus unauthenticated: p50 {out['mtls_minus_none']['p50_ms']:+.2f} ms  "
+              f"p99 {out['mtls_minus_none']['p99_ms']:+.2f} ms  (ratio p50 {b['p50_ms'] / a['p50_ms']:.3f})")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=1))

@@ -197,7 +197,8 @@ def test_only_the_cells_identities_command_it():
             assert cell.wait(lambda: _emu_speed(cell) > 0.005, 15.0), cell.node_health("arm")
             # straight from the operator's session, or relayed by the runtime (an operator connected to
             # the runtime's endpoint only)
-            assert cell.node_health("arm")["operator_source"] in ("operator", "runtime")
+            assert cell.wait(lambda: cell.node_health("arm")["operator_source"] in ("operator", "runtime"), 2.0), \
+                cell.node_health("arm")
         rep = cell.report(1.0)
         assert rep["security"]["transport"].startswith("mTLS")
         assert {"source": "operator", "command": "ARM"}.items() <= rep["operator_commands"][-1].items()
@@ -270,3 +271,60 @@ def test_stop_and_arm_clear_the_newest_twist():
             assert health["counters"].get("sent", 0) == 0 and not health["moving"], health
         finally:
             node.stop()
+
+
+# --- across hosts: two sessions through a router, one with an offset clock ------------------------
+
+
+def test_through_a_secure_router_a_clock_of_another_host_moves_nothing(tmp_path):
+    """The layout of a cell over two hosts on loopback: a router with the cell's mTLS and ACL
+    (servocell keys router-config), the arm node as a client, a servo-core session whose clock is
+    offset by +-1 s. Its twists are refused (future) or stale; with the arm's own clock they go."""
+    from servocell.cell.cli import main as cli_main
+    from servocell.cell.runtime.security import router_config
+
+    d = tmp_path / "keys"
+    assert cli_main(["keys", "init", str(d), "--cell", "two"]) == 0
+    keys = CellKeys.load(d, "two")
+    ep = f"tls/127.0.0.1:{_port()}"
+    out = tmp_path / "router.json5"
+    assert cli_main(["keys", "router-config", str(d), "--cell", "two", "--listen", ep, "--out", str(out)]) == 0
+    router = zenoh.open(zenoh.Config.from_json5(out.read_text()))
+    assert router_config(keys, [ep])["access_control"]["default_permission"] == "deny"
+    k = Keys("two")
+    health = {}
+    client = lambda ident: BusConfig(cell="two", mode="client", connect=[ep], tls=keys.identity(ident))  # noqa: E731
+    node = InProcessNode(ArmNodeSpec({"arm": "null"}, rate_hz=125.0, max_data_age_s=0.08, twist_timeout_s=0.06),
+                         client("arm"))
+    try:
+        node.start()
+        assert node.ready.wait(10)
+        with open_session(client("operator")) as o, open_session(client("servo")) as sv, \
+                open_session(client("monitor")) as mon:
+            mon.declare_subscriber(k.health("arm"), lambda smp: health.update(msg.decode(smp.payload.to_bytes()).body.info))
+            op = command_publisher(o, k.operator_of("operator"), realtime=True)
+            cmd = command_publisher(sv, k.arm_cmd)
+            forged = command_publisher(mon, k.arm_cmd)
+            time.sleep(0.6)
+            op.put(msg.encode_operator(1, time.monotonic_ns(), msg.OperatorCommand.ARM, "operator"))
+            assert _wait(lambda: health.get("operator") == "running", 5.0), health
+            v = np.array([0.05, 0, 0, 0, 0, 0.0])
+
+            def stream(offset_ns, pub=cmd, n=25):
+                for i in range(n):
+                    pub.put(msg.encode_twist(i + 1, time.monotonic_ns() + offset_ns, v))
+                    time.sleep(0.008)
+                time.sleep(0.3)
+                return dict(health.get("counters", {}))
+
+            c = stream(+1_000_000_000)  # the other host's clock 1 s ahead: refused as from the future
+            assert c.get("future_stamp", 0) >= 20 and c.get("sent", 0) == 0, c
+            c = stream(-1_000_000_000)  # 1 s behind: stale at once
+            assert c.get("sent", 0) == 0 and "stale twist" in health["reason"], health
+            c = stream(0, pub=forged)  # the monitor's: not delivered by the router (ACL)
+            assert c.get("sent", 0) == 0 and c.get("received", 0) == health["counters"].get("received", 0)
+            c = stream(0)  # the arm's own clock (one host): the twists go
+            assert c.get("sent", 0) > 5, c
+    finally:
+        node.stop()
+        router.close()

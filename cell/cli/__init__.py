@@ -42,6 +42,7 @@ COMMANDS = (
             "calibrate the laser's epipolar line, the camera, the hand-eye transform"),
     Command("run", "servocell.cell.cli.run", "run a whole cell (drivers, tracker, servo core) over Zenoh"),
     Command("operator", "servocell.cell.cli.run", "arm, pause, resume or stop a running cell (stop always wins)"),
+    Command("keys", "servocell.cell.cli.keys", "a cell's CA and certificates: who may talk on its bus"),
     Command("record", "servocell.cell.cli.record", "record a running cell's traffic to an MCAP file"),
     Command("replay", "servocell.cell.cli.record", "play a recording into a tracker and servo core"),
     Command("recording", "servocell.cell.cli.record",

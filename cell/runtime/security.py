@@ -326,3 +326,20 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(h).is_loopback
     except ValueError:
         return False
+
+
+def router_config(keys: CellKeys, listen: list[str], identity: str = "runtime") -> dict:
+    """A Zenoh router's configuration for a cell spread over hosts (zenohd -c FILE, or
+    zenoh.Config.from_json5 in Python): mTLS listeners with the cell's CA, the cell's ACL, no
+    scouting. The router presents ``identity``'s certificate (its host must be in its names)."""
+    bad = [e for e in listen if not e.startswith("tls/")]
+    if bad:
+        raise SecurityError(f"router endpoint {bad[0]!r}: a cell's router listens on tls/HOST:PORT only")
+    tls = keys.identity(identity)
+    return {"mode": "router", "listen": {"endpoints": list(listen)}, "connect": {"endpoints": []},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            "transport": {"link": {"tls": {"root_ca_certificate": tls.ca, "enable_mtls": True,
+                                           "listen_private_key": tls.key, "listen_certificate": tls.cert,
+                                           "connect_private_key": tls.key, "connect_certificate": tls.cert}}},
+            "access_control": access_control(keys.cell, keys.identities()),
+            "plugins_loading": {"enabled": False}}
