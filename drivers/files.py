@@ -69,3 +69,42 @@ def _fsync_dir(folder: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+# --- private run directories --------------------------------------------------------------------
+# A process's own temporary directory (mode 0700) whose name carries its pid: a run killed before
+# it could remove it leaves it behind, and the next run with the same prefix removes it.
+
+
+def run_directory(prefix: str, root: str | None = None) -> Path:
+    """A new private directory ``<root or tmp>/<prefix><pid>-XXXX`` (0700), after removing the ones of
+    dead processes with the same prefix (:func:`remove_stale_run_directories`)."""
+    remove_stale_run_directories(prefix, root)
+    return Path(tempfile.mkdtemp(prefix=f"{prefix}{os.getpid()}-", dir=root))
+
+
+def remove_stale_run_directories(prefix: str, root: str | None = None) -> list[str]:
+    """Remove ``<prefix><pid>-*`` directories whose process is gone; returns them."""
+    import shutil
+
+    removed = []
+    for p in Path(root or tempfile.gettempdir()).glob(f"{prefix}*"):
+        try:
+            pid = int(p.name[len(prefix):].split("-", 1)[0])
+        except ValueError:
+            continue
+        if pid == os.getpid() or _pid_alive(pid) or not p.is_dir():
+            continue
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(str(p))
+    return removed
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

@@ -24,13 +24,15 @@ import collections
 import os
 import random
 import select
+import shutil
 import sys
-import tempfile
 import threading
 import time
 import tty
 from dataclasses import dataclass
+from pathlib import Path
 
+from servocell.drivers.files import run_directory
 from servocell.sim.laser import LaserBeamLink
 
 FIRMWARE_NAME = "servocell-laser-emu"
@@ -66,10 +68,10 @@ class LaserFirmwareEmulator:
         self.name = name
         self.version = version
         self.banner = banner
-        self._tmpdir: tempfile.TemporaryDirectory | None = None
-        if link is None:
-            self._tmpdir = tempfile.TemporaryDirectory(prefix="servocell-laser-")
-            link = os.path.join(self._tmpdir.name, "laser")
+        self._tmpdir: Path | None = None
+        if link is None:  # a private directory (a killed run's is removed by the next one)
+            self._tmpdir = run_directory("servocell-laser-")
+            link = os.path.join(self._tmpdir, "laser")
         self.link = os.path.abspath(link)
         self._rng = random.Random(seed)
         self._lock = threading.Lock()
@@ -102,7 +104,7 @@ class LaserFirmwareEmulator:
             os.close(self._wake_r)
             os.close(self._wake_w)
             if self._tmpdir is not None:
-                self._tmpdir.cleanup()
+                shutil.rmtree(self._tmpdir, ignore_errors=True)
 
     close = stop
 

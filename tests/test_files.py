@@ -137,3 +137,34 @@ def test_a_zero_distortion_written_out_loads(tmp_path):
                "distortion = [0, 0, 0, 0, 0]\n")
     k = load_intrinsics(p)
     assert not k.has_distortion and np.allclose(k.K[0], [600, 0, 320])
+
+
+def test_a_killed_runs_private_directory_is_removed_by_the_next_run(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from servocell.drivers.files import run_directory
+
+    # a run killed before its clean-up: its directory carries its (now dead) pid
+    child = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = tmp_path / f"servocell-laser-{int(child.stdout)}-abcd"
+    dead.mkdir()
+    (dead / "laser").write_text("a stale pty link")
+    mine = tmp_path / f"servocell-laser-{os.getpid()}-mine"  # a live process's: kept
+    mine.mkdir()
+    other = tmp_path / "servocell-laser-notapid"  # not ours to judge: kept
+    other.mkdir()
+    new = run_directory("servocell-laser-", str(tmp_path))
+    assert new.is_dir() and (new.stat().st_mode & 0o777) == 0o700
+    assert not dead.exists() and mine.exists() and other.exists()
+
+
+def test_the_laser_firmware_emulator_leaves_nothing_in_the_temporary_folder():
+    from servocell.sim.laser_firmware import LaserFirmwareEmulator
+
+    fw = LaserFirmwareEmulator()
+    d = os.path.dirname(fw.link)
+    assert os.path.basename(d).startswith(f"servocell-laser-{os.getpid()}-")
+    fw.stop()
+    assert not os.path.exists(d)

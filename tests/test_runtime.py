@@ -269,3 +269,40 @@ def test_node_specs_as_recorded_and_as_old_recordings_wrote_them():
         spec_from_dict({"kind": "camra"})
     with pytest.raises(ValueError, match="task must be one of points, lines"):
         ServoNodeSpec(task="line")
+
+
+def test_the_runtime_reports_the_cell_stopped_when_the_arm_node_dies_and_the_arm_comes_to_rest():
+    import threading
+
+    cell = Cell(plan_cell(_cfg(), base_port=_port()))
+    try:
+        cell.start()
+        out = {}
+        t = threading.Thread(target=lambda: out.update(rep=cell.run(duration_s=40.0, exit_on_convergence=False)))
+        t.start()
+        assert cell.wait(lambda: _emu_speed(cell) > 0.01, 20.0), cell.node_health("arm")
+        killed = time.monotonic()
+        cell.kill("arm")  # its last health said "running": the runtime must not believe it
+        t.join(5.0)
+        assert not t.is_alive(), "the run went on after the arm node died"
+        assert time.monotonic() - killed < 3.0
+        rep = out["rep"]
+        assert rep["lost_nodes"] == ["arm"] and any("node arm went away" in e for e in rep["events"]), rep["events"]
+        # the URArm client (the arm node's child) or the controller watchdog (4 Hz here) stops the arm
+        assert cell.wait(lambda: _emu_speed(cell) < 1e-4, 1.0), "the arm kept moving after its node died"
+        assert "stopped: arm gone" in cell.progress_line()
+    finally:
+        cell.close()
+    _no_children_left(cell)
+
+
+def test_a_node_that_fails_at_start_up_says_why():
+    from servocell.cell.config import RuntimeSection
+    from servocell.cell.runtime.bus import BusConfig
+    from servocell.cell.runtime.plan import CellPlan
+    from servocell.cell.runtime.specs import ArmNodeSpec
+
+    spec = ArmNodeSpec({"arm": "bogus"}, rate_hz=125.0)  # make_arm refuses it inside the spawned node
+    cell = Cell(CellPlan(BusConfig("fail", base_port=_port()), [spec], runtime=RuntimeSection()))
+    with pytest.raises(RuntimeError, match=r"exited during start-up: arm: ValueError: unknown arm kind 'bogus'"):
+        cell.start(timeout_s=30.0)

@@ -161,8 +161,10 @@ def _operator(args) -> int:
         with open_session(bus) as s:
             pub = command_publisher(s, Keys(args.cell).operator_of(args.identity), realtime=True)
             time.sleep(0.3)  # let the client's subscriptions be known
-            for _ in range(1 if cmd is msg.OperatorCommand.ARM else 3):  # stop / pause / resume are idempotent
-                pub.put(msg.encode_operator(time.monotonic_ns(), time.monotonic_ns(), cmd, args.reason))
+            # one command, sent 3 times (the same sequence number and stamp: a node applies it once)
+            data = msg.encode_operator(time.monotonic_ns(), time.monotonic_ns(), cmd, args.reason)
+            for _ in range(3):
+                pub.put(data)
                 time.sleep(0.05)
     except Exception as exc:  # noqa: BLE001 - zenoh.ZError: refused (credentials) or nobody there
         print(f"servocell operator: no session with {args.connect}: {exc}", file=sys.stderr)

@@ -26,12 +26,10 @@ import datetime
 import ipaddress
 import json
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from servocell.drivers.files import write_atomic
+from servocell.drivers.files import run_directory, write_atomic
 
 CA_FILE, CA_KEY_FILE, CELL_FILE = "ca.pem", "ca.key", "cell.json"
 PRIVATE_MODE, DIR_MODE = 0o600, 0o700
@@ -228,37 +226,11 @@ def add_identity(keys: CellKeys, identity: str, hosts=(), days: float = 365.0) -
 
 
 def ephemeral_keys(cell: str, identities, root: str | None = None) -> CellKeys:
-    """Keys for one run of a one-host cell, in a fresh private temporary directory (its name carries
-    this process's pid, so that :func:`remove_stale_ephemeral_keys` can clean up after a kill)."""
-    remove_stale_ephemeral_keys(root)
-    d = tempfile.mkdtemp(prefix=f"{EPHEMERAL_PREFIX}{cell}-{os.getpid()}-", dir=root)
+    """Keys for one run of a one-host cell, in a fresh private temporary directory whose name carries
+    this process's pid (drivers.files.run_directory: a killed run's are removed at the next start)."""
+    d = run_directory(f"{EPHEMERAL_PREFIX}{cell}-", root)
     os.rmdir(d)  # init_keys creates it 0700
     return init_keys(d, cell, identities, days=2.0)
-
-
-def remove_stale_ephemeral_keys(root: str | None = None) -> list[str]:
-    """Remove the ephemeral key directories of runs whose process is gone; returns them."""
-    removed = []
-    for p in Path(root or tempfile.gettempdir()).glob(f"{EPHEMERAL_PREFIX}*"):
-        try:
-            pid = int(p.name[len(EPHEMERAL_PREFIX):].rsplit("-", 2)[-2])
-        except (ValueError, IndexError):
-            continue
-        if pid == os.getpid() or _alive(pid):
-            continue
-        shutil.rmtree(p, ignore_errors=True)
-        removed.append(str(p))
-    return removed
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 # --- the access-control list --------------------------------------------------------------------

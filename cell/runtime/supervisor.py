@@ -64,6 +64,10 @@ class Cell:
         self.cell_keys: CellKeys | None = None
         self._ephemeral = False
         self.operator_log: list[dict] = []  # every operator command seen: when, from whom, what
+        self.lost_nodes: list[str] = []  # nodes whose liveliness went while the cell was up
+        self._errors = None  # spawned nodes' start-up failures: (name, reason)
+        self._failures: dict[str, str] = {}
+        self._closing = False
 
     # lifecycle
     def start(self, timeout_s: float = 60.0) -> "Cell":
@@ -106,7 +110,10 @@ class Cell:
             bus = self.plan.bus.for_node(i + 1, self.n + 1).as_identity(self._identity(spec.name))
             if self.processes:
                 stop = ctx.Event()
-                p = ctx.Process(target=node_main, args=(spec, bus, stop), name=f"servocell-{spec.name}", daemon=False)  # the arm node has a child (URArm)
+                if self._errors is None:
+                    self._errors = ctx.SimpleQueue()
+                p = ctx.Process(target=node_main, args=(spec, bus, stop, None, self._errors), name=f"servocell-{spec.name}",
+                                daemon=False)  # the arm node has a child (URArm)
                 p.start()
                 self.procs[spec.name], self._stops[spec.name] = p, stop
             else:
@@ -124,7 +131,8 @@ class Cell:
                 raise RuntimeError(f"node(s) {dead} exited during start-up: {self._reasons(dead)}")
             time.sleep(0.05)
         else:
-            raise RuntimeError(f"nodes not up within {timeout_s} s: missing {sorted(names - self.alive)}")
+            missing = sorted(names - self.alive)
+            raise RuntimeError(f"nodes not up within {timeout_s} s: {self._reasons(missing)}")
         return self
 
     def _secured(self, bus: BusConfig) -> BusConfig:
@@ -155,9 +163,26 @@ class Cell:
         return self.plan.bus.joining(self.n + 1, self._identity(identity))
 
     def _reasons(self, names) -> str:
-        return "; ".join(f"{n}: {self.health.get(n, {}).get('reason', '?')}" for n in names)
+        """Why these nodes are not up: what they said (health, or the error a spawned node sent as it
+        failed), else how their process ended."""
+        if self._errors is not None:
+            with contextlib.suppress(Exception):
+                while not self._errors.empty():
+                    name, why = self._errors.get()
+                    self._failures[name] = why
+        out = []
+        for n in names:
+            why = self._failures.get(n) or self.health.get(n, {}).get("reason")
+            if not why:
+                p = self.procs.get(n)
+                code = getattr(p, "exitcode", None)
+                why = (f"process exited with code {code} before saying why (see its log above)" if code is not None
+                       else "no health report yet")
+            out.append(f"{n}: {why}")
+        return "; ".join(out)
 
     def close(self) -> None:
+        self._closing = True
         with contextlib.suppress(Exception):
             self.operator(msg.OperatorCommand.STOP, "cell closing")
             time.sleep(0.05)
@@ -227,6 +252,8 @@ class Cell:
             if sample.kind == zenoh.SampleKind.DELETE:
                 self.alive.discard(node)
                 self.events.append(f"{time.monotonic() - self.t0:.3f} s: node {node} went away")
+                if node in self._node_names and not self._closing:
+                    self.lost_nodes.append(node)
             else:
                 self.alive.add(node)
 
@@ -339,6 +366,11 @@ class Cell:
                 break
             if duration_s is not None and now - t_start > duration_s:
                 break
+            if self.lost_nodes:  # the arm node's included: whatever its last health said, nothing runs
+                lost = ", ".join(self.lost_nodes)
+                self.events.append(f"cell stopped: node {lost} went away")
+                self.stop(f"node {lost} went away")
+                break
             if self.node_health("arm").get("operator") == OperatorMode.STOPPED:
                 self.events.append(f"cell stopped: {self.node_health('arm').get('reason')}")
                 break
@@ -351,7 +383,8 @@ class Cell:
         sv, arm = self.node_health("servo"), self.node_health("arm")
         cam = next((self.node_health(s.name) for s in self.plan.specs if s.kind == "camera"), {})
         lat = arm.get("latency", {})
-        return (f"[{time.monotonic() - self.t0:6.1f} s] cell {arm.get('operator', '?'):8s} law {sv.get('law_status', '?'):9s} "
+        state = f"stopped: {', '.join(self.lost_nodes)} gone" if self.lost_nodes else arm.get('operator', '?')
+        return (f"[{time.monotonic() - self.t0:6.1f} s] cell {state:8s} law {sv.get('law_status', '?'):9s} "
                 f"{sv.get('error_text', 'error ?')}  camera {cam.get('loop', {}).get('rate_hz', 0):5.1f} Hz  "
                 f"servo {sv.get('loop', {}).get('rate_hz', 0):5.1f} Hz  arm {arm.get('loop', {}).get('rate_hz', 0):5.1f} Hz  "
                 f"latency p50 {lat.get('p50_ms', float('nan')):.1f} ms  {arm.get('reason', '')}")
@@ -376,6 +409,7 @@ class Cell:
             "malformed": {k: v.get("counters", {}).get("malformed", 0) for k, v in health.items()},
             "stop_events": arm.get("stop_events", []),
             "events": list(self.events),
+            "lost_nodes": list(self.lost_nodes),
             # provenance: who sent each operator command (the key operator/<identity>, which the ACL
             # lets only that identity put on); twists on arm/cmd can only come from the servo core
             "operator_commands": list(self.operator_log),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import logging
 import os
@@ -61,8 +62,9 @@ def run_node(spec: NodeSpec, bus: BusConfig, stop: threading.Event, ready=None) 
             node.close()
 
 
-def node_main(spec: NodeSpec, bus: BusConfig, stop, ready=None) -> None:
-    """Entry point of a spawned node process."""
+def node_main(spec: NodeSpec, bus: BusConfig, stop, ready=None, errors=None) -> None:
+    """Entry point of a spawned node process. ``errors``: a multiprocessing queue that gets
+    (node name, reason) when the node fails, at start-up included (before it could say so on health)."""
     # Ctrl-C reaches the whole process group: the runtime stops the cell in order (arm first);
     # a node must not die on it halfway (the arm node would leave its driver without a stop)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -84,8 +86,11 @@ def node_main(spec: NodeSpec, bus: BusConfig, stop, ready=None) -> None:
     threading.Thread(target=orphan_watch, daemon=True, name="orphan-watch").start()
     try:
         run_node(spec, bus, local_stop, ready)
-    except Exception:  # noqa: BLE001 - logged here (a failure to build the node is not logged by run_node)
+    except Exception as exc:  # noqa: BLE001 - logged here (a failure to build the node is not logged by run_node)
         log.exception("node %s ended with an error", spec.name)
+        if errors is not None:
+            with contextlib.suppress(Exception):
+                errors.put((spec.name, f"{type(exc).__name__}: {exc}"))
         raise SystemExit(1)
 
 
