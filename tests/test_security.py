@@ -6,7 +6,7 @@ the cell's certificate do not open; a monitor identity reads but its twists, ARM
 are not delivered (the arm does not move); a compromised node's identity cannot ARM (an event says
 so); an operator identity can. In-process servo + arm nodes: future, extreme and cross-host stamps."""
 
-import json
+import contextlib
 import os
 import stat
 import threading
@@ -210,13 +210,14 @@ def test_only_the_cells_identities_command_it():
 # --- stamps ---------------------------------------------------------------------------------------
 
 
-def test_future_and_extreme_stamps_are_refused_and_a_stop_at_the_end_of_time_does_not_outlive_arm():
-    """An arm node (NullArm) on an unauthenticated loopback bus, fed by hand as a forger would."""
-    port = _port()
-    bus = BusConfig(cell="st", base_port=port)
-    node = InProcessNode(ArmNodeSpec({"arm": "null"}, rate_hz=125.0, max_data_age_s=0.08, twist_timeout_s=0.06),
-                         bus.for_node(1, 2))
-    keys = Keys("st")
+@contextlib.contextmanager
+def _lone_arm_node(cell: str, max_age_s: float):
+    """An arm node (NullArm) on an unauthenticated loopback bus, and a session that feeds it by hand as
+    a forger would: yields (its health, the arm/cmd publisher, an operator publisher)."""
+    bus = BusConfig(cell=cell, base_port=_port())
+    node = InProcessNode(ArmNodeSpec({"arm": "null"}, rate_hz=125.0, max_data_age_s=max_age_s,
+                                     twist_timeout_s=max_age_s * 0.75), bus.for_node(1, 2))
+    keys = Keys(cell)
     health = {}
     with open_session(bus.for_node(0, 2)) as s:
         s.declare_subscriber(keys.health("arm"), lambda smp: health.update(msg.decode(smp.payload.to_bytes()).body.info))
@@ -226,51 +227,41 @@ def test_future_and_extreme_stamps_are_refused_and_a_stop_at_the_end_of_time_doe
         try:
             assert node.ready.wait(10)
             time.sleep(0.4)
-            now = time.monotonic_ns
-            op.put(msg.encode_operator(1, now(), msg.OperatorCommand.STOP, "forged end of time"))
-            op.put(msg.encode_operator(2, 2**63 - 1, msg.OperatorCommand.STOP, "forged end of time"))
-            assert _wait(lambda: health.get("operator") == "stopped")
-            op.put(msg.encode_operator(3, now(), msg.OperatorCommand.ARM, "operator"))
-            assert _wait(lambda: health.get("operator") == "running"), health  # the STOP's stamp ordered nothing
-            assert health["counters"].get("future_stamp", 0) >= 1  # ... and was refused as from the future
-            v = np.array([0.05, 0, 0, 0, 0, 0.0])
-            for stamp in (2**62, 2**63 - 1, now() + 2_000_000_000, now() + 20_000_000):
-                cmd.put(msg.encode_twist(7, stamp, v))
-            assert _wait(lambda: health.get("counters", {}).get("future_stamp", 0) >= 5), health
-            time.sleep(0.2)
-            assert health["counters"].get("sent", 0) == 0, health  # none of them moved the arm
-            for i in range(10):  # a real twist still goes through (nothing froze the newest-twist slot)
-                cmd.put(msg.encode_twist(100 + i, now(), v))
-                time.sleep(0.01)
-            assert _wait(lambda: health.get("counters", {}).get("sent", 0) > 0), health
+            yield health, cmd, op
         finally:
             node.stop()
+
+
+def test_future_and_extreme_stamps_are_refused_and_a_stop_at_the_end_of_time_does_not_outlive_arm():
+    with _lone_arm_node("st", 0.08) as (health, cmd, op):
+        now = time.monotonic_ns
+        op.put(msg.encode_operator(1, now(), msg.OperatorCommand.STOP, "forged end of time"))
+        op.put(msg.encode_operator(2, 2**63 - 1, msg.OperatorCommand.STOP, "forged end of time"))
+        assert _wait(lambda: health.get("operator") == "stopped")
+        op.put(msg.encode_operator(3, now(), msg.OperatorCommand.ARM, "operator"))
+        assert _wait(lambda: health.get("operator") == "running"), health  # the STOP's stamp ordered nothing
+        assert health["counters"].get("future_stamp", 0) >= 1  # ... and was refused as from the future
+        v = np.array([0.05, 0, 0, 0, 0, 0.0])
+        for stamp in (2**62, 2**63 - 1, now() + 2_000_000_000, now() + 20_000_000):
+            cmd.put(msg.encode_twist(7, stamp, v))
+        assert _wait(lambda: health.get("counters", {}).get("future_stamp", 0) >= 5), health
+        time.sleep(0.2)
+        assert health["counters"].get("sent", 0) == 0, health  # none of them moved the arm
+        for i in range(10):  # a real twist still goes through (nothing froze the newest-twist slot)
+            cmd.put(msg.encode_twist(100 + i, now(), v))
+            time.sleep(0.01)
+        assert _wait(lambda: health.get("counters", {}).get("sent", 0) > 0), health
 
 
 def test_stop_and_arm_clear_the_newest_twist():
-    port = _port()
-    bus = BusConfig(cell="sc", base_port=port)
-    node = InProcessNode(ArmNodeSpec({"arm": "null"}, rate_hz=125.0, max_data_age_s=5.0, twist_timeout_s=5.0),
-                         bus.for_node(1, 2))
-    keys = Keys("sc")
-    health = {}
-    with open_session(bus.for_node(0, 2)) as s:
-        s.declare_subscriber(keys.health("arm"), lambda smp: health.update(msg.decode(smp.payload.to_bytes()).body.info))
-        cmd = command_publisher(s, keys.arm_cmd)
-        op = command_publisher(s, keys.operator_of("operator"), realtime=True)
-        node.start()
-        try:
-            assert node.ready.wait(10)
-            time.sleep(0.4)
-            cmd.put(msg.encode_twist(1, time.monotonic_ns(), np.array([0.05, 0, 0, 0, 0, 0.0])))  # before the ARM
-            time.sleep(0.1)
-            op.put(msg.encode_operator(1, time.monotonic_ns(), msg.OperatorCommand.ARM, "operator"))
-            assert _wait(lambda: health.get("operator") == "running")
-            time.sleep(0.3)
-            # a twist that arrived before the ARM (within its 5 s age) is not one of this run's
-            assert health["counters"].get("sent", 0) == 0 and not health["moving"], health
-        finally:
-            node.stop()
+    with _lone_arm_node("sc", 5.0) as (health, cmd, op):
+        cmd.put(msg.encode_twist(1, time.monotonic_ns(), np.array([0.05, 0, 0, 0, 0, 0.0])))  # before the ARM
+        time.sleep(0.1)
+        op.put(msg.encode_operator(1, time.monotonic_ns(), msg.OperatorCommand.ARM, "operator"))
+        assert _wait(lambda: health.get("operator") == "running")
+        time.sleep(0.3)
+        # a twist that arrived before the ARM (within its 5 s age) is not one of this run's
+        assert health["counters"].get("sent", 0) == 0 and not health["moving"], health
 
 
 # --- across hosts: two sessions through a router, one with an offset clock ------------------------
