@@ -5,8 +5,12 @@
 
 - on its key expression as topic, message encoding ``servocell.v1`` (the binary messages of
   cell/runtime/messages.py, unchanged: what replay needs);
-- small messages (features, twists, arm / laser states, health, operator) also decoded as JSON on
-  ``<key>/json`` (schema ``servocell.<TYPE>``, jsonschema), so Foxglove can plot them.
+- and what Foxglove shows (cell/runtime/foxglove_channels.py): frames as ``foxglove.RawImage``, the
+  camera model as ``foxglove.CameraCalibration``, tracked and desired features as
+  ``foxglove.ImageAnnotations``, the arm's frames as ``foxglove.FrameTransforms`` (the SDK's protobuf
+  schemas), every other message as JSON on ``/<key under the cell>`` with its JSON schema
+  (cell/runtime/channels.py). ``Recorder(..., foxglove=False)`` / ``servocell record --raw-only``
+  writes the raw channels only.
 
 ``servocell run --record FILE.mcap`` records the cell it runs and stores the tracker and servo node
 specs (taught marks, K_hat, gains) as MCAP metadata ``servocell.nodes``.
@@ -44,12 +48,14 @@ import numpy as np
 
 from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, frame_publisher, open_session
+from servocell.cell.runtime.channels import is_operator_key
 from servocell.cell.runtime.nodes.run import InProcessNode
 from servocell.cell.runtime.specs import ArmNodeSpec, spec_from_dict
 
 log = logging.getLogger(__name__)
 
 RAW_ENCODING = "servocell.v1"
+_MESSAGE_RECORD = 31  # an MCAP Message record's bytes besides its data (opcode, length, channel, sequence, times)
 _STAMP_OFFSET = 16  # capture time in the header: <2sBBIQ then q
 
 
@@ -65,9 +71,14 @@ class Recorder:
     CHUNK_BYTES = 1024 * 1024  # uncompressed; the mcap writer's default
     FLUSH_PERIOD_S = 0.25  # the longest a message waits in memory before its chunk goes to the file
 
-    def __init__(self, session, cell: str, path: str, metadata: dict | None = None) -> None:
+    def __init__(self, session, cell: str, path: str, metadata: dict | None = None, foxglove: bool = True) -> None:
         from mcap.writer import Writer
 
+        fox = None
+        if foxglove:
+            from servocell.cell.runtime.foxglove_channels import METADATA_NAME, FoxgloveChannels
+
+            fox = FoxgloveChannels(cell, metadata)
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.path, "wb")
@@ -76,11 +87,17 @@ class Recorder:
         self._w.start(profile="", library="servocell")
         if metadata:
             self._w.add_metadata("servocell.nodes", {k: json.dumps(v) for k, v in metadata.items()})
+        if fox is not None:  # what the Foxglove channels could take from the metadata, and what not
+            self._w.add_metadata(METADATA_NAME, fox.model.summary())
         self._f.flush()  # an MCAP file from the start: a kill now leaves the header and the node specs
-        self._channels: dict[str, int] = {}
+        self._fox = fox
+        self._channels: dict[tuple[str, str], int] = {}
         self._schemas: dict[str, int] = {}
+        self._fill = 0  # about how many bytes the chunk in progress holds (the writer's own count is private)
         self._q: queue.Queue = queue.Queue(maxsize=2000)
-        self.count = 0
+        self.count = 0  # messages recorded (raw)
+        self.derived = 0  # messages written on the Foxglove and JSON channels
+        self.derive_errors = 0  # messages whose Foxglove / JSON messages could not be made (raw only)
         self.dropped = 0
         self._thread = threading.Thread(target=self._write_loop, daemon=True, name="mcap-writer")
         self._thread.start()
@@ -92,16 +109,30 @@ class Recorder:
         except queue.Full:
             self.dropped += 1
 
-    def _channel(self, topic: str, encoding: str, schema: str | None) -> int:
-        cid = self._channels.get(topic)
+    def _channel(self, topic: str, encoding: str, schema=None) -> int:
+        """The channel of ``topic`` with that message encoding (``schema``: a foxglove_channels.SchemaRef,
+        registered once by name), registered on first use."""
+        cid = self._channels.get((topic, encoding))
         if cid is None:
             sid = 0
             if schema is not None:
-                sid = self._schemas.get(schema)
+                sid = self._schemas.get(schema.name)
                 if sid is None:
-                    sid = self._schemas[schema] = self._w.register_schema(schema, "jsonschema", b'{"type": "object"}')
-            cid = self._channels[topic] = self._w.register_channel(topic, encoding, sid)
+                    sid = self._schemas[schema.name] = self._w.register_schema(schema.name, schema.encoding, schema.data)
+                    self._fill += 32 + len(schema.name) + len(schema.data)
+            cid = self._channels[(topic, encoding)] = self._w.register_channel(topic, encoding, sid)
+            self._fill += 32 + len(topic) + len(encoding)
         return cid
+
+    def _add(self, cid: int, t: int, data: bytes) -> None:
+        self._w.add_message(cid, t, data, t)
+        self._fill += _MESSAGE_RECORD + len(data)
+        if self._fill > self.CHUNK_BYTES:  # the writer closed the chunk (it does past CHUNK_BYTES)
+            self._fill = 0
+
+    def _flush(self) -> None:
+        self._w.flush()
+        self._fill = 0
 
     def _write_loop(self) -> None:
         pending_since = None  # monotonic time of the oldest message not yet in the file
@@ -112,25 +143,42 @@ class Recorder:
             except queue.Empty:
                 item = ()
             if pending_since is not None and time.monotonic() - pending_since >= self.FLUSH_PERIOD_S:
-                self._w.flush()  # the chunk in progress to the file, whole (not fsync'd: a kill cannot undo it)
+                self._flush()  # the chunk in progress to the file, whole (not fsync'd: a kill cannot undo it)
                 pending_since = None
             if item is None:
                 return
             if not item:
                 continue
+            key, data, t = item
+            m = None
+            if self._fox is not None:
+                try:
+                    m = msg.decode(data)
+                except msg.MessageError:
+                    pass  # recorded raw, as it came
+            if (m is not None and m.header.type is msg.MsgType.FRAME and self._fill
+                    and self._fill + _MESSAGE_RECORD + len(data) > self.CHUNK_BYTES):
+                # the raw frame would close the chunk: close it now, so that the frame and its RawImage
+                # copy share one (zstd then stores the copy as a back-reference, almost for free)
+                self._flush()
+                pending_since = None
             if pending_since is None:
                 pending_since = time.monotonic()
-            key, data, t = item
-            self._w.add_message(self._channel(key, RAW_ENCODING, None), t, data, t)
+            self._add(self._channel(key, RAW_ENCODING), t, data)
             self.count += 1
-            try:
-                m = msg.decode(data)
-            except msg.MessageError:
+            if m is None:
                 continue
-            if m.header.type is not msg.MsgType.FRAME:
-                doc = {"seq": m.header.seq, "stamp_ns": m.header.stamp_ns, **_jsonable(m.body)}
-                self._w.add_message(self._channel(key + "/json", "json", f"servocell.{m.header.type.name}"), t,
-                                    json.dumps(doc, default=msg._json_default).encode(), t)
+            try:
+                derived = self._fox.derive(key, m)
+            except Exception as exc:  # noqa: BLE001 - the raw recording goes on whatever a viewer's channel does
+                self.derive_errors += 1
+                if self.derive_errors <= 5:
+                    log.warning("recording %s: no Foxglove messages for a %s on %s: %s: %s", self.path,
+                                m.header.type.name, key, type(exc).__name__, exc)
+                continue
+            for topic, schema, payload in derived:
+                self._add(self._channel(topic, schema.message_encoding, schema), t, payload)
+                self.derived += 1
 
     def close(self) -> None:
         """Stop recording and finish the file (summary, footer), fsync'd. Idempotent."""
@@ -152,18 +200,6 @@ class Recorder:
             os.fsync(self._f.fileno())
         finally:
             self._f.close()
-
-
-def _jsonable(body) -> dict:
-    out = {}
-    for k, v in vars(body).items():
-        if isinstance(v, np.ndarray):
-            out[k] = np.where(np.isfinite(v), v, None).tolist() if v.dtype.kind == "f" else v.tolist()
-        elif isinstance(v, float) and not np.isfinite(v):
-            out[k] = None
-        else:
-            out[k] = v
-    return out
 
 
 def read_recording(path: str):
@@ -245,7 +281,8 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
     offline = speed == 0
     if offline and tracked:
         frames = [(t, d) for t, d in frames if msg.decode_header(d).seq in tracked]
-    ops = [(t, d) for k, t, d in msgs if k == src.operator and _ok(d, msg.MsgType.OPERATOR)]
+    # the operator's commands: on `operator`, or under it (one key per identity on an authenticated bus)
+    ops = [(t, d) for k, t, d in msgs if is_operator_key(cell_name, k) and _ok(d, msg.MsgType.OPERATOR)]
     timeline = sorted([(t, False, d) for t, d in frames] + [(t, True, d) for t, d in ops], key=lambda e: (e[0], e[1]))
     nodes_specs = list(node_specs)
     if offline:  # the frames keep their recorded capture times: their age means nothing here
