@@ -1,7 +1,9 @@
 """``servocell record --connect ENDPOINT --out FILE.mcap`` (a running cell's traffic), ``servocell
 replay FILE.mcap`` (a recording played into a tracker and servo core) and ``servocell recording
-check|repair FILE.mcap`` (a recording whose writer was killed: what it holds, and a complete copy);
-the work is in servocell.cell.runtime.record and servocell.cell.runtime.recording_file."""
+check|repair FILE.mcap`` (a recording whose writer was killed: what it holds, and a complete copy),
+``servocell recording layout`` (the Foxglove layout for recordings); the work is in
+servocell.cell.runtime.record, servocell.cell.runtime.recording_file and
+servocell.cell.runtime.foxglove_channels."""
 
 from __future__ import annotations
 
@@ -21,6 +23,9 @@ def register(subparsers) -> None:
                    help="seconds to record (default 10); SIGINT / SIGTERM end it early, the file complete "
                         "(exit code 130 / 143)")
     p.add_argument("--connect", action="append", default=[], help="endpoint of a cell node or router (repeat)")
+    p.add_argument("--raw-only", action="store_true",
+                   help="write the servocell.v1 channels only (what replay reads), without the Foxglove image, "
+                        "annotation, transform and JSON channels")
     p.set_defaults(func=_record_cmd)
     q = subparsers.add_parser("replay", help="play a recording into a tracker and servo core")
     q.add_argument("file")
@@ -34,7 +39,8 @@ def register(subparsers) -> None:
         "recording", description="An MCAP recording whose writer was killed (SIGKILL, power cut) has no summary "
         "and no footer: the standard readers refuse it, although every chunk it finished is whole. `check` says "
         "what a file holds (exit code 0: complete, 1: truncated, 2: not an MCAP file); `repair` rewrites the "
-        "complete records of a truncated file into a complete MCAP file.")
+        "complete records of a truncated file into a complete MCAP file; `layout` writes the Foxglove layout "
+        "that opens a recording (image and annotations, 3D frames, error and twist plots).")
     rs = r.add_subparsers(dest="recording_command", metavar="ACTION", required=True)
     c = rs.add_parser("check", help="complete or truncated: messages, channels, time span, what was lost",
                       description="Walk the file from its start and say what it holds: complete (summary and "
@@ -55,6 +61,14 @@ def register(subparsers) -> None:
                     help="where to write the repaired copy (default IN's name with .repaired.mcap)")
     rp.add_argument("--in-place", action="store_true", help="replace IN itself by the repaired file (atomically)")
     rp.set_defaults(func=_repair_cmd)
+    lp = rs.add_parser("layout", help="write the Foxglove layout for recordings of a cell (JSON)",
+                       description="Write the Foxglove layout (Layouts menu > Import from file) that opens a "
+                       "recording on the camera image with its annotations, the 3D view of base / tcp / camera, "
+                       "plots of the task error, the twist and the latency. The shipped deploy/foxglove-layout.json "
+                       "is this for the camera cam0; the recordings' Foxglove topics do not name the cell.")
+    lp.add_argument("--camera", default="cam0", help="the cell's camera name ([camera] name; default cam0)")
+    lp.add_argument("-o", "--out", default=None, metavar="OUT.json", help="file to write (default: standard output)")
+    lp.set_defaults(func=_layout_cmd)
 
 
 def _record_cmd(args) -> int:
@@ -67,7 +81,7 @@ def _record_cmd(args) -> int:
     with StopSignals() as stop, open_session(BusConfig(cell=args.cell, mode="client",
                                                        connect=list(args.connect))) as s:
         stop.request_mode()  # a signal ends the recording early: the loop below sees it
-        rec = Recorder(s, args.cell, args.out)
+        rec = Recorder(s, args.cell, args.out, foxglove=not args.raw_only)
         try:
             end = time.monotonic() + args.duration
             while not stop.requested and time.monotonic() < end:
@@ -75,7 +89,8 @@ def _record_cmd(args) -> int:
         finally:
             stop.finishing()
             rec.close()
-    print(f"recorded {rec.count} messages to {args.out} ({rec.dropped} dropped)")
+    extra = "" if args.raw_only else f", {rec.derived} on the Foxglove / JSON channels"
+    print(f"recorded {rec.count} messages to {args.out} ({rec.dropped} dropped{extra})")
     if stop.signum is not None:
         print(f"servocell record: stopped by {signal_name(stop.signum)}, the recording is complete: exit code "
               f"{exit_code(stop.signum)}", file=sys.stderr)
@@ -117,4 +132,16 @@ def _repair_cmd(args) -> int:
     print(info.describe())
     print(f"repaired -> {out}: {info.messages} messages on {info.channels} channels, {info.schemas} schemas, "
           f"{info.metadata} metadata records, {info.span_s:.2f} s, with its summary and footer")
+    return 0
+
+
+def _layout_cmd(args) -> int:
+    from servocell.cell.runtime.foxglove_channels import layout_json
+
+    text = layout_json(args.camera)
+    if args.out is None:
+        sys.stdout.write(text)
+    else:
+        write_atomic(args.out, text)
+        print(f"wrote the Foxglove layout for camera {args.camera} to {args.out}")
     return 0
