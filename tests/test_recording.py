@@ -254,14 +254,15 @@ def test_the_recorder_puts_a_message_in_the_file_within_its_flush_period(tmp_pat
         t0 = time.monotonic()
         # the file as a kill would leave it: the messages are there within a second (FLUSH_PERIOD_S
         # 0.25 s; the rest is slack for the writer thread on a loaded machine)
-        assert _sleep_until(lambda: inspect_recording(path).messages == 10, 1.0), inspect_recording(path).describe()
+        # each arm state: raw, JSON (/arm/state) and its transform (/tf)
+        assert _sleep_until(lambda: inspect_recording(path).messages == 15, 1.0), inspect_recording(path).describe()
         assert time.monotonic() - t0 >= Recorder.FLUSH_PERIOD_S * 0.5  # not at once: on its time bound
         info = inspect_recording(path)
-        assert info.truncated and info.chunks >= 1, info.describe()  # raw + json
+        assert info.truncated and info.chunks >= 1, info.describe()
     finally:
         rec.close()
     info = inspect_recording(path)
-    assert info.complete and info.messages == 10 and has_footer(path)
+    assert info.complete and info.messages == 15 and has_footer(path)
     rec.close()  # idempotent
 
 
@@ -412,7 +413,7 @@ def test_a_sigkilled_recording_is_recovered_repaired_and_replayed(tmp_path, capl
     with open(fixed, "rb") as f:
         r = make_reader(f)
         assert r.get_summary().statistics.message_count == info.messages
-        assert [m.name for m in r.iter_metadata()] == ["servocell.nodes"]
+        assert [m.name for m in r.iter_metadata()] == ["servocell.nodes", "servocell.foxglove"]
     _, records = read_records(raw)
     assert _standard(fixed) == sorted(_messages(records), key=lambda m: m[1])
     assert read_recording(str(fixed)) == (meta, msgs)
@@ -454,7 +455,7 @@ def test_a_signal_stops_the_cell_as_its_duration_would_and_closes_the_recording(
         r = make_reader(f)
         summary = r.get_summary()
         assert summary is not None and summary.statistics.message_count > 300
-        assert [m.name for m in r.iter_metadata()] == ["servocell.nodes"]
+        assert [m.name for m in r.iter_metadata()] == ["servocell.nodes", "servocell.foxglove"]
     _, msgs = read_recording(str(run.record))
     speeds = [float(np.linalg.norm(msg.decode(d).body.tcp_twist)) for k, _, d in msgs if k.endswith("/arm/state")]
     assert max(speeds) > 1e-3  # it moved ...
@@ -488,4 +489,5 @@ def test_servocell_record_ends_on_sigterm_with_a_complete_file(tmp_path):
     assert "stopped by SIGTERM, the recording is complete: exit code 143" in stderr
     with open(out, "rb") as f:
         n = make_reader(f).get_summary().statistics.message_count
-    assert n > 20 and f"recorded {n // 2} messages" in stdout  # each arm state: raw and JSON
+    # each arm state: raw, and on the Foxglove channels its JSON document and its transform
+    assert n > 20 and f"recorded {n // 3} messages to {out} (0 dropped, {2 * n // 3} on the Foxglove" in stdout, stdout

@@ -213,7 +213,9 @@ def json_doc(m: msg.Message, r: Route | None = None) -> dict:
     doc = {"seq": m.header.seq, "stamp_ns": m.header.stamp_ns}
     for k, v in vars(m.body).items():
         if isinstance(v, np.ndarray):
-            doc[k] = np.where(np.isfinite(v), v, None).tolist() if v.dtype.kind == "f" else v.tolist()
+            if v.dtype.kind == "f" and not np.isfinite(v).all():
+                v = np.where(np.isfinite(v), v, None)
+            doc[k] = v.tolist()
         elif isinstance(v, enum.IntEnum):
             doc[k], doc[f"{k}_name"] = int(v), v.name
         else:
@@ -226,9 +228,12 @@ def json_doc(m: msg.Message, r: Route | None = None) -> dict:
     return doc
 
 
+_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"), default=msg._json_default)
+
+
 def encode_json_doc(doc: dict) -> bytes:
     """Strict JSON (no NaN tokens: a viewer's parser refuses them)."""
-    return json.dumps(doc, allow_nan=False, separators=(",", ":"), default=msg._json_default).encode()
+    return _ENCODER.encode(doc).encode()
 
 
 def _finite(v):

@@ -314,6 +314,10 @@ class FoxgloveChannels:
         self._fm = fm
         self._colors = {c: fm.Color(r=c[0], g=c[1], b=c[2], a=c[3])
                         for c in (_TRACKED, _DESIRED, _ERROR, _EPIPOLAR, _SPOT, _TEXT, _TEXT_BG)}
+        self._tags: dict[str, list] = {}
+        # what is drawn on every annotation message of the task's camera, made once
+        mdl = self.model
+        self._desired_marks = None if mdl.desired_points is None else self._point2s(mdl.desired_points)
 
     # timestamps
     def timestamp(self, stamp_ns: int):
@@ -371,11 +375,19 @@ class FoxgloveChannels:
     def _size(self, cam: str) -> tuple[int, int]:
         return self._sizes.get(cam) or self.model.image_size or (640, 480)
 
+    def _point2s(self, pts) -> list:
+        P2 = self._fm.Point2
+        return [P2(x=x, y=y) for x, y in np.asarray(pts, dtype=float).reshape(-1, 2).tolist()]
+
     def _points(self, name: str, kind, pts, color, thickness: float, ts):
+        """A points annotation; ``pts``: n x 2 pixels, or a list of Point2 already made (the desired ones)."""
         fm = self._fm
-        return fm.PointsAnnotation(timestamp=ts, type=kind, points=[fm.Point2(x=float(p[0]), y=float(p[1])) for p in pts],
-                                   outline_color=self._colors[color], fill_color=self._colors[color],
-                                   thickness=thickness, metadata=[fm.KeyValuePair(key="name", value=name)])
+        points = pts if isinstance(pts, list) and (not pts or isinstance(pts[0], fm.Point2)) else self._point2s(pts)
+        tag = self._tags.get(name)
+        if tag is None:
+            tag = self._tags[name] = [fm.KeyValuePair(key="name", value=name)]
+        return fm.PointsAnnotation(timestamp=ts, type=kind, points=points, outline_color=self._colors[color],
+                                   fill_color=self._colors[color], thickness=thickness, metadata=tag)
 
     def _text(self, text: str, ts):
         fm = self._fm
@@ -387,17 +399,19 @@ class FoxgloveChannels:
         fm, b = self._fm, m.body
         P = self._fm.PointsAnnotationType
         ts = self.timestamp(m.header.stamp_ns)
-        pts = np.asarray(b.points, float).reshape(-1, 2)
-        seen = np.all(np.isfinite(pts), axis=1)
+        P2 = fm.Point2
+        rows = np.asarray(b.points, float).reshape(-1, 2).tolist()
+        seen = [i for i, (x, y) in enumerate(rows) if math.isfinite(x) and math.isfinite(y)]
+        tracked = [P2(x=rows[i][0], y=rows[i][1]) for i in seen]
         anns = []
-        desired = self.model.desired_points if cam == self.model.camera else None
+        desired = self._desired_marks if cam == self.model.camera else None
         if desired is not None:
             anns.append(self._points("desired", P.Points, desired, _DESIRED, 7.0, ts))
-            if len(desired) == len(pts) and seen.any():
-                pairs = np.stack([pts[seen], desired[seen]], axis=1).reshape(-1, 2)
+            if len(desired) == len(rows) and seen:
+                pairs = [q for i, p in zip(seen, tracked) for q in (p, desired[i])]
                 anns.append(self._points("error", P.LineList, pairs, _ERROR, 1.5, ts))
-        anns.append(self._points("tracked", P.Points, pts[seen], _TRACKED, 6.0, ts))
-        status = (f"{int(seen.sum())}/{len(pts)} marks" if b.status is msg.FeatureStatus.TRACKING
+        anns.append(self._points("tracked", P.Points, tracked, _TRACKED, 6.0, ts))
+        status = (f"{len(seen)}/{len(rows)} marks" if b.status is msg.FeatureStatus.TRACKING
                   else f"tracker {b.status.name.lower().replace('_', ' ')}")
         return fm.ImageAnnotations(timestamp=ts, points=anns, texts=[self._text(f"frame {b.frame_seq}: {status}", ts)]).encode()
 
