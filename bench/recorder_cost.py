@@ -13,9 +13,11 @@ writer thread, its zstd compression, and the feeding loop, which is the same in 
 on its own as ``feeding only``), per recorded frame and as a share of one core at the recording's
 frame rate. ``--noise S`` re-encodes the frames with Gaussian noise of S grey levels first (the
 simulated camera renders noise-free images, which zstd compresses far better than a real camera's).
-The derived messages' own cost (decode + build + encode, no writing) is shown per message type.
+The derived messages' own cost (decode + build + encode, no writing) is shown per message type, and
+the image message alone as RawImage (what the recorder writes) or a JPEG / PNG CompressedImage.
 
-CPU time, not wall time, so other jobs on the machine change it little; still, run it a few times.
+CPU time, not wall time, and the least of ``--repeats`` interleaved passes, so other jobs on the machine
+change it less; still, they do (caches, a shared core): run it a few times, on a quiet machine.
 Figures measured are in docs/runtime.md ("Recording and replay").
 """
 
@@ -114,15 +116,56 @@ def _derive_costs(cell: str, meta: dict, msgs: list) -> dict:
     fox = FoxgloveChannels(cell, meta)
     per = collections.defaultdict(list)
     for k, _t, d in msgs:
-        t0 = time.perf_counter()
+        t0 = time.thread_time_ns()  # CPU time of this thread: other jobs on the machine change it less
         try:
             m = msg.decode(d)
         except msg.MessageError:
             continue
         fox.derive(k, m)
-        per[m.header.type.name].append(time.perf_counter() - t0)
-    return {name: {"count": len(v), "median_us": statistics.median(v) * 1e6, "p99_us": float(np.percentile(v, 99)) * 1e6}
+        per[m.header.type.name].append(time.thread_time_ns() - t0)
+    return {name: {"count": len(v), "median_us": statistics.median(v) * 1e-3, "p99_us": float(np.percentile(v, 99)) * 1e-3}
             for name, v in sorted(per.items())}
+
+
+def _image_formats(frames: list[bytes], repeats: int) -> dict:
+    """Each frame written raw to an mcap Writer (the recorder's settings), then as its Foxglove image:
+    nothing, a RawImage copy, a JPEG (quality 90) or PNG (level 1) CompressedImage; process CPU per
+    frame and file bytes per frame. (The recorder writes RawImage: see the module's docstring.)"""
+    import io
+
+    import cv2
+    import foxglove.messages as fm
+    from mcap.writer import Writer
+
+    out: dict[str, dict] = {}
+    decoded = [msg.decode(d).body for d in frames]
+    for fmt in [f for _ in range(repeats) for f in ("none", "RawImage", "JPEG", "PNG")]:  # interleaved
+        f = io.BytesIO()
+        w = Writer(f, chunk_size=Recorder.CHUNK_BYTES)
+        w.start()
+        raw = w.register_channel("frame", "servocell.v1", 0)
+        cls = fm.RawImage if fmt == "RawImage" else fm.CompressedImage
+        img_ch = w.register_channel("image", "protobuf", w.register_schema(cls.get_schema().name, "protobuf",
+                                                                            cls.get_schema().data))
+        t0 = time.process_time()
+        for i, (d, b) in enumerate(zip(frames, decoded)):
+            w.add_message(raw, i, d, i)
+            if fmt == "RawImage":
+                h, wd = b.image.shape[:2]
+                ch = 1 if b.image.ndim == 2 else 3
+                data = fm.RawImage(width=wd, height=h, encoding=b.encoding, step=wd * ch, data=b.image.tobytes()).encode()
+            elif fmt == "JPEG":
+                data = fm.CompressedImage(format="jpeg", data=cv2.imencode(".jpg", b.image, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()).encode()
+            elif fmt == "PNG":
+                data = fm.CompressedImage(format="png", data=cv2.imencode(".png", b.image, [cv2.IMWRITE_PNG_COMPRESSION, 1])[1].tobytes()).encode()
+            else:
+                continue
+            w.add_message(img_ch, i, data, i)
+        w.finish()
+        cpu = (time.process_time() - t0) / len(frames) * 1e3
+        prev = out.get(fmt, {}).get("cpu_ms_per_frame", float("inf"))
+        out[fmt] = {"cpu_ms_per_frame": min(cpu, prev), "kB_per_frame": f.tell() / len(frames) / 1e3}
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -158,14 +201,13 @@ def main(argv: list[str] | None = None) -> int:
             data = _with_noise(msgs, sigma)
             samples = [_Sample(k, d) for k, _t, d in data]
             runs: dict[str, list[dict]] = collections.defaultdict(list)
-            for r in range(args.repeats):
+            for r in range(args.repeats):  # interleaved; the least CPU of the passes: the least disturbed one
                 for mode in ("feeding only", "raw", "foxglove"):
                     runs[mode].append(_run(mode, cell, meta, samples, tmp / f"out-{mode}-{r}.mcap"))
-            med = {mode: {k: statistics.median(x[k] for x in v) for k in ("cpu_s", "wall_s", "bytes")}
-                   for mode, v in runs.items()}
+            med = {mode: {k: min(x[k] for x in v) for k in ("cpu_s", "wall_s", "bytes")} for mode, v in runs.items()}
             dropped = {mode: sum(x["dropped"] for x in v) for mode, v in runs.items()}
             print(f"\nframes {'as rendered' if sigma <= 0 else f'+ noise sigma {sigma:g} grey levels'}; "
-                  f"median of {args.repeats} passes")
+                  f"least of {args.repeats} passes")
             # the share of a core: the CPU per frame (all messages included) at the frames' own rate
             print(f"  {'mode':14s} {'CPU s':>7s} {'ms/frame':>9s} {f'core @{fps:.0f} Hz':>12s} {'file MB':>8s} "
                   f"{'kB/frame':>9s}")
@@ -180,10 +222,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  foxglove / raw CPU: {ratio:.2f} ({ratio_net:.2f} without the feeding loop); "
                   f"+{extra:.3f} ms per frame; file x{med['foxglove']['bytes'] / med['raw']['bytes']:.2f}; "
                   f"dropped {dropped['raw']} / {dropped['foxglove']}")
-            results["passes"].append({"noise_sigma": sigma, "median": med, "ratio_cpu": ratio, "ratio_cpu_net": ratio_net,
+            fmts = _image_formats([d for k, _t, d in data if k.endswith("/frame")], args.repeats)
+            base = fmts["none"]
+            print("  the image message alone (raw frame + it, an mcap Writer): " + "; ".join(
+                f"{n} +{v['cpu_ms_per_frame'] - base['cpu_ms_per_frame']:.2f} ms +{v['kB_per_frame'] - base['kB_per_frame']:.1f} kB"
+                for n, v in fmts.items() if n != "none") + " per frame")
+            results["passes"].append({"image_formats": fmts, "noise_sigma": sigma, "least": med, "ratio_cpu": ratio, "ratio_cpu_net": ratio_net,
                                       "extra_ms_per_frame": extra, "dropped": dropped, "runs": runs})
         costs = _derive_costs(cell, meta, msgs)
-        print("\nderived messages, decode + build + encode (no writing), per bus message:")
+        print("\nderived messages, decode + build + encode (no writing), CPU per bus message:")
         for name, c in costs.items():
             print(f"  {name:12s} {c['count']:6d} x  median {c['median_us']:7.1f} us  p99 {c['p99_us']:7.1f} us")
         results["derive_us"] = costs

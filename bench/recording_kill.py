@@ -4,7 +4,8 @@ file still holds (its log times are the recorder's time.time_ns() at arrival), o
     .venv/bin/python bench/recording_kill.py [--kills 5] [--mode run|small|both] [--json OUT]
 
 - ``run``: ``servocell run --duration 30 --record F`` (the simulated cell: 640 x 480 frames at 30 Hz,
-  about 9 MB/s before compression, so chunks fill up to Recorder.CHUNK_BYTES every ~0.13 s), SIGKILLed
+  about 9 MB/s before compression, 18 MB/s with the frames' Foxglove RawImage copies, so chunks fill up
+  to Recorder.CHUNK_BYTES every ~0.07 s; ~0.13 s before the Foxglove channels), SIGKILLed
   0.5-3 s after it starts servoing;
 - ``small``: servocell's Recorder alone in a process, fed 200 small messages a second (no frames: a
   chunk never fills up, only Recorder.FLUSH_PERIOD_S closes it), SIGKILLed 1-4 s after the first.

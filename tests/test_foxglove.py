@@ -519,3 +519,15 @@ def test_lines_are_clipped_to_the_image():
     assert np.allclose(sorted(seg.tolist()), [[0, 0], [479, 479]])
     assert clip_line([0.0, 1.0, 1000.0], 640, 480) is None  # y = -1000: outside
     assert clip_line([0.0, 0.0, 1.0], 640, 480) is None and clip_line([np.nan, 1, 0], 640, 480) is None
+
+
+def test_servocell_recording_layout_writes_the_layout_for_a_camera(tmp_path, capsys):
+    from servocell.cell.cli import main
+
+    out = tmp_path / "layout.json"
+    assert main(["recording", "layout", "--camera", "front", "-o", str(out)]) == 0
+    assert out.read_text() == layout_json("front")
+    assert "/camera/front/annotations" in layout_topics(json.loads(out.read_text()))
+    assert f"to {out}" in capsys.readouterr().out
+    assert main(["recording", "layout"]) == 0  # no -o: the JSON on standard output
+    assert json.loads(capsys.readouterr().out) == foxglove_layout("cam0")

@@ -158,8 +158,9 @@ def _resolves(dotted: str) -> bool:
 def test_the_docs_name_modules_and_objects_that_exist():
     """Every `servocell.x.y` the README and docs/ name is importable (a module, or an attribute of
     one): a moved or renamed piece of code leaves no stale name behind. The message encoding
-    `servocell.v1` and the recording's metadata name `servocell.nodes` are names, not code."""
-    not_code = {"servocell.v1", "servocell.nodes"}
+    `servocell.v1` and the recording's metadata names `servocell.nodes`, `servocell.foxglove` are
+    names, not code."""
+    not_code = {"servocell.v1", "servocell.nodes", "servocell.foxglove"}
     stale = []
     for doc in [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]:
         for m in __import__("re").finditer(r"`(servocell(?:\.[A-Za-z_][A-Za-z0-9_]*)+)", doc.read_text()):

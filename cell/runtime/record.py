@@ -63,8 +63,9 @@ class Recorder:
     """Writes every sample under ``servocell/<cell>/**`` of a session to an MCAP file (a writer thread).
 
     Killed (SIGKILL, power cut), it loses at most what it held in memory: a chunk is closed and
-    handed to the operating system when it reaches ``CHUNK_BYTES`` (about 0.13 s of the simulated
-    cell's 640 x 480 frames at 30 Hz) and at the latest ``FLUSH_PERIOD_S`` after its first message,
+    handed to the operating system when it reaches ``CHUNK_BYTES`` (two of the simulated cell's
+    640 x 480 frames with their RawImage copies, about 0.07 s at 30 Hz; a chunk is closed early
+    rather than split a frame from its copy) and at the latest ``FLUSH_PERIOD_S`` after its first message,
     so the chunks already on the disk are whole; ``read_recording`` reads them back and
     ``servocell recording repair`` makes the file complete again."""
 
