@@ -162,7 +162,8 @@ JSON_SCHEMAS: dict[msg.MsgType, dict] = {
         "servocell.TWIST", "The servo core's camera twist (arm/cmd).",
         {"twist": _vec(6, _num(), "(vx, vy, vz, wx, wy, wz) in the camera frame, m/s and rad/s"),
          "status": _twist_status, "status_name": _twist_status_name,
-         "error_norm": _num(nullable=True, description="the task's image error norm, px (null: none)"),
+         "error_norm": _num(nullable=True, description="the law's error norm (points: image error, px; lines: "
+                                                        "orientation error, deg; null: none)"),
          "frame_seq": _int("the frame it was computed from (0: none)"), "reason": _str()}),
     msg.MsgType.ARM_STATE: _doc(
         "servocell.ARM_STATE", "The arm node's state (arm/state).",

@@ -204,7 +204,8 @@ class CellModel:
         def hand_eye() -> None:
             if arm is None:
                 m.notes["hand_eye"] = ("no arm node spec in the metadata (servocell run records the tracker and "
-                                       "servo specs only): /tf has base -> tcp, not tcp -> camera")
+                                       "servo specs only, servocell record none): /tf has base -> tcp, not "
+                                       "tcp -> camera")
                 return
             T = (arm.get("arm_spec") or {}).get("T_tcp_camera")
             if T is None:
@@ -242,7 +243,7 @@ class CellModel:
 def quaternion_xyzw(R: np.ndarray) -> tuple[float, float, float, float]:
     """The unit quaternion (x, y, z, w), w >= 0, of a rotation matrix (the largest of the four
     candidate divisors, for accuracy near 180 degrees)."""
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = (tuple(float(x) for x in row) for row in R[:3, :3])
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = np.asarray(R, dtype=float)[:3, :3].tolist()
     tr = m00 + m11 + m22
     if tr > 0.0:
         s = 2.0 * math.sqrt(tr + 1.0)
@@ -318,6 +319,9 @@ class FoxgloveChannels:
         # what is drawn on every annotation message of the task's camera, made once
         mdl = self.model
         self._desired_marks = None if mdl.desired_points is None else self._point2s(mdl.desired_points)
+        self._calib = None if mdl.K is None else {  # no distortion recorded: plumb_bob with zeros; P = [K | 0]
+            "distortion_model": "plumb_bob", "D": [0.0] * 5, "K": mdl.K.reshape(9).tolist(),
+            "R": np.eye(3).reshape(9).tolist(), "P": np.hstack([mdl.K, np.zeros((3, 1))]).reshape(12).tolist()}
 
     # timestamps
     def timestamp(self, stamp_ns: int):
@@ -362,13 +366,9 @@ class FoxgloveChannels:
         out = [(image_topic(cam), proto_schema("RawImage"),
                 fm.RawImage(timestamp=ts, frame_id=cam, width=w, height=h, encoding=b.encoding, step=w * ch,
                             data=img.tobytes()).encode())]
-        K = self.model.K if cam == self.model.camera else None
-        if K is not None:
-            P = np.hstack([K, np.zeros((3, 1))])
+        if self._calib is not None and cam == self.model.camera:
             out.append((calibration_topic(cam), proto_schema("CameraCalibration"),
-                        fm.CameraCalibration(timestamp=ts, frame_id=cam, width=w, height=h, distortion_model="plumb_bob",
-                                             D=[0.0] * 5, K=K.reshape(9).tolist(), R=np.eye(3).reshape(9).tolist(),
-                                             P=P.reshape(12).tolist()).encode()))
+                        fm.CameraCalibration(timestamp=ts, frame_id=cam, width=w, height=h, **self._calib).encode()))
         return out
 
     # annotations
@@ -452,9 +452,9 @@ class FoxgloveChannels:
     def _transform(self, parent: str, child: str, T: np.ndarray, ts):
         fm = self._fm
         x, y, z, w = quaternion_xyzw(T)
+        tx, ty, tz = T[:3, 3].tolist()
         return fm.FrameTransform(timestamp=ts, parent_frame_id=parent, child_frame_id=child,
-                                 translation=fm.Vector3(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-                                 rotation=fm.Quaternion(x=x, y=y, z=z, w=w))
+                                 translation=fm.Vector3(x=tx, y=ty, z=tz), rotation=fm.Quaternion(x=x, y=y, z=z, w=w))
 
     def _tf(self, m: msg.Message) -> bytes:
         ts = self.timestamp(m.header.stamp_ns)
@@ -493,9 +493,10 @@ def foxglove_layout(camera: str = "cam0") -> dict:
         transforms={f"frame:{f}": fl.BaseRendererLayerSettingsTransform(visible=True)
                     for f in (BASE_FRAME, TCP_FRAME, camera)},
         camera_state=fl.ThreeDeeCameraState(distance=2.0, perspective=True, phi=60.0, target_offset=(0.0, 0.0, 0.0)))
-    error = fl.PlotConfig(paths=[series("/arm/cmd.error_norm", "image error norm (px)"),
-                                 series("/health/servo.info.averaged_error_px", "averaged (px)")],
-                          show_legend=True, x_axis_val="timestamp", y_axis_label="px")
+    error = fl.PlotConfig(paths=[series("/arm/cmd.error_norm", "task error (points: px, lines: deg)"),
+                                 series("/health/servo.info.averaged_error_px", "points: averaged (px)"),
+                                 series("/health/servo.info.laser_error_px", "lines: spot (px)")],
+                          show_legend=True, x_axis_val="timestamp", y_axis_label="task error")
     twist = fl.PlotConfig(paths=[series(f"/arm/cmd.twist[{i}]", n) for i, n in
                                  enumerate(("vx m/s", "vy m/s", "vz m/s", "wx rad/s", "wy rad/s", "wz rad/s"))],
                           show_legend=True, x_axis_val="timestamp")
