@@ -43,7 +43,7 @@ SERVOCELL = [sys.executable, "-c", "import sys; from servocell.cell.cli import m
 
 
 class _Sample:
-    __slots__ = ("key_expr", "payload", "_d")
+    __slots__ = ("_d", "key_expr", "payload")
 
     def __init__(self, key: str, data: bytes) -> None:
         self.key_expr, self.payload, self._d = key, self, data
@@ -67,7 +67,7 @@ def _make_recording(path: Path, duration: float, base_port: int) -> None:
     cmd = [*SERVOCELL, "run", "--duration", str(duration), "--record", str(path), "--base-port", str(base_port),
            "--quiet", "--no-exit-on-convergence"]
     print("recording:", " ".join(cmd[3:]), flush=True)
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=duration + 180)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=duration + 180, check=False)
     if p.returncode not in (0, 1) or not path.exists():
         raise SystemExit(f"servocell run failed (exit {p.returncode}):\n{p.stderr[-3000:]}")
 
@@ -123,8 +123,8 @@ def _derive_costs(cell: str, meta: dict, msgs: list) -> dict:
             continue
         fox.derive(k, m)
         per[m.header.type.name].append(time.thread_time_ns() - t0)
-    return {name: {"count": len(v), "median_us": statistics.median(v) * 1e-3, "p99_us": float(np.percentile(v, 99)) * 1e-3}
-            for name, v in sorted(per.items())}
+    return {name: {"count": len(v), "median_us": statistics.median(v) * 1e-3,
+                   "p99_us": float(np.percentile(v, 99)) * 1e-3} for name, v in sorted(per.items())}
 
 
 def _image_formats(frames: list[bytes], repeats: int) -> dict:
@@ -153,11 +153,14 @@ def _image_formats(frames: list[bytes], repeats: int) -> dict:
             if fmt == "RawImage":
                 h, wd = b.image.shape[:2]
                 ch = 1 if b.image.ndim == 2 else 3
-                data = fm.RawImage(width=wd, height=h, encoding=b.encoding, step=wd * ch, data=b.image.tobytes()).encode()
+                data = fm.RawImage(width=wd, height=h, encoding=b.encoding, step=wd * ch,
+                                   data=b.image.tobytes()).encode()
             elif fmt == "JPEG":
-                data = fm.CompressedImage(format="jpeg", data=cv2.imencode(".jpg", b.image, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()).encode()
+                jpeg = cv2.imencode(".jpg", b.image, [cv2.IMWRITE_JPEG_QUALITY, 90])[1]
+                data = fm.CompressedImage(format="jpeg", data=jpeg.tobytes()).encode()
             elif fmt == "PNG":
-                data = fm.CompressedImage(format="png", data=cv2.imencode(".png", b.image, [cv2.IMWRITE_PNG_COMPRESSION, 1])[1].tobytes()).encode()
+                png = cv2.imencode(".png", b.image, [cv2.IMWRITE_PNG_COMPRESSION, 1])[1]
+                data = fm.CompressedImage(format="png", data=png.tobytes()).encode()
             else:
                 continue
             w.add_message(img_ch, i, data, i)
@@ -192,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"{src}: fewer than 2 frames recorded")
         span = (msgs[-1][1] - msgs[0][1]) * 1e-9
         fps = (frames - 1) / ((frame_times[-1] - frame_times[0]) * 1e-9)
-        print(f"input: {src if args.input else 'servocell run --duration %g' % args.duration}: {len(msgs)} messages in "
+        what = src if args.input else f"servocell run --duration {args.duration:g}"
+        print(f"input: {what}: {len(msgs)} messages in "
               f"{span:.1f} s, {frames} frames at {fps:.1f} Hz (cell {cell!r}); CPU: {os.cpu_count()} cores, load "
               f"average {os.getloadavg()[0]:.1f}")
         results = {"input": {"messages": len(msgs), "frames": frames, "span_s": span, "frame_rate_hz": fps},
@@ -214,7 +218,8 @@ def main(argv: list[str] | None = None) -> int:
             for mode in ("feeding only", "raw", "foxglove"):
                 m = med[mode]
                 print(f"  {mode:14s} {m['cpu_s']:7.2f} {m['cpu_s'] / frames * 1e3:9.3f} "
-                      f"{100 * m['cpu_s'] / frames * fps:11.1f}% {m['bytes'] / 1e6:8.2f} {m['bytes'] / frames / 1e3:9.1f}")
+                      f"{100 * m['cpu_s'] / frames * fps:11.1f}% {m['bytes'] / 1e6:8.2f} "
+                      f"{m['bytes'] / frames / 1e3:9.1f}")
             feed = med["feeding only"]["cpu_s"]
             ratio = med["foxglove"]["cpu_s"] / med["raw"]["cpu_s"]
             ratio_net = (med["foxglove"]["cpu_s"] - feed) / max(med["raw"]["cpu_s"] - feed, 1e-9)
@@ -225,9 +230,11 @@ def main(argv: list[str] | None = None) -> int:
             fmts = _image_formats([d for k, _t, d in data if k.endswith("/frame")], args.repeats)
             base = fmts["none"]
             print("  the image message alone (raw frame + it, an mcap Writer): " + "; ".join(
-                f"{n} +{v['cpu_ms_per_frame'] - base['cpu_ms_per_frame']:.2f} ms +{v['kB_per_frame'] - base['kB_per_frame']:.1f} kB"
+                f"{n} +{v['cpu_ms_per_frame'] - base['cpu_ms_per_frame']:.2f} ms "
+                f"+{v['kB_per_frame'] - base['kB_per_frame']:.1f} kB"
                 for n, v in fmts.items() if n != "none") + " per frame")
-            results["passes"].append({"image_formats": fmts, "noise_sigma": sigma, "least": med, "ratio_cpu": ratio, "ratio_cpu_net": ratio_net,
+            results["passes"].append({"image_formats": fmts, "noise_sigma": sigma, "least": med, "ratio_cpu": ratio,
+                                      "ratio_cpu_net": ratio_net,
                                       "extra_ms_per_frame": extra, "dropped": dropped, "runs": runs})
         costs = _derive_costs(cell, meta, msgs)
         print("\nderived messages, decode + build + encode (no writing), CPU per bus message:")

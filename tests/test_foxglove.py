@@ -108,7 +108,7 @@ def _points(ann, name: str) -> np.ndarray:
     for p in ann.points:
         if {kv.key: kv.value for kv in p.metadata}.get("name") == name:
             return np.array([[q.x, q.y] for q in p.points]).reshape(-1, 2)
-    raise AssertionError(f"no points annotation named {name!r} in {[dict((kv.key, kv.value) for kv in p.metadata) for p in ann.points]}")
+    raise AssertionError(f"no points annotation named {name!r} among {sorted(_names(ann))}")
 
 
 def _names(ann) -> set[str]:
@@ -136,7 +136,7 @@ def run_recording(tmp_path_factory):
 
 
 def test_every_channel_of_a_run_recording_decodes_with_its_own_schema(run_recording):
-    rec, d = run_recording
+    _, d = run_recording
     channels = d.summary.channels.values()
     counts = d.summary.statistics.channel_message_counts
     foxglove = {"/camera/cam0/image": "foxglove.RawImage", "/camera/cam0/calibration": "foxglove.CameraCalibration",
@@ -145,7 +145,8 @@ def test_every_channel_of_a_run_recording_decodes_with_its_own_schema(run_record
                    "/arm/state": "servocell.ARM_STATE", "/operator": "servocell.OPERATOR",
                    "/health/servo": "servocell.HEALTH", "/health/arm": "servocell.HEALTH",
                    "/health/tracker": "servocell.HEALTH"}
-    seen = {(c.topic, c.message_encoding): d.summary.schemas[c.schema_id].name if c.schema_id else None for c in channels}
+    seen = {(c.topic, c.message_encoding): d.summary.schemas[c.schema_id].name if c.schema_id else None
+            for c in channels}
     for topic, name in foxglove.items():
         assert seen.get((topic, "protobuf")) == name, (topic, sorted(seen))
     for topic, name in json_topics.items():
@@ -231,7 +232,7 @@ def test_the_annotations_are_the_recorded_features_and_the_taught_marks(run_reco
 
 
 def test_the_transforms_are_the_arm_states_and_the_json_twists_the_raw_ones(run_recording):
-    rec, d = run_recording
+    _, d = run_recording
     states = d.messages("servocell/sim/arm/state", RAW_ENCODING)
     tfs = d.messages("/tf", "protobuf")
     assert len(states) == len(tfs) > 50
@@ -351,7 +352,8 @@ def test_lines_annotations_draw_the_edges_the_spot_on_its_epipolar_line_and_the_
     now = time.monotonic_ns()
     T = np.eye(4)
     T[:3, 3] = [0.4, -0.1, 0.3]
-    samples = [("servocell/lab/camera/cam0/frame", msg.encode_frame(7, now, np.zeros((480, 640, 3), np.uint8), 7, "bgr8")),
+    bgr = np.zeros((480, 640, 3), np.uint8)
+    samples = [("servocell/lab/camera/cam0/frame", msg.encode_frame(7, now, bgr, 7, "bgr8")),
                ("servocell/lab/camera/cam0/lines", msg.encode_lines(1, now, J, E, L, laser_s=25.0, laser_confidence=0.8,
                                                                    frame_seq=7)),
                ("servocell/lab/camera/cam0/lines", msg.encode_lines(2, now + 1, np.full(2, np.nan), np.full(6, np.nan),
@@ -367,7 +369,8 @@ def test_lines_annotations_draw_the_edges_the_spot_on_its_epipolar_line_and_the_
     assert (img.width, img.height, img.encoding, img.step, len(img.data)) == (640, 480, "bgr8", 1920, 640 * 480 * 3)
     cal = d.proto("/camera/cam0/calibration", d.messages("/camera/cam0/calibration", "protobuf")[0][1])
     assert np.allclose(np.array(cal.K).reshape(3, 3), K)  # the lines task: the calibrated K
-    tracking, lost = (d.proto("/camera/cam0/annotations", data) for _, data in d.messages("/camera/cam0/annotations", "protobuf"))
+    tracking, lost = (d.proto("/camera/cam0/annotations", data)
+                      for _, data in d.messages("/camera/cam0/annotations", "protobuf"))
     epi = EpipolarLine([0.3, -1.0, 150.0])
     assert np.allclose(_points(tracking, "spot")[0], epi.point(25.0))  # s along the tracker's own epipolar line
     assert np.allclose(_points(tracking, "desired_spot")[0], epi.point(40.0))

@@ -128,7 +128,8 @@ def _doc(title: str, description: str, props: dict, required: list[str] | None =
                                minimum=None)}
     properties = {**common, **props}
     return {"$schema": JSON_SCHEMA_DIALECT, "title": title, "description": description, "type": "object",
-            "properties": properties, "required": list(properties) if required is None else ["seq", "stamp_ns", *required],
+            "properties": properties,
+            "required": list(properties) if required is None else ["seq", "stamp_ns", *required],
             "additionalProperties": additional}
 
 
@@ -138,7 +139,8 @@ _twist_status, _twist_status_name = _code(msg.TwistStatus, "law status")
 _line_status, _line_status_name = _code(msg.LineStatus, "lines tracker status")
 _op_command, _op_command_name = _code(msg.OperatorCommand, "operator command")
 _obj_any = {"type": "object"}
-_latency = {"type": "object", "description": "percentiles over the node's window (cell/runtime/nodes/base.py percentiles_ms)",
+_latency = {"type": "object",
+            "description": "percentiles over the node's window (cell/runtime/nodes/base.py percentiles_ms)",
             "properties": {"count": _int(), "p50_ms": _num(), "p99_ms": _num(), "max_ms": _num(), "mean_ms": _num()},
             "required": ["count"]}
 _opt_str = {"type": ["string", "null"]}

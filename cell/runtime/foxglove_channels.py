@@ -145,7 +145,7 @@ class CellModel:
     notes: dict[str, str] = field(default_factory=dict)  # what is missing or could not be read, and why
 
     @classmethod
-    def from_metadata(cls, meta: dict | None) -> "CellModel":
+    def from_metadata(cls, meta: dict | None) -> CellModel:
         m = cls()
         specs = (meta or {}).get("specs") or []
         by_kind: dict[str, dict] = {}
@@ -413,7 +413,8 @@ class FoxgloveChannels:
         anns.append(self._points("tracked", P.Points, tracked, _TRACKED, 6.0, ts))
         status = (f"{len(seen)}/{len(rows)} marks" if b.status is msg.FeatureStatus.TRACKING
                   else f"tracker {b.status.name.lower().replace('_', ' ')}")
-        return fm.ImageAnnotations(timestamp=ts, points=anns, texts=[self._text(f"frame {b.frame_seq}: {status}", ts)]).encode()
+        text = self._text(f"frame {b.frame_seq}: {status}", ts)
+        return fm.ImageAnnotations(timestamp=ts, points=anns, texts=[text]).encode()
 
     def _lines(self, cam: str, m: msg.Message) -> bytes:
         fm, b = self._fm, m.body
@@ -432,7 +433,8 @@ class FoxgloveChannels:
             if segs:
                 anns.append(self._points("desired_lines", P.LineList, np.vstack(segs), _DESIRED, 1.0, ts))
             if self.model.desired_junction is not None:
-                anns.append(self._points("desired_junction", P.Points, [self.model.desired_junction], _DESIRED, 8.0, ts))
+                anns.append(self._points("desired_junction", P.Points, [self.model.desired_junction], _DESIRED, 8.0,
+                                         ts))
         if epi is not None and self.model.s_star is not None:
             anns.append(self._points("desired_spot", P.Points, [epi.point(self.model.s_star)], _DESIRED, 9.0, ts))
         J, E = np.asarray(b.junction, float), np.asarray(b.ends, float).reshape(3, 2)
@@ -446,7 +448,8 @@ class FoxgloveChannels:
             if epi is not None:
                 anns.append(self._points("spot", P.Points, [epi.point(b.laser_s)], _SPOT, 8.0, ts))
         status = b.status.name.lower().replace("_", " ") + (f": {b.reason}" if b.reason else "") + spot
-        return fm.ImageAnnotations(timestamp=ts, points=anns, texts=[self._text(f"frame {b.frame_seq}: {status}", ts)]).encode()
+        text = self._text(f"frame {b.frame_seq}: {status}", ts)
+        return fm.ImageAnnotations(timestamp=ts, points=anns, texts=[text]).encode()
 
     # transforms
     def _transform(self, parent: str, child: str, T: np.ndarray, ts):
@@ -480,13 +483,14 @@ def foxglove_layout(camera: str = "cam0") -> dict:
     def cfg(c) -> dict:
         return json.loads(c.to_json())
 
-    def series(path: str, label: str) -> "fl.PlotSeries":
+    def series(path: str, label: str) -> fl.PlotSeries:
         return fl.PlotSeries(value=path, label=label, enabled=True, timestamp_method="receiveTime")
 
     image = fl.ImageConfig(
         synchronize=True,
-        image_mode=fl.ImageModeConfig(image_topic=image_topic(camera), calibration_topic=calibration_topic(camera),
-                                      annotations={annotations_topic(camera): fl.ImageAnnotationSettings(visible=True)}))
+        image_mode=fl.ImageModeConfig(
+            image_topic=image_topic(camera), calibration_topic=calibration_topic(camera),
+            annotations={annotations_topic(camera): fl.ImageAnnotationSettings(visible=True)}))
     three_d = fl.ThreeDeeConfig(
         follow_tf=BASE_FRAME,
         layers={"grid": fl.BaseRendererGridLayerSettings(visible=True, frame_id=BASE_FRAME, size=2.0, divisions=20)},

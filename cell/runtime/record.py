@@ -119,7 +119,8 @@ class Recorder:
             if schema is not None:
                 sid = self._schemas.get(schema.name)
                 if sid is None:
-                    sid = self._schemas[schema.name] = self._w.register_schema(schema.name, schema.encoding, schema.data)
+                    sid = self._w.register_schema(schema.name, schema.encoding, schema.data)
+                    self._schemas[schema.name] = sid
                     self._fill += 32 + len(schema.name) + len(schema.data)
             cid = self._channels[(topic, encoding)] = self._w.register_channel(topic, encoding, sid)
             self._fill += 32 + len(topic) + len(encoding)
@@ -153,10 +154,8 @@ class Recorder:
             key, data, t = item
             m = None
             if self._fox is not None:
-                try:
+                with contextlib.suppress(msg.MessageError):  # malformed: recorded raw only, as it came
                     m = msg.decode(data)
-                except msg.MessageError:
-                    pass  # recorded raw, as it came
             if (m is not None and m.header.type is msg.MsgType.FRAME and self._fill
                     and self._fill + _MESSAGE_RECORD + len(data) > self.CHUNK_BYTES):
                 # the raw frame would close the chunk: close it now, so that the frame and its RawImage
