@@ -21,7 +21,7 @@ from mcap.reader import make_reader
 from scipy.spatial.transform import Rotation
 
 from servocell.cell.runtime import messages as msg
-from servocell.cell.runtime.channels import JSON_SCHEMAS, Route, json_doc, route
+from servocell.cell.runtime.channels import JSON_SCHEMAS, Route, is_operator_key, json_doc, route
 from servocell.cell.runtime.foxglove_channels import (METADATA_NAME, clip_line, foxglove_layout, layout_json,
                                                       layout_topics, quaternion_xyzw)
 from servocell.cell.runtime.record import RAW_ENCODING, Recorder, read_recording
@@ -462,6 +462,9 @@ def test_keys_route_to_their_channels_any_operator_key_to_the_operator_channel()
     assert route("sim", "servocell/other/arm/cmd") is None and route("sim", "servocell/sim/") is None
     assert route("sim", "servocell/sim/camera/cam0/frame").expected is msg.MsgType.FRAME
     assert route("sim", "servocell/sim/arm/cmd").json_topic == "/arm/cmd"
+    # replay takes the operator's commands from every operator key (one per identity on an authenticated bus)
+    assert is_operator_key("sim", "servocell/sim/operator") and is_operator_key("sim", "servocell/sim/operator/bob")
+    assert not is_operator_key("sim", "servocell/sim/operatorx") and not is_operator_key("sim", "servocell/lab/operator")
 
 
 def _sample_messages():
