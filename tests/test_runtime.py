@@ -192,7 +192,7 @@ def test_servocell_run_cli_writes_a_report_and_a_recording_that_replays(tmp_path
     a = parser.parse_args(["run", "--config", str(tmp_path / "missing.toml")])
     assert a.func(a) == 2  # a config error: exit code 2
     meta, msgs = read_recording(str(rec))
-    assert {s["kind"] for s in meta["specs"]} == {"tracker", "servo"}
+    assert {s["kind"] for s in meta["specs"]} == {"tracker", "servo", "arm"}
     topics = {t for t, _, _ in msgs}
     assert "servocell/sim/camera/cam0/frame" in topics and "servocell/sim/arm/cmd" in topics
     out = replay(str(rec), base_port=_port())  # frame by frame, with the recorded capture times

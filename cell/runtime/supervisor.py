@@ -102,7 +102,7 @@ class Cell:
         self._op_thread.start()
         if self.record_path:
             meta = {"cell": self.plan.bus.cell,
-                    "specs": [spec_to_dict(sp) for sp in self.plan.specs if sp.kind in ("tracker", "servo")]}
+                    "specs": [spec_to_dict(sp) for sp in self.plan.specs if sp.kind in ("tracker", "servo", "arm")]}  # arm: the hand-eye (tcp -> camera in Foxglove)
             self.recorder = Recorder(s, self.plan.bus.cell, self.record_path, meta)
         ctx = mp.get_context("spawn")
         single_threaded_blas()  # each node computes on one thread: the cell's parallelism is its processes
@@ -299,7 +299,11 @@ class Cell:
             self._op_seq += 1
             self._repeat = (self._op_seq, time.monotonic_ns(), command, reason)
             last = self._repeat
-        self.op_pub.put(msg.encode_operator(*last))
+        try:
+            self.op_pub.put(msg.encode_operator(*last))
+        except Exception:  # noqa: BLE001 - zenoh.ZError once the session is closed: nothing left to stop
+            if not self._closing:
+                raise
 
     def arm(self) -> None:
         self.converged_at = None
