@@ -100,7 +100,10 @@ class ServoNode(Node):
                 continue
             t0 = time.perf_counter()
             self.stats.tick(now)
-            stamp = m.header.stamp_ns
+            # the features' age: the stricter of their capture stamp and their arrival here (a stamp
+            # up to MAX_FUTURE_NS ahead passed decode; it cannot make them younger than their arrival).
+            # A frame-by-frame replay keeps the recorded stamps (the laws' clock)
+            stamp = m.header.stamp_ns if self.law_frames is not None else min(m.header.stamp_ns, got[1])
             self.last_data_ns = max(self.last_data_ns, stamp)
             age = now - stamp
             op = self.op.mode
