@@ -160,13 +160,20 @@ def test_only_the_cells_identities_command_it():
 
         # 2. a monitor reads the cell, and nothing it puts is delivered
         with open_session(cell.join_config("monitor")) as mon:
-            states = []
+            states, wire = [], {}
             mon.declare_subscriber(keys.arm_state, lambda s: states.append(s))
+            # what a plain Zenoh client sees of every key: the encoding and the publish-time attachment
+            mon.declare_subscriber(keys.all(), lambda s: wire.setdefault(str(s.key_expr), (
+                str(s.encoding), None if s.attachment is None else len(s.attachment.to_bytes()))))
             twist = command_publisher(mon, keys.arm_cmd)
             op = command_publisher(mon, keys.operator_of("monitor"), realtime=True)
             laser = command_publisher(mon, keys.laser_cmd)
             time.sleep(0.5)
             assert _wait(lambda: len(states) > 5), "the monitor reads nothing"
+            cell.operator(msg.OperatorCommand.PAUSE, "a command on the wire")
+            assert _wait(lambda: {f"servocell/sim/{k}" for k in ("camera/cam0/frame", "camera/cam0/features", "arm/state",
+                                  "arm/cmd", "health/arm", "health/servo", "operator/runtime")} <= set(wire)), sorted(wire)
+            assert set(wire.values()) == {("application/octet-stream;servocell.v1", 8)}, wire
 
             def forge():
                 op.put(msg.encode_operator(1, time.monotonic_ns(), msg.OperatorCommand.ARM, "forged"))

@@ -179,24 +179,27 @@ class Keys:
 
 # --- QoS --------------------------------------------------------------------------------------
 
+# every servocell payload is a messages.py record (24-byte header + body; HEALTH's body is JSON)
+WIRE_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("servocell.v1")
+
 
 def frame_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     """Newest-wins: DROP under congestion (never queue a stale frame), express."""
     return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
-                                     priority=zenoh.Priority.DATA, express=True)
+                                     priority=zenoh.Priority.DATA, express=True, encoding=WIRE_ENCODING)
 
 
 def data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     """Features, states, health: small, newest matters, DROP, data-high priority."""
     return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
-                                     priority=zenoh.Priority.DATA_HIGH, express=True)
+                                     priority=zenoh.Priority.DATA_HIGH, express=True, encoding=WIRE_ENCODING)
 
 
 def command_publisher(session: zenoh.Session, key: str, realtime: bool = False) -> zenoh.Publisher:
     """Commands: reliable, BLOCK under congestion, high priority (REAL_TIME for the operator)."""
     return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
                                      priority=zenoh.Priority.REAL_TIME if realtime else zenoh.Priority.INTERACTIVE_HIGH,
-                                     express=True, reliability=zenoh.Reliability.RELIABLE)
+                                     express=True, reliability=zenoh.Reliability.RELIABLE, encoding=WIRE_ENCODING)
 
 
 class Latest:

@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from servocell.cell.runtime import messages as msg
-from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, frame_publisher, open_session
+from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, frame_publisher, open_session, put
 from servocell.cell.runtime.channels import is_operator_key
 from servocell.cell.runtime.nodes.run import InProcessNode
 from servocell.cell.runtime.specs import ArmNodeSpec, spec_from_dict
@@ -318,7 +318,7 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
             # future (the nodes refuse those), the differences between them are the recorded ones
             stamp_shift = t0 - max(msg.decode_header(d).stamp_ns for _t, _o, d in timeline)
             if not ops:  # recorded without the operator's commands: arm at once
-                op.put(msg.encode_operator(1, time.monotonic_ns(), msg.OperatorCommand.ARM, "replay"))
+                put(op, msg.encode_operator(1, time.monotonic_ns(), msg.OperatorCommand.ARM, "replay"))
                 time.sleep(0.2)
             last_op, i = None, 0
             for t, is_op, d in timeline:
@@ -333,7 +333,7 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
                 b = bytearray(d)
                 b[_STAMP_OFFSET:_STAMP_OFFSET + 8] = int(stamp).to_bytes(8, "little", signed=True)
                 if is_op:  # the operator's ARM / PAUSE / STOP where they came in the run
-                    op.put(bytes(b))
+                    put(op, bytes(b))
                     cmd = msg.decode(d).body.command
                     if offline and cmd != last_op:
                         time.sleep(OP_SETTLE_S)  # applied by the nodes before the next frame
@@ -341,7 +341,7 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
                     continue
                 with answered:
                     n_before = len(twists)
-                fpub.put(bytes(b))
+                put(fpub, bytes(b))
                 if offline:  # wait for the twist computed from this frame (or from a later one)
                     seq = hdr.seq
                     with answered:
@@ -352,7 +352,7 @@ def replay(path: str, speed: float = 0.0, base_port: int = 19400, progress=None)
                     progress(f"replayed {i}/{len(frames)} frames, {len(twists)} twists")
                 i += 1
             time.sleep(0.3)
-            op.put(msg.encode_operator(2, time.monotonic_ns(), msg.OperatorCommand.STOP, "replay done"))
+            put(op, msg.encode_operator(2, time.monotonic_ns(), msg.OperatorCommand.STOP, "replay done"))
     finally:
         for nd in nodes:
             nd.stop()

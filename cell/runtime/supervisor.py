@@ -16,7 +16,7 @@ import numpy as np
 import zenoh
 
 from servocell.cell.runtime import messages as msg
-from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, open_session
+from servocell.cell.runtime.bus import BusConfig, Keys, command_publisher, open_session, put
 from servocell.cell.runtime.security import (CellKeys, SecurityError, access_control, ephemeral_keys, may_arm,
                                              operator_source)
 from servocell.cell.runtime.nodes.base import OperatorMode
@@ -290,7 +290,7 @@ class Cell:
                 last = self._repeat
             if last is not None:
                 with contextlib.suppress(Exception):
-                    self.op_pub.put(msg.encode_operator(*last))
+                    put(self.op_pub, msg.encode_operator(*last))
 
     def operator(self, command: msg.OperatorCommand, reason: str = "", event: bool = True) -> None:
         with self._lock:
@@ -300,7 +300,7 @@ class Cell:
             self._repeat = (self._op_seq, time.monotonic_ns(), command, reason)
             last = self._repeat
         try:
-            self.op_pub.put(msg.encode_operator(*last))
+            put(self.op_pub, msg.encode_operator(*last))
         except Exception:  # noqa: BLE001 - zenoh.ZError once the session is closed: nothing left to stop
             if not self._closing:
                 raise

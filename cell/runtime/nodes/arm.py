@@ -91,7 +91,7 @@ class ArmNode(Node):
         self.op.apply(msg.OperatorCommand.STOP, reason)
         self._stop(reason, data_ns)
         with contextlib.suppress(Exception):
-            self.pub_op.put(msg.encode_operator(self.next_seq("operator"), time.monotonic_ns(),
+            put(self.pub_op, msg.encode_operator(self.next_seq("operator"), time.monotonic_ns(),
                                                 msg.OperatorCommand.STOP, f"arm node: {reason}"))
 
     def _on_alive(self, sample) -> None:

@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from servocell.cell.runtime import messages as msg
-from servocell.cell.runtime.bus import Keys, data_publisher
+from servocell.cell.runtime.bus import Keys, data_publisher, put
 from servocell.cell.runtime.security import may_arm, operator_source
 
 log = logging.getLogger("servocell.nodes")
@@ -167,7 +167,7 @@ class Node:
             self._next_health = now + HEALTH_PERIOD_S
             self._health_seq += 1
             with contextlib.suppress(Exception):
-                self._health_pub.put(msg.encode_health(self._health_seq, time.monotonic_ns(), self.health()))
+                put(self._health_pub, msg.encode_health(self._health_seq, time.monotonic_ns(), self.health()))
 
     def run(self, stop: threading.Event) -> None:  # pragma: no cover - overridden
         raise NotImplementedError

@@ -190,7 +190,7 @@ class LinesServoNode(ServoNode):
             self.latched = f"lines lost ({b.reason}): re-arm the cell to continue"
             self.op.apply(msg.OperatorCommand.STOP, self.latched)
             with contextlib.suppress(Exception):
-                self.pub_op.put(msg.encode_operator(self.next_seq("operator"), time.monotonic_ns(),
+                put(self.pub_op, msg.encode_operator(self.next_seq("operator"), time.monotonic_ns(),
                                                     msg.OperatorCommand.STOP, f"servo: {self.latched}"))
             return None, self.latched
         if b.status is not msg.LineStatus.TRACKING:
