@@ -173,3 +173,18 @@ def test_random_garbage_never_raises_anything_else():
             m.decode(bytes(g))
         except m.MessageError:
             pass
+
+
+def test_the_docs_list_every_enum_value_on_the_wire():
+    import pathlib
+
+    doc = (pathlib.Path(__file__).parent.parent / "docs" / "runtime.md").read_text()
+    section = doc.split("### Every enum value on the wire", 1)[1].split("\n## ", 1)[0]
+    rows = {line.split("|")[1].strip(): line.split("|")[2].strip() for line in section.splitlines()
+            if line.startswith("| ") and not line.startswith("| field")}
+    for field, enum in (("message type (header byte 3)", m.MsgType), ("TWIST status", m.TwistStatus),
+                        ("FEATURES status", m.FeatureStatus), ("LINES status", m.LineStatus),
+                        ("OPERATOR command", m.OperatorCommand)):
+        assert rows[field] == ", ".join(f"{int(v)} {v.name}" for v in enum), field
+    assert rows["ARM_STATE status"] == ", ".join(f"{i} {s}" for i, s in enumerate(m.ARM_STATUSES))
+    assert rows["LASER_STATE status"] == ", ".join(f"{i} {s}" for i, s in enumerate(m.LASER_STATUSES))
