@@ -44,6 +44,7 @@ COMMANDS = (
     Command("operator", "servocell.cell.cli.run", "arm, pause, resume or stop a running cell (stop always wins)"),
     Command("keys", "servocell.cell.cli.keys", "a cell's CA and certificates: who may talk on its bus"),
     Command("record", "servocell.cell.cli.record", "record a running cell's traffic to an MCAP file"),
+    Command("view", "servocell.cell.cli.record", "serve a running cell live to Foxglove (WebSocket, read-only)"),
     Command("replay", "servocell.cell.cli.record", "play a recording into a tracker and servo core"),
     Command("recording", "servocell.cell.cli.record",
             "check or repair an MCAP recording whose writer was killed (no summary, no footer)"),

@@ -29,6 +29,17 @@ def register(subparsers) -> None:
                    help="write the servocell.v1 channels only (what replay reads), without the Foxglove image, "
                         "annotation, transform and JSON channels")
     p.set_defaults(func=_record_cmd)
+    v = subparsers.add_parser("view", description="Serve a running cell live to Foxglove (its WebSocket protocol, "
+                              "the Foxglove SDK's server): the channels of a recording, read-only (on a secure cell "
+                              "as the monitor identity: the ACL lets it read, never publish). Until SIGINT / SIGTERM "
+                              "or --duration.")
+    v.add_argument("--cell", default="sim", help="cell name (key prefix servocell/<cell>)")
+    v.add_argument("--connect", action="append", default=[], help="endpoint of a cell node or router (repeat)")
+    add_cell_identity(v, "monitor")
+    v.add_argument("--port", type=int, default=8765, help="the WebSocket port (default 8765; 0: any free port)")
+    v.add_argument("--host", default="127.0.0.1", help="the address it listens on (default loopback)")
+    v.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    v.set_defaults(func=_view_cmd)
     q = subparsers.add_parser("replay", help="play a recording into a tracker and servo core")
     q.add_argument("file")
     q.add_argument("--speed", type=float, default=0.0,
@@ -71,6 +82,35 @@ def register(subparsers) -> None:
     lp.add_argument("--camera", default="cam0", help="the cell's camera name ([camera] name; default cam0)")
     lp.add_argument("-o", "--out", default=None, metavar="OUT.json", help="file to write (default: standard output)")
     lp.set_defaults(func=_layout_cmd)
+
+
+def _view_cmd(args) -> int:
+    from servocell.cell.runtime.bus import open_session  # Zenoh
+    from servocell.cell.runtime.live_view import LiveView  # the Foxglove SDK
+
+    if not args.connect:
+        print("servocell view: --connect the endpoint of a cell node or router (servocell run prints it)",
+              file=sys.stderr)
+        return 2
+    try:
+        bus = client_bus(args, list(args.connect))
+    except JoinError as exc:
+        print(f"servocell view: {exc}", file=sys.stderr)
+        return 2
+    with StopSignals() as stop, open_session(bus) as s:
+        stop.request_mode()
+        view = LiveView(s, args.cell, None, host=args.host, port=args.port)
+        print(f"servocell view: cell {args.cell!r} on {view.url} (Foxglove: Open connection -> Foxglove WebSocket)",
+              flush=True)
+        try:
+            end = None if args.duration is None else time.monotonic() + args.duration
+            while not stop.requested and (end is None or time.monotonic() < end):
+                time.sleep(0.1)
+        finally:
+            stop.finishing()
+            view.close()
+    print(f"servocell view: {view.forwarded} messages served, {view.dropped} dropped")
+    return exit_code(stop.signum) if stop.signum is not None else 0
 
 
 def _record_cmd(args) -> int:

@@ -38,6 +38,9 @@ def register(subparsers) -> None:
     add_quiet(p)
     add_output(p, "--record", "record the cell's traffic to this MCAP file (a SIGKILLed run loses under a second "
                "of it: `servocell recording repair` completes the file)", metavar="OUT.mcap")
+    p.add_argument("--foxglove", type=int, nargs="?", const=8765, default=None, metavar="PORT",
+                   help="serve the cell live to Foxglove on ws://127.0.0.1:PORT (default 8765; 0: any free port): "
+                        "the channels of a recording, read-only")
     p.set_defaults(func=_run)
     o = subparsers.add_parser("operator")
     o.add_argument("command", choices=["arm", "pause", "resume", "stop"])
@@ -68,7 +71,11 @@ def _run(args) -> int:
     record = str(args.record) if args.record else None
     with StopSignals() as stop:  # SIGINT / SIGTERM: the stop of the end of --duration (cli/signals.py)
         try:
-            with Cell(plan, processes=False if args.threads else None, record=record) as cell:
+            with Cell(plan, processes=False if args.threads else None, record=record,
+                      live_view_port=args.foxglove) as cell:
+                if cell.live_view is not None:
+                    log.info(f"Foxglove live view: {cell.live_view.url} (Open connection -> Foxglove WebSocket; "
+                             f"layout deploy/foxglove-layout.json)")
                 keys = f" --keys {cell.cell_keys.directory}" if cell.cell_keys is not None else ""
                 log.info(f"nodes up ({cell.security_summary()['transport']}); operator endpoint "
                          f"{cell.plan.bus.endpoint(0)} (servocell operator stop --cell {cfg.cell.name} "

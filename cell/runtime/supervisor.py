@@ -37,9 +37,12 @@ class Cell:
     Always close it (``with Cell(plan) as cell:``): stop, join or kill every node, close the session,
     close the emulators."""
 
-    def __init__(self, plan: CellPlan, processes: bool | None = None, record: str | None = None) -> None:
+    def __init__(self, plan: CellPlan, processes: bool | None = None, record: str | None = None,
+                 live_view_port: int | None = None) -> None:
         self.plan = plan
         self.record_path = record
+        self.live_view_port = live_view_port  # serve the bus to Foxglove (cell/runtime/live_view.py); 0: any port
+        self.live_view = None
         self.recorder = None
         self.processes = plan.runtime.processes if processes is None else processes
         self.keys = Keys(plan.bus.cell)
@@ -100,10 +103,14 @@ class Cell:
         self._op_stop = threading.Event()
         self._op_thread = threading.Thread(target=self._repeat_operator, daemon=True, name="operator-repeat")
         self._op_thread.start()
+        meta = {"cell": self.plan.bus.cell,  # arm: the hand-eye (tcp -> camera in Foxglove)
+                "specs": [spec_to_dict(sp) for sp in self.plan.specs if sp.kind in ("tracker", "servo", "arm")]}
         if self.record_path:
-            meta = {"cell": self.plan.bus.cell,
-                    "specs": [spec_to_dict(sp) for sp in self.plan.specs if sp.kind in ("tracker", "servo", "arm")]}  # arm: the hand-eye (tcp -> camera in Foxglove)
             self.recorder = Recorder(s, self.plan.bus.cell, self.record_path, meta)
+        if self.live_view_port is not None:
+            from servocell.cell.runtime.live_view import LiveView  # the Foxglove SDK
+
+            self.live_view = LiveView(s, self.plan.bus.cell, meta, port=self.live_view_port)
         ctx = mp.get_context("spawn")
         single_threaded_blas()  # each node computes on one thread: the cell's parallelism is its processes
         for i, spec in enumerate(self.plan.specs):
@@ -206,6 +213,10 @@ class Cell:
             with contextlib.suppress(Exception):
                 self.recorder.close()
             self.recorder = None
+        if self.live_view is not None:
+            with contextlib.suppress(Exception):
+                self.live_view.close()
+            self.live_view = None
         if self._session_cm is not None:
             with contextlib.suppress(Exception):
                 self._session_cm.__exit__(None, None, None)
