@@ -66,6 +66,8 @@ def _run(args) -> int:
     duration = args.duration if args.duration is not None else rt.duration_s
     exit_conv = rt.exit_on_convergence and not args.no_exit_on_convergence
     progress = None if args.quiet else log.info
+    # twice a second on a terminal; every 5 s into a file or a pipe (CI logs, systemd's journal)
+    progress_period = 0.5 if sys.stderr.isatty() else 5.0
     log.info(f"servocell run: cell '{cfg.cell.name}' from {cfg.source}: {len(plan.specs)} nodes "
              f"({'threads' if args.threads else 'processes'}), Zenoh {plan.bus.mode} on {plan.bus.endpoint(0)}...")
     record = str(args.record) if args.record else None
@@ -81,7 +83,7 @@ def _run(args) -> int:
                          f"{cell.plan.bus.endpoint(0)} (servocell operator stop --cell {cfg.cell.name} "
                          f"--connect {cell.plan.bus.endpoint(0)}{keys})")
                 stop.request_mode(lambda signum: _stop_on_signal(cell, signum), grace_s=STOP_GRACE_S)
-                rep = cell.run(duration, exit_conv, progress)
+                rep = cell.run(duration, exit_conv, progress, progress_period)
                 stop.finishing()  # closing the cell and the recording, the report: a signal waits for them
         except Interrupted as exc:  # the cell and its recording are closed (Cell.close on the way out)
             print(f"servocell run: {exc}; the cell is stopped and closed{_recording_state(record)}; no report",

@@ -365,6 +365,7 @@ class Cell:
 
     # the main job
     def run(self, duration_s: float | None = None, exit_on_convergence: bool = True, progress=None,
+            progress_period_s: float = 0.5,
             enable_timeout_s: float = 30.0) -> dict:
         self.arm()
         t_start = time.monotonic()
@@ -375,7 +376,7 @@ class Cell:
         while ok:
             now = time.monotonic()
             if progress is not None and now >= next_print:
-                next_print = now + 0.5
+                next_print = now + progress_period_s
                 progress(self.progress_line())
             if exit_on_convergence and self.converged_at is not None:
                 break
