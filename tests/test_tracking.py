@@ -140,3 +140,102 @@ def test_merged_blobs_are_taught_and_given_to_no_mark():
     assert st.tracked.all() and sorted(st.refound) == [1, 2]
     with pytest.raises(ValueError, match="3 areas for 4 blobs"):
         tr.update(desired, np.full(3, 100.0))
+
+
+# --- the vectorised detect_blobs against the per-blob loop it replaced (issue 18) ---------------------
+
+def _reference_blobs(image, params=None):
+    """The per-blob definition, written out independently of tracking/blobs.py (the implementation
+    before issue 18): threshold, 8-connected components, filters, then per kept component the
+    window (bbox + grow + 1), background = median of the window's border, weights = grey - bg
+    (clipped at 0) over the component dilated by ``grow``, centroid = weighted mean; peak = window max."""
+    import cv2
+
+    from servocell.tracking.blobs import auto_threshold
+
+    params = params or BlobParams()
+    gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    thr = params.threshold if params.threshold is not None else auto_threshold(gray)
+    _, binary = cv2.threshold(gray, thr, 255, cv2.THRESH_BINARY)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    h, w = gray.shape
+    g = params.grow
+    out = []
+    for k in range(1, n):
+        x, y, bw, bh, area = stats[k]
+        if not params.min_area <= area <= params.max_area:
+            continue
+        if area / float(bw * bh) < params.min_fill or max(bw, bh) > params.max_aspect * min(bw, bh):
+            continue
+        x0, y0, x1, y1 = max(x - g - 1, 0), max(y - g - 1, 0), min(x + bw + g + 1, w), min(y + bh + g + 1, h)
+        win = gray[y0:y1, x0:x1].astype(np.float64)
+        bg = float(np.median(np.concatenate([win[0], win[-1], win[:, 0], win[:, -1]])))
+        mask = (labels[y0:y1, x0:x1] == k).astype(np.uint8)
+        if g > 0:
+            mask = cv2.dilate(mask, np.ones((2 * g + 1, 2 * g + 1), np.uint8))
+        wgt = np.clip(win - bg, 0.0, None) * mask
+        s = wgt.sum()
+        if s <= 0:
+            continue
+        ys, xs = np.mgrid[y0:y1, x0:x1]
+        out.append(((wgt * xs).sum() / s, (wgt * ys).sum() / s, area, win.max()))
+    return np.array(out, float).reshape(-1, 4), thr
+
+
+CENTROID_TOL_PX = 1e-9  # the same sums in another order: float64 rounding only
+
+
+def _assert_same_as_reference(img, params=None):
+    ref, thr = _reference_blobs(img, params)
+    b = detect_blobs(img, params)
+    assert b.threshold == thr
+    assert len(b) == ref.shape[0]
+    assert np.allclose(b.centroids, ref[:, :2], rtol=0, atol=CENTROID_TOL_PX), np.abs(b.centroids - ref[:, :2]).max()
+    assert np.array_equal(b.areas, ref[:, 2]) and np.array_equal(b.peaks, ref[:, 3])
+    return b
+
+
+@pytest.mark.parametrize("scenario", ["pure_rotation", "generic_displacement", "board12_noisy"])
+def test_fast_blobs_equal_the_per_blob_loop_on_renders(scenario):
+    w = build_world(scenario)
+    b = _assert_same_as_reference(w.camera.read().image)
+    assert len(b) >= 4
+
+
+def test_fast_blobs_equal_the_loop_on_edge_cases():
+    rng = np.random.default_rng(18)
+    img = np.full((60, 80), 40, np.uint8)
+    assert len(_assert_same_as_reference(img)) == 0  # no blob
+    assert len(_assert_same_as_reference(img, BlobParams(threshold=30))) == 0  # whole image: fails max_area
+    img[0:5, 0:6] = 250  # touching two borders
+    img[55:60, 70:80] = 230  # bottom-right corner
+    img[30, 40] = 255  # one-pixel blobs
+    img[10, 60] = 200
+    img[20:26, 10:16] = 220  # two blobs 2 px apart: grown masks overlap (per-blob path)
+    img[20:26, 18:24] = 240
+    img[40:46, 20:26] = 210  # a blob with a rejected one-pixel speck beside it
+    img[43, 28] = 255
+    for p in (BlobParams(threshold=150), BlobParams(threshold=150, min_area=1), BlobParams(threshold=150, grow=0),
+              BlobParams(threshold=150, min_area=1, grow=4), BlobParams(threshold=150, grow=1, min_fill=0.9)):
+        b = _assert_same_as_reference(img, p)
+        assert len(b) >= 4
+    assert len(_assert_same_as_reference(img, BlobParams(threshold=150, min_area=1))) == 8
+    noisy = np.clip(img + rng.normal(0, 25, img.shape), 0, 255).astype(np.uint8)  # speckle components too
+    for thr in (120.0, 150.0, 200.0):
+        _assert_same_as_reference(noisy, BlobParams(threshold=thr, min_area=1))
+        _assert_same_as_reference(noisy, BlobParams(threshold=thr))
+    bgr = np.dstack([noisy, noisy, noisy])
+    _assert_same_as_reference(bgr)
+
+
+def test_fast_blobs_equal_the_loop_on_random_discs():
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        img = rng.normal(60, 8, (120, 160))
+        yy, xx = np.mgrid[0:120, 0:160]
+        for _ in range(12):
+            cx, cy, r = rng.uniform(-3, 163), rng.uniform(-3, 123), rng.uniform(0.8, 6)
+            img += 160 * np.clip(r + 0.5 - np.hypot(xx - cx, yy - cy), 0, 1)
+        img = np.clip(img, 0, 255).astype(np.uint8)
+        _assert_same_as_reference(img)
+        _assert_same_as_reference(img, BlobParams(min_area=1, grow=3))
