@@ -159,3 +159,62 @@ def test_trihedron_finder_refuses_scenes_without_one():
         assert not d.ok and "no Y junction" in d.reason and d.junction is None
     d = find_trihedron(np.zeros((480, 640), np.uint8))
     assert not d.ok and "straight edges" in d.reason
+
+
+# --- the fast edge sampling / line fit against the code path before issue 18 -------------------------
+
+TRACK_TOL_PX = 1e-6  # same products in another order, closed-form vs LAPACK eigenvector: rounding only
+
+
+@pytest.mark.parametrize("name", ["lines_laser_generic", "lines_complex_motion", "trihedron_textured_noisy"])
+def test_fast_tracker_equals_the_reference_path(name):
+    world = build_world(name)
+    T_start = world.T_base_camera
+    world.set_camera_pose(world.T_base_goal)
+    gt, ends = _segments(world)
+    rng = np.random.default_rng(1)
+    J0, E0 = gt.junction_px + rng.normal(0, 2, 2), ends + rng.normal(0, 3, (3, 2))
+    imgs = [world.render().image]
+    for k in range(1, 61):  # as test_tracker_follows_the_edges_from_goal_to_start
+        world.set_camera_pose(_interp(world.T_base_goal, T_start, k / 60))
+        imgs.append(world.render().image)
+    imgs.append(np.full_like(imgs[0], 20))  # lost, then resumed
+    imgs.append(imgs[-2])
+    fast, ref = TrihedronTracker(), TrihedronTracker(impl="reference")
+    a, b = fast.initialise(imgs[0], J0, E0), ref.initialise(imgs[0], J0, E0)
+    assert a.ok and b.ok
+    assert np.allclose(fast.contrast, ref.contrast, rtol=0, atol=1e-6)
+    oks = []
+    for img in imgs[1:]:
+        a, b = fast.update(img), ref.update(img)
+        assert a.ok == b.ok and a.reason == b.reason
+        oks.append(a.ok)
+        if a.ok:
+            assert np.array_equal(a.inliers, b.inliers)
+            assert np.allclose(a.junction, b.junction, rtol=0, atol=TRACK_TOL_PX)
+            assert np.allclose(a.ends, b.ends, rtol=0, atol=TRACK_TOL_PX)
+            assert np.allclose(a.lines[:, 2], b.lines[:, 2], rtol=0, atol=TRACK_TOL_PX)
+            assert np.allclose(a.lines[:, :2], b.lines[:, :2], rtol=0, atol=1e-9)
+            for p, q in zip(a.points, b.points):
+                assert p.shape == q.shape and np.allclose(p, q, rtol=0, atol=TRACK_TOL_PX)
+    assert sum(oks) >= 60 and not oks[-2] and oks[-1]
+
+
+def test_closed_form_axis_is_the_eigh_one():
+    from servocell.tracking.lines import _smallest_axis
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        A = rng.normal(size=(2, 2)) * rng.uniform(0.01, 100)
+        C = A @ A.T + np.diag(rng.uniform(0, 1, 2)) * rng.choice([0.0, 1.0])
+        n = _smallest_axis(C)
+        v = np.linalg.eigh(C)[1][:, 0]
+        assert abs(np.linalg.norm(n) - 1) < 1e-12
+        assert abs(abs(n @ v) - 1) < 1e-9 or np.isclose(*np.linalg.eigvalsh(C), rtol=1e-9)
+    n = _smallest_axis(np.diag([5.0, 1.0]))  # principal axis x: the normal is y
+    assert np.allclose(np.abs(n), [0, 1])
+
+
+def test_tracker_impl_is_checked():
+    with pytest.raises(ValueError, match="impl"):
+        TrihedronTracker(impl="numba")

@@ -192,3 +192,16 @@ def _detect_blobs_loop(gray, labels, stats, n, thr, params) -> Blobs:
         areas.append(area)
         peaks.append(float(gray[y0:y1, x0:x1].max()))
     return Blobs(np.array(cents, dtype=float).reshape(-1, 2), np.array(areas), np.array(peaks), thr)
+
+
+def detect_blobs_per_blob(image: np.ndarray, params: BlobParams | None = None) -> Blobs:
+    """:func:`detect_blobs` one Python iteration per component (the implementation before issue 18):
+    the same result, kept as the reference for the tests and bench/frame_profile.py."""
+    params = params or BlobParams()
+    gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if gray.dtype != np.uint8:
+        raise ValueError(f"detect_blobs: expected an 8-bit image, got {gray.dtype}")
+    thr = params.threshold if params.threshold is not None else auto_threshold(gray)
+    _, binary = cv2.threshold(gray, thr, 255, cv2.THRESH_BINARY)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    return _detect_blobs_loop(gray, labels, stats, n, thr, params)

@@ -62,7 +62,7 @@ class _Gradient:
 
     MARGIN = 8  # > Gaussian radius + Sobel radius + the bilinear neighbour
 
-    def __init__(self, image: np.ndarray, blur: float, box=None) -> None:
+    def __init__(self, image: np.ndarray, blur: float, box=None, reference: bool = False) -> None:
         g = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         self.shape = g.shape[:2]
         h, w = self.shape
@@ -84,7 +84,12 @@ class _Gradient:
             roi = cv2.GaussianBlur(roi, (0, 0), blur)
         gx = cv2.Sobel(roi, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
         gy = cv2.Sobel(roi, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-        self.G = np.dstack([gx, gy])  # (h', w', 2)
+        self.reference = reference
+        if reference:
+            self.G = np.dstack([gx, gy])  # (h', w', 2)
+        else:
+            self.hw = gx.shape
+            self.gx, self.gy = gx.ravel(), gy.ravel()
 
     def inside(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         vx0, vy0, vx1, vy1 = self.valid
@@ -92,6 +97,8 @@ class _Gradient:
 
     def along(self, x: np.ndarray, y: np.ndarray, n: np.ndarray) -> np.ndarray:
         """The gradient's component along the unit vector n at full-image pixels (x, y) (bilinear)."""
+        if not self.reference:
+            return self._along_flat(x, y, n)
         hh, ww = self.G.shape[:2]
         x = np.clip(np.asarray(x, float) - self.x0, 0, ww - 1.001)
         y = np.clip(np.asarray(y, float) - self.y0, 0, hh - 1.001)
@@ -102,6 +109,30 @@ class _Gradient:
              + (1 - fx) * fy * G[y0 + 1, x0] + fx * fy * G[y0 + 1, x0 + 1])
         return v @ np.asarray(n, float)
 
+    def _along_flat(self, x, y, n):
+        """:meth:`along` with one flat index per neighbour and the two components kept apart (no
+        (..., 2) fancy indexing): the same products and sums."""
+        hh, ww = self.hw
+        x = np.clip(np.asarray(x, float) - self.x0, 0, ww - 1.001)
+        y = np.clip(np.asarray(y, float) - self.y0, 0, hh - 1.001)
+        xi, yi = np.floor(x), np.floor(y)
+        fx, fy = x - xi, y - yi
+        i00 = yi.astype(np.intp) * ww + xi.astype(np.intp)
+        i01 = i00 + ww
+        w00, w10, w01, w11 = (1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy
+        gx, gy = self.gx, self.gy
+        vx = w00 * gx[i00] + w10 * gx[i00 + 1] + w01 * gx[i01] + w11 * gx[i01 + 1]
+        vy = w00 * gy[i00] + w10 * gy[i00 + 1] + w01 * gy[i01] + w11 * gy[i01 + 1]
+        n = np.asarray(n, float)
+        return vx * n[0] + vy * n[1]
+
+
+def _smallest_axis(C: np.ndarray) -> np.ndarray:
+    """Unit eigenvector of the smaller eigenvalue of the symmetric 2x2 matrix C, in closed form: the
+    normal to the principal axis at angle 0.5 atan2(2 C01, C00 - C11)."""
+    th = 0.5 * np.arctan2(2.0 * C[0, 1], C[0, 0] - C[1, 1])
+    return np.array([-np.sin(th), np.cos(th)])
+
 
 def _line_through(J: np.ndarray, E: np.ndarray) -> np.ndarray:
     d = (E - J) / np.linalg.norm(E - J)
@@ -109,16 +140,16 @@ def _line_through(J: np.ndarray, E: np.ndarray) -> np.ndarray:
     return np.array([n[0], n[1], -n @ J])
 
 
-def _fit_line(P: np.ndarray, c: float, n_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Tukey-weighted total least squares line through points P; normal oriented like n_ref."""
+def _fit_line(P: np.ndarray, c: float, n_ref: np.ndarray, reference: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Tukey-weighted total least squares line through points P; normal oriented like n_ref.
+    ``reference``: the normal from np.linalg.eigh (before issue 18) rather than the closed form."""
     w = np.ones(len(P))
     line = None
     for _ in range(4):
         m = (w[:, None] * P).sum(0) / w.sum()
         Q = P - m
         C = (w[:, None] * Q).T @ Q
-        evals, evecs = np.linalg.eigh(C)
-        n = evecs[:, 0]
+        n = np.linalg.eigh(C)[1][:, 0] if reference else _smallest_axis(C)
         if n @ n_ref < 0:
             n = -n
         line = np.array([n[0], n[1], -n @ m])
@@ -134,8 +165,13 @@ class TrihedronTracker:
     """Tracks the three edges from an initial rough junction and far ends (e.g. the operator's
     clicks at teach time, or a detector), refined on the first image by :meth:`initialise`."""
 
-    def __init__(self, params: EdgeTrackerParams | None = None) -> None:
+    def __init__(self, params: EdgeTrackerParams | None = None, impl: str = "fast") -> None:
+        """``impl``: "fast" (flat-index bilinear sampling, closed-form 2x2 eigenvector) or
+        "reference" (the code path before issue 18, kept for the tests and bench/frame_profile.py)."""
+        if impl not in ("fast", "reference"):
+            raise ValueError(f"TrihedronTracker: impl must be 'fast' or 'reference', got {impl!r}")
         self.p = params or EdgeTrackerParams()
+        self.reference = impl == "reference"
         self.J = self.E = None
         self._prev_J = self._prev_E = None
         self.contrast = None  # (3,) taught signed step (grey levels / px) along each edge's normal
@@ -217,7 +253,7 @@ class TrihedronTracker:
         self.J = np.asarray(junction_px, float).reshape(2).copy()
         self.E = np.asarray(ends_px, float).reshape(3, 2).copy()
         self.contrast = None
-        grad = _Gradient(image, self.p.blur_sigma)
+        grad = _Gradient(image, self.p.blur_sigma, reference=self.reference)
         # polarity and strength of each edge: median of the strongest |step| along the normal
         for it in range(iterations):
             tr = self._track(grad, search=max(self.p.search_px, 15.0) if it == 0 else self.p.search_px,
@@ -249,7 +285,7 @@ class TrihedronTracker:
             if len(P) < need:
                 return self._lost(f"edge {i}: {len(P)} edge points (need {need})")
             n_ref = _line_through(self.J, self.E[i])[:2]
-            line, inlier = _fit_line(P, p.tukey_c_px, n_ref)
+            line, inlier = _fit_line(P, p.tukey_c_px, n_ref, self.reference)
             if inlier.sum() < need:
                 return self._lost(f"edge {i}: {int(inlier.sum())} inliers (need {need})")
             lines[i], inl[i] = line, int(inlier.sum())
@@ -291,7 +327,7 @@ class TrihedronTracker:
         if self._prev_J is not None:  # constant-velocity prediction
             self.J = 2 * J0 - self._prev_J
             self.E = 2 * E0 - self._prev_E
-        grad = _Gradient(image, self.p.blur_sigma, self._reach(self.p.search_px))
+        grad = _Gradient(image, self.p.blur_sigma, self._reach(self.p.search_px), reference=self.reference)
         tr = self._track(grad, self.p.search_px)
         if tr.ok:
             self._prev_J, self._prev_E = J0, E0
