@@ -2,7 +2,8 @@
 path, "one process"): each stage timed on its own per frame, the current implementation against
 the reference one (the previous code path) in the same process, run after run interleaved.
 
-    python bench/frame_profile.py [--task points|lines|both] [--frames 600] [--repeats 3] [--json OUT]
+    python bench/frame_profile.py [--task points|lines|both] [--frames 600] [--repeats 3] [--clock cpu|wall]
+                                  [--json OUT]
 
 points (board12, pure_rotation): detect_blobs -> MarkTracker.update -> TwoHalfDServo.step.
 lines (trihedron + laser spot, lines_laser_generic): TrihedronTracker.update, LaserSpotDetector.detect,
@@ -11,6 +12,8 @@ Reference: detect_blobs_per_blob (one Python iteration per blob, the implementat
 and TrihedronTracker(impl="reference") (the numpy bilinear gather before issue 18). Figures: p50 /
 p99 ms over every timed frame; "sum" is the per-frame sum of the stages; ratio = current / reference.
 The frames play back and forth along the path so the trackers keep tracking, unpaced (no sleep).
+--clock cpu (the default) times each stage in CPU time of the process (every thread: OpenCV's too),
+which other jobs on a shared machine perturb far less than wall time (--clock wall).
 """
 
 from __future__ import annotations
@@ -35,7 +38,8 @@ from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector  # noq
 from servocell.tracking.lines import TrihedronTracker  # noqa: E402
 from servocell.tracking.marks import MarkTracker  # noqa: E402
 
-clock = time.perf_counter_ns
+CLOCKS = {"cpu": time.process_time_ns, "wall": time.perf_counter_ns}
+clock = CLOCKS["cpu"]
 
 
 def points_run(data, n: int, reference: bool) -> tuple[dict, np.ndarray]:
@@ -118,7 +122,7 @@ def profile(run, data, n: int, repeats: int) -> dict:
 
 
 def print_table(task: str, res: dict) -> None:
-    print(f"\n{task}: per-frame stages, ms (reference = the previous code path, same process)")
+    print(f"\n{task}: per-frame stages, ms of {res['clock']} time (reference = the previous code path, same process)")
     print(f"{'stage':28s} {'ref p50':>8s} {'ref p99':>8s} {'now p50':>8s} {'now p99':>8s} {'p50 ratio':>9s} {'p99 ratio':>9s}")
     for k in res["current"]:
         r, c = res["reference"][k], res["current"][k]
@@ -132,9 +136,12 @@ def main(argv=None) -> int:
     ap.add_argument("--task", choices=["points", "lines", "both"], default="both")
     ap.add_argument("--frames", type=int, default=600, help="frames per run")
     ap.add_argument("--repeats", type=int, default=3, help="runs of each variant, interleaved")
+    ap.add_argument("--clock", choices=sorted(CLOCKS), default="cpu")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    out = {"frames": args.frames, "repeats": args.repeats}
+    global clock
+    clock = CLOCKS[args.clock]
+    out = {"frames": args.frames, "repeats": args.repeats, "clock": args.clock}
     tasks = ["points", "lines"] if args.task == "both" else [args.task]
     for task in tasks:
         data = _frames() if task == "points" else _lines_frames()
@@ -142,6 +149,7 @@ def main(argv=None) -> int:
         print(f"task {task}: {len(imgs)} frames {imgs.shape[2]}x{imgs.shape[1]} mono8, {args.frames} per run, "
               f"{args.repeats} runs per variant", flush=True)
         out[task] = profile(points_run if task == "points" else lines_run, data, args.frames, args.repeats)
+        out[task]["clock"] = args.clock
         print_table(task, out[task])
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -239,3 +239,17 @@ def test_fast_blobs_equal_the_loop_on_random_discs():
         img = np.clip(img, 0, 255).astype(np.uint8)
         _assert_same_as_reference(img)
         _assert_same_as_reference(img, BlobParams(min_area=1, grow=3))
+
+
+def test_component_statistics_equal_opencvs():
+    import cv2
+
+    from servocell.tracking.blobs import _components
+
+    rng = np.random.default_rng(5)
+    cases = [np.zeros((30, 40), np.uint8), np.full((30, 40), 255, np.uint8)]
+    cases += [((rng.random((60, 80)) < p) * 255).astype(np.uint8) for p in (0.02, 0.3, 0.6)]
+    for b in cases:
+        n1, l1, s1, _ = cv2.connectedComponentsWithStats(b, connectivity=8)
+        n2, l2, s2 = _components(b)
+        assert n1 == n2 and np.array_equal(l1, l2) and np.array_equal(s1[1:], s2[1:])

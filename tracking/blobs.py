@@ -50,6 +50,27 @@ def auto_threshold(gray: np.ndarray) -> float:
     return lo + 0.5 * (hi - lo) if hi - lo > 20 else hi + 1
 
 
+def _components(binary: np.ndarray):
+    """8-connected components of a 0 / 255 image: (n, labels, stats) as cv2.connectedComponentsWithStats
+    (stats rows x, y, width, height, area; row 0, the background, left at zero), the statistics from
+    the foreground pixels only (cv2.findNonZero): the labelling alone costs a fraction of the labelling
+    with statistics over the whole image."""
+    n, labels = cv2.connectedComponents(binary, connectivity=8, ltype=cv2.CV_32S)
+    stats = np.zeros((n, 5), np.int32)
+    if n <= 1:
+        return n, labels, stats
+    xy = cv2.findNonZero(binary).reshape(-1, 2)
+    lab = labels[xy[:, 1], xy[:, 0]]
+    order = np.argsort(lab, kind="stable")
+    lab, x, y = lab[order], xy[order, 0], xy[order, 1]
+    counts = np.bincount(lab, minlength=n)[1:]
+    start = np.cumsum(counts) - counts
+    xmin, xmax = np.minimum.reduceat(x, start), np.maximum.reduceat(x, start)
+    ymin, ymax = np.minimum.reduceat(y, start), np.maximum.reduceat(y, start)
+    stats[1:] = np.stack([xmin, ymin, xmax - xmin + 1, ymax - ymin + 1, counts], axis=1)
+    return n, labels, stats
+
+
 def _rect_pixels(x0, y0, x1, y1, w):
     """Flat indices (row-major, image width ``w``) of every pixel of the rectangles [x0, x1) x [y0, y1),
     rectangle after rectangle, rows top to bottom; the rectangle index, column and row of each pixel."""
@@ -87,7 +108,7 @@ def detect_blobs(image: np.ndarray, params: BlobParams | None = None) -> Blobs:
         raise ValueError(f"detect_blobs: expected an 8-bit image, got {gray.dtype}")
     thr = params.threshold if params.threshold is not None else auto_threshold(gray)
     _, binary = cv2.threshold(gray, thr, 255, cv2.THRESH_BINARY)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    n, labels, stats = _components(binary)
     h, w = gray.shape
     g = params.grow
     st = stats[1:].astype(np.int64)
