@@ -26,17 +26,16 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from latency import _frames, _lines_frames  # noqa: E402  (bench/latency.py: the same frames)
-
-from servocell.servo.line_laws import LineFeatures, LineLawConfig, LineServo  # noqa: E402
-from servocell.servo.params import TwoHalfDParams  # noqa: E402
-from servocell.servo.trihedron import trihedron_orientations  # noqa: E402
-from servocell.servo.two_half_d import TwoHalfDServo  # noqa: E402
-from servocell.tracking import blobs as blobs_mod  # noqa: E402
-from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector  # noqa: E402
-from servocell.tracking.lines import TrihedronTracker  # noqa: E402
-from servocell.tracking.marks import MarkTracker  # noqa: E402
+# bench/latency.py's frames: run as a script, this file's directory is first on the import path
+from latency import _frames, _lines_frames
+from servocell.servo.line_laws import LineFeatures, LineLawConfig, LineServo
+from servocell.servo.params import TwoHalfDParams
+from servocell.servo.trihedron import trihedron_orientations
+from servocell.servo.two_half_d import TwoHalfDServo
+from servocell.tracking import blobs as blobs_mod
+from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
+from servocell.tracking.lines import TrihedronTracker
+from servocell.tracking.marks import MarkTracker
 
 CLOCKS = {"cpu": time.process_time_ns, "wall": time.perf_counter_ns}
 clock = CLOCKS["cpu"]
@@ -102,16 +101,14 @@ def _pct(a_ns) -> dict:
 
 def profile(run, data, n: int, repeats: int) -> dict:
     """``repeats`` runs of each variant, interleaved (reference, current, reference, ...)."""
-    acc = {"reference": None, "current": None}
+    acc = {"reference": {}, "current": {}}
     twists = {}
     for _ in range(repeats):
-        for name in acc:
+        for name in ("reference", "current"):
             t, tw = run(data, n, name == "reference")
             twists[name] = tw
-            if acc[name] is None:
-                acc[name] = {k: [] for k in t}
             for k, v in t.items():
-                acc[name][k].extend(v)
+                acc[name].setdefault(k, []).extend(v)
     out = {}
     for name, t in acc.items():
         stages = {k: _pct(v) for k, v in t.items()}
