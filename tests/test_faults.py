@@ -1,0 +1,187 @@
+"""Faults injected into the whole simulated cell while it moves (issue 14; tests/test_runtime.py covers
+killing the tracker, the camera and the arm node, the operator stop and stop_program): a stopped
+(SIGSTOP) or killed servo core, a killed URArm client (the arm node's child), a protective stop, a
+stopped arm node. Each asserts at the UR emulator that the arm comes to rest within a generous bound,
+that the cell names the cause (its events or the arm node's stop events), and that a new ARM moves it
+again where that makes sense. Measured figures: docs/faults.md (bench/faults.py)."""
+
+import os
+import re
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from servocell.cell.config import DEFAULT_CONFIG, load_config
+from servocell.cell.runtime.plan import plan_cell
+from servocell.cell.runtime.supervisor import Cell
+
+pytestmark = pytest.mark.timeout(90)
+
+REST_BOUND_S = 1.0  # generous: the cell's own bounds are 80 ms data age + the 0.3 s deceleration
+_PORT = [29000 + (os.getpid() * 41) % 6000]
+
+
+def _port() -> int:
+    _PORT[0] += 10
+    return _PORT[0]
+
+
+def _speed(cell) -> float:
+    tw = np.array(cell.plan.truth["emulator"].state()["tcp_twist"])
+    return float(np.linalg.norm(tw[:3]) + np.linalg.norm(tw[3:]))
+
+
+def _moving(cell, timeout_s=10.0) -> bool:
+    return cell.wait(lambda: _speed(cell) > 0.01, timeout_s, poll_s=0.002)
+
+
+def _start_moving(cell):
+    cell.arm()
+    assert cell.wait_running(30.0), cell.node_health("arm")
+    assert _moving(cell), cell.node_health("arm")
+
+
+def _texts(cell) -> list[str]:
+    h = cell.node_health("arm")
+    return list(cell.events) + [e.get("reason", "") for e in h.get("stop_events", [])] + [h.get("reason", "")]
+
+
+def _new_cause(cell, before, pattern, timeout_s) -> str | None:
+    pat = re.compile(pattern)
+    found = []
+
+    def hit():
+        found[:] = [t for t in _texts(cell) if t not in before and pat.search(t)]
+        return bool(found)
+
+    cell.wait(hit, timeout_s)
+    return found[0] if found else None
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            out += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            pass
+    return out
+
+
+def _urarm_child(cell) -> int:
+    kids = [c for c in _children(cell.procs["arm"].pid)
+            if "resource_tracker" not in Path(f"/proc/{c}/cmdline").read_bytes().decode(errors="replace")]
+    assert len(kids) == 1, kids
+    return kids[0]
+
+
+def _at_rest_within(cell, bound_s) -> float:
+    """Seconds from now until the emulated arm is at rest; fails past the bound."""
+    t0 = time.monotonic()
+    assert cell.wait(lambda: _speed(cell) < 1e-4, bound_s, poll_s=0.004), \
+        f"the arm still moves {bound_s} s after the fault: {cell.node_health('arm').get('reason')}"
+    return time.monotonic() - t0
+
+
+def _rearm_moves(cell):
+    cell.arm()
+    assert cell.wait_running(15.0), cell.node_health("arm")
+    assert cell.wait(lambda: _speed(cell) > 0.005, 10.0), f"ARM did not move the arm: {cell.node_health('arm')}"
+
+
+@pytest.fixture
+def cell():
+    c = Cell(plan_cell(load_config(DEFAULT_CONFIG), base_port=_port()))
+    stopped: list[int] = []
+    c.stopped_pids = stopped
+    try:
+        c.start()
+        yield c
+    finally:
+        for pid in stopped:  # never leave a stopped process behind
+            try:
+                os.kill(pid, signal.SIGCONT)
+            except OSError:
+                pass
+        c.close()
+    for name, p in c.procs.items():
+        assert not p.is_alive(), f"node {name} still running"
+
+
+def _stop_process(cell, pid):
+    cell.stopped_pids.append(pid)
+    os.kill(pid, signal.SIGSTOP)
+
+
+def test_a_stopped_servo_core_stops_the_arm_by_the_twist_age_and_arm_resumes_after_sigcont(cell):
+    _start_moving(cell)
+    before = set(_texts(cell))
+    assert _moving(cell)
+    pid = cell.procs["servo"].pid
+    _stop_process(cell, pid)  # alive to Zenoh (its sockets stay open), silent
+    _at_rest_within(cell, REST_BOUND_S)
+    cause = _new_cause(cell, before, r"no twist|stale twist", 3.0)
+    assert cause, _texts(cell)[-6:]  # the arm node's own stop: the twist's age
+    assert "servo" not in cell.lost_nodes
+    time.sleep(0.5)
+    assert _speed(cell) < 1e-4, "the arm moved again while the servo core was stopped"
+    os.kill(pid, signal.SIGCONT)
+    # the arm node did not latch this stop (a twist timeout is not a fault): fresh twists move it at once
+    assert cell.wait(lambda: _speed(cell) > 0.005, 10.0), cell.node_health("arm")
+
+
+def test_killing_the_servo_core_stops_the_arm_and_the_cell_says_so(cell):
+    _start_moving(cell)
+    before = set(_texts(cell))
+    assert _moving(cell)
+    cell.kill("servo")
+    _at_rest_within(cell, REST_BOUND_S)
+    assert _new_cause(cell, before, r"node servo went away", 3.0), _texts(cell)[-6:]
+    assert cell.wait(lambda: "servo" in cell.node_health("arm").get("lost_nodes", []), 2.0)
+    assert cell.wait(lambda: cell.node_health("arm").get("operator") == "stopped", 2.0)
+    cell.arm()  # nothing restarts the servo core: an ARM must not move the arm (no twist comes)
+    time.sleep(1.0)
+    assert _speed(cell) < 1e-4
+
+
+def test_killing_the_urarm_client_stops_the_arm_and_arm_reconnects(cell):
+    _start_moving(cell)
+    before = set(_texts(cell))
+    assert _moving(cell)
+    pid = _urarm_child(cell)
+    os.kill(pid, signal.SIGKILL)
+    _at_rest_within(cell, REST_BOUND_S)  # the controller watchdog (4 Hz) if nothing else
+    cause = _new_cause(cell, before, r"\barm [a-z_]+: ", 5.0)
+    assert cause, _texts(cell)[-6:]
+    assert cell.wait(lambda: cell.node_health("arm").get("operator") == "stopped", 3.0), cell.node_health("arm")
+    _rearm_moves(cell)
+    assert _urarm_child(cell) != pid  # a new client process
+
+
+def test_a_protective_stop_mid_run_stops_the_cell_with_the_reason_and_arm_recovers(cell):
+    _start_moving(cell)
+    before = set(_texts(cell))
+    assert _moving(cell)
+    assert cell.plan.truth["emulator"].control("protective_stop")["ok"]
+    _at_rest_within(cell, REST_BOUND_S)
+    assert _new_cause(cell, before, r"protective", 3.0), _texts(cell)[-6:]
+    assert cell.wait(lambda: cell.node_health("arm").get("operator") == "stopped", 2.0), cell.node_health("arm")
+    time.sleep(0.3)  # the emulator's protective-stop cool-down (0.2 s)
+    _rearm_moves(cell)
+
+
+def test_a_stopped_arm_node_lets_the_urarm_client_stop_the_arm_by_the_commands_expiry(cell):
+    _start_moving(cell)
+    assert _moving(cell)
+    emu = cell.plan.truth["emulator"]
+    pid = cell.procs["arm"].pid
+    _stop_process(cell, pid)  # its URArm child runs on: the last command's expiry stops the arm
+    _at_rest_within(cell, REST_BOUND_S)
+    st = emu.state()
+    # the client keeps feeding the controller: its watchdog did not trip, the program still plays
+    time.sleep(0.5)
+    assert _speed(cell) < 1e-4
+    assert emu.state()["watchdog_trips"] == st["watchdog_trips"], emu.state()["events"]
