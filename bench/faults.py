@@ -113,10 +113,12 @@ def _cmdline(pid: int) -> str:
         return ""
 
 
-def cause_texts(cell: Cell) -> list[str]:
-    """Everything the cell says about why it stopped: its events and the arm node's stop events."""
+def cause_texts(cell: Cell, n_events: int = 0, since_ns: int = 0) -> list[str]:
+    """What the cell says about why it stopped: its events from index n_events on and the arm node's
+    stop events from since_ns on (monotonic ns: one clock for every process on the host)."""
     h = cell.node_health("arm")
-    return list(cell.events) + [e.get("reason", "") for e in h.get("stop_events", [])] + [h.get("reason", "")]
+    return list(cell.events)[n_events:] + [e.get("reason", "") for e in h.get("stop_events", [])
+                                           if e.get("t_ns", 0) >= since_ns]
 
 
 def start_moving(cell: Cell, timeout_s: float = 30.0) -> None:
@@ -126,6 +128,19 @@ def start_moving(cell: Cell, timeout_s: float = 30.0) -> None:
     emu = cell.plan.truth["emulator"]
     if not cell.wait(lambda: emu_speed(emu.state()) > 0.01, 10.0):
         raise RuntimeError(f"the arm did not move: {cell.node_health('arm')}")
+
+
+def moving_state(cell: Cell, timeout_s: float = 10.0) -> dict:
+    """The emulator's state once the arm moves (a stale-twist stop under load may have it at rest
+    for a moment): the fault is injected right after it."""
+    emu = cell.plan.truth["emulator"]
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        st = emu.state()
+        if emu_speed(st) > 0.01:
+            return st
+        time.sleep(0.002)
+    raise RuntimeError(f"the arm is not moving: {cell.node_health('arm').get('reason')}")
 
 
 def inject(cell: Cell, f: Fault) -> dict:
@@ -146,12 +161,11 @@ def inject(cell: Cell, f: Fault) -> dict:
     return {}
 
 
-def measure_to_rest(cell: Cell, t_inject_ns: int, cause: str, p0: np.ndarray, R0: np.ndarray, timeout_s: float = 5.0,
+def measure_to_rest(cell: Cell, t_inject_ns: int, n_events: int, cause: str, p0: np.ndarray, R0: np.ndarray, timeout_s: float = 5.0,
                     cause_timeout_s: float = 15.0) -> dict:
     """Poll the emulator until the arm is at rest (and the cause is reported, up to cause_timeout_s)."""
     emu = cell.plan.truth["emulator"]
     pat = re.compile(cause)
-    before = set(cause_texts(cell))
     t_rest = None
     t_cause = None
     path = 0.0
@@ -178,7 +192,7 @@ def measure_to_rest(cell: Cell, t_inject_ns: int, cause: str, p0: np.ndarray, R0
                 rest_poll_hz = polls / max((now - t_poll0) * 1e-9, 1e-9)
                 st_rest = st
         if t_cause is None:
-            hit = next((t for t in cause_texts(cell) if t not in before and pat.search(t)), None)
+            hit = next((t for t in cause_texts(cell, n_events, t_inject_ns) if pat.search(t)), None)
             if hit is not None:
                 t_cause, cause_text = now, hit
         elapsed = (now - t_inject_ns) * 1e-9
@@ -242,13 +256,14 @@ def trial(f: Fault, config: Path, settle_s: float = 1.0) -> dict:
         start_moving(cell)
         time.sleep(settle_s)
         emu = cell.plan.truth["emulator"]
-        st0 = emu.state()
+        st0 = moving_state(cell)
         T0 = np.asarray(st0["T_base_tcp"], float)
         speed0 = float(np.linalg.norm(st0["tcp_twist"][:3]))
         omega0 = float(np.linalg.norm(st0["tcp_twist"][3:]))
+        n_events = len(cell.events)
         t_inj = time.monotonic_ns()
         info = inject(cell, f)
-        out = measure_to_rest(cell, t_inj, f.cause, T0[:3, 3], T0[:3, :3])
+        out = measure_to_rest(cell, t_inj, n_events, f.cause, T0[:3, 3], T0[:3, :3])
         out["speed_at_injection_m_s"] = speed0
         out["angular_speed_at_injection_rad_s"] = omega0
         out["rearm_ok"] = rearm(cell, f, info)

@@ -44,17 +44,25 @@ def _start_moving(cell):
     assert _moving(cell), cell.node_health("arm")
 
 
-def _texts(cell) -> list[str]:
+def _mark(cell) -> tuple[int, int]:
+    """Where the cell's events stand now: (number of events, monotonic ns)."""
+    return len(cell.events), time.monotonic_ns()
+
+
+def _texts(cell, since=(0, 0)) -> list[str]:
+    """The cell's events and the arm node's stop events since a _mark (monotonic ns: one clock for
+    every process on the host)."""
     h = cell.node_health("arm")
-    return list(cell.events) + [e.get("reason", "") for e in h.get("stop_events", [])] + [h.get("reason", "")]
+    return list(cell.events)[since[0]:] + [e.get("reason", "") for e in h.get("stop_events", [])
+                                           if e.get("t_ns", 0) >= since[1]]
 
 
-def _new_cause(cell, before, pattern, timeout_s) -> str | None:
+def _new_cause(cell, since, pattern, timeout_s) -> str | None:
     pat = re.compile(pattern)
     found = []
 
     def hit():
-        found[:] = [t for t in _texts(cell) if t not in before and pat.search(t)]
+        found[:] = [t for t in _texts(cell, since) if pat.search(t)]
         return bool(found)
 
     cell.wait(hit, timeout_s)
@@ -118,8 +126,8 @@ def _stop_process(cell, pid):
 
 def test_a_stopped_servo_core_stops_the_arm_by_the_twist_age_and_arm_resumes_after_sigcont(cell):
     _start_moving(cell)
-    before = set(_texts(cell))
     assert _moving(cell)
+    before = _mark(cell)
     pid = cell.procs["servo"].pid
     _stop_process(cell, pid)  # alive to Zenoh (its sockets stay open), silent
     _at_rest_within(cell, REST_BOUND_S)
@@ -135,8 +143,8 @@ def test_a_stopped_servo_core_stops_the_arm_by_the_twist_age_and_arm_resumes_aft
 
 def test_killing_the_servo_core_stops_the_arm_and_the_cell_says_so(cell):
     _start_moving(cell)
-    before = set(_texts(cell))
     assert _moving(cell)
+    before = _mark(cell)
     cell.kill("servo")
     _at_rest_within(cell, REST_BOUND_S)
     assert _new_cause(cell, before, r"node servo went away", 3.0), _texts(cell)[-6:]
@@ -149,8 +157,8 @@ def test_killing_the_servo_core_stops_the_arm_and_the_cell_says_so(cell):
 
 def test_killing_the_urarm_client_stops_the_arm_and_arm_reconnects(cell):
     _start_moving(cell)
-    before = set(_texts(cell))
     assert _moving(cell)
+    before = _mark(cell)
     pid = _urarm_child(cell)
     os.kill(pid, signal.SIGKILL)
     _at_rest_within(cell, REST_BOUND_S)  # the controller watchdog (4 Hz) if nothing else
@@ -163,8 +171,8 @@ def test_killing_the_urarm_client_stops_the_arm_and_arm_reconnects(cell):
 
 def test_a_protective_stop_mid_run_stops_the_cell_with_the_reason_and_arm_recovers(cell):
     _start_moving(cell)
-    before = set(_texts(cell))
     assert _moving(cell)
+    before = _mark(cell)
     assert cell.plan.truth["emulator"].control("protective_stop")["ok"]
     _at_rest_within(cell, REST_BOUND_S)
     assert _new_cause(cell, before, r"protective", 3.0), _texts(cell)[-6:]
