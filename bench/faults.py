@@ -130,17 +130,20 @@ def start_moving(cell: Cell, timeout_s: float = 30.0) -> None:
         raise RuntimeError(f"the arm did not move: {cell.node_health('arm')}")
 
 
-def moving_state(cell: Cell, timeout_s: float = 10.0) -> dict:
-    """The emulator's state once the arm moves (a stale-twist stop under load may have it at rest
-    for a moment): the fault is injected right after it."""
+def moving_state(cell: Cell, fast: float = 0.1, timeout_s: float = 5.0) -> dict:
+    """The emulator's state once the arm moves at speed (> ``fast`` m/s + rad/s: the worst cases are
+    at speed, and a stale-twist stop under load may have it at rest or ramping up for a moment), else
+    after timeout_s once it moves at all (> 0.01): the fault is injected right after it."""
     emu = cell.plan.truth["emulator"]
     end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
+    while True:
         st = emu.state()
-        if emu_speed(st) > 0.01:
+        sp = emu_speed(st)
+        if sp > fast or (sp > 0.01 and time.monotonic() > end):
             return st
+        if time.monotonic() > end + 5.0:
+            raise RuntimeError(f"the arm is not moving: {cell.node_health('arm').get('reason')}")
         time.sleep(0.002)
-    raise RuntimeError(f"the arm is not moving: {cell.node_health('arm').get('reason')}")
 
 
 def inject(cell: Cell, f: Fault) -> dict:
@@ -247,7 +250,7 @@ def rearm(cell: Cell, f: Fault, info: dict) -> bool | None:
 _PORT = [23000 + (os.getpid() * 53) % 6000]
 
 
-def trial(f: Fault, config: Path, settle_s: float = 1.0) -> dict:
+def trial(f: Fault, config: Path, settle_s: float = 0.3) -> dict:
     _PORT[0] += 20
     cell = Cell(plan_cell(load_config(config), base_port=_PORT[0]))
     info: dict = {}
