@@ -193,3 +193,27 @@ def test_a_stopped_arm_node_lets_the_urarm_client_stop_the_arm_by_the_commands_e
     time.sleep(0.5)
     assert _speed(cell) < 1e-4
     assert emu.state()["watchdog_trips"] == st["watchdog_trips"], emu.state()["events"]
+
+
+def test_an_emergency_stop_mid_run_stops_the_cell_with_the_reason(cell):
+    _start_moving(cell)
+    assert _moving(cell)
+    before = _mark(cell)
+    assert cell.plan.truth["emulator"].control("emergency_stop")["ok"]
+    _at_rest_within(cell, REST_BOUND_S)
+    assert _new_cause(cell, before, r"emergency", 3.0), _texts(cell)[-6:]
+    assert cell.wait(lambda: cell.node_health("arm").get("operator") == "stopped", 2.0), cell.node_health("arm")
+
+
+def test_a_frozen_rtde_stream_disarms_the_driver_and_stops_the_cell(cell):
+    # the controller goes on sending packages with the same values (a stale stream): the driver's
+    # state_timeout_s (0.25 s in sim.toml) sees no new controller timestamp and disarms
+    _start_moving(cell)
+    assert _moving(cell)
+    before = _mark(cell)
+    emu = cell.plan.truth["emulator"]
+    assert emu.control("freeze_stream 0 stale")["ok"]
+    _at_rest_within(cell, REST_BOUND_S)
+    assert _new_cause(cell, before, r"\barm [a-z_]+: ", 3.0), _texts(cell)[-6:]
+    assert emu.control("unfreeze")["ok"]
+    _rearm_moves(cell)
