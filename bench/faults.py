@@ -303,13 +303,53 @@ def _fmt(x, spec=".0f"):
     return "-" if x is None else format(x, spec)
 
 
+def table(results: dict, b: dict) -> None:
+    """Print the summary table (and put each fault's summary in results)."""
+    print(f"\n(ms from the injection; path in mm and rotation in deg from the injection to rest; stop cmd: the "
+          f"emulator's first stop command after the last motion command, negative = before the injection; "
+          f"at limit: mm at [arm] max_linear_speed for the max time to rest)")
+    print(f"{'fault':22s} {'n':>2s} {'rest p50':>8s} {'rest max':>8s} {'path max':>8s} {'rot max':>7s} {'stop cmd max':>12s} "
+          f"{'cause':>5s} {'cause max':>9s} {'re-arm':>6s} {'at limit':>8s}")
+    for n, res in results.items():
+        ok = [r for r in res["runs"] if "error" not in r]
+        rest = [r["rest_ms"] for r in ok if r["rest_ms"] is not None]
+        never = len(ok) - len(rest)
+        stopc = [r["controller_stop_cmd_ms"] for r in ok if r["controller_stop_cmd_ms"] is not None]
+        causes = [r["cause_ms"] for r in ok if r["cause_ms"] is not None]
+        rearms = [r["rearm_ok"] for r in ok]
+        res["summary"] = s = {
+            "n": len(ok), "errors": len(res["runs"]) - len(ok), "never_at_rest": never,
+            "rest_p50_ms": statistics.median(rest) if rest else None, "rest_max_ms": max(rest) if rest else None,
+            "path_max_mm": max((r["path_mm"] for r in ok), default=None),
+            "rotation_max_deg": max((r["rotation_deg"] for r in ok), default=None),
+            "stop_cmd_max_ms": max(stopc) if stopc else None,
+            "cause_reported": f"{sum(r['cause_reported'] for r in ok)}/{len(ok)}",
+            "cause_max_ms": max(causes) if causes else None,
+            "rearm": "n/a" if all(x is None for x in rearms) else f"{sum(bool(x) for x in rearms)}/{len(ok)}",
+            # the distance at the cell's speed limit for the measured max time (no deceleration credited)
+            "at_limit_mm": max(rest) * b["max_linear_speed_m_s"] if rest else None}
+        print(f"{n:22s} {s['n']:2d} {_fmt(s['rest_p50_ms']):>8s} {_fmt(s['rest_max_ms']):>8s} "
+              f"{_fmt(s['path_max_mm'], '.1f'):>8s} {_fmt(s['rotation_max_deg'], '.2f'):>7s} {_fmt(s['stop_cmd_max_ms']):>12s} {s['cause_reported']:>5s} "
+              f"{_fmt(s['cause_max_ms']):>9s} {s['rearm']:>6s} {_fmt(s['at_limit_mm']):>8s}"
+              + (f"  ({s['errors']} errors)" if s["errors"] else "") + (f"  ({never} never at rest)" if never else ""))
+    print(f"\nbound at [arm] max_linear_speed {b['max_linear_speed_m_s']} m/s: live arm node / URArm child: data "
+          f"age {b['max_data_age_s'] * 1e3:.0f} ms + decel {b['decel_s'] * 1e3:.0f} ms -> {b['bound_data_age_mm']:.0f} mm; "
+          f"dead client: watchdog {b['watchdog_s'] * 1e3:.0f} ms + decel -> {b['bound_watchdog_mm']:.0f} mm "
+          f"(deploy/sim.toml's comment: {b['doc_watchdog_mm']:.0f} mm)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--fault", action="append", help=f"one of {', '.join(FAULTS)} (repeatable; default all)")
     ap.add_argument("--lines", action="store_true", help="also the lines cell's faults (deploy/sim-lines.toml: the laser)")
     ap.add_argument("--json")
+    ap.add_argument("--table", metavar="JSON", help="only print the table of an earlier run's --json file")
     a = ap.parse_args(argv)
+    if a.table:
+        d = json.loads(Path(a.table).read_text())
+        table(d["faults"], d["bound"])
+        return 0
     names = a.fault or [n for n, f in FAULTS.items() if "sim" in f.configs or a.lines]
     for n in names:
         if n not in FAULTS:
@@ -332,34 +372,7 @@ def main(argv=None) -> int:
                   f"re-arm {r['rearm_ok']}, poll {r['poll_hz']:.0f} Hz"), file=sys.stderr, flush=True)
         results[n] = {"config": str(cfg), "runs": runs}
     b = bound(DEFAULT_CONFIG)
-    print(f"\n(ms from the injection; path in mm and rotation in deg from the injection to rest; stop cmd: the "
-          f"emulator's first stop command after the last motion command, negative = before the injection)")
-    print(f"{'fault':22s} {'n':>2s} {'rest p50':>8s} {'rest max':>8s} {'path max':>8s} {'rot max':>7s} {'stop cmd max':>12s} "
-          f"{'cause':>5s} {'cause max':>9s} {'re-arm':>6s}")
-    for n, res in results.items():
-        ok = [r for r in res["runs"] if "error" not in r]
-        rest = [r["rest_ms"] for r in ok if r["rest_ms"] is not None]
-        never = len(ok) - len(rest)
-        stopc = [r["controller_stop_cmd_ms"] for r in ok if r["controller_stop_cmd_ms"] is not None]
-        causes = [r["cause_ms"] for r in ok if r["cause_ms"] is not None]
-        rearms = [r["rearm_ok"] for r in ok]
-        res["summary"] = s = {
-            "n": len(ok), "errors": len(res["runs"]) - len(ok), "never_at_rest": never,
-            "rest_p50_ms": statistics.median(rest) if rest else None, "rest_max_ms": max(rest) if rest else None,
-            "path_max_mm": max((r["path_mm"] for r in ok), default=None),
-            "rotation_max_deg": max((r["rotation_deg"] for r in ok), default=None),
-            "stop_cmd_max_ms": max(stopc) if stopc else None,
-            "cause_reported": f"{sum(r['cause_reported'] for r in ok)}/{len(ok)}",
-            "cause_max_ms": max(causes) if causes else None,
-            "rearm": "n/a" if all(x is None for x in rearms) else f"{sum(bool(x) for x in rearms)}/{len(ok)}"}
-        print(f"{n:22s} {s['n']:2d} {_fmt(s['rest_p50_ms']):>8s} {_fmt(s['rest_max_ms']):>8s} "
-              f"{_fmt(s['path_max_mm'], '.1f'):>8s} {_fmt(s['rotation_max_deg'], '.2f'):>7s} {_fmt(s['stop_cmd_max_ms']):>12s} {s['cause_reported']:>5s} "
-              f"{_fmt(s['cause_max_ms']):>9s} {s['rearm']:>6s}"
-              + (f"  ({s['errors']} errors)" if s["errors"] else "") + (f"  ({never} never at rest)" if never else ""))
-    print(f"\nbound at [arm] max_linear_speed {b['max_linear_speed_m_s']} m/s: live arm node / URArm child: data "
-          f"age {b['max_data_age_s'] * 1e3:.0f} ms + decel {b['decel_s'] * 1e3:.0f} ms -> {b['bound_data_age_mm']:.0f} mm; "
-          f"dead client: watchdog {b['watchdog_s'] * 1e3:.0f} ms + decel -> {b['bound_watchdog_mm']:.0f} mm "
-          f"(deploy/sim.toml's comment: {b['doc_watchdog_mm']:.0f} mm)")
+    table(results, b)
     if a.json:
         Path(a.json).write_text(json.dumps({"bound": b, "faults": results, "load": os.getloadavg(),
                                             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}, indent=1))
