@@ -18,7 +18,7 @@ from servocell.cell.config import DEFAULT_CONFIG, load_config
 from servocell.cell.runtime.plan import plan_cell
 from servocell.cell.runtime.supervisor import Cell
 
-pytestmark = pytest.mark.timeout(90)
+pytestmark = pytest.mark.timeout(120)
 
 REST_BOUND_S = 1.0  # generous: the cell's own bounds are 80 ms data age + the 0.3 s deceleration
 _PORT = [29000 + (os.getpid() * 41) % 6000]
@@ -186,6 +186,7 @@ def test_a_stopped_arm_node_lets_the_urarm_client_stop_the_arm_by_the_commands_e
     assert _moving(cell)
     emu = cell.plan.truth["emulator"]
     pid = cell.procs["arm"].pid
+    before = _mark(cell)
     _stop_process(cell, pid)  # its URArm child runs on: the last command's expiry stops the arm
     _at_rest_within(cell, REST_BOUND_S)
     st = emu.state()
@@ -193,6 +194,9 @@ def test_a_stopped_arm_node_lets_the_urarm_client_stop_the_arm_by_the_commands_e
     time.sleep(0.5)
     assert _speed(cell) < 1e-4
     assert emu.state()["watchdog_trips"] == st["watchdog_trips"], emu.state()["events"]
+    # the runtime learns of it only when Zenoh's lease on the stopped session expires (measured ~10 s)
+    assert _new_cause(cell, before, r"node arm went away", 20.0), _texts(cell)[-6:]
+    assert "arm" in cell.lost_nodes
 
 
 def test_an_emergency_stop_mid_run_stops_the_cell_with_the_reason(cell):
