@@ -338,17 +338,35 @@ def table(results: dict, b: dict) -> None:
           f"(deploy/sim.toml's comment: {b['doc_watchdog_mm']:.0f} mm)")
 
 
+def markdown(results: dict, b: dict) -> str:
+    """The summary table in Markdown (docs/faults.md)."""
+    table(results, b)  # fills each fault's summary
+    rows = ["| fault | n | to rest p50 / max (ms) | path max (mm) | rotation max (deg) | controller stop cmd max (ms) "
+            "| cause reported | cause max (ms) | re-arm | at 0.25 m/s (mm) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for n, res in results.items():
+        s = res["summary"]
+        rows.append(f"| {n} | {s['n']}{' (' + str(s['errors']) + ' failed)' if s['errors'] else ''} | "
+                    f"{_fmt(s['rest_p50_ms'])} / {_fmt(s['rest_max_ms'])} | {_fmt(s['path_max_mm'], '.1f')} | "
+                    f"{_fmt(s['rotation_max_deg'], '.2f')} | {_fmt(s['stop_cmd_max_ms'])} | {s['cause_reported']} | "
+                    f"{_fmt(s['cause_max_ms'])} | {s['rearm']} | {_fmt(s['at_limit_mm'])} |")
+    return "\n".join(rows)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--fault", action="append", help=f"one of {', '.join(FAULTS)} (repeatable; default all)")
     ap.add_argument("--lines", action="store_true", help="also the lines cell's faults (deploy/sim-lines.toml: the laser)")
     ap.add_argument("--json")
+    ap.add_argument("--markdown", action="store_true", help="with --table: a Markdown table")
     ap.add_argument("--table", metavar="JSON", help="only print the table of an earlier run's --json file")
     a = ap.parse_args(argv)
     if a.table:
         d = json.loads(Path(a.table).read_text())
-        table(d["faults"], d["bound"])
+        if a.markdown:
+            print(markdown(d["faults"], d["bound"]))
+        else:
+            table(d["faults"], d["bound"])
         return 0
     names = a.fault or [n for n, f in FAULTS.items() if "sim" in f.configs or a.lines]
     for n in names:
