@@ -25,9 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
 from servocell.cell.config import DEFAULT_CONFIG, load_config
-from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.plan import plan_cell
 from servocell.cell.runtime.supervisor import Cell
 from servocell.servo.geometry import rotation_angle
@@ -258,7 +256,6 @@ def trial(f: Fault, config: Path, settle_s: float = 0.3) -> dict:
         cell.start()
         start_moving(cell)
         time.sleep(settle_s)
-        emu = cell.plan.truth["emulator"]
         st0 = moving_state(cell)
         T0 = np.asarray(st0["T_base_tcp"], float)
         speed0 = float(np.linalg.norm(st0["tcp_twist"][:3]))
@@ -305,9 +302,9 @@ def _fmt(x, spec=".0f"):
 
 def table(results: dict, b: dict) -> None:
     """Print the summary table (and put each fault's summary in results)."""
-    print(f"\n(ms from the injection; path in mm and rotation in deg from the injection to rest; stop cmd: the "
-          f"emulator's first stop command after the last motion command, negative = before the injection; "
-          f"at limit: mm at [arm] max_linear_speed for the max time to rest)")
+    print("\n(ms from the injection; path in mm and rotation in deg from the injection to rest; stop cmd: the "
+          "emulator's first stop command after the last motion command, negative = before the injection; "
+          "at limit: mm at [arm] max_linear_speed for the max time to rest)")
     print(f"{'fault':22s} {'n':>2s} {'rest p50':>8s} {'rest max':>8s} {'path max':>8s} {'rot max':>7s} {'stop cmd max':>12s} "
           f"{'cause':>5s} {'cause max':>9s} {'re-arm':>6s} {'at limit':>8s}")
     for n, res in results.items():
@@ -341,8 +338,9 @@ def table(results: dict, b: dict) -> None:
 def markdown(results: dict, b: dict) -> str:
     """The summary table in Markdown (docs/faults.md)."""
     table(results, b)  # fills each fault's summary
-    rows = ["| fault | n | to rest p50 / max (ms) | path max (mm) | rotation max (deg) | controller stop cmd max (ms) "
-            "| cause reported | cause max (ms) | re-arm | at 0.25 m/s (mm) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    head = ("| fault | n | to rest p50 / max (ms) | path max (mm) | rotation max (deg) | controller stop cmd max (ms) "
+            "| cause reported | cause max (ms) | re-arm | at 0.25 m/s (mm) |")
+    rows = [head, "|---|---|---|---|---|---|---|---|---|---|"]
     for n, res in results.items():
         s = res["summary"]
         rows.append(f"| {n} | {s['n']}{' (' + str(s['errors']) + ' failed)' if s['errors'] else ''} | "

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from servocell.cell.config import DEFAULT_CONFIG, load_config
 from servocell.cell.runtime.plan import plan_cell
 from servocell.cell.runtime.supervisor import Cell
