@@ -115,7 +115,8 @@ def cause_texts(cell: Cell, n_events: int = 0, since_ns: int = 0) -> list[str]:
     """What the cell says about why it stopped: its events from index n_events on and the arm node's
     stop events from since_ns on (monotonic ns: one clock for every process on the host)."""
     h = cell.node_health("arm")
-    return list(cell.events)[n_events:] + [e.get("reason", "") for e in h.get("stop_events", [])
+    return [e for e in list(cell.events)[n_events:] if ": injected " not in e] + [
+        e.get("reason", "") for e in h.get("stop_events", [])
                                            if e.get("t_ns", 0) >= since_ns]
 
 
