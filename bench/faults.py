@@ -360,6 +360,8 @@ def main(argv=None) -> int:
     ap.add_argument("--markdown", action="store_true", help="with --table: a Markdown table")
     ap.add_argument("--table", metavar="JSON", help="only print the table of an earlier run's --json file")
     a = ap.parse_args(argv)
+    # a SIGTERM (kill PID) unwinds through each trial's cell.close(): the nodes must not outlive the bench
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     if a.table:
         d = json.loads(Path(a.table).read_text())
         if a.markdown:
