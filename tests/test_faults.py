@@ -220,3 +220,24 @@ def test_a_frozen_rtde_stream_disarms_the_driver_and_stops_the_cell(cell):
     assert _new_cause(cell, before, r"\barm [a-z_]+: ", 3.0), _texts(cell)[-6:]
     assert emu.control("unfreeze")["ok"]
     _rearm_moves(cell)
+
+
+def test_a_hung_node_stops_the_run_long_before_zenoh_notices_it(cell):
+    """SIGSTOP: the node's sessions stay open, so its liveliness lasts until Zenoh's lease (~10 s); its
+    health stops at once, and the runtime stops the cell after HEALTH_STALL_S of silence."""
+    import threading
+
+    from servocell.cell.runtime.supervisor import HEALTH_STALL_S
+
+    out = {}
+    t = threading.Thread(target=lambda: out.update(rep=cell.run(duration_s=60.0, exit_on_convergence=False)))
+    t.start()
+    assert cell.wait(lambda: _speed(cell) > 0.005, 20.0), cell.node_health("arm")
+    t0 = time.monotonic()
+    _stop_process(cell, cell.procs["tracker"].pid)
+    t.join(HEALTH_STALL_S + 4.0)
+    assert not t.is_alive(), "the run went on with a hung tracker"
+    assert time.monotonic() - t0 < HEALTH_STALL_S + 4.0
+    assert any("node tracker stalled" in e for e in out["rep"]["events"]), out["rep"]["events"]
+    assert "tracker" not in cell.lost_nodes  # Zenoh still had it alive
+    assert _speed(cell) < 1e-4

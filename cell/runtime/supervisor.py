@@ -29,6 +29,7 @@ from servocell.servo.geometry import invert_T, rotation_angle
 
 
 RUNTIME = "runtime"  # the supervisor's identity on the bus
+HEALTH_STALL_S = 2.0  # a node whose health stops this long is stalled: the cell is stopped
 
 
 class Cell:
@@ -68,6 +69,7 @@ class Cell:
         self._ephemeral = False
         self.operator_log: list[dict] = []  # every operator command seen: when, from whom, what
         self.lost_nodes: list[str] = []  # nodes whose liveliness went while the cell was up
+        self._health_at: dict[str, float] = {}  # when each node's newest health arrived (monotonic s)
         self._errors = None  # spawned nodes' start-up failures: (name, reason)
         self._failures: dict[str, str] = {}
         self._closing = False
@@ -245,6 +247,7 @@ class Cell:
         node = str(sample.key_expr).rsplit("/", 1)[-1]  # the key, which only that node may put on (ACL)
         with self._lock:
             self.health[node] = m.body.info
+            self._health_at[node] = time.monotonic()
 
     def _on_twist(self, sample) -> None:
         try:
@@ -334,6 +337,13 @@ class Cell:
         return {"translation_error_m": float(np.linalg.norm(D[:3, 3])),
                 "rotation_error_deg": float(np.degrees(rotation_angle(D[:3, :3])))}
 
+    def stalled_nodes(self, now: float | None = None) -> list[str]:
+        """Nodes whose health (every 0.2 s from their loops) stopped coming for HEALTH_STALL_S: a hung
+        process (SIGSTOP, a deadlock) that Zenoh still counts alive until its lease expires (~10 s)."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            return sorted(n for n, t in self._health_at.items() if n in self._node_names and now - t > HEALTH_STALL_S)
+
     def security_summary(self) -> dict:
         b = self.plan.bus
         out = {"transport": "mTLS, cell CA" if b.tls is not None else "tcp, unauthenticated",
@@ -381,6 +391,12 @@ class Cell:
             if exit_on_convergence and self.converged_at is not None:
                 break
             if duration_s is not None and now - t_start > duration_s:
+                break
+            stalled = self.stalled_nodes(now)
+            if stalled and not self.lost_nodes:  # alive for Zenoh (its lease lasts ~10 s) but not running
+                self.events.append(f"cell stopped: node {', '.join(stalled)} stalled (no health for "
+                                   f"{HEALTH_STALL_S:g} s)")
+                self.stop(f"node {', '.join(stalled)} stalled")
                 break
             if self.lost_nodes:  # the arm node's included: whatever its last health said, nothing runs
                 lost = ", ".join(self.lost_nodes)
