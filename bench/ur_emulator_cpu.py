@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -190,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
                 each = "/".join(f"{r[state]['cpu_pct']:.1f}" for r in rs)
                 hz = med(rs, state, "speedl_hz")
                 print(f"{version:8s} {state:8s} {name:18s} {cpu:6.1f} {each:>18s} {med(rs, state, 'period_mean_ms'):9.3f} "
-                      f"{med(rs, state, 'period_p99_ms'):7.3f} {'' if hz != hz else f'{hz:9.1f}':>9s} {ratio}")
+                      f"{med(rs, state, 'period_p99_ms'):7.3f} {'' if math.isnan(hz) else f'{hz:9.1f}':>9s} {ratio}")
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "runs": runs}, indent=1))
     return 0

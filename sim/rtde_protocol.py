@@ -149,6 +149,8 @@ class Recipe:
                 fmt += f
                 self.sizes.append(int(f[:-1]) if len(f) > 1 else 1)
         self.struct = struct.Struct(fmt)
+        self._body = struct.Struct(">" + fmt[2:])  # the variables without the recipe id
+        self._scalars = all(n == 1 for n in self.sizes)
 
     def types_reply(self) -> bytes:
         return bytes([self.id if self.valid else 0]) + ",".join(self.types).encode()
@@ -166,6 +168,15 @@ class Recipe:
     def unpack_inputs(self, payload: bytes) -> dict:
         """Decode a data package (payload after the recipe id byte). Tolerates short packets: only
         the variables fully present are returned."""
+        if self.valid and len(payload) >= self._body.size:  # the whole package, in one unpack
+            vals = self._body.unpack_from(payload)
+            if self._scalars:
+                return dict(zip(self.names, vals))
+            out, off = {}, 0
+            for name, n in zip(self.names, self.sizes):
+                out[name] = vals[off] if n == 1 else vals[off:off + n]
+                off += n
+            return out
         out = {}
         off = 0
         for name, t in zip(self.names, self.types):

@@ -26,7 +26,7 @@ Serves on ``--host``:
 
 The arm is joint-space truth: q of a UR model (``--model``, sim/ur_kinematics.py), the TCP its forward
 kinematics times the TCP offset; Cartesian commands drive a Cartesian reference (a
-:class:`sim.arm.SimArm`) which the joints follow through the Jacobian, stepped in real time by the
+:class:`CartesianReference`: sim.arm.SimArm's model in plain floats) which the joints follow through the Jacobian, stepped in real time by the
 controller tick. When the controller-side watchdog (``setWatchdog``) sees no input package for longer
 than its period, the program is stopped and the arm brought to rest, as on the real controller.
 """
@@ -40,6 +40,7 @@ import json
 import math
 import os
 import re
+import select
 import socket
 import struct
 import sys
@@ -53,9 +54,11 @@ from servocell.drivers.ur import RobotMode, RuntimeState, SafetyMode, SafetyStat
 from servocell.servo.geometry import T_from_ur_pose, thetau_from_rotation, ur_pose_from_T
 from servocell.sim import rtde_protocol as rp
 from servocell.sim import ur_kinematics as urk
-from servocell.sim.arm import SimArm
 
 _QUICKACK = getattr(socket, "TCP_QUICKACK", None)
+# the kernel's receive time of each read (Linux SO_TIMESTAMPNS: struct timespec, CLOCK_REALTIME)
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+_TIMESPEC = struct.Struct("@qq")
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT, CONTROL_PORT = 30004, 29999, 30003, 30100
 PRIMARY_PORT, SECONDARY_PORT = 30001, 30002  # accept programs as the script port (no state stream)
 
@@ -95,19 +98,158 @@ def _default_value(rtde_type: str):
 
 
 _DEFAULT_OUTPUTS = {name: _default_value(t) for name, t in rp.OUTPUTS.items()}
+_BIT_NORMAL, _BIT_PROTECTIVE = int(SafetyStatusBit.NORMAL_MODE), int(SafetyStatusBit.PROTECTIVE_STOPPED)
+_BITS_ESTOP = int(SafetyStatusBit.ROBOT_EMERGENCY_STOPPED | SafetyStatusBit.EMERGENCY_STOPPED)
+_CMD_COUNT_KEYS = [f"cmd_{i}" for i in range(256)]
 _OUT_INT_NAMES = [f"output_int_register_{i}" for i in range(48)]
 _OUT_DOUBLE_NAMES = [f"output_double_register_{i}" for i in range(48)]
 _IN_INT_NAMES = [f"input_int_register_{i}" for i in range(48)]
 _IN_DOUBLE_NAMES = [f"input_double_register_{i}" for i in range(48)]
 
 
-def _small_rotation_vector(R: np.ndarray) -> np.ndarray:
-    """theta u of a rotation far from pi (the cycle's tracking error): from its antisymmetric part."""
-    su = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    s = float(np.sqrt(su @ su))
+_input_plans: dict[tuple, tuple] = {}
+
+
+def _input_plan(names: tuple) -> tuple:
+    """How ControllerState.apply_inputs applies a package with these variables: (int registers as
+    (name, index)), (double registers as (name, index)), whether any other variable is present."""
+    ints, doubles, other = [], [], False
+    for name in names:
+        if name.startswith("input_int_register_"):
+            ints.append((name, int(name.rsplit("_", 1)[1])))
+        elif name.startswith("input_double_register_"):
+            doubles.append((name, int(name.rsplit("_", 1)[1])))
+        else:
+            other = True
+    if len(_input_plans) > 1024:
+        _input_plans.clear()
+    plan = _input_plans[names] = (tuple(ints), tuple(doubles), other)
+    return plan
+
+
+def _small_rotation_vector(R) -> list[float]:
+    """theta u of a rotation far from pi (the cycle's tracking error; three rows of floats): from its
+    antisymmetric part."""
+    sx, sy, sz = 0.5 * (R[2][1] - R[1][2]), 0.5 * (R[0][2] - R[2][0]), 0.5 * (R[1][0] - R[0][1])
+    s = math.sqrt(sx * sx + sy * sy + sz * sz)
     if s < 1e-12:
-        return su
-    return su * (math.atan2(s, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)) / s)
+        return [sx, sy, sz]
+    k = math.atan2(s, 0.5 * (R[0][0] + R[1][1] + R[2][2] - 1.0)) / s
+    return [sx * k, sy * k, sz * k]
+
+
+def _limit_change(cur: tuple, target: tuple, max_step: float) -> tuple:
+    """cur moved towards target by at most max_step (norm), as sim.arm's ramp, for 3 floats."""
+    d0, d1, d2 = target[0] - cur[0], target[1] - cur[1], target[2] - cur[2]
+    n = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    if n <= max_step:
+        return target
+    k = max_step / n
+    return (cur[0] + d0 * k, cur[1] + d1 * k, cur[2] + d2 * k)
+
+
+_ZERO3 = (0.0, 0.0, 0.0)
+_ZERO6 = (0.0,) * 6
+
+
+class CartesianReference:
+    """The TCP reference that Cartesian commands drive: :class:`sim.arm.SimArm`'s model without its
+    command latency and clock (the commanded twist takes effect at the next step, clamped to the speed
+    limits; the actual twist moves towards it with norm-bounded linear / angular acceleration; the
+    pose integrates p += v dt, R = exp([w dt]x) R), in plain floats: it runs every controller cycle.
+    ``limits`` (an ArmLimits) may be replaced at any time, as SimArm's."""
+
+    def __init__(self, T_base_tcp: np.ndarray, limits: ArmLimits) -> None:
+        self.limits = limits
+        self.status, self.reason = ArmStatus.READY, ""
+        self.set_pose(T_base_tcp)
+
+    # --- commands (sim.arm.SimArm's) -----------------------------------------------------------
+    def speed_base(self, twist) -> bool:
+        """Command a TCP twist (base frame); False when not READY or not finite."""
+        v = tuple(float(x) for x in twist[:3])
+        w = tuple(float(x) for x in twist[3:6])
+        if self.status is not ArmStatus.READY or not all(math.isfinite(x) for x in v + w):
+            return False
+        lim = self.limits
+        nv = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        nw = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+        scale = 1.0  # drivers.interfaces.clamp_twist: the speed limits, direction kept
+        if nv > lim.max_linear_speed:
+            scale = min(scale, lim.max_linear_speed / nv)
+        if nw > lim.max_angular_speed:
+            scale = min(scale, lim.max_angular_speed / nw)
+        if scale != 1.0:
+            v, w = tuple(x * scale for x in v), tuple(x * scale for x in w)
+        self._pending = (v, w)
+        return True
+
+    def stop(self) -> None:
+        """Decelerate to rest with the acceleration limits."""
+        self._pending = None
+        self._target_v = self._target_w = _ZERO3
+
+    def set_pose(self, T_base_tcp: np.ndarray) -> None:
+        """Teleport, at rest."""
+        T = T_base_tcp.tolist()
+        self.set_pose_floats((T[0][3], T[1][3], T[2][3]), (T[0][:3], T[1][:3], T[2][:3]))
+
+    def set_pose_floats(self, p, R_rows) -> None:
+        self.p = (float(p[0]), float(p[1]), float(p[2]))
+        self.R = tuple(tuple(float(x) for x in row) for row in R_rows)  # three rows
+        self.v = self.w = self._target_v = self._target_w = _ZERO3
+        self._pending = None
+
+    def fault(self, status: ArmStatus, reason: str) -> None:
+        """Stop at once (a protective or emergency stop)."""
+        self.status, self.reason = status, reason
+        self._pending = None
+        self.v = self.w = self._target_v = self._target_w = _ZERO3
+
+    def enable(self) -> bool:
+        self.status, self.reason = ArmStatus.READY, ""
+        return True
+
+    # --- state ---------------------------------------------------------------------------------
+    @property
+    def moving(self) -> bool:
+        return any(self.v) or any(self.w)
+
+    @property
+    def twist(self) -> np.ndarray:
+        return np.array(self.v + self.w)
+
+    @property
+    def T_base_tcp(self) -> np.ndarray:
+        R, p = self.R, self.p
+        return np.array([[R[0][0], R[0][1], R[0][2], p[0]], [R[1][0], R[1][1], R[1][2], p[1]],
+                         [R[2][0], R[2][1], R[2][2], p[2]], [0.0, 0.0, 0.0, 1.0]])
+
+    def step(self, dt: float) -> None:
+        if not (dt > 0 and math.isfinite(dt)):
+            raise ValueError(f"CartesianReference.step: dt must be finite and > 0, got {dt}")
+        if self._pending is not None:
+            (self._target_v, self._target_w), self._pending = self._pending, None
+        lim = self.limits
+        v = self.v = _limit_change(self.v, self._target_v, lim.max_linear_accel * dt)
+        w = self.w = _limit_change(self.w, self._target_w, lim.max_angular_accel * dt)
+        if v is not _ZERO3:
+            p = self.p
+            self.p = (p[0] + v[0] * dt, p[1] + v[1] * dt, p[2] + v[2] * dt)
+        x, y, z = w[0] * dt, w[1] * dt, w[2] * dt
+        th = math.sqrt(x * x + y * y + z * z)
+        if th == 0.0:
+            return
+        if th < 1e-8:  # servo.geometry.rotation_from_thetau (Rodrigues), then R = exp R
+            a, b = 1.0, 0.5
+        else:
+            a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
+        E = ((1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y),
+             (b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x),
+             (b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)))
+        c0, c1, c2 = zip(*self.R)
+        self.R = tuple((e[0] * c0[0] + e[1] * c0[1] + e[2] * c0[2], e[0] * c1[0] + e[1] * c1[1] + e[2] * c1[2],
+                        e[0] * c2[0] + e[1] * c2[1] + e[2] * c2[2]) for e in E)
 
 
 def _fmt(values) -> str:
@@ -135,7 +277,7 @@ class ControllerState:
 
     The arm is joint-space truth: ``q`` (and ``qd``) of a UR model; the TCP is the forward kinematics
     of q times the TCP offset. Cartesian commands (speedL, servoL, moveL) drive a Cartesian reference
-    (a :class:`sim.arm.SimArm` with the command's acceleration) which the joints follow through the
+    (a :class:`CartesianReference` with the command's acceleration) which the joints follow through the
     Jacobian, one Newton step per cycle, as the controller's own inverse kinematics does."""
 
     def __init__(self, version: tuple[int, int, int, int], pose: np.ndarray, pstop_cooldown_s: float,
@@ -149,20 +291,24 @@ class ControllerState:
         q0 = urk.inverse_nearest(self.model, T_from_ur_pose(pose), HOME_Q)
         if q0 is None:
             raise ValueError(f"start pose {list(pose)} is out of reach of a {model_name}")
+        self._q_np = self._qd_np = None  # the arrays of the q / qd properties, built when asked
         self.q = q0
-        self.qd = np.zeros(6)
-        self._kin_key = None
+        self.qd = _ZERO6
+        self._kin_q = self._kin_tcp = self._tcp_src = None
         self._outputs = dict(_DEFAULT_OUTPUTS)  # updated in place every cycle (copied when frozen)
         self._sigma_countdown = 0
-        self._vmax = np.array(self.model.max_joint_speed) * 1.001  # what _advance accepts
+        self._vmax_model = np.array(self.model.max_joint_speed)
+        self._vmax = self._vmax_model * 1.001  # what _advance accepts
+        self._vmax_f = tuple(self._vmax.tolist())
         self._qmax = np.array(self.model.joint_limit)
+        self._qmax_f = tuple(self._qmax.tolist())
         self._accel_limits: dict = {}
         self._ref_moving = self._ref_was_moving = False
-        self.q_history: collections.deque = collections.deque([q0.copy()], maxlen=1000)
+        self.q_history: collections.deque = collections.deque([self._q], maxlen=1000)
         # the controller's own limits (hardware), not the driver's
         self.base_limits = ArmLimits(max_linear_speed=3.0, max_angular_speed=3.14, max_linear_accel=10.0,
                                      max_angular_accel=10.0, workspace_min=(-10, -10, -10), workspace_max=(10, 10, 10))
-        self.arm = SimArm(self.fk(), limits=self.base_limits)
+        self.arm = CartesianReference(self.fk(), self.base_limits)
         self.pstop_cooldown_s = pstop_cooldown_s
         self.t0 = time.monotonic()
         self.timestamp = 0.0
@@ -211,22 +357,81 @@ class ControllerState:
         self.refuse_until = 0.0
         self.hold_uploads_until = 0.0  # after a refused custom script (see Controller._script)
 
+    # --- the joints: tuples of floats, numpy arrays for whoever asks ---------------------------------
+    @property
+    def q(self) -> np.ndarray:
+        """Joint positions (rad): a read-only array of the tuple ``_q`` (replaced on every change)."""
+        if self._q_np is None or self._q_np[0] is not self._q:
+            a = np.array(self._q)
+            a.flags.writeable = False
+            self._q_np = (self._q, a)
+        return self._q_np[1]
+
+    @q.setter
+    def q(self, value) -> None:
+        self._q = tuple(value.tolist() if isinstance(value, np.ndarray) else map(float, value))
+
+    @property
+    def qd(self) -> np.ndarray:
+        """Joint speeds (rad/s, before the speed slider): as ``q``, of the tuple ``_qd``."""
+        if self._qd_np is None or self._qd_np[0] is not self._qd:
+            a = np.array(self._qd)
+            a.flags.writeable = False
+            self._qd_np = (self._qd, a)
+        return self._qd_np[1]
+
+    @qd.setter
+    def qd(self, value) -> None:
+        self._qd = tuple(value.tolist() if isinstance(value, np.ndarray) else map(float, value))
+
     # --- kinematics --------------------------------------------------------------------------
-    def _kin(self) -> tuple:
-        """(T_base_tcp, Jacobian) of the current q and TCP, computed once per change of either."""
-        key = (self.q, self.T_flange_tcp)
-        if self._kin_key is None or self._kin_key[0] is not key[0] or self._kin_key[1] is not key[1]:
-            F = urk.joint_frames(self.model, self.q)
-            T = F[6] @ self.T_flange_tcp
-            J = urk.jacobian_from_frames(F, T[:3, 3])
-            # to 1e-12 (and no -0.0): FK of the IK of a round pose gives it back, not 1e-17 beside it
-            pose = [round(x, 12) + 0.0 for x in T[:3, 3].tolist() + urk.rotation_vector(T[:3, :3])]
-            self._kin_key, self._kin_val = key, (T, J, pose)
-        return self._kin_val
+    def _kin(self) -> None:
+        """The TCP of the current q and TCP offset (``_p``, ``_R``: position, rotation rows) and the
+        joint axes (``_Z``, ``_O``), in plain floats (:func:`sim.ur_kinematics.chain`), computed once
+        per change of either (``_q`` and T_flange_tcp are replaced, never changed in place); the
+        Jacobian, the 4x4 transform and the UR pose are derived from them when first asked for."""
+        q, tcp = self._q, self.T_flange_tcp
+        if self._kin_q is q and self._kin_tcp is tcp:
+            return
+        Z, O, (x, y, z), o = urk.chain(self.model, q)
+        if self._tcp_src is not tcp:
+            self._tcp_src, self._tcp_f = tcp, (None if np.array_equal(tcp, np.eye(4)) else tcp.tolist())
+        F = self._tcp_f  # T_base_tcp = T_base_flange @ T_flange_tcp
+        if F is None:
+            R = ((x[0], y[0], z[0]), (x[1], y[1], z[1]), (x[2], y[2], z[2]))
+            p = o
+        else:
+            R = tuple(tuple(x[i] * F[0][j] + y[i] * F[1][j] + z[i] * F[2][j] for j in range(3)) for i in range(3))
+            p = tuple(o[i] + x[i] * F[0][3] + y[i] * F[1][3] + z[i] * F[2][3] for i in range(3))
+        self._kin_q, self._kin_tcp = q, tcp
+        self._p, self._R, self._Z, self._O = p, R, Z, O
+        self._Jrows = self._J = self._T = self._pose = None
+
+    def _jacobian_rows(self) -> list:
+        self._kin()
+        if self._Jrows is None:
+            self._Jrows = urk.jacobian_rows(self._Z, self._O, self._p)
+        return self._Jrows
+
+    def jacobian(self) -> np.ndarray:
+        """The geometric Jacobian at the TCP (base frame) of the current q (a shared array: do not change it)."""
+        self._kin()
+        if self._J is None:
+            self._J = np.array(self._jacobian_rows())
+        return self._J
+
+    def _ref_at_tcp(self) -> None:
+        """The Cartesian reference where the TCP is, at rest."""
+        self._kin()
+        self.arm.set_pose_floats(self._p, self._R)
 
     def fk(self, q=None, T_flange_tcp=None) -> np.ndarray:
         if q is None and T_flange_tcp is None:
-            return self._kin()[0].copy()
+            self._kin()
+            if self._T is None:
+                R, p = self._R, self._p
+                self._T = np.array([[*R[0], p[0]], [*R[1], p[1]], [*R[2], p[2]], [0.0, 0.0, 0.0, 1.0]])
+            return self._T.copy()
         return urk.forward(self.model, self.q if q is None else q,
                            self.T_flange_tcp if T_flange_tcp is None else T_flange_tcp)
 
@@ -236,8 +441,8 @@ class ControllerState:
 
     def set_q(self, q: np.ndarray) -> None:
         """Teleport the joints (the Cartesian reference follows, at rest)."""
-        self.q, self.qd = np.asarray(q, dtype=float).copy(), np.zeros(6)
-        self.arm.set_pose(self.fk())
+        self.q, self.qd = np.asarray(q, dtype=float), _ZERO6
+        self._ref_at_tcp()
 
     # --- helpers (lock held) -----------------------------------------------------------------
     def log(self, msg: str) -> None:
@@ -258,7 +463,7 @@ class ControllerState:
     def halt(self, decel: float | None = None) -> None:
         """Bring the arm to rest with a deceleration (m/s^2 and rad/s^2; rad/s^2 per joint in joint modes)."""
         a = float(decel) if decel and decel > 0 else self.base_limits.max_linear_accel
-        if self.mode in JOINT_MODES and np.any(self.qd):
+        if self.mode in JOINT_MODES and any(self._qd):
             self.mode, self.jtarget = "stopj", a
         else:
             self.arm.limits = dataclasses.replace(self.base_limits, max_linear_accel=a, max_angular_accel=a)
@@ -303,7 +508,7 @@ class ControllerState:
         self.pstop_time = time.monotonic()
         self.arm.fault(ArmStatus.PROTECTIVE_STOP, why)
         self.qd = np.zeros(6)
-        self.arm.set_pose(self.fk())
+        self._ref_at_tcp()
         self.stop_program(f"protective stop ({why})")
         self.log(f"protective stop: {why}")
 
@@ -312,19 +517,19 @@ class ControllerState:
         self.safety_mode = ESTOP_MODE
         self.arm.fault(ArmStatus.EMERGENCY_STOP, "emergency stop")
         self.qd = np.zeros(6)
-        self.arm.set_pose(self.fk())
+        self._ref_at_tcp()
         self.stop_program("emergency stop")
         self.robot_mode = RobotMode.POWER_OFF
 
     def safety_status_bits(self) -> int:
-        bits = SafetyStatusBit(0)
+        bits = 0
         if self.safety_mode == SafetyMode.NORMAL:
-            bits |= SafetyStatusBit.NORMAL_MODE
+            bits |= _BIT_NORMAL
         if self.safety_mode == SafetyMode.PROTECTIVE_STOP:
-            bits |= SafetyStatusBit.PROTECTIVE_STOPPED
+            bits |= _BIT_PROTECTIVE
         if self.estop:
-            bits |= SafetyStatusBit.ROBOT_EMERGENCY_STOPPED | SafetyStatusBit.EMERGENCY_STOPPED
-        return int(bits)
+            bits |= _BITS_ESTOP
+        return bits
 
     def robot_status_bits(self) -> int:
         bits = 0
@@ -335,12 +540,23 @@ class ControllerState:
         return bits
 
     def tcp_pose(self) -> list[float]:
-        return list(self._kin()[2])
+        self._kin()
+        if self._pose is None:
+            # to 1e-12 (and no -0.0): FK of the IK of a round pose gives it back, not 1e-17 beside it
+            self._pose = [round(x, 12) + 0.0 for x in (*self._p, *urk.rotation_vector(self._R))]
+        return list(self._pose)
 
     def tcp_twist(self) -> np.ndarray:
         if self.mode in JOINT_MODES:
-            return self._kin()[1] @ self.qd * self.slider
+            return self.jacobian() @ self.qd * self.slider
         return self.arm.twist * self.slider
+
+    def tcp_twist_list(self) -> list[float]:
+        """tcp_twist() as floats (the output packers' form)."""
+        if self.mode in JOINT_MODES:
+            return (self.jacobian() @ self.qd * self.slider).tolist()
+        k = self.slider
+        return [x * k for x in self.arm.v + self.arm.w]
 
     # --- async operations (the script's write_async_progress_register) -------------------------
     def write_async(self, value: int) -> None:
@@ -378,15 +594,28 @@ class ControllerState:
         self.finish_async()
 
     # --- inputs ------------------------------------------------------------------------------
-    def apply_inputs(self, values: dict) -> None:
-        now = time.monotonic()
+    def apply_inputs(self, values: dict, arrived: float | None = None) -> None:
+        """An input package, received at ``arrived`` (monotonic s; now if not given)."""
+        now = time.monotonic() if arrived is None else arrived
         self.last_input_time = now
         self.counts["input_packages"] += 1
-        for name, v in values.items():
-            if name.startswith("input_int_register_"):
-                self.in_int[int(name.rsplit("_", 1)[1])] = int(v)
-            elif name.startswith("input_double_register_"):
-                self.in_double[int(name.rsplit("_", 1)[1])] = float(v)
+        names = tuple(values)
+        plan = _input_plans.get(names)
+        if plan is None:
+            plan = _input_plan(names)
+        ints, doubles, other = plan
+        in_int, in_double = self.in_int, self.in_double
+        for name, i in ints:
+            in_int[i] = int(values[name])
+        for name, i in doubles:
+            in_double[i] = float(values[name])
+        if other:
+            self._apply_io_inputs(values)
+        if values.get(_IN_INT_NAMES[self.reg]) == CMD_SPEEDL:
+            self.speedl_arrivals.append(now)
+
+    def _apply_io_inputs(self, values: dict) -> None:
+        """The inputs that are not registers: digital / analog outputs, speed slider, bit registers."""
         masked = (("standard_digital_output", "std_do"), ("configurable_digital_output", "conf_do"),
                   ("tool_digital_output", "tool_do"))
         for name, attr in masked:
@@ -405,8 +634,6 @@ class ControllerState:
         for k, name in ((0, "input_bit_registers0_to_31"), (32, "input_bit_registers32_to_63")):
             if name in values:
                 self.in_bits = (self.in_bits & ~(0xFFFFFFFF << k)) | (int(values[name]) << k)
-        if values.get(f"input_int_register_{self.reg}") == CMD_SPEEDL:
-            self.speedl_arrivals.append(now)
 
     # --- the control script's main loop, one controller cycle ----------------------------------
     def script_cycle(self) -> None:
@@ -435,11 +662,11 @@ class ControllerState:
         r = self.reg
         d = self.in_double[r:r + 24]
         async_flag = self.in_int[r + 1] == 1
-        self.counts[f"cmd_{cmd}"] += 1
+        self.counts[_CMD_COUNT_KEYS[cmd] if 0 <= cmd < 256 else f"cmd_{cmd}"] += 1
         if cmd == CMD_SPEEDL:
             self.arm.limits = self.accel_limits(d[6] if d[6] > 0 else 0.25)
             self._enter_cartesian("speed")
-            self.arm.speed_base(np.array(d[0:6]))
+            self.arm.speed_base(d[0:6])
             if any(d[0:6]):
                 self.last_motion_cmd_ns = time.monotonic_ns()
             else:
@@ -496,7 +723,7 @@ class ControllerState:
             self.halt(d[0])
             self._mark_stop_cmd()
         elif cmd in (CMD_STOPL, CMD_STOPJ):
-            moving = self.mode != "idle" or np.any(self.arm.twist) or np.any(self.qd)
+            moving = self.mode != "idle" or self.arm.moving or any(self._qd)
             self.log(f"{'stopL' if cmd == CMD_STOPL else 'stopJ'} at {float(np.linalg.norm(self.tcp_twist()[:3])):.4f} m/s, "
                      f"joints {_fmt(self.qd * self.slider)} rad/s")
             self.halt(d[0])
@@ -554,7 +781,7 @@ class ControllerState:
         elif cmd == 29:  # setTcp: the flange stays, the TCP moves
             self.T_flange_tcp = T_from_ur_pose(d[0:6])
             self.halt()
-            self.arm.set_pose(self.fk())
+            self._ref_at_tcp()
             self.log(f"TCP offset {_fmt(d[0:6])}")
         elif cmd == 40:  # getTCPOffset
             self._out_doubles(ur_pose_from_T(self.T_flange_tcp))
@@ -563,7 +790,7 @@ class ControllerState:
         elif cmd == 65:  # setTargetPayload(mass, cog, inertia)
             self.payload = (d[0], tuple(d[1:4]), tuple(d[4:10]))
         elif cmd == 47:  # isSteady
-            self.out_int[r + 1] = int(self.mode in ("idle",) and not np.any(self.qd) and not np.any(self.arm.twist))
+            self.out_int[r + 1] = int(self.mode in ("idle",) and not any(self._qd) and not self.arm.moving)
         elif cmd == 58:  # getActualToolFlangePose
             self._out_doubles(ur_pose_from_T(self.fk(T_flange_tcp=np.eye(4))))
         elif cmd == 26:  # getStepTime
@@ -588,7 +815,7 @@ class ControllerState:
     def _enter_cartesian(self, mode: str) -> None:
         if self.mode in JOINT_MODES:  # the Cartesian reference starts where the joints are, at rest
             self.qd = np.zeros(6)
-            self.arm.set_pose(self.fk())
+            self._ref_at_tcp()
             self.jtarget = None
         self.path = [] if mode != "move" else self.path
         self.mode, self.servo, self.move = mode, None, None
@@ -614,7 +841,7 @@ class ControllerState:
             if not self._reachable(T_t, f"movePath entry {index}"):
                 return
             if self.mode in JOINT_MODES:
-                self.arm.set_pose(self.fk())
+                self._ref_at_tcp()
             self.mode, self.move, self.jtarget = "move", (T_t, v, a, blend), None
 
     # --- motion, one controller cycle ----------------------------------------------------------
@@ -623,7 +850,7 @@ class ControllerState:
             self.joint_cycle(dt)
         else:
             self.cartesian_cycle(dt)
-        self.q_history.append(self.q)
+        self.q_history.append(self._q)
 
     def cartesian_cycle(self, dt: float) -> None:
         arm = self.arm
@@ -662,67 +889,75 @@ class ControllerState:
                 v = np.zeros(3)
                 w = dr / ang * min(1.0, 0.9 * np.sqrt(2 * a * ang))
             arm.speed_base(np.concatenate([v, w]))
-        elif self.mode == "idle" and self.sync_pending and not np.any(arm.twist):
+        elif self.mode == "idle" and self.sync_pending and not arm.moving:
             self.finish_motion()  # a synchronous stopL ended
         arm.step(dt)
-        moving = bool(np.any(arm.twist))
+        moving = arm.moving
         self._ref_moving, self._ref_was_moving = moving or self._ref_was_moving, moving  # this or the last step
         self._track(dt)
 
     def _track(self, dt: float) -> None:
         """The joints follow the Cartesian reference: one Newton step q += J^-1 e per cycle."""
-        if self.mode == "idle" and not self._ref_moving and not np.any(self.qd):
+        if self.mode == "idle" and not self._ref_moving and not any(self._qd):
             return  # at rest: the joints are where the reference is
-        T_ref = self.arm.T_base_tcp
-        T, J, _ = self._kin()
-        e = np.concatenate([T_ref[:3, 3] - T[:3, 3], _small_rotation_vector(T_ref[:3, :3] @ T[:3, :3].T)])
-        if not np.any(np.abs(e) > 1e-12):
-            self.qd = np.zeros(6)
+        self._kin()
+        p, R = self._p, self._R
+        pr, Rr = self.arm.p, self.arm.R
+        E = [[Rr[i][0] * R[j][0] + Rr[i][1] * R[j][1] + Rr[i][2] * R[j][2] for j in range(3)] for i in range(3)]
+        e = [pr[0] - p[0], pr[1] - p[1], pr[2] - p[2], *_small_rotation_vector(E)]  # E = R_ref R^T
+        if not any(abs(x) > 1e-12 for x in e):
+            if any(self._qd):
+                self.qd = _ZERO6
             return
         self._sigma_countdown -= 1
-        sigma = urk.singularity_measure(J) if self._sigma_countdown <= 0 else SINGULARITY_SIGMA
         if self._sigma_countdown <= 0:
             self._sigma_countdown = SIGMA_EVERY  # an SVD every few cycles; the joint speed limit every cycle
-        if sigma < SINGULARITY_SIGMA:
-            self.qd = np.zeros(6)
-            self.arm.set_pose(T)
-            self.stop_program(f"close to a singularity (smallest singular value of the Jacobian {sigma:.4f})")
-            return
-        dq = np.linalg.solve(J, e)
-        ratio = float(np.max(np.abs(dq) / (dt * self._vmax)))
+            sigma = urk.singularity_measure(self.jacobian())
+            if sigma < SINGULARITY_SIGMA:
+                self.qd = _ZERO6
+                self._ref_at_tcp()
+                self.stop_program(f"close to a singularity (smallest singular value of the Jacobian {sigma:.4f})")
+                return
+        dq = np.linalg.solve(self.jacobian(), e).tolist()
+        ratio = max(abs(x) / (dt * v) for x, v in zip(dq, self._vmax_f))
+        q = self._q
         if ratio > 1.0:
             # the joints cannot follow (near a singularity): slow down as the controller does, the
             # joints at their speed limit and the Cartesian reference restarted from rest at the TCP
-            dq = dq / (ratio * 1.0001)  # just inside the limit _advance checks
-            self._advance(self.q + dq, dq / dt)
-            self.arm.set_pose(self.fk())
+            k = ratio * 1.0001  # just inside the limit _advance checks
+            dq = [x / k for x in dq]
+            self._advance(tuple(a + b for a, b in zip(q, dq)), tuple(x / dt for x in dq))
+            self._ref_at_tcp()
             self.counts["joint_speed_scaled"] += 1
             return
-        self._advance(self.q + dq, dq / dt)
+        self._advance(tuple(a + b for a, b in zip(q, dq)), tuple(x / dt for x in dq))
 
-    def _advance(self, q_new: np.ndarray, qd: np.ndarray) -> None:
+    def _advance(self, q_new, qd) -> None:
         """Accept the new joint values unless they break a limit (then a protective stop, as a UR)."""
-        m = self.model
-        if np.all(np.abs(qd) <= self._vmax) and np.all(np.abs(q_new) <= self._qmax):  # False for NaN
-            self.q, self.qd = q_new, qd
+        q_new = tuple(q_new.tolist()) if isinstance(q_new, np.ndarray) else tuple(q_new)
+        qd = tuple(qd.tolist()) if isinstance(qd, np.ndarray) else tuple(qd)
+        if all(abs(x) <= v for x, v in zip(qd, self._vmax_f)) and \
+                all(abs(x) <= v for x, v in zip(q_new, self._qmax_f)):  # False for NaN
+            self._q, self._qd = q_new, qd
             return
-        if not (np.all(np.isfinite(q_new)) and np.all(np.isfinite(qd))):
+        m = self.model
+        q_a, qd_a = np.array(q_new), np.array(qd)
+        if not (np.all(np.isfinite(q_a)) and np.all(np.isfinite(qd_a))):
             self.protective_stop("joint position or speed not finite")
             return
-        over = np.abs(qd) > self._vmax
+        over = np.abs(qd_a) > self._vmax
         if np.any(over):
             i = int(np.argmax(over))
             self.protective_stop(f"joint {i} speed limit ({abs(qd[i]):.2f} > {m.max_joint_speed[i]:.2f} rad/s)")
             return
-        out = np.abs(q_new) > np.array(m.joint_limit)
+        out = np.abs(q_a) > np.array(m.joint_limit)
         if np.any(out):
             self.protective_stop(f"joint {int(np.argmax(out))} position limit")
             return
-        self.q, self.qd = q_new, qd
+        self._q, self._qd = q_new, qd
 
     def joint_cycle(self, dt: float) -> None:
-        m = self.model
-        vmax = np.array(m.max_joint_speed)
+        vmax = self._vmax_model
         a = 40.0
         if self.mode == "speedj":
             qd_t, a = self.jtarget
@@ -741,7 +976,7 @@ class ControllerState:
             if L < 1e-6:
                 self.q, self.qd = q_t.copy(), np.zeros(6)
                 self.mode, self.jtarget = "idle", None
-                self.arm.set_pose(self.fk())
+                self._ref_at_tcp()
                 self.log("moveJ done")
                 self.finish_motion()
                 return
@@ -751,16 +986,16 @@ class ControllerState:
         else:  # stopj
             a = self.jtarget
             target = np.zeros(6)
-            if not np.any(self.qd):
+            if not any(self._qd):
                 self.mode, self.jtarget = "idle", None
-                self.arm.set_pose(self.fk())
+                self._ref_at_tcp()
                 if self.sync_pending or self.async_running:
                     self.finish_motion()
                 return
         qd = self.qd + np.clip(target - self.qd, -a * dt, a * dt)
         self._advance(self.q + qd * dt, qd)
         if self.runtime_state == RuntimeState.PLAYING or self.mode in JOINT_MODES:
-            self.arm.set_pose(self.fk())
+            self._ref_at_tcp()
 
     def tick(self) -> None:
         now = time.monotonic()
@@ -782,7 +1017,7 @@ class ControllerState:
         pose = self.tcp_pose()
         tw = list(self.tcp_twist())
         q = tuple(self.q)
-        qd = tuple(self.qd * self.slider)
+        qd = tuple((self.qd * self.slider).tolist())
         vals = self._outputs
         vals.update({
             "timestamp": self.timestamp,
@@ -835,6 +1070,71 @@ class ControllerState:
         }
 
 
+# --- the output packers: one compiled function per output recipe ---------------------------------
+# Each output as a Python expression of the state ``s`` (and of the locals below, computed once per
+# package when the recipe needs them): the same values as ControllerState.output_values() (the tests
+# compare the bytes for every output), without building the whole table of ~300 outputs every cycle.
+# An output not listed has no model behind it and keeps its default (zero) value.
+_PACK_LOCALS = {"pose": "pose = s.tcp_pose()", "tw": "tw = s.tcp_twist_list()", "q": "q = s._q",
+                "qd": "qd = [x * s.slider for x in s._qd]"}
+_OUTPUT_EXPRESSIONS = {
+    "timestamp": "s.timestamp",
+    "actual_TCP_pose": "*pose", "target_TCP_pose": "*pose", "actual_TCP_speed": "*tw", "target_TCP_speed": "*tw",
+    "actual_q": "*q", "target_q": "*q", "actual_qd": "*qd", "target_qd": "*qd",
+    "joint_mode": "*((255,) * 6 if s.robot_mode == RUNNING else (253,) * 6)",
+    "joint_temperatures": "*(30.0,) * 6",
+    "actual_joint_voltage": "*((48.0,) * 6 if s.robot_mode >= IDLE else (0.0,) * 6)",
+    "robot_mode": "s.robot_mode", "safety_mode": "s.safety_mode", "safety_status": "s.safety_mode",
+    "runtime_state": "s.runtime_state",
+    "robot_status_bits": "s.robot_status_bits()", "safety_status_bits": "s.safety_status_bits()",
+    "speed_scaling": "s.slider", "target_speed_fraction": "s.slider",
+    "actual_main_voltage": "48.0", "actual_robot_voltage": "(48.0 if s.robot_mode >= IDLE else 0.0)",
+    "actual_execution_time": "0.3",
+    "actual_digital_output_bits": "s.std_do | (s.conf_do << 8) | ((s.tool_do & 3) << 16)",
+    "actual_digital_input_bits": "s.digital_in",
+    "standard_analog_output0": "s.analog_out[0]", "standard_analog_output1": "s.analog_out[1]",
+    "standard_analog_input0": "s.analog_in[0]", "standard_analog_input1": "s.analog_in[1]",
+    "payload": "s.payload[0]", "payload_cog": "*s.payload[1]", "payload_inertia": "*s.payload[2]",
+    "actual_tool_accelerometer": "0.0, 0.0, 9.81",
+    "input_bit_registers0_to_31": "s.in_bits & 0xFFFFFFFF", "input_bit_registers32_to_63": "s.in_bits >> 32",
+    **{f"output_int_register_{i}": f"s.out_int[{i}]" for i in range(48)},
+    **{f"output_double_register_{i}": f"s.out_double[{i}]" for i in range(48)},
+    **{f"input_int_register_{i}": f"s.in_int[{i}]" for i in range(48)},
+    **{f"input_double_register_{i}": f"s.in_double[{i}]" for i in range(48)},
+}
+_packers: dict[tuple, object] = {}
+
+
+def output_packer(recipe: rp.Recipe):
+    """A function of the ControllerState returning the recipe's whole data package (header included),
+    as ``recipe.pack_outputs(state.output_values())`` would, in one struct.pack. Built once per list of
+    names (generated source: one expression per output)."""
+    key = (recipe.id, tuple(recipe.names))
+    fn = _packers.get(key)
+    if fn is not None:
+        return fn
+    if not recipe.valid:
+        raise ValueError(f"recipe with unknown outputs: {recipe.names}")
+    args, needs = [], set()
+    for name in recipe.names:
+        expr = _OUTPUT_EXPRESSIONS.get(name)
+        if expr is None:  # a constant: the output's default
+            value = _DEFAULT_OUTPUTS[name]
+            expr = "*" + repr(tuple(value)) if isinstance(value, tuple) else repr(value)
+        needs |= {k for k in _PACK_LOCALS if re.search(rf"\*{k}\b", expr)}
+        args.append(expr)
+    body = recipe.struct.format.lstrip(">")[1:]  # the recipe's struct is ">B" (its id) + the outputs
+    packer = struct.Struct(">HBB" + body)
+    lines = ["def pack(s):"] + [f"    {_PACK_LOCALS[k]}" for k in sorted(needs)]
+    lines.append(f"    return _S.pack({packer.size}, {rp.DATA_PACKAGE}, {recipe.id}, {', '.join(args)})")
+    ns = {"_S": packer, "RUNNING": int(RobotMode.RUNNING), "IDLE": int(RobotMode.IDLE)}
+    exec(compile("\n".join(lines), f"<output packer {recipe.id}>", "exec"), ns)  # noqa: S102 - our own table
+    if len(_packers) > 256:
+        _packers.clear()
+    fn = _packers[key] = ns["pack"]
+    return fn
+
+
 _PATH_ENTRY = re.compile(r"signal_async_progress\((\d+)\)\s*(movej|movel|movep)\((p?)\[([^\]]*)\],\s*a=([^,]+),\s*v=([^,]+),"
                          r"\s*r=([^)]+)\)")
 
@@ -851,107 +1151,157 @@ def parse_move_path(program: bytes) -> list[tuple]:
 
 
 class RTDEConnection:
-    """One RTDE client: a reader thread (setup + inputs) and a sender thread (outputs, newest first)."""
+    """One RTDE client, served by the controller's own loop (:meth:`Controller.run`): a non-blocking
+    socket, no threads. Until the client starts the stream its requests are answered as they arrive;
+    then what it sends is read at the start of each controller cycle, as a controller samples its inputs
+    once a cycle (input packages keep the kernel's receive time: the watchdog and ``cmd_stats`` see when
+    they arrived). The tick queues the data packages, of which only the newest ``QUEUE`` wait when the
+    client does not read (a stalled client cannot stall the tick)."""
+
+    QUEUE = 8
 
     def __init__(self, ctrl: "Controller", sock: socket.socket) -> None:
         self.ctrl, self.sock = ctrl, sock
+        sock.setblocking(False)
         self.output: rp.Recipe | None = None
+        self.packer = None  # output_packer(self.output)
         self.decimation = 1
         self.inputs: dict[int, rp.Recipe] = {}
         self.started = False
         self.alive = True
-        self.queue: collections.deque = collections.deque(maxlen=8)
-        self.cv = threading.Condition()
-        threading.Thread(target=self._reader, daemon=True).start()
-        threading.Thread(target=self._sender, daemon=True).start()
+        self.queue: collections.deque = collections.deque(maxlen=self.QUEUE)
+        self._sending = b""  # the package being written (never dropped half-way)
+        self._inbuf = bytearray()
+        self._arrived: float | None = None  # the receive time of the bytes being handled
+        self._stamps = False
+        if _SO_TIMESTAMPNS is not None:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._stamps = True
+            except OSError:
+                pass
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
 
     def close(self) -> None:
+        """From the controller's loop only (other threads: :meth:`shutdown`)."""
+        if not self.alive:
+            return
         self.alive = False
         try:
             self.sock.shutdown(socket.SHUT_RDWR)
         except OSError:
             pass
         self.sock.close()
-        with self.cv:
-            self.cv.notify_all()
 
+    def shutdown(self) -> None:
+        """End the connection from any thread: the client sees it closed at once, the controller's loop
+        then closes the socket."""
+        try:
+            self.sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+
+    # --- writing -------------------------------------------------------------------------------
     def enqueue(self, data: bytes) -> None:
-        with self.cv:
-            self.queue.append(data)
-            self.cv.notify()
+        self.queue.append(data)
+        self.flush()
 
-    def _sender(self) -> None:
+    def wants_write(self) -> bool:
+        return bool(self._sending or self.queue)
+
+    def flush(self) -> None:
+        """Write what the socket takes now."""
         while self.alive:
-            with self.cv:
-                while self.alive and not self.queue:
-                    self.cv.wait(0.5)
-                items = list(self.queue)
-                self.queue.clear()
+            if not self._sending:
+                if not self.queue:
+                    return
+                self._sending = self.queue.popleft()
             try:
-                for data in items:
-                    self.sock.sendall(data)
+                n = self.sock.send(self._sending)
+            except (BlockingIOError, InterruptedError):
+                return
             except OSError:
                 self.close()
+                return
+            self._sending = self._sending[n:]
 
-    def _recv_exact(self, n: int) -> bytes:
-        buf = b""
-        while len(buf) < n:
-            chunk = self.sock.recv(n - len(buf))
-            if not chunk:
-                raise ConnectionError("closed")
-            buf += chunk
+    # --- reading -------------------------------------------------------------------------------
+    def on_readable(self) -> None:
+        arrived = None
+        try:
+            if self._stamps:
+                chunk, anc, _flags, _addr = self.sock.recvmsg(65536, socket.CMSG_SPACE(_TIMESPEC.size))
+                for level, kind, data in anc:
+                    if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+                        sec, nsec = _TIMESPEC.unpack_from(data)
+                        arrived = sec + nsec * 1e-9 - (time.time() - time.monotonic())
+            else:
+                chunk = self.sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self.close()
+            return
+        if not chunk:
+            self.close()
+            return
+        self._arrived = min(arrived, time.monotonic()) if arrived is not None else time.monotonic()
         if _QUICKACK is not None:  # acknowledge at once: a client without TCP_NODELAY (ur-rtde's IO
             try:                   # interface) holds its next small package until our ACK (Nagle)
                 self.sock.setsockopt(socket.IPPROTO_TCP, _QUICKACK, 1)
             except OSError:
                 pass
-        return buf
+        buf = self._inbuf
+        buf += chunk
+        while len(buf) >= 3 and self.alive:
+            size, ptype = rp.HEADER.unpack_from(buf)
+            size = max(size, 3)
+            if len(buf) < size:
+                break
+            payload = bytes(buf[3:size])
+            del buf[:size]
+            try:
+                self._handle(ptype, payload)
+            except (struct.error, IndexError):
+                self.close()
 
     def _reply(self, ptype: int, payload: bytes = b"") -> None:
         self.enqueue(rp.pack(ptype, payload))
 
-    def _reader(self) -> None:
+    def _handle(self, ptype: int, payload: bytes) -> None:
         cs = self.ctrl.state
-        try:
-            while self.alive:
-                size, ptype = rp.HEADER.unpack(self._recv_exact(3))
-                payload = self._recv_exact(size - 3) if size > 3 else b""
-                if ptype == rp.DATA_PACKAGE:
-                    recipe = self.inputs.get(payload[0]) if payload else None
-                    if recipe is not None:
-                        values = recipe.unpack_inputs(payload[1:])
-                        with cs.lock:
-                            cs.apply_inputs(values)
-                elif ptype == rp.REQUEST_PROTOCOL_VERSION:
-                    self._reply(ptype, b"\x01")
-                elif ptype == rp.GET_URCONTROL_VERSION:
-                    self._reply(ptype, struct.pack(">4I", *cs.version))
-                elif ptype == rp.SETUP_OUTPUTS:
-                    freq = struct.unpack(">d", payload[:8])[0]
-                    recipe = rp.Recipe(1, rp.parse_names(payload[8:]), rp.OUTPUTS)
-                    if recipe.valid:
-                        self.output = recipe
-                        self.decimation = max(1, int(round(cs.rate_hz / freq))) if freq > 0 else 1
-                    self._reply(ptype, recipe.types_reply())
-                elif ptype == rp.SETUP_INPUTS:
-                    rid = len(self.inputs) + 1
-                    recipe = rp.Recipe(rid, rp.parse_names(payload), rp.INPUTS)
-                    if recipe.valid:
-                        self.inputs[rid] = recipe
-                    self._reply(ptype, recipe.types_reply())
-                elif ptype == rp.START:
-                    ok = self.output is not None
-                    self._reply(ptype, b"\x01" if ok else b"\x00")
-                    self.started = ok
-                elif ptype == rp.PAUSE:
-                    self.started = False
-                    self._reply(ptype, b"\x01")
-                elif ptype == rp.TEXT_MESSAGE:
-                    pass
-        except (OSError, ConnectionError, struct.error, IndexError):
-            pass
-        finally:
-            self.close()
+        if ptype == rp.DATA_PACKAGE:
+            recipe = self.inputs.get(payload[0]) if payload else None
+            if recipe is not None:
+                values = recipe.unpack_inputs(payload[1:])
+                with cs.lock:
+                    cs.apply_inputs(values, self._arrived)
+        elif ptype == rp.REQUEST_PROTOCOL_VERSION:
+            self._reply(ptype, b"\x01")
+        elif ptype == rp.GET_URCONTROL_VERSION:
+            self._reply(ptype, struct.pack(">4I", *cs.version))
+        elif ptype == rp.SETUP_OUTPUTS:
+            freq = struct.unpack(">d", payload[:8])[0]
+            recipe = rp.Recipe(1, rp.parse_names(payload[8:]), rp.OUTPUTS)
+            if recipe.valid:
+                self.output, self.packer = recipe, output_packer(recipe)
+                self.decimation = max(1, int(round(cs.rate_hz / freq))) if freq > 0 else 1
+            self._reply(ptype, recipe.types_reply())
+        elif ptype == rp.SETUP_INPUTS:
+            rid = len(self.inputs) + 1
+            recipe = rp.Recipe(rid, rp.parse_names(payload), rp.INPUTS)
+            if recipe.valid:
+                self.inputs[rid] = recipe
+            self._reply(ptype, recipe.types_reply())
+        elif ptype == rp.START:
+            ok = self.output is not None
+            self._reply(ptype, b"\x01" if ok else b"\x00")
+            self.started = ok
+        elif ptype == rp.PAUSE:
+            self.started = False
+            self._reply(ptype, b"\x01")
 
 
 class Controller:
@@ -963,9 +1313,13 @@ class Controller:
         model_name = model_name or ("UR5" if v[0] <= 3 else "UR5e")
         self.state = ControllerState(v, pose, pstop_cooldown_s, self.rate_hz, model_name)
         self.polyscope = f"URSoftware {v[0]}.{v[1]}.{v[2]}.{v[3]} (Dec 14 2026)"
-        self.rtde_conns: list[RTDEConnection] = []
+        self.rtde_conns: list[RTDEConnection] = []  # served by run()'s loop (only it changes the list)
+        self._new_rtde: list[RTDEConnection] = []  # accepted, not yet taken over by the loop
         self.other_socks: list[socket.socket] = []
         self.conn_lock = threading.Lock()
+        self._wake_r, self._wake_w = socket.socketpair()  # wakes the loop for a new connection
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
         self.running = True
         self.control_port = control_port
         self.ticks = 0
@@ -997,7 +1351,14 @@ class Controller:
     def _on_rtde(self, c: socket.socket) -> None:
         conn = RTDEConnection(self, c)
         with self.conn_lock:
-            self.rtde_conns = [x for x in self.rtde_conns if x.alive] + [conn]
+            self._new_rtde.append(conn)
+        self._wake()
+
+    def _wake(self) -> None:
+        try:
+            self._wake_w.send(b"w")
+        except OSError:  # full (the loop is waking anyway) or closed (the loop ended)
+            pass
 
     def _on_dashboard(self, c: socket.socket) -> None:
         with self.conn_lock:
@@ -1314,11 +1675,13 @@ class Controller:
             c.close()
 
     def drop_connections(self) -> None:
+        """Close every RTDE, dashboard and script connection (from any thread: the RTDE sockets are shut
+        down at once, and closed by the loop)."""
         with self.conn_lock:
-            conns, socks = self.rtde_conns, self.other_socks
-            self.rtde_conns, self.other_socks = [], []
+            conns, socks = self.rtde_conns + self._new_rtde, self.other_socks
+            self.other_socks = []
         for conn in conns:
-            conn.close()
+            conn.shutdown()
         for s in socks:
             try:
                 s.shutdown(socket.SHUT_RDWR)
@@ -1326,8 +1689,12 @@ class Controller:
             except OSError:
                 pass
 
-    # --- the controller tick -----------------------------------------------------------------
+    # --- the controller loop -----------------------------------------------------------------
     def run(self) -> None:
+        """The controller: one tick every 1/rate s on an absolute deadline, and between ticks the RTDE
+        connections (setup, input packages, writes) served from the same thread, waiting in select()
+        until the next deadline or the next package (one thread: no hand-over between threads per
+        package). Dashboard, script and control connections have their own threads (rare traffic)."""
         self.listeners = [self._listen(RTDE_PORT, self._on_rtde), self._listen(DASHBOARD_PORT, self._on_dashboard),
                           self._listen(SCRIPT_PORT, self._on_script), self._listen(PRIMARY_PORT, self._on_script),
                           self._listen(SECONDARY_PORT, self._on_script),
@@ -1336,41 +1703,77 @@ class Controller:
               f"{self.rate_hz:.0f} Hz, control port {self.control_port})", flush=True)
         period = 1.0 / self.rate_hz
         deadline = time.monotonic()
+        wake = self._wake_r
+        try:
+            while self.running:
+                delay = deadline - time.monotonic()
+                if delay <= 0:
+                    self._tick()
+                    deadline += period
+                    if deadline - time.monotonic() < -0.1:
+                        deadline = time.monotonic()  # fell far behind: resynchronise
+                    continue
+                conns = self.rtde_conns
+                # streaming clients are read at the tick (one wake-up per cycle), the others at once
+                readable, writable, _ = select.select([wake, *(c for c in conns if not c.started)],
+                                                      [c for c in conns if c.wants_write()], [], delay)
+                for c in readable:
+                    if c is wake:
+                        self._take_new_connections()
+                    else:
+                        c.on_readable()
+                for c in writable:
+                    c.flush()
+                if not all(c.alive for c in conns):
+                    self.rtde_conns = [c for c in self.rtde_conns if c.alive]
+        finally:
+            self.drop_connections()
+            for c in self.rtde_conns + self._new_rtde:
+                c.close()
+            for s in self.listeners:
+                s.close()
+            self._wake_w.close()
+            self._wake_r.close()
+
+    def _take_new_connections(self) -> None:
+        try:
+            while self._wake_r.recv(4096):
+                pass
+        except OSError:  # drained
+            pass
+        with self.conn_lock:
+            new, self._new_rtde = self._new_rtde, []
+        self.rtde_conns = [c for c in self.rtde_conns if c.alive] + new
+
+    def _tick(self) -> None:
+        """One controller cycle: the state, then a data package to each started client due this cycle
+        (packed under the lock: one consistent state; written after it)."""
+        self.tick_times.append(time.monotonic())
+        streaming = [c for c in self.rtde_conns if c.started and c.alive]
+        if streaming:  # what the clients sent since the last cycle
+            for c in select.select(streaming, [], [], 0)[0]:
+                c.on_readable()
+        n = self.ticks + 1
+        conns = [c for c in streaming if c.alive and c.started and c.packer is not None and n % c.decimation == 0]
         w = self.state
-        while self.running:
-            self.tick_times.append(time.monotonic())
-            with self.conn_lock:
-                conns = [c for c in self.rtde_conns if c.alive and c.started and c.output is not None
-                         and (self.ticks + 1) % c.decimation == 0]
-            with w.lock:
-                w.tick()
-                values = None
-                if not conns:
-                    pass  # nobody to send to this tick
-                elif w.freeze_mode == "stale":
+        packages = []
+        with w.lock:
+            w.tick()
+            if conns and w.freeze_mode != "silent":
+                frozen = None
+                if w.freeze_mode == "stale":
                     if w.frozen_values is None:
                         w.frozen_values = dict(w.output_values())
-                    values = w.frozen_values
-                elif not w.freeze_mode:
-                    values = w.output_values()
-            self.ticks += 1
-            if values is not None:
-                for conn in conns:
-                    if conn.alive:
-                        try:
-                            conn.enqueue(conn.output.pack_outputs(values))
-                        except (struct.error, KeyError) as e:
-                            print(f"ur_controller: cannot pack outputs: {e}", file=sys.stderr, flush=True)
-                            conn.close()
-            deadline += period
-            delay = deadline - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -0.1:
-                deadline = time.monotonic()  # fell far behind: resynchronise
-        self.drop_connections()
-        for s in self.listeners:
-            s.close()
+                    frozen = w.frozen_values
+                for c in conns:
+                    try:
+                        packages.append((c, c.packer(w) if frozen is None else c.output.pack_outputs(frozen)))
+                    except (struct.error, KeyError) as e:
+                        print(f"ur_controller: cannot pack outputs: {e}", file=sys.stderr, flush=True)
+                        c.close()
+        self.ticks = n
+        for c, data in packages:
+            c.enqueue(data)
 
 
 # --- helpers for tests and benchmarks: run an emulator as a child process --------------------

@@ -104,6 +104,50 @@ def joint_frames(m: URModel, q) -> np.ndarray:
     return F
 
 
+def chain(m: URModel, q) -> tuple[list, list, tuple, tuple]:
+    """The transforms of :func:`joint_frames` in plain floats, for the emulator's every cycle (numpy's
+    per-call overhead dominates on 4x4 matrices): ``(Z, O, R, o)`` with ``Z[i]``, ``O[i]`` the z axis
+    and origin of frame i = 0..5 (joint i+1 turns about Z[i] through O[i]) and ``R`` (three columns),
+    ``o`` the flange's rotation and origin, all in the base frame.
+
+    The product of the DH transforms written out for the UR's alphas (pi/2, 0, 0, pi/2, -pi/2, 0), with
+    cos and sin of the alphas exactly 0 and +-1 (joint_frames' are 6e-17 beside them): joints 2, 3, 4
+    turn about one horizontal axis (s1, -c1, 0), so frames 2-4 need only the sums q2 + q3 (+ q4)."""
+    q1, q2, q3, q4, q5, q6 = q
+    d1, a2, a3, d4, d5, d6 = m.d1, m.a2, m.a3, m.d4, m.d5, m.d6
+    c1, s1 = math.cos(q1), math.sin(q1)
+    c2, s2 = math.cos(q2), math.sin(q2)
+    c23, s23 = math.cos(q2 + q3), math.sin(q2 + q3)
+    c234, s234 = math.cos(q2 + q3 + q4), math.sin(q2 + q3 + q4)
+    c5, s5 = math.cos(q5), math.sin(q5)
+    c6, s6 = math.cos(q6), math.sin(q6)
+    h = (s1, -c1, 0.0)  # the axis of joints 2, 3, 4
+    o2 = (a2 * c1 * c2, a2 * s1 * c2, d1 + a2 * s2)
+    o3 = (o2[0] + a3 * c1 * c23, o2[1] + a3 * s1 * c23, o2[2] + a3 * s23)
+    x4 = (c1 * c234, s1 * c234, s234)  # frame 4: columns x4, h, z4
+    z4 = (c1 * s234, s1 * s234, -c234)
+    o4 = (o3[0] + d4 * s1, o3[1] - d4 * c1, o3[2])
+    x5 = (c5 * x4[0] + s5 * s1, c5 * x4[1] - s5 * c1, c5 * x4[2])  # frame 5: columns x5, -z4, z5
+    z5 = (c5 * s1 - s5 * x4[0], -c5 * c1 - s5 * x4[1], -s5 * x4[2])
+    o5 = (o4[0] + d5 * z4[0], o4[1] + d5 * z4[1], o4[2] + d5 * z4[2])
+    x6 = (c6 * x5[0] - s6 * z4[0], c6 * x5[1] - s6 * z4[1], c6 * x5[2] - s6 * z4[2])
+    y6 = (-s6 * x5[0] - c6 * z4[0], -s6 * x5[1] - c6 * z4[1], -s6 * x5[2] - c6 * z4[2])
+    o6 = (o5[0] + d6 * z5[0], o5[1] + d6 * z5[1], o5[2] + d6 * z5[2])
+    return [(0.0, 0.0, 1.0), h, h, h, z4, z5], [(0.0, 0.0, 0.0), (0.0, 0.0, d1), o2, o3, o4, o5], (x6, y6, z5), o6
+
+
+def jacobian_rows(Z: list, O: list, p) -> list[list[float]]:
+    """The geometric Jacobian of :func:`chain`'s frames at the point p, as six rows of floats
+    (column i = (z_i x (p - o_i), z_i), as :func:`jacobian_from_frames`)."""
+    vx, vy, vz = [], [], []
+    for (zx, zy, zz), (ox, oy, oz) in zip(Z, O):
+        rx, ry, rz = p[0] - ox, p[1] - oy, p[2] - oz
+        vx.append(zy * rz - zz * ry)
+        vy.append(zz * rx - zx * rz)
+        vz.append(zx * ry - zy * rx)
+    return [vx, vy, vz, [z[0] for z in Z], [z[1] for z in Z], [z[2] for z in Z]]
+
+
 def jacobian_from_frames(F: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Column i = (z_i x (p - o_i), z_i), z_i and o_i the axis and origin of joint i+1 (frame i)."""
     Z, R = F[:6, :3, 2], p - F[:6, :3, 3]
@@ -112,10 +156,11 @@ def jacobian_from_frames(F: np.ndarray, p: np.ndarray) -> np.ndarray:
     return np.vstack([V, Z.T])
 
 
-def rotation_vector(R: np.ndarray) -> list[float]:
-    """theta u (theta in [0, pi]) of a proper rotation matrix (forward kinematics output): as
-    servo.geometry.thetau_from_rotation without its projection to SO(3), in plain floats."""
-    r = R.tolist()
+def rotation_vector(R) -> list[float]:
+    """theta u (theta in [0, pi]) of a proper rotation matrix (forward kinematics output; a 3x3 array
+    or three rows of floats): as servo.geometry.thetau_from_rotation without its projection to SO(3),
+    in plain floats."""
+    r = R.tolist() if isinstance(R, np.ndarray) else R
     c = (r[0][0] + r[1][1] + r[2][2] - 1.0) / 2.0
     sx, sy, sz = (r[2][1] - r[1][2]) / 2.0, (r[0][2] - r[2][0]) / 2.0, (r[1][0] - r[0][1]) / 2.0
     s = math.sqrt(sx * sx + sy * sy + sz * sz)
