@@ -107,6 +107,39 @@ _IN_INT_NAMES = [f"input_int_register_{i}" for i in range(48)]
 _IN_DOUBLE_NAMES = [f"input_double_register_{i}" for i in range(48)]
 
 
+def _solve(A: list, b: list) -> list[float] | None:
+    """x with A x = b for a small square system of floats (Gaussian elimination with partial pivoting,
+    as LAPACK's gesv), None when A is singular: the per-cycle Newton step without numpy's per-call cost."""
+    n = len(b)
+    M = [[*row, v] for row, v in zip(A, b)]
+    for k in range(n):
+        p, best = k, abs(M[k][k])
+        for i in range(k + 1, n):
+            v = abs(M[i][k])
+            if v > best:
+                p, best = i, v
+        if best == 0.0:
+            return None
+        if p != k:
+            M[k], M[p] = M[p], M[k]
+        rk = M[k]
+        pivot = rk[k]
+        for i in range(k + 1, n):
+            ri = M[i]
+            f = ri[k] / pivot
+            if f:
+                for j in range(k + 1, n + 1):
+                    ri[j] -= f * rk[j]
+    x = [0.0] * n
+    for k in range(n - 1, -1, -1):
+        rk = M[k]
+        acc = rk[n]
+        for j in range(k + 1, n):
+            acc -= rk[j] * x[j]
+        x[k] = acc / rk[k]
+    return x
+
+
 _input_plans: dict[tuple, tuple] = {}
 
 
@@ -162,11 +195,16 @@ class CartesianReference:
     def __init__(self, T_base_tcp: np.ndarray, limits: ArmLimits) -> None:
         self.limits = limits
         self.status, self.reason = ArmStatus.READY, ""
+        self._last_command = self._last_limits = self._last_pending = None
         self.set_pose(T_base_tcp)
 
     # --- commands (sim.arm.SimArm's) -----------------------------------------------------------
     def speed_base(self, twist) -> bool:
         """Command a TCP twist (base frame); False when not READY or not finite."""
+        key = tuple(twist)
+        if key == self._last_command and self.limits is self._last_limits and self.status is ArmStatus.READY:
+            self._pending = self._last_pending  # the same command again (speedL every cycle): clamped already
+            return True
         v = tuple(float(x) for x in twist[:3])
         w = tuple(float(x) for x in twist[3:6])
         if self.status is not ArmStatus.READY or not all(math.isfinite(x) for x in v + w):
@@ -181,7 +219,8 @@ class CartesianReference:
             scale = min(scale, lim.max_angular_speed / nw)
         if scale != 1.0:
             v, w = tuple(x * scale for x in v), tuple(x * scale for x in w)
-        self._pending = (v, w)
+        self._pending = self._last_pending = (v, w)
+        self._last_command, self._last_limits = key, lim
         return True
 
     def stop(self) -> None:
@@ -343,6 +382,7 @@ class ControllerState:
         self.analog_in = [0.0, 0.0]
         self.watchdog_period = 0.0  # 0 = not armed
         self.last_input_time = time.monotonic()
+        self.input_seq = 0  # input packages applied (RTDEConnection skips unpacking a repeated one)
         self.watchdog_trips = 0
         self.events: collections.deque = collections.deque(maxlen=50)
         self.counts: collections.Counter = collections.Counter()
@@ -594,9 +634,11 @@ class ControllerState:
         self.finish_async()
 
     # --- inputs ------------------------------------------------------------------------------
-    def apply_inputs(self, values: dict, arrived: float | None = None) -> None:
-        """An input package, received at ``arrived`` (monotonic s; now if not given)."""
+    def apply_inputs(self, values: dict, arrived: float | None = None) -> bool:
+        """An input package, received at ``arrived`` (monotonic s; now if not given). Returns True when
+        it held registers only (applying it again changes nothing: see :meth:`repeat_inputs`)."""
         now = time.monotonic() if arrived is None else arrived
+        self.input_seq += 1
         self.last_input_time = now
         self.counts["input_packages"] += 1
         names = tuple(values)
@@ -613,6 +655,15 @@ class ControllerState:
             self._apply_io_inputs(values)
         if values.get(_IN_INT_NAMES[self.reg]) == CMD_SPEEDL:
             self.speedl_arrivals.append(now)
+        return not other
+
+    def repeat_inputs(self, values: dict, arrived: float) -> None:
+        """The same registers-only package again, no other input since (``input_seq`` unchanged): the
+        registers hold its values; only its arrival counts (watchdog, statistics)."""
+        self.last_input_time = arrived
+        self.counts["input_packages"] += 1
+        if values.get(_IN_INT_NAMES[self.reg]) == CMD_SPEEDL:
+            self.speedl_arrivals.append(arrived)
 
     def _apply_io_inputs(self, values: dict) -> None:
         """The inputs that are not registers: digital / analog outputs, speed slider, bit registers."""
@@ -903,8 +954,10 @@ class ControllerState:
         self._kin()
         p, R = self._p, self._R
         pr, Rr = self.arm.p, self.arm.R
-        E = [[Rr[i][0] * R[j][0] + Rr[i][1] * R[j][1] + Rr[i][2] * R[j][2] for j in range(3)] for i in range(3)]
-        e = [pr[0] - p[0], pr[1] - p[1], pr[2] - p[2], *_small_rotation_vector(E)]  # E = R_ref R^T
+        (u0, u1, u2), (v0, v1, v2), (w0, w1, w2) = R
+        E = [(a[0] * u0 + a[1] * u1 + a[2] * u2, a[0] * v0 + a[1] * v1 + a[2] * v2, a[0] * w0 + a[1] * w1 + a[2] * w2)
+             for a in Rr]  # R_ref R^T
+        e = [pr[0] - p[0], pr[1] - p[1], pr[2] - p[2], *_small_rotation_vector(E)]
         if not any(abs(x) > 1e-12 for x in e):
             if any(self._qd):
                 self.qd = _ZERO6
@@ -918,7 +971,9 @@ class ControllerState:
                 self._ref_at_tcp()
                 self.stop_program(f"close to a singularity (smallest singular value of the Jacobian {sigma:.4f})")
                 return
-        dq = np.linalg.solve(self.jacobian(), e).tolist()
+        dq = _solve(self._jacobian_rows(), e)
+        if dq is None:  # singular between two checks: as numpy says it
+            dq = np.linalg.solve(self.jacobian(), e).tolist()
         ratio = max(abs(x) / (dt * v) for x, v in zip(dq, self._vmax_f))
         q = self._q
         if ratio > 1.0:
@@ -1173,6 +1228,7 @@ class RTDEConnection:
         self._sending = b""  # the package being written (never dropped half-way)
         self._inbuf = bytearray()
         self._arrived: float | None = None  # the receive time of the bytes being handled
+        self._last_input: tuple | None = None  # (payload, ControllerState.input_seq after it, its values)
         self._stamps = False
         if _SO_TIMESTAMPNS is not None:
             try:
@@ -1248,8 +1304,10 @@ class RTDEConnection:
             self.close()
             return
         self._arrived = min(arrived, time.monotonic()) if arrived is not None else time.monotonic()
-        if _QUICKACK is not None:  # acknowledge at once: a client without TCP_NODELAY (ur-rtde's IO
-            try:                   # interface) holds its next small package until our ACK (Nagle)
+        if _QUICKACK is not None and (not self.started or self.decimation > 1):
+            # acknowledge at once: ur-rtde's IO interface (no output stream) holds its next small package
+            # until our ACK; a client streaming at the controller rate gets it with every cycle's package
+            try:
                 self.sock.setsockopt(socket.IPPROTO_TCP, _QUICKACK, 1)
             except OSError:
                 pass
@@ -1275,9 +1333,14 @@ class RTDEConnection:
         if ptype == rp.DATA_PACKAGE:
             recipe = self.inputs.get(payload[0]) if payload else None
             if recipe is not None:
-                values = recipe.unpack_inputs(payload[1:])
                 with cs.lock:
-                    cs.apply_inputs(values, self._arrived)
+                    last = self._last_input
+                    if last is not None and last[0] == payload and last[1] == cs.input_seq:
+                        cs.repeat_inputs(last[2], self._arrived)  # the registers hold these values already
+                    else:
+                        values = recipe.unpack_inputs(payload[1:])
+                        registers_only = cs.apply_inputs(values, self._arrived)
+                        self._last_input = (payload, cs.input_seq, values) if registers_only else None
         elif ptype == rp.REQUEST_PROTOCOL_VERSION:
             self._reply(ptype, b"\x01")
         elif ptype == rp.GET_URCONTROL_VERSION:
@@ -1713,6 +1776,8 @@ class Controller:
                     if deadline - time.monotonic() < -0.1:
                         deadline = time.monotonic()  # fell far behind: resynchronise
                     continue
+                if not all(c.alive for c in self.rtde_conns):
+                    self.rtde_conns = [c for c in self.rtde_conns if c.alive]
                 conns = self.rtde_conns
                 # streaming clients are read at the tick (one wake-up per cycle), the others at once
                 readable, writable, _ = select.select([wake, *(c for c in conns if not c.started)],
@@ -1720,12 +1785,11 @@ class Controller:
                 for c in readable:
                     if c is wake:
                         self._take_new_connections()
-                    else:
+                    elif c.alive:
                         c.on_readable()
                 for c in writable:
-                    c.flush()
-                if not all(c.alive for c in conns):
-                    self.rtde_conns = [c for c in self.rtde_conns if c.alive]
+                    if c.alive:
+                        c.flush()
         finally:
             self.drop_connections()
             for c in self.rtde_conns + self._new_rtde:
@@ -1750,14 +1814,14 @@ class Controller:
         (packed under the lock: one consistent state; written after it)."""
         self.tick_times.append(time.monotonic())
         streaming = [c for c in self.rtde_conns if c.started and c.alive]
-        if streaming:  # what the clients sent since the last cycle
-            for c in select.select(streaming, [], [], 0)[0]:
-                c.on_readable()
-        n = self.ticks + 1
-        conns = [c for c in streaming if c.alive and c.started and c.packer is not None and n % c.decimation == 0]
         w = self.state
         packages = []
         with w.lock:
+            if streaming:  # what the clients sent since the last cycle
+                for c in select.select(streaming, [], [], 0)[0]:
+                    c.on_readable()
+            n = self.ticks + 1
+            conns = [c for c in streaming if c.alive and c.started and c.packer is not None and n % c.decimation == 0]
             w.tick()
             if conns and w.freeze_mode != "silent":
                 frozen = None
