@@ -46,6 +46,7 @@ import struct
 import sys
 import threading
 import time
+import warnings
 
 import numpy as np
 
@@ -107,36 +108,22 @@ _IN_INT_NAMES = [f"input_int_register_{i}" for i in range(48)]
 _IN_DOUBLE_NAMES = [f"input_double_register_{i}" for i in range(48)]
 
 
-def _solve(A: list, b: list) -> list[float] | None:
-    """x with A x = b for a small square system of floats (Gaussian elimination with partial pivoting,
-    as LAPACK's gesv), None when A is singular: the per-cycle Newton step without numpy's per-call cost."""
-    n = len(b)
-    M = [[*row, v] for row, v in zip(A, b)]
-    for k in range(n):
-        p, best = k, abs(M[k][k])
-        for i in range(k + 1, n):
-            v = abs(M[i][k])
-            if v > best:
-                p, best = i, v
-        if best == 0.0:
-            return None
-        if p != k:
-            M[k], M[p] = M[p], M[k]
-        rk = M[k]
-        pivot = rk[k]
-        for i in range(k + 1, n):
-            ri = M[i]
-            f = ri[k] / pivot
-            if f:
-                for j in range(k + 1, n + 1):
-                    ri[j] -= f * rk[j]
-    x = [0.0] * n
-    for k in range(n - 1, -1, -1):
-        rk = M[k]
-        acc = rk[n]
-        for j in range(k + 1, n):
-            acc -= rk[j] * x[j]
-        x[k] = acc / rk[k]
+try:  # numpy's own kernel behind np.linalg.solve, without the checks around it (they cost more than it)
+    from numpy.linalg._umath_linalg import solve1 as _solve1
+
+    warnings.filterwarnings("ignore", message="invalid value encountered in solve1")  # singular: raised below
+except ImportError:  # pragma: no cover - another numpy: the public function
+    _solve1 = None
+
+
+def _solve(A: list, b: list) -> list[float]:
+    """x with A x = b (A square, rows of floats): LAPACK's gesv, as np.linalg.solve calls it; a singular
+    A raises numpy.linalg.LinAlgError as np.linalg.solve does."""
+    if _solve1 is None:
+        return np.linalg.solve(np.array(A), np.array(b)).tolist()
+    x = _solve1(np.array(A), np.array(b)).tolist()
+    if not math.isfinite(sum(x)):
+        raise np.linalg.LinAlgError("Singular matrix")
     return x
 
 
@@ -283,12 +270,13 @@ class CartesianReference:
             a, b = 1.0, 0.5
         else:
             a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
-        E = ((1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y),
-             (b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x),
-             (b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)))
-        c0, c1, c2 = zip(*self.R)
-        self.R = tuple((e[0] * c0[0] + e[1] * c0[1] + e[2] * c0[2], e[0] * c1[0] + e[1] * c1[1] + e[2] * c1[2],
-                        e[0] * c2[0] + e[1] * c2[1] + e[2] * c2[2]) for e in E)
+        e00, e01, e02 = 1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y
+        e10, e11, e12 = b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x
+        e20, e21, e22 = b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self.R
+        self.R = ((e00 * r00 + e01 * r10 + e02 * r20, e00 * r01 + e01 * r11 + e02 * r21, e00 * r02 + e01 * r12 + e02 * r22),
+                  (e10 * r00 + e11 * r10 + e12 * r20, e10 * r01 + e11 * r11 + e12 * r21, e10 * r02 + e11 * r12 + e12 * r22),
+                  (e20 * r00 + e21 * r10 + e22 * r20, e20 * r01 + e21 * r11 + e22 * r21, e20 * r02 + e21 * r12 + e22 * r22))
 
 
 def _fmt(values) -> str:
@@ -971,28 +959,32 @@ class ControllerState:
                 self._ref_at_tcp()
                 self.stop_program(f"close to a singularity (smallest singular value of the Jacobian {sigma:.4f})")
                 return
-        dq = _solve(self._jacobian_rows(), e)
-        if dq is None:  # singular between two checks: as numpy says it
-            dq = np.linalg.solve(self.jacobian(), e).tolist()
-        ratio = max(abs(x) / (dt * v) for x, v in zip(dq, self._vmax_f))
+        try:
+            dq = _solve(self._jacobian_rows(), e)
+        except np.linalg.LinAlgError:  # exactly singular between two checks
+            self.qd = _ZERO6
+            self._ref_at_tcp()
+            self.stop_program("close to a singularity (singular Jacobian)")
+            return
+        ratio = max([abs(x) / (dt * v) for x, v in zip(dq, self._vmax_f)])
         q = self._q
         if ratio > 1.0:
             # the joints cannot follow (near a singularity): slow down as the controller does, the
             # joints at their speed limit and the Cartesian reference restarted from rest at the TCP
             k = ratio * 1.0001  # just inside the limit _advance checks
             dq = [x / k for x in dq]
-            self._advance(tuple(a + b for a, b in zip(q, dq)), tuple(x / dt for x in dq))
+            self._advance(tuple([a + b for a, b in zip(q, dq)]), tuple([x / dt for x in dq]))
             self._ref_at_tcp()
             self.counts["joint_speed_scaled"] += 1
             return
-        self._advance(tuple(a + b for a, b in zip(q, dq)), tuple(x / dt for x in dq))
+        self._advance(tuple([a + b for a, b in zip(q, dq)]), tuple([x / dt for x in dq]))
 
     def _advance(self, q_new, qd) -> None:
         """Accept the new joint values unless they break a limit (then a protective stop, as a UR)."""
-        q_new = tuple(q_new.tolist()) if isinstance(q_new, np.ndarray) else tuple(q_new)
-        qd = tuple(qd.tolist()) if isinstance(qd, np.ndarray) else tuple(qd)
-        if all(abs(x) <= v for x, v in zip(qd, self._vmax_f)) and \
-                all(abs(x) <= v for x, v in zip(q_new, self._qmax_f)):  # False for NaN
+        if isinstance(q_new, np.ndarray):
+            q_new, qd = tuple(q_new.tolist()), tuple(np.asarray(qd, dtype=float).tolist())
+        if all([abs(x) <= v for x, v in zip(qd, self._vmax_f)]) and \
+                all([abs(x) <= v for x, v in zip(q_new, self._qmax_f)]):  # False for NaN
             self._q, self._qd = q_new, qd
             return
         m = self.model
@@ -1207,9 +1199,9 @@ def parse_move_path(program: bytes) -> list[tuple]:
 
 class RTDEConnection:
     """One RTDE client, served by the controller's own loop (:meth:`Controller.run`): a non-blocking
-    socket, no threads. Until the client starts the stream its requests are answered as they arrive;
-    then what it sends is read at the start of each controller cycle, as a controller samples its inputs
-    once a cycle (input packages keep the kernel's receive time: the watchdog and ``cmd_stats`` see when
+    socket, no threads. Until the client starts the stream (or sends data) its requests are answered as
+    they arrive; then what it sends is read at the start of each controller cycle, as a controller samples
+    its inputs once a cycle (input packages keep the kernel's receive time: the watchdog and ``cmd_stats`` see when
     they arrived). The tick queues the data packages, of which only the newest ``QUEUE`` wait when the
     client does not read (a stalled client cannot stall the tick)."""
 
@@ -1223,6 +1215,7 @@ class RTDEConnection:
         self.decimation = 1
         self.inputs: dict[int, rp.Recipe] = {}
         self.started = False
+        self.setup_done = False  # started, or sent data: from then on read once a cycle
         self.alive = True
         self.queue: collections.deque = collections.deque(maxlen=self.QUEUE)
         self._sending = b""  # the package being written (never dropped half-way)
@@ -1331,6 +1324,7 @@ class RTDEConnection:
     def _handle(self, ptype: int, payload: bytes) -> None:
         cs = self.ctrl.state
         if ptype == rp.DATA_PACKAGE:
+            self.setup_done = True
             recipe = self.inputs.get(payload[0]) if payload else None
             if recipe is not None:
                 with cs.lock:
@@ -1362,6 +1356,7 @@ class RTDEConnection:
             ok = self.output is not None
             self._reply(ptype, b"\x01" if ok else b"\x00")
             self.started = ok
+            self.setup_done |= ok
         elif ptype == rp.PAUSE:
             self.started = False
             self._reply(ptype, b"\x01")
@@ -1380,9 +1375,6 @@ class Controller:
         self._new_rtde: list[RTDEConnection] = []  # accepted, not yet taken over by the loop
         self.other_socks: list[socket.socket] = []
         self.conn_lock = threading.Lock()
-        self._wake_r, self._wake_w = socket.socketpair()  # wakes the loop for a new connection
-        self._wake_r.setblocking(False)
-        self._wake_w.setblocking(False)
         self.running = True
         self.control_port = control_port
         self.ticks = 0
@@ -1415,13 +1407,6 @@ class Controller:
         conn = RTDEConnection(self, c)
         with self.conn_lock:
             self._new_rtde.append(conn)
-        self._wake()
-
-    def _wake(self) -> None:
-        try:
-            self._wake_w.send(b"w")
-        except OSError:  # full (the loop is waking anyway) or closed (the loop ended)
-            pass
 
     def _on_dashboard(self, c: socket.socket) -> None:
         with self.conn_lock:
@@ -1754,10 +1739,12 @@ class Controller:
 
     # --- the controller loop -----------------------------------------------------------------
     def run(self) -> None:
-        """The controller: one tick every 1/rate s on an absolute deadline, and between ticks the RTDE
-        connections (setup, input packages, writes) served from the same thread, waiting in select()
-        until the next deadline or the next package (one thread: no hand-over between threads per
-        package). Dashboard, script and control connections have their own threads (rare traffic)."""
+        """The controller: one tick every 1/rate s on an absolute deadline. The RTDE connections are
+        served from the same thread: a client that has finished its setup (started its stream or sent
+        data) is read at the start of each tick, so that a cycle costs one wake-up; until then, and while
+        a client does not take what is written to it, the loop waits in select() for its socket or the
+        deadline, whichever comes first (a connection accepted meanwhile is taken over at once after).
+        Dashboard, script and control connections have their own threads (rare traffic)."""
         self.listeners = [self._listen(RTDE_PORT, self._on_rtde), self._listen(DASHBOARD_PORT, self._on_dashboard),
                           self._listen(SCRIPT_PORT, self._on_script), self._listen(PRIMARY_PORT, self._on_script),
                           self._listen(SECONDARY_PORT, self._on_script),
@@ -1766,9 +1753,10 @@ class Controller:
               f"{self.rate_hz:.0f} Hz, control port {self.control_port})", flush=True)
         period = 1.0 / self.rate_hz
         deadline = time.monotonic()
-        wake = self._wake_r
         try:
             while self.running:
+                if self._new_rtde:
+                    self._take_new_connections()
                 delay = deadline - time.monotonic()
                 if delay <= 0:
                     self._tick()
@@ -1779,32 +1767,27 @@ class Controller:
                 if not all(c.alive for c in self.rtde_conns):
                     self.rtde_conns = [c for c in self.rtde_conns if c.alive]
                 conns = self.rtde_conns
-                # streaming clients are read at the tick (one wake-up per cycle), the others at once
-                readable, writable, _ = select.select([wake, *(c for c in conns if not c.started)],
-                                                      [c for c in conns if c.wants_write()], [], delay)
+                setup = [c for c in conns if not c.setup_done]
+                writes = [c for c in conns if c.wants_write()]
+                if not setup and not writes:
+                    time.sleep(min(delay, 0.01))  # cheaper than select() (its wake-up costs twice as much)
+                    continue
+                readable, writable, _ = select.select(setup, writes, [], min(delay, 0.01))
                 for c in readable:
-                    if c is wake:
-                        self._take_new_connections()
-                    elif c.alive:
+                    if c.alive:
                         c.on_readable()
                 for c in writable:
                     if c.alive:
                         c.flush()
         finally:
             self.drop_connections()
-            for c in self.rtde_conns + self._new_rtde:
+            self._take_new_connections()
+            for c in self.rtde_conns:
                 c.close()
             for s in self.listeners:
                 s.close()
-            self._wake_w.close()
-            self._wake_r.close()
 
     def _take_new_connections(self) -> None:
-        try:
-            while self._wake_r.recv(4096):
-                pass
-        except OSError:  # drained
-            pass
         with self.conn_lock:
             new, self._new_rtde = self._new_rtde, []
         self.rtde_conns = [c for c in self.rtde_conns if c.alive] + new
@@ -1813,7 +1796,7 @@ class Controller:
         """One controller cycle: the state, then a data package to each started client due this cycle
         (packed under the lock: one consistent state; written after it)."""
         self.tick_times.append(time.monotonic())
-        streaming = [c for c in self.rtde_conns if c.started and c.alive]
+        streaming = [c for c in self.rtde_conns if c.setup_done and c.alive]
         w = self.state
         packages = []
         with w.lock:

@@ -139,13 +139,15 @@ def chain(m: URModel, q) -> tuple[list, list, tuple, tuple]:
 def jacobian_rows(Z: list, O: list, p) -> list[list[float]]:
     """The geometric Jacobian of :func:`chain`'s frames at the point p, as six rows of floats
     (column i = (z_i x (p - o_i), z_i), as :func:`jacobian_from_frames`)."""
+    px, py, pz = p
     vx, vy, vz = [], [], []
     for (zx, zy, zz), (ox, oy, oz) in zip(Z, O):
-        rx, ry, rz = p[0] - ox, p[1] - oy, p[2] - oz
+        rx, ry, rz = px - ox, py - oy, pz - oz
         vx.append(zy * rz - zz * ry)
         vy.append(zz * rx - zx * rz)
         vz.append(zx * ry - zy * rx)
-    return [vx, vy, vz, [z[0] for z in Z], [z[1] for z in Z], [z[2] for z in Z]]
+    wx, wy, wz = zip(*Z)
+    return [vx, vy, vz, list(wx), list(wy), list(wz)]
 
 
 def jacobian_from_frames(F: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -170,15 +172,22 @@ def rotation_vector(R) -> list[float]:
     if th < 2.0:
         k = th / s
         return [sx * k, sy * k, sz * k]
-    # near pi: the axis from the symmetric part (1 - c) u u^T, its sign from s u
-    diag = [(r[i][i] - c) / (1.0 - c) for i in range(3)]
-    k = max(range(3), key=lambda i: diag[i])
-    u = [((r[i][k] + r[k][i]) / 2.0 - (c if i == k else 0.0)) / (1.0 - c) for i in range(3)]
-    n = math.sqrt(u[k])
-    u = [x / n for x in u]
-    if u[0] * sx + u[1] * sy + u[2] * sz < 0:
-        u = [-x for x in u]
-    return [x * th for x in u]
+    # near pi: the axis from the symmetric part (1 - c) u u^T (its largest diagonal entry's column), its
+    # sign from s u
+    d = 1.0 - c
+    diag0, diag1, diag2 = (r[0][0] - c) / d, (r[1][1] - c) / d, (r[2][2] - c) / d
+    k = 0
+    if diag1 > diag0:
+        k = 1
+    if diag2 > (diag1 if k else diag0):
+        k = 2
+    u0, u1, u2 = ((r[0][k] + r[k][0]) / 2.0 - (c if k == 0 else 0.0)) / d, \
+        ((r[1][k] + r[k][1]) / 2.0 - (c if k == 1 else 0.0)) / d, ((r[2][k] + r[k][2]) / 2.0 - (c if k == 2 else 0.0)) / d
+    n = math.sqrt((u0, u1, u2)[k])
+    u0, u1, u2 = u0 / n, u1 / n, u2 / n
+    if u0 * sx + u1 * sy + u2 * sz < 0:
+        u0, u1, u2 = -u0, -u1, -u2
+    return [u0 * th, u1 * th, u2 * th]
 
 
 def forward(m: URModel, q, T_flange_tcp: np.ndarray | None = None) -> np.ndarray:
