@@ -46,7 +46,6 @@ import struct
 import sys
 import threading
 import time
-import warnings
 
 import numpy as np
 
@@ -108,22 +107,38 @@ _IN_INT_NAMES = [f"input_int_register_{i}" for i in range(48)]
 _IN_DOUBLE_NAMES = [f"input_double_register_{i}" for i in range(48)]
 
 
-try:  # numpy's own kernel behind np.linalg.solve, without the checks around it (they cost more than it)
-    from numpy.linalg._umath_linalg import solve1 as _solve1
-
-    warnings.filterwarnings("ignore", message="invalid value encountered in solve1")  # singular: raised below
-except ImportError:  # pragma: no cover - another numpy: the public function
-    _solve1 = None
-
-
 def _solve(A: list, b: list) -> list[float]:
-    """x with A x = b (A square, rows of floats): LAPACK's gesv, as np.linalg.solve calls it; a singular
-    A raises numpy.linalg.LinAlgError as np.linalg.solve does."""
-    if _solve1 is None:
-        return np.linalg.solve(np.array(A), np.array(b)).tolist()
-    x = _solve1(np.array(A), np.array(b)).tolist()
-    if not math.isfinite(sum(x)):
-        raise np.linalg.LinAlgError("Singular matrix")
+    """x with A x = b for a small square system of floats: Gaussian elimination with partial pivoting
+    (LAPACK's gesv, as np.linalg.solve), in plain Python: for the Newton step of every cycle it costs
+    less than numpy's call, whose code is cold again at each cycle. A singular A raises
+    numpy.linalg.LinAlgError, as np.linalg.solve does."""
+    n = len(b)
+    M = [[*row, v] for row, v in zip(A, b)]
+    for k in range(n):
+        p, best = k, abs(M[k][k])
+        for i in range(k + 1, n):
+            v = abs(M[i][k])
+            if v > best:
+                p, best = i, v
+        if best == 0.0:  # singular (a NaN goes through, as with LAPACK: the result is NaN)
+            raise np.linalg.LinAlgError("Singular matrix")
+        if p != k:
+            M[k], M[p] = M[p], M[k]
+        rk = M[k]
+        pivot = rk[k]
+        for i in range(k + 1, n):
+            ri = M[i]
+            f = ri[k] / pivot
+            if f:
+                for j in range(k + 1, n + 1):
+                    ri[j] -= f * rk[j]
+    x = [0.0] * n
+    for k in range(n - 1, -1, -1):
+        rk = M[k]
+        acc = rk[n]
+        for j in range(k + 1, n):
+            acc -= rk[j] * x[j]
+        x[k] = acc / rk[k]
     return x
 
 
@@ -324,6 +339,7 @@ class ControllerState:
         self._kin_q = self._kin_tcp = self._tcp_src = None
         self._outputs = dict(_DEFAULT_OUTPUTS)  # updated in place every cycle (copied when frozen)
         self._sigma_countdown = 0
+        self._last_svd: tuple | None = None  # (smallest singular value, Jacobian rows) of the last SVD
         self._vmax_model = np.array(self.model.max_joint_speed)
         self._vmax = self._vmax_model * 1.001  # what _advance accepts
         self._vmax_f = tuple(self._vmax.tolist())
@@ -952,9 +968,9 @@ class ControllerState:
             return
         self._sigma_countdown -= 1
         if self._sigma_countdown <= 0:
-            self._sigma_countdown = SIGMA_EVERY  # an SVD every few cycles; the joint speed limit every cycle
-            sigma = urk.singularity_measure(self.jacobian())
-            if sigma < SINGULARITY_SIGMA:
+            self._sigma_countdown = SIGMA_EVERY  # checked every few cycles; the joint speed limit every cycle
+            sigma = self._smallest_singular_value_if_low()
+            if sigma is not None and sigma < SINGULARITY_SIGMA:
                 self.qd = _ZERO6
                 self._ref_at_tcp()
                 self.stop_program(f"close to a singularity (smallest singular value of the Jacobian {sigma:.4f})")
@@ -978,6 +994,24 @@ class ControllerState:
             self.counts["joint_speed_scaled"] += 1
             return
         self._advance(tuple([a + b for a, b in zip(q, dq)]), tuple([x / dt for x in dq]))
+
+    def _smallest_singular_value_if_low(self) -> float | None:
+        """The Jacobian's smallest singular value, or None when it certainly is not below
+        SINGULARITY_SIGMA: by Weyl's inequality sigma_min(J) >= sigma_min(J0) - |J - J0|_F, with J0 the
+        Jacobian of the last SVD (which is done again only when that bound no longer holds)."""
+        rows = self._jacobian_rows()
+        last = self._last_svd
+        if last is not None:
+            sigma0, rows0 = last
+            d2 = 0.0
+            for ra, rb in zip(rows, rows0):
+                for a, b in zip(ra, rb):
+                    d2 += (a - b) * (a - b)
+            if sigma0 - math.sqrt(d2) > SINGULARITY_SIGMA * (1.0 + 1e-9) + 1e-12:
+                return None
+        sigma = urk.singularity_measure(self.jacobian())
+        self._last_svd = (sigma, rows)
+        return sigma
 
     def _advance(self, q_new, qd) -> None:
         """Accept the new joint values unless they break a limit (then a protective stop, as a UR)."""
