@@ -107,41 +107,6 @@ _IN_INT_NAMES = [f"input_int_register_{i}" for i in range(48)]
 _IN_DOUBLE_NAMES = [f"input_double_register_{i}" for i in range(48)]
 
 
-def _solve(A: list, b: list) -> list[float]:
-    """x with A x = b for a small square system of floats: Gaussian elimination with partial pivoting
-    (LAPACK's gesv, as np.linalg.solve), in plain Python: for the Newton step of every cycle it costs
-    less than numpy's call, whose code is cold again at each cycle. A singular A raises
-    numpy.linalg.LinAlgError, as np.linalg.solve does."""
-    n = len(b)
-    M = [[*row, v] for row, v in zip(A, b)]
-    for k in range(n):
-        p, best = k, abs(M[k][k])
-        for i in range(k + 1, n):
-            v = abs(M[i][k])
-            if v > best:
-                p, best = i, v
-        if best == 0.0:  # singular (a NaN goes through, as with LAPACK: the result is NaN)
-            raise np.linalg.LinAlgError("Singular matrix")
-        if p != k:
-            M[k], M[p] = M[p], M[k]
-        rk = M[k]
-        pivot = rk[k]
-        for i in range(k + 1, n):
-            ri = M[i]
-            f = ri[k] / pivot
-            if f:
-                for j in range(k + 1, n + 1):
-                    ri[j] -= f * rk[j]
-    x = [0.0] * n
-    for k in range(n - 1, -1, -1):
-        rk = M[k]
-        acc = rk[n]
-        for j in range(k + 1, n):
-            acc -= rk[j] * x[j]
-        x[k] = acc / rk[k]
-    return x
-
-
 _input_plans: dict[tuple, tuple] = {}
 
 
@@ -975,9 +940,8 @@ class ControllerState:
                 self._ref_at_tcp()
                 self.stop_program(f"close to a singularity (smallest singular value of the Jacobian {sigma:.4f})")
                 return
-        try:
-            dq = _solve(self._jacobian_rows(), e)
-        except np.linalg.LinAlgError:  # exactly singular between two checks
+        dq = urk.solve_jacobian(self._Z, self._O, p, e)  # the Newton step J^-1 e
+        if dq is None:  # exactly singular between two checks
             self.qd = _ZERO6
             self._ref_at_tcp()
             self.stop_program("close to a singularity (singular Jacobian)")

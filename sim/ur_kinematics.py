@@ -150,6 +150,56 @@ def jacobian_rows(Z: list, O: list, p) -> list[list[float]]:
     return [vx, vy, vz, list(wx), list(wy), list(wz)]
 
 
+def _solve3(a, b, c, d, e, f, g, h, i, r0, r1, r2):
+    """x with [[a, b, c], [d, e, f], [g, h, i]] x = r (the adjugate over the determinant), None if singular."""
+    C00, C01, C02 = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * C00 + b * C01 + c * C02
+    if det == 0.0:
+        return None
+    C10, C11, C12 = c * h - b * i, a * i - c * g, b * g - a * h
+    C20, C21, C22 = b * f - c * e, c * d - a * f, a * e - b * d
+    return ((C00 * r0 + C10 * r1 + C20 * r2) / det, (C01 * r0 + C11 * r1 + C21 * r2) / det,
+            (C02 * r0 + C12 * r1 + C22 * r2) / det)
+
+
+def solve_jacobian(Z: list, O: list, p, b) -> list[float] | None:
+    """x with J x = b, J the geometric Jacobian of :func:`chain`'s frames at the point p (the six rows of
+    :func:`jacobian_rows`) and b = (v, w); None when J is singular. Two 3 x 3 systems instead of a 6 x 6
+    elimination, from the UR's structure: in the basis (e_r, e_t, e_z) that turns with the base (e_t the
+    horizontal axis of joints 2-4, e_r = e_t x e_z), joints 2-4 give no w_r, w_z or v_t (they turn about
+    e_t and move in the arm's plane), so (w_r, w_z, v_t) fix joints 1, 5, 6; w_t then gives the sum of
+    joints 2-4 and (v_r, v_z) the rest (a planar 3R arm). J is block triangular in that order:
+    det J = +-det(first) det(second)."""
+    s1, c1 = Z[1][0], -Z[1][1]  # e_t = (s1, -c1, 0) = Z[1] = Z[2] = Z[3], e_r = (c1, s1, 0)
+    px, py, pz = p
+    (ux, uy, uz), (wx, wy, wz) = Z[4], Z[5]
+    (ox, oy, oz), (qx, qy, qz) = O[4], O[5]
+    rx, ry, rz = px - ox, py - oy, pz - oz  # joints 5 and 6: v = z x (p - o)
+    v4x, v4y, v4z = uy * rz - uz * ry, uz * rx - ux * rz, ux * ry - uy * rx
+    rx, ry, rz = px - qx, py - qy, pz - qz
+    v5x, v5y, v5z = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx
+    bvx, bvy, bvz, bwx, bwy, bwz = b
+    pr, pt = c1 * px + s1 * py, s1 * px - c1 * py  # joint 1: w = e_z, v = e_z x p = pt e_r - pr e_t
+    first = _solve3(0.0, c1 * ux + s1 * uy, c1 * wx + s1 * wy,  # w_r
+                    1.0, uz, wz,  # w_z
+                    -pr, s1 * v4x - c1 * v4y, s1 * v5x - c1 * v5y,  # v_t
+                    c1 * bwx + s1 * bwy, bwz, s1 * bvx - c1 * bvy)
+    if first is None:
+        return None
+    x1, x5, x6 = first
+    # joints 2-4: w = e_t, v = e_t x (p - o) = (p - o).e_r e_z - (p - o).e_z e_r
+    (ax, ay, az), (bx, by, bz), (cx, cy, cz) = O[1], O[2], O[3]
+    second = _solve3(1.0, 1.0, 1.0,  # w_t
+                     az - pz, bz - pz, cz - pz,  # v_r
+                     c1 * (px - ax) + s1 * (py - ay), c1 * (px - bx) + s1 * (py - by), c1 * (px - cx) + s1 * (py - cy),
+                     (s1 * bwx - c1 * bwy) - (s1 * ux - c1 * uy) * x5 - (s1 * wx - c1 * wy) * x6,
+                     (c1 * bvx + s1 * bvy) - pt * x1 - (c1 * v4x + s1 * v4y) * x5 - (c1 * v5x + s1 * v5y) * x6,
+                     bvz - v4z * x5 - v5z * x6)
+    if second is None:
+        return None
+    return [x1, *second, x5, x6]
+
+
 def jacobian_from_frames(F: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Column i = (z_i x (p - o_i), z_i), z_i and o_i the axis and origin of joint i+1 (frame i)."""
     Z, R = F[:6, :3, 2], p - F[:6, :3, 3]
