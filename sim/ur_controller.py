@@ -222,6 +222,11 @@ class CartesianReference:
         return any(self.v) or any(self.w)
 
     @property
+    def at_rest(self) -> bool:
+        """At rest with nothing commanded: a step changes nothing."""
+        return self._pending is None and not (any(self.v) or any(self.w) or any(self._target_v) or any(self._target_w))
+
+    @property
     def twist(self) -> np.ndarray:
         return np.array(self.v + self.w)
 
@@ -874,6 +879,10 @@ class ControllerState:
 
     def cartesian_cycle(self, dt: float) -> None:
         arm = self.arm
+        if self.mode == "idle" and not self.sync_pending and not self._ref_was_moving and arm.at_rest \
+                and not any(self._qd):
+            self._ref_moving = False  # as below; the step and the tracking would change nothing
+            return
         if self.mode == "servo" and self.servo is not None:
             T_t, _t, lookahead, gain = self.servo
             T = arm.T_base_tcp
