@@ -511,3 +511,348 @@ def test_speedj_respects_the_joint_speed_limit_and_movej_lands_exactly():
     _run(c, 3.0)
     assert np.allclose(c.q, target, atol=1e-12) and not np.any(c.qd)
     assert c.out_int[2] & 32768 == 0  # the async operation ended
+
+
+# --- the per-cycle fast paths (compiled packers, float kinematics, inputs read once a cycle) ---------
+# They must give what the plain computations give, and never a stale state.
+
+# what ur-rtde 1.6.5's RTDEReceiveInterface and RTDEControlInterface ask for (e-Series)
+UR_RTDE_RECEIVE = (
+    "timestamp,target_q,target_qd,target_qdd,target_current,target_moment,actual_q,actual_qd,actual_current,"
+    "joint_control_output,actual_TCP_pose,actual_TCP_speed,actual_TCP_force,target_TCP_pose,target_TCP_speed,"
+    "actual_digital_input_bits,joint_temperatures,actual_execution_time,robot_mode,joint_mode,safety_mode,"
+    "actual_tool_accelerometer,speed_scaling,target_speed_fraction,actual_momentum,actual_main_voltage,"
+    "actual_robot_voltage,actual_robot_current,actual_joint_voltage,actual_digital_output_bits,runtime_state,"
+    "standard_analog_input0,standard_analog_input1,standard_analog_output0,standard_analog_output1,"
+    "robot_status_bits,safety_status_bits,ft_raw_wrench,payload,payload_cog,payload_inertia,output_int_register_2,"
+    + ",".join(f"output_int_register_{i}" for i in range(12, 20)) + ","
+    + ",".join(f"output_double_register_{i}" for i in range(12, 20))).split(",")
+UR_RTDE_CONTROL = ("timestamp,robot_status_bits,safety_status_bits,runtime_state,output_int_register_0,"
+                   "output_int_register_1,output_int_register_2," + ",".join(f"output_double_register_{i}" for i in range(6))
+                   ).split(",")
+
+
+def _output_recipes():
+    from servocell.sim import rtde_protocol as rp
+
+    return [rp.Recipe(1, names, rp.OUTPUTS) for names in (UR_RTDE_RECEIVE, UR_RTDE_CONTROL, list(rp.OUTPUTS))]
+
+
+def _unpack(recipe, package: bytes) -> dict:
+    from servocell.sim import rtde_protocol as rp
+
+    size, ptype = rp.HEADER.unpack_from(package)
+    assert size == len(package) and ptype == rp.DATA_PACKAGE
+    flat = recipe.struct.unpack_from(package, rp.HEADER.size)
+    assert flat[0] == recipe.id
+    out, k = {}, 1
+    for name, n in zip(recipe.names, recipe.sizes):
+        out[name] = flat[k] if n == 1 else list(flat[k:k + n])
+        k += n
+    return out
+
+
+def test_output_packers_give_the_bytes_of_the_output_table_in_every_state():
+    from servocell.drivers.ur import RobotMode
+    from servocell.sim.ur_controller import output_packer
+
+    c = _playing_controller()
+    recipes = _output_recipes()
+    seen = [set() for _ in recipes]
+
+    def check(what):
+        for k, r in enumerate(recipes):
+            fast, ref = output_packer(r)(c), r.pack_outputs(c.output_values())
+            assert fast == ref, (what, r.names[:3])
+            seen[k].add(fast[11:])  # after the header, the id and the timestamp
+
+    check("playing, at rest")
+    _command(c, 10, [0.03, -0.01, 0.02, 0.0, 0.1, -0.05, 1.0])  # speedL: Cartesian twist, q moving
+    _run(c, 0.2)
+    check("speedL")
+    _command(c, 9, [0.1, -0.2, 0.1, 0.3, 0.0, 0.2, 2.0])  # speedJ: the TCP twist from J qd
+    _run(c, 0.1)
+    check("speedJ")
+    c.apply_inputs({"speed_slider_mask": 1, "speed_slider_fraction": 0.5, "standard_digital_output_mask": 0x0F,
+                    "standard_digital_output": 0x05, "tool_digital_output_mask": 3, "tool_digital_output": 2,
+                    "standard_analog_output_mask": 2, "standard_analog_output_1": 0.7,
+                    "input_bit_registers0_to_31": 0xA5, "input_bit_registers32_to_63": 3})
+    c.digital_in, c.analog_in = 0x30005, [1.5, 2.5]
+    c.out_int[12], c.out_int[19], c.out_double[13], c.in_int[30], c.in_double[47] = 7, -3, 0.25, 11, -2.5
+    _run(c, 0.05)
+    check("slider, IO, registers")
+    _command(c, 15, [10.0])  # speedStop
+    _run(c, 0.3)
+    _command(c, 29, [0.0, 0.02, 0.1, 0.0, 0.0, 0.5])  # setTcp
+    c.script_cycle()
+    _command(c, 65, [1.5, 0.0, 0.01, 0.05, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0])  # setTargetPayload
+    c.script_cycle()
+    check("TCP offset, payload")
+    c.protective_stop("test")
+    check("protective stop")
+    c.emergency_stop()
+    assert c.robot_mode == RobotMode.POWER_OFF
+    check("emergency stop, powered off")
+    assert all(len(s) == 7 for s in seen[::2]), [len(s) for s in seen]  # every state packed differently
+
+
+def test_a_change_of_state_is_in_the_next_package():
+    """The kinematics are cached per q and TCP offset: a teleport, a new TCP offset, a command must show in
+    the package of the very next cycle, with the pose the forward kinematics give."""
+    from servocell.drivers.ur import RobotMode
+    from servocell.servo.geometry import T_from_ur_pose, ur_pose_from_T
+    from servocell.sim.ur_controller import output_packer
+
+    c = _playing_controller()
+    r = _output_recipes()[0]
+    pack = output_packer(r)
+
+    def package():
+        c.script_cycle()
+        c.motion_cycle(c.dt)
+        return _unpack(r, pack(c))
+
+    before = package()
+    q2 = np.array([np.pi - 0.2, -1.4, 1.7, -1.9, -1.5, 0.3])
+    c.set_q(q2)
+    after = package()
+    assert np.array_equal(after["actual_q"], q2) and not np.allclose(after["actual_q"], before["actual_q"])
+    assert np.allclose(after["actual_TCP_pose"], ur_pose_from_T(_fk("UR5e", q2)), atol=1e-12)
+    _command(c, 29, [0.0, 0.0, 0.1, 0.0, 0.0, 0.0])  # setTcp: the TCP moves, q stays
+    tcp = package()
+    assert np.array_equal(tcp["actual_q"], q2)
+    assert np.allclose(tcp["actual_TCP_pose"], ur_pose_from_T(_fk("UR5e", q2, T_from_ur_pose([0, 0, 0.1, 0, 0, 0]))),
+                       atol=1e-12)
+    _command(c, 10, [0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 100.0])  # speedL, reached in one cycle (100 m/s^2 > 0.05 / dt)
+    moving = package()
+    assert moving["actual_TCP_speed"][0] == pytest.approx(0.05) and not np.array_equal(moving["actual_q"], q2)
+    assert np.allclose(moving["actual_TCP_pose"], ur_pose_from_T(_fk("UR5e", c.q, T_from_ur_pose([0, 0, 0.1, 0, 0, 0]))),
+                       atol=1e-12)
+    c.robot_mode = RobotMode.POWER_OFF  # as the dashboard's "power off": the joint voltages drop at once
+    off = package()
+    assert off["actual_joint_voltage"] == [0.0] * 6 and off["robot_mode"] == RobotMode.POWER_OFF
+
+
+def test_the_float_reference_moves_as_sim_arm():
+    """CartesianReference (the emulator's per-cycle Cartesian reference) against sim.arm.SimArm with the
+    same commands, limits and steps."""
+    import dataclasses
+
+    from servocell.drivers.interfaces import ArmLimits
+    from servocell.servo.geometry import T_from_ur_pose
+    from servocell.sim.arm import SimArm
+    from servocell.sim.ur_controller import CartesianReference
+
+    rng = np.random.default_rng(21)
+    T0 = T_from_ur_pose([0.4, 0.1, 0.3, 0.2, 3.0, -0.1])
+    base = ArmLimits(max_linear_speed=0.3, max_angular_speed=0.8, max_linear_accel=2.0, max_angular_accel=3.0)
+    a, b = CartesianReference(T0, base), SimArm(T0, limits=base)
+    for k in range(600):
+        if k % 50 == 0:
+            lim = dataclasses.replace(base, max_linear_accel=float(rng.uniform(0.2, 5)),
+                                      max_angular_accel=float(rng.uniform(0.2, 5)))
+            a.limits = b.limits = lim
+        if k % 7 == 0:
+            tw = rng.normal(size=6) * 0.3  # often beyond the speed limits: clamped, direction kept
+            assert a.speed_base(list(tw)) == b.speed_base(tw)
+        if k == 300:
+            a.stop()
+            b.stop()
+        if k == 450:
+            a.set_pose(T0)
+            b.set_pose(T0)
+        dt = float(rng.uniform(0.001, 0.01))
+        a.step(dt)
+        b.step(dt)
+        assert np.allclose(a.T_base_tcp, b.T_base_tcp, rtol=0, atol=1e-12), k
+        assert np.allclose(a.twist, b.twist, rtol=0, atol=1e-12), k
+    assert not a.speed_base([np.nan, 0, 0, 0, 0, 0])
+
+
+def test_the_singularity_check_skips_only_svds_that_could_not_stop_the_arm():
+    """Between two SVDs the check bounds the smallest singular value (Weyl): the arm must stop at the
+    same cycle, in the same place, as with an SVD at every check."""
+    from servocell.sim import ur_kinematics as urk
+
+    runs = []
+    for always in (False, True):
+        c = _playing_controller([np.pi, -1.2, 0.5, -1.2, -1.57, 0.0])
+        svds = []
+        plain = c._smallest_singular_value_if_low
+
+        def counted(plain=plain, c=c, always=always):
+            if always:
+                c._last_svd = None
+            s = plain()
+            svds.append(s is not None)
+            return s
+
+        c._smallest_singular_value_if_low = counted
+        p = np.array(c.tcp_pose()[:3])
+        out = np.r_[p[:2] / np.linalg.norm(p[:2]), 0.0]
+        _command(c, 10, list(0.2 * out) + [0, 0, 0, 1.0])  # radially outward: the elbow stretches
+        cycles = 0
+        while c.runtime_state == 2 and cycles < 2000:
+            c.script_cycle()
+            c.motion_cycle(c.dt)
+            cycles += 1
+        runs.append((cycles, c.q.copy(), [e.split(" ", 1)[1] for e in c.events], svds))
+        assert urk.singularity_measure(c.jacobian()) < 0.006  # stopped where it is close to singular
+    (n1, q1, ev1, svd1), (n2, q2, ev2, svd2) = runs
+    assert n1 == n2 < 2000 and np.array_equal(q1, q2) and ev1 == ev2
+    assert any("close to a singularity" in e for e in ev1)
+    assert all(svd2) and sum(svd1) < len(svd1) / 2  # most SVDs were skipped, none that mattered
+
+
+def _rtde_pair(ctrl, input_names=None, output_names=None):
+    """An RTDEConnection of ``ctrl`` on a loopback TCP connection (the kernel stamps its packages), set up
+    as ur-rtde would set it up; returns it and the client's socket."""
+    import socket
+
+    from servocell.sim import rtde_protocol as rp
+    from servocell.sim.ur_controller import RTDEConnection, output_packer
+
+    with socket.create_server(("127.0.0.1", 0)) as srv:
+        b = socket.create_connection(srv.getsockname())
+        a, _ = srv.accept()
+    conn = RTDEConnection(ctrl, a)
+    if input_names:
+        conn.inputs[1] = rp.Recipe(1, input_names, rp.INPUTS)
+        conn.setup_done = True
+    if output_names:
+        conn.output = rp.Recipe(1, output_names, rp.OUTPUTS)
+        conn.packer = output_packer(conn.output)
+        conn.started = conn.setup_done = True
+    ctrl.rtde_conns.append(conn)
+    return conn, b
+
+
+def _input_package(recipe, values) -> bytes:
+    import struct
+
+    from servocell.sim import rtde_protocol as rp
+
+    fmt = ">B" + "".join(rp.TYPE_FORMATS[t] for t in recipe.types)
+    return rp.pack(rp.DATA_PACKAGE, struct.pack(fmt, recipe.id, *values))
+
+
+def test_inputs_are_read_once_a_cycle_with_their_arrival_time_and_a_repeat_is_never_stale():
+    from servocell.sim.ur_controller import Controller
+
+    ctrl = Controller("127.0.0.1", "5.11.1", 0, np.array([0.4, 0.0, 0.4, 0.0, 3.14159, 0.0]), 0.2)
+    w = ctrl.state
+    w.start_program()
+    speed_names = ["input_int_register_0"] + [f"input_double_register_{i}" for i in range(7)]
+    a, peer_a = _rtde_pair(ctrl, speed_names)
+    b, peer_b = _rtde_pair(ctrl, ["input_int_register_0"])  # another client writing the same register
+    speedl = _input_package(a.inputs[1], [10, 0.02, 0, 0, 0, 0, 0, 0.5])
+    try:
+        assert a._stamps  # the kernel's receive times
+        t_sent = time.monotonic()
+        peer_a.sendall(speedl)
+        time.sleep(0.01)
+        t_tick = time.monotonic()
+        assert w.in_int[0] == 0 and w.counts["input_packages"] == 0  # nothing read before the cycle
+        ctrl._tick()
+        assert w.in_int[0] == 10 and w.in_double[6] == 0.5 and w.mode == "speed"
+        assert t_sent <= w.last_input_time < t_tick  # when it arrived, not when the cycle read it
+        assert w.speedl_arrivals[-1] == w.last_input_time
+        peer_b.sendall(_input_package(b.inputs[1], [0]))  # the other client clears the command register
+        ctrl._tick()
+        assert w.in_int[0] == 0
+        for k in range(2):  # the same package as before: applied again (the other client wrote in between)
+            peer_a.sendall(speedl)
+            ctrl._tick()
+            assert w.in_int[0] == 10 and w.counts["input_packages"] == 3 + k
+        assert len(w.speedl_arrivals) == 3
+        w.in_double[0] = 0.0  # a change that no package made: only a package changes the registers, but a
+        peer_a.sendall(speedl)  # repeat is skipped only while no other input was applied since
+        ctrl._tick()
+        assert w.counts["input_packages"] == 5
+    finally:
+        for s in (peer_a, peer_b):
+            s.close()
+        for c in list(ctrl.rtde_conns):
+            c.close()
+
+
+def test_a_repeated_io_package_is_applied_again():
+    from servocell.sim.ur_controller import Controller
+
+    ctrl = Controller("127.0.0.1", "5.11.1", 0, np.array([0.4, 0.0, 0.4, 0.0, 3.14159, 0.0]), 0.2)
+    w = ctrl.state
+    io, peer = _rtde_pair(ctrl, ["input_int_register_23", "speed_slider_mask", "speed_slider_fraction"])
+    pkg = _input_package(io.inputs[1], [0, 1, 0.5])
+    try:
+        peer.sendall(pkg)
+        ctrl._tick()
+        assert w.slider == 0.5
+        w.slider = 1.0
+        peer.sendall(pkg)
+        ctrl._tick()
+        assert w.slider == 0.5 and sum("speed slider" in e for e in w.events) == 2
+    finally:
+        peer.close()
+        io.close()
+
+
+def test_a_client_that_stops_reading_then_dies_does_not_stop_the_controller():
+    """A stalled client: its socket fills up, the tick goes on (only the newest packages wait); then it
+    dies with data still queued for it. The controller keeps serving the others."""
+    import socket
+    import struct
+    import threading
+
+    from servocell.sim import rtde_protocol as rp
+    from servocell.sim.ur_controller import RTDE_PORT, Controller, free_loopback_address
+
+    host = free_loopback_address()
+    ctrl = Controller(host, "5.11.1", 30100, np.array([0.4, 0.0, 0.4, 0.0, 3.14159, 0.0]), 0.2)
+    loop = threading.Thread(target=ctrl.run, daemon=True)
+    loop.start()
+
+    def client(rcvbuf=None):
+        s = socket.socket()
+        if rcvbuf:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+        s.settimeout(5.0)
+        end = time.monotonic() + 5
+        while True:
+            try:
+                s.connect((host, RTDE_PORT))
+                break
+            except OSError:
+                if time.monotonic() > end:
+                    raise
+                time.sleep(0.02)
+
+        def request(ptype, payload=b""):
+            s.sendall(rp.pack(ptype, payload))
+            size, got = rp.HEADER.unpack(s.recv(3, socket.MSG_WAITALL))
+            body = s.recv(size - 3, socket.MSG_WAITALL)
+            assert got == ptype, (got, ptype)
+            return body
+
+        assert request(rp.REQUEST_PROTOCOL_VERSION, struct.pack(">H", 2)) == b"\x01"
+        assert request(rp.SETUP_OUTPUTS, struct.pack(">d", 500.0) + ",".join(rp.OUTPUTS).encode())[0] == 1
+        assert request(rp.START) == b"\x01"
+        return s
+
+    try:
+        stalled = client(rcvbuf=4096)
+        assert wait_for(lambda: any(c.wants_write() for c in ctrl.rtde_conns), 10.0), "the socket never filled"
+        queued = [c for c in ctrl.rtde_conns if c.wants_write()][0]
+        ticks = ctrl.ticks
+        assert wait_for(lambda: ctrl.ticks > ticks + 20, 5.0)  # the tick goes on
+        assert len(queued.queue) <= queued.QUEUE and queued.alive
+        stalled.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        stalled.close()  # a reset, with packages still queued
+        assert wait_for(lambda: not queued.alive and queued not in ctrl.rtde_conns, 5.0)
+        fresh = client()
+        size, ptype = rp.HEADER.unpack(fresh.recv(3, socket.MSG_WAITALL))
+        assert ptype == rp.DATA_PACKAGE and loop.is_alive()
+        fresh.close()
+    finally:
+        ctrl.running = False
+        loop.join(5.0)
+    assert not loop.is_alive()

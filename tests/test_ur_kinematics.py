@@ -99,3 +99,40 @@ def test_rotation_vector_matches_servo_geometry_up_to_pi():
         th = np.pi - 1e-6 * rng.uniform() if k % 3 == 0 else rng.uniform(0, np.pi)
         R = rotation_from_thetau(u / np.linalg.norm(u) * th)
         assert np.allclose(urk.rotation_vector(R), thetau_from_rotation(R), atol=1e-9)
+
+
+def test_the_float_chain_is_joint_frames_for_every_model():
+    """sim.ur_kinematics.chain (the emulator's per-cycle forward kinematics, plain floats) against the
+    product of the DH transforms, and its Jacobian rows against jacobian_from_frames."""
+    rng = np.random.default_rng(11)
+    for name in sorted(urk.MODELS):
+        m = urk.model(name)
+        for _ in range(40):
+            q = rng.uniform(-2 * np.pi, 2 * np.pi, 6)
+            F = urk.joint_frames(m, q)
+            Z, O, R, o = urk.chain(m, q.tolist())
+            assert np.allclose(np.array(Z), F[:6, :3, 2], rtol=0, atol=1e-13)
+            assert np.allclose(np.array(O), F[:6, :3, 3], rtol=0, atol=1e-13)
+            assert np.allclose(np.array(R).T, F[6, :3, :3], rtol=0, atol=1e-13)  # R: three columns
+            assert np.allclose(o, F[6, :3, 3], rtol=0, atol=1e-13)
+            p = F[6, :3, 3] + rng.normal(size=3) * 0.1  # a TCP away from the flange
+            assert np.allclose(np.array(urk.jacobian_rows(Z, O, p)), urk.jacobian_from_frames(F, p), rtol=0, atol=1e-13)
+
+
+def test_solve_jacobian_is_the_inverse_of_the_jacobian():
+    rng = np.random.default_rng(12)
+    for name in sorted(urk.MODELS):
+        m = urk.model(name)
+        for _ in range(60):
+            q = rng.uniform(-2 * np.pi, 2 * np.pi, 6)
+            Z, O, _R, o = urk.chain(m, q.tolist())
+            p = np.array(o) + rng.normal(size=3) * 0.1
+            J = np.array(urk.jacobian_rows(Z, O, p))
+            b = rng.normal(size=6) * 1e-3
+            x = np.array(urk.solve_jacobian(Z, O, p.tolist(), b.tolist()))
+            # to the accuracy any solver has on this matrix (its condition number)
+            assert np.abs(J @ x - b).max() <= 1e-14 * np.linalg.cond(J) * np.abs(b).max() + 1e-18
+            assert np.allclose(x, np.linalg.solve(J, b), rtol=1e-12 * np.linalg.cond(J), atol=1e-15)
+    m = urk.model("UR5e")
+    Z, O, _R, o = urk.chain(m, [0.1, -1.0, 1.0, -1.0, 0.0, 0.3])  # q5 = 0: a wrist singularity
+    assert urk.solve_jacobian(Z, O, o, [1e-3, 0, 0, 0, 0, 0]) is None
