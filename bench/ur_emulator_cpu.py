@@ -190,8 +190,9 @@ def main(argv: list[str] | None = None) -> int:
                 ratio = f"{cpu / base:7.2f}" if args.baseline and name == "current" and base > 0 else ""
                 each = "/".join(f"{r[state]['cpu_pct']:.1f}" for r in rs)
                 hz = med(rs, state, "speedl_hz")
-                print(f"{version:8s} {state:8s} {name:18s} {cpu:6.1f} {each:>18s} {med(rs, state, 'period_mean_ms'):9.3f} "
-                      f"{med(rs, state, 'period_p99_ms'):7.3f} {'' if math.isnan(hz) else f'{hz:9.1f}':>9s} {ratio}")
+                hz_s = "" if math.isnan(hz) else f"{hz:9.1f}"
+                print(f"{version:8s} {state:8s} {name:18s} {cpu:6.1f} {each:>18s} "
+                      f"{med(rs, state, 'period_mean_ms'):9.3f} {med(rs, state, 'period_p99_ms'):7.3f} {hz_s:>9s} {ratio}")
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "runs": runs}, indent=1))
     return 0

@@ -26,9 +26,10 @@ Serves on ``--host``:
 
 The arm is joint-space truth: q of a UR model (``--model``, sim/ur_kinematics.py), the TCP its forward
 kinematics times the TCP offset; Cartesian commands drive a Cartesian reference (a
-:class:`CartesianReference`: sim.arm.SimArm's model in plain floats) which the joints follow through the Jacobian, stepped in real time by the
-controller tick. When the controller-side watchdog (``setWatchdog``) sees no input package for longer
-than its period, the program is stopped and the arm brought to rest, as on the real controller.
+:class:`CartesianReference`: sim.arm.SimArm's model in plain floats) which the joints follow through the
+Jacobian, stepped in real time by the controller tick. When the controller-side watchdog (``setWatchdog``)
+sees no input package for longer than its period, the program is stopped and the arm brought to rest, as
+on the real controller.
 """
 
 from __future__ import annotations
@@ -259,9 +260,12 @@ class CartesianReference:
         e10, e11, e12 = b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x
         e20, e21, e22 = b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self.R
-        self.R = ((e00 * r00 + e01 * r10 + e02 * r20, e00 * r01 + e01 * r11 + e02 * r21, e00 * r02 + e01 * r12 + e02 * r22),
-                  (e10 * r00 + e11 * r10 + e12 * r20, e10 * r01 + e11 * r11 + e12 * r21, e10 * r02 + e11 * r12 + e12 * r22),
-                  (e20 * r00 + e21 * r10 + e22 * r20, e20 * r01 + e21 * r11 + e22 * r21, e20 * r02 + e21 * r12 + e22 * r22))
+        self.R = ((e00 * r00 + e01 * r10 + e02 * r20, e00 * r01 + e01 * r11 + e02 * r21,
+                   e00 * r02 + e01 * r12 + e02 * r22),
+                  (e10 * r00 + e11 * r10 + e12 * r20, e10 * r01 + e11 * r11 + e12 * r21,
+                   e10 * r02 + e11 * r12 + e12 * r22),
+                  (e20 * r00 + e21 * r10 + e22 * r20, e20 * r01 + e21 * r11 + e22 * r21,
+                   e20 * r02 + e21 * r12 + e22 * r22))
 
 
 def _fmt(values) -> str:
@@ -1208,8 +1212,8 @@ class RTDEConnection:
     """One RTDE client, served by the controller's own loop (:meth:`Controller.run`): a non-blocking
     socket, no threads. Until the client starts the stream (or sends data) its requests are answered as
     they arrive; then what it sends is read at the start of each controller cycle, as a controller samples
-    its inputs once a cycle (input packages keep the kernel's receive time: the watchdog and ``cmd_stats`` see when
-    they arrived). The tick queues the data packages, of which only the newest ``QUEUE`` wait when the
+    its inputs once a cycle (input packages keep the kernel's receive time: the watchdog and ``cmd_stats``
+    see when they arrived). The tick queues the data packages, of which only the newest ``QUEUE`` wait when the
     client does not read (a stalled client cannot stall the tick)."""
 
     QUEUE = 8

@@ -231,8 +231,9 @@ def rotation_vector(R) -> list[float]:
         k = 1
     if diag2 > (diag1 if k else diag0):
         k = 2
-    u0, u1, u2 = ((r[0][k] + r[k][0]) / 2.0 - (c if k == 0 else 0.0)) / d, \
-        ((r[1][k] + r[k][1]) / 2.0 - (c if k == 1 else 0.0)) / d, ((r[2][k] + r[k][2]) / 2.0 - (c if k == 2 else 0.0)) / d
+    u0 = ((r[0][k] + r[k][0]) / 2.0 - (c if k == 0 else 0.0)) / d
+    u1 = ((r[1][k] + r[k][1]) / 2.0 - (c if k == 1 else 0.0)) / d
+    u2 = ((r[2][k] + r[k][2]) / 2.0 - (c if k == 2 else 0.0)) / d
     n = math.sqrt((u0, u1, u2)[k])
     u0, u1, u2 = u0 / n, u1 / n, u2 / n
     if u0 * sx + u1 * sy + u2 * sz < 0:

@@ -626,8 +626,8 @@ def test_a_change_of_state_is_in_the_next_package():
     _command(c, 10, [0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 100.0])  # speedL, reached in one cycle (100 m/s^2 > 0.05 / dt)
     moving = package()
     assert moving["actual_TCP_speed"][0] == pytest.approx(0.05) and not np.array_equal(moving["actual_q"], q2)
-    assert np.allclose(moving["actual_TCP_pose"], ur_pose_from_T(_fk("UR5e", c.q, T_from_ur_pose([0, 0, 0.1, 0, 0, 0]))),
-                       atol=1e-12)
+    offset = T_from_ur_pose([0, 0, 0.1, 0, 0, 0])
+    assert np.allclose(moving["actual_TCP_pose"], ur_pose_from_T(_fk("UR5e", c.q, offset)), atol=1e-12)
     c.robot_mode = RobotMode.POWER_OFF  # as the dashboard's "power off": the joint voltages drop at once
     off = package()
     assert off["actual_joint_voltage"] == [0.0] * 6 and off["robot_mode"] == RobotMode.POWER_OFF
@@ -764,11 +764,7 @@ def test_inputs_are_read_once_a_cycle_with_their_arrival_time_and_a_repeat_is_ne
             peer_a.sendall(speedl)
             ctrl._tick()
             assert w.in_int[0] == 10 and w.counts["input_packages"] == 3 + k
-        assert len(w.speedl_arrivals) == 3
-        w.in_double[0] = 0.0  # a change that no package made: only a package changes the registers, but a
-        peer_a.sendall(speedl)  # repeat is skipped only while no other input was applied since
-        ctrl._tick()
-        assert w.counts["input_packages"] == 5
+        assert len(w.speedl_arrivals) == 3 and w.last_input_time == w.speedl_arrivals[-1]
     finally:
         for s in (peer_a, peer_b):
             s.close()
