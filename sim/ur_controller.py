@@ -60,6 +60,7 @@ _QUICKACK = getattr(socket, "TCP_QUICKACK", None)
 # the kernel's receive time of each read (Linux SO_TIMESTAMPNS: struct timespec, CLOCK_REALTIME)
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 _TIMESPEC = struct.Struct("@qq")
+_ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size)
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT, CONTROL_PORT = 30004, 29999, 30003, 30100
 PRIMARY_PORT, SECONDARY_PORT = 30001, 30002  # accept programs as the script port (no state stream)
 
@@ -1173,16 +1174,21 @@ def output_packer(recipe: rp.Recipe):
         return fn
     if not recipe.valid:
         raise ValueError(f"recipe with unknown outputs: {recipe.names}")
-    args, needs = [], set()
+    args, needs, fmt = [], set(), ">HBB"
     for name in recipe.names:
+        f = rp.TYPE_FORMATS[rp.OUTPUTS[name]]
         expr = _OUTPUT_EXPRESSIONS.get(name)
         if expr is None:  # a constant: the output's default
             value = _DEFAULT_OUTPUTS[name]
+            if not any(value if isinstance(value, tuple) else (value,)):  # zero: zero bytes, no argument
+                fmt += f"{struct.calcsize('>' + f)}x"
+                continue
             expr = "*" + repr(tuple(value)) if isinstance(value, tuple) else repr(value)
         needs |= {k for k in _PACK_LOCALS if re.search(rf"\*{k}\b", expr)}
         args.append(expr)
-    body = recipe.struct.format.lstrip(">")[1:]  # the recipe's struct is ">B" (its id) + the outputs
-    packer = struct.Struct(">HBB" + body)
+        fmt += f
+    packer = struct.Struct(fmt)
+    assert packer.size == recipe.struct.size + 3  # the header (3 bytes) + the recipe's layout
     lines = ["def pack(s):"] + [f"    {_PACK_LOCALS[k]}" for k in sorted(needs)]
     lines.append(f"    return _S.pack({packer.size}, {rp.DATA_PACKAGE}, {recipe.id}, {', '.join(args)})")
     ns = {"_S": packer, "RUNNING": int(RobotMode.RUNNING), "IDLE": int(RobotMode.IDLE)}
@@ -1230,7 +1236,10 @@ class RTDEConnection:
         self.alive = True
         self.queue: collections.deque = collections.deque(maxlen=self.QUEUE)
         self._sending = b""  # the package being written (never dropped half-way)
-        self._inbuf = bytearray()
+        self._inbuf = bytearray()  # what was read and is not a whole package yet
+        self._rbuf = bytearray(65536)  # what one read takes
+        self._rview = memoryview(self._rbuf)
+        self._rbufs = [self._rbuf]
         self._arrived: float | None = None  # the receive time of the bytes being handled
         self._last_input: tuple | None = None  # (payload, ControllerState.input_seq after it, its values)
         self._stamps = False
@@ -1289,25 +1298,28 @@ class RTDEConnection:
 
     # --- reading -------------------------------------------------------------------------------
     def on_readable(self) -> None:
+        """Read what the client sent (into a buffer kept for it: no allocation per read) and handle its
+        complete packages."""
         arrived = None
         try:
             if self._stamps:
-                chunk, anc, _flags, _addr = self.sock.recvmsg(65536, socket.CMSG_SPACE(_TIMESPEC.size))
+                n, anc, _flags, _addr = self.sock.recvmsg_into(self._rbufs, _ANC_SIZE)
                 for level, kind, data in anc:
-                    if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+                    if kind == _SO_TIMESTAMPNS and level == socket.SOL_SOCKET and len(data) >= _TIMESPEC.size:
                         sec, nsec = _TIMESPEC.unpack_from(data)
                         arrived = sec + nsec * 1e-9 - (time.time() - time.monotonic())
             else:
-                chunk = self.sock.recv(65536)
+                n = self.sock.recv_into(self._rbuf)
         except (BlockingIOError, InterruptedError):
             return
         except OSError:
             self.close()
             return
-        if not chunk:
+        if not n:
             self.close()
             return
-        self._arrived = min(arrived, time.monotonic()) if arrived is not None else time.monotonic()
+        now = time.monotonic()
+        self._arrived = now if arrived is None or arrived > now else arrived
         if _QUICKACK is not None and (not self.started or self.decimation > 1):
             # acknowledge at once: ur-rtde's IO interface (no output stream) holds its next small package
             # until our ACK; a client streaming at the controller rate gets it with every cycle's package
@@ -1316,7 +1328,7 @@ class RTDEConnection:
             except OSError:
                 pass
         buf = self._inbuf
-        buf += chunk
+        buf += self._rview[:n]
         while len(buf) >= 3 and self.alive:
             size, ptype = rp.HEADER.unpack_from(buf)
             size = max(size, 3)
