@@ -104,6 +104,102 @@ def joint_frames(m: URModel, q) -> np.ndarray:
     return F
 
 
+def chain(m: URModel, q) -> tuple[list, list, tuple, tuple]:
+    """The transforms of :func:`joint_frames` in plain floats, for the emulator's every cycle (numpy's
+    per-call overhead dominates on 4x4 matrices): ``(Z, O, R, o)`` with ``Z[i]``, ``O[i]`` the z axis
+    and origin of frame i = 0..5 (joint i+1 turns about Z[i] through O[i]) and ``R`` (three columns),
+    ``o`` the flange's rotation and origin, all in the base frame.
+
+    The product of the DH transforms written out for the UR's alphas (pi/2, 0, 0, pi/2, -pi/2, 0), with
+    cos and sin of the alphas exactly 0 and +-1 (joint_frames' are 6e-17 beside them): joints 2, 3, 4
+    turn about one horizontal axis (s1, -c1, 0), so frames 2-4 need only the sums q2 + q3 (+ q4)."""
+    q1, q2, q3, q4, q5, q6 = q
+    d1, a2, a3, d4, d5, d6 = m.d1, m.a2, m.a3, m.d4, m.d5, m.d6
+    c1, s1 = math.cos(q1), math.sin(q1)
+    c2, s2 = math.cos(q2), math.sin(q2)
+    c23, s23 = math.cos(q2 + q3), math.sin(q2 + q3)
+    c234, s234 = math.cos(q2 + q3 + q4), math.sin(q2 + q3 + q4)
+    c5, s5 = math.cos(q5), math.sin(q5)
+    c6, s6 = math.cos(q6), math.sin(q6)
+    h = (s1, -c1, 0.0)  # the axis of joints 2, 3, 4
+    o2 = (a2 * c1 * c2, a2 * s1 * c2, d1 + a2 * s2)
+    o3 = (o2[0] + a3 * c1 * c23, o2[1] + a3 * s1 * c23, o2[2] + a3 * s23)
+    x4 = (c1 * c234, s1 * c234, s234)  # frame 4: columns x4, h, z4
+    z4 = (c1 * s234, s1 * s234, -c234)
+    o4 = (o3[0] + d4 * s1, o3[1] - d4 * c1, o3[2])
+    x5 = (c5 * x4[0] + s5 * s1, c5 * x4[1] - s5 * c1, c5 * x4[2])  # frame 5: columns x5, -z4, z5
+    z5 = (c5 * s1 - s5 * x4[0], -c5 * c1 - s5 * x4[1], -s5 * x4[2])
+    o5 = (o4[0] + d5 * z4[0], o4[1] + d5 * z4[1], o4[2] + d5 * z4[2])
+    x6 = (c6 * x5[0] - s6 * z4[0], c6 * x5[1] - s6 * z4[1], c6 * x5[2] - s6 * z4[2])
+    y6 = (-s6 * x5[0] - c6 * z4[0], -s6 * x5[1] - c6 * z4[1], -s6 * x5[2] - c6 * z4[2])
+    o6 = (o5[0] + d6 * z5[0], o5[1] + d6 * z5[1], o5[2] + d6 * z5[2])
+    return [(0.0, 0.0, 1.0), h, h, h, z4, z5], [(0.0, 0.0, 0.0), (0.0, 0.0, d1), o2, o3, o4, o5], (x6, y6, z5), o6
+
+
+def jacobian_rows(Z: list, O: list, p) -> list[list[float]]:
+    """The geometric Jacobian of :func:`chain`'s frames at the point p, as six rows of floats
+    (column i = (z_i x (p - o_i), z_i), as :func:`jacobian_from_frames`)."""
+    px, py, pz = p
+    vx, vy, vz = [], [], []
+    for (zx, zy, zz), (ox, oy, oz) in zip(Z, O):
+        rx, ry, rz = px - ox, py - oy, pz - oz
+        vx.append(zy * rz - zz * ry)
+        vy.append(zz * rx - zx * rz)
+        vz.append(zx * ry - zy * rx)
+    wx, wy, wz = zip(*Z)
+    return [vx, vy, vz, list(wx), list(wy), list(wz)]
+
+
+def _solve3(a, b, c, d, e, f, g, h, i, r0, r1, r2):
+    """x with [[a, b, c], [d, e, f], [g, h, i]] x = r (the adjugate over the determinant), None if singular."""
+    C00, C01, C02 = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * C00 + b * C01 + c * C02
+    if det == 0.0:
+        return None
+    C10, C11, C12 = c * h - b * i, a * i - c * g, b * g - a * h
+    C20, C21, C22 = b * f - c * e, c * d - a * f, a * e - b * d
+    return ((C00 * r0 + C10 * r1 + C20 * r2) / det, (C01 * r0 + C11 * r1 + C21 * r2) / det,
+            (C02 * r0 + C12 * r1 + C22 * r2) / det)
+
+
+def solve_jacobian(Z: list, O: list, p, b) -> list[float] | None:
+    """x with J x = b, J the geometric Jacobian of :func:`chain`'s frames at the point p (the six rows of
+    :func:`jacobian_rows`) and b = (v, w); None when J is singular. Two 3 x 3 systems instead of a 6 x 6
+    elimination, from the UR's structure: in the basis (e_r, e_t, e_z) that turns with the base (e_t the
+    horizontal axis of joints 2-4, e_r = e_t x e_z), joints 2-4 give no w_r, w_z or v_t (they turn about
+    e_t and move in the arm's plane), so (w_r, w_z, v_t) fix joints 1, 5, 6; w_t then gives the sum of
+    joints 2-4 and (v_r, v_z) the rest (a planar 3R arm). J is block triangular in that order:
+    det J = +-det(first) det(second)."""
+    s1, c1 = Z[1][0], -Z[1][1]  # e_t = (s1, -c1, 0) = Z[1] = Z[2] = Z[3], e_r = (c1, s1, 0)
+    px, py, pz = p
+    (ux, uy, uz), (wx, wy, wz) = Z[4], Z[5]
+    (ox, oy, oz), (qx, qy, qz) = O[4], O[5]
+    rx, ry, rz = px - ox, py - oy, pz - oz  # joints 5 and 6: v = z x (p - o)
+    v4x, v4y, v4z = uy * rz - uz * ry, uz * rx - ux * rz, ux * ry - uy * rx
+    rx, ry, rz = px - qx, py - qy, pz - qz
+    v5x, v5y, v5z = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx
+    bvx, bvy, bvz, bwx, bwy, bwz = b
+    pr, pt = c1 * px + s1 * py, s1 * px - c1 * py  # joint 1: w = e_z, v = e_z x p = pt e_r - pr e_t
+    first = _solve3(0.0, c1 * ux + s1 * uy, c1 * wx + s1 * wy,  # w_r
+                    1.0, uz, wz,  # w_z
+                    -pr, s1 * v4x - c1 * v4y, s1 * v5x - c1 * v5y,  # v_t
+                    c1 * bwx + s1 * bwy, bwz, s1 * bvx - c1 * bvy)
+    if first is None:
+        return None
+    x1, x5, x6 = first
+    # joints 2-4: w = e_t, v = e_t x (p - o) = (p - o).e_r e_z - (p - o).e_z e_r
+    (ax, ay, az), (bx, by, bz), (cx, cy, cz) = O[1], O[2], O[3]
+    second = _solve3(1.0, 1.0, 1.0,  # w_t
+                     az - pz, bz - pz, cz - pz,  # v_r
+                     c1 * (px - ax) + s1 * (py - ay), c1 * (px - bx) + s1 * (py - by), c1 * (px - cx) + s1 * (py - cy),
+                     (s1 * bwx - c1 * bwy) - (s1 * ux - c1 * uy) * x5 - (s1 * wx - c1 * wy) * x6,
+                     (c1 * bvx + s1 * bvy) - pt * x1 - (c1 * v4x + s1 * v4y) * x5 - (c1 * v5x + s1 * v5y) * x6,
+                     bvz - v4z * x5 - v5z * x6)
+    if second is None:
+        return None
+    return [x1, *second, x5, x6]
+
+
 def jacobian_from_frames(F: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Column i = (z_i x (p - o_i), z_i), z_i and o_i the axis and origin of joint i+1 (frame i)."""
     Z, R = F[:6, :3, 2], p - F[:6, :3, 3]
@@ -112,10 +208,11 @@ def jacobian_from_frames(F: np.ndarray, p: np.ndarray) -> np.ndarray:
     return np.vstack([V, Z.T])
 
 
-def rotation_vector(R: np.ndarray) -> list[float]:
-    """theta u (theta in [0, pi]) of a proper rotation matrix (forward kinematics output): as
-    servo.geometry.thetau_from_rotation without its projection to SO(3), in plain floats."""
-    r = R.tolist()
+def rotation_vector(R) -> list[float]:
+    """theta u (theta in [0, pi]) of a proper rotation matrix (forward kinematics output; a 3x3 array
+    or three rows of floats): as servo.geometry.thetau_from_rotation without its projection to SO(3),
+    in plain floats."""
+    r = R.tolist() if isinstance(R, np.ndarray) else R
     c = (r[0][0] + r[1][1] + r[2][2] - 1.0) / 2.0
     sx, sy, sz = (r[2][1] - r[1][2]) / 2.0, (r[0][2] - r[2][0]) / 2.0, (r[1][0] - r[0][1]) / 2.0
     s = math.sqrt(sx * sx + sy * sy + sz * sz)
@@ -125,15 +222,23 @@ def rotation_vector(R: np.ndarray) -> list[float]:
     if th < 2.0:
         k = th / s
         return [sx * k, sy * k, sz * k]
-    # near pi: the axis from the symmetric part (1 - c) u u^T, its sign from s u
-    diag = [(r[i][i] - c) / (1.0 - c) for i in range(3)]
-    k = max(range(3), key=lambda i: diag[i])
-    u = [((r[i][k] + r[k][i]) / 2.0 - (c if i == k else 0.0)) / (1.0 - c) for i in range(3)]
-    n = math.sqrt(u[k])
-    u = [x / n for x in u]
-    if u[0] * sx + u[1] * sy + u[2] * sz < 0:
-        u = [-x for x in u]
-    return [x * th for x in u]
+    # near pi: the axis from the symmetric part (1 - c) u u^T (its largest diagonal entry's column), its
+    # sign from s u
+    d = 1.0 - c
+    diag0, diag1, diag2 = (r[0][0] - c) / d, (r[1][1] - c) / d, (r[2][2] - c) / d
+    k = 0
+    if diag1 > diag0:
+        k = 1
+    if diag2 > (diag1 if k else diag0):
+        k = 2
+    u0 = ((r[0][k] + r[k][0]) / 2.0 - (c if k == 0 else 0.0)) / d
+    u1 = ((r[1][k] + r[k][1]) / 2.0 - (c if k == 1 else 0.0)) / d
+    u2 = ((r[2][k] + r[k][2]) / 2.0 - (c if k == 2 else 0.0)) / d
+    n = math.sqrt((u0, u1, u2)[k])
+    u0, u1, u2 = u0 / n, u1 / n, u2 / n
+    if u0 * sx + u1 * sy + u2 * sz < 0:
+        u0, u1, u2 = -u0, -u1, -u2
+    return [u0 * th, u1 * th, u2 * th]
 
 
 def forward(m: URModel, q, T_flange_tcp: np.ndarray | None = None) -> np.ndarray:
