@@ -36,3 +36,25 @@ def run_summary(rep: dict) -> dict:
             "stop_reasons": dict(reasons), "zero_reasons": servo.get("zero_reasons"),
             "rates_hz": {k: v.get("rate_hz") for k, v in rep.get("loops", {}).items()},
             "priority": {k: v.get("priority") for k, v in rep.get("nodes", {}).items()}}
+
+
+class FakeSample:
+    """A Zenoh sample as the Recorder reads one: key_expr and payload.to_bytes()."""
+
+    def __init__(self, key: str, data: bytes) -> None:
+        self.key_expr, self._data = key, data
+        self.payload = self
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+class FakeSession:
+    """What the Recorder uses of a Zenoh session: one subscriber, fed by the test (``callback``)."""
+
+    def declare_subscriber(self, _key, callback):
+        self.callback = callback
+        return self
+
+    def undeclare(self) -> None:
+        pass

@@ -16,6 +16,7 @@ from collections import defaultdict
 import jsonschema
 import numpy as np
 import pytest
+from _util import FakeSample, FakeSession  # noqa: E402
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 from scipy.spatial.transform import Rotation
@@ -295,22 +296,7 @@ def test_the_shipped_layout_opens_what_a_recording_holds(run_recording):
 # --- a Recorder fed by the test ------------------------------------------------------------------
 
 
-class _Sample:
-    def __init__(self, key: str, data: bytes) -> None:
-        self.key_expr, self._data = key, data
-        self.payload = self
-
-    def to_bytes(self) -> bytes:
-        return self._data
-
-
-class _Session:
-    def declare_subscriber(self, _key, callback):
-        self.callback = callback
-        return self
-
-    def undeclare(self) -> None:
-        pass
+_Sample, _Session = FakeSample, FakeSession
 
 
 def _record(path, metadata, samples, **kw) -> Recorder:

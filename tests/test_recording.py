@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _util import FakeSample, FakeSession  # noqa: E402
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
@@ -221,24 +222,7 @@ def test_repair_never_overwrites_its_input_unless_told(tmp_path, capsys):
 # --- the recorder: a chunk on the disk within FLUSH_PERIOD_S -------------------------------------
 
 
-class _Sample:
-    def __init__(self, key: str, data: bytes) -> None:
-        self.key_expr, self._data = key, data
-        self.payload = self
-
-    def to_bytes(self) -> bytes:
-        return self._data
-
-
-class _Session:
-    """What the Recorder uses of a Zenoh session: one subscriber, fed by the test."""
-
-    def declare_subscriber(self, _key, callback):
-        self.callback = callback
-        return self
-
-    def undeclare(self) -> None:
-        pass
+_Sample, _Session = FakeSample, FakeSession
 
 
 def test_the_recorder_puts_a_message_in_the_file_within_its_flush_period(tmp_path):
