@@ -58,3 +58,15 @@ class FakeSession:
 
     def undeclare(self) -> None:
         pass
+
+
+def wait_until(pred, timeout_s: float = 3.0, poll_s: float = 0.01) -> bool:
+    """True as soon as pred() is, False after timeout_s."""
+    import time
+
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(poll_s)
+    return False

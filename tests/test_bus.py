@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+from _util import wait_until  # noqa: E402
 import zenoh
 
 from servocell.cell.runtime import messages as msg
@@ -24,13 +25,7 @@ def _port():
     return _PORT[0]
 
 
-def _wait(pred, timeout_s=3.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return False
+_wait = wait_until
 
 
 def test_latest_keeps_only_the_newest_and_liveliness_reports_a_closed_session():

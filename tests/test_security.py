@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+from _util import wait_until  # noqa: E402
 import zenoh
 
 from servocell.cell.config import DEFAULT_CONFIG, ConfigError, config_from_dict, load_config
@@ -36,13 +37,7 @@ def _port() -> int:
     return _PORT[0]
 
 
-def _wait(pred, timeout_s=3.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
+_wait = wait_until
 
 
 # --- keys ----------------------------------------------------------------------------------------

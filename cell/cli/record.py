@@ -84,18 +84,26 @@ def register(subparsers) -> None:
     lp.set_defaults(func=_layout_cmd)
 
 
+def _joining_bus(args, command: str):
+    """The client bus of `servocell view` / `record` (--connect, --keys, --identity), or None after
+    saying what is missing."""
+    if not args.connect:
+        print(f"servocell {command}: --connect the endpoint of a cell node or router (servocell run prints it)",
+              file=sys.stderr)
+        return None
+    try:
+        return client_bus(args, list(args.connect))
+    except JoinError as exc:
+        print(f"servocell {command}: {exc}", file=sys.stderr)
+        return None
+
+
 def _view_cmd(args) -> int:
     from servocell.cell.runtime.bus import open_session  # Zenoh
     from servocell.cell.runtime.live_view import LiveView  # the Foxglove SDK
 
-    if not args.connect:
-        print("servocell view: --connect the endpoint of a cell node or router (servocell run prints it)",
-              file=sys.stderr)
-        return 2
-    try:
-        bus = client_bus(args, list(args.connect))
-    except JoinError as exc:
-        print(f"servocell view: {exc}", file=sys.stderr)
+    bus = _joining_bus(args, "view")
+    if bus is None:
         return 2
     with StopSignals() as stop, open_session(bus) as s:
         stop.request_mode()
@@ -117,13 +125,8 @@ def _record_cmd(args) -> int:
     from servocell.cell.runtime.bus import open_session  # Zenoh
     from servocell.cell.runtime.record import Recorder
 
-    if not args.connect:
-        print("servocell record: --connect the endpoint of a cell node or router, e.g. tcp/127.0.0.1:17447")
-        return 2
-    try:
-        bus = client_bus(args, list(args.connect))
-    except JoinError as exc:
-        print(f"servocell record: {exc}", file=sys.stderr)
+    bus = _joining_bus(args, "record")
+    if bus is None:
         return 2
     with StopSignals() as stop, open_session(bus) as s:
         stop.request_mode()  # a signal ends the recording early: the loop below sees it
