@@ -30,14 +30,24 @@ def _pose(T) -> str:
 
 
 def _drive_to(arm: URArm, T_target: np.ndarray, done: threading.Event, timeout_s: float = 30.0) -> None:
-    """The operator, jogging the TCP to a pose (P control on speedL, base frame)."""
+    """The operator, jogging the TCP to a pose (P control on speedL, base frame).
+
+    Like an operator, it gives up where the arm no longer gets closer (the workspace box holds it
+    back), after 1 s without 0.5 mm or 0.005 rad of progress.
+    """
     end = time.monotonic() + timeout_s
+    best, best_t = np.inf, time.monotonic()
     try:
         while time.monotonic() < end:
             T = arm.state().T_base_tcp
             dp = T_target[:3, 3] - T[:3, 3]
             w = thetau_from_rotation(T_target[:3, :3] @ T[:3, :3].T)
             if np.linalg.norm(dp) < 5e-4 and np.linalg.norm(w) < 2e-3:
+                break
+            err = np.linalg.norm(dp) + 0.1 * np.linalg.norm(w)
+            if err < best - 5e-4:
+                best, best_t = err, time.monotonic()
+            elif time.monotonic() - best_t > 1.0:
                 break
             v, om = 2.0 * dp, 2.0 * w  # slowly (<= 3 cm/s, 0.25 rad/s): the tracker must follow on a busy machine
             v *= min(1.0, 0.03 / max(np.linalg.norm(v), 1e-9))
@@ -188,7 +198,8 @@ def test_lines_real_cell_path_rehearsed_teach_with_k_jog_then_run(tmp_path):
         (tmp_path / "laser_line.toml").write_text(
             f"[laser_line]\nline = {list(map(float, epi))}\norigin_px = [0.0, 0.0]\ndirection = [{-epi[1]}, {epi[0]}]\n")
         data = {"cell": {"name": "rehearsal_lines"},
-                "arm": {"host": emu.host, "hand_eye": "hand_eye.toml", "state_timeout_s": 0.15},
+                "arm": {"host": emu.host, "hand_eye": "hand_eye.toml", "state_timeout_s": 0.15,
+                        "workspace_max": [1.3, 1.0, 1.2]},  # the start lies at x = 1.12 m
                 "camera": {"kind": "sim", "scenario": "lines_laser_generic", "fps": 30.0,
                            "emulator": f"{emu.host}:{emu.control_port}", "intrinsics": "cam.yaml", "laser_link": "beam"},
                 "laser": {"port": fw.link},
