@@ -155,7 +155,8 @@ def distributed(imgs_path: str, tracker_spec: dict, servo_spec: dict, n: int, ra
     for node in ("tracker", "servo", "arm"):
         hops.update(rep["nodes"].get(node, {}).get("hop", {}))
     return {"latency": arm.get("latency", {}), "arrival": arm.get("latency_arrival", {}), "hops": hops,
-            "deadline_misses": rep["deadline_misses"], "loops": rep["loops"], "malformed": rep["malformed"]}
+            "deadline_misses": rep["deadline_misses"], "loops": rep["loops"], "malformed": rep["malformed"],
+            "cpu_pct": {k: v.get("cpu", {}).get("mean_pct") for k, v in rep["nodes"].items()}}
 
 
 def _print_run(mode: str, dist: dict, base: dict) -> None:
@@ -169,7 +170,12 @@ def _print_run(mode: str, dist: dict, base: dict) -> None:
     for key, h in dist["hops"].items():
         print(f"[{mode}]   hop {key}: p50 {h.get('p50_ms', float('nan')):.2f} ms  p99 {h.get('p99_ms', float('nan')):.2f} ms  "
               f"max {h.get('max_ms', float('nan')):.2f} ms")
-    print(f"[{mode}] deadline misses: {dist['deadline_misses']}", flush=True)
+    iters = {k: v.get("iterations", 0) for k, v in dist["loops"].items()}
+    print(f"[{mode}] deadline misses: " + ", ".join(
+        f"{k} {n} of {iters.get(k, 0)} ({100.0 * n / max(iters.get(k, 0), 1):.2f} %)"
+        for k, n in dist["deadline_misses"].items()))
+    print(f"[{mode}] CPU, % of one core per node process (mean over the run): " + ", ".join(
+        f"{k} {v:.1f}" for k, v in dist["cpu_pct"].items() if v is not None), flush=True)
 
 
 def main(argv=None) -> int:
@@ -220,7 +226,9 @@ def main(argv=None) -> int:
         "transport_sum": {k: float(sum(h.get(k, 0.0) for h in dist["hops"].values())) for k in ("p50_ms", "p99_ms")},
         "baseline": base,
         "deadline_misses": dist["deadline_misses"], "loops": dist["loops"],
-        "runs": {m: {"latency": r["latency"], "hops": r["hops"], "deadline_misses": r["deadline_misses"]}
+        "cpu_pct": dist["cpu_pct"],
+        "runs": {m: {"latency": r["latency"], "hops": r["hops"], "deadline_misses": r["deadline_misses"],
+                     "cpu_pct": r["cpu_pct"]}
                  for m, r in runs.items()},
     }
     if len(runs) == 2:

@@ -849,6 +849,10 @@ class URArm:
             return False
         if self.state().status is not ArmStatus.READY:
             return False
+        return self._send_base(tw, expires_ns)
+
+    def _send_base(self, tw: np.ndarray, expires_ns: int | None) -> bool:
+        """Write a finite base twist for the client process; the caller checked READY."""
         now = time.monotonic_ns()
         if expires_ns is not None and not (math.isfinite(expires_ns) and expires_ns > now):
             return False  # already too old (or no valid expiry): never start a motion from it
@@ -878,7 +882,10 @@ class URArm:
         st = self.state()
         if st.status is not ArmStatus.READY:
             return False
-        return self.speed_base(camera_twist_to_base(tw, st.T_base_tcp, T_tcp_frame), expires_ns)
+        tw_base = camera_twist_to_base(tw, st.T_base_tcp, T_tcp_frame)
+        if not np.all(np.isfinite(tw_base)):
+            return False
+        return self._send_base(tw_base, expires_ns)
 
     def stop(self) -> None:
         """Decelerate to rest (speedStop / servoStop) and forget the last command."""

@@ -8,6 +8,7 @@ helper directly; two tests run the real command in a subprocess and signal it.""
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import json
 import logging
@@ -366,7 +367,18 @@ def test_a_sigkilled_recording_is_recovered_repaired_and_replayed(tmp_path, capl
 
     run = _Run(tmp_path)
     run.wait_running()
-    time.sleep(2.0)  # servoing: frames, features, twists flowing into the recording
+    # servoing: frames, features, twists flowing into the recording (read as it grows: a loaded
+    # machine may halve the camera's rate)
+    def frames_recorded() -> int:
+        with contextlib.suppress(Exception):
+            return sum(k.endswith("/frame") for k, _, _ in read_recording(str(run.record))[1])
+        return 0
+
+    time.sleep(2.0)
+    end = time.monotonic() + 20.0
+    while frames_recorded() <= 40 and time.monotonic() < end:
+        time.sleep(0.5)
+    caplog.clear()
     children = run.descendants()
     t_kill = time.time_ns()  # the recorder's log times are time.time_ns() at arrival
     run.proc.kill()

@@ -44,6 +44,7 @@ class ArmNode(Node):
         self.hops = collections.deque(maxlen=20000)  # servo publish -> twist arrived here
         self._new_twist = threading.Event()
         self._last_sent_seq = -1
+        self._last_state_published = None
         self.moving = False
         self.stop_events = collections.deque(maxlen=20)
         self.last_motion = None  # the newest motion command sent: when, and the capture time of its data
@@ -145,7 +146,11 @@ class ArmNode(Node):
                 self._latch_stop(f"enable failed: {st.status.value} {st.reason}", None)
         st = self.arm.state()
         self.arm_status = st.status.value
-        if publish_state:
+        # a state once: the driver's sample advances at the controller's rate (125 Hz on a CB3), this
+        # loop may run faster; a change of status or reason is published whatever its timestamp
+        seen = (st.timestamp_ns, st.status, st.reason)
+        if publish_state and seen != self._last_state_published:
+            self._last_state_published = seen
             put(self.pub_state, msg.encode_arm_state(self.next_seq(self.keys.arm_state), st.timestamp_ns, st.T_base_tcp,
                                                      st.tcp_twist, st.status.value, st.reason))
         now = time.monotonic_ns()

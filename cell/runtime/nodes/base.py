@@ -119,6 +119,7 @@ class Node:
         self._pubs_seq = collections.Counter()
         self._malformed_logged = 0
         self.last_malformed = ""
+        self._cpu_start = self._cpu_last = (time.monotonic(), time.process_time())
 
     # messages
     def decode(self, data: bytes, expect: msg.MsgType, key: str):
@@ -153,7 +154,17 @@ class Node:
     def health(self) -> dict:
         return {"node": self.name, "kind": self.kind, "state": self.state, "reason": self.reason,
                 "priority": PROCESS_PRIORITY, "counters": dict(self.counters), "loop": self.stats.summary(),
-                "last_malformed": self.last_malformed, **self._operator_health()}
+                "cpu": self.cpu_share(), "last_malformed": self.last_malformed, **self._operator_health()}
+
+    def cpu_share(self) -> dict:
+        """CPU time of this node's process (every thread: Zenoh's, OpenCV's, the driver's) as a share
+        of one core, since the last health report and since the node started (a node run in the
+        runtime's own process counts the whole process)."""
+        now = (time.monotonic(), time.process_time())
+        (w0, c0), (w1, c1) = self._cpu_start, self._cpu_last
+        self._cpu_last = now
+        return {"recent_pct": 100.0 * (now[1] - c1) / max(now[0] - w1, 1e-9),
+                "mean_pct": 100.0 * (now[1] - c0) / max(now[0] - w0, 1e-9)}
 
     def _operator_health(self) -> dict:
         op = getattr(self, "op", None)
