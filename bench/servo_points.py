@@ -7,8 +7,8 @@ calibration (focal +20 %, principal point at the image centre), Z* guessed 0.5 m
 and Gaussian noise on the mark centroids; prints a table of the ground-truth outcome, and the
 paper's comparison: the command's standard deviation over the last 20 iterations with VP and HL.
 
-    python bench/servo_points.py                  # 0.2 px, HL with ML refinement, plus HL vs VP
-    python bench/servo_points.py --noise 0.3 --no-refine
+    python bench/servo_points.py                  # 0.2 px, the law's defaults (HL), plus HL vs VP
+    python bench/servo_points.py --noise 0.3 --refine   # with the ML refinement
     python bench/servo_points.py --defaults       # the candidates for the law's defaults (docs/servo-points.md)
 """
 
@@ -23,6 +23,7 @@ import numpy as np
 
 
 from servocell.cell.loops.points import PointsRunConfig, run_points  # noqa: E402
+from servocell.servo.params import TwoHalfDParams  # noqa: E402
 
 SCENARIOS = ("pure_rotation", "pure_translation", "generic_displacement", "planar", "large_displacement")
 DEFAULTS_SCENARIOS = ("generic_displacement", "pure_rotation", "large_displacement", "planar", "board12_noisy")
@@ -86,7 +87,8 @@ def compare_defaults(scenarios, noise: float, seed: int, frames: int) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--noise", type=float, default=0.2, help="feature noise, px (default 0.2)")
-    ap.add_argument("--no-refine", action="store_true", help="the paper's HL without the ML refinement")
+    ap.add_argument("--refine", action=argparse.BooleanOptionalAction, default=TwoHalfDParams().refine,
+                    help="the ML refinement after HL (default: the law's, servo.params.TwoHalfDParams)")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", type=Path, default=Path("out/servo_points"), help="JSON and plots (default out/servo_points)")
@@ -106,7 +108,7 @@ def main(argv=None) -> int:
     print("| scenario | converged | frames | feature error (px) | translation (mm) | rotation (deg) | all visible | closest to border (px) |")
     print("|---|---|---|---|---|---|---|---|")
     for name in args.scenarios.split(","):
-        res = run_points(PointsRunConfig(scenario=name, feature_noise_px=args.noise, refine=not args.no_refine,
+        res = run_points(PointsRunConfig(scenario=name, feature_noise_px=args.noise, refine=args.refine,
                                          seed=args.seed))
         s = res.summary
         rows[name] = s
@@ -116,7 +118,7 @@ def main(argv=None) -> int:
         print(f"| {name} | {s['converged']} | {s['iterations']} | {s['final_feature_error_px']:.3f} | "
               f"{s['final_translation_error_m'] * 1000:.2f} | {s['final_rotation_error_deg']:.3f} | {s['all_visible']} | "
               f"{s['min_border_distance_px']:.0f} |", flush=True)
-    out = {"noise_px": args.noise, "refine": not args.no_refine, "runs": rows}
+    out = {"noise_px": args.noise, "refine": args.refine, "runs": rows}
     if not args.no_compare:
         print("\nHL against VP (paper's estimators, no refinement): std of the command over the last 20 iterations")
         print("| scenario | method | std v (mm/s) | std w (deg/s) |")

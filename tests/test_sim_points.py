@@ -27,11 +27,16 @@ def test_pure_translation_converges_on_rendered_images():
     assert np.abs((traj - traj[0]) @ normal).max() < 0.05 * np.linalg.norm(d) + 1.0
 
 
-@pytest.mark.parametrize("scenario", ["pure_rotation", "large_displacement"])
+@pytest.mark.parametrize("scenario", ["pure_rotation", "large_displacement", "planar", "generic_displacement"])
 def test_paper_scenarios_converge_on_rendered_images(scenario):
-    s = run_points(PointsRunConfig(scenario=scenario, feature_noise_px=0.2, refine=True, seed=1)).summary
+    """bench/servo_points.py's conditions (0.2 px, coarse calibration) with the law's defaults: the
+    loop converges and ends where the goal is. The pose bounds caught an estimator that stalled on
+    the planar object 12 deg / 12 cm off (the rotation / translation ambiguity) at 1.7 px, and one
+    that ended 5 mm / 0.5 deg off the generic displacement's goal (docs/servo-points.md)."""
+    s = run_points(PointsRunConfig(scenario=scenario, feature_noise_px=0.2, seed=1, max_iterations=1500)).summary
     assert s["converged"], s
     assert s["final_feature_error_px"] < 0.5 and s["all_visible"]
+    assert s["final_translation_error_m"] < 0.003 and s["final_rotation_error_deg"] < 0.3, s
 
 
 def test_losing_marks_stops_the_arm_with_a_reason():
