@@ -155,8 +155,11 @@ def run_kinematic_loop(X_w, start_twist_offset, config, K_true=K_TRUE, K_hat=K_H
 def test_kinematic_loop_converges_with_coarse_calibration(start, method):
     rng = np.random.default_rng(4)
     X_w = _board(rng)
+    # VP (section 3.2.2) with the ML refinement: alone its estimate is noisy enough that the generic
+    # displacement stops with the true error at 0.83 px (the law's vector-averaged error, 0.4 px, is
+    # met while the command jitters about the goal); HL alone is the default
     out = run_kinematic_loop(X_w, start, TwoHalfDConfig(z_star_hat=0.5, method=method, reference="centroid",
-                                                         **KINEMATIC_CONVERGENCE))
+                                                         refine=method == "vp", **KINEMATIC_CONVERGENCE))
     assert out["status"] is LawStatus.CONVERGED, out["reason"]
     assert out["true_feature_error_px"] < 0.5
     assert out["pose_error_m"] < 0.01 and out["rot_error_deg"] < 1.0
