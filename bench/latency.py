@@ -156,7 +156,9 @@ def distributed(imgs_path: str, tracker_spec: dict, servo_spec: dict, n: int, ra
         hops.update(rep["nodes"].get(node, {}).get("hop", {}))
     return {"latency": arm.get("latency", {}), "arrival": arm.get("latency_arrival", {}), "hops": hops,
             "deadline_misses": rep["deadline_misses"], "loops": rep["loops"], "malformed": rep["malformed"],
-            "cpu_pct": {k: v.get("cpu", {}).get("mean_pct") for k, v in rep["nodes"].items()}}
+            "cpu_pct": {k: v.get("cpu", {}).get("mean_pct") for k, v in rep["nodes"].items()},
+            "frames_in_shared_memory": [rep["nodes"].get("tracker", {}).get("counters", {}).get(k, 0)
+                                        for k in ("frames_in_shared_memory", "frames_received")]}
 
 
 def _print_run(mode: str, dist: dict, base: dict) -> None:
@@ -170,6 +172,8 @@ def _print_run(mode: str, dist: dict, base: dict) -> None:
     for key, h in dist["hops"].items():
         print(f"[{mode}]   hop {key}: p50 {h.get('p50_ms', float('nan')):.2f} ms  p99 {h.get('p99_ms', float('nan')):.2f} ms  "
               f"max {h.get('max_ms', float('nan')):.2f} ms")
+    shm, got = dist["frames_in_shared_memory"]
+    print(f"[{mode}] frames that reached the tracker in Zenoh's shared memory: {shm} of {got}")
     iters = {k: v.get("iterations", 0) for k, v in dist["loops"].items()}
     print(f"[{mode}] deadline misses: " + ", ".join(
         f"{k} {n} of {iters.get(k, 0)} ({100.0 * n / max(iters.get(k, 0), 1):.2f} %)"

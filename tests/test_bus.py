@@ -11,7 +11,7 @@ from _util import wait_until  # noqa: E402
 import zenoh
 
 from servocell.cell.runtime import messages as msg
-from servocell.cell.runtime.bus import BusConfig, Keys, Latest, command_publisher, open_session, put
+from servocell.cell.runtime.bus import BusConfig, Keys, Latest, command_publisher, frame_publisher, open_session, put
 from servocell.cell.runtime.nodes.run import InProcessNode
 from servocell.cell.runtime.specs import ArmNodeSpec, ServoNodeSpec
 
@@ -49,6 +49,32 @@ def test_latest_keeps_only_the_newest_and_liveliness_reports_a_closed_session():
             assert slot.take(0.01) is None
             assert len(slot.hops) == 5 and all(0 < h < 1e9 for h in slot.hops)
         assert _wait(lambda: zenoh.SampleKind.DELETE in events)
+
+
+def test_a_frame_crosses_in_shared_memory_and_is_read_with_one_copy():
+    """Zenoh copies a large payload into shared memory between sessions of one host (its transport
+    optimisation: no SHM buffer needed on the publishing side); the subscriber then makes the one
+    copy zenoh-python allows: a ZShm has no buffer protocol, so it cannot be read in place."""
+    port = _port()
+    a, b = BusConfig(base_port=port).for_node(0, 2), BusConfig(base_port=port).for_node(1, 2)
+    frame = np.random.default_rng(0).integers(0, 256, 640 * 480, dtype=np.uint8).tobytes()
+    shm = []
+    with open_session(a) as sa, open_session(b) as sb:
+        slot = Latest()
+        sa.declare_subscriber("t/frame", slot)
+        sa.declare_subscriber("t/frame", lambda smp: shm.append(smp.payload.as_shm()))
+        pub = frame_publisher(sb, "t/frame")
+        assert _wait(lambda: (put(pub, frame), time.sleep(0.02), slot.received)[2] >= 10, 10.0)
+        data, _ = slot.take(0.1)
+        # the first payload goes before the shared-memory pool is set up (measured: 599 of 600 in it)
+        assert data == frame and slot.shared_memory >= slot.received - 2, (slot.shared_memory, slot.received)
+        with pytest.raises(TypeError):
+            memoryview(next(z for z in shm if z is not None))
+        small = Latest()
+        sa.declare_subscriber("t/small", small)
+        spub = frame_publisher(sb, "t/small")
+        assert _wait(lambda: (put(spub, b"x" * 100), small.received)[1] > 0, 5.0)
+        assert small.shared_memory == 0  # under the 3 kB threshold: in the message itself
 
 
 def test_router_config_relays_between_clients():

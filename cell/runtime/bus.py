@@ -212,17 +212,22 @@ class Latest:
         self._recv_ns = 0
         self.received = 0
         self.overwritten = 0
+        self.shared_memory = 0  # payloads that arrived in Zenoh's shared memory (same host)
         self.hops = collections.deque(maxlen=keep_hops)  # publish -> arrival (ns), from the attachment
 
     def __call__(self, sample: zenoh.Sample) -> None:
         now = time.monotonic_ns()
+        # one copy out of Zenoh's buffer (a shared-memory one on one host): zenoh-python 1.x gives a
+        # ZShm no buffer protocol to read it in place (tests/test_bus.py)
         data = sample.payload.to_bytes()
+        in_shm = sample.payload.as_shm() is not None
         sent = sent_ns(sample)
         with self._cv:
             if self._data is not None:
                 self.overwritten += 1
             self._data, self._recv_ns = data, now
             self.received += 1
+            self.shared_memory += in_shm
             if sent:
                 self.hops.append(now - sent)
             self._cv.notify_all()

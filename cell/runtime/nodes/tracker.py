@@ -81,6 +81,8 @@ class TrackerNode(Node):
             put(self.pub, self.track(img, m))
             self.counters["published"] += 1
             self.counters["frames_overwritten"] = self.frames.overwritten
+            self.counters["frames_received"] = self.frames.received
+            self.counters["frames_in_shared_memory"] = self.frames.shared_memory
             self.stats.done(time.perf_counter() - t0)
 
     gray_input = True
