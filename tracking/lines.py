@@ -20,6 +20,7 @@ inliers is reported lost (``TrihedronTrack.ok`` False, a reason): never a guesse
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -55,6 +56,28 @@ class TrihedronTrack:
     points: list = field(default_factory=list, repr=False)  # per edge: (m, 2) inlier edge points
 
 
+def _crop_box(shape, box, margin: int) -> tuple[int, int, int, int]:
+    """The crop (x0, y0, x1, y1) (x1, y1 exclusive) filtered for the pixel box (x0, y0, x1, y1): the
+    box widened by ``margin`` and clipped to the image; the whole image for None or a degenerate box."""
+    h, w = shape[:2]
+    if box is None:
+        return 0, 0, w, h
+    x0, y0 = max(0, int(np.floor(box[0])) - margin), max(0, int(np.floor(box[1])) - margin)
+    x1, y1 = min(w, int(np.ceil(box[2])) + margin + 1), min(h, int(np.ceil(box[3])) + margin + 1)
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return 0, 0, w, h
+    return x0, y0, x1, y1
+
+
+def _valid_box(shape, crop, margin: int) -> tuple[int, int, int, int]:
+    """Where a crop's filtered values equal the full image's (its own borders are filtered differently,
+    the image's are not): (x0, y0, x1, y1) inclusive. A sample outside is treated as outside the image."""
+    h, w = shape[:2]
+    x0, y0, x1, y1 = crop
+    return (1 if x0 == 0 else x0 + margin, 1 if y0 == 0 else y0 + margin,
+            w - 2 if x1 == w else x1 - 1 - margin, h - 2 if y1 == h else y1 - 1 - margin)
+
+
 class _Gradient:
     """The smoothed image gradient (gx, gy) of a region of interest, sampled bilinearly in full-image
     pixels. Only the region the edges can reach is filtered (a margin keeps the values there equal
@@ -65,20 +88,9 @@ class _Gradient:
     def __init__(self, image: np.ndarray, blur: float, box=None, reference: bool = False) -> None:
         g = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         self.shape = g.shape[:2]
-        h, w = self.shape
-        x0, y0, x1, y1 = 0, 0, w, h
-        if box is not None:
-            m = self.MARGIN
-            x0, y0 = max(0, int(np.floor(box[0])) - m), max(0, int(np.floor(box[1])) - m)
-            x1, y1 = min(w, int(np.ceil(box[2])) + m + 1), min(h, int(np.ceil(box[3])) + m + 1)
-            if x1 - x0 < 2 or y1 - y0 < 2:
-                x0, y0, x1, y1 = 0, 0, w, h
+        x0, y0, x1, y1 = _crop_box(self.shape, box, self.MARGIN)
         self.x0, self.y0 = x0, y0
-        m = self.MARGIN
-        # where the values equal the full image's (the crop's own borders are filtered differently);
-        # a sample outside is treated as outside the image
-        self.valid = (1 if x0 == 0 else x0 + m, 1 if y0 == 0 else y0 + m,
-                      w - 2 if x1 == w else x1 - 1 - m, h - 2 if y1 == h else y1 - 1 - m)
+        self.valid = _valid_box(self.shape, (x0, y0, x1, y1), self.MARGIN)
         roi = g[y0:y1, x0:x1].astype(np.float32)
         if blur > 0:
             roi = cv2.GaussianBlur(roi, (0, 0), blur)
@@ -127,6 +139,100 @@ class _Gradient:
         return vx * n[0] + vy * n[1]
 
 
+class _CropGradients:
+    """The smoothed gradient (gx, gy) on a few small crops of the image (per edge: the band its
+    samples reach), the same filters as :class:`_Gradient` (a crop's values equal the full image's
+    more than ``EXACT`` px from its own borders, to float32 rounding). All the crops share one flat
+    buffer, kept from frame to frame, so every sample of every edge is gathered at once by a flat
+    index (crop offset + row * crop width + column)."""
+
+    MARGIN = 6  # > EXACT
+    EXACT = 5  # a crop's values are the full image's this far (px) from its own borders (3 + 1 + 1)
+
+    def __init__(self, blur: float) -> None:
+        self.blur = blur
+        self.gx = self.gy = self._f = self._b = np.zeros(0, np.float32)
+        self.shape = (0, 0)
+        self.start(np.zeros((0, 0), np.uint8))
+
+    def start(self, gray: np.ndarray) -> None:
+        """A new frame: no crops yet."""
+        self.img, self.shape = gray, gray.shape[:2]
+        self.used = 0
+        self.crops: list[tuple[int, int, int, int, int]] = []  # (x0, y0, x1, y1, offset in the buffer)
+
+    def _reserve(self, n: int) -> None:
+        if self.used + n <= len(self.gx):
+            return
+        cap = max(2 * len(self.gx), self.used + n)
+        for name in ("gx", "gy"):
+            new = np.empty(cap, np.float32)
+            new[: self.used] = getattr(self, name)[: self.used]
+            setattr(self, name, new)
+        self._f, self._b = np.empty(cap, np.float32), np.empty(cap, np.float32)
+
+    def add(self, box) -> int:
+        """Filters the crop around the sample box (x0, y0, x1, y1) (full-image px, inclusive); its id."""
+        x0, y0, x1, y1 = _crop_box(self.shape, box, self.MARGIN)
+        h, w = y1 - y0, x1 - x0
+        n = h * w
+        self._reserve(n)
+        f = self._f[:n].reshape(h, w)
+        np.copyto(f, self.img[y0:y1, x0:x1])  # to float32, as _Gradient
+        if self.blur > 0:
+            b = self._b[:n].reshape(h, w)
+            cv2.GaussianBlur(f, (0, 0), self.blur, dst=b)
+            f = b
+        o = self.used
+        cv2.Sobel(f, cv2.CV_32F, 1, 0, dst=self.gx[o:o + n].reshape(h, w), ksize=3, scale=0.125)
+        cv2.Sobel(f, cv2.CV_32F, 0, 1, dst=self.gy[o:o + n].reshape(h, w), ksize=3, scale=0.125)
+        self.used += n
+        self.crops.append((x0, y0, x1, y1, o))
+        return len(self.crops) - 1
+
+    def covers(self, cid: int, x0: float, y0: float, x1: float, y1: float) -> bool:
+        """Whether crop ``cid`` gives the full image's values (bilinear neighbours included) at every
+        sample of the box (x0, y0, x1, y1); at the image's borders a crop is clipped as the image is."""
+        cx0, cy0, cx1, cy1, _ = self.crops[cid]
+        h, w = self.shape
+        e = self.EXACT
+        return ((cx0 == 0 or x0 >= cx0 + e) and (cy0 == 0 or y0 >= cy0 + e)
+                and (cx1 == w or x1 <= cx1 - 2 - e) and (cy1 == h or y1 <= cy1 - 2 - e))
+
+    def along(self, x: np.ndarray, y: np.ndarray, cid: np.ndarray, nx, ny) -> np.ndarray:
+        """The gradient's component along (nx, ny) at full-image pixels (x, y), each sample from crop
+        ``cid`` (an int array broadcasting against x): :meth:`_Gradient.along`'s products and sums."""
+        c = np.array(self.crops)[cid]  # (*cid.shape, 5)
+        cx0, cy0, cw, off = c[..., 0], c[..., 1], c[..., 2] - c[..., 0], c[..., 4]
+        x = np.minimum(np.maximum(x - cx0, 0.0), cw - 1.001)
+        y = np.minimum(np.maximum(y - cy0, 0.0), c[..., 3] - cy0 - 1.001)
+        xi, yi = x.astype(np.intp), y.astype(np.intp)  # >= 0: the floor
+        fx, fy = x - xi, y - yi
+        i00 = yi * cw + (xi + off)
+        i01 = i00 + cw
+        i10, i11 = i00 + 1, i01 + 1
+        gx1, gy1 = 1 - fx, 1 - fy
+        w00, w10, w01, w11 = gx1 * gy1, fx * gy1, gx1 * fy, fx * fy
+        gx, gy = self.gx, self.gy
+        vx = w00 * gx[i00] + w10 * gx[i10] + w01 * gx[i01] + w11 * gx[i11]
+        vy = w00 * gy[i00] + w10 * gy[i10] + w01 * gy[i01] + w11 * gy[i11]
+        return vx * nx + vy * ny
+
+
+def _junction(lines: np.ndarray) -> np.ndarray | None:
+    """servo.trihedron.junction_from_lines for three finite lines, the 2x2 normal equations in closed
+    form: their condition number from the eigenvalues (a symmetric positive matrix), Cramer's rule."""
+    A, b = lines[:, :2], -lines[:, 2]
+    a00, a01, a11 = float(A[:, 0] @ A[:, 0]), float(A[:, 0] @ A[:, 1]), float(A[:, 1] @ A[:, 1])
+    r0, r1 = float(A[:, 0] @ b), float(A[:, 1] @ b)
+    half, disc = 0.5 * (a00 + a11), float(np.hypot(0.5 * (a00 - a11), a01))
+    lo, hi = half - disc, half + disc
+    if not (lo > 0 and hi / lo <= 1e8):
+        return None
+    det = a00 * a11 - a01 * a01
+    return np.array([(a11 * r0 - a01 * r1) / det, (a00 * r1 - a01 * r0) / det])
+
+
 def _smallest_axis(C: np.ndarray) -> np.ndarray:
     """Unit eigenvector of the smaller eigenvalue of the symmetric 2x2 matrix C, in closed form: the
     normal to the principal axis at angle 0.5 atan2(2 C01, C00 - C11)."""
@@ -172,6 +278,7 @@ class TrihedronTracker:
             raise ValueError(f"TrihedronTracker: impl must be 'fast' or 'reference', got {impl!r}")
         self.p = params or EdgeTrackerParams()
         self.reference = impl == "reference"
+        self._crops = _CropGradients(self.p.blur_sigma)
         self.J = self.E = None
         self._prev_J = self._prev_E = None
         self.contrast = None  # (3,) taught signed step (grey levels / px) along each edge's normal
@@ -246,6 +353,192 @@ class TrihedronTracker:
         L_new = float(t[runs[0][-1]])
         L_new = float(np.clip(L_new, L - self.p.max_end_step_px, L + self.p.max_end_step_px))
         return J + L_new * d
+
+    # --- the per-frame path, all edges at once ----------------------------------------------------
+
+    END_SLACK_PX = 3.0  # the far-end search is planned around the predicted edge with this slack
+
+    def _track_fast(self, gray: np.ndarray, search: float) -> TrihedronTrack:
+        """:meth:`_track` (not learning) for the three edges at once: the gradient only on a crop
+        around each edge's samples, every edge's normals sampled in one gather, the local maxima,
+        parabolic peaks, Tukey fits and far-end searches vectorised over the edges: the samples and
+        arithmetic of :meth:`_measure`, :func:`_fit_line` and :meth:`_update_end`."""
+        p = self.p
+        J, E = self.J, self.E
+        D = E - J
+        L = np.sqrt((D * D).sum(1))
+        if not L.min() >= p.min_length_px:  # an edge seen end-on: the general path reports it
+            return self._track(_Gradient(gray, p.blur_sigma, self._reach(search)), search)
+        valid = _valid_box(gray.shape, _crop_box(gray.shape, self._reach(search), _Gradient.MARGIN),
+                           _Gradient.MARGIN)
+        vx0, vy0, vx1, vy1 = valid
+        d = D / L[:, None]
+        n = np.stack([-d[:, 1], d[:, 0]], 1)
+        m = p.samples
+        t0 = p.skip_junction_px / L  # np.linspace(t0, 1 - end_margin, m), for the three edges
+        t = np.arange(m) * ((1.0 - p.end_margin - t0) / (m - 1))[:, None] + t0[:, None]
+        t[:, -1] = 1.0 - p.end_margin
+        S = J + (t * L[:, None])[..., None] * d[:, None, :]  # (3, m, 2)
+        # samples whose search window reaches another edge's predicted segment are skipped
+        Sm = S - J
+        to = np.clip((Sm @ D.T) / np.maximum((D * D).sum(1), 1e-12), 0.0, 1.0)  # (3, m, 3)
+        R = Sm[:, :, None, :] - to[..., None] * D
+        dist = (R * R).sum(-1)
+        dist[[0, 1, 2], :, [0, 1, 2]] = np.inf  # not the edge itself
+        keep = (np.sqrt(dist) > search + 2.0).all(-1)  # (3, m)
+        k = np.arange(-search, search + 1e-9, p.step_px)
+        K = len(k)
+        sgn = np.sign(self.contrast)
+        nxs, nys = n[:, 0, None, None], n[:, 1, None, None]
+        X = S[..., 0, None] + k * nxs  # (3, m, K)
+        Y = S[..., 1, None] + k * nys
+        # the grid's corners bound it (and the valid box, which is convex, holds it if it holds them)
+        cx, cy = X[:, [0, 0, -1, -1], [0, -1, 0, -1]], Y[:, [0, 0, -1, -1], [0, -1, 0, -1]]  # (3, 4)
+        all_in = bool((cx.min() > vx0) & (cx.max() < vx1) & (cy.min() > vy0) & (cy.max() < vy1))
+        # one crop per edge: its sample grid and, a little wider, the far-end search ahead
+        ex, ey = J[0] + np.outer(D[:, 0], [0.5, 1.3]), J[1] + np.outer(D[:, 1], [0.5, 1.3])  # (3, 2)
+        r = 1.0 + self.END_SLACK_PX
+        bx0 = np.maximum(np.minimum(cx.min(1), ex.min(1) - r), vx0 - 1)
+        bx1 = np.minimum(np.maximum(cx.max(1), ex.max(1) + r), vx1 + 1)
+        by0 = np.maximum(np.minimum(cy.min(1), ey.min(1) - r), vy0 - 1)
+        by1 = np.minimum(np.maximum(cy.max(1), ey.max(1) + r), vy1 + 1)
+        grad = self._crops
+        grad.start(gray)
+        for i in range(3):
+            grad.add((bx0[i], by0[i], bx1[i], by1[i]))
+        # the signed step along the normal (the sign folded into the normal: exact)
+        g = grad.along(X, Y, self._cid3, nxs * sgn[:, None, None], nys * sgn[:, None, None])
+        if not all_in:
+            g = np.where((X >= vx0) & (X <= vx1) & (Y >= vy0) & (Y <= vy1), g, -np.inf)
+        thr = (p.min_response_ratio * np.abs(self.contrast))[:, None]
+        # the local maximum of the taught polarity nearest to the prediction (as _measure)
+        gc = g[..., 1:-1]
+        locmax = (gc > g[..., :-2]) & (gc >= g[..., 2:]) & (gc > thr[..., None])
+        j = np.argmin(np.where(locmax, np.abs(k[1:-1]), np.inf), axis=-1) + 1  # (3, m)
+        j[~locmax.any(-1)] = 0  # none: _measure's argmin over the inf costs gives 0 (rejected)
+        jj = np.clip(j, 1, K - 2)
+        gf, row = g.reshape(-1), self._rows(m, K)
+        peak, gm, gp = gf[row + j], gf[row + jj - 1], gf[row + jj + 1]
+        ok = keep & (peak > thr) & (j > 0) & (j < K - 1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            den = gm - 2 * peak + gp
+            off = np.where(np.isfinite(den) & (den < 0), 0.5 * (gm - gp) / den, 0.0)
+        off = np.clip(np.nan_to_num(off), -0.5, 0.5)
+        pos = k[jj] + off * p.step_px
+        P = S + pos[..., None] * n[:, None, :]  # (3, m, 2) edge points, the ok ones used
+        count = ok.sum(1)
+        lines, inlier = self._fit_lines(P, ok, n)
+        inl = inlier.sum(1)
+        need = max(p.min_inliers, int(p.min_inlier_fraction * p.samples * 0.5))
+        for i in range(3):
+            if count[i] < need:
+                return self._lost(f"edge {i}: {int(count[i])} edge points (need {need})")
+            if inl[i] < need:
+                return self._lost(f"edge {i}: {int(inl[i])} inliers (need {need})")
+        Jn = _junction(lines)
+        if Jn is None or not np.all(np.isfinite(Jn)):
+            return self._lost("the three lines have no common point")
+        En = self._ends_fast(grad, lines, Jn, valid)
+        short = np.sqrt(((En - Jn) ** 2).sum(1)) < p.min_length_px
+        if short.any():
+            return self._lost(f"edge {int(np.argmax(short))}: segment shorter than {p.min_length_px:.0f} px "
+                              "(seen end-on)")
+        self.J, self.E = Jn, En
+        pts = [P[i][inlier[i]] for i in range(3)]
+        self.last = TrihedronTrack(True, "", lines, Jn.copy(), En.copy(), inl.astype(int), pts)
+        return self.last
+
+    _cid3 = np.arange(3).reshape(3, 1, 1)
+    _O5 = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])[:, None, None]
+    _I60 = np.arange(60)
+
+    @staticmethod
+    def _rows(m: int, K: int) -> np.ndarray:
+        return (np.arange(3 * m) * K).reshape(3, m)
+
+    def _ends_fast(self, grad: _CropGradients, lines: np.ndarray, Jn: np.ndarray, valid) -> np.ndarray:
+        """:meth:`_update_end` for the three edges at once: the old far ends projected on the new
+        lines, then searched along them."""
+        p = self.p
+        vx0, vy0, vx1, vy1 = valid
+        nl = lines[:, :2]
+        Ei = self.E - ((nl * self.E).sum(1) + lines[:, 2])[:, None] * nl
+        De = Ei - Jn
+        Le = np.sqrt((De * De).sum(1))
+        de = De / Le[:, None]
+        # np.linspace(0.5 L, 1.3 L, 60) for the three edges
+        te = self._I60 * ((1.3 * Le - 0.5 * Le) / 59)[:, None] + (0.5 * Le)[:, None]
+        te[:, -1] = 1.3 * Le
+        Se = Jn + te[..., None] * de[:, None, :]  # (3, 60, 2)
+        sx, sy = Se[..., 0], Se[..., 1]
+        inside = (sx >= vx0) & (sx <= vx1) & (sy >= vy0) & (sy <= vy1)
+        QX = sx + self._O5 * nl[:, 0, None]  # (5, 3, 60)
+        QY = sy + self._O5 * nl[:, 1, None]
+        cid = np.arange(3)
+        ax, ay = np.abs(nl[:, 0]), np.abs(nl[:, 1])  # the samples' box: the search segment +-1 px normal
+        lo_x, hi_x = np.minimum(sx[:, 0], sx[:, -1]) - ax, np.maximum(sx[:, 0], sx[:, -1]) + ax
+        lo_y, hi_y = np.minimum(sy[:, 0], sy[:, -1]) - ay, np.maximum(sy[:, 0], sy[:, -1]) + ay
+        for i in range(3):
+            if not grad.covers(i, lo_x[i], lo_y[i], hi_x[i], hi_y[i]):
+                # the junction moved far from its prediction, or the search leaves the valid box: the
+                # used samples' own box (a crop of its own if this one misses it)
+                u = inside[i]
+                if not u.any():
+                    continue
+                qx, qy = QX[:, i][:, u], QY[:, i][:, u]
+                box = (qx.min(), qy.min(), qx.max(), qy.max())
+                if not grad.covers(i, *box):
+                    cid[i] = grad.add(box)
+        sg = np.sign(self.contrast)[:, None]
+        best = np.maximum(grad.along(QX, QY, cid[:, None], nl[:, 0, None] * sg, nl[:, 1, None] * sg), 0.0).max(0)
+        good = inside & (best > 0.5 * np.abs(self.contrast)[:, None])  # (3, 60)
+        # the end is the last good sample of the first run of good samples (gaps up to 6 samples): the
+        # first good sample whose next good one is more than 6 samples away
+        idx = self._I60
+        nxt = np.minimum.accumulate(np.where(good, idx, 1000)[:, ::-1], axis=1)[:, ::-1]
+        last = np.argmax(good & (np.concatenate([nxt[:, 1:], np.full((3, 1), 1000)], 1) - idx > 6), axis=1)
+        L_new = np.clip(te[[0, 1, 2], last], Le - p.max_end_step_px, Le + p.max_end_step_px)
+        return np.where(good.any(1)[:, None], Jn + L_new[:, None] * de, Ei)
+
+    def _fit_lines(self, P: np.ndarray, ok: np.ndarray, n_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`_fit_line` for the three edges at once: P (3, m, 2), ok (3, m) the points used (the
+        others weigh 0), n_ref (3, 2). The weighted mean and scatter come from the raw moments of
+        (x, y, 1) (one product for the three edges; P is within a few hundred px, so this loses
+        nothing that matters against the centred sums); the 2x2 normal and the line in plain floats.
+        An edge whose Tukey weights sum below 3 keeps its line from then on (_fit_line's break)."""
+        c = self.p.tukey_c_px
+        A = np.concatenate([P, np.ones(P.shape[:2] + (1,))], axis=2)  # (3, m, 3): x, y, 1
+        okf = ok.astype(float)
+        w = okf
+        nr = n_ref.tolist()
+        lines = [[0.0, 0.0, 0.0] for _ in range(3)]
+        active = [True, True, True]
+        for it in range(4):
+            M = (A.transpose(0, 2, 1) @ (w[..., None] * A)).tolist()  # (3, 3, 3) weighted moments
+            for i in range(3):
+                if not active[i]:
+                    continue
+                (sxx, sxy, sx), (_, syy, sy), (_, _, sw) = M[i]
+                if not sw >= (3 if it > 0 else 1e-300):  # _fit_line's break (no points: left to the caller)
+                    active[i] = False
+                    if it == 0:
+                        lines[i] = [math.nan] * 3
+                    continue
+                mx, my = sx / sw, sy / sw
+                cxx, cxy, cyy = sxx - sx * mx, sxy - sx * my, syy - sy * my
+                th = 0.5 * math.atan2(2.0 * cxy, cxx - cyy)
+                nx, ny = -math.sin(th), math.cos(th)
+                if nx * nr[i][0] + ny * nr[i][1] < 0:
+                    nx, ny = -nx, -ny
+                lines[i] = [nx, ny, -(nx * mx + ny * my)]
+            if it == 3 or not any(active):
+                break
+            r = (A @ np.array(lines)[:, :, None])[..., 0]  # (3, m) residuals
+            # Tukey's biweight, zero at and beyond c (and for the points not used)
+            w = np.square(np.maximum(1.0 - np.square(r / c), 0.0)) * okf
+        Ln = np.array(lines)
+        r = (A @ Ln[:, :, None])[..., 0]
+        return Ln, ok & (np.abs(r) < c)
 
     # --- public ---------------------------------------------------------------------------------
 
@@ -327,8 +620,12 @@ class TrihedronTracker:
         if self._prev_J is not None:  # constant-velocity prediction
             self.J = 2 * J0 - self._prev_J
             self.E = 2 * E0 - self._prev_E
-        grad = _Gradient(image, self.p.blur_sigma, self._reach(self.p.search_px), reference=self.reference)
-        tr = self._track(grad, self.p.search_px)
+        if self.reference:
+            grad = _Gradient(image, self.p.blur_sigma, self._reach(self.p.search_px), reference=True)
+            tr = self._track(grad, self.p.search_px)
+        else:
+            gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+            tr = self._track_fast(gray, self.p.search_px)
         if tr.ok:
             self._prev_J, self._prev_E = J0, E0
         else:
