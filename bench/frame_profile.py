@@ -9,17 +9,21 @@ points (board12, pure_rotation): detect_blobs -> MarkTracker.update -> TwoHalfDS
 lines (trihedron + laser spot, lines_laser_generic): TrihedronTracker.update, LaserSpotDetector.detect,
 trihedron_orientations, LineServo.step.
 Reference: detect_blobs_per_blob (one Python iteration per blob, the implementation before issue 18)
-and TrihedronTracker(impl="reference") (the numpy bilinear gather before issue 18). Figures: p50 /
-p99 ms over every timed frame; "sum" is the per-frame sum of the stages; ratio = current / reference.
-The frames play back and forth along the path so the trackers keep tracking, unpaced (no sleep).
---clock cpu (the default) times each stage in CPU time of the process (every thread: OpenCV's too),
-which other jobs on a shared machine perturb far less than wall time (--clock wall).
+for points; for lines every stage's impl="reference" (TrihedronTracker, LaserSpotDetector,
+trihedron_orientations, LineServo: the code paths before issue 18). Figures: p50 / p99 ms over every
+timed frame; "sum" is the per-frame sum of the stages; ratio = current / reference. The frames play
+back and forth along the path so the trackers keep tracking, unpaced (no sleep); the line law's
+clock advances 1/60 s per frame. --clock cpu (the default) times each stage in CPU time of the
+process (every thread: OpenCV's too), which other jobs on a shared machine perturb far less than
+wall time (--clock wall). The load average is printed before and after (other jobs slow every
+stage: compare the ratios). lines also prints the Python-heap memory of one frame (tracemalloc).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -65,33 +69,74 @@ def points_run(data, n: int, reference: bool) -> tuple[dict, np.ndarray]:
     return t, np.array(twists)
 
 
-def lines_run(data, n: int, reference: bool) -> tuple[dict, np.ndarray]:
+def _lines_pipeline(data, reference: bool):
+    """The lines path's objects, the current or the reference implementation of every stage."""
     imgs, ts, ss = data
-    tr = TrihedronTracker(impl="reference" if reference else "fast")
+    impl = "reference" if reference else "fast"
+    tr = TrihedronTracker(impl=impl)
     tr.initialise(imgs[0], ts["junction_px"], ts["ends_px"])
-    det = LaserSpotDetector(EpipolarLine(ts["epipolar_line"]), tuple(ts["image_size"]))
+    det = LaserSpotDetector(EpipolarLine(ts["epipolar_line"]), tuple(ts["image_size"]), impl=impl)
     K = np.asarray(ss["K"])
     law = LineServo(np.asarray(ss["u_star"]), np.asarray(ss["h_bar_star"]), ss["s_star"],
-                    LineLawConfig(laser_k=ss["laser_k"]))
+                    LineLawConfig(laser_k=ss["laser_k"]), impl=impl)
+    return tr, det, K, law, impl
+
+
+def lines_run(data, n: int, reference: bool) -> tuple[dict, np.ndarray]:
+    imgs = data[0]
+    tr, det, K, law, impl = _lines_pipeline(data, reference)
     t = {k: [] for k in ("TrihedronTracker.update", "LaserSpotDetector.detect", "trihedron_orientations",
                          "LineServo.step")}
     twists = []
+    t_ns = 0
     for i in range(n):
         img = imgs[i % len(imgs)]
+        t_ns += 16_666_667  # the law's clock: a 60 Hz camera (the same for both variants)
         a = clock()
         track = tr.update(img)
         b = clock()
         spot = det.detect(img)
         c = clock()
-        o = trihedron_orientations(track.lines, track.junction, track.ends, K)
+        o = trihedron_orientations(track.lines, track.junction, track.ends, K, impl=impl)
         d = clock()
         tw = law.step(LineFeatures(o.u, o.h_bar, o.u_l, laser_s=spot.s, laser_confidence=spot.confidence),
-                      time.monotonic_ns()).twist
+                      t_ns).twist
         e = clock()
         for k, v in zip(t, (b - a, c - b, d - c, e - d)):
             t[k].append(v)
         twists.append(np.asarray(tw, float))
     return t, np.array(twists)
+
+
+def lines_allocations(data, frames: int = 60) -> dict:
+    """Python-heap memory of one frame of the lines path (numpy's array buffers included; OpenCV's own
+    are not seen), by tracemalloc after a warm-up: the peak above the frame's start (the frame's
+    working memory: every temporary array alive at once) and what is still held at its end."""
+    import tracemalloc
+
+    imgs = data[0]
+    out = {}
+    for name in ("reference", "current"):
+        tr, det, K, law, impl = _lines_pipeline(data, name == "reference")
+        peak, kept = [], []
+        tracemalloc.start()
+        for i in range(frames + 5):
+            img = imgs[i % len(imgs)]
+            tracemalloc.reset_peak()
+            c0 = tracemalloc.get_traced_memory()[0]
+            track = tr.update(img)
+            spot = det.detect(img)
+            o = trihedron_orientations(track.lines, track.junction, track.ends, K, impl=impl)
+            law.step(LineFeatures(o.u, o.h_bar, o.u_l, laser_s=spot.s, laser_confidence=spot.confidence),
+                     (i + 1) * 16_666_667)
+            c1, p1 = tracemalloc.get_traced_memory()
+            if i >= 5:
+                peak.append(p1 - c0)
+                kept.append(c1 - c0)
+        tracemalloc.stop()
+        out[name] = {"peak_kB_p50": float(np.median(peak)) / 1e3, "peak_kB_max": float(np.max(peak)) / 1e3,
+                     "kept_kB_p50": float(np.median(kept)) / 1e3}
+    return out
 
 
 def _pct(a_ns) -> dict:
@@ -138,7 +183,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     global clock
     clock = CLOCKS[args.clock]
-    out = {"frames": args.frames, "repeats": args.repeats, "clock": args.clock}
+    out = {"frames": args.frames, "repeats": args.repeats, "clock": args.clock,
+           "load_before": list(os.getloadavg())}
+    print("load average before: " + " ".join(f"{x:.2f}" for x in out["load_before"]), flush=True)
     tasks = ["points", "lines"] if args.task == "both" else [args.task]
     for task in tasks:
         data = _frames() if task == "points" else _lines_frames()
@@ -148,6 +195,13 @@ def main(argv=None) -> int:
         out[task] = profile(points_run if task == "points" else lines_run, data, args.frames, args.repeats)
         out[task]["clock"] = args.clock
         print_table(task, out[task])
+        if task == "lines":
+            out[task]["allocations"] = al = lines_allocations(data)
+            for name, a in al.items():
+                print(f"allocations per frame, {name:9s}: Python heap peak {a['peak_kB_p50']:.0f} kB (max "
+                      f"{a['peak_kB_max']:.0f}), still held after the frame {a['kept_kB_p50']:.1f} kB (tracemalloc)")
+    out["load_after"] = list(os.getloadavg())
+    print("load average after: " + " ".join(f"{x:.2f}" for x in out["load_after"]), "(1, 5, 15 min; 2 cores)")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=1))

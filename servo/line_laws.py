@@ -28,6 +28,7 @@ optical centre) or when depth control needs the laser spot and it is absent or n
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -135,8 +136,12 @@ class LineServo:
     h_bar_star: np.ndarray
     s_star: float | None = None
     config: LineLawParams = field(default_factory=LineLawParams)
+    # "fast": the per-line 3-vectors in plain floats; "reference": numpy, the code path before issue 18
+    impl: str = "fast"
 
     def __post_init__(self) -> None:
+        if self.impl not in ("fast", "reference"):
+            raise ValueError(f"LineServo: impl must be 'fast' or 'reference', got {self.impl!r}")
         self.u_star = np.asarray(self.u_star, float).reshape(-1, 3)
         self.h_bar_star = np.asarray(self.h_bar_star, float).reshape(-1, 3)
         if self.config.use_laser and (self.s_star is None or not np.isfinite(self.s_star)):
@@ -144,6 +149,7 @@ class LineServo:
         if self.config.use_laser and self.config.laser_k is None:
             raise ValueError("LineServo: use_laser needs laser_k, the measured px per m along the view line "
                              "(LineLawParams.laser_k)")
+        self._us, self._hs = self.u_star.tolist(), self.h_bar_star.tolist()
         self.reset()
 
     def reset(self) -> None:
@@ -182,6 +188,8 @@ class LineServo:
 
     def step(self, f: LineFeatures, t_ns: int) -> Command:
         c = self.config
+        if self.impl == "fast":
+            return self._step_floats(f, t_ns)
         if not f.valid:
             return Command.stop(f"lines not trusted: {f.reason}")
         u = np.asarray(f.u, float).reshape(-1, 3)
@@ -244,5 +252,98 @@ class LineServo:
                     laser_dropout_frames=self._dropout,
                     translation_weight=wt, depth_weight=wd, lyapunov_u=lyapunov_u(u, self.u_star),
                     lyapunov_h=lyapunov_h(hb, self.h_bar_star))
+        status = LawStatus.CONVERGED if converged else LawStatus.RUNNING
+        return Command(twist, status, error=err, info=info)
+
+    def _step_floats(self, f: LineFeatures, t_ns: int) -> Command:
+        """:meth:`step` with the per-line 3-vectors in plain floats (eqs. (43), (49) / (47), (53)):
+        the same checks, activation, saturation, convergence and reasons."""
+        c = self.config
+        if not f.valid:
+            return Command.stop(f"lines not trusted: {f.reason}")
+        u = np.asarray(f.u, float).reshape(-1, 3)
+        hb = np.asarray(f.h_bar, float).reshape(-1, 3)
+        if u.shape != self.u_star.shape or hb.shape != self.h_bar_star.shape:
+            return Command.stop(f"expected {len(self.u_star)} lines, got {len(u)}")
+        if not (np.isfinite(u).all() and np.isfinite(hb).all()):
+            return Command.stop("non-finite line coordinates")
+        U, H, Us, Hs = u.tolist(), hb.tolist(), self._us, self._hs
+        n = len(U)
+        sqrt = math.sqrt
+        e_u = e_h = lu = lh = 0.0
+        w = [0.0, 0.0, 0.0]
+        v = [0.0, 0.0, 0.0]
+        general = c.translation_law != "trihedron"
+        h_hat = np.broadcast_to(np.asarray(c.h_hat, float), (n,)).tolist() if general else None
+        dh = []
+        for i in range(n):
+            (ux, uy, uz), (hx, hy, hz), (sx, sy, sz), (tx, ty, tz) = U[i], H[i], Us[i], Hs[i]
+            e_u += math.degrees(math.acos(min(1.0, max(-1.0, ux * sx + uy * sy + uz * sz))))
+            d = (hx - tx, hy - ty, hz - tz)
+            dh.extend(d)
+            e_h += sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+            lu += (ux - sx) ** 2 + (uy - sy) ** 2 + (uz - sz) ** 2
+            lh += d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+            # eq. (43): u_i x u_i*
+            w[0] += uy * sz - uz * sy
+            w[1] += uz * sx - ux * sz
+            w[2] += ux * sy - uy * sx
+            # eq. (39): eps_i = (u_i x h_bar_i) . h_bar_i*; eq. (49) / (47): eps_i h_bar_i (/ h_i)
+            e = (uy * hz - uz * hy) * tx + (uz * hx - ux * hz) * ty + (ux * hy - uy * hx) * tz
+            if general:
+                e = e / h_hat[i]
+            v[0] += e * hx
+            v[1] += e * hy
+            v[2] += e * hz
+        wt, wd = self._weights(int(t_ns), e_u, e_h)
+        w = [-c.mu_u * w[0], -c.mu_u * w[1], -c.mu_u * w[2]]
+        v = [wt * (c.mu_h * v[0]), wt * (c.mu_h * v[1]), wt * (c.mu_h * v[2])]
+        e_s = float("nan")
+        laser_ok = f.laser_s is not None and math.isfinite(f.laser_s) and f.laser_confidence >= c.min_laser_confidence
+        if c.use_laser:
+            if laser_ok:
+                e_s = float(f.laser_s - self.s_star)
+            if self._t_depth is not None:
+                if not laser_ok:
+                    self._dropout += 1
+                    gap_s = (int(t_ns) - self._t_spot) * 1e-9 if self._depth_seen else float("inf")
+                    if (not self._depth_seen or self._dropout > c.max_laser_dropout_frames
+                            or gap_s > c.max_laser_dropout_s):
+                        why = "absent" if f.laser_s is None else f"confidence {f.laser_confidence:.2f}"
+                        return Command.stop(f"laser spot not trusted ({why}) for {self._dropout} frames while "
+                                            "depth control is active", orientation_error_deg=e_u, image_error=e_h)
+                else:
+                    self._dropout = 0
+                    if f.u_l is None or not np.isfinite(f.u_l).all():
+                        return Command.stop("no junction view line for depth control")
+                    self._depth_seen = True
+                    self._t_spot = int(t_ns)
+                    g = -(c.mu_l / c.laser_k) * (f.laser_s - self.s_star)  # eq. (53)
+                    ul = np.asarray(f.u_l, float).reshape(3).tolist()
+                    self._depth_v = np.array([wd * (g * ul[0]), wd * (g * ul[1]), wd * (g * ul[2])])
+                dv = self._depth_v.tolist()
+                v = [v[0] + dv[0], v[1] + dv[1], v[2] + dv[2]]
+        tw = v + w
+        if not all(math.isfinite(x) for x in tw):
+            return Command.stop("non-finite command")
+        # servo.control.saturate_twist
+        nv, nw = sqrt(tw[0] ** 2 + tw[1] ** 2 + tw[2] ** 2), sqrt(tw[3] ** 2 + tw[4] ** 2 + tw[5] ** 2)
+        scale = min(1.0, c.max_linear_speed / nv if nv > 0 else 1.0, c.max_angular_speed / nw if nw > 0 else 1.0)
+        twist = np.array(tw) * scale
+        err = np.array(dh + [e_u, e_s if c.use_laser else 0.0])
+        self._window.append(err)
+        if len(self._window) > c.converged_frames:
+            self._window.pop(0)
+        converged = False
+        if len(self._window) == c.converged_frames:
+            m = np.mean(self._window, axis=0)
+            if np.isfinite(m).all():  # (the mean of the rows is finite iff they all are)
+                img = float(np.linalg.norm(m[:3 * n].reshape(n, 3), axis=1).sum())
+                converged = (m[-2] < c.converged_orientation_deg and img < c.converged_image
+                             and (not c.use_laser or (self._t_depth is not None
+                                                      and abs(m[-1]) < c.converged_laser_px)))
+        info = dict(orientation_error_deg=e_u, image_error=e_h, laser_error_px=e_s, phase=self.phase,
+                    laser_dropout_frames=self._dropout,
+                    translation_weight=wt, depth_weight=wd, lyapunov_u=0.5 * lu, lyapunov_h=0.5 * lh)
         status = LawStatus.CONVERGED if converged else LawStatus.RUNNING
         return Command(twist, status, error=err, info=info)

@@ -68,10 +68,21 @@ class SpotResult:
 
 
 class LaserSpotDetector:
-    def __init__(self, epipolar: EpipolarLine, image_size: tuple[int, int], params: SpotParams | None = None) -> None:
+    """``impl``: "fast" (the strip filtered chunk by chunk: only the pixels the band reads are
+    blurred) or "reference" (the whole image blurred, the code path before issue 18); both give the
+    same spot (to float32 rounding of the blurred values)."""
+
+    CHUNK = 96  # strip columns (1 px along the line each) per blurred image crop in the fast path
+
+    def __init__(self, epipolar: EpipolarLine, image_size: tuple[int, int], params: SpotParams | None = None,
+                 impl: str = "fast") -> None:
+        if impl not in ("fast", "reference"):
+            raise ValueError(f"LaserSpotDetector: impl must be 'fast' or 'reference', got {impl!r}")
+        self.reference = impl == "reference"
         self.epi = epipolar
         self.p = params or SpotParams()
         w, h = image_size
+        self.image_size = (int(w), int(h))
         # the part of the line inside the image: s range
         ss = []
         a, b, c = self.epi.line
@@ -96,20 +107,65 @@ class LaserSpotDetector:
         self.map_x = P[..., 0].astype(np.float32)
         self.map_y = P[..., 1].astype(np.float32)
         self.kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (self.p.tophat_px, self.p.tophat_px))
+        self.band = np.abs(self.offsets) <= self.p.band_px
+        self._plan_chunks()
+
+    def _plan_chunks(self) -> None:
+        """The fast path's fixed plan (the line does not move): the strip transposed (one row per
+        sample along the line, so a chunk of it is contiguous), cut into chunks of ``CHUNK`` rows; per
+        chunk the image crop its samples read (bilinear neighbours and the blur's reach included,
+        clipped to the image, whose borders are then handled as the whole image's), its maps in
+        crop pixels (an integer shift: the same interpolation weights) and its buffers."""
+        w, h = self.image_size
+        ksize = int(round(self.p.blur_sigma * 4 * 2 + 1)) | 1 if self.p.blur_sigma > 0 else 1  # OpenCV's, float32
+        m = ksize // 2 + 2
+        mx, my = self.map_x.T, self.map_y.T  # (n_s, n_off)
+        n_s = mx.shape[0]
+        self.strip_t = np.empty((n_s, len(self.offsets)), np.float32)
+        self.chunks = []
+        for j0 in range(0, n_s, self.CHUNK):
+            j1 = min(n_s, j0 + self.CHUNK)
+            cx, cy = mx[j0:j1], my[j0:j1]
+            # the pixels read (outside the image: its border, replicated), widened by the blur's reach
+            x0 = max(0, int(np.floor(np.clip(cx.min(), 0, w - 1))) - m)
+            y0 = max(0, int(np.floor(np.clip(cy.min(), 0, h - 1))) - m)
+            x1 = min(w, int(np.floor(np.clip(cx.max(), 0, w - 1))) + m + 2)
+            y1 = min(h, int(np.floor(np.clip(cy.max(), 0, h - 1))) + m + 2)
+            self.chunks.append(((x0, y0, x1, y1), np.ascontiguousarray(cx - np.float32(x0)),
+                                np.ascontiguousarray(cy - np.float32(y0)), self.strip_t[j0:j1],
+                                np.empty((y1 - y0, x1 - x0), np.float32), np.empty((y1 - y0, x1 - x0), np.float32)))
+
+    def _strip_fast(self, g: np.ndarray) -> np.ndarray:
+        """The top-hat of the strip (n_off, n_s), as the reference's."""
+        for (x0, y0, x1, y1), cx, cy, dst, f, b in self.chunks:
+            np.copyto(f, g[y0:y1, x0:x1])
+            if self.p.blur_sigma > 0:
+                cv2.GaussianBlur(f, (0, 0), self.p.blur_sigma, dst=b)
+                f = b
+            cv2.remap(f, cx, cy, cv2.INTER_LINEAR, dst=dst, borderMode=cv2.BORDER_REPLICATE)
+        # OpenCV's morphology is faster along rows: back to the reference's layout (a copy) first
+        return cv2.morphologyEx(cv2.transpose(self.strip_t), cv2.MORPH_TOPHAT, self.kernel)
 
     def detect(self, image: np.ndarray) -> SpotResult:
         g = image
         if g.ndim == 3:
             g = g[..., 2]  # red channel (bgr8): the spot is red
-        g = g.astype(np.float32)
-        if self.p.blur_sigma > 0:
-            g = cv2.GaussianBlur(g, (0, 0), self.p.blur_sigma)
-        strip = cv2.remap(g, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        top = cv2.morphologyEx(strip, cv2.MORPH_TOPHAT, self.kernel)
-        band = np.abs(self.offsets) <= self.p.band_px
-        tb = np.where(band[:, None], top, 0.0)
-        i, j = np.unravel_index(int(np.argmax(tb)), tb.shape)
-        peak = float(tb[i, j])
+        if self.reference:
+            g = g.astype(np.float32)
+            if self.p.blur_sigma > 0:
+                g = cv2.GaussianBlur(g, (0, 0), self.p.blur_sigma)
+            strip = cv2.remap(g, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            top = cv2.morphologyEx(strip, cv2.MORPH_TOPHAT, self.kernel)
+            tb = np.where(self.band[:, None], top, 0.0)
+            i, j = np.unravel_index(int(np.argmax(tb)), tb.shape)
+            peak = float(tb[i, j])
+        else:
+            top = self._strip_fast(g)
+            ib = np.flatnonzero(self.band)
+            tb = top[ib[0]:ib[-1] + 1]  # the band's rows (top-hat >= 0: the rows outside never win)
+            i, j = np.unravel_index(int(np.argmax(tb)), tb.shape)  # row-major: the reference's first maximum
+            i += int(ib[0])
+            peak = float(top[i, j])
         if peak < self.p.min_peak:
             return SpotResult(False, None, None, 0.0, peak,
                               f"no spot in the band (peak {peak:.1f} < {self.p.min_peak:.0f} grey levels)")
