@@ -199,13 +199,16 @@ class _CropGradients:
         return ((cx0 == 0 or x0 >= cx0 + e) and (cy0 == 0 or y0 >= cy0 + e)
                 and (cx1 == w or x1 <= cx1 - 2 - e) and (cy1 == h or y1 <= cy1 - 2 - e))
 
-    def along(self, x: np.ndarray, y: np.ndarray, cid: np.ndarray, nx, ny) -> np.ndarray:
+    def along(self, x: np.ndarray, y: np.ndarray, cid: np.ndarray, nx, ny, clip: bool = True) -> np.ndarray:
         """The gradient's component along (nx, ny) at full-image pixels (x, y), each sample from crop
-        ``cid`` (an int array broadcasting against x): :meth:`_Gradient.along`'s products and sums."""
+        ``cid`` (an int array broadcasting against x): :meth:`_Gradient.along`'s products and sums.
+        ``clip`` False: every sample is known to lie inside its crop (the clipping would not move it)."""
         c = np.array(self.crops)[cid]  # (*cid.shape, 5)
         cx0, cy0, cw, off = c[..., 0], c[..., 1], c[..., 2] - c[..., 0], c[..., 4]
-        x = np.minimum(np.maximum(x - cx0, 0.0), cw - 1.001)
-        y = np.minimum(np.maximum(y - cy0, 0.0), c[..., 3] - cy0 - 1.001)
+        x, y = x - cx0, y - cy0
+        if clip:
+            x = np.minimum(np.maximum(x, 0.0), cw - 1.001)
+            y = np.minimum(np.maximum(y, 0.0), c[..., 3] - cy0 - 1.001)
         xi, yi = x.astype(np.intp), y.astype(np.intp)  # >= 0: the floor
         fx, fy = x - xi, y - yi
         i00 = yi * cw + (xi + off)
@@ -357,6 +360,7 @@ class TrihedronTracker:
     # --- the per-frame path, all edges at once ----------------------------------------------------
 
     END_SLACK_PX = 3.0  # the far-end search is planned around the predicted edge with this slack
+    _OTHERS = np.array([[1, 2], [0, 2], [0, 1]])
 
     def _track_fast(self, gray: np.ndarray, search: float) -> TrihedronTrack:
         """:meth:`_track` (not learning) for the three edges at once: the gradient only on a crop
@@ -366,14 +370,15 @@ class TrihedronTracker:
         p = self.p
         J, E = self.J, self.E
         D = E - J
-        L = np.sqrt((D * D).sum(1))
+        dd = (D * D).sum(1)
+        L = np.sqrt(dd)
         if not L.min() >= p.min_length_px:  # an edge seen end-on: the general path reports it
             return self._track(_Gradient(gray, p.blur_sigma, self._reach(search)), search)
         valid = _valid_box(gray.shape, _crop_box(gray.shape, self._reach(search), _Gradient.MARGIN),
                            _Gradient.MARGIN)
         vx0, vy0, vx1, vy1 = valid
         d = D / L[:, None]
-        n = np.stack([-d[:, 1], d[:, 0]], 1)
+        n = d[:, ::-1] * self._ROT  # (-d_y, d_x)
         m = p.samples
         t0 = p.skip_junction_px / L  # np.linspace(t0, 1 - end_margin, m), for the three edges
         t = np.arange(m) * ((1.0 - p.end_margin - t0) / (m - 1))[:, None] + t0[:, None]
@@ -381,11 +386,11 @@ class TrihedronTracker:
         S = J + (t * L[:, None])[..., None] * d[:, None, :]  # (3, m, 2)
         # samples whose search window reaches another edge's predicted segment are skipped
         Sm = S - J
-        to = np.clip((Sm @ D.T) / np.maximum((D * D).sum(1), 1e-12), 0.0, 1.0)  # (3, m, 3)
-        R = Sm[:, :, None, :] - to[..., None] * D
-        dist = (R * R).sum(-1)
-        dist[[0, 1, 2], :, [0, 1, 2]] = np.inf  # not the edge itself
-        keep = (np.sqrt(dist) > search + 2.0).all(-1)  # (3, m)
+        Do = D[self._OTHERS]  # (3, 2, 2): the two other edges of each
+        to = np.minimum(np.maximum((Sm @ Do.transpose(0, 2, 1)) / np.maximum(dd[self._OTHERS], 1e-12)[:, None],
+                                   0.0), 1.0)  # (3, m, 2)
+        R = Sm[:, :, None, :] - to[..., None] * Do[:, None]
+        keep = ((R * R).sum(-1) > (search + 2.0) ** 2).all(-1)  # (3, m): distance > search + 2
         k = np.arange(-search, search + 1e-9, p.step_px)
         K = len(k)
         sgn = np.sign(self.contrast)
@@ -393,64 +398,70 @@ class TrihedronTracker:
         X = S[..., 0, None] + k * nxs  # (3, m, K)
         Y = S[..., 1, None] + k * nys
         # the grid's corners bound it (and the valid box, which is convex, holds it if it holds them)
-        cx, cy = X[:, [0, 0, -1, -1], [0, -1, 0, -1]], Y[:, [0, 0, -1, -1], [0, -1, 0, -1]]  # (3, 4)
-        all_in = bool((cx.min() > vx0) & (cx.max() < vx1) & (cy.min() > vy0) & (cy.max() < vy1))
+        cx, cy = X[:, ::m - 1, ::K - 1].reshape(3, 4), Y[:, ::m - 1, ::K - 1].reshape(3, 4)
+        lo = np.stack([cx.min(1), cy.min(1)], 1)  # (3, 2)
+        hi = np.stack([cx.max(1), cy.max(1)], 1)
+        vlo, vhi = np.array(valid[:2], float), np.array(valid[2:], float)
+        all_in = bool((lo > vlo).all() and (hi < vhi).all())
         # one crop per edge: its sample grid and, a little wider, the far-end search ahead
-        ex, ey = J[0] + np.outer(D[:, 0], [0.5, 1.3]), J[1] + np.outer(D[:, 1], [0.5, 1.3])  # (3, 2)
+        e0, e1 = J + 0.5 * D, J + 1.3 * D
         r = 1.0 + self.END_SLACK_PX
-        bx0 = np.maximum(np.minimum(cx.min(1), ex.min(1) - r), vx0 - 1)
-        bx1 = np.minimum(np.maximum(cx.max(1), ex.max(1) + r), vx1 + 1)
-        by0 = np.maximum(np.minimum(cy.min(1), ey.min(1) - r), vy0 - 1)
-        by1 = np.minimum(np.maximum(cy.max(1), ey.max(1) + r), vy1 + 1)
+        lo = np.maximum(np.minimum(lo, np.minimum(e0, e1) - r), vlo - 1).tolist()
+        hi = np.minimum(np.maximum(hi, np.maximum(e0, e1) + r), vhi + 1).tolist()
         grad = self._crops
         grad.start(gray)
         for i in range(3):
-            grad.add((bx0[i], by0[i], bx1[i], by1[i]))
-        # the signed step along the normal (the sign folded into the normal: exact)
-        g = grad.along(X, Y, self._cid3, nxs * sgn[:, None, None], nys * sgn[:, None, None])
-        if not all_in:
-            g = np.where((X >= vx0) & (X <= vx1) & (Y >= vy0) & (Y <= vy1), g, -np.inf)
-        thr = (p.min_response_ratio * np.abs(self.contrast))[:, None]
-        # the local maximum of the taught polarity nearest to the prediction (as _measure)
-        gc = g[..., 1:-1]
-        locmax = (gc > g[..., :-2]) & (gc >= g[..., 2:]) & (gc > thr[..., None])
-        j = np.argmin(np.where(locmax, np.abs(k[1:-1]), np.inf), axis=-1) + 1  # (3, m)
-        j[~locmax.any(-1)] = 0  # none: _measure's argmin over the inf costs gives 0 (rejected)
-        jj = np.clip(j, 1, K - 2)
-        gf, row = g.reshape(-1), self._rows(m, K)
-        peak, gm, gp = gf[row + j], gf[row + jj - 1], gf[row + jj + 1]
-        ok = keep & (peak > thr) & (j > 0) & (j < K - 1)
+            grad.add((lo[i][0], lo[i][1], hi[i][0], hi[i][1]))
+        # the signed step along the normal (the sign folded into the normal: exact); inside the
+        # valid box every sample is inside its crop (no clipping needed)
         with np.errstate(invalid="ignore", divide="ignore"):
+            g = grad.along(X, Y, self._cid3, nxs * sgn[:, None, None], nys * sgn[:, None, None], clip=not all_in)
+            if not all_in:
+                g = np.where((X >= vx0) & (X <= vx1) & (Y >= vy0) & (Y <= vy1), g, -np.inf)
+            thr = (p.min_response_ratio * np.abs(self.contrast))[:, None]
+            # the local maximum of the taught polarity nearest to the prediction (as _measure)
+            gc = g[..., 1:-1]
+            locmax = (gc > g[..., :-2]) & (gc >= g[..., 2:]) & (gc > thr[..., None])
+            j = np.argmin(np.where(locmax, np.abs(k[1:-1]), np.inf), axis=-1) + 1  # (3, m)
+            j[~locmax.any(-1)] = 0  # none: _measure's argmin over the inf costs gives 0 (rejected)
+            jj = np.minimum(np.maximum(j, 1), K - 2)
+            gf, row = g.reshape(-1), self._rows(m, K)
+            peak, gm, gp = gf[row + j], gf[row + jj - 1], gf[row + jj + 1]
+            ok = keep & (peak > thr) & (j > 0) & (j < K - 1)
             den = gm - 2 * peak + gp
-            off = np.where(np.isfinite(den) & (den < 0), 0.5 * (gm - gp) / den, 0.0)
-        off = np.clip(np.nan_to_num(off), -0.5, 0.5)
-        pos = k[jj] + off * p.step_px
+            # _measure's parabola: only a finite negative curvature gives an offset
+            off = np.where((den < 0) & (den > -np.inf), 0.5 * (gm - gp) / den, 0.0)
+        pos = k[jj] + np.minimum(np.maximum(off, -0.5), 0.5) * p.step_px
         P = S + pos[..., None] * n[:, None, :]  # (3, m, 2) edge points, the ok ones used
-        count = ok.sum(1)
+        count = ok.sum(1).tolist()
         lines, inlier = self._fit_lines(P, ok, n)
         inl = inlier.sum(1)
         need = max(p.min_inliers, int(p.min_inlier_fraction * p.samples * 0.5))
-        for i in range(3):
+        for i, ni in enumerate(inl.tolist()):
             if count[i] < need:
                 return self._lost(f"edge {i}: {int(count[i])} edge points (need {need})")
-            if inl[i] < need:
-                return self._lost(f"edge {i}: {int(inl[i])} inliers (need {need})")
+            if ni < need:
+                return self._lost(f"edge {i}: {int(ni)} inliers (need {need})")
         Jn = _junction(lines)
-        if Jn is None or not np.all(np.isfinite(Jn)):
+        if Jn is None or not np.isfinite(Jn).all():
             return self._lost("the three lines have no common point")
         En = self._ends_fast(grad, lines, Jn, valid)
-        short = np.sqrt(((En - Jn) ** 2).sum(1)) < p.min_length_px
-        if short.any():
-            return self._lost(f"edge {int(np.argmax(short))}: segment shorter than {p.min_length_px:.0f} px "
+        De = En - Jn
+        short = ((De * De).sum(1) ** 0.5 < p.min_length_px).tolist()
+        if any(short):
+            return self._lost(f"edge {short.index(True)}: segment shorter than {p.min_length_px:.0f} px "
                               "(seen end-on)")
         self.J, self.E = Jn, En
         pts = [P[i][inlier[i]] for i in range(3)]
         self.last = TrihedronTrack(True, "", lines, Jn.copy(), En.copy(), inl.astype(int), pts)
         return self.last
 
+    _ROT = np.array([-1.0, 1.0])
     _cid3 = np.arange(3).reshape(3, 1, 1)
+    _cid_e = np.arange(3)[:, None]
     _O5 = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])[:, None, None]
     _I60 = np.arange(60)
+    _BIG60 = np.full((3, 1), 1000)
 
     @staticmethod
     def _rows(m: int, K: int) -> np.ndarray:
@@ -471,33 +482,39 @@ class TrihedronTracker:
         te[:, -1] = 1.3 * Le
         Se = Jn + te[..., None] * de[:, None, :]  # (3, 60, 2)
         sx, sy = Se[..., 0], Se[..., 1]
-        inside = (sx >= vx0) & (sx <= vx1) & (sy >= vy0) & (sy <= vy1)
         QX = sx + self._O5 * nl[:, 0, None]  # (5, 3, 60)
         QY = sy + self._O5 * nl[:, 1, None]
-        cid = np.arange(3)
-        ax, ay = np.abs(nl[:, 0]), np.abs(nl[:, 1])  # the samples' box: the search segment +-1 px normal
-        lo_x, hi_x = np.minimum(sx[:, 0], sx[:, -1]) - ax, np.maximum(sx[:, 0], sx[:, -1]) + ax
-        lo_y, hi_y = np.minimum(sy[:, 0], sy[:, -1]) - ay, np.maximum(sy[:, 0], sy[:, -1]) + ay
+        # the samples' box (the search segment +-1 px along the normal) against each edge's crop
+        a = np.abs(nl)
+        lo = (np.minimum(Se[:, 0], Se[:, -1]) - a).tolist()
+        hi = (np.maximum(Se[:, 0], Se[:, -1]) + a).tolist()
+        all_in = all(lo[i][0] >= vx0 and lo[i][1] >= vy0 and hi[i][0] <= vx1 and hi[i][1] <= vy1 for i in range(3))
+        inside = None if all_in else (sx >= vx0) & (sx <= vx1) & (sy >= vy0) & (sy <= vy1)
+        cid = self._cid_e
         for i in range(3):
-            if not grad.covers(i, lo_x[i], lo_y[i], hi_x[i], hi_y[i]):
+            if not grad.covers(i, lo[i][0], lo[i][1], hi[i][0], hi[i][1]):
                 # the junction moved far from its prediction, or the search leaves the valid box: the
                 # used samples' own box (a crop of its own if this one misses it)
-                u = inside[i]
-                if not u.any():
-                    continue
+                u = slice(None) if inside is None else inside[i]
                 qx, qy = QX[:, i][:, u], QY[:, i][:, u]
+                if qx.size == 0:
+                    continue
                 box = (qx.min(), qy.min(), qx.max(), qy.max())
                 if not grad.covers(i, *box):
+                    cid = cid.copy()
                     cid[i] = grad.add(box)
         sg = np.sign(self.contrast)[:, None]
-        best = np.maximum(grad.along(QX, QY, cid[:, None], nl[:, 0, None] * sg, nl[:, 1, None] * sg), 0.0).max(0)
-        good = inside & (best > 0.5 * np.abs(self.contrast)[:, None])  # (3, 60)
+        along = grad.along(QX, QY, cid, nl[:, 0, None] * sg, nl[:, 1, None] * sg, clip=not all_in)
+        good = along.max(0) > 0.5 * np.abs(self.contrast)[:, None]  # (3, 60)  (max(., 0) > c > 0)
+        if inside is not None:
+            good &= inside
         # the end is the last good sample of the first run of good samples (gaps up to 6 samples): the
         # first good sample whose next good one is more than 6 samples away
         idx = self._I60
-        nxt = np.minimum.accumulate(np.where(good, idx, 1000)[:, ::-1], axis=1)[:, ::-1]
-        last = np.argmax(good & (np.concatenate([nxt[:, 1:], np.full((3, 1), 1000)], 1) - idx > 6), axis=1)
-        L_new = np.clip(te[[0, 1, 2], last], Le - p.max_end_step_px, Le + p.max_end_step_px)
+        nxt = np.minimum.accumulate(np.where(good, idx, 1000)[:, :0:-1], axis=1)[:, ::-1]  # next good after
+        last = np.argmax(good & (np.concatenate([nxt, self._BIG60], 1) - idx > 6), axis=1)
+        L_new = te[[0, 1, 2], last]
+        L_new = np.minimum(np.maximum(L_new, Le - p.max_end_step_px), Le + p.max_end_step_px)
         return np.where(good.any(1)[:, None], Jn + L_new[:, None] * de, Ei)
 
     def _fit_lines(self, P: np.ndarray, ok: np.ndarray, n_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
