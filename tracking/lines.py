@@ -153,6 +153,7 @@ class _CropGradients:
         self.blur = blur
         self.gx = self.gy = self._f = self._b = np.zeros(0, np.float32)
         self.shape = (0, 0)
+        self._work: dict = {}
         self.start(np.zeros((0, 0), np.uint8))
 
     def start(self, gray: np.ndarray) -> None:
@@ -201,34 +202,55 @@ class _CropGradients:
 
     def along(self, x: np.ndarray, y: np.ndarray, cid: np.ndarray, nx, ny, clip: bool = True) -> np.ndarray:
         """The gradient's component along (nx, ny) at full-image pixels (x, y), each sample from crop
-        ``cid`` (an int array broadcasting against x): :meth:`_Gradient.along`'s products and sums.
+        ``cid`` (an int array broadcasting against x): :meth:`_Gradient.along`'s products and sums,
+        in work buffers kept per shape (the result is one: valid until the next call with this shape).
         ``clip`` False: every sample is known to lie inside its crop (the clipping would not move it)."""
         c = np.array(self.crops)[cid]  # (*cid.shape, 5)
         cx0, cy0, cw, off = c[..., 0], c[..., 1], c[..., 2] - c[..., 0], c[..., 4]
-        x, y = x - cx0, y - cy0
+        wk = self._work.get(x.shape)
+        if wk is None:
+            wk = self._work[x.shape] = ([np.empty(x.shape) for _ in range(9)],
+                                        [np.empty(x.shape, np.intp) for _ in range(5)], np.empty(x.shape, np.float32))
+        (fx, fy, a, b, w00, w10, w01, w11, tmp), (i00, i10, i01, i11, t), g32 = wk
+        np.subtract(x, cx0, out=fx)
+        np.subtract(y, cy0, out=fy)
         if clip:
-            x = np.minimum(np.maximum(x, 0.0), cw - 1.001)
-            y = np.minimum(np.maximum(y, 0.0), c[..., 3] - cy0 - 1.001)
-        xi, yi = x.astype(np.intp), y.astype(np.intp)  # >= 0: the floor
-        fx, fy = x - xi, y - yi
-        i00 = yi * cw + (xi + off)
-        i01 = i00 + cw
-        i10, i11 = i00 + 1, i01 + 1
-        gx1, gy1 = 1 - fx, 1 - fy
-        w00, w10, w01, w11 = gx1 * gy1, fx * gy1, gx1 * fy, fx * fy
-        gx, gy = self.gx, self.gy
-        vx = w00 * gx[i00] + w10 * gx[i10] + w01 * gx[i01] + w11 * gx[i11]
-        vy = w00 * gy[i00] + w10 * gy[i10] + w01 * gy[i01] + w11 * gy[i11]
-        return vx * nx + vy * ny
+            np.minimum(np.maximum(fx, 0.0, out=fx), cw - 1.001, out=fx)
+            np.minimum(np.maximum(fy, 0.0, out=fy), c[..., 3] - cy0 - 1.001, out=fy)
+        i00[...] = fx  # >= 0: truncation is the floor
+        t[...] = fy
+        fx -= i00  # the fractions
+        fy -= t
+        t *= cw
+        t += off
+        i00 += t  # offset + row * width + column
+        np.add(i00, 1, out=i10)
+        np.add(i00, cw, out=i01)
+        np.add(i01, 1, out=i11)
+        np.subtract(1.0, fx, out=a)
+        np.subtract(1.0, fy, out=b)
+        np.multiply(a, b, out=w00)
+        np.multiply(fx, b, out=w10)
+        np.multiply(a, fy, out=w01)
+        np.multiply(fx, fy, out=w11)
+        out = (fx, fy)  # the fractions are no longer needed: the two components go there
+        for G, acc in zip((self.gx, self.gy), out):
+            np.multiply(w00, np.take(G, i00, out=g32), out=acc)
+            acc += np.multiply(w10, np.take(G, i10, out=g32), out=tmp)
+            acc += np.multiply(w01, np.take(G, i01, out=g32), out=tmp)
+            acc += np.multiply(w11, np.take(G, i11, out=g32), out=tmp)
+        np.multiply(fx, nx, out=fx)
+        fx += np.multiply(fy, ny, out=fy)
+        return fx
 
 
 def _junction(lines: np.ndarray) -> np.ndarray | None:
-    """servo.trihedron.junction_from_lines for three finite lines, the 2x2 normal equations in closed
-    form: their condition number from the eigenvalues (a symmetric positive matrix), Cramer's rule."""
-    A, b = lines[:, :2], -lines[:, 2]
-    a00, a01, a11 = float(A[:, 0] @ A[:, 0]), float(A[:, 0] @ A[:, 1]), float(A[:, 1] @ A[:, 1])
-    r0, r1 = float(A[:, 0] @ b), float(A[:, 1] @ b)
-    half, disc = 0.5 * (a00 + a11), float(np.hypot(0.5 * (a00 - a11), a01))
+    """servo.trihedron.junction_from_lines for three finite lines, the 2x2 normal equations in plain
+    floats: their condition number from the eigenvalues (a symmetric positive matrix), Cramer's rule."""
+    (a0, b0, c0), (a1, b1, c1), (a2, b2, c2) = lines.tolist()
+    a00, a01, a11 = a0 * a0 + a1 * a1 + a2 * a2, a0 * b0 + a1 * b1 + a2 * b2, b0 * b0 + b1 * b1 + b2 * b2
+    r0, r1 = -(a0 * c0 + a1 * c1 + a2 * c2), -(b0 * c0 + b1 * c1 + b2 * c2)
+    half, disc = 0.5 * (a00 + a11), math.hypot(0.5 * (a00 - a11), a01)
     lo, hi = half - disc, half + disc
     if not (lo > 0 and hi / lo <= 1e8):
         return None
@@ -374,8 +396,13 @@ class TrihedronTracker:
         L = np.sqrt(dd)
         if not L.min() >= p.min_length_px:  # an edge seen end-on: the general path reports it
             return self._track(_Gradient(gray, p.blur_sigma, self._reach(search)), search)
-        valid = _valid_box(gray.shape, _crop_box(gray.shape, self._reach(search), _Gradient.MARGIN),
-                           _Gradient.MARGIN)
+        Jl, El = J.tolist(), E.tolist()
+        # self._reach(search) in plain floats (the same operations)
+        ext = [Jl] + [[Jl[0] + 1.3 * (e[0] - Jl[0]), Jl[1] + 1.3 * (e[1] - Jl[1])] for e in El]
+        pad = 3.0 * search + 10.0
+        reach = (min(q[0] for q in ext) - pad, min(q[1] for q in ext) - pad,
+                 max(q[0] for q in ext) + pad, max(q[1] for q in ext) + pad)
+        valid = _valid_box(gray.shape, _crop_box(gray.shape, reach, _Gradient.MARGIN), _Gradient.MARGIN)
         vx0, vy0, vx1, vy1 = valid
         d = D / L[:, None]
         n = d[:, ::-1] * self._ROT  # (-d_y, d_x)
@@ -398,20 +425,22 @@ class TrihedronTracker:
         X = S[..., 0, None] + k * nxs  # (3, m, K)
         Y = S[..., 1, None] + k * nys
         # the grid's corners bound it (and the valid box, which is convex, holds it if it holds them)
-        cx, cy = X[:, ::m - 1, ::K - 1].reshape(3, 4), Y[:, ::m - 1, ::K - 1].reshape(3, 4)
-        lo = np.stack([cx.min(1), cy.min(1)], 1)  # (3, 2)
-        hi = np.stack([cx.max(1), cy.max(1)], 1)
-        vlo, vhi = np.array(valid[:2], float), np.array(valid[2:], float)
-        all_in = bool((lo > vlo).all() and (hi < vhi).all())
-        # one crop per edge: its sample grid and, a little wider, the far-end search ahead
-        e0, e1 = J + 0.5 * D, J + 1.3 * D
+        cx, cy = X[:, ::m - 1, ::K - 1].reshape(3, 4).tolist(), Y[:, ::m - 1, ::K - 1].reshape(3, 4).tolist()
+        all_in = (min(map(min, cx)) > vx0 and max(map(max, cx)) < vx1 and min(map(min, cy)) > vy0
+                  and max(map(max, cy)) < vy1)
+        # one crop per edge: its sample grid and, a little wider, the far-end search ahead (J + 0.5 D
+        # to J + 1.3 D); within the valid box
         r = 1.0 + self.END_SLACK_PX
-        lo = np.maximum(np.minimum(lo, np.minimum(e0, e1) - r), vlo - 1).tolist()
-        hi = np.minimum(np.maximum(hi, np.maximum(e0, e1) + r), vhi + 1).tolist()
+        boxes = []
+        for i, (ex, ey) in enumerate(El):
+            dx, dy = ex - Jl[0], ey - Jl[1]
+            qx, qy = (Jl[0] + 0.5 * dx, Jl[0] + 1.3 * dx), (Jl[1] + 0.5 * dy, Jl[1] + 1.3 * dy)
+            boxes.append((max(min(min(cx[i]), min(qx) - r), vx0 - 1), max(min(min(cy[i]), min(qy) - r), vy0 - 1),
+                          min(max(max(cx[i]), max(qx) + r), vx1 + 1), min(max(max(cy[i]), max(qy) + r), vy1 + 1)))
         grad = self._crops
         grad.start(gray)
-        for i in range(3):
-            grad.add((lo[i][0], lo[i][1], hi[i][0], hi[i][1]))
+        for box in boxes:
+            grad.add(box)
         # the signed step along the normal (the sign folded into the normal: exact); inside the
         # valid box every sample is inside its crop (no clipping needed)
         with np.errstate(invalid="ignore", divide="ignore"):
