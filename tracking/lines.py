@@ -200,17 +200,21 @@ class _CropGradients:
         return ((cx0 == 0 or x0 >= cx0 + e) and (cy0 == 0 or y0 >= cy0 + e)
                 and (cx1 == w or x1 <= cx1 - 2 - e) and (cy1 == h or y1 <= cy1 - 2 - e))
 
-    def along(self, x: np.ndarray, y: np.ndarray, cid: np.ndarray, nx, ny, clip: bool = True) -> np.ndarray:
+    def along(self, x: np.ndarray, y: np.ndarray, cid: np.ndarray, nx, ny, clip: bool = True,
+              cache: bool = True) -> np.ndarray:
         """The gradient's component along (nx, ny) at full-image pixels (x, y), each sample from crop
         ``cid`` (an int array broadcasting against x): :meth:`_Gradient.along`'s products and sums,
         in work buffers kept per shape (the result is one: valid until the next call with this shape).
-        ``clip`` False: every sample is known to lie inside its crop (the clipping would not move it)."""
+        ``clip`` False: every sample is known to lie inside its crop (the clipping would not move it).
+        ``cache`` False: a shape seen once (fresh buffers, not kept)."""
         c = np.array(self.crops)[cid]  # (*cid.shape, 5)
         cx0, cy0, cw, off = c[..., 0], c[..., 1], c[..., 2] - c[..., 0], c[..., 4]
-        wk = self._work.get(x.shape)
+        wk = self._work.get(x.shape) if cache else None
         if wk is None:
-            wk = self._work[x.shape] = ([np.empty(x.shape) for _ in range(9)],
-                                        [np.empty(x.shape, np.intp) for _ in range(5)], np.empty(x.shape, np.float32))
+            wk = ([np.empty(x.shape) for _ in range(9)], [np.empty(x.shape, np.intp) for _ in range(5)],
+                  np.empty(x.shape, np.float32))
+            if cache:
+                self._work[x.shape] = wk
         (fx, fy, a, b, w00, w10, w01, w11, tmp), (i00, i10, i01, i11, t), g32 = wk
         np.subtract(x, cx0, out=fx)
         np.subtract(y, cy0, out=fy)
@@ -442,20 +446,25 @@ class TrihedronTracker:
         for box in boxes:
             grad.add(box)
         # the signed step along the normal (the sign folded into the normal: exact); inside the
-        # valid box every sample is inside its crop (no clipping needed)
+        # valid box every sample is inside its crop (no clipping needed). The local maximum of the
+        # taught polarity nearest to the prediction (as _measure) is looked for within +-WINDOW
+        # samples first: one found there is nearer than any beyond; only the kept lines without
+        # one there are searched over their whole range.
+        nsx, nsy = nxs * sgn[:, None, None], nys * sgn[:, None, None]
+        thr = (p.min_response_ratio * np.abs(self.contrast))[:, None]
+        c0 = K // 2 - self.WINDOW if K % 2 == 1 and k[K // 2] == 0.0 and K // 2 > self.WINDOW else 0
         with np.errstate(invalid="ignore", divide="ignore"):
-            g = grad.along(X, Y, self._cid3, nxs * sgn[:, None, None], nys * sgn[:, None, None], clip=not all_in)
-            if not all_in:
-                g = np.where((X >= vx0) & (X <= vx1) & (Y >= vy0) & (Y <= vy1), g, -np.inf)
-            thr = (p.min_response_ratio * np.abs(self.contrast))[:, None]
-            # the local maximum of the taught polarity nearest to the prediction (as _measure)
-            gc = g[..., 1:-1]
-            locmax = (gc > g[..., :-2]) & (gc >= g[..., 2:]) & (gc > thr[..., None])
-            j = np.argmin(np.where(locmax, np.abs(k[1:-1]), np.inf), axis=-1) + 1  # (3, m)
-            j[~locmax.any(-1)] = 0  # none: _measure's argmin over the inf costs gives 0 (rejected)
-            jj = np.minimum(np.maximum(j, 1), K - 2)
-            gf, row = g.reshape(-1), self._rows(m, K)
-            peak, gm, gp = gf[row + j], gf[row + jj - 1], gf[row + jj + 1]
+            j, jj, peak, gm, gp, found = self._nearest_peak(grad, X[..., c0:K - c0], Y[..., c0:K - c0], self._cid3,
+                                                            nsx, nsy, thr[..., None], k[c0:K - c0], all_in, valid)
+            j, jj = j + c0, jj + c0
+            redo = np.flatnonzero(~found & keep)
+            if redo.size:  # a whole line's search for these (as _measure)
+                e = redo // m
+                Xr, Yr = X.reshape(-1, K)[redo], Y.reshape(-1, K)[redo]
+                r = self._nearest_peak(grad, Xr, Yr, e[:, None], nsx[e, 0], nsy[e, 0], thr[e], k, all_in, valid,
+                                       cache=False)
+                for a, b in zip((j, jj, peak, gm, gp), r):
+                    a.reshape(-1)[redo] = b
             ok = keep & (peak > thr) & (j > 0) & (j < K - 1)
             den = gm - 2 * peak + gp
             # _measure's parabola: only a finite negative curvature gives an offset
@@ -492,9 +501,26 @@ class TrihedronTracker:
     _I60 = np.arange(60)
     _BIG60 = np.full((3, 1), 1000)
 
+    WINDOW = 8  # samples each side of the prediction searched first (the search_px range is the fallback)
+
     @staticmethod
-    def _rows(m: int, K: int) -> np.ndarray:
-        return (np.arange(3 * m) * K).reshape(3, m)
+    def _nearest_peak(grad, X, Y, cid, nx, ny, thr, k, all_in, valid, cache=True):
+        """Along each sample line (the last axis of X, Y): the index j of the local maximum of the
+        signed step above ``thr`` nearest to k = 0 (the first of two as near; 0 if none), jj = j
+        clipped to the interior, the step there and at jj -+ 1, and whether one was found."""
+        g = grad.along(X, Y, cid, nx, ny, clip=not all_in, cache=cache)
+        if not all_in:
+            vx0, vy0, vx1, vy1 = valid
+            g = np.where((X >= vx0) & (X <= vx1) & (Y >= vy0) & (Y <= vy1), g, -np.inf)
+        gc = g[..., 1:-1]
+        locmax = (gc > g[..., :-2]) & (gc >= g[..., 2:]) & (gc > thr)
+        j = np.argmin(np.where(locmax, np.abs(k[1:-1]), np.inf), axis=-1) + 1
+        found = locmax.any(-1)
+        j[~found] = 0  # none: _measure's argmin over the inf costs gives 0 (rejected)
+        jj = np.minimum(np.maximum(j, 1), g.shape[-1] - 2)
+        n = g.shape[-1]
+        gf, row = g.reshape(-1), np.arange(0, g.size, n).reshape(g.shape[:-1])
+        return j, jj, gf[row + j], gf[row + jj - 1], gf[row + jj + 1], found
 
     def _ends_fast(self, grad: _CropGradients, lines: np.ndarray, Jn: np.ndarray, valid) -> np.ndarray:
         """:meth:`_update_end` for the three edges at once: the old far ends projected on the new
