@@ -124,15 +124,26 @@ def test_the_end_search_outside_the_planned_crop_gets_a_crop_of_its_own():
 
 def test_frames_skipped_and_a_short_edge_give_the_reference_answer():
     world, imgs, J0, E0, _ = _frames("lines_complex_motion", n=30)
-    fast, ref = TrihedronTracker(), TrihedronTracker(impl="reference")
-    fast.initialise(imgs[0], J0, E0)
-    ref.initialise(imgs[0], J0, E0)
+    fast, ref, whole = TrihedronTracker(), TrihedronTracker(impl="reference"), TrihedronTracker()
+    whole.WINDOW = 1000  # no first search near the prediction: every line over +-search_px
+    redone = []
+    near = fast._nearest_peak
+
+    def spy(grad, X, *a, **kw):
+        redone.append(X.shape[0] if not kw.get("cache", True) else 0)
+        return near(grad, X, *a, **kw)
+
+    fast._nearest_peak = spy
+    for tr in (fast, ref, whole):
+        tr.initialise(imgs[0], J0, E0)
     for img in imgs[1:-2:4]:  # every 4th frame: the predictions are off by several px
-        a, b = fast.update(img), ref.update(img)
-        assert a.ok == b.ok and a.reason == b.reason
+        a, b, c = fast.update(img), ref.update(img), whole.update(img)
+        assert a.ok == b.ok == c.ok and a.reason == b.reason
         if a.ok:
             assert np.abs(a.junction - b.junction).max() < TRACK_TOL_PX
             assert np.abs(a.ends - b.ends).max() < TRACK_TOL_PX
+            assert np.array_equal(a.junction, c.junction) and np.array_equal(a.lines, c.lines)
+    assert sum(redone) > 0  # some lines had their nearest step beyond the first window
     for tr in (fast, ref):  # an edge seen end-on: lost, with the same reason
         tr.E[1] = tr.J + np.array([6.0, 0.0])
         tr._prev_E = tr.E.copy()
