@@ -483,12 +483,10 @@ class TrihedronTracker:
         Jn = _junction(lines)
         if Jn is None or not np.isfinite(Jn).all():
             return self._lost("the three lines have no common point")
-        En = self._ends_fast(grad, lines, Jn, valid)
-        De = En - Jn
-        short = ((De * De).sum(1) ** 0.5 < p.min_length_px).tolist()
-        if any(short):
-            return self._lost(f"edge {short.index(True)}: segment shorter than {p.min_length_px:.0f} px "
-                              "(seen end-on)")
+        En, lengths = self._ends_fast(grad, lines, Jn, valid)
+        for i, le in enumerate(lengths):
+            if le < p.min_length_px:
+                return self._lost(f"edge {i}: segment shorter than {p.min_length_px:.0f} px (seen end-on)")
         self.J, self.E = Jn, En
         pts = [P[i][inlier[i]] for i in range(3)]
         self.last = TrihedronTrack(True, "", lines, Jn.copy(), En.copy(), inl.astype(int), pts)
@@ -522,27 +520,41 @@ class TrihedronTracker:
         gf, row = g.reshape(-1), np.arange(0, g.size, n).reshape(g.shape[:-1])
         return j, jj, gf[row + j], gf[row + jj - 1], gf[row + jj + 1], found
 
-    def _ends_fast(self, grad: _CropGradients, lines: np.ndarray, Jn: np.ndarray, valid) -> np.ndarray:
+    def _ends_fast(self, grad: _CropGradients, lines: np.ndarray, Jn: np.ndarray, valid) -> tuple[np.ndarray, list]:
         """:meth:`_update_end` for the three edges at once: the old far ends projected on the new
-        lines, then searched along them."""
+        lines, then searched along them (the per-edge quantities in plain floats, the same
+        operations). The new ends and their distances to the junction."""
         p = self.p
         vx0, vy0, vx1, vy1 = valid
-        nl = lines[:, :2]
-        Ei = self.E - ((nl * self.E).sum(1) + lines[:, 2])[:, None] * nl
-        De = Ei - Jn
-        Le = np.sqrt((De * De).sum(1))
-        de = De / Le[:, None]
-        # np.linspace(0.5 L, 1.3 L, 60) for the three edges
-        te = self._I60 * ((1.3 * Le - 0.5 * Le) / 59)[:, None] + (0.5 * Le)[:, None]
-        te[:, -1] = 1.3 * Le
-        Se = Jn + te[..., None] * de[:, None, :]  # (3, 60, 2)
+        jx, jy = Jn.tolist()
+        Ll, El = lines.tolist(), self.E.tolist()
+        ei, de, start, step, stop = [], [], [], [], []
+        for (a, b, c), (ex, ey) in zip(Ll, El):
+            q = a * ex + b * ey + c
+            ex, ey = ex - q * a, ey - q * b  # the old end projected on the new line
+            dx, dy = ex - jx, ey - jy
+            le = math.sqrt(dx * dx + dy * dy)
+            ei.append((ex, ey, le))
+            de.append((dx / le, dy / le) if le > 0 else (0.0, 0.0))  # 0: the end on the junction (lost below)
+            # np.linspace(0.5 L, 1.3 L, 60)
+            start.append(0.5 * le)
+            stop.append(1.3 * le)
+            step.append((1.3 * le - 0.5 * le) / 59)
+        te = self._I60 * np.array(step)[:, None] + np.array(start)[:, None]
+        te[:, -1] = stop
+        dn = np.array(de)
+        Se = Jn + te[..., None] * dn[:, None, :]  # (3, 60, 2)
         sx, sy = Se[..., 0], Se[..., 1]
+        nl = lines[:, :2]
         QX = sx + self._O5 * nl[:, 0, None]  # (5, 3, 60)
         QY = sy + self._O5 * nl[:, 1, None]
         # the samples' box (the search segment +-1 px along the normal) against each edge's crop
-        a = np.abs(nl)
-        lo = (np.minimum(Se[:, 0], Se[:, -1]) - a).tolist()
-        hi = (np.maximum(Se[:, 0], Se[:, -1]) + a).tolist()
+        lo, hi = [], []
+        for i, (a, b, _) in enumerate(Ll):
+            x0, y0 = jx + start[i] * de[i][0], jy + start[i] * de[i][1]
+            x1, y1 = jx + stop[i] * de[i][0], jy + stop[i] * de[i][1]
+            lo.append((min(x0, x1) - abs(a), min(y0, y1) - abs(b)))
+            hi.append((max(x0, x1) + abs(a), max(y0, y1) + abs(b)))
         all_in = all(lo[i][0] >= vx0 and lo[i][1] >= vy0 and hi[i][0] <= vx1 and hi[i][1] <= vy1 for i in range(3))
         inside = None if all_in else (sx >= vx0) & (sx <= vx1) & (sy >= vy0) & (sy <= vy1)
         cid = self._cid_e
@@ -567,10 +579,18 @@ class TrihedronTracker:
         # first good sample whose next good one is more than 6 samples away
         idx = self._I60
         nxt = np.minimum.accumulate(np.where(good, idx, 1000)[:, :0:-1], axis=1)[:, ::-1]  # next good after
-        last = np.argmax(good & (np.concatenate([nxt, self._BIG60], 1) - idx > 6), axis=1)
-        L_new = te[[0, 1, 2], last]
-        L_new = np.minimum(np.maximum(L_new, Le - p.max_end_step_px), Le + p.max_end_step_px)
-        return np.where(good.any(1)[:, None], Jn + L_new[:, None] * de, Ei)
+        last = np.argmax(good & (np.concatenate([nxt, self._BIG60], 1) - idx > 6), axis=1).tolist()
+        any_good = good.any(1).tolist()
+        ends, lengths = [], []
+        for i in range(3):
+            ex, ey, le = ei[i]
+            if any_good[i]:
+                t = stop[i] if last[i] == 59 else last[i] * step[i] + start[i]  # te[i, last]
+                t = min(max(t, le - p.max_end_step_px), le + p.max_end_step_px)
+                ex, ey = jx + t * de[i][0], jy + t * de[i][1]
+            ends.append((ex, ey))
+            lengths.append(math.sqrt((ex - jx) ** 2 + (ey - jy) ** 2))
+        return np.array(ends), lengths
 
     def _fit_lines(self, P: np.ndarray, ok: np.ndarray, n_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:func:`_fit_line` for the three edges at once: P (3, m, 2), ok (3, m) the points used (the
