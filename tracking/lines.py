@@ -151,7 +151,8 @@ class _CropGradients:
 
     def __init__(self, blur: float) -> None:
         self.blur = blur
-        self.gx = self.gy = self._f = self._b = np.zeros(0, np.float32)
+        self.g = np.zeros((2, 0), np.float32)  # gx, gy: rows of one buffer (one gather gives both)
+        self._f = self._b = np.zeros(0, np.float32)
         self.shape = (0, 0)
         self._work: dict = {}
         self.start(np.zeros((0, 0), np.uint8))
@@ -163,13 +164,14 @@ class _CropGradients:
         self.crops: list[tuple[int, int, int, int, int]] = []  # (x0, y0, x1, y1, offset in the buffer)
 
     def _reserve(self, n: int) -> None:
-        if self.used + n <= len(self.gx):
+        cap = self.g.shape[1]
+        if self.used + n <= cap:
             return
-        cap = max(2 * len(self.gx), self.used + n)
-        for name in ("gx", "gy"):
-            new = np.empty(cap, np.float32)
-            new[: self.used] = getattr(self, name)[: self.used]
-            setattr(self, name, new)
+        cap = max(2 * cap, self.used + n)
+        new = np.empty((2, cap), np.float32)
+        new[:, : self.used] = self.g[:, : self.used]
+        self.g = new
+        self._work.clear()  # their gy offsets are the old capacity
         self._f, self._b = np.empty(cap, np.float32), np.empty(cap, np.float32)
 
     def add(self, box) -> int:
@@ -185,8 +187,8 @@ class _CropGradients:
             cv2.GaussianBlur(f, (0, 0), self.blur, dst=b)
             f = b
         o = self.used
-        cv2.Sobel(f, cv2.CV_32F, 1, 0, dst=self.gx[o:o + n].reshape(h, w), ksize=3, scale=0.125)
-        cv2.Sobel(f, cv2.CV_32F, 0, 1, dst=self.gy[o:o + n].reshape(h, w), ksize=3, scale=0.125)
+        cv2.Sobel(f, cv2.CV_32F, 1, 0, dst=self.g[0, o:o + n].reshape(h, w), ksize=3, scale=0.125)
+        cv2.Sobel(f, cv2.CV_32F, 0, 1, dst=self.g[1, o:o + n].reshape(h, w), ksize=3, scale=0.125)
         self.used += n
         self.crops.append((x0, y0, x1, y1, o))
         return len(self.crops) - 1
@@ -211,23 +213,26 @@ class _CropGradients:
         cx0, cy0, cw, off = c[..., 0], c[..., 1], c[..., 2] - c[..., 0], c[..., 4]
         wk = self._work.get(x.shape) if cache else None
         if wk is None:
-            wk = ([np.empty(x.shape) for _ in range(9)], [np.empty(x.shape, np.intp) for _ in range(5)],
-                  np.empty(x.shape, np.float32))
+            s2 = (2,) + x.shape
+            wk = ([np.empty(x.shape) for _ in range(8)], np.empty(x.shape, np.intp),
+                  [np.empty(s2, np.intp) for _ in range(4)], np.empty(s2, np.float32), np.empty(s2), np.empty(s2),
+                  np.array([0, self.g.shape[1]]).reshape((2,) + (1,) * x.ndim))
             if cache:
                 self._work[x.shape] = wk
-        (fx, fy, a, b, w00, w10, w01, w11, tmp), (i00, i10, i01, i11, t), g32 = wk
+        (fx, fy, a, b, w00, w10, w01, w11), t, (i00, i10, i01, i11), g32, acc, tmp, comp = wk
         np.subtract(x, cx0, out=fx)
         np.subtract(y, cy0, out=fy)
         if clip:
             np.minimum(np.maximum(fx, 0.0, out=fx), cw - 1.001, out=fx)
             np.minimum(np.maximum(fy, 0.0, out=fy), c[..., 3] - cy0 - 1.001, out=fy)
-        i00[...] = fx  # >= 0: truncation is the floor
+        i00[0] = fx  # >= 0: truncation is the floor
         t[...] = fy
-        fx -= i00  # the fractions
+        fx -= i00[0]  # the fractions
         fy -= t
         t *= cw
         t += off
-        i00 += t  # offset + row * width + column
+        np.add(i00[0], t, out=t)  # offset + row * width + column
+        np.add(t, comp, out=i00)  # gx's and gy's
         np.add(i00, 1, out=i10)
         np.add(i00, cw, out=i01)
         np.add(i01, 1, out=i11)
@@ -237,14 +242,13 @@ class _CropGradients:
         np.multiply(fx, b, out=w10)
         np.multiply(a, fy, out=w01)
         np.multiply(fx, fy, out=w11)
-        out = (fx, fy)  # the fractions are no longer needed: the two components go there
-        for G, acc in zip((self.gx, self.gy), out):
-            np.multiply(w00, np.take(G, i00, out=g32), out=acc)
-            acc += np.multiply(w10, np.take(G, i10, out=g32), out=tmp)
-            acc += np.multiply(w01, np.take(G, i01, out=g32), out=tmp)
-            acc += np.multiply(w11, np.take(G, i11, out=g32), out=tmp)
-        np.multiply(fx, nx, out=fx)
-        fx += np.multiply(fy, ny, out=fy)
+        G = self.g.reshape(-1)
+        np.multiply(w00, np.take(G, i00, out=g32), out=acc)
+        acc += np.multiply(w10, np.take(G, i10, out=g32), out=tmp)
+        acc += np.multiply(w01, np.take(G, i01, out=g32), out=tmp)
+        acc += np.multiply(w11, np.take(G, i11, out=g32), out=tmp)
+        np.multiply(acc[0], nx, out=fx)
+        fx += np.multiply(acc[1], ny, out=fy)
         return fx
 
 
