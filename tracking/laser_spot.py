@@ -19,6 +19,20 @@ import cv2
 import numpy as np
 
 
+def _blur_kernel(sigma: float) -> np.ndarray | None:
+    """The float32 Gaussian kernel cv2.GaussianBlur(float32 image, (0, 0), sigma) applies, if
+    cv2.sepFilter2D with it straight on the uint8 image gives the same values to float32 rounding
+    (OpenCV sums the uint8 rows in another order: differences of 1e-5 grey levels, which leave the
+    spot where it was); checked once on a random patch, so a change of OpenCV's kernel size rule
+    falls back to the conversion. None then."""
+    if not sigma > 0:
+        return None
+    k = cv2.getGaussianKernel(int(round(sigma * 4 * 2 + 1)) | 1, sigma, cv2.CV_32F)
+    patch = np.random.default_rng(0).integers(0, 256, (24, 40), dtype=np.uint8)
+    diff = np.abs(cv2.sepFilter2D(patch, cv2.CV_32F, k, k) - cv2.GaussianBlur(patch.astype(np.float32), (0, 0), sigma))
+    return k if diff.max() < 1e-3 else None
+
+
 class EpipolarLine:
     """The laser's image line (a, b, c) (pixels) with a fixed origin and direction for s."""
 
@@ -108,6 +122,7 @@ class LaserSpotDetector:
         self.map_y = P[..., 1].astype(np.float32)
         self.kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (self.p.tophat_px, self.p.tophat_px))
         self.band = np.abs(self.offsets) <= self.p.band_px
+        self._kernel = _blur_kernel(self.p.blur_sigma)
         self._plan_chunks()
 
     def _plan_chunks(self) -> None:
@@ -137,11 +152,16 @@ class LaserSpotDetector:
 
     def _strip_fast(self, g: np.ndarray) -> np.ndarray:
         """The top-hat of the strip (n_off, n_s), as the reference's."""
+        k = self._kernel if g.dtype == np.uint8 else None
         for (x0, y0, x1, y1), cx, cy, dst, f, b in self.chunks:
-            np.copyto(f, g[y0:y1, x0:x1])
-            if self.p.blur_sigma > 0:
-                cv2.GaussianBlur(f, (0, 0), self.p.blur_sigma, dst=b)
+            if k is not None:  # the blur of the float32 crop, straight from its uint8 pixels
+                cv2.sepFilter2D(g[y0:y1, x0:x1], cv2.CV_32F, k, k, dst=b)
                 f = b
+            else:
+                np.copyto(f, g[y0:y1, x0:x1])
+                if self.p.blur_sigma > 0:
+                    cv2.GaussianBlur(f, (0, 0), self.p.blur_sigma, dst=b)
+                    f = b
             cv2.remap(f, cx, cy, cv2.INTER_LINEAR, dst=dst, borderMode=cv2.BORDER_REPLICATE)
         # OpenCV's morphology is faster along rows: back to the reference's layout (a copy) first
         return cv2.morphologyEx(cv2.transpose(self.strip_t), cv2.MORPH_TOPHAT, self.kernel)

@@ -181,7 +181,9 @@ class _CropGradients:
         n = h * w
         self._reserve(n)
         f = self._f[:n].reshape(h, w)
-        np.copyto(f, self.img[y0:y1, x0:x1])  # to float32, as _Gradient
+        # to float32, as _Gradient (a blur straight from the uint8 crop, cv2.sepFilter2D, differs by
+        # 1e-5 grey levels, which moves the sub-pixel peaks by up to 5e-6 px: not done here)
+        np.copyto(f, self.img[y0:y1, x0:x1])
         if self.blur > 0:
             b = self._b[:n].reshape(h, w)
             cv2.GaussianBlur(f, (0, 0), self.blur, dst=b)
