@@ -198,8 +198,9 @@ def main(argv=None) -> int:
         if task == "lines":
             out[task]["allocations"] = al = lines_allocations(data)
             for name, a in al.items():
-                print(f"allocations per frame, {name:9s}: Python heap peak {a['peak_kB_p50']:.0f} kB (max "
-                      f"{a['peak_kB_max']:.0f}), still held after the frame {a['kept_kB_p50']:.1f} kB (tracemalloc)")
+                print(f"allocations per frame, {name:9s}: Python heap peak {a['peak_kB_p50']:.0f} kB "
+                      f"(max {a['peak_kB_max']:.0f}), still held after the frame {a['kept_kB_p50']:.1f} kB "
+                      "(tracemalloc)")
     out["load_after"] = list(os.getloadavg())
     print("load average after: " + " ".join(f"{x:.2f}" for x in out["load_after"]), "(1, 5, 15 min; 2 cores)")
     if args.json:

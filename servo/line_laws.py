@@ -299,7 +299,8 @@ class LineServo:
         w = [-c.mu_u * w[0], -c.mu_u * w[1], -c.mu_u * w[2]]
         v = [wt * (c.mu_h * v[0]), wt * (c.mu_h * v[1]), wt * (c.mu_h * v[2])]
         e_s = float("nan")
-        laser_ok = f.laser_s is not None and math.isfinite(f.laser_s) and f.laser_confidence >= c.min_laser_confidence
+        laser_ok = (f.laser_s is not None and math.isfinite(f.laser_s)
+                    and f.laser_confidence >= c.min_laser_confidence)
         if c.use_laser:
             if laser_ok:
                 e_s = float(f.laser_s - self.s_star)
@@ -310,8 +311,9 @@ class LineServo:
                     if (not self._depth_seen or self._dropout > c.max_laser_dropout_frames
                             or gap_s > c.max_laser_dropout_s):
                         why = "absent" if f.laser_s is None else f"confidence {f.laser_confidence:.2f}"
-                        return Command.stop(f"laser spot not trusted ({why}) for {self._dropout} frames while "
-                                            "depth control is active", orientation_error_deg=e_u, image_error=e_h)
+                        return Command.stop(f"laser spot not trusted ({why}) for {self._dropout} frames "
+                                            "while depth control is active", orientation_error_deg=e_u,
+                                            image_error=e_h)
                 else:
                     self._dropout = 0
                     if f.u_l is None or not np.isfinite(f.u_l).all():
@@ -328,7 +330,8 @@ class LineServo:
             return Command.stop("non-finite command")
         # servo.control.saturate_twist
         nv, nw = sqrt(tw[0] ** 2 + tw[1] ** 2 + tw[2] ** 2), sqrt(tw[3] ** 2 + tw[4] ** 2 + tw[5] ** 2)
-        scale = min(1.0, c.max_linear_speed / nv if nv > 0 else 1.0, c.max_angular_speed / nw if nw > 0 else 1.0)
+        scale = min(1.0, c.max_linear_speed / nv if nv > 0 else 1.0,
+                    c.max_angular_speed / nw if nw > 0 else 1.0)
         twist = np.array(tw) * scale
         err = np.array(dh + [e_u, e_s if c.use_laser else 0.0])
         self._window.append(err)

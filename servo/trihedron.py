@@ -183,7 +183,8 @@ def _orientations_floats(lines: list, J: list, Q: list, K: np.ndarray, concave: 
     x[2] = -G[0][2] / x[0]
     sg = [(xi > 0) - (xi < 0) for xi in x]  # np.sign (x is finite)
     if not (sg[1] == sg[0] == sg[2]):
-        return _fail("the edges do not all point the same way along the view line (not an opaque corner view)")
+        return _fail("the edges do not all point the same way along the view line "
+                     "(not an opaque corner view)")
     U = []
     for i in range(3):
         s = 1.0 / sqrt(1.0 + x[i] ** 2)

@@ -51,7 +51,8 @@ def _taught(world, imgs, J0, E0, epi):
     tr = TrihedronTracker(impl="reference")
     t = tr.initialise(imgs[0], J0, E0)
     o = trihedron_orientations(t.lines, t.junction, t.ends, world.camera.K, impl="reference")
-    s = LaserSpotDetector(EpipolarLine(epi), (imgs[0].shape[1], imgs[0].shape[0]), impl="reference").detect(imgs[0])
+    size = (imgs[0].shape[1], imgs[0].shape[0])
+    s = LaserSpotDetector(EpipolarLine(epi), size, impl="reference").detect(imgs[0])
     assert t.ok and o.ok and s.found
     return o.u, o.h_bar, s.s
 
@@ -155,7 +156,8 @@ def test_frames_skipped_and_a_short_edge_give_the_reference_answer():
 def test_colour_frames_and_an_absent_spot():
     world, imgs, J0, E0, epi = _frames("lines_laser_generic", n=4)
     size = (imgs[0].shape[1], imgs[0].shape[0])
-    fast, ref = LaserSpotDetector(EpipolarLine(epi), size), LaserSpotDetector(EpipolarLine(epi), size, impl="reference")
+    fast = LaserSpotDetector(EpipolarLine(epi), size)
+    ref = LaserSpotDetector(EpipolarLine(epi), size, impl="reference")
     bgr = np.dstack([imgs[2] // 2, imgs[2] // 3, imgs[2]])  # the spot is in the red channel
     a, b = fast.detect(bgr), ref.detect(bgr)
     assert a.found and b.found and np.abs(a.pixel - b.pixel).max() < SPOT_TOL_PX
@@ -164,7 +166,8 @@ def test_colour_frames_and_an_absent_spot():
     assert not a.found and not b.found and a.reason == b.reason and a.pixel is None
     # a line near the image's corner: the band's chunks at the border replicate it as the whole image's
     corner = EpipolarLine([1.0, 1.0, -30.0])  # x + y = 30
-    a, b = LaserSpotDetector(corner, size).detect(imgs[2]), LaserSpotDetector(corner, size, impl="reference").detect(imgs[2])
+    a = LaserSpotDetector(corner, size).detect(imgs[2])
+    b = LaserSpotDetector(corner, size, impl="reference").detect(imgs[2])
     assert a.found == b.found and a.peak == pytest.approx(b.peak, abs=1e-3)
 
 
@@ -211,13 +214,15 @@ def test_line_law_steps_equal_the_reference(cfg):
         u /= np.linalg.norm(u, axis=1, keepdims=True)
         h = H0 + a * 0.3 * rng.normal(size=(3, 3)) + 1e-6 * rng.normal(size=(3, 3))
         h /= np.linalg.norm(h, axis=1, keepdims=True)
-        s = None if k in (200, 201, 240, 241, 242, 243, 244) else 3.0 + a * 20 * rng.normal() + 0.01 * rng.normal()
-        f = LineFeatures(u, h, u_l=np.array([0.1, 0.0, 0.995]), laser_s=s, laser_confidence=rng.uniform(0.6, 1.0),
-                         valid=k != 50, reason="test")
+        dropout = k in (200, 201, 240, 241, 242, 243, 244)
+        s = None if dropout else 3.0 + a * 20 * rng.normal() + 0.01 * rng.normal()
+        f = LineFeatures(u, h, u_l=np.array([0.1, 0.0, 0.995]), laser_s=s,
+                         laser_confidence=rng.uniform(0.6, 1.0), valid=k != 50, reason="test")
         ca, cb = (law.step(f, k * 16_666_667) for law in laws)
         assert ca.status == cb.status and ca.reason == cb.reason, k
         assert np.abs(ca.twist - cb.twist).max() < 1e-12
-        assert ca.error.shape == cb.error.shape and np.allclose(ca.error, cb.error, rtol=0, atol=1e-12, equal_nan=True)
+        assert ca.error.shape == cb.error.shape
+        assert np.allclose(ca.error, cb.error, rtol=0, atol=1e-12, equal_nan=True)
         for key, v in cb.info.items():
             assert ca.info[key] == v or (isinstance(v, float) and (np.isnan(v) and np.isnan(ca.info[key])
                                                                    or abs(ca.info[key] - v) < 1e-12)), key

@@ -29,7 +29,8 @@ def _blur_kernel(sigma: float) -> np.ndarray | None:
         return None
     k = cv2.getGaussianKernel(int(round(sigma * 4 * 2 + 1)) | 1, sigma, cv2.CV_32F)
     patch = np.random.default_rng(0).integers(0, 256, (24, 40), dtype=np.uint8)
-    diff = np.abs(cv2.sepFilter2D(patch, cv2.CV_32F, k, k) - cv2.GaussianBlur(patch.astype(np.float32), (0, 0), sigma))
+    diff = np.abs(cv2.sepFilter2D(patch, cv2.CV_32F, k, k)
+                  - cv2.GaussianBlur(patch.astype(np.float32), (0, 0), sigma))
     return k if diff.max() < 1e-3 else None
 
 
@@ -132,7 +133,8 @@ class LaserSpotDetector:
         clipped to the image, whose borders are then handled as the whole image's), its maps in
         crop pixels (an integer shift: the same interpolation weights) and its buffers."""
         w, h = self.image_size
-        ksize = int(round(self.p.blur_sigma * 4 * 2 + 1)) | 1 if self.p.blur_sigma > 0 else 1  # OpenCV's, float32
+        s = self.p.blur_sigma
+        ksize = int(round(s * 4 * 2 + 1)) | 1 if s > 0 else 1  # OpenCV's rule for float32 images
         m = ksize // 2 + 2
         mx, my = self.map_x.T, self.map_y.T  # (n_s, n_off)
         n_s = mx.shape[0]
@@ -146,9 +148,10 @@ class LaserSpotDetector:
             y0 = max(0, int(np.floor(np.clip(cy.min(), 0, h - 1))) - m)
             x1 = min(w, int(np.floor(np.clip(cx.max(), 0, w - 1))) + m + 2)
             y1 = min(h, int(np.floor(np.clip(cy.max(), 0, h - 1))) + m + 2)
+            hw = (y1 - y0, x1 - x0)
             self.chunks.append(((x0, y0, x1, y1), np.ascontiguousarray(cx - np.float32(x0)),
                                 np.ascontiguousarray(cy - np.float32(y0)), self.strip_t[j0:j1],
-                                np.empty((y1 - y0, x1 - x0), np.float32), np.empty((y1 - y0, x1 - x0), np.float32)))
+                                np.empty(hw, np.float32), np.empty(hw, np.float32)))
 
     def _strip_fast(self, g: np.ndarray) -> np.ndarray:
         """The top-hat of the strip (n_off, n_s), as the reference's."""

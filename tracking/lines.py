@@ -217,8 +217,8 @@ class _CropGradients:
         if wk is None:
             s2 = (2,) + x.shape
             wk = ([np.empty(x.shape) for _ in range(8)], np.empty(x.shape, np.intp),
-                  [np.empty(s2, np.intp) for _ in range(4)], np.empty(s2, np.float32), np.empty(s2), np.empty(s2),
-                  np.array([0, self.g.shape[1]]).reshape((2,) + (1,) * x.ndim))
+                  [np.empty(s2, np.intp) for _ in range(4)], np.empty(s2, np.float32), np.empty(s2),
+                  np.empty(s2), np.array([0, self.g.shape[1]]).reshape((2,) + (1,) * x.ndim))
             if cache:
                 self._work[x.shape] = wk
         (fx, fy, a, b, w00, w10, w01, w11), t, (i00, i10, i01, i11), g32, acc, tmp, comp = wk
@@ -424,8 +424,8 @@ class TrihedronTracker:
         # samples whose search window reaches another edge's predicted segment are skipped
         Sm = S - J
         Do = D[self._OTHERS]  # (3, 2, 2): the two other edges of each
-        to = np.minimum(np.maximum((Sm @ Do.transpose(0, 2, 1)) / np.maximum(dd[self._OTHERS], 1e-12)[:, None],
-                                   0.0), 1.0)  # (3, m, 2)
+        to = (Sm @ Do.transpose(0, 2, 1)) / np.maximum(dd[self._OTHERS], 1e-12)[:, None]
+        to = np.minimum(np.maximum(to, 0.0), 1.0)  # (3, m, 2)
         R = Sm[:, :, None, :] - to[..., None] * Do[:, None]
         keep = ((R * R).sum(-1) > (search + 2.0) ** 2).all(-1)  # (3, m): distance > search + 2
         k = np.arange(-search, search + 1e-9, p.step_px)
@@ -445,8 +445,10 @@ class TrihedronTracker:
         for i, (ex, ey) in enumerate(El):
             dx, dy = ex - Jl[0], ey - Jl[1]
             qx, qy = (Jl[0] + 0.5 * dx, Jl[0] + 1.3 * dx), (Jl[1] + 0.5 * dy, Jl[1] + 1.3 * dy)
-            boxes.append((max(min(min(cx[i]), min(qx) - r), vx0 - 1), max(min(min(cy[i]), min(qy) - r), vy0 - 1),
-                          min(max(max(cx[i]), max(qx) + r), vx1 + 1), min(max(max(cy[i]), max(qy) + r), vy1 + 1)))
+            boxes.append((max(min(min(cx[i]), min(qx) - r), vx0 - 1),
+                          max(min(min(cy[i]), min(qy) - r), vy0 - 1),
+                          min(max(max(cx[i]), max(qx) + r), vx1 + 1),
+                          min(max(max(cy[i]), max(qy) + r), vy1 + 1)))
         grad = self._crops
         grad.start(gray)
         for box in boxes:
@@ -460,15 +462,16 @@ class TrihedronTracker:
         thr = (p.min_response_ratio * np.abs(self.contrast))[:, None]
         c0 = K // 2 - self.WINDOW if K % 2 == 1 and k[K // 2] == 0.0 and K // 2 > self.WINDOW else 0
         with np.errstate(invalid="ignore", divide="ignore"):
-            j, jj, peak, gm, gp, found = self._nearest_peak(grad, X[..., c0:K - c0], Y[..., c0:K - c0], self._cid3,
-                                                            nsx, nsy, thr[..., None], k[c0:K - c0], all_in, valid)
+            win = slice(c0, K - c0)
+            j, jj, peak, gm, gp, found = self._nearest_peak(grad, X[..., win], Y[..., win], self._cid3, nsx,
+                                                            nsy, thr[..., None], k[win], all_in, valid)
             j, jj = j + c0, jj + c0
             redo = np.flatnonzero(~found & keep)
             if redo.size:  # a whole line's search for these (as _measure)
                 e = redo // m
                 Xr, Yr = X.reshape(-1, K)[redo], Y.reshape(-1, K)[redo]
-                r = self._nearest_peak(grad, Xr, Yr, e[:, None], nsx[e, 0], nsy[e, 0], thr[e], k, all_in, valid,
-                                       cache=False)
+                r = self._nearest_peak(grad, Xr, Yr, e[:, None], nsx[e, 0], nsy[e, 0], thr[e], k, all_in,
+                                       valid, cache=False)
                 for a, b in zip((j, jj, peak, gm, gp), r):
                     a.reshape(-1)[redo] = b
             ok = keep & (peak > thr) & (j > 0) & (j < K - 1)
@@ -526,7 +529,8 @@ class TrihedronTracker:
         gf, row = g.reshape(-1), np.arange(0, g.size, n).reshape(g.shape[:-1])
         return j, jj, gf[row + j], gf[row + jj - 1], gf[row + jj + 1], found
 
-    def _ends_fast(self, grad: _CropGradients, lines: np.ndarray, Jn: np.ndarray, valid) -> tuple[np.ndarray, list]:
+    def _ends_fast(self, grad: _CropGradients, lines: np.ndarray, Jn: np.ndarray,
+                   valid) -> tuple[np.ndarray, list]:
         """:meth:`_update_end` for the three edges at once: the old far ends projected on the new
         lines, then searched along them (the per-edge quantities in plain floats, the same
         operations). The new ends and their distances to the junction."""
@@ -561,7 +565,8 @@ class TrihedronTracker:
             x1, y1 = jx + stop[i] * de[i][0], jy + stop[i] * de[i][1]
             lo.append((min(x0, x1) - abs(a), min(y0, y1) - abs(b)))
             hi.append((max(x0, x1) + abs(a), max(y0, y1) + abs(b)))
-        all_in = all(lo[i][0] >= vx0 and lo[i][1] >= vy0 and hi[i][0] <= vx1 and hi[i][1] <= vy1 for i in range(3))
+        all_in = all(lo[i][0] >= vx0 and lo[i][1] >= vy0 and hi[i][0] <= vx1 and hi[i][1] <= vy1
+                     for i in range(3))
         inside = None if all_in else (sx >= vx0) & (sx <= vx1) & (sy >= vy0) & (sy <= vy1)
         cid = self._cid_e
         for i in range(3):
