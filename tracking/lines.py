@@ -307,8 +307,10 @@ class TrihedronTracker:
     clicks at teach time, or a detector), refined on the first image by :meth:`initialise`."""
 
     def __init__(self, params: EdgeTrackerParams | None = None, impl: str = "fast") -> None:
-        """``impl``: "fast" (flat-index bilinear sampling, closed-form 2x2 eigenvector) or
-        "reference" (the code path before issue 18, kept for the tests and bench/frame_profile.py)."""
+        """``impl``: "fast" (:meth:`update` by :meth:`_track_fast`: the gradient on one crop per edge,
+        the three edges at once; :meth:`initialise` with the flat-index sampling and the closed-form
+        2x2 eigenvector) or "reference" (the code path before issue 18, kept for the tests and
+        bench/frame_profile.py). Both give the same tracks to rounding (tests: 1e-6 px)."""
         if impl not in ("fast", "reference"):
             raise ValueError(f"TrihedronTracker: impl must be 'fast' or 'reference', got {impl!r}")
         self.p = params or EdgeTrackerParams()
