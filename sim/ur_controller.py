@@ -1072,6 +1072,18 @@ class ControllerState:
         if self.slider > 0:
             self.motion_cycle(dt * self.slider)  # the speed slider scales the time of every motion
 
+    def output_key(self) -> tuple:
+        """What the outputs depend on besides the timestamp, T_flange_tcp (compared by identity: it is
+        replaced, never changed in place) and output_lists(): equal keys, equal outputs."""
+        arm = self.arm
+        return (self, self._q, self._qd, arm.v, arm.w, self.mode, self.slider, self.robot_mode, self.safety_mode,
+                self.runtime_state, self.estop, self.std_do, self.conf_do, self.tool_do, self.digital_in,
+                self.payload, self.in_bits)
+
+    def output_lists(self) -> list:
+        """The lists the outputs read, changed in place (registers, analog IO)."""
+        return [self.out_int, self.out_double, self.in_int, self.in_double, self.analog_out, self.analog_in]
+
     def output_values(self) -> dict:
         pose = self.tcp_pose()
         tw = list(self.tcp_twist())
@@ -1164,19 +1176,57 @@ _OUTPUT_EXPRESSIONS = {
 _packers: dict[tuple, object] = {}
 
 
-def output_packer(recipe: rp.Recipe):
-    """A function of the ControllerState returning the recipe's whole data package (header included),
-    as ``recipe.pack_outputs(state.output_values())`` would, in one struct.pack. Built once per list of
-    names (generated source: one expression per output)."""
+_TIMESTAMP = struct.Struct(">d")
+
+
+class OutputPacker:
+    """Packs a recipe's data package from the ControllerState (header included), as
+    ``recipe.pack_outputs(state.output_values())`` would: a compiled function (one struct.pack), and
+    the last package kept: while nothing the outputs depend on has changed since the cycle before (the
+    state's ``output_key()`` and its register / analog lists), only the timestamp is written into a
+    copy of it. One per connection."""
+
+    def __init__(self, recipe: rp.Recipe) -> None:
+        self.fn, self.timestamp_offsets = _compiled_packer(recipe)
+        self._q = self._key = self._tcp = self._lists = self._data = None
+
+    def __call__(self, s: "ControllerState") -> bytes:
+        if s._q is not self._q:  # the arm moved (the common case while it does): nothing to keep
+            self._q, self._key, self._lists = s._q, None, None
+            return self.fn(s)
+        key, lists, tcp = s.output_key(), s.output_lists(), s.T_flange_tcp
+        if self._lists is not None and key == self._key and tcp is self._tcp and lists == self._lists:
+            data = bytearray(self._data)
+            for off in self.timestamp_offsets:
+                _TIMESTAMP.pack_into(data, off, s.timestamp)
+            return bytes(data)
+        data = self.fn(s)
+        # keep it when the state stood still since the last cycle (it may again); a moving arm changes q
+        # every cycle: nothing is copied then
+        self._lists = [list(x) for x in lists] if key == self._key and tcp is self._tcp else None
+        self._key, self._tcp, self._data = key, tcp, data
+        return data
+
+
+def output_packer(recipe: rp.Recipe) -> OutputPacker:
+    """The packer of a recipe (see :class:`OutputPacker`)."""
+    return OutputPacker(recipe)
+
+
+def _compiled_packer(recipe: rp.Recipe) -> tuple:
+    """(function of the ControllerState returning the whole data package, offsets of the timestamp in
+    it): one struct.pack of one expression per output (generated source), built once per list of names."""
     key = (recipe.id, tuple(recipe.names))
     fn = _packers.get(key)
     if fn is not None:
         return fn
     if not recipe.valid:
         raise ValueError(f"recipe with unknown outputs: {recipe.names}")
-    args, needs, fmt = [], set(), ">HBB"
+    args, needs, fmt, stamps = [], set(), ">HBB", []
     for name in recipe.names:
         f = rp.TYPE_FORMATS[rp.OUTPUTS[name]]
+        if name == "timestamp":
+            stamps.append(struct.calcsize(fmt))
         expr = _OUTPUT_EXPRESSIONS.get(name)
         if expr is None:  # a constant: the output's default
             value = _DEFAULT_OUTPUTS[name]
@@ -1195,7 +1245,7 @@ def output_packer(recipe: rp.Recipe):
     exec(compile("\n".join(lines), f"<output packer {recipe.id}>", "exec"), ns)  # noqa: S102 - our own table
     if len(_packers) > 256:
         _packers.clear()
-    fn = _packers[key] = ns["pack"]
+    fn = _packers[key] = (ns["pack"], tuple(stamps))
     return fn
 
 

@@ -558,12 +558,15 @@ def test_output_packers_give_the_bytes_of_the_output_table_in_every_state():
 
     c = _playing_controller()
     recipes = _output_recipes()
+    packers = [output_packer(r) for r in recipes]  # kept, as a connection keeps its own
     seen = [set() for _ in recipes]
 
     def check(what):
-        for k, r in enumerate(recipes):
-            fast, ref = output_packer(r)(c), r.pack_outputs(c.output_values())
-            assert fast == ref, (what, r.names[:3])
+        for k, (r, pack) in enumerate(zip(recipes, packers)):
+            for _ in range(3):  # a fresh package, then the kept one with a new timestamp
+                fast, ref = pack(c), r.pack_outputs(c.output_values())
+                assert fast == ref, (what, r.names[:3])
+                c.timestamp += 0.002
             seen[k].add(fast[11:])  # after the header, the id and the timestamp
 
     check("playing, at rest")
@@ -852,3 +855,55 @@ def test_a_client_that_stops_reading_then_dies_does_not_stop_the_controller():
         ctrl.running = False
         loop.join(5.0)
     assert not loop.is_alive()
+
+
+def test_a_kept_package_is_never_sent_after_a_change():
+    """The packer keeps its last package while the state stands still: every single thing the outputs
+    depend on must make the next package a fresh one (the timestamp alone is written into the kept one)."""
+    from servocell.drivers.ur import RobotMode, RuntimeState, SafetyMode
+    from servocell.servo.geometry import T_from_ur_pose
+    from servocell.sim.ur_controller import output_packer
+
+    c = _playing_controller()
+    recipes = _output_recipes()
+    packers = [output_packer(r) for r in recipes]
+
+    def setq(c):
+        c.set_q(c.q + 0.01)
+
+    def step_ref(c):  # the Cartesian reference moving (its twist), the joints not yet
+        c.arm.speed_base([0.01, 0, 0, 0, 0, 0.02])
+        c.arm.step(c.dt)
+
+    def setitem(attr, i, v):
+        return lambda c: getattr(c, attr).__setitem__(i, v)
+
+    changes = {
+        "q": setq, "qd": lambda c: setattr(c, "qd", [0.1, 0, 0, 0, 0, 0]), "reference twist": step_ref,
+        "TCP offset": lambda c: setattr(c, "T_flange_tcp", T_from_ur_pose([0, 0, 0.05, 0, 0, 0])),
+        "mode": lambda c: setattr(c, "mode", "speedj"), "slider": lambda c: setattr(c, "slider", 0.3),
+        "robot mode": lambda c: setattr(c, "robot_mode", RobotMode.IDLE),
+        "safety mode": lambda c: setattr(c, "safety_mode", SafetyMode.REDUCED),
+        "runtime state": lambda c: setattr(c, "runtime_state", RuntimeState.STOPPED),
+        "e-stop": lambda c: setattr(c, "estop", True),
+        "std_do": lambda c: setattr(c, "std_do", 3), "conf_do": lambda c: setattr(c, "conf_do", 5),
+        "tool_do": lambda c: setattr(c, "tool_do", 1), "digital_in": lambda c: setattr(c, "digital_in", 9),
+        "payload": lambda c: setattr(c, "payload", (2.0, (0.0, 0.0, 0.1), (0.0,) * 6)),
+        "input bits": lambda c: setattr(c, "in_bits", 1 << 40),
+        "out_int[2]": setitem("out_int", 2, 123), "out_int[12]": setitem("out_int", 12, -4),
+        "out_double[0]": setitem("out_double", 0, 0.5), "out_double[19]": setitem("out_double", 19, 1.5),
+        "in_int[5]": setitem("in_int", 5, 77), "in_double[40]": setitem("in_double", 40, -0.25),
+        "analog_out[1]": setitem("analog_out", 1, 0.9), "analog_in[0]": setitem("analog_in", 0, 3.3),
+    }
+    for what, change in changes.items():
+        for _ in range(3):  # standing still: the third package comes from the kept one
+            c.timestamp += 0.002
+            for r, pack in zip(recipes, packers):
+                assert pack(c) == r.pack_outputs(c.output_values()), (what, "before")
+        kept = [p._lists is not None for p in packers]
+        assert all(kept), what
+        change(c)
+        for r, pack in zip(recipes, packers):
+            assert pack(c) == r.pack_outputs(c.output_values()), what
+    everything = packers[2]
+    assert everything(c) != recipes[2].pack_outputs(_playing_controller().output_values())
