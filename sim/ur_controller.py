@@ -39,6 +39,7 @@ import collections
 import dataclasses
 import json
 import math
+import operator
 import os
 import re
 import select
@@ -150,6 +151,7 @@ def _limit_change(cur: tuple, target: tuple, max_step: float) -> tuple:
     return (cur[0] + d0 * k, cur[1] + d1 * k, cur[2] + d2 * k)
 
 
+_TINY = 1e-12  # a tracking error below this (m, rad) in every component is none
 _ZERO3 = (0.0, 0.0, 0.0)
 _ZERO6 = (0.0,) * 6
 
@@ -941,7 +943,7 @@ class ControllerState:
         E = [(a[0] * u0 + a[1] * u1 + a[2] * u2, a[0] * v0 + a[1] * v1 + a[2] * v2, a[0] * w0 + a[1] * w1 + a[2] * w2)
              for a in Rr]  # R_ref R^T
         e = [pr[0] - p[0], pr[1] - p[1], pr[2] - p[2], *_small_rotation_vector(E)]
-        if not any(abs(x) > 1e-12 for x in e):
+        if not any(map(_TINY.__lt__, map(abs, e))):  # every |e_i| <= 1e-12 (a NaN is not above it either)
             if any(self._qd):
                 self.qd = _ZERO6
             return
@@ -960,18 +962,18 @@ class ControllerState:
             self._ref_at_tcp()
             self.stop_program("close to a singularity (singular Jacobian)")
             return
-        ratio = max([abs(x) / (dt * v) for x, v in zip(dq, self._vmax_f)])
+        ratio = max(map(operator.truediv, map(abs, dq), [dt * v for v in self._vmax_f]))
         q = self._q
         if ratio > 1.0:
             # the joints cannot follow (near a singularity): slow down as the controller does, the
             # joints at their speed limit and the Cartesian reference restarted from rest at the TCP
             k = ratio * 1.0001  # just inside the limit _advance checks
             dq = [x / k for x in dq]
-            self._advance(tuple([a + b for a, b in zip(q, dq)]), tuple([x / dt for x in dq]))
+            self._advance(tuple(map(operator.add, q, dq)), tuple([x / dt for x in dq]))
             self._ref_at_tcp()
             self.counts["joint_speed_scaled"] += 1
             return
-        self._advance(tuple([a + b for a, b in zip(q, dq)]), tuple([x / dt for x in dq]))
+        self._advance(tuple(map(operator.add, q, dq)), tuple([x / dt for x in dq]))
 
     def _smallest_singular_value_if_low(self) -> float | None:
         """The Jacobian's smallest singular value, or None when it certainly is not below
@@ -995,8 +997,8 @@ class ControllerState:
         """Accept the new joint values unless they break a limit (then a protective stop, as a UR)."""
         if isinstance(q_new, np.ndarray):
             q_new, qd = tuple(q_new.tolist()), tuple(np.asarray(qd, dtype=float).tolist())
-        if all([abs(x) <= v for x, v in zip(qd, self._vmax_f)]) and \
-                all([abs(x) <= v for x, v in zip(q_new, self._qmax_f)]):  # False for NaN
+        if all(map(operator.le, map(abs, qd), self._vmax_f)) and \
+                all(map(operator.le, map(abs, q_new), self._qmax_f)):  # False for NaN
             self._q, self._qd = q_new, qd
             return
         m = self.model
