@@ -130,17 +130,6 @@ def _input_plan(names: tuple) -> tuple:
     return plan
 
 
-def _small_rotation_vector(R) -> list[float]:
-    """theta u of a rotation far from pi (the cycle's tracking error; three rows of floats): from its
-    antisymmetric part."""
-    sx, sy, sz = 0.5 * (R[2][1] - R[1][2]), 0.5 * (R[0][2] - R[2][0]), 0.5 * (R[1][0] - R[0][1])
-    s = math.sqrt(sx * sx + sy * sy + sz * sz)
-    if s < 1e-12:
-        return [sx, sy, sz]
-    k = math.atan2(s, 0.5 * (R[0][0] + R[1][1] + R[2][2] - 1.0)) / s
-    return [sx * k, sy * k, sz * k]
-
-
 def _limit_change(cur: tuple, target: tuple, max_step: float) -> tuple:
     """cur moved towards target by at most max_step (norm), as sim.arm's ramp, for 3 floats."""
     d0, d1, d2 = target[0] - cur[0], target[1] - cur[1], target[2] - cur[2]
@@ -245,9 +234,11 @@ class CartesianReference:
             raise ValueError(f"CartesianReference.step: dt must be finite and > 0, got {dt}")
         if self._pending is not None:
             (self._target_v, self._target_w), self._pending = self._pending, None
-        lim = self.limits
-        v = self.v = _limit_change(self.v, self._target_v, lim.max_linear_accel * dt)
-        w = self.w = _limit_change(self.w, self._target_w, lim.max_angular_accel * dt)
+        v, w = self.v, self.w
+        if v != self._target_v:  # at the commanded twist (speedL's steady state) there is nothing to ramp
+            v = self.v = _limit_change(v, self._target_v, self.limits.max_linear_accel * dt)
+        if w != self._target_w:
+            w = self.w = _limit_change(w, self._target_w, self.limits.max_angular_accel * dt)
         if v is not _ZERO3:
             p = self.p
             self.p = (p[0] + v[0] * dt, p[1] + v[1] * dt, p[2] + v[2] * dt)
@@ -561,11 +552,16 @@ class ControllerState:
         return bits
 
     def tcp_pose(self) -> list[float]:
+        return list(self._tcp_pose_tuple())
+
+    def _tcp_pose_tuple(self) -> tuple:
+        """The TCP pose (x, y, z, rx, ry rz) of the current q and TCP offset, kept until either changes."""
         self._kin()
         if self._pose is None:
-            # to 1e-12 (and no -0.0): FK of the IK of a round pose gives it back, not 1e-17 beside it
-            self._pose = [round(x, 12) + 0.0 for x in (*self._p, *urk.rotation_vector(self._R))]
-        return list(self._pose)
+            # to 1e-12 (and no -0.0: round() gives an int, 0 / 1e12 is +0.0): FK of the IK of a round pose
+            # gives it back, not 1e-17 beside it; x * 1e12 is exact enough below 1e3 m (round(x, 12) costs 5x)
+            self._pose = tuple([round(x * 1e12) / 1e12 for x in (*self._p, *urk.rotation_vector(self._R))])
+        return self._pose
 
     def tcp_twist(self) -> np.ndarray:
         if self.mode in JOINT_MODES:
@@ -573,11 +569,23 @@ class ControllerState:
         return self.arm.twist * self.slider
 
     def tcp_twist_list(self) -> list[float]:
-        """tcp_twist() as floats (the output packers' form)."""
+        """tcp_twist() as floats."""
         if self.mode in JOINT_MODES:
             return (self.jacobian() @ self.qd * self.slider).tolist()
         k = self.slider
         return [x * k for x in self.arm.v + self.arm.w]
+
+    def motion_outputs(self) -> tuple:
+        """(TCP pose, TCP twist, qd) after the speed slider, as sequences of floats: what the output
+        packers read of the motion, in one call."""
+        k = self.slider
+        if self.mode in JOINT_MODES:
+            tw = (self.jacobian() @ self.qd * k).tolist()
+        else:
+            tw = self.arm.v + self.arm.w
+            if k != 1.0:
+                tw = [x * k for x in tw]
+        return self._tcp_pose_tuple(), tw, (self._qd if k == 1.0 else [x * k for x in self._qd])
 
     # --- async operations (the script's write_async_progress_register) -------------------------
     def write_async(self, value: int) -> None:
@@ -672,7 +680,11 @@ class ControllerState:
         if self.runtime_state != RuntimeState.PLAYING or self.sync_pending:
             return  # a synchronous move is executing: the script is inside process_cmd
         cmd = self.in_int[self.reg]
-        if cmd in RT_COMMANDS:
+        if cmd == CMD_SPEEDL:  # every cycle while a client streams speedL: no dispatch
+            self._speedl()
+            if self.runtime_state == RuntimeState.PLAYING:
+                self.out_int[self.reg] = 1
+        elif cmd in RT_COMMANDS:
             self.process(cmd)
             if self.runtime_state == RuntimeState.PLAYING:
                 self.out_int[self.reg] = 1
@@ -691,19 +703,14 @@ class ControllerState:
 
     def process(self, cmd: int) -> bool:
         """Execute one command; returns True when it is done at once."""
+        if cmd == CMD_SPEEDL:
+            self._speedl()
+            return True
         r = self.reg
         d = self.in_double[r:r + 24]
         async_flag = self.in_int[r + 1] == 1
         self.counts[_CMD_COUNT_KEYS[cmd] if 0 <= cmd < 256 else f"cmd_{cmd}"] += 1
-        if cmd == CMD_SPEEDL:
-            self.arm.limits = self.accel_limits(d[6] if d[6] > 0 else 0.25)
-            self._enter_cartesian("speed")
-            self.arm.speed_base(d[0:6])
-            if any(d[0:6]):
-                self.last_motion_cmd_ns = time.monotonic_ns()
-            else:
-                self._mark_stop_cmd()
-        elif cmd == CMD_SERVOL:
+        if cmd == CMD_SERVOL:
             self._enter_cartesian("servo")
             self.servo = (T_from_ur_pose(d[0:6]), d[8], d[9], d[10])
         elif cmd in (CMD_MOVEL, CMD_MOVEL_FK):
@@ -781,6 +788,22 @@ class ControllerState:
             self.refuse(REFUSED.get(cmd, f"command {cmd}"))
             return False
         return True
+
+    def _speedl(self) -> None:
+        """speedL(xd, acceleration): the Cartesian reference's commanded twist (process()'s, run directly
+        by script_cycle every cycle while a client streams it)."""
+        r = self.reg
+        twist = self.in_double[r:r + 6]
+        a = self.in_double[r + 6]
+        self.counts["cmd_10"] += 1
+        self.arm.limits = self.accel_limits(a if a > 0 else 0.25)
+        if self.mode != "speed":  # in speed mode no servo, move or path target is set
+            self._enter_cartesian("speed")
+        self.arm.speed_base(twist)
+        if any(twist):
+            self.last_motion_cmd_ns = time.monotonic_ns()
+        else:
+            self._mark_stop_cmd()
 
     def _reachable(self, T_t: np.ndarray, what: str) -> bool:
         if self.ik(T_t) is None:
@@ -937,12 +960,19 @@ class ControllerState:
         if self.mode == "idle" and not self._ref_moving and not any(self._qd):
             return  # at rest: the joints are where the reference is
         self._kin()
-        p, R = self._p, self._R
-        pr, Rr = self.arm.p, self.arm.R
-        (u0, u1, u2), (v0, v1, v2), (w0, w1, w2) = R
-        E = [(a[0] * u0 + a[1] * u1 + a[2] * u2, a[0] * v0 + a[1] * v1 + a[2] * v2, a[0] * w0 + a[1] * w1 + a[2] * w2)
-             for a in Rr]  # R_ref R^T
-        e = [pr[0] - p[0], pr[1] - p[1], pr[2] - p[2], *_small_rotation_vector(E)]
+        p = self._p
+        pr, ((a0, a1, a2), (b0, b1, b2), (c0, c1, c2)) = self.arm.p, self.arm.R
+        (u0, u1, u2), (v0, v1, v2), (w0, w1, w2) = self._R
+        # the rotation error E = R_ref R^T and its theta u from E's antisymmetric part (E is far from pi)
+        sx = 0.5 * ((c0 * v0 + c1 * v1 + c2 * v2) - (b0 * w0 + b1 * w1 + b2 * w2))
+        sy = 0.5 * ((a0 * w0 + a1 * w1 + a2 * w2) - (c0 * u0 + c1 * u1 + c2 * u2))
+        sz = 0.5 * ((b0 * u0 + b1 * u1 + b2 * u2) - (a0 * v0 + a1 * v1 + a2 * v2))
+        sn = math.sqrt(sx * sx + sy * sy + sz * sz)
+        if sn >= 1e-12:
+            k = math.atan2(sn, 0.5 * ((a0 * u0 + a1 * u1 + a2 * u2) + (b0 * v0 + b1 * v1 + b2 * v2)
+                                      + (c0 * w0 + c1 * w1 + c2 * w2) - 1.0)) / sn
+            sx, sy, sz = sx * k, sy * k, sz * k
+        e = (pr[0] - p[0], pr[1] - p[1], pr[2] - p[2], sx, sy, sz)
         if not any(map(_TINY.__lt__, map(abs, e))):  # every |e_i| <= 1e-12 (a NaN is not above it either)
             if any(self._qd):
                 self.qd = _ZERO6
@@ -1148,8 +1178,8 @@ class ControllerState:
 # package when the recipe needs them): the same values as ControllerState.output_values() (the tests
 # compare the bytes for every output), without building the whole table of ~300 outputs every cycle.
 # An output not listed has no model behind it and keeps its default (zero) value.
-_PACK_LOCALS = {"pose": "pose = s.tcp_pose()", "tw": "tw = s.tcp_twist_list()", "q": "q = s._q",
-                "qd": "qd = [x * s.slider for x in s._qd]"}
+_PACK_MOTION = ("pose", "tw", "qd")  # the locals from ControllerState.motion_outputs()
+_PACK_LOCALS = {"q": "q = s._q"}
 _OUTPUT_EXPRESSIONS = {
     "timestamp": "s.timestamp",
     "actual_TCP_pose": "*pose", "target_TCP_pose": "*pose", "actual_TCP_speed": "*tw", "target_TCP_speed": "*tw",
@@ -1159,7 +1189,10 @@ _OUTPUT_EXPRESSIONS = {
     "actual_joint_voltage": "*((48.0,) * 6 if s.robot_mode >= IDLE else (0.0,) * 6)",
     "robot_mode": "s.robot_mode", "safety_mode": "s.safety_mode", "safety_status": "s.safety_mode",
     "runtime_state": "s.runtime_state",
-    "robot_status_bits": "s.robot_status_bits()", "safety_status_bits": "s.safety_status_bits()",
+    # ControllerState.robot_status_bits() / safety_status_bits() written out (no call per package)
+    "robot_status_bits": "((1 if s.robot_mode >= IDLE else 0) | (2 if s.runtime_state == PLAYING else 0))",
+    "safety_status_bits": "((NORMAL_BIT if s.safety_mode == NORMAL else PSTOP_BIT if s.safety_mode == PSTOP"
+                          " else 0) | (ESTOP_BITS if s.estop else 0))",
     "speed_scaling": "s.slider", "target_speed_fraction": "s.slider",
     "actual_main_voltage": "48.0", "actual_robot_voltage": "(48.0 if s.robot_mode >= IDLE else 0.0)",
     "actual_execution_time": "0.3",
@@ -1189,10 +1222,12 @@ class OutputPacker:
     copy of it. One per connection."""
 
     def __init__(self, recipe: rp.Recipe) -> None:
-        self.fn, self.timestamp_offsets = _compiled_packer(recipe)
+        self.fn, self.timestamp_offsets, self.keeps = _compiled_packer(recipe)
         self._q = self._key = self._tcp = self._lists = self._data = None
 
     def __call__(self, s: "ControllerState") -> bytes:
+        if not self.keeps:  # no motion output (ur-rtde's control interface): packing is cheaper than checking
+            return self.fn(s)
         if s._q is not self._q:  # the arm moved (the common case while it does): nothing to keep
             self._q, self._key, self._lists = s._q, None, None
             return self.fn(s)
@@ -1217,7 +1252,8 @@ def output_packer(recipe: rp.Recipe) -> OutputPacker:
 
 def _compiled_packer(recipe: rp.Recipe) -> tuple:
     """(function of the ControllerState returning the whole data package, offsets of the timestamp in
-    it): one struct.pack of one expression per output (generated source), built once per list of names."""
+    it, whether it reads the motion (worth keeping while the state stands still)): one struct.pack of one
+    expression per output (generated source), built once per list of names."""
     key = (recipe.id, tuple(recipe.names))
     fn = _packers.get(key)
     if fn is not None:
@@ -1236,18 +1272,23 @@ def _compiled_packer(recipe: rp.Recipe) -> tuple:
                 fmt += f"{struct.calcsize('>' + f)}x"
                 continue
             expr = "*" + repr(tuple(value)) if isinstance(value, tuple) else repr(value)
-        needs |= {k for k in _PACK_LOCALS if re.search(rf"\*{k}\b", expr)}
+        needs |= {k for k in (*_PACK_LOCALS, *_PACK_MOTION) if re.search(rf"\*{k}\b", expr)}
         args.append(expr)
         fmt += f
     packer = struct.Struct(fmt)
     assert packer.size == recipe.struct.size + 3  # the header (3 bytes) + the recipe's layout
-    lines = ["def pack(s):"] + [f"    {_PACK_LOCALS[k]}" for k in sorted(needs)]
+    lines = ["def pack(s):"] + [f"    {_PACK_LOCALS[k]}" for k in sorted(needs) if k in _PACK_LOCALS]
+    if needs & set(_PACK_MOTION):
+        lines.append(f"    {', '.join(_PACK_MOTION)} = s.motion_outputs()")
     lines.append(f"    return _S.pack({packer.size}, {rp.DATA_PACKAGE}, {recipe.id}, {', '.join(args)})")
-    ns = {"_S": packer, "RUNNING": int(RobotMode.RUNNING), "IDLE": int(RobotMode.IDLE)}
+    ns = {"_S": packer, "RUNNING": int(RobotMode.RUNNING), "IDLE": int(RobotMode.IDLE),
+          "PLAYING": int(RuntimeState.PLAYING), "NORMAL": int(SafetyMode.NORMAL),
+          "PSTOP": int(SafetyMode.PROTECTIVE_STOP), "NORMAL_BIT": _BIT_NORMAL, "PSTOP_BIT": _BIT_PROTECTIVE,
+          "ESTOP_BITS": _BITS_ESTOP}
     exec(compile("\n".join(lines), f"<output packer {recipe.id}>", "exec"), ns)  # noqa: S102 - our own table
     if len(_packers) > 256:
         _packers.clear()
-    fn = _packers[key] = (ns["pack"], tuple(stamps))
+    fn = _packers[key] = (ns["pack"], tuple(stamps), bool(needs))
     return fn
 
 
@@ -1326,8 +1367,19 @@ class RTDEConnection:
 
     # --- writing -------------------------------------------------------------------------------
     def enqueue(self, data: bytes) -> None:
-        self.queue.append(data)
-        self.flush()
+        if self._sending or self.queue or not self.alive:
+            self.queue.append(data)
+            self.flush()
+            return
+        try:  # nothing waiting (the common case): straight to the socket
+            n = self.sock.send(data)
+        except (BlockingIOError, InterruptedError):
+            n = 0
+        except OSError:
+            self.close()
+            return
+        if n < len(data):
+            self._sending = data[n:]  # the rest goes first (flush)
 
     def wants_write(self) -> bool:
         return bool(self._sending or self.queue)
@@ -1454,6 +1506,8 @@ class Controller:
         self.control_port = control_port
         self.ticks = 0
         self.tick_times: collections.deque = collections.deque(maxlen=20000)  # cycle start times
+        self._polled: list = []  # the streaming connections of _poll (see _poll_conns)
+        self._poll, self._poll_fds = select.poll(), {}
         self.cpu_mark = (time.monotonic(), time.process_time())
 
     # --- listeners ---------------------------------------------------------------------------
@@ -1839,13 +1893,19 @@ class Controller:
                     if deadline - time.monotonic() < -0.1:
                         deadline = time.monotonic()  # fell far behind: resynchronise
                     continue
+                for c in self.rtde_conns:  # the common case: every client streaming, nothing left to write
+                    if not c.alive or not c.setup_done or c._sending or c.queue:
+                        break
+                else:
+                    time.sleep(min(delay, 0.01))  # cheaper than select() (its wake-up costs twice as much)
+                    continue
                 if not all(c.alive for c in self.rtde_conns):
                     self.rtde_conns = [c for c in self.rtde_conns if c.alive]
                 conns = self.rtde_conns
                 setup = [c for c in conns if not c.setup_done]
                 writes = [c for c in conns if c.wants_write()]
                 if not setup and not writes:
-                    time.sleep(min(delay, 0.01))  # cheaper than select() (its wake-up costs twice as much)
+                    time.sleep(min(delay, 0.01))  # (the dead ones pruned)
                     continue
                 readable, writable, _ = select.select(setup, writes, [], min(delay, 0.01))
                 for c in readable:
@@ -1876,8 +1936,13 @@ class Controller:
         packages = []
         with w.lock:
             if streaming:  # what the clients sent since the last cycle
-                for c in select.select(streaming, [], [], 0)[0]:
-                    c.on_readable()
+                if streaming != self._polled:
+                    self._poll_conns(streaming)
+                conn_of = self._poll_fds
+                for fd, _ev in self._poll.poll(0):
+                    c = conn_of[fd]
+                    if c.alive:
+                        c.on_readable()
             n = self.ticks + 1
             conns = [c for c in streaming if c.alive and c.started and c.packer is not None and n % c.decimation == 0]
             w.tick()
@@ -1896,6 +1961,17 @@ class Controller:
         self.ticks = n
         for c, data in packages:
             c.enqueue(data)
+
+    def _poll_conns(self, conns: list) -> None:
+        """A poll object for these connections (rebuilt when the list of streaming clients changes: a
+        closed one leaves it, so a reused descriptor number is never another's)."""
+        self._poll = select.poll()
+        self._poll_fds = {}
+        for c in conns:
+            fd = c.fileno()
+            self._poll.register(fd, select.POLLIN)
+            self._poll_fds[fd] = c
+        self._polled = list(conns)
 
 
 # --- helpers for tests and benchmarks: run an emulator as a child process --------------------

@@ -867,6 +867,7 @@ def test_a_kept_package_is_never_sent_after_a_change():
     c = _playing_controller()
     recipes = _output_recipes()
     packers = [output_packer(r) for r in recipes]
+    assert [p.keeps for p in packers] == [True, False, True]
 
     def setq(c):
         c.set_q(c.q + 0.01)
@@ -900,7 +901,7 @@ def test_a_kept_package_is_never_sent_after_a_change():
             c.timestamp += 0.002
             for r, pack in zip(recipes, packers):
                 assert pack(c) == r.pack_outputs(c.output_values()), (what, "before")
-        kept = [p._lists is not None for p in packers]
+        kept = [p._lists is not None for p in packers if p.keeps]  # not the control recipe: always packed
         assert all(kept), what
         change(c)
         for r, pack in zip(recipes, packers):
