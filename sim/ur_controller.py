@@ -62,6 +62,7 @@ _QUICKACK = getattr(socket, "TCP_QUICKACK", None)
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 _TIMESPEC = struct.Struct("@qq")
 _ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size)
+_TIMESPEC_SIZE, _SOL_SOCKET = _TIMESPEC.size, socket.SOL_SOCKET
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT, CONTROL_PORT = 30004, 29999, 30003, 30100
 PRIMARY_PORT, SECONDARY_PORT = 30001, 30002  # accept programs as the script port (no state stream)
 
@@ -1409,7 +1410,7 @@ class RTDEConnection:
             if self._stamps:
                 n, anc, _flags, _addr = self.sock.recvmsg_into(self._rbufs, _ANC_SIZE)
                 for level, kind, data in anc:
-                    if kind == _SO_TIMESTAMPNS and level == socket.SOL_SOCKET and len(data) >= _TIMESPEC.size:
+                    if kind == _SO_TIMESTAMPNS and level == _SOL_SOCKET and len(data) >= _TIMESPEC_SIZE:
                         sec, nsec = _TIMESPEC.unpack_from(data)
                         arrived = sec + nsec * 1e-9 - (time.time() - time.monotonic())
             else:
@@ -1432,6 +1433,14 @@ class RTDEConnection:
             except OSError:
                 pass
         buf = self._inbuf
+        if not buf and n >= 3:
+            size, ptype = rp.HEADER.unpack_from(self._rbuf)
+            if size == n:  # one whole package, nothing left over (a client's package of the cycle)
+                try:
+                    self._handle(ptype, bytes(self._rview[3:n]))
+                except (struct.error, IndexError):
+                    self.close()
+                return
         buf += self._rview[:n]
         while len(buf) >= 3 and self.alive:
             size, ptype = rp.HEADER.unpack_from(buf)

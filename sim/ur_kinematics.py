@@ -115,25 +115,30 @@ def chain(m: URModel, q) -> tuple[list, list, tuple, tuple]:
     turn about one horizontal axis (s1, -c1, 0), so frames 2-4 need only the sums q2 + q3 (+ q4)."""
     q1, q2, q3, q4, q5, q6 = q
     d1, a2, a3, d4, d5, d6 = m.d1, m.a2, m.a3, m.d4, m.d5, m.d6
-    c1, s1 = math.cos(q1), math.sin(q1)
-    c2, s2 = math.cos(q2), math.sin(q2)
-    c23, s23 = math.cos(q2 + q3), math.sin(q2 + q3)
-    c234, s234 = math.cos(q2 + q3 + q4), math.sin(q2 + q3 + q4)
-    c5, s5 = math.cos(q5), math.sin(q5)
-    c6, s6 = math.cos(q6), math.sin(q6)
+    cos, sin = math.cos, math.sin
+    c1, s1 = cos(q1), sin(q1)
+    c2, s2 = cos(q2), sin(q2)
+    q23 = q2 + q3
+    c23, s23 = cos(q23), sin(q23)
+    c234, s234 = cos(q23 + q4), sin(q23 + q4)
+    c5, s5 = cos(q5), sin(q5)
+    c6, s6 = cos(q6), sin(q6)
     h = (s1, -c1, 0.0)  # the axis of joints 2, 3, 4
-    o2 = (a2 * c1 * c2, a2 * s1 * c2, d1 + a2 * s2)
-    o3 = (o2[0] + a3 * c1 * c23, o2[1] + a3 * s1 * c23, o2[2] + a3 * s23)
-    x4 = (c1 * c234, s1 * c234, s234)  # frame 4: columns x4, h, z4
-    z4 = (c1 * s234, s1 * s234, -c234)
-    o4 = (o3[0] + d4 * s1, o3[1] - d4 * c1, o3[2])
-    x5 = (c5 * x4[0] + s5 * s1, c5 * x4[1] - s5 * c1, c5 * x4[2])  # frame 5: columns x5, -z4, z5
-    z5 = (c5 * s1 - s5 * x4[0], -c5 * c1 - s5 * x4[1], -s5 * x4[2])
-    o5 = (o4[0] + d5 * z4[0], o4[1] + d5 * z4[1], o4[2] + d5 * z4[2])
-    x6 = (c6 * x5[0] - s6 * z4[0], c6 * x5[1] - s6 * z4[1], c6 * x5[2] - s6 * z4[2])
-    y6 = (-s6 * x5[0] - c6 * z4[0], -s6 * x5[1] - c6 * z4[1], -s6 * x5[2] - c6 * z4[2])
-    o6 = (o5[0] + d6 * z5[0], o5[1] + d6 * z5[1], o5[2] + d6 * z5[2])
-    return [(0.0, 0.0, 1.0), h, h, h, z4, z5], [(0.0, 0.0, 0.0), (0.0, 0.0, d1), o2, o3, o4, o5], (x6, y6, z5), o6
+    r2 = a2 * c2  # frame 2's origin: (r2 c1, r2 s1, d1 + a2 s2)
+    o2 = (r2 * c1, r2 * s1, d1 + a2 * s2)
+    r3 = r2 + a3 * c23
+    o3x, o3y, o3z = r3 * c1, r3 * s1, o2[2] + a3 * s23
+    x4x, x4y, x4z = c1 * c234, s1 * c234, s234  # frame 4: columns x4, h, z4
+    z4x, z4y, z4z = c1 * s234, s1 * s234, -c234
+    o4x, o4y = o3x + d4 * s1, o3y - d4 * c1
+    x5x, x5y, x5z = c5 * x4x + s5 * s1, c5 * x4y - s5 * c1, c5 * x4z  # frame 5: columns x5, -z4, z5
+    z5 = (c5 * s1 - s5 * x4x, -c5 * c1 - s5 * x4y, -s5 * x4z)
+    o5x, o5y, o5z = o4x + d5 * z4x, o4y + d5 * z4y, o3z + d5 * z4z
+    x6 = (c6 * x5x - s6 * z4x, c6 * x5y - s6 * z4y, c6 * x5z - s6 * z4z)
+    y6 = (-s6 * x5x - c6 * z4x, -s6 * x5y - c6 * z4y, -s6 * x5z - c6 * z4z)
+    o6 = (o5x + d6 * z5[0], o5y + d6 * z5[1], o5z + d6 * z5[2])
+    return ([(0.0, 0.0, 1.0), h, h, h, (z4x, z4y, z4z), z5],
+            [(0.0, 0.0, 0.0), (0.0, 0.0, d1), o2, (o3x, o3y, o3z), (o4x, o4y, o3z), (o5x, o5y, o5z)], (x6, y6, z5), o6)
 
 
 def jacobian_rows(Z: list, O: list, p) -> list[list[float]]:
@@ -150,18 +155,6 @@ def jacobian_rows(Z: list, O: list, p) -> list[list[float]]:
     return [vx, vy, vz, list(wx), list(wy), list(wz)]
 
 
-def _solve3(a, b, c, d, e, f, g, h, i, r0, r1, r2):
-    """x with [[a, b, c], [d, e, f], [g, h, i]] x = r (the adjugate over the determinant), None if singular."""
-    C00, C01, C02 = e * i - f * h, f * g - d * i, d * h - e * g
-    det = a * C00 + b * C01 + c * C02
-    if det == 0.0:
-        return None
-    C10, C11, C12 = c * h - b * i, a * i - c * g, b * g - a * h
-    C20, C21, C22 = b * f - c * e, c * d - a * f, a * e - b * d
-    return ((C00 * r0 + C10 * r1 + C20 * r2) / det, (C01 * r0 + C11 * r1 + C21 * r2) / det,
-            (C02 * r0 + C12 * r1 + C22 * r2) / det)
-
-
 def solve_jacobian(Z: list, O: list, p, b) -> list[float] | None:
     """x with J x = b, J the geometric Jacobian of :func:`chain`'s frames at the point p (the six rows of
     :func:`jacobian_rows`) and b = (v, w); None when J is singular. Two 3 x 3 systems instead of a 6 x 6
@@ -169,7 +162,8 @@ def solve_jacobian(Z: list, O: list, p, b) -> list[float] | None:
     horizontal axis of joints 2-4, e_r = e_t x e_z), joints 2-4 give no w_r, w_z or v_t (they turn about
     e_t and move in the arm's plane), so (w_r, w_z, v_t) fix joints 1, 5, 6; w_t then gives the sum of
     joints 2-4 and (v_r, v_z) the rest (a planar 3R arm). J is block triangular in that order:
-    det J = +-det(first) det(second)."""
+    det J = +-det(first) det(second). Each 3 x 3 system has a row of constants (0, 1 or 1, 1, 1): one
+    elimination step leaves a 2 x 2 system (Cramer's rule)."""
     s1, c1 = Z[1][0], -Z[1][1]  # e_t = (s1, -c1, 0) = Z[1] = Z[2] = Z[3], e_r = (c1, s1, 0)
     px, py, pz = p
     (ux, uy, uz), (wx, wy, wz) = Z[4], Z[5]
@@ -180,24 +174,30 @@ def solve_jacobian(Z: list, O: list, p, b) -> list[float] | None:
     v5x, v5y, v5z = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx
     bvx, bvy, bvz, bwx, bwy, bwz = b
     pr, pt = c1 * px + s1 * py, s1 * px - c1 * py  # joint 1: w = e_z, v = e_z x p = pt e_r - pr e_t
-    first = _solve3(0.0, c1 * ux + s1 * uy, c1 * wx + s1 * wy,  # w_r
-                    1.0, uz, wz,  # w_z
-                    -pr, s1 * v4x - c1 * v4y, s1 * v5x - c1 * v5y,  # v_t
-                    c1 * bwx + s1 * bwy, bwz, s1 * bvx - c1 * bvy)
-    if first is None:
+    # first: [[0, B, C], [1, E, F], [G, H, I]] (x1, x5, x6) = (w_r, w_z, v_t); row 2 minus G row 1 leaves
+    # a 2 x 2 system in (x5, x6) with row 0 (det first = -det of it)
+    B, C, E, F, G = c1 * ux + s1 * uy, c1 * wx + s1 * wy, uz, wz, -pr
+    r0, r1 = c1 * bwx + s1 * bwy, bwz
+    H2, I2, r2 = (s1 * v4x - c1 * v4y) - G * E, (s1 * v5x - c1 * v5y) - G * F, (s1 * bvx - c1 * bvy) - G * r1
+    det = B * I2 - C * H2
+    if det == 0.0:
         return None
-    x1, x5, x6 = first
-    # joints 2-4: w = e_t, v = e_t x (p - o) = (p - o).e_r e_z - (p - o).e_z e_r
+    x5, x6 = (r0 * I2 - C * r2) / det, (B * r2 - H2 * r0) / det
+    x1 = r1 - E * x5 - F * x6
+    # second, joints 2-4: w = e_t, v = e_t x (p - o) = (p - o).e_r e_z - (p - o).e_z e_r:
+    # [[1, 1, 1], [D, E, F], [G, H, I]] (x2, x3, x4) = (w_t, v_r, v_z); rows 1 and 2 minus D, G row 0
     (ax, ay, az), (bx, by, bz), (cx, cy, cz) = O[1], O[2], O[3]
-    second = _solve3(1.0, 1.0, 1.0,  # w_t
-                     az - pz, bz - pz, cz - pz,  # v_r
-                     c1 * (px - ax) + s1 * (py - ay), c1 * (px - bx) + s1 * (py - by), c1 * (px - cx) + s1 * (py - cy),
-                     (s1 * bwx - c1 * bwy) - (s1 * ux - c1 * uy) * x5 - (s1 * wx - c1 * wy) * x6,
-                     (c1 * bvx + s1 * bvy) - pt * x1 - (c1 * v4x + s1 * v4y) * x5 - (c1 * v5x + s1 * v5y) * x6,
-                     bvz - v4z * x5 - v5z * x6)
-    if second is None:
+    D, E, F = az - pz, bz - pz, cz - pz
+    G, H, I = c1 * (px - ax) + s1 * (py - ay), c1 * (px - bx) + s1 * (py - by), c1 * (px - cx) + s1 * (py - cy)
+    s0 = (s1 * bwx - c1 * bwy) - (s1 * ux - c1 * uy) * x5 - (s1 * wx - c1 * wy) * x6
+    s1_ = (c1 * bvx + s1 * bvy) - pt * x1 - (c1 * v4x + s1 * v4y) * x5 - (c1 * v5x + s1 * v5y) * x6 - D * s0
+    s2 = bvz - v4z * x5 - v5z * x6 - G * s0
+    a11, a12, a21, a22 = E - D, F - D, H - G, I - G
+    det = a11 * a22 - a12 * a21
+    if det == 0.0:
         return None
-    return [x1, *second, x5, x6]
+    x3, x4 = (s1_ * a22 - a12 * s2) / det, (a11 * s2 - a21 * s1_) / det
+    return [x1, s0 - x3 - x4, x3, x4, x5, x6]
 
 
 def jacobian_from_frames(F: np.ndarray, p: np.ndarray) -> np.ndarray:
