@@ -993,18 +993,26 @@ class ControllerState:
             self._ref_at_tcp()
             self.stop_program("close to a singularity (singular Jacobian)")
             return
-        ratio = max(map(operator.truediv, map(abs, dq), [dt * v for v in self._vmax_f]))
         q = self._q
-        if ratio > 1.0:
-            # the joints cannot follow (near a singularity): slow down as the controller does, the
-            # joints at their speed limit and the Cartesian reference restarted from rest at the TCP
-            k = ratio * 1.0001  # just inside the limit _advance checks
-            dq = [x / k for x in dq]
-            self._advance(tuple(map(operator.add, q, dq)), tuple([x / dt for x in dq]))
-            self._ref_at_tcp()
-            self.counts["joint_speed_scaled"] += 1
+        qd = tuple([x / dt for x in dq])
+        if all(map(operator.le, map(abs, qd), self._vmax_f)):  # False for NaN
+            q_new = tuple(map(operator.add, q, dq))
+            if all(map(operator.le, map(abs, q_new), self._qmax_f)):
+                self._q, self._qd = q_new, qd  # _advance's check, done
+            else:
+                self._advance(q_new, qd)  # a protective stop
             return
+        ratio = max(map(operator.truediv, map(abs, qd), self._vmax_f))
+        if not ratio < math.inf:  # NaN or inf
+            self._advance(tuple(map(operator.add, q, dq)), qd)  # a protective stop
+            return
+        # the joints cannot follow (near a singularity): slow down as the controller does, the joints at
+        # their speed limit and the Cartesian reference restarted from rest at the TCP
+        k = ratio * 1.0001  # just inside the limit _advance checks
+        dq = [x / k for x in dq]
         self._advance(tuple(map(operator.add, q, dq)), tuple([x / dt for x in dq]))
+        self._ref_at_tcp()
+        self.counts["joint_speed_scaled"] += 1
 
     def _smallest_singular_value_if_low(self) -> float | None:
         """The Jacobian's smallest singular value, or None when it certainly is not below
