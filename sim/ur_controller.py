@@ -93,6 +93,7 @@ JOINT_MODES = ("speedj", "servoj", "movej", "stopj")
 SINGULARITY_SIGMA = 0.005  # smallest singular value of the Jacobian below which Cartesian motion stops
 SIGMA_EVERY = 5  # cycles between two singular value checks (10 ms at 500 Hz)
 COMFORT_SIGMA = 0.2  # EmulatorProcess picks a larger arm when the start pose is closer than this to a singularity
+MAX_STEP_S = 0.05  # the longest time step of the motion (a cycle later than this after the last: a stall)
 HOME_Q = (np.pi, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0)  # the start q: the IK solution nearest this
 
 def _default_value(rtde_type: str):
@@ -324,6 +325,7 @@ class ControllerState:
         self.pstop_cooldown_s = pstop_cooldown_s
         self.t0 = time.monotonic()
         self.timestamp = 0.0
+        self.clock_lost_s = 0.0  # motion time not integrated: the cycles that came more than MAX_STEP_S apart
         self.robot_mode = RobotMode.RUNNING
         self.safety_mode = SafetyMode.NORMAL
         self.runtime_state = RuntimeState.STOPPED
@@ -1100,7 +1102,10 @@ class ControllerState:
     def tick(self) -> None:
         now = time.monotonic()
         new_ts = now - self.t0
-        dt = min(max(new_ts - self.timestamp, 1e-6), 0.05)
+        dt = max(new_ts - self.timestamp, 1e-6)
+        if dt > MAX_STEP_S:  # the process stalled: the motion does not jump (the time it lost is counted)
+            self.clock_lost_s += dt - MAX_STEP_S
+            dt = MAX_STEP_S
         self.timestamp = new_ts
         if self.freeze_mode and self.freeze_until and now >= self.freeze_until:
             self.freeze_mode, self.frozen_values = "", None
@@ -1165,7 +1170,7 @@ class ControllerState:
 
     def public_state(self) -> dict:
         return {
-            "timestamp": self.timestamp,
+            "timestamp": self.timestamp, "clock_lost_s": self.clock_lost_s,
             "tcp_pose": self.tcp_pose(),
             "tcp_twist": list(self.tcp_twist()),
             "T_base_tcp": self.fk().tolist(),
@@ -1828,6 +1833,8 @@ class Controller:
             with w.lock:
                 arr = np.array(w.speedl_arrivals)
             out = {"ok": True, "count": int(arr.size)}
+            if arr.size:  # the first and last arrival (monotonic s)
+                out.update(first=float(arr[0]), last=float(arr[-1]))
             if arr.size > 2:
                 p = np.diff(arr) * 1e3
                 out.update(mean_ms=float(p.mean()), std_ms=float(p.std()), p99_ms=float(np.percentile(p, 99)),

@@ -38,9 +38,9 @@ def emu():
 def test_receive_interface_default_outputs_and_rate(emu):
     r = run_client("""
         r = rtde_receive.RTDEReceiveInterface(host)
-        ts = []
-        t_end = time.monotonic() + 0.5
-        while time.monotonic() < t_end:
+        ts = [r.getTimestamp()]
+        t_end = time.monotonic() + 10.0
+        while ts[-1] - ts[0] < 0.5 and time.monotonic() < t_end:  # 0.5 s of the controller's time
             ts.append(r.getTimestamp()); time.sleep(0.001)
         print(json.dumps({"pose": r.getActualTCPPose(), "mode": r.getRobotMode(), "safety": r.getSafetyMode(),
                           "runtime": r.getRuntimeState(), "q": r.getActualQ(), "n": len(set(ts)),
@@ -50,9 +50,9 @@ def test_receive_interface_default_outputs_and_rate(emu):
     assert np.allclose(r["pose"], [0.4, 0.0, 0.4, 0.0, 3.14159, 0.0])
     assert (r["mode"], r["safety"], r["runtime"], r["pstop"], r["reg12"]) == (7, 1, 1, False, 0)
     assert len(r["q"]) == 6
-    # 500 Hz for a 5.x controller: about 250 distinct timestamps in 0.5 s
-    assert r["span"] == pytest.approx(0.5, abs=0.1)
-    assert r["n"] > 0.6 * 500 * r["span"]
+    # 500 Hz for a 5.x controller: about 250 distinct timestamps in 0.5 s (sampled every ms: most are seen)
+    assert r["span"] >= 0.5
+    assert 0.6 * 500 * r["span"] < r["n"] <= 500 * r["span"] + 2
 
 
 def test_unknown_output_is_not_found(emu):
@@ -87,28 +87,28 @@ def test_speedl_moves_the_arm_and_speedstop_stops_it(emu):
         c = rtde_control.RTDEControlInterface(host)
         p0 = r.getActualTCPPose()
         ok = True
-        t_start = time.monotonic()
         for i in range(250):                      # 0.5 s at 500 Hz
             t0 = c.initPeriod()
             ok &= c.speedL([0.04, -0.02, 0.0, 0.0, 0.0, 0.2], 2.0, 0.0)
             c.waitPeriod(t0)
         moving = r.getActualTCPSpeed()
-        elapsed = time.monotonic() - t_start
         stopped = c.speedStop(5.0)
         time.sleep(0.1)
         print(json.dumps({"ok": ok, "stopped": stopped, "moving": moving, "after": r.getActualTCPSpeed(),
-                          "p0": p0, "p1": r.getActualTCPPose(), "running": c.isProgramRunning(),
-                          "elapsed": elapsed}))
+                          "p0": p0, "p1": r.getActualTCPPose(), "running": c.isProgramRunning()}))
         c.stopScript()
         """, emu.host)
     assert r["ok"] and r["stopped"] and r["running"]
     assert np.allclose(r["moving"], [0.04, -0.02, 0, 0, 0, 0.2], atol=1e-6)
     assert np.allclose(r["after"], 0.0, atol=1e-9)
     d = np.array(r["p1"][:3]) - np.array(r["p0"][:3])
-    # the streaming time (+ the deceleration and the last read) at the commanded speed
-    T = r["elapsed"]
-    assert d[0] == pytest.approx(0.04 * T, rel=0.1, abs=1e-3) and d[1] == pytest.approx(-0.02 * T, rel=0.1, abs=1e-3)
-    st = emu.state()
+    # at the commanded speed from the first speedL to the speedStop, as the emulator saw them (the client's
+    # own clock would count its stalls under load), less the time a stalled emulator did not integrate
+    arrivals, st = emu.control("cmd_stats"), emu.state()
+    assert arrivals["count"] >= 200, arrivals
+    T = st["stop_cmd_ns"] * 1e-9 - arrivals["first"] - st["clock_lost_s"]
+    assert 0.45 < T < 5.0, (arrivals, st["stop_cmd_ns"], st["clock_lost_s"])
+    assert d[0] == pytest.approx(0.04 * T, rel=0.03, abs=1e-3) and d[1] == pytest.approx(-0.02 * T, rel=0.03, abs=1e-3)
     assert st["counts"].get("cmd_10", 0) >= 200 and st["counts"].get("cmd_15", 0) == 1
 
 
