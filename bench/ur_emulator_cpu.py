@@ -22,7 +22,8 @@ current / baseline printed.
     python bench/ur_emulator_cpu.py [--seconds 5] [--repeats 3] [--versions 3.15.0,5.11.1]
                                     [--baseline REV] [--json OUT]
 
-Also printed: the emulator's own cycle period (mean / p99 from its control channel) and, under speedL,
+Also printed: the emulator's own cycle period (mean / p50 / p99 from its control channel; the p50 is
+missing for a baseline older than it) and, under speedL,
 the rate at which speedL packages arrived, so a cheaper emulator that missed cycles would show.
 """
 
@@ -101,7 +102,7 @@ def measure(emu: EmulatorProcess, state: str, seconds: float, warmup: float) -> 
         cyc = emu.control("cycle_stats")
         cmd = emu.control("cmd_stats")
         out = {"cpu_pct": 100.0 * (c1 - c0) / (t1 - t0), "period_mean_ms": cyc.get("mean_ms"),
-               "period_p99_ms": cyc.get("p99_ms"), "cycles": cyc["cycles"]}
+               "period_p50_ms": cyc.get("p50_ms"), "period_p99_ms": cyc.get("p99_ms"), "cycles": cyc["cycles"]}
         if state == "speedl":
             if cmd.get("count", 0) < 3:
                 raise RuntimeError(f"no speedL arrived at the emulator: {cmd}")
@@ -179,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"emulator CPU share of one core: median of {args.repeats} windows of {args.seconds:.0f} s, "
           f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}")
     print(f"{'version':8s} {'state':8s} {'emulator':18s} {'CPU %':>6s} {'runs %':>18s} {'period ms':>9s} "
-          f"{'p99 ms':>7s} {'speedL Hz':>9s} {'vs base':>7s}")
+          f"{'p50 ms':>7s} {'p99 ms':>7s} {'speedL Hz':>9s} {'vs base':>7s}")
     for version in versions:
         for state in STATES:
             base = None
@@ -192,7 +193,8 @@ def main(argv: list[str] | None = None) -> int:
                 hz = med(rs, state, "speedl_hz")
                 hz_s = "" if math.isnan(hz) else f"{hz:9.1f}"
                 print(f"{version:8s} {state:8s} {name:18s} {cpu:6.1f} {each:>18s} "
-                      f"{med(rs, state, 'period_mean_ms'):9.3f} {med(rs, state, 'period_p99_ms'):7.3f} {hz_s:>9s} {ratio}")
+                      f"{med(rs, state, 'period_mean_ms'):9.3f} {med(rs, state, 'period_p50_ms'):7.3f} "
+                      f"{med(rs, state, 'period_p99_ms'):7.3f} {hz_s:>9s} {ratio}")
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "runs": runs}, indent=1))
     return 0

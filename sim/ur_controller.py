@@ -1854,7 +1854,8 @@ class Controller:
                    "cpu_share": (time.process_time() - cpu0) / max(time.monotonic() - wall0, 1e-9)}
             if t.size > 2:
                 p = np.diff(t) * 1e3
-                out.update(mean_ms=float(p.mean()), p99_ms=float(np.percentile(p, 99)), max_ms=float(p.max()))
+                out.update(mean_ms=float(p.mean()), p50_ms=float(np.percentile(p, 50)),
+                           p99_ms=float(np.percentile(p, 99)), max_ms=float(p.max()))
             return out
         if cmd == "quit":
             self.running = False
