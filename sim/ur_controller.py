@@ -1837,8 +1837,9 @@ class Controller:
                 out.update(first=float(arr[0]), last=float(arr[-1]))
             if arr.size > 2:
                 p = np.diff(arr) * 1e3
-                out.update(mean_ms=float(p.mean()), std_ms=float(p.std()), p99_ms=float(np.percentile(p, 99)),
-                           max_ms=float(p.max()), rate_hz=float((arr.size - 1) / (arr[-1] - arr[0])))
+                out.update(mean_ms=float(p.mean()), std_ms=float(p.std()), p50_ms=float(np.percentile(p, 50)),
+                           p99_ms=float(np.percentile(p, 99)), max_ms=float(p.max()),
+                           rate_hz=float((arr.size - 1) / (arr[-1] - arr[0])))
             return out
         if cmd == "reset_stats":
             with w.lock:

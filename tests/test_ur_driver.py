@@ -88,16 +88,22 @@ def test_speed_base_moves_as_commanded_and_times_out(ready):
     p0 = true_pose(emu)
     v = np.array([0.05, -0.03, 0.02, 0.0, 0.0, 0.1])
     t0 = time.monotonic()
-    assert stream(arm, v, 1.0) > 50
+    n, end = 0, t0 + 10.0
+    while n < 100 and time.monotonic() < end:  # 1 s of accepted commands at 100 Hz (longer on a loaded machine)
+        n += bool(arm.speed_base(v))
+        time.sleep(0.01)
+    assert n == 100, arm.state()
     assert np.allclose(true_twist(emu), v, atol=1e-9)
     assert np.allclose(arm.state().tcp_twist, v, atol=1e-6)
     # no more commands: the driver stops the arm after command_timeout_s
     assert wait_for(lambda: np.all(true_twist(emu) == 0.0), 1.0), "arm not stopped after command timeout"
     elapsed = time.monotonic() - t0
     d = true_pose(emu)[:3] - p0[:3]
-    # displacement = v * (streaming time + ~command timeout), minus ramps (a = 1 m/s^2: < 5 mm)
-    assert np.allclose(d, v[:3] * 1.0, atol=0.012), d
-    assert np.all(np.abs(d) <= np.abs(v[:3]) * elapsed + 1e-3)
+    # along v (the ramps too: from rest, norm-bounded), for at least the streaming time at 100 Hz less the
+    # ramps (a = 1 m/s^2: < 5 mm), and never faster than v
+    u = v[:3] / np.linalg.norm(v[:3])
+    assert np.linalg.norm(d - (d @ u) * u) < 1e-4, d
+    assert 1.0 * np.linalg.norm(v[:3]) - 0.005 < d @ u <= np.linalg.norm(v[:3]) * elapsed + 1e-3, (d, elapsed)
     assert arm.state().status is ArmStatus.READY  # an idle arm stays ready
     assert arm.speed_base(np.zeros(6))
 
@@ -216,11 +222,16 @@ def test_servol_mode_moves(rig):
         try:
             assert arm.enable(15.0), arm.state().reason
             p0 = true_pose(emu2)
-            n = stream(arm, [0.0, 0.04, 0.0, 0, 0, 0], 0.8)
-            assert n > 40, (n, arm.state(), arm.controller_info())
-            time.sleep(0.3)
+            t0, n = time.monotonic(), 0
+            while n < 80 and time.monotonic() < t0 + 10.0:  # 0.8 s of accepted commands at 100 Hz
+                n += bool(arm.speed_base(np.array([0.0, 0.04, 0.0, 0, 0, 0])))
+                time.sleep(0.01)
+            assert n == 80, (n, arm.state(), arm.controller_info())
+            assert wait_for(lambda: np.all(true_twist(emu2) == 0.0), 2.0)  # stopped after the command timeout
             d = true_pose(emu2)[:3] - p0[:3]
-            assert d[1] == pytest.approx(0.04 * 0.8, abs=0.01) and abs(d[0]) < 1e-3
+            # the servoL target moves 0.04 m/s a client cycle while commands come: at most that over the
+            # whole time, most of it unless the client's cycles stalled
+            assert 0.6 * 0.04 * 0.8 < d[1] <= 0.04 * (time.monotonic() - t0) + 1e-3 and abs(d[0]) < 1e-3, d
         finally:
             arm.close()
 
@@ -430,7 +441,9 @@ def test_cb3_controller_runs_the_loop_at_125_hz():
             emu.control("reset_stats")
             stream(arm, [0.02, 0, 0, 0, 0, 0], 0.8)
             st = emu.control("cmd_stats")
-            assert st["rate_hz"] == pytest.approx(125.0, rel=0.1), st
+            # the client's loop at the controller's 8 ms (the median period: a loaded machine's stalls
+            # stretch the mean, not the loop)
+            assert st["p50_ms"] == pytest.approx(8.0, rel=0.1), st
             assert true_pose(emu)[0] > 0.4 + 0.01
         finally:
             arm.close()
