@@ -588,7 +588,10 @@ class ControllerState:
             tw = self.arm.v + self.arm.w
             if k != 1.0:
                 tw = [x * k for x in tw]
-        return self._tcp_pose_tuple(), tw, (self._qd if k == 1.0 else [x * k for x in self._qd])
+        pose = self._pose  # _tcp_pose_tuple(), its cache checked here
+        if pose is None or self._kin_q is not self._q or self._kin_tcp is not self.T_flange_tcp:
+            pose = self._tcp_pose_tuple()
+        return pose, tw, (self._qd if k == 1.0 else [x * k for x in self._qd])
 
     # --- async operations (the script's write_async_progress_register) -------------------------
     def write_async(self, value: int) -> None:
@@ -1449,8 +1452,15 @@ class RTDEConnection:
         if not buf and n >= 3:
             size, ptype = rp.HEADER.unpack_from(self._rbuf)
             if size == n:  # one whole package, nothing left over (a client's package of the cycle)
+                payload = bytes(self._rview[3:n])
+                last, cs = self._last_input, self.ctrl.state
+                if last is not None and ptype == rp.DATA_PACKAGE and last[0] == payload:
+                    with cs.lock:  # _handle's repeated package, without its dispatch
+                        if last[1] == cs.input_seq:
+                            cs.repeat_inputs(last[2], self._arrived)
+                            return
                 try:
-                    self._handle(ptype, bytes(self._rview[3:n]))
+                    self._handle(ptype, payload)
                 except (struct.error, IndexError):
                     self.close()
                 return
@@ -1960,6 +1970,7 @@ class Controller:
         streaming = [c for c in self.rtde_conns if c.setup_done and c.alive]
         w = self.state
         packages = []
+        n = self.ticks + 1
         with w.lock:
             if streaming:  # what the clients sent since the last cycle
                 if streaming != self._polled:
@@ -1969,8 +1980,8 @@ class Controller:
                     c = conn_of[fd]
                     if c.alive:
                         c.on_readable()
-            n = self.ticks + 1
-            conns = [c for c in streaming if c.alive and c.started and c.packer is not None and n % c.decimation == 0]
+            conns = [c for c in streaming if c.started and c.alive and c.packer is not None
+                     and (c.decimation == 1 or n % c.decimation == 0)]
             w.tick()
             if conns and w.freeze_mode != "silent":
                 frozen = None
