@@ -102,7 +102,8 @@ def measure(emu: EmulatorProcess, state: str, seconds: float, warmup: float) -> 
         cyc = emu.control("cycle_stats")
         cmd = emu.control("cmd_stats")
         out = {"cpu_pct": 100.0 * (c1 - c0) / (t1 - t0), "period_mean_ms": cyc.get("mean_ms"),
-               "period_p50_ms": cyc.get("p50_ms"), "period_p99_ms": cyc.get("p99_ms"), "cycles": cyc["cycles"]}
+               "period_p50_ms": cyc.get("p50_ms"), "period_p99_ms": cyc.get("p99_ms"),
+               "cycles": cyc["cycles"]}
         if state == "speedl":
             if cmd.get("count", 0) < 3:
                 raise RuntimeError(f"no speedL arrived at the emulator: {cmd}")

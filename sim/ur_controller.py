@@ -1125,9 +1125,9 @@ class ControllerState:
         """What the outputs depend on besides the timestamp, T_flange_tcp (compared by identity: it is
         replaced, never changed in place) and output_lists(): equal keys, equal outputs."""
         arm = self.arm
-        return (self, self._q, self._qd, arm.v, arm.w, self.mode, self.slider, self.robot_mode, self.safety_mode,
-                self.runtime_state, self.estop, self.std_do, self.conf_do, self.tool_do, self.digital_in,
-                self.payload, self.in_bits)
+        return (self, self._q, self._qd, arm.v, arm.w, self.mode, self.slider, self.robot_mode,
+                self.safety_mode, self.runtime_state, self.estop, self.std_do, self.conf_do, self.tool_do,
+                self.digital_in, self.payload, self.in_bits)
 
     def output_lists(self) -> list:
         """The lists the outputs read, changed in place (registers, analog IO)."""

@@ -138,7 +138,8 @@ def chain(m: URModel, q) -> tuple[list, list, tuple, tuple]:
     y6 = (-s6 * x5x - c6 * z4x, -s6 * x5y - c6 * z4y, -s6 * x5z - c6 * z4z)
     o6 = (o5x + d6 * z5[0], o5y + d6 * z5[1], o5z + d6 * z5[2])
     return ([(0.0, 0.0, 1.0), h, h, h, (z4x, z4y, z4z), z5],
-            [(0.0, 0.0, 0.0), (0.0, 0.0, d1), o2, (o3x, o3y, o3z), (o4x, o4y, o3z), (o5x, o5y, o5z)], (x6, y6, z5), o6)
+            [(0.0, 0.0, 0.0), (0.0, 0.0, d1), o2, (o3x, o3y, o3z), (o4x, o4y, o3z), (o5x, o5y, o5z)],
+            (x6, y6, z5), o6)
 
 
 def jacobian_rows(Z: list, O: list, p) -> list[list[float]]:
@@ -188,7 +189,8 @@ def solve_jacobian(Z: list, O: list, p, b) -> list[float] | None:
     # [[1, 1, 1], [D, E, F], [G, H, I]] (x2, x3, x4) = (w_t, v_r, v_z); rows 1 and 2 minus D, G row 0
     (ax, ay, az), (bx, by, bz), (cx, cy, cz) = O[1], O[2], O[3]
     D, E, F = az - pz, bz - pz, cz - pz
-    G, H, I = c1 * (px - ax) + s1 * (py - ay), c1 * (px - bx) + s1 * (py - by), c1 * (px - cx) + s1 * (py - cy)
+    G = c1 * (px - ax) + s1 * (py - ay)
+    H, I = c1 * (px - bx) + s1 * (py - by), c1 * (px - cx) + s1 * (py - cy)
     s0 = (s1 * bwx - c1 * bwy) - (s1 * ux - c1 * uy) * x5 - (s1 * wx - c1 * wy) * x6
     s1_ = (c1 * bvx + s1 * bvy) - pt * x1 - (c1 * v4x + s1 * v4y) * x5 - (c1 * v5x + s1 * v5y) * x6 - D * s0
     s2 = bvz - v4z * x5 - v5z * x6 - G * s0

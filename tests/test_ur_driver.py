@@ -89,7 +89,7 @@ def test_speed_base_moves_as_commanded_and_times_out(ready):
     v = np.array([0.05, -0.03, 0.02, 0.0, 0.0, 0.1])
     t0 = time.monotonic()
     n, end = 0, t0 + 10.0
-    while n < 100 and time.monotonic() < end:  # 1 s of accepted commands at 100 Hz (longer on a loaded machine)
+    while n < 100 and time.monotonic() < end:  # 1 s of accepted commands at 100 Hz (more on a loaded machine)
         n += bool(arm.speed_base(v))
         time.sleep(0.01)
     assert n == 100, arm.state()

@@ -108,7 +108,8 @@ def test_speedl_moves_the_arm_and_speedstop_stops_it(emu):
     assert arrivals["count"] >= 200, arrivals
     T = st["stop_cmd_ns"] * 1e-9 - arrivals["first"] - st["clock_lost_s"]
     assert 0.45 < T < 5.0, (arrivals, st["stop_cmd_ns"], st["clock_lost_s"])
-    assert d[0] == pytest.approx(0.04 * T, rel=0.03, abs=1e-3) and d[1] == pytest.approx(-0.02 * T, rel=0.03, abs=1e-3)
+    assert d[0] == pytest.approx(0.04 * T, rel=0.03, abs=1e-3)
+    assert d[1] == pytest.approx(-0.02 * T, rel=0.03, abs=1e-3)
     assert st["counts"].get("cmd_10", 0) >= 200 and st["counts"].get("cmd_15", 0) == 1
 
 
