@@ -325,7 +325,7 @@ class ControllerState:
         self.pstop_cooldown_s = pstop_cooldown_s
         self.t0 = time.monotonic()
         self.timestamp = 0.0
-        self.clock_lost_s = 0.0  # motion time not integrated: the cycles that came more than MAX_STEP_S apart
+        self.clock_lost_s = 0.0  # motion time not integrated: a moving arm's cycles more than MAX_STEP_S apart
         self.robot_mode = RobotMode.RUNNING
         self.safety_mode = SafetyMode.NORMAL
         self.runtime_state = RuntimeState.STOPPED
@@ -1106,8 +1106,9 @@ class ControllerState:
         now = time.monotonic()
         new_ts = now - self.t0
         dt = max(new_ts - self.timestamp, 1e-6)
-        if dt > MAX_STEP_S:  # the process stalled: the motion does not jump (the time it lost is counted)
-            self.clock_lost_s += dt - MAX_STEP_S
+        if dt > MAX_STEP_S:  # the process stalled: the motion does not jump (the time a moving arm lost counts)
+            if self.arm.moving or any(self._qd):
+                self.clock_lost_s += dt - MAX_STEP_S
             dt = MAX_STEP_S
         self.timestamp = new_ts
         if self.freeze_mode and self.freeze_until and now >= self.freeze_until:

@@ -106,8 +106,10 @@ def test_speedl_moves_the_arm_and_speedstop_stops_it(emu):
     # own clock would count its stalls under load), less the time a stalled emulator did not integrate
     arrivals, st = emu.control("cmd_stats"), emu.state()
     assert arrivals["count"] >= 200, arrivals
-    T = st["stop_cmd_ns"] * 1e-9 - arrivals["first"] - st["clock_lost_s"]
-    assert 0.45 < T < 5.0, (arrivals, st["stop_cmd_ns"], st["clock_lost_s"])
+    window = st["stop_cmd_ns"] * 1e-9 - arrivals["first"]  # 250 client periods of 2 ms at least
+    lost = st["clock_lost_s"]  # stalls of the emulator longer than a step while the arm moved
+    assert 0.45 < window < 10.0 and lost < 0.5 * window, (arrivals, st["stop_cmd_ns"], lost)
+    T = window - lost
     assert d[0] == pytest.approx(0.04 * T, rel=0.03, abs=1e-3)
     assert d[1] == pytest.approx(-0.02 * T, rel=0.03, abs=1e-3)
     assert st["counts"].get("cmd_10", 0) >= 200 and st["counts"].get("cmd_15", 0) == 1
