@@ -282,14 +282,20 @@ def test_joint_space_truth_and_kinematics_calls(emu):
                "joints_ok": c.isJointsWithinSafetyLimits(q), "joints_bad": c.isJointsWithinSafetyLimits([7.0, 0, 0, 0, 0, 0]),
                "trans": c.poseTrans([0.1, 0.2, 0.3, 0, 0, 1.5707963], [0.1, 0, 0, 0, 0, 0]),
                "steady": c.isSteady()}
-        c.getActualToolFlangePose(); time.sleep(0.02)  # a real-time query: ur-rtde reads the registers at once,
-        out["flange"] = c.getActualToolFlangePose()   # the answer comes with the next cycle (as on a robot)
+        def until(read, ok, timeout=5.0):  # the value once ok(value), or the last one after timeout (a loaded
+            end = time.monotonic() + timeout  # machine delays the next package; a fixed sleep would flake)
+            v = read()
+            while not ok(v) and time.monotonic() < end:
+                time.sleep(0.01); v = read()
+            return v
+        c.getActualToolFlangePose()  # a real-time query: ur-rtde reads the registers at once;
+        # the answer comes with a later cycle (until then: the registers' last answer, poseTrans')
+        out["flange"] = until(c.getActualToolFlangePose, lambda v: v != out["trans"])
         out["set_tcp"] = c.setTcp([0.0, 0.0, 0.1, 0.0, 0.0, 0.0])
-        time.sleep(0.05)
-        out["tcp_offset"] = c.getTCPOffset(); out["tcp_after"] = r.getActualTCPPose(); out["q_after"] = r.getActualQ()
+        out["tcp_after"] = until(r.getActualTCPPose, lambda v: abs(v[2] - 0.3) < 1e-3)
+        out["tcp_offset"] = c.getTCPOffset(); out["q_after"] = r.getActualQ()
         out["payload_ok"] = c.setPayload(1.5, [0.0, 0.01, 0.05])
-        time.sleep(0.05)
-        out["payload"] = r.getPayload(); out["cog"] = r.getPayloadCog()
+        out["payload"] = until(r.getPayload, lambda v: v != 0.0); out["cog"] = r.getPayloadCog()
         print(json.dumps(out))
         c.stopScript()
         """, emu.host)
