@@ -90,7 +90,8 @@ def make_camera(spec: dict):
     kind = spec["camera"]
     if kind == "sim":
         return SimCellCamera(spec["scenario"], spec["emulator_host"], spec.get("control_port", 30100),
-                             spec.get("name", "cam0"), spec.get("overrides"), spec.get("seed"), spec.get("laser_link"))
+                             spec.get("name", "cam0"), spec.get("overrides"), spec.get("seed"),
+                             spec.get("laser_link"), spec.get("fault_link"))  # faults: tests/test_faults.py
     if kind == "replay":
         images = spec.get("images")
         if images is None:

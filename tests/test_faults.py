@@ -14,8 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from servocell.cell.config import DEFAULT_CONFIG, load_config
+from servocell.cell.runtime.nodes.servo import FrozenImageWatch
 from servocell.cell.runtime.plan import plan_cell
 from servocell.cell.runtime.supervisor import Cell
+from servocell.sim.devices.cell_camera import CameraFaultLink
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -91,6 +93,24 @@ def _at_rest_within(cell, bound_s) -> float:
     assert cell.wait(lambda: _speed(cell) < 1e-4, bound_s, poll_s=0.004), \
         f"the arm still moves {bound_s} s after the fault: {cell.node_health('arm').get('reason')}"
     return time.monotonic() - t0
+
+
+def _settled_within(cell, bound_s, hold_s=0.3) -> float:
+    """Seconds from now until the arm is at rest for good: at rest for hold_s without a break (a
+    loaded host's stale-twist stops are momentary rests), that rest begun within bound_s."""
+    t0 = time.monotonic()
+    since = None
+    while True:
+        now = time.monotonic()
+        if _speed(cell) < 1e-4:
+            since = now if since is None else since
+            if now - since >= hold_s:
+                return since - t0
+        else:
+            since = None
+        assert now - t0 < bound_s or since is not None, \
+            f"the arm still moves {bound_s} s after the fault: {cell.node_health('arm').get('reason')}"
+        time.sleep(0.004)
 
 
 def _rearm_moves(cell):
@@ -241,3 +261,133 @@ def test_a_hung_node_stops_the_run_long_before_zenoh_notices_it(cell):
     assert any("node tracker stalled" in e for e in out["rep"]["events"]), out["rep"]["events"]
     assert "tracker" not in cell.lost_nodes  # Zenoh still had it alive
     assert _speed(cell) < 1e-4
+
+
+# --- device faults: a camera unplugged or frozen, the laser's firmware gone ------------------------
+
+
+@pytest.fixture
+def camcell():
+    """A default cell whose simulated camera a test breaks at the device interface (a CameraFaultLink).
+    Not shared between tests: the task converges after ~5 s of motion, and then nothing moves."""
+    link = CameraFaultLink()
+    plan = plan_cell(load_config(DEFAULT_CONFIG), base_port=_port())
+    next(sp for sp in plan.specs if sp.kind == "camera").camera_spec["fault_link"] = link.path
+    c = Cell(plan)
+    c.fault_link = link
+    try:
+        c.start()
+        yield c
+    finally:
+        c.close()
+        link.close()
+
+
+def _operator(cell) -> str:
+    return cell.node_health("arm").get("operator", "")
+
+
+def _rearmed(cell):
+    cell.fault_link.set("ok")
+    cell.arm()
+    assert cell.wait_running(15.0), cell.node_health("arm")
+    assert _moving(cell), cell.node_health("arm")
+
+
+def test_a_frozen_camera_is_caught_by_the_servo_core_and_stops_the_cell(camcell):
+    # the same image again and again with fresh stamps: every age check passes; the servo core sees
+    # the features not moving while the arm (arm/state) moves
+    cell = camcell
+    _rearmed(cell)
+    before = _mark(cell)
+    cell.fault_link.set("frozen")
+    _settled_within(cell, REST_BOUND_S)
+    assert _new_cause(cell, before, r"camera frozen\? the features have not moved", 3.0), _texts(cell, before)
+    assert cell.wait(lambda: _operator(cell) == "stopped", 2.0), cell.node_health("arm")
+    assert cell.node_health("servo").get("counters", {}).get("frozen_images", 0) >= 1
+    time.sleep(0.5)
+    assert _speed(cell) < 1e-4
+    _rearmed(cell)  # unfrozen: ARM moves it again
+
+
+def test_an_unplugged_camera_stops_the_cell_naming_it_and_arm_after_replugging_moves_again(camcell):
+    cell = camcell
+    _rearmed(cell)
+    before = _mark(cell)
+    cell.fault_link.set("unplugged")  # reads time out, the driver says the device is gone (as USBCamera)
+    _settled_within(cell, REST_BOUND_S)  # the features' age: the servo core and the arm node stop
+    cause = _new_cause(cell, before, r"node camera_cam0 fault: camera cam0 unplugged", 3.0)
+    assert cause and "no such device" in cause, (_texts(cell, before), cell.node_health("camera_cam0"))
+    # the runtime latched it: the whole cell is stopped, with the camera named in the arm node's stop
+    assert cell.wait(lambda: _operator(cell) == "stopped", 2.0), cell.node_health("arm")
+    assert _new_cause(cell, before, r"operator stop \(runtime\): camera_cam0: camera cam0 unplugged", 1.0)
+    cell.fault_link.set("ok")  # plugged back: frames again, the fault clears, the cell stays stopped
+    assert cell.wait(lambda: cell.node_health("camera_cam0").get("fault") == "", 3.0)
+    time.sleep(0.3)
+    assert _speed(cell) < 1e-4, "the arm moved again without an ARM"
+    assert cell.node_health("arm").get("operator") == "stopped"
+    _rearm_moves(cell)
+
+
+def test_the_frozen_image_watch_needs_still_features_and_a_moving_arm():
+    w = FrozenImageWatch(window_s=0.2, eps_px=0.01, min_rotation=0.005, min_translation=0.002)
+    p = np.array([[100.0, 120.0], [300.0, 80.0], [np.nan, np.nan]])
+    ms = 1_000_000
+
+    def states(t0, t1, twist):  # the arm node's states every 8 ms
+        for t in range(t0, t1, 8):
+            w.arm_state(t * ms, twist)
+
+    assert w.features(0, p) == ""
+    states(0, 150, [0, 0, 0, 0, 0, 0.1])  # turning at 0.1 rad/s: 15 mrad in 150 ms
+    assert w.features(150 * ms, p) == ""  # still under the window
+    states(150, 232, [0, 0, 0, 0, 0, 0.1])
+    assert "not moved for 232 ms" in w.features(232 * ms, p + 0.005)  # within eps: the same features
+    # features that move are not frozen, whatever the arm does
+    for t in range(300, 800, 33):
+        states(t - 33, t, [0, 0, 0, 0, 0, 0.1])
+        assert w.features(t * ms, p + t * 0.01) == ""
+    # an arm at rest (or creeping: 0.5 mm, 2 mrad in 1 s) and still features: nothing wrong
+    w.reset()
+    for t in range(0, 1000, 33):
+        states(t, t + 33, [0.0005, 0, 0, 0, 0, 0.002])
+        assert w.features((t + 33) * ms, p) == ""
+    # a jerky motion counts by what it travelled: 2.4 mm in stops and starts
+    w.reset()
+    w.features(0, p)
+    for t in range(0, 400, 100):
+        states(t, t + 50, [0.012, 0, 0, 0, 0, 0])
+        states(t + 50, t + 100, np.zeros(6))
+    assert "2.4 mm" in w.features(400 * ms, p), w.moved
+    # a gap in the arm's states integrates nothing
+    w.reset()
+    w.features(0, p)
+    w.arm_state(0, [0, 0, 0, 0, 0, 1.0])
+    w.arm_state(500 * ms, [0, 0, 0, 0, 0, 1.0])
+    assert w.features(500 * ms, p) == ""
+    # no features at all (every row unseen) is not "still features"
+    w.reset()
+    nan = np.full((3, 2), np.nan)
+    for t in range(0, 1000, 33):
+        states(t, t + 33, [0, 0, 0, 0, 0, 1.0])
+        assert w.features((t + 33) * ms, nan) == ""
+
+
+def test_the_laser_firmware_vanishing_mid_run_stops_the_lines_cell_naming_the_laser():
+    c = Cell(plan_cell(load_config(Path(DEFAULT_CONFIG).with_name("sim-lines.toml")), base_port=_port()))
+    try:
+        c.start()
+        _start_moving(c)
+        before = _mark(c)
+        c.plan.truth["laser_firmware"].vanish()  # the pty closes, the laser goes off (the cable pulled)
+        _settled_within(c, REST_BOUND_S)
+        cause = _new_cause(c, before, r"node laser fault: laser gone: ", 3.0)
+        assert cause, _texts(c, before)
+        assert c.wait(lambda: c.node_health("arm").get("operator") == "stopped", 2.0), c.node_health("arm")
+        assert _new_cause(c, before, r"operator stop \(runtime\): laser: laser gone", 1.0), _texts(c, before)
+        c.plan.truth["laser_firmware"].come_back()  # plugged back: the driver re-opens, the fault clears
+        assert c.wait(lambda: c.node_health("laser").get("fault") == "", 5.0), c.node_health("laser")
+        assert _speed(c) < 1e-4 and c.node_health("arm").get("operator") == "stopped"
+        _rearm_moves(c)
+    finally:
+        c.close()

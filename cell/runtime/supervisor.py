@@ -72,6 +72,7 @@ class Cell:
         self._health_at: dict[str, float] = {}  # when each node's newest health arrived (monotonic s)
         self._errors = None  # spawned nodes' start-up failures: (name, reason)
         self._failures: dict[str, str] = {}
+        self._faults: dict[str, str] = {}  # each node's device fault in force (its health's "fault")
         self._closing = False
 
     # lifecycle
@@ -245,9 +246,16 @@ class Cell:
         except msg.MessageError:
             return
         node = str(sample.key_expr).rsplit("/", 1)[-1]  # the key, which only that node may put on (ACL)
+        fault = str(m.body.info.get("fault") or "")
         with self._lock:
             self.health[node] = m.body.info
             self._health_at[node] = time.monotonic()
+            new = fault and self._faults.get(node) != fault and node in self._node_names and not self._closing
+            self._faults[node] = fault
+            if new:
+                self.events.append(f"{time.monotonic() - self.t0:.3f} s: node {node} fault: {fault}")
+        if new:  # a device fault (a camera unplugged, the laser's firmware gone): the whole cell stops
+            self.operator(msg.OperatorCommand.STOP, f"{node}: {fault}", event=False)
 
     def _on_twist(self, sample) -> None:
         try:

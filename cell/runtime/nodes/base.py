@@ -110,6 +110,9 @@ class Node:
         self.counters = collections.Counter()
         self.state = "starting"
         self.reason = ""
+        # a device fault the node cannot act on itself (a camera gone, the laser's firmware gone): in
+        # its health, where the runtime sees it and stops the cell with it (supervisor.Cell._on_health)
+        self.fault = ""
         self.stats = LoopStats(None)
         self._health_pub = data_publisher(session, keys.health(name))
         self._health_seq = 0
@@ -152,6 +155,7 @@ class Node:
     # health
     def health(self) -> dict:
         return {"node": self.name, "kind": self.kind, "state": self.state, "reason": self.reason,
+                "fault": self.fault,
                 "priority": PROCESS_PRIORITY, "counters": dict(self.counters), "loop": self.stats.summary(),
                 "last_malformed": self.last_malformed, **self._operator_health()}
 

@@ -20,7 +20,13 @@ class CameraNode(Node):
     every read (sim, replay: cell/devices.camera_is_paced), so the node reads it at ``rate_hz``;
     otherwise each read waits for the camera's next frame. hold_until_running: until the cell runs
     (and while it is paused or stopped) the newest frame is published again, stamped now, instead of
-    a new one (a replay of a recorded path starts where it starts, not where it got while idle)."""
+    a new one (a replay of a recorded path starts where it starts, not where it got while idle).
+
+    A camera that gives no frame for ``no_frame_fault_s`` (reads timing out or failing: unplugged, a
+    USB reset) is a fault: ``fault`` in the health names it ("camera cam0 unplugged: ..." when the
+    driver's ``last_error`` says the device is gone), and the runtime stops the cell with it; the
+    fault clears with the next frame (the driver re-opens a device that comes back), the cell stays
+    stopped until the next ARM."""
 
     kind = "camera"
 
@@ -36,6 +42,9 @@ class CameraNode(Node):
         self.pub = frame_publisher(session, self.key)
         self.stats = LoopStats(1.0 / self.rate_hz)
         self.op = OperatorState()
+        # a few frame periods, and at least one read's timeout (0.5 s)
+        self.no_frame_fault_s = max(0.5, 3.0 / self.rate_hz)
+        self._last_frame = time.monotonic()
         self.subscribe(keys.operator, self._on_operator)
 
     def _on_operator(self, sample) -> None:
@@ -53,8 +62,19 @@ class CameraNode(Node):
         self._held = f
         return f.image, f.timestamp_ns, f.frame_id, f.encoding
 
+    def _no_frame(self, why: str) -> None:
+        gap = time.monotonic() - self._last_frame
+        if gap >= self.no_frame_fault_s and not self.fault:
+            what = "unplugged" if "no such device" in why else "gives no frames"
+            self.fault = f"camera {self.camera_name} {what}: no frame for {gap:.1f} s ({why})"
+            self.reason = self.fault
+            self.maybe_health(force=True)
+        else:
+            self.maybe_health()
+
     def run(self, stop: threading.Event) -> None:
         self.cam.start()
+        self._last_frame = time.monotonic()
         self.state = "running"
         loop = RateLoop(self.rate_hz, self.stats) if self.paced else None
         try:
@@ -68,12 +88,18 @@ class CameraNode(Node):
                 except Exception as exc:  # noqa: BLE001 - a camera error is reported, the node lives on
                     self.counters["camera_errors"] += 1
                     self.reason = f"camera error: {exc}"
+                    self._no_frame(str(exc))
                     stop.wait(0.05)
                     continue
                 if f is None:
                     self.counters["timeouts"] += 1
-                    self.maybe_health()
+                    self._no_frame(getattr(self.cam, "last_error", None) or "reads time out")
                     continue
+                self._last_frame = time.monotonic()
+                if self.fault:
+                    self.counters["recovered"] += 1
+                    self.fault = ""
+                    self.maybe_health(force=True)
                 if loop is None:
                     self.stats.tick(time.monotonic_ns())
                 image, stamp_ns, frame_id, encoding = f

@@ -21,7 +21,9 @@ class LaserNode(Node):
     (a command lost to a serial timeout is retried, not forgotten). on_while_running: the task needs
     the beam (lines with depth control): the target follows the cell (on while running, off when
     stopped or idle; a pause keeps it), laser/cmd ON is refused unless the cell runs, OFF always
-    taken; the beam is switched off when the node closes."""
+    taken; the beam is switched off when the node closes. A laser the task needs that is gone (the
+    driver's GONE: the firmware's serial port vanished) is a fault: ``fault`` in the health names it,
+    the runtime stops the cell with it; it clears when the driver has the device again."""
 
     kind = "laser"
 
@@ -82,6 +84,7 @@ class LaserNode(Node):
                         self.reason = f"could not switch the laser {'on' if target else 'off'}: {self.laser.state().reason}"
                     st = self.laser.state()
                 self.laser_status = st.status.value
+                self._check_fault(st)
                 put(self.pub, msg.encode_laser_state(self.next_seq(self.keys.laser_state), st.timestamp_ns,
                                                     st.status.value, st.reason))
                 self.maybe_health()
@@ -93,6 +96,17 @@ class LaserNode(Node):
                     self.laser.off()
             with contextlib.suppress(Exception):
                 self.laser.close()
+
+    def _check_fault(self, st) -> None:
+        if self.on_while_running and st.status is LaserStatus.GONE:
+            if not self.fault:
+                self.fault = f"laser gone: {st.reason}"
+                self.reason = self.fault
+                self.maybe_health(force=True)
+        elif self.fault:
+            self.fault = ""
+            self.counters["recovered"] += 1
+            self.maybe_health(force=True)
 
     def health(self) -> dict:
         h = super().health()

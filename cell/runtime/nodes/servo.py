@@ -20,6 +20,58 @@ from servocell.servo.trihedron import trihedron_orientations
 from servocell.servo.two_half_d import TwoHalfDServo
 
 
+class FrozenImageWatch:
+    """A camera that goes on publishing the same image with fresh stamps (a stuck sensor or driver)
+    passes every age check; what betrays it is an eye-in-hand camera whose features do not move while
+    the arm, by its own measurement (arm/state: the controller's TCP twist), does. ``features``
+    returns why the features look frozen once they have not changed by more than ``eps_px`` for
+    ``window_s`` while the arm has turned by ``min_rotation`` (rad) or travelled ``min_translation``
+    (m) since they last changed (the integral of the measured speeds: a jerky motion counts as much as
+    a smooth one), else "". The arm's own motion, not the commanded twist: an arm held still by any
+    other stop must not look like a frozen camera. 5 mrad is ~3 px at a 600 px focal length."""
+
+    MAX_STATE_GAP_NS = 100_000_000  # a longer gap between arm states integrates nothing
+
+    def __init__(self, window_s: float = 0.2, eps_px: float = 0.01, min_rotation: float = 0.005,
+                 min_translation: float = 0.002) -> None:
+        self.window_ns = int(window_s * 1e9)
+        self.eps_px = eps_px
+        self.min_rotation, self.min_translation = min_rotation, min_translation
+        self.reset()
+
+    def reset(self) -> None:
+        self._ref: np.ndarray | None = None
+        self._ref_ns = 0
+        self._state_ns: int | None = None
+        self.moved = [0.0, 0.0]  # m, rad since the features last changed
+
+    def arm_state(self, t_ns: int, tcp_twist) -> None:
+        tw = np.asarray(tcp_twist, float)
+        if self._state_ns is not None and 0 < t_ns - self._state_ns <= self.MAX_STATE_GAP_NS:
+            dt = (t_ns - self._state_ns) * 1e-9
+            self.moved[0] += float(np.linalg.norm(tw[:3])) * dt
+            self.moved[1] += float(np.linalg.norm(tw[3:])) * dt
+        self._state_ns = t_ns
+
+    def features(self, t_ns: int, values) -> str:
+        v = np.asarray(values, float).ravel()
+        ref = self._ref
+        seen = np.isfinite(v)
+        same = (ref is not None and ref.shape == v.shape and np.any(seen)
+                and np.array_equal(seen, np.isfinite(ref))
+                and float(np.max(np.abs(v[seen] - ref[seen]))) <= self.eps_px)
+        if not same:
+            self._ref, self._ref_ns = v, t_ns
+            self.moved = [0.0, 0.0]
+            return ""
+        still = t_ns - self._ref_ns
+        moved = self.moved[0] >= self.min_translation or self.moved[1] >= self.min_rotation
+        if still < self.window_ns or not moved:
+            return ""
+        return (f"camera frozen? the features have not moved for {still * 1e-6:.0f} ms while the arm moved "
+                f"{self.moved[0] * 1e3:.1f} mm, {np.degrees(self.moved[1]):.2f} deg")
+
+
 class ServoNode(Node):
     """Features -> 2 1/2 D law (servo.two_half_d) -> camera twist on .../arm/cmd (reliable, high priority)."""
 
@@ -37,6 +89,10 @@ class ServoNode(Node):
 
     def _init_io(self, spec: ServoNodeSpec, keys: Keys, session, key_in: str) -> None:
         super().__init__(spec.name, keys, session)
+        self.camera = spec.camera
+        self.latched = ""  # a fault seen while running (lines lost, a frozen camera): stopped until ARM
+        self.frozen = FrozenImageWatch()
+        self.pub_op = command_publisher(session, keys.operator_of(spec.name), realtime=True)
         self.max_age_ns = int(spec.max_feature_age_s * 1e9)
         self.law_frames = spec.law_frames
         self.period_s = 1.0 / spec.rate_hz
@@ -52,6 +108,24 @@ class ServoNode(Node):
         self.error_norm = float("nan")  # carried by the twist message
         self.converged = False
         self.zero_reasons = collections.Counter()
+        self.subscribe(keys.arm_state, self._on_arm_state)
+
+    def _on_arm_state(self, sample) -> None:
+        m = self.decode(sample.payload.to_bytes(), msg.MsgType.ARM_STATE, self.keys.arm_state)
+        if m is not None:
+            self.frozen.arm_state(m.header.stamp_ns, m.body.tcp_twist)
+
+    def feature_values(self, body) -> np.ndarray:
+        """What the frozen-image watch compares frame to frame."""
+        return body.points
+
+    def latch(self, reason: str) -> None:
+        """Stop the whole cell (an operator STOP with the reason): only a new ARM goes on."""
+        self.latched = reason
+        self.op.apply(msg.OperatorCommand.STOP, reason)
+        with contextlib.suppress(Exception):
+            put(self.pub_op, msg.encode_operator(self.next_seq("operator"), time.monotonic_ns(),
+                                                msg.OperatorCommand.STOP, f"servo: {reason}"))
 
     def _on_operator(self, sample) -> None:
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
@@ -63,6 +137,8 @@ class ServoNode(Node):
 
     def on_arm(self) -> None:
         """A new ARM (not a RESUME): the task starts afresh."""
+        self.latched = ""
+        self.frozen.reset()
 
     def _publish(self, stamp_ns: int, twist, status: msg.TwistStatus, frame_seq: int, reason: str) -> None:
         put(self.pub, msg.encode_twist(self.next_seq(self.keys.arm_cmd), stamp_ns, twist, status, self.error_norm,
@@ -116,6 +192,11 @@ class ServoNode(Node):
                 self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, self.reason)
             elif not replayed and op is not OperatorMode.RUNNING:
                 self.reason = f"cell {op}: {self.op.reason}"
+                self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, self.reason)
+            elif not replayed and (frozen := self.frozen.features(stamp, self.feature_values(m.body))):
+                self.counters["frozen_images"] += 1
+                self.latch(f"{frozen} (camera {self.camera}): re-arm the cell to continue")
+                self.reason = self.latched
                 self._publish(stamp, np.zeros(6), msg.TwistStatus.STOPPED, fseq, self.reason)
             else:
                 cmd, why = self.compute(m)
@@ -172,14 +253,15 @@ class LinesServoNode(ServoNode):
         self.last_errors = {"orientation_error_deg": float("nan"), "image_line_error": float("nan"),
                             "laser_error_px": float("nan")}
         self.phase = "idle"
-        self.latched = ""  # the edges were lost while running: stopped until the next ARM
-        self.pub_op = command_publisher(session, keys.operator_of(spec.name), realtime=True)
 
     def on_arm(self) -> None:
         # phases, ramps and the convergence window start again; a lost track must be re-armed, since a
         # re-lock is not checked against the track it lost
+        super().on_arm()
         self.law.reset()
-        self.latched = ""
+
+    def feature_values(self, body) -> np.ndarray:
+        return np.concatenate([np.ravel(body.junction), np.ravel(body.ends)])
 
     def compute(self, m):
         b = m.body
@@ -187,11 +269,7 @@ class LinesServoNode(ServoNode):
             return None, self.latched
         if b.status is msg.LineStatus.LOST:
             # the whole cell stops (an operator STOP with the reason), so that only a new ARM goes on
-            self.latched = f"lines lost ({b.reason}): re-arm the cell to continue"
-            self.op.apply(msg.OperatorCommand.STOP, self.latched)
-            with contextlib.suppress(Exception):
-                put(self.pub_op, msg.encode_operator(self.next_seq("operator"), time.monotonic_ns(),
-                                                    msg.OperatorCommand.STOP, f"servo: {self.latched}"))
+            self.latch(f"lines lost ({b.reason}): re-arm the cell to continue")
             return None, self.latched
         if b.status is not msg.LineStatus.TRACKING:
             return None, f"lines not tracked: {b.reason}"
