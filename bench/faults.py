@@ -29,6 +29,7 @@ from servocell.cell.config import DEFAULT_CONFIG, load_config
 from servocell.cell.runtime.plan import plan_cell
 from servocell.cell.runtime.supervisor import Cell
 from servocell.servo.geometry import rotation_angle
+from servocell.sim.devices.cell_camera import CameraFaultLink
 
 REST = 1e-4  # m/s + rad/s
 NODE_CAUSE = r"node {node} went away"
@@ -38,10 +39,10 @@ ARM_FAULT = r"\barm [a-z_]+: "  # the arm node's latched stop on a driver fault:
 @dataclass
 class Fault:
     name: str
-    kind: str  # kill | stop | child_kill | child_stop | control
+    kind: str  # kill | stop | child_kill | child_stop | control | camera (CameraFaultLink) | firmware (laser)
     target: str = ""  # node name, or control command
     cause: str = ""  # a regex the cause must match in the events / stop events
-    rearm: str = ""  # what to do before ARM: "" (no re-arm: n/a), "arm", "cont", "control:<cmd>"
+    rearm: str = ""  # before ARM: "" (no re-arm: n/a), "arm", "cont", "control:<cmd>", "camera:ok", "firmware"
     configs: tuple = ("sim",)
     note: str = ""
     extra: dict = field(default_factory=dict)
@@ -66,6 +67,12 @@ def _faults() -> list[Fault]:
     out.append(Fault("freeze_stream_stale", "control", "freeze_stream 0 stale", ARM_FAULT, "control:unfreeze"))
     out.append(Fault("freeze_stream_silent", "control", "freeze_stream 0 silent", ARM_FAULT, "control:unfreeze"))
     out.append(Fault("drop_connection", "control", "drop_connection 1.0", ARM_FAULT, "wait:1.2"))
+    # the camera broken at its device interface (sim/devices/cell_camera.py CameraFaultLink)
+    out.append(Fault("camera_unplugged", "camera", "unplugged", r"node camera_cam0 fault: camera cam0 unplugged",
+                     "camera:ok"))
+    out.append(Fault("camera_frozen", "camera", "frozen", r"camera frozen\?", "camera:ok"))
+    out.append(Fault("laser_firmware_vanished", "firmware", "vanish", r"node laser fault: laser gone", "firmware",
+                     configs=("lines",)))
     for node in ("laser",):  # only in the lines cell
         out.append(Fault(f"sigkill_{node}", "kill", node, NODE_CAUSE.format(node=node), "", configs=("lines",)))
         out.append(Fault(f"sigstop_{node}", "stop", node, r"laser|node laser went away", "cont", configs=("lines",)))
@@ -157,6 +164,12 @@ def inject(cell: Cell, f: Fault) -> dict:
         pid = urarm_child(cell)
         os.kill(pid, signal.SIGKILL if f.kind == "child_kill" else signal.SIGSTOP)
         return {"pid": pid}
+    if f.kind == "camera":
+        cell.fault_link.set(f.target)
+        return {}
+    if f.kind == "firmware":
+        cell.plan.truth["laser_firmware"].vanish()
+        return {}
     r = emu.control(f.target)
     if not r.get("ok"):
         raise RuntimeError(f"{f.target}: {r}")
@@ -233,6 +246,12 @@ def rearm(cell: Cell, f: Fault, info: dict) -> bool | None:
         time.sleep(0.3)
     elif f.rearm.startswith("wait:"):
         time.sleep(float(f.rearm.split(":", 1)[1]))
+    elif f.rearm == "camera:ok":
+        cell.fault_link.set("ok")
+        time.sleep(0.5)
+    elif f.rearm == "firmware":
+        cell.plan.truth["laser_firmware"].come_back()
+        time.sleep(1.5)  # the driver re-opens with its back-off
     else:
         time.sleep(0.3)  # the emulator's protective stop cool-down (0.2 s)
     if cell.lost_nodes:
@@ -251,7 +270,12 @@ _PORT = [23000 + (os.getpid() * 53) % 6000]
 
 def trial(f: Fault, config: Path, settle_s: float = 0.3) -> dict:
     _PORT[0] += 20
-    cell = Cell(plan_cell(load_config(config), base_port=_PORT[0]))
+    plan = plan_cell(load_config(config), base_port=_PORT[0])
+    link = CameraFaultLink() if f.kind == "camera" else None
+    if link is not None:
+        next(sp for sp in plan.specs if sp.kind == "camera").camera_spec["fault_link"] = link.path
+    cell = Cell(plan)
+    cell.fault_link = link
     info: dict = {}
     try:
         cell.start()
@@ -279,6 +303,8 @@ def trial(f: Fault, config: Path, settle_s: float = 0.3) -> dict:
                 except (OSError, TypeError):
                     pass
         cell.close()
+        if link is not None:
+            link.close()
 
 
 def bound(config: Path) -> dict:

@@ -39,8 +39,10 @@ class Cell:
     close the emulators."""
 
     def __init__(self, plan: CellPlan, processes: bool | None = None, record: str | None = None,
-                 live_view_port: int | None = None) -> None:
+                 live_view_port: int | None = None, node_connect: dict[str, list[str]] | None = None) -> None:
         self.plan = plan
+        # a node's own connect endpoints, in a cell through a router (its host's own link to the router)
+        self.node_connect = dict(node_connect or {})
         self.record_path = record
         self.live_view_port = live_view_port  # serve the bus to Foxglove (cell/runtime/live_view.py); 0: any port
         self.live_view = None
@@ -118,6 +120,8 @@ class Cell:
         single_threaded_blas()  # each node computes on one thread: the cell's parallelism is its processes
         for i, spec in enumerate(self.plan.specs):
             bus = self.plan.bus.for_node(i + 1, self.n + 1).as_identity(self._identity(spec.name))
+            if spec.name in self.node_connect:
+                bus = dataclasses.replace(bus, connect=list(self.node_connect[spec.name]))
             if self.processes:
                 stop = ctx.Event()
                 if self._errors is None:
@@ -161,7 +165,10 @@ class Cell:
         if missing:
             raise SecurityError(f"{self.cell_keys.directory}: no certificate for {', '.join(missing)} "
                                 f"(`servocell keys add --cell {bus.cell} {self.cell_keys.directory} NAME`)")
-        bus = dataclasses.replace(bus, acl=access_control(bus.cell, idents))
+        # a client's only link is its router, which presents one certificate for everyone it relays:
+        # the router enforces the cell's ACL (security.router_config); a client enforcing it too would
+        # take every relayed message for the router's identity's and drop it
+        bus = dataclasses.replace(bus, acl=access_control(bus.cell, idents) if bus.mode != "client" else None)
         return bus.as_identity(self.cell_keys.identity(RUNTIME))
 
     def _identity(self, name: str):
