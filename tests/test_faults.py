@@ -18,6 +18,7 @@ from servocell.cell.runtime.nodes.servo import FrozenImageWatch
 from servocell.cell.runtime.plan import plan_cell
 from servocell.cell.runtime.supervisor import Cell
 from servocell.sim.devices.cell_camera import CameraFaultLink
+from servocell.sim.devices.network import router_layout
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -391,3 +392,63 @@ def test_the_laser_firmware_vanishing_mid_run_stops_the_lines_cell_naming_the_la
         _rearm_moves(c)
     finally:
         c.close()
+
+
+# --- a cell over two hosts through a router: the router killed, the arm node's link cut ------------
+
+
+@pytest.fixture
+def routercell(tmp_path):
+    """The default cell as two hosts on loopback: every session a client of a router in its own
+    process (mTLS, the cell's ACL on the router); the arm node reaches it through a TcpLink."""
+    plan = plan_cell(load_config(DEFAULT_CONFIG))
+    net = router_layout(plan, tmp_path / "keys", _port())
+    c = Cell(plan, node_connect=net.node_connect)
+    c.net = net
+    try:
+        c.start()
+        yield c
+    finally:
+        c.close()
+        net.close()
+
+
+def _arm_side_stopped_it(cell, st0):
+    """The emulator's last command is a stop sent after the last motion command (the arm node or its
+    URArm child stopped the arm, by the data's age), not the controller's watchdog."""
+    st = cell.plan.truth["emulator"].state()
+    assert st["stop_cmd_ns"] > st["last_motion_cmd_ns"], st["events"][-4:]
+    assert st["watchdog_trips"] == st0["watchdog_trips"], st["events"][-4:]
+
+
+def test_killing_the_router_stops_the_arm_and_the_runtime_names_every_node(routercell):
+    cell = routercell
+    _start_moving(cell)
+    st0 = cell.plan.truth["emulator"].state()
+    before = _mark(cell)
+    cell.net.router.kill()  # every session loses every other: no features, no twists, no health
+    _settled_within(cell, REST_BOUND_S)
+    _arm_side_stopped_it(cell, st0)
+    names = [sp.name for sp in cell.plan.specs]
+    assert cell.wait(lambda: set(cell.lost_nodes) >= set(names), 3.0), _texts(cell, before)
+    for n in names:
+        assert _new_cause(cell, before, rf"node {n} went away", 0.1), _texts(cell, before)
+
+
+def test_cutting_the_arm_nodes_link_to_the_router_stops_the_arm_by_the_data_age(routercell):
+    cell = routercell
+    _start_moving(cell)
+    st0 = cell.plan.truth["emulator"].state()
+    before = _mark(cell)
+    cell.net.link.cut()  # the arm node's host is cut off; the rest of the cell goes on
+    _settled_within(cell, REST_BOUND_S)
+    _arm_side_stopped_it(cell, st0)
+    assert _new_cause(cell, before, r"node arm went away", 3.0), _texts(cell, before)
+    assert cell.lost_nodes == ["arm"]
+    time.sleep(0.5)
+    assert _speed(cell) < 1e-4
+    # the link back: the arm node's session reconnects and an operator's ARM moves the arm again (the
+    # runtime's lost_nodes stay latched: Cell.run, servocell run, would stop the cell at once)
+    cell.net.link.restore()
+    assert cell.wait(lambda: "arm" in cell.alive, 10.0), cell.events[-3:]
+    _rearm_moves(cell)

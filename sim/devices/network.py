@@ -5,6 +5,7 @@ killed) and a TCP link between a session and the router that can be cut (:class:
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -13,17 +14,19 @@ import signal
 import socket
 import threading
 import time
+from dataclasses import dataclass
+
+import zenoh
+
+from servocell.cell.runtime.security import init_keys, router_config
+from servocell.cell.runtime.supervisor import RUNTIME
 
 
-def _router_main(conf_json: str, stop) -> None:
-    import zenoh  # in the spawned router process
-
+def _router_main(conf_json: str) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    session = zenoh.open(zenoh.Config.from_json5(conf_json))
-    try:
-        stop.wait()
-    finally:
-        session.close()
+    session = zenoh.open(zenoh.Config.from_json5(conf_json))  # noqa: F841 - kept open: the router
+    while True:  # until SIGTERM (close) or SIGKILL (the fault): no shared lock a kill could leave held
+        time.sleep(3600)
 
 
 class RouterProcess:
@@ -32,10 +35,8 @@ class RouterProcess:
 
     def __init__(self, config: dict, endpoint: str, timeout_s: float = 10.0) -> None:
         self.endpoint = endpoint
-        ctx = mp.get_context("spawn")
-        self._stop = ctx.Event()
-        self.proc = ctx.Process(target=_router_main, args=(json.dumps(config), self._stop), daemon=True,
-                                name="servocell-router")
+        self.proc = mp.get_context("spawn").Process(target=_router_main, args=(json.dumps(config),), daemon=True,
+                                                    name="servocell-router")
         self.proc.start()
         host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
         end = time.monotonic() + timeout_s
@@ -55,7 +56,7 @@ class RouterProcess:
         os.kill(self.proc.pid, signal.SIGKILL)
 
     def close(self) -> None:
-        self._stop.set()
+        self.proc.terminate()
         self.proc.join(3.0)
         if self.proc.is_alive():
             self.proc.kill()
@@ -118,7 +119,7 @@ class TcpLink:
                 if not data:
                     break
                 dst.sendall(data)
-        except OSError:
+        except (OSError, ValueError):  # ValueError: select on a socket cut() closed
             pass
         for s in (src, dst):
             with contextlib.suppress(OSError):
@@ -146,3 +147,35 @@ class TcpLink:
         with contextlib.suppress(OSError):
             self._lsock.close()
         self._relay.set()
+
+
+@dataclass
+class RouterLayout:
+    """A cell over two hosts, emulated on loopback: every session a client of one router (mTLS, the
+    cell's ACL on the router), the ``apart`` nodes (the other host) reaching it through a
+    :class:`TcpLink`. Pass ``node_connect`` to supervisor.Cell; always close it (after the cell)."""
+
+    router: RouterProcess
+    link: TcpLink
+    node_connect: dict
+
+    def close(self) -> None:
+        self.link.close()
+        self.router.close()
+
+
+def router_layout(plan, keys_dir: str | os.PathLike, port: int, apart=("arm",)) -> RouterLayout:
+    """Make ``plan`` (cell/runtime/plan.CellPlan) a router cell: the cell's keys in ``keys_dir`` (a
+    new directory), its router listening on tls/127.0.0.1:``port``; the nodes ``apart`` connect
+    through a link that can be cut, the others straight to the router."""
+    names = [sp.name for sp in plan.specs]
+    keys = init_keys(keys_dir, plan.bus.cell, [RUNTIME, "operator", "monitor", *names], days=1.0)
+    ep = f"tls/127.0.0.1:{port}"
+    router = RouterProcess(router_config(keys, [ep]), ep)
+    try:
+        link = TcpLink(("127.0.0.1", port))
+    except BaseException:
+        router.close()
+        raise
+    plan.bus = dataclasses.replace(plan.bus, mode="client", connect=[ep], keys_dir=str(keys_dir), secure=True)
+    return RouterLayout(router, link, {n: [link.endpoint()] for n in apart})
