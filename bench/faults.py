@@ -17,9 +17,11 @@ import argparse
 import json
 import os
 import re
+import shutil
 import signal
 import statistics
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +32,7 @@ from servocell.cell.runtime.plan import plan_cell
 from servocell.cell.runtime.supervisor import Cell
 from servocell.servo.geometry import rotation_angle
 from servocell.sim.devices.cell_camera import CameraFaultLink
+from servocell.sim.devices.network import router_layout
 
 REST = 1e-4  # m/s + rad/s
 NODE_CAUSE = r"node {node} went away"
@@ -40,6 +43,7 @@ ARM_FAULT = r"\barm [a-z_]+: "  # the arm node's latched stop on a driver fault:
 class Fault:
     name: str
     kind: str  # kill | stop | child_kill | child_stop | control | camera (CameraFaultLink) | firmware (laser)
+    #   | router (the router killed) | link (the arm node's link to the router: "cut" or "stall")
     target: str = ""  # node name, or control command
     cause: str = ""  # a regex the cause must match in the events / stop events
     rearm: str = ""  # before ARM: "" (no re-arm: n/a), "arm", "cont", "control:<cmd>", "camera:ok", "firmware"
@@ -73,6 +77,11 @@ def _faults() -> list[Fault]:
     out.append(Fault("camera_frozen", "camera", "frozen", r"camera frozen\?", "camera:ok"))
     out.append(Fault("laser_firmware_vanished", "firmware", "vanish", r"node laser fault: laser gone", "firmware",
                      configs=("lines",)))
+    # a cell over two hosts through a router (sim/devices/network.py): every node a client of the router,
+    # the arm node through a link of its own; the runtime names the nodes it lost (liveliness)
+    out.append(Fault("router_killed", "router", "kill", r"node arm went away", ""))
+    out.append(Fault("router_link_cut", "link", "cut", r"node arm went away", "link"))
+    out.append(Fault("router_link_stalled", "link", "stall", r"node arm went away", ""))
     for node in ("laser",):  # only in the lines cell
         out.append(Fault(f"sigkill_{node}", "kill", node, NODE_CAUSE.format(node=node), "", configs=("lines",)))
         out.append(Fault(f"sigstop_{node}", "stop", node, r"laser|node laser went away", "cont", configs=("lines",)))
@@ -170,6 +179,12 @@ def inject(cell: Cell, f: Fault) -> dict:
     if f.kind == "firmware":
         cell.plan.truth["laser_firmware"].vanish()
         return {}
+    if f.kind == "router":
+        cell.net.router.kill()
+        return {}
+    if f.kind == "link":
+        (cell.net.link.cut if f.target == "cut" else cell.net.link.stall)()
+        return {}
     r = emu.control(f.target)
     if not r.get("ok"):
         raise RuntimeError(f"{f.target}: {r}")
@@ -249,6 +264,11 @@ def rearm(cell: Cell, f: Fault, info: dict) -> bool | None:
     elif f.rearm == "camera:ok":
         cell.fault_link.set("ok")
         time.sleep(0.5)
+    elif f.rearm == "link":  # the link back: the arm node's session reconnects (the runtime keeps its loss)
+        cell.net.link.restore()
+        cell.wait(lambda: "arm" in cell.alive, 10.0)
+        cell.arm()
+        return cell.wait_running(15.0) and cell.wait(lambda: emu_speed(emu.state()) > 0.005, 10.0)
     elif f.rearm == "firmware":
         cell.plan.truth["laser_firmware"].come_back()
         time.sleep(1.5)  # the driver re-opens with its back-off
@@ -274,8 +294,13 @@ def trial(f: Fault, config: Path, settle_s: float = 0.3) -> dict:
     link = CameraFaultLink() if f.kind == "camera" else None
     if link is not None:
         next(sp for sp in plan.specs if sp.kind == "camera").camera_spec["fault_link"] = link.path
-    cell = Cell(plan)
+    net = tmp = None
+    if f.kind in ("router", "link"):
+        tmp = tempfile.mkdtemp(prefix="servocell-faults-")
+        net = router_layout(plan, Path(tmp) / "keys", _PORT[0] + 10)
+    cell = Cell(plan, node_connect=net.node_connect if net is not None else None)
     cell.fault_link = link
+    cell.net = net
     info: dict = {}
     try:
         cell.start()
@@ -305,6 +330,9 @@ def trial(f: Fault, config: Path, settle_s: float = 0.3) -> dict:
         cell.close()
         if link is not None:
             link.close()
+        if net is not None:
+            net.close()
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def bound(config: Path) -> dict:
@@ -400,6 +428,7 @@ def main(argv=None) -> int:
         if n not in FAULTS:
             ap.error(f"unknown fault {n!r}: one of {', '.join(FAULTS)}")
     results = {}
+    t_start = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     for n in names:
         f = FAULTS[n]
         cfg = CONFIGS[f.configs[0]]
@@ -416,12 +445,19 @@ def main(argv=None) -> int:
                   f"controller stop {_fmt(r['controller_stop_cmd_ms'])} ms, cause {r['cause']!r} at {_fmt(r['cause_ms'])} ms, "
                   f"re-arm {r['rearm_ok']}, poll {r['poll_hz']:.0f} Hz"), file=sys.stderr, flush=True)
         results[n] = {"config": str(cfg), "runs": runs}
+        if a.json:  # after each fault: a run cut short keeps what it measured
+            write_json(a.json, results, t_start)
     b = bound(DEFAULT_CONFIG)
     table(results, b)
     if a.json:
-        Path(a.json).write_text(json.dumps({"bound": b, "faults": results, "load": os.getloadavg(),
-                                            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}, indent=1))
+        write_json(a.json, results, t_start)
     return 0
+
+
+def write_json(path: str, results: dict, t_start: str) -> None:
+    Path(path).write_text(json.dumps({"bound": bound(DEFAULT_CONFIG), "faults": results, "load": os.getloadavg(),
+                                      "started": t_start,
+                                      "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}, indent=1))
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ import time
 from dataclasses import dataclass
 
 import zenoh
-
 from servocell.cell.runtime.security import init_keys, router_config
 from servocell.cell.runtime.supervisor import RUNTIME
 
