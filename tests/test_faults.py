@@ -8,6 +8,7 @@ again where that makes sense. Measured figures: docs/faults.md (bench/faults.py)
 import os
 import re
 import signal
+import socket
 import time
 from pathlib import Path
 
@@ -18,7 +19,7 @@ from servocell.cell.runtime.nodes.servo import FrozenImageWatch
 from servocell.cell.runtime.plan import plan_cell
 from servocell.cell.runtime.supervisor import Cell
 from servocell.sim.devices.cell_camera import CameraFaultLink
-from servocell.sim.devices.network import router_layout
+from servocell.sim.devices.network import TcpLink, router_layout
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -452,3 +453,38 @@ def test_cutting_the_arm_nodes_link_to_the_router_stops_the_arm_by_the_data_age(
     cell.net.link.restore()
     assert cell.wait(lambda: "arm" in cell.alive, 10.0), cell.events[-3:]
     _rearm_moves(cell)
+
+
+def _recv_or_reset(sock) -> bytes:
+    """What a socket reads: b"" once its connection is gone (reset or closed)."""
+    sock.settimeout(2.0)
+    try:
+        return sock.recv(16)
+    except ConnectionResetError:
+        return b""
+
+
+def test_the_tcp_link_relays_stalls_and_cuts():
+    srv = socket.create_server(("127.0.0.1", 0))
+    link = TcpLink(srv.getsockname()[:2])
+    try:
+        c = socket.create_connection((link.host, link.port), timeout=2.0)
+        s, _ = srv.accept()
+        s.settimeout(2.0)
+        c.sendall(b"ping")
+        assert s.recv(16) == b"ping"
+        link.stall()  # nothing relayed, nothing closed
+        c.sendall(b"lost?")
+        s.settimeout(0.4)
+        with pytest.raises(socket.timeout):
+            s.recv(16)
+        link.restore()  # what waited in the buffers goes through
+        s.settimeout(2.0)
+        assert s.recv(16) == b"lost?"
+        link.cut()  # both sides reset
+        assert _recv_or_reset(c) == b""
+        c2 = socket.create_connection((link.host, link.port), timeout=1.0)  # refused until restore()
+        assert _recv_or_reset(c2) == b""
+    finally:
+        link.close()
+        srv.close()

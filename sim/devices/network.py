@@ -32,7 +32,7 @@ class RouterProcess:
     """A Zenoh router (a Python session in router mode, e.g. on security.router_config's dict) in a
     spawned process; ``kill()`` is the router host going down. Always close it."""
 
-    def __init__(self, config: dict, endpoint: str, timeout_s: float = 10.0) -> None:
+    def __init__(self, config: dict, endpoint: str, timeout_s: float = 30.0) -> None:
         self.endpoint = endpoint
         self.proc = mp.get_context("spawn").Process(target=_router_main, args=(json.dumps(config),), daemon=True,
                                                     name="servocell-router")
@@ -112,8 +112,8 @@ class TcpLink:
                         return
                     self._relay.wait(0.1)
                     continue
-                if not select.select([src], [], [], 0.1)[0]:
-                    continue
+                if not select.select([src], [], [], 0.1)[0] or not self._relay.is_set():
+                    continue  # (stalled while it waited: the data stays unread)
                 data = src.recv(65536)
                 if not data:
                     break
