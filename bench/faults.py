@@ -297,7 +297,12 @@ def trial(f: Fault, config: Path, settle_s: float = 0.3) -> dict:
     net = tmp = None
     if f.kind in ("router", "link"):
         tmp = tempfile.mkdtemp(prefix="servocell-faults-")
-        net = router_layout(plan, Path(tmp) / "keys", _PORT[0] + 10)
+        try:
+            net = router_layout(plan, Path(tmp) / "keys", _PORT[0] + 10)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            plan.close()
+            raise
     cell = Cell(plan, node_connect=net.node_connect if net is not None else None)
     cell.fault_link = link
     cell.net = net
