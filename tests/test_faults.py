@@ -448,10 +448,11 @@ def test_cutting_the_arm_nodes_link_to_the_router_stops_the_arm_by_the_data_age(
     assert cell.lost_nodes == ["arm"]
     time.sleep(0.5)
     assert _speed(cell) < 1e-4
-    # the link back: the arm node's session reconnects and an operator's ARM moves the arm again (the
-    # runtime's lost_nodes stay latched: Cell.run, servocell run, would stop the cell at once)
+    # the link back: the arm node's session reconnects, the runtime no longer counts it lost (a
+    # Cell.run, servocell run, may start again) and an operator's ARM moves the arm again
     cell.net.link.restore()
     assert cell.wait(lambda: "arm" in cell.alive, 10.0), cell.events[-3:]
+    assert cell.lost_nodes == [] and any("node arm is back" in e for e in cell.events), cell.events[-3:]
     _rearm_moves(cell)
 
 

@@ -285,6 +285,9 @@ class Cell:
                     self.lost_nodes.append(node)
             else:
                 self.alive.add(node)
+                if node in self.lost_nodes:  # back (a link restored): the next run may start
+                    self.lost_nodes.remove(node)
+                    self.events.append(f"{time.monotonic() - self.t0:.3f} s: node {node} is back")
 
     # operator
     def _on_operator(self, sample) -> None:
