@@ -22,6 +22,7 @@ import numpy as np
 from pydantic import BeforeValidator, Field, ValidationError, field_validator
 
 from servocell.drivers.interfaces import ArmLimits, CameraIntrinsics
+from servocell.servo.params import LineLawParams
 from servocell.servo.geometry import T_from_thetau, invert_T
 from servocell.sim.arm import SimArm
 from servocell.sim.camera import ImageEffects, SyntheticCamera
@@ -113,6 +114,24 @@ class ArmSpec(StrictModel):
         return ArmLimits(self.max_linear_speed, self.max_angular_speed, self.max_linear_accel, self.max_angular_accel)
 
 
+# the [lines_law] keys a scenario may set: LineLawParams' fields, but laser_k (measured at teach time)
+LINES_LAW_KEYS = tuple(k for k in LineLawParams.__dataclass_fields__ if k != "laser_k")
+
+
+def _lines_law(v: Any) -> dict:
+    """[lines_law]: some of LineLawParams' fields, checked by LineLawParams itself."""
+    if not isinstance(v, dict):
+        raise ValueError(f"must be a table of the lines law's parameters, got {v!r}")
+    unknown = sorted(set(v) - set(LINES_LAW_KEYS))
+    if unknown:
+        raise ValueError(f"unknown key(s) {', '.join(unknown)}; allowed: {', '.join(LINES_LAW_KEYS)}")
+    try:
+        LineLawParams(**v)
+    except ValueError as exc:  # named by the [lines_law] key
+        raise ValueError(str(exc).replace("LineLawParams.", "")) from None
+    return dict(v)
+
+
 class Scenario(StrictModel):
     name: str
     description: str = ""
@@ -127,6 +146,9 @@ class Scenario(StrictModel):
     arm: ArmSpec = ArmSpec()
     hand_eye: RelPoseSpec = RelPoseSpec(translation=[0.0, 0.0, 0.1])  # T_flange_camera
     object: RelPoseSpec = RelPoseSpec(translation=[0.5, 0.0, 0.0])  # T_base_object
+    # the lines law's parameters for this scenario (servo.params.LineLawParams' keys, laser_k
+    # excepted); `servocell sim lines` flags override them, the rest keep LineLawParams' defaults
+    lines_law: Annotated[dict, BeforeValidator(_lines_law)] = {}
     source: str = Field(default="<dict>", exclude=True)
 
     @property

@@ -84,11 +84,9 @@ def test_loop_configs_default_to_the_params():
             pc.converged_px, pc.converged_frames) == (
         POINTS.z_star_hat, POINTS.method, POINTS.refine, GAIN, POINTS.max_linear_speed, POINTS.max_angular_speed,
         POINTS.converged_px, POINTS.converged_frames)
-    lc = LinesRunConfig()
-    assert (lc.activation, lc.use_laser, lc.mu_u, lc.mu_h, lc.mu_l, lc.translation_law, lc.max_linear_speed,
-            lc.max_angular_speed, lc.ramp_s) == (
-        LINES.activation, LINES.use_laser, LINES.mu_u, LINES.mu_h, LINES.mu_l, LINES.translation_law,
-        LINES.max_linear_speed, LINES.max_angular_speed, LINES.ramp_s)
+    # the lines run's law keys are None: the scenario's [lines_law], else LineLawParams' defaults
+    assert LinesRunConfig().law_params() == LINES
+    assert LinesRunConfig(mu_u=0.3).law_params({"mu_u": 0.25, "mu_h": 0.4}) == dataclasses.replace(LINES, mu_u=0.3, mu_h=0.4)
 
 
 def test_cli_defaults_are_the_params():
@@ -97,11 +95,9 @@ def test_cli_defaults_are_the_params():
     parser = build_parser()
     pts = _defaults(parser, "sim", "points")
     assert (pts["zstar"], pts["method"], pts["refine"]) == (POINTS.z_star_hat, POINTS.method, POINTS.refine)
-    lines = _defaults(parser, "sim", "lines")
-    assert (lines["activation"], lines["mu_u"], lines["mu_h"], lines["mu_l"], lines["max_linear_speed"],
-            lines["ramp_s"], lines["translation_law"]) == (
-        LINES.activation, LINES.mu_u, LINES.mu_h, LINES.mu_l, LINES.max_linear_speed, LINES.ramp_s,
-        LINES.translation_law)
+    lines = _defaults(parser, "sim", "lines")  # None: the scenario's [lines_law], else LineLawParams'
+    assert all(lines[k] is None for k in ("activation", "mu_u", "mu_h", "mu_l", "max_linear_speed", "ramp_s",
+                                          "translation_law"))
     for flag, refine in (("--no-refine", False), ("--refine", True)):
         assert parser.parse_args(["sim", "points", "--json", "x.json", flag]).refine is refine
 

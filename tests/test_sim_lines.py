@@ -80,3 +80,45 @@ def test_spot_lost_during_depth_control_stops_the_arm(monkeypatch):
     assert not s["converged"] and s["status"] == "stopped" and "laser spot" in s["reason"]
     assert np.all(res.history["twist"] == 0) and np.all(np.isfinite(res.history["twist"]))
     assert calls["n"] >= 1 and s["laser_k_px_per_m"] is not None  # k was measured, the spot lost in the loop
+
+
+def test_a_scenario_carries_its_law_and_the_run_overrides_it():
+    """lines_complex_motion's [lines_law] (the gains that keep it in view, docs/servo-lines.md) is
+    what a run without flags uses; a run's own value wins; the other keys keep LineLawParams'."""
+    from servocell.servo.params import LineLawParams
+
+    kw = dict(scenario="lines_complex_motion", start_translation=(0.0, 0.0, 0.0), start_rotation_deg=(0.0, 0.0, 0.0),
+              teach_frames=3, move_away_frames=2, max_iterations=3, use_laser=False)
+    s = run_lines(LinesRunConfig(**kw)).summary
+    assert (s["activation"], s["gains"]["mu_u"], s["gains"]["mu_h"], s["max_linear_speed"], s["ramp_s"]) == (
+        "simultaneous", 0.25, 0.5, 0.25, 2.0)
+    assert s["gains"]["mu_l"] == LineLawParams().mu_l
+    s = run_lines(LinesRunConfig(**kw, mu_u=0.4, activation="sequential")).summary
+    assert (s["activation"], s["gains"]["mu_u"], s["max_linear_speed"]) == ("sequential", 0.4, 0.25)
+    s = run_lines(LinesRunConfig(**{**kw, "scenario": "lines_pure_rotation"})).summary  # no [lines_law]
+    assert (s["activation"], s["gains"]["mu_u"], s["max_linear_speed"]) == (
+        LineLawParams().activation, LineLawParams().mu_u, LineLawParams().max_linear_speed)
+
+
+@pytest.mark.parametrize("table, words", [({"mu_u": -1.0}, "lines_law mu_u must be a finite number > 0"),
+                                          ({"mu_x": 1.0}, "unknown key(s) mu_x"),
+                                          ({"activation": "both"}, "activation must be one of"),
+                                          ({"laser_k": 100.0}, "unknown key(s) laser_k")])
+def test_a_bad_scenario_law_is_refused_by_name(table, words):
+    from servocell.sim.scenario import ScenarioError, load_scenario
+
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("lines_complex_motion", {"lines_law": table})
+    assert "lines_complex_motion.toml" in str(exc.value) and words in str(exc.value)
+
+
+def test_cli_flags_override_the_scenario_law(tmp_path):
+    from servocell.cell.cli import main
+
+    out = tmp_path / "l.json"
+    rc = main(["sim", "lines", "--scenario", "lines_complex_motion", "--start-translation", "0,0,0",
+               "--start-rotation-deg", "0,0,0", "--no-laser", "--mu-u", "0.3", "--max-iterations", "2", "--quiet",
+               "--json", str(out)])
+    assert rc in (0, 1)
+    s = json.loads(out.read_text())
+    assert (s["gains"]["mu_u"], s["gains"]["mu_h"], s["activation"], s["laser"]) == (0.3, 0.5, "simultaneous", False)

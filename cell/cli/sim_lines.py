@@ -39,19 +39,22 @@ def add_parser(sub) -> None:
                    help="start camera centre in the goal camera frame, m (overrides the scenario)")
     p.add_argument("--start-rotation-deg", type=vector("RX,RY,RZ"), metavar="RX,RY,RZ",
                    help="start camera orientation in the goal frame, theta-u in degrees (overrides the scenario)")
-    p.add_argument("--activation", choices=["sequential", "simultaneous"], default=law.activation,
+    p.add_argument("--activation", choices=["sequential", "simultaneous"], default=None,
                    help="rotation then translation then depth (steps), or rotation + translation with a smooth "
-                        f"transition and depth after the partial pose (default {law.activation})")
+                        f"transition and depth after the partial pose (default: the scenario's, else {law.activation})")
     p.add_argument("--no-laser", action="store_true", help="no depth control (the laser is switched off)")
-    p.add_argument("--mu-u", type=_positive, default=law.mu_u, help=f"rotation gain (default {law.mu_u})")
-    p.add_argument("--mu-h", type=_positive, default=law.mu_h, help=f"translation gain (default {law.mu_h})")
-    p.add_argument("--mu-l", type=_positive, default=law.mu_l, help=f"depth gain (default {law.mu_l})")
-    p.add_argument("--max-linear-speed", type=_positive, default=law.max_linear_speed, metavar="M_S",
-                   help=f"saturation of |v|, m/s (default {law.max_linear_speed})")
-    p.add_argument("--ramp-s", type=_positive, default=law.ramp_s, metavar="S",
-                   help=f"duration of the smooth transition (simultaneous activation), s (default {law.ramp_s})")
-    p.add_argument("--translation-law", choices=["trihedron", "general"], default=law.translation_law,
-                   help=f"eq. (49) (depth independent) or eq. (47) with h_i = {law.h_hat} m (default {law.translation_law})")
+    # the law's flags default to None: the scenario's [lines_law] value, else servo.params.LineLawParams'
+    p.add_argument("--mu-u", type=_positive, help=f"rotation gain (default: the scenario's, else {law.mu_u})")
+    p.add_argument("--mu-h", type=_positive, help=f"translation gain (default: the scenario's, else {law.mu_h})")
+    p.add_argument("--mu-l", type=_positive, help=f"depth gain (default: the scenario's, else {law.mu_l})")
+    p.add_argument("--max-linear-speed", type=_positive, metavar="M_S",
+                   help=f"saturation of |v|, m/s (default: the scenario's, else {law.max_linear_speed})")
+    p.add_argument("--ramp-s", type=_positive, metavar="S",
+                   help="duration of the smooth transition (simultaneous activation), s (default: the scenario's, "
+                        f"else {law.ramp_s})")
+    p.add_argument("--translation-law", choices=["trihedron", "general"],
+                   help=f"eq. (49) (depth independent) or eq. (47) with h_i = {law.h_hat} m (default: the scenario's, "
+                        f"else {law.translation_law})")
     p.add_argument("--max-iterations", type=int, default=1500, help="frame limit (default 1500 = 25 s at 60 Hz)")
     add_seed(p, "image noise, the operator's clicks")
     add_output(p, "--json", "write the JSON summary here", required=True)
@@ -68,7 +71,7 @@ def _lines(args) -> int:
         return 2
     cfg = LinesRunConfig(scenario=args.scenario, start_translation=args.start_translation,
                          start_rotation_deg=args.start_rotation_deg, activation=args.activation,
-                         use_laser=not args.no_laser, mu_u=args.mu_u, mu_h=args.mu_h, mu_l=args.mu_l,
+                         use_laser=False if args.no_laser else None, mu_u=args.mu_u, mu_h=args.mu_h, mu_l=args.mu_l,
                          translation_law=args.translation_law, max_linear_speed=args.max_linear_speed,
                          ramp_s=args.ramp_s, max_iterations=args.max_iterations, seed=args.seed)
 

@@ -16,7 +16,7 @@ calibrated (the paper's assumption). Ground truth is used only for the summary.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -24,7 +24,7 @@ from servocell.cell.procedures.sim_teach import move_away_lines, teach_lines_in_
 from servocell.cell.procedures.teach import TeachError
 from servocell.servo.control import LawStatus
 from servocell.servo.geometry import rotation_angle
-from servocell.servo.line_laws import LineFeatures, LineLawConfig, LineServo, image_line_error, orientation_error_deg
+from servocell.servo.line_laws import LineFeatures, LineServo, image_line_error, orientation_error_deg
 from servocell.servo.params import LineLawParams
 from servocell.servo.trihedron import trihedron_orientations
 from servocell.sim.scenario import build_world, start_overrides
@@ -35,7 +35,9 @@ VIEW_CHECK_M = 0.10  # strict view check: the junction and the points this far a
 MIN_EDGE_FRACTION = 0.5  # all_visible: the junction and at least this fraction of every edge in the image
 
 
-LAW = LineLawParams()  # the law's defaults (servo/params.py)
+# the law's parameters a run may set; None: the scenario's [lines_law] value, else LineLawParams' default
+LAW_FIELDS = ("activation", "use_laser", "mu_u", "mu_h", "mu_l", "translation_law", "max_linear_speed",
+              "max_angular_speed", "ramp_s")
 
 
 @dataclass
@@ -43,22 +45,29 @@ class LinesRunConfig:
     scenario: str = "lines_laser_generic"
     start_translation: tuple[float, float, float] | None = None
     start_rotation_deg: tuple[float, float, float] | None = None
-    activation: str = LAW.activation
-    use_laser: bool = LAW.use_laser
-    mu_u: float = LAW.mu_u
-    mu_h: float = LAW.mu_h
-    mu_l: float = LAW.mu_l
-    translation_law: str = LAW.translation_law
+    # the law (servo.params.LineLawParams): None takes the scenario's [lines_law] value, else the default
+    activation: str | None = None
+    use_laser: bool | None = None
+    mu_u: float | None = None
+    mu_h: float | None = None
+    mu_l: float | None = None
+    translation_law: str | None = None
     max_iterations: int = 1500
     teach_frames: int = 10
     move_away_frames: int = 120
     click_noise_px: float = 2.0
     k_probe_m: float = 0.01
     seed: int | None = None
-    max_linear_speed: float = LAW.max_linear_speed
-    max_angular_speed: float = LAW.max_angular_speed
-    ramp_s: float = LAW.ramp_s
+    max_linear_speed: float | None = None
+    max_angular_speed: float | None = None
+    ramp_s: float | None = None
     concave: bool = True
+
+    def law_params(self, scenario_law: dict | None = None, laser_k: float | None = None) -> LineLawParams:
+        """The law's parameters: this run's values, over the scenario's [lines_law] (a dict of
+        LineLawParams fields), over LineLawParams' defaults; ValueError for a bad value."""
+        mine = {k: getattr(self, k) for k in LAW_FIELDS if getattr(self, k) is not None}
+        return LineLawParams(**{**(scenario_law or {}), **mine, "laser_k": laser_k})
 
 
 @dataclass
@@ -89,11 +98,12 @@ def _features(track, K, concave, spot) -> LineFeatures:
 def run_lines(cfg: LinesRunConfig, progress=None) -> LinesRunResult:
     overrides = start_overrides(cfg.start_translation, cfg.start_rotation_deg)
     world = build_world(cfg.scenario, overrides or None, seed=cfg.seed)
+    params = cfg.law_params(world.scenario.lines_law)
     if not world.scene.lines or len(world.scene.lines) != 3:
         raise RuntimeError(f"scenario {cfg.scenario}: the scene has no trihedron (3 edges)")
     K = world.camera.K
     intr = world.camera.intrinsics
-    use_laser = bool(cfg.use_laser and world.laser is not None)
+    use_laser = bool(params.use_laser and world.laser is not None)
     if world.laser is not None:
         (world.laser.on if use_laser else world.laser.off)()
     T_start = world.T_base_camera
@@ -118,10 +128,8 @@ def run_lines(cfg: LinesRunConfig, progress=None) -> LinesRunResult:
     spot_tracker = SpotTracker(detector) if detector else None
     world.clear_history()
 
-    law = LineServo(u_star, h_star, s_star, LineLawConfig(
-        mu_u=cfg.mu_u, mu_h=cfg.mu_h, mu_l=cfg.mu_l, activation=cfg.activation, translation_law=cfg.translation_law,
-        use_laser=use_laser, laser_k=k, ramp_s=cfg.ramp_s, max_linear_speed=cfg.max_linear_speed,
-        max_angular_speed=cfg.max_angular_speed))
+    params = replace(params, use_laser=use_laser, laser_k=k)
+    law = LineServo(u_star, h_star, s_star, params)
 
     keys = ("t", "twist", "phase", "orientation_error_deg", "image_error", "laser_error_px", "true_orientation_error_deg",
             "true_image_error", "true_laser_error_px", "junction_px", "lines_px", "status", "lyapunov_u", "lyapunov_h")
@@ -197,8 +205,10 @@ def run_lines(cfg: LinesRunConfig, progress=None) -> LinesRunResult:
     ul_true = gt.junction_cam / np.linalg.norm(gt.junction_cam)
     t_perp = t - (t @ ul_true) * ul_true
     summary = {
-        "scenario": cfg.scenario, "activation": cfg.activation, "laser": use_laser,
-        "gains": {"mu_u": cfg.mu_u, "mu_h": cfg.mu_h, "mu_l": cfg.mu_l}, "translation_law": cfg.translation_law,
+        "scenario": cfg.scenario, "activation": params.activation, "laser": use_laser,
+        "gains": {"mu_u": params.mu_u, "mu_h": params.mu_h, "mu_l": params.mu_l},
+        "translation_law": params.translation_law, "max_linear_speed": params.max_linear_speed,
+        "ramp_s": params.ramp_s, "scenario_law": dict(world.scenario.lines_law),
         "converged": status is LawStatus.CONVERGED, "status": status.value, "reason": reason,
         "iterations": it, "sim_time_s": float(hist["t"][-1] - hist["t"][0]) if hist["t"] else 0.0,
         "wall_time_s": time.perf_counter() - t0,
