@@ -5,14 +5,20 @@ Each case is a random cloud of 8-30 white discs (r = 5 mm) in a 10-40 cm cube se
 scene of sim/scenes/points.toml with other n, size and seed), a start displacement (small: up to
 6 cm and 12 deg; large: up to 15 cm and 30 deg) whose start image keeps every mark in view, the
 coarse calibration of `servocell sim points` (focal +20 %, principal point at the image centre, Z*
-guessed 0.5 m) and 0.2 px feature noise. A case converges when the true feature error stays under
-0.5 px for the last 2 s of the run (or the law declares convergence under it).
+guessed 0.5 m) and 0.2 px feature noise. A case converges when the true feature error (ground
+truth) stays under 0.5 px for 2 s (the run then stops), or when the law declares convergence with
+the true error under 0.5 px (the arm then stops there).
 
-    python bench/servo_clouds.py --cases 50               # the issue's figure (about 1-2 min per case)
-    python bench/servo_clouds.py --cases 2 --max-iterations 400   # a quick look
+Starts: for each cloud a start is drawn until every mark is in front of the camera and at least
+10 px inside the image (at most 20 draws); the rejected draws are the infeasible starts, listed
+with the mark out of view. A cloud whose taught marks leave fewer than 8 apart from the others
+(merged or crowded at the goal) cannot be servoed by the 2 1/2 D law: listed apart.
 
-Prints one line per case, the convergence rate over the feasible starts and the distribution of the
-final true feature error; writes a JSON file.
+    python bench/servo_clouds.py --clouds 50 --seed 0 --json out/bench/servo_clouds.json   # the issue's figure
+    python bench/servo_clouds.py --clouds 2 --max-iterations 400                          # a quick look
+
+Prints one line per cloud as it runs, then the convergence rate over the feasible starts, the
+distribution of the final errors (px, mm, deg) and the infeasible starts; writes a JSON file.
 """
 
 from __future__ import annotations
@@ -96,87 +102,121 @@ def write_case(case: dict, folder: Path) -> Path:
     return scenario
 
 
-def start_in_view(scenario: Path, margin_px: float = 10.0) -> bool:
-    """Every mark in front of the camera and at least margin_px inside the image at the start."""
+def out_of_view(scenario: Path, margin_px: float = 10.0) -> list[str]:
+    """The marks behind the camera, hidden or less than margin_px inside the image at the start."""
     world = build_world(scenario)
     m = world.truth().marks
     w, h = world.camera.intrinsics.width, world.camera.intrinsics.height
     px = m.centroid_px
     inside = (px[:, 0] > margin_px) & (px[:, 0] < w - margin_px) & (px[:, 1] > margin_px) & (px[:, 1] < h - margin_px)
-    return bool(np.all(m.visible & m.in_image & inside))
+    bad = ~(m.visible & m.in_image & inside)
+    return [f"mark {i} at ({px[i, 0]:.0f}, {px[i, 1]:.0f}) px" for i in np.flatnonzero(bad)]
 
 
 def run_case(scenario: Path, max_iterations: int, noise_px: float) -> dict:
     res = run_points(PointsRunConfig(scenario=str(scenario), feature_noise_px=noise_px,
-                                     max_iterations=max_iterations, seed=1))
-    s, hist = res.summary, res.history
-    fe = np.asarray(hist["feature_error_px"])
-    t = np.asarray(hist["t"])
-    last = t >= t[-1] - HOLD_S if len(t) else np.zeros(0, bool)
-    held = bool(len(fe) and (t[-1] - t[0]) >= HOLD_S and np.all(fe[last] < THRESHOLD_PX))
-    return {"converged": held or (s["converged"] and s["final_feature_error_px"] < THRESHOLD_PX),
+                                     max_iterations=max_iterations, seed=1, hold_true_px=THRESHOLD_PX,
+                                     hold_true_s=HOLD_S))
+    s = res.summary
+    return {"converged": s["true_error_held"] or (s["converged"] and s["final_feature_error_px"] < THRESHOLD_PX),
             "law_converged": s["converged"], "final_feature_error_px": s["final_feature_error_px"],
             "final_translation_error_m": s["final_translation_error_m"],
             "final_rotation_error_deg": s["final_rotation_error_deg"], "iterations": s["iterations"],
-            "all_visible": s["all_visible"], "reason": s["reason"]}
+            "sim_time_s": s["sim_time_s"], "all_visible": s["all_visible"], "reason": s["reason"],
+            "set_aside": [e for e in s["events"] if e.startswith("teach:")]}
+
+
+def _line(k: int, r: dict) -> str:
+    head = f"cloud {k:3d} n={r['n']:2d} cube {100 * r['size']:4.1f} cm {'large' if r['large'] else 'small'}: "
+    if not r["feasible"]:
+        return head + f"no feasible start in {len(r['infeasible_starts'])} draws"
+    if "error" in r:
+        return head + f"not servoable: {r['error']}"
+    return head + (f"{'converged' if r['converged'] else 'NOT converged'} ({r['iterations']} frames), final "
+                   f"{r['final_feature_error_px']:.2f} px, {1000 * r['final_translation_error_m']:.1f} mm, "
+                   f"{r['final_rotation_error_deg']:.2f} deg")
+
+
+def _spread(label: str, v: np.ndarray, unit: str) -> str:
+    q = np.percentile(v, [0, 50, 90, 100])
+    return f"  {label}: min {q[0]:.3g}, median {q[1]:.3g}, 90 % {q[2]:.3g}, max {q[3]:.3g} {unit}"
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cases", type=int, default=50, help="random clouds (default 50; half small, half large starts)")
+    ap.add_argument("--clouds", type=int, default=50, help="random clouds (default 50; even: small, odd: large start)")
     ap.add_argument("--max-iterations", type=int, default=1500, help="frames per run (default 1500, 25 s at 60 fps)")
     ap.add_argument("--feature-noise", type=float, default=0.2, help="px (default 0.2)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=Path("out/bench/servo_clouds.json"))
+    ap.add_argument("--seed", type=int, default=0, help="seed of the clouds and starts (default 0)")
+    ap.add_argument("--json", type=Path, default=Path("out/bench/servo_clouds.json"), metavar="OUT",
+                    help="write every case here (default out/bench/servo_clouds.json)")
     args = ap.parse_args(argv)
-    if args.cases < 1:
-        ap.error("--cases must be >= 1")
+    if args.clouds < 1:
+        ap.error("--clouds must be >= 1")
     if args.max_iterations < 10:
         ap.error("--max-iterations must be >= 10")
+    if not (np.isfinite(args.feature_noise) and args.feature_noise >= 0):
+        ap.error("--feature-noise must be a finite number >= 0")
     rng = np.random.default_rng(args.seed)
     rows = []
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        for k in range(args.cases):
+        for k in range(args.clouds):
             large = k % 2 == 1
-            for _ in range(50):  # redraw until the start keeps every mark in view
-                case = draw_case(rng, large)
+            case = draw_case(rng, large)
+            infeasible = []
+            for _ in range(20):  # another start for the same cloud until every mark is in view
                 scenario = write_case(case, folder)
                 try:
-                    if start_in_view(scenario):
-                        break
-                except ValueError:  # marks that cannot be placed in that cube
+                    bad = out_of_view(scenario)
+                except ValueError as exc:  # marks that cannot be placed in that cube: another cloud
+                    infeasible.append({"t": case["t"], "r": case["r"], "why": str(exc)})
+                    case = draw_case(rng, large)
                     continue
+                if not bad:
+                    break
+                infeasible.append({"t": case["t"], "r": case["r"], "why": "; ".join(bad[:3])})
+                redraw = draw_case(rng, large)
+                case = {**case, "t": redraw["t"], "r": redraw["r"]}
             else:
-                rows.append({**case, "feasible": False})
+                rows.append({**case, "feasible": False, "infeasible_starts": infeasible})
+                print(_line(k, rows[-1]), flush=True)
                 continue
             try:
                 out = run_case(scenario, args.max_iterations, args.feature_noise)
-            except RuntimeError as exc:  # teach found too few marks, and the like
+            except RuntimeError as exc:  # fewer than 8 marks apart at the goal, and the like
                 out = {"converged": False, "error": str(exc)}
-            rows.append({**case, "feasible": True, **out})
-            r = rows[-1]
-            print(f"case {k:3d} n={case['n']:2d} cube {100 * case['size']:4.1f} cm {'large' if large else 'small'}: "
-                  + (f"{'converged' if r['converged'] else 'NOT converged'}, final {r['final_feature_error_px']:.2f} px, "
-                     f"{1000 * r['final_translation_error_m']:.1f} mm, {r['final_rotation_error_deg']:.2f} deg"
-                     if "error" not in r else f"failed: {r['error']}")
-                  + f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
-    feasible = [r for r in rows if r["feasible"]]
+            rows.append({**case, "feasible": True, "infeasible_starts": infeasible, **out})
+            print(_line(k, rows[-1]) + f"  [{time.perf_counter() - t0:.0f} s]", flush=True)
+    feasible = [r for r in rows if r["feasible"] and "error" not in r]
     conv = [r for r in feasible if r["converged"]]
-    fe = np.array([r["final_feature_error_px"] for r in feasible if "final_feature_error_px" in r])
     print(f"\nconverged (true feature error < {THRESHOLD_PX} px held {HOLD_S} s): {len(conv)} of {len(feasible)} "
-          f"feasible starts ({len(rows) - len(feasible)} infeasible draws)")
+          f"feasible starts ({100.0 * len(conv) / max(len(feasible), 1):.0f} %)")
     for label, sel in (("small", False), ("large", True)):
         f = [r for r in feasible if r["large"] is sel]
         print(f"  {label} starts: {sum(r['converged'] for r in f)} of {len(f)}")
-    if fe.size:
-        q = np.percentile(fe, [0, 25, 50, 75, 90, 100])
-        print("final true feature error (px): min {:.2f}, 25 % {:.2f}, median {:.2f}, 75 % {:.2f}, 90 % {:.2f}, "
-              "max {:.2f}".format(*q))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "cases": rows}, indent=1))
-    print(f"json: {args.out}")
+    not_servoable = [r for r in rows if r["feasible"] and "error" in r]
+    if not_servoable:
+        print(f"not servoable ({len(not_servoable)}): " + "; ".join(f"n={r['n']} cube {100 * r['size']:.0f} cm: "
+                                                                  f"{r['error']}" for r in not_servoable))
+    if feasible:
+        print("final errors over the feasible starts:")
+        print(_spread("feature", np.array([r["final_feature_error_px"] for r in feasible]), "px"))
+        print(_spread("translation", 1000 * np.array([r["final_translation_error_m"] for r in feasible]), "mm"))
+        print(_spread("rotation", np.array([r["final_rotation_error_deg"] for r in feasible]), "deg"))
+    for r in feasible:
+        if not r["converged"]:
+            print(f"  not converged: n={r['n']} cube {100 * r['size']:.1f} cm, start t={r['t']} m, r={r['r']} deg, "
+                  f"{r['final_feature_error_px']:.2f} px, {r['reason'] or 'frame limit'}")
+    draws = [(r, d) for r in rows for d in r["infeasible_starts"]]
+    print(f"infeasible starts (a mark out of view; redrawn): {len(draws)}")
+    for r, d in draws:
+        print(f"  n={r['n']} cube {100 * r['size']:.1f} cm {'large' if r['large'] else 'small'}: t={d['t']} m, "
+              f"r={d['r']} deg: {d['why']}")
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "cases": rows}, indent=1))
+    print(f"json: {args.json}  ({time.perf_counter() - t0:.0f} s)")
     return 0
 
 

@@ -133,6 +133,11 @@ class TwoHalfDParams:
     # (servo.control.ConvergenceCriterion)
     converged_px: float = 0.3
     converged_frames: int = 20
+    # frames of the exponential average of each mark's image position fed to the estimate and the
+    # law (servo.two_half_d.FeatureSmoother; not in the paper); 1: none. Near the goal the image
+    # noise hides the translation / rotation pair that leaves the image nearly unchanged, and the
+    # estimate takes it for no displacement (docs/servo-points.md, "Unknown objects")
+    smoothing_frames: int = 10
 
     def __post_init__(self) -> None:
         _positive(self, "z_star_hat", "max_linear_speed", "max_angular_speed", "converged_px")
@@ -146,6 +151,7 @@ class TwoHalfDParams:
             raise ValueError(f"TwoHalfDParams.gain must be a ConstantGain or an AdaptiveGain, got {self.gain!r}")
         _count(self, "switch_blend_frames", 0)
         _count(self, "converged_frames", 1)
+        _count(self, "smoothing_frames", 1)
 
     def spec(self) -> dict:
         """Plain values (picklable, JSON): the gain as (at_zero, at_infinity, slope_at_zero); a

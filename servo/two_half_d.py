@@ -97,6 +97,33 @@ def control_twist(e: np.ndarray, x: float, y: float, rho: float, z_star_hat: flo
 TwoHalfDConfig = TwoHalfDParams
 
 
+class FeatureSmoother:
+    """Exponential average of each mark's image position over about ``frames`` frames (weight 1 /
+    frames for the new measurement): the centroid noise is divided by sqrt(2 frames - 1) for a lag
+    of about frames - 1 frames. A mark not seen is forgotten; when seen again it starts from its
+    measurement. frames = 1: no smoothing."""
+
+    def __init__(self, frames: int):
+        if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+            raise ValueError(f"FeatureSmoother: frames must be an integer >= 1, got {frames!r}")
+        self.alpha = 1.0 / frames
+        self.state: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.state = None
+
+    def __call__(self, p: np.ndarray) -> np.ndarray:
+        """p: (n, 2) px with NaN rows for marks not seen -> the smoothed positions (NaN rows kept)."""
+        if self.state is None or self.state.shape != p.shape:
+            self.state = p.copy()
+        else:
+            s = self.state + self.alpha * (p - self.state)
+            fresh = ~np.all(np.isfinite(self.state), axis=1)  # just (re-)seen: start from the measurement
+            s[fresh] = p[fresh]
+            self.state = s
+        return self.state.copy()
+
+
 class TwoHalfDServo:
     """Teach once with the desired image's marks, then call :meth:`step` with each frame's marks.
 
@@ -128,6 +155,7 @@ class TwoHalfDServo:
         self._last_twist: np.ndarray | None = None
         self._blend_left = 0
         self._converged = ConvergenceCriterion(self.config.converged_px, self.config.converged_frames)
+        self._smoother = FeatureSmoother(self.config.smoothing_frames)
         self.iteration = 0
 
     def _choose_reference(self, p: np.ndarray, visible: np.ndarray) -> int | None:
@@ -159,6 +187,7 @@ class TwoHalfDServo:
         p = np.asarray(points_px, dtype=float)
         if p.shape != self.p_star.shape:
             return Command.stop(f"got marks of shape {p.shape}, taught {self.p_star.shape}")
+        p = self._smoother(p)
         visible = np.all(np.isfinite(p), axis=1)
         n_vis = int(visible.sum())
         if n_vis < MIN_POINTS:

@@ -255,3 +255,32 @@ def test_gains_and_saturation():
     assert np.allclose(s / np.linalg.norm(s), tw / np.linalg.norm(tw))  # direction kept
     with pytest.raises(ValueError, match="non-finite"):
         saturate_twist([np.nan, 0, 0, 0, 0, 0], 1, 1)
+
+
+def test_feature_smoother_divides_the_noise_and_forgets_unseen_marks():
+    from servocell.servo.two_half_d import FeatureSmoother
+
+    rng = np.random.default_rng(3)
+    truth = rng.uniform(0, 640, (12, 2))
+    sm = FeatureSmoother(10)
+    out = np.array([sm(truth + rng.normal(0, 0.2, truth.shape)) for _ in range(4000)])[200:]
+    ratio = out.std(axis=0).mean() / 0.2
+    assert ratio == pytest.approx(1 / np.sqrt(19), rel=0.1)  # sqrt(alpha / (2 - alpha)), alpha = 1/10
+    assert np.abs(out.mean(axis=0) - truth).max() < 0.02  # no bias on a still image
+    # a mark not seen is forgotten; seen again, it starts from its measurement (no stale average)
+    p = truth.copy()
+    p[3] = np.nan
+    assert np.isnan(sm(p)[3]).all()
+    p[3] = truth[3] + 50.0
+    assert np.allclose(sm(p)[3], truth[3] + 50.0)
+    # a step is followed at 1 / frames per frame (lag of about frames - 1 frames)
+    sm1 = FeatureSmoother(10)
+    sm1(np.zeros((1, 2)))
+    steps = [sm1(np.ones((1, 2)))[0, 0] for _ in range(10)]
+    assert steps[0] == pytest.approx(0.1) and steps[-1] == pytest.approx(1 - 0.9 ** 10)
+    assert np.array_equal(FeatureSmoother(1)(truth), truth)
+    for bad in (0, -2, 2.5, True):
+        with pytest.raises(ValueError, match="frames"):
+            FeatureSmoother(bad)
+    with pytest.raises(ValueError, match="smoothing_frames"):
+        TwoHalfDConfig(smoothing_frames=0)

@@ -23,6 +23,15 @@ area is above MERGED_AREA_RATIO times the median area of the blobs is taken as s
 (:func:`merged_blobs`): at teach time it is not taught (the loops call it), and while tracking it is
 given to no mark (``MarkTracker.update(blobs, areas)``; those marks are reported in ``merged`` and
 left out of the frame, so the estimate never sees a merged centroid).
+
+Crowded marks and hold (optional, ``crowd_margin_px`` / ``hold_frames``): a mark whose blob comes
+within ``r_i + r_j + crowd_margin_px`` of another blob (r from the blob areas, as discs) is about to
+merge, or its centroid window already takes in the neighbour's pixels; it is left out of the frame
+(reported in ``crowded``). A mark left out for any reason (lost, merged, ambiguous, crowded) stays
+out of the frame for ``hold_frames`` frames after the last one, though it is still tracked: the set
+of marks handed to the estimate changes once, not at every frame of a flicker. Marks crowded in the
+image the tracker starts from (:meth:`MarkTracker.start_at` with areas: the taught image) are set
+aside for good, since the servo brings them back together at the goal.
 """
 
 from __future__ import annotations
@@ -37,6 +46,22 @@ from scipy.spatial import ConvexHull, QhullError
 
 # A blob larger than this many times the median blob area is two (or more) marks merged.
 MERGED_AREA_RATIO = 1.6
+
+
+def crowded(points: np.ndarray, areas: np.ndarray, margin_px: float) -> np.ndarray:
+    """(n,) bool: the points (blob centroids, px) closer to another one than the sum of their disc
+    radii sqrt(area / pi) plus margin_px. NaN rows are never crowded and crowd no one."""
+    p = np.asarray(points, float).reshape(-1, 2)
+    r = np.sqrt(np.maximum(np.asarray(areas, float).reshape(-1), 0.0) / np.pi)
+    ok = np.all(np.isfinite(p), axis=1) & np.isfinite(r)
+    out = np.zeros(len(p), dtype=bool)
+    if ok.sum() < 2:
+        return out
+    q, rq = p[ok], r[ok]
+    D = np.linalg.norm(q[:, None] - q[None], axis=2) - (rq[:, None] + rq[None])
+    np.fill_diagonal(D, np.inf)
+    out[ok] = D.min(1) < margin_px
+    return out
 
 
 def merged_blobs(areas: np.ndarray, ratio: float = MERGED_AREA_RATIO) -> np.ndarray:
@@ -163,6 +188,8 @@ class TrackState:
     refound: list[int] = field(default_factory=list)  # re-found this frame
     ambiguous: list[int] = field(default_factory=list)  # left out this frame: two marks claimed one blob
     merged: list[int] = field(default_factory=list)  # left out this frame: their blob is a merge of marks
+    crowded: list[int] = field(default_factory=list)  # left out this frame: another blob too close
+    held: list[int] = field(default_factory=list)  # tracked, but out of the frame (hold_frames, set aside)
 
 
 class MarkTracker:
@@ -173,21 +200,35 @@ class MarkTracker:
     its distance to another mark's prediction, both are dropped for the frame (never a silent swap).
     """
 
-    def __init__(self, desired: np.ndarray, gate_px: float = 12.0, ambiguity_ratio: float = 1.5):
+    def __init__(self, desired: np.ndarray, gate_px: float = 12.0, ambiguity_ratio: float = 1.5,
+                 crowd_margin_px: float | None = None, hold_frames: int = 0):
         self.desired = np.asarray(desired, float)
         self.n = len(self.desired)
         self.gate_px = float(gate_px)
         self.ambiguity_ratio = float(ambiguity_ratio)
+        if crowd_margin_px is not None and not (np.isfinite(crowd_margin_px) and crowd_margin_px >= 0):
+            raise ValueError(f"MarkTracker: crowd_margin_px must be None or a finite number >= 0, got {crowd_margin_px!r}")
+        if isinstance(hold_frames, bool) or not isinstance(hold_frames, (int, np.integer)) or hold_frames < 0:
+            raise ValueError(f"MarkTracker: hold_frames must be an integer >= 0, got {hold_frames!r}")
+        self.crowd_margin_px = crowd_margin_px
+        self.hold_frames = int(hold_frames)
+        self.set_aside = np.zeros(self.n, dtype=bool)  # never handed out (crowded in the start image)
+        self._hold_left = np.zeros(self.n, dtype=int)
         self.points = np.full((self.n, 2), np.nan)
         self.last_known = np.full((self.n, 2), np.nan)
         self.velocity = np.zeros((self.n, 2))
         self.initialised = False
 
-    def start_at(self, points: np.ndarray) -> None:
-        """Start tracking from known positions of the marks (e.g. the taught image itself)."""
+    def start_at(self, points: np.ndarray, areas: np.ndarray | None = None) -> None:
+        """Start tracking from known positions of the marks (e.g. the taught image itself). areas
+        (one per mark, px) with crowd_margin_px: the marks crowded there are set aside for good."""
         pts = np.asarray(points, float)
         if pts.shape != self.desired.shape:
             raise ValueError(f"start_at: expected shape {self.desired.shape}, got {pts.shape}")
+        if areas is not None and self.crowd_margin_px is not None:
+            if len(areas) != self.n:
+                raise ValueError(f"start_at: {len(areas)} areas for {self.n} marks")
+            self.set_aside = crowded(pts, areas, self.crowd_margin_px)
         self.points = pts.copy()
         self.last_known = pts.copy()
         self.velocity[:] = 0.0
@@ -235,6 +276,7 @@ class MarkTracker:
         was = np.all(np.isfinite(self.points), axis=1)
         pred = self._predict()
         new = np.full((self.n, 2), np.nan)
+        blob_of = np.full(self.n, -1)
         ambiguous: list[int] = []
         valid_pred = np.all(np.isfinite(pred), axis=1)
         if len(blobs) and valid_pred.any():
@@ -252,12 +294,23 @@ class MarkTracker:
                     ambiguous.append(int(i))
                     continue
                 new[i] = blobs[j]
+                blob_of[i] = j
         now = np.all(np.isfinite(new), axis=1)
+        crowd = np.zeros(self.n, dtype=bool)
+        if self.crowd_margin_px is not None and areas is not None and now.any():
+            crowd[now] = crowded(blobs, areas, self.crowd_margin_px)[blob_of[now]]
         both = now & was
         self._carry_lost(self.points, new, ~now)
         self.velocity[both] = new[both] - self.points[both]
         self.velocity[~now] = 0.0
         self.points = new
         self.last_known[now] = new[now]
-        return TrackState(new.copy(), now, lost=np.flatnonzero(was & ~now).tolist(),
-                          refound=np.flatnonzero(~was & now).tolist(), ambiguous=ambiguous, merged=merged)
+        # out of the frame: not seen, crowded, held since the last time, or set aside
+        out = ~now | crowd | (self._hold_left > 0) | self.set_aside
+        self._hold_left = np.maximum(self._hold_left - 1, 0)
+        self._hold_left[~now | crowd] = self.hold_frames
+        pts = new.copy()
+        pts[out] = np.nan
+        return TrackState(pts, ~out, lost=np.flatnonzero(was & ~now).tolist(),
+                          refound=np.flatnonzero(~was & now).tolist(), ambiguous=ambiguous, merged=merged,
+                          crowded=np.flatnonzero(crowd).tolist(), held=np.flatnonzero(now & out).tolist())

@@ -18,7 +18,7 @@ import numpy as np
 
 from servocell.cell.procedures.teach import TeachError, teach_points, track_points
 from servocell.servo.control import AdaptiveGain, LawStatus
-from servocell.servo.geometry import intrinsics_matrix, rotation_angle
+from servocell.servo.geometry import intrinsics_matrix, rotation_angle, thetau_from_rotation
 from servocell.servo.params import TwoHalfDParams
 from servocell.servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
 from servocell.sim.devices.world_camera import WorldCamera, straight_path
@@ -49,8 +49,15 @@ class PointsRunConfig:
     max_angular_speed: float = LAW.max_angular_speed
     converged_px: float = LAW.converged_px  # averaged measured error (vectors over converged_frames)
     converged_frames: int = LAW.converged_frames
+    smoothing_frames: int = LAW.smoothing_frames  # exponential average of the marks fed to the law (frames)
+    crowd_margin_px: float | None = 6.0  # tracker: marks this close (px between the discs) are left out
+    hold_frames: int = 30  # tracker: a mark left out stays out this many frames after the last time
     noise_sigma: float | None = None  # override of the scenario's pixel noise (grey levels)
     feature_noise_px: float = 0.0  # Gaussian noise added to the tracked centroids (the papers' "image noise")
+    # benches only, ground truth: stop once the true feature error has stayed under hold_true_px for
+    # hold_true_s (the loop's own criterion, converged_px on the measured error, still applies)
+    hold_true_px: float | None = None
+    hold_true_s: float = 2.0
     occlude_from_frame: int | None = None  # fault injection: from this frame on, the blobs of ...
     occluded_marks: tuple[int, ...] = ()  # ... these taught marks are removed before tracking
 
@@ -85,9 +92,16 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
     noise_rng = np.random.default_rng(1000 + (cfg.seed or 0))
     if cfg.feature_noise_px > 0:  # the taught marks are a mean over teach_frames frames
         desired = desired + noise_rng.normal(0.0, cfg.feature_noise_px / np.sqrt(cfg.teach_frames), desired.shape)
-    tracker = MarkTracker(desired)
-    tracker.start_at(desired)
+    tracker = MarkTracker(desired, crowd_margin_px=cfg.crowd_margin_px, hold_frames=cfg.hold_frames)
+    goal_blobs = detect_blobs(world.render().image)  # the taught marks' areas: those crowded at the goal
+    near = np.linalg.norm(desired[:, None] - goal_blobs.centroids[None], axis=2).argmin(1)
+    tracker.start_at(desired, goal_blobs.areas[near])
     events: list[str] = []
+    if tracker.set_aside.any():
+        events.append(f"teach: marks {np.flatnonzero(tracker.set_aside).tolist()} set aside (crowded at the goal)")
+    if np.sum(~tracker.set_aside) < 8:
+        raise RuntimeError(f"teach: only {int(np.sum(~tracker.set_aside))} marks apart from the others at the goal "
+                           "(the 2 1/2 D law needs 8)")
     if cfg.matching == "track":  # the operator moves the arm away, the tracker follows (teach.track_points)
         def note_lost(k: int, st) -> None:
             if st.lost:
@@ -108,16 +122,18 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
     law = TwoHalfDServo(desired, K_hat, TwoHalfDConfig(
         z_star_hat=cfg.z_star, method=cfg.method, refine=cfg.refine, gain=AdaptiveGain(*cfg.gain),
         max_linear_speed=cfg.max_linear_speed, max_angular_speed=cfg.max_angular_speed,
-        converged_px=cfg.converged_px, converged_frames=cfg.converged_frames))
+        converged_px=cfg.converged_px, converged_frames=cfg.converged_frames, smoothing_frames=cfg.smoothing_frames))
 
     hist = {k: [] for k in ("t", "twist", "thetau", "t_dstar", "points", "truth_px", "feature_error_px",
-                            "status", "reference", "image_error_px")}
+                            "status", "reference", "image_error_px", "true_thetau", "true_t")}
     min_border = np.inf
     all_visible = True
     status = LawStatus.RUNNING
     reason = ""
     t0 = time.perf_counter()
     it = 0
+    held_since: float | None = None  # sim time (s) since which the true error is under hold_true_px
+    true_error_held = False
     for it in range(1, cfg.max_iterations + 1):
         frame = world.camera.read()
         truth = world.truth()
@@ -134,7 +150,7 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
                     if np.all(np.isfinite(tracker.last_known[j]))]
             blobs, areas = np.delete(blobs, hide, axis=0), np.delete(areas, hide)
         state = tracker.update(blobs, areas)
-        for kind in ("lost", "refound", "ambiguous", "merged"):
+        for kind in ("lost", "refound", "ambiguous", "merged", "crowded"):
             if getattr(state, kind):
                 events.append(f"frame {it}: {kind} {getattr(state, kind)}")
         points = state.points
@@ -157,17 +173,28 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
         hist["status"].append(cmd.status.value)
         hist["reference"].append(cmd.info.get("reference", -1))
         hist["image_error_px"].append(cmd.info.get("image_error_px", np.nan))
+        R_true, t_true = world.relative_to_goal()  # ground truth, X = R X* + t (summary and diagnosis only)
+        hist["true_thetau"].append(thetau_from_rotation(R_true.T))  # as cmd.info["thetau"]
+        hist["true_t"].append(t_true)
         if progress is not None and it % 30 == 0:
             progress(it, fe, cmd)
         status, reason = cmd.status, cmd.reason
         if cmd.status is LawStatus.CONVERGED:
             world.stop()
             break
+        if cfg.hold_true_px is not None:
+            now_s = hist["t"][-1]
+            held_since = (held_since if held_since is not None else now_s) if fe < cfg.hold_true_px else None
+            if held_since is not None and now_s - held_since >= cfg.hold_true_s:
+                true_error_held = True
+                world.stop()
+                break
     R, t = world.relative_to_goal()
     twists = np.array(hist["twist"])
     summary = {
         "scenario": cfg.scenario, "method": cfg.method, "refine": cfg.refine,
         "converged": status is LawStatus.CONVERGED, "status": status.value, "reason": reason,
+        "true_error_held": true_error_held,
         "iterations": it, "sim_time_s": float(hist["t"][-1] - hist["t"][0]) if hist["t"] else 0.0,
         "wall_time_s": time.perf_counter() - t0,
         "final_feature_error_px": hist["feature_error_px"][-1],
