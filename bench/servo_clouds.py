@@ -28,6 +28,7 @@ import json
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -126,6 +127,35 @@ def run_case(scenario: Path, max_iterations: int, noise_px: float) -> dict:
             "set_aside": [e for e in s["events"] if e.startswith("teach:")]}
 
 
+def draw_feasible(rng, large: bool, folder: Path, tries: int = 20):
+    """(case, infeasible draws, scenario path or None): a cloud, then starts for it until every mark
+    is in view (another cloud if its marks cannot be placed)."""
+    case = draw_case(rng, large)
+    infeasible = []
+    for _ in range(tries):
+        scenario = write_case(case, folder)
+        try:
+            bad = out_of_view(scenario)
+        except ValueError as exc:  # marks that cannot be placed in that cube: another cloud
+            infeasible.append({"t": case["t"], "r": case["r"], "why": str(exc)})
+            case = draw_case(rng, large)
+            continue
+        if not bad:
+            return case, infeasible, scenario
+        infeasible.append({"t": case["t"], "r": case["r"], "why": "; ".join(bad[:3])})
+        redraw = draw_case(rng, large)
+        case = {**case, "t": redraw["t"], "r": redraw["r"]}
+    return case, infeasible, None
+
+
+def _run_job(job):
+    k, scenario, max_iterations, noise_px = job
+    try:
+        return k, run_case(Path(scenario), max_iterations, noise_px)
+    except RuntimeError as exc:  # teach found too few marks, and the like
+        return k, {"converged": False, "error": str(exc)}
+
+
 def _line(k: int, r: dict) -> str:
     head = f"cloud {k:3d} n={r['n']:2d} cube {100 * r['size']:4.1f} cm {'large' if r['large'] else 'small'}: "
     if not r["feasible"]:
@@ -148,47 +178,36 @@ def main(argv=None) -> int:
     ap.add_argument("--max-iterations", type=int, default=1500, help="frames per run (default 1500, 25 s at 60 fps)")
     ap.add_argument("--feature-noise", type=float, default=0.2, help="px (default 0.2)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the clouds and starts (default 0)")
+    ap.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
     ap.add_argument("--json", type=Path, default=Path("out/bench/servo_clouds.json"), metavar="OUT",
                     help="write every case here (default out/bench/servo_clouds.json)")
     args = ap.parse_args(argv)
     if args.clouds < 1:
         ap.error("--clouds must be >= 1")
+    if args.jobs < 1:
+        ap.error("--jobs must be >= 1")
     if args.max_iterations < 10:
         ap.error("--max-iterations must be >= 10")
     if not (np.isfinite(args.feature_noise) and args.feature_noise >= 0):
         ap.error("--feature-noise must be a finite number >= 0")
     rng = np.random.default_rng(args.seed)
-    rows = []
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        for k in range(args.clouds):
-            large = k % 2 == 1
-            case = draw_case(rng, large)
-            infeasible = []
-            for _ in range(20):  # another start for the same cloud until every mark is in view
-                scenario = write_case(case, folder)
-                try:
-                    bad = out_of_view(scenario)
-                except ValueError as exc:  # marks that cannot be placed in that cube: another cloud
-                    infeasible.append({"t": case["t"], "r": case["r"], "why": str(exc)})
-                    case = draw_case(rng, large)
-                    continue
-                if not bad:
-                    break
-                infeasible.append({"t": case["t"], "r": case["r"], "why": "; ".join(bad[:3])})
-                redraw = draw_case(rng, large)
-                case = {**case, "t": redraw["t"], "r": redraw["r"]}
-            else:
-                rows.append({**case, "feasible": False, "infeasible_starts": infeasible})
-                print(_line(k, rows[-1]), flush=True)
-                continue
-            try:
-                out = run_case(scenario, args.max_iterations, args.feature_noise)
-            except RuntimeError as exc:  # fewer than 8 marks apart at the goal, and the like
-                out = {"converged": False, "error": str(exc)}
-            rows.append({**case, "feasible": True, "infeasible_starts": infeasible, **out})
-            print(_line(k, rows[-1]) + f"  [{time.perf_counter() - t0:.0f} s]", flush=True)
+        drawn = [draw_feasible(rng, k % 2 == 1, folder) for k in range(args.clouds)]  # even: small, odd: large
+        rows: list[dict | None] = [None] * len(drawn)
+        jobs = [(k, str(scen), args.max_iterations, args.feature_noise) for k, (_, _, scen) in enumerate(drawn)
+                if scen is not None]
+        for k, (case, infeasible, scen) in enumerate(drawn):
+            if scen is None:
+                rows[k] = {**case, "feasible": False, "infeasible_starts": infeasible}
+                print(_line(k, rows[k]), flush=True)
+        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+            for fut in as_completed([pool.submit(_run_job, j) for j in jobs]):  # progress as they end
+                k, out = fut.result()
+                case, infeasible, _ = drawn[k]
+                rows[k] = {**case, "feasible": True, "infeasible_starts": infeasible, **out}
+                print(_line(k, rows[k]) + f"  [{time.perf_counter() - t0:.0f} s]", flush=True)
     feasible = [r for r in rows if r["feasible"] and "error" not in r]
     conv = [r for r in feasible if r["converged"]]
     print(f"\nconverged (true feature error < {THRESHOLD_PX} px held {HOLD_S} s): {len(conv)} of {len(feasible)} "

@@ -87,3 +87,19 @@ def test_without_the_options_nothing_changes():
 def test_bad_options_are_refused_by_name(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         MarkTracker(_square(), **kw)
+
+
+def test_crowded_marks_are_handed_back_rather_than_leave_too_few():
+    desired = _square()
+    desired[4] = [111.0, 110.0]  # next to mark 0 (gap 4.9 px)
+    desired[2] = [200.0, 113.0]  # near mark 1 (gap 3 px): the more crowded pair
+    areas = np.full(5, AREA)
+    tr = MarkTracker(desired, crowd_margin_px=6.0, keep_at_least=3)
+    tr.start_at(desired, areas)
+    assert tr.set_aside.tolist() == [False, True, True, False, False]  # the two most crowded only
+    tr = MarkTracker(desired, crowd_margin_px=6.0, hold_frames=10, keep_at_least=4)
+    tr.start_at(desired, np.full(5, AREA))
+    assert tr.set_aside.sum() == 1
+    st = tr.update(desired, areas)
+    assert st.tracked.sum() == 4  # three of the four left out handed back: not the set-aside one, the least crowded first
+    assert st.tracked[3] and st.tracked[0] and st.tracked[4]

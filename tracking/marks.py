@@ -48,20 +48,26 @@ from scipy.spatial import ConvexHull, QhullError
 MERGED_AREA_RATIO = 1.6
 
 
-def crowded(points: np.ndarray, areas: np.ndarray, margin_px: float) -> np.ndarray:
-    """(n,) bool: the points (blob centroids, px) closer to another one than the sum of their disc
-    radii sqrt(area / pi) plus margin_px. NaN rows are never crowded and crowd no one."""
+def crowding_gap(points: np.ndarray, areas: np.ndarray) -> np.ndarray:
+    """(n,) px: the gap from each point's disc (radius sqrt(area / pi), centred on the point) to the
+    nearest other one; inf for NaN rows and when there is no other point."""
     p = np.asarray(points, float).reshape(-1, 2)
     r = np.sqrt(np.maximum(np.asarray(areas, float).reshape(-1), 0.0) / np.pi)
     ok = np.all(np.isfinite(p), axis=1) & np.isfinite(r)
-    out = np.zeros(len(p), dtype=bool)
+    gap = np.full(len(p), np.inf)
     if ok.sum() < 2:
-        return out
+        return gap
     q, rq = p[ok], r[ok]
     D = np.linalg.norm(q[:, None] - q[None], axis=2) - (rq[:, None] + rq[None])
     np.fill_diagonal(D, np.inf)
-    out[ok] = D.min(1) < margin_px
-    return out
+    gap[ok] = D.min(1)
+    return gap
+
+
+def crowded(points: np.ndarray, areas: np.ndarray, margin_px: float) -> np.ndarray:
+    """(n,) bool: the points (blob centroids, px) whose disc is less than margin_px from another's
+    (:func:`crowding_gap`). NaN rows are never crowded and crowd no one."""
+    return crowding_gap(points, areas) < margin_px
 
 
 def merged_blobs(areas: np.ndarray, ratio: float = MERGED_AREA_RATIO) -> np.ndarray:
@@ -201,7 +207,7 @@ class MarkTracker:
     """
 
     def __init__(self, desired: np.ndarray, gate_px: float = 12.0, ambiguity_ratio: float = 1.5,
-                 crowd_margin_px: float | None = None, hold_frames: int = 0):
+                 crowd_margin_px: float | None = None, hold_frames: int = 0, keep_at_least: int = 0):
         self.desired = np.asarray(desired, float)
         self.n = len(self.desired)
         self.gate_px = float(gate_px)
@@ -210,8 +216,11 @@ class MarkTracker:
             raise ValueError(f"MarkTracker: crowd_margin_px must be None or a finite number >= 0, got {crowd_margin_px!r}")
         if isinstance(hold_frames, bool) or not isinstance(hold_frames, (int, np.integer)) or hold_frames < 0:
             raise ValueError(f"MarkTracker: hold_frames must be an integer >= 0, got {hold_frames!r}")
+        if isinstance(keep_at_least, bool) or not isinstance(keep_at_least, (int, np.integer)) or keep_at_least < 0:
+            raise ValueError(f"MarkTracker: keep_at_least must be an integer >= 0, got {keep_at_least!r}")
         self.crowd_margin_px = crowd_margin_px
         self.hold_frames = int(hold_frames)
+        self.keep_at_least = int(keep_at_least)
         self.set_aside = np.zeros(self.n, dtype=bool)  # never handed out (crowded in the start image)
         self._hold_left = np.zeros(self.n, dtype=int)
         self.points = np.full((self.n, 2), np.nan)
@@ -228,7 +237,11 @@ class MarkTracker:
         if areas is not None and self.crowd_margin_px is not None:
             if len(areas) != self.n:
                 raise ValueError(f"start_at: {len(areas)} areas for {self.n} marks")
-            self.set_aside = crowded(pts, areas, self.crowd_margin_px)
+            gap = crowding_gap(pts, areas)
+            aside = np.flatnonzero(gap < self.crowd_margin_px)
+            room = max(self.n - self.keep_at_least, 0)  # keep_at_least marks stay, the least crowded
+            self.set_aside = np.zeros(self.n, dtype=bool)
+            self.set_aside[aside[np.argsort(gap[aside])][:room]] = True
         self.points = pts.copy()
         self.last_known = pts.copy()
         self.velocity[:] = 0.0
@@ -297,8 +310,10 @@ class MarkTracker:
                 blob_of[i] = j
         now = np.all(np.isfinite(new), axis=1)
         crowd = np.zeros(self.n, dtype=bool)
+        gap = np.full(self.n, np.inf)
         if self.crowd_margin_px is not None and areas is not None and now.any():
-            crowd[now] = crowded(blobs, areas, self.crowd_margin_px)[blob_of[now]]
+            gap[now] = crowding_gap(blobs, areas)[blob_of[now]]
+            crowd = gap < self.crowd_margin_px
         both = now & was
         self._carry_lost(self.points, new, ~now)
         self.velocity[both] = new[both] - self.points[both]
@@ -307,6 +322,12 @@ class MarkTracker:
         self.last_known[now] = new[now]
         # out of the frame: not seen, crowded, held since the last time, or set aside
         out = ~now | crowd | (self._hold_left > 0) | self.set_aside
+        short = self.keep_at_least - int(np.sum(~out))
+        if short > 0:  # too few left: hand back the seen marks left out, the least crowded first
+            back = np.flatnonzero(now & out)
+            back = back[np.lexsort((-gap[back], self.set_aside[back]))][:short]
+            out[back] = False
+            crowd[back] = False
         self._hold_left = np.maximum(self._hold_left - 1, 0)
         self._hold_left[~now | crowd] = self.hold_frames
         pts = new.copy()

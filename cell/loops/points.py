@@ -20,7 +20,7 @@ from servocell.cell.procedures.teach import TeachError, teach_points, track_poin
 from servocell.servo.control import AdaptiveGain, LawStatus
 from servocell.servo.geometry import intrinsics_matrix, rotation_angle, thetau_from_rotation
 from servocell.servo.params import TwoHalfDParams
-from servocell.servo.two_half_d import TwoHalfDConfig, TwoHalfDServo
+from servocell.servo.two_half_d import MIN_POINTS, TwoHalfDConfig, TwoHalfDServo
 from servocell.sim.devices.world_camera import WorldCamera, straight_path
 from servocell.sim.scenario import build_world, start_overrides
 from servocell.tracking.blobs import detect_blobs
@@ -50,7 +50,7 @@ class PointsRunConfig:
     converged_px: float = LAW.converged_px  # averaged measured error (vectors over converged_frames)
     converged_frames: int = LAW.converged_frames
     smoothing_frames: int = LAW.smoothing_frames  # exponential average of the marks fed to the law (frames)
-    crowd_margin_px: float | None = 6.0  # tracker: marks this close (px between the discs) are left out
+    crowd_margin_px: float | None = 3.0  # tracker: marks this close (px between the discs) are left out
     hold_frames: int = 30  # tracker: a mark left out stays out this many frames after the last time
     noise_sigma: float | None = None  # override of the scenario's pixel noise (grey levels)
     feature_noise_px: float = 0.0  # Gaussian noise added to the tracked centroids (the papers' "image noise")
@@ -92,16 +92,14 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
     noise_rng = np.random.default_rng(1000 + (cfg.seed or 0))
     if cfg.feature_noise_px > 0:  # the taught marks are a mean over teach_frames frames
         desired = desired + noise_rng.normal(0.0, cfg.feature_noise_px / np.sqrt(cfg.teach_frames), desired.shape)
-    tracker = MarkTracker(desired, crowd_margin_px=cfg.crowd_margin_px, hold_frames=cfg.hold_frames)
+    tracker = MarkTracker(desired, crowd_margin_px=cfg.crowd_margin_px, hold_frames=cfg.hold_frames,
+                          keep_at_least=MIN_POINTS)  # crowded marks are handed back rather than stop the law
     goal_blobs = detect_blobs(world.render().image)  # the taught marks' areas: those crowded at the goal
     near = np.linalg.norm(desired[:, None] - goal_blobs.centroids[None], axis=2).argmin(1)
     tracker.start_at(desired, goal_blobs.areas[near])
     events: list[str] = []
     if tracker.set_aside.any():
         events.append(f"teach: marks {np.flatnonzero(tracker.set_aside).tolist()} set aside (crowded at the goal)")
-    if np.sum(~tracker.set_aside) < 8:
-        raise RuntimeError(f"teach: only {int(np.sum(~tracker.set_aside))} marks apart from the others at the goal "
-                           "(the 2 1/2 D law needs 8)")
     if cfg.matching == "track":  # the operator moves the arm away, the tracker follows (teach.track_points)
         def note_lost(k: int, st) -> None:
             if st.lost:
