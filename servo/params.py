@@ -136,8 +136,12 @@ class TwoHalfDParams:
     # frames of the exponential average of each mark's image position fed to the estimate and the
     # law (servo.two_half_d.FeatureSmoother; not in the paper); 1: none. Near the goal the image
     # noise hides the translation / rotation pair that leaves the image nearly unchanged, and the
-    # estimate takes it for no displacement (docs/servo-points.md, "Unknown objects")
+    # estimate takes it for no displacement (docs/servo-points.md, "Unknown objects").
+    # smoothing_frames far from the goal (lag), smoothing_frames_near once the mean image error x - x*
+    # is below smoothing_near_px (px), the weight 1/frames interpolated linearly up to twice that
     smoothing_frames: int = 10
+    smoothing_frames_near: int = 40
+    smoothing_near_px: float = 2.0
 
     def __post_init__(self) -> None:
         _positive(self, "z_star_hat", "max_linear_speed", "max_angular_speed", "converged_px")
@@ -152,6 +156,8 @@ class TwoHalfDParams:
         _count(self, "switch_blend_frames", 0)
         _count(self, "converged_frames", 1)
         _count(self, "smoothing_frames", 1)
+        _count(self, "smoothing_frames_near", 1)
+        _positive(self, "smoothing_near_px")
 
     def spec(self) -> dict:
         """Plain values (picklable, JSON): the gain as (at_zero, at_infinity, slope_at_zero); a

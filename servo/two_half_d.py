@@ -98,26 +98,40 @@ TwoHalfDConfig = TwoHalfDParams
 
 
 class FeatureSmoother:
-    """Exponential average of each mark's image position over about ``frames`` frames (weight 1 /
-    frames for the new measurement): the centroid noise is divided by sqrt(2 frames - 1) for a lag
-    of about frames - 1 frames. A mark not seen is forgotten; when seen again it starts from its
-    measurement. frames = 1: no smoothing."""
+    """Exponential average of each mark's image position (weight alpha = 1 / frames for the new
+    measurement): the centroid noise is divided by sqrt(2 frames - 1) for a lag of about frames - 1
+    frames. With ``frames_near``, alpha goes from 1 / frames (error >= 2 near_px) to 1 / frames_near
+    (error <= near_px), linearly in between, the error being the caller's (the mean image error of
+    the last frame): more averaging near the goal, where the image hardly moves. A mark not seen is
+    forgotten; when seen again it starts from its measurement. frames = 1: no smoothing."""
 
-    def __init__(self, frames: int):
-        if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
-            raise ValueError(f"FeatureSmoother: frames must be an integer >= 1, got {frames!r}")
-        self.alpha = 1.0 / frames
+    def __init__(self, frames: int, frames_near: int | None = None, near_px: float = 2.0):
+        for name, v in (("frames", frames), ("frames_near", frames if frames_near is None else frames_near)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"FeatureSmoother: {name} must be an integer >= 1, got {v!r}")
+        if not (np.isfinite(near_px) and near_px > 0):
+            raise ValueError(f"FeatureSmoother: near_px must be a finite number > 0, got {near_px!r}")
+        self.alpha_far = 1.0 / frames
+        self.alpha_near = 1.0 / (frames if frames_near is None else frames_near)
+        self.near_px = float(near_px)
         self.state: np.ndarray | None = None
 
     def reset(self) -> None:
         self.state = None
 
-    def __call__(self, p: np.ndarray) -> np.ndarray:
+    def alpha(self, error_px: float | None) -> float:
+        """The weight of the new measurement for an image error (px; None or NaN: far)."""
+        if error_px is None or not np.isfinite(error_px):
+            return self.alpha_far
+        s = float(np.clip(error_px / self.near_px - 1.0, 0.0, 1.0))  # 0 at near_px, 1 at 2 near_px
+        return self.alpha_near + s * (self.alpha_far - self.alpha_near)
+
+    def __call__(self, p: np.ndarray, error_px: float | None = None) -> np.ndarray:
         """p: (n, 2) px with NaN rows for marks not seen -> the smoothed positions (NaN rows kept)."""
         if self.state is None or self.state.shape != p.shape:
             self.state = p.copy()
         else:
-            s = self.state + self.alpha * (p - self.state)
+            s = self.state + self.alpha(error_px) * (p - self.state)
             fresh = ~np.all(np.isfinite(self.state), axis=1)  # just (re-)seen: start from the measurement
             s[fresh] = p[fresh]
             self.state = s
@@ -155,7 +169,9 @@ class TwoHalfDServo:
         self._last_twist: np.ndarray | None = None
         self._blend_left = 0
         self._converged = ConvergenceCriterion(self.config.converged_px, self.config.converged_frames)
-        self._smoother = FeatureSmoother(self.config.smoothing_frames)
+        self._smoother = FeatureSmoother(self.config.smoothing_frames, self.config.smoothing_frames_near,
+                                         self.config.smoothing_near_px)
+        self._image_error: float | None = None  # the last frame's, for the smoother
         self.iteration = 0
 
     def _choose_reference(self, p: np.ndarray, visible: np.ndarray) -> int | None:
@@ -187,7 +203,7 @@ class TwoHalfDServo:
         p = np.asarray(points_px, dtype=float)
         if p.shape != self.p_star.shape:
             return Command.stop(f"got marks of shape {p.shape}, taught {self.p_star.shape}")
-        p = self._smoother(p)
+        p = self._smoother(p, self._image_error)
         visible = np.all(np.isfinite(p), axis=1)
         n_vis = int(visible.sum())
         if n_vis < MIN_POINTS:
@@ -210,6 +226,7 @@ class TwoHalfDServo:
         full = _FullDisplacement(d, rho_all)
         m = normalise(np.where(visible[:, None], p, 0.0), self.K_hat)
         image_error = float(np.mean(np.linalg.norm(p[vis_idx] - self.p_star[vis_idx], axis=1)))
+        self._image_error = image_error
         try:
             unit, e = self._unit_twist(ref, m, full)
             gain = cfg.gain(float(np.linalg.norm(e)))

@@ -284,3 +284,20 @@ def test_feature_smoother_divides_the_noise_and_forgets_unseen_marks():
             FeatureSmoother(bad)
     with pytest.raises(ValueError, match="smoothing_frames"):
         TwoHalfDConfig(smoothing_frames=0)
+
+
+def test_feature_smoother_averages_more_near_the_goal():
+    from servocell.servo.two_half_d import FeatureSmoother
+
+    sm = FeatureSmoother(10, 40, near_px=2.0)
+    assert sm.alpha(None) == sm.alpha(np.nan) == sm.alpha(50.0) == sm.alpha(4.0) == pytest.approx(0.1)
+    assert sm.alpha(2.0) == sm.alpha(0.0) == pytest.approx(1 / 40)
+    assert sm.alpha(3.0) == pytest.approx(0.5 * (0.1 + 1 / 40))  # linear in between
+    rng = np.random.default_rng(4)
+    truth = rng.uniform(0, 640, (12, 2))
+    out = np.array([sm(truth + rng.normal(0, 0.2, truth.shape), 0.5) for _ in range(6000)])[500:]
+    assert out.std(axis=0).mean() / 0.2 == pytest.approx(1 / np.sqrt(79), rel=0.15)
+    with pytest.raises(ValueError, match="frames_near"):
+        FeatureSmoother(10, 0)
+    with pytest.raises(ValueError, match="near_px"):
+        FeatureSmoother(10, 40, near_px=0.0)
