@@ -203,6 +203,7 @@ class TwoHalfDServo:
         p = np.asarray(points_px, dtype=float)
         if p.shape != self.p_star.shape:
             return Command.stop(f"got marks of shape {p.shape}, taught {self.p_star.shape}")
+        raw = p
         p = self._smoother(p, self._image_error)
         visible = np.all(np.isfinite(p), axis=1)
         n_vis = int(visible.sum())
@@ -248,7 +249,8 @@ class TwoHalfDServo:
             return Command.stop("non-finite twist", visible=visible)
         twist = saturate_twist(twist, cfg.max_linear_speed, cfg.max_angular_speed)
         self._last_twist = twist
-        converged = self._converged.update(np.where(visible[:, None], p - self.p_star, np.nan))
+        # convergence on the measured marks, not the averaged ones: the average lags the camera
+        converged = self._converged.update(np.where(visible[:, None], raw - self.p_star, np.nan))
         status = LawStatus.CONVERGED if converged else LawStatus.RUNNING
         return Command(twist, status, e, info={
             "reference": ref, "image_error_px": image_error, "gain": gain, "visible": visible,

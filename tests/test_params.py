@@ -86,7 +86,8 @@ def test_loop_configs_default_to_the_params():
         POINTS.converged_px, POINTS.converged_frames)
     # the lines run's law keys are None: the scenario's [lines_law], else LineLawParams' defaults
     assert LinesRunConfig().law_params() == LINES
-    assert LinesRunConfig(mu_u=0.3).law_params({"mu_u": 0.25, "mu_h": 0.4}) == dataclasses.replace(LINES, mu_u=0.3, mu_h=0.4)
+    assert (LinesRunConfig(mu_u=0.3).law_params({"mu_u": 0.25, "mu_h": 0.4})
+            == dataclasses.replace(LINES, mu_u=0.3, mu_h=0.4))
 
 
 def test_cli_defaults_are_the_params():

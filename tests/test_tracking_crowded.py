@@ -101,5 +101,6 @@ def test_crowded_marks_are_handed_back_rather_than_leave_too_few():
     tr.start_at(desired, np.full(5, AREA))
     assert tr.set_aside.sum() == 1
     st = tr.update(desired, areas)
-    assert st.tracked.sum() == 4  # three of the four left out handed back: not the set-aside one, the least crowded first
+    # three of the four left out handed back: not the set-aside one, the least crowded first
+    assert st.tracked.sum() == 4
     assert st.tracked[3] and st.tracked[0] and st.tracked[4]

@@ -213,7 +213,8 @@ class MarkTracker:
         self.gate_px = float(gate_px)
         self.ambiguity_ratio = float(ambiguity_ratio)
         if crowd_margin_px is not None and not (np.isfinite(crowd_margin_px) and crowd_margin_px >= 0):
-            raise ValueError(f"MarkTracker: crowd_margin_px must be None or a finite number >= 0, got {crowd_margin_px!r}")
+            raise ValueError(f"MarkTracker: crowd_margin_px must be None or a finite number >= 0, "
+                             f"got {crowd_margin_px!r}")
         if isinstance(hold_frames, bool) or not isinstance(hold_frames, (int, np.integer)) or hold_frames < 0:
             raise ValueError(f"MarkTracker: hold_frames must be an integer >= 0, got {hold_frames!r}")
         if isinstance(keep_at_least, bool) or not isinstance(keep_at_least, (int, np.integer)) or keep_at_least < 0:

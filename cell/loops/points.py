@@ -41,7 +41,9 @@ class PointsRunConfig:
     refine: bool = LAW.refine
     seed: int | None = None
     max_iterations: int = 1500
-    teach_frames: int = 30
+    # 2 s at 60 Hz: the taught image's noise biases the estimate near the goal as much as the current
+    # frame's (docs/servo-points.md, "Unknown objects")
+    teach_frames: int = 120
     move_away_frames: int = 120
     matching: str = "track"  # "track": follow the marks while moving away; "static": match at the start
     gain: tuple[float, float, float] = LAW.spec()["gain"]  # adaptive gain (at zero, at infinity, slope at zero)
