@@ -202,12 +202,18 @@ def main(argv=None) -> int:
             if scen is None:
                 rows[k] = {**case, "feasible": False, "infeasible_starts": infeasible}
                 print(_line(k, rows[k]), flush=True)
-        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-            for fut in as_completed([pool.submit(_run_job, j) for j in jobs]):  # progress as they end
-                k, out = fut.result()
-                case, infeasible, _ = drawn[k]
-                rows[k] = {**case, "feasible": True, "infeasible_starts": infeasible, **out}
-                print(_line(k, rows[k]) + f"  [{time.perf_counter() - t0:.0f} s]", flush=True)
+        def done(k: int, out: dict) -> None:
+            case, infeasible, _ = drawn[k]
+            rows[k] = {**case, "feasible": True, "infeasible_starts": infeasible, **out}
+            print(_line(k, rows[k]) + f"  [{time.perf_counter() - t0:.0f} s]", flush=True)
+
+        if args.jobs == 1:  # in this process
+            for j in jobs:
+                done(*_run_job(j))
+        else:
+            with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+                for fut in as_completed([pool.submit(_run_job, j) for j in jobs]):  # progress as they end
+                    done(*fut.result())
     feasible = [r for r in rows if r["feasible"] and "error" not in r]
     conv = [r for r in feasible if r["converged"]]
     print(f"\nconverged (true feature error < {THRESHOLD_PX} px held {HOLD_S} s): {len(conv)} of {len(feasible)} "
