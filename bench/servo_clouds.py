@@ -114,8 +114,9 @@ def out_of_view(scenario: Path, margin_px: float = 10.0) -> list[str]:
     return [f"mark {i} at ({px[i, 0]:.0f}, {px[i, 1]:.0f}) px" for i in np.flatnonzero(bad)]
 
 
-def run_case(scenario: Path, max_iterations: int, noise_px: float) -> dict:
-    res = run_points(PointsRunConfig(scenario=str(scenario), feature_noise_px=noise_px,
+def run_case(scenario: Path, max_iterations: int, noise_px: float, refine: bool | None = None) -> dict:
+    law = {} if refine is None else {"refine": refine}
+    res = run_points(PointsRunConfig(scenario=str(scenario), feature_noise_px=noise_px, **law,
                                      max_iterations=max_iterations, seed=1, hold_true_px=THRESHOLD_PX,
                                      hold_true_s=HOLD_S))
     s = res.summary
@@ -149,9 +150,9 @@ def draw_feasible(rng, large: bool, folder: Path, tries: int = 20):
 
 
 def _run_job(job):
-    k, scenario, max_iterations, noise_px = job
+    k, scenario, max_iterations, noise_px, refine = job
     try:
-        return k, run_case(Path(scenario), max_iterations, noise_px)
+        return k, run_case(Path(scenario), max_iterations, noise_px, refine)
     except RuntimeError as exc:  # teach found too few marks, and the like
         return k, {"converged": False, "error": str(exc)}
 
@@ -179,6 +180,8 @@ def main(argv=None) -> int:
     ap.add_argument("--feature-noise", type=float, default=0.2, help="px (default 0.2)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the clouds and starts (default 0)")
     ap.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    ap.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
+                    help="the ML refinement after HL (default: the law's, servo.params.TwoHalfDParams)")
     ap.add_argument("--json", type=Path, default=Path("out/bench/servo_clouds.json"), metavar="OUT",
                     help="write every case here (default out/bench/servo_clouds.json)")
     args = ap.parse_args(argv)
@@ -196,7 +199,7 @@ def main(argv=None) -> int:
         folder = Path(tmp)
         drawn = [draw_feasible(rng, k % 2 == 1, folder) for k in range(args.clouds)]  # even: small, odd: large
         rows: list[dict | None] = [None] * len(drawn)
-        jobs = [(k, str(scen), args.max_iterations, args.feature_noise) for k, (_, _, scen) in enumerate(drawn)
+        jobs = [(k, str(scen), args.max_iterations, args.feature_noise, args.refine) for k, (_, _, scen) in enumerate(drawn)
                 if scen is not None]
         for k, (case, infeasible, scen) in enumerate(drawn):
             if scen is None:

@@ -60,6 +60,13 @@ WARM_DEPTH_RANGE = 3.0
 # ROTATION_REFIT_FRAMES frames; F falls by at most a few percent per frame at servo rates.
 ROTATION_SKIP_FACTOR = 30.0
 ROTATION_REFIT_FRAMES = 10
+# The refinement keeps the homography (plane) model when the general two-view model's reprojection
+# rms is not PLANE_MODEL_RATIO times below the least-squares homography's transfer rms (a planar
+# object, or no parallax left: t -> 0). Measured at the start poses of the shipped scenarios, 0.2 px:
+# the planar object 3.7-5.4, pure rotation 1.9-2.7; with parallax 20-700 (pure translation, generic,
+# large displacement, points_cloud). With free depths the general model has a one-parameter family of
+# solutions on a planar object and slid to the wrong one in the servo loop (docs/servo-points.md).
+PLANE_MODEL_RATIO = 10.0
 
 
 class EstimationError(ValueError):
@@ -436,7 +443,8 @@ def _estimate_plane_method(method, p, p_star, K, previous, normal_prior, refine)
             H, R, t, n, cands, rho, beta = H_alt, R2, t2, n2, cands2, rho2, beta2
             info.update(alt_info, hl_solution="closed form (nearly degenerate)")
     if refine:
-        R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info)
+        R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info,
+                                                 normal_prior=None if reuse else normal_prior)
     return Displacement(R=R, t=t, n=n, method=method, candidates=cands, reference=np.asarray(ref),
                         rho_all=rho, r=float(np.linalg.det(H)), H=H, info=info)
 
@@ -483,15 +491,43 @@ def _rotation_model_threshold(n: int) -> float:
     return float(fdtri(n + 2, n - 5, ROTATION_MODEL_LEVEL))  # the F distribution's quantile
 
 
-def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info):
+def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info, normal_prior=None):
     """Maximum-likelihood refinement (servo.refine) of an hl / vp solution, started from it (d* = 1
     units, so t = t/d* and 1/Z*_j = n*^T m*_j + beta_j, the virtual parallax), then re-expressed on the
     same virtual plane (:func:`_ml_solution`)."""
     w0 = np.maximum(ms @ n + beta, 1e-3 * max(float(np.median(ms @ n)), 1e-6))
-    return _ml_solution(p, p_star, K, ref, n, (R, t, None, w0), None, info)
+    return _ml_solution(p, p_star, K, ref, n, (R, t, None, w0), None, info, near=(R, t, n),
+                        normal_prior=normal_prior)
 
 
-def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info, carried_F=None):
+def _homography_model(p, p_star, K, ref, near, normal_prior=None):
+    """The plane model: G by least squares over every point (OpenCV, p ~ G p*), H = K^-1 G K
+    normalised, decomposed (section 4.3) and the solution nearest ``near`` (R, t, n) kept -- or, at a
+    first call (``normal_prior`` given), the one whose normal is nearest the prior: on a planar object
+    every plane gives the same pair and only a prior tells them apart (section 4.3; HL's test of the
+    other planes picks one by the noise there); rho of every point from H ([MC00] eq. 34 with the
+    points on the plane). Returns (R, t, n, H, rho, transfer rms px) or None when no homography fits."""
+    G, _ = cv2.findHomography(p_star, p, 0)
+    if G is None or not np.all(np.isfinite(G)):
+        return None
+    Kinv = np.linalg.inv(K)
+    m, ms = homogeneous(p) @ Kinv.T, homogeneous(p_star) @ Kinv.T
+    H = normalise_homography(Kinv @ G @ K, m, ms)
+    q = homogeneous(p_star) @ G.T
+    if np.any(q[:, 2] <= 0):
+        return None
+    rms = float(np.sqrt(np.mean(np.sum((q[:, :2] / q[:, 2:3] - p) ** 2, axis=1))))
+    cands = decompose_homography(H, m[ref], ms[ref])
+    if normal_prior is not None:
+        R, t, n = max(cands, key=lambda c: float(c[2] @ normal_prior))
+    else:
+        R, t, n = min(cands, key=lambda c: _solution_distance(c, near))
+    rho, _ = _rho_beta(H, R, t, n, m, ms, np.ones(p.shape[0], dtype=bool))
+    return R, t, n, H, rho, rms
+
+
+def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info, carried_F=None, near=None,
+                 normal_prior=None):
     """Fit the general and the rotation-only two-view models (servo.refine) and keep one; returns
     (R, t/d*, n*, H, rho) on the virtual plane of the reference points ``ref``.
 
@@ -535,7 +571,15 @@ def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info,
                 ml_state={"general": (R_g, t_s, ms_r, w), "rotation": (R_r, ms_rot),
                           "rms_px": rinfo["rms_px"]})
     rho = (ms_r @ R_g.T + w[:, None] * t_s)[:, 2]  # Z_j / Z*_j = (R m*_j + w_j t)_z
-    if F < _rotation_model_threshold(npts):
+    rotation_kept = F < _rotation_model_threshold(npts)
+    plane = _homography_model(p, p_star, K, ref, near, normal_prior) if near is not None and not rotation_kept else None
+    if plane is not None:
+        ratio = plane[5] / max(rinfo["rms_px"], 1e-12)
+        info["plane_model_ratio"] = float(ratio)
+        if ratio < PLANE_MODEL_RATIO:
+            info.update(model="homography", refine_rms_px=plane[5])
+            return plane[:5]
+    if rotation_kept:
         # R from the rotation-only model; t and rho stay the general model's: the servo's depth
         # error (log rho, eq. 2) must not vanish because t is below what the rotation test resolves
         info.update(model="rotation", refine_rms_px=rot_info["rms_px"])
@@ -567,7 +611,7 @@ def _warm_refinement(p, p_star, K, previous, method):
             and age < ROTATION_REFIT_FRAMES:
         carried = F_prev
     R, t, n, H, rho = _ml_solution(p, p_star, K, ref, previous.n, (R0, t0, ms0, w0), state["rotation"], info,
-                                   carried_F=carried)
+                                   carried_F=carried, near=(previous.R, previous.t, previous.n))
     info["rotation_model_age"] = age + 1 if carried is not None else 0
     if not np.isfinite(info["refine_rms_px"]) or info["ml_state"]["rms_px"] > WARM_RMS_RATIO * state["rms_px"] + WARM_RMS_MARGIN_PX:
         return None

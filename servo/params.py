@@ -116,9 +116,9 @@ class TwoHalfDParams:
     # (virtual parallax, section 3.2.2) or "el" (essential matrix, eq. 18); servo.estimation
     method: str = "hl"
     # ML two-view refinement of the estimate (servo.refine; not in the paper): R, rho from every
-    # point instead of three reference points taken as exact. Off by default: in the closed loop it
-    # ends 2-25x farther from the goal than HL alone and stalls on a planar object (docs/servo-points.md)
-    refine: bool = False
+    # point instead of three reference points taken as exact, with the plane model kept where the
+    # general one explains the points no better (a planar object, t -> 0; docs/servo-points.md)
+    refine: bool = True
     # the reference point of eq. (2): "centroid" (the seen mark nearest the marks' centre of
     # gravity, re-chosen each frame) or "fixed" (reference_index, or nearest the centroid at teach time)
     reference: str = "centroid"
