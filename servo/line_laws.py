@@ -186,6 +186,19 @@ class LineServo:
         self.phase = "depth" if self._t_depth is not None else ("translation" if self._t_translation is not None else "rotation")
         return wt, wd
 
+    def _laser_dropout(self, f: LineFeatures, t_ns: int, e_u: float, e_h: float) -> Command | None:
+        """A depth-phase frame without a trusted spot. A short dropout (an occluded or rejected spot)
+        holds the last depth term (the spot moves slowly); a longer one, or one before any trusted
+        spot, stops the law (depth uncontrolled): the stop Command, else None."""
+        c = self.config
+        self._dropout += 1
+        gap_s = (int(t_ns) - self._t_spot) * 1e-9 if self._depth_seen else float("inf")
+        if not self._depth_seen or self._dropout > c.max_laser_dropout_frames or gap_s > c.max_laser_dropout_s:
+            why = "absent" if f.laser_s is None else f"confidence {f.laser_confidence:.2f}"
+            return Command.stop(f"laser spot not trusted ({why}) for {self._dropout} frames while depth control "
+                                "is active", orientation_error_deg=e_u, image_error=e_h)
+        return None
+
     def step(self, f: LineFeatures, t_ns: int) -> Command:
         c = self.config
         if self.impl == "fast":
@@ -214,15 +227,9 @@ class LineServo:
                 e_s = float(f.laser_s - self.s_star)
             if self._t_depth is not None:
                 if not laser_ok:
-                    # a short dropout (an occluded or rejected spot): the last depth term is held for
-                    # these frames (the spot moves slowly); a longer one stops the law (depth uncontrolled)
-                    self._dropout += 1
-                    gap_s = (int(t_ns) - self._t_spot) * 1e-9 if self._depth_seen else float("inf")
-                    if (not self._depth_seen or self._dropout > c.max_laser_dropout_frames
-                            or gap_s > c.max_laser_dropout_s):
-                        why = "absent" if f.laser_s is None else f"confidence {f.laser_confidence:.2f}"
-                        return Command.stop(f"laser spot not trusted ({why}) for {self._dropout} frames while "
-                                            "depth control is active", orientation_error_deg=e_u, image_error=e_h)
+                    stop = self._laser_dropout(f, t_ns, e_u, e_h)
+                    if stop is not None:
+                        return stop
                     v = v + self._depth_v
                 else:
                     self._dropout = 0
@@ -306,14 +313,9 @@ class LineServo:
                 e_s = float(f.laser_s - self.s_star)
             if self._t_depth is not None:
                 if not laser_ok:
-                    self._dropout += 1
-                    gap_s = (int(t_ns) - self._t_spot) * 1e-9 if self._depth_seen else float("inf")
-                    if (not self._depth_seen or self._dropout > c.max_laser_dropout_frames
-                            or gap_s > c.max_laser_dropout_s):
-                        why = "absent" if f.laser_s is None else f"confidence {f.laser_confidence:.2f}"
-                        return Command.stop(f"laser spot not trusted ({why}) for {self._dropout} frames "
-                                            "while depth control is active", orientation_error_deg=e_u,
-                                            image_error=e_h)
+                    stop = self._laser_dropout(f, t_ns, e_u, e_h)
+                    if stop is not None:
+                        return stop
                 else:
                     self._dropout = 0
                     if f.u_l is None or not np.isfinite(f.u_l).all():

@@ -12,15 +12,12 @@ truth; ``gone()`` emulates the device disappearing (on/off then fail, state GONE
 
 from __future__ import annotations
 
-import contextlib
-import mmap
-import os
-import tempfile
 from typing import Callable
 
 import numpy as np
 
 from servocell.drivers.interfaces import LaserState, LaserStatus
+from servocell.sim.byte_link import ByteLink
 from servocell.sim.camera import image_line
 
 
@@ -87,7 +84,7 @@ class SimLaser:
 
 
 
-class LaserBeamLink:
+class LaserBeamLink(ByteLink):
     """One byte, memory-mapped, between the laser firmware emulator and the simulated camera.
 
     In the simulated cell the firmware (sim.laser_firmware, in the runtime's process) and the camera
@@ -99,41 +96,18 @@ class LaserBeamLink:
     attaches to an existing one."""
 
     def __init__(self, path: str | None = None, create: bool = False) -> None:
-        self._owner = path is None or create
-        if self._owner:
-            if path is None:
-                fd, path = tempfile.mkstemp(prefix="servocell-beam-")
-            else:
-                fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
-            os.write(fd, b"\0")
-        else:
-            try:
-                fd = os.open(path, os.O_RDWR)
-            except FileNotFoundError:
-                raise ValueError(f"LaserBeamLink: no laser link {path!r} (is the firmware emulator running?)") from None
-        try:
-            self._map = mmap.mmap(fd, 1)
-        finally:
-            os.close(fd)
-        self.path = path
+        super().__init__(path, create, prefix="servocell-beam-",
+                         missing="no laser link {path} (is the firmware emulator running?)")
 
     def on(self) -> bool:
-        self._map[0] = 1
+        self.value = 1
         return True
 
     def off(self) -> bool:
-        self._map[0] = 0
+        self.value = 0
         return True
 
     @property
     def is_on(self) -> bool:
-        return self._map[0] == 1
+        return self.value == 1
 
-    def close(self) -> None:
-        if self._map is None:
-            return
-        self._map.close()
-        self._map = None
-        if self._owner:
-            with contextlib.suppress(FileNotFoundError):
-                os.remove(self.path)

@@ -4,15 +4,13 @@ from __future__ import annotations
 
 import contextlib
 import json
-import mmap
-import os
 import socket
-import tempfile
 import time
 
 import numpy as np
 
 from servocell.drivers.interfaces import Frame
+from servocell.sim.byte_link import ByteLink
 from servocell.sim.laser import LaserBeamLink
 from servocell.sim.scenario import build_world
 
@@ -20,7 +18,7 @@ from servocell.sim.scenario import build_world
 CAMERA_FAULTS = ("ok", "unplugged", "frozen")
 
 
-class CameraFaultLink:
+class CameraFaultLink(ByteLink):
     """One byte, memory-mapped, through which a fault campaign (bench/faults.py, tests/test_faults.py)
     breaks the simulated camera of a running cell at its device interface (the camera node runs in
     its own process): 0 ok, 1 unplugged (reads time out and ``last_error`` says the device is gone,
@@ -29,38 +27,18 @@ class CameraFaultLink:
     file (removed on ``close()``); ``CameraFaultLink(path)`` attaches to it."""
 
     def __init__(self, path: str | None = None) -> None:
-        self._owner = path is None
-        if self._owner:
-            fd, path = tempfile.mkstemp(prefix="servocell-camfault-")
-            os.write(fd, b"\0")
-        else:
-            try:
-                fd = os.open(path, os.O_RDWR)
-            except FileNotFoundError:
-                raise ValueError(f"CameraFaultLink: no camera fault link {path!r}") from None
-        try:
-            self._map = mmap.mmap(fd, 1)
-        finally:
-            os.close(fd)
-        self.path = path
+        super().__init__(path, prefix="servocell-camfault-", missing="no camera fault link {path}")
 
     def set(self, fault: str) -> None:
         if fault not in CAMERA_FAULTS:
             raise ValueError(f"CameraFaultLink: the fault must be one of {', '.join(CAMERA_FAULTS)}, "
                              f"got {fault!r}")
-        self._map[0] = CAMERA_FAULTS.index(fault)
+        self.value = CAMERA_FAULTS.index(fault)
 
     @property
     def fault(self) -> str:
-        i = self._map[0]
+        i = self.value
         return CAMERA_FAULTS[i] if i < len(CAMERA_FAULTS) else "ok"
-
-    def close(self) -> None:
-        with contextlib.suppress(Exception):
-            self._map.close()
-        if self._owner:
-            with contextlib.suppress(OSError):
-                os.unlink(self.path)
 
 
 class SimCellCamera:
