@@ -8,6 +8,7 @@ parameters and their defaults are in servo.params.
 from __future__ import annotations
 
 import enum
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,8 +52,10 @@ class Command:
 class ConvergenceCriterion:
     """Converged when the image error, averaged over the last ``frames`` frames *as vectors* (so
     zero-mean measurement noise cancels, as it does in the paper's plots near the goal), has a mean
-    norm over the features below ``threshold``. A mean of norms would never go below the noise floor
-    (about 1.25 sigma for Gaussian noise of sigma per axis)."""
+    norm over the features below ``threshold`` -- and so has the average over each half of the
+    window: an error that sweeps through zero within the window (an overshoot, a lagging loop) also
+    averages to nothing, and was taken for convergence 1.3 px from the goal in a cell run. A mean of
+    norms would never go below the noise floor (about 1.25 sigma for Gaussian noise of sigma per axis)."""
 
     def __init__(self, threshold: float, frames: int) -> None:
         if not (np.isfinite(threshold) and threshold > 0) or frames < 1:
@@ -72,11 +75,20 @@ class ConvergenceCriterion:
             self._window.pop(0)
         if len(self._window) < self.frames:
             return False
-        with np.errstate(invalid="ignore"):
-            mean = np.nanmean(np.stack(self._window), axis=0)
-            norms = np.linalg.norm(mean, axis=1)
-        self.averaged_error = float(np.nanmean(norms)) if np.any(np.isfinite(norms)) else float("inf")
-        return self.averaged_error < self.threshold
+        stack = np.stack(self._window)
+        self.averaged_error = self._mean_norm(stack)
+        if self.averaged_error >= self.threshold:
+            return False
+        half = self.frames // 2
+        return half < 2 or max(self._mean_norm(stack[:half]), self._mean_norm(stack[half:])) < self.threshold
+
+    @staticmethod
+    def _mean_norm(stack: np.ndarray) -> float:
+        """Mean over the features of the norm of their error averaged over the frames of ``stack``."""
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a feature unseen in every frame: NaN
+            norms = np.linalg.norm(np.nanmean(stack, axis=0), axis=1)
+        return float(np.nanmean(norms)) if np.any(np.isfinite(norms)) else float("inf")
 
     def reset(self) -> None:
         self._window.clear()

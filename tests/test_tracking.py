@@ -118,6 +118,10 @@ def test_convergence_criterion_averages_noise_out_but_not_bias():
     crit = ConvergenceCriterion(0.2, frames=20)
     hits = [crit.update(rng.normal(0, 0.3, (12, 2)) + [0.3, 0.0]) for _ in range(40)]  # a 0.3 px offset
     assert not any(hits)
+    # an error sweeping through zero within the window (an overshoot) averages to nothing as a whole
+    crit = ConvergenceCriterion(0.3, frames=20)
+    sweep = [crit.update(np.tile([[0.14 * (k - 9.5), 0.0]], (12, 1))) for k in range(20)]  # -1.33 .. +1.33 px
+    assert crit.averaged_error < 0.3 and not sweep[-1]
 
 
 def test_merged_blobs_are_taught_and_given_to_no_mark():
