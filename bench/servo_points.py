@@ -120,13 +120,17 @@ def main(argv=None) -> int:
               f"{s['min_border_distance_px']:.0f} |", flush=True)
     out = {"noise_px": args.noise, "refine": args.refine, "runs": rows}
     if not args.no_compare:
-        print("\nHL against VP (paper's estimators, no refinement): std of the command over the last 20 iterations")
+        # the paper's estimators as they are: no ML refinement (after it HL and VP give the same estimate)
+        # and no feature smoothing (it hides the estimators' own noise in the command)
+        print("\nHL against VP (paper's estimators, no refinement, no feature smoothing): std of the command "
+              "over the last 20 iterations")
         print("| scenario | method | std v (mm/s) | std w (deg/s) |")
         print("|---|---|---|---|")
         comp = {}
         for name in ("pure_rotation", "generic_displacement"):
             for method in ("hl", "vp"):
                 res = run_points(PointsRunConfig(scenario=name, method=method, feature_noise_px=args.noise,
+                                                 refine=False, smoothing_frames=1, smoothing_frames_near=1,
                                                  seed=args.seed, converged_frames=10**6, max_iterations=700))
                 tw = res.history["twist"][-20:]
                 sv = float(np.linalg.norm(tw[:, :3].std(0)) * 1000)
