@@ -21,9 +21,19 @@ pytestmark = pytest.mark.timeout(60)
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+# in every client: wait for what the receive interface's stream will show (it runs a few packages
+# behind a control call's return), never a fixed sleep that a loaded machine can outlast
+POLL = """
+def poll(pred, timeout=5.0):
+    end = time.monotonic() + timeout
+    while not pred() and time.monotonic() < end:
+        time.sleep(0.002)
+"""
+
+
 def run_client(code: str, host: str, timeout: float = 20.0) -> dict:
     """Run ur-rtde client code in a fresh interpreter (`host` is defined); it prints one JSON line."""
-    src = f"import json, time, rtde_control, rtde_receive\nhost = {host!r}\n" + textwrap.dedent(code)
+    src = f"import json, time, rtde_control, rtde_receive\nhost = {host!r}\n{POLL}" + textwrap.dedent(code)
     res = subprocess.run([sys.executable, "-c", src], capture_output=True, text=True, timeout=timeout, cwd=REPO)
     lines = [ln for ln in res.stdout.splitlines() if ln.startswith("{")]
     assert lines, f"client printed no result (rc {res.returncode}): {res.stdout[-2000:]} {res.stderr[-2000:]}"
@@ -93,7 +103,7 @@ def test_speedl_moves_the_arm_and_speedstop_stops_it(emu):
             c.waitPeriod(t0)
         moving = r.getActualTCPSpeed()
         stopped = c.speedStop(5.0)
-        time.sleep(0.1)
+        poll(lambda: max(map(abs, r.getActualTCPSpeed())) < 1e-9)
         print(json.dumps({"ok": ok, "stopped": stopped, "moving": moving, "after": r.getActualTCPSpeed(),
                           "p0": p0, "p1": r.getActualTCPPose(), "running": c.isProgramRunning()}))
         c.stopScript()
@@ -131,7 +141,7 @@ def test_movel_servol_stopl(emu):
         for i in range(100):
             t0 = c.initPeriod(); c.speedL([0.0, 0.0, 0.05, 0, 0, 0], 1.0, 0.0); c.waitPeriod(t0)
         c.stopL(5.0)
-        time.sleep(0.05)
+        poll(lambda: max(map(abs, r.getActualTCPSpeed())) < 1e-9)
         print(json.dumps({"ok_move": ok_move, "after_move": after_move, "after_servo": after_servo,
                           "speed": r.getActualTCPSpeed()}))
         c.stopScript()
@@ -323,16 +333,16 @@ def test_movej_sync_async_progress_and_stopj(emu):
         q0 = r.getActualQ()
         q1 = list(q0); q1[0] += 0.3; q1[5] -= 0.2
         ok_sync = c.moveJ(q1, 1.0, 2.0)
-        time.sleep(0.05)  # the receive interface's own stream: a few packages behind the control's "done"
+        poll(lambda: max(abs(a - b) for a, b in zip(r.getActualQ(), q1)) < 1e-9)
         after_sync = r.getActualQ()
         idle = c.getAsyncOperationProgress()
         q2 = list(q1); q2[0] -= 0.6
         ok_async = c.moveJ(q2, 0.5, 1.0, True)
-        time.sleep(0.3)
+        poll(lambda: r.getActualQ()[0] < q1[0] - 0.06)  # under way (0.6 rad: 1.2 s at least)
         running, progress = c.getAsyncOperationProgressEx().isAsyncOperationRunning(), c.getAsyncOperationProgress()
         moving_qd = r.getActualQd()
         c.stopJ(2.0)  # returns nothing
-        time.sleep(0.05)
+        poll(lambda: max(map(abs, r.getActualQd())) < 1e-9)
         print(json.dumps({"q0": q0, "q1": q1, "ok_sync": ok_sync, "after_sync": after_sync, "idle": idle,
                           "ok_async": ok_async, "running": running, "progress": progress, "qd": moving_qd,
                           "after_stop": r.getActualQ(), "running_after": c.getAsyncOperationProgressEx().isAsyncOperationRunning(),
@@ -360,7 +370,7 @@ def test_io_speed_slider_and_upper_range_registers(emu):
         io.setStandardDigitalOut(2, True); io.setConfigurableDigitalOut(1, True); io.setToolDigitalOut(1, True)
         io.setAnalogOutputVoltage(0, 0.4)
         io.setSpeedSlider(0.3)
-        time.sleep(0.05)
+        poll(lambda: r.getDigitalOutState(2) and r.getDigitalOutState(17) and abs(r.getSpeedScaling() - 0.3) < 1e-9)
         out = {"do2": r.getDigitalOutState(2), "do7": r.getDigitalOutState(7), "conf1": r.getDigitalOutState(9),
                "tool1": r.getDigitalOutState(17), "ao0": r.getStandardAnalogOutput0(), "di3": r.getDigitalInState(3),
                "di4": r.getDigitalInState(4), "scaling": r.getSpeedScaling()}
