@@ -130,7 +130,7 @@ def main(argv=None) -> int:
         for name in ("pure_rotation", "generic_displacement"):
             for method in ("hl", "vp"):
                 res = run_points(PointsRunConfig(scenario=name, method=method, feature_noise_px=args.noise,
-                                                 refine=False, smoothing_s=0.0, smoothing_s_near=0.0,
+                                                 refine=False, smoothing_frames=1, smoothing_frames_near=1,
                                                  seed=args.seed, converged_frames=10**6, max_iterations=700))
                 tw = res.history["twist"][-20:]
                 sv = float(np.linalg.norm(tw[:, :3].std(0)) * 1000)

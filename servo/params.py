@@ -134,17 +134,14 @@ class TwoHalfDParams:
     # (servo.control.ConvergenceCriterion)
     converged_px: float = 0.3
     converged_frames: int = 20
-    # time constant (s) of the exponential average of each mark's image position fed to the estimate
-    # and the law (servo.two_half_d.FeatureSmoother; not in the paper); 0: none. Near the goal the
-    # image noise hides the translation / rotation pair that leaves the image nearly unchanged, and
-    # the estimate takes it for no displacement (docs/servo-points.md, "Unknown objects").
-    # smoothing_s far from the goal (lag), smoothing_s_near once the mean image error x - x* is below
-    # smoothing_near_px (px), the weight interpolated linearly up to twice that. Seconds, not frames:
-    # the filter is in the loop, and its lag against the gain's time constant (1 / lambda) sets the
-    # damping, whatever the camera's rate (tuned as 10 and 40 frames at the sims' 60 Hz; the same
-    # count at the cell's 30 Hz doubled the lag: overshoot, and a false convergence in session 6)
-    smoothing_s: float = 10 / 60
-    smoothing_s_near: float = 40 / 60
+    # frames of the exponential average of each mark's image position fed to the estimate and the
+    # law (servo.two_half_d.FeatureSmoother; not in the paper); 1: none. Near the goal the image
+    # noise hides the translation / rotation pair that leaves the image nearly unchanged, and the
+    # estimate takes it for no displacement (docs/servo-points.md, "Unknown objects").
+    # smoothing_frames far from the goal (lag), smoothing_frames_near once the mean image error x - x*
+    # is below smoothing_near_px (px), the weight 1/frames interpolated linearly up to twice that
+    smoothing_frames: int = 10
+    smoothing_frames_near: int = 40
     smoothing_near_px: float = 2.0
 
     def __post_init__(self) -> None:
@@ -159,7 +156,8 @@ class TwoHalfDParams:
             raise ValueError(f"TwoHalfDParams.gain must be a ConstantGain or an AdaptiveGain, got {self.gain!r}")
         _count(self, "switch_blend_frames", 0)
         _count(self, "converged_frames", 1)
-        _non_negative(self, "smoothing_s", "smoothing_s_near")
+        _count(self, "smoothing_frames", 1)
+        _count(self, "smoothing_frames_near", 1)
         _positive(self, "smoothing_near_px")
 
     def spec(self) -> dict:

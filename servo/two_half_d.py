@@ -16,9 +16,6 @@ Control law (9)-(10):     v = -lambda L_hat^-1 e,
 
 from __future__ import annotations
 
-import math
-from numbers import Real
-
 import numpy as np
 
 from servocell.servo.control import Command, ConvergenceCriterion, LawStatus, saturate_twist
@@ -106,28 +103,18 @@ class FeatureSmoother:
     frames. With ``frames_near``, alpha goes from 1 / frames (error >= 2 near_px) to 1 / frames_near
     (error <= near_px), linearly in between, the error being the caller's (the mean image error of
     the last frame): more averaging near the goal, where the image hardly moves. A mark not seen is
-    forgotten; when seen again it starts from its measurement. frames = 1: no smoothing. Frames
-    need not be whole: :meth:`from_time_constants` gives them from seconds and the frame rate."""
+    forgotten; when seen again it starts from its measurement. frames = 1: no smoothing."""
 
-    def __init__(self, frames: float, frames_near: float | None = None, near_px: float = 2.0):
+    def __init__(self, frames: int, frames_near: int | None = None, near_px: float = 2.0):
         for name, v in (("frames", frames), ("frames_near", frames if frames_near is None else frames_near)):
-            if isinstance(v, bool) or not isinstance(v, Real) or not (math.isfinite(v) and v >= 1):
-                raise ValueError(f"FeatureSmoother: {name} must be a number >= 1, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"FeatureSmoother: {name} must be an integer >= 1, got {v!r}")
         if not (np.isfinite(near_px) and near_px > 0):
             raise ValueError(f"FeatureSmoother: near_px must be a finite number > 0, got {near_px!r}")
         self.alpha_far = 1.0 / frames
         self.alpha_near = 1.0 / (frames if frames_near is None else frames_near)
         self.near_px = float(near_px)
         self.state: np.ndarray | None = None
-
-    @classmethod
-    def from_time_constants(cls, tau_s: float, tau_near_s: float, frame_rate_hz: float,
-                            near_px: float = 2.0) -> "FeatureSmoother":
-        """The weights of time constants tau (s) at frame_rate_hz: frames = max(1, tau x rate)
-        (tau = 0: no smoothing; 10 / 60 s at 60 Hz: 10 frames, at 30 Hz: 5)."""
-        if not (isinstance(frame_rate_hz, Real) and math.isfinite(frame_rate_hz) and frame_rate_hz > 0):
-            raise ValueError(f"FeatureSmoother: frame_rate_hz must be a finite number > 0, got {frame_rate_hz!r}")
-        return cls(max(1.0, tau_s * frame_rate_hz), max(1.0, tau_near_s * frame_rate_hz), near_px)
 
     def reset(self) -> None:
         self.state = None
@@ -157,12 +144,9 @@ class TwoHalfDServo:
     ``points`` passed to step: (n, 2) pixels in the same order as the taught marks, NaN rows for
     marks that are not seen this frame. Lost marks are left out of the estimation; below 8 seen
     marks the law stops (zero twist, with the reason). ``config``: servo.params.TwoHalfDParams.
-    ``frame_rate_hz``: the rate step is called at (the camera's), which turns the feature smoothing's
-    time constants into frames.
     """
 
-    def __init__(self, desired_points_px: np.ndarray, K_hat: np.ndarray, config: TwoHalfDParams | None = None,
-                 frame_rate_hz: float = 60.0):
+    def __init__(self, desired_points_px: np.ndarray, K_hat: np.ndarray, config: TwoHalfDParams | None = None):
         self.config = config or TwoHalfDParams()
         p_star = np.asarray(desired_points_px, dtype=float)
         if p_star.ndim != 2 or p_star.shape[1] != 2 or p_star.shape[0] < MIN_POINTS:
@@ -185,8 +169,8 @@ class TwoHalfDServo:
         self._last_twist: np.ndarray | None = None
         self._blend_left = 0
         self._converged = ConvergenceCriterion(self.config.converged_px, self.config.converged_frames)
-        self._smoother = FeatureSmoother.from_time_constants(self.config.smoothing_s, self.config.smoothing_s_near,
-                                                             frame_rate_hz, self.config.smoothing_near_px)
+        self._smoother = FeatureSmoother(self.config.smoothing_frames, self.config.smoothing_frames_near,
+                                         self.config.smoothing_near_px)
         self._image_error: float | None = None  # the last frame's, for the smoother
         self.iteration = 0
 

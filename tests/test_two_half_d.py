@@ -282,35 +282,11 @@ def test_feature_smoother_divides_the_noise_and_forgets_unseen_marks():
     steps = [sm1(np.ones((1, 2)))[0, 0] for _ in range(10)]
     assert steps[0] == pytest.approx(0.1) and steps[-1] == pytest.approx(1 - 0.9 ** 10)
     assert np.array_equal(FeatureSmoother(1)(truth), truth)
-    for bad in (0, -2, 0.5, np.nan, True):
+    for bad in (0, -2, 2.5, True):
         with pytest.raises(ValueError, match="frames"):
             FeatureSmoother(bad)
-    with pytest.raises(ValueError, match="smoothing_s"):
-        TwoHalfDConfig(smoothing_s=-0.1)
-
-
-def test_feature_smoothing_is_a_time_constant_whatever_the_camera_rate():
-    # the law's defaults are seconds (10 and 40 frames at 60 Hz): at the cell's 30 Hz the same
-    # time constant is half the frames, so the filter's lag in the loop (its damping) stays the same
-    from servocell.servo.two_half_d import FeatureSmoother
-
-    cfg = TwoHalfDConfig()
-    at60 = FeatureSmoother.from_time_constants(cfg.smoothing_s, cfg.smoothing_s_near, 60.0)
-    at30 = FeatureSmoother.from_time_constants(cfg.smoothing_s, cfg.smoothing_s_near, 30.0)
-    assert at60.alpha(None) == pytest.approx(1 / 10) and at60.alpha(0.0) == pytest.approx(1 / 40)
-    assert at30.alpha(None) == pytest.approx(1 / 5) and at30.alpha(0.0) == pytest.approx(1 / 20)
-    # a step, sampled at each rate: the same response in time (63 % at about tau, within a frame)
-    for sm, rate in ((at60, 60.0), (at30, 30.0)):
-        sm(np.zeros((1, 2)), 0.0)
-        y = [sm(np.ones((1, 2)), 0.0)[0, 0] for _ in range(int(rate * 2.0))]
-        t63 = (int(np.argmax(np.array(y) >= 1 - np.exp(-1))) + 1) / rate
-        assert abs(t63 - cfg.smoothing_s_near) < 1.5 / rate, (rate, t63)
-    assert FeatureSmoother.from_time_constants(0.0, 0.0, 30.0).alpha(0.0) == 1.0  # 0: none
-    with pytest.raises(ValueError, match="frame_rate_hz"):
-        FeatureSmoother.from_time_constants(0.1, 0.2, 0.0)
-    # the law takes the rate
-    p_star = np.random.default_rng(0).uniform(100, 500, (9, 2))
-    assert TwoHalfDServo(p_star, K_HAT, cfg, frame_rate_hz=30.0)._smoother.alpha(None) == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="smoothing_frames"):
+        TwoHalfDConfig(smoothing_frames=0)
 
 
 def test_feature_smoother_averages_more_near_the_goal():

@@ -51,8 +51,8 @@ class PointsRunConfig:
     max_angular_speed: float = LAW.max_angular_speed
     converged_px: float = LAW.converged_px  # averaged measured error (vectors over converged_frames)
     converged_frames: int = LAW.converged_frames
-    smoothing_s: float = LAW.smoothing_s  # time constant of the average of the marks fed to the law (s)
-    smoothing_s_near: float = LAW.smoothing_s_near  # ... near the goal (image error < smoothing_near_px)
+    smoothing_frames: int = LAW.smoothing_frames  # exponential average of the marks fed to the law (frames)
+    smoothing_frames_near: int = LAW.smoothing_frames_near  # ... near the goal (image error < smoothing_near_px)
     smoothing_near_px: float = LAW.smoothing_near_px
     crowd_margin_px: float | None = 3.0  # tracker: marks this close (px between the discs) are left out
     hold_frames: int = 30  # tracker: a mark left out stays out this many frames after the last time
@@ -124,9 +124,8 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
     law = TwoHalfDServo(desired, K_hat, TwoHalfDConfig(
         z_star_hat=cfg.z_star, method=cfg.method, refine=cfg.refine, gain=AdaptiveGain(*cfg.gain),
         max_linear_speed=cfg.max_linear_speed, max_angular_speed=cfg.max_angular_speed,
-        converged_px=cfg.converged_px, converged_frames=cfg.converged_frames, smoothing_s=cfg.smoothing_s,
-        smoothing_s_near=cfg.smoothing_s_near, smoothing_near_px=cfg.smoothing_near_px),
-        frame_rate_hz=world.camera.fps)
+        converged_px=cfg.converged_px, converged_frames=cfg.converged_frames, smoothing_frames=cfg.smoothing_frames,
+        smoothing_frames_near=cfg.smoothing_frames_near, smoothing_near_px=cfg.smoothing_near_px))
 
     hist = {k: [] for k in ("t", "twist", "thetau", "t_dstar", "points", "truth_px", "feature_error_px",
                             "status", "reference", "image_error_px", "true_thetau", "true_t")}

@@ -83,7 +83,7 @@ class ServoNode(Node):
             raise ValueError("points servo: desired (the taught marks) and K_hat are required")
         self._init_io(spec, keys, session, keys.features(spec.camera))
         self.law = TwoHalfDServo(np.asarray(spec.desired, float), np.asarray(spec.K_hat, float),
-                                 TwoHalfDParams.from_spec(spec.law), frame_rate_hz=spec.rate_hz)
+                                 TwoHalfDParams.from_spec(spec.law))
         self.error_px = float("nan")
         self.averaged_error_px = float("nan")  # the convergence criterion's (vectors averaged over frames)
 
