@@ -49,7 +49,7 @@ AMBIGUITY_RAD = 1e-6
 # better at this level of the F-test (_refine_plane_solution).
 ROTATION_MODEL_LEVEL = 0.99
 # With previous=, the refinement starts from the previous frame's solution; it falls back to HL
-# when its rms reprojection error exceeds WARM_RMS_RATIO times the previous one plus
+# when its rms reprojection error exceeds WARM_RMS_RATIO times the previous one (or the last full solve's, if lower) plus
 # WARM_RMS_MARGIN_PX (a warm fit stuck away from the minimum; the noise alone changes the rms of 8-30
 # points by well under 50 % from frame to frame).
 WARM_RMS_RATIO = 1.5
@@ -67,6 +67,13 @@ ROTATION_REFIT_FRAMES = 10
 # large displacement, points_cloud). With free depths the general model has a one-parameter family of
 # solutions on a planar object and slid to the wrong one in the servo loop (docs/servo-points.md).
 PLANE_MODEL_RATIO = 10.0
+# A first call whose general fit from HL's solution ends above RESTART_RMS_PX (rms reprojection, px) is
+# refitted from the EL 8-point solution too, and the lower cost kept: HL's closed form on a compact
+# cloud (a 13.5 cm cube at 0.7 m) can start the fit in the basin of the rotation / translation
+# ambiguity (rms 2.3 px at 0.2 px noise, found in bench/servo_clouds.py), where the F-test then keeps
+# the rotation-only model and the loop servos to a false equilibrium. The cell's centroids have
+# 0.01-0.3 px of noise: a fit at 1 px does not explain the points.
+RESTART_RMS_PX = 0.5
 
 
 class EstimationError(ValueError):
@@ -496,8 +503,42 @@ def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info, normal_pr
     units, so t = t/d* and 1/Z*_j = n*^T m*_j + beta_j, the virtual parallax), then re-expressed on the
     same virtual plane (:func:`_ml_solution`)."""
     w0 = np.maximum(ms @ n + beta, 1e-3 * max(float(np.median(ms @ n)), 1e-6))
-    return _ml_solution(p, p_star, K, ref, n, (R, t, None, w0), None, info, near=(R, t, n),
+    before = dict(info)
+    best = _ml_solution(p, p_star, K, ref, n, (R, t, None, w0), None, info, near=(R, t, n),
                         normal_prior=normal_prior)
+    if not info["ml_state"]["rms_px"] > RESTART_RMS_PX:
+        return best
+    el_start = _el_general_start(p, p_star, K)
+    if el_start is None:
+        return best
+    info_el = dict(before)
+    sol = _ml_solution(p, p_star, K, ref, n, el_start, None, info_el, near=(R, t, n), normal_prior=normal_prior)
+    info["restart_from_el_rms_px"] = info_el["ml_state"]["rms_px"]
+    if info_el["ml_state"]["rms_px"] < info["ml_state"]["rms_px"]:
+        hl_rms = info["ml_state"]["rms_px"]
+        info.clear()
+        info.update(info_el, general_start="el", general_from_hl_rms_px=hl_rms)
+        return sol
+    return best
+
+
+def _el_general_start(p, p_star, K):
+    """The general model's start from the EL solution (R, t/|t|; :func:`_estimate_el`): inverse depths
+    w_j triangulated in the scale of that t (m_j ~ R m*_j / w_j + t, least squares in the cross
+    product with m_j), floored positive. None when the epipolar geometry is degenerate."""
+    try:
+        d = _estimate_el(p, p_star, K, None)
+    except (EstimationError, cv2.error):
+        return None
+    Kinv = np.linalg.inv(K)
+    m, ms = homogeneous(p) @ Kinv.T, homogeneous(p_star) @ Kinv.T
+    a = np.cross(m, ms @ d.R.T)  # m x R m*
+    b = np.cross(m, np.broadcast_to(d.t, m.shape))  # m x t
+    w = -np.einsum("ij,ij->i", a, b) / np.maximum(np.einsum("ij,ij->i", b, b), 1e-300)
+    if not np.all(np.isfinite(w)) or not np.any(w > 0):
+        return None
+    w = np.maximum(w, 1e-3 * float(np.median(w[w > 0])))
+    return d.R, d.t, None, w
 
 
 def _homography_model(p, p_star, K, ref, near, normal_prior=None):
@@ -613,7 +654,12 @@ def _warm_refinement(p, p_star, K, previous, method):
     R, t, n, H, rho = _ml_solution(p, p_star, K, ref, previous.n, (R0, t0, ms0, w0), state["rotation"], info,
                                    carried_F=carried, near=(previous.R, previous.t, previous.n))
     info["rotation_model_age"] = age + 1 if carried is not None else 0
-    if not np.isfinite(info["refine_rms_px"]) or info["ml_state"]["rms_px"] > WARM_RMS_RATIO * state["rms_px"] + WARM_RMS_MARGIN_PX:
+    # against the last frame's rms and the one of the last full solve (carried): a fit that leaves its
+    # minimum slowly (near the goal, into the rotation / translation ambiguity: 0.15 -> 0.6 px over
+    # 1500 frames in bench/servo_clouds.py) never jumps by 50 % from one frame to the next
+    ref_rms = min(state["rms_px"], state.get("rms_full_px", np.inf))
+    info["ml_state"]["rms_full_px"] = state.get("rms_full_px", state["rms_px"])
+    if not np.isfinite(info["refine_rms_px"]) or info["ml_state"]["rms_px"] > WARM_RMS_RATIO * ref_rms + WARM_RMS_MARGIN_PX:
         return None
     return Displacement(R=R, t=t, n=n, method=method, candidates=[(R, t, n)], reference=ref,
                         rho_all=rho, r=float(np.linalg.det(H)), H=H, info=info)
