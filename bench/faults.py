@@ -33,6 +33,7 @@ from servocell.cell.runtime.supervisor import Cell
 from servocell.servo.geometry import rotation_angle
 from servocell.sim.devices.cell_camera import CameraFaultLink
 from servocell.sim.devices.network import router_layout
+from servocell.sim.processes import children, cmdline
 
 REST = 1e-4  # m/s + rad/s
 NODE_CAUSE = r"node {node} went away"
@@ -97,17 +98,6 @@ def emu_speed(st: dict) -> float:
     return float(np.linalg.norm(tw[:3]) + np.linalg.norm(tw[3:]))
 
 
-def children(pid: int) -> list[int]:
-    """A process's direct children (from /proc: no psutil here)."""
-    out = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            out += [int(c) for c in (task / "children").read_text().split()]
-        except OSError:
-            pass
-    return out
-
-
 def urarm_child(cell: Cell) -> int:
     """The arm node's URArm client process (its only multiprocessing child)."""
     pid = cell.procs["arm"].pid
@@ -115,16 +105,9 @@ def urarm_child(cell: Cell) -> int:
     if not kids:
         raise RuntimeError(f"the arm node ({pid}) has no child process")
     if len(kids) > 1:  # the spawn start method's resource tracker may be a child too: take the URArm one
-        named = [c for c in kids if "resource_tracker" not in _cmdline(c)]
+        named = [c for c in kids if "resource_tracker" not in cmdline(c)]
         kids = named or kids
     return kids[0]
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-    except OSError:
-        return ""
 
 
 def cause_texts(cell: Cell, n_events: int = 0, since_ns: int = 0) -> list[str]:

@@ -6,20 +6,28 @@ from __future__ import annotations
 import contextlib
 import mmap
 import os
-import tempfile
+
+from servocell.drivers.files import run_directory
 
 
 class ByteLink:
     """``ByteLink(prefix=...)`` creates the file (a temporary one, or at ``path`` with ``create=True``;
     its owner removes it on ``close()``), ``ByteLink(path)`` attaches to an existing one (a ValueError
-    saying ``missing``, ``{path}`` replaced, when there is none). ``value`` reads and writes the byte."""
+    saying ``missing``, ``{path}`` replaced, when there is none). ``value`` reads and writes the byte.
+
+    A temporary link is ``<tmp>/<prefix><pid>-XXXX/link``, in a private run directory
+    (drivers.files.run_directory): an owner killed before its ``close()`` leaves it behind, and the
+    next link made with the same prefix removes it."""
 
     def __init__(self, path: str | None = None, create: bool = False, *, prefix: str = "servocell-link-",
                  missing: str = "no such link {path}") -> None:
         self._owner = path is None or create
+        self._dir = None
         if self._owner:
             if path is None:
-                fd, path = tempfile.mkstemp(prefix=prefix)
+                self._dir = run_directory(prefix)
+                path = str(self._dir / "link")
+                fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
             else:
                 fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
             os.write(fd, b"\0")
@@ -51,3 +59,6 @@ class ByteLink:
         if self._owner:
             with contextlib.suppress(OSError):
                 os.remove(self.path)
+            if self._dir is not None:
+                with contextlib.suppress(OSError):
+                    os.rmdir(self._dir)

@@ -2055,8 +2055,17 @@ def model_reaching(version: str, pose: str | None) -> str:
     return names[0]
 
 
+# The pid of the process an EmulatorProcess's emulator goes with, when set in the environment: instead
+# of its parent (``--owner PID`` for ``--exit-with-parent``). A fault campaign that kills the runtime
+# (`servocell run`, which starts the emulator) sets it to its own pid, so that the arm can be watched
+# at the emulator after the runtime is gone (bench/faults.py, tests/test_faults.py).
+OWNER_ENV = "SERVOCELL_UR_EMULATOR_OWNER"
+
+
 class EmulatorProcess:
-    """``python -m servocell.sim.ur_controller`` in a subprocess, with its control channel.
+    """``python -m servocell.sim.ur_controller`` in a subprocess, with its control channel. It exits
+    with this process (``--exit-with-parent``), or with the process of pid ``$SERVOCELL_UR_EMULATOR_OWNER``
+    when that is set (``--owner``: :data:`OWNER_ENV`).
 
     Always close it (``with EmulatorProcess(...) as emu:`` or ``try/finally emu.close()``)."""
 
@@ -2069,8 +2078,10 @@ class EmulatorProcess:
         self.control_port = control_port
         self.model = model or model_reaching(version, pose)
         args = [sys.executable, "-m", "servocell.sim.ur_controller", "--host", self.host, "--version", version,
-                "--control-port", str(control_port), "--pstop-cooldown", str(pstop_cooldown_s), "--exit-with-parent",
+                "--control-port", str(control_port), "--pstop-cooldown", str(pstop_cooldown_s),
                 "--model", self.model]
+        owner = os.environ.get(OWNER_ENV, "").strip()
+        args += ["--owner", owner] if owner else ["--exit-with-parent"]
         if pose:
             args += ["--pose", pose]
         args += extra_args or []
@@ -2148,11 +2159,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="seconds before 'unlock protective stop' is accepted (real controller: 5)")
     ap.add_argument("--exit-with-parent", action="store_true",
                     help="exit when the process that started this one dies (EmulatorProcess sets it: no orphans)")
+    ap.add_argument("--owner", type=int, default=None, metavar="PID",
+                    help="as --exit-with-parent, but exit when the process PID ends (a fault campaign that "
+                         "kills the runtime which started this emulator and watches the arm here after it)")
     args = ap.parse_args(argv)
     pose = np.array([float(x) for x in args.pose.split(",")])
     if pose.shape != (6,):
         ap.error("--pose needs 6 comma-separated numbers")
-    if args.exit_with_parent:
+    if args.owner is not None and args.owner <= 0:
+        ap.error(f"--owner needs a process id > 0, got {args.owner}")
+    if args.exit_with_parent or args.owner is not None:
         # a Ctrl-C reaches the whole process group: the parent (servocell run) stops the cell in order,
         # arm first, and this controller must still answer while it does (it goes with the parent)
         import signal
@@ -2160,8 +2176,19 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         parent = os.getppid()
 
+        def alive() -> bool:
+            if args.owner is None:
+                return os.getppid() == parent
+            try:
+                os.kill(args.owner, 0)
+            except ProcessLookupError:
+                return False
+            except PermissionError:  # there, another user's
+                pass
+            return True
+
         def watch() -> None:
-            while os.getppid() == parent:
+            while alive():
                 time.sleep(0.5)
             os._exit(0)
 

@@ -61,12 +61,7 @@ class FakeSession:
 
 
 def wait_until(pred, timeout_s: float = 3.0, poll_s: float = 0.01) -> bool:
-    """True as soon as pred() is, False after timeout_s."""
-    import time
+    """True as soon as pred() is, False after timeout_s: the runtime's own (Cell.wait)."""
+    from servocell.cell.runtime.supervisor import wait_until as runtime_wait_until  # Zenoh: only when used
 
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(poll_s)
-    return False
+    return runtime_wait_until(pred, timeout_s, poll_s)

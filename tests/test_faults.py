@@ -20,6 +20,7 @@ from servocell.cell.runtime.plan import plan_cell
 from servocell.cell.runtime.supervisor import Cell
 from servocell.sim.devices.cell_camera import CameraFaultLink
 from servocell.sim.devices.network import TcpLink, router_layout
+from servocell.sim.processes import children, cmdline
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -72,19 +73,8 @@ def _new_cause(cell, since, pattern, timeout_s) -> str | None:
     return found[0] if found else None
 
 
-def _children(pid: int) -> list[int]:
-    out = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            out += [int(c) for c in (task / "children").read_text().split()]
-        except OSError:
-            pass
-    return out
-
-
 def _urarm_child(cell) -> int:
-    kids = [c for c in _children(cell.procs["arm"].pid)
-            if "resource_tracker" not in Path(f"/proc/{c}/cmdline").read_bytes().decode(errors="replace")]
+    kids = [c for c in children(cell.procs["arm"].pid) if "resource_tracker" not in cmdline(c)]
     assert len(kids) == 1, kids
     return kids[0]
 

@@ -9,7 +9,6 @@ helper directly; two tests run the real command in a subprocess and signal it.""
 from __future__ import annotations
 
 import contextlib
-import glob
 import json
 import logging
 import os
@@ -32,6 +31,7 @@ from servocell.cell.cli.signals import Interrupted, StopSignals
 from servocell.cell.runtime.recording_file import (MAGIC, NotMcapError, RecordingError, has_footer,
                                                    inspect_recording, read_records, repair_recording,
                                                    repaired_name)
+from servocell.sim.processes import descendants
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -333,14 +333,7 @@ class _Run:
             pytest.fail("the cell did not run: " + "".join(self.err[-30:]))
 
     def descendants(self) -> list[int]:
-        out, todo = [], [self.proc.pid]
-        while todo:
-            for f in glob.glob(f"/proc/{todo.pop()}/task/*/children"):
-                with open(f) as fh:
-                    kids = [int(x) for x in fh.read().split()]
-                out += kids
-                todo += kids
-        return out
+        return descendants(self.proc.pid)
 
     def finish(self, timeout: float = 30.0) -> tuple[int, str, str]:
         try:

@@ -82,6 +82,12 @@ def _run(args) -> int:
                 log.info(f"nodes up ({cell.security_summary()['transport']}); operator endpoint "
                          f"{cell.plan.bus.endpoint(0)} (servocell operator stop --cell {cfg.cell.name} "
                          f"--connect {cell.plan.bus.endpoint(0)}{keys})")
+                bus = cell.plan.bus
+                if cell.processes and bus.mode == "peer" and not bus.listen and not bus.connect:
+                    # a STOP reaches a node directly too, when this runtime cannot relay it (hung, stopped)
+                    log.info("node endpoints (an operator STOP to the arm node's stops the arm without the "
+                             "runtime): " + ", ".join(f"{sp.name} {bus.endpoint(i + 1)}"
+                                                      for i, sp in enumerate(cell.plan.specs)))
                 stop.request_mode(lambda signum: _stop_on_signal(cell, signum), grace_s=STOP_GRACE_S)
                 rep = cell.run(duration, exit_conv, progress, progress_period)
                 stop.finishing()  # closing the cell and the recording, the report: a signal waits for them

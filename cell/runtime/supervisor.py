@@ -30,6 +30,19 @@ from servocell.servo.geometry import invert_T, rotation_angle
 
 RUNTIME = "runtime"  # the supervisor's identity on the bus
 HEALTH_STALL_S = 2.0  # a node whose health stops this long is stalled: the cell is stopped
+# the run's own loop (every 0.05 s) stopped this long: the runtime itself was suspended (SIGSTOP, a
+# stopped VM): the nodes ran unsupervised meanwhile, and every node's health looks stalled to it
+RUNTIME_STALL_S = HEALTH_STALL_S
+
+
+def wait_until(pred, timeout_s: float, poll_s: float = 0.02) -> bool:
+    """True as soon as pred() is, False after timeout_s (polled every poll_s)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(poll_s)
+    return False
 
 
 class Cell:
@@ -378,13 +391,7 @@ class Cell:
         with self._lock:
             return dict(self.health.get(name, {}))
 
-    def wait(self, pred, timeout_s: float, poll_s: float = 0.02) -> bool:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            if pred():
-                return True
-            time.sleep(poll_s)
-        return False
+    wait = staticmethod(wait_until)
 
     def wait_running(self, timeout_s: float = 30.0) -> bool:
         """Wait until the arm node reports the arm enabled and the cell running."""
@@ -401,8 +408,15 @@ class Cell:
         if not ok:
             self.events.append(f"arm not enabled within {enable_timeout_s} s: {self.node_health('arm').get('reason')}")
         next_print = 0.0
+        last = time.monotonic()
         while ok:
             now = time.monotonic()
+            if now - last > RUNTIME_STALL_S:  # before the nodes' checks: their silence was this process's
+                self.events.append(f"cell stopped: the runtime itself was suspended for {now - last:.1f} s "
+                                   "(SIGSTOP?): the nodes ran unsupervised")
+                self.stop(f"runtime suspended for {now - last:.1f} s")
+                break
+            last = now
             if progress is not None and now >= next_print:
                 next_print = now + progress_period_s
                 progress(self.progress_line())

@@ -79,6 +79,8 @@ def node_main(spec: NodeSpec, bus: BusConfig, stop, ready=None, errors=None) -> 
     def orphan_watch() -> None:  # the runtime died (killed): stop, close the session and the driver
         while not local_stop.is_set():
             if stop.is_set() or os.getppid() != parent:
+                if not stop.is_set():  # said where the runtime's own output went (its stderr): the cause
+                    log.warning("node %s: the runtime (pid %d) is gone: stopping", spec.name, parent)
                 local_stop.set()
                 return
             time.sleep(0.1)
