@@ -1,13 +1,23 @@
 """The processes of a running simulated cell seen from outside it, from /proc (no psutil): a process's
 children and descendants, whether one is still running, its command line; the UR controller emulator
-among them and its control channel (sim.ur_controller). For fault campaigns that signal the cell's
+among them and its control channel (sim.ur_controller); `servocell run` itself in a subprocess, with
+an emulator that outlives it (:class:`RuntimeProcess`). For fault campaigns that signal the cell's
 processes (bench/faults.py, tests/test_faults.py, tests/test_recording.py). Linux only."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import re
+import signal
 import socket
+import subprocess
+import sys
+import threading
 from pathlib import Path
+
+from servocell.sim.ur_controller import OWNER_ENV
 
 
 def children(pid: int) -> list[int]:
@@ -100,3 +110,87 @@ def find_emulator(pids) -> int:
         if "servocell.sim.ur_controller" in cmdline(p):
             return p
     raise LookupError(f"no UR emulator among processes {list(pids)}")
+
+
+# the command in this interpreter (the installed servocell script may belong to another environment)
+SERVOCELL = [sys.executable, "-c", "import sys; from servocell.cell.cli import main; "
+             "sys.exit(main(sys.argv[1:]))"]
+
+
+class RuntimeProcess:
+    """``servocell run ARGS`` in a subprocess (a session of its own, as from a terminal) whose UR
+    emulator outlives it: the emulator goes with this process instead ($SERVOCELL_UR_EMULATOR_OWNER),
+    so that the arm can be watched at the emulator after the runtime is killed. ``tmpdir``: the run's
+    temporary folder (TMPDIR: what it and its nodes leave there can be listed). Its output (stdout
+    and stderr, the nodes' logs included) is read into ``lines``.
+
+    After :meth:`wait_running`: ``pids`` (the runtime's descendants then), ``emulator`` (its
+    :class:`EmulatorControl`), ``endpoints`` (node name -> its Zenoh endpoint), ``keys`` (an
+    ephemeral cell's keys directory). Always close it: the runtime, its descendants and the emulator
+    are killed if still there."""
+
+    def __init__(self, args: list[str], tmpdir: str | Path, env: dict | None = None) -> None:
+        self.tmpdir = Path(tmpdir)
+        env = {**os.environ, **(env or {}), OWNER_ENV: str(os.getpid()), "TMPDIR": str(self.tmpdir)}
+        self.proc = subprocess.Popen([*SERVOCELL, "run", *args], stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True)
+        self.lines: list[str] = []
+        self._running = threading.Event()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        self.pids: list[int] = []
+        self.emulator: EmulatorControl | None = None
+        self.endpoints: dict[str, str] = {}
+        self.keys: str | None = None
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line)
+            if "cell running" in line:
+                self._running.set()
+
+    @property
+    def output(self) -> str:
+        return "".join(self.lines)
+
+    def wait_running(self, timeout_s: float = 60.0) -> "RuntimeProcess":
+        """Wait for the cell to run; then find its processes, emulator, endpoints and keys."""
+        if not self._running.wait(timeout_s):
+            raise RuntimeError(f"servocell run did not run within {timeout_s} s: {self.output[-3000:]}")
+        out = self.output
+        m = re.search(r"node endpoints \([^)]*\): (.*)", out)
+        if m:
+            self.endpoints = dict(e.rsplit(" ", 1) for e in m.group(1).strip().split(", "))
+        m = re.search(r"--keys (\S+)\)", out)
+        self.keys = m.group(1) if m else None
+        self.pids = descendants(self.proc.pid)
+        self.emulator = EmulatorControl.of_process(find_emulator(self.pids))
+        return self
+
+    def nodes(self) -> list[int]:
+        """The runtime's descendants but the emulator (its nodes, their children, its resource tracker)."""
+        return [p for p in self.pids if self.emulator is None or p != self.emulator.pid]
+
+    def operator(self, command: str, endpoint: str, cell: str = "sim", timeout_s: float = 30.0):
+        """``servocell operator COMMAND --connect ENDPOINT`` as the cell's operator (its keys)."""
+        args = [*SERVOCELL, "operator", command, "--cell", cell, "--connect", endpoint]
+        if self.keys:
+            args += ["--keys", self.keys]
+        return subprocess.run(args, capture_output=True, text=True, timeout=timeout_s)
+
+    def close(self) -> None:
+        """Kill the runtime (continued first if stopped), then whatever of its processes is left and
+        the emulator."""
+        for pid in [self.proc.pid, *self.pids]:  # a stopped process is continued: no stopped orphan
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGCONT)
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(10.0)
+        for pid in self.pids:
+            if alive(pid):
+                with contextlib.suppress(OSError):
+                    os.kill(pid, signal.SIGKILL)
+        if self.emulator is not None:
+            self.emulator.close()
+        self._reader.join(5.0)

@@ -5,6 +5,8 @@ stopped arm node. Each asserts at the UR emulator that the arm comes to rest wit
 that the cell names the cause (its events or the arm node's stop events), and that a new ARM moves it
 again where that makes sense. Measured figures: docs/faults.md (bench/faults.py)."""
 
+import contextlib
+import json
 import os
 import re
 import signal
@@ -17,10 +19,11 @@ import pytest
 from servocell.cell.config import DEFAULT_CONFIG, load_config
 from servocell.cell.runtime.nodes.servo import FrozenImageWatch
 from servocell.cell.runtime.plan import plan_cell
-from servocell.cell.runtime.supervisor import Cell
+from servocell.cell.runtime.supervisor import Cell, wait_until
+from servocell.drivers.files import remove_stale_run_directories
 from servocell.sim.devices.cell_camera import CameraFaultLink
 from servocell.sim.devices.network import TcpLink, router_layout
-from servocell.sim.processes import children, cmdline
+from servocell.sim.processes import RuntimeProcess, alive, children, cmdline
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -479,3 +482,82 @@ def test_the_tcp_link_relays_stalls_and_cuts():
     finally:
         link.close()
         srv.close()
+
+
+# --- the runtime itself killed or stopped (`servocell run` in a subprocess, its emulator outliving it) ----
+
+
+def _emu_speed(emu) -> float:
+    tw = np.array(emu.state()["tcp_twist"])
+    return float(np.linalg.norm(tw[:3]) + np.linalg.norm(tw[3:]))
+
+
+@pytest.fixture
+def runtime(tmp_path):
+    """`servocell run` of the default cell in a subprocess, running and its arm moving; its UR emulator
+    goes with this test's process, not with the runtime (sim.processes.RuntimeProcess); its
+    temporary folder is tmp_path/tmp."""
+    (tmp_path / "tmp").mkdir()
+    rp = RuntimeProcess(["--duration", "60", "--no-exit-on-convergence", "--base-port", str(_port()),
+                         "--report", str(tmp_path / "report.json")], tmp_path / "tmp")
+    try:
+        rp.wait_running(60.0)
+        assert wait_until(lambda: _emu_speed(rp.emulator) > 0.01, 20.0, 0.002), rp.output[-2000:]
+        yield rp
+    finally:
+        rp.close()
+
+
+def test_killing_the_runtime_stops_the_arm_every_node_exits_saying_why_and_the_next_start_cleans_up(runtime):
+    rp, emu = runtime, runtime.emulator
+    st0 = emu.state()
+    t_kill = time.monotonic_ns()
+    os.kill(rp.proc.pid, signal.SIGKILL)
+    assert wait_until(lambda: _emu_speed(emu) < 1e-4, REST_BOUND_S, 0.004), emu.state()["events"][-4:]
+    assert rp.proc.wait(5.0) == -signal.SIGKILL  # reaped, as its shell would (a zombie's pid is in use)
+    # each node's orphan watch (0.1 s) stops it in order: the arm node's driver stops the arm (the
+    # emulator's last command a stop after the last motion, sent after the kill), not the watchdog
+    assert wait_until(lambda: not [p for p in rp.nodes() if alive(p)], 10.0), [cmdline(p) for p in rp.nodes()]
+    st = emu.state()
+    assert st["stop_cmd_ns"] > max(st["last_motion_cmd_ns"], t_kill), st["events"][-4:]
+    assert st["watchdog_trips"] == st0["watchdog_trips"], st["events"][-4:]
+    for name in rp.endpoints:
+        assert re.search(rf"node {name}: the runtime \(pid {rp.proc.pid}\) is gone: stopping", rp.output), \
+            rp.output[-3000:]
+    assert _emu_speed(emu) < 1e-4
+    # the nodes left nothing; the killed runtime its run directories (pid in the name), which the next
+    # start removes (drivers.files.run_directory: what its keys, laser firmware and beam link call)
+    left = sorted(p.name for p in rp.tmpdir.iterdir())
+    assert left and all(re.fullmatch(rf"servocell-[a-z-]+-{rp.proc.pid}-\S+", n) for n in left), left
+    for name in left:
+        remove_stale_run_directories(name.split(f"{rp.proc.pid}-")[0], str(rp.tmpdir))
+    assert not list(rp.tmpdir.iterdir())
+
+
+def test_a_stopped_runtime_servos_on_until_the_operator_stops_the_arm_node_and_sigcont_ends_it(runtime, tmp_path):
+    rp, emu = runtime, runtime.emulator
+    t_stop = time.monotonic_ns()
+    os.kill(rp.proc.pid, signal.SIGSTOP)  # the runtime is not on the command path: the cell goes on
+    assert wait_until(lambda: emu.state()["last_motion_cmd_ns"] > t_stop + 300_000_000, 3.0), emu.state()
+    # the operator's STOP straight to the arm node (its endpoint, printed by servocell run)
+    r = rp.operator("stop", rp.endpoints["arm"])
+    assert r.returncode == 0, r.stderr
+    assert wait_until(lambda: _emu_speed(emu) < 1e-4, REST_BOUND_S, 0.004), emu.state()["events"][-4:]
+    time.sleep(0.5)
+    assert _emu_speed(emu) < 1e-4, "the arm moved again after the operator's stop"
+    t_cont = time.monotonic_ns()
+    os.kill(rp.proc.pid, signal.SIGCONT)  # the runtime sees its own gap: the cell stopped, the run ends
+    states = []
+    with contextlib.suppress(ConnectionError, OSError):  # until the runtime closes its emulator
+        while rp.proc.poll() is None:
+            states.append(emu.state())
+            time.sleep(0.01)
+    assert rp.proc.wait(30.0) == 0, rp.output[-3000:]
+    assert "the runtime itself was suspended" in rp.output, rp.output[-3000:]
+    assert states and all(st["last_motion_cmd_ns"] < t_cont for st in states), states[-1]["events"][-4:]
+    assert max(np.linalg.norm(st["tcp_twist"]) for st in states) < 1e-4
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["nodes"]["arm"]["operator"] == "stopped", rep["nodes"]["arm"]  # a new run (ARM) to move
+    assert any("operator command line" in e["reason"] for e in rep["stop_events"]), rep["stop_events"][-4:]
+    assert any("runtime itself was suspended" in e for e in rep["events"]), rep["events"]
+    assert not list(rp.tmpdir.iterdir())  # a run that ends removes its keys, firmware and link
