@@ -14,6 +14,7 @@ Measured figures and each fault's mechanism: docs/faults.md.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
@@ -22,6 +23,7 @@ import signal
 import statistics
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,11 +31,12 @@ from pathlib import Path
 import numpy as np
 from servocell.cell.config import DEFAULT_CONFIG, load_config
 from servocell.cell.runtime.plan import plan_cell
-from servocell.cell.runtime.supervisor import Cell
+from servocell.cell.runtime.supervisor import Cell, wait_until
+from servocell.drivers.files import remove_stale_run_directories
 from servocell.servo.geometry import rotation_angle
 from servocell.sim.devices.cell_camera import CameraFaultLink
 from servocell.sim.devices.network import router_layout
-from servocell.sim.processes import children, cmdline
+from servocell.sim.processes import RuntimeProcess, alive, children, cmdline
 
 REST = 1e-4  # m/s + rad/s
 NODE_CAUSE = r"node {node} went away"
@@ -63,7 +66,7 @@ def _faults() -> list[Fault]:
                      r"features|node camera_cam0 went away|stale twist|no twist", "cont"))
     out.append(Fault("sigstop_tracker", "stop", "tracker", r"features|node tracker went away|stale twist|no twist", "cont"))
     out.append(Fault("sigstop_servo", "stop", "servo", r"no twist|stale twist|node servo went away", "cont"))
-    out.append(Fault("sigstop_arm", "stop", "arm", r"node arm went away|" + ARM_FAULT, "cont"))
+    out.append(Fault("sigstop_arm", "stop", "arm", r"node arm went away|node arm stalled|" + ARM_FAULT, "cont"))
     out.append(Fault("sigkill_urarm_child", "child_kill", "arm", ARM_FAULT, "arm"))
     out.append(Fault("sigstop_urarm_child", "child_stop", "arm", ARM_FAULT + r"|watchdog", "cont"))
     out.append(Fault("protective_stop", "control", "protective_stop", r"protective", "arm"))
@@ -83,9 +86,17 @@ def _faults() -> list[Fault]:
     out.append(Fault("router_killed", "router", "kill", r"node arm went away", ""))
     out.append(Fault("router_link_cut", "link", "cut", r"node arm went away", "link"))
     out.append(Fault("router_link_stalled", "link", "stall", r"node arm went away", ""))
+    # the runtime itself (`servocell run` in a subprocess; its UR emulator outlives it: sim.processes):
+    # killed (the nodes' orphan watches stop them, the arm node's driver stops the arm), stopped with
+    # an operator STOP sent to the arm node directly, stopped with nobody acting
+    out.append(Fault("sigkill_runtime", "runtime", "kill", r"node arm: the runtime \(pid \d+\) is gone", ""))
+    out.append(Fault("sigstop_runtime", "runtime", "stop_operator", r"the runtime itself was suspended", ""))
+    out.append(Fault("sigstop_runtime_unattended", "runtime", "stop_unattended", r"the runtime itself was suspended",
+                     ""))
     for node in ("laser",):  # only in the lines cell
         out.append(Fault(f"sigkill_{node}", "kill", node, NODE_CAUSE.format(node=node), "", configs=("lines",)))
-        out.append(Fault(f"sigstop_{node}", "stop", node, r"laser|node laser went away", "cont", configs=("lines",)))
+        out.append(Fault(f"sigstop_{node}", "stop", node, r"node laser stalled|node laser went away", "cont",
+                         configs=("lines",)))
     return out
 
 
@@ -119,20 +130,25 @@ def cause_texts(cell: Cell, n_events: int = 0, since_ns: int = 0) -> list[str]:
                                            if e.get("t_ns", 0) >= since_ns]
 
 
-def start_moving(cell: Cell, timeout_s: float = 30.0) -> None:
-    cell.arm()
+def start_moving(cell: Cell, timeout_s: float = 30.0) -> threading.Thread:
+    """Start the cell as `servocell run` does (Cell.run: its ARM, and its watch of the nodes' health
+    and liveliness, which stops the cell) in a thread; returns once the arm moves."""
+    out: dict = {}
+    run = threading.Thread(target=lambda: out.update(report=cell.run(None, exit_on_convergence=False)),
+                           daemon=True, name="cell-run")
+    run.start()
     if not cell.wait_running(timeout_s):
         raise RuntimeError(f"the cell did not arm: {cell.node_health('arm')}")
     emu = cell.plan.truth["emulator"]
     if not cell.wait(lambda: emu_speed(emu.state()) > 0.01, 10.0):
         raise RuntimeError(f"the arm did not move: {cell.node_health('arm')}")
+    return run
 
 
-def moving_state(cell: Cell, fast: float = 0.1, timeout_s: float = 5.0) -> dict:
+def moving_state(emu, fast: float = 0.1, timeout_s: float = 5.0) -> dict:
     """The emulator's state once the arm moves at speed (> ``fast`` m/s + rad/s: the worst cases are
     at speed, and a stale-twist stop under load may have it at rest or ramping up for a moment), else
     after timeout_s once it moves at all (> 0.01): the fault is injected right after it."""
-    emu = cell.plan.truth["emulator"]
     end = time.monotonic() + timeout_s
     while True:
         st = emu.state()
@@ -140,7 +156,7 @@ def moving_state(cell: Cell, fast: float = 0.1, timeout_s: float = 5.0) -> dict:
         if sp > fast or (sp > 0.01 and time.monotonic() > end):
             return st
         if time.monotonic() > end + 5.0:
-            raise RuntimeError(f"the arm is not moving: {cell.node_health('arm').get('reason')}")
+            raise RuntimeError(f"the arm is not moving: {st['events'][-3:]}")
         time.sleep(0.002)
 
 
@@ -174,12 +190,14 @@ def inject(cell: Cell, f: Fault) -> dict:
     return {}
 
 
-def measure_to_rest(cell: Cell, t_inject_ns: int, n_events: int, cause: str, p0: np.ndarray, R0: np.ndarray, timeout_s: float = 5.0,
-                    cause_timeout_s: float = 15.0) -> dict:
-    """Poll the emulator until the arm is at rest (and the cause is reported, up to cause_timeout_s)."""
-    emu = cell.plan.truth["emulator"]
-    pat = re.compile(cause)
+def measure_to_rest(emu, t_inject_ns: int, causes, cause: str | None, p0: np.ndarray, R0: np.ndarray,
+                    timeout_s: float = 5.0, cause_timeout_s: float = 15.0, hold_s: float = 0.0) -> dict:
+    """Poll the emulator until the arm is at rest (and the cause is reported, up to cause_timeout_s:
+    a ``causes()`` text matching ``cause``; None: not awaited). ``hold_s``: the rest counts once it
+    lasted that long without a break (its start is the time to rest)."""
+    pat = re.compile(cause) if cause is not None else None
     t_rest = None
+    t_still = None  # since when the arm has been still
     t_cause = None
     path = 0.0
     angle = 0.0
@@ -200,16 +218,17 @@ def measure_to_rest(cell: Cell, t_inject_ns: int, n_events: int, cause: str, p0:
             angle += float(rotation_angle(R_prev.T @ T[:3, :3]))
             p_prev, R_prev = p, T[:3, :3]
             max_speed = max(max_speed, float(np.linalg.norm(st["tcp_twist"][:3])))
-            if sp < REST:
-                t_rest = now
+            t_still = (t_still or now) if sp < REST else None
+            if t_still is not None and (now - t_still) * 1e-9 >= hold_s:
+                t_rest = t_still
                 rest_poll_hz = polls / max((now - t_poll0) * 1e-9, 1e-9)
                 st_rest = st
-        if t_cause is None:
-            hit = next((t for t in cause_texts(cell, n_events, t_inject_ns) if pat.search(t)), None)
+        if t_cause is None and pat is not None:
+            hit = next((t for t in causes() if pat.search(t)), None)
             if hit is not None:
                 t_cause, cause_text = now, hit
         elapsed = (now - t_inject_ns) * 1e-9
-        if t_rest is not None and (t_cause is not None or elapsed > cause_timeout_s):
+        if t_rest is not None and (t_cause is not None or pat is None or elapsed > cause_timeout_s):
             break
         if t_rest is None and elapsed > timeout_s:
             rest_poll_hz = polls / max((now - t_poll0) * 1e-9, 1e-9)
@@ -268,10 +287,15 @@ def rearm(cell: Cell, f: Fault, info: dict) -> bool | None:
     return cell.wait(lambda: emu_speed(emu.state()) > 0.005, 10.0)
 
 
+RUNTIME_KEYS = ("nodes_exit_ms", "nodes_logged", "tmp_left", "tmp_left_after_next_start", "motion_cmds_while_stopped",
+                "operator_rc", "operator_cli_ms", "rest_after_sigstop_ms", "still_at_rest", "after_sigcont",
+                "sane_after_sigcont")
 _PORT = [23000 + (os.getpid() * 53) % 6000]
 
 
 def trial(f: Fault, config: Path, settle_s: float = 0.3) -> dict:
+    if f.kind == "runtime":
+        return runtime_trial(f, config, settle_s)
     _PORT[0] += 20
     plan = plan_cell(load_config(config), base_port=_PORT[0])
     link = CameraFaultLink() if f.kind == "camera" else None
@@ -290,20 +314,20 @@ def trial(f: Fault, config: Path, settle_s: float = 0.3) -> dict:
     cell.fault_link = link
     cell.net = net
     info: dict = {}
+    run = None
     try:
         cell.start()
-        start_moving(cell)
+        run = start_moving(cell)
         time.sleep(settle_s)
-        st0 = moving_state(cell)
-        T0 = np.asarray(st0["T_base_tcp"], float)
-        speed0 = float(np.linalg.norm(st0["tcp_twist"][:3]))
-        omega0 = float(np.linalg.norm(st0["tcp_twist"][3:]))
+        emu = cell.plan.truth["emulator"]
+        st0 = moving_state(emu)
         n_events = len(cell.events)
         t_inj = time.monotonic_ns()
         info = inject(cell, f)
-        out = measure_to_rest(cell, t_inj, n_events, f.cause, T0[:3, 3], T0[:3, :3])
-        out["speed_at_injection_m_s"] = speed0
-        out["angular_speed_at_injection_rad_s"] = omega0
+        out = measure_to_rest(emu, t_inj, lambda: cause_texts(cell, n_events, t_inj), f.cause,
+                              *_pose(st0))
+        out.update(_speeds(st0))
+        out["run_ended"] = not run.is_alive()  # Cell.run's watch stopped the cell (a stop it saw, or its own)
         out["rearm_ok"] = rearm(cell, f, info)
         out["stop_events"] = [e["reason"] for e in cell.node_health("arm").get("stop_events", [])][-5:]
         out["events"] = list(cell.events)[-8:]
@@ -316,11 +340,112 @@ def trial(f: Fault, config: Path, settle_s: float = 0.3) -> dict:
                 except (OSError, TypeError):
                     pass
         cell.close()
+        if run is not None:
+            run.join(5.0)
         if link is not None:
             link.close()
         if net is not None:
             net.close()
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _pose(st: dict) -> tuple[np.ndarray, np.ndarray]:
+    T = np.asarray(st["T_base_tcp"], float)
+    return T[:3, 3], T[:3, :3]
+
+
+def _speeds(st: dict) -> dict:
+    return {"speed_at_injection_m_s": float(np.linalg.norm(st["tcp_twist"][:3])),
+            "angular_speed_at_injection_rad_s": float(np.linalg.norm(st["tcp_twist"][3:]))}
+
+
+def runtime_trial(f: Fault, config: Path, settle_s: float = 0.3) -> dict:
+    """The runtime itself: `servocell run` in a subprocess, its emulator outliving it
+    (sim.processes.RuntimeProcess); SIGKILL, or SIGSTOP with or without the operator's STOP to the
+    arm node, then SIGCONT. The cause is in the run's output: the nodes' logs after a kill, the
+    runtime's own after SIGCONT."""
+    _PORT[0] += 20
+    tmp = Path(tempfile.mkdtemp(prefix="servocell-faults-runtime-"))
+    (tmp / "tmp").mkdir()
+    rp = RuntimeProcess(["--config", str(config), "--duration", "300", "--no-exit-on-convergence",
+                         "--base-port", str(_PORT[0]), "--report", str(tmp / "report.json")], tmp / "tmp")
+    try:
+        rp.wait_running(90.0)
+        emu = rp.emulator
+        end = time.monotonic() + 20.0
+        while emu_speed(emu.state()) < 0.01:
+            if time.monotonic() > end:
+                raise RuntimeError(f"the arm did not move: {rp.output[-2000:]}")
+            time.sleep(0.005)
+        time.sleep(settle_s)
+        st0 = moving_state(emu)
+        t_inj = time.monotonic_ns()
+        out = _speeds(st0)
+        if f.target == "kill":
+            os.kill(rp.proc.pid, signal.SIGKILL)
+            out.update(measure_to_rest(emu, t_inj, lambda: [h[1]] if (h := rp.first(f.cause, t_inj)) else [],
+                                       f.cause, *_pose(st0)))
+            rp.proc.wait(5.0)  # reaped (as by its shell): its pid is free for the next start's check
+            nodes_gone = wait_until(lambda: not [q for q in rp.nodes() if alive(q)], 15.0, 0.01)
+            out["nodes_exit_ms"] = (time.monotonic_ns() - t_inj) * 1e-6 if nodes_gone else None
+            out["nodes_logged"] = sorted(n for n in rp.endpoints
+                                         if rp.first(rf"node {n}: the runtime \(pid \d+\) is gone", t_inj))
+            left = sorted(q.name for q in rp.tmpdir.iterdir())
+            for name in left:  # what the next start does (drivers.files.run_directory)
+                remove_stale_run_directories(name.split(f"{rp.proc.pid}-")[0], str(rp.tmpdir))
+            out["tmp_left"] = left
+            out["tmp_left_after_next_start"] = sorted(q.name for q in rp.tmpdir.iterdir())
+            out["rearm_ok"] = None
+            return out
+        os.kill(rp.proc.pid, signal.SIGSTOP)
+        if f.target == "stop_operator":
+            time.sleep(0.5)  # the cell servos on, unsupervised, until the operator acts
+            out["motion_cmds_while_stopped"] = emu.state()["last_motion_cmd_ns"] > t_inj
+            t_op = time.monotonic_ns()
+            op: dict = {}
+
+            def operator_stop() -> None:  # `servocell operator stop --connect <the arm node's endpoint>`
+                op["r"] = rp.operator("stop", rp.endpoints["arm"])
+                op["ms"] = (time.monotonic_ns() - t_op) * 1e-6
+
+            th = threading.Thread(target=operator_stop)
+            th.start()
+            st1 = emu.state()
+            out.update(measure_to_rest(emu, t_op, lambda: [], None, *_pose(st1)))
+            th.join(30.0)
+            out["operator_rc"] = op["r"].returncode if "r" in op else None
+            out["operator_cli_ms"] = op.get("ms")  # the command's whole run: Zenoh, TLS, 0.3 s, 3 sends
+            out["rest_after_sigstop_ms"] = out["rest_ms"] + (t_op - t_inj) * 1e-6 if out["rest_ms"] else None
+        else:  # nobody acts: the cell goes on servoing to its goal
+            out.update(measure_to_rest(emu, t_inj, lambda: [], None, *_pose(st0), timeout_s=60.0, hold_s=1.0))
+        time.sleep(0.5)
+        out["still_at_rest"] = emu_speed(emu.state()) < REST
+        t_cont = time.monotonic_ns()
+        os.kill(rp.proc.pid, signal.SIGCONT)
+        moved = False
+        with contextlib.suppress(ConnectionError, OSError):  # until the runtime closes its emulator
+            while rp.proc.poll() is None:
+                st = emu.state()
+                moved = moved or st["last_motion_cmd_ns"] > t_cont or emu_speed(st) > REST
+                time.sleep(0.01)
+        code = rp.proc.wait(30.0)
+        hit = rp.first(f.cause, t_cont)
+        out["cause_reported"] = hit is not None
+        out["cause_ms"] = (hit[0] - t_cont) * 1e-6 if hit else None  # from the SIGCONT
+        out["cause"] = hit[1] if hit else None
+        rep = json.loads((tmp / "report.json").read_text()) if (tmp / "report.json").exists() else {}
+        arm = rep.get("nodes", {}).get("arm", {})
+        out["after_sigcont"] = {"exit_code": code, "moved": moved, "arm_operator": arm.get("operator"),
+                                "stop_events": [e["reason"] for e in rep.get("stop_events", [])][-3:],
+                                "final": rep.get("final"), "tmp_left": sorted(q.name for q in rp.tmpdir.iterdir())}
+        # sane: the run ended by itself, nothing moved after SIGCONT, the arm node stopped (a new run to move)
+        out["rearm_ok"] = None
+        out["sane_after_sigcont"] = (code == 0 and not moved and arm.get("operator") == "stopped"
+                                     and hit is not None)
+        return out
+    finally:
+        rp.close()
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def bound(config: Path) -> dict:
@@ -366,12 +491,29 @@ def table(results: dict, b: dict) -> None:
             "cause_reported": f"{sum(r['cause_reported'] for r in ok)}/{len(ok)}",
             "cause_max_ms": max(causes) if causes else None,
             "rearm": "n/a" if all(x is None for x in rearms) else f"{sum(bool(x) for x in rearms)}/{len(ok)}",
-            # the distance at the cell's speed limit for the measured max time (no deceleration credited)
-            "at_limit_mm": max(rest) * b["max_linear_speed_m_s"] if rest else None}
+            # the distance at the cell's speed limit for the measured max time (no deceleration credited);
+            # none for a cell left servoing unsupervised (it moves as its task commands, to its goal)
+            "at_limit_mm": max(rest) * b["max_linear_speed_m_s"] if rest and not n.endswith("_unattended") else None}
+        rt = [r for r in ok if "sane_after_sigcont" in r or "nodes_exit_ms" in r]
+        if rt:
+            exits = [r["nodes_exit_ms"] for r in rt if r.get("nodes_exit_ms") is not None]
+            s["runtime"] = {
+                "nodes_exit_max_ms": max(exits) if exits else None,
+                "nodes_logged": sorted({x for r in rt for x in r.get("nodes_logged", [])}),
+                "tmp_left_after_next_start": sorted({x for r in rt for x in r.get("tmp_left_after_next_start", [])}),
+                "sane_after_sigcont": f"{sum(bool(r.get('sane_after_sigcont')) for r in rt)}/{len(rt)}"
+                if any("sane_after_sigcont" in r for r in rt) else None,
+                "operator_cli_max_ms": max((r["operator_cli_ms"] for r in rt if r.get("operator_cli_ms")), default=None),
+                "rest_after_sigstop_max_ms": max((r["rest_after_sigstop_ms"] for r in rt
+                                                  if r.get("rest_after_sigstop_ms")), default=None),
+                "path_max_mm": s["path_max_mm"]}
         print(f"{n:22s} {s['n']:2d} {_fmt(s['rest_p50_ms']):>8s} {_fmt(s['rest_max_ms']):>8s} "
               f"{_fmt(s['path_max_mm'], '.1f'):>8s} {_fmt(s['rotation_max_deg'], '.2f'):>7s} {_fmt(s['stop_cmd_max_ms']):>12s} {s['cause_reported']:>5s} "
               f"{_fmt(s['cause_max_ms']):>9s} {s['rearm']:>6s} {_fmt(s['at_limit_mm']):>8s}"
               + (f"  ({s['errors']} errors)" if s["errors"] else "") + (f"  ({never} never at rest)" if never else ""))
+    for n, res in results.items():
+        if "runtime" in res["summary"]:
+            print(f"{n}: {res['summary']['runtime']}")
     print(f"\nbound at [arm] max_linear_speed {b['max_linear_speed_m_s']} m/s: live arm node / URArm child: data "
           f"age {b['max_data_age_s'] * 1e3:.0f} ms + decel {b['decel_s'] * 1e3:.0f} ms -> {b['bound_data_age_mm']:.0f} mm; "
           f"dead client: watchdog {b['watchdog_s'] * 1e3:.0f} ms + decel -> {b['bound_watchdog_mm']:.0f} mm "
@@ -432,6 +574,9 @@ def main(argv=None) -> int:
                   f"{r['speed_at_injection_m_s'] * 1e3:.0f} mm/s {r['angular_speed_at_injection_rad_s']:.3f} rad/s, "
                   f"controller stop {_fmt(r['controller_stop_cmd_ms'])} ms, cause {r['cause']!r} at {_fmt(r['cause_ms'])} ms, "
                   f"re-arm {r['rearm_ok']}, poll {r['poll_hz']:.0f} Hz"), file=sys.stderr, flush=True)
+            extra = {k: r[k] for k in RUNTIME_KEYS if k in r}
+            if extra:
+                print(f"    {extra}", file=sys.stderr, flush=True)
         results[n] = {"config": str(cfg), "runs": runs}
         if a.json:  # after each fault: a run cut short keeps what it measured
             write_json(a.json, results, t_start)

@@ -15,6 +15,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 from servocell.sim.ur_controller import OWNER_ENV
@@ -122,7 +123,8 @@ class RuntimeProcess:
     emulator outlives it: the emulator goes with this process instead ($SERVOCELL_UR_EMULATOR_OWNER),
     so that the arm can be watched at the emulator after the runtime is killed. ``tmpdir``: the run's
     temporary folder (TMPDIR: what it and its nodes leave there can be listed). Its output (stdout
-    and stderr, the nodes' logs included) is read into ``lines``.
+    and stderr, the nodes' logs included) is read into ``lines``, each line's arrival (monotonic ns)
+    into ``stamps``.
 
     After :meth:`wait_running`: ``pids`` (the runtime's descendants then), ``emulator`` (its
     :class:`EmulatorControl`), ``endpoints`` (node name -> its Zenoh endpoint), ``keys`` (an
@@ -135,6 +137,7 @@ class RuntimeProcess:
         self.proc = subprocess.Popen([*SERVOCELL, "run", *args], stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True)
         self.lines: list[str] = []
+        self.stamps: list[int] = []
         self._running = threading.Event()
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -145,6 +148,7 @@ class RuntimeProcess:
 
     def _read(self) -> None:
         for line in self.proc.stdout:
+            self.stamps.append(time.monotonic_ns())
             self.lines.append(line)
             if "cell running" in line:
                 self._running.set()
@@ -152,6 +156,14 @@ class RuntimeProcess:
     @property
     def output(self) -> str:
         return "".join(self.lines)
+
+    def first(self, pattern: str, since_ns: int = 0) -> tuple[int, str] | None:
+        """The first output line that arrived from since_ns on and matches ``pattern``: (its arrival, it)."""
+        pat = re.compile(pattern)
+        for t, line in zip(list(self.stamps), list(self.lines)):
+            if t >= since_ns and pat.search(line):
+                return t, line.strip()
+        return None
 
     def wait_running(self, timeout_s: float = 60.0) -> "RuntimeProcess":
         """Wait for the cell to run; then find its processes, emulator, endpoints and keys."""
