@@ -441,6 +441,9 @@ class Cell:
             time.sleep(0.05)
         self.stop("run finished")
         time.sleep(0.3)  # the last health reports
+        if "arm" not in self.lost_nodes:  # its word that it stopped (after the runtime was suspended, the
+            # nodes' links to it come back after its STOP went out: the repeat, 0.5 s later, reaches them)
+            self.wait(lambda: self.node_health("arm").get("operator") == OperatorMode.STOPPED, 2.0)
         return self.report(time.monotonic() - t_start)
 
     def progress_line(self) -> str:
