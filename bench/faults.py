@@ -66,7 +66,8 @@ def _faults() -> list[Fault]:
                      r"features|node camera_cam0 went away|stale twist|no twist", "cont"))
     out.append(Fault("sigstop_tracker", "stop", "tracker", r"features|node tracker went away|stale twist|no twist", "cont"))
     out.append(Fault("sigstop_servo", "stop", "servo", r"no twist|stale twist|node servo went away", "cont"))
-    out.append(Fault("sigstop_arm", "stop", "arm", r"node arm went away|node arm stalled|" + ARM_FAULT, "cont"))
+    out.append(Fault("sigstop_arm", "stop", "arm", r"node arm went away|node arm stalled|" + ARM_FAULT,
+                     "cont"))
     out.append(Fault("sigkill_urarm_child", "child_kill", "arm", ARM_FAULT, "arm"))
     out.append(Fault("sigstop_urarm_child", "child_stop", "arm", ARM_FAULT + r"|watchdog", "cont"))
     out.append(Fault("protective_stop", "control", "protective_stop", r"protective", "arm"))
@@ -91,8 +92,8 @@ def _faults() -> list[Fault]:
     # an operator STOP sent to the arm node directly, stopped with nobody acting
     out.append(Fault("sigkill_runtime", "runtime", "kill", r"node arm: the runtime \(pid \d+\) is gone", ""))
     out.append(Fault("sigstop_runtime", "runtime", "stop_operator", r"the runtime itself was suspended", ""))
-    out.append(Fault("sigstop_runtime_unattended", "runtime", "stop_unattended", r"the runtime itself was suspended",
-                     ""))
+    out.append(Fault("sigstop_runtime_unattended", "runtime", "stop_unattended",
+                     r"the runtime itself was suspended", ""))
     for node in ("laser",):  # only in the lines cell
         out.append(Fault(f"sigkill_{node}", "kill", node, NODE_CAUSE.format(node=node), "", configs=("lines",)))
         out.append(Fault(f"sigstop_{node}", "stop", node, r"node laser stalled|node laser went away", "cont",
@@ -287,9 +288,9 @@ def rearm(cell: Cell, f: Fault, info: dict) -> bool | None:
     return cell.wait(lambda: emu_speed(emu.state()) > 0.005, 10.0)
 
 
-RUNTIME_KEYS = ("nodes_exit_ms", "nodes_logged", "tmp_left", "tmp_left_after_next_start", "motion_cmds_while_stopped",
-                "operator_rc", "operator_cli_ms", "rest_after_sigstop_ms", "still_at_rest", "after_sigcont",
-                "sane_after_sigcont")
+RUNTIME_KEYS = ("nodes_exit_ms", "nodes_logged", "tmp_left", "tmp_left_after_next_start",
+                "motion_cmds_while_stopped", "operator_rc", "operator_cli_ms", "rest_after_sigstop_ms",
+                "still_at_rest", "after_sigcont", "sane_after_sigcont")
 _PORT = [23000 + (os.getpid() * 53) % 6000]
 
 
@@ -437,7 +438,8 @@ def runtime_trial(f: Fault, config: Path, settle_s: float = 0.3) -> dict:
         arm = rep.get("nodes", {}).get("arm", {})
         out["after_sigcont"] = {"exit_code": code, "moved": moved, "arm_operator": arm.get("operator"),
                                 "stop_events": [e["reason"] for e in rep.get("stop_events", [])][-3:],
-                                "final": rep.get("final"), "tmp_left": sorted(q.name for q in rp.tmpdir.iterdir())}
+                                "final": rep.get("final"),
+                                "tmp_left": sorted(q.name for q in rp.tmpdir.iterdir())}
         # sane: the run ended by itself, nothing moved after SIGCONT, the arm node stopped (a new run to move)
         out["rearm_ok"] = None
         out["sane_after_sigcont"] = (code == 0 and not moved and arm.get("operator") == "stopped"
@@ -493,17 +495,20 @@ def table(results: dict, b: dict) -> None:
             "rearm": "n/a" if all(x is None for x in rearms) else f"{sum(bool(x) for x in rearms)}/{len(ok)}",
             # the distance at the cell's speed limit for the measured max time (no deceleration credited);
             # none for a cell left servoing unsupervised (it moves as its task commands, to its goal)
-            "at_limit_mm": max(rest) * b["max_linear_speed_m_s"] if rest and not n.endswith("_unattended") else None}
+            "at_limit_mm": (max(rest) * b["max_linear_speed_m_s"] if rest and not n.endswith("_unattended")
+                            else None)}
         rt = [r for r in ok if "sane_after_sigcont" in r or "nodes_exit_ms" in r]
         if rt:
             exits = [r["nodes_exit_ms"] for r in rt if r.get("nodes_exit_ms") is not None]
             s["runtime"] = {
                 "nodes_exit_max_ms": max(exits) if exits else None,
                 "nodes_logged": sorted({x for r in rt for x in r.get("nodes_logged", [])}),
-                "tmp_left_after_next_start": sorted({x for r in rt for x in r.get("tmp_left_after_next_start", [])}),
+                "tmp_left_after_next_start": sorted({x for r in rt
+                                                     for x in r.get("tmp_left_after_next_start", [])}),
                 "sane_after_sigcont": f"{sum(bool(r.get('sane_after_sigcont')) for r in rt)}/{len(rt)}"
                 if any("sane_after_sigcont" in r for r in rt) else None,
-                "operator_cli_max_ms": max((r["operator_cli_ms"] for r in rt if r.get("operator_cli_ms")), default=None),
+                "operator_cli_max_ms": max((r["operator_cli_ms"] for r in rt if r.get("operator_cli_ms")),
+                                           default=None),
                 "rest_after_sigstop_max_ms": max((r["rest_after_sigstop_ms"] for r in rt
                                                   if r.get("rest_after_sigstop_ms")), default=None),
                 "path_max_mm": s["path_max_mm"]}

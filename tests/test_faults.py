@@ -534,7 +534,7 @@ def test_killing_the_runtime_stops_the_arm_every_node_exits_saying_why_and_the_n
     assert not list(rp.tmpdir.iterdir())
 
 
-def test_a_stopped_runtime_servos_on_until_the_operator_stops_the_arm_node_and_sigcont_ends_it(runtime, tmp_path):
+def test_a_sigstopped_runtime_the_operator_stops_the_arm_node_and_sigcont_ends_the_run(runtime, tmp_path):
     rp, emu = runtime, runtime.emulator
     t_stop = time.monotonic_ns()
     os.kill(rp.proc.pid, signal.SIGSTOP)  # the runtime is not on the command path: the cell goes on
