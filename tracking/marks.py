@@ -43,6 +43,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import ConvexHull, QhullError
 
+from servocell.tracking.blobs import BlobParams, Blobs, detect_blobs, detect_blobs_in_windows
+
 
 # A blob larger than this many times the median blob area is two (or more) marks merged.
 MERGED_AREA_RATIO = 1.6
@@ -260,6 +262,10 @@ class MarkTracker:
         self.initialised = True
         return res
 
+    def predict(self) -> np.ndarray:
+        """(n, 2) px: where each mark is looked for in the next frame (see :meth:`_predict`)."""
+        return self._predict()
+
     def _predict(self) -> np.ndarray:
         """Seen marks: constant velocity. Lost marks: their last known position, carried along by
         the frame-to-frame homography of the seen marks (incremental, so depth parallax between
@@ -336,3 +342,92 @@ class MarkTracker:
         return TrackState(pts, ~out, lost=np.flatnonzero(was & ~now).tolist(),
                           refound=np.flatnonzero(~was & now).tolist(), ambiguous=ambiguous, merged=merged,
                           crowded=np.flatnonzero(crowd).tolist(), held=np.flatnonzero(now & out).tolist())
+
+
+class MarkDetector:
+    """The blobs a :class:`MarkTracker` is given, frame after frame (``impl="fast"``): detected only in
+    windows around the marks' predictions (:func:`~servocell.tracking.blobs.detect_blobs_in_windows`)
+    while every mark is tracked, in the whole image (:func:`~servocell.tracking.blobs.detect_blobs`,
+    ``impl="reference"``: always) otherwise:
+
+    - the first frame, and while the tracker is not initialised (the matching needs every blob);
+    - the frame after one where a mark was not seen (lost, merged, ambiguous): while a mark has no
+      blob within its gate the tracker's assignment (its costs capped at 10 gates) can depend on
+      blobs as far as 10 gates away, and a mark is re-found wherever its carried prediction is;
+    - every ``full_every`` frames (default 60: once a second at 60 Hz), to refresh the threshold (the
+      automatic threshold is the whole image's: the windows use the one of the last whole-image
+      detection; with ``params.threshold`` set it is that one) and see any blob far from the marks;
+    - when a window does not settle (a component cut by its side that growing the window does not
+      take in).
+
+    Why the windows are enough: the tracker gives a mark only a blob within ``gate_px`` of the mark's
+    prediction, and the windows are exactly those predictions (:meth:`MarkTracker.predict`). A
+    window's half-size is gate_px + r + crowd_margin_px + 2 px, r the radius (as a disc) of the largest
+    blob of the last frame: every blob whose centroid is within the gate has a pixel in it, and so has
+    every blob near enough to crowd the mark's own blob; each such blob is detected whole and exactly
+    as in the whole image (windows grow to take in what their sides cut). The tracker's checks are
+    then the same: the gate, the ambiguity ratio (on the predictions), merged blobs (the area against
+    the median of the blobs given: the marks' blobs, plus any spurious blob far from every mark in the
+    whole image), crowding. What differs: blobs far from every mark are not seen (they enter the
+    merge median and, with keep_at_least, the order in which crowded marks are handed back), and on
+    the frame a mark is lost the capped costs above (then the next frame is a whole-image one).
+    ``full``: whether the last call detected in the whole image; ``counts``: frames of each kind."""
+
+    def __init__(self, tracker: MarkTracker, params: BlobParams | None = None, full_every: int = 60,
+                 impl: str = "fast"):
+        if impl not in ("fast", "reference"):
+            raise ValueError(f"MarkDetector: impl must be 'fast' or 'reference', got {impl!r}")
+        if isinstance(full_every, bool) or not isinstance(full_every, (int, np.integer)) or full_every < 1:
+            raise ValueError(f"MarkDetector: full_every must be an integer >= 1, got {full_every!r}")
+        self.tracker = tracker
+        self.params = params or BlobParams()
+        self.full_every = int(full_every)
+        self.reference = impl == "reference"
+        self.threshold: float | None = None  # of the last whole-image detection
+        self.radius_px = 0.0  # the largest blob's radius (as a disc) in the last frame
+        self._since_full = 0
+        self.full = True
+        self.why_full = ""
+        self.counts = {"full": 0, "windows": 0, "unsettled": 0}
+
+    def windows(self) -> np.ndarray:
+        """(n, 4) [x0, y0, x1, y1) px: the window around each mark's prediction."""
+        tr = self.tracker
+        half = tr.gate_px + self.radius_px + (tr.crowd_margin_px or 0.0) + 2.0
+        pred = tr.predict()
+        return np.concatenate([np.floor(pred - half), np.ceil(pred + half) + 1], axis=1)
+
+    def _full_reason(self) -> str:
+        tr = self.tracker
+        if self.reference:
+            return "reference"
+        if not tr.initialised:
+            return "tracker not initialised"
+        if self.threshold is None:
+            return "first frame"
+        if not np.all(np.isfinite(tr.points)):
+            return "a mark was not seen at the last frame"
+        if self._since_full + 1 >= self.full_every:
+            return "periodic"
+        return ""
+
+    def detect(self, image: np.ndarray) -> Blobs:
+        """The blobs of this frame (call :meth:`MarkTracker.update` with them before the next frame)."""
+        why = self._full_reason()
+        b = None
+        if not why:
+            b = detect_blobs_in_windows(image, self.windows(), self.threshold, self.params)
+            if b is None:
+                why = "a window did not settle"
+                self.counts["unsettled"] += 1
+        if b is None:
+            b = detect_blobs(image, self.params)
+            self.threshold = b.threshold
+            self._since_full = 0
+            self.counts["full"] += 1
+        else:
+            self._since_full += 1
+            self.counts["windows"] += 1
+        self.full, self.why_full = bool(why), why
+        self.radius_px = float(np.sqrt(b.areas.max() / np.pi)) if len(b) else 0.0
+        return b
