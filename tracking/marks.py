@@ -209,7 +209,11 @@ class MarkTracker:
     """
 
     def __init__(self, desired: np.ndarray, gate_px: float = 12.0, ambiguity_ratio: float = 1.5,
-                 crowd_margin_px: float | None = None, hold_frames: int = 0, keep_at_least: int = 0):
+                 crowd_margin_px: float | None = None, hold_frames: int = 0, keep_at_least: int = 0,
+                 impl: str = "fast"):
+        if impl not in ("fast", "reference"):
+            raise ValueError(f"MarkTracker: impl must be 'fast' or 'reference', got {impl!r}")
+        self.reference = impl == "reference"  # the per-pair loop of the assignment's checks (before issue 18)
         self.desired = np.asarray(desired, float)
         self.n = len(self.desired)
         self.gate_px = float(gate_px)
@@ -291,7 +295,14 @@ class MarkTracker:
         blobs = np.asarray(blobs, float).reshape(-1, 2)
         if areas is not None and len(areas) != len(blobs):
             raise ValueError(f"MarkTracker.update: {len(areas)} areas for {len(blobs)} blobs")
-        is_merged = merged_blobs(areas) if areas is not None else np.zeros(len(blobs), dtype=bool)
+        if areas is None:
+            is_merged = np.zeros(len(blobs), dtype=bool)
+        elif self.reference or len(areas) < 3:
+            is_merged = merged_blobs(areas)
+        else:  # merged_blobs with the median from one sort (the same value)
+            a = np.asarray(areas, dtype=float).reshape(-1)
+            srt = np.sort(a)
+            is_merged = a > MERGED_AREA_RATIO * (0.5 * (srt[(a.size - 1) // 2] + srt[a.size // 2]))
         merged: list[int] = []
         was = np.all(np.isfinite(self.points), axis=1)
         pred = self._predict()
@@ -303,18 +314,32 @@ class MarkTracker:
             P = np.where(valid_pred[:, None], pred, 1e9)
             D = np.linalg.norm(P[:, None] - blobs[None], axis=2)
             r, c = linear_sum_assignment(np.minimum(D, 10 * self.gate_px))
-            for i, j in zip(r, c):
-                if D[i, j] >= self.gate_px:
-                    continue
-                if is_merged[j]:
-                    merged.append(int(i))
-                    continue
-                others = np.delete(D[:, j], i)
-                if others.size and others.min() < self.ambiguity_ratio * D[i, j]:
-                    ambiguous.append(int(i))
-                    continue
-                new[i] = blobs[j]
-                blob_of[i] = j
+            if self.reference:
+                for i, j in zip(r, c):
+                    if D[i, j] >= self.gate_px:
+                        continue
+                    if is_merged[j]:
+                        merged.append(int(i))
+                        continue
+                    others = np.delete(D[:, j], i)
+                    if others.size and others.min() < self.ambiguity_ratio * D[i, j]:
+                        ambiguous.append(int(i))
+                        continue
+                    new[i] = blobs[j]
+                    blob_of[i] = j
+            else:  # the same checks for every pair at once
+                d = D[r, c]
+                near = d < self.gate_px
+                mer = near & is_merged[c]
+                amb = np.zeros(r.size, dtype=bool)
+                if self.n > 1:  # the nearest other prediction of each blob
+                    Dc = D[:, c]
+                    Dc[r, np.arange(r.size)] = np.inf
+                    amb = near & ~mer & (Dc.min(axis=0) < self.ambiguity_ratio * d)
+                acc = near & ~mer & ~amb
+                merged, ambiguous = r[mer].tolist(), r[amb].tolist()
+                new[r[acc]] = blobs[c[acc]]
+                blob_of[r[acc]] = c[acc]
         now = np.all(np.isfinite(new), axis=1)
         crowd = np.zeros(self.n, dtype=bool)
         gap = np.full(self.n, np.inf)

@@ -12,10 +12,9 @@ from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import Keys, Latest, data_publisher, put
 from servocell.cell.runtime.nodes.base import LoopStats, Node, percentiles_ms
 from servocell.cell.runtime.specs import TrackerNodeSpec
-from servocell.tracking.blobs import detect_blobs
 from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector, SpotTracker
 from servocell.tracking.lines import TrihedronTracker
-from servocell.tracking.marks import MarkTracker, MatchError
+from servocell.tracking.marks import MarkDetector, MarkTracker, MatchError
 
 
 class TrackerNode(Node):
@@ -33,6 +32,7 @@ class TrackerNode(Node):
         self.tracker = MarkTracker(np.asarray(spec.desired, float), gate_px=spec.gate_px)
         if spec.start_points is not None:
             self.tracker.start_at(np.asarray(spec.start_points, float))
+        self.detector = MarkDetector(self.tracker)  # in windows around the marks while all are tracked
 
     def _init_io(self, spec: TrackerNodeSpec, keys: Keys, session, key_out: str) -> None:
         super().__init__(spec.name, keys, session)
@@ -46,7 +46,9 @@ class TrackerNode(Node):
 
     def track(self, img: np.ndarray, m) -> bytes:
         """One frame (mono8) -> the encoded message to publish."""
-        detected = detect_blobs(img)
+        detected = self.detector.detect(img)
+        if self.detector.full:
+            self.counters["whole_image_detections"] += 1
         blobs = detected.centroids
         status = msg.FeatureStatus.TRACKING
         if not self.tracker.initialised:
