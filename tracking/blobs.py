@@ -335,9 +335,9 @@ WINDOW_GROW_ROUNDS = 4
 def detect_blobs_in_windows(image: np.ndarray, windows: np.ndarray, threshold: float,
                             params: BlobParams | None = None) -> Blobs | None:
     """The blobs of ``detect_blobs(image, BlobParams(threshold=threshold, ...))`` that have a pixel in
-    one of the windows (k, 4) [x0, y0, x1, y1) (pixels, clipped to the image), each the same blob
-    (the same component, area, peak, and centroid to float64 rounding; not in the same order): only
-    the windows' pixels are thresholded and labelled.
+    one of the windows (k, 4) [x0, y0, x1, y1) (pixels, clipped to the image; a window grown as below
+    may hold more), each the same blob (the same component, area, peak, and centroid to float64
+    rounding; not in the same order): only the windows' pixels are thresholded and labelled.
 
     The windows are laid side by side into one small image (a canvas), ``grow`` + 1 blank pixels
     between them, which is thresholded and labelled once. A component that touches a window's side

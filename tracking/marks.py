@@ -382,20 +382,27 @@ class MarkDetector:
     - every ``full_every`` frames (default 60: once a second at 60 Hz), to refresh the threshold (the
       automatic threshold is the whole image's: the windows use the one of the last whole-image
       detection; with ``params.threshold`` set it is that one) and see any blob far from the marks;
-    - when a window does not settle (a component cut by its side that growing the window does not
-      take in).
+    - when the windows' blobs do not settle the frame's assignment (below), or a window does not
+      settle (a component cut by its side that growing the window does not take in): the frame is
+      detected again in the whole image.
 
-    Why the windows are enough: the tracker gives a mark only a blob within ``gate_px`` of the mark's
-    prediction, and the windows are exactly those predictions (:meth:`MarkTracker.predict`). A
-    window's half-size is gate_px + r + crowd_margin_px + 2 px, r the radius (as a disc) of the largest
-    blob of the last frame: every blob whose centroid is within the gate has a pixel in it, and so has
-    every blob near enough to crowd the mark's own blob; each such blob is detected whole and exactly
-    as in the whole image (windows grow to take in what their sides cut). The tracker's checks are
-    then the same: the gate, the ambiguity ratio (on the predictions), merged blobs (the area against
-    the median of the blobs given: the marks' blobs, plus any spurious blob far from every mark in the
-    whole image), crowding. What differs: blobs far from every mark are not seen (they enter the
-    merge median and, with keep_at_least, the order in which crowded marks are handed back), and on
-    the frame a mark is lost the capped costs above (then the next frame is a whole-image one).
+    Why the windows are enough: a window's half-size R is gate_px + r + crowd_margin_px + 2 px, r the
+    radius (as a disc) of the largest blob of the last frame, around each mark's prediction
+    (:meth:`MarkTracker.predict`, what the tracker compares the blobs with): every blob whose centroid
+    is within a mark's gate has a pixel in its window, and so has every blob near enough to crowd the
+    mark's blob; each such blob is detected whole and exactly as in the whole image (windows grow to
+    take in what their sides cut). A blob with no pixel in the windows is then more than R - grow - 1
+    (R') from every prediction (its centroid is a weighted mean of the pixels within ``grow`` of it:
+    for a compact blob, inside its grown box), its capped cost in the tracker's assignment at least R'. The windows'
+    blobs are taken when their assignment (the tracker's: costs min(D, 10 gates)) gives every mark a
+    blob within its gate at a total cost C below R' + sum(m) - max(m), m the mark's distance to its
+    nearest blob: then any assignment that used an unseen blob would cost more than C, so the whole
+    image's assignment is the windows' one. Otherwise (a mark left without a blob in its gate, a jump
+    that brings a mark's blob in a neighbour's window) the frame is detected in the whole image. The
+    tracker's checks are then the same: the gate, the ambiguity ratio (on the predictions), merged
+    blobs (area against the median of the blobs given), crowding. What differs: blobs far from every
+    mark are not seen, so they do not enter the merge median, nor (with keep_at_least) the order in
+    which crowded marks are handed back.
     ``full``: whether the last call detected in the whole image; ``counts``: frames of each kind."""
 
     def __init__(self, tracker: MarkTracker, params: BlobParams | None = None, full_every: int = 60,
@@ -415,12 +422,30 @@ class MarkDetector:
         self.why_full = ""
         self.counts = {"full": 0, "windows": 0, "unsettled": 0}
 
-    def windows(self) -> np.ndarray:
-        """(n, 4) [x0, y0, x1, y1) px: the window around each mark's prediction."""
+    def half_size(self) -> float:
+        """px: the windows' half-size R (gate + largest blob radius + crowding margin + 2)."""
         tr = self.tracker
-        half = tr.gate_px + self.radius_px + (tr.crowd_margin_px or 0.0) + 2.0
-        pred = tr.predict()
+        return tr.gate_px + self.radius_px + (tr.crowd_margin_px or 0.0) + 2.0
+
+    def windows(self, pred: np.ndarray | None = None) -> np.ndarray:
+        """(n, 4) [x0, y0, x1, y1) px: the window around each mark's prediction."""
+        half = self.half_size()
+        pred = self.tracker.predict() if pred is None else pred
         return np.concatenate([np.floor(pred - half), np.ceil(pred + half) + 1], axis=1)
+
+    def _settled(self, pred: np.ndarray, b: Blobs) -> bool:
+        """Whether the whole image's assignment is the windows' blobs' one (see the class doc)."""
+        tr = self.tracker
+        if len(b) < tr.n:
+            return False
+        D = np.linalg.norm(pred[:, None] - b.centroids[None], axis=2)
+        r, c = linear_sum_assignment(np.minimum(D, 10 * tr.gate_px))
+        d = D[r, c]
+        if d.max() >= tr.gate_px:
+            return False
+        near = D.min(axis=1)
+        bound = min(self.half_size() - self.params.grow - 1, 10 * tr.gate_px)
+        return float(d.sum()) < bound + float(near.sum() - near.max())
 
     def _full_reason(self) -> str:
         tr = self.tracker
@@ -441,9 +466,13 @@ class MarkDetector:
         why = self._full_reason()
         b = None
         if not why:
-            b = detect_blobs_in_windows(image, self.windows(), self.threshold, self.params)
+            pred = self.tracker.predict()
+            b = detect_blobs_in_windows(image, self.windows(pred), self.threshold, self.params)
             if b is None:
                 why = "a window did not settle"
+            elif not self._settled(pred, b):
+                why, b = "the windows' blobs do not settle the assignment", None
+            if b is None:
                 self.counts["unsettled"] += 1
         if b is None:
             b = detect_blobs(image, self.params)
