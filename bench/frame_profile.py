@@ -5,18 +5,22 @@ the reference one (the previous code path) in the same process, run after run in
     python bench/frame_profile.py [--task points|lines|both] [--frames 600] [--repeats 3] [--clock cpu|wall]
                                   [--json OUT]
 
-points (board12, pure_rotation): detect_blobs -> MarkTracker.update -> TwoHalfDServo.step.
+points (board12, pure_rotation): the tracker node's and the servo node's per-frame work without the
+bus: frame decode -> detect (MarkDetector: windows around the tracked marks; the reference: the
+whole image, detect_blobs) -> MarkTracker.update -> features encode -> features decode ->
+TwoHalfDServo.step, split into the estimator's calls (step: estimation, timed by wrapping
+servo.two_half_d.estimate_displacement) and the rest (step: law) -> twist encode.
 lines (trihedron + laser spot, lines_laser_generic): TrihedronTracker.update, LaserSpotDetector.detect,
 trihedron_orientations, LineServo.step.
-Reference: detect_blobs_per_blob (one Python iteration per blob, the implementation before issue 18)
-for points; for lines every stage's impl="reference" (TrihedronTracker, LaserSpotDetector,
+Reference for points: MarkDetector and MarkTracker with impl="reference" (the whole image, with the
+vectorised detect_blobs of issue 18's first step; the per-pair loop of the tracker's checks); for lines every stage's impl="reference" (TrihedronTracker, LaserSpotDetector,
 trihedron_orientations, LineServo: the code paths before issue 18). Figures: p50 / p99 ms over every
 timed frame; "sum" is the per-frame sum of the stages; ratio = current / reference. The frames play
 back and forth along the path so the trackers keep tracking, unpaced (no sleep); the line law's
 clock advances 1/60 s per frame. --clock cpu (the default) times each stage in CPU time of the
 process (every thread: OpenCV's too), which other jobs on a shared machine perturb far less than
 wall time (--clock wall). The load average is printed before and after (other jobs slow every
-stage: compare the ratios). lines also prints the Python-heap memory of one frame (tracemalloc).
+stage: compare the ratios). Both tasks print the Python-heap memory of one frame (tracemalloc).
 """
 
 from __future__ import annotations
@@ -32,41 +36,118 @@ import numpy as np
 
 # bench/latency.py's frames: run as a script, this file's directory is first on the import path
 from latency import _frames, _lines_frames
+from servocell.cell.runtime import messages as msg
+from servocell.servo import two_half_d
 from servocell.servo.line_laws import LineFeatures, LineLawConfig, LineServo
 from servocell.servo.params import TwoHalfDParams
 from servocell.servo.trihedron import trihedron_orientations
 from servocell.servo.two_half_d import TwoHalfDServo
-from servocell.tracking import blobs as blobs_mod
 from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
 from servocell.tracking.lines import TrihedronTracker
-from servocell.tracking.marks import MarkTracker
+from servocell.tracking.marks import MarkDetector, MarkTracker
 
 CLOCKS = {"cpu": time.process_time_ns, "wall": time.perf_counter_ns}
 clock = CLOCKS["cpu"]
 
 
-def points_run(data, n: int, reference: bool) -> tuple[dict, np.ndarray]:
+class _EstimatorClock:
+    """Times the estimator's calls inside TwoHalfDServo.step (the module's estimate_displacement,
+    wrapped here, servo/ untouched): the law is the step minus that."""
+
+    def __init__(self):
+        self.inner = two_half_d.estimate_displacement
+        self.last = 0
+
+    def __call__(self, *a, **kw):
+        t = clock()
+        try:
+            return self.inner(*a, **kw)
+        finally:
+            self.last += clock() - t
+
+
+POINTS_STAGES = ("frame decode", "detect", "MarkTracker.update", "features encode", "features decode",
+                 "step: estimation", "step: law", "twist encode")
+
+
+def _points_pipeline(data, reference: bool):
     imgs, desired, start_points, K_hat = data
-    detect = blobs_mod.detect_blobs_per_blob if reference else blobs_mod.detect_blobs
-    tr = MarkTracker(desired)
+    impl = "reference" if reference else "fast"
+    tr = MarkTracker(desired, impl=impl)
     tr.start_at(start_points)
+    det = MarkDetector(tr, impl=impl)
     servo = TwoHalfDServo(desired, K_hat, TwoHalfDParams.from_spec(TwoHalfDParams(z_star_hat=0.5).spec()))
-    t = {k: [] for k in ("detect_blobs", "MarkTracker.update", "TwoHalfDServo.step")}
+    frames = [msg.encode_frame(k + 1, k + 1, im, k + 1) for k, im in enumerate(imgs)]
+    return tr, det, servo, frames
+
+
+def _points_frame(tr, det, servo, data: bytes, k: int, t: dict | None, est: _EstimatorClock):
+    """One frame through the points path (the tracker node's and the servo node's per-frame work,
+    without the bus), each stage timed into ``t`` when given."""
+    marks = [clock()]
+    m = msg.decode(data, msg.MsgType.FRAME)
+    marks.append(clock())
+    b = det.detect(m.body.image)
+    marks.append(clock())
+    st = tr.update(b.centroids, b.areas)
+    marks.append(clock())
+    out = msg.encode_features(k, m.header.stamp_ns, st.points, m.header.seq)
+    marks.append(clock())
+    f = msg.decode(out, msg.MsgType.FEATURES)
+    marks.append(clock())
+    est.last = 0
+    cmd = servo.step(f.body.points)
+    marks.append(clock())
+    msg.encode_twist(k, f.header.stamp_ns, cmd.twist, frame_seq=f.header.seq)
+    marks.append(clock())
+    if t is not None:
+        d = np.diff(marks)
+        for name, v in zip(("frame decode", "detect", "MarkTracker.update", "features encode", "features decode"), d):
+            t[name].append(v)
+        t["step: estimation"].append(est.last)
+        t["step: law"].append(d[5] - est.last)
+        t["twist encode"].append(d[6])
+    return cmd.twist
+
+
+def points_run(data, n: int, reference: bool) -> tuple[dict, np.ndarray]:
+    tr, det, servo, frames = _points_pipeline(data, reference)
+    t = {k: [] for k in POINTS_STAGES}
     twists = []
-    for i in range(n):
-        img = imgs[i % len(imgs)]
-        a = clock()
-        b = detect(img)
-        c = clock()
-        st = tr.update(b.centroids)
-        d = clock()
-        tw = servo.step(st.points).twist
-        e = clock()
-        t["detect_blobs"].append(c - a)
-        t["MarkTracker.update"].append(d - c)
-        t["TwoHalfDServo.step"].append(e - d)
-        twists.append(np.asarray(tw, float))
+    est = _EstimatorClock()
+    two_half_d.estimate_displacement = est
+    try:
+        for i in range(n):
+            twists.append(np.asarray(_points_frame(tr, det, servo, frames[i % len(frames)], i + 1, t, est), float))
+    finally:
+        two_half_d.estimate_displacement = est.inner
+    if not reference:
+        points_run.counts = dict(det.counts)
     return t, np.array(twists)
+
+
+def points_allocations(data, frames: int = 60) -> dict:
+    """Python-heap memory of one frame of the points path (as lines_allocations)."""
+    import tracemalloc
+
+    out = {}
+    for name in ("reference", "current"):
+        tr, det, servo, enc = _points_pipeline(data, name == "reference")
+        est = _EstimatorClock()
+        peak, kept = [], []
+        tracemalloc.start()
+        for i in range(frames + 5):
+            tracemalloc.reset_peak()
+            c0 = tracemalloc.get_traced_memory()[0]
+            _points_frame(tr, det, servo, enc[i % len(enc)], i + 1, None, est)
+            c1, p1 = tracemalloc.get_traced_memory()
+            if i >= 5:
+                peak.append(p1 - c0)
+                kept.append(c1 - c0)
+        tracemalloc.stop()
+        out[name] = {"peak_kB_p50": float(np.median(peak)) / 1e3, "peak_kB_max": float(np.max(peak)) / 1e3,
+                     "kept_kB_p50": float(np.median(kept)) / 1e3}
+    return out
 
 
 def _lines_pipeline(data, reference: bool):
@@ -195,12 +276,15 @@ def main(argv=None) -> int:
         out[task] = profile(points_run if task == "points" else lines_run, data, args.frames, args.repeats)
         out[task]["clock"] = args.clock
         print_table(task, out[task])
-        if task == "lines":
-            out[task]["allocations"] = al = lines_allocations(data)
-            for name, a in al.items():
-                print(f"allocations per frame, {name:9s}: Python heap peak {a['peak_kB_p50']:.0f} kB "
-                      f"(max {a['peak_kB_max']:.0f}), still held after the frame {a['kept_kB_p50']:.1f} kB "
-                      "(tracemalloc)")
+        if task == "points":
+            out[task]["current_frames"] = points_run.counts
+            print("current path's frames: " + ", ".join(f"{k} {v}" for k, v in points_run.counts.items())
+                  + " (whole-image detections, windows, windows not settled -> whole image)")
+        out[task]["allocations"] = al = (lines_allocations if task == "lines" else points_allocations)(data)
+        for name, a in al.items():
+            print(f"allocations per frame, {name:9s}: Python heap peak {a['peak_kB_p50']:.0f} kB "
+                  f"(max {a['peak_kB_max']:.0f}), still held after the frame {a['kept_kB_p50']:.1f} kB "
+                  "(tracemalloc)")
     out["load_after"] = list(os.getloadavg())
     print("load average after: " + " ".join(f"{x:.2f}" for x in out["load_after"]), "(1, 5, 15 min; 2 cores)")
     if args.json:

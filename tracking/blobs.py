@@ -312,19 +312,18 @@ def _measure_canvas(gray, labels, binary, n, keep, area, top, x0, y0, x1, y1, g)
     return cents, valid, peaks
 
 
-def _pack(ws: np.ndarray, hs: np.ndarray, gap: int) -> tuple[np.ndarray, np.ndarray, int, int]:
+def _pack(ws: list, hs: list, gap: int) -> tuple[list, list, int, int]:
     """Places of rectangles (widths, heights) in one image, row after row (tallest first), ``gap``
     blank pixels between them and after the last row and column: (x, y) of each, image width, height."""
-    width = max(int(ws.max()), int(np.sqrt(float(np.sum((ws + gap) * (hs + gap))))) + 1)
-    px, py = np.zeros(ws.size, np.int64), np.zeros(ws.size, np.int64)
+    width = max(max(ws), int(sum((a + gap) * (b + gap) for a, b in zip(ws, hs)) ** 0.5) + 1)
+    px, py = [0] * len(ws), [0] * len(ws)
     x = y = row_h = 0
-    for i in np.argsort(-hs, kind="stable").tolist():
-        wi, hi = int(ws[i]), int(hs[i])
-        if x > 0 and x + wi > width:
+    for i in sorted(range(len(ws)), key=lambda i: -hs[i]):
+        if x > 0 and x + ws[i] > width:
             x, y, row_h = 0, y + row_h + gap, 0
         px[i], py[i] = x, y
-        x += wi + gap
-        row_h = max(row_h, hi)
+        x += ws[i] + gap
+        row_h = max(row_h, hs[i])
     return px, py, width + gap, y + row_h + gap
 
 
@@ -342,11 +341,13 @@ def detect_blobs_in_windows(image: np.ndarray, windows: np.ndarray, threshold: f
     The windows are laid side by side into one small image (a canvas), ``grow`` + 1 blank pixels
     between them, which is thresholded and labelled once. A component that touches a window's side
     inside the image may go on outside it, and a blob whose centroid window (its box + ``grow`` + 1)
-    leaves its window would read pixels the window lacks: that window grows to take the component in
-    (with its centroid window) and the canvas is made again, at most WINDOW_GROW_ROUNDS times; None if
-    it is still not settled (the caller then detects in the whole image). A component found whole in
-    two overlapping windows is one blob (the same box and area). None too for no window, or a
-    threshold below 0 (the canvas' blank pixels would be foreground)."""
+    leaves its window would read pixels the window lacks: such a component found whole (with its
+    centroid window) in another window is that window's blob; otherwise its window grows to take it
+    in and the canvas is made again, at most WINDOW_GROW_ROUNDS times; None if it is still not settled
+    (the caller then detects in the whole image). A blob whole in two overlapping windows is one blob
+    (the same box and area). None too for no window, or a threshold below 0 (the canvas' blank pixels
+    would be foreground). The per-component bookkeeping is in plain Python: a frame has a few tens of
+    components, for which numpy's per-call cost is more than the work."""
     params = params or BlobParams()
     gray = _gray(image, "detect_blobs_in_windows")
     h, w = gray.shape
@@ -358,70 +359,72 @@ def detect_blobs_in_windows(image: np.ndarray, windows: np.ndarray, threshold: f
     if win.shape[0] == 0 or thr < 0:
         return None
     r = np.clip(np.round(win), 0, [w, h, w, h]).astype(np.int64)
-    r = r[(r[:, 2] > r[:, 0]) & (r[:, 3] > r[:, 1])]
-    if r.shape[0] == 0:
+    rects = [q for q in r.tolist() if q[2] > q[0] and q[3] > q[1]]
+    if not rects or len(rects) >= 65535:
         return None
+    lo_a, hi_a, fill, aspect = params.min_area, params.max_area, params.min_fill, params.max_aspect
     for _ in range(WINDOW_GROW_ROUNDS + 1):
-        rw, rh = r[:, 2] - r[:, 0], r[:, 3] - r[:, 1]
-        px, py, cw, ch = _pack(rw, rh, g + 1)
+        ws, hs = [q[2] - q[0] for q in rects], [q[3] - q[1] for q in rects]
+        px, py, cw, ch = _pack(ws, hs, g + 1)
         canvas = np.zeros((ch, cw), np.uint8)
-        for (x0, y0, x1, y1), cx, cy in zip(r.tolist(), px.tolist(), py.tolist()):
-            canvas[cy:cy + y1 - y0, cx:cx + x1 - x0] = gray[y0:y1, x0:x1]
+        tile = np.zeros((ch, cw), np.uint16)  # window index + 1
+        for i, (x0, y0, x1, y1) in enumerate(rects):
+            canvas[py[i]:py[i] + y1 - y0, px[i]:px[i] + x1 - x0] = gray[y0:y1, x0:x1]
+            tile[py[i]:py[i] + y1 - y0, px[i]:px[i] + x1 - x0] = i + 1
         _, binary = cv2.threshold(canvas, thr, 255, cv2.THRESH_BINARY)
         n, labels, stats, top, pixel = _components(binary, canvas)
         if n >= np.iinfo(np.uint16).max:
             return None
-        st = stats[1:].astype(np.int64)
-        # the window of each component: the one holding its box's corner (the windows are apart)
-        ri = np.argmax((st[:, :1] >= px) & (st[:, :1] < px + rw) & (st[:, 1:2] >= py) & (st[:, 1:2] < py + rh), axis=1)
-        wx0, wy0, wx1, wy1 = r[ri].T
-        bx, by, bw, bh = st[:, 0] - px[ri], st[:, 1] - py[ri], st[:, 2], st[:, 3]  # box, window coordinates
-        X, Y = bx + wx0, by + wy0  # image coordinates
-        cut = ((bx == 0) & (wx0 > 0)) | ((bx + bw == rw[ri]) & (wx1 < w)) | \
-              ((by == 0) & (wy0 > 0)) | ((by + bh == rh[ri]) & (wy1 < h))
-        ok = _passes(st, params)
-        # the centroid window of a kept blob, image coordinates
-        x0, y0 = np.maximum(X - g - 1, 0), np.maximum(Y - g - 1, 0)
-        x1, y1 = np.minimum(X + bw + g + 1, w), np.minimum(Y + bh + g + 1, h)
-        out = ok & ((x0 < wx0) | (y0 < wy0) | (x1 > wx1) | (y1 > wy1))
-        bad = cut | out
-        if bad.any():
-            # a component whole (and with its centroid window) in another window is that window's
-            # blob: one of its pixels is there, in a component neither cut nor out
-            b = np.flatnonzero(bad)
-            qx, qy = pixel[b + 1, 0] - px[ri[b]] + wx0[b], pixel[b + 1, 1] - py[ri[b]] + wy0[b]
-            inside = (qx[:, None] >= r[:, 0]) & (qx[:, None] < r[:, 2]) & (qy[:, None] >= r[:, 1]) & (qy[:, None] < r[:, 3])
-            inside[np.arange(b.size), ri[b]] = False
-            bi, wi = np.nonzero(inside)
-            there = labels[qy[bi] - r[wi, 1] + py[wi], qx[bi] - r[wi, 0] + px[wi]]  # > 0: the same pixels
-            covered = np.zeros(b.size, bool)
-            covered[bi[~bad[there - 1]]] = True
-            ok[b[covered]] = False
-            bad[b[covered]] = False
-            bad &= ~(cut & (st[:, 4] > params.max_area))  # too large already: not a blob whatever its rest
-        bad = np.flatnonzero(bad)
-        if bad.size == 0:
+        tid = (tile[pixel[1:, 1], pixel[1:, 0]].astype(np.int64) - 1).tolist()
+        comps, bad = [], []  # per component: window, image box, area, kept, centroid window
+        for k, ((cx, cy, bw, bh, area), i) in enumerate(zip(stats[1:].tolist(), tid)):
+            X0, Y0, X1, Y1 = rects[i]
+            X, Y = cx - px[i] + X0, cy - py[i] + Y0
+            cut = (X == X0 > 0) or (X + bw == X1 < w) or (Y == Y0 > 0) or (Y + bh == Y1 < h)
+            ok = lo_a <= area <= hi_a and not area / float(bw * bh) < fill and max(bw, bh) <= aspect * min(bw, bh)
+            x0, y0, x1, y1 = max(X - g - 1, 0), max(Y - g - 1, 0), min(X + bw + g + 1, w), min(Y + bh + g + 1, h)
+            comps.append([i, X, Y, bw, bh, area, ok, x0, y0, x1, y1, cut])
+            if cut or (ok and (x0 < X0 or y0 < Y0 or x1 > X1 or y1 > Y1)):
+                bad.append(k)
+        grow = []
+        for k in bad:
+            c = comps[k]
+            # whole (with its centroid window) in another window: that window's blob. One of its pixels
+            # is there, in a component neither cut nor out
+            qx, qy = int(pixel[k + 1, 0]) - px[c[0]] + rects[c[0]][0], int(pixel[k + 1, 1]) - py[c[0]] + rects[c[0]][1]
+            covered = False
+            for j, (X0, Y0, X1, Y1) in enumerate(rects):
+                if j != c[0] and X0 <= qx < X1 and Y0 <= qy < Y1:
+                    there = int(labels[qy - Y0 + py[j], qx - X0 + px[j]]) - 1  # >= 0: the same pixels
+                    if there not in bad:
+                        covered = True
+                        break
+            if covered:
+                c[6] = False
+            elif not (c[11] and c[5] > hi_a):  # too large already: not a blob whatever its rest
+                grow.append(c)
+        if not grow:
             break
         # grow: the component's centroid window, and as far again as it is long where it is cut
-        e = np.where(cut[bad], np.maximum(bw[bad], bh[bad]), 0) + 1
-        grown = np.stack([np.maximum(x0[bad] - e, 0), np.maximum(y0[bad] - e, 0),
-                          np.minimum(x1[bad] + e, w), np.minimum(y1[bad] + e, h)], axis=1)
-        i = ri[bad]
-        np.minimum.at(r[:, 0], i, grown[:, 0])
-        np.minimum.at(r[:, 1], i, grown[:, 1])
-        np.maximum.at(r[:, 2], i, grown[:, 2])
-        np.maximum.at(r[:, 3], i, grown[:, 3])
+        for i, X, Y, bw, bh, area, ok, x0, y0, x1, y1, cut in grow:
+            e = (max(bw, bh) if cut else 0) + 1
+            q = rects[i]
+            rects[i] = [min(q[0], max(x0 - e, 0)), min(q[1], max(y0 - e, 0)), max(q[2], min(x1 + e, w)),
+                        max(q[3], min(y1 + e, h))]
     else:
         return None
     # kept blobs, once each (a blob whole in two overlapping windows: the same box and area)
-    key = (((st[:, 4] * (h + 1) + bh) * (w + 1) + bw) * (h + 1) + Y) * (w + 1) + X
-    keep = np.flatnonzero(ok)
-    keep = keep[np.unique(key[keep], return_index=True)[1]]
-    if keep.size == 0:
+    seen, keep, win_c = set(), [], []
+    for k, (i, X, Y, bw, bh, area, ok, x0, y0, x1, y1, cut) in enumerate(comps):
+        if ok and (X, Y, bw, bh, area) not in seen:
+            seen.add((X, Y, bw, bh, area))
+            dx, dy = rects[i][0] - px[i], rects[i][1] - py[i]  # image = canvas + (dx, dy)
+            keep.append(k + 1)
+            win_c.append((x0 - dx, y0 - dy, x1 - dx, y1 - dy, dx, dy, area))
+    if not keep:
         return Blobs(np.zeros((0, 2)), np.array([]), np.array([]), thr)
-    # the centroid windows in canvas coordinates (inside their window: checked above)
-    dx, dy = wx0[keep] - px[ri[keep]], wy0[keep] - py[ri[keep]]
-    cents, valid, peaks = _measure_canvas(canvas, labels, binary, n, keep + 1, st[keep, 4], top, x0[keep] - dx, y0[keep] - dy,
-                                          x1[keep] - dx, y1[keep] - dy, g)
+    keep = np.array(keep)
+    x0, y0, x1, y1, dx, dy, area = np.array(win_c, np.int64).T
+    cents, valid, peaks = _measure_canvas(canvas, labels, binary, n, keep, area, top, x0, y0, x1, y1, g)
     cents += np.stack([dx, dy], axis=1)
-    return Blobs(cents[valid].reshape(-1, 2), st[keep, 4][valid], peaks[valid], thr)
+    return Blobs(cents[valid].reshape(-1, 2), area[valid].astype(np.int32), peaks[valid], thr)
