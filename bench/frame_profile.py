@@ -13,7 +13,8 @@ servo.two_half_d.estimate_displacement) and the rest (step: law) -> twist encode
 lines (trihedron + laser spot, lines_laser_generic): TrihedronTracker.update, LaserSpotDetector.detect,
 trihedron_orientations, LineServo.step.
 Reference for points: MarkDetector and MarkTracker with impl="reference" (the whole image, with the
-vectorised detect_blobs of issue 18's first step; the per-pair loop of the tracker's checks); for lines every stage's impl="reference" (TrihedronTracker, LaserSpotDetector,
+vectorised detect_blobs of issue 18's first step; the per-pair loop of the tracker's checks); for
+lines every stage's impl="reference" (TrihedronTracker, LaserSpotDetector,
 trihedron_orientations, LineServo: the code paths before issue 18). Figures: p50 / p99 ms over every
 timed frame; "sum" is the per-frame sum of the stages; ratio = current / reference. The frames play
 back and forth along the path so the trackers keep tracking, unpaced (no sleep); the line law's
@@ -102,7 +103,7 @@ def _points_frame(tr, det, servo, data: bytes, k: int, t: dict | None, est: _Est
     marks.append(clock())
     if t is not None:
         d = np.diff(marks)
-        for name, v in zip(("frame decode", "detect", "MarkTracker.update", "features encode", "features decode"), d):
+        for name, v in zip(POINTS_STAGES[:5], d):
             t[name].append(v)
         t["step: estimation"].append(est.last)
         t["step: law"].append(d[5] - est.last)
@@ -118,7 +119,8 @@ def points_run(data, n: int, reference: bool) -> tuple[dict, np.ndarray]:
     two_half_d.estimate_displacement = est
     try:
         for i in range(n):
-            twists.append(np.asarray(_points_frame(tr, det, servo, frames[i % len(frames)], i + 1, t, est), float))
+            tw = _points_frame(tr, det, servo, frames[i % len(frames)], i + 1, t, est)
+            twists.append(np.asarray(tw, float))
     finally:
         two_half_d.estimate_displacement = est.inner
     if not reference:

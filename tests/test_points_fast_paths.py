@@ -96,11 +96,7 @@ def test_windowed_blobs_edge_cases():
     assert len(ref) == 4
     for win in ([[5, 15, 30, 30]], [[12, 18, 14, 20], [19, 19, 21, 21]], [[0, 0, 3, 3]], [[55, 5, 70, 50]],
                 [[0, 0, 80, 60]], [[58, 38, 70, 48], [0, 0, 8, 8], [8, 16, 28, 30]]):
-        b = detect_blobs_in_windows(img, np.array(win, float), ref.threshold, p)
-        assert b is not None
-        assert len(b) == sum(1 for c in ref.centroids if any(x0 - 8 <= c[0] <= x1 + 8 and y0 - 8 <= c[1] <= y1 + 8
-                                                             for x0, y0, x1, y1 in win)) or len(b) >= 1
-        _check_windows(img, np.array(win, float), ref, p)
+        assert _check_windows(img, np.array(win, float), ref, p) is not None
     for g in (0, 1, 4):
         q = BlobParams(threshold=150, grow=g, min_area=1)
         ref = detect_blobs(img, q)
@@ -173,7 +169,8 @@ def _compare(ref, fast, tol=CENTROID_TOL_PX):
         for f in ("lost", "refound", "ambiguous", "merged", "crowded", "held"):
             assert getattr(a, f) == getattr(b, f), (k, f)
         ok = a.tracked
-        assert np.all(np.abs(a.points[ok] - b.points[ok]) <= tol), (k, np.abs(a.points[ok] - b.points[ok]).max())
+        err = np.abs(a.points[ok] - b.points[ok])
+        assert np.all(err <= tol), (k, err.max())
 
 
 def test_the_fast_path_tracks_as_the_whole_image_on_a_path_back_and_forth():
@@ -196,7 +193,8 @@ def test_noise_and_the_held_threshold():
     thresholds = {blobs_mod.auto_threshold(i) for i in imgs}
     assert len(thresholds) > 1  # the case under test
     p = BlobParams(threshold=150.0)
-    _compare(_run(imgs, desired, start, "reference", p)[0], _run(imgs, desired, start, "fast", p, full_every=25)[0])
+    ref = _run(imgs, desired, start, "reference", p)[0]
+    _compare(ref, _run(imgs, desired, start, "fast", p, full_every=25)[0])
     ref = _run(imgs, desired, start, "reference")[0]
     fast, full, _ = _run(imgs, desired, start, "fast", full_every=25)
     assert sum(full) == 2
@@ -207,7 +205,7 @@ def test_marks_that_leave_the_image_and_come_back():
     """board12_partial: the left column leaves the image on the way to the start and comes back. The
     frame after a loss is a whole-image one, and so are the frames while a mark is lost; both paths
     lose and re-find the same marks on the same frames."""
-    s = np.concatenate([np.linspace(1.0, -0.3, 40), np.linspace(-0.3, 1.0, 40)])  # goal -> past the start -> goal
+    s = np.concatenate([np.linspace(1.0, -0.3, 40), np.linspace(-0.3, 1.0, 40)])  # goal, past the start, goal
     imgs, desired, start = _board_frames("board12_partial", 0, poses=s)
     ref, _, _ = _run(imgs, desired, start, "reference")
     fast, full, det = _run(imgs, desired, start, "fast")

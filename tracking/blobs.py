@@ -251,9 +251,9 @@ def detect_blobs_per_blob(image: np.ndarray, params: BlobParams | None = None) -
 def _measure_canvas(gray, labels, binary, n, keep, area, top, x0, y0, x1, y1, g):
     """:func:`_measure` for a small image (the windows' canvas, fewer than 65535 labels, ``binary``
     its thresholded image, ``area`` the kept components' areas, ``top`` each component's brightest grey
-    level, as ``_components`` gives it), on the pixels within reach of one component only rather than on gathers of the windows:
-    here the cost is the number of numpy calls and passes over the canvas, not the pixels. The same
-    definition: the weight of a pixel for component k is grey - background(k) (clipped at 0) if the
+    level, as ``_components`` gives it), on the pixels within reach of one component only rather than
+    on gathers of the windows: here the cost is the number of numpy calls and passes over the canvas.
+    The same definition: the weight of a pixel for component k is grey - background(k) (clipped at 0) if the
     pixel is within ``grow`` of k (then inside k's window), the background the median of the window's
     border, the peak the window's maximum; components with another one within reach of their grown
     mask go through the per-blob loop (:func:`_blob_moments`)."""
@@ -381,8 +381,10 @@ def detect_blobs_in_windows(image: np.ndarray, windows: np.ndarray, threshold: f
             X0, Y0, X1, Y1 = rects[i]
             X, Y = cx - px[i] + X0, cy - py[i] + Y0
             cut = (X == X0 > 0) or (X + bw == X1 < w) or (Y == Y0 > 0) or (Y + bh == Y1 < h)
-            ok = lo_a <= area <= hi_a and not area / float(bw * bh) < fill and max(bw, bh) <= aspect * min(bw, bh)
-            x0, y0, x1, y1 = max(X - g - 1, 0), max(Y - g - 1, 0), min(X + bw + g + 1, w), min(Y + bh + g + 1, h)
+            ok = (lo_a <= area <= hi_a and not area / float(bw * bh) < fill
+                  and max(bw, bh) <= aspect * min(bw, bh))
+            x0, y0 = max(X - g - 1, 0), max(Y - g - 1, 0)
+            x1, y1 = min(X + bw + g + 1, w), min(Y + bh + g + 1, h)
             comps.append([i, X, Y, bw, bh, area, ok, x0, y0, x1, y1, cut])
             if cut or (ok and (x0 < X0 or y0 < Y0 or x1 > X1 or y1 > Y1)):
                 bad.append(k)
@@ -391,10 +393,11 @@ def detect_blobs_in_windows(image: np.ndarray, windows: np.ndarray, threshold: f
             c = comps[k]
             # whole (with its centroid window) in another window: that window's blob. One of its pixels
             # is there, in a component neither cut nor out
-            qx, qy = int(pixel[k + 1, 0]) - px[c[0]] + rects[c[0]][0], int(pixel[k + 1, 1]) - py[c[0]] + rects[c[0]][1]
+            i = c[0]
+            qx, qy = int(pixel[k + 1, 0]) - px[i] + rects[i][0], int(pixel[k + 1, 1]) - py[i] + rects[i][1]
             covered = False
             for j, (X0, Y0, X1, Y1) in enumerate(rects):
-                if j != c[0] and X0 <= qx < X1 and Y0 <= qy < Y1:
+                if j != i and X0 <= qx < X1 and Y0 <= qy < Y1:
                     there = int(labels[qy - Y0 + py[j], qx - X0 + px[j]]) - 1  # >= 0: the same pixels
                     if there not in bad:
                         covered = True

@@ -386,14 +386,17 @@ class MarkDetector:
       settle (a component cut by its side that growing the window does not take in): the frame is
       detected again in the whole image.
 
-    Why the windows are enough: a window's half-size R is gate_px + r + crowd_margin_px + 2 px, r the
-    radius (as a disc) of the largest blob of the last frame, around each mark's prediction
-    (:meth:`MarkTracker.predict`, what the tracker compares the blobs with): every blob whose centroid
+    Why the windows are enough: a window's half-size R is gate_px + grow + 2 px around each mark's
+    prediction (:meth:`MarkTracker.predict`, what the tracker compares the blobs with), and with
+    crowding (crowd_margin_px) r + crowd_margin_px more, r the radius (as a disc) of the largest blob
+    of the last frame. A blob's centroid is a weighted mean of the pixels within ``grow`` of it: for a
+    compact (convex) blob it is within grow + 1 px of one of its pixels, so every blob whose centroid
     is within a mark's gate has a pixel in its window, and so has every blob near enough to crowd the
     mark's blob; each such blob is detected whole and exactly as in the whole image (windows grow to
-    take in what their sides cut). A blob with no pixel in the windows is then more than R - grow - 1
-    (R') from every prediction (its centroid is a weighted mean of the pixels within ``grow`` of it:
-    for a compact blob, inside its grown box), its capped cost in the tracker's assignment at least R'. The windows'
+    take in what their sides cut). (A blob missed by this rule leaves its mark without a blob within
+    its gate, unless another one is: then the frame is a whole-image one, below.) A blob with no pixel
+    in the windows is more than R - grow - 1 (R') from every prediction, its capped cost in the
+    tracker's assignment at least R'. The windows'
     blobs are taken when their assignment (the tracker's: costs min(D, 10 gates)) gives every mark a
     blob within its gate at a total cost C below R' + sum(m) - max(m), m the mark's distance to its
     nearest blob: then any assignment that used an unseen blob would cost more than C, so the whole
@@ -423,9 +426,11 @@ class MarkDetector:
         self.counts = {"full": 0, "windows": 0, "unsettled": 0}
 
     def half_size(self) -> float:
-        """px: the windows' half-size R (gate + largest blob radius + crowding margin + 2)."""
+        """px: the windows' half-size R: gate + grow + 2, and with crowding the largest blob's radius
+        and the crowding margin."""
         tr = self.tracker
-        return tr.gate_px + self.radius_px + (tr.crowd_margin_px or 0.0) + 2.0
+        crowd = 0.0 if tr.crowd_margin_px is None else self.radius_px + tr.crowd_margin_px
+        return tr.gate_px + self.params.grow + 2.0 + crowd
 
     def windows(self, pred: np.ndarray | None = None) -> np.ndarray:
         """(n, 4) [x0, y0, x1, y1) px: the window around each mark's prediction."""
