@@ -50,17 +50,15 @@ def auto_threshold(gray: np.ndarray) -> float:
     return lo + 0.5 * (hi - lo) if hi - lo > 20 else hi + 1
 
 
-def _components(binary: np.ndarray, gray: np.ndarray | None = None):
+def _components(binary: np.ndarray):
     """8-connected components of a 0 / 255 image: (n, labels, stats) as cv2.connectedComponentsWithStats
     (stats rows x, y, width, height, area; row 0, the background, left at zero), the statistics from
     the foreground pixels only (cv2.findNonZero): the labelling alone costs a fraction of the labelling
-    with statistics over the whole image. With ``gray``, also each component's brightest grey level
-    (n,) and one of its pixels (n, 2) (x, y) (row 0: zeros)."""
+    with statistics over the whole image."""
     n, labels = cv2.connectedComponents(binary, connectivity=8, ltype=cv2.CV_32S)
     stats = np.zeros((n, 5), np.int32)
-    top, pixel = np.zeros(n, np.uint8), np.zeros((n, 2), np.int64)
     if n <= 1:
-        return (n, labels, stats) if gray is None else (n, labels, stats, top, pixel)
+        return n, labels, stats
     xy = cv2.findNonZero(binary).reshape(-1, 2)
     lab = labels[xy[:, 1], xy[:, 0]]
     order = np.argsort(lab, kind="stable")
@@ -70,11 +68,7 @@ def _components(binary: np.ndarray, gray: np.ndarray | None = None):
     xmin, xmax = np.minimum.reduceat(x, start), np.maximum.reduceat(x, start)
     ymin, ymax = np.minimum.reduceat(y, start), np.maximum.reduceat(y, start)
     stats[1:] = np.stack([xmin, ymin, xmax - xmin + 1, ymax - ymin + 1, counts], axis=1)
-    if gray is None:
-        return n, labels, stats
-    top[1:] = np.maximum.reduceat(gray[y, x], start)
-    pixel[1:, 0], pixel[1:, 1] = x[start], y[start]
-    return n, labels, stats, top, pixel
+    return n, labels, stats
 
 
 def _rect_pixels(x0, y0, x1, y1, w):
@@ -248,11 +242,10 @@ def detect_blobs_per_blob(image: np.ndarray, params: BlobParams | None = None) -
     return _detect_blobs_loop(gray, labels, stats, n, thr, params)
 
 
-def _measure_canvas(gray, labels, binary, n, keep, area, top, x0, y0, x1, y1, g):
-    """:func:`_measure` for a small image (the windows' canvas, fewer than 65535 labels, ``binary``
-    its thresholded image, ``area`` the kept components' areas, ``top`` each component's brightest grey
-    level, as ``_components`` gives it), on the pixels within reach of one component only rather than
-    on gathers of the windows: here the cost is the number of numpy calls and passes over the canvas.
+def _measure_canvas(gray, labels, n, keep, x0, y0, x1, y1, g):
+    """:func:`_measure` for a small image (the windows' canvas, fewer than 65535 labels), on the
+    pixels within reach of one component only rather than on gathers of the windows: here the cost
+    is the number of numpy calls and passes over the canvas.
     The same definition: the weight of a pixel for component k is grey - background(k) (clipped at 0) if the
     pixel is within ``grow`` of k (then inside k's window), the background the median of the window's
     border, the peak the window's maximum; components with another one within reach of their grown
@@ -295,14 +288,8 @@ def _measure_canvas(gray, labels, binary, n, keep, area, top, x0, y0, x1, y1, g)
     valid = sw > 0
     cents = np.zeros((m, 2))
     np.divide(np.stack([sx, sy], axis=1), sw[:, None], out=cents, where=valid[:, None])
-    # peaks: the window's maximum is its component's brightest pixel (the other pixels in it are below
-    # the threshold) unless another component has pixels in the window: then the window is read
-    ii = cv2.integral(binary, sdepth=cv2.CV_32S).ravel()
-    iw = cw + 1
-    fg = ii[y1 * iw + x1] - ii[y0 * iw + x1] - ii[y1 * iw + x0] + ii[y0 * iw + x0]
-    peaks = top[keep].astype(np.float64)
-    for j in np.flatnonzero(fg != 255 * area).tolist():
-        peaks[j] = float(gray[y0[j]:y1[j], x0[j]:x1[j]].max())
+    peaks = np.array([gray[ya:yb, xa:xb].max()  # the window's maximum
+                      for ya, yb, xa, xb in zip(y0.tolist(), y1.tolist(), x0.tolist(), x1.tolist())], np.float64)
     if single is not None and not single.all():  # the components within reach of a clash
         near = cv2.dilate((~single).view(np.uint8), kernel).view(bool)
         j = np.flatnonzero(np.isin(keep, labels[near]))
@@ -372,10 +359,10 @@ def detect_blobs_in_windows(image: np.ndarray, windows: np.ndarray, threshold: f
             canvas[py[i]:py[i] + y1 - y0, px[i]:px[i] + x1 - x0] = gray[y0:y1, x0:x1]
             tile[py[i]:py[i] + y1 - y0, px[i]:px[i] + x1 - x0] = i + 1
         _, binary = cv2.threshold(canvas, thr, 255, cv2.THRESH_BINARY)
-        n, labels, stats, top, pixel = _components(binary, canvas)
+        n, labels, stats = _components(binary)
         if n >= np.iinfo(np.uint16).max:
             return None
-        tid = (tile[pixel[1:, 1], pixel[1:, 0]].astype(np.int64) - 1).tolist()
+        tid = (tile[stats[1:, 1], stats[1:, 0]].astype(np.int64) - 1).tolist()  # the box's corner's window
         comps, bad = [], []  # per component: window, image box, area, kept, centroid window
         for k, ((cx, cy, bw, bh, area), i) in enumerate(zip(stats[1:].tolist(), tid)):
             X0, Y0, X1, Y1 = rects[i]
@@ -394,7 +381,9 @@ def detect_blobs_in_windows(image: np.ndarray, windows: np.ndarray, threshold: f
             # whole (with its centroid window) in another window: that window's blob. One of its pixels
             # is there, in a component neither cut nor out
             i = c[0]
-            qx, qy = int(pixel[k + 1, 0]) - px[i] + rects[i][0], int(pixel[k + 1, 1]) - py[i] + rects[i][1]
+            cx, cy = int(stats[k + 1, 0]), int(stats[k + 1, 1])  # a pixel of it: on its box's top row
+            cx += int(np.argmax(labels[cy, cx:cx + c[3]] == k + 1))
+            qx, qy = cx - px[i] + rects[i][0], cy - py[i] + rects[i][1]
             covered = False
             for j, (X0, Y0, X1, Y1) in enumerate(rects):
                 if j != i and X0 <= qx < X1 and Y0 <= qy < Y1:
@@ -428,6 +417,6 @@ def detect_blobs_in_windows(image: np.ndarray, windows: np.ndarray, threshold: f
         return Blobs(np.zeros((0, 2)), np.array([]), np.array([]), thr)
     keep = np.array(keep)
     x0, y0, x1, y1, dx, dy, area = np.array(win_c, np.int64).T
-    cents, valid, peaks = _measure_canvas(canvas, labels, binary, n, keep, area, top, x0, y0, x1, y1, g)
+    cents, valid, peaks = _measure_canvas(canvas, labels, n, keep, x0, y0, x1, y1, g)
     cents += np.stack([dx, dy], axis=1)
     return Blobs(cents[valid].reshape(-1, 2), area[valid].astype(np.int32), peaks[valid], thr)
