@@ -359,7 +359,8 @@ def detect_blobs_in_windows(image: np.ndarray, windows: np.ndarray, threshold: f
             canvas[py[i]:py[i] + y1 - y0, px[i]:px[i] + x1 - x0] = gray[y0:y1, x0:x1]
             tile[py[i]:py[i] + y1 - y0, px[i]:px[i] + x1 - x0] = i + 1
         _, binary = cv2.threshold(canvas, thr, 255, cv2.THRESH_BINARY)
-        n, labels, stats = _components(binary)
+        # on a small image OpenCV's statistics cost less than _components' (a sort of the pixels)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8, ltype=cv2.CV_32S)
         if n >= np.iinfo(np.uint16).max:
             return None
         tid = (tile[stats[1:, 1], stats[1:, 0]].astype(np.int64) - 1).tolist()  # the box's corner's window
