@@ -51,8 +51,8 @@ def _check_windows(image, windows, ref, params=None):
     return b
 
 
-SCENES = ["pure_rotation", "generic_displacement", "board12_noisy", "board12_partial", "board12_occlusion",
-          "planar", "points_cloud"]
+SCENES = ["pure_translation", "pure_rotation", "large_displacement", "generic_displacement", "planar",
+          "board12_noisy", "board12_partial", "board12_occlusion", "points_cloud"]
 
 
 @pytest.mark.parametrize("scenario", SCENES)
@@ -183,6 +183,18 @@ def test_the_fast_path_tracks_as_the_whole_image_on_a_path_back_and_forth():
     # whole-image detections: the first frame and every 60th only
     assert np.flatnonzero(full).tolist() == [0, 60, 120]
     assert det.counts == {"full": 3, "windows": len(imgs) - 3, "unsettled": 0}
+
+
+@pytest.mark.parametrize("scenario", ["pure_translation", "large_displacement", "generic_displacement", "planar"])
+def test_the_fast_path_tracks_as_the_whole_image_on_the_closed_loop_scenes(scenario):
+    """tests/test_sim_points.py's scenes: along half the path start -> goal and back, the same states
+    on every frame, most frames in windows."""
+    imgs, desired, start = _board_frames(scenario, 30)
+    imgs = imgs + imgs[-2::-1]
+    ref = _run(imgs, desired, start, "reference")[0]
+    fast, full, det = _run(imgs, desired, start, "fast")
+    _compare(ref, fast)
+    assert det.counts["windows"] >= 0.8 * len(imgs), det.counts
 
 
 def test_noise_and_the_held_threshold():
