@@ -185,7 +185,8 @@ def test_the_fast_path_tracks_as_the_whole_image_on_a_path_back_and_forth():
     assert det.counts == {"full": 3, "windows": len(imgs) - 3, "unsettled": 0}
 
 
-@pytest.mark.parametrize("scenario", ["pure_translation", "large_displacement", "generic_displacement", "planar"])
+@pytest.mark.parametrize("scenario", ["pure_translation", "large_displacement", "generic_displacement",
+                                      "planar"])
 def test_the_fast_path_tracks_as_the_whole_image_on_the_closed_loop_scenes(scenario):
     """tests/test_sim_points.py's scenes: along half the path start -> goal and back, the same states
     on every frame, most frames in windows."""

@@ -289,7 +289,8 @@ def _measure_canvas(gray, labels, n, keep, x0, y0, x1, y1, g):
     cents = np.zeros((m, 2))
     np.divide(np.stack([sx, sy], axis=1), sw[:, None], out=cents, where=valid[:, None])
     peaks = np.array([gray[ya:yb, xa:xb].max()  # the window's maximum
-                      for ya, yb, xa, xb in zip(y0.tolist(), y1.tolist(), x0.tolist(), x1.tolist())], np.float64)
+                      for ya, yb, xa, xb in zip(y0.tolist(), y1.tolist(), x0.tolist(), x1.tolist())],
+                     np.float64)
     if single is not None and not single.all():  # the components within reach of a clash
         near = cv2.dilate((~single).view(np.uint8), kernel).view(bool)
         j = np.flatnonzero(np.isin(keep, labels[near]))
