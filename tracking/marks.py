@@ -43,6 +43,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import ConvexHull, QhullError
 
+from servocell.tracking.blobs import BlobParams, Blobs, detect_blobs, detect_blobs_in_windows
+
 
 # A blob larger than this many times the median blob area is two (or more) marks merged.
 MERGED_AREA_RATIO = 1.6
@@ -207,7 +209,11 @@ class MarkTracker:
     """
 
     def __init__(self, desired: np.ndarray, gate_px: float = 12.0, ambiguity_ratio: float = 1.5,
-                 crowd_margin_px: float | None = None, hold_frames: int = 0, keep_at_least: int = 0):
+                 crowd_margin_px: float | None = None, hold_frames: int = 0, keep_at_least: int = 0,
+                 impl: str = "fast"):
+        if impl not in ("fast", "reference"):
+            raise ValueError(f"MarkTracker: impl must be 'fast' or 'reference', got {impl!r}")
+        self.reference = impl == "reference"  # the per-pair loop of the assignment's checks (before issue 18)
         self.desired = np.asarray(desired, float)
         self.n = len(self.desired)
         self.gate_px = float(gate_px)
@@ -260,6 +266,10 @@ class MarkTracker:
         self.initialised = True
         return res
 
+    def predict(self) -> np.ndarray:
+        """(n, 2) px: where each mark is looked for in the next frame (see :meth:`_predict`)."""
+        return self._predict()
+
     def _predict(self) -> np.ndarray:
         """Seen marks: constant velocity. Lost marks: their last known position, carried along by
         the frame-to-frame homography of the seen marks (incremental, so depth parallax between
@@ -285,7 +295,14 @@ class MarkTracker:
         blobs = np.asarray(blobs, float).reshape(-1, 2)
         if areas is not None and len(areas) != len(blobs):
             raise ValueError(f"MarkTracker.update: {len(areas)} areas for {len(blobs)} blobs")
-        is_merged = merged_blobs(areas) if areas is not None else np.zeros(len(blobs), dtype=bool)
+        if areas is None:
+            is_merged = np.zeros(len(blobs), dtype=bool)
+        elif self.reference or len(areas) < 3:
+            is_merged = merged_blobs(areas)
+        else:  # merged_blobs with the median from one sort (the same value)
+            a = np.asarray(areas, dtype=float).reshape(-1)
+            srt = np.sort(a)
+            is_merged = a > MERGED_AREA_RATIO * (0.5 * (srt[(a.size - 1) // 2] + srt[a.size // 2]))
         merged: list[int] = []
         was = np.all(np.isfinite(self.points), axis=1)
         pred = self._predict()
@@ -297,18 +314,32 @@ class MarkTracker:
             P = np.where(valid_pred[:, None], pred, 1e9)
             D = np.linalg.norm(P[:, None] - blobs[None], axis=2)
             r, c = linear_sum_assignment(np.minimum(D, 10 * self.gate_px))
-            for i, j in zip(r, c):
-                if D[i, j] >= self.gate_px:
-                    continue
-                if is_merged[j]:
-                    merged.append(int(i))
-                    continue
-                others = np.delete(D[:, j], i)
-                if others.size and others.min() < self.ambiguity_ratio * D[i, j]:
-                    ambiguous.append(int(i))
-                    continue
-                new[i] = blobs[j]
-                blob_of[i] = j
+            if self.reference:
+                for i, j in zip(r, c):
+                    if D[i, j] >= self.gate_px:
+                        continue
+                    if is_merged[j]:
+                        merged.append(int(i))
+                        continue
+                    others = np.delete(D[:, j], i)
+                    if others.size and others.min() < self.ambiguity_ratio * D[i, j]:
+                        ambiguous.append(int(i))
+                        continue
+                    new[i] = blobs[j]
+                    blob_of[i] = j
+            else:  # the same checks for every pair at once
+                d = D[r, c]
+                near = d < self.gate_px
+                mer = near & is_merged[c]
+                amb = np.zeros(r.size, dtype=bool)
+                if self.n > 1:  # the nearest other prediction of each blob
+                    Dc = D[:, c]
+                    Dc[r, np.arange(r.size)] = np.inf
+                    amb = near & ~mer & (Dc.min(axis=0) < self.ambiguity_ratio * d)
+                acc = near & ~mer & ~amb
+                merged, ambiguous = r[mer].tolist(), r[amb].tolist()
+                new[r[acc]] = blobs[c[acc]]
+                blob_of[r[acc]] = c[acc]
         now = np.all(np.isfinite(new), axis=1)
         crowd = np.zeros(self.n, dtype=bool)
         gap = np.full(self.n, np.inf)
@@ -336,3 +367,126 @@ class MarkTracker:
         return TrackState(pts, ~out, lost=np.flatnonzero(was & ~now).tolist(),
                           refound=np.flatnonzero(~was & now).tolist(), ambiguous=ambiguous, merged=merged,
                           crowded=np.flatnonzero(crowd).tolist(), held=np.flatnonzero(now & out).tolist())
+
+
+class MarkDetector:
+    """The blobs a :class:`MarkTracker` is given, frame after frame (``impl="fast"``): detected only in
+    windows around the marks' predictions (:func:`~servocell.tracking.blobs.detect_blobs_in_windows`)
+    while every mark is tracked, in the whole image (:func:`~servocell.tracking.blobs.detect_blobs`,
+    ``impl="reference"``: always) otherwise:
+
+    - the first frame, and while the tracker is not initialised (the matching needs every blob);
+    - the frame after one where a mark was not seen (lost, merged, ambiguous): while a mark has no
+      blob within its gate the tracker's assignment (its costs capped at 10 gates) can depend on
+      blobs as far as 10 gates away, and a mark is re-found wherever its carried prediction is;
+    - every ``full_every`` frames (default 60: once a second at 60 Hz), to refresh the threshold (the
+      automatic threshold is the whole image's: the windows use the one of the last whole-image
+      detection; with ``params.threshold`` set it is that one) and see any blob far from the marks;
+    - when the windows' blobs do not settle the frame's assignment (below), or a window does not
+      settle (a component cut by its side that growing the window does not take in): the frame is
+      detected again in the whole image.
+
+    Why the windows are enough: a window's half-size R is gate_px + grow + 2 px around each mark's
+    prediction (:meth:`MarkTracker.predict`, what the tracker compares the blobs with), and with
+    crowding (crowd_margin_px) r + crowd_margin_px more, r the radius (as a disc) of the largest blob
+    of the last frame. A blob's centroid is a weighted mean of the pixels within ``grow`` of it: for a
+    compact (convex) blob it is within grow + 1 px of one of its pixels, so every blob whose centroid
+    is within a mark's gate has a pixel in its window, and so has every blob near enough to crowd the
+    mark's blob; each such blob is detected whole and exactly as in the whole image (windows grow to
+    take in what their sides cut). (A blob missed by this rule leaves its mark without a blob within
+    its gate, unless another one is: then the frame is a whole-image one, below.) A blob with no pixel
+    in the windows is more than R - grow - 1 (R') from every prediction, its capped cost in the
+    tracker's assignment at least R'. The windows'
+    blobs are taken when their assignment (the tracker's: costs min(D, 10 gates)) gives every mark a
+    blob within its gate at a total cost C below R' + sum(m) - max(m), m the mark's distance to its
+    nearest blob: then any assignment that used an unseen blob would cost more than C, so the whole
+    image's assignment is the windows' one. Otherwise (a mark left without a blob in its gate, a jump
+    that brings a mark's blob in a neighbour's window) the frame is detected in the whole image. The
+    tracker's checks are then the same: the gate, the ambiguity ratio (on the predictions), merged
+    blobs (area against the median of the blobs given), crowding. What differs: blobs far from every
+    mark are not seen, so they do not enter the merge median, nor (with keep_at_least) the order in
+    which crowded marks are handed back.
+    ``full``: whether the last call detected in the whole image; ``counts``: frames of each kind."""
+
+    def __init__(self, tracker: MarkTracker, params: BlobParams | None = None, full_every: int = 60,
+                 impl: str = "fast"):
+        if impl not in ("fast", "reference"):
+            raise ValueError(f"MarkDetector: impl must be 'fast' or 'reference', got {impl!r}")
+        if isinstance(full_every, bool) or not isinstance(full_every, (int, np.integer)) or full_every < 1:
+            raise ValueError(f"MarkDetector: full_every must be an integer >= 1, got {full_every!r}")
+        self.tracker = tracker
+        self.params = params or BlobParams()
+        self.full_every = int(full_every)
+        self.reference = impl == "reference"
+        self.threshold: float | None = None  # of the last whole-image detection
+        self.radius_px = 0.0  # the largest blob's radius (as a disc) in the last frame
+        self._since_full = 0
+        self.full = True
+        self.why_full = ""
+        self.counts = {"full": 0, "windows": 0, "unsettled": 0}
+
+    def half_size(self) -> float:
+        """px: the windows' half-size R: gate + grow + 2, and with crowding the largest blob's radius
+        and the crowding margin."""
+        tr = self.tracker
+        crowd = 0.0 if tr.crowd_margin_px is None else self.radius_px + tr.crowd_margin_px
+        return tr.gate_px + self.params.grow + 2.0 + crowd
+
+    def windows(self, pred: np.ndarray | None = None) -> np.ndarray:
+        """(n, 4) [x0, y0, x1, y1) px: the window around each mark's prediction."""
+        half = self.half_size()
+        pred = self.tracker.predict() if pred is None else pred
+        return np.concatenate([np.floor(pred - half), np.ceil(pred + half) + 1], axis=1)
+
+    def _settled(self, pred: np.ndarray, b: Blobs) -> bool:
+        """Whether the whole image's assignment is the windows' blobs' one (see the class doc)."""
+        tr = self.tracker
+        if len(b) < tr.n:
+            return False
+        D = np.linalg.norm(pred[:, None] - b.centroids[None], axis=2)
+        r, c = linear_sum_assignment(np.minimum(D, 10 * tr.gate_px))
+        d = D[r, c]
+        if d.max() >= tr.gate_px:
+            return False
+        near = D.min(axis=1)
+        bound = min(self.half_size() - self.params.grow - 1, 10 * tr.gate_px)
+        return float(d.sum()) < bound + float(near.sum() - near.max())
+
+    def _full_reason(self) -> str:
+        tr = self.tracker
+        if self.reference:
+            return "reference"
+        if not tr.initialised:
+            return "tracker not initialised"
+        if self.threshold is None:
+            return "first frame"
+        if not np.all(np.isfinite(tr.points)):
+            return "a mark was not seen at the last frame"
+        if self._since_full + 1 >= self.full_every:
+            return "periodic"
+        return ""
+
+    def detect(self, image: np.ndarray) -> Blobs:
+        """The blobs of this frame (call :meth:`MarkTracker.update` with them before the next frame)."""
+        why = self._full_reason()
+        b = None
+        if not why:
+            pred = self.tracker.predict()
+            b = detect_blobs_in_windows(image, self.windows(pred), self.threshold, self.params)
+            if b is None:
+                why = "a window did not settle"
+            elif not self._settled(pred, b):
+                why, b = "the windows' blobs do not settle the assignment", None
+            if b is None:
+                self.counts["unsettled"] += 1
+        if b is None:
+            b = detect_blobs(image, self.params)
+            self.threshold = b.threshold
+            self._since_full = 0
+            self.counts["full"] += 1
+        else:
+            self._since_full += 1
+            self.counts["windows"] += 1
+        self.full, self.why_full = bool(why), why
+        self.radius_px = float(np.sqrt(b.areas.max() / np.pi)) if len(b) else 0.0
+        return b
