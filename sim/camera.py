@@ -227,6 +227,9 @@ class _TextureCache:
 # --- the camera ------------------------------------------------------------------------------
 
 
+RENDERERS = ("fast", "reference")
+
+
 class SyntheticCamera:
     """Pinhole (+ optional distortion) renderer with image effects, and a drivers Camera.
 
@@ -237,13 +240,16 @@ class SyntheticCamera:
 
     def __init__(self, intrinsics: CameraIntrinsics, fps: float = 60.0, effects: ImageEffects | None = None,
                  encoding: str = "mono8", name: str = "sim_camera", seed: int = 0, supersample: int = 4,
-                 near: float = 0.01, auto_advance: bool = True, timestamps: str = "sim") -> None:
+                 near: float = 0.01, auto_advance: bool = True, timestamps: str = "sim",
+                 renderer: str = "fast") -> None:
         if encoding not in ("mono8", "bgr8"):
             raise ValueError(f"SyntheticCamera: encoding must be mono8 or bgr8, got {encoding!r}")
         if not (np.isfinite(fps) and fps > 0):
             raise ValueError(f"SyntheticCamera: fps must be > 0, got {fps}")
         if timestamps not in ("sim", "monotonic"):
             raise ValueError(f"SyntheticCamera: timestamps must be 'sim' or 'monotonic', got {timestamps!r}")
+        if renderer not in RENDERERS:
+            raise ValueError(f"SyntheticCamera: renderer must be one of {', '.join(RENDERERS)}, got {renderer!r}")
         if not (1 <= int(supersample) <= 16):
             raise ValueError(f"SyntheticCamera: supersample must be in 1..16, got {supersample}")
         self._intr = intrinsics
@@ -252,6 +258,7 @@ class SyntheticCamera:
         self.effects = effects or ImageEffects()
         self.encoding = encoding
         self.supersample = int(supersample)
+        self.renderer = renderer  # "fast" (untextured scenes; the same image) or "reference"
         self.near = float(near)
         self.auto_advance = auto_advance
         self.timestamps = timestamps  # "sim": the world's clock (SimArm.time_ns); "monotonic": host clock
@@ -606,8 +613,229 @@ class SyntheticCamera:
         gy = np.exp(-0.5 * ((np.arange(y0, y1) - v) / sigma) ** 2)
         canvas[y0:y1, x0:x1] += (peak * np.outer(gy, gx)).astype(np.float32)
 
+    # --- the fast path (renderer="fast"): the same image, fewer and cheaper operations ---------------
+    #
+    # Faces: the same coverage clip(0.5 + min_k d_k, 0, 1), computed only on a band of pixels around
+    # the polygon's outline (an OpenCV thick polyline on a mask); the pixels inside the band are
+    # set by cv2.fillConvexPoly. Every pixel whose coverage is neither 0 nor 1 lies within the band
+    # (its half-width bounds how far the 1 px seam dilation and the mitred corners reach), so the
+    # image equals the per-pixel formula's. Face geometry, painter's order and seams as the
+    # reference, in arrays. Marks: the same samples; the occlusion test only for the (mark, face)
+    # pairs it can concern, the coverage blended in one scatter when no two marks' boxes overlap.
+
+    def _prepare_faces_fast(self, scene: Scene, T_co: np.ndarray) -> list[_FaceDraw]:
+        faces = scene.faces
+        if not faces:
+            return []
+        R, t = T_co[:3, :3], T_co[:3, 3]
+        counts = [len(f.vertices) for f in faces]
+        first = np.cumsum([0] + counts[:-1])
+        V = np.concatenate([f.vertices for f in faces]) @ R.T + t
+        N = np.array([f.normal for f in faces]) @ R.T
+        h = np.einsum("ij,ij->i", N, V[first])
+        S = V @ self._planes[:, :3].T + self._planes[:, 3]
+        inside = np.minimum.reduceat(S.min(axis=1), first) >= 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            Pall = self._project_canvas(V)
+        draws = []
+        for i, f in enumerate(faces):
+            if not f.two_sided and h[i] >= 0:
+                continue
+            o, k = first[i], counts[i]
+            if inside[i]:
+                Vk, P = V[o:o + k], Pall[o:o + k]
+            else:
+                Vk = _clip_polygon(V[o:o + k], self._planes)
+                if len(Vk) < 3:
+                    continue
+                P = self._project_canvas(Vk)
+            area = _signed_area(P)
+            if abs(area) < 1e-6:
+                continue
+            if area < 0:
+                P = P[::-1]
+                Vk = Vk[::-1]
+            lo, hi = P.min(axis=0), P.max(axis=0)
+            x0 = max(int(np.floor(lo[0])) - 1, 0)
+            y0 = max(int(np.floor(lo[1])) - 1, 0)
+            x1 = min(int(np.ceil(hi[0])) + 2, self._cw)
+            y1 = min(int(np.ceil(hi[1])) + 2, self._ch)
+            if x1 <= x0 or y1 <= y0:
+                continue
+            z = Vk[:, 2]
+            draws.append(_FaceDraw(f, Vk, P, N[i], float(h[i]), float(z.mean()), (x0, y0, x1, y1),
+                                   _polygon_edges(P), float(z.min()), T_co))
+        return _painter_order_fast(draws)
+
+    def _draw_face_fast(self, canvas: np.ndarray, d: _FaceDraw) -> None:
+        """:meth:`_draw_face` for an untextured face, the same pixels (``canvas`` contiguous)."""
+        x0, y0, x1, y1 = d.bbox
+        E = d.edges
+        if len(E) < 3:
+            return
+        grey = np.float32(d.face.grey)
+        corners = np.array([[x0, y0], [x1 - 1, y0], [x0, y1 - 1], [x1 - 1, y1 - 1]], float)
+        if np.all(corners @ E[:, :2].T + E[:, 2] >= 0.5):  # the box inside the face: plain fill
+            canvas[y0:y1, x0:x1] = grey
+            return
+        Bk = self._BLOCK
+        if (x1 - x0) * (y1 - y0) > 16 * Bk * Bk:  # the reference's tiles reach the whole tiles' box
+            x0, y0 = x0 // Bk * Bk, y0 // Bk * Bk
+            x1, y1 = min(-(-x1 // Bk) * Bk, self._cw), min(-(-y1 // Bk) * Bk, self._ch)
+        E32 = E.astype(np.float32)
+        # the coverage is in (0, 1) only within 0.5 px of the edge lines, which are the polygon's
+        # or 1 px out (seams); outside the polygon that is at most 1.5 / sin(theta / 2) px from it
+        # (theta its sharpest interior angle). The band: that, plus 1 px for the rasterisers' rounding.
+        n = E[:, :2]
+        cos_turn = n[:, 0] * np.roll(n[:, 0], -1) + n[:, 1] * np.roll(n[:, 1], -1)
+        s_half = float(np.sqrt(max(0.0, (1.0 + cos_turn.min()) / 2.0)))
+        half = 1.5 / max(s_half, 1e-3) + 1.0
+        if s_half < 0.5 or (x1 - x0) * (y1 - y0) < 16 * half * ((x1 - x0) + (y1 - y0)):
+            # thin or small: every pixel of the box, as the reference's per-pixel path
+            xs = np.arange(x0, x1, dtype=np.float32)
+            ys = np.arange(y0, y1, dtype=np.float32)
+            dist = E32[:, 0, None, None] * xs[None, None, :] + (E32[:, 1, None] * ys[None, :] + E32[:, 2, None])[:, :, None]
+            cov = np.clip(dist.min(axis=0) + np.float32(0.5), 0.0, 1.0)
+            patch = canvas[y0:y1, x0:x1]
+            patch += (grey - patch) * cov
+            return
+        patch = canvas[y0:y1, x0:x1]
+        mask = self._band_mask[:y1 - y0, :x1 - x0]
+        pts = np.round((d.P - (x0, y0)) * 16.0).astype(np.int32)  # 4 bits of sub-pixel position
+        cv2.polylines(mask, [pts], True, 1, 2 * int(np.ceil(half)) + 1, cv2.LINE_8, 4)
+        nz = cv2.findNonZero(mask)  # the band's (x, y): ~20x faster than np.nonzero here
+        mask[...] = 0  # the mask stays zero between faces
+        if nz is None:  # the band outside the image
+            cv2.fillConvexPoly(patch, pts, float(grey), cv2.LINE_8, 4)
+            return
+        nz = nz.reshape(-1, 2)
+        px = nz[:, 0] + x0
+        py = nz[:, 1] + y0
+        idx = py * self._cw + px
+        flat = canvas.reshape(-1)
+        old = flat.take(idx)
+        cv2.fillConvexPoly(patch, pts, float(grey), cv2.LINE_8, 4)
+        px = px.astype(np.float32)
+        py = py.astype(np.float32)
+        dist = E32[:, 0, None] * px[None, :] + (E32[:, 1, None] * py[None, :] + E32[:, 2, None])
+        cov = np.clip(dist.min(axis=0) + np.float32(0.5), 0.0, 1.0)
+        flat[idx] = old + (grey - old) * cov
+
+    def _draw_marks_fast(self, canvas: np.ndarray, marks: list[Mark], R: np.ndarray, t: np.ndarray,
+                         faces: list[_FaceDraw]) -> None:
+        """:meth:`_draw_marks` with the occlusion test skipped for the faces that cannot hide a mark
+        (vectorised: background, the mark's own face, a face beyond the disc, a box apart, the disc
+        wholly on the camera's side of the face's plane) and the coverage blended in one scatter."""
+        if not marks:
+            return
+        C = np.array([m.centre for m in marks]) @ R.T + t
+        N = np.array([m.normal for m in marks]) @ R.T
+        rad = np.array([m.radius for m in marks])
+        hC = np.einsum("ij,ij->i", N, C)
+        idx = np.flatnonzero(hC < 0)
+        if len(idx) == 0:
+            return
+        C, N, rad, hC = C[idx], N[idx], rad[idx], hC[idx]
+        e1, e2 = _plane_axes_many(N)
+        B = C[:, None, :] + rad[:, None, None] * (_COS24[None, :, None] * e1[:, None, :]
+                                                   + _SIN24[None, :, None] * e2[:, None, :])
+        ahead = np.all(B[..., 2] > self.near, axis=1)
+        Bz = np.where(ahead[:, None], B[..., 2], 1.0)
+        Pb = B[..., :2] / Bz[..., None] * np.diag(self._Kc)[:2] + self._Kc[:2, 2]
+        x0 = np.floor(Pb[..., 0].min(axis=1)).astype(int) - 1
+        y0 = np.floor(Pb[..., 1].min(axis=1)).astype(int) - 1
+        x1 = np.ceil(Pb[..., 0].max(axis=1)).astype(int) + 2
+        y1 = np.ceil(Pb[..., 1].max(axis=1)).astype(int) + 2
+        keep = ahead & (x1 > 0) & (y1 > 0) & (x0 < self._cw) & (y0 < self._ch)
+        if not np.any(keep):
+            return
+        # (mark, face) pairs the occlusion test may concern (the reference's own skips, for all at once)
+        occluders: dict[int, list[_FaceDraw]] = {}
+        cand = [d for d in faces if not d.face.is_background]
+        if cand:
+            Fn = np.array([d.n for d in cand])
+            Fh = np.array([d.h for d in cand])
+            fb = np.array([d.bbox for d in cand])
+            fz = np.array([d.zmin for d in cand])
+            side = (np.einsum("mkc,fc->mfk", B, Fn) - Fh[None, :, None]) * np.sign(-Fh)[None, :, None]
+            pair = (fz[None, :] < B[..., 2].max(axis=1)[:, None]) & ~np.all(side >= -1e-9, axis=2) \
+                & (fb[None, :, 2] > x0[:, None]) & (fb[None, :, 0] < x1[:, None]) \
+                & (fb[None, :, 3] > y0[:, None]) & (fb[None, :, 1] < y1[:, None]) & keep[:, None]
+            for i, j in zip(*np.nonzero(pair)):
+                if cand[j].face.name != marks[idx[i]].face:
+                    occluders.setdefault(int(i), []).append(cand[j])
+        k = np.flatnonzero(keep)
+        W, H = int((x1 - x0)[k].max()), int((y1 - y0)[k].max())
+        if len(k) > 1 and W * H * len(k) > 4 * int(((x1 - x0) * (y1 - y0))[k].sum()):
+            groups = [np.array([i]) for i in k]  # very different sizes: one patch each
+        else:
+            groups = [k]
+        s = self.supersample
+        o = (np.arange(s) + 0.5) / s - 0.5
+        Ki = self._Kci
+        for g in groups:
+            W, H = int((x1 - x0)[g].max()), int((y1 - y0)[g].max())
+            xs = (x0[g, None] + (np.arange(W)[:, None] + o[None, :]).ravel()[None, :]).astype(np.float32)
+            ys = (y0[g, None] + (np.arange(H)[:, None] + o[None, :]).ravel()[None, :]).astype(np.float32)
+            c = np.stack([N[g], hC[g, None] * e1[g] - np.einsum("ij,ij->i", C[g], e1[g])[:, None] * N[g],
+                          hC[g, None] * e2[g] - np.einsum("ij,ij->i", C[g], e2[g])[:, None] * N[g]]) @ Ki
+            c = c.astype(np.float32)  # (3, n, 3): D, A1, A2 = c . (x, y, 1), as the reference's affine()
+            D, A1, A2 = (c[:, :, 0, None, None] * xs[None, :, None, :]) \
+                + (c[:, :, 1, None] * ys[None] + c[:, :, 2, None])[:, :, :, None]
+            A1 *= A1
+            A2 *= A2
+            A1 += A2
+            D2 = D * D
+            D2 *= (rad[g] ** 2).astype(np.float32)[:, None, None]
+            inside = A1 <= D2
+            inside &= D < 0
+            for j, i in enumerate(g):
+                if int(i) in occluders:
+                    self._occlude_mark(inside[j], marks[idx[i]], B[i], float(hC[i]), D[j], xs[j], ys[j],
+                                       (x0[i], y0[i], x1[i], y1[i]), occluders[int(i)])
+            cnt = inside.view(np.uint8).reshape(len(g), H, s, W * s).sum(axis=2, dtype=np.uint8)
+            cnt = cnt.reshape(len(g), H, W, s).sum(axis=3, dtype=np.uint16)
+            cov = cnt.astype(np.float32) * np.float32(1.0 / (s * s))
+            gx0, gy0, gx1, gy1 = x0[g], y0[g], x1[g], y1[g]
+            apart = len(g) == 1 or not np.any(
+                (gx0[:, None] < gx1[None, :]) & (gx0[None, :] < gx1[:, None]) & (gy0[:, None] < gy1[None, :])
+                & (gy0[None, :] < gy1[:, None]) & ~np.eye(len(g), dtype=bool))
+            if not apart:  # marks whose boxes overlap: blended one after the other, as the reference
+                for j, i in enumerate(g):
+                    cx0, cy0 = max(x0[i], 0), max(y0[i], 0)
+                    cx1, cy1 = min(x0[i] + W, self._cw), min(y0[i] + H, self._ch)
+                    cj = cov[j, cy0 - y0[i]:cy1 - y0[i], cx0 - x0[i]:cx1 - x0[i]]
+                    patch = canvas[cy0:cy1, cx0:cx1]
+                    patch += (np.float32(marks[idx[i]].grey) - patch) * cj
+                continue
+            flat = np.flatnonzero(cov)  # pixels a mark covers, each covered by one mark only
+            jj, rem = np.divmod(flat, H * W)
+            yy, xx = np.divmod(rem, W)
+            yy = yy + gy0[jj]
+            xx = xx + gx0[jj]
+            ok = (yy >= 0) & (yy < self._ch) & (xx >= 0) & (xx < self._cw)
+            jj, yy, xx = jj[ok], yy[ok], xx[ok]
+            grey = np.array([marks[idx[i]].grey for i in g], np.float32)[jj]
+            old = canvas[yy, xx]
+            canvas[yy, xx] = old + (grey - old) * cov[jj, yy - gy0[jj], xx - gx0[jj]]
+
+    def _render_ideal_fast(self, scene: Scene, T_camera_object: np.ndarray, spot: SpotSpec | None) -> np.ndarray:
+        canvas = np.full((self._ch, self._cw), np.float32(scene.clear_grey), np.float32)
+        if getattr(self, "_band_mask", None) is None:
+            self._band_mask = np.zeros((self._ch, self._cw), np.uint8)
+        T = np.asarray(T_camera_object, float)
+        faces = self._prepare_faces_fast(scene, T)
+        for d in faces:
+            self._draw_face_fast(canvas, d)
+        self._draw_marks_fast(canvas, scene.marks, T[:3, :3], T[:3, 3], faces)
+        if spot is not None and self.encoding == "mono8":
+            self._draw_spot(canvas, spot.u - self._ox, spot.v - self._oy, spot.sigma, spot.peak)
+        return canvas
+
     def render_ideal(self, scene: Scene, T_camera_object: np.ndarray, spot: SpotSpec | None = None) -> np.ndarray:
         """Float32 noise-free image on the ideal pinhole canvas (before distortion and effects)."""
+        if self.renderer == "fast" and all(f.texture is None for f in scene.faces):
+            return self._render_ideal_fast(scene, T_camera_object, spot)
         Bk = self._BLOCK  # padded to whole tiles for the face filler, cropped on return
         canvas = np.full((-(-self._ch // Bk) * Bk, -(-self._cw // Bk) * Bk), np.float32(scene.clear_grey), np.float32)
         faces = self._prepare_faces(scene, np.asarray(T_camera_object, float))
@@ -667,6 +895,20 @@ class SyntheticCamera:
         return cv2.convertScaleAbs(img)  # round to nearest, saturate at 255
 
 
+_TH24 = np.linspace(0, 2 * np.pi, 24, endpoint=False)  # the marks' boundary points (their image boxes)
+_COS24, _SIN24 = np.cos(_TH24), np.sin(_TH24)
+
+
+def _plane_axes_many(N: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_plane_axes` of every row of N (n, 3), the same arithmetic."""
+    x, y, z = N[:, 0], N[:, 1], N[:, 2]
+    zero = np.zeros_like(x)
+    a = np.where((np.abs(x) < 0.9)[:, None], np.column_stack([zero, z, -y]), np.column_stack([-z, zero, x]))
+    a = a / np.sqrt(np.einsum("ij,ij->i", a, a))[:, None]
+    b = np.column_stack([y * a[:, 2] - z * a[:, 1], z * a[:, 0] - x * a[:, 2], x * a[:, 1] - y * a[:, 0]])
+    return a, b
+
+
 def _nearer(hf: np.float32, Df: np.ndarray, hm: np.float32, Dm: np.ndarray) -> np.ndarray:
     """Where the face (depth hf / Df along the ray) is in front of the mark (depth hm / Dm > 0)."""
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -713,6 +955,51 @@ def _painter_order(draws: list[_FaceDraw]) -> list[_FaceDraw]:
         done[i] = True
     out = bg + [rest[i] for i in order]
     _dilate_shared_edges(out)
+    return out
+
+
+def _painter_order_fast(draws: list[_FaceDraw]) -> list[_FaceDraw]:
+    """:func:`_painter_order` (and its seams) with the vertices of all faces in one array instead
+    of a NaN-padded block, and the order taken in plain Python: the same order."""
+    bg = [d for d in draws if d.face.is_background]
+    rest = sorted((d for d in draws if not d.face.is_background), key=lambda d: -d.depth)
+    n = len(rest)
+    order = list(range(n))
+    if n > 1:
+        eps = 1e-7
+        counts = [len(d.Vc) for d in rest]
+        first = np.cumsum([0] + counts[:-1])
+        V = np.concatenate([d.Vc for d in rest])
+        N = np.array([d.n for d in rest])
+        H = np.array([d.h for d in rest])
+        side = (V @ N.T - H[None, :]) * np.sign(-H)[None, :]  # (vertices, planes), > 0 on the camera's side
+        cam_side = np.logical_and.reduceat(side >= -eps, first, axis=0)  # [i, j]: all of i in front of plane j
+        far_side = np.logical_and.reduceat(side <= eps, first, axis=0)
+        bb = np.array([d.bbox for d in rest])
+        overlap = (bb[:, None, 0] < bb[None, :, 2]) & (bb[None, :, 0] < bb[:, None, 2]) \
+            & (bb[:, None, 1] < bb[None, :, 3]) & (bb[None, :, 1] < bb[:, None, 3])
+        front = cam_side | far_side.T
+        behind = (overlap & front & ~front.T).tolist()
+        order, done = [], [False] * n
+        while len(order) < n:
+            nxt = next((i for i in range(n) if not done[i]
+                        and not any(behind[i][j] and not done[j] for j in range(n) if j != i)), None)
+            if nxt is None:  # a cycle: the farthest
+                nxt = done.index(False)
+            order.append(nxt)
+            done[nxt] = True
+    out = bg + [rest[i] for i in order]
+    if len(out) > 1:
+        E = np.concatenate([d.edges for d in out])
+        owner = np.repeat(np.arange(len(out)), [len(d.edges) for d in out])
+        same = (np.abs(E[:, None, 0] + E[None, :, 0]) < 1e-6) & (np.abs(E[:, None, 1] + E[None, :, 1]) < 1e-6) \
+            & (np.abs(E[:, None, 2] + E[None, :, 2]) < 1e-3) & (owner[None, :] > owner[:, None])
+        grow = np.flatnonzero(np.any(same, axis=1))
+        if len(grow):
+            k = np.cumsum([0] + [len(d.edges) for d in out])
+            for g in grow:
+                i = int(np.searchsorted(k, g, side="right")) - 1
+                out[i].edges[g - k[i], 2] += 1.0
     return out
 
 
