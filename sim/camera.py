@@ -377,6 +377,7 @@ class SyntheticCamera:
         m = 8.0  # frustum margin (px) so that anti-aliased borders are right at the image edge
         xl, xr = (-m - cx) / fx, (W - 1 + m - cx) / fx
         yt, yb = (-m - cy) / fy, (H - 1 + m - cy) / fy
+        self._frustum_rays = np.array([[xl, yt, 1.0], [xr, yt, 1.0], [xr, yb, 1.0], [xl, yb, 1.0]])
         # planes a . X + d >= 0 (camera frame)
         self._planes = np.array([
             [0, 0, 1, -self.near],
@@ -623,49 +624,106 @@ class SyntheticCamera:
     # reference, in arrays. Marks: the same samples; the occlusion test only for the (mark, face)
     # pairs it can concern, the coverage blended in one scatter when no two marks' boxes overlap.
 
-    def _prepare_faces_fast(self, scene: Scene, T_co: np.ndarray) -> list[_FaceDraw]:
+    def _covers_frustum(self, Vc: np.ndarray, n: np.ndarray, h: float) -> bool:
+        """True if the convex face (camera-frame vertices Vc, counter-clockwise about its normal n,
+        plane n . X = h) meets the four edge rays of the frustum ahead of the near plane: its part
+        in the frustum is then the whole cross-section, i.e. it covers the canvas and its margin."""
+        r = self._frustum_rays
+        nr = r @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = h / nr
+        if not np.all(z > self.near):
+            return False
+        X = r * z[:, None]
+        e = np.concatenate([Vc[1:], Vc[:1]]) - Vc  # (k, 3) edges; inside: (n x e_i) . (X - v_i) >= 0
+        m = np.column_stack([n[1] * e[:, 2] - n[2] * e[:, 1], n[2] * e[:, 0] - n[0] * e[:, 2],
+                             n[0] * e[:, 1] - n[1] * e[:, 0]])
+        return bool(np.all(X @ m.T > (m * Vc).sum(axis=1)))
+
+    def _prepare_faces_fast(self, scene: Scene, T_co: np.ndarray) -> tuple[list[_FaceDraw], float | None]:
+        """:meth:`_prepare_faces` for all faces at once (the faces the frustum clips one by one), and
+        the grey of a background face that covers the whole canvas (drawn as a fill, not listed)."""
         faces = scene.faces
         if not faces:
-            return []
+            return [], None
         R, t = T_co[:3, :3], T_co[:3, 3]
         counts = [len(f.vertices) for f in faces]
-        first = np.cumsum([0] + counts[:-1])
-        V = np.concatenate([f.vertices for f in faces]) @ R.T + t
+        k = max(counts)
+        if min(counts) == k:
+            V = np.concatenate([f.vertices for f in faces]).reshape(len(faces), k, 3) @ R.T + t
+        else:  # padded with the last vertex (a zero-length edge, dropped as _polygon_edges does)
+            V = np.stack([np.concatenate([f.vertices, np.repeat(f.vertices[-1:], k - len(f.vertices), 0)])
+                          for f in faces]) @ R.T + t
         N = np.array([f.normal for f in faces]) @ R.T
-        h = np.einsum("ij,ij->i", N, V[first])
-        S = V @ self._planes[:, :3].T + self._planes[:, 3]
-        inside = np.minimum.reduceat(S.min(axis=1), first) >= 0
+        h = (N * V[:, 0]).sum(axis=1)
+        nxt = np.r_[1:k, 0]
+        S = V.reshape(-1, 3) @ self._planes[:, :3].T + self._planes[:, 3]
+        inside = (S.reshape(len(faces), -1).min(axis=1) >= 0).tolist()
+        visible = [f.two_sided or hi < 0 for f, hi in zip(faces, h.tolist())]
         with np.errstate(divide="ignore", invalid="ignore"):
-            Pall = self._project_canvas(V)
+            P = self._project_canvas(V.reshape(-1, 3)).reshape(len(faces), k, 2)
+        Pn = P[:, nxt]
+        area = 0.5 * (P[..., 0] * Pn[..., 1] - Pn[..., 0] * P[..., 1]).sum(axis=1)
+        flip = area < 0
+        P = np.where(flip[:, None, None], P[:, ::-1], P)
+        Vr = np.where(flip[:, None, None], V[:, ::-1], V)
+        lo, hi = P.min(axis=1), P.max(axis=1)
+        with np.errstate(invalid="ignore"):  # (faces behind the camera: not inside, not used)
+            box = np.concatenate([np.floor(lo) - 1, np.ceil(hi) + 2], axis=1)  # x0, y0, x1, y1
+            box = np.maximum(np.minimum(box, self._canvas_box), 0).astype(int).tolist()
+        d = P[:, nxt] - P
+        L = np.hypot(d[..., 0], d[..., 1])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a, b = -d[..., 1] / L, d[..., 0] / L
+            c = -(a * P[..., 0] + b * P[..., 1])
+        edges = np.stack([a, b, c], axis=2)
+        good = (L > 1e-9).tolist()
+        area = np.abs(area).tolist()
+        zall = Vr[..., 2]
+        zm, zmin = zall.mean(axis=1).tolist(), zall.min(axis=1).tolist()
         draws = []
+        fill = None
+        bgs = [i for i, f in enumerate(faces) if f.is_background and visible[i]]
+        if len(bgs) == 1 and not inside[bgs[0]] and self._covers_frustum(
+                faces[bgs[0]].vertices @ R.T + t, N[bgs[0]], float(h[bgs[0]])):
+            fill = float(faces[bgs[0]].grey)
         for i, f in enumerate(faces):
-            if not f.two_sided and h[i] >= 0:
+            if not visible[i] or (fill is not None and i == bgs[0]):
                 continue
-            o, k = first[i], counts[i]
-            if inside[i]:
-                Vk, P = V[o:o + k], Pall[o:o + k]
-            else:
-                Vk = _clip_polygon(V[o:o + k], self._planes)
+            if not inside[i]:  # clipped by the frustum: the reference's way
+                Vk = _clip_polygon(V[i, :counts[i]], self._planes)
                 if len(Vk) < 3:
                     continue
-                P = self._project_canvas(Vk)
-            area = _signed_area(P)
-            if abs(area) < 1e-6:
+                Pk = self._project_canvas(Vk)
+                ar = _signed_area(Pk)
+                if abs(ar) < 1e-6:
+                    continue
+                if ar < 0:
+                    Pk, Vk = Pk[::-1], Vk[::-1]
+                (px0, py0), (px1, py1) = Pk.min(axis=0), Pk.max(axis=0)
+                bb = (max(int(np.floor(px0)) - 1, 0), max(int(np.floor(py0)) - 1, 0),
+                      min(int(np.ceil(px1)) + 2, self._cw), min(int(np.ceil(py1)) + 2, self._ch))
+                if bb[2] <= bb[0] or bb[3] <= bb[1]:
+                    continue
+                draws.append(_FaceDraw(f, Vk, Pk, N[i], float(h[i]), float(Vk[:, 2].mean()), bb,
+                                       _polygon_edges(Pk), float(Vk[:, 2].min()), T_co))
                 continue
-            if area < 0:
-                P = P[::-1]
-                Vk = Vk[::-1]
-            lo, hi = P.min(axis=0), P.max(axis=0)
-            x0 = max(int(np.floor(lo[0])) - 1, 0)
-            y0 = max(int(np.floor(lo[1])) - 1, 0)
-            x1 = min(int(np.ceil(hi[0])) + 2, self._cw)
-            y1 = min(int(np.ceil(hi[1])) + 2, self._ch)
-            if x1 <= x0 or y1 <= y0:
+            if area[i] < 1e-6:
                 continue
-            z = Vk[:, 2]
-            draws.append(_FaceDraw(f, Vk, P, N[i], float(h[i]), float(z.mean()), (x0, y0, x1, y1),
-                                   _polygon_edges(P), float(z.min()), T_co))
-        return _painter_order_fast(draws)
+            bb = box[i]
+            if bb[2] <= bb[0] or bb[3] <= bb[1]:
+                continue
+            n_i = counts[i]
+            if n_i < k:  # padded: its own vertices (the reversed ones start with the padding)
+                Vk = Vr[i, k - n_i:] if flip[i] else Vr[i, :n_i]
+                Pk = P[i][k - n_i:] if flip[i] else P[i, :n_i]
+                zmean_i = float(Vk[:, 2].mean())
+            else:
+                Vk, Pk, zmean_i = Vr[i], P[i], zm[i]
+            E = edges[i] if all(good[i]) else edges[i][np.array(good[i])]
+            draws.append(_FaceDraw(f, Vk, Pk, N[i], float(h[i]), zmean_i, tuple(bb), E,
+                                   zmin[i] if n_i == k else float(Vk[:, 2].min()), T_co))
+        return _painter_order_fast(draws), fill
 
     def _draw_face_fast(self, canvas: np.ndarray, d: _FaceDraw) -> None:
         """:meth:`_draw_face` for an untextured face, the same pixels (``canvas`` contiguous)."""
@@ -687,10 +745,11 @@ class SyntheticCamera:
         # or 1 px out (seams); outside the polygon that is at most 1.5 / sin(theta / 2) px from it
         # (theta its sharpest interior angle). The band: that, plus 1 px for the rasterisers' rounding.
         n = E[:, :2]
-        cos_turn = n[:, 0] * np.roll(n[:, 0], -1) + n[:, 1] * np.roll(n[:, 1], -1)
+        n2 = np.concatenate([n[1:], n[:1]])
+        cos_turn = n[:, 0] * n2[:, 0] + n[:, 1] * n2[:, 1]
         s_half = float(np.sqrt(max(0.0, (1.0 + cos_turn.min()) / 2.0)))
         half = 1.5 / max(s_half, 1e-3) + 1.0
-        if s_half < 0.5 or (x1 - x0) * (y1 - y0) < 16 * half * ((x1 - x0) + (y1 - y0)):
+        if s_half < 0.5 or (x1 - x0) * (y1 - y0) < 2 * ((x1 - x0) + (y1 - y0)) * (2 * np.ceil(half) + 1):
             # thin or small: every pixel of the box, as the reference's per-pixel path
             xs = np.arange(x0, x1, dtype=np.float32)
             ys = np.arange(y0, y1, dtype=np.float32)
@@ -731,7 +790,7 @@ class SyntheticCamera:
         C = np.array([m.centre for m in marks]) @ R.T + t
         N = np.array([m.normal for m in marks]) @ R.T
         rad = np.array([m.radius for m in marks])
-        hC = np.einsum("ij,ij->i", N, C)
+        hC = (N * C).sum(axis=1)
         idx = np.flatnonzero(hC < 0)
         if len(idx) == 0:
             return
@@ -757,13 +816,21 @@ class SyntheticCamera:
             Fh = np.array([d.h for d in cand])
             fb = np.array([d.bbox for d in cand])
             fz = np.array([d.zmin for d in cand])
-            side = (np.einsum("mkc,fc->mfk", B, Fn) - Fh[None, :, None]) * np.sign(-Fh)[None, :, None]
-            pair = (fz[None, :] < B[..., 2].max(axis=1)[:, None]) & ~np.all(side >= -1e-9, axis=2) \
+            side = (B @ Fn.T - Fh) * np.sign(-Fh)  # (marks, 24, faces)
+            pair = (fz[None, :] < B[..., 2].max(axis=1)[:, None]) & (side.min(axis=1) < -1e-9) \
                 & (fb[None, :, 2] > x0[:, None]) & (fb[None, :, 0] < x1[:, None]) \
                 & (fb[None, :, 3] > y0[:, None]) & (fb[None, :, 1] < y1[:, None]) & keep[:, None]
             for i, j in zip(*np.nonzero(pair)):
-                if cand[j].face.name != marks[idx[i]].face:
-                    occluders.setdefault(int(i), []).append(cand[j])
+                d = cand[j]
+                if d.face.name == marks[idx[i]].face:
+                    continue
+                # an edge of the face with the whole box of the mark's samples outside it: no cover
+                cx = np.array([x0[i] - 0.5, x1[i] - 0.5])
+                cy = np.array([y0[i] - 0.5, y1[i] - 0.5])
+                vals = d.edges[:, 0, None, None] * cx[None, None, :] + (d.edges[:, 1, None] * cy + d.edges[:, 2, None])[:, :, None]
+                if np.any(vals.reshape(len(d.edges), 4).max(axis=1) < -1e-6):
+                    continue
+                occluders.setdefault(int(i), []).append(d)
         k = np.flatnonzero(keep)
         W, H = int((x1 - x0)[k].max()), int((y1 - y0)[k].max())
         if len(k) > 1 and W * H * len(k) > 4 * int(((x1 - x0) * (y1 - y0))[k].sum()):
@@ -777,8 +844,8 @@ class SyntheticCamera:
             W, H = int((x1 - x0)[g].max()), int((y1 - y0)[g].max())
             xs = (x0[g, None] + (np.arange(W)[:, None] + o[None, :]).ravel()[None, :]).astype(np.float32)
             ys = (y0[g, None] + (np.arange(H)[:, None] + o[None, :]).ravel()[None, :]).astype(np.float32)
-            c = np.stack([N[g], hC[g, None] * e1[g] - np.einsum("ij,ij->i", C[g], e1[g])[:, None] * N[g],
-                          hC[g, None] * e2[g] - np.einsum("ij,ij->i", C[g], e2[g])[:, None] * N[g]]) @ Ki
+            c = np.stack([N[g], hC[g, None] * e1[g] - (C[g] * e1[g]).sum(axis=1)[:, None] * N[g],
+                          hC[g, None] * e2[g] - (C[g] * e2[g]).sum(axis=1)[:, None] * N[g]]) @ Ki
             c = c.astype(np.float32)  # (3, n, 3): D, A1, A2 = c . (x, y, 1), as the reference's affine()
             D, A1, A2 = (c[:, :, 0, None, None] * xs[None, :, None, :]) \
                 + (c[:, :, 1, None] * ys[None] + c[:, :, 2, None])[:, :, :, None]
@@ -823,8 +890,11 @@ class SyntheticCamera:
         canvas = np.full((self._ch, self._cw), np.float32(scene.clear_grey), np.float32)
         if getattr(self, "_band_mask", None) is None:
             self._band_mask = np.zeros((self._ch, self._cw), np.uint8)
+            self._canvas_box = np.array([self._cw, self._ch, self._cw, self._ch], float)
         T = np.asarray(T_camera_object, float)
-        faces = self._prepare_faces_fast(scene, T)
+        faces, fill = self._prepare_faces_fast(scene, T)
+        if fill is not None:
+            canvas[...] = fill
         for d in faces:
             self._draw_face_fast(canvas, d)
         self._draw_marks_fast(canvas, scene.marks, T[:3, :3], T[:3, 3], faces)
@@ -904,7 +974,7 @@ def _plane_axes_many(N: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     x, y, z = N[:, 0], N[:, 1], N[:, 2]
     zero = np.zeros_like(x)
     a = np.where((np.abs(x) < 0.9)[:, None], np.column_stack([zero, z, -y]), np.column_stack([-z, zero, x]))
-    a = a / np.sqrt(np.einsum("ij,ij->i", a, a))[:, None]
+    a = a / np.sqrt((a * a).sum(axis=1))[:, None]
     b = np.column_stack([y * a[:, 2] - z * a[:, 1], z * a[:, 0] - x * a[:, 2], x * a[:, 1] - y * a[:, 0]])
     return a, b
 
