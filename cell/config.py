@@ -386,6 +386,31 @@ class SimSection(_Strict):
     emulate_arm: bool = True  # the UR controller emulator, driven through the real ur-rtde driver
     emulate_laser: bool = True  # the laser firmware emulator on a pty
     controller_version: str = "5.11.1"
+    # the synthetic camera's image shrunk by a whole factor n (image_scale = 1/n): width, height, fx,
+    # fy, cx, cy of the scenario's camera times image_scale (deploy/sim-fast.toml: 0.5, 320x240)
+    image_scale: float = Field(default=1.0, gt=0, le=1.0)
+
+    @field_validator("image_scale")
+    @classmethod
+    def _whole_factor(cls, v: float) -> float:
+        n = round(1.0 / v)
+        if not (1 <= n <= 8 and abs(n * v - 1.0) < 1e-9):
+            raise ValueError(f"{v!r} must be 1/n for a whole n from 1 to 8 (1, 0.5, 0.25, ...): the image shrinks "
+                             "by a whole factor")
+        return v
+
+    def camera_overrides(self, camera) -> dict:
+        """The scenario overrides of image_scale for the scenario's camera (sim.scenario.CameraSpec):
+        {} at 1; raises ValueError naming sim.image_scale if the image is not a whole number of pixels."""
+        if self.image_scale == 1.0:
+            return {}
+        s = self.image_scale
+        w, h = camera.width * s, camera.height * s
+        if abs(w - round(w)) > 1e-9 or abs(h - round(h)) > 1e-9:
+            raise ValueError(f"sim.image_scale = {s:g}: the scenario's {camera.width}x{camera.height} image is not a "
+                             "whole number of pixels at that scale")
+        return {"camera": {"fx": camera.fx * s, "fy": camera.fy * s, "cx": camera.cx * s, "cy": camera.cy * s,
+                           "width": int(round(w)), "height": int(round(h))}}
 
     @field_validator("controller_version")
     @classmethod

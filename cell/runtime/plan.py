@@ -36,7 +36,7 @@ from servocell.cell.procedures.teach import TeachError
 from servocell.cell.runtime.bus import BusConfig
 from servocell.cell.runtime.specs import ArmNodeSpec, CameraNodeSpec, LaserNodeSpec, NodeSpec, ServoNodeSpec, TrackerNodeSpec
 from servocell.servo.line_laws import LineLawConfig, LineServo
-from servocell.sim.scenario import build_world
+from servocell.sim.scenario import build_world, load_scenario
 from servocell.tracking.laser_spot import EpipolarLine, LaserSpotDetector
 
 
@@ -241,9 +241,14 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
         if cfg.sim is not None:
             sc = cfg.sim
             try:
-                world = build_world(sc.scenario, seed=sc.seed, auto_advance=False, record_history=False)
+                scenario = load_scenario(sc.scenario)
             except ValueError as exc:
                 raise ConfigError(f"{cfg.source}: sim.scenario: {exc}") from None
+            try:
+                camera_ov = sc.camera_overrides(scenario.camera)  # sim.image_scale
+            except ValueError as exc:
+                raise ConfigError(f"{cfg.source}: {exc}") from None
+            world = build_world(scenario, camera_ov, seed=sc.seed, auto_advance=False, record_history=False)
             T_start_tcp = world.arm.T_base_tcp.copy()
             if task.kind == "points":
                 tracker_spec, servo_spec, plan.teach = _sim_points(cfg, world, task, servo)
@@ -255,7 +260,9 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
             plan.owned.append(rig)
             plan.truth["emulator"] = rig.emulator
             plan.truth["laser_firmware"] = rig.firmware
-            camera_spec = rig.camera_spec(cam_name)
+            # the camera node's world: the same scenario, stamped on the host's clock
+            camera_spec = rig.camera_spec(cam_name, {"camera": {"timestamps": "monotonic",
+                                                                **camera_ov.get("camera", {})}} if camera_ov else None)
             arm_spec = rig.arm_spec(world.T_flange_camera)
             camera_rate = rt.camera_rate_hz or world.camera.fps
             laser_port = rig.laser_port
