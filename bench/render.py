@@ -5,11 +5,16 @@ Cases (same run, same machine):
   board12        the 12-mark board (scenario pure_rotation), clean, then with noise 2 + blur 0.8;
   trihedron      the trihedron with the laser spot (scenario lines_laser_generic), clean / noisy;
   *_loop         a closed-loop iteration: camera.read() (world stepped one frame period at 500 Hz
-                 physics, frame rendered) + truth() + speed_camera(): what a 60 fps loop pays.
+                 physics, frame rendered) + truth() + speed_camera(): what a 60 fps loop pays;
+  board12 320x240  the fast cell's camera (deploy/sim-fast.toml: image_scale 0.5).
+Each render case runs with the fast path (renderer="fast", the default) and the reference renderer,
+interleaved (fast, reference, fast, reference: --repeats pairs), and prints the ratio of their CPU
+times; the trihedron and the board have no texture, so both paths draw them (the same image:
+tests/test_sim_render_fast.py).
 
 OpenCV is limited to one thread (cv2.setNumThreads(1)) so that the figures are single-core.
 
-    /work/venv/bin/python bench/render.py [--frames 300] [--threads 1]
+    python bench/render.py [--frames 300] [--threads 1] [--repeats 2]
 """
 
 from __future__ import annotations
@@ -51,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="Synthetic camera rendering speed (640x480 mono, one core).")
     ap.add_argument("--frames", type=int, default=300, help="frames per case (default 300)")
     ap.add_argument("--threads", type=int, default=1, help="OpenCV threads (default 1: single core)")
+    ap.add_argument("--repeats", type=int, default=2, help="fast / reference pairs per case (default 2)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(args.threads)
     n = args.frames
@@ -64,10 +70,22 @@ def main(argv: list[str] | None = None) -> int:
 
     report("baseline zeros+GaussianBlur", timeit(baseline, n))
     noisy = {"effects": {"noise_sigma": 2.0, "blur_sigma": 0.8}}
+    half = {"camera": {"fx": 400.0, "fy": 400.0, "cx": 160.0, "cy": 120.0, "width": 320, "height": 240}}
+    cases = [("board12", "pure_rotation", None), ("board12 noisy", "pure_rotation", noisy),
+             ("board12 320x240", "pure_rotation", half),
+             ("trihedron+laser", "lines_laser_generic", None), ("trihedron+laser noisy", "lines_laser_generic", noisy)]
+    for label, scen, ov in cases:
+        w = build_world(scen, overrides=ov)
+        cpu = {"fast": [], "reference": []}
+        for _ in range(args.repeats):
+            for r in ("fast", "reference"):
+                w.camera.renderer = r
+                res = timeit(w.render, n)
+                cpu[r].append(res[1])
+                report(f"{label} [{r}]", res)
+        f, ref = np.median(cpu["fast"]), np.median(cpu["reference"])
+        print(f"{label}: fast {f * 1e3:.2f} ms / reference {ref * 1e3:.2f} ms CPU per frame = {f / ref:.2f}", flush=True)
     for label, scen in (("board12", "pure_rotation"), ("trihedron+laser", "lines_laser_generic")):
-        for tag, ov in (("clean", None), ("noise+blur", noisy)):
-            w = build_world(scen, overrides=ov)
-            report(f"{label} {tag}", timeit(w.render, n))
         w = build_world(scen, overrides=noisy)
         twist = np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.02])
 
