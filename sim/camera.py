@@ -860,9 +860,13 @@ class SyntheticCamera:
                 if int(i) in occluders:
                     self._occlude_mark(inside[j], marks[idx[i]], B[i], float(hC[i]), D[j], xs[j], ys[j],
                                        (x0[i], y0[i], x1[i], y1[i]), occluders[int(i)])
-            cnt = inside.view(np.uint8).reshape(len(g), H, s, W * s).sum(axis=2, dtype=np.uint8)
-            cnt = cnt.reshape(len(g), H, W, s).sum(axis=3, dtype=np.uint16)
-            cov = cnt.astype(np.float32) * np.float32(1.0 / (s * s))
+            if s & (s - 1) == 0:  # s^2 a power of two: the box mean of 0 / 1 samples is exact
+                cov = cv2.resize(inside.view(np.uint8).reshape(len(g) * H * s, W * s).astype(np.float32),
+                                 (W, len(g) * H), interpolation=cv2.INTER_AREA).reshape(len(g), H, W)
+            else:
+                cnt = inside.view(np.uint8).reshape(len(g), H, s, W * s).sum(axis=2, dtype=np.uint8)
+                cnt = cnt.reshape(len(g), H, W, s).sum(axis=3, dtype=np.uint16)
+                cov = cnt.astype(np.float32) * np.float32(1.0 / (s * s))
             gx0, gy0, gx1, gy1 = x0[g], y0[g], x1[g], y1[g]
             apart = len(g) == 1 or not np.any(
                 (gx0[:, None] < gx1[None, :]) & (gx0[None, :] < gx1[:, None]) & (gy0[:, None] < gy1[None, :])
@@ -972,6 +976,11 @@ _COS24, _SIN24 = np.cos(_TH24), np.sin(_TH24)
 def _plane_axes_many(N: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_plane_axes` of every row of N (n, 3), the same arithmetic."""
     x, y, z = N[:, 0], N[:, 1], N[:, 2]
+    if np.abs(x).max() < 0.9:  # every row a = n x e_x = (0, z, -y) / |.|: the same arithmetic, fewer steps
+        r = np.sqrt(z * z + y * y)
+        a1, a2 = z / r, -y / r
+        a = np.column_stack([np.zeros_like(x), a1, a2])
+        return a, np.column_stack([y * a2 - z * a1, z * 0.0 - x * a2, x * a1 - y * 0.0])
     zero = np.zeros_like(x)
     a = np.where((np.abs(x) < 0.9)[:, None], np.column_stack([zero, z, -y]), np.column_stack([-z, zero, x]))
     a = a / np.sqrt((a * a).sum(axis=1))[:, None]
