@@ -820,17 +820,23 @@ class SyntheticCamera:
             pair = (fz[None, :] < B[..., 2].max(axis=1)[:, None]) & (side.min(axis=1) < -1e-9) \
                 & (fb[None, :, 2] > x0[:, None]) & (fb[None, :, 0] < x1[:, None]) \
                 & (fb[None, :, 3] > y0[:, None]) & (fb[None, :, 1] < y1[:, None]) & keep[:, None]
-            for i, j in zip(*np.nonzero(pair)):
-                d = cand[j]
-                if d.face.name == marks[idx[i]].face:
-                    continue
+            pi, pj = np.nonzero(pair)
+            if len(pi):
                 # an edge of the face with the whole box of the mark's samples outside it: no cover
-                cx = np.array([x0[i] - 0.5, x1[i] - 0.5])
-                cy = np.array([y0[i] - 0.5, y1[i] - 0.5])
-                vals = d.edges[:, 0, None, None] * cx[None, None, :] + (d.edges[:, 1, None] * cy + d.edges[:, 2, None])[:, :, None]
-                if np.any(vals.reshape(len(d.edges), 4).max(axis=1) < -1e-6):
-                    continue
-                occluders.setdefault(int(i), []).append(d)
+                ke = max(len(d.edges) for d in cand)
+                Ep = np.zeros((len(cand), ke, 3))
+                Ep[:, :, 2] = 1.0  # padding: an edge every sample is inside of
+                for j, d in enumerate(cand):
+                    Ep[j, :len(d.edges)] = d.edges
+                E = Ep[pj]  # (pairs, edges, 3)
+                cx = np.stack([x0[pi] - 0.5, x1[pi] - 0.5], axis=1)  # (pairs, 2)
+                cy = np.stack([y0[pi] - 0.5, y1[pi] - 0.5], axis=1)
+                vals = (E[:, :, 0, None, None] * cx[:, None, None, :]
+                        + (E[:, :, 1, None] * cy[:, None, :] + E[:, :, 2, None])[:, :, :, None])
+                apart = np.any(vals.reshape(len(pi), ke, 4).max(axis=2) < -1e-6, axis=1)
+                for i, j in zip(pi[~apart].tolist(), pj[~apart].tolist()):
+                    if cand[j].face.name != marks[idx[i]].face:
+                        occluders.setdefault(i, []).append(cand[j])
         k = np.flatnonzero(keep)
         W, H = int((x1 - x0)[k].max()), int((y1 - y0)[k].max())
         if len(k) > 1 and W * H * len(k) > 4 * int(((x1 - x0) * (y1 - y0))[k].sum()):
