@@ -14,7 +14,8 @@ Optional sections read by ``servocell run`` (cell/runtime/plan.py, docs/runtime.
     [servo]           z_star, gain, max_linear_speed, max_angular_speed, method, refine, converged_px, ...
     [lines]           the lines task: mu_u, mu_h, mu_l, activation, use_laser, laser_line = "laser_line.toml"
     [runtime]         arm_rate_hz, max_feature_age_s, max_data_age_s, camera_rate_hz, processes, ...
-    [sim]             scenario, emulated arm (the UR controller emulator) and laser (pty firmware)
+    [sim]             scenario, emulated arm (the UR controller emulator) and laser (pty firmware),
+                      image_scale (the synthetic camera shrunk by a whole factor: deploy/sim-fast.toml)
 
 Every section is optional except [cell]; unknown keys are errors (a typo must not be silently
 ignored next to a robot). Every value a node would crash on is refused here, before anything starts
