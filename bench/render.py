@@ -52,6 +52,22 @@ def report(name: str, res: tuple[np.ndarray, float]) -> None:
           f"  p95 {np.percentile(ms, 95):6.2f} ms  | cpu {cpu * 1e3:6.2f} ms = {1.0 / cpu:6.1f} frames/s")
 
 
+def stages(w, n: int) -> None:
+    """The fast path's stages on one frame of the world, each called n times (CPU ms per call)."""
+    cam, scene, T = w.camera, w.scene, w.T_camera_object
+    cam.renderer = "fast"
+    cam.render(scene, T)  # its buffers
+    faces, _ = cam._prepare_faces_fast(scene, T)
+    canvas = np.full((cam.intrinsics.height, cam.intrinsics.width), 110.0, np.float32)
+    parts = {"face geometry + painter's order": lambda: cam._prepare_faces_fast(scene, T),
+             f"{len(faces)} faces drawn": lambda: [cam._draw_face_fast(canvas, d) for d in faces],
+             f"{len(scene.marks)} marks drawn": lambda: cam._draw_marks_fast(canvas, scene.marks, T[:3, :3], T[:3, 3],
+                                                                         faces),
+             "whole render": lambda: cam.render(scene, T)}
+    print(f"fast path stages, {cam.intrinsics.width}x{cam.intrinsics.height}: " + ", ".join(
+        f"{k} {timeit(f, n)[1] * 1e3:.2f} ms" for k, f in parts.items()), flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="Synthetic camera rendering speed (640x480 mono, one core).")
     ap.add_argument("--frames", type=int, default=300, help="frames per case (default 300)")
@@ -85,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
                 report(f"{label} [{r}]", res)
         f, ref = np.median(cpu["fast"]), np.median(cpu["reference"])
         print(f"{label}: fast {f * 1e3:.2f} ms / reference {ref * 1e3:.2f} ms CPU per frame = {f / ref:.2f}", flush=True)
+    stages(build_world("pure_rotation", overrides=half), n)
     for label, scen in (("board12", "pure_rotation"), ("trihedron+laser", "lines_laser_generic")):
         w = build_world(scen, overrides=noisy)
         twist = np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.02])

@@ -368,6 +368,8 @@ class SyntheticCamera:
             self._maps = cv2.convertMaps(mx, my, cv2.CV_16SC2)
             W, H = W2, H2
         self._cw, self._ch = W, H
+        self._band_mask = np.zeros((H, W), np.uint8)  # the fast path's face bands (zero between faces)
+        self._canvas_box = np.array([W, H, W, H], float)
         # canvas intrinsics: principal point shifted by the canvas origin
         self._Kc = self.K.copy()
         self._Kc[0, 2] -= self._ox
@@ -898,9 +900,6 @@ class SyntheticCamera:
 
     def _render_ideal_fast(self, scene: Scene, T_camera_object: np.ndarray, spot: SpotSpec | None) -> np.ndarray:
         canvas = np.full((self._ch, self._cw), np.float32(scene.clear_grey), np.float32)
-        if getattr(self, "_band_mask", None) is None:
-            self._band_mask = np.zeros((self._ch, self._cw), np.uint8)
-            self._canvas_box = np.array([self._cw, self._ch, self._cw, self._ch], float)
         T = np.asarray(T_camera_object, float)
         faces, fill = self._prepare_faces_fast(scene, T)
         if fill is not None:
