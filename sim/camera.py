@@ -138,6 +138,7 @@ class _FaceDraw:
     edges: np.ndarray  # (m, 3) inward edge lines of P (see _polygon_edges)
     zmin: float = 0.0  # nearest depth of the clipped polygon
     T_co: np.ndarray | None = None  # object -> camera transform of this frame
+    grown: bool = False  # an edge pushed out by a seam (the fast path's painter's order sets it)
 
 
 def _polygon_edges(P: np.ndarray) -> np.ndarray:
@@ -744,13 +745,14 @@ class SyntheticCamera:
             x1, y1 = min(-(-x1 // Bk) * Bk, self._cw), min(-(-y1 // Bk) * Bk, self._ch)
         E32 = E.astype(np.float32)
         # the coverage is in (0, 1) only within 0.5 px of the edge lines, which are the polygon's
-        # or 1 px out (seams); outside the polygon that is at most 1.5 / sin(theta / 2) px from it
-        # (theta its sharpest interior angle). The band: that, plus 1 px for the rasterisers' rounding.
+        # or 1 px out (a seam's); outside the polygon that is at most 0.5 (1.5 with a seam) /
+        # sin(theta / 2) px from it (theta its sharpest interior angle). The band: that, plus 1 px for
+        # the rasterisers' rounding (fillConvexPoly may fill or miss a pixel within 1 px of the outline).
         n = E[:, :2]
         n2 = np.concatenate([n[1:], n[:1]])
         cos_turn = n[:, 0] * n2[:, 0] + n[:, 1] * n2[:, 1]
         s_half = float(np.sqrt(max(0.0, (1.0 + cos_turn.min()) / 2.0)))
-        half = 1.5 / max(s_half, 1e-3) + 1.0
+        half = (1.5 if d.grown else 0.5) / max(s_half, 1e-3) + 1.0
         if s_half < 0.5 or (x1 - x0) * (y1 - y0) < 2 * ((x1 - x0) + (y1 - y0)) * (2 * np.ceil(half) + 1):
             # thin or small: every pixel of the box, as the reference's per-pixel path
             xs = np.arange(x0, x1, dtype=np.float32)
@@ -1084,6 +1086,7 @@ def _painter_order_fast(draws: list[_FaceDraw]) -> list[_FaceDraw]:
             for g in grow:
                 i = int(np.searchsorted(k, g, side="right")) - 1
                 out[i].edges[g - k[i], 2] += 1.0
+                out[i].grown = True
     return out
 
 
