@@ -61,8 +61,8 @@ def stages(w, n: int) -> None:
     canvas = np.full((cam.intrinsics.height, cam.intrinsics.width), 110.0, np.float32)
     parts = {"face geometry + painter's order": lambda: cam._prepare_faces_fast(scene, T),
              f"{len(faces)} faces drawn": lambda: [cam._draw_face_fast(canvas, d) for d in faces],
-             f"{len(scene.marks)} marks drawn": lambda: cam._draw_marks_fast(canvas, scene.marks, T[:3, :3], T[:3, 3],
-                                                                         faces),
+             f"{len(scene.marks)} marks drawn": lambda: cam._draw_marks_fast(canvas, scene.marks, T[:3, :3],
+                                                                         T[:3, 3], faces),
              "whole render": lambda: cam.render(scene, T)}
     print(f"fast path stages, {cam.intrinsics.width}x{cam.intrinsics.height}: " + ", ".join(
         f"{k} {timeit(f, n)[1] * 1e3:.2f} ms" for k, f in parts.items()), flush=True)
@@ -89,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     half = {"camera": {"fx": 400.0, "fy": 400.0, "cx": 160.0, "cy": 120.0, "width": 320, "height": 240}}
     cases = [("board12", "pure_rotation", None), ("board12 noisy", "pure_rotation", noisy),
              ("board12 320x240", "pure_rotation", half),
-             ("trihedron+laser", "lines_laser_generic", None), ("trihedron+laser noisy", "lines_laser_generic", noisy)]
+             ("trihedron+laser", "lines_laser_generic", None),
+             ("trihedron+laser noisy", "lines_laser_generic", noisy)]
     for label, scen, ov in cases:
         w = build_world(scen, overrides=ov)
         cpu = {"fast": [], "reference": []}
@@ -100,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
                 cpu[r].append(res[1])
                 report(f"{label} [{r}]", res)
         f, ref = np.median(cpu["fast"]), np.median(cpu["reference"])
-        print(f"{label}: fast {f * 1e3:.2f} ms / reference {ref * 1e3:.2f} ms CPU per frame = {f / ref:.2f}", flush=True)
+        print(f"{label}: fast {f * 1e3:.2f} ms / reference {ref * 1e3:.2f} ms CPU per frame = {f / ref:.2f}",
+              flush=True)
     stages(build_world("pure_rotation", overrides=half), n)
     for label, scen in (("board12", "pure_rotation"), ("trihedron+laser", "lines_laser_generic")):
         w = build_world(scen, overrides=noisy)

@@ -396,8 +396,8 @@ class SimSection(_Strict):
     def _whole_factor(cls, v: float) -> float:
         n = round(1.0 / v)
         if not (1 <= n <= 8 and abs(n * v - 1.0) < 1e-9):
-            raise ValueError(f"{v!r} must be 1/n for a whole n from 1 to 8 (1, 0.5, 0.25, ...): the image shrinks "
-                             "by a whole factor")
+            raise ValueError(f"{v!r} must be 1/n for a whole n from 1 to 8 (1, 0.5, 0.25, ...): the image "
+                             "shrinks by a whole factor")
         return v
 
     def camera_overrides(self, camera) -> dict:
@@ -408,10 +408,10 @@ class SimSection(_Strict):
         s = self.image_scale
         w, h = camera.width * s, camera.height * s
         if abs(w - round(w)) > 1e-9 or abs(h - round(h)) > 1e-9:
-            raise ValueError(f"sim.image_scale = {s:g}: the scenario's {camera.width}x{camera.height} image is not a "
-                             "whole number of pixels at that scale")
+            raise ValueError(f"sim.image_scale = {s:g}: the scenario's {camera.width}x{camera.height} image is "
+                             "not a whole number of pixels at that scale")
         return {"camera": {"fx": camera.fx * s, "fy": camera.fy * s, "cx": camera.cx * s, "cy": camera.cy * s,
-                           "width": int(round(w)), "height": int(round(h))}}
+                           "width": round(w), "height": round(h)}}
 
     @field_validator("controller_version")
     @classmethod

@@ -250,7 +250,8 @@ class SyntheticCamera:
         if timestamps not in ("sim", "monotonic"):
             raise ValueError(f"SyntheticCamera: timestamps must be 'sim' or 'monotonic', got {timestamps!r}")
         if renderer not in RENDERERS:
-            raise ValueError(f"SyntheticCamera: renderer must be one of {', '.join(RENDERERS)}, got {renderer!r}")
+            raise ValueError(f"SyntheticCamera: renderer must be one of {', '.join(RENDERERS)}, "
+                             f"got {renderer!r}")
         if not (1 <= int(supersample) <= 16):
             raise ValueError(f"SyntheticCamera: supersample must be in 1..16, got {supersample}")
         self._intr = intrinsics
@@ -757,7 +758,8 @@ class SyntheticCamera:
             # thin or small: every pixel of the box, as the reference's per-pixel path
             xs = np.arange(x0, x1, dtype=np.float32)
             ys = np.arange(y0, y1, dtype=np.float32)
-            dist = E32[:, 0, None, None] * xs[None, None, :] + (E32[:, 1, None] * ys[None, :] + E32[:, 2, None])[:, :, None]
+            dist = (E32[:, 0, None, None] * xs[None, None, :]
+                    + (E32[:, 1, None] * ys[None, :] + E32[:, 2, None])[:, :, None])
             cov = np.clip(dist.min(axis=0) + np.float32(0.5), 0.0, 1.0)
             patch = canvas[y0:y1, x0:x1]
             patch += (grey - patch) * cov
@@ -900,7 +902,8 @@ class SyntheticCamera:
             old = canvas[yy, xx]
             canvas[yy, xx] = old + (grey - old) * cov[jj, yy - gy0[jj], xx - gx0[jj]]
 
-    def _render_ideal_fast(self, scene: Scene, T_camera_object: np.ndarray, spot: SpotSpec | None) -> np.ndarray:
+    def _render_ideal_fast(self, scene: Scene, T_camera_object: np.ndarray,
+                           spot: SpotSpec | None) -> np.ndarray:
         canvas = np.full((self._ch, self._cw), np.float32(scene.clear_grey), np.float32)
         T = np.asarray(T_camera_object, float)
         faces, fill = self._prepare_faces_fast(scene, T)
@@ -1059,7 +1062,7 @@ def _painter_order_fast(draws: list[_FaceDraw]) -> list[_FaceDraw]:
         N = np.array([d.n for d in rest])
         H = np.array([d.h for d in rest])
         side = (V @ N.T - H[None, :]) * np.sign(-H)[None, :]  # (vertices, planes), > 0 on the camera's side
-        cam_side = np.logical_and.reduceat(side >= -eps, first, axis=0)  # [i, j]: all of i in front of plane j
+        cam_side = np.logical_and.reduceat(side >= -eps, first, axis=0)  # [i, j]: all of i before plane j
         far_side = np.logical_and.reduceat(side <= eps, first, axis=0)
         bb = np.array([d.bbox for d in rest])
         overlap = (bb[:, None, 0] < bb[None, :, 2]) & (bb[None, :, 0] < bb[:, None, 2]) \
@@ -1078,8 +1081,8 @@ def _painter_order_fast(draws: list[_FaceDraw]) -> list[_FaceDraw]:
     if len(out) > 1:
         E = np.concatenate([d.edges for d in out])
         owner = np.repeat(np.arange(len(out)), [len(d.edges) for d in out])
-        same = (np.abs(E[:, None, 0] + E[None, :, 0]) < 1e-6) & (np.abs(E[:, None, 1] + E[None, :, 1]) < 1e-6) \
-            & (np.abs(E[:, None, 2] + E[None, :, 2]) < 1e-3) & (owner[None, :] > owner[:, None])
+        same = (np.abs(E[:, None, 0] + E[None, :, 0]) < 1e-6) & (np.abs(E[:, None, 1] + E[None, :, 1]) < 1e-6)
+        same &= (np.abs(E[:, None, 2] + E[None, :, 2]) < 1e-3) & (owner[None, :] > owner[:, None])
         grow = np.flatnonzero(np.any(same, axis=1))
         if len(grow):
             k = np.cumsum([0] + [len(d.edges) for d in out])

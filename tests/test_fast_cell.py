@@ -10,12 +10,11 @@ import time
 
 import numpy as np
 import pytest
-
+from _util import run_summary
 from servocell.cell.config import ConfigError, config_from_dict, load_config, shipped_config
 from servocell.cell.devices import make_camera
 from servocell.cell.runtime.plan import plan_cell
 from servocell.cell.runtime.supervisor import Cell
-from _util import run_summary  # noqa: E402
 
 try:
     import tomllib
@@ -45,9 +44,16 @@ def test_the_fast_cell_is_shipped_at_200_hz_and_320x240():
         assert 4 <= age * cfg.runtime.camera_rate_hz <= 12
 
 
-@pytest.mark.parametrize("value, words", [(0.3, "1/n for a whole n"), (0.0, "greater than 0"),
-                                          (2.0, "less than or equal to 1"), (1 / 9, "1/n for a whole n"),
-                                          ("half", "valid number")])
+@pytest.mark.parametrize(
+    "value, words",
+    [
+        (0.3, "1/n for a whole n"),
+        (0.0, "greater than 0"),
+        (2.0, "less than or equal to 1"),
+        (1 / 9, "1/n for a whole n"),
+        ("half", "valid number"),
+    ],
+)
 def test_a_bad_image_scale_is_refused_naming_the_key(value, words):
     with pytest.raises(ConfigError) as e:
         config_from_dict(_with_scale(value), "fast.toml")
@@ -56,8 +62,11 @@ def test_a_bad_image_scale_is_refused_naming_the_key(value, words):
 
 def test_an_image_scale_that_leaves_part_of_a_pixel_is_refused_by_the_plan():
     cfg = config_from_dict(_with_scale(1 / 7), "fast.toml")  # 640 / 7 px
-    with pytest.raises(ConfigError, match=r"fast.toml: sim.image_scale = 0.142857: the scenario's 640x480 image is "
-                                          "not a whole number of pixels"):
+    with pytest.raises(
+        ConfigError,
+        match=r"fast.toml: sim.image_scale = 0.142857: the scenario's 640x480 image is "
+        "not a whole number of pixels",
+    ):
         plan_cell(cfg, base_port=_port())
 
 
@@ -69,8 +78,15 @@ def test_the_plan_scales_the_camera_of_both_worlds():
         specs = {s.name: s for s in plan.specs}
         cam_spec = specs["camera_cam0"].camera_spec
         assert specs["camera_cam0"].rate_hz == 200.0
-        assert cam_spec["overrides"]["camera"] == {"timestamps": "monotonic", "fx": 400.0, "fy": 400.0, "cx": 160.0,
-                                                   "cy": 120.0, "width": 320, "height": 240}
+        assert cam_spec["overrides"]["camera"] == {
+            "timestamps": "monotonic",
+            "fx": 400.0,
+            "fy": 400.0,
+            "cx": 160.0,
+            "cy": 120.0,
+            "width": 320,
+            "height": 240,
+        }
         K_hat = np.array(specs["servo"].K_hat)
         assert np.allclose(K_hat, [[480.0, 0, 160.0], [0, 480.0, 120.0], [0, 0, 1]])  # focal 20 % off
         plan.prepare()  # the teach, on the plan's world
@@ -89,9 +105,11 @@ def test_the_plan_scales_the_camera_of_both_worlds():
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(os.environ.get("SERVOCELL_SLOW") != "1",
-                    reason="about 45 s on the loaded 2-core machine (process start-up and teach included), CI is near "
-                           "its limit: SERVOCELL_SLOW=1 runs it; bench/fast_cell.py checks the convergence too")
+@pytest.mark.skipif(
+    os.environ.get("SERVOCELL_SLOW") != "1",
+    reason="about 45 s on the loaded 2-core machine (process start-up and teach included), CI is near "
+    "its limit: SERVOCELL_SLOW=1 runs it; bench/fast_cell.py checks the convergence too",
+)
 @pytest.mark.timeout(120)
 def test_the_fast_cell_converges():
     """deploy/sim-fast.toml as `servocell run --config sim-fast` runs it (every node its own process)."""
@@ -104,5 +122,7 @@ def test_the_fast_cell_converges():
     cam = rep["loops"]["camera_cam0"]
     assert cam["iterations"] > 200  # frames were rendered and published on the cell's own clock
     assert rep["latency"]["count"] > 100
-    print(f"fast cell: converged in {rep['elapsed_s']:.1f} s of servoing, {time.monotonic() - t0:.1f} s in all; "
-          f"camera {cam['rate_hz']:.0f} Hz; capture -> arm p50 {rep['latency']['p50_ms']:.1f} ms")
+    print(
+        f"fast cell: converged in {rep['elapsed_s']:.1f} s of servoing, {time.monotonic() - t0:.1f} s in all; "
+        f"camera {cam['rate_hz']:.0f} Hz; capture -> arm p50 {rep['latency']['p50_ms']:.1f} ms"
+    )

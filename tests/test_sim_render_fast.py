@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from servocell.servo.geometry import T_from_thetau
 from servocell.sim.camera import SyntheticCamera
 from servocell.sim.scenario import build_world, list_scenarios
@@ -52,8 +51,9 @@ def test_fast_path_renders_the_reference_image(name):
     assert differs >= 4  # the poses see the scene (not a blank image)
 
 
-@pytest.mark.parametrize("name", ["pure_rotation", "generic_displacement", "board12_occlusion", "board12_partial",
-                                  "points_cloud"])
+@pytest.mark.parametrize(
+    "name", ["pure_rotation", "generic_displacement", "board12_occlusion", "board12_partial", "points_cloud"]
+)
 def test_fast_path_at_320x240_and_its_mark_centroids(name):
     world = build_world(name, overrides=HALF, auto_advance=False, record_history=False)
     assert world.camera.intrinsics.width == 320
@@ -91,17 +91,25 @@ def test_edge_on_faces_and_faces_across_the_image_border():
     pixel of its box), the board cut by the image border (clipped by the frustum), marks half out."""
     world = build_world("pure_rotation", auto_advance=False, record_history=False)
     T1 = world.T_base_goal
-    for shift, tilt in (([0.0, 0.0, 0.0], [0.0, 0.0, 0.0]), ([0.16, 0.0, 0.0], [0.0, 0.0, 0.0]),
-                        ([0.12, 0.1, -0.25], [0.0, 0.0, 0.3]), ([-0.3, 0.0, -0.1], [0.0, -0.5, 0.0]),
-                        ([0.0, 0.35, 0.2], [0.6, 0.0, 0.0])):
+    for shift, tilt in (
+        ([0.0, 0.0, 0.0], [0.0, 0.0, 0.0]),
+        ([0.16, 0.0, 0.0], [0.0, 0.0, 0.0]),
+        ([0.12, 0.1, -0.25], [0.0, 0.0, 0.3]),
+        ([-0.3, 0.0, -0.1], [0.0, -0.5, 0.0]),
+        ([0.0, 0.35, 0.2], [0.6, 0.0, 0.0]),
+    ):
         world.set_camera_pose(T1 @ T_from_thetau(np.array(shift), np.array(tilt)))
         ref, fast = _both(world)
         assert np.abs(ref - fast).max() <= PIXEL_TOL, (shift, tilt)
 
 
 def test_textured_scenes_use_the_reference_and_the_option_is_checked():
-    world = build_world("trihedron_textured_noisy", overrides={"effects": {"noise_sigma": 0.0}},
-                        auto_advance=False, record_history=False)
+    world = build_world(
+        "trihedron_textured_noisy",
+        overrides={"effects": {"noise_sigma": 0.0}},
+        auto_advance=False,
+        record_history=False,
+    )
     ref, fast = _both(world)  # the fast path hands textured faces to the reference
     assert np.array_equal(ref, fast)
     with pytest.raises(ValueError, match="renderer must be one of fast, reference"):

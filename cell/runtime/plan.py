@@ -260,9 +260,9 @@ def plan_cell(cfg: CellConfig, *, base_port: int | None = None) -> CellPlan:
             plan.owned.append(rig)
             plan.truth["emulator"] = rig.emulator
             plan.truth["laser_firmware"] = rig.firmware
-            # the camera node's world: the same scenario, stamped on the host's clock
-            camera_spec = rig.camera_spec(cam_name, {"camera": {"timestamps": "monotonic",
-                                                                **camera_ov.get("camera", {})}} if camera_ov else None)
+            # the camera node's world: the same scenario (SimCellCamera stamps it on the host's clock)
+            node_ov = {"camera": {"timestamps": "monotonic", **camera_ov["camera"]}} if camera_ov else None
+            camera_spec = rig.camera_spec(cam_name, node_ov)
             arm_spec = rig.arm_spec(world.T_flange_camera)
             camera_rate = rt.camera_rate_hz or world.camera.fps
             laser_port = rig.laser_port
