@@ -107,7 +107,7 @@ def test_the_plan_scales_the_camera_of_both_worlds():
 @pytest.mark.slow
 @pytest.mark.skipif(
     os.environ.get("SERVOCELL_SLOW") != "1",
-    reason="about 45 s on the loaded 2-core machine (process start-up and teach included), CI is near "
+    reason="38-48 s on the loaded 2-core machine (process start-up and teach included), CI is near "
     "its limit: SERVOCELL_SLOW=1 runs it; bench/fast_cell.py checks the convergence too",
 )
 @pytest.mark.timeout(120)
