@@ -14,7 +14,8 @@ Optional sections read by ``servocell run`` (cell/runtime/plan.py, docs/runtime.
     [servo]           z_star, gain, max_linear_speed, max_angular_speed, method, refine, converged_px, ...
     [lines]           the lines task: mu_u, mu_h, mu_l, activation, use_laser, laser_line = "laser_line.toml"
     [runtime]         arm_rate_hz, max_feature_age_s, max_data_age_s, camera_rate_hz, processes, ...
-    [sim]             scenario, emulated arm (the UR controller emulator) and laser (pty firmware)
+    [sim]             scenario, emulated arm (the UR controller emulator) and laser (pty firmware),
+                      image_scale (the synthetic camera shrunk by a whole factor: deploy/sim-fast.toml)
 
 Every section is optional except [cell]; unknown keys are errors (a typo must not be silently
 ignored next to a robot). Every value a node would crash on is refused here, before anything starts
@@ -386,6 +387,31 @@ class SimSection(_Strict):
     emulate_arm: bool = True  # the UR controller emulator, driven through the real ur-rtde driver
     emulate_laser: bool = True  # the laser firmware emulator on a pty
     controller_version: str = "5.11.1"
+    # the synthetic camera's image shrunk by a whole factor n (image_scale = 1/n): width, height, fx,
+    # fy, cx, cy of the scenario's camera times image_scale (deploy/sim-fast.toml: 0.5, 320x240)
+    image_scale: float = Field(default=1.0, gt=0, le=1.0)
+
+    @field_validator("image_scale")
+    @classmethod
+    def _whole_factor(cls, v: float) -> float:
+        n = round(1.0 / v)
+        if not (1 <= n <= 8 and abs(n * v - 1.0) < 1e-9):
+            raise ValueError(f"{v!r} must be 1/n for a whole n from 1 to 8 (1, 0.5, 0.25, ...): the image "
+                             "shrinks by a whole factor")
+        return v
+
+    def camera_overrides(self, camera) -> dict:
+        """The scenario overrides of image_scale for the scenario's camera (sim.scenario.CameraSpec):
+        {} at 1; raises ValueError naming sim.image_scale if the image is not a whole number of pixels."""
+        if self.image_scale == 1.0:
+            return {}
+        s = self.image_scale
+        w, h = camera.width * s, camera.height * s
+        if abs(w - round(w)) > 1e-9 or abs(h - round(h)) > 1e-9:
+            raise ValueError(f"sim.image_scale = {s:g}: the scenario's {camera.width}x{camera.height} image is "
+                             "not a whole number of pixels at that scale")
+        return {"camera": {"fx": camera.fx * s, "fy": camera.fy * s, "cx": camera.cx * s, "cy": camera.cy * s,
+                           "width": round(w), "height": round(h)}}
 
     @field_validator("controller_version")
     @classmethod
