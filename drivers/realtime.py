@@ -7,8 +7,16 @@ frame is a stale twist. ur-rtde asks for real-time priority for its own threads 
 ask the kernel for a higher CFS weight (``nice -10`` by default: about ten times the CPU share of a
 default process under contention; the pipeline ``nice -5``, three times) for the whole process, before any thread is started (Linux threads
 inherit it). Without the permission (CAP_SYS_NICE, or root) nothing changes and the caller reports
-it. SCHED_FIFO is not used: a Python process with Zenoh's runtime threads at real-time priority
-could starve the machine.
+it.
+
+SCHED_FIFO is given to one thread only, never to a process: the arm node's fixed-rate loop
+(:func:`realtime_thread`, from the loop's own thread, after Zenoh's threads are running). That thread
+sleeps to each deadline and works about 0.1 ms of each 2 ms period, so at real-time priority it
+wakes on time instead of waiting for the CFS slice of whatever runs on its core (with nice -10 alone,
+2 % of the 500 Hz cycles woke more than 1 ms late on the loaded 2-core machine). A whole process at
+real-time priority (Zenoh's runtime threads, OpenCV's) could starve the machine; threads the loop
+thread might start do not inherit the policy (SCHED_RESET_ON_FORK), and the kernel's real-time
+throttling (``sched_rt_runtime_us``, 95 % by default) bounds a thread gone wrong.
 """
 
 from __future__ import annotations
@@ -35,6 +43,32 @@ def raise_priority(nice: int = DEFAULT_NICE) -> str:
     except OSError as exc:
         return f"normal (nice {current}: {exc})"
     return f"nice {os.getpriority(os.PRIO_PROCESS, 0)}"
+
+
+ARM_LOOP_FIFO_PRIORITY = 10  # SCHED_FIFO priority of the arm node's loop thread (1..99; ur-rtde's own threads: higher)
+
+
+def realtime_thread(priority: int = ARM_LOOP_FIFO_PRIORITY) -> str:
+    """SCHED_FIFO at ``priority`` for the calling thread only (on Linux the policy is per thread);
+    returns what it got ("SCHED_FIFO 10 (loop thread)", or "normal (...)" and why not)."""
+    if not hasattr(os, "sched_setscheduler"):
+        return "normal (SCHED_FIFO not available here)"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+    except PermissionError:
+        return "normal (no permission for SCHED_FIFO: CAP_SYS_NICE or an RLIMIT_RTPRIO)"
+    except OSError as exc:
+        return f"normal (SCHED_FIFO refused: {exc})"
+    return f"SCHED_FIFO {priority} (loop thread)"
+
+
+def normal_thread() -> None:
+    """The calling thread back to SCHED_OTHER (its nice value unchanged); nothing if that fails."""
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
 
 
 BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")

@@ -13,8 +13,103 @@ import zenoh
 from servocell.cell.devices import make_arm
 from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import Keys, command_publisher, data_publisher, put, sent_ns
-from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorMode, OperatorState, RateLoop, percentiles_ms
+from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorMode, OperatorState
 from servocell.cell.runtime.specs import ArmNodeSpec
+from servocell.drivers.interfaces import ArmStatus
+from servocell.drivers.realtime import normal_thread, realtime_thread
+
+
+def quantiles(a: np.ndarray, qs) -> list[float]:
+    """np.percentile's default ("linear") quantiles ``qs`` (fractions, ascending) of a 1-D array:
+    the same numbers, from one in-place partition per quantile on a copy, each on the part above the
+    previous one (np.percentile took 0.15-0.9 ms on 20000 samples here, np.partition with several
+    indices 0.6 ms, with one 0.07 ms)."""
+    work = np.array(a, dtype=float)
+    n = work.size
+    out, start = [], 0
+    for q in qs:
+        pos = q * (n - 1)
+        i = min(int(pos), n - 1)
+        work[start:].partition(i - start)  # work[:i] <= work[i] <= work[i + 1:]
+        lo, t = float(work[i]), pos - i
+        if t > 0:
+            hi = float(work[i + 1:].min())  # the next order statistic
+            # numpy's lerp: from the nearer end, so that t = 1 gives hi exactly
+            out.append(hi - (hi - lo) * (1 - t) if t >= 0.5 else lo + (hi - lo) * t)
+        else:
+            out.append(lo)
+        start = i
+    return out
+
+
+class Samples:
+    """The newest ``keep`` samples in a preallocated float64 ring: an append stores one number, and
+    the figures are computed on the array itself (converting a deque of 20000 numbers took 1.1 ms,
+    in the loop's thread, five times a second)."""
+
+    def __init__(self, keep: int) -> None:
+        self.buf = np.zeros(int(keep))
+        self.count = 0  # appended so far (the ring holds the newest min(count, keep))
+
+    def append(self, value: float) -> None:
+        self.buf[self.count % self.buf.size] = value
+        self.count += 1
+
+    def __len__(self) -> int:
+        return min(self.count, self.buf.size)
+
+    def values(self) -> np.ndarray:
+        """The samples held (a view, oldest first only until the ring wraps)."""
+        return self.buf[:len(self)]
+
+    def figures_ms(self, scale: float = 1e-6) -> dict:
+        """count, p50, p99, max, mean in ms of samples in ns (``scale`` 1e3: samples in s); the keys
+        of base.percentiles_ms."""
+        a = self.values()
+        if a.size == 0:
+            return {"count": 0}
+        p50, p99 = np.percentile(a, (50.0, 99.0))
+        return {"count": int(a.size), "p50_ms": float(p50) * scale, "p99_ms": float(p99) * scale,
+                "max_ms": float(a.max()) * scale, "mean_ms": float(a.mean()) * scale}
+
+
+class ArmLoopStats(LoopStats):
+    """LoopStats of the arm node's fixed-rate loop, in rings (cheap to summarise at 500 Hz), with the
+    lateness of every cycle: how long after its deadline it woke up. A deadline miss is a cycle whose
+    command reached the Arm more than one period after its deadline (lateness + busy > period): by
+    then the next cycle's deadline has passed, and a controller cycle at the loop's rate ran on the
+    previous command. ``late_half_period`` counts the wake-ups later than half a period (the miss of
+    the other nodes' RateLoop), for comparison."""
+
+    def __init__(self, period_s: float, keep: int = 4000) -> None:
+        super().__init__(period_s, keep)
+        self.periods, self.busy, self.lateness = Samples(keep), Samples(keep), Samples(keep)
+        self.late_half_period = 0
+
+    def tick(self, t_ns: int, late_ns: int) -> None:
+        super().tick(t_ns)
+        self.lateness.append(late_ns)
+        if late_ns * 2e-9 > self.period_s:
+            self.late_half_period += 1
+
+    def done(self, busy_s: float, late_ns: int = 0) -> None:
+        self.busy.append(busy_s)
+        if late_ns * 1e-9 + busy_s > self.period_s:
+            self.misses += 1
+
+    def summary(self) -> dict:
+        out = {"iterations": self.iterations, "deadline_misses": self.misses,
+               "late_half_period": self.late_half_period}
+        p, b, late = self.periods.values(), self.busy.values(), self.lateness.figures_ms()
+        if p.size:
+            mean = float(p.mean())
+            out.update(rate_hz=1.0 / mean if mean > 0 else 0.0, period_mean_ms=mean * 1e3,
+                       jitter_ms=float(p.std()) * 1e3, period_max_ms=float(p.max()) * 1e3)
+        if b.size:
+            out.update(busy_mean_ms=float(b.mean()) * 1e3, busy_p99_ms=quantiles(b, (0.99,))[0] * 1e3)
+        if late["count"]:
+            out.update(lateness_p50_ms=late["p50_ms"], lateness_p99_ms=late["p99_ms"], lateness_max_ms=late["max_ms"])
+        return out
 
 
 class ArmNode(Node):
@@ -37,12 +132,17 @@ class ArmNode(Node):
         self._twist = None  # (twist, stamp_ns, arrival_ns, seq, status, reason)
         self._want_enable = False
         self.pub_state = data_publisher(session, keys.arm_state)
+        self._state_key = keys.arm_state
         self.pub_op = command_publisher(session, keys.operator_of(spec.name), realtime=True)  # to broadcast a latched stop
-        self.stats = LoopStats(1.0 / spec.rate_hz)
-        self.latencies = collections.deque(maxlen=20000)  # capture -> command sent to the Arm
-        self.arrivals = collections.deque(maxlen=20000)  # capture -> twist arrived here
-        self.hops = collections.deque(maxlen=20000)  # servo publish -> twist arrived here
-        self._new_twist = threading.Event()
+        self.stats = ArmLoopStats(1.0 / spec.rate_hz)
+        self.latencies = Samples(20000)  # capture -> command sent to the Arm (ns)
+        self.arrivals = Samples(20000)  # capture -> twist arrived here
+        self.hops = Samples(20000)  # servo publish -> twist arrived here
+        # a new twist wakes the loop: a lock used as a binary semaphore (held: nothing new; released by
+        # the twist callback), waited on with a timeout, in C (an Event's wait is a Condition in Python)
+        self._new_twist = threading.Lock()
+        self._new_twist.acquire()
+        self.scheduling = "not started"
         self._last_sent_seq = -1
         self._last_state_published = None
         self.moving = False
@@ -70,7 +170,8 @@ class ArmNode(Node):
             sent = sent_ns(sample)
             if sent:
                 self.hops.append(now - sent)
-        self._new_twist.set()
+        with contextlib.suppress(RuntimeError):  # released already: the loop has not taken the last one yet
+            self._new_twist.release()
 
     def _on_operator(self, sample) -> None:
         m = self.decode(sample.payload.to_bytes(), msg.MsgType.OPERATOR, self.keys.operator)
@@ -113,28 +214,41 @@ class ArmNode(Node):
         self.counters["stops"] += 1
 
     def run(self, stop: threading.Event) -> None:
-        """Fixed-rate cycles; a new twist is also forwarded at once (woken early, not a tick)."""
-        loop = RateLoop(self.rate_hz, self.stats)
+        """Fixed-rate cycles to absolute deadlines; a new twist is also forwarded at once (woken early,
+        not a tick). The loop's thread asks for SCHED_FIFO (drivers/realtime.py): it sleeps most of
+        each period, and a woken real-time thread runs at once instead of after the pipeline's slice."""
+        self.scheduling = realtime_thread()
+        period = int(1e9 / self.rate_hz)
+        deadline = time.monotonic_ns()
         self.state = "running"
         try:
             while not stop.is_set():
-                while True:  # until the next deadline, forwarding new twists as they arrive
-                    left = (loop.next_ns + loop.period_ns - time.monotonic_ns()) * 1e-9
-                    if left <= 0 or stop.is_set() or not self._new_twist.wait(left):
+                deadline += period
+                now = time.monotonic_ns()
+                while now < deadline:  # until the deadline, forwarding new twists as they arrive
+                    if not self._new_twist.acquire(timeout=(deadline - now) * 1e-9):
+                        now = time.monotonic_ns()
                         break
-                    self._new_twist.clear()
+                    if stop.is_set():
+                        break
                     self._cycle(publish_state=False)
-                if not loop.wait(stop):
+                    now = time.monotonic_ns()
+                if stop.is_set():
                     break
+                late = now - deadline
+                self.stats.tick(now, late)
+                if 2 * late > period:  # re-based: no burst of catch-up cycles after a late wake-up
+                    deadline = now
                 t0 = time.perf_counter()
                 self._cycle()
-                self.stats.done(time.perf_counter() - t0)
+                self.stats.done(time.perf_counter() - t0, late)
                 self.maybe_health()
         finally:
             with contextlib.suppress(Exception):
                 self.arm.stop()
             with contextlib.suppress(Exception):
                 self.arm.close()
+            normal_thread()
 
     def _cycle(self, publish_state: bool = True) -> None:
         if self._want_enable:
@@ -145,19 +259,20 @@ class ArmNode(Node):
                 st = self.arm.state()
                 self._latch_stop(f"enable failed: {st.status.value} {st.reason}", None)
         st = self.arm.state()
-        self.arm_status = st.status.value
         # a state once: the driver's sample advances at the controller's rate (125 Hz on a CB3), this
         # loop may run faster; a change of status or reason is published whatever its timestamp
         seen = (st.timestamp_ns, st.status, st.reason)
-        if publish_state and seen != self._last_state_published:
-            self._last_state_published = seen
-            put(self.pub_state, msg.encode_arm_state(self.next_seq(self.keys.arm_state), st.timestamp_ns, st.T_base_tcp,
-                                                     st.tcp_twist, st.status.value, st.reason))
+        if seen != self._last_state_published:
+            self.arm_status = st.status.value
+            if publish_state:
+                self._last_state_published = seen
+                put(self.pub_state, msg.encode_arm_state(self.next_seq(self._state_key), st.timestamp_ns,
+                                                         st.T_base_tcp, st.tcp_twist, self.arm_status, st.reason))
         now = time.monotonic_ns()
         with self._lock:
             tw = self._twist
         op = self.op.mode
-        if op is OperatorMode.RUNNING and self.enabled and st.status.value != "ready":
+        if op is OperatorMode.RUNNING and self.enabled and st.status is not ArmStatus.READY:
             # the driver disarmed itself (a fault, a stopped program, a stale stream): nothing moves
             # until an operator enable, so the whole cell stops and says why instead of idling
             self.enabled = False
@@ -186,7 +301,7 @@ class ArmNode(Node):
             if self.moving or self.reason != f"law {status.name.lower()}: {reason}":
                 self._stop(f"law {status.name.lower()}: {reason}", stamp)
             return
-        if not np.all(np.isfinite(twist)):  # decode refuses them already: never send one
+        if not np.isfinite(twist).all():  # decode refuses them already: never send one
             self._stop("non-finite twist", stamp)
             return
         with self.op.lock:  # a STOP applied by the operator callback cannot slip between check and send
@@ -196,12 +311,13 @@ class ArmNode(Node):
             # thread is late (a loaded host): it streams from its own process at the arm's rate
             ok = self.arm.speed_camera(twist, expires_ns=stamp + self.max_age_ns)
         if ok:
+            t = time.monotonic_ns()
             self.moving = True
             self.reason = ""
-            self.last_motion = {"t_ns": time.monotonic_ns(), "data_stamp_ns": stamp}
+            self.last_motion = {"t_ns": t, "data_stamp_ns": stamp}
             if seq != self._last_sent_seq:
                 self._last_sent_seq = seq
-                self.latencies.append(time.monotonic_ns() - stamp)
+                self.latencies.append(t - stamp)
             self.counters["sent"] += 1
         else:
             self.counters["refused"] += 1
@@ -210,8 +326,8 @@ class ArmNode(Node):
     def health(self) -> dict:
         h = super().health()
         h.update(operator=self.op.mode, arm_status=self.arm_status, moving=self.moving, enabled=self.enabled,
-                 latency=percentiles_ms(self.latencies), latency_arrival=percentiles_ms(self.arrivals),
-                 hop={self.keys.arm_cmd: percentiles_ms(self.hops)},
+                 latency=self.latencies.figures_ms(), latency_arrival=self.arrivals.figures_ms(),
+                 hop={self.keys.arm_cmd: self.hops.figures_ms()}, scheduling=self.scheduling,
                  stop_events=list(self.stop_events), last_motion=self.last_motion,
                  lost_nodes=self.lost_nodes)
         return h
