@@ -178,6 +178,16 @@ def _print_run(mode: str, dist: dict, base: dict) -> None:
     print(f"[{mode}] deadline misses: " + ", ".join(
         f"{k} {n} of {iters.get(k, 0)} ({100.0 * n / max(iters.get(k, 0), 1):.2f} %)"
         for k, n in dist["deadline_misses"].items()))
+    loop = dist["loops"].get("arm", {})
+    nan = float("nan")
+    if "lateness_p50_ms" in loop:
+        over = ", ".join(f"{k[len('late_over_'):]} {v}" for k, v in loop.items() if k.startswith("late_over_"))
+        print(f"[{mode}] arm node loop: wake-up lateness p50 {loop['lateness_p50_ms']:.3f} ms  "
+              f"p99 {loop['lateness_p99_ms']:.3f} ms  max {loop['lateness_max_ms']:.2f} ms (last cycles); "
+              f"busy p99 {loop.get('busy_p99_ms', nan):.3f} ms; cycles woken later than {over} "
+              f"(of {loop.get('iterations', 0)}); later than half a period {loop.get('late_half_period', 0)}")
+    else:
+        print(f"[{mode}] arm node loop: no lateness figures (an arm node without them)")
     print(f"[{mode}] CPU, % of one core per node process (mean over the run): " + ", ".join(
         f"{k} {v:.1f}" for k, v in dist["cpu_pct"].items() if v is not None), flush=True)
 

@@ -68,7 +68,7 @@ class Samples:
         a = self.values()
         if a.size == 0:
             return {"count": 0}
-        p50, p99 = np.percentile(a, (50.0, 99.0))
+        p50, p99 = quantiles(a, (0.5, 0.99))
         return {"count": int(a.size), "p50_ms": float(p50) * scale, "p99_ms": float(p99) * scale,
                 "max_ms": float(a.max()) * scale, "mean_ms": float(a.mean()) * scale}
 
@@ -79,18 +79,27 @@ class ArmLoopStats(LoopStats):
     command reached the Arm more than one period after its deadline (lateness + busy > period): by
     then the next cycle's deadline has passed, and a controller cycle at the loop's rate ran on the
     previous command. ``late_half_period`` counts the wake-ups later than half a period (the miss of
-    the other nodes' RateLoop), for comparison."""
+    the other nodes' RateLoop), for comparison; ``late_over_<t>ms`` the wake-ups later than t ms since
+    the start (the lateness quantiles are those of the last ``keep`` cycles)."""
+
+    LATE_MS = (0.1, 0.5, 1.0, 2.0, 5.0)  # lateness thresholds counted over the whole run
 
     def __init__(self, period_s: float, keep: int = 4000) -> None:
         super().__init__(period_s, keep)
         self.periods, self.busy, self.lateness = Samples(keep), Samples(keep), Samples(keep)
         self.late_half_period = 0
+        self._late_ns = [int(t * 1e6) for t in self.LATE_MS]
+        self.late_over = [0] * len(self.LATE_MS)
 
     def tick(self, t_ns: int, late_ns: int) -> None:
         super().tick(t_ns)
         self.lateness.append(late_ns)
         if late_ns * 2e-9 > self.period_s:
             self.late_half_period += 1
+        for i, t in enumerate(self._late_ns):
+            if late_ns <= t:
+                break
+            self.late_over[i] += 1
 
     def done(self, busy_s: float, late_ns: int = 0) -> None:
         self.busy.append(busy_s)
@@ -99,7 +108,8 @@ class ArmLoopStats(LoopStats):
 
     def summary(self) -> dict:
         out = {"iterations": self.iterations, "deadline_misses": self.misses,
-               "late_half_period": self.late_half_period}
+               "late_half_period": self.late_half_period,
+               **{f"late_over_{t:g}ms": n for t, n in zip(self.LATE_MS, self.late_over)}}
         p, b, late = self.periods.values(), self.busy.values(), self.lateness.figures_ms()
         if p.size:
             mean = float(p.mean())
@@ -117,6 +127,11 @@ class ArmNode(Node):
     stop and on a law that stops; publishes .../arm/state every cycle."""
 
     kind = "arm"
+    # arm/state is published at most at this rate (every sample of a CB3's 125 Hz, every 4th of an
+    # e-Series' 500 Hz; the servo core's frozen-image watch and the recordings need no more), and at
+    # once when the status or the reason changes. At the loop's 500 Hz a state message cost about 50 us
+    # of CPU (encode, put, Zenoh's tx thread): 2.5 % of a core, plus a decode in every subscriber.
+    STATE_RATE_HZ = 125.0
 
     def __init__(self, spec: ArmNodeSpec, keys: Keys, session) -> None:
         super().__init__(spec.name, keys, session)
@@ -144,7 +159,10 @@ class ArmNode(Node):
         self._new_twist.acquire()
         self.scheduling = "not started"
         self._last_sent_seq = -1
-        self._last_state_published = None
+        self._last_state_published = None  # (timestamp, status, reason) of the last state published
+        self._state_due_ns = 0  # a new sample is published from then on (STATE_RATE_HZ)
+        # the next one is due a period after; half a loop period early is on time (the loop's jitter)
+        self._state_period_ns = int(1e9 / self.STATE_RATE_HZ - 0.5e9 / self.rate_hz)
         self.moving = False
         self.stop_events = collections.deque(maxlen=20)
         self.last_motion = None  # the newest motion command sent: when, and the capture time of its data
@@ -260,12 +278,15 @@ class ArmNode(Node):
                 self._latch_stop(f"enable failed: {st.status.value} {st.reason}", None)
         st = self.arm.state()
         # a state once: the driver's sample advances at the controller's rate (125 Hz on a CB3), this
-        # loop may run faster; a change of status or reason is published whatever its timestamp
+        # loop may run faster; at most STATE_RATE_HZ, but a change of status or reason at once
         seen = (st.timestamp_ns, st.status, st.reason)
-        if seen != self._last_state_published:
+        last = self._last_state_published
+        if seen != last:
             self.arm_status = st.status.value
-            if publish_state:
+            t = time.monotonic_ns()
+            if publish_state and (t >= self._state_due_ns or last is None or seen[1:] != last[1:]):
                 self._last_state_published = seen
+                self._state_due_ns = t + self._state_period_ns
                 put(self.pub_state, msg.encode_arm_state(self.next_seq(self._state_key), st.timestamp_ns,
                                                          st.T_base_tcp, st.tcp_twist, self.arm_status, st.reason))
         now = time.monotonic_ns()
