@@ -54,8 +54,7 @@ def _published(node) -> int:
 def clock(monkeypatch):
     """The arm module's monotonic clock, set by the test (the loop's 2 ms between cycles)."""
     c = {"ns": 10**12}
-    monkeypatch.setattr(arm_module, "time", types.SimpleNamespace(monotonic_ns=lambda: c["ns"],
-                                                                  perf_counter=time.perf_counter))
+    monkeypatch.setattr(arm_module, "time", types.SimpleNamespace(monotonic_ns=lambda: c["ns"]))
     return c
 
 
@@ -142,14 +141,10 @@ def test_samples_keep_the_newest_in_a_ring():
 
 def test_a_deadline_miss_is_a_command_out_more_than_a_period_late():
     st = ArmLoopStats(0.002)
-    st.tick(0, 100_000)  # woke 0.1 ms late, 0.1 ms of work: on time
-    st.done(0.0001, 100_000)
-    st.tick(2_000_000, 1_200_000)  # 1.2 ms late (more than half a period), done within the period
-    st.done(0.0005, 1_200_000)
-    st.tick(4_000_000, 1_200_000)  # 1.2 ms late and 0.9 ms of work: out 2.1 ms after its deadline
-    st.done(0.0009, 1_200_000)
-    st.tick(6_000_000, 6_000_000)  # woke 6 ms late
-    st.done(0.0001, 6_000_000)
+    st.cycle(0, 100_000, 100_000)  # woke 0.1 ms late, 0.1 ms of work: on time
+    st.cycle(2_000_000, 1_200_000, 500_000)  # 1.2 ms late (more than half a period), out within the period
+    st.cycle(4_000_000, 1_200_000, 900_000)  # 1.2 ms late and 0.9 ms of work: out 2.1 ms after its deadline
+    st.cycle(6_000_000, 6_000_000, 100_000)  # woke 6 ms late
     s = st.summary()
     assert s["deadline_misses"] == 2 and s["late_half_period"] == 3 and s["iterations"] == 4
     assert [s[f"late_over_{t}ms"] for t in ("0.1", "0.5", "1", "2", "5")] == [3, 3, 3, 1, 1]

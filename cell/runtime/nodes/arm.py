@@ -91,20 +91,22 @@ class ArmLoopStats(LoopStats):
         self._late_ns = [int(t * 1e6) for t in self.LATE_MS]
         self.late_over = [0] * len(self.LATE_MS)
 
-    def tick(self, t_ns: int, late_ns: int) -> None:
-        super().tick(t_ns)
+    def cycle(self, t_ns: int, late_ns: int, busy_ns: int) -> None:
+        """A cycle that woke at ``t_ns``, ``late_ns`` after its deadline, and worked ``busy_ns``."""
+        if self._last is not None:
+            self.periods.append((t_ns - self._last) * 1e-9)
+        self._last = t_ns
+        self.iterations += 1
         self.lateness.append(late_ns)
+        self.busy.append(busy_ns * 1e-9)
         if late_ns * 2e-9 > self.period_s:
             self.late_half_period += 1
+        if (late_ns + busy_ns) * 1e-9 > self.period_s:
+            self.misses += 1
         for i, t in enumerate(self._late_ns):
             if late_ns <= t:
                 break
             self.late_over[i] += 1
-
-    def done(self, busy_s: float, late_ns: int = 0) -> None:
-        self.busy.append(busy_s)
-        if late_ns * 1e-9 + busy_s > self.period_s:
-            self.misses += 1
 
     def summary(self) -> dict:
         out = {"iterations": self.iterations, "deadline_misses": self.misses,
@@ -254,12 +256,10 @@ class ArmNode(Node):
                 if stop.is_set():
                     break
                 late = now - deadline
-                self.stats.tick(now, late)
                 if 2 * late > period:  # re-based: no burst of catch-up cycles after a late wake-up
                     deadline = now
-                t0 = time.perf_counter()
                 self._cycle()
-                self.stats.done(time.perf_counter() - t0, late)
+                self.stats.cycle(now, late, time.monotonic_ns() - now)
                 self.maybe_health()
         finally:
             with contextlib.suppress(Exception):
