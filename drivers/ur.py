@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from servocell.drivers.interfaces import ArmLimits, ArmState, ArmStatus, clamp_twist
-from servocell.servo.geometry import T_from_ur_pose, camera_twist_to_base, rotation_from_thetau, ur_pose_from_T
+from servocell.servo.geometry import T_from_ur_pose, rotation_from_thetau, ur_pose_from_T
 
 _STATUSES = list(ArmStatus)
 _CODE = {s: i for i, s in enumerate(_STATUSES)}
@@ -696,6 +696,8 @@ class URArm:
         self._cmd = _SharedBlock(self._ctx, C_SIZE)
         self._state = _SharedBlock(self._ctx, S_SIZE, 256)
         self._last_state: tuple[list, str] = ([0.0] * S_SIZE, "client process starting")
+        self._T_pose: tuple[tuple | None, np.ndarray | None] = (None, None)  # _pose_T's pose and its T
+        self._adjoint_of: tuple[bytes, np.ndarray | None] = (b"", None)  # the last frame's Ad (_speed_in_frame)
         self._proc = None
         self._gen = 0
         self._started_ns = 0
@@ -787,30 +789,38 @@ class URArm:
 
     def state(self) -> ArmState:
         s, why = self._snapshot()
-        now = time.monotonic_ns()
-        T = T_from_ur_pose(s[S_POSE:S_POSE + 6])
-        twist = np.array(s[S_SPEED:S_SPEED + 6])
-        ts = int(s[S_ADV_NS])
+        status, reason = self._status(s, why, time.monotonic_ns())
+        return ArmState(int(s[S_ADV_NS]), self._pose_T(s).copy(), np.array(s[S_SPEED:S_SPEED + 6]), status, reason)
 
-        def st(status: ArmStatus, reason: str) -> ArmState:
-            return ArmState(ts, T, twist, status, reason)
-
+    def _status(self, s: list, why: str, now: int) -> tuple[ArmStatus, str]:
+        """The status and reason of a state snapshot ``s`` read at ``now``: the client process gone
+        or not connected, hung, a stale stream, else what the client process reported."""
         p = self._proc
         if p is None or not p.is_alive() or s[S_GEN] != self._gen:
-            return st(ArmStatus.DISCONNECTED, self.last_exit or "client process starting")
+            return ArmStatus.DISCONNECTED, self.last_exit or "client process starting"
         if not s[S_CONNECTED]:
             extra = f" (after: {self.last_exit})" if self.restarts and self.last_exit else ""
-            return st(ArmStatus.DISCONNECTED, (why or "connecting") + extra)
+            return ArmStatus.DISCONNECTED, (why or "connecting") + extra
         if now - s[S_HEARTBEAT] > self.hang_timeout_s * 1e9 and now > s[S_BUSY_UNTIL]:
-            return st(ArmStatus.DISCONNECTED, "client process not responding")
+            return ArmStatus.DISCONNECTED, "client process not responding"
         age = (now - s[S_ADV_NS]) * 1e-9
         if age > self.limits.state_timeout_s:
-            return st(ArmStatus.STALE, f"RTDE timestamp has not advanced for {age:.3f} s")
+            return ArmStatus.STALE, f"RTDE timestamp has not advanced for {age:.3f} s"
         status = _STATUSES[int(s[S_STATUS])]
         if status is ArmStatus.DISABLED and self.restarts and not why.startswith("enable refused") \
                 and why == "disabled: call enable()":
             why = f"disabled after a client restart ({self.last_exit}): call enable()"
-        return st(status, why if status is not ArmStatus.READY else "")
+        return status, why if status is not ArmStatus.READY else ""
+
+    def _pose_T(self, s: list) -> np.ndarray:
+        """T_base_tcp of the snapshot's pose, kept while the pose is the same (a CB3's 125 Hz state read
+        at 500 Hz, an arm at rest): the Rodrigues formula cost 15 us a call. Not to be modified."""
+        pose = tuple(s[S_POSE:S_POSE + 6])
+        if pose != self._T_pose[0]:
+            T = T_from_ur_pose(pose)
+            T.flags.writeable = False
+            self._T_pose = (pose, T)
+        return self._T_pose[1]
 
     def controller_info(self) -> dict:
         """Raw controller fields of the newest state (modes, bits, loop figures)."""
@@ -845,9 +855,10 @@ class URArm:
         command arrives for limits.command_timeout_s, or once time.monotonic_ns() passes expires_ns
         (the moment the data behind the command becomes too old), whichever comes first."""
         tw = np.asarray(twist_base, dtype=float).reshape(6)
-        if not np.all(np.isfinite(tw)):
+        if not np.isfinite(tw).all():
             return False
-        if self.state().status is not ArmStatus.READY:
+        s, why = self._snapshot()
+        if self._status(s, why, time.monotonic_ns())[0] is not ArmStatus.READY:
             return False
         return self._send_base(tw, expires_ns)
 
@@ -875,17 +886,33 @@ class URArm:
 
     def _speed_in_frame(self, twist: np.ndarray, T_tcp_frame: np.ndarray, expires_ns: int | None) -> bool:
         """A twist of the frame T_tcp_frame (in that frame) -> speed_base; refused (False) when
-        non-finite or when the arm is not READY."""
+        non-finite or when the arm is not READY. One state read; the conversion is
+        :func:`camera_twist_to_base`'s, diag(R_bt, R_bt) Ad(T_tcp_frame) (v, w), with Ad computed once
+        per frame."""
         tw = np.asarray(twist, dtype=float).reshape(6)
-        if not np.all(np.isfinite(tw)):
+        if not np.isfinite(tw).all():
             return False
-        st = self.state()
-        if st.status is not ArmStatus.READY:
+        s, why = self._snapshot()
+        if self._status(s, why, time.monotonic_ns())[0] is not ArmStatus.READY:
             return False
-        tw_base = camera_twist_to_base(tw, st.T_base_tcp, T_tcp_frame)
-        if not np.all(np.isfinite(tw_base)):
+        R_bt = self._pose_T(s)[:3, :3]
+        tw_base = ((self._adjoint(T_tcp_frame) @ tw).reshape(2, 3) @ R_bt.T).reshape(6)
+        if not np.isfinite(tw_base).all():
             return False
         return self._send_base(tw_base, expires_ns)
+
+    def _adjoint(self, T_tcp_frame: np.ndarray) -> np.ndarray:
+        """Ad(T) = [[R, [t]x R], [0, R]]: a twist (v, w) of that frame, in its axes -> the TCP's, in the
+        TCP's axes (v_tcp = R v + t x (R w)); the last frame's is kept."""
+        T = np.asarray(T_tcp_frame, dtype=float)
+        key = T.tobytes()
+        if key != self._adjoint_of[0]:
+            R, t = T[:3, :3], T[:3, 3]
+            ad = np.zeros((6, 6))
+            ad[:3, :3] = ad[3:, 3:] = R
+            ad[:3, 3:] = np.cross(t, R.T).T  # column j: t x R[:, j]
+            self._adjoint_of = (key, ad)
+        return self._adjoint_of[1]
 
     def stop(self) -> None:
         """Decelerate to rest (speedStop / servoStop) and forget the last command."""

@@ -219,3 +219,24 @@ def test_realtime_thread_is_for_the_calling_thread_only():
     else:
         assert out["said"].startswith("normal (") and out["policy"] == main_policy
     assert out["after"] == os.SCHED_OTHER
+
+
+def test_urarm_speed_path_converts_as_camera_twist_to_base():
+    """URArm's speed path (drivers/ur.py): Ad(T_tcp_frame) computed once and the kept pose -> T give
+    camera_twist_to_base's base twist; state() hands out a copy of the kept T."""
+    from servocell.drivers.ur import S_POSE, S_SIZE, URArm
+    from servocell.servo.geometry import T_from_thetau, T_from_ur_pose, camera_twist_to_base
+
+    rng = np.random.default_rng(7)
+    arm = URArm("127.0.0.1", start=False)
+    for _ in range(20):
+        T_tc = T_from_thetau(rng.normal(size=3) * 0.1, rng.normal(size=3))
+        pose = np.concatenate([rng.normal(size=3) * 0.5, rng.normal(size=3)])
+        s = [0.0] * S_SIZE
+        s[S_POSE:S_POSE + 6] = pose.tolist()
+        tw = rng.normal(size=6)
+        R_bt = arm._pose_T(s)[:3, :3]
+        got = ((arm._adjoint(T_tc) @ tw).reshape(2, 3) @ R_bt.T).reshape(6)
+        assert np.allclose(got, camera_twist_to_base(tw, T_from_ur_pose(pose), T_tc), rtol=0, atol=1e-12)
+        assert arm._pose_T(list(s)) is arm._pose_T(s)  # the same pose: the kept T
+    assert not arm._pose_T(s).flags.writeable
