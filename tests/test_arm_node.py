@@ -240,3 +240,13 @@ def test_urarm_speed_path_converts_as_camera_twist_to_base():
         assert np.allclose(got, camera_twist_to_base(tw, T_from_ur_pose(pose), T_tc), rtol=0, atol=1e-12)
         assert arm._pose_T(list(s)) is arm._pose_T(s)  # the same pose: the kept T
     assert not arm._pose_T(s).flags.writeable
+
+
+def test_samples_figures_are_computed_again_after_a_new_sample():
+    r = Samples(10)
+    r.append(1e6)
+    f = r.figures_ms()
+    f["p50_ms"] = -1.0  # a caller's copy: the kept figures are not changed
+    assert r.figures_ms()["p50_ms"] == pytest.approx(1.0)
+    r.append(3e6)
+    assert r.figures_ms()["p50_ms"] == pytest.approx(2.0) and r.figures_ms()["count"] == 2

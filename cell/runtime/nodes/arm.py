@@ -50,6 +50,7 @@ class Samples:
     def __init__(self, keep: int) -> None:
         self.buf = np.zeros(int(keep))
         self.count = 0  # appended so far (the ring holds the newest min(count, keep))
+        self._figures: tuple = (None, None)  # ((count, scale), figures) of the last figures_ms
 
     def append(self, value: float) -> None:
         self.buf[self.count % self.buf.size] = value
@@ -64,13 +65,17 @@ class Samples:
 
     def figures_ms(self, scale: float = 1e-6) -> dict:
         """count, p50, p99, max, mean in ms of samples in ns (``scale`` 1e3: samples in s); the keys
-        of base.percentiles_ms."""
+        of base.percentiles_ms. Computed again only after a new sample."""
+        if self._figures[0] == (self.count, scale):
+            return dict(self._figures[1])
         a = self.values()
         if a.size == 0:
             return {"count": 0}
         p50, p99 = quantiles(a, (0.5, 0.99))
-        return {"count": int(a.size), "p50_ms": float(p50) * scale, "p99_ms": float(p99) * scale,
-                "max_ms": float(a.max()) * scale, "mean_ms": float(a.mean()) * scale}
+        out = {"count": int(a.size), "p50_ms": float(p50) * scale, "p99_ms": float(p99) * scale,
+               "max_ms": float(a.max()) * scale, "mean_ms": float(a.mean()) * scale}
+        self._figures = ((self.count, scale), out)
+        return dict(out)
 
 
 class ArmLoopStats(LoopStats):
