@@ -9,7 +9,7 @@ and the emulator are processes of their own, the client's CPU printed apart).
 
     python bench/arm_loop.py [--seconds 10] [--arm null|ur] [--arm-rate 500] [--rate 60]
 
-Figures over --seconds after a 1.5 s warm-up: CPU of this process as a share of one core (process
+Figures over --seconds once 50 commands went to the Arm (after the enable): CPU of this process as a share of one core (process
 time over wall time: the loop thread, Zenoh's threads, the callbacks), the loop thread's own share,
 per-cycle CPU; the loop's deadline misses (a command out more than one period after its deadline),
 wake-up lateness p50 / p99 / max and the counts beyond 0.1 / 0.5 / 1 / 2 / 5 ms; messages per second.
@@ -94,7 +94,7 @@ def main(argv=None) -> int:
     if args.arm == "ur":
         from servocell.sim.ur_controller import EmulatorProcess
 
-        emu = EmulatorProcess(pose="0.4 0.0 0.4 0.0 3.14159 0.0")
+        emu = EmulatorProcess(pose="0.4,0.0,0.4,0.0,3.14159,0.0")
         arm_spec = {"arm": "ur", "host": emu.host, "T_tcp_camera": np.eye(4).tolist(),
                     "limits": {"state_timeout_s": 0.15, "command_timeout_s": 0.1}}
     else:
@@ -113,7 +113,10 @@ def main(argv=None) -> int:
             stop = threading.Event()
             loop = threading.Thread(target=node.run, args=(stop,), name="arm-loop")
             loop.start()
-            time.sleep(2.5)  # the feeder's session, the enable, the first twists
+            end = time.monotonic() + 30.0  # the feeder's session, the enable (the emulator's), the first twists
+            while node.counters["sent"] < 50 and time.monotonic() < end:
+                time.sleep(0.05)
+            time.sleep(0.5)
             tid, it0, sent0, st0, got0 = loop.native_id, node.stats.iterations, node.counters["sent"], \
                 node._pubs_seq[KEYS.arm_state], got[0]
             by0 = threads_cpu_s()
@@ -127,6 +130,9 @@ def main(argv=None) -> int:
             summary = node.stats.summary()
             sent, states, received = (node.counters["sent"] - sent0, node._pubs_seq[KEYS.arm_state] - st0,
                                       got[0] - got0)
+            if emu is not None:  # what the emulated controller saw during the run
+                est = emu.state()
+                print(f"emulator: watchdog trips {est['watchdog_trips']}, last events {est['events'][-4:]}")
             stop.set()
             loop.join(5.0)
             feed.join(10.0)
