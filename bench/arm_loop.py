@@ -7,12 +7,15 @@ subscribes to arm/state (as the servo core does). The arm: a NullArm (--arm null
 bench/latency.py drives) or URArm against the UR controller emulator (--arm ur; its client process
 and the emulator are processes of their own, the client's CPU printed apart).
 
-    python bench/arm_loop.py [--seconds 10] [--arm null|ur] [--arm-rate 500] [--rate 60]
+    python bench/arm_loop.py [--seconds 10] [--arm null|ur] [--arm-rate 500] [--rate 60] [--parts]
 
 Figures over --seconds once 50 commands went to the Arm (after the enable): CPU of this process as a share of one core (process
 time over wall time: the loop thread, Zenoh's threads, the callbacks), the loop thread's own share,
 per-cycle CPU; the loop's deadline misses (a command out more than one period after its deadline),
 wake-up lateness p50 / p99 / max and the counts beyond 0.1 / 0.5 / 1 / 2 / 5 ms; messages per second.
+--parts: then what the parts of a cycle cost, called in a tight loop (warm caches: a cycle in the
+running loop costs 2-4 times more) on a second node in the same session (NullArm, the feeder's
+subscriber still on arm/state), and a bare loop that only sleeps to 500 Hz deadlines.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import os
 import sys
 import threading
 import time
+import timeit
 
 import numpy as np
 
@@ -78,6 +82,59 @@ def process_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def parts(session) -> None:
+    """Per-part costs of a cycle (us per call, best of 3), on a node that is not running its loop."""
+    node = ArmNode(ArmNodeSpec({"arm": "null"}, rate_hz=500.0, max_data_age_s=5.0, twist_timeout_s=5.0), KEYS,
+                   session)
+    try:
+        node.op.apply(msg.OperatorCommand.ARM, "bench")
+        node._want_enable = True
+        now = time.monotonic_ns()
+        node._twist = (np.array([0.01, 0, 0, 0, 0, 0.0]), now, now, 1, msg.TwistStatus.RUNNING, "")
+        node._cycle()
+        st = node.arm.state()
+        data = msg.encode_arm_state(1, st.timestamp_ns, st.T_base_tcp, st.tcp_twist, "ready", "")
+        for i in range(3000):  # a bench run's worth of figures
+            node.latencies.append(i * 1e4)
+            node.arrivals.append(i * 1e4)
+            node.hops.append(i)
+        for i in range(4000):
+            node.stats.cycle(i * 2_000_000, 20_000, 60_000)
+
+        def us(f, n=5000) -> float:
+            f()
+            return min(timeit.repeat(f, number=n, repeat=3)) / n * 1e6
+
+        print("parts of a cycle, us per call (warm):")
+        node._state_period_ns = 0  # every cycle publishes (a new NullArm sample every read)
+        print(f"  cycle, state published   {us(node._cycle):8.1f}")
+        print(f"  cycle, no state          {us(lambda: node._cycle(False)):8.1f}")
+        print(f"  NullArm.state()          {us(node.arm.state):8.1f}")
+        print(f"  encode_arm_state         "
+              f"{us(lambda: msg.encode_arm_state(1, st.timestamp_ns, st.T_base_tcp, st.tcp_twist, 'ready', '')):8.1f}")
+        print(f"  put(arm/state)           {us(lambda: put(node.pub_state, data)):8.1f}")
+        tw = node._twist[0]
+        print(f"  np.all(np.isfinite(tw))  {us(lambda: np.all(np.isfinite(tw))):8.1f}   "
+              f"np.isfinite(tw).all() {us(lambda: np.isfinite(tw).all()):.1f}")
+        print(f"  health + publish         {us(lambda: node.maybe_health(True), 50):8.1f}   "
+              f"(figures of 3 x 3000 latencies, 4000 cycles)")
+        print(f"  one latency's figures    {us(lambda: (node.latencies.append(1e4), node.latencies.figures_ms()), 200):8.1f}"
+              f"   (a new sample, then p50 / p99 / max / mean of 3000)")
+        lock = threading.Lock()
+        lock.acquire()
+        cpu0, n = time.thread_time(), 1000
+        deadline = time.monotonic_ns()
+        for _ in range(n):
+            deadline += 2_000_000
+            left = deadline - time.monotonic_ns()
+            if left > 0:
+                lock.acquire(timeout=left * 1e-9)
+        print(f"  a bare 500 Hz sleep       {1e6 * (time.thread_time() - cpu0) / n:8.1f}   (CPU per wake-up, "
+              "this thread, normal policy)")
+    finally:
+        node.close()
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=10.0)
@@ -86,6 +143,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=60.0, help="twists per second")
     ap.add_argument("--age", type=float, default=8.0, help="the twists' data age on sending, ms")
     ap.add_argument("--base-port", type=int, default=29400)
+    ap.add_argument("--parts", action="store_true", help="then the cost of each part of a cycle")
     args = ap.parse_args(argv)
     print(f"arm node alone: {args.arm} arm, loop {args.arm_rate:g} Hz, twists at {args.rate:g} Hz, "
           f"{args.seconds:g} s; process priority {raise_priority(ARM_NICE)}", flush=True)
@@ -130,6 +188,8 @@ def main(argv=None) -> int:
             summary = node.stats.summary()
             sent, states, received = (node.counters["sent"] - sent0, node._pubs_seq[KEYS.arm_state] - st0,
                                       got[0] - got0)
+            if args.parts:
+                parts(session)
             if emu is not None:  # what the emulated controller saw during the run
                 est = emu.state()
                 print(f"emulator: watchdog trips {est['watchdog_trips']}, last events {est['events'][-4:]}")
