@@ -131,7 +131,8 @@ class ArmLoopStats(LoopStats):
 
 class ArmNode(Node):
     """Streams the newest fresh twist to the Arm at its own rate; stops on stale twists, on pause /
-    stop and on a law that stops; publishes .../arm/state every cycle."""
+    stop and on a law that stops; publishes .../arm/state (each new sample of the Arm's, at most
+    STATE_RATE_HZ)."""
 
     kind = "arm"
     # arm/state is published at most at this rate (every sample of a CB3's 125 Hz, every 4th of an
