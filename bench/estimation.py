@@ -271,6 +271,23 @@ def plot(results: dict, points: list[int], out_dir: Path) -> list[Path]:
     return files
 
 
+def print_timing(repeats: int, seed: int) -> tuple[str, dict]:
+    """The timing table at 16 and 64 points, and the verdict on the speed targets (and the times)."""
+    print(f"\n## Time per call (median of {repeats}, same run)\n", flush=True)
+    times = {n: timing(n, seed, repeats) for n in (16, 64)}
+    print("| method | 16 points (us) | 64 points (us) | 16 points vs baseline | 64 points vs baseline |")
+    print("|---|---|---|---|---|")
+    base, base64 = times[16][BASELINE], times[64][BASELINE]
+    for k in times[16]:
+        print(f"| {k} | {times[16][k]:.0f} | {times[64][k]:.0f} | {times[16][k] / base:.2f}x | "
+              f"{times[64][k] / base64:.2f}x |")
+    loop, first, loop64 = times[16][DEFAULT_LOOP], times[16][DEFAULT_FIRST], times[64][DEFAULT_LOOP]
+    return (f"speed: servo-loop call {loop:.0f} us vs baseline {base:.0f} us = {loop / base:.2f}x "
+            f"(target <= 1: {'met' if loop <= base else 'MISSED'}); first call {first:.0f} us = {first / base:.2f}x "
+            f"(target <= 2: {'met' if first <= 2 * base else 'MISSED'}); 64 points in the loop "
+            f"{loop64:.0f} us (target < 1000: {'met' if loop64 < 1000 else 'MISSED'})"), times
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--samples", type=int, default=200, help="random samples per scenario and point count (default 200)")
@@ -284,6 +301,8 @@ def main(argv=None) -> int:
     ap.add_argument("--timing-repeats", type=int, default=400, help="calls per method for the timing (default 400)")
     ap.add_argument("--out", type=Path, default=Path("out/bench"), help="folder for figures and JSON (default out/bench)")
     ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--timing", action="store_true",
+                    help="only the timing table and the speed targets (no accuracy runs)")
     args = ap.parse_args(argv)
     try:
         points = [int(v) for v in args.points.split(",")]
@@ -300,6 +319,9 @@ def main(argv=None) -> int:
     if args.refine_scenes < 1:
         ap.error("--refine-scenes must be >= 1")
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.timing:
+        print("\n## Targets (issue 16)\n\n- " + print_timing(args.timing_repeats, args.seed)[0])
+        return 0
 
     print(f"accuracy: {args.samples} samples x {len(points)} point counts x {len(SCENARIOS)} scenarios, "
           f"noise {args.noise} px", file=sys.stderr)
@@ -347,18 +369,8 @@ def main(argv=None) -> int:
                     f"(target >= 95 %: {'met' if conv['within_1pct'] >= 0.95 else 'MISSED'}); "
                     f"iteration cap hit {conv['reasons'].get('max_iterations', 0)} times")
 
-    print(f"\n## Time per call (median of {args.timing_repeats}, same run)\n", flush=True)
-    times = {n: timing(n, args.seed, args.timing_repeats) for n in (16, 64)}
-    print("| method | 16 points (us) | 64 points (us) | 16 points vs baseline |")
-    print("|---|---|---|---|")
-    base = times[16][BASELINE]
-    for k in times[16]:
-        print(f"| {k} | {times[16][k]:.0f} | {times[64][k]:.0f} | {times[16][k] / base:.2f}x |")
-    loop, first, loop64 = times[16][DEFAULT_LOOP], times[16][DEFAULT_FIRST], times[64][DEFAULT_LOOP]
-    verdicts.append(f"speed: servo-loop call {loop:.0f} us vs baseline {base:.0f} us = {loop / base:.2f}x "
-                    f"(target <= 1: {'met' if loop <= base else 'MISSED'}); first call {first / base:.2f}x "
-                    f"(target <= 2: {'met' if first <= 2 * base else 'MISSED'}); 64 points in the loop "
-                    f"{loop64:.0f} us (target < 1000: {'met' if loop64 < 1000 else 'MISSED'})")
+    verdict, times = print_timing(args.timing_repeats, args.seed)
+    verdicts.append(verdict)
     print("\n## Targets (issue 16)\n")
     for v in verdicts:
         print(f"- {v}")

@@ -40,15 +40,26 @@ Jacobian, w_j >= 0): the reference the tests and bench/estimation.py compare aga
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from servocell.servo.geometry import rotation_from_thetau
+
+try:  # the compiled kernel (numba, a dependency); the numpy loop below is the reference
+    from servocell.servo.refine_jit import lm_kernel
+except ImportError:  # pragma: no cover - numba missing: the numpy loop
+    lm_kernel = None
 
 # Lower bound of the damping: keeps the normal equations regular along the scale gauge (t -> s t,
 # w -> w / s leaves every residual unchanged).
 LAMBDA_MIN = 1e-10
 # Lower bound of the inverse depths, relative to their geometric mean (projected steps).
 W_FLOOR = 1e-4
+# Stop reasons, by the codes servo.refine_jit.lm_kernel returns.
+REASONS = ("max_iterations", "gradient", "ftol", "xtol", "no_decrease")
+_NO_RAYS = np.zeros((0, 3))  # the kernel's "m_star not given"
+_ZERO3 = np.zeros(3)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -88,12 +99,15 @@ def _blocks(R, t, ms, w, q, K2, translation):
 
 def refine_two_view(p: np.ndarray, p_star: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
                     inv_depth: np.ndarray, translation: bool = True, max_iterations: int = 200,
-                    ftol: float = 1e-5, xtol: float = 1e-8, gtol: float = 1e-10, m_star=None):
+                    ftol: float = 1e-5, xtol: float = 1e-8, gtol: float = 1e-10, m_star=None,
+                    compiled: bool | None = None):
     """Minimise the reprojection error in both images over (R, t, m*_j, w_j) (module docstring).
 
     p, p_star: (n, 2) pixels; R, t: start (t in any scale, w in the matching scale: X* = m* / w);
     inv_depth: (n,) start for w_j, positive; m_star: (n, 3) start for the desired rays (default: the
     measured ones). translation=False: the rotation-only model (t stays 0).
+    compiled: run the iterations in the numba kernel (servo.refine_jit; default: when numba is
+    installed) or in the numpy loop below (False; the reference the tests compare the kernel with).
     Returns (R, t, m_star (n, 3), w (n,), info) with info: cost (px^2, sum of squares), rms_px,
     iterations, converged, reason.
     """
@@ -101,14 +115,27 @@ def refine_two_view(p: np.ndarray, p_star: np.ndarray, K: np.ndarray, R: np.ndar
     p_star = np.asarray(p_star, dtype=float)
     n = p.shape[0]
     K = np.asarray(K, dtype=float)
+    w = np.asarray(inv_depth, dtype=float).reshape(n)
+    if translation and not w.min() > 0:
+        raise ValueError(f"refine_two_view: inv_depth must be positive, got min {w.min()}")
+    if compiled is None:
+        compiled = lm_kernel is not None
+    if compiled:
+        if lm_kernel is None:
+            raise RuntimeError("refine_two_view: compiled=True needs numba, which is not installed")
+        ms = _NO_RAYS if m_star is None else np.asarray(m_star, dtype=float)
+        t = np.asarray(t, dtype=float).reshape(3) if translation else _ZERO3
+        R, t, ms, w, cost, it, code = lm_kernel(p, p_star, K, np.asarray(R, dtype=float), t, ms, w,
+                                                bool(translation), int(max_iterations), float(ftol), float(xtol),
+                                                float(gtol), W_FLOOR, LAMBDA_MIN)
+        return R, t, ms, w, {"cost": cost, "rms_px": math.sqrt(cost / (4 * n)), "iterations": it,
+                             "converged": code != 0, "reason": REASONS[code]}
     K2, c = K[:2, :2], K[:2, 2]
     Kinv = np.linalg.inv(K)
     ms = (np.hstack([p_star, np.ones((n, 1))]) @ Kinv.T) if m_star is None else np.array(m_star, dtype=float)
-    w = np.array(inv_depth, dtype=float).reshape(n)
+    w = w.copy()
     R = np.array(R, dtype=float)
     t = np.array(t, dtype=float).reshape(3) if translation else np.zeros(3)
-    if translation and not np.all(w > 0):
-        raise ValueError(f"refine_two_view: inv_depth must be positive, got min {w.min()}")
     na, nb = (6, 3) if translation else (3, 2)
     # positive depths: w_j >= w_floor (a point at 10^4 times the mean depth is at infinity)
     w_scale = float(np.exp(np.log(w).mean())) if translation else 1.0  # geometric mean

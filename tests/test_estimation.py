@@ -607,3 +607,26 @@ def test_servo_loop_skips_the_rotation_fit_far_from_the_goal_and_refits_it():
         carried.append(d.info["rotation_model_carried"])
     assert carried[:ROTATION_REFIT_FRAMES] == [True] * ROTATION_REFIT_FRAMES
     assert carried[ROTATION_REFIT_FRAMES] is False  # refitted after ROTATION_REFIT_FRAMES frames
+
+
+@pytest.mark.parametrize("kind", ["generic", "final_position", "pure_rotation", "planar"])
+def test_compiled_refinement_matches_the_numpy_reference(kind):
+    """servo.refine_jit's kernel and refine.py's numpy loop: the same iterations (count and stop
+    reason), the same minimum to rounding, for both models and a given m_star start."""
+    from servocell.servo.refine import refine_two_view
+
+    rng = np.random.default_rng(47)
+    for _ in range(6):
+        s = random_sample(kind, int(rng.integers(8, 40)), rng)
+        p, ps = s.p + rng.normal(0, 1, s.p.shape), s.p_star + rng.normal(0, 1, s.p.shape)
+        d, w0 = _hl_start(p, ps, s.K)
+        ms0 = homogeneous(ps + rng.normal(0, 0.5, ps.shape)) @ np.linalg.inv(s.K).T
+        for translation, m_star in ((True, None), (False, None), (True, ms0)):
+            ref = refine_two_view(p, ps, s.K, d.R, d.t, w0, translation=translation, m_star=m_star, compiled=False)
+            out = refine_two_view(p, ps, s.K, d.R, d.t, w0, translation=translation, m_star=m_star, compiled=True)
+            a, b = ref[4], out[4]
+            assert (a["iterations"], a["reason"]) == (b["iterations"], b["reason"])
+            assert b["cost"] == pytest.approx(a["cost"], rel=1e-9)
+            assert np.abs(out[0] - ref[0]).max() < 1e-8  # R
+            for x, y in zip(out[1:4], ref[1:4]):  # t, m*, w (w and t in the same gauge)
+                assert np.allclose(x, y, rtol=1e-7, atol=1e-10)
