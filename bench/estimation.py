@@ -32,9 +32,12 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
+from servocell.drivers.realtime import single_threaded_blas
 
+single_threaded_blas()  # as the servocell command runs the estimator: one BLAS thread, before numpy loads
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
 
 from servocell.servo.estimation import EstimationError, estimate_displacement  # noqa: E402
 from servocell.servo.geometry import angle_between_deg, rotation_error_deg  # noqa: E402

@@ -22,6 +22,7 @@ and the solution nearest to it is chosen, so the loop never jumps between soluti
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -30,6 +31,13 @@ from scipy.special import fdtri  # at import: scipy.stats took 0.7 s in the serv
 
 from servocell.servo import virtual_parallax as vpx
 from servocell.servo.geometry import cross3, homogeneous, rotation_angle, skew
+# at import, not in the servo's first frame: loads numba and the compiled refinement kernel
+from servocell.servo.refine import lm_kernel, refine_two_view
+
+try:  # the compiled HL collineation (numba, a dependency); virtual_parallax's numpy path is the reference
+    from servocell.servo import homography_jit
+except ImportError:  # pragma: no cover - numba missing
+    homography_jit = None
 
 METHODS = ("hl", "vp", "el")
 MIN_POINTS = 8
@@ -60,6 +68,9 @@ WARM_DEPTH_RANGE = 3.0
 # ROTATION_REFIT_FRAMES frames; F falls by at most a few percent per frame at servo rates.
 ROTATION_SKIP_FACTOR = 30.0
 ROTATION_REFIT_FRAMES = 10
+# The compiled kernels (servo.homography_jit, servo.refine_jit) when numba is there; False: the
+# numpy reference implementations (tests compare the two).
+COMPILED = homography_jit is not None and lm_kernel is not None
 
 
 class EstimationError(ValueError):
@@ -104,6 +115,12 @@ class Displacement:
 # --- input checks ---------------------------------------------------------------------------
 
 
+def _det3(M) -> float:
+    """det of a 3 x 3 matrix (np.linalg.det costs ~10 us per call on this size)."""
+    (a, b, c), (d, e, f), (g, h, i) = M.tolist()
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+
+
 def _check_inputs(p, p_star, K, method):
     if method not in METHODS:
         raise EstimationError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -116,14 +133,16 @@ def _check_inputs(p, p_star, K, method):
         raise EstimationError(f"p and p_star must have the same shape, got {p.shape} and {p_star.shape}")
     if p.shape[0] < MIN_POINTS:
         raise EstimationError(f"need at least {MIN_POINTS} matched points, got {p.shape[0]}")
-    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(p_star))):
+    # one sum is finite iff every entry is (or the sum overflowed: then the entries are looked at)
+    if not math.isfinite(float(p.sum()) + float(p_star.sum())):
         bad = np.flatnonzero(~(np.isfinite(p).all(1) & np.isfinite(p_star).all(1)))
-        raise EstimationError(f"non-finite point coordinates at indices {bad.tolist()}")
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        if bad.size:
+            raise EstimationError(f"non-finite point coordinates at indices {bad.tolist()}")
+    if K.shape != (3, 3) or not (math.isfinite(float(K.sum())) or np.isfinite(K).all()):
         raise EstimationError(f"K must be a finite (3, 3) matrix, got shape {K.shape}")
     # K is upper triangular for a camera: singular iff a diagonal entry (fx, fy, 1) vanishes
     scale = max(1.0, float(np.abs(K).max()))
-    if abs(np.linalg.det(K)) < 1e-9 * scale ** 3 or min(abs(K[0, 0]), abs(K[1, 1]), abs(K[2, 2])) < 1e-9 * scale:
+    if abs(_det3(K)) < 1e-9 * scale ** 3 or min(abs(K[0, 0]), abs(K[1, 1]), abs(K[2, 2])) < 1e-9 * scale:
         raise EstimationError(f"K is singular (fx={K[0, 0]}, fy={K[1, 1]}, K[2,2]={K[2, 2]})")
     return p, p_star, K
 
@@ -297,6 +316,15 @@ def decompose_homography(H: np.ndarray, m_ref: np.ndarray, m_ref_star: np.ndarra
     return keep or sols  # numerical edge (n nearly parallel to the image plane): keep them all
 
 
+def _decompose(H, m_ref, m_ref_star):
+    """decompose_homography, by the compiled kernel when COMPILED."""
+    if not COMPILED:
+        return decompose_homography(H, m_ref, m_ref_star)
+    Rs, ts, ns, count = homography_jit.decompose(np.ascontiguousarray(H), np.ascontiguousarray(m_ref),
+                                                 np.ascontiguousarray(m_ref_star))
+    return [(Rs[k], ts[k], ns[k]) for k in range(count)]
+
+
 def rho_from_homography(H, R, t, n, m, m_star, on_plane=None) -> np.ndarray:
     return _rho_beta(H, R, t, n, m, m_star, on_plane)[0]
 
@@ -365,6 +393,17 @@ def _usable_diagonal(g) -> bool:
 
 
 def _collineation(method, p_h, ps_h, ref, info):
+    if method == "hl" and COMPILED:
+        G, G_alt, status, _ = homography_jit.hl_collineation(p_h, ps_h, np.asarray(ref, dtype=np.int64))
+        if status < 0:
+            if status == homography_jit.SINGULAR_G:
+                raise EstimationError(f"{method}: collineation is singular; points too degenerate")
+            raise np.linalg.LinAlgError(homography_jit.STATUS_MESSAGES[status])
+        k = p_h.shape[0] - 3
+        info.update(degenerate=status == homography_jit.DEGENERATE, triples=k * (k - 1) * (k - 2) // 6)
+        if status == homography_jit.NEAR_DEGENERATE:
+            info["G_alternative"] = G_alt
+        return G
     if method == "hl":
         g, hl_info = vpx.hl_diagonal_collineation(p_h, ps_h, ref)
         info.update(degenerate=hl_info["degenerate"], triples=hl_info["triples"])
@@ -413,6 +452,8 @@ def _estimate_plane_method(method, p, p_star, K, previous, normal_prior, refine)
             return d
     reuse = previous is not None and previous.reference is not None and previous.method == method \
         and np.max(previous.reference) < p.shape[0]
+    if COMPILED and method == "hl":
+        return _estimate_hl_compiled(p, p_star, K, previous, normal_prior, refine, reuse)
     scores = None if reuse else reference_scores(p, p_star)
     ref = np.asarray(previous.reference) if reuse else choose_reference(p, p_star, scores)
     info = {}
@@ -438,12 +479,96 @@ def _estimate_plane_method(method, p, p_star, K, previous, normal_prior, refine)
     if refine:
         R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info)
     return Displacement(R=R, t=t, n=n, method=method, candidates=cands, reference=np.asarray(ref),
-                        rho_all=rho, r=float(np.linalg.det(H)), H=H, info=info)
+                        rho_all=rho, r=_det3(H), H=H, info=info)
+
+
+def _estimate_hl_compiled(p, p_star, K, previous, normal_prior, refine, reuse):
+    """_estimate_plane_method for "hl" by the compiled kernels (servo.homography_jit): the same steps
+    and choices (reference triple, H, decomposition, disambiguation by other planes or previous, the
+    closed form when nearly degenerate, rho), each plane in one call. The numpy path is the reference."""
+    n_pts = p.shape[0]
+    Kinv = np.linalg.inv(K)
+    p_h, ps_h = homogeneous(p), homogeneous(p_star)
+    m, ms = p_h @ Kinv.T, ps_h @ Kinv.T
+    if reuse:
+        ref, others = np.ascontiguousarray(previous.reference, dtype=np.int64), []
+    else:  # the reference triple and the other planes of the disambiguation, in one pass
+        refs, count = homography_jit.reference_triples(np.ascontiguousarray(p), np.ascontiguousarray(p_star),
+                                                       vpx.triples(n_pts), EXTRA_PLANES, TOP_TRIPLES,
+                                                       COLLINEAR_QUALITY)
+        if count == 0:
+            raise EstimationError("all candidate reference triples are (nearly) collinear in one of the images")
+        ref, others = refs[0], refs[1:count]
+    status, H, Rs, ts, ns, count, viol, H_alt, Rs2, ts2, ns2, count2, viol2 = homography_jit.plane(
+        p_h, ps_h, m, ms, K, Kinv, ref)
+    if status == homography_jit.SINGULAR_G:
+        raise EstimationError("hl: collineation is singular; points too degenerate")
+    if status < 0:
+        raise np.linalg.LinAlgError(homography_jit.STATUS_MESSAGES[status])
+    k = n_pts - 3
+    info = {"degenerate": status == homography_jit.DEGENERATE, "triples": k * (k - 1) * (k - 2) // 6}
+    other_planes = []  # the other planes' rotations, computed once for H and the closed form's H
+
+    def solution(Rs, ts, ns, count, viol, info):
+        cands = [(Rs[i], ts[i], ns[i]) for i in range(count)]
+        if previous is not None and reuse:
+            prev = (previous.R, previous.t, previous.n)
+            info["disambiguation"] = "previous"
+            return min(cands, key=lambda c: _solution_distance(c, prev)), cands
+        if count == 1:
+            info["disambiguation"] = "unique"
+            return cands[0], cands
+        if not other_planes:
+            other_planes.append(np.zeros((len(others), 4, 3, 3)))
+            other_planes.append(np.zeros(len(others), dtype=np.int64))
+            used = []
+            for ref2 in others:
+                st, _, R2, _, _, c2, *_ = homography_jit.plane(p_h, ps_h, m, ms, K, Kinv, np.ascontiguousarray(ref2))
+                if st < 0:
+                    continue
+                other_planes[0][len(used), :c2] = R2
+                other_planes[1][len(used)] = c2
+                used.append(ref2)
+            other_planes[0], other_planes[1] = other_planes[0][:len(used)].copy(), other_planes[1][:len(used)].copy()
+            other_planes.append(used)
+        if other_planes[2]:
+            info["other_references"] = list(other_planes[2])
+        agree = homography_jit.agreement(Rs, count, other_planes[0], other_planes[1])
+        # visibility first (a solution putting points behind a camera is impossible), then agreement
+        order = sorted(range(count), key=lambda i: (viol[i], agree[i]))
+        info["disambiguation"] = "other_planes"
+        i0, i1 = order[0], order[1]
+        if viol[i0] == viol[i1] and agree[i1] <= AMBIGUITY_RATIO * agree[i0] + AMBIGUITY_RAD:
+            # a planar object (or no usable other plane): the prior on the normal in F* (section 4.3)
+            info["disambiguation"] = "normal_prior"
+            return max((cands[i0], cands[i1]), key=lambda c: float(c[2] @ normal_prior)), cands
+        return cands[i0], cands
+
+    on_plane = np.zeros(n_pts, dtype=bool)
+    on_plane[ref] = True
+    (R, t, n), cands = solution(Rs, ts, ns, count, viol, info)
+    rho, beta = homography_jit.rho_beta(H, R, t, n, m, ms, on_plane)
+    if count2 > 0:
+        # nearly degenerate (t -> 0): HL's generic g and the closed form's, judged by how well each
+        # solution reprojects every point (as _estimate_plane_method)
+        err = _transfer_rms_px(p, K, H, t, ms, beta)
+        alt_info = dict(info)
+        (R2, t2, n2), cands2 = solution(Rs2, ts2, ns2, count2, viol2, alt_info)
+        rho2, beta2 = homography_jit.rho_beta(H_alt, R2, t2, n2, m, ms, on_plane)
+        err2 = _transfer_rms_px(p, K, H_alt, t2, ms, beta2)
+        info["near_degenerate"] = {"generic_rms_px": err, "closed_form_rms_px": err2}
+        if err2 < err:
+            H, R, t, n, cands, rho, beta = H_alt, R2, t2, n2, cands2, rho2, beta2
+            info.update(alt_info, hl_solution="closed form (nearly degenerate)")
+    if refine:
+        R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info)
+    return Displacement(R=R, t=t, n=n, method="hl", candidates=cands, reference=np.asarray(ref),
+                        rho_all=rho, r=_det3(H), H=H, info=info)
 
 
 def _solution_for(H, m, ms, p, p_star, K, ref, scores, method, previous, reuse, normal_prior, info):
     """The physical solution (R, t/d*, n*) of H, disambiguated (section 4.3), and all candidates."""
-    cands = decompose_homography(H, m[ref], ms[ref])
+    cands = _decompose(H, m[ref], ms[ref])
     if previous is not None and reuse:
         prev = (previous.R, previous.t, previous.n)
         best = min(cands, key=lambda c: _solution_distance(c, prev))
@@ -460,7 +585,7 @@ def _solution_for(H, m, ms, p, p_star, K, ref, scores, method, previous, reuse, 
                 H2, _, _ = _homography_for(method, p, p_star, K, ref2, {})
             except (EstimationError, np.linalg.LinAlgError):
                 continue
-            other_sets.append(decompose_homography(H2, m[ref2], ms[ref2]))
+            other_sets.append(_decompose(H2, m[ref2], ms[ref2]))
             info.setdefault("other_references", []).append(ref2)
         agree = [sum(min(rotation_angle(c[0] @ d[0].T) for d in s) for s in other_sets) for c in cands]
         # visibility first (a solution putting points behind a camera is impossible), then agreement
@@ -505,10 +630,8 @@ def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info,
     resolves) the general model fits the noise with t and the depths, and its R pays for it (the
     rotation / translation ambiguity); the rotation-only model estimates R from every point with 3
     unknowns."""
-    from servocell.servo.refine import refine_two_view
-
     R0, t0, ms0, w0 = general_start
-    R_g, t_s, ms_r, w, rinfo = refine_two_view(p, p_star, K, R0, t0, w0, m_star=ms0)
+    R_g, t_s, ms_r, w, rinfo = refine_two_view(p, p_star, K, R0, t0, w0, m_star=ms0, compiled=COMPILED)
     X_ref = ms_r[ref] / w[ref, None]
     n_new = cross3(X_ref[1] - X_ref[0], X_ref[2] - X_ref[0])
     n_new /= np.linalg.norm(n_new)
@@ -525,7 +648,7 @@ def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info,
         rot_info = {"rms_px": float("nan"), "iterations": 0}
     else:
         R_r, _, ms_rot, _, rot_info = refine_two_view(p, p_star, K, Rr0, np.zeros(3), w, translation=False,
-                                                      m_star=msr0)
+                                                      m_star=msr0, compiled=COMPILED)
         c_gen, c_rot = rinfo["cost"], rot_info["cost"]
         F = ((c_rot - c_gen) / (npts + 2)) / max(c_gen / (npts - 5), 1e-300)
     info["rotation_model_carried"] = carried_F is not None
@@ -559,7 +682,8 @@ def _warm_refinement(p, p_star, K, previous, method):
     # near the goal the depths are unobservable (t -> 0) and would random-walk from frame to frame to
     # the bounds (points at infinity or at the optical centre), a bad start once t grows again:
     # they restart within WARM_DEPTH_RANGE of their median
-    med = float(np.median(w0))
+    ws = np.sort(w0)
+    med = 0.5 * float(ws[(ws.size - 1) // 2] + ws[ws.size // 2])  # the median (np.median: ~15 us)
     w0 = np.clip(w0, med / WARM_DEPTH_RANGE, med * WARM_DEPTH_RANGE)
     carried = None
     F_prev, age = previous.info.get("rotation_model_F"), previous.info.get("rotation_model_age", 0)
@@ -572,7 +696,7 @@ def _warm_refinement(p, p_star, K, previous, method):
     if not np.isfinite(info["refine_rms_px"]) or info["ml_state"]["rms_px"] > WARM_RMS_RATIO * state["rms_px"] + WARM_RMS_MARGIN_PX:
         return None
     return Displacement(R=R, t=t, n=n, method=method, candidates=[(R, t, n)], reference=ref,
-                        rho_all=rho, r=float(np.linalg.det(H)), H=H, info=info)
+                        rho_all=rho, r=_det3(H), H=H, info=info)
 
 
 def _hartley_normaliser(p: np.ndarray) -> np.ndarray:

@@ -411,7 +411,12 @@ def test_hl_stays_right_when_nearly_degenerate_at_low_noise(kind, monkeypatch):
 
     errs = run()
     assert errs.max() < 1.0, errs
-    # the same samples with the generic branch only: this test would catch the old behaviour
+    # the same samples with the generic branch only: this test would catch the old behaviour (on the
+    # numpy reference path, whose steps can be patched; the compiled one matches it, see below)
+    from servocell.servo import estimation
+
+    monkeypatch.setattr(estimation, "COMPILED", False)
+    assert run().max() < 1.0
     solve = vpx.solve_diagonal_collineation
     monkeypatch.setattr(vpx, "solve_diagonal_collineation", lambda N: solve(N, near_degenerate_ratio=0.0))
     assert run().mean() > 2.0
@@ -630,3 +635,97 @@ def test_compiled_refinement_matches_the_numpy_reference(kind):
             assert np.abs(out[0] - ref[0]).max() < 1e-8  # R
             for x, y in zip(out[1:4], ref[1:4]):  # t, m*, w (w and t in the same gauge)
                 assert np.allclose(x, y, rtol=1e-7, atol=1e-10)
+
+
+# --- the compiled HL (servo.homography_jit) against the numpy reference ---------------------------
+
+
+def test_compiled_small_eigen_and_svd_match_lapack():
+    from servocell.servo.homography_jit import eigh_jacobi, svd3
+
+    rng = np.random.default_rng(48)
+    for n in (3, 7):
+        for scale in (1.0, 1e-6):
+            B = rng.normal(size=(n, n)) * np.r_[np.ones(n - 2), scale, scale ** 2]  # PSD, small eigenvalues
+            A = B @ B.T
+            evals, V = eigh_jacobi(A)
+            ref = np.linalg.eigvalsh(A)
+            assert np.allclose(evals, ref, rtol=1e-9, atol=1e-14 * ref[-1])
+            assert np.allclose(V.T @ V, np.eye(n), atol=1e-13)
+            assert np.allclose(A @ V, V * evals, atol=1e-12 * ref[-1])
+    for _ in range(50):
+        H = rng.normal(size=(3, 3))
+        U, s, Vt = svd3(H)
+        assert np.allclose(s, np.linalg.svd(H, compute_uv=False), rtol=1e-12)
+        assert np.allclose((U * s) @ Vt, H, atol=1e-13) and np.allclose(Vt @ Vt.T, np.eye(3), atol=1e-13)
+
+
+def test_compiled_hl_pieces_match_the_numpy_reference():
+    """hl_collineation, reference_triples and decompose against virtual_parallax / estimation's numpy
+    functions on generic noisy scenes (well conditioned: tight tolerances)."""
+    from servocell.servo import estimation as est
+    from servocell.servo import homography_jit as hj
+
+    rng = np.random.default_rng(49)
+    for _ in range(20):
+        s = random_sample("generic", int(rng.integers(8, 30)), rng)
+        p, ps = s.p + rng.normal(0, 1, s.p.shape), s.p_star + rng.normal(0, 1, s.p.shape)
+        refs, count = hj.reference_triples(p, ps, vpx.triples(p.shape[0]), est.EXTRA_PLANES, est.TOP_TRIPLES,
+                                           est.COLLINEAR_QUALITY)
+        scores = est.reference_scores(p, ps)
+        first = est.choose_reference(p, ps, scores)
+        expected = [first] + est.other_references(p, ps, first, scores, est.EXTRA_PLANES)
+        assert count == len(expected) and np.array_equal(refs[:count], np.array(expected))
+        p_h, ps_h = homogeneous(p), homogeneous(ps)
+        G, _, status, _ = hj.hl_collineation(p_h, ps_h, refs[0])
+        g, _ = vpx.hl_diagonal_collineation(p_h, ps_h, refs[0])
+        G_ref = (p_h[refs[0]].T * g) @ np.linalg.inv(ps_h[refs[0]].T)
+        assert status == hj.GENERIC
+        G, G_ref = G / np.linalg.norm(G), G_ref / np.linalg.norm(G_ref)
+        # C^T C squares the conditioning of (26) (see _check_exact): 1e-7 rather than 1e-12
+        assert min(np.abs(G - G_ref).max(), np.abs(G + G_ref).max()) < 1e-7
+        Kinv = np.linalg.inv(s.K)
+        m, ms = p_h @ Kinv.T, ps_h @ Kinv.T
+        ref = refs[0]
+        H = est.normalise_homography(Kinv @ G_ref @ s.K, m[ref], ms[ref])
+        Rs, ts, ns, k = hj.decompose(H, m[ref], ms[ref])
+        sols = est.decompose_homography(H, m[ref], ms[ref])
+        assert k == len(sols)
+        for R, t, n in sols:  # the same set (the order may differ with the SVD's signs)
+            assert min(np.abs(R - Rs[i]).max() + np.abs(t - ts[i]).max() + np.abs(n - ns[i]).max()
+                       for i in range(k)) < 1e-9
+
+
+@pytest.mark.parametrize("kind", ["generic", "final_position", "pure_rotation", "planar"])
+def test_compiled_estimator_matches_the_numpy_reference(kind, monkeypatch):
+    """estimate_displacement with the compiled kernels (the default) and with the numpy reference
+    (COMPILED = False): the same solution to rounding for generic scenes; in the (nearly) degenerate
+    ones the 7 x 7 eigenvector is ill-conditioned (its two smallest eigenvalues close), so the two
+    agree to well under the estimate's own error, and are as accurate as each other."""
+    from servocell.servo import estimation as est
+
+    rng = np.random.default_rng(50)
+    tol = 1e-6 if kind == "generic" else 0.05
+    errs = {True: [], False: []}
+    for i in range(12):
+        s = random_sample(kind, 16, rng)
+        noise = (1.0, 0.2, 0.02)[i % 3]
+        p, ps = s.p + rng.normal(0, noise, s.p.shape), s.p_star + rng.normal(0, noise, s.p.shape)
+        out = {}
+        for compiled in (True, False):
+            monkeypatch.setattr(est, "COMPILED", compiled)
+            out[compiled] = [estimate_displacement(p, ps, s.K, "hl"),
+                             estimate_displacement(p, ps, s.K, "hl", refine=True)]
+        for a, b in zip(out[True], out[False]):
+            assert rotation_error_deg(a.R, b.R) < tol, (i, noise)
+            assert a.info.get("model") == b.info.get("model")
+        for c in (True, False):
+            errs[c].append(rotation_error_deg(out[c][0].R, s.R))
+        prev = {c: out[c][1] for c in (True, False)}
+        p2 = s.p + rng.normal(0, noise, s.p.shape)
+        loop = {}
+        for compiled in (True, False):  # the servo loop's call
+            monkeypatch.setattr(est, "COMPILED", compiled)
+            loop[compiled] = estimate_displacement(p2, ps, s.K, "hl", previous=prev[compiled], refine=True)
+        assert rotation_error_deg(loop[True].R, loop[False].R) < tol
+    assert np.mean(errs[True]) <= 1.1 * np.mean(errs[False]) + 1e-9
