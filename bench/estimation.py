@@ -137,8 +137,10 @@ def _stats(v):
 
 
 def timing(n: int, seed: int, repeats: int) -> dict:
-    """Median microseconds per call, all methods on the same generic samples, interleaved. The servo
-    loop's call gets ``previous`` = the estimate of the frame before (same scene, fresh noise)."""
+    """Median microseconds per call, all methods on the same generic samples, interleaved: (wall clock,
+    this thread's CPU time). The CPU time is what a loaded machine (other jobs on the 2 cores) does
+    not inflate. The servo loop's call gets ``previous`` = the estimate of the frame before (same
+    scene, fresh noise)."""
     rng = np.random.default_rng(seed)
     cases, prevs, prevs_ml = [], [], []
     for _ in range(20):
@@ -166,13 +168,15 @@ def timing(n: int, seed: int, repeats: int) -> dict:
         "cv-H-R": lambda i: _cv_homography_rotation(*cases[i]),
     }
     times = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
     for r in range(repeats):
         for k, f in fns.items():
             i = r % len(cases)
-            t0 = time.perf_counter_ns()
+            c0, t0 = time.thread_time_ns(), time.perf_counter_ns()
             f(i)
             times[k].append((time.perf_counter_ns() - t0) / 1e3)
-    return {k: float(np.median(v)) for k, v in times.items()}
+            cpu[k].append((time.thread_time_ns() - c0) / 1e3)
+    return {k: (float(np.median(times[k])), float(np.median(cpu[k]))) for k in fns}
 
 
 BASELINE = "cv 8-point + recoverPose (baseline)"
@@ -276,19 +280,25 @@ def plot(results: dict, points: list[int], out_dir: Path) -> list[Path]:
 
 def print_timing(repeats: int, seed: int) -> tuple[str, dict]:
     """The timing table at 16 and 64 points, and the verdict on the speed targets (and the times)."""
-    print(f"\n## Time per call (median of {repeats}, same run)\n", flush=True)
+    print(f"\n## Time per call (median of {repeats}, same run; wall clock / CPU time of the thread)\n", flush=True)
     times = {n: timing(n, seed, repeats) for n in (16, 64)}
-    print("| method | 16 points (us) | 64 points (us) | 16 points vs baseline | 64 points vs baseline |")
+    print("| method | 16 points, wall / CPU (us) | 64 points, wall / CPU (us) | 16 points vs baseline, wall / CPU "
+          "| 64 points vs baseline, wall / CPU |")
     print("|---|---|---|---|---|")
     base, base64 = times[16][BASELINE], times[64][BASELINE]
     for k in times[16]:
-        print(f"| {k} | {times[16][k]:.0f} | {times[64][k]:.0f} | {times[16][k] / base:.2f}x | "
-              f"{times[64][k] / base64:.2f}x |")
-    loop, first, loop64 = times[16][DEFAULT_LOOP], times[16][DEFAULT_FIRST], times[64][DEFAULT_LOOP]
-    return (f"speed: servo-loop call {loop:.0f} us vs baseline {base:.0f} us = {loop / base:.2f}x "
-            f"(target <= 1: {'met' if loop <= base else 'MISSED'}); first call {first:.0f} us = {first / base:.2f}x "
-            f"(target <= 2: {'met' if first <= 2 * base else 'MISSED'}); 64 points in the loop "
-            f"{loop64:.0f} us (target < 1000: {'met' if loop64 < 1000 else 'MISSED'})"), times
+        a, b = times[16][k], times[64][k]
+        print(f"| {k} | {a[0]:.0f} / {a[1]:.0f} | {b[0]:.0f} / {b[1]:.0f} | {a[0] / base[0]:.2f}x / {a[1] / base[1]:.2f}x | "
+              f"{b[0] / base64[0]:.2f}x / {b[1] / base64[1]:.2f}x |")
+    verdicts = []
+    for j, clock in enumerate(("wall clock", "CPU time")):
+        loop, first, loop64, b = (times[16][DEFAULT_LOOP][j], times[16][DEFAULT_FIRST][j], times[64][DEFAULT_LOOP][j],
+                                  base[j])
+        verdicts.append(f"speed ({clock}): servo-loop call {loop:.0f} us vs baseline {b:.0f} us = {loop / b:.2f}x "
+                        f"(target <= 1: {'met' if loop <= b else 'MISSED'}); first call {first:.0f} us = "
+                        f"{first / b:.2f}x (target <= 2: {'met' if first <= 2 * b else 'MISSED'}); 64 points in "
+                        f"the loop {loop64:.0f} us (target < 1000: {'met' if loop64 < 1000 else 'MISSED'})")
+    return "\n- ".join(verdicts), times
 
 
 def main(argv=None) -> int:

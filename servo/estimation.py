@@ -488,7 +488,8 @@ def _estimate_hl_compiled(p, p_star, K, previous, normal_prior, refine, reuse):
     closed form when nearly degenerate, rho), each plane in one call. The numpy path is the reference."""
     n_pts = p.shape[0]
     Kinv = np.linalg.inv(K)
-    p_h, ps_h = homogeneous(p), homogeneous(p_star)
+    p_h, ps_h = np.ones((n_pts, 3)), np.ones((n_pts, 3))
+    p_h[:, :2], ps_h[:, :2] = p, p_star
     m, ms = p_h @ Kinv.T, ps_h @ Kinv.T
     if reuse:
         ref, others = np.ascontiguousarray(previous.reference, dtype=np.int64), []
@@ -612,8 +613,15 @@ def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info):
     """Maximum-likelihood refinement (servo.refine) of an hl / vp solution, started from it (d* = 1
     units, so t = t/d* and 1/Z*_j = n*^T m*_j + beta_j, the virtual parallax), then re-expressed on the
     same virtual plane (:func:`_ml_solution`)."""
-    w0 = np.maximum(ms @ n + beta, 1e-3 * max(float(np.median(ms @ n)), 1e-6))
+    d_inv = ms @ n  # n*^T m*_j: d*/Z*_j for a point of the plane
+    w0 = np.maximum(d_inv + beta, 1e-3 * max(_median(d_inv), 1e-6))
     return _ml_solution(p, p_star, K, ref, n, (R, t, None, w0), None, info)
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median of a 1-D array without its ~15 us of checks."""
+    s = np.sort(x)
+    return 0.5 * float(s[(s.size - 1) // 2] + s[s.size // 2])
 
 
 def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info, carried_F=None):
@@ -682,8 +690,7 @@ def _warm_refinement(p, p_star, K, previous, method):
     # near the goal the depths are unobservable (t -> 0) and would random-walk from frame to frame to
     # the bounds (points at infinity or at the optical centre), a bad start once t grows again:
     # they restart within WARM_DEPTH_RANGE of their median
-    ws = np.sort(w0)
-    med = 0.5 * float(ws[(ws.size - 1) // 2] + ws[ws.size // 2])  # the median (np.median: ~15 us)
+    med = _median(w0)
     w0 = np.clip(w0, med / WARM_DEPTH_RANGE, med * WARM_DEPTH_RANGE)
     carried = None
     F_prev, age = previous.info.get("rotation_model_F"), previous.info.get("rotation_model_age", 0)

@@ -35,7 +35,7 @@ _DEGENERATE_RATIO = 1e-9  # the defaults of vpx.solve_diagonal_collineation
 _NEAR_DEGENERATE_RATIO = 1e-4
 
 
-@njit("Tuple((f8[::1], f8[:, ::1]))(f8[:, ::1])", cache=True)
+@njit("Tuple((f8[::1], f8[:, ::1]))(f8[:, ::1])", cache=True, error_model="numpy")
 def eigh_jacobi(A):
     """Eigenvalues (ascending) and eigenvectors (columns) of the symmetric matrix A by cyclic Jacobi
     rotations, stopped when every off-diagonal entry is below 1e-16 sqrt(|a_pp a_qq|) (for a positive
@@ -79,7 +79,7 @@ def eigh_jacobi(A):
     return evals[order].copy(), np.ascontiguousarray(V[:, order])
 
 
-@njit("Tuple((f8[:, ::1], f8[::1], f8[:, ::1]))(f8[:, ::1])", cache=True)
+@njit("Tuple((f8[:, ::1], f8[::1], f8[:, ::1]))(f8[:, ::1])", cache=True, error_model="numpy")
 def svd3(H):
     """U, s (descending), V^T of a 3 x 3 matrix by one-sided Jacobi (Hestenes) rotations of its
     columns: accurate to rounding without forming H^T H."""
@@ -123,7 +123,23 @@ def svd3(H):
     return U, s_out, Vt
 
 
-@njit("f8[:, ::1](f8[:, ::1])", cache=True)
+@njit(cache=True, inline="always", error_model="numpy")
+def _det3(M):
+    return (M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1]) - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
+            + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0]))
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _mm3(A, B):
+    """A @ B for 3 x 3 matrices (numba's @ calls BLAS: slower at this size)."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return out
+
+
+@njit("f8[:, ::1](f8[:, ::1])", cache=True, error_model="numpy")
 def _inv3(M):
     out = np.empty((3, 3))
     c00 = M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1]
@@ -140,7 +156,7 @@ def _inv3(M):
     return out
 
 
-@njit("f8[::1](f8[::1])", cache=True)
+@njit("f8[::1](f8[::1])", cache=True, error_model="numpy")
 def _g_from_monomials(x):
     """vpx.g_from_monomials: the unit g of A(x) g = 0 (27, corrected), least squares."""
     A = np.zeros((_REL.shape[0], 3))
@@ -150,7 +166,7 @@ def _g_from_monomials(x):
     return eigh_jacobi(np.ascontiguousarray(A.T @ A))[1][:, 0].copy()
 
 
-@njit("b1(f8[::1], f8[::1])", cache=True)
+@njit("b1(f8[::1], f8[::1])", cache=True, error_model="numpy")
 def _degenerate_monomials(c, x):
     """vpx._degenerate_monomials into x; False if a coefficient is zero."""
     cmin, cmax = np.inf, 0.0
@@ -164,7 +180,7 @@ def _degenerate_monomials(c, x):
     return True
 
 
-@njit("b1(f8[::1])", cache=True)
+@njit("b1(f8[::1])", cache=True, error_model="numpy")
 def _usable(g):
     """servo.estimation._usable_diagonal: finite and not singular."""
     gmin, gmax = np.inf, 0.0
@@ -175,7 +191,7 @@ def _usable(g):
     return gmin >= 1e-12 * gmax
 
 
-@njit("f8[:, ::1](f8[:, ::1], i8[::1])", cache=True)
+@njit("f8[:, ::1](f8[:, ::1], i8[::1])", cache=True, error_model="numpy")
 def _projective_basis(p, ref):
     """vpx.to_projective_basis: rows of p in the basis of p[ref], normalised to unit length."""
     Minv = _inv3(np.ascontiguousarray(p[ref].T))
@@ -193,7 +209,7 @@ def _projective_basis(p, ref):
     return out
 
 
-@njit("Tuple((f8[:, ::1], f8[:, ::1], i8, f8[::1]))(f8[:, ::1], f8[:, ::1], i8[::1])", cache=True)
+@njit("Tuple((f8[:, ::1], f8[:, ::1], i8, f8[::1]))(f8[:, ::1], f8[:, ::1], i8[::1])", cache=True, error_model="numpy")
 def hl_collineation(p, p_star, ref):
     """G (3, 3) with p ~ G p* for the virtual plane of the reference points ``ref`` (HL), from the
     homogeneous pixels p, p_star (n, 3); returns (G, G_alternative, status, eigenvalues of C^T C).
@@ -250,17 +266,17 @@ def hl_collineation(p, p_star, ref):
         return zero, zero, SINGULAR_G, evals
     M = np.ascontiguousarray(p[ref].T)
     Ms_inv = _inv3(np.ascontiguousarray(p_star[ref].T))
-    G = np.ascontiguousarray(M * g) @ Ms_inv  # G = M diag(g) M*^-1  (15)
+    G = _mm3(np.ascontiguousarray(M * g), Ms_inv)  # G = M diag(g) M*^-1  (15)
     if not np.all(np.isfinite(G)):
         return zero, zero, SINGULAR_G, evals
-    G_alt = (M * g_alt) @ Ms_inv if status == NEAR_DEGENERATE else zero
+    G_alt = _mm3(np.ascontiguousarray(M * g_alt), Ms_inv) if status == NEAR_DEGENERATE else zero
     return G, G_alt, status, evals
 
 
 # --- reference triples (section 4.2) --------------------------------------------------------
 
 
-@njit("f8(f8[:, ::1], i8, i8, i8)", cache=True)
+@njit("f8(f8[:, ::1], i8, i8, i8)", cache=True, error_model="numpy")
 def _quality(p, i, k, l):
     """servo.estimation._triangle_quality of one triangle: 4 sqrt(3) area / (a^2 + b^2 + c^2)."""
     abx, aby = p[k, 0] - p[i, 0], p[k, 1] - p[i, 1]
@@ -271,7 +287,7 @@ def _quality(p, i, k, l):
     return 4.0 * math.sqrt(3.0) * area / max(sides, 1e-300)
 
 
-@njit("f8[::1](f8[:, ::1], i8[:, ::1])", cache=True)
+@njit("f8[::1](f8[:, ::1], i8[:, ::1])", cache=True, error_model="numpy")
 def _double_areas(p, idx):
     """Twice the area of each triangle, shoelace on centred coordinates (as estimation._all_double_areas)."""
     n = p.shape[0]
@@ -288,36 +304,42 @@ def _double_areas(p, idx):
     return out
 
 
-@njit("Tuple((i8[:, ::1], i8))(f8[:, ::1], f8[:, ::1], i8[:, ::1], i8, i8, f8)", cache=True)
+@njit("Tuple((i8[:, ::1], i8))(f8[:, ::1], f8[:, ::1], i8[:, ::1], i8, i8, f8)", cache=True, error_model="numpy")
 def reference_triples(p, p_star, idx, extra, top, min_quality):
     """servo.estimation.choose_reference and other_references in one pass: the triple of ``idx`` (all
     triples, vpx.triples) with the largest min(area in p, area in p*) that is not (nearly) collinear
     in either image, then up to ``extra`` more, each sharing as few points as possible with the ones
     before (greedy on the same criterion); only the ``top`` best-scoring triples are considered.
-    Returns (refs (1 + extra, 3), count found)."""
-    n, m = p.shape[0], idx.shape[0]
+    Returns (refs (1 + extra, 3), count found).
+
+    The numpy functions sort the scores and scan them in order; here each search is a pass for the
+    best-scoring triple that qualifies (ties: the lower index, as the stable sort), no sort: the
+    few searches cost less than sorting (n choose 3) scores."""
+    m = idx.shape[0]
     score = 0.5 * np.minimum(_double_areas(p, idx), _double_areas(p_star, idx))
+    thr = 0.0
     if m > top:
         thr = np.partition(score, m - top)[m - top]  # the top-th largest score
-        cand = np.flatnonzero(score >= thr)
-    else:
-        cand = np.arange(m)
-    cand = cand[np.argsort(-score[cand], kind="mergesort")][:top]
-    cand = cand[score[cand] > 0]
-    ok = np.empty(cand.size, dtype=np.bool_)
-    for r in range(cand.size):
-        i, k, l = idx[cand[r], 0], idx[cand[r], 1], idx[cand[r], 2]
-        ok[r] = min(_quality(p, i, k, l), _quality(p_star, i, k, l)) >= min_quality
+    ok = np.full(m, -1, dtype=np.int64)  # collinearity test, computed when needed
     refs = -np.ones((1 + extra, 3), dtype=np.int64)
-    used = np.zeros(n, dtype=np.int64)
+    used = np.zeros(p.shape[0], dtype=np.int64)
     count = 0
     for slot in range(1 + extra):
         best = -1
         for max_shared in range(3 if slot > 0 else 1):
-            for r in range(cand.size):
-                t = cand[r]
-                if ok[r] and used[idx[t, 0]] + used[idx[t, 1]] + used[idx[t, 2]] <= max_shared:
-                    best = t
+            while True:
+                best, best_score = -1, 0.0
+                for t in range(m):
+                    sc = score[t]
+                    if sc > best_score and sc >= thr and ok[t] != 0 and \
+                            used[idx[t, 0]] + used[idx[t, 1]] + used[idx[t, 2]] <= max_shared:
+                        best, best_score = t, sc
+                if best < 0:
+                    break
+                if ok[best] < 0:
+                    i, k, l = idx[best, 0], idx[best, 1], idx[best, 2]
+                    ok[best] = 1 if min(_quality(p, i, k, l), _quality(p_star, i, k, l)) >= min_quality else 0
+                if ok[best] == 1:
                     break
             if best >= 0:
                 break
@@ -332,7 +354,7 @@ def reference_triples(p, p_star, idx, extra, top, min_quality):
 # --- H -> (R, t/d*, n*) (section 4.3) -------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _mv(A, x):
     out = np.empty(3)
     for i in range(3):
@@ -340,7 +362,7 @@ def _mv(A, x):
     return out
 
 
-@njit("Tuple((f8[:, :, ::1], f8[:, ::1], f8[:, ::1], i8))(f8[:, ::1], f8[:, ::1], f8[:, ::1])", cache=True)
+@njit("Tuple((f8[:, :, ::1], f8[:, ::1], f8[:, ::1], i8))(f8[:, ::1], f8[:, ::1], f8[:, ::1])", cache=True, error_model="numpy")
 def decompose(H, m_ref, ms_ref):
     """servo.estimation.homography_solutions followed by decompose_homography's visibility test
     (same construction, same order): H normalised to sigma_2 = 1, the reference points m_ref,
@@ -350,7 +372,7 @@ def decompose(H, m_ref, ms_ref):
     _, s, Vt = svd3(H)
     s3sq, s1sq = s[2] ** 2, s[0] ** 2
     if s1sq - s3sq < 1e-12:
-        Rs[0] = H / np.cbrt(np.linalg.det(H))
+        Rs[0] = H / np.cbrt(_det3(H))
         ns[0, 2] = 1.0
         return Rs, ts, ns, 1
     v1, v2, v3 = Vt[0].copy(), Vt[1].copy(), Vt[2].copy()
@@ -366,7 +388,7 @@ def decompose(H, m_ref, ms_ref):
         W = np.empty((3, 3))
         U[:, 0], U[:, 1], U[:, 2] = v2, u, n
         W[:, 0], W[:, 1], W[:, 2] = Hv2, Hu, np.cross(Hv2, Hu)
-        R = W @ U.T
+        R = _mm3(W, np.ascontiguousarray(U.T))
         t = _mv(H - R, n)
         Rs[2 * k], ts[2 * k], ns[2 * k] = R, t, n
         Rs[2 * k + 1], ts[2 * k + 1], ns[2 * k + 1] = R, -t, -n
@@ -388,7 +410,7 @@ def decompose(H, m_ref, ms_ref):
 
 
 @njit("Tuple((f8[::1], f8[::1]))(f8[:, ::1], f8[:, ::1], f8[::1], f8[::1], f8[:, ::1], f8[:, ::1], b1[::1])",
-      cache=True)
+      cache=True, error_model="numpy")
 def rho_beta(H, R, t, n, m, ms, on_plane):
     """servo.estimation._rho_beta: rho m = H m* + beta t in least squares for every point, the
     exact first case of (34) on the plane (on_plane)."""
@@ -396,7 +418,7 @@ def rho_beta(H, R, t, n, m, ms, on_plane):
     rho, beta = np.empty(N), np.empty(N)
     tt = t[0] * t[0] + t[1] * t[1] + t[2] * t[2]
     a22 = tt + 1e-12
-    r = np.linalg.det(H)
+    r = _det3(H)
     nc = _mv(R, n)
     for j in range(N):
         Hm = _mv(H, ms[j])
@@ -414,11 +436,11 @@ def rho_beta(H, R, t, n, m, ms, on_plane):
     return rho, beta
 
 
-@njit("f8[:, ::1](f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1])", cache=True)
+@njit("f8[:, ::1](f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1])", cache=True, error_model="numpy")
 def _normalised_homography(G, K, Kinv, m_ref_ms_ref):
     """servo.estimation.normalise_homography(K^-1 G K, m_ref, ms_ref) ([MC00] eq. 32); m_ref_ms_ref
     stacks the reference points' m (first 3 rows) and m* (last 3)."""
-    H = np.ascontiguousarray(Kinv @ G) @ K
+    H = _mm3(_mm3(Kinv, G), K)
     s = svd3(H)[1]
     H = H / s[1]
     acc = 0.0
@@ -430,7 +452,7 @@ def _normalised_homography(G, K, Kinv, m_ref_ms_ref):
     return H
 
 
-@njit("i8[::1](f8[:, ::1], f8[:, :, ::1], f8[:, ::1], f8[:, ::1], i8, f8[:, ::1], f8[:, ::1])", cache=True)
+@njit("i8[::1](f8[:, ::1], f8[:, :, ::1], f8[:, ::1], f8[:, ::1], i8, f8[:, ::1], f8[:, ::1])", cache=True, error_model="numpy")
 def _violations(H, Rs, ts, ns, count, m, ms):
     """servo.estimation._visibility_violations of each candidate: points with rho <= 0."""
     out = np.zeros(count, dtype=np.int64)
@@ -444,7 +466,7 @@ def _violations(H, Rs, ts, ns, count, m, ms):
 
 @njit("Tuple((i8, f8[:, ::1], f8[:, :, ::1], f8[:, ::1], f8[:, ::1], i8, i8[::1], f8[:, ::1], f8[:, :, ::1], "
       "f8[:, ::1], f8[:, ::1], i8, i8[::1]))(f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], "
-      "f8[:, ::1], i8[::1])", cache=True)
+      "f8[:, ::1], i8[::1])", cache=True, error_model="numpy")
 def plane(p_h, ps_h, m, ms, K, Kinv, ref):
     """One reference plane of HL: hl_collineation, H = K^-1 G K normalised (32), its physical
     solutions (33) and their visibility violations; the same for the closed form's H when nearly
@@ -471,15 +493,15 @@ def plane(p_h, ps_h, m, ms, K, Kinv, ref):
     return status, H, Rs, ts, ns, count, viol, H2, Rs2, ts2, ns2, count2, viol2
 
 
-@njit("f8(f8[:, ::1], f8[:, ::1])", cache=True)
+@njit("f8(f8[:, ::1], f8[:, ::1])", cache=True, error_model="numpy")
 def _angle_between(A, B):
     """servo.geometry.rotation_angle(A B^T)."""
-    C = A @ B.T
+    C = _mm3(A, np.ascontiguousarray(B.T))
     sx, sy, sz = 0.5 * (C[2, 1] - C[1, 2]), 0.5 * (C[0, 2] - C[2, 0]), 0.5 * (C[1, 0] - C[0, 1])
     return math.atan2(math.sqrt(sx * sx + sy * sy + sz * sz), (C[0, 0] + C[1, 1] + C[2, 2] - 1.0) / 2.0)
 
 
-@njit("f8[::1](f8[:, :, ::1], i8, f8[:, :, :, ::1], i8[::1])", cache=True)
+@njit("f8[::1](f8[:, :, ::1], i8, f8[:, :, :, ::1], i8[::1])", cache=True, error_model="numpy")
 def agreement(Rs, count, other_Rs, other_counts):
     """For each candidate rotation: the sum over the other planes of the angle to the nearest of that
     plane's rotations (section 4.3: the rotation is common to every plane's decomposition)."""

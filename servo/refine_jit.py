@@ -25,7 +25,7 @@ _SIGNATURE = ("Tuple((f8[:, :], f8[:], f8[:, :], f8[:], f8, i8, i8))(f8[:, :], f
               "f8[:, :], f8[:], f8[:, :], f8[:], b1, i8, f8, f8, f8, f8, f8)")
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _exp_left(x, y, z, R):
     """exp([(x, y, z)]x) @ R (Rodrigues, as servo.geometry.rotation_from_thetau)."""
     th = math.sqrt(x * x + y * y + z * z)
@@ -50,7 +50,7 @@ def _exp_left(x, y, z, R):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _residuals(R, t, ms, w, p, p_star, K2, c, rc, rd, qz):
     """Fills rc, rd (n, 2) and qz (n,) = (R m*_j + w_j t)_z; returns the cost (sum of squares)."""
     n = p.shape[0]
@@ -70,7 +70,7 @@ def _residuals(R, t, ms, w, p, p_star, K2, c, rc, rd, qz):
     return cost
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _solve_in_place(S, b, m):
     """Solves S[:m, :m] x = b[:m] by Gaussian elimination with partial pivoting (S and b are
     overwritten; x is left in b). False if a pivot is exactly zero (singular, as LAPACK's gesv)."""
@@ -99,7 +99,7 @@ def _solve_in_place(S, b, m):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _inverse_small(V, m, out):
     """out[:m, :m] = V[:m, :m]^-1 for m = 2 or 3 (adjugate); False if the determinant is zero."""
     if m == 2:
@@ -127,7 +127,7 @@ def _inverse_small(V, m, out):
     return True
 
 
-@njit(_SIGNATURE, cache=True)
+@njit(_SIGNATURE, cache=True, error_model="numpy")
 def lm_kernel(p, p_star, K, R, t, ms, w, translation, max_iterations, ftol, xtol, gtol, w_floor_ratio,
               lambda_min):
     """servo.refine.refine_two_view's iterations (its module docstring): p, p_star (n, 2) pixels,
@@ -285,7 +285,7 @@ def lm_kernel(p, p_star, K, R, t, ms, w, translation, max_iterations, ftol, xtol
                     WVinv[j, a, b] = acc
                     s_rhs += acc * g_b[j, b]
                 rhs[a] += s_rhs
-                for b in range(na):
+                for b in range(a, na):  # S is symmetric: the upper triangle, mirrored below
                     acc = 0.0
                     for k in range(nb):
                         acc += WVinv[j, a, k] * W[j, b, k]
@@ -293,6 +293,8 @@ def lm_kernel(p, p_star, K, R, t, ms, w, translation, max_iterations, ftol, xtol
         if not singular:
             for a in range(na):
                 da[a] = rhs[a]
+                for b in range(a):
+                    S[a, b] = S[b, a]
             singular = not _solve_in_place(S, da, na)
         if singular:  # singular to rounding (the scale gauge, t -> 0): more damping
             lam, nu = lam * nu, nu * 2.0
