@@ -71,6 +71,7 @@ ROTATION_REFIT_FRAMES = 10
 # The compiled kernels (servo.homography_jit, servo.refine_jit) when numba is there; False: the
 # numpy reference implementations (tests compare the two).
 COMPILED = homography_jit is not None and lm_kernel is not None
+_DISAMBIGUATION = ("unique", "other_planes", "normal_prior")  # homography_jit's codes
 
 
 class EstimationError(ValueError):
@@ -485,86 +486,72 @@ def _estimate_plane_method(method, p, p_star, K, previous, normal_prior, refine)
 def _estimate_hl_compiled(p, p_star, K, previous, normal_prior, refine, reuse):
     """_estimate_plane_method for "hl" by the compiled kernels (servo.homography_jit): the same steps
     and choices (reference triple, H, decomposition, disambiguation by other planes or previous, the
-    closed form when nearly degenerate, rho), each plane in one call. The numpy path is the reference."""
+    closed form when nearly degenerate, rho): the first call in one call (homography_jit.hl_first), with
+    previous= one call per plane. The numpy path (_estimate_plane_method) is the reference."""
     n_pts = p.shape[0]
+    p, p_star, K = np.ascontiguousarray(p), np.ascontiguousarray(p_star), np.ascontiguousarray(K)
+    if not reuse:  # the first call: everything up to the refinement in one compiled call
+        (status, code, count, Rs, ts, ns, ref, ref_used, rho, beta, H, R, t, n, ms, near, err, err2,
+         switched) = homography_jit.hl_first(p, p_star, K,
+                                             vpx.triples(n_pts), EXTRA_PLANES, TOP_TRIPLES, COLLINEAR_QUALITY,
+                                             np.ascontiguousarray(normal_prior, dtype=float), AMBIGUITY_RATIO,
+                                             AMBIGUITY_RAD)
+        if status == homography_jit.NO_REFERENCE:
+            raise EstimationError("all candidate reference triples are (nearly) collinear in one of the images")
+        if status == homography_jit.SINGULAR_G:
+            raise EstimationError("hl: collineation is singular; points too degenerate")
+        if status < 0:
+            raise np.linalg.LinAlgError(homography_jit.STATUS_MESSAGES[status])
+        k = n_pts - 3
+        info = {"degenerate": status == homography_jit.DEGENERATE, "triples": k * (k - 1) * (k - 2) // 6,
+                "disambiguation": _DISAMBIGUATION[code]}
+        if ref_used.shape[0]:
+            info["other_references"] = list(ref_used)
+        if near:
+            info["near_degenerate"] = {"generic_rms_px": err, "closed_form_rms_px": err2}
+            if switched:
+                info["hl_solution"] = "closed form (nearly degenerate)"
+        cands = [(Rs[i], ts[i], ns[i]) for i in range(count)]
+        if refine:
+            R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info)
+        return Displacement(R=R, t=t, n=n, method="hl", candidates=cands, reference=ref, rho_all=rho, r=_det3(H),
+                            H=H, info=info)
+    # previous= (its reference points kept): the solution nearest to it, for H and, nearly
+    # degenerate, for the closed form's H (section 4.3)
     Kinv = np.linalg.inv(K)
     p_h, ps_h = np.ones((n_pts, 3)), np.ones((n_pts, 3))
     p_h[:, :2], ps_h[:, :2] = p, p_star
     m, ms = p_h @ Kinv.T, ps_h @ Kinv.T
-    if reuse:
-        ref, others = np.ascontiguousarray(previous.reference, dtype=np.int64), []
-    else:  # the reference triple and the other planes of the disambiguation, in one pass
-        refs, count = homography_jit.reference_triples(np.ascontiguousarray(p), np.ascontiguousarray(p_star),
-                                                       vpx.triples(n_pts), EXTRA_PLANES, TOP_TRIPLES,
-                                                       COLLINEAR_QUALITY)
-        if count == 0:
-            raise EstimationError("all candidate reference triples are (nearly) collinear in one of the images")
-        ref, others = refs[0], refs[1:count]
-    status, H, Rs, ts, ns, count, viol, H_alt, Rs2, ts2, ns2, count2, viol2 = homography_jit.plane(
+    ref = np.ascontiguousarray(previous.reference, dtype=np.int64)
+    status, H, Rs, ts, ns, count, _, H_alt, Rs2, ts2, ns2, count2, _ = homography_jit.plane(
         p_h, ps_h, m, ms, K, Kinv, ref)
     if status == homography_jit.SINGULAR_G:
         raise EstimationError("hl: collineation is singular; points too degenerate")
     if status < 0:
         raise np.linalg.LinAlgError(homography_jit.STATUS_MESSAGES[status])
     k = n_pts - 3
-    info = {"degenerate": status == homography_jit.DEGENERATE, "triples": k * (k - 1) * (k - 2) // 6}
-    other_planes = []  # the other planes' rotations, computed once for H and the closed form's H
-
-    def solution(Rs, ts, ns, count, viol, info):
-        cands = [(Rs[i], ts[i], ns[i]) for i in range(count)]
-        if previous is not None and reuse:
-            prev = (previous.R, previous.t, previous.n)
-            info["disambiguation"] = "previous"
-            return min(cands, key=lambda c: _solution_distance(c, prev)), cands
-        if count == 1:
-            info["disambiguation"] = "unique"
-            return cands[0], cands
-        if not other_planes:
-            other_planes.append(np.zeros((len(others), 4, 3, 3)))
-            other_planes.append(np.zeros(len(others), dtype=np.int64))
-            used = []
-            for ref2 in others:
-                st, _, R2, _, _, c2, *_ = homography_jit.plane(p_h, ps_h, m, ms, K, Kinv, np.ascontiguousarray(ref2))
-                if st < 0:
-                    continue
-                other_planes[0][len(used), :c2] = R2
-                other_planes[1][len(used)] = c2
-                used.append(ref2)
-            other_planes[0], other_planes[1] = other_planes[0][:len(used)].copy(), other_planes[1][:len(used)].copy()
-            other_planes.append(used)
-        if other_planes[2]:
-            info["other_references"] = list(other_planes[2])
-        agree = homography_jit.agreement(Rs, count, other_planes[0], other_planes[1])
-        # visibility first (a solution putting points behind a camera is impossible), then agreement
-        order = sorted(range(count), key=lambda i: (viol[i], agree[i]))
-        info["disambiguation"] = "other_planes"
-        i0, i1 = order[0], order[1]
-        if viol[i0] == viol[i1] and agree[i1] <= AMBIGUITY_RATIO * agree[i0] + AMBIGUITY_RAD:
-            # a planar object (or no usable other plane): the prior on the normal in F* (section 4.3)
-            info["disambiguation"] = "normal_prior"
-            return max((cands[i0], cands[i1]), key=lambda c: float(c[2] @ normal_prior)), cands
-        return cands[i0], cands
-
+    info = {"degenerate": status == homography_jit.DEGENERATE, "triples": k * (k - 1) * (k - 2) // 6,
+            "disambiguation": "previous"}
+    prev = (previous.R, previous.t, previous.n)
+    cands = [(Rs[i], ts[i], ns[i]) for i in range(count)]
+    R, t, n = min(cands, key=lambda c: _solution_distance(c, prev))
     on_plane = np.zeros(n_pts, dtype=bool)
     on_plane[ref] = True
-    (R, t, n), cands = solution(Rs, ts, ns, count, viol, info)
     rho, beta = homography_jit.rho_beta(H, R, t, n, m, ms, on_plane)
     if count2 > 0:
-        # nearly degenerate (t -> 0): HL's generic g and the closed form's, judged by how well each
-        # solution reprojects every point (as _estimate_plane_method)
         err = _transfer_rms_px(p, K, H, t, ms, beta)
-        alt_info = dict(info)
-        (R2, t2, n2), cands2 = solution(Rs2, ts2, ns2, count2, viol2, alt_info)
+        cands2 = [(Rs2[i], ts2[i], ns2[i]) for i in range(count2)]
+        R2, t2, n2 = min(cands2, key=lambda c: _solution_distance(c, prev))
         rho2, beta2 = homography_jit.rho_beta(H_alt, R2, t2, n2, m, ms, on_plane)
         err2 = _transfer_rms_px(p, K, H_alt, t2, ms, beta2)
         info["near_degenerate"] = {"generic_rms_px": err, "closed_form_rms_px": err2}
         if err2 < err:
             H, R, t, n, cands, rho, beta = H_alt, R2, t2, n2, cands2, rho2, beta2
-            info.update(alt_info, hl_solution="closed form (nearly degenerate)")
+            info["hl_solution"] = "closed form (nearly degenerate)"
     if refine:
         R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info)
-    return Displacement(R=R, t=t, n=n, method="hl", candidates=cands, reference=np.asarray(ref),
-                        rho_all=rho, r=_det3(H), H=H, info=info)
+    return Displacement(R=R, t=t, n=n, method="hl", candidates=cands, reference=ref, rho_all=rho, r=_det3(H),
+                        H=H, info=info)
 
 
 def _solution_for(H, m, ms, p, p_star, K, ref, scores, method, previous, reuse, normal_prior, info):

@@ -513,3 +513,114 @@ def agreement(Rs, count, other_Rs, other_counts):
                 best = min(best, _angle_between(np.ascontiguousarray(Rs[k]), np.ascontiguousarray(other_Rs[q, r])))
             out[k] += best
     return out
+
+
+# --- the first call of HL, whole (servo.estimation._estimate_hl_compiled) ---------------------
+
+# disambiguation codes of hl_first
+UNIQUE, OTHER_PLANES, NORMAL_PRIOR = 0, 1, 2
+NO_REFERENCE = -4  # status: every candidate triple is (nearly) collinear
+
+
+@njit("f8(f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[::1], f8[:, ::1], f8[::1])", cache=True, error_model="numpy")
+def transfer_rms_px(p, K, H, t, ms, beta):
+    """servo.estimation._transfer_rms_px: rms distance (px) between p_j and the image of
+    H m*_j + beta_j t; inf if a point is behind the camera."""
+    acc = 0.0
+    for j in range(p.shape[0]):
+        q = _mv(H, ms[j])
+        q0, q1, q2 = q[0] + beta[j] * t[0], q[1] + beta[j] * t[1], q[2] + beta[j] * t[2]
+        if q2 <= 0:
+            return np.inf
+        u, v = q0 / q2, q1 / q2
+        e0 = K[0, 0] * u + K[0, 1] * v + K[0, 2] - p[j, 0]
+        e1 = K[1, 0] * u + K[1, 1] * v + K[1, 2] - p[j, 1]
+        acc += e0 * e0 + e1 * e1
+    return math.sqrt(acc / p.shape[0])
+
+
+@njit(cache=True, error_model="numpy")
+def _choose(Rs, ns, count, viol, other_Rs, other_counts, normal_prior, ambiguity_ratio, ambiguity_rad):
+    """servo.estimation's disambiguation without previous (section 4.3): the candidate with the fewest
+    visibility violations, then the best agreement with the other planes' rotations; if the best two
+    are indistinguishable, the one whose normal is nearest the prior. Returns (index, code)."""
+    if count == 1:
+        return 0, UNIQUE
+    agree = agreement(Rs, count, other_Rs, other_counts)
+    i0, i1 = -1, -1  # the first two in the stable order of (viol, agree)
+    for i in range(count):
+        if i0 < 0 or viol[i] < viol[i0] or (viol[i] == viol[i0] and agree[i] < agree[i0]):
+            i0, i1 = i, i0
+        elif i1 < 0 or viol[i] < viol[i1] or (viol[i] == viol[i1] and agree[i] < agree[i1]):
+            i1 = i
+    if viol[i0] == viol[i1] and agree[i1] <= ambiguity_ratio * agree[i0] + ambiguity_rad:
+        d0 = ns[i0, 0] * normal_prior[0] + ns[i0, 1] * normal_prior[1] + ns[i0, 2] * normal_prior[2]
+        d1 = ns[i1, 0] * normal_prior[0] + ns[i1, 1] * normal_prior[1] + ns[i1, 2] * normal_prior[2]
+        return (i1 if d1 > d0 else i0), NORMAL_PRIOR
+    return i0, OTHER_PLANES
+
+
+@njit("Tuple((i8, i8, i8, f8[:, :, ::1], f8[:, ::1], f8[:, ::1], i8[::1], i8[:, ::1], f8[::1], f8[::1], "
+      "f8[:, ::1], f8[:, ::1], f8[::1], f8[::1], f8[:, ::1], b1, f8, f8, b1))"
+      "(f8[:, ::1], f8[:, ::1], f8[:, ::1], i8[:, ::1], i8, i8, f8, f8[::1], f8, f8)", cache=True, error_model="numpy")
+def hl_first(p, p_star, K, idx, extra, top, min_quality, normal_prior, ambiguity_ratio, ambiguity_rad):
+    """HL without previous, from the pixels to the disambiguated solution, in one call: the same steps
+    as servo.estimation's numpy path (_estimate_plane_method): reference triples (4.2) among ``idx``
+    (all triples), the plane's H (15, 32), its physical solutions (33), the disambiguation by
+    ``extra`` other planes and the normal prior (4.3), rho and beta (34, virtual parallax), and near
+    degeneracy the closed form's H kept if it reprojects better. Returns (status, disambiguation
+    code, count, Rs, ts, ns (the candidates), ref, the other references used, rho, beta, H, R, t, n,
+    m* (n, 3), nearly degenerate, its rms (generic g), its rms (closed form), closed form kept)."""
+    n = p.shape[0]
+    Kinv = _inv3(K)
+    p_h, ps_h = np.ones((n, 3)), np.ones((n, 3))
+    p_h[:, :2] = p
+    ps_h[:, :2] = p_star
+    m, ms = np.empty((n, 3)), np.empty((n, 3))
+    for j in range(n):
+        m[j] = _mv(Kinv, p_h[j])
+        ms[j] = _mv(Kinv, ps_h[j])
+    refs, nref = reference_triples(p, p_star, idx, extra, top, min_quality)
+    ref = refs[0].copy()
+    z33, z3, zRs, zv = np.zeros((3, 3)), np.zeros(3), np.zeros((0, 3, 3)), np.zeros((0, 3))
+    no_refs, zn = np.zeros((0, 3), dtype=np.int64), np.zeros(n)
+    if nref == 0:
+        return (NO_REFERENCE, -1, 0, zRs, zv, zv, ref, no_refs, zn, zn, z33, z33, z3, z3, ms, False, 0.0, 0.0,
+                False)
+    status, H, Rs, ts, ns, count, viol, H2, Rs2, ts2, ns2, count2, viol2 = plane(p_h, ps_h, m, ms, K, Kinv, ref)
+    if status < 0:
+        return (status, -1, 0, zRs, zv, zv, ref, no_refs, zn, zn, z33, z33, z3, z3, ms, False, 0.0, 0.0, False)
+    # the other planes' rotations (needed unless the decomposition is unique)
+    other_Rs = np.zeros((nref - 1, 4, 3, 3))
+    other_counts = np.zeros(nref - 1, dtype=np.int64)
+    other_ok = np.zeros(nref - 1, dtype=np.bool_)
+    if count > 1 or count2 > 1:
+        for q in range(1, nref):
+            st, _, R_q, _, _, c_q, _, _, _, _, _, _, _ = plane(p_h, ps_h, m, ms, K, Kinv, refs[q].copy())
+            if st >= 0:
+                other_Rs[q - 1, :c_q] = R_q
+                other_counts[q - 1] = c_q
+                other_ok[q - 1] = True
+    used = np.flatnonzero(other_ok)
+    oR, oc = np.ascontiguousarray(other_Rs[used]), np.ascontiguousarray(other_counts[used])
+    on_plane = np.zeros(n, dtype=np.bool_)
+    on_plane[ref] = True
+    i, code = _choose(Rs, ns, count, viol, oR, oc, normal_prior, ambiguity_ratio, ambiguity_rad)
+    R, t, nv = np.ascontiguousarray(Rs[i]), np.ascontiguousarray(ts[i]), np.ascontiguousarray(ns[i])
+    rho, beta = rho_beta(H, R, t, nv, m, ms, on_plane)
+    err, err2, switched = 0.0, 0.0, False
+    if count2 > 0:
+        err = transfer_rms_px(p, K, H, t, ms, beta)
+        i2, code2 = _choose(Rs2, ns2, count2, viol2, oR, oc, normal_prior, ambiguity_ratio, ambiguity_rad)
+        R2, t2, n2 = np.ascontiguousarray(Rs2[i2]), np.ascontiguousarray(ts2[i2]), np.ascontiguousarray(ns2[i2])
+        rho2, beta2 = rho_beta(H2, R2, t2, n2, m, ms, on_plane)
+        err2 = transfer_rms_px(p, K, H2, t2, ms, beta2)
+        if err2 < err:
+            switched = True
+            H, Rs, ts, ns, count, code = H2, Rs2, ts2, ns2, count2, code2
+            R, t, nv, rho, beta = R2, t2, n2, rho2, beta2
+    ref_used = np.empty((used.size if (count > 1 or count2 > 1) else 0, 3), dtype=np.int64)
+    for q in range(ref_used.shape[0]):
+        ref_used[q] = refs[1 + used[q]]
+    return (status, code, count, Rs, ts, ns, ref, ref_used, rho, beta, H, R, t, nv, ms, count2 > 0, err, err2,
+            switched)
