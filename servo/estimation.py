@@ -32,7 +32,12 @@ from scipy.special import fdtri  # at import: scipy.stats took 0.7 s in the serv
 from servocell.servo import virtual_parallax as vpx
 from servocell.servo.geometry import cross3, homogeneous, rotation_angle, skew
 # at import, not in the servo's first frame: loads numba and the compiled refinement kernel
-from servocell.servo.refine import lm_kernel, refine_two_view
+from servocell.servo.refine import LAMBDA_MIN, REASONS, W_FLOOR, lm_kernel, refine_two_view
+
+try:
+    from servocell.servo.refine_jit import fit_models
+except ImportError:  # pragma: no cover - numba missing
+    fit_models = None
 
 try:  # the compiled HL collineation (numba, a dependency); virtual_parallax's numpy path is the reference
     from servocell.servo import homography_jit
@@ -71,6 +76,7 @@ ROTATION_REFIT_FRAMES = 10
 # The compiled kernels (servo.homography_jit, servo.refine_jit) when numba is there; False: the
 # numpy reference implementations (tests compare the two).
 COMPILED = homography_jit is not None and lm_kernel is not None
+_NO_RAYS = np.zeros((0, 3))  # fit_models: start from the measured rays
 _DISAMBIGUATION = ("unique", "other_planes", "normal_prior")  # homography_jit's codes
 
 
@@ -626,40 +632,55 @@ def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info,
     rotation / translation ambiguity); the rotation-only model estimates R from every point with 3
     unknowns."""
     R0, t0, ms0, w0 = general_start
-    R_g, t_s, ms_r, w, rinfo = refine_two_view(p, p_star, K, R0, t0, w0, m_star=ms0, compiled=COMPILED)
-    X_ref = ms_r[ref] / w[ref, None]
-    n_new = cross3(X_ref[1] - X_ref[0], X_ref[2] - X_ref[0])
-    n_new /= np.linalg.norm(n_new)
-    if n_new @ n_hint < 0:
-        n_new = -n_new
-    d_star = float(n_new @ X_ref[0])
-    t_d = t_s / d_star
     npts = p.shape[0]
-    Rr0, msr0 = rotation_start if rotation_start is not None else (R_g, None)
-    if carried_F is not None:
-        # the servo loop far from the goal: the last F was far above the threshold, the rotation fit
-        # is skipped (its state carried) for at most ROTATION_REFIT_FRAMES frames
-        R_r, ms_rot, F = Rr0, msr0, carried_F
-        rot_info = {"rms_px": float("nan"), "iterations": 0}
+    Rr0, msr0 = rotation_start if rotation_start is not None else (None, None)
+    if COMPILED:  # both fits and the plane in one call (servo.refine_jit.fit_models)
+        (R_g, t_s, ms_r, w, c_gen, it_g, code_g, n_new, t_d, rho, R_r, ms_rot, c_rot, it_r, code_r) = fit_models(
+            p, p_star, K, R0, t0, _NO_RAYS if ms0 is None else ms0, w0, np.asarray(ref, dtype=np.int64),
+            np.asarray(n_hint, dtype=float), carried_F is None, Rr0 is None, R0 if Rr0 is None else Rr0,
+            _NO_RAYS if msr0 is None else msr0, 200, 1e-5, 1e-8, 1e-10, W_FLOOR, LAMBDA_MIN)
+        rinfo = {"cost": c_gen, "rms_px": math.sqrt(c_gen / (4 * npts)), "iterations": it_g, "reason": REASONS[code_g]}
+        if carried_F is None:
+            rot_info = {"cost": c_rot, "rms_px": math.sqrt(c_rot / (4 * npts)), "iterations": it_r}
+            F = ((c_rot - c_gen) / (npts + 2)) / max(c_gen / (npts - 5), 1e-300)
+        else:  # the servo loop far from the goal: the rotation fit skipped (its state carried)
+            R_r, ms_rot, F = Rr0, msr0, carried_F
+            rot_info = {"rms_px": float("nan"), "iterations": 0}
     else:
-        R_r, _, ms_rot, _, rot_info = refine_two_view(p, p_star, K, Rr0, np.zeros(3), w, translation=False,
-                                                      m_star=msr0, compiled=COMPILED)
-        c_gen, c_rot = rinfo["cost"], rot_info["cost"]
-        F = ((c_rot - c_gen) / (npts + 2)) / max(c_gen / (npts - 5), 1e-300)
+        R_g, t_s, ms_r, w, rinfo = refine_two_view(p, p_star, K, R0, t0, w0, m_star=ms0, compiled=False)
+        X_ref = ms_r[ref] / w[ref, None]
+        n_new = cross3(X_ref[1] - X_ref[0], X_ref[2] - X_ref[0])
+        n_new /= np.linalg.norm(n_new)
+        if n_new @ n_hint < 0:
+            n_new = -n_new
+        d_star = float(n_new @ X_ref[0])
+        t_d = t_s / d_star
+        rho = (ms_r @ R_g.T + w[:, None] * t_s)[:, 2]  # Z_j / Z*_j = (R m*_j + w_j t)_z
+        if Rr0 is None:
+            Rr0 = R_g
+        if carried_F is not None:
+            # the servo loop far from the goal: the last F was far above the threshold, the rotation fit
+            # is skipped (its state carried) for at most ROTATION_REFIT_FRAMES frames
+            R_r, ms_rot, F = Rr0, msr0, carried_F
+            rot_info = {"rms_px": float("nan"), "iterations": 0}
+        else:
+            R_r, _, ms_rot, _, rot_info = refine_two_view(p, p_star, K, Rr0, np.zeros(3), w, translation=False,
+                                                          m_star=msr0, compiled=False)
+            c_gen, c_rot = rinfo["cost"], rot_info["cost"]
+            F = ((c_rot - c_gen) / (npts + 2)) / max(c_gen / (npts - 5), 1e-300)
     info["rotation_model_carried"] = carried_F is not None
     info.update(refined=True, refine_rms_px=rinfo["rms_px"], refine_iterations=rinfo["iterations"],
                 refine_reason=rinfo["reason"], rotation_model_F=float(F),
                 rotation_model_rms_px=rot_info["rms_px"], rotation_model_iterations=rot_info["iterations"],
                 ml_state={"general": (R_g, t_s, ms_r, w), "rotation": (R_r, ms_rot),
                           "rms_px": rinfo["rms_px"]})
-    rho = (ms_r @ R_g.T + w[:, None] * t_s)[:, 2]  # Z_j / Z*_j = (R m*_j + w_j t)_z
     if F < _rotation_model_threshold(npts):
         # R from the rotation-only model; t and rho stay the general model's: the servo's depth
         # error (log rho, eq. 2) must not vanish because t is below what the rotation test resolves
         info.update(model="rotation", refine_rms_px=rot_info["rms_px"])
-        return R_r, t_d, n_new, R_r + np.outer(t_d, n_new), rho
+        return R_r, t_d, n_new, R_r + t_d[:, None] * n_new, rho
     info["model"] = "general"
-    return R_g, t_d, n_new, R_g + np.outer(t_d, n_new), rho
+    return R_g, t_d, n_new, R_g + t_d[:, None] * n_new, rho
 
 
 def _warm_refinement(p, p_star, K, previous, method):

@@ -61,7 +61,8 @@ def _residuals(R, t, ms, w, p, p_star, K2, c, rc, rd, qz):
         q1 = R[1, 0] * mx + R[1, 1] * my + R[1, 2] * mz + w[j] * t[1]
         q2 = R[2, 0] * mx + R[2, 1] * my + R[2, 2] * mz + w[j] * t[2]
         qz[j] = q2
-        u, v = q0 / q2, q1 / q2
+        iz = 1.0 / q2
+        u, v = q0 * iz, q1 * iz
         rc[j, 0] = K2[0, 0] * u + K2[0, 1] * v + c[0] - p[j, 0]
         rc[j, 1] = K2[1, 0] * u + K2[1, 1] * v + c[1] - p[j, 1]
         rd[j, 0] = K2[0, 0] * mx + K2[0, 1] * my + c[0] - p_star[j, 0]
@@ -106,8 +107,9 @@ def _inverse_small(V, m, out):
         det = V[0, 0] * V[1, 1] - V[0, 1] * V[1, 0]
         if det == 0.0:
             return False
-        out[0, 0], out[0, 1] = V[1, 1] / det, -V[0, 1] / det
-        out[1, 0], out[1, 1] = -V[1, 0] / det, V[0, 0] / det
+        idet = 1.0 / det
+        out[0, 0], out[0, 1] = V[1, 1] * idet, -V[0, 1] * idet
+        out[1, 0], out[1, 1] = -V[1, 0] * idet, V[0, 0] * idet
         return True
     c00 = V[1, 1] * V[2, 2] - V[1, 2] * V[2, 1]
     c01 = V[1, 2] * V[2, 0] - V[1, 0] * V[2, 2]
@@ -115,15 +117,16 @@ def _inverse_small(V, m, out):
     det = V[0, 0] * c00 + V[0, 1] * c01 + V[0, 2] * c02
     if det == 0.0:
         return False
-    out[0, 0] = c00 / det
-    out[1, 0] = c01 / det
-    out[2, 0] = c02 / det
-    out[0, 1] = (V[0, 2] * V[2, 1] - V[0, 1] * V[2, 2]) / det
-    out[1, 1] = (V[0, 0] * V[2, 2] - V[0, 2] * V[2, 0]) / det
-    out[2, 1] = (V[0, 1] * V[2, 0] - V[0, 0] * V[2, 1]) / det
-    out[0, 2] = (V[0, 1] * V[1, 2] - V[0, 2] * V[1, 1]) / det
-    out[1, 2] = (V[0, 2] * V[1, 0] - V[0, 0] * V[1, 2]) / det
-    out[2, 2] = (V[0, 0] * V[1, 1] - V[0, 1] * V[1, 0]) / det
+    idet = 1.0 / det
+    out[0, 0] = c00 * idet
+    out[1, 0] = c01 * idet
+    out[2, 0] = c02 * idet
+    out[0, 1] = (V[0, 2] * V[2, 1] - V[0, 1] * V[2, 2]) * idet
+    out[1, 1] = (V[0, 0] * V[2, 2] - V[0, 2] * V[2, 0]) * idet
+    out[2, 1] = (V[0, 1] * V[2, 0] - V[0, 0] * V[2, 1]) * idet
+    out[0, 2] = (V[0, 1] * V[1, 2] - V[0, 2] * V[1, 1]) * idet
+    out[1, 2] = (V[0, 2] * V[1, 0] - V[0, 0] * V[1, 2]) * idet
+    out[2, 2] = (V[0, 0] * V[1, 1] - V[0, 1] * V[1, 0]) * idet
     return True
 
 
@@ -194,7 +197,7 @@ def lm_kernel(p, p_star, K, R, t, ms, w, translation, max_iterations, ftol, xtol
                 qx, qy = Rm0 + w[j] * t[0], Rm1 + w[j] * t[1]
                 # P = K2 dpi, dpi = [[1/z, 0, -x/z^2], [0, 1/z, -y/z^2]]
                 iz = 1.0 / z
-                ex, ey = -qx / (z * z), -qy / (z * z)
+                ex, ey = -qx * iz * iz, -qy * iz * iz
                 for r in range(2):
                     P[r, 0] = K2[r, 0] * iz
                     P[r, 1] = K2[r, 1] * iz
@@ -383,3 +386,47 @@ def lm_kernel(p, p_star, K, R, t, ms, w, translation, max_iterations, ftol, xtol
                 reason = NO_DECREASE
                 break
     return R, t, ms, w, cost, it, reason
+
+
+_FIT_SIGNATURE = ("Tuple((f8[:, :], f8[:], f8[:, :], f8[:], f8, i8, i8, f8[::1], f8[::1], f8[::1], f8[:, :], f8[:, :], "
+                  "f8, i8, i8))(f8[:, :], f8[:, :], f8[:, :], f8[:, :], f8[:], f8[:, :], f8[:], i8[:], f8[:], b1, "
+                  "b1, f8[:, :], f8[:, :], i8, f8, f8, f8, f8, f8)")
+
+
+@njit(_FIT_SIGNATURE, cache=True, error_model="numpy")
+def fit_models(p, p_star, K, R0, t0, ms0, w0, ref, n_hint, fit_rotation, rotation_from_general, Rr0, msr0,
+               max_iterations, ftol, xtol, gtol, w_floor_ratio, lambda_min):
+    """servo.estimation._ml_solution's two fits in one call: the general model from (R0, t0, ms0, w0),
+    the plane of the reference points ``ref`` in its solution (n* oriented like n_hint, t/d*, and
+    rho_j = (R m*_j + w_j t)_z), and, if fit_rotation, the rotation-only model from (Rr0, or the general
+    fit's R if rotation_from_general; msr0, empty: the measured rays). Returns the general fit (R, t, m*, w, cost, iterations, reason),
+    (n*, t/d*, rho), and the rotation fit (R, m*, cost, iterations, reason; cost nan and reason -1
+    when not fitted: Rr0 and msr0 are returned)."""
+    R_g, t_s, ms_r, w, cost_g, it_g, code_g = lm_kernel(p, p_star, K, R0, t0, ms0, w0, True, max_iterations, ftol,
+                                                        xtol, gtol, w_floor_ratio, lambda_min)
+    X = np.empty((3, 3))
+    for r in range(3):
+        for a in range(3):
+            X[r, a] = ms_r[ref[r], a] / w[ref[r]]
+    a0, a1, a2 = X[1, 0] - X[0, 0], X[1, 1] - X[0, 1], X[1, 2] - X[0, 2]
+    b0, b1, b2 = X[2, 0] - X[0, 0], X[2, 1] - X[0, 1], X[2, 2] - X[0, 2]
+    nv = np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+    nv /= math.sqrt(nv[0] * nv[0] + nv[1] * nv[1] + nv[2] * nv[2])
+    if nv[0] * n_hint[0] + nv[1] * n_hint[1] + nv[2] * n_hint[2] < 0:
+        nv = -nv
+    d_star = nv[0] * X[0, 0] + nv[1] * X[0, 1] + nv[2] * X[0, 2]
+    t_d = np.empty(3)
+    for a in range(3):
+        t_d[a] = t_s[a] / d_star
+    n = p.shape[0]
+    rho = np.empty(n)
+    for j in range(n):
+        rho[j] = R_g[2, 0] * ms_r[j, 0] + R_g[2, 1] * ms_r[j, 1] + R_g[2, 2] * ms_r[j, 2] + w[j] * t_s[2]
+    if fit_rotation:
+        R_r, _, ms_rot, _, cost_r, it_r, code_r = lm_kernel(p, p_star, K, R_g if rotation_from_general else Rr0,
+                                                            np.zeros(3), msr0, w, False,
+                                                            max_iterations, ftol, xtol, gtol, w_floor_ratio,
+                                                            lambda_min)
+    else:
+        R_r, ms_rot, cost_r, it_r, code_r = Rr0.copy(), msr0.copy(), np.nan, 0, -1
+    return R_g, t_s, ms_r, w, cost_g, it_g, code_g, nv, t_d, rho, R_r, ms_rot, cost_r, it_r, code_r
