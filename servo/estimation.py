@@ -35,9 +35,9 @@ from servocell.servo.geometry import cross3, homogeneous, rotation_angle, skew
 from servocell.servo.refine import LAMBDA_MIN, REASONS, W_FLOOR, lm_kernel, refine_two_view
 
 try:
-    from servocell.servo.refine_jit import fit_models
+    from servocell.servo.refine_jit import fit_models, start_inverse_depths
 except ImportError:  # pragma: no cover - numba missing
-    fit_models = None
+    fit_models = start_inverse_depths = None
 
 try:  # the compiled HL collineation (numba, a dependency); virtual_parallax's numpy path is the reference
     from servocell.servo import homography_jit
@@ -148,8 +148,9 @@ def _check_inputs(p, p_star, K, method):
     if K.shape != (3, 3) or not (math.isfinite(float(K.sum())) or np.isfinite(K).all()):
         raise EstimationError(f"K must be a finite (3, 3) matrix, got shape {K.shape}")
     # K is upper triangular for a camera: singular iff a diagonal entry (fx, fy, 1) vanishes
-    scale = max(1.0, float(np.abs(K).max()))
-    if abs(_det3(K)) < 1e-9 * scale ** 3 or min(abs(K[0, 0]), abs(K[1, 1]), abs(K[2, 2])) < 1e-9 * scale:
+    k = K.tolist()
+    scale = max(1.0, max(abs(v) for row in k for v in row))
+    if abs(_det3(K)) < 1e-9 * scale ** 3 or min(abs(k[0][0]), abs(k[1][1]), abs(k[2][2])) < 1e-9 * scale:
         raise EstimationError(f"K is singular (fx={K[0, 0]}, fy={K[1, 1]}, K[2,2]={K[2, 2]})")
     return p, p_star, K
 
@@ -606,8 +607,11 @@ def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info):
     """Maximum-likelihood refinement (servo.refine) of an hl / vp solution, started from it (d* = 1
     units, so t = t/d* and 1/Z*_j = n*^T m*_j + beta_j, the virtual parallax), then re-expressed on the
     same virtual plane (:func:`_ml_solution`)."""
-    d_inv = ms @ n  # n*^T m*_j: d*/Z*_j for a point of the plane
-    w0 = np.maximum(d_inv + beta, 1e-3 * max(_median(d_inv), 1e-6))
+    if COMPILED:
+        w0 = start_inverse_depths(ms, np.asarray(n, dtype=float), beta)
+    else:
+        d_inv = ms @ n  # n*^T m*_j: d*/Z*_j for a point of the plane
+        w0 = np.maximum(d_inv + beta, 1e-3 * max(_median(d_inv), 1e-6))
     return _ml_solution(p, p_star, K, ref, n, (R, t, None, w0), None, info)
 
 
@@ -775,9 +779,10 @@ def estimate_displacement(p, p_star, K, method: str = "hl", previous: Displaceme
             d = _estimate_el(p, p_star, K, previous)
         else:
             prior = np.asarray(normal_prior, dtype=float).reshape(3)
-            d = _estimate_plane_method(method, p, p_star, K, previous, prior / np.linalg.norm(prior), refine)
+            prior = prior / math.sqrt(float(prior @ prior))
+            d = _estimate_plane_method(method, p, p_star, K, previous, prior, refine)
     except np.linalg.LinAlgError as exc:
         raise EstimationError(f"{method}: numerical failure ({exc}); the points are degenerate") from exc
-    if not (np.all(np.isfinite(d.R)) and np.all(np.isfinite(d.t))):
+    if not math.isfinite(float(d.R.sum()) + float(d.t.sum())):
         raise EstimationError(f"{method}: non-finite result; the points are degenerate")
     return d

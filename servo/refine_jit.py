@@ -430,3 +430,19 @@ def fit_models(p, p_star, K, R0, t0, ms0, w0, ref, n_hint, fit_rotation, rotatio
     else:
         R_r, ms_rot, cost_r, it_r, code_r = Rr0.copy(), msr0.copy(), np.nan, 0, -1
     return R_g, t_s, ms_r, w, cost_g, it_g, code_g, nv, t_d, rho, R_r, ms_rot, cost_r, it_r, code_r
+
+
+@njit("f8[::1](f8[:, :], f8[:], f8[:])", cache=True, error_model="numpy")
+def start_inverse_depths(ms, n, beta):
+    """servo.estimation._refine_plane_solution's start for 1/Z*_j (d* = 1 units): n*^T m*_j + beta_j
+    (the virtual parallax), at least 1e-3 times the median of n*^T m*_j (and 1e-9)."""
+    N = ms.shape[0]
+    d_inv = np.empty(N)
+    for j in range(N):
+        d_inv[j] = ms[j, 0] * n[0] + ms[j, 1] * n[1] + ms[j, 2] * n[2]
+    s = np.sort(d_inv)
+    floor = 1e-3 * max(0.5 * (s[(N - 1) // 2] + s[N // 2]), 1e-6)
+    out = np.empty(N)
+    for j in range(N):
+        out[j] = max(d_inv[j] + beta[j], floor)
+    return out
