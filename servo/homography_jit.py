@@ -163,7 +163,12 @@ def _g_from_monomials(x):
     for r in range(_REL.shape[0]):
         A[r, _REL[r, 1]] = x[_REL[r, 0]]
         A[r, _REL[r, 3]] = -x[_REL[r, 2]]
-    return eigh_jacobi(np.ascontiguousarray(A.T @ A))[1][:, 0].copy()
+    AtA = np.zeros((3, 3))
+    for r in range(A.shape[0]):
+        for a in range(3):
+            for b in range(3):
+                AtA[a, b] += A[r, a] * A[r, b]
+    return eigh_jacobi(AtA)[1][:, 0].copy()
 
 
 @njit("b1(f8[::1], f8[::1])", cache=True, error_model="numpy")
@@ -231,7 +236,15 @@ def hl_collineation(p, p_star, ref):
             Lf[row, 3 * s + 1] = a2 * b0 - a0 * b2
             Lf[row, 3 * s + 2] = a0 * b1 - a1 * b0
         row += 1
-    gram = Lf.T @ Lf
+    gram = np.zeros((21, 21))  # Lf^T Lf (explicit: numba's @ on a transposed operand is slow)
+    for r in range(m):
+        for a in range(21):
+            la = Lf[r, a]
+            for b in range(a, 21):
+                gram[a, b] += la * Lf[r, b]
+    for a in range(21):
+        for b in range(a):
+            gram[a, b] = gram[b, a]
     # Cauchy-Binet: D[s, r] = det((L^s)^T L^r), C^T C = W D W^T
     D = np.empty((7, 7))
     for s in range(7):
@@ -240,7 +253,16 @@ def hl_collineation(p, p_star, ref):
             D[s, r] = (gram[i, k] * (gram[i + 1, k + 1] * gram[i + 2, k + 2] - gram[i + 1, k + 2] * gram[i + 2, k + 1])
                        - gram[i, k + 1] * (gram[i + 1, k] * gram[i + 2, k + 2] - gram[i + 1, k + 2] * gram[i + 2, k])
                        + gram[i, k + 2] * (gram[i + 1, k] * gram[i + 2, k + 1] - gram[i + 1, k + 1] * gram[i + 2, k]))
-    N = _WMAT @ D @ _WMAT.T
+    WD = np.zeros((7, 7))
+    for a in range(7):
+        for b in range(7):
+            for c in range(7):
+                WD[a, b] += _WMAT[a, c] * D[c, b]
+    N = np.zeros((7, 7))  # W D W^T
+    for a in range(7):
+        for b in range(7):
+            for c in range(7):
+                N[a, b] += WD[a, c] * _WMAT[b, c]
     N = 0.5 * (N + N.T)
     evals, evecs = eigh_jacobi(N)
     zero = np.zeros((3, 3))
