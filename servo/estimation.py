@@ -17,6 +17,10 @@ Disambiguation (section 4.3): without ``previous``, the decomposition's two phys
 told apart with a second reference plane (the common solution wins) and the visibility of the
 points; with ``previous`` (the last Displacement of the servo loop), its reference points are kept
 and the solution nearest to it is chosen, so the loop never jumps between solutions.
+
+``"hl"`` and the refinement run in compiled kernels (servo.homography_jit, servo.refine_jit; numba,
+compiled at import); the numpy functions of this module, servo.virtual_parallax and servo.refine
+are the reference they are tested against (``COMPILED = False`` runs them).
 """
 
 from __future__ import annotations

@@ -34,6 +34,9 @@ In degenerate configurations (t -> 0) the depths become unobservable; the dampin
 at their starting values while R stays well determined -- unlike the epipolar constraint, the
 reprojection error does not vanish for every R when t = 0.
 
+The iterations run in the compiled kernel servo.refine_jit.lm_kernel (numba) by default; the numpy
+loop of :func:`refine_two_view` is the reference (``compiled=False``), and the tests compare the two.
+
 :func:`refine_two_view_scipy` solves the same problem with scipy's least_squares (trf, analytic
 Jacobian, w_j >= 0): the reference the tests and bench/estimation.py compare against.
 """
