@@ -528,14 +528,11 @@ def _estimate_hl_compiled(p, p_star, K, previous, normal_prior, refine, reuse):
         return Displacement(R=R, t=t, n=n, method="hl", candidates=cands, reference=ref, rho_all=rho, r=_det3(H),
                             H=H, info=info)
     # previous= (its reference points kept): the solution nearest to it, for H and, nearly
-    # degenerate, for the closed form's H (section 4.3)
-    Kinv = np.linalg.inv(K)
-    p_h, ps_h = np.ones((n_pts, 3)), np.ones((n_pts, 3))
-    p_h[:, :2], ps_h[:, :2] = p, p_star
-    m, ms = p_h @ Kinv.T, ps_h @ Kinv.T
+    # degenerate, for the closed form's H (section 4.3), in one compiled call
     ref = np.ascontiguousarray(previous.reference, dtype=np.int64)
-    status, H, Rs, ts, ns, count, _, H_alt, Rs2, ts2, ns2, count2, _ = homography_jit.plane(
-        p_h, ps_h, m, ms, K, Kinv, ref)
+    (status, count, Rs, ts, ns, rho, beta, H, R, t, n, ms, near, err, err2, switched) = homography_jit.hl_previous(
+        p, p_star, K, ref, np.ascontiguousarray(previous.R, dtype=float), np.ascontiguousarray(previous.t, dtype=float),
+        np.ascontiguousarray(previous.n, dtype=float))
     if status == homography_jit.SINGULAR_G:
         raise EstimationError("hl: collineation is singular; points too degenerate")
     if status < 0:
@@ -543,22 +540,11 @@ def _estimate_hl_compiled(p, p_star, K, previous, normal_prior, refine, reuse):
     k = n_pts - 3
     info = {"degenerate": status == homography_jit.DEGENERATE, "triples": k * (k - 1) * (k - 2) // 6,
             "disambiguation": "previous"}
-    prev = (previous.R, previous.t, previous.n)
-    cands = [(Rs[i], ts[i], ns[i]) for i in range(count)]
-    R, t, n = min(cands, key=lambda c: _solution_distance(c, prev))
-    on_plane = np.zeros(n_pts, dtype=bool)
-    on_plane[ref] = True
-    rho, beta = homography_jit.rho_beta(H, R, t, n, m, ms, on_plane)
-    if count2 > 0:
-        err = _transfer_rms_px(p, K, H, t, ms, beta)
-        cands2 = [(Rs2[i], ts2[i], ns2[i]) for i in range(count2)]
-        R2, t2, n2 = min(cands2, key=lambda c: _solution_distance(c, prev))
-        rho2, beta2 = homography_jit.rho_beta(H_alt, R2, t2, n2, m, ms, on_plane)
-        err2 = _transfer_rms_px(p, K, H_alt, t2, ms, beta2)
+    if near:
         info["near_degenerate"] = {"generic_rms_px": err, "closed_form_rms_px": err2}
-        if err2 < err:
-            H, R, t, n, cands, rho, beta = H_alt, R2, t2, n2, cands2, rho2, beta2
+        if switched:
             info["hl_solution"] = "closed form (nearly degenerate)"
+    cands = [(Rs[i], ts[i], ns[i]) for i in range(count)]
     if refine:
         R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info)
     return Displacement(R=R, t=t, n=n, method="hl", candidates=cands, reference=ref, rho_all=rho, r=_det3(H),

@@ -646,3 +646,61 @@ def hl_first(p, p_star, K, idx, extra, top, min_quality, normal_prior, ambiguity
         ref_used[q] = refs[1 + used[q]]
     return (status, code, count, Rs, ts, ns, ref, ref_used, rho, beta, H, R, t, nv, ms, count2 > 0, err, err2,
             switched)
+
+
+@njit(cache=True, error_model="numpy")
+def _nearest(Rs, ts, ns, count, R0, t0, n0):
+    """servo.estimation._solution_distance's nearest candidate to (R0, t0, n0): rotation angle
+    + |t - t0| + |n - n0| (the first of equals)."""
+    best, best_d = 0, np.inf
+    for k in range(count):
+        d = _angle_between(np.ascontiguousarray(Rs[k]), R0)
+        dt, dn = 0.0, 0.0
+        for a in range(3):
+            dt += (ts[k, a] - t0[a]) ** 2
+            dn += (ns[k, a] - n0[a]) ** 2
+        d += math.sqrt(dt) + math.sqrt(dn)
+        if d < best_d:
+            best, best_d = k, d
+    return best
+
+
+@njit("Tuple((i8, i8, f8[:, :, ::1], f8[:, ::1], f8[:, ::1], f8[::1], f8[::1], f8[:, ::1], f8[:, ::1], f8[::1], "
+      "f8[::1], f8[:, ::1], b1, f8, f8, b1))(f8[:, ::1], f8[:, ::1], f8[:, ::1], i8[::1], f8[:, ::1], f8[::1], f8[::1])",
+      cache=True, error_model="numpy")
+def hl_previous(p, p_star, K, ref, R0, t0, n0):
+    """HL with previous= (its reference points ``ref`` kept, the solution nearest to (R0, t0, n0),
+    section 4.3) in one call, as servo.estimation's numpy path: H, its physical solutions, rho and
+    beta, and near degeneracy the closed form's H kept if it reprojects better. Returns (status,
+    count, Rs, ts, ns (the candidates), rho, beta, H, R, t, n, m* (n, 3), nearly degenerate, its rms
+    (generic g), its rms (closed form), closed form kept)."""
+    n = p.shape[0]
+    Kinv = _inv3(K)
+    p_h, ps_h = np.ones((n, 3)), np.ones((n, 3))
+    p_h[:, :2] = p
+    ps_h[:, :2] = p_star
+    m, ms = np.empty((n, 3)), np.empty((n, 3))
+    for j in range(n):
+        m[j] = _mv(Kinv, p_h[j])
+        ms[j] = _mv(Kinv, ps_h[j])
+    status, H, Rs, ts, ns, count, _, H2, Rs2, ts2, ns2, count2, _ = plane(p_h, ps_h, m, ms, K, Kinv, ref)
+    if status < 0:
+        zn, z33 = np.zeros(n), np.zeros((3, 3))
+        return (status, 0, Rs, ts, ns, zn, zn, z33, z33, np.zeros(3), np.zeros(3), ms, False, 0.0, 0.0, False)
+    on_plane = np.zeros(n, dtype=np.bool_)
+    on_plane[ref] = True
+    i = _nearest(Rs, ts, ns, count, R0, t0, n0)
+    R, t, nv = np.ascontiguousarray(Rs[i]), np.ascontiguousarray(ts[i]), np.ascontiguousarray(ns[i])
+    rho, beta = rho_beta(H, R, t, nv, m, ms, on_plane)
+    err, err2, switched = 0.0, 0.0, False
+    if count2 > 0:
+        err = transfer_rms_px(p, K, H, t, ms, beta)
+        i2 = _nearest(Rs2, ts2, ns2, count2, R0, t0, n0)
+        R2, t2, n2 = np.ascontiguousarray(Rs2[i2]), np.ascontiguousarray(ts2[i2]), np.ascontiguousarray(ns2[i2])
+        rho2, beta2 = rho_beta(H2, R2, t2, n2, m, ms, on_plane)
+        err2 = transfer_rms_px(p, K, H2, t2, ms, beta2)
+        if err2 < err:
+            switched = True
+            H, Rs, ts, ns, count = H2, Rs2, ts2, ns2, count2
+            R, t, nv, rho, beta = R2, t2, n2, rho2, beta2
+    return (status, count, Rs, ts, ns, rho, beta, H, R, t, nv, ms, count2 > 0, err, err2, switched)

@@ -721,11 +721,14 @@ def test_compiled_estimator_matches_the_numpy_reference(kind, monkeypatch):
             assert a.info.get("model") == b.info.get("model")
         for c in (True, False):
             errs[c].append(rotation_error_deg(out[c][0].R, s.R))
-        prev = {c: out[c][1] for c in (True, False)}
         p2 = s.p + rng.normal(0, noise, s.p.shape)
-        loop = {}
-        for compiled in (True, False):  # the servo loop's call
-            monkeypatch.setattr(est, "COMPILED", compiled)
-            loop[compiled] = estimate_displacement(p2, ps, s.K, "hl", previous=prev[compiled], refine=True)
-        assert rotation_error_deg(loop[True].R, loop[False].R) < tol
+        for refine, k in ((True, 1), (False, 0)):  # the servo loop's call, with and without the refinement
+            loop = {}
+            for compiled in (True, False):
+                monkeypatch.setattr(est, "COMPILED", compiled)
+                loop[compiled] = estimate_displacement(p2, ps, s.K, "hl", previous=out[compiled][k], refine=refine)
+            assert rotation_error_deg(loop[True].R, loop[False].R) < tol
+            assert loop[True].info["disambiguation"] == loop[False].info["disambiguation"]
+            if kind == "generic":
+                assert np.allclose(loop[True].rho(), loop[False].rho(), rtol=1e-6)
     assert np.mean(errs[True]) <= 1.1 * np.mean(errs[False]) + 1e-9
