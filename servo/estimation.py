@@ -497,8 +497,8 @@ def _estimate_plane_method(method, p, p_star, K, previous, normal_prior, refine)
 def _estimate_hl_compiled(p, p_star, K, previous, normal_prior, refine, reuse):
     """_estimate_plane_method for "hl" by the compiled kernels (servo.homography_jit): the same steps
     and choices (reference triple, H, decomposition, disambiguation by other planes or previous, the
-    closed form when nearly degenerate, rho): the first call in one call (homography_jit.hl_first), with
-    previous= one call per plane. The numpy path (_estimate_plane_method) is the reference."""
+    closed form when nearly degenerate, rho), in one call: homography_jit.hl_first (the first call) or
+    hl_previous (previous=). The numpy path (_estimate_plane_method) is the reference."""
     n_pts = p.shape[0]
     p, p_star, K = np.ascontiguousarray(p), np.ascontiguousarray(p_star), np.ascontiguousarray(K)
     if not reuse:  # the first call: everything up to the refinement in one compiled call
@@ -508,7 +508,8 @@ def _estimate_hl_compiled(p, p_star, K, previous, normal_prior, refine, reuse):
                                              np.ascontiguousarray(normal_prior, dtype=float), AMBIGUITY_RATIO,
                                              AMBIGUITY_RAD)
         if status == homography_jit.NO_REFERENCE:
-            raise EstimationError("all candidate reference triples are (nearly) collinear in one of the images")
+            raise EstimationError("all candidate reference triples are (nearly) collinear in one of the "
+                                  "images")
         if status == homography_jit.SINGULAR_G:
             raise EstimationError("hl: collineation is singular; points too degenerate")
         if status < 0:
@@ -525,14 +526,14 @@ def _estimate_hl_compiled(p, p_star, K, previous, normal_prior, refine, reuse):
         cands = [(Rs[i], ts[i], ns[i]) for i in range(count)]
         if refine:
             R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info)
-        return Displacement(R=R, t=t, n=n, method="hl", candidates=cands, reference=ref, rho_all=rho, r=_det3(H),
-                            H=H, info=info)
+        return Displacement(R=R, t=t, n=n, method="hl", candidates=cands, reference=ref, rho_all=rho,
+                            r=_det3(H), H=H, info=info)
     # previous= (its reference points kept): the solution nearest to it, for H and, nearly
     # degenerate, for the closed form's H (section 4.3), in one compiled call
     ref = np.ascontiguousarray(previous.reference, dtype=np.int64)
-    (status, count, Rs, ts, ns, rho, beta, H, R, t, n, ms, near, err, err2, switched) = homography_jit.hl_previous(
-        p, p_star, K, ref, np.ascontiguousarray(previous.R, dtype=float), np.ascontiguousarray(previous.t, dtype=float),
-        np.ascontiguousarray(previous.n, dtype=float))
+    prev = [np.ascontiguousarray(a, dtype=float) for a in (previous.R, previous.t, previous.n)]
+    (status, count, Rs, ts, ns, rho, beta, H, R, t, n, ms, near, err, err2,
+     switched) = homography_jit.hl_previous(p, p_star, K, ref, *prev)
     if status == homography_jit.SINGULAR_G:
         raise EstimationError("hl: collineation is singular; points too degenerate")
     if status < 0:
@@ -629,11 +630,13 @@ def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info,
     npts = p.shape[0]
     Rr0, msr0 = rotation_start if rotation_start is not None else (None, None)
     if COMPILED:  # both fits and the plane in one call (servo.refine_jit.fit_models)
-        (R_g, t_s, ms_r, w, c_gen, it_g, code_g, n_new, t_d, rho, R_r, ms_rot, c_rot, it_r, code_r) = fit_models(
+        (R_g, t_s, ms_r, w, c_gen, it_g, code_g, n_new, t_d, rho, R_r, ms_rot, c_rot, it_r,
+         code_r) = fit_models(
             p, p_star, K, R0, t0, _NO_RAYS if ms0 is None else ms0, w0, np.asarray(ref, dtype=np.int64),
             np.asarray(n_hint, dtype=float), carried_F is None, Rr0 is None, R0 if Rr0 is None else Rr0,
             _NO_RAYS if msr0 is None else msr0, 200, 1e-5, 1e-8, 1e-10, W_FLOOR, LAMBDA_MIN)
-        rinfo = {"cost": c_gen, "rms_px": math.sqrt(c_gen / (4 * npts)), "iterations": it_g, "reason": REASONS[code_g]}
+        rinfo = {"cost": c_gen, "rms_px": math.sqrt(c_gen / (4 * npts)), "iterations": it_g,
+                 "reason": REASONS[code_g]}
         if carried_F is None:
             rot_info = {"cost": c_rot, "rms_px": math.sqrt(c_rot / (4 * npts)), "iterations": it_r}
             F = ((c_rot - c_gen) / (npts + 2)) / max(c_gen / (npts - 5), 1e-300)
@@ -658,8 +661,8 @@ def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info,
             R_r, ms_rot, F = Rr0, msr0, carried_F
             rot_info = {"rms_px": float("nan"), "iterations": 0}
         else:
-            R_r, _, ms_rot, _, rot_info = refine_two_view(p, p_star, K, Rr0, np.zeros(3), w, translation=False,
-                                                          m_star=msr0, compiled=False)
+            R_r, _, ms_rot, _, rot_info = refine_two_view(p, p_star, K, Rr0, np.zeros(3), w,
+                                                          translation=False, m_star=msr0, compiled=False)
             c_gen, c_rot = rinfo["cost"], rot_info["cost"]
             F = ((c_rot - c_gen) / (npts + 2)) / max(c_gen / (npts - 5), 1e-300)
     info["rotation_model_carried"] = carried_F is not None

@@ -125,7 +125,8 @@ def svd3(H):
 
 @njit(cache=True, inline="always", error_model="numpy")
 def _det3(M):
-    return (M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1]) - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
+    return (M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1])
+            - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
             + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0]))
 
 
@@ -214,7 +215,8 @@ def _projective_basis(p, ref):
     return out
 
 
-@njit("Tuple((f8[:, ::1], f8[:, ::1], i8, f8[::1]))(f8[:, ::1], f8[:, ::1], i8[::1])", cache=True, error_model="numpy")
+@njit("Tuple((f8[:, ::1], f8[:, ::1], i8, f8[::1]))(f8[:, ::1], f8[:, ::1], i8[::1])", cache=True,
+      error_model="numpy")
 def hl_collineation(p, p_star, ref):
     """G (3, 3) with p ~ G p* for the virtual plane of the reference points ``ref`` (HL), from the
     homogeneous pixels p, p_star (n, 3); returns (G, G_alternative, status, eigenvalues of C^T C).
@@ -250,9 +252,10 @@ def hl_collineation(p, p_star, ref):
     for s in range(7):
         for r in range(7):
             i, k = 3 * s, 3 * r
-            D[s, r] = (gram[i, k] * (gram[i + 1, k + 1] * gram[i + 2, k + 2] - gram[i + 1, k + 2] * gram[i + 2, k + 1])
-                       - gram[i, k + 1] * (gram[i + 1, k] * gram[i + 2, k + 2] - gram[i + 1, k + 2] * gram[i + 2, k])
-                       + gram[i, k + 2] * (gram[i + 1, k] * gram[i + 2, k + 1] - gram[i + 1, k + 1] * gram[i + 2, k]))
+            g = gram[i:i + 3, k:k + 3]
+            D[s, r] = (g[0, 0] * (g[1, 1] * g[2, 2] - g[1, 2] * g[2, 1])
+                       - g[0, 1] * (g[1, 0] * g[2, 2] - g[1, 2] * g[2, 0])
+                       + g[0, 2] * (g[1, 0] * g[2, 1] - g[1, 1] * g[2, 0]))
     WD = np.zeros((7, 7))
     for a in range(7):
         for b in range(7):
@@ -326,7 +329,8 @@ def _double_areas(p, idx):
     return out
 
 
-@njit("Tuple((i8[:, ::1], i8))(f8[:, ::1], f8[:, ::1], i8[:, ::1], i8, i8, f8)", cache=True, error_model="numpy")
+@njit("Tuple((i8[:, ::1], i8))(f8[:, ::1], f8[:, ::1], i8[:, ::1], i8, i8, f8)", cache=True,
+      error_model="numpy")
 def reference_triples(p, p_star, idx, extra, top, min_quality):
     """servo.estimation.choose_reference and other_references in one pass: the triple of ``idx`` (all
     triples, vpx.triples) with the largest min(area in p, area in p*) that is not (nearly) collinear
@@ -384,7 +388,8 @@ def _mv(A, x):
     return out
 
 
-@njit("Tuple((f8[:, :, ::1], f8[:, ::1], f8[:, ::1], i8))(f8[:, ::1], f8[:, ::1], f8[:, ::1])", cache=True, error_model="numpy")
+@njit("Tuple((f8[:, :, ::1], f8[:, ::1], f8[:, ::1], i8))(f8[:, ::1], f8[:, ::1], f8[:, ::1])", cache=True,
+      error_model="numpy")
 def decompose(H, m_ref, ms_ref):
     """servo.estimation.homography_solutions followed by decompose_homography's visibility test
     (same construction, same order): H normalised to sigma_2 = 1, the reference points m_ref,
@@ -474,14 +479,15 @@ def _normalised_homography(G, K, Kinv, m_ref_ms_ref):
     return H
 
 
-@njit("i8[::1](f8[:, ::1], f8[:, :, ::1], f8[:, ::1], f8[:, ::1], i8, f8[:, ::1], f8[:, ::1])", cache=True, error_model="numpy")
+@njit("i8[::1](f8[:, ::1], f8[:, :, ::1], f8[:, ::1], f8[:, ::1], i8, f8[:, ::1], f8[:, ::1])", cache=True,
+      error_model="numpy")
 def _violations(H, Rs, ts, ns, count, m, ms):
     """servo.estimation._visibility_violations of each candidate: points with rho <= 0."""
     out = np.zeros(count, dtype=np.int64)
     none = np.zeros(m.shape[0], dtype=np.bool_)
     for k in range(count):
-        rho = rho_beta(H, np.ascontiguousarray(Rs[k]), np.ascontiguousarray(ts[k]), np.ascontiguousarray(ns[k]),
-                       m, ms, none)[0]
+        R, t, nv = np.ascontiguousarray(Rs[k]), np.ascontiguousarray(ts[k]), np.ascontiguousarray(ns[k])
+        rho = rho_beta(H, R, t, nv, m, ms, none)[0]
         out[k] = np.sum(rho <= 0)
     return out
 
@@ -532,7 +538,8 @@ def agreement(Rs, count, other_Rs, other_counts):
         for q in range(other_counts.size):
             best = np.inf
             for r in range(other_counts[q]):
-                best = min(best, _angle_between(np.ascontiguousarray(Rs[k]), np.ascontiguousarray(other_Rs[q, r])))
+                R_other = np.ascontiguousarray(other_Rs[q, r])
+                best = min(best, _angle_between(np.ascontiguousarray(Rs[k]), R_other))
             out[k] += best
     return out
 
@@ -584,7 +591,8 @@ def _choose(Rs, ns, count, viol, other_Rs, other_counts, normal_prior, ambiguity
 
 @njit("Tuple((i8, i8, i8, f8[:, :, ::1], f8[:, ::1], f8[:, ::1], i8[::1], i8[:, ::1], f8[::1], f8[::1], "
       "f8[:, ::1], f8[:, ::1], f8[::1], f8[::1], f8[:, ::1], b1, f8, f8, b1))"
-      "(f8[:, ::1], f8[:, ::1], f8[:, ::1], i8[:, ::1], i8, i8, f8, f8[::1], f8, f8)", cache=True, error_model="numpy")
+      "(f8[:, ::1], f8[:, ::1], f8[:, ::1], i8[:, ::1], i8, i8, f8, f8[::1], f8, f8)", cache=True,
+      error_model="numpy")
 def hl_first(p, p_star, K, idx, extra, top, min_quality, normal_prior, ambiguity_ratio, ambiguity_rad):
     """HL without previous, from the pixels to the disambiguated solution, in one call: the same steps
     as servo.estimation's numpy path (_estimate_plane_method): reference triples (4.2) among ``idx``
@@ -609,9 +617,11 @@ def hl_first(p, p_star, K, idx, extra, top, min_quality, normal_prior, ambiguity
     if nref == 0:
         return (NO_REFERENCE, -1, 0, zRs, zv, zv, ref, no_refs, zn, zn, z33, z33, z3, z3, ms, False, 0.0, 0.0,
                 False)
-    status, H, Rs, ts, ns, count, viol, H2, Rs2, ts2, ns2, count2, viol2 = plane(p_h, ps_h, m, ms, K, Kinv, ref)
+    status, H, Rs, ts, ns, count, viol, H2, Rs2, ts2, ns2, count2, viol2 = plane(p_h, ps_h, m, ms, K, Kinv,
+                                                                                  ref)
     if status < 0:
-        return (status, -1, 0, zRs, zv, zv, ref, no_refs, zn, zn, z33, z33, z3, z3, ms, False, 0.0, 0.0, False)
+        return (status, -1, 0, zRs, zv, zv, ref, no_refs, zn, zn, z33, z33, z3, z3, ms, False, 0.0, 0.0,
+                False)
     # the other planes' rotations (needed unless the decomposition is unique)
     other_Rs = np.zeros((nref - 1, 4, 3, 3))
     other_counts = np.zeros(nref - 1, dtype=np.int64)
@@ -634,7 +644,8 @@ def hl_first(p, p_star, K, idx, extra, top, min_quality, normal_prior, ambiguity
     if count2 > 0:
         err = transfer_rms_px(p, K, H, t, ms, beta)
         i2, code2 = _choose(Rs2, ns2, count2, viol2, oR, oc, normal_prior, ambiguity_ratio, ambiguity_rad)
-        R2, t2, n2 = np.ascontiguousarray(Rs2[i2]), np.ascontiguousarray(ts2[i2]), np.ascontiguousarray(ns2[i2])
+        R2, t2 = np.ascontiguousarray(Rs2[i2]), np.ascontiguousarray(ts2[i2])
+        n2 = np.ascontiguousarray(ns2[i2])
         rho2, beta2 = rho_beta(H2, R2, t2, n2, m, ms, on_plane)
         err2 = transfer_rms_px(p, K, H2, t2, ms, beta2)
         if err2 < err:
@@ -665,8 +676,9 @@ def _nearest(Rs, ts, ns, count, R0, t0, n0):
     return best
 
 
-@njit("Tuple((i8, i8, f8[:, :, ::1], f8[:, ::1], f8[:, ::1], f8[::1], f8[::1], f8[:, ::1], f8[:, ::1], f8[::1], "
-      "f8[::1], f8[:, ::1], b1, f8, f8, b1))(f8[:, ::1], f8[:, ::1], f8[:, ::1], i8[::1], f8[:, ::1], f8[::1], f8[::1])",
+@njit("Tuple((i8, i8, f8[:, :, ::1], f8[:, ::1], f8[:, ::1], f8[::1], f8[::1], f8[:, ::1], f8[:, ::1], "
+      "f8[::1], f8[::1], f8[:, ::1], b1, f8, f8, b1))"
+      "(f8[:, ::1], f8[:, ::1], f8[:, ::1], i8[::1], f8[:, ::1], f8[::1], f8[::1])",
       cache=True, error_model="numpy")
 def hl_previous(p, p_star, K, ref, R0, t0, n0):
     """HL with previous= (its reference points ``ref`` kept, the solution nearest to (R0, t0, n0),
@@ -696,7 +708,8 @@ def hl_previous(p, p_star, K, ref, R0, t0, n0):
     if count2 > 0:
         err = transfer_rms_px(p, K, H, t, ms, beta)
         i2 = _nearest(Rs2, ts2, ns2, count2, R0, t0, n0)
-        R2, t2, n2 = np.ascontiguousarray(Rs2[i2]), np.ascontiguousarray(ts2[i2]), np.ascontiguousarray(ns2[i2])
+        R2, t2 = np.ascontiguousarray(Rs2[i2]), np.ascontiguousarray(ts2[i2])
+        n2 = np.ascontiguousarray(ns2[i2])
         rho2, beta2 = rho_beta(H2, R2, t2, n2, m, ms, on_plane)
         err2 = transfer_rms_px(p, K, H2, t2, ms, beta2)
         if err2 < err:

@@ -388,9 +388,10 @@ def lm_kernel(p, p_star, K, R, t, ms, w, translation, max_iterations, ftol, xtol
     return R, t, ms, w, cost, it, reason
 
 
-_FIT_SIGNATURE = ("Tuple((f8[:, :], f8[:], f8[:, :], f8[:], f8, i8, i8, f8[::1], f8[::1], f8[::1], f8[:, :], f8[:, :], "
-                  "f8, i8, i8))(f8[:, :], f8[:, :], f8[:, :], f8[:, :], f8[:], f8[:, :], f8[:], i8[:], f8[:], b1, "
-                  "b1, f8[:, :], f8[:, :], i8, f8, f8, f8, f8, f8)")
+_FIT_SIGNATURE = ("Tuple((f8[:, :], f8[:], f8[:, :], f8[:], f8, i8, i8, f8[::1], f8[::1], f8[::1], f8[:, :], "
+                  "f8[:, :], f8, i8, i8))"
+                  "(f8[:, :], f8[:, :], f8[:, :], f8[:, :], f8[:], f8[:, :], f8[:], i8[:], f8[:], b1, b1, "
+                  "f8[:, :], f8[:, :], i8, f8, f8, f8, f8, f8)")
 
 
 @njit(_FIT_SIGNATURE, cache=True, error_model="numpy")
@@ -399,11 +400,11 @@ def fit_models(p, p_star, K, R0, t0, ms0, w0, ref, n_hint, fit_rotation, rotatio
     """servo.estimation._ml_solution's two fits in one call: the general model from (R0, t0, ms0, w0),
     the plane of the reference points ``ref`` in its solution (n* oriented like n_hint, t/d*, and
     rho_j = (R m*_j + w_j t)_z), and, if fit_rotation, the rotation-only model from (Rr0, or the general
-    fit's R if rotation_from_general; msr0, empty: the measured rays). Returns the general fit (R, t, m*, w, cost, iterations, reason),
-    (n*, t/d*, rho), and the rotation fit (R, m*, cost, iterations, reason; cost nan and reason -1
-    when not fitted: Rr0 and msr0 are returned)."""
-    R_g, t_s, ms_r, w, cost_g, it_g, code_g = lm_kernel(p, p_star, K, R0, t0, ms0, w0, True, max_iterations, ftol,
-                                                        xtol, gtol, w_floor_ratio, lambda_min)
+    fit's R if rotation_from_general; msr0, empty: the measured rays). Returns the general fit (R, t,
+    m*, w, cost, iterations, reason), (n*, t/d*, rho), and the rotation fit (R, m*, cost, iterations,
+    reason; cost nan and reason -1 when not fitted: Rr0 and msr0 are returned)."""
+    R_g, t_s, ms_r, w, cost_g, it_g, code_g = lm_kernel(p, p_star, K, R0, t0, ms0, w0, True, max_iterations,
+                                                        ftol, xtol, gtol, w_floor_ratio, lambda_min)
     X = np.empty((3, 3))
     for r in range(3):
         for a in range(3):
@@ -423,10 +424,10 @@ def fit_models(p, p_star, K, R0, t0, ms0, w0, ref, n_hint, fit_rotation, rotatio
     for j in range(n):
         rho[j] = R_g[2, 0] * ms_r[j, 0] + R_g[2, 1] * ms_r[j, 1] + R_g[2, 2] * ms_r[j, 2] + w[j] * t_s[2]
     if fit_rotation:
-        R_r, _, ms_rot, _, cost_r, it_r, code_r = lm_kernel(p, p_star, K, R_g if rotation_from_general else Rr0,
-                                                            np.zeros(3), msr0, w, False,
-                                                            max_iterations, ftol, xtol, gtol, w_floor_ratio,
-                                                            lambda_min)
+        R_start = R_g if rotation_from_general else Rr0
+        R_r, _, ms_rot, _, cost_r, it_r, code_r = lm_kernel(p, p_star, K, R_start, np.zeros(3), msr0, w,
+                                                            False, max_iterations, ftol, xtol, gtol,
+                                                            w_floor_ratio, lambda_min)
     else:
         R_r, ms_rot, cost_r, it_r, code_r = Rr0.copy(), msr0.copy(), np.nan, 0, -1
     return R_g, t_s, ms_r, w, cost_g, it_g, code_g, nv, t_d, rho, R_r, ms_rot, cost_r, it_r, code_r

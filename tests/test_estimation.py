@@ -466,6 +466,24 @@ def test_decomposition_matches_opencv_on_exact_poses(planar_tilted):
             assert min(dist) < 1e-5, dist
         # the true pose is among them
         assert min(rotation_error_deg(R, Ro) + np.linalg.norm(to - t / d_star) for Ro, to, _ in ours) < 1e-5
+        # the physical ones (points in front of both cameras): the same as OpenCV's visibility filter,
+        # the true pose among them, in the numpy and the compiled decomposition
+        from servocell.servo import homography_jit
+        from servocell.servo.estimation import decompose_homography
+
+        phys = decompose_homography(H, m, ms)
+        keep = cv2.filterHomographyDecompByVisibleRefpoints(Rs, ns, ms[:, None, :2].astype(np.float32),
+                                                            m[:, None, :2].astype(np.float32))
+        kept = [] if keep is None else [int(k) for k in np.asarray(keep).ravel()]
+        assert len(kept) == len(phys)
+        for k in kept:
+            tn = np.outer(ts[k].ravel(), ns[k].ravel())
+            assert min(rotation_error_deg(Rs[k], Ro) + np.abs(np.outer(to, no) - tn).max()
+                       for Ro, to, no in phys) < 1e-5
+        assert min(rotation_error_deg(R, Ro) for Ro, _, _ in phys) < 1e-5
+        Rj, _, _, count = homography_jit.decompose(np.ascontiguousarray(H), np.ascontiguousarray(m[:3]),
+                                                   np.ascontiguousarray(ms[:3]))
+        assert min(rotation_error_deg(R, Rj[i]) for i in range(count)) < 1e-5
         checked += 1
 
 
@@ -627,8 +645,9 @@ def test_compiled_refinement_matches_the_numpy_reference(kind):
         d, w0 = _hl_start(p, ps, s.K)
         ms0 = homogeneous(ps + rng.normal(0, 0.5, ps.shape)) @ np.linalg.inv(s.K).T
         for translation, m_star in ((True, None), (False, None), (True, ms0)):
-            ref = refine_two_view(p, ps, s.K, d.R, d.t, w0, translation=translation, m_star=m_star, compiled=False)
-            out = refine_two_view(p, ps, s.K, d.R, d.t, w0, translation=translation, m_star=m_star, compiled=True)
+            kw = {"translation": translation, "m_star": m_star}
+            ref = refine_two_view(p, ps, s.K, d.R, d.t, w0, compiled=False, **kw)
+            out = refine_two_view(p, ps, s.K, d.R, d.t, w0, compiled=True, **kw)
             a, b = ref[4], out[4]
             assert (a["iterations"], a["reason"]) == (b["iterations"], b["reason"])
             assert b["cost"] == pytest.approx(a["cost"], rel=1e-9)
@@ -726,7 +745,8 @@ def test_compiled_estimator_matches_the_numpy_reference(kind, monkeypatch):
             loop = {}
             for compiled in (True, False):
                 monkeypatch.setattr(est, "COMPILED", compiled)
-                loop[compiled] = estimate_displacement(p2, ps, s.K, "hl", previous=out[compiled][k], refine=refine)
+                loop[compiled] = estimate_displacement(p2, ps, s.K, "hl", previous=out[compiled][k],
+                                                       refine=refine)
             assert rotation_error_deg(loop[True].R, loop[False].R) < tol
             assert loop[True].info["disambiguation"] == loop[False].info["disambiguation"]
             if kind == "generic":
