@@ -81,7 +81,15 @@ ROTATION_REFIT_FRAMES = 10
 # numpy reference implementations (tests compare the two).
 COMPILED = homography_jit is not None and lm_kernel is not None
 _NO_RAYS = np.zeros((0, 3))  # fit_models: start from the measured rays
+_EYE, _ZERO3 = np.eye(3), np.zeros(3)
 _DISAMBIGUATION = ("unique", "other_planes", "normal_prior")  # homography_jit's codes
+# The refinement keeps the homography (plane) model when the general two-view model's reprojection
+# rms is not PLANE_MODEL_RATIO times below the least-squares homography's transfer rms (a planar
+# object, or no parallax left: t -> 0). Measured at the start poses of the shipped scenarios, 0.2 px:
+# the planar object 3.7-5.4, pure rotation 1.9-2.7; with parallax 20-700 (pure translation, generic,
+# large displacement, points_cloud). With free depths the general model has a one-parameter family of
+# solutions on a planar object and slid to the wrong one in the servo loop (docs/servo-points.md).
+PLANE_MODEL_RATIO = 10.0
 
 
 class EstimationError(ValueError):
@@ -135,9 +143,10 @@ def _det3(M) -> float:
 def _check_inputs(p, p_star, K, method):
     if method not in METHODS:
         raise EstimationError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
-    p = np.asarray(p, dtype=float)
-    p_star = np.asarray(p_star, dtype=float)
-    K = np.asarray(K, dtype=float)
+    # C-contiguous float64: the layout the compiled kernels were compiled for (warm_up)
+    p = np.ascontiguousarray(p, dtype=float)
+    p_star = np.ascontiguousarray(p_star, dtype=float)
+    K = np.ascontiguousarray(K, dtype=float)
     if p.ndim != 2 or p.shape[1] != 2:
         raise EstimationError(f"p must be an (n, 2) array of pixel coordinates, got shape {p.shape}")
     if p_star.shape != p.shape:
@@ -489,7 +498,8 @@ def _estimate_plane_method(method, p, p_star, K, previous, normal_prior, refine)
             H, R, t, n, cands, rho, beta = H_alt, R2, t2, n2, cands2, rho2, beta2
             info.update(alt_info, hl_solution="closed form (nearly degenerate)")
     if refine:
-        R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info)
+        R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info,
+                                                 normal_prior=None if reuse else normal_prior)
     return Displacement(R=R, t=t, n=n, method=method, candidates=cands, reference=np.asarray(ref),
                         rho_all=rho, r=_det3(H), H=H, info=info)
 
@@ -525,7 +535,8 @@ def _estimate_hl_compiled(p, p_star, K, previous, normal_prior, refine, reuse):
                 info["hl_solution"] = "closed form (nearly degenerate)"
         cands = [(Rs[i], ts[i], ns[i]) for i in range(count)]
         if refine:
-            R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info)
+            R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info,
+                                                     normal_prior=normal_prior)
         return Displacement(R=R, t=t, n=n, method="hl", candidates=cands, reference=ref, rho_all=rho,
                             r=_det3(H), H=H, info=info)
     # previous= (its reference points kept): the solution nearest to it, for H and, nearly
@@ -594,7 +605,7 @@ def _rotation_model_threshold(n: int) -> float:
     return float(fdtri(n + 2, n - 5, ROTATION_MODEL_LEVEL))  # the F distribution's quantile
 
 
-def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info):
+def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info, normal_prior=None):
     """Maximum-likelihood refinement (servo.refine) of an hl / vp solution, started from it (d* = 1
     units, so t = t/d* and 1/Z*_j = n*^T m*_j + beta_j, the virtual parallax), then re-expressed on the
     same virtual plane (:func:`_ml_solution`)."""
@@ -603,7 +614,8 @@ def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info):
     else:
         d_inv = ms @ n  # n*^T m*_j: d*/Z*_j for a point of the plane
         w0 = np.maximum(d_inv + beta, 1e-3 * max(_median(d_inv), 1e-6))
-    return _ml_solution(p, p_star, K, ref, n, (R, t, None, w0), None, info)
+    return _ml_solution(p, p_star, K, ref, n, (R, t, None, w0), None, info, near=(R, t, n),
+                        normal_prior=normal_prior)
 
 
 def _median(x: np.ndarray) -> float:
@@ -612,7 +624,42 @@ def _median(x: np.ndarray) -> float:
     return 0.5 * float(s[(s.size - 1) // 2] + s[s.size // 2])
 
 
-def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info, carried_F=None):
+def _homography_model(p, p_star, K, ref, near, normal_prior=None):
+    """The plane model: G by least squares over every point (OpenCV, p ~ G p*), H = K^-1 G K
+    normalised, decomposed (section 4.3) and the solution nearest ``near`` (R, t, n) kept -- or, at a
+    first call (``normal_prior`` given), the one whose normal is nearest the prior: on a planar object
+    every plane gives the same pair and only a prior tells them apart (section 4.3; HL's test of the
+    other planes picks one by the noise there); rho of every point from H ([MC00] eq. 34 with the
+    points on the plane). Returns (R, t, n, H, rho, transfer rms px) or None when no homography fits."""
+    G, _ = cv2.findHomography(p_star, p, 0)
+    if G is None or not np.all(np.isfinite(G)):
+        return None
+    if COMPILED:
+        Rtn, H, rho = np.empty((5, 3)), np.empty((3, 3)), np.empty(p.shape[0])
+        use_prior = normal_prior is not None
+        R0, t0, n0 = (_EYE, _ZERO3, _ZERO3) if use_prior else near
+        rms = homography_jit.plane_model(G, p, p_star, K, np.asarray(ref, dtype=np.int64),
+                                         *(np.ascontiguousarray(a, dtype=float) for a in (R0, t0, n0)),
+                                         normal_prior if use_prior else _ZERO3, use_prior, Rtn, H, rho)
+        return None if rms < 0 else (Rtn[:3], Rtn[3], Rtn[4], H, rho, rms)
+    Kinv = np.linalg.inv(K)
+    m, ms = homogeneous(p) @ Kinv.T, homogeneous(p_star) @ Kinv.T
+    H = normalise_homography(Kinv @ G @ K, m, ms)
+    q = homogeneous(p_star) @ G.T
+    if np.any(q[:, 2] <= 0):
+        return None
+    rms = float(np.sqrt(np.mean(np.sum((q[:, :2] / q[:, 2:3] - p) ** 2, axis=1))))
+    cands = decompose_homography(H, m[ref], ms[ref])
+    if normal_prior is not None:
+        R, t, n = max(cands, key=lambda c: float(c[2] @ normal_prior))
+    else:
+        R, t, n = min(cands, key=lambda c: _solution_distance(c, near))
+    rho, _ = _rho_beta(H, R, t, n, m, ms, np.ones(p.shape[0], dtype=bool))
+    return R, t, n, H, rho, rms
+
+
+def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info, carried_F=None, near=None,
+                 normal_prior=None):
     """Fit the general and the rotation-only two-view models (servo.refine) and keep one; returns
     (R, t/d*, n*, H, rho) on the virtual plane of the reference points ``ref``.
 
@@ -671,7 +718,15 @@ def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info,
                 rotation_model_rms_px=rot_info["rms_px"], rotation_model_iterations=rot_info["iterations"],
                 ml_state={"general": (R_g, t_s, ms_r, w), "rotation": (R_r, ms_rot),
                           "rms_px": rinfo["rms_px"]})
-    if F < _rotation_model_threshold(npts):
+    rotation_kept = F < _rotation_model_threshold(npts)
+    plane = _homography_model(p, p_star, K, ref, near, normal_prior) if near is not None and not rotation_kept else None
+    if plane is not None:
+        ratio = plane[5] / max(rinfo["rms_px"], 1e-12)
+        info["plane_model_ratio"] = float(ratio)
+        if ratio < PLANE_MODEL_RATIO:
+            info.update(model="homography", refine_rms_px=plane[5])
+            return plane[:5]
+    if rotation_kept:
         # R from the rotation-only model; t and rho stay the general model's: the servo's depth
         # error (log rho, eq. 2) must not vanish because t is below what the rotation test resolves
         info.update(model="rotation", refine_rms_px=rot_info["rms_px"])
@@ -703,7 +758,7 @@ def _warm_refinement(p, p_star, K, previous, method):
             and age < ROTATION_REFIT_FRAMES:
         carried = F_prev
     R, t, n, H, rho = _ml_solution(p, p_star, K, ref, previous.n, (R0, t0, ms0, w0), state["rotation"], info,
-                                   carried_F=carried)
+                                   carried_F=carried, near=(previous.R, previous.t, previous.n))
     info["rotation_model_age"] = age + 1 if carried is not None else 0
     if not np.isfinite(info["refine_rms_px"]) or info["ml_state"]["rms_px"] > WARM_RMS_RATIO * state["rms_px"] + WARM_RMS_MARGIN_PX:
         return None

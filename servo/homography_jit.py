@@ -717,3 +717,69 @@ def hl_previous(p, p_star, K, ref, R0, t0, n0):
             H, Rs, ts, ns, count = H2, Rs2, ts2, ns2, count2
             R, t, nv, rho, beta = R2, t2, n2, rho2, beta2
     return (status, count, Rs, ts, ns, rho, beta, H, R, t, nv, ms, count2 > 0, err, err2, switched)
+
+
+# --- the plane model of the refinement (servo.estimation._homography_model) -------------------
+
+
+@njit(cache=True, error_model="numpy")
+def plane_model(G, p, p_star, K, ref, R0, t0, n0, normal_prior, use_prior, out_Rtn, out_H, out_rho):
+    """servo.estimation._homography_model after OpenCV's least-squares G (p ~ G p*): H = K^-1 G K
+    normalised (32, the sign by every point), its physical solutions (33) for the reference points
+    ``ref``, the one whose normal is nearest ``normal_prior`` (use_prior) or nearest (R0, t0, n0),
+    rho of every point on the plane (34). Fills out_Rtn (5, 3: R, t, n as rows), out_H, out_rho (n,);
+    returns G's transfer rms (px), or -1 when a point maps behind the camera."""
+    N = p.shape[0]
+    acc = 0.0
+    for j in range(N):
+        q0 = G[0, 0] * p_star[j, 0] + G[0, 1] * p_star[j, 1] + G[0, 2]
+        q1 = G[1, 0] * p_star[j, 0] + G[1, 1] * p_star[j, 1] + G[1, 2]
+        q2 = G[2, 0] * p_star[j, 0] + G[2, 1] * p_star[j, 1] + G[2, 2]
+        if not q2 > 0:
+            return -1.0
+        e0, e1 = q0 / q2 - p[j, 0], q1 / q2 - p[j, 1]
+        acc += e0 * e0 + e1 * e1
+    rms = math.sqrt(acc / N)
+    Kinv = _inv3(K)
+    m, ms = np.empty((N, 3)), np.empty((N, 3))
+    for j in range(N):
+        for a in range(3):
+            m[j, a] = Kinv[a, 0] * p[j, 0] + Kinv[a, 1] * p[j, 1] + Kinv[a, 2]
+            ms[j, a] = Kinv[a, 0] * p_star[j, 0] + Kinv[a, 1] * p_star[j, 1] + Kinv[a, 2]
+    H = _mm3(_mm3(Kinv, G), K)
+    s1 = svd3(H)[1][1]
+    sign = 0.0
+    for j in range(N):
+        for a in range(3):
+            sign += m[j, a] * (H[a, 0] * ms[j, 0] + H[a, 1] * ms[j, 1] + H[a, 2] * ms[j, 2])
+    scale = (1.0 if sign >= 0 else -1.0) / s1
+    for a in range(3):
+        for b in range(3):
+            H[a, b] *= scale
+    m_ref, ms_ref = np.empty((3, 3)), np.empty((3, 3))
+    for r in range(3):
+        for a in range(3):
+            m_ref[r, a], ms_ref[r, a] = m[ref[r], a], ms[ref[r], a]
+    Rs, ts, ns, count = decompose(H, m_ref, ms_ref)
+    best = 0
+    if use_prior:
+        best_d = -np.inf
+        for k in range(count):
+            d = ns[k, 0] * normal_prior[0] + ns[k, 1] * normal_prior[1] + ns[k, 2] * normal_prior[2]
+            if d > best_d:
+                best, best_d = k, d
+    else:
+        best = _nearest(Rs, ts, ns, count, R0, t0, n0)
+    r = _det3(H)
+    for a in range(3):
+        for b in range(3):
+            out_Rtn[a, b] = Rs[best, a, b]
+            out_H[a, b] = H[a, b]
+        out_Rtn[3, a], out_Rtn[4, a] = ts[best, a], ns[best, a]
+    nc = np.empty(3)
+    for a in range(3):
+        nc[a] = Rs[best, a, 0] * ns[best, 0] + Rs[best, a, 1] * ns[best, 1] + Rs[best, a, 2] * ns[best, 2]
+    for j in range(N):
+        out_rho[j] = r * (ms[j, 0] * ns[best, 0] + ms[j, 1] * ns[best, 1] + ms[j, 2] * ns[best, 2]) / (
+            m[j, 0] * nc[0] + m[j, 1] * nc[1] + m[j, 2] * nc[2])
+    return rms

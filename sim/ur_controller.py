@@ -39,6 +39,7 @@ import collections
 import dataclasses
 import json
 import math
+import operator
 import os
 import re
 import select
@@ -61,6 +62,7 @@ _QUICKACK = getattr(socket, "TCP_QUICKACK", None)
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 _TIMESPEC = struct.Struct("@qq")
 _ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size)
+_TIMESPEC_SIZE, _SOL_SOCKET = _TIMESPEC.size, socket.SOL_SOCKET
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT, CONTROL_PORT = 30004, 29999, 30003, 30100
 PRIMARY_PORT, SECONDARY_PORT = 30001, 30002  # accept programs as the script port (no state stream)
 
@@ -91,6 +93,7 @@ JOINT_MODES = ("speedj", "servoj", "movej", "stopj")
 SINGULARITY_SIGMA = 0.005  # smallest singular value of the Jacobian below which Cartesian motion stops
 SIGMA_EVERY = 5  # cycles between two singular value checks (10 ms at 500 Hz)
 COMFORT_SIGMA = 0.2  # EmulatorProcess picks a larger arm when the start pose is closer than this to a singularity
+MAX_STEP_S = 0.05  # the longest time step of the motion (a cycle later than this after the last: a stall)
 HOME_Q = (np.pi, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0)  # the start q: the IK solution nearest this
 
 def _default_value(rtde_type: str):
@@ -129,17 +132,6 @@ def _input_plan(names: tuple) -> tuple:
     return plan
 
 
-def _small_rotation_vector(R) -> list[float]:
-    """theta u of a rotation far from pi (the cycle's tracking error; three rows of floats): from its
-    antisymmetric part."""
-    sx, sy, sz = 0.5 * (R[2][1] - R[1][2]), 0.5 * (R[0][2] - R[2][0]), 0.5 * (R[1][0] - R[0][1])
-    s = math.sqrt(sx * sx + sy * sy + sz * sz)
-    if s < 1e-12:
-        return [sx, sy, sz]
-    k = math.atan2(s, 0.5 * (R[0][0] + R[1][1] + R[2][2] - 1.0)) / s
-    return [sx * k, sy * k, sz * k]
-
-
 def _limit_change(cur: tuple, target: tuple, max_step: float) -> tuple:
     """cur moved towards target by at most max_step (norm), as sim.arm's ramp, for 3 floats."""
     d0, d1, d2 = target[0] - cur[0], target[1] - cur[1], target[2] - cur[2]
@@ -150,6 +142,7 @@ def _limit_change(cur: tuple, target: tuple, max_step: float) -> tuple:
     return (cur[0] + d0 * k, cur[1] + d1 * k, cur[2] + d2 * k)
 
 
+_TINY = 1e-12  # a tracking error below this (m, rad) in every component is none
 _ZERO3 = (0.0, 0.0, 0.0)
 _ZERO6 = (0.0,) * 6
 
@@ -243,9 +236,11 @@ class CartesianReference:
             raise ValueError(f"CartesianReference.step: dt must be finite and > 0, got {dt}")
         if self._pending is not None:
             (self._target_v, self._target_w), self._pending = self._pending, None
-        lim = self.limits
-        v = self.v = _limit_change(self.v, self._target_v, lim.max_linear_accel * dt)
-        w = self.w = _limit_change(self.w, self._target_w, lim.max_angular_accel * dt)
+        v, w = self.v, self.w
+        if v != self._target_v:  # at the commanded twist (speedL's steady state) there is nothing to ramp
+            v = self.v = _limit_change(v, self._target_v, self.limits.max_linear_accel * dt)
+        if w != self._target_w:
+            w = self.w = _limit_change(w, self._target_w, self.limits.max_angular_accel * dt)
         if v is not _ZERO3:
             p = self.p
             self.p = (p[0] + v[0] * dt, p[1] + v[1] * dt, p[2] + v[2] * dt)
@@ -330,6 +325,7 @@ class ControllerState:
         self.pstop_cooldown_s = pstop_cooldown_s
         self.t0 = time.monotonic()
         self.timestamp = 0.0
+        self.clock_lost_s = 0.0  # motion time not integrated: a moving arm's cycles more than MAX_STEP_S apart
         self.robot_mode = RobotMode.RUNNING
         self.safety_mode = SafetyMode.NORMAL
         self.runtime_state = RuntimeState.STOPPED
@@ -559,11 +555,16 @@ class ControllerState:
         return bits
 
     def tcp_pose(self) -> list[float]:
+        return list(self._tcp_pose_tuple())
+
+    def _tcp_pose_tuple(self) -> tuple:
+        """The TCP pose (x, y, z, rx, ry rz) of the current q and TCP offset, kept until either changes."""
         self._kin()
         if self._pose is None:
-            # to 1e-12 (and no -0.0): FK of the IK of a round pose gives it back, not 1e-17 beside it
-            self._pose = [round(x, 12) + 0.0 for x in (*self._p, *urk.rotation_vector(self._R))]
-        return list(self._pose)
+            # to 1e-12 (and no -0.0: round() gives an int, 0 / 1e12 is +0.0): FK of the IK of a round pose
+            # gives it back, not 1e-17 beside it; x * 1e12 is exact enough below 1e3 m (round(x, 12) costs 5x)
+            self._pose = tuple([round(x * 1e12) / 1e12 for x in (*self._p, *urk.rotation_vector(self._R))])
+        return self._pose
 
     def tcp_twist(self) -> np.ndarray:
         if self.mode in JOINT_MODES:
@@ -571,11 +572,26 @@ class ControllerState:
         return self.arm.twist * self.slider
 
     def tcp_twist_list(self) -> list[float]:
-        """tcp_twist() as floats (the output packers' form)."""
+        """tcp_twist() as floats."""
         if self.mode in JOINT_MODES:
             return (self.jacobian() @ self.qd * self.slider).tolist()
         k = self.slider
         return [x * k for x in self.arm.v + self.arm.w]
+
+    def motion_outputs(self) -> tuple:
+        """(TCP pose, TCP twist, qd) after the speed slider, as sequences of floats: what the output
+        packers read of the motion, in one call."""
+        k = self.slider
+        if self.mode in JOINT_MODES:
+            tw = (self.jacobian() @ self.qd * k).tolist()
+        else:
+            tw = self.arm.v + self.arm.w
+            if k != 1.0:
+                tw = [x * k for x in tw]
+        pose = self._pose  # _tcp_pose_tuple(), its cache checked here
+        if pose is None or self._kin_q is not self._q or self._kin_tcp is not self.T_flange_tcp:
+            pose = self._tcp_pose_tuple()
+        return pose, tw, (self._qd if k == 1.0 else [x * k for x in self._qd])
 
     # --- async operations (the script's write_async_progress_register) -------------------------
     def write_async(self, value: int) -> None:
@@ -670,7 +686,11 @@ class ControllerState:
         if self.runtime_state != RuntimeState.PLAYING or self.sync_pending:
             return  # a synchronous move is executing: the script is inside process_cmd
         cmd = self.in_int[self.reg]
-        if cmd in RT_COMMANDS:
+        if cmd == CMD_SPEEDL:  # every cycle while a client streams speedL: no dispatch
+            self._speedl()
+            if self.runtime_state == RuntimeState.PLAYING:
+                self.out_int[self.reg] = 1
+        elif cmd in RT_COMMANDS:
             self.process(cmd)
             if self.runtime_state == RuntimeState.PLAYING:
                 self.out_int[self.reg] = 1
@@ -689,19 +709,14 @@ class ControllerState:
 
     def process(self, cmd: int) -> bool:
         """Execute one command; returns True when it is done at once."""
+        if cmd == CMD_SPEEDL:
+            self._speedl()
+            return True
         r = self.reg
         d = self.in_double[r:r + 24]
         async_flag = self.in_int[r + 1] == 1
         self.counts[_CMD_COUNT_KEYS[cmd] if 0 <= cmd < 256 else f"cmd_{cmd}"] += 1
-        if cmd == CMD_SPEEDL:
-            self.arm.limits = self.accel_limits(d[6] if d[6] > 0 else 0.25)
-            self._enter_cartesian("speed")
-            self.arm.speed_base(d[0:6])
-            if any(d[0:6]):
-                self.last_motion_cmd_ns = time.monotonic_ns()
-            else:
-                self._mark_stop_cmd()
-        elif cmd == CMD_SERVOL:
+        if cmd == CMD_SERVOL:
             self._enter_cartesian("servo")
             self.servo = (T_from_ur_pose(d[0:6]), d[8], d[9], d[10])
         elif cmd in (CMD_MOVEL, CMD_MOVEL_FK):
@@ -779,6 +794,22 @@ class ControllerState:
             self.refuse(REFUSED.get(cmd, f"command {cmd}"))
             return False
         return True
+
+    def _speedl(self) -> None:
+        """speedL(xd, acceleration): the Cartesian reference's commanded twist (process()'s, run directly
+        by script_cycle every cycle while a client streams it)."""
+        r = self.reg
+        twist = self.in_double[r:r + 6]
+        a = self.in_double[r + 6]
+        self.counts["cmd_10"] += 1
+        self.arm.limits = self.accel_limits(a if a > 0 else 0.25)
+        if self.mode != "speed":  # in speed mode no servo, move or path target is set
+            self._enter_cartesian("speed")
+        self.arm.speed_base(twist)
+        if any(twist):
+            self.last_motion_cmd_ns = time.monotonic_ns()
+        else:
+            self._mark_stop_cmd()
 
     def _reachable(self, T_t: np.ndarray, what: str) -> bool:
         if self.ik(T_t) is None:
@@ -935,13 +966,20 @@ class ControllerState:
         if self.mode == "idle" and not self._ref_moving and not any(self._qd):
             return  # at rest: the joints are where the reference is
         self._kin()
-        p, R = self._p, self._R
-        pr, Rr = self.arm.p, self.arm.R
-        (u0, u1, u2), (v0, v1, v2), (w0, w1, w2) = R
-        E = [(a[0] * u0 + a[1] * u1 + a[2] * u2, a[0] * v0 + a[1] * v1 + a[2] * v2, a[0] * w0 + a[1] * w1 + a[2] * w2)
-             for a in Rr]  # R_ref R^T
-        e = [pr[0] - p[0], pr[1] - p[1], pr[2] - p[2], *_small_rotation_vector(E)]
-        if not any(abs(x) > 1e-12 for x in e):
+        p = self._p
+        pr, ((a0, a1, a2), (b0, b1, b2), (c0, c1, c2)) = self.arm.p, self.arm.R
+        (u0, u1, u2), (v0, v1, v2), (w0, w1, w2) = self._R
+        # the rotation error E = R_ref R^T and its theta u from E's antisymmetric part (E is far from pi)
+        sx = 0.5 * ((c0 * v0 + c1 * v1 + c2 * v2) - (b0 * w0 + b1 * w1 + b2 * w2))
+        sy = 0.5 * ((a0 * w0 + a1 * w1 + a2 * w2) - (c0 * u0 + c1 * u1 + c2 * u2))
+        sz = 0.5 * ((b0 * u0 + b1 * u1 + b2 * u2) - (a0 * v0 + a1 * v1 + a2 * v2))
+        sn = math.sqrt(sx * sx + sy * sy + sz * sz)
+        if sn >= 1e-12:
+            k = math.atan2(sn, 0.5 * ((a0 * u0 + a1 * u1 + a2 * u2) + (b0 * v0 + b1 * v1 + b2 * v2)
+                                      + (c0 * w0 + c1 * w1 + c2 * w2) - 1.0)) / sn
+            sx, sy, sz = sx * k, sy * k, sz * k
+        e = (pr[0] - p[0], pr[1] - p[1], pr[2] - p[2], sx, sy, sz)
+        if not any(map(_TINY.__lt__, map(abs, e))):  # every |e_i| <= 1e-12 (a NaN is not above it either)
             if any(self._qd):
                 self.qd = _ZERO6
             return
@@ -960,18 +998,26 @@ class ControllerState:
             self._ref_at_tcp()
             self.stop_program("close to a singularity (singular Jacobian)")
             return
-        ratio = max([abs(x) / (dt * v) for x, v in zip(dq, self._vmax_f)])
         q = self._q
-        if ratio > 1.0:
-            # the joints cannot follow (near a singularity): slow down as the controller does, the
-            # joints at their speed limit and the Cartesian reference restarted from rest at the TCP
-            k = ratio * 1.0001  # just inside the limit _advance checks
-            dq = [x / k for x in dq]
-            self._advance(tuple([a + b for a, b in zip(q, dq)]), tuple([x / dt for x in dq]))
-            self._ref_at_tcp()
-            self.counts["joint_speed_scaled"] += 1
+        qd = tuple([x / dt for x in dq])
+        if all(map(operator.le, map(abs, qd), self._vmax_f)):  # False for NaN
+            q_new = tuple(map(operator.add, q, dq))
+            if all(map(operator.le, map(abs, q_new), self._qmax_f)):
+                self._q, self._qd = q_new, qd  # _advance's check, done
+            else:
+                self._advance(q_new, qd)  # a protective stop
             return
-        self._advance(tuple([a + b for a, b in zip(q, dq)]), tuple([x / dt for x in dq]))
+        ratio = max(map(operator.truediv, map(abs, qd), self._vmax_f))
+        if not ratio < math.inf:  # NaN or inf
+            self._advance(tuple(map(operator.add, q, dq)), qd)  # a protective stop
+            return
+        # the joints cannot follow (near a singularity): slow down as the controller does, the joints at
+        # their speed limit and the Cartesian reference restarted from rest at the TCP
+        k = ratio * 1.0001  # just inside the limit _advance checks
+        dq = [x / k for x in dq]
+        self._advance(tuple(map(operator.add, q, dq)), tuple([x / dt for x in dq]))
+        self._ref_at_tcp()
+        self.counts["joint_speed_scaled"] += 1
 
     def _smallest_singular_value_if_low(self) -> float | None:
         """The Jacobian's smallest singular value, or None when it certainly is not below
@@ -995,8 +1041,8 @@ class ControllerState:
         """Accept the new joint values unless they break a limit (then a protective stop, as a UR)."""
         if isinstance(q_new, np.ndarray):
             q_new, qd = tuple(q_new.tolist()), tuple(np.asarray(qd, dtype=float).tolist())
-        if all([abs(x) <= v for x, v in zip(qd, self._vmax_f)]) and \
-                all([abs(x) <= v for x, v in zip(q_new, self._qmax_f)]):  # False for NaN
+        if all(map(operator.le, map(abs, qd), self._vmax_f)) and \
+                all(map(operator.le, map(abs, q_new), self._qmax_f)):  # False for NaN
             self._q, self._qd = q_new, qd
             return
         m = self.model
@@ -1059,7 +1105,11 @@ class ControllerState:
     def tick(self) -> None:
         now = time.monotonic()
         new_ts = now - self.t0
-        dt = min(max(new_ts - self.timestamp, 1e-6), 0.05)
+        dt = max(new_ts - self.timestamp, 1e-6)
+        if dt > MAX_STEP_S:  # the process stalled: the motion does not jump (the time a moving arm lost counts)
+            if self.arm.moving or any(self._qd):
+                self.clock_lost_s += dt - MAX_STEP_S
+            dt = MAX_STEP_S
         self.timestamp = new_ts
         if self.freeze_mode and self.freeze_until and now >= self.freeze_until:
             self.freeze_mode, self.frozen_values = "", None
@@ -1071,6 +1121,18 @@ class ControllerState:
         self.script_cycle()
         if self.slider > 0:
             self.motion_cycle(dt * self.slider)  # the speed slider scales the time of every motion
+
+    def output_key(self) -> tuple:
+        """What the outputs depend on besides the timestamp, T_flange_tcp (compared by identity: it is
+        replaced, never changed in place) and output_lists(): equal keys, equal outputs."""
+        arm = self.arm
+        return (self, self._q, self._qd, arm.v, arm.w, self.mode, self.slider, self.robot_mode,
+                self.safety_mode, self.runtime_state, self.estop, self.std_do, self.conf_do, self.tool_do,
+                self.digital_in, self.payload, self.in_bits)
+
+    def output_lists(self) -> list:
+        """The lists the outputs read, changed in place (registers, analog IO)."""
+        return [self.out_int, self.out_double, self.in_int, self.in_double, self.analog_out, self.analog_in]
 
     def output_values(self) -> dict:
         pose = self.tcp_pose()
@@ -1112,7 +1174,7 @@ class ControllerState:
 
     def public_state(self) -> dict:
         return {
-            "timestamp": self.timestamp,
+            "timestamp": self.timestamp, "clock_lost_s": self.clock_lost_s,
             "tcp_pose": self.tcp_pose(),
             "tcp_twist": list(self.tcp_twist()),
             "T_base_tcp": self.fk().tolist(),
@@ -1134,8 +1196,8 @@ class ControllerState:
 # package when the recipe needs them): the same values as ControllerState.output_values() (the tests
 # compare the bytes for every output), without building the whole table of ~300 outputs every cycle.
 # An output not listed has no model behind it and keeps its default (zero) value.
-_PACK_LOCALS = {"pose": "pose = s.tcp_pose()", "tw": "tw = s.tcp_twist_list()", "q": "q = s._q",
-                "qd": "qd = [x * s.slider for x in s._qd]"}
+_PACK_MOTION = ("pose", "tw", "qd")  # the locals from ControllerState.motion_outputs()
+_PACK_LOCALS = {"q": "q = s._q"}
 _OUTPUT_EXPRESSIONS = {
     "timestamp": "s.timestamp",
     "actual_TCP_pose": "*pose", "target_TCP_pose": "*pose", "actual_TCP_speed": "*tw", "target_TCP_speed": "*tw",
@@ -1145,7 +1207,10 @@ _OUTPUT_EXPRESSIONS = {
     "actual_joint_voltage": "*((48.0,) * 6 if s.robot_mode >= IDLE else (0.0,) * 6)",
     "robot_mode": "s.robot_mode", "safety_mode": "s.safety_mode", "safety_status": "s.safety_mode",
     "runtime_state": "s.runtime_state",
-    "robot_status_bits": "s.robot_status_bits()", "safety_status_bits": "s.safety_status_bits()",
+    # ControllerState.robot_status_bits() / safety_status_bits() written out (no call per package)
+    "robot_status_bits": "((1 if s.robot_mode >= IDLE else 0) | (2 if s.runtime_state == PLAYING else 0))",
+    "safety_status_bits": "((NORMAL_BIT if s.safety_mode == NORMAL else PSTOP_BIT if s.safety_mode == PSTOP"
+                          " else 0) | (ESTOP_BITS if s.estop else 0))",
     "speed_scaling": "s.slider", "target_speed_fraction": "s.slider",
     "actual_main_voltage": "48.0", "actual_robot_voltage": "(48.0 if s.robot_mode >= IDLE else 0.0)",
     "actual_execution_time": "0.3",
@@ -1164,19 +1229,60 @@ _OUTPUT_EXPRESSIONS = {
 _packers: dict[tuple, object] = {}
 
 
-def output_packer(recipe: rp.Recipe):
-    """A function of the ControllerState returning the recipe's whole data package (header included),
-    as ``recipe.pack_outputs(state.output_values())`` would, in one struct.pack. Built once per list of
-    names (generated source: one expression per output)."""
+_TIMESTAMP = struct.Struct(">d")
+
+
+class OutputPacker:
+    """Packs a recipe's data package from the ControllerState (header included), as
+    ``recipe.pack_outputs(state.output_values())`` would: a compiled function (one struct.pack), and
+    the last package kept: while nothing the outputs depend on has changed since the cycle before (the
+    state's ``output_key()`` and its register / analog lists), only the timestamp is written into a
+    copy of it. One per connection."""
+
+    def __init__(self, recipe: rp.Recipe) -> None:
+        self.fn, self.timestamp_offsets, self.keeps = _compiled_packer(recipe)
+        self._q = self._key = self._tcp = self._lists = self._data = None
+
+    def __call__(self, s: "ControllerState") -> bytes:
+        if not self.keeps:  # no motion output (ur-rtde's control interface): packing is cheaper than checking
+            return self.fn(s)
+        if s._q is not self._q:  # the arm moved (the common case while it does): nothing to keep
+            self._q, self._key, self._lists = s._q, None, None
+            return self.fn(s)
+        key, lists, tcp = s.output_key(), s.output_lists(), s.T_flange_tcp
+        if self._lists is not None and key == self._key and tcp is self._tcp and lists == self._lists:
+            data = bytearray(self._data)
+            for off in self.timestamp_offsets:
+                _TIMESTAMP.pack_into(data, off, s.timestamp)
+            return bytes(data)
+        data = self.fn(s)
+        # keep it when the state stood still since the last cycle (it may again); a moving arm changes q
+        # every cycle: nothing is copied then
+        self._lists = [list(x) for x in lists] if key == self._key and tcp is self._tcp else None
+        self._key, self._tcp, self._data = key, tcp, data
+        return data
+
+
+def output_packer(recipe: rp.Recipe) -> OutputPacker:
+    """The packer of a recipe (see :class:`OutputPacker`)."""
+    return OutputPacker(recipe)
+
+
+def _compiled_packer(recipe: rp.Recipe) -> tuple:
+    """(function of the ControllerState returning the whole data package, offsets of the timestamp in
+    it, whether it reads the motion (worth keeping while the state stands still)): one struct.pack of one
+    expression per output (generated source), built once per list of names."""
     key = (recipe.id, tuple(recipe.names))
     fn = _packers.get(key)
     if fn is not None:
         return fn
     if not recipe.valid:
         raise ValueError(f"recipe with unknown outputs: {recipe.names}")
-    args, needs, fmt = [], set(), ">HBB"
+    args, needs, fmt, stamps = [], set(), ">HBB", []
     for name in recipe.names:
         f = rp.TYPE_FORMATS[rp.OUTPUTS[name]]
+        if name == "timestamp":
+            stamps.append(struct.calcsize(fmt))
         expr = _OUTPUT_EXPRESSIONS.get(name)
         if expr is None:  # a constant: the output's default
             value = _DEFAULT_OUTPUTS[name]
@@ -1184,18 +1290,23 @@ def output_packer(recipe: rp.Recipe):
                 fmt += f"{struct.calcsize('>' + f)}x"
                 continue
             expr = "*" + repr(tuple(value)) if isinstance(value, tuple) else repr(value)
-        needs |= {k for k in _PACK_LOCALS if re.search(rf"\*{k}\b", expr)}
+        needs |= {k for k in (*_PACK_LOCALS, *_PACK_MOTION) if re.search(rf"\*{k}\b", expr)}
         args.append(expr)
         fmt += f
     packer = struct.Struct(fmt)
     assert packer.size == recipe.struct.size + 3  # the header (3 bytes) + the recipe's layout
-    lines = ["def pack(s):"] + [f"    {_PACK_LOCALS[k]}" for k in sorted(needs)]
+    lines = ["def pack(s):"] + [f"    {_PACK_LOCALS[k]}" for k in sorted(needs) if k in _PACK_LOCALS]
+    if needs & set(_PACK_MOTION):
+        lines.append(f"    {', '.join(_PACK_MOTION)} = s.motion_outputs()")
     lines.append(f"    return _S.pack({packer.size}, {rp.DATA_PACKAGE}, {recipe.id}, {', '.join(args)})")
-    ns = {"_S": packer, "RUNNING": int(RobotMode.RUNNING), "IDLE": int(RobotMode.IDLE)}
+    ns = {"_S": packer, "RUNNING": int(RobotMode.RUNNING), "IDLE": int(RobotMode.IDLE),
+          "PLAYING": int(RuntimeState.PLAYING), "NORMAL": int(SafetyMode.NORMAL),
+          "PSTOP": int(SafetyMode.PROTECTIVE_STOP), "NORMAL_BIT": _BIT_NORMAL, "PSTOP_BIT": _BIT_PROTECTIVE,
+          "ESTOP_BITS": _BITS_ESTOP}
     exec(compile("\n".join(lines), f"<output packer {recipe.id}>", "exec"), ns)  # noqa: S102 - our own table
     if len(_packers) > 256:
         _packers.clear()
-    fn = _packers[key] = ns["pack"]
+    fn = _packers[key] = (ns["pack"], tuple(stamps), bool(needs))
     return fn
 
 
@@ -1274,8 +1385,19 @@ class RTDEConnection:
 
     # --- writing -------------------------------------------------------------------------------
     def enqueue(self, data: bytes) -> None:
-        self.queue.append(data)
-        self.flush()
+        if self._sending or self.queue or not self.alive:
+            self.queue.append(data)
+            self.flush()
+            return
+        try:  # nothing waiting (the common case): straight to the socket
+            n = self.sock.send(data)
+        except (BlockingIOError, InterruptedError):
+            n = 0
+        except OSError:
+            self.close()
+            return
+        if n < len(data):
+            self._sending = data[n:]  # the rest goes first (flush)
 
     def wants_write(self) -> bool:
         return bool(self._sending or self.queue)
@@ -1305,7 +1427,7 @@ class RTDEConnection:
             if self._stamps:
                 n, anc, _flags, _addr = self.sock.recvmsg_into(self._rbufs, _ANC_SIZE)
                 for level, kind, data in anc:
-                    if kind == _SO_TIMESTAMPNS and level == socket.SOL_SOCKET and len(data) >= _TIMESPEC.size:
+                    if kind == _SO_TIMESTAMPNS and level == _SOL_SOCKET and len(data) >= _TIMESPEC_SIZE:
                         sec, nsec = _TIMESPEC.unpack_from(data)
                         arrived = sec + nsec * 1e-9 - (time.time() - time.monotonic())
             else:
@@ -1328,6 +1450,21 @@ class RTDEConnection:
             except OSError:
                 pass
         buf = self._inbuf
+        if not buf and n >= 3:
+            size, ptype = rp.HEADER.unpack_from(self._rbuf)
+            if size == n:  # one whole package, nothing left over (a client's package of the cycle)
+                payload = bytes(self._rview[3:n])
+                last, cs = self._last_input, self.ctrl.state
+                if last is not None and ptype == rp.DATA_PACKAGE and last[0] == payload:
+                    with cs.lock:  # _handle's repeated package, without its dispatch
+                        if last[1] == cs.input_seq:
+                            cs.repeat_inputs(last[2], self._arrived)
+                            return
+                try:
+                    self._handle(ptype, payload)
+                except (struct.error, IndexError):
+                    self.close()
+                return
         buf += self._rview[:n]
         while len(buf) >= 3 and self.alive:
             size, ptype = rp.HEADER.unpack_from(buf)
@@ -1402,6 +1539,8 @@ class Controller:
         self.control_port = control_port
         self.ticks = 0
         self.tick_times: collections.deque = collections.deque(maxlen=20000)  # cycle start times
+        self._polled: list = []  # the streaming connections of _poll (see _poll_conns)
+        self._poll, self._poll_fds = select.poll(), {}
         self.cpu_mark = (time.monotonic(), time.process_time())
 
     # --- listeners ---------------------------------------------------------------------------
@@ -1705,10 +1844,13 @@ class Controller:
             with w.lock:
                 arr = np.array(w.speedl_arrivals)
             out = {"ok": True, "count": int(arr.size)}
+            if arr.size:  # the first and last arrival (monotonic s)
+                out.update(first=float(arr[0]), last=float(arr[-1]))
             if arr.size > 2:
                 p = np.diff(arr) * 1e3
-                out.update(mean_ms=float(p.mean()), std_ms=float(p.std()), p99_ms=float(np.percentile(p, 99)),
-                           max_ms=float(p.max()), rate_hz=float((arr.size - 1) / (arr[-1] - arr[0])))
+                out.update(mean_ms=float(p.mean()), std_ms=float(p.std()), p50_ms=float(np.percentile(p, 50)),
+                           p99_ms=float(np.percentile(p, 99)), max_ms=float(p.max()),
+                           rate_hz=float((arr.size - 1) / (arr[-1] - arr[0])))
             return out
         if cmd == "reset_stats":
             with w.lock:
@@ -1724,7 +1866,8 @@ class Controller:
                    "cpu_share": (time.process_time() - cpu0) / max(time.monotonic() - wall0, 1e-9)}
             if t.size > 2:
                 p = np.diff(t) * 1e3
-                out.update(mean_ms=float(p.mean()), p99_ms=float(np.percentile(p, 99)), max_ms=float(p.max()))
+                out.update(mean_ms=float(p.mean()), p50_ms=float(np.percentile(p, 50)),
+                           p99_ms=float(np.percentile(p, 99)), max_ms=float(p.max()))
             return out
         if cmd == "quit":
             self.running = False
@@ -1787,13 +1930,19 @@ class Controller:
                     if deadline - time.monotonic() < -0.1:
                         deadline = time.monotonic()  # fell far behind: resynchronise
                     continue
+                for c in self.rtde_conns:  # the common case: every client streaming, nothing left to write
+                    if not c.alive or not c.setup_done or c._sending or c.queue:
+                        break
+                else:
+                    time.sleep(min(delay, 0.01))  # cheaper than select() (its wake-up costs twice as much)
+                    continue
                 if not all(c.alive for c in self.rtde_conns):
                     self.rtde_conns = [c for c in self.rtde_conns if c.alive]
                 conns = self.rtde_conns
                 setup = [c for c in conns if not c.setup_done]
                 writes = [c for c in conns if c.wants_write()]
                 if not setup and not writes:
-                    time.sleep(min(delay, 0.01))  # cheaper than select() (its wake-up costs twice as much)
+                    time.sleep(min(delay, 0.01))  # (the dead ones pruned)
                     continue
                 readable, writable, _ = select.select(setup, writes, [], min(delay, 0.01))
                 for c in readable:
@@ -1822,12 +1971,18 @@ class Controller:
         streaming = [c for c in self.rtde_conns if c.setup_done and c.alive]
         w = self.state
         packages = []
+        n = self.ticks + 1
         with w.lock:
             if streaming:  # what the clients sent since the last cycle
-                for c in select.select(streaming, [], [], 0)[0]:
-                    c.on_readable()
-            n = self.ticks + 1
-            conns = [c for c in streaming if c.alive and c.started and c.packer is not None and n % c.decimation == 0]
+                if streaming != self._polled:
+                    self._poll_conns(streaming)
+                conn_of = self._poll_fds
+                for fd, _ev in self._poll.poll(0):
+                    c = conn_of[fd]
+                    if c.alive:
+                        c.on_readable()
+            conns = [c for c in streaming if c.started and c.alive and c.packer is not None
+                     and (c.decimation == 1 or n % c.decimation == 0)]
             w.tick()
             if conns and w.freeze_mode != "silent":
                 frozen = None
@@ -1844,6 +1999,17 @@ class Controller:
         self.ticks = n
         for c, data in packages:
             c.enqueue(data)
+
+    def _poll_conns(self, conns: list) -> None:
+        """A poll object for these connections (rebuilt when the list of streaming clients changes: a
+        closed one leaves it, so a reused descriptor number is never another's)."""
+        self._poll = select.poll()
+        self._poll_fds = {}
+        for c in conns:
+            fd = c.fileno()
+            self._poll.register(fd, select.POLLIN)
+            self._poll_fds[fd] = c
+        self._polled = list(conns)
 
 
 # --- helpers for tests and benchmarks: run an emulator as a child process --------------------

@@ -726,6 +726,7 @@ def test_compiled_estimator_matches_the_numpy_reference(kind, monkeypatch):
     rng = np.random.default_rng(50)
     tol = 1e-6 if kind == "generic" else 0.05
     errs = {True: [], False: []}
+    models = set()
     for i in range(12):
         s = random_sample(kind, 16, rng)
         noise = (1.0, 0.2, 0.02)[i % 3]
@@ -738,6 +739,7 @@ def test_compiled_estimator_matches_the_numpy_reference(kind, monkeypatch):
         for a, b in zip(out[True], out[False]):
             assert rotation_error_deg(a.R, b.R) < tol, (i, noise)
             assert a.info.get("model") == b.info.get("model")
+            models.add(a.info.get("model"))
         for c in (True, False):
             errs[c].append(rotation_error_deg(out[c][0].R, s.R))
         p2 = s.p + rng.normal(0, noise, s.p.shape)
@@ -749,6 +751,34 @@ def test_compiled_estimator_matches_the_numpy_reference(kind, monkeypatch):
                                                        refine=refine)
             assert rotation_error_deg(loop[True].R, loop[False].R) < tol
             assert loop[True].info["disambiguation"] == loop[False].info["disambiguation"]
+            assert loop[True].info.get("model") == loop[False].info.get("model")
+            models.add(loop[True].info.get("model"))
             if kind == "generic":
                 assert np.allclose(loop[True].rho(), loop[False].rho(), rtol=1e-6)
     assert np.mean(errs[True]) <= 1.1 * np.mean(errs[False]) + 1e-9
+    if kind == "planar":  # the plane model's branch ran in both paths (and agreed, above)
+        assert "homography" in models, models
+
+
+@pytest.mark.parametrize("kind", ["planar", "generic", "pure_rotation"])
+def test_compiled_plane_model_matches_the_numpy_reference(kind, monkeypatch):
+    """servo.estimation._homography_model (the refinement's plane model) by homography_jit.plane_model
+    and by numpy: the same least-squares homography, so the same solution to rounding, chosen by the
+    normal prior (a first call) and nearest a previous solution (the servo loop)."""
+    from servocell.servo import estimation as est
+
+    rng = np.random.default_rng(51)
+    for _ in range(4):
+        s = random_sample(kind, int(rng.integers(8, 30)), rng)
+        p, ps = s.p + rng.normal(0, 0.5, s.p.shape), s.p_star + rng.normal(0, 0.5, s.p.shape)
+        d = estimate_displacement(p, ps, s.K, "hl")
+        for prior, near in ((d.n, None), (None, (d.R, d.t, d.n))):
+            out = {}
+            for compiled in (True, False):
+                monkeypatch.setattr(est, "COMPILED", compiled)
+                out[compiled] = est._homography_model(p, ps, s.K, d.reference, near, prior)
+            a, b = out[True], out[False]
+            assert a is not None and b is not None
+            for x, y in zip(a[:5], b[:5]):  # R, t, n, H, rho
+                assert np.allclose(x, y, rtol=1e-9, atol=1e-11)
+            assert a[5] == pytest.approx(b[5], rel=1e-9)

@@ -38,9 +38,9 @@ def emu():
 def test_receive_interface_default_outputs_and_rate(emu):
     r = run_client("""
         r = rtde_receive.RTDEReceiveInterface(host)
-        ts = []
-        t_end = time.monotonic() + 0.5
-        while time.monotonic() < t_end:
+        ts = [r.getTimestamp()]
+        t_end = time.monotonic() + 10.0
+        while ts[-1] - ts[0] < 0.5 and time.monotonic() < t_end:  # 0.5 s of the controller's time
             ts.append(r.getTimestamp()); time.sleep(0.001)
         print(json.dumps({"pose": r.getActualTCPPose(), "mode": r.getRobotMode(), "safety": r.getSafetyMode(),
                           "runtime": r.getRuntimeState(), "q": r.getActualQ(), "n": len(set(ts)),
@@ -50,9 +50,9 @@ def test_receive_interface_default_outputs_and_rate(emu):
     assert np.allclose(r["pose"], [0.4, 0.0, 0.4, 0.0, 3.14159, 0.0])
     assert (r["mode"], r["safety"], r["runtime"], r["pstop"], r["reg12"]) == (7, 1, 1, False, 0)
     assert len(r["q"]) == 6
-    # 500 Hz for a 5.x controller: about 250 distinct timestamps in 0.5 s
-    assert r["span"] == pytest.approx(0.5, abs=0.1)
-    assert r["n"] > 0.6 * 500 * r["span"]
+    # 500 Hz for a 5.x controller: about 250 distinct timestamps in 0.5 s (sampled every ms: most are seen)
+    assert r["span"] >= 0.5
+    assert 0.6 * 500 * r["span"] < r["n"] <= 500 * r["span"] + 2
 
 
 def test_unknown_output_is_not_found(emu):
@@ -87,28 +87,31 @@ def test_speedl_moves_the_arm_and_speedstop_stops_it(emu):
         c = rtde_control.RTDEControlInterface(host)
         p0 = r.getActualTCPPose()
         ok = True
-        t_start = time.monotonic()
         for i in range(250):                      # 0.5 s at 500 Hz
             t0 = c.initPeriod()
             ok &= c.speedL([0.04, -0.02, 0.0, 0.0, 0.0, 0.2], 2.0, 0.0)
             c.waitPeriod(t0)
         moving = r.getActualTCPSpeed()
-        elapsed = time.monotonic() - t_start
         stopped = c.speedStop(5.0)
         time.sleep(0.1)
         print(json.dumps({"ok": ok, "stopped": stopped, "moving": moving, "after": r.getActualTCPSpeed(),
-                          "p0": p0, "p1": r.getActualTCPPose(), "running": c.isProgramRunning(),
-                          "elapsed": elapsed}))
+                          "p0": p0, "p1": r.getActualTCPPose(), "running": c.isProgramRunning()}))
         c.stopScript()
         """, emu.host)
     assert r["ok"] and r["stopped"] and r["running"]
     assert np.allclose(r["moving"], [0.04, -0.02, 0, 0, 0, 0.2], atol=1e-6)
     assert np.allclose(r["after"], 0.0, atol=1e-9)
     d = np.array(r["p1"][:3]) - np.array(r["p0"][:3])
-    # the streaming time (+ the deceleration and the last read) at the commanded speed
-    T = r["elapsed"]
-    assert d[0] == pytest.approx(0.04 * T, rel=0.1, abs=1e-3) and d[1] == pytest.approx(-0.02 * T, rel=0.1, abs=1e-3)
-    st = emu.state()
+    # at the commanded speed from the first speedL to the speedStop, as the emulator saw them (the client's
+    # own clock would count its stalls under load), less the time a stalled emulator did not integrate
+    arrivals, st = emu.control("cmd_stats"), emu.state()
+    assert arrivals["count"] >= 200, arrivals
+    window = st["stop_cmd_ns"] * 1e-9 - arrivals["first"]  # 250 client periods of 2 ms at least
+    lost = st["clock_lost_s"]  # stalls of the emulator longer than a step while the arm moved
+    assert 0.45 < window < 10.0 and lost < 0.5 * window, (arrivals, st["stop_cmd_ns"], lost)
+    T = window - lost
+    assert d[0] == pytest.approx(0.04 * T, rel=0.03, abs=1e-3)
+    assert d[1] == pytest.approx(-0.02 * T, rel=0.03, abs=1e-3)
     assert st["counts"].get("cmd_10", 0) >= 200 and st["counts"].get("cmd_15", 0) == 1
 
 
@@ -279,14 +282,20 @@ def test_joint_space_truth_and_kinematics_calls(emu):
                "joints_ok": c.isJointsWithinSafetyLimits(q), "joints_bad": c.isJointsWithinSafetyLimits([7.0, 0, 0, 0, 0, 0]),
                "trans": c.poseTrans([0.1, 0.2, 0.3, 0, 0, 1.5707963], [0.1, 0, 0, 0, 0, 0]),
                "steady": c.isSteady()}
-        c.getActualToolFlangePose(); time.sleep(0.02)  # a real-time query: ur-rtde reads the registers at once,
-        out["flange"] = c.getActualToolFlangePose()   # the answer comes with the next cycle (as on a robot)
+        def until(read, ok, timeout=5.0):  # the value once ok(value), or the last one after timeout (a loaded
+            end = time.monotonic() + timeout  # machine delays the next package; a fixed sleep would flake)
+            v = read()
+            while not ok(v) and time.monotonic() < end:
+                time.sleep(0.01); v = read()
+            return v
+        c.getActualToolFlangePose()  # a real-time query: ur-rtde reads the registers at once;
+        # the answer comes with a later cycle (until then: the registers' last answer, poseTrans')
+        out["flange"] = until(c.getActualToolFlangePose, lambda v: v != out["trans"])
         out["set_tcp"] = c.setTcp([0.0, 0.0, 0.1, 0.0, 0.0, 0.0])
-        time.sleep(0.05)
-        out["tcp_offset"] = c.getTCPOffset(); out["tcp_after"] = r.getActualTCPPose(); out["q_after"] = r.getActualQ()
+        out["tcp_after"] = until(r.getActualTCPPose, lambda v: abs(v[2] - 0.3) < 1e-3)
+        out["tcp_offset"] = c.getTCPOffset(); out["q_after"] = r.getActualQ()
         out["payload_ok"] = c.setPayload(1.5, [0.0, 0.01, 0.05])
-        time.sleep(0.05)
-        out["payload"] = r.getPayload(); out["cog"] = r.getPayloadCog()
+        out["payload"] = until(r.getPayload, lambda v: v != 0.0); out["cog"] = r.getPayloadCog()
         print(json.dumps(out))
         c.stopScript()
         """, emu.host)
@@ -558,12 +567,15 @@ def test_output_packers_give_the_bytes_of_the_output_table_in_every_state():
 
     c = _playing_controller()
     recipes = _output_recipes()
+    packers = [output_packer(r) for r in recipes]  # kept, as a connection keeps its own
     seen = [set() for _ in recipes]
 
     def check(what):
-        for k, r in enumerate(recipes):
-            fast, ref = output_packer(r)(c), r.pack_outputs(c.output_values())
-            assert fast == ref, (what, r.names[:3])
+        for k, (r, pack) in enumerate(zip(recipes, packers)):
+            for _ in range(3):  # a fresh package, then the kept one with a new timestamp
+                fast, ref = pack(c), r.pack_outputs(c.output_values())
+                assert fast == ref, (what, r.names[:3])
+                c.timestamp += 0.002
             seen[k].add(fast[11:])  # after the header, the id and the timestamp
 
     check("playing, at rest")
@@ -852,3 +864,56 @@ def test_a_client_that_stops_reading_then_dies_does_not_stop_the_controller():
         ctrl.running = False
         loop.join(5.0)
     assert not loop.is_alive()
+
+
+def test_a_kept_package_is_never_sent_after_a_change():
+    """The packer keeps its last package while the state stands still: every single thing the outputs
+    depend on must make the next package a fresh one (the timestamp alone is written into the kept one)."""
+    from servocell.drivers.ur import RobotMode, RuntimeState, SafetyMode
+    from servocell.servo.geometry import T_from_ur_pose
+    from servocell.sim.ur_controller import output_packer
+
+    c = _playing_controller()
+    recipes = _output_recipes()
+    packers = [output_packer(r) for r in recipes]
+    assert [p.keeps for p in packers] == [True, False, True]
+
+    def setq(c):
+        c.set_q(c.q + 0.01)
+
+    def step_ref(c):  # the Cartesian reference moving (its twist), the joints not yet
+        c.arm.speed_base([0.01, 0, 0, 0, 0, 0.02])
+        c.arm.step(c.dt)
+
+    def setitem(attr, i, v):
+        return lambda c: getattr(c, attr).__setitem__(i, v)
+
+    changes = {
+        "q": setq, "qd": lambda c: setattr(c, "qd", [0.1, 0, 0, 0, 0, 0]), "reference twist": step_ref,
+        "TCP offset": lambda c: setattr(c, "T_flange_tcp", T_from_ur_pose([0, 0, 0.05, 0, 0, 0])),
+        "mode": lambda c: setattr(c, "mode", "speedj"), "slider": lambda c: setattr(c, "slider", 0.3),
+        "robot mode": lambda c: setattr(c, "robot_mode", RobotMode.IDLE),
+        "safety mode": lambda c: setattr(c, "safety_mode", SafetyMode.REDUCED),
+        "runtime state": lambda c: setattr(c, "runtime_state", RuntimeState.STOPPED),
+        "e-stop": lambda c: setattr(c, "estop", True),
+        "std_do": lambda c: setattr(c, "std_do", 3), "conf_do": lambda c: setattr(c, "conf_do", 5),
+        "tool_do": lambda c: setattr(c, "tool_do", 1), "digital_in": lambda c: setattr(c, "digital_in", 9),
+        "payload": lambda c: setattr(c, "payload", (2.0, (0.0, 0.0, 0.1), (0.0,) * 6)),
+        "input bits": lambda c: setattr(c, "in_bits", 1 << 40),
+        "out_int[2]": setitem("out_int", 2, 123), "out_int[12]": setitem("out_int", 12, -4),
+        "out_double[0]": setitem("out_double", 0, 0.5), "out_double[19]": setitem("out_double", 19, 1.5),
+        "in_int[5]": setitem("in_int", 5, 77), "in_double[40]": setitem("in_double", 40, -0.25),
+        "analog_out[1]": setitem("analog_out", 1, 0.9), "analog_in[0]": setitem("analog_in", 0, 3.3),
+    }
+    for what, change in changes.items():
+        for _ in range(3):  # standing still: the third package comes from the kept one
+            c.timestamp += 0.002
+            for r, pack in zip(recipes, packers):
+                assert pack(c) == r.pack_outputs(c.output_values()), (what, "before")
+        kept = [p._lists is not None for p in packers if p.keeps]  # not the control recipe: always packed
+        assert all(kept), what
+        change(c)
+        for r, pack in zip(recipes, packers):
+            assert pack(c) == r.pack_outputs(c.output_values()), what
+    everything = packers[2]
+    assert everything(c) != recipes[2].pack_outputs(_playing_controller().output_values())
