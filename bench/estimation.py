@@ -39,7 +39,7 @@ single_threaded_blas()  # as the servocell command runs the estimator: one BLAS 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from servocell.servo.estimation import EstimationError, estimate_displacement  # noqa: E402
+from servocell.servo.estimation import EstimationError, estimate_displacement, kernels_cached, warm_up  # noqa: E402
 from servocell.servo.geometry import angle_between_deg, rotation_error_deg  # noqa: E402
 from servocell.sim.two_view import SCENARIOS, random_sample  # noqa: E402
 
@@ -332,6 +332,10 @@ def main(argv=None) -> int:
     if args.refine_scenes < 1:
         ap.error("--refine-scenes must be >= 1")
     args.out.mkdir(parents=True, exist_ok=True)
+    cached = kernels_cached()
+    c0 = time.process_time()
+    print(f"estimator kernels: {'loaded from the cache' if cached else 'compiled (cold cache)'} in "
+          f"{warm_up():.1f} s ({time.process_time() - c0:.1f} s CPU)", file=sys.stderr, flush=True)
     if args.timing:
         print("\n## Targets (issue 16)\n\n- " + print_timing(args.timing_repeats, args.seed)[0])
         return 0

@@ -11,7 +11,8 @@ Optional sections read by ``servocell run`` (cell/runtime/plan.py, docs/runtime.
 
     [zenoh]           mode = "peer", host = "127.0.0.1", base_port = 17447, connect / listen, shared_memory
     [task]            kind = "points", desired = "taught.json" (real cell), teach_frames, move_away_frames
-    [servo]           z_star, gain, max_linear_speed, max_angular_speed, method, refine, converged_px, ...
+    [servo]           z_star, gain, max_linear_speed, max_angular_speed, method, refine, estimator_impl,
+                      converged_px, ...
     [lines]           the lines task: mu_u, mu_h, mu_l, activation, use_laser, laser_line = "laser_line.toml"
     [runtime]         arm_rate_hz, max_feature_age_s, max_data_age_s, camera_rate_hz, processes, ...
     [sim]             scenario, emulated arm (the UR controller emulator) and laser (pty firmware)
@@ -311,6 +312,7 @@ class ServoSection(_Strict):
     max_angular_speed: float = Field(default=POINTS_LAW.max_angular_speed, gt=0, le=3.2)
     method: Literal["hl", "vp", "el"] = POINTS_LAW.method
     refine: bool = POINTS_LAW.refine
+    estimator_impl: Literal["compiled", "numpy"] = POINTS_LAW.estimator_impl  # servo.estimation.set_implementation
     converged_px: float = Field(default=POINTS_LAW.converged_px, gt=0)
     converged_frames: int = Field(default=POINTS_LAW.converged_frames, ge=1)
     intrinsics: str | None = None  # K_hat file (real cell); the sim uses the scenario's, coarsened
@@ -337,7 +339,7 @@ class ServoSection(_Strict):
         return TwoHalfDParams(z_star_hat=self.z_star, gain=AdaptiveGain(*self.gain), method=self.method,
                               refine=self.refine, max_linear_speed=self.max_linear_speed,
                               max_angular_speed=self.max_angular_speed, converged_px=self.converged_px,
-                              converged_frames=self.converged_frames)
+                              converged_frames=self.converged_frames, estimator_impl=self.estimator_impl)
 
 
 class LinesSection(_Strict):

@@ -18,15 +18,19 @@ told apart with a second reference plane (the common solution wins) and the visi
 points; with ``previous`` (the last Displacement of the servo loop), its reference points are kept
 and the solution nearest to it is chosen, so the loop never jumps between solutions.
 
-``"hl"`` and the refinement run in compiled kernels (servo.homography_jit, servo.refine_jit; numba,
-compiled at import); the numpy functions of this module, servo.virtual_parallax and servo.refine
-are the reference they are tested against (``COMPILED = False`` runs them).
+``"hl"`` and the refinement run in compiled kernels (servo.homography_jit, servo.refine_jit; numba);
+the numpy functions of this module, servo.virtual_parallax and servo.refine are the reference they
+are tested against (``set_implementation("numpy")`` runs them). Nothing is compiled at import: the
+kernels compile at their first call, or load from numba's cache after the first run on a machine;
+:func:`warm_up` makes those first calls, so that a servo loop calls it before its first frame
+(:func:`kernels_cached` says whether it will compile).
 """
 
 from __future__ import annotations
 
 import functools
 import math
+import time
 from dataclasses import dataclass, field
 
 import cv2
@@ -35,7 +39,7 @@ from scipy.special import fdtri  # at import: scipy.stats took 0.7 s in the serv
 
 from servocell.servo import virtual_parallax as vpx
 from servocell.servo.geometry import cross3, homogeneous, rotation_angle, skew
-# at import, not in the servo's first frame: loads numba and the compiled refinement kernel
+# loads numba (nothing is compiled at import: warm_up)
 from servocell.servo.refine import LAMBDA_MIN, REASONS, W_FLOOR, lm_kernel, refine_two_view
 
 try:
@@ -78,8 +82,9 @@ WARM_DEPTH_RANGE = 3.0
 ROTATION_SKIP_FACTOR = 30.0
 ROTATION_REFIT_FRAMES = 10
 # The compiled kernels (servo.homography_jit, servo.refine_jit) when numba is there; False: the
-# numpy reference implementations (tests compare the two).
+# numpy reference implementations (tests compare the two; set_implementation).
 COMPILED = homography_jit is not None and lm_kernel is not None
+IMPLEMENTATIONS = ("compiled", "numpy")
 _NO_RAYS = np.zeros((0, 3))  # fit_models: start from the measured rays
 _EYE, _ZERO3 = np.eye(3), np.zeros(3)
 _DISAMBIGUATION = ("unique", "other_planes", "normal_prior")  # homography_jit's codes
@@ -337,15 +342,6 @@ def decompose_homography(H: np.ndarray, m_ref: np.ndarray, m_ref_star: np.ndarra
     return keep or sols  # numerical edge (n nearly parallel to the image plane): keep them all
 
 
-def _decompose(H, m_ref, m_ref_star):
-    """decompose_homography, by the compiled kernel when COMPILED."""
-    if not COMPILED:
-        return decompose_homography(H, m_ref, m_ref_star)
-    Rs, ts, ns, count = homography_jit.decompose(np.ascontiguousarray(H), np.ascontiguousarray(m_ref),
-                                                 np.ascontiguousarray(m_ref_star))
-    return [(Rs[k], ts[k], ns[k]) for k in range(count)]
-
-
 def rho_from_homography(H, R, t, n, m, m_star, on_plane=None) -> np.ndarray:
     return _rho_beta(H, R, t, n, m, m_star, on_plane)[0]
 
@@ -414,17 +410,6 @@ def _usable_diagonal(g) -> bool:
 
 
 def _collineation(method, p_h, ps_h, ref, info):
-    if method == "hl" and COMPILED:
-        G, G_alt, status, _ = homography_jit.hl_collineation(p_h, ps_h, np.asarray(ref, dtype=np.int64))
-        if status < 0:
-            if status == homography_jit.SINGULAR_G:
-                raise EstimationError(f"{method}: collineation is singular; points too degenerate")
-            raise np.linalg.LinAlgError(homography_jit.STATUS_MESSAGES[status])
-        k = p_h.shape[0] - 3
-        info.update(degenerate=status == homography_jit.DEGENERATE, triples=k * (k - 1) * (k - 2) // 6)
-        if status == homography_jit.NEAR_DEGENERATE:
-            info["G_alternative"] = G_alt
-        return G
     if method == "hl":
         g, hl_info = vpx.hl_diagonal_collineation(p_h, ps_h, ref)
         info.update(degenerate=hl_info["degenerate"], triples=hl_info["triples"])
@@ -565,7 +550,7 @@ def _estimate_hl_compiled(p, p_star, K, previous, normal_prior, refine, reuse):
 
 def _solution_for(H, m, ms, p, p_star, K, ref, scores, method, previous, reuse, normal_prior, info):
     """The physical solution (R, t/d*, n*) of H, disambiguated (section 4.3), and all candidates."""
-    cands = _decompose(H, m[ref], ms[ref])
+    cands = decompose_homography(H, m[ref], ms[ref])
     if previous is not None and reuse:
         prev = (previous.R, previous.t, previous.n)
         best = min(cands, key=lambda c: _solution_distance(c, prev))
@@ -582,7 +567,7 @@ def _solution_for(H, m, ms, p, p_star, K, ref, scores, method, previous, reuse, 
                 H2, _, _ = _homography_for(method, p, p_star, K, ref2, {})
             except (EstimationError, np.linalg.LinAlgError):
                 continue
-            other_sets.append(_decompose(H2, m[ref2], ms[ref2]))
+            other_sets.append(decompose_homography(H2, m[ref2], ms[ref2]))
             info.setdefault("other_references", []).append(ref2)
         agree = [sum(min(rotation_angle(c[0] @ d[0].T) for d in s) for s in other_sets) for c in cands]
         # visibility first (a solution putting points behind a camera is impossible), then agreement
@@ -834,3 +819,75 @@ def estimate_displacement(p, p_star, K, method: str = "hl", previous: Displaceme
     if not math.isfinite(float(d.R.sum()) + float(d.t.sum())):
         raise EstimationError(f"{method}: non-finite result; the points are degenerate")
     return d
+
+
+# --- the implementation switch and the warm-up -----------------------------------------------------
+
+
+def set_implementation(impl: str) -> None:
+    """"compiled" (the numba kernels, the default) or "numpy" (the reference implementation) for every
+    later estimate in this process."""
+    global COMPILED
+    if impl not in IMPLEMENTATIONS:
+        raise ValueError(f"estimator implementation must be one of {', '.join(IMPLEMENTATIONS)}, got {impl!r}")
+    if impl == "compiled" and (homography_jit is None or lm_kernel is None):
+        raise ValueError("estimator implementation 'compiled' needs numba, which is not installed")
+    COMPILED = impl == "compiled"
+
+
+def _kernels() -> list:
+    """The compiled functions the estimator calls from Python (their callees compile with them)."""
+    from servocell.servo import refine_jit
+
+    return [homography_jit.hl_first, homography_jit.hl_previous, homography_jit.plane_model,
+            refine_jit.fit_models, refine_jit.start_inverse_depths, refine_jit.lm_kernel]
+
+
+def kernels_cached() -> bool:
+    """Whether numba's cache holds the estimator's kernels for this code (True with the numpy
+    implementation); False: warm_up will compile them (the first run on this machine, or after an
+    update of this code or of numba), which takes seconds. Reads numba's cache index (a private
+    API: any surprise there answers False)."""
+    if not COMPILED:
+        return True
+    try:
+        return all(len(f._cache._cache_file._load_index()) > 0 for f in _kernels())
+    except Exception:  # noqa: BLE001 - a different numba: assume a compile
+        return False
+
+
+def _warm_up_scenes():
+    """Two small synthetic scenes (a cloud and a plane, 12 points, f = 800 px, a few degrees and
+    centimetres apart): (p, p_star, K) each, deterministic."""
+    K = np.array([[800.0, 0.0, 320.0], [0.0, 800.0, 240.0], [0.0, 0.0, 1.0]])
+    rng = np.random.default_rng(0)
+    c, s = math.cos(0.05), math.sin(0.05)
+    R = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]) @ np.array([[1.0, 0.0, 0.0], [0.0, c, -s],
+                                                                          [0.0, s, c]])
+    t = np.array([0.03, -0.02, 0.05])
+    scenes = []
+    for depth in (0.15, 0.0):
+        X_star = np.column_stack([rng.uniform(-0.15, 0.15, (12, 2)), 0.6 + rng.uniform(-depth, depth, 12)])
+        X_star[:, 2] += 0.2 * X_star[:, 0]  # a tilted plane when depth = 0
+        X = X_star @ R.T + t
+        project = (lambda Y: (Y[:, :2] / Y[:, 2:]) * 800.0 + (320.0, 240.0))
+        scenes.append((project(X) + rng.normal(0.0, 0.3, (12, 2)), project(X_star), K))
+    return scenes
+
+
+def warm_up() -> float:
+    """Compile (or load from numba's cache) every kernel the estimator calls, by running it as a servo
+    loop does: HL's first call and the loop's calls, with and without the refinement, on a cloud and
+    a plane (the plane model). Returns the seconds taken (a cold compile: seconds; cached: well
+    under one). Nothing to do with the numpy implementation."""
+    t0 = time.perf_counter()
+    if not COMPILED:
+        return 0.0
+    for p, p_star, K in _warm_up_scenes():
+        for refine in (False, True):
+            d = estimate_displacement(p, p_star, K, "hl", refine=refine)
+            for _ in range(2):  # the second frame: the warm refinement of the previous one's state
+                d = estimate_displacement(p, p_star, K, "hl", previous=d, refine=refine)
+    refine_two_view(p, p_star, K, np.eye(3), np.zeros(3) + 0.01, np.ones(p.shape[0]))
+    return time.perf_counter() - t0
+

@@ -1,15 +1,21 @@
-"""Compiled (numba) HL collineation: servo.virtual_parallax's numpy path for one reference triple,
-fused into one kernel ([MC00] section 4.2).
+"""Compiled (numba) HL ([MC00] sections 4.2-4.3): servo.virtual_parallax's and servo.estimation's
+numpy path, fused into a few kernels.
 
 :func:`hl_collineation` does what ``servo.estimation._collineation("hl", ...)`` does with
 :func:`servocell.servo.virtual_parallax.hl_diagonal_collineation`: the change of projective basis
 (15), the epipolar lines at the seven sample g (22), the normal matrix C^T C of (26) by Cauchy-Binet
 (O(n)), its eigen-decomposition, g from the corrected (27) and, when (nearly) degenerate, the closed
-form (28)-(31); then G = M diag(g) M*^-1 (15). The numpy functions stay the reference
-(tests/test_estimation.py compares the two); this one avoids their ~40 small array calls per plane,
-which made the first call of the estimator (4 planes) cost milliseconds.
+form (28)-(31); then G = M diag(g) M*^-1 (15). :func:`hl_first` and :func:`hl_previous` are HL's
+whole first call and servo-loop call; :func:`plane_model` the refinement's plane model. The numpy
+functions stay the reference (tests/test_estimation.py compares the two); these avoid their ~40
+small array calls per plane, which made the first call of the estimator (4 planes) cost milliseconds.
 
-Compiled at import (explicit signatures, ``cache=True``).
+Nothing is compiled at import: each kernel compiles at its first call (``cache=True``: loaded from
+numba's cache after the first run on a machine), which servo.estimation.warm_up makes before a servo
+loop starts. For a cold compile of seconds rather than minutes the kernels are written in scalar
+loops only: no array slice assignment, fancy indexing, array expressions, np.sort / partition /
+cross / eye (numba compiles a generic implementation of each, with its error paths, for every type
+combination it meets) and no ``inline="always"`` (numba's IR inlining is slow).
 """
 
 from __future__ import annotations
@@ -35,7 +41,97 @@ _DEGENERATE_RATIO = 1e-9  # the defaults of vpx.solve_diagonal_collineation
 _NEAR_DEGENERATE_RATIO = 1e-4
 
 
-@njit("Tuple((f8[::1], f8[:, ::1]))(f8[:, ::1])", cache=True, error_model="numpy")
+# --- small dense helpers (scalar loops) ------------------------------------------------------
+
+
+@njit(cache=True, error_model="numpy")
+def _copy2(A):
+    out = np.empty((A.shape[0], A.shape[1]))
+    for i in range(A.shape[0]):
+        for j in range(A.shape[1]):
+            out[i, j] = A[i, j]
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _eye(n):
+    out = np.zeros((n, n))
+    for i in range(n):
+        out[i, i] = 1.0
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _ascending_order(v):
+    """Indices sorting v ascending (insertion sort, stable: for the few values here)."""
+    n = v.shape[0]
+    order = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        order[i] = i
+    for i in range(1, n):
+        o, k = order[i], i - 1
+        while k >= 0 and v[order[k]] > v[o]:
+            order[k + 1] = order[k]
+            k -= 1
+        order[k + 1] = o
+    return order
+
+
+@njit(cache=True, error_model="numpy")
+def _det3(M):
+    return (M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1])
+            - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
+            + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0]))
+
+
+@njit(cache=True, error_model="numpy")
+def _mm3(A, B):
+    """A @ B for 3 x 3 matrices (numba's @ calls BLAS: slower at this size)."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _mv(A, x):
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = A[i, 0] * x[0] + A[i, 1] * x[1] + A[i, 2] * x[2]
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _inv3(M):
+    out = np.empty((3, 3))
+    c00 = M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1]
+    c01 = M[1, 2] * M[2, 0] - M[1, 0] * M[2, 2]
+    c02 = M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0]
+    det = M[0, 0] * c00 + M[0, 1] * c01 + M[0, 2] * c02
+    out[0, 0] = c00 / det
+    out[1, 0] = c01 / det
+    out[2, 0] = c02 / det
+    out[0, 1] = (M[0, 2] * M[2, 1] - M[0, 1] * M[2, 2]) / det
+    out[1, 1] = (M[0, 0] * M[2, 2] - M[0, 2] * M[2, 0]) / det
+    out[2, 1] = (M[0, 1] * M[2, 0] - M[0, 0] * M[2, 1]) / det
+    out[0, 2] = (M[0, 1] * M[1, 2] - M[0, 2] * M[1, 1]) / det
+    out[1, 2] = (M[0, 2] * M[1, 0] - M[0, 0] * M[1, 2]) / det
+    out[2, 2] = (M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]) / det
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _columns_of(p, ref):
+    """The 3 x 3 matrix whose columns are the rows ref[0..2] of p (n, 3)."""
+    M = np.empty((3, 3))
+    for r in range(3):
+        for a in range(3):
+            M[a, r] = p[ref[r], a]
+    return M
+
+
+@njit(cache=True, error_model="numpy")
 def eigh_jacobi(A):
     """Eigenvalues (ascending) and eigenvectors (columns) of the symmetric matrix A by cyclic Jacobi
     rotations, stopped when every off-diagonal entry is below 1e-16 sqrt(|a_pp a_qq|) (for a positive
@@ -43,8 +139,8 @@ def eigh_jacobi(A):
     Demmel & Veselic 1992). LAPACK's eigh through numba costs more than the rest of a plane for
     these 7 x 7 and 3 x 3 matrices."""
     n = A.shape[0]
-    A = A.copy()
-    V = np.eye(n)
+    A = _copy2(A)
+    V = _eye(n)
     for _ in range(60):
         rotated = False
         for p in range(n - 1):
@@ -62,29 +158,38 @@ def eigh_jacobi(A):
                 s = t * c
                 for k in range(n):  # A J
                     akp, akq = A[k, p], A[k, q]
-                    A[k, p], A[k, q] = c * akp - s * akq, s * akp + c * akq
+                    A[k, p] = c * akp - s * akq
+                    A[k, q] = s * akp + c * akq
                 for k in range(n):  # J^T A
                     apk, aqk = A[p, k], A[q, k]
-                    A[p, k], A[q, k] = c * apk - s * aqk, s * apk + c * aqk
-                A[p, q] = A[q, p] = 0.0
+                    A[p, k] = c * apk - s * aqk
+                    A[q, k] = s * apk + c * aqk
+                A[p, q] = 0.0
+                A[q, p] = 0.0
                 for k in range(n):
                     vkp, vkq = V[k, p], V[k, q]
-                    V[k, p], V[k, q] = c * vkp - s * vkq, s * vkp + c * vkq
+                    V[k, p] = c * vkp - s * vkq
+                    V[k, q] = s * vkp + c * vkq
         if not rotated:
             break
-    evals = np.empty(n)
+    diag = np.empty(n)
     for k in range(n):
-        evals[k] = A[k, k]
-    order = np.argsort(evals)
-    return evals[order].copy(), np.ascontiguousarray(V[:, order])
+        diag[k] = A[k, k]
+    order = _ascending_order(diag)
+    evals, evecs = np.empty(n), np.empty((n, n))
+    for r in range(n):
+        evals[r] = diag[order[r]]
+        for i in range(n):
+            evecs[i, r] = V[i, order[r]]
+    return evals, evecs
 
 
-@njit("Tuple((f8[:, ::1], f8[::1], f8[:, ::1]))(f8[:, ::1])", cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def svd3(H):
     """U, s (descending), V^T of a 3 x 3 matrix by one-sided Jacobi (Hestenes) rotations of its
     columns: accurate to rounding without forming H^T H."""
-    A = H.copy()
-    V = np.eye(3)
+    A = _copy2(H)
+    V = _eye(np.int64(3))  # np.int64: a literal 3 would compile _eye once more
     for _ in range(60):
         rotated = False
         for i in range(2):
@@ -104,60 +209,32 @@ def svd3(H):
                 s = c * t
                 for k in range(3):
                     aki, akj = A[k, i], A[k, j]
-                    A[k, i], A[k, j] = c * aki - s * akj, s * aki + c * akj
+                    A[k, i] = c * aki - s * akj
+                    A[k, j] = s * aki + c * akj
                     vki, vkj = V[k, i], V[k, j]
-                    V[k, i], V[k, j] = c * vki - s * vkj, s * vki + c * vkj
+                    V[k, i] = c * vki - s * vkj
+                    V[k, j] = s * vki + c * vkj
         if not rotated:
             break
-    sv = np.empty(3)
+    neg = np.empty(3)
     for k in range(3):
-        sv[k] = math.sqrt(A[0, k] * A[0, k] + A[1, k] * A[1, k] + A[2, k] * A[2, k])
-    order = np.argsort(-sv)
+        neg[k] = -math.sqrt(A[0, k] * A[0, k] + A[1, k] * A[1, k] + A[2, k] * A[2, k])
+    order = _ascending_order(neg)  # descending singular values
     U, Vt, s_out = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
     for r in range(3):
         k = order[r]
-        s_out[r] = sv[k]
+        sk = -neg[k]
+        s_out[r] = sk
         for i in range(3):
-            U[i, r] = A[i, k] / sv[k] if sv[k] > 0 else 0.0
+            U[i, r] = A[i, k] / sk if sk > 0 else 0.0
             Vt[r, i] = V[i, k]
     return U, s_out, Vt
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _det3(M):
-    return (M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1])
-            - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
-            + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0]))
+# --- the collineation of one reference plane (section 4.2) ----------------------------------
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _mm3(A, B):
-    """A @ B for 3 x 3 matrices (numba's @ calls BLAS: slower at this size)."""
-    out = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
-    return out
-
-
-@njit("f8[:, ::1](f8[:, ::1])", cache=True, error_model="numpy")
-def _inv3(M):
-    out = np.empty((3, 3))
-    c00 = M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1]
-    c01 = M[1, 2] * M[2, 0] - M[1, 0] * M[2, 2]
-    c02 = M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0]
-    det = M[0, 0] * c00 + M[0, 1] * c01 + M[0, 2] * c02
-    out[0, 0], out[1, 0], out[2, 0] = c00 / det, c01 / det, c02 / det
-    out[0, 1] = (M[0, 2] * M[2, 1] - M[0, 1] * M[2, 2]) / det
-    out[1, 1] = (M[0, 0] * M[2, 2] - M[0, 2] * M[2, 0]) / det
-    out[2, 1] = (M[0, 1] * M[2, 0] - M[0, 0] * M[2, 1]) / det
-    out[0, 2] = (M[0, 1] * M[1, 2] - M[0, 2] * M[1, 1]) / det
-    out[1, 2] = (M[0, 2] * M[1, 0] - M[0, 0] * M[1, 2]) / det
-    out[2, 2] = (M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]) / det
-    return out
-
-
-@njit("f8[::1](f8[::1])", cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _g_from_monomials(x):
     """vpx.g_from_monomials: the unit g of A(x) g = 0 (27, corrected), least squares."""
     A = np.zeros((_REL.shape[0], 3))
@@ -169,24 +246,29 @@ def _g_from_monomials(x):
         for a in range(3):
             for b in range(3):
                 AtA[a, b] += A[r, a] * A[r, b]
-    return eigh_jacobi(AtA)[1][:, 0].copy()
+    V = eigh_jacobi(AtA)[1]
+    g = np.empty(3)
+    for a in range(3):
+        g[a] = V[a, 0]
+    return g
 
 
-@njit("b1(f8[::1], f8[::1])", cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _degenerate_monomials(c, x):
-    """vpx._degenerate_monomials into x; False if a coefficient is zero."""
+    """vpx._degenerate_monomials of the eigenvector c (column 6 of V) into x; False if a coefficient
+    is zero."""
     cmin, cmax = np.inf, 0.0
     for k in range(6):
-        cmin, cmax = min(cmin, abs(c[k])), max(cmax, abs(c[k]))
+        cmin, cmax = min(cmin, abs(c[k, 6])), max(cmax, abs(c[k, 6]))
     if cmin <= 1e-12 * cmax:
         return False
     for k in range(6):
-        x[k] = _SIGNS[k] / c[k]
+        x[k] = _SIGNS[k] / c[k, 6]
     x[6] = np.cbrt(x[0] * x[3] * x[4])  # gu gv gw = cbrt(gu^2 gv * gv^2 gw * gw^2 gu)
     return True
 
 
-@njit("b1(f8[::1])", cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _usable(g):
     """servo.estimation._usable_diagonal: finite and not singular."""
     gmin, gmax = np.inf, 0.0
@@ -197,10 +279,10 @@ def _usable(g):
     return gmin >= 1e-12 * gmax
 
 
-@njit("f8[:, ::1](f8[:, ::1], i8[::1])", cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _projective_basis(p, ref):
     """vpx.to_projective_basis: rows of p in the basis of p[ref], normalised to unit length."""
-    Minv = _inv3(np.ascontiguousarray(p[ref].T))
+    Minv = _inv3(_columns_of(p, ref))
     n = p.shape[0]
     out = np.empty((n, 3))
     for j in range(n):
@@ -209,14 +291,23 @@ def _projective_basis(p, ref):
             v = Minv[a, 0] * p[j, 0] + Minv[a, 1] * p[j, 1] + Minv[a, 2] * p[j, 2]
             out[j, a] = v
             s += v * v
-        s = math.sqrt(s)
+        s = 1.0 / math.sqrt(s)
         for a in range(3):
-            out[j, a] /= s
+            out[j, a] *= s
     return out
 
 
-@njit("Tuple((f8[:, ::1], f8[:, ::1], i8, f8[::1]))(f8[:, ::1], f8[:, ::1], i8[::1])", cache=True,
-      error_model="numpy")
+@njit(cache=True, error_model="numpy")
+def _collineation_of(M, g, Ms_inv):
+    """G = M diag(g) M*^-1 (15)."""
+    G = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            G[a, b] = M[a, 0] * g[0] * Ms_inv[0, b] + M[a, 1] * g[1] * Ms_inv[1, b] + M[a, 2] * g[2] * Ms_inv[2, b]
+    return G
+
+
+@njit(cache=True, error_model="numpy")
 def hl_collineation(p, p_star, ref):
     """G (3, 3) with p ~ G p* for the virtual plane of the reference points ``ref`` (HL), from the
     homogeneous pixels p, p_star (n, 3); returns (G, G_alternative, status, eigenvalues of C^T C).
@@ -252,10 +343,9 @@ def hl_collineation(p, p_star, ref):
     for s in range(7):
         for r in range(7):
             i, k = 3 * s, 3 * r
-            g = gram[i:i + 3, k:k + 3]
-            D[s, r] = (g[0, 0] * (g[1, 1] * g[2, 2] - g[1, 2] * g[2, 1])
-                       - g[0, 1] * (g[1, 0] * g[2, 2] - g[1, 2] * g[2, 0])
-                       + g[0, 2] * (g[1, 0] * g[2, 1] - g[1, 1] * g[2, 0]))
+            D[s, r] = (gram[i, k] * (gram[i + 1, k + 1] * gram[i + 2, k + 2] - gram[i + 1, k + 2] * gram[i + 2, k + 1])
+                       - gram[i, k + 1] * (gram[i + 1, k] * gram[i + 2, k + 2] - gram[i + 1, k + 2] * gram[i + 2, k])
+                       + gram[i, k + 2] * (gram[i + 1, k] * gram[i + 2, k + 1] - gram[i + 1, k + 1] * gram[i + 2, k]))
     WD = np.zeros((7, 7))
     for a in range(7):
         for b in range(7):
@@ -266,7 +356,9 @@ def hl_collineation(p, p_star, ref):
         for b in range(7):
             for c in range(7):
                 N[a, b] += WD[a, c] * _WMAT[b, c]
-    N = 0.5 * (N + N.T)
+    for a in range(7):  # symmetrised
+        for b in range(a):
+            N[a, b] = N[b, a] = 0.5 * (N[a, b] + N[b, a])
     evals, evecs = eigh_jacobi(N)
     zero = np.zeros((3, 3))
     if evals[6] <= 0:
@@ -275,33 +367,36 @@ def hl_collineation(p, p_star, ref):
     status = GENERIC
     g_alt = np.zeros(3)
     if evals[5] <= _DEGENERATE_RATIO * evals[6]:
-        if not _degenerate_monomials(evecs[:, 6].copy(), x):
+        if not _degenerate_monomials(evecs, x):
             return zero, zero, ZERO_COEFFICIENT, evals
         status = DEGENERATE
     else:
-        x[:] = evecs[:, 0]
+        for k in range(7):
+            x[k] = evecs[k, 0]
         if evals[5] <= _NEAR_DEGENERATE_RATIO * evals[6]:
             x_alt = np.empty(7)
-            if _degenerate_monomials(evecs[:, 6].copy(), x_alt):
+            if _degenerate_monomials(evecs, x_alt):
                 g_alt = _g_from_monomials(x_alt)
                 if _usable(g_alt):
                     status = NEAR_DEGENERATE
     g = _g_from_monomials(x)
     if not _usable(g):
         return zero, zero, SINGULAR_G, evals
-    M = np.ascontiguousarray(p[ref].T)
-    Ms_inv = _inv3(np.ascontiguousarray(p_star[ref].T))
-    G = _mm3(np.ascontiguousarray(M * g), Ms_inv)  # G = M diag(g) M*^-1  (15)
-    if not np.all(np.isfinite(G)):
-        return zero, zero, SINGULAR_G, evals
-    G_alt = _mm3(np.ascontiguousarray(M * g_alt), Ms_inv) if status == NEAR_DEGENERATE else zero
+    M = _columns_of(p, ref)
+    Ms_inv = _inv3(_columns_of(p_star, ref))
+    G = _collineation_of(M, g, Ms_inv)  # G = M diag(g) M*^-1  (15)
+    for a in range(3):
+        for b in range(3):
+            if not math.isfinite(G[a, b]):
+                return zero, zero, SINGULAR_G, evals
+    G_alt = _collineation_of(M, g_alt, Ms_inv) if status == NEAR_DEGENERATE else zero
     return G, G_alt, status, evals
 
 
 # --- reference triples (section 4.2) --------------------------------------------------------
 
 
-@njit("f8(f8[:, ::1], i8, i8, i8)", cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _quality(p, i, k, l):
     """servo.estimation._triangle_quality of one triangle: 4 sqrt(3) area / (a^2 + b^2 + c^2)."""
     abx, aby = p[k, 0] - p[i, 0], p[k, 1] - p[i, 1]
@@ -312,25 +407,56 @@ def _quality(p, i, k, l):
     return 4.0 * math.sqrt(3.0) * area / max(sides, 1e-300)
 
 
-@njit("f8[::1](f8[:, ::1], i8[:, ::1])", cache=True, error_model="numpy")
-def _double_areas(p, idx):
-    """Twice the area of each triangle, shoelace on centred coordinates (as estimation._all_double_areas)."""
+@njit(cache=True, error_model="numpy")
+def _double_areas(p, idx, out):
+    """out = twice the area of each triangle if smaller than out already holds (out starts at inf):
+    the shoelace on centred coordinates (as estimation._all_double_areas)."""
     n = p.shape[0]
     cx, cy = 0.0, 0.0
     for j in range(n):
         cx += p[j, 0]
         cy += p[j, 1]
     cx, cy = cx / n, cy / n
-    x, y = p[:, 0] - cx, p[:, 1] - cy
-    out = np.empty(idx.shape[0])
     for r in range(idx.shape[0]):
         i, k, l = idx[r, 0], idx[r, 1], idx[r, 2]
-        out[r] = abs((x[i] * y[k] - x[k] * y[i]) + (x[k] * y[l] - x[l] * y[k]) + (x[l] * y[i] - x[i] * y[l]))
-    return out
+        xi, yi, xk, yk, xl, yl = p[i, 0] - cx, p[i, 1] - cy, p[k, 0] - cx, p[k, 1] - cy, p[l, 0] - cx, p[l, 1] - cy
+        a = abs((xi * yk - xk * yi) + (xk * yl - xl * yk) + (xl * yi - xi * yl))
+        if a < out[r]:
+            out[r] = a
 
 
-@njit("Tuple((i8[:, ::1], i8))(f8[:, ::1], f8[:, ::1], i8[:, ::1], i8, i8, f8)", cache=True,
-      error_model="numpy")
+@njit(cache=True, error_model="numpy")
+def _kth_largest(values, k):
+    """The k-th largest of values (k >= 1), by quickselect on a copy."""
+    a = np.empty(values.shape[0])
+    for i in range(values.shape[0]):
+        a[i] = values[i]
+    target = a.shape[0] - k  # its index in ascending order
+    lo, hi = 0, a.shape[0] - 1
+    while lo < hi:
+        pivot = a[(lo + hi) // 2]
+        i, j = lo, hi
+        while i <= j:
+            while a[i] < pivot:
+                i += 1
+            while a[j] > pivot:
+                j -= 1
+            if i <= j:
+                tmp = a[i]
+                a[i] = a[j]
+                a[j] = tmp
+                i += 1
+                j -= 1
+        if target <= j:
+            hi = j
+        elif target >= i:
+            lo = i
+        else:
+            break
+    return a[target]
+
+
+@njit(cache=True, error_model="numpy")
 def reference_triples(p, p_star, idx, extra, top, min_quality):
     """servo.estimation.choose_reference and other_references in one pass: the triple of ``idx`` (all
     triples, vpx.triples) with the largest min(area in p, area in p*) that is not (nearly) collinear
@@ -342,12 +468,22 @@ def reference_triples(p, p_star, idx, extra, top, min_quality):
     best-scoring triple that qualifies (ties: the lower index, as the stable sort), no sort: the
     few searches cost less than sorting (n choose 3) scores."""
     m = idx.shape[0]
-    score = 0.5 * np.minimum(_double_areas(p, idx), _double_areas(p_star, idx))
+    score = np.empty(m)
+    for t in range(m):
+        score[t] = np.inf
+    _double_areas(p, idx, score)
+    _double_areas(p_star, idx, score)
+    for t in range(m):
+        score[t] *= 0.5
     thr = 0.0
     if m > top:
-        thr = np.partition(score, m - top)[m - top]  # the top-th largest score
-    ok = np.full(m, -1, dtype=np.int64)  # collinearity test, computed when needed
-    refs = -np.ones((1 + extra, 3), dtype=np.int64)
+        thr = _kth_largest(score, top)
+    ok = np.empty(m, dtype=np.int64)  # collinearity test, computed when needed
+    for t in range(m):
+        ok[t] = -1
+    refs = np.empty((1 + extra, 3), dtype=np.int64)
+    for r in range(1 + extra):
+        refs[r, 0] = refs[r, 1] = refs[r, 2] = -1
     used = np.zeros(p.shape[0], dtype=np.int64)
     count = 0
     for slot in range(1 + extra):
@@ -371,8 +507,9 @@ def reference_triples(p, p_star, idx, extra, top, min_quality):
                 break
         if best < 0:
             break
-        refs[slot] = idx[best]
-        used[idx[best]] = 1
+        for a in range(3):
+            refs[slot, a] = idx[best, a]
+            used[idx[best, a]] = 1
         count += 1
     return refs, count
 
@@ -380,16 +517,30 @@ def reference_triples(p, p_star, idx, extra, top, min_quality):
 # --- H -> (R, t/d*, n*) (section 4.3) -------------------------------------------------------
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _mv(A, x):
-    out = np.empty(3)
+@njit(cache=True, error_model="numpy")
+def _solution(H, v2, u, Hv2, Rs, ts, ns, k):
+    """Rs[k], ts[k], ns[k] = the solution of the unit vector u (homography_solutions): n = v2 x u,
+    R = [H v2, H u, H v2 x H u] [v2, u, n]^T, t = (H - R) n; and (R, -t, -n) at k + 1."""
+    n0, n1, n2 = v2[1] * u[2] - v2[2] * u[1], v2[2] * u[0] - v2[0] * u[2], v2[0] * u[1] - v2[1] * u[0]
+    Hu = _mv(H, u)
+    w = np.empty(3)  # H v2 x H u
+    w[0], w[1], w[2] = Hv2[1] * Hu[2] - Hv2[2] * Hu[1], Hv2[2] * Hu[0] - Hv2[0] * Hu[2], Hv2[0] * Hu[1] - Hv2[1] * Hu[0]
     for i in range(3):
-        out[i] = A[i, 0] * x[0] + A[i, 1] * x[1] + A[i, 2] * x[2]
-    return out
+        Wi0, Wi1, Wi2 = Hv2[i], Hu[i], w[i]
+        Rs[k, i, 0] = Wi0 * v2[0] + Wi1 * u[0] + Wi2 * n0
+        Rs[k, i, 1] = Wi0 * v2[1] + Wi1 * u[1] + Wi2 * n1
+        Rs[k, i, 2] = Wi0 * v2[2] + Wi1 * u[2] + Wi2 * n2
+    ns[k, 0], ns[k, 1], ns[k, 2] = n0, n1, n2
+    for i in range(3):
+        ti = (H[i, 0] - Rs[k, i, 0]) * n0 + (H[i, 1] - Rs[k, i, 1]) * n1 + (H[i, 2] - Rs[k, i, 2]) * n2
+        ts[k, i] = ti
+        ts[k + 1, i] = -ti
+        ns[k + 1, i] = -ns[k, i]
+        for j in range(3):
+            Rs[k + 1, i, j] = Rs[k, i, j]
 
 
-@njit("Tuple((f8[:, :, ::1], f8[:, ::1], f8[:, ::1], i8))(f8[:, ::1], f8[:, ::1], f8[:, ::1])", cache=True,
-      error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def decompose(H, m_ref, ms_ref):
     """servo.estimation.homography_solutions followed by decompose_homography's visibility test
     (same construction, same order): H normalised to sigma_2 = 1, the reference points m_ref,
@@ -399,33 +550,33 @@ def decompose(H, m_ref, ms_ref):
     _, s, Vt = svd3(H)
     s3sq, s1sq = s[2] ** 2, s[0] ** 2
     if s1sq - s3sq < 1e-12:
-        Rs[0] = H / np.cbrt(_det3(H))
+        c = 1.0 / np.cbrt(_det3(H))
+        for i in range(3):
+            for j in range(3):
+                Rs[0, i, j] = H[i, j] * c
         ns[0, 2] = 1.0
         return Rs, ts, ns, 1
-    v1, v2, v3 = Vt[0].copy(), Vt[1].copy(), Vt[2].copy()
     a = math.sqrt(max(1.0 - s3sq, 0.0))
     b = math.sqrt(max(s1sq - 1.0, 0.0))
     c = math.sqrt(s1sq - s3sq)
+    v2, u = np.empty(3), np.empty(3)
+    for i in range(3):
+        v2[i] = Vt[1, i]
     Hv2 = _mv(H, v2)
     for k in range(2):
-        u = (a * v1 + b * v3) / c if k == 0 else (a * v1 - b * v3) / c
-        Hu = _mv(H, u)
-        n = np.cross(v2, u)
-        U = np.empty((3, 3))
-        W = np.empty((3, 3))
-        U[:, 0], U[:, 1], U[:, 2] = v2, u, n
-        W[:, 0], W[:, 1], W[:, 2] = Hv2, Hu, np.cross(Hv2, Hu)
-        R = _mm3(W, np.ascontiguousarray(U.T))
-        t = _mv(H - R, n)
-        Rs[2 * k], ts[2 * k], ns[2 * k] = R, t, n
-        Rs[2 * k + 1], ts[2 * k + 1], ns[2 * k + 1] = R, -t, -n
+        sign = 1.0 if k == 0 else -1.0
+        for i in range(3):
+            u[i] = (a * Vt[0, i] + sign * b * Vt[2, i]) / c
+        _solution(H, v2, u, Hv2, Rs, ts, ns, 2 * k)
     keep = np.empty(4, dtype=np.int64)
     count = 0
     for k in range(4):
         front = True
         Rn = _mv(Rs[k], ns[k])
         for r in range(m_ref.shape[0]):
-            if not (np.dot(ms_ref[r], ns[k]) > 0 and np.dot(m_ref[r], Rn) > 0):
+            d_star = ms_ref[r, 0] * ns[k, 0] + ms_ref[r, 1] * ns[k, 1] + ms_ref[r, 2] * ns[k, 2]
+            d = m_ref[r, 0] * Rn[0] + m_ref[r, 1] * Rn[1] + m_ref[r, 2] * Rn[2]
+            if not (d_star > 0 and d > 0):
                 front = False
                 break
         if front:
@@ -433,11 +584,16 @@ def decompose(H, m_ref, ms_ref):
             count += 1
     if count == 0:  # numerical edge (n nearly parallel to the image plane): keep them all
         return Rs, ts, ns, 4
-    return Rs[keep[:count]].copy(), ts[keep[:count]].copy(), ns[keep[:count]].copy(), count
+    Rk, tk, nk = np.empty((count, 3, 3)), np.empty((count, 3)), np.empty((count, 3))
+    for q in range(count):
+        for i in range(3):
+            tk[q, i], nk[q, i] = ts[keep[q], i], ns[keep[q], i]
+            for j in range(3):
+                Rk[q, i, j] = Rs[keep[q], i, j]
+    return Rk, tk, nk, count
 
 
-@njit("Tuple((f8[::1], f8[::1]))(f8[:, ::1], f8[:, ::1], f8[::1], f8[::1], f8[:, ::1], f8[:, ::1], b1[::1])",
-      cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def rho_beta(H, R, t, n, m, ms, on_plane):
     """servo.estimation._rho_beta: rho m = H m* + beta t in least squares for every point, the
     exact first case of (34) on the plane (on_plane)."""
@@ -463,73 +619,83 @@ def rho_beta(H, R, t, n, m, ms, on_plane):
     return rho, beta
 
 
-@njit("f8[:, ::1](f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1])", cache=True, error_model="numpy")
-def _normalised_homography(G, K, Kinv, m_ref_ms_ref):
-    """servo.estimation.normalise_homography(K^-1 G K, m_ref, ms_ref) ([MC00] eq. 32); m_ref_ms_ref
-    stacks the reference points' m (first 3 rows) and m* (last 3)."""
+@njit(cache=True, error_model="numpy")
+def _normalised_homography(G, K, Kinv, m, ms, ref):
+    """servo.estimation.normalise_homography(K^-1 G K, m[ref], ms[ref]) ([MC00] eq. 32), or with
+    every point when ref is empty."""
     H = _mm3(_mm3(Kinv, G), K)
     s = svd3(H)[1]
-    H = H / s[1]
     acc = 0.0
-    for r in range(3):
-        Hms = _mv(H, m_ref_ms_ref[3 + r])
-        acc += m_ref_ms_ref[r, 0] * Hms[0] + m_ref_ms_ref[r, 1] * Hms[1] + m_ref_ms_ref[r, 2] * Hms[2]
-    if acc < 0:
-        H = -H
+    count = ref.shape[0] if ref.shape[0] > 0 else m.shape[0]
+    for r in range(count):
+        j = ref[r] if ref.shape[0] > 0 else r
+        Hms = _mv(H, ms[j])
+        acc += m[j, 0] * Hms[0] + m[j, 1] * Hms[1] + m[j, 2] * Hms[2]
+    scale = (-1.0 if acc < 0 else 1.0) / s[1]
+    for i in range(3):
+        for j in range(3):
+            H[i, j] *= scale
     return H
 
 
-@njit("i8[::1](f8[:, ::1], f8[:, :, ::1], f8[:, ::1], f8[:, ::1], i8, f8[:, ::1], f8[:, ::1])", cache=True,
-      error_model="numpy")
+@njit(cache=True, error_model="numpy")
+def _rows_of(m, ref):
+    """m[ref] for a 3-index ref."""
+    out = np.empty((3, 3))
+    for r in range(3):
+        for a in range(3):
+            out[r, a] = m[ref[r], a]
+    return out
+
+
+@njit(cache=True, error_model="numpy")
 def _violations(H, Rs, ts, ns, count, m, ms):
     """servo.estimation._visibility_violations of each candidate: points with rho <= 0."""
     out = np.zeros(count, dtype=np.int64)
     none = np.zeros(m.shape[0], dtype=np.bool_)
     for k in range(count):
-        R, t, nv = np.ascontiguousarray(Rs[k]), np.ascontiguousarray(ts[k]), np.ascontiguousarray(ns[k])
-        rho = rho_beta(H, R, t, nv, m, ms, none)[0]
-        out[k] = np.sum(rho <= 0)
+        rho = rho_beta(H, Rs[k], ts[k], ns[k], m, ms, none)[0]
+        for j in range(rho.shape[0]):
+            if rho[j] <= 0:
+                out[k] += 1
     return out
 
 
-@njit("Tuple((i8, f8[:, ::1], f8[:, :, ::1], f8[:, ::1], f8[:, ::1], i8, i8[::1], f8[:, ::1], f8[:, :, ::1], "
-      "f8[:, ::1], f8[:, ::1], i8, i8[::1]))(f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[:, ::1], "
-      "f8[:, ::1], i8[::1])", cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def plane(p_h, ps_h, m, ms, K, Kinv, ref):
     """One reference plane of HL: hl_collineation, H = K^-1 G K normalised (32), its physical
     solutions (33) and their visibility violations; the same for the closed form's H when nearly
     degenerate (else count_alt = 0). Returns (status, H, Rs, ts, ns, count, viol, H_alt, Rs_alt,
     ts_alt, ns_alt, count_alt, viol_alt)."""
     G, G_alt, status, _ = hl_collineation(p_h, ps_h, ref)
-    refs = np.empty((6, 3))
-    for r in range(3):
-        refs[r] = m[ref[r]]
-        refs[3 + r] = ms[ref[r]]
-    m_ref, ms_ref = np.ascontiguousarray(refs[:3]), np.ascontiguousarray(refs[3:])
+    m_ref, ms_ref = _rows_of(m, ref), _rows_of(ms, ref)
     empty_R, empty_v, empty_i = np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
     if status < 0:
         z = np.zeros((3, 3))
         return status, z, empty_R, empty_v, empty_v, 0, empty_i, z, empty_R, empty_v, empty_v, 0, empty_i
-    H = _normalised_homography(G, K, Kinv, refs)
+    H = _normalised_homography(G, K, Kinv, m, ms, ref)
     Rs, ts, ns, count = decompose(H, m_ref, ms_ref)
     viol = _violations(H, Rs, ts, ns, count, m, ms)
     if status != NEAR_DEGENERATE:
         return status, H, Rs, ts, ns, count, viol, np.zeros((3, 3)), empty_R, empty_v, empty_v, 0, empty_i
-    H2 = _normalised_homography(G_alt, K, Kinv, refs)
+    H2 = _normalised_homography(G_alt, K, Kinv, m, ms, ref)
     Rs2, ts2, ns2, count2 = decompose(H2, m_ref, ms_ref)
     viol2 = _violations(H2, Rs2, ts2, ns2, count2, m, ms)
     return status, H, Rs, ts, ns, count, viol, H2, Rs2, ts2, ns2, count2, viol2
 
 
-@njit("f8(f8[:, ::1], f8[:, ::1])", cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _angle_between(A, B):
     """servo.geometry.rotation_angle(A B^T)."""
-    C = _mm3(A, np.ascontiguousarray(B.T))
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[i, 0] * B[j, 0] + A[i, 1] * B[j, 1] + A[i, 2] * B[j, 2]
     sx, sy, sz = 0.5 * (C[2, 1] - C[1, 2]), 0.5 * (C[0, 2] - C[2, 0]), 0.5 * (C[1, 0] - C[0, 1])
     return math.atan2(math.sqrt(sx * sx + sy * sy + sz * sz), (C[0, 0] + C[1, 1] + C[2, 2] - 1.0) / 2.0)
 
 
-@njit("f8[::1](f8[:, :, ::1], i8, f8[:, :, :, ::1], i8[::1])", cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def agreement(Rs, count, other_Rs, other_counts):
     """For each candidate rotation: the sum over the other planes of the angle to the nearest of that
     plane's rotations (section 4.3: the rotation is common to every plane's decomposition)."""
@@ -538,8 +704,7 @@ def agreement(Rs, count, other_Rs, other_counts):
         for q in range(other_counts.size):
             best = np.inf
             for r in range(other_counts[q]):
-                R_other = np.ascontiguousarray(other_Rs[q, r])
-                best = min(best, _angle_between(np.ascontiguousarray(Rs[k]), R_other))
+                best = min(best, _angle_between(Rs[k], other_Rs[q, r]))
             out[k] += best
     return out
 
@@ -551,7 +716,7 @@ UNIQUE, OTHER_PLANES, NORMAL_PRIOR = 0, 1, 2
 NO_REFERENCE = -4  # status: every candidate triple is (nearly) collinear
 
 
-@njit("f8(f8[:, ::1], f8[:, ::1], f8[:, ::1], f8[::1], f8[:, ::1], f8[::1])", cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def transfer_rms_px(p, K, H, t, ms, beta):
     """servo.estimation._transfer_rms_px: rms distance (px) between p_j and the image of
     H m*_j + beta_j t; inf if a point is behind the camera."""
@@ -589,10 +754,22 @@ def _choose(Rs, ns, count, viol, other_Rs, other_counts, normal_prior, ambiguity
     return i0, OTHER_PLANES
 
 
-@njit("Tuple((i8, i8, i8, f8[:, :, ::1], f8[:, ::1], f8[:, ::1], i8[::1], i8[:, ::1], f8[::1], f8[::1], "
-      "f8[:, ::1], f8[:, ::1], f8[::1], f8[::1], f8[:, ::1], b1, f8, f8, b1))"
-      "(f8[:, ::1], f8[:, ::1], f8[:, ::1], i8[:, ::1], i8, i8, f8, f8[::1], f8, f8)", cache=True,
-      error_model="numpy")
+@njit(cache=True, error_model="numpy")
+def _rays(p, p_star, K):
+    """Homogeneous pixels p_h, ps_h and the rays m = K^-1 p_h, ms = K^-1 ps_h (n, 3), and K^-1."""
+    n = p.shape[0]
+    Kinv = _inv3(K)
+    p_h, ps_h, m, ms = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    for j in range(n):
+        p_h[j, 0], p_h[j, 1], p_h[j, 2] = p[j, 0], p[j, 1], 1.0
+        ps_h[j, 0], ps_h[j, 1], ps_h[j, 2] = p_star[j, 0], p_star[j, 1], 1.0
+        for a in range(3):
+            m[j, a] = Kinv[a, 0] * p[j, 0] + Kinv[a, 1] * p[j, 1] + Kinv[a, 2]
+            ms[j, a] = Kinv[a, 0] * p_star[j, 0] + Kinv[a, 1] * p_star[j, 1] + Kinv[a, 2]
+    return p_h, ps_h, m, ms, Kinv
+
+
+@njit(cache=True, error_model="numpy")
 def hl_first(p, p_star, K, idx, extra, top, min_quality, normal_prior, ambiguity_ratio, ambiguity_rad):
     """HL without previous, from the pixels to the disambiguated solution, in one call: the same steps
     as servo.estimation's numpy path (_estimate_plane_method): reference triples (4.2) among ``idx``
@@ -602,16 +779,11 @@ def hl_first(p, p_star, K, idx, extra, top, min_quality, normal_prior, ambiguity
     code, count, Rs, ts, ns (the candidates), ref, the other references used, rho, beta, H, R, t, n,
     m* (n, 3), nearly degenerate, its rms (generic g), its rms (closed form), closed form kept)."""
     n = p.shape[0]
-    Kinv = _inv3(K)
-    p_h, ps_h = np.ones((n, 3)), np.ones((n, 3))
-    p_h[:, :2] = p
-    ps_h[:, :2] = p_star
-    m, ms = np.empty((n, 3)), np.empty((n, 3))
-    for j in range(n):
-        m[j] = _mv(Kinv, p_h[j])
-        ms[j] = _mv(Kinv, ps_h[j])
+    p_h, ps_h, m, ms, Kinv = _rays(p, p_star, K)
     refs, nref = reference_triples(p, p_star, idx, extra, top, min_quality)
-    ref = refs[0].copy()
+    ref = np.empty(3, dtype=np.int64)
+    for a in range(3):
+        ref[a] = refs[0, a]
     z33, z3, zRs, zv = np.zeros((3, 3)), np.zeros(3), np.zeros((0, 3, 3)), np.zeros((0, 3))
     no_refs, zn = np.zeros((0, 3), dtype=np.int64), np.zeros(n)
     if nref == 0:
@@ -622,41 +794,54 @@ def hl_first(p, p_star, K, idx, extra, top, min_quality, normal_prior, ambiguity
     if status < 0:
         return (status, -1, 0, zRs, zv, zv, ref, no_refs, zn, zn, z33, z33, z3, z3, ms, False, 0.0, 0.0,
                 False)
-    # the other planes' rotations (needed unless the decomposition is unique)
+    # the other planes' rotations (needed unless the decomposition is unique), packed
     other_Rs = np.zeros((nref - 1, 4, 3, 3))
     other_counts = np.zeros(nref - 1, dtype=np.int64)
-    other_ok = np.zeros(nref - 1, dtype=np.bool_)
+    used = np.zeros(nref - 1, dtype=np.int64)
+    n_used = 0
     if count > 1 or count2 > 1:
         for q in range(1, nref):
-            st, _, R_q, _, _, c_q, _, _, _, _, _, _, _ = plane(p_h, ps_h, m, ms, K, Kinv, refs[q].copy())
+            st, _, R_q, _, _, c_q, _, _, _, _, _, _, _ = plane(p_h, ps_h, m, ms, K, Kinv, refs[q])
             if st >= 0:
-                other_Rs[q - 1, :c_q] = R_q
-                other_counts[q - 1] = c_q
-                other_ok[q - 1] = True
-    used = np.flatnonzero(other_ok)
-    oR, oc = np.ascontiguousarray(other_Rs[used]), np.ascontiguousarray(other_counts[used])
+                for r in range(c_q):
+                    for i in range(3):
+                        for j in range(3):
+                            other_Rs[n_used, r, i, j] = R_q[r, i, j]
+                other_counts[n_used] = c_q
+                used[n_used] = q
+                n_used += 1
+    oR, oc = other_Rs[:n_used], other_counts[:n_used]
     on_plane = np.zeros(n, dtype=np.bool_)
-    on_plane[ref] = True
+    for a in range(3):
+        on_plane[ref[a]] = True
     i, code = _choose(Rs, ns, count, viol, oR, oc, normal_prior, ambiguity_ratio, ambiguity_rad)
-    R, t, nv = np.ascontiguousarray(Rs[i]), np.ascontiguousarray(ts[i]), np.ascontiguousarray(ns[i])
+    R, t, nv = Rs[i], ts[i], ns[i]
     rho, beta = rho_beta(H, R, t, nv, m, ms, on_plane)
     err, err2, switched = 0.0, 0.0, False
     if count2 > 0:
         err = transfer_rms_px(p, K, H, t, ms, beta)
         i2, code2 = _choose(Rs2, ns2, count2, viol2, oR, oc, normal_prior, ambiguity_ratio, ambiguity_rad)
-        R2, t2 = np.ascontiguousarray(Rs2[i2]), np.ascontiguousarray(ts2[i2])
-        n2 = np.ascontiguousarray(ns2[i2])
+        R2, t2, n2 = Rs2[i2], ts2[i2], ns2[i2]
         rho2, beta2 = rho_beta(H2, R2, t2, n2, m, ms, on_plane)
         err2 = transfer_rms_px(p, K, H2, t2, ms, beta2)
         if err2 < err:
             switched = True
             H, Rs, ts, ns, count, code = H2, Rs2, ts2, ns2, count2, code2
             R, t, nv, rho, beta = R2, t2, n2, rho2, beta2
-    ref_used = np.empty((used.size if (count > 1 or count2 > 1) else 0, 3), dtype=np.int64)
+    ref_used = np.empty((n_used if (count > 1 or count2 > 1) else 0, 3), dtype=np.int64)
     for q in range(ref_used.shape[0]):
-        ref_used[q] = refs[1 + used[q]]
-    return (status, code, count, Rs, ts, ns, ref, ref_used, rho, beta, H, R, t, nv, ms, count2 > 0, err, err2,
-            switched)
+        for a in range(3):
+            ref_used[q, a] = refs[used[q], a]
+    return (status, code, count, Rs, ts, ns, ref, ref_used, rho, beta, H, _copy2(R), _copy1(t), _copy1(nv), ms,
+            count2 > 0, err, err2, switched)
+
+
+@njit(cache=True, error_model="numpy")
+def _copy1(v):
+    out = np.empty(v.shape[0])
+    for i in range(v.shape[0]):
+        out[i] = v[i]
+    return out
 
 
 @njit(cache=True, error_model="numpy")
@@ -665,7 +850,7 @@ def _nearest(Rs, ts, ns, count, R0, t0, n0):
     + |t - t0| + |n - n0| (the first of equals)."""
     best, best_d = 0, np.inf
     for k in range(count):
-        d = _angle_between(np.ascontiguousarray(Rs[k]), R0)
+        d = _angle_between(Rs[k], R0)
         dt, dn = 0.0, 0.0
         for a in range(3):
             dt += (ts[k, a] - t0[a]) ** 2
@@ -676,10 +861,7 @@ def _nearest(Rs, ts, ns, count, R0, t0, n0):
     return best
 
 
-@njit("Tuple((i8, i8, f8[:, :, ::1], f8[:, ::1], f8[:, ::1], f8[::1], f8[::1], f8[:, ::1], f8[:, ::1], "
-      "f8[::1], f8[::1], f8[:, ::1], b1, f8, f8, b1))"
-      "(f8[:, ::1], f8[:, ::1], f8[:, ::1], i8[::1], f8[:, ::1], f8[::1], f8[::1])",
-      cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def hl_previous(p, p_star, K, ref, R0, t0, n0):
     """HL with previous= (its reference points ``ref`` kept, the solution nearest to (R0, t0, n0),
     section 4.3) in one call, as servo.estimation's numpy path: H, its physical solutions, rho and
@@ -687,36 +869,30 @@ def hl_previous(p, p_star, K, ref, R0, t0, n0):
     count, Rs, ts, ns (the candidates), rho, beta, H, R, t, n, m* (n, 3), nearly degenerate, its rms
     (generic g), its rms (closed form), closed form kept)."""
     n = p.shape[0]
-    Kinv = _inv3(K)
-    p_h, ps_h = np.ones((n, 3)), np.ones((n, 3))
-    p_h[:, :2] = p
-    ps_h[:, :2] = p_star
-    m, ms = np.empty((n, 3)), np.empty((n, 3))
-    for j in range(n):
-        m[j] = _mv(Kinv, p_h[j])
-        ms[j] = _mv(Kinv, ps_h[j])
+    p_h, ps_h, m, ms, Kinv = _rays(p, p_star, K)
     status, H, Rs, ts, ns, count, _, H2, Rs2, ts2, ns2, count2, _ = plane(p_h, ps_h, m, ms, K, Kinv, ref)
     if status < 0:
         zn, z33 = np.zeros(n), np.zeros((3, 3))
         return (status, 0, Rs, ts, ns, zn, zn, z33, z33, np.zeros(3), np.zeros(3), ms, False, 0.0, 0.0, False)
     on_plane = np.zeros(n, dtype=np.bool_)
-    on_plane[ref] = True
+    for a in range(3):
+        on_plane[ref[a]] = True
     i = _nearest(Rs, ts, ns, count, R0, t0, n0)
-    R, t, nv = np.ascontiguousarray(Rs[i]), np.ascontiguousarray(ts[i]), np.ascontiguousarray(ns[i])
+    R, t, nv = Rs[i], ts[i], ns[i]
     rho, beta = rho_beta(H, R, t, nv, m, ms, on_plane)
     err, err2, switched = 0.0, 0.0, False
     if count2 > 0:
         err = transfer_rms_px(p, K, H, t, ms, beta)
         i2 = _nearest(Rs2, ts2, ns2, count2, R0, t0, n0)
-        R2, t2 = np.ascontiguousarray(Rs2[i2]), np.ascontiguousarray(ts2[i2])
-        n2 = np.ascontiguousarray(ns2[i2])
+        R2, t2, n2 = Rs2[i2], ts2[i2], ns2[i2]
         rho2, beta2 = rho_beta(H2, R2, t2, n2, m, ms, on_plane)
         err2 = transfer_rms_px(p, K, H2, t2, ms, beta2)
         if err2 < err:
             switched = True
             H, Rs, ts, ns, count = H2, Rs2, ts2, ns2, count2
             R, t, nv, rho, beta = R2, t2, n2, rho2, beta2
-    return (status, count, Rs, ts, ns, rho, beta, H, R, t, nv, ms, count2 > 0, err, err2, switched)
+    return (status, count, Rs, ts, ns, rho, beta, H, _copy2(R), _copy1(t), _copy1(nv), ms, count2 > 0, err, err2,
+            switched)
 
 
 # --- the plane model of the refinement (servo.estimation._homography_model) -------------------
@@ -740,27 +916,9 @@ def plane_model(G, p, p_star, K, ref, R0, t0, n0, normal_prior, use_prior, out_R
         e0, e1 = q0 / q2 - p[j, 0], q1 / q2 - p[j, 1]
         acc += e0 * e0 + e1 * e1
     rms = math.sqrt(acc / N)
-    Kinv = _inv3(K)
-    m, ms = np.empty((N, 3)), np.empty((N, 3))
-    for j in range(N):
-        for a in range(3):
-            m[j, a] = Kinv[a, 0] * p[j, 0] + Kinv[a, 1] * p[j, 1] + Kinv[a, 2]
-            ms[j, a] = Kinv[a, 0] * p_star[j, 0] + Kinv[a, 1] * p_star[j, 1] + Kinv[a, 2]
-    H = _mm3(_mm3(Kinv, G), K)
-    s1 = svd3(H)[1][1]
-    sign = 0.0
-    for j in range(N):
-        for a in range(3):
-            sign += m[j, a] * (H[a, 0] * ms[j, 0] + H[a, 1] * ms[j, 1] + H[a, 2] * ms[j, 2])
-    scale = (1.0 if sign >= 0 else -1.0) / s1
-    for a in range(3):
-        for b in range(3):
-            H[a, b] *= scale
-    m_ref, ms_ref = np.empty((3, 3)), np.empty((3, 3))
-    for r in range(3):
-        for a in range(3):
-            m_ref[r, a], ms_ref[r, a] = m[ref[r], a], ms[ref[r], a]
-    Rs, ts, ns, count = decompose(H, m_ref, ms_ref)
+    _, _, m, ms, Kinv = _rays(p, p_star, K)
+    H = _normalised_homography(G, K, Kinv, m, ms, np.empty(0, dtype=np.int64))  # the sign by every point
+    Rs, ts, ns, count = decompose(H, _rows_of(m, ref), _rows_of(ms, ref))
     best = 0
     if use_prior:
         best_d = -np.inf
@@ -776,9 +934,7 @@ def plane_model(G, p, p_star, K, ref, R0, t0, n0, normal_prior, use_prior, out_R
             out_Rtn[a, b] = Rs[best, a, b]
             out_H[a, b] = H[a, b]
         out_Rtn[3, a], out_Rtn[4, a] = ts[best, a], ns[best, a]
-    nc = np.empty(3)
-    for a in range(3):
-        nc[a] = Rs[best, a, 0] * ns[best, 0] + Rs[best, a, 1] * ns[best, 1] + Rs[best, a, 2] * ns[best, 2]
+    nc = _mv(Rs[best], ns[best])
     for j in range(N):
         out_rho[j] = r * (ms[j, 0] * ns[best, 0] + ms[j, 1] * ns[best, 1] + ms[j, 2] * ns[best, 2]) / (
             m[j, 0] * nc[0] + m[j, 1] * nc[1] + m[j, 2] * nc[2])

@@ -143,10 +143,14 @@ class TwoHalfDParams:
     smoothing_frames: int = 10
     smoothing_frames_near: int = 40
     smoothing_near_px: float = 2.0
+    # the estimator's implementation (servo.estimation.set_implementation): "compiled" (numba kernels)
+    # or "numpy" (the reference they are tested against, about 10x slower; no compile at start-up)
+    estimator_impl: str = "compiled"
 
     def __post_init__(self) -> None:
         _positive(self, "z_star_hat", "max_linear_speed", "max_angular_speed", "converged_px")
         _choice(self, "method", ("hl", "vp", "el"))
+        _choice(self, "estimator_impl", ("compiled", "numpy"))
         _choice(self, "reference", ("fixed", "centroid"))
         if not isinstance(self.refine, bool):
             raise ValueError(f"TwoHalfDParams.refine must be true or false, got {self.refine!r}")

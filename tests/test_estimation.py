@@ -782,3 +782,46 @@ def test_compiled_plane_model_matches_the_numpy_reference(kind, monkeypatch):
             for x, y in zip(a[:5], b[:5]):  # R, t, n, H, rho
                 assert np.allclose(x, y, rtol=1e-9, atol=1e-11)
             assert a[5] == pytest.approx(b[5], rel=1e-9)
+
+
+# --- the warm-up and the implementation switch ------------------------------------------------------
+
+
+def test_no_estimate_compiles_after_the_warm_up():
+    """warm_up compiles (or loads) every kernel a servo loop calls: afterwards, estimates of every kind
+    (point counts, scenes, refinement on / off, first and loop calls, inputs as lists, float32,
+    strided views) add no compiled specialisation, so no servo frame waits on a compile."""
+    from servocell.servo import estimation as est
+
+    if not est.COMPILED:
+        pytest.skip("numba not installed")
+    est.warm_up()
+    assert est.kernels_cached()
+    before = [len(f.signatures) for f in est._kernels()]
+    assert all(n >= 1 for n in before), before
+    rng = np.random.default_rng(52)
+    for kind in ("generic", "planar", "pure_rotation", "final_position"):
+        for n in (8, 16, 30):
+            s = random_sample(kind, n, rng)
+            p, ps = s.p + rng.normal(0, 0.3, s.p.shape), s.p_star + rng.normal(0, 0.3, s.p.shape)
+            for refine in (True, False):
+                d = estimate_displacement(p.tolist(), ps.astype(np.float32), s.K, "hl", refine=refine)
+                wide = np.zeros((n, 4))
+                wide[:, ::2] = p + rng.normal(0, 0.3, p.shape)
+                for _ in range(3):
+                    d = estimate_displacement(wide[:, ::2], ps, s.K, "hl", previous=d, refine=refine)
+    assert [len(f.signatures) for f in est._kernels()] == before
+
+
+def test_the_implementation_switch(monkeypatch):
+    from servocell.cell.config import ServoSection
+    from servocell.servo import estimation as est
+
+    monkeypatch.setattr(est, "COMPILED", est.COMPILED)  # restored after the test
+    with pytest.raises(ValueError, match="estimator implementation must be one of compiled, numpy"):
+        est.set_implementation("fortran")
+    est.set_implementation("numpy")
+    assert not est.COMPILED and est.kernels_cached() and est.warm_up() == 0.0
+    assert ServoSection(estimator_impl="numpy").params().estimator_impl == "numpy"
+    with pytest.raises(ValueError, match="estimator_impl"):
+        ServoSection(estimator_impl="fortran")

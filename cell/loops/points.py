@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from servocell.cell.procedures.teach import TeachError, teach_points, track_points
+from servocell.servo import estimation
 from servocell.servo.control import AdaptiveGain, LawStatus
 from servocell.servo.geometry import intrinsics_matrix, rotation_angle, thetau_from_rotation
 from servocell.servo.params import TwoHalfDParams
@@ -126,6 +127,9 @@ def run_points(cfg: PointsRunConfig, progress=None) -> PointsRunResult:
         max_linear_speed=cfg.max_linear_speed, max_angular_speed=cfg.max_angular_speed,
         converged_px=cfg.converged_px, converged_frames=cfg.converged_frames, smoothing_frames=cfg.smoothing_frames,
         smoothing_frames_near=cfg.smoothing_frames_near, smoothing_near_px=cfg.smoothing_near_px))
+    if not estimation.kernels_cached():
+        events.append("compiling the estimator's kernels (first run on this machine)")
+    estimation.warm_up()  # before the first frame: none waits on a compile (wall_time_s excludes it)
 
     hist = {k: [] for k in ("t", "twist", "thetau", "t_dstar", "points", "truth_px", "feature_error_px",
                             "status", "reference", "image_error_px", "true_thetau", "true_t")}

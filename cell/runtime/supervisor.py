@@ -78,7 +78,9 @@ class Cell:
         self._closing = False
 
     # lifecycle
-    def start(self, timeout_s: float = 60.0) -> "Cell":
+    # 180 s: a points servo node compiles the estimator's kernels before it is up, the first run on a
+    # machine (seconds idle, a minute or more on a loaded host: docs/estimation.md)
+    def start(self, timeout_s: float = 180.0) -> "Cell":
         try:
             return self._start(timeout_s)
         except BaseException:

@@ -11,8 +11,9 @@ import numpy as np
 
 from servocell.cell.runtime import messages as msg
 from servocell.cell.runtime.bus import Keys, Latest, command_publisher, put
-from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorMode, OperatorState, percentiles_ms
+from servocell.cell.runtime.nodes.base import LoopStats, Node, OperatorMode, OperatorState, log, percentiles_ms
 from servocell.cell.runtime.specs import ServoNodeSpec
+from servocell.servo import estimation
 from servocell.servo.control import LawStatus
 from servocell.servo.line_laws import LineFeatures, LineServo
 from servocell.servo.params import LineLawParams, TwoHalfDParams
@@ -81,9 +82,15 @@ class ServoNode(Node):
     def __init__(self, spec: ServoNodeSpec, keys: Keys, session) -> None:
         if spec.desired is None or spec.K_hat is None:
             raise ValueError("points servo: desired (the taught marks) and K_hat are required")
+        params = TwoHalfDParams.from_spec(spec.law)
+        # the estimator's kernels compiled (or loaded from numba's cache) before the node is up
+        # (_init_io declares it alive): no frame waits on a compile
+        estimation.set_implementation(params.estimator_impl)
+        if not estimation.kernels_cached():
+            log.warning("%s: compiling the estimator's kernels (first run on this machine)", spec.name)
+        estimation.warm_up()
         self._init_io(spec, keys, session, keys.features(spec.camera))
-        self.law = TwoHalfDServo(np.asarray(spec.desired, float), np.asarray(spec.K_hat, float),
-                                 TwoHalfDParams.from_spec(spec.law))
+        self.law = TwoHalfDServo(np.asarray(spec.desired, float), np.asarray(spec.K_hat, float), params)
         self.error_px = float("nan")
         self.averaged_error_px = float("nan")  # the convergence criterion's (vectors averaged over frames)
 
