@@ -301,6 +301,38 @@ def print_timing(repeats: int, seed: int) -> tuple[str, dict]:
     return "\n- ".join(verdicts), times
 
 
+_COMPILE_PROBE = """
+import json, time
+c0, t0 = time.process_time(), time.perf_counter()
+import servocell.servo.estimation as est
+c1, t1 = time.process_time(), time.perf_counter()
+cached = est.kernels_cached()
+est.warm_up()
+c2, t2 = time.process_time(), time.perf_counter()
+print(json.dumps({"cached": cached, "import": [t1 - t0, c1 - c0], "warm_up": [t2 - t1, c2 - c1]}))
+"""
+
+
+def compile_times() -> list[str]:
+    """The estimator's start-up in fresh processes: the import of servo.estimation, then warm_up, on an
+    empty numba cache (a fresh machine: every kernel compiled) and again on the cache that left (a
+    later start). Lines of the table."""
+    import os
+    import subprocess
+    import tempfile
+
+    rows = []
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        for label in ("cold (empty cache)", "warm (cached)"):
+            out = subprocess.run([sys.executable, "-c", _COMPILE_PROBE], env=env, check=True, capture_output=True,
+                                 text=True).stdout
+            r = json.loads(out.strip().splitlines()[-1])
+            rows.append(f"| {label} | {r['cached']} | {r['import'][0]:.2f} / {r['import'][1]:.2f} | "
+                        f"{r['warm_up'][0]:.1f} / {r['warm_up'][1]:.1f} |")
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--samples", type=int, default=200, help="random samples per scenario and point count (default 200)")
@@ -316,7 +348,15 @@ def main(argv=None) -> int:
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--timing", action="store_true",
                     help="only the timing table and the speed targets (no accuracy runs)")
+    ap.add_argument("--compile", action="store_true",
+                    help="only the start-up: import and warm_up of the estimator on an empty and a full numba cache")
     args = ap.parse_args(argv)
+    if args.compile:
+        print("| numba cache | kernels_cached() | import servo.estimation, wall / CPU (s) | warm_up, wall / CPU (s) |")
+        print("|---|---|---|---|")
+        for row in compile_times():
+            print(row, flush=True)
+        return 0
     try:
         points = [int(v) for v in args.points.split(",")]
     except ValueError:

@@ -939,3 +939,158 @@ def plane_model(G, p, p_star, K, ref, R0, t0, n0, normal_prior, use_prior, out_R
         out_rho[j] = r * (ms[j, 0] * ns[best, 0] + ms[j, 1] * ns[best, 1] + ms[j, 2] * ns[best, 2]) / (
             m[j, 0] * nc[0] + m[j, 1] * nc[1] + m[j, 2] * nc[2])
     return rms
+
+
+@njit(cache=True, error_model="numpy")
+def _hartley(p):
+    """(s, cx, cy): T = [[s, 0, -s cx], [0, s, -s cy], [0, 0, 1]] centres p and scales its mean distance
+    to sqrt(2) (Hartley 1997)."""
+    n = p.shape[0]
+    cx, cy = 0.0, 0.0
+    for j in range(n):
+        cx += p[j, 0]
+        cy += p[j, 1]
+    cx, cy = cx / n, cy / n
+    d = 0.0
+    for j in range(n):
+        d += math.sqrt((p[j, 0] - cx) ** 2 + (p[j, 1] - cy) ** 2)
+    return math.sqrt(2.0) / max(d / n, 1e-12), cx, cy
+
+
+@njit(cache=True, error_model="numpy")
+def ls_homography(p_star, p, G):
+    """The least-squares homography p ~ G p* of every point, as OpenCV's findHomography(p*, p, 0)
+    computes it: the normalised DLT, then Levenberg-Marquardt on the transfer error in p (sum over
+    the points of |p_j - pi(G p*_j)|^2) with G[2, 2] = 1, here to convergence. Fills G; False when no
+    homography fits (a degenerate DLT or G[2, 2] = 0)."""
+    n = p.shape[0]
+    s1, ax, ay = _hartley(p_star)
+    s2, bx, by = _hartley(p)
+    AtA = np.zeros((9, 9))
+    row = np.empty(9)
+    for j in range(n):
+        x, y = s1 * (p_star[j, 0] - ax), s1 * (p_star[j, 1] - ay)
+        u, v = s2 * (p[j, 0] - bx), s2 * (p[j, 1] - by)
+        for r in range(2):
+            for k in range(9):
+                row[k] = 0.0
+            c = u if r == 0 else v
+            o = 3 * r
+            row[o], row[o + 1], row[o + 2] = -x, -y, -1.0
+            row[6], row[7], row[8] = c * x, c * y, c
+            for a in range(9):
+                if row[a] != 0.0:
+                    for b in range(9):
+                        AtA[a, b] += row[a] * row[b]
+    h = eigh_jacobi(AtA)[1]
+    # G = T^-1 Gn T*: Gn from the eigenvector of the smallest eigenvalue
+    Gn = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            Gn[a, b] = h[3 * a + b, 0]
+    Ts, Tinv = np.zeros((3, 3)), np.zeros((3, 3))
+    Ts[0, 0], Ts[1, 1], Ts[0, 2], Ts[1, 2], Ts[2, 2] = s1, s1, -s1 * ax, -s1 * ay, 1.0
+    Tinv[0, 0], Tinv[1, 1], Tinv[0, 2], Tinv[1, 2], Tinv[2, 2] = 1.0 / s2, 1.0 / s2, bx, by, 1.0
+    G0 = _mm3(_mm3(Tinv, Gn), Ts)
+    if G0[2, 2] == 0.0 or not math.isfinite(G0[2, 2]):
+        return False
+    g = np.empty(8)
+    for k in range(8):
+        g[k] = G0[k // 3, k % 3] / G0[2, 2]
+    JtJ, Jtr, S, step, g_new, J = np.empty((8, 8)), np.empty(8), np.empty((8, 8)), np.empty(8), np.empty(8), np.empty(8)
+    cost = _transfer_cost(g, p_star, p)
+    lam = 1e-3
+    for _ in range(100):
+        for a in range(8):
+            Jtr[a] = 0.0
+            for b in range(8):
+                JtJ[a, b] = 0.0
+        for j in range(n):
+            x, y = p_star[j, 0], p_star[j, 1]
+            iw = 1.0 / (g[6] * x + g[7] * y + 1.0)
+            u, v = (g[0] * x + g[1] * y + g[2]) * iw, (g[3] * x + g[4] * y + g[5]) * iw
+            for r in range(2):  # d u / d g, d v / d g
+                c = u if r == 0 else v
+                for k in range(8):
+                    J[k] = 0.0
+                o = 3 * r
+                J[o], J[o + 1], J[o + 2] = x * iw, y * iw, iw
+                J[6], J[7] = -c * x * iw, -c * y * iw
+                e = c - p[j, r]
+                for a in range(8):
+                    Jtr[a] += J[a] * e
+                    for b in range(8):
+                        JtJ[a, b] += J[a] * J[b]
+        improved = False
+        while lam < 1e16:
+            for a in range(8):
+                step[a] = -Jtr[a]
+                for b in range(8):
+                    S[a, b] = JtJ[a, b]
+                S[a, a] += lam * max(JtJ[a, a], 1e-300)
+            if _solve8(S, step):
+                for k in range(8):
+                    g_new[k] = g[k] + step[k]
+                cost_new = _transfer_cost(g_new, p_star, p)
+                if cost_new < cost:
+                    decrease = cost - cost_new
+                    for k in range(8):
+                        g[k] = g_new[k]
+                    cost = cost_new
+                    lam = max(lam / 10.0, 1e-12)
+                    improved = True
+                    break
+            lam *= 10.0
+        if not improved or decrease <= 1e-12 * cost:
+            break
+    for k in range(8):
+        G[k // 3, k % 3] = g[k]
+    G[2, 2] = 1.0
+    return math.isfinite(cost)
+
+
+@njit(cache=True, error_model="numpy")
+def _transfer_cost(g, p_star, p):
+    """Sum of |p_j - pi(G p*_j)|^2 for G = [g, 1] (inf if a point maps to infinity)."""
+    cost = 0.0
+    for j in range(p.shape[0]):
+        x, y = p_star[j, 0], p_star[j, 1]
+        w = g[6] * x + g[7] * y + 1.0
+        if w == 0.0:
+            return np.inf
+        eu = (g[0] * x + g[1] * y + g[2]) / w - p[j, 0]
+        ev = (g[3] * x + g[4] * y + g[5]) / w - p[j, 1]
+        cost += eu * eu + ev * ev
+    return cost
+
+
+@njit(cache=True, error_model="numpy")
+def _solve8(S, b):
+    """S x = b (8 x 8) by Gaussian elimination with partial pivoting, x left in b; False if singular."""
+    m = b.shape[0]
+    for k in range(m):
+        piv, best = k, abs(S[k, k])
+        for i in range(k + 1, m):
+            if abs(S[i, k]) > best:
+                piv, best = i, abs(S[i, k])
+        if best == 0.0:
+            return False
+        if piv != k:
+            for j in range(m):
+                tmp = S[k, j]
+                S[k, j] = S[piv, j]
+                S[piv, j] = tmp
+            tmp = b[k]
+            b[k] = b[piv]
+            b[piv] = tmp
+        for i in range(k + 1, m):
+            f = S[i, k] / S[k, k]
+            for j in range(k, m):
+                S[i, j] -= f * S[k, j]
+            b[i] -= f * b[k]
+    for k in range(m - 1, -1, -1):
+        acc = b[k]
+        for j in range(k + 1, m):
+            acc -= S[k, j] * b[j]
+        b[k] = acc / S[k, k]
+    return True

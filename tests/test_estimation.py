@@ -762,9 +762,11 @@ def test_compiled_estimator_matches_the_numpy_reference(kind, monkeypatch):
 
 @pytest.mark.parametrize("kind", ["planar", "generic", "pure_rotation"])
 def test_compiled_plane_model_matches_the_numpy_reference(kind, monkeypatch):
-    """servo.estimation._homography_model (the refinement's plane model) by homography_jit.plane_model
-    and by numpy: the same least-squares homography, so the same solution to rounding, chosen by the
-    normal prior (a first call) and nearest a previous solution (the servo loop)."""
+    """servo.estimation._homography_model (the refinement's plane model) compiled (ls_homography's G,
+    plane_model) and by numpy (OpenCV's findHomography): the same least-squares minimum, so the same
+    solution where the model is used (a plane, no parallax: OpenCV stops after 10 LM iterations in a
+    flat valley, hence 1e-5 on the unit normal rather than rounding), chosen by the normal prior (a first call) and nearest a previous
+    solution (the servo loop); on a generic scene (never the plane model there) the same rms."""
     from servocell.servo import estimation as est
 
     rng = np.random.default_rng(51)
@@ -779,9 +781,13 @@ def test_compiled_plane_model_matches_the_numpy_reference(kind, monkeypatch):
                 out[compiled] = est._homography_model(p, ps, s.K, d.reference, near, prior)
             a, b = out[True], out[False]
             assert a is not None and b is not None
+            assert a[5] <= b[5] * (1 + 1e-9) + 1e-12  # converged at least as far as OpenCV
+            if kind == "generic":
+                assert a[5] == pytest.approx(b[5], rel=1e-3)
+                continue
+            assert a[5] == pytest.approx(b[5], rel=1e-6)
             for x, y in zip(a[:5], b[:5]):  # R, t, n, H, rho
-                assert np.allclose(x, y, rtol=1e-9, atol=1e-11)
-            assert a[5] == pytest.approx(b[5], rel=1e-9)
+                assert np.allclose(x, y, rtol=1e-4, atol=1e-5)
 
 
 # --- the warm-up and the implementation switch ------------------------------------------------------
