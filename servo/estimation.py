@@ -617,15 +617,12 @@ def _homography_model(p, p_star, K, ref, near, normal_prior=None):
     every plane gives the same pair and only a prior tells them apart (section 4.3; HL's test of the
     other planes picks one by the noise there); rho of every point from H ([MC00] eq. 34 with the
     points on the plane). Returns (R, t, n, H, rho, transfer rms px) or None when no homography fits."""
-    if COMPILED:  # the same least-squares G as OpenCV's (homography_jit.ls_homography), then the rest
-        G = np.empty((3, 3))
-        if not homography_jit.ls_homography(p_star, p, G):
-            return None
+    if COMPILED:  # the same least-squares G as OpenCV's (homography_jit.ls_homography), and the rest
         Rtn, H, rho = np.empty((5, 3)), np.empty((3, 3)), np.empty(p.shape[0])
         use_prior = normal_prior is not None
         R0, t0, n0 = (_EYE, _ZERO3, _ZERO3) if use_prior else near
-        rms = homography_jit.plane_model(G, p, p_star, K, np.asarray(ref, dtype=np.int64),
-                                         *(np.ascontiguousarray(a, dtype=float) for a in (R0, t0, n0)),
+        rms = homography_jit.plane_model(p, p_star, K, np.asarray(ref, dtype=np.int64), np.ascontiguousarray(R0),
+                                         np.ascontiguousarray(t0), np.ascontiguousarray(n0),
                                          normal_prior if use_prior else _ZERO3, use_prior, Rtn, H, rho)
         return None if rms < 0 else (Rtn[:3], Rtn[3], Rtn[4], H, rho, rms)
     G, _ = cv2.findHomography(p_star, p, 0)
@@ -844,7 +841,7 @@ def _kernels() -> list:
     from servocell.servo import refine_jit
 
     return [homography_jit.hl_first, homography_jit.hl_previous, homography_jit.plane_model,
-            homography_jit.ls_homography, refine_jit.fit_models, refine_jit.start_inverse_depths, refine_jit.lm_kernel]
+            refine_jit.fit_models, refine_jit.start_inverse_depths, refine_jit.lm_kernel]
 
 
 def kernels_cached() -> bool:

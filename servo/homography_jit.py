@@ -899,13 +899,16 @@ def hl_previous(p, p_star, K, ref, R0, t0, n0):
 
 
 @njit(cache=True, error_model="numpy")
-def plane_model(G, p, p_star, K, ref, R0, t0, n0, normal_prior, use_prior, out_Rtn, out_H, out_rho):
-    """servo.estimation._homography_model after OpenCV's least-squares G (p ~ G p*): H = K^-1 G K
+def plane_model(p, p_star, K, ref, R0, t0, n0, normal_prior, use_prior, out_Rtn, out_H, out_rho):
+    """servo.estimation._homography_model: the least-squares G (p ~ G p*, ls_homography), H = K^-1 G K
     normalised (32, the sign by every point), its physical solutions (33) for the reference points
     ``ref``, the one whose normal is nearest ``normal_prior`` (use_prior) or nearest (R0, t0, n0),
     rho of every point on the plane (34). Fills out_Rtn (5, 3: R, t, n as rows), out_H, out_rho (n,);
-    returns G's transfer rms (px), or -1 when a point maps behind the camera."""
+    returns G's transfer rms (px), or -1 when no homography fits or a point maps behind the camera."""
     N = p.shape[0]
+    G = np.empty((3, 3))
+    if not ls_homography(p_star, p, G):
+        return -1.0
     acc = 0.0
     for j in range(N):
         q0 = G[0, 0] * p_star[j, 0] + G[0, 1] * p_star[j, 1] + G[0, 2]
