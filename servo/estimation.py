@@ -29,28 +29,19 @@ kernels compile at their first call, or load from numba's cache after the first 
 from __future__ import annotations
 
 import functools
+import importlib.util
 import math
 import time
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.special import fdtri  # at import: scipy.stats took 0.7 s in the servo loop's first step
-
+from scipy.special import (
+    fdtri,  # at import: scipy.stats took 0.7 s in the servo loop's first step
+)
 from servocell.servo import virtual_parallax as vpx
 from servocell.servo.geometry import cross3, homogeneous, rotation_angle, skew
-# loads numba (nothing is compiled at import: warm_up)
-from servocell.servo.refine import LAMBDA_MIN, REASONS, W_FLOOR, lm_kernel, refine_two_view
-
-try:
-    from servocell.servo.refine_jit import fit_models, start_inverse_depths
-except ImportError:  # pragma: no cover - numba missing
-    fit_models = start_inverse_depths = None
-
-try:  # the compiled HL collineation (numba, a dependency); virtual_parallax's numpy path is the reference
-    from servocell.servo import homography_jit
-except ImportError:  # pragma: no cover - numba missing
-    homography_jit = None
+from servocell.servo.refine import LAMBDA_MIN, REASONS, W_FLOOR, refine_two_view
 
 METHODS = ("hl", "vp", "el")
 MIN_POINTS = 8
@@ -83,7 +74,8 @@ ROTATION_SKIP_FACTOR = 30.0
 ROTATION_REFIT_FRAMES = 10
 # The compiled kernels (servo.homography_jit, servo.refine_jit) when numba is there; False: the
 # numpy reference implementations (tests compare the two; set_implementation).
-COMPILED = homography_jit is not None and lm_kernel is not None
+_NUMBA = importlib.util.find_spec("numba") is not None
+COMPILED = _NUMBA
 IMPLEMENTATIONS = ("compiled", "numpy")
 _NO_RAYS = np.zeros((0, 3))  # fit_models: start from the measured rays
 _EYE, _ZERO3 = np.eye(3), np.zeros(3)
@@ -495,6 +487,7 @@ def _estimate_hl_compiled(p, p_star, K, previous, normal_prior, refine, reuse):
     closed form when nearly degenerate, rho), in one call: homography_jit.hl_first (the first call) or
     hl_previous (previous=). The numpy path (_estimate_plane_method) is the reference."""
     n_pts = p.shape[0]
+    homography_jit = _hj()
     p, p_star, K = np.ascontiguousarray(p), np.ascontiguousarray(p_star), np.ascontiguousarray(K)
     if not reuse:  # the first call: everything up to the refinement in one compiled call
         (status, code, count, Rs, ts, ns, ref, ref_used, rho, beta, H, R, t, n, ms, near, err, err2,
@@ -595,7 +588,7 @@ def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info, normal_pr
     units, so t = t/d* and 1/Z*_j = n*^T m*_j + beta_j, the virtual parallax), then re-expressed on the
     same virtual plane (:func:`_ml_solution`)."""
     if COMPILED:
-        w0 = start_inverse_depths(ms, np.asarray(n, dtype=float), beta)
+        w0 = _rj().start_inverse_depths(ms, np.asarray(n, dtype=float), beta)
     else:
         d_inv = ms @ n  # n*^T m*_j: d*/Z*_j for a point of the plane
         w0 = np.maximum(d_inv + beta, 1e-3 * max(_median(d_inv), 1e-6))
@@ -621,7 +614,7 @@ def _homography_model(p, p_star, K, ref, near, normal_prior=None):
         Rtn, H, rho = np.empty((5, 3)), np.empty((3, 3)), np.empty(p.shape[0])
         use_prior = normal_prior is not None
         R0, t0, n0 = (_EYE, _ZERO3, _ZERO3) if use_prior else near
-        rms = homography_jit.plane_model(p, p_star, K, np.asarray(ref, dtype=np.int64), np.ascontiguousarray(R0),
+        rms = _hj().plane_model(p, p_star, K, np.asarray(ref, dtype=np.int64), np.ascontiguousarray(R0),
                                          np.ascontiguousarray(t0), np.ascontiguousarray(n0),
                                          normal_prior if use_prior else _ZERO3, use_prior, Rtn, H, rho)
         return None if rms < 0 else (Rtn[:3], Rtn[3], Rtn[4], H, rho, rms)
@@ -664,7 +657,7 @@ def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info,
     Rr0, msr0 = rotation_start if rotation_start is not None else (None, None)
     if COMPILED:  # both fits and the plane in one call (servo.refine_jit.fit_models)
         (R_g, t_s, ms_r, w, c_gen, it_g, code_g, n_new, t_d, rho, R_r, ms_rot, c_rot, it_r,
-         code_r) = fit_models(
+         _) = _rj().fit_models(
             p, p_star, K, R0, t0, _NO_RAYS if ms0 is None else ms0, w0, np.asarray(ref, dtype=np.int64),
             np.asarray(n_hint, dtype=float), carried_F is None, Rr0 is None, R0 if Rr0 is None else Rr0,
             _NO_RAYS if msr0 is None else msr0, 200, 1e-5, 1e-8, 1e-10, W_FLOOR, LAMBDA_MIN)
@@ -831,15 +824,29 @@ def set_implementation(impl: str) -> None:
     global COMPILED
     if impl not in IMPLEMENTATIONS:
         raise ValueError(f"estimator implementation must be one of {', '.join(IMPLEMENTATIONS)}, got {impl!r}")
-    if impl == "compiled" and (homography_jit is None or lm_kernel is None):
+    if impl == "compiled" and not _NUMBA:
         raise ValueError("estimator implementation 'compiled' needs numba, which is not installed")
     COMPILED = impl == "compiled"
 
 
-def _kernels() -> list:
-    """The compiled functions the estimator calls from Python (their callees compile with them)."""
+def _hj():
+    """servo.homography_jit, imported at the first compiled estimate (or warm_up): importing numba
+    costs every process that imports this module (every cell node) half a second otherwise."""
+    from servocell.servo import homography_jit
+
+    return homography_jit
+
+
+def _rj():
+    """servo.refine_jit (as _hj)."""
     from servocell.servo import refine_jit
 
+    return refine_jit
+
+
+def _kernels() -> list:
+    """The compiled functions the estimator calls from Python (their callees compile with them)."""
+    homography_jit, refine_jit = _hj(), _rj()
     return [homography_jit.hl_first, homography_jit.hl_previous, homography_jit.plane_model,
             refine_jit.fit_models, refine_jit.start_inverse_depths, refine_jit.lm_kernel]
 

@@ -420,9 +420,7 @@ def _double_areas(p, idx, out):
     for r in range(idx.shape[0]):
         i, k, l = idx[r, 0], idx[r, 1], idx[r, 2]
         xi, yi, xk, yk, xl, yl = p[i, 0] - cx, p[i, 1] - cy, p[k, 0] - cx, p[k, 1] - cy, p[l, 0] - cx, p[l, 1] - cy
-        a = abs((xi * yk - xk * yi) + (xk * yl - xl * yk) + (xl * yi - xi * yl))
-        if a < out[r]:
-            out[r] = a
+        out[r] = min(out[r], abs((xi * yk - xk * yi) + (xk * yl - xl * yk) + (xl * yi - xi * yl)))
 
 
 @njit(cache=True, error_model="numpy")

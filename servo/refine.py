@@ -43,16 +43,15 @@ Jacobian, w_j >= 0): the reference the tests and bench/estimation.py compare aga
 
 from __future__ import annotations
 
+import importlib.util
 import math
 
 import numpy as np
-
 from servocell.servo.geometry import rotation_from_thetau
 
-try:  # the compiled kernel (numba, a dependency); the numpy loop below is the reference
-    from servocell.servo.refine_jit import lm_kernel
-except ImportError:  # pragma: no cover - numba missing: the numpy loop
-    lm_kernel = None
+# the compiled kernel (numba, a dependency; servo.refine_jit, imported at its first use: numba's import
+# costs half a second); the numpy loop below is the reference
+_NUMBA = importlib.util.find_spec("numba") is not None
 
 # Lower bound of the damping: keeps the normal equations regular along the scale gauge (t -> s t,
 # w -> w / s leaves every residual unchanged).
@@ -122,10 +121,12 @@ def refine_two_view(p: np.ndarray, p_star: np.ndarray, K: np.ndarray, R: np.ndar
     if translation and not w.min() > 0:
         raise ValueError(f"refine_two_view: inv_depth must be positive, got min {w.min()}")
     if compiled is None:
-        compiled = lm_kernel is not None
+        compiled = _NUMBA
     if compiled:
-        if lm_kernel is None:
+        if not _NUMBA:
             raise RuntimeError("refine_two_view: compiled=True needs numba, which is not installed")
+        from servocell.servo.refine_jit import lm_kernel
+
         ms = _NO_RAYS if m_star is None else np.asarray(m_star, dtype=float)
         t = np.asarray(t, dtype=float).reshape(3) if translation else _ZERO3
         R, t, ms, w, cost, it, code = lm_kernel(p, p_star, K, np.asarray(R, dtype=float), t, ms, w,
