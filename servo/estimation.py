@@ -829,6 +829,7 @@ def set_implementation(impl: str) -> None:
     COMPILED = impl == "compiled"
 
 
+@functools.cache
 def _hj():
     """servo.homography_jit, imported at the first compiled estimate (or warm_up): importing numba
     costs every process that imports this module (every cell node) half a second otherwise."""
@@ -837,6 +838,7 @@ def _hj():
     return homography_jit
 
 
+@functools.cache
 def _rj():
     """servo.refine_jit (as _hj)."""
     from servocell.servo import refine_jit
