@@ -32,11 +32,14 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
+from servocell.drivers.realtime import single_threaded_blas
 
+single_threaded_blas()  # as the servocell command runs the estimator: one BLAS thread, before numpy loads
 
-from servocell.servo.estimation import EstimationError, estimate_displacement  # noqa: E402
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from servocell.servo.estimation import EstimationError, estimate_displacement, kernels_cached, warm_up  # noqa: E402
 from servocell.servo.geometry import angle_between_deg, rotation_error_deg  # noqa: E402
 from servocell.sim.two_view import SCENARIOS, random_sample  # noqa: E402
 
@@ -134,8 +137,10 @@ def _stats(v):
 
 
 def timing(n: int, seed: int, repeats: int) -> dict:
-    """Median microseconds per call, all methods on the same generic samples, interleaved. The servo
-    loop's call gets ``previous`` = the estimate of the frame before (same scene, fresh noise)."""
+    """Median microseconds per call, all methods on the same generic samples, interleaved: (wall clock,
+    this thread's CPU time). The CPU time is what a loaded machine (other jobs on the 2 cores) does
+    not inflate. The servo loop's call gets ``previous`` = the estimate of the frame before (same
+    scene, fresh noise)."""
     rng = np.random.default_rng(seed)
     cases, prevs, prevs_ml = [], [], []
     for _ in range(20):
@@ -163,13 +168,15 @@ def timing(n: int, seed: int, repeats: int) -> dict:
         "cv-H-R": lambda i: _cv_homography_rotation(*cases[i]),
     }
     times = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
     for r in range(repeats):
         for k, f in fns.items():
             i = r % len(cases)
-            t0 = time.perf_counter_ns()
+            c0, t0 = time.thread_time_ns(), time.perf_counter_ns()
             f(i)
             times[k].append((time.perf_counter_ns() - t0) / 1e3)
-    return {k: float(np.median(v)) for k, v in times.items()}
+            cpu[k].append((time.thread_time_ns() - c0) / 1e3)
+    return {k: (float(np.median(times[k])), float(np.median(cpu[k]))) for k in fns}
 
 
 BASELINE = "cv 8-point + recoverPose (baseline)"
@@ -271,6 +278,61 @@ def plot(results: dict, points: list[int], out_dir: Path) -> list[Path]:
     return files
 
 
+def print_timing(repeats: int, seed: int) -> tuple[str, dict]:
+    """The timing table at 16 and 64 points, and the verdict on the speed targets (and the times)."""
+    print(f"\n## Time per call (median of {repeats}, same run; wall clock / CPU time of the thread)\n", flush=True)
+    times = {n: timing(n, seed, repeats) for n in (16, 64)}
+    print("| method | 16 points, wall / CPU (us) | 64 points, wall / CPU (us) | 16 points vs baseline, wall / CPU "
+          "| 64 points vs baseline, wall / CPU |")
+    print("|---|---|---|---|---|")
+    base, base64 = times[16][BASELINE], times[64][BASELINE]
+    for k in times[16]:
+        a, b = times[16][k], times[64][k]
+        print(f"| {k} | {a[0]:.0f} / {a[1]:.0f} | {b[0]:.0f} / {b[1]:.0f} | {a[0] / base[0]:.2f}x / {a[1] / base[1]:.2f}x | "
+              f"{b[0] / base64[0]:.2f}x / {b[1] / base64[1]:.2f}x |")
+    verdicts = []
+    for j, clock in enumerate(("wall clock", "CPU time")):
+        loop, first, loop64, b = (times[16][DEFAULT_LOOP][j], times[16][DEFAULT_FIRST][j], times[64][DEFAULT_LOOP][j],
+                                  base[j])
+        verdicts.append(f"speed ({clock}): servo-loop call {loop:.0f} us vs baseline {b:.0f} us = {loop / b:.2f}x "
+                        f"(target <= 1: {'met' if loop <= b else 'MISSED'}); first call {first:.0f} us = "
+                        f"{first / b:.2f}x (target <= 2: {'met' if first <= 2 * b else 'MISSED'}); 64 points in "
+                        f"the loop {loop64:.0f} us (target < 1000: {'met' if loop64 < 1000 else 'MISSED'})")
+    return "\n- ".join(verdicts), times
+
+
+_COMPILE_PROBE = """
+import json, time
+c0, t0 = time.process_time(), time.perf_counter()
+import servocell.servo.estimation as est
+c1, t1 = time.process_time(), time.perf_counter()
+cached = est.kernels_cached()
+est.warm_up()
+c2, t2 = time.process_time(), time.perf_counter()
+print(json.dumps({"cached": cached, "import": [t1 - t0, c1 - c0], "warm_up": [t2 - t1, c2 - c1]}))
+"""
+
+
+def compile_times() -> list[str]:
+    """The estimator's start-up in fresh processes: the import of servo.estimation, then warm_up, on an
+    empty numba cache (a fresh machine: every kernel compiled) and again on the cache that left (a
+    later start). Lines of the table."""
+    import os
+    import subprocess
+    import tempfile
+
+    rows = []
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        for label in ("cold (empty cache)", "warm (cached)"):
+            out = subprocess.run([sys.executable, "-c", _COMPILE_PROBE], env=env, check=True, capture_output=True,
+                                 text=True).stdout
+            r = json.loads(out.strip().splitlines()[-1])
+            rows.append(f"| {label} | {r['cached']} | {r['import'][0]:.2f} / {r['import'][1]:.2f} | "
+                        f"{r['warm_up'][0]:.1f} / {r['warm_up'][1]:.1f} |")
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--samples", type=int, default=200, help="random samples per scenario and point count (default 200)")
@@ -284,7 +346,17 @@ def main(argv=None) -> int:
     ap.add_argument("--timing-repeats", type=int, default=400, help="calls per method for the timing (default 400)")
     ap.add_argument("--out", type=Path, default=Path("out/bench"), help="folder for figures and JSON (default out/bench)")
     ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--timing", action="store_true",
+                    help="only the timing table and the speed targets (no accuracy runs)")
+    ap.add_argument("--compile", action="store_true",
+                    help="only the start-up: import and warm_up of the estimator on an empty and a full numba cache")
     args = ap.parse_args(argv)
+    if args.compile:
+        print("| numba cache | kernels_cached() | import servo.estimation, wall / CPU (s) | warm_up, wall / CPU (s) |")
+        print("|---|---|---|---|")
+        for row in compile_times():
+            print(row, flush=True)
+        return 0
     try:
         points = [int(v) for v in args.points.split(",")]
     except ValueError:
@@ -300,6 +372,13 @@ def main(argv=None) -> int:
     if args.refine_scenes < 1:
         ap.error("--refine-scenes must be >= 1")
     args.out.mkdir(parents=True, exist_ok=True)
+    cached = kernels_cached()
+    c0 = time.process_time()
+    print(f"estimator kernels: {'loaded from the cache' if cached else 'compiled (cold cache)'} in "
+          f"{warm_up():.1f} s ({time.process_time() - c0:.1f} s CPU)", file=sys.stderr, flush=True)
+    if args.timing:
+        print("\n## Targets (issue 16)\n\n- " + print_timing(args.timing_repeats, args.seed)[0])
+        return 0
 
     print(f"accuracy: {args.samples} samples x {len(points)} point counts x {len(SCENARIOS)} scenarios, "
           f"noise {args.noise} px", file=sys.stderr)
@@ -347,18 +426,8 @@ def main(argv=None) -> int:
                     f"(target >= 95 %: {'met' if conv['within_1pct'] >= 0.95 else 'MISSED'}); "
                     f"iteration cap hit {conv['reasons'].get('max_iterations', 0)} times")
 
-    print(f"\n## Time per call (median of {args.timing_repeats}, same run)\n", flush=True)
-    times = {n: timing(n, args.seed, args.timing_repeats) for n in (16, 64)}
-    print("| method | 16 points (us) | 64 points (us) | 16 points vs baseline |")
-    print("|---|---|---|---|")
-    base = times[16][BASELINE]
-    for k in times[16]:
-        print(f"| {k} | {times[16][k]:.0f} | {times[64][k]:.0f} | {times[16][k] / base:.2f}x |")
-    loop, first, loop64 = times[16][DEFAULT_LOOP], times[16][DEFAULT_FIRST], times[64][DEFAULT_LOOP]
-    verdicts.append(f"speed: servo-loop call {loop:.0f} us vs baseline {base:.0f} us = {loop / base:.2f}x "
-                    f"(target <= 1: {'met' if loop <= base else 'MISSED'}); first call {first / base:.2f}x "
-                    f"(target <= 2: {'met' if first <= 2 * base else 'MISSED'}); 64 points in the loop "
-                    f"{loop64:.0f} us (target < 1000: {'met' if loop64 < 1000 else 'MISSED'})")
+    verdict, times = print_timing(args.timing_repeats, args.seed)
+    verdicts.append(verdict)
     print("\n## Targets (issue 16)\n")
     for v in verdicts:
         print(f"- {v}")

@@ -17,19 +17,31 @@ Disambiguation (section 4.3): without ``previous``, the decomposition's two phys
 told apart with a second reference plane (the common solution wins) and the visibility of the
 points; with ``previous`` (the last Displacement of the servo loop), its reference points are kept
 and the solution nearest to it is chosen, so the loop never jumps between solutions.
+
+``"hl"`` and the refinement run in compiled kernels (servo.homography_jit, servo.refine_jit; numba);
+the numpy functions of this module, servo.virtual_parallax and servo.refine are the reference they
+are tested against (``set_implementation("numpy")`` runs them). Nothing is compiled at import: the
+kernels compile at their first call, or load from numba's cache after the first run on a machine;
+:func:`warm_up` makes those first calls, so that a servo loop calls it before its first frame
+(:func:`kernels_cached` says whether it will compile).
 """
 
 from __future__ import annotations
 
 import functools
+import importlib.util
+import math
+import time
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.special import fdtri  # at import: scipy.stats took 0.7 s in the servo loop's first step
-
+from scipy.special import (
+    fdtri,  # at import: scipy.stats took 0.7 s in the servo loop's first step
+)
 from servocell.servo import virtual_parallax as vpx
 from servocell.servo.geometry import cross3, homogeneous, rotation_angle, skew
+from servocell.servo.refine import LAMBDA_MIN, REASONS, W_FLOOR, refine_two_view
 
 METHODS = ("hl", "vp", "el")
 MIN_POINTS = 8
@@ -60,6 +72,14 @@ WARM_DEPTH_RANGE = 3.0
 # ROTATION_REFIT_FRAMES frames; F falls by at most a few percent per frame at servo rates.
 ROTATION_SKIP_FACTOR = 30.0
 ROTATION_REFIT_FRAMES = 10
+# The compiled kernels (servo.homography_jit, servo.refine_jit) when numba is there; False: the
+# numpy reference implementations (tests compare the two; set_implementation).
+_NUMBA = importlib.util.find_spec("numba") is not None
+COMPILED = _NUMBA
+IMPLEMENTATIONS = ("compiled", "numpy")
+_NO_RAYS = np.zeros((0, 3))  # fit_models: start from the measured rays
+_EYE, _ZERO3 = np.eye(3), np.zeros(3)
+_DISAMBIGUATION = ("unique", "other_planes", "normal_prior")  # homography_jit's codes
 # The refinement keeps the homography (plane) model when the general two-view model's reprojection
 # rms is not PLANE_MODEL_RATIO times below the least-squares homography's transfer rms (a planar
 # object, or no parallax left: t -> 0). Measured at the start poses of the shipped scenarios, 0.2 px:
@@ -118,26 +138,36 @@ class Displacement:
 # --- input checks ---------------------------------------------------------------------------
 
 
+def _det3(M) -> float:
+    """det of a 3 x 3 matrix (np.linalg.det costs ~10 us per call on this size)."""
+    (a, b, c), (d, e, f), (g, h, i) = M.tolist()
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+
+
 def _check_inputs(p, p_star, K, method):
     if method not in METHODS:
         raise EstimationError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
-    p = np.asarray(p, dtype=float)
-    p_star = np.asarray(p_star, dtype=float)
-    K = np.asarray(K, dtype=float)
+    # C-contiguous float64: the layout the compiled kernels were compiled for (warm_up)
+    p = np.ascontiguousarray(p, dtype=float)
+    p_star = np.ascontiguousarray(p_star, dtype=float)
+    K = np.ascontiguousarray(K, dtype=float)
     if p.ndim != 2 or p.shape[1] != 2:
         raise EstimationError(f"p must be an (n, 2) array of pixel coordinates, got shape {p.shape}")
     if p_star.shape != p.shape:
         raise EstimationError(f"p and p_star must have the same shape, got {p.shape} and {p_star.shape}")
     if p.shape[0] < MIN_POINTS:
         raise EstimationError(f"need at least {MIN_POINTS} matched points, got {p.shape[0]}")
-    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(p_star))):
+    # one sum is finite iff every entry is (or the sum overflowed: then the entries are looked at)
+    if not math.isfinite(float(p.sum()) + float(p_star.sum())):
         bad = np.flatnonzero(~(np.isfinite(p).all(1) & np.isfinite(p_star).all(1)))
-        raise EstimationError(f"non-finite point coordinates at indices {bad.tolist()}")
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        if bad.size:
+            raise EstimationError(f"non-finite point coordinates at indices {bad.tolist()}")
+    if K.shape != (3, 3) or not (math.isfinite(float(K.sum())) or np.isfinite(K).all()):
         raise EstimationError(f"K must be a finite (3, 3) matrix, got shape {K.shape}")
     # K is upper triangular for a camera: singular iff a diagonal entry (fx, fy, 1) vanishes
-    scale = max(1.0, float(np.abs(K).max()))
-    if abs(np.linalg.det(K)) < 1e-9 * scale ** 3 or min(abs(K[0, 0]), abs(K[1, 1]), abs(K[2, 2])) < 1e-9 * scale:
+    k = K.tolist()
+    scale = max(1.0, max(abs(v) for row in k for v in row))
+    if abs(_det3(K)) < 1e-9 * scale ** 3 or min(abs(k[0][0]), abs(k[1][1]), abs(k[2][2])) < 1e-9 * scale:
         raise EstimationError(f"K is singular (fx={K[0, 0]}, fy={K[1, 1]}, K[2,2]={K[2, 2]})")
     return p, p_star, K
 
@@ -427,6 +457,8 @@ def _estimate_plane_method(method, p, p_star, K, previous, normal_prior, refine)
             return d
     reuse = previous is not None and previous.reference is not None and previous.method == method \
         and np.max(previous.reference) < p.shape[0]
+    if COMPILED and method == "hl":
+        return _estimate_hl_compiled(p, p_star, K, previous, normal_prior, refine, reuse)
     scores = None if reuse else reference_scores(p, p_star)
     ref = np.asarray(previous.reference) if reuse else choose_reference(p, p_star, scores)
     info = {}
@@ -453,7 +485,67 @@ def _estimate_plane_method(method, p, p_star, K, previous, normal_prior, refine)
         R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info,
                                                  normal_prior=None if reuse else normal_prior)
     return Displacement(R=R, t=t, n=n, method=method, candidates=cands, reference=np.asarray(ref),
-                        rho_all=rho, r=float(np.linalg.det(H)), H=H, info=info)
+                        rho_all=rho, r=_det3(H), H=H, info=info)
+
+
+def _estimate_hl_compiled(p, p_star, K, previous, normal_prior, refine, reuse):
+    """_estimate_plane_method for "hl" by the compiled kernels (servo.homography_jit): the same steps
+    and choices (reference triple, H, decomposition, disambiguation by other planes or previous, the
+    closed form when nearly degenerate, rho), in one call: homography_jit.hl_first (the first call) or
+    hl_previous (previous=). The numpy path (_estimate_plane_method) is the reference."""
+    n_pts = p.shape[0]
+    homography_jit = _hj()
+    p, p_star, K = np.ascontiguousarray(p), np.ascontiguousarray(p_star), np.ascontiguousarray(K)
+    if not reuse:  # the first call: everything up to the refinement in one compiled call
+        (status, code, count, Rs, ts, ns, ref, ref_used, rho, beta, H, R, t, n, ms, near, err, err2,
+         switched) = homography_jit.hl_first(p, p_star, K,
+                                             vpx.triples(n_pts), EXTRA_PLANES, TOP_TRIPLES, COLLINEAR_QUALITY,
+                                             np.ascontiguousarray(normal_prior, dtype=float), AMBIGUITY_RATIO,
+                                             AMBIGUITY_RAD)
+        if status == homography_jit.NO_REFERENCE:
+            raise EstimationError("all candidate reference triples are (nearly) collinear in one of the "
+                                  "images")
+        if status == homography_jit.SINGULAR_G:
+            raise EstimationError("hl: collineation is singular; points too degenerate")
+        if status < 0:
+            raise np.linalg.LinAlgError(homography_jit.STATUS_MESSAGES[status])
+        k = n_pts - 3
+        info = {"degenerate": status == homography_jit.DEGENERATE, "triples": k * (k - 1) * (k - 2) // 6,
+                "disambiguation": _DISAMBIGUATION[code]}
+        if ref_used.shape[0]:
+            info["other_references"] = list(ref_used)
+        if near:
+            info["near_degenerate"] = {"generic_rms_px": err, "closed_form_rms_px": err2}
+            if switched:
+                info["hl_solution"] = "closed form (nearly degenerate)"
+        cands = [(Rs[i], ts[i], ns[i]) for i in range(count)]
+        if refine:
+            R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info,
+                                                     normal_prior=normal_prior)
+        return Displacement(R=R, t=t, n=n, method="hl", candidates=cands, reference=ref, rho_all=rho,
+                            r=_det3(H), H=H, info=info)
+    # previous= (its reference points kept): the solution nearest to it, for H and, nearly
+    # degenerate, for the closed form's H (section 4.3), in one compiled call
+    ref = np.ascontiguousarray(previous.reference, dtype=np.int64)
+    prev = [np.ascontiguousarray(a, dtype=float) for a in (previous.R, previous.t, previous.n)]
+    (status, count, Rs, ts, ns, rho, beta, H, R, t, n, ms, near, err, err2,
+     switched) = homography_jit.hl_previous(p, p_star, K, ref, *prev)
+    if status == homography_jit.SINGULAR_G:
+        raise EstimationError("hl: collineation is singular; points too degenerate")
+    if status < 0:
+        raise np.linalg.LinAlgError(homography_jit.STATUS_MESSAGES[status])
+    k = n_pts - 3
+    info = {"degenerate": status == homography_jit.DEGENERATE, "triples": k * (k - 1) * (k - 2) // 6,
+            "disambiguation": "previous"}
+    if near:
+        info["near_degenerate"] = {"generic_rms_px": err, "closed_form_rms_px": err2}
+        if switched:
+            info["hl_solution"] = "closed form (nearly degenerate)"
+    cands = [(Rs[i], ts[i], ns[i]) for i in range(count)]
+    if refine:
+        R, t, n, H, rho = _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info)
+    return Displacement(R=R, t=t, n=n, method="hl", candidates=cands, reference=ref, rho_all=rho, r=_det3(H),
+                        H=H, info=info)
 
 
 def _solution_for(H, m, ms, p, p_star, K, ref, scores, method, previous, reuse, normal_prior, info):
@@ -502,7 +594,11 @@ def _refine_plane_solution(p, p_star, K, ref, R, t, n, ms, beta, info, normal_pr
     """Maximum-likelihood refinement (servo.refine) of an hl / vp solution, started from it (d* = 1
     units, so t = t/d* and 1/Z*_j = n*^T m*_j + beta_j, the virtual parallax), then re-expressed on the
     same virtual plane (:func:`_ml_solution`)."""
-    w0 = np.maximum(ms @ n + beta, 1e-3 * max(float(np.median(ms @ n)), 1e-6))
+    if COMPILED:
+        w0 = _rj().start_inverse_depths(ms, np.asarray(n, dtype=float), beta)
+    else:
+        d_inv = ms @ n  # n*^T m*_j: d*/Z*_j for a point of the plane
+        w0 = np.maximum(d_inv + beta, 1e-3 * max(_median(d_inv), 1e-6))
     before = dict(info)
     best = _ml_solution(p, p_star, K, ref, n, (R, t, None, w0), None, info, near=(R, t, n),
                         normal_prior=normal_prior)
@@ -541,13 +637,28 @@ def _el_general_start(p, p_star, K):
     return d.R, d.t, None, w
 
 
+def _median(x: np.ndarray) -> float:
+    """np.median of a 1-D array without its ~15 us of checks."""
+    s = np.sort(x)
+    return 0.5 * float(s[(s.size - 1) // 2] + s[s.size // 2])
+
+
 def _homography_model(p, p_star, K, ref, near, normal_prior=None):
-    """The plane model: G by least squares over every point (OpenCV, p ~ G p*), H = K^-1 G K
+    """The plane model: G by least squares over every point (OpenCV, p ~ G p*; compiled: the same
+    minimum by homography_jit.ls_homography, a fifth of OpenCV's call overhead), H = K^-1 G K
     normalised, decomposed (section 4.3) and the solution nearest ``near`` (R, t, n) kept -- or, at a
     first call (``normal_prior`` given), the one whose normal is nearest the prior: on a planar object
     every plane gives the same pair and only a prior tells them apart (section 4.3; HL's test of the
     other planes picks one by the noise there); rho of every point from H ([MC00] eq. 34 with the
     points on the plane). Returns (R, t, n, H, rho, transfer rms px) or None when no homography fits."""
+    if COMPILED:  # the same least-squares G as OpenCV's (homography_jit.ls_homography), and the rest
+        Rtn, H, rho = np.empty((5, 3)), np.empty((3, 3)), np.empty(p.shape[0])
+        use_prior = normal_prior is not None
+        R0, t0, n0 = (_EYE, _ZERO3, _ZERO3) if use_prior else near
+        rms = _hj().plane_model(p, p_star, K, np.asarray(ref, dtype=np.int64), np.ascontiguousarray(R0),
+                                         np.ascontiguousarray(t0), np.ascontiguousarray(n0),
+                                         normal_prior if use_prior else _ZERO3, use_prior, Rtn, H, rho)
+        return None if rms < 0 else (Rtn[:3], Rtn[3], Rtn[4], H, rho, rms)
     G, _ = cv2.findHomography(p_star, p, 0)
     if G is None or not np.all(np.isfinite(G)):
         return None
@@ -582,36 +693,51 @@ def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info,
     resolves) the general model fits the noise with t and the depths, and its R pays for it (the
     rotation / translation ambiguity); the rotation-only model estimates R from every point with 3
     unknowns."""
-    from servocell.servo.refine import refine_two_view
-
     R0, t0, ms0, w0 = general_start
-    R_g, t_s, ms_r, w, rinfo = refine_two_view(p, p_star, K, R0, t0, w0, m_star=ms0)
-    X_ref = ms_r[ref] / w[ref, None]
-    n_new = cross3(X_ref[1] - X_ref[0], X_ref[2] - X_ref[0])
-    n_new /= np.linalg.norm(n_new)
-    if n_new @ n_hint < 0:
-        n_new = -n_new
-    d_star = float(n_new @ X_ref[0])
-    t_d = t_s / d_star
     npts = p.shape[0]
-    Rr0, msr0 = rotation_start if rotation_start is not None else (R_g, None)
-    if carried_F is not None:
-        # the servo loop far from the goal: the last F was far above the threshold, the rotation fit
-        # is skipped (its state carried) for at most ROTATION_REFIT_FRAMES frames
-        R_r, ms_rot, F = Rr0, msr0, carried_F
-        rot_info = {"rms_px": float("nan"), "iterations": 0}
+    Rr0, msr0 = rotation_start if rotation_start is not None else (None, None)
+    if COMPILED:  # both fits and the plane in one call (servo.refine_jit.fit_models)
+        (R_g, t_s, ms_r, w, c_gen, it_g, code_g, n_new, t_d, rho, R_r, ms_rot, c_rot, it_r,
+         _) = _rj().fit_models(
+            p, p_star, K, R0, t0, _NO_RAYS if ms0 is None else ms0, w0, np.asarray(ref, dtype=np.int64),
+            np.asarray(n_hint, dtype=float), carried_F is None, Rr0 is None, R0 if Rr0 is None else Rr0,
+            _NO_RAYS if msr0 is None else msr0, 200, 1e-5, 1e-8, 1e-10, W_FLOOR, LAMBDA_MIN)
+        rinfo = {"cost": c_gen, "rms_px": math.sqrt(c_gen / (4 * npts)), "iterations": it_g,
+                 "reason": REASONS[code_g]}
+        if carried_F is None:
+            rot_info = {"cost": c_rot, "rms_px": math.sqrt(c_rot / (4 * npts)), "iterations": it_r}
+            F = ((c_rot - c_gen) / (npts + 2)) / max(c_gen / (npts - 5), 1e-300)
+        else:  # the servo loop far from the goal: the rotation fit skipped (its state carried)
+            R_r, ms_rot, F = Rr0, msr0, carried_F
+            rot_info = {"rms_px": float("nan"), "iterations": 0}
     else:
-        R_r, _, ms_rot, _, rot_info = refine_two_view(p, p_star, K, Rr0, np.zeros(3), w, translation=False,
-                                                      m_star=msr0)
-        c_gen, c_rot = rinfo["cost"], rot_info["cost"]
-        F = ((c_rot - c_gen) / (npts + 2)) / max(c_gen / (npts - 5), 1e-300)
+        R_g, t_s, ms_r, w, rinfo = refine_two_view(p, p_star, K, R0, t0, w0, m_star=ms0, compiled=False)
+        X_ref = ms_r[ref] / w[ref, None]
+        n_new = cross3(X_ref[1] - X_ref[0], X_ref[2] - X_ref[0])
+        n_new /= np.linalg.norm(n_new)
+        if n_new @ n_hint < 0:
+            n_new = -n_new
+        d_star = float(n_new @ X_ref[0])
+        t_d = t_s / d_star
+        rho = (ms_r @ R_g.T + w[:, None] * t_s)[:, 2]  # Z_j / Z*_j = (R m*_j + w_j t)_z
+        if Rr0 is None:
+            Rr0 = R_g
+        if carried_F is not None:
+            # the servo loop far from the goal: the last F was far above the threshold, the rotation fit
+            # is skipped (its state carried) for at most ROTATION_REFIT_FRAMES frames
+            R_r, ms_rot, F = Rr0, msr0, carried_F
+            rot_info = {"rms_px": float("nan"), "iterations": 0}
+        else:
+            R_r, _, ms_rot, _, rot_info = refine_two_view(p, p_star, K, Rr0, np.zeros(3), w,
+                                                          translation=False, m_star=msr0, compiled=False)
+            c_gen, c_rot = rinfo["cost"], rot_info["cost"]
+            F = ((c_rot - c_gen) / (npts + 2)) / max(c_gen / (npts - 5), 1e-300)
     info["rotation_model_carried"] = carried_F is not None
     info.update(refined=True, refine_rms_px=rinfo["rms_px"], refine_iterations=rinfo["iterations"],
                 refine_reason=rinfo["reason"], rotation_model_F=float(F),
                 rotation_model_rms_px=rot_info["rms_px"], rotation_model_iterations=rot_info["iterations"],
                 ml_state={"general": (R_g, t_s, ms_r, w), "rotation": (R_r, ms_rot),
                           "rms_px": rinfo["rms_px"]})
-    rho = (ms_r @ R_g.T + w[:, None] * t_s)[:, 2]  # Z_j / Z*_j = (R m*_j + w_j t)_z
     rotation_kept = F < _rotation_model_threshold(npts)
     plane = _homography_model(p, p_star, K, ref, near, normal_prior) if near is not None and not rotation_kept else None
     if plane is not None:
@@ -624,9 +750,9 @@ def _ml_solution(p, p_star, K, ref, n_hint, general_start, rotation_start, info,
         # R from the rotation-only model; t and rho stay the general model's: the servo's depth
         # error (log rho, eq. 2) must not vanish because t is below what the rotation test resolves
         info.update(model="rotation", refine_rms_px=rot_info["rms_px"])
-        return R_r, t_d, n_new, R_r + np.outer(t_d, n_new), rho
+        return R_r, t_d, n_new, R_r + t_d[:, None] * n_new, rho
     info["model"] = "general"
-    return R_g, t_d, n_new, R_g + np.outer(t_d, n_new), rho
+    return R_g, t_d, n_new, R_g + t_d[:, None] * n_new, rho
 
 
 def _warm_refinement(p, p_star, K, previous, method):
@@ -644,7 +770,7 @@ def _warm_refinement(p, p_star, K, previous, method):
     # near the goal the depths are unobservable (t -> 0) and would random-walk from frame to frame to
     # the bounds (points at infinity or at the optical centre), a bad start once t grows again:
     # they restart within WARM_DEPTH_RANGE of their median
-    med = float(np.median(w0))
+    med = _median(w0)
     w0 = np.clip(w0, med / WARM_DEPTH_RANGE, med * WARM_DEPTH_RANGE)
     carried = None
     F_prev, age = previous.info.get("rotation_model_F"), previous.info.get("rotation_model_age", 0)
@@ -662,7 +788,7 @@ def _warm_refinement(p, p_star, K, previous, method):
     if not np.isfinite(info["refine_rms_px"]) or info["ml_state"]["rms_px"] > WARM_RMS_RATIO * ref_rms + WARM_RMS_MARGIN_PX:
         return None
     return Displacement(R=R, t=t, n=n, method=method, candidates=[(R, t, n)], reference=ref,
-                        rho_all=rho, r=float(np.linalg.det(H)), H=H, info=info)
+                        rho_all=rho, r=_det3(H), H=H, info=info)
 
 
 def _hartley_normaliser(p: np.ndarray) -> np.ndarray:
@@ -726,9 +852,98 @@ def estimate_displacement(p, p_star, K, method: str = "hl", previous: Displaceme
             d = _estimate_el(p, p_star, K, previous)
         else:
             prior = np.asarray(normal_prior, dtype=float).reshape(3)
-            d = _estimate_plane_method(method, p, p_star, K, previous, prior / np.linalg.norm(prior), refine)
+            prior = prior / math.sqrt(float(prior @ prior))
+            d = _estimate_plane_method(method, p, p_star, K, previous, prior, refine)
     except np.linalg.LinAlgError as exc:
         raise EstimationError(f"{method}: numerical failure ({exc}); the points are degenerate") from exc
-    if not (np.all(np.isfinite(d.R)) and np.all(np.isfinite(d.t))):
+    if not math.isfinite(float(d.R.sum()) + float(d.t.sum())):
         raise EstimationError(f"{method}: non-finite result; the points are degenerate")
     return d
+
+
+# --- the implementation switch and the warm-up -----------------------------------------------------
+
+
+def set_implementation(impl: str) -> None:
+    """"compiled" (the numba kernels, the default) or "numpy" (the reference implementation) for every
+    later estimate in this process."""
+    global COMPILED
+    if impl not in IMPLEMENTATIONS:
+        raise ValueError(f"estimator implementation must be one of {', '.join(IMPLEMENTATIONS)}, got {impl!r}")
+    if impl == "compiled" and not _NUMBA:
+        raise ValueError("estimator implementation 'compiled' needs numba, which is not installed")
+    COMPILED = impl == "compiled"
+
+
+@functools.cache
+def _hj():
+    """servo.homography_jit, imported at the first compiled estimate (or warm_up): importing numba
+    costs every process that imports this module (every cell node) half a second otherwise."""
+    from servocell.servo import homography_jit
+
+    return homography_jit
+
+
+@functools.cache
+def _rj():
+    """servo.refine_jit (as _hj)."""
+    from servocell.servo import refine_jit
+
+    return refine_jit
+
+
+def _kernels() -> list:
+    """The compiled functions the estimator calls from Python (their callees compile with them)."""
+    homography_jit, refine_jit = _hj(), _rj()
+    return [homography_jit.hl_first, homography_jit.hl_previous, homography_jit.plane_model,
+            refine_jit.fit_models, refine_jit.start_inverse_depths, refine_jit.lm_kernel]
+
+
+def kernels_cached() -> bool:
+    """Whether numba's cache holds the estimator's kernels for this code (True with the numpy
+    implementation); False: warm_up will compile them (the first run on this machine, or after an
+    update of this code or of numba), which takes seconds. Reads numba's cache index (a private
+    API: any surprise there answers False)."""
+    if not COMPILED:
+        return True
+    try:
+        return all(len(f._cache._cache_file._load_index()) > 0 for f in _kernels())
+    except Exception:  # noqa: BLE001 - a different numba: assume a compile
+        return False
+
+
+def _warm_up_scenes():
+    """Two small synthetic scenes (a cloud and a plane, 12 points, f = 800 px, a few degrees and
+    centimetres apart): (p, p_star, K) each, deterministic."""
+    K = np.array([[800.0, 0.0, 320.0], [0.0, 800.0, 240.0], [0.0, 0.0, 1.0]])
+    rng = np.random.default_rng(0)
+    c, s = math.cos(0.05), math.sin(0.05)
+    R = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]) @ np.array([[1.0, 0.0, 0.0], [0.0, c, -s],
+                                                                          [0.0, s, c]])
+    t = np.array([0.03, -0.02, 0.05])
+    scenes = []
+    for depth in (0.15, 0.0):
+        X_star = np.column_stack([rng.uniform(-0.15, 0.15, (12, 2)), 0.6 + rng.uniform(-depth, depth, 12)])
+        X_star[:, 2] += 0.2 * X_star[:, 0]  # a tilted plane when depth = 0
+        X = X_star @ R.T + t
+        project = (lambda Y: (Y[:, :2] / Y[:, 2:]) * 800.0 + (320.0, 240.0))
+        scenes.append((project(X) + rng.normal(0.0, 0.3, (12, 2)), project(X_star), K))
+    return scenes
+
+
+def warm_up() -> float:
+    """Compile (or load from numba's cache) every kernel the estimator calls, by running it as a servo
+    loop does: HL's first call and the loop's calls, with and without the refinement, on a cloud and
+    a plane (the plane model). Returns the seconds taken (a cold compile: seconds; cached: well
+    under one). Nothing to do with the numpy implementation."""
+    t0 = time.perf_counter()
+    if not COMPILED:
+        return 0.0
+    for p, p_star, K in _warm_up_scenes():
+        for refine in (False, True):
+            d = estimate_displacement(p, p_star, K, "hl", refine=refine)
+            for _ in range(2):  # the second frame: the warm refinement of the previous one's state
+                d = estimate_displacement(p, p_star, K, "hl", previous=d, refine=refine)
+    refine_two_view(p, p_star, K, np.eye(3), np.zeros(3) + 0.01, np.ones(p.shape[0]))
+    return time.perf_counter() - t0
+

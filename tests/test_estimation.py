@@ -411,7 +411,12 @@ def test_hl_stays_right_when_nearly_degenerate_at_low_noise(kind, monkeypatch):
 
     errs = run()
     assert errs.max() < 1.0, errs
-    # the same samples with the generic branch only: this test would catch the old behaviour
+    # the same samples with the generic branch only: this test would catch the old behaviour (on the
+    # numpy reference path, whose steps can be patched; the compiled one matches it, see below)
+    from servocell.servo import estimation
+
+    monkeypatch.setattr(estimation, "COMPILED", False)
+    assert run().max() < 1.0
     solve = vpx.solve_diagonal_collineation
     monkeypatch.setattr(vpx, "solve_diagonal_collineation", lambda N: solve(N, near_degenerate_ratio=0.0))
     assert run().mean() > 2.0
@@ -461,6 +466,24 @@ def test_decomposition_matches_opencv_on_exact_poses(planar_tilted):
             assert min(dist) < 1e-5, dist
         # the true pose is among them
         assert min(rotation_error_deg(R, Ro) + np.linalg.norm(to - t / d_star) for Ro, to, _ in ours) < 1e-5
+        # the physical ones (points in front of both cameras): the same as OpenCV's visibility filter,
+        # the true pose among them, in the numpy and the compiled decomposition
+        from servocell.servo import homography_jit
+        from servocell.servo.estimation import decompose_homography
+
+        phys = decompose_homography(H, m, ms)
+        keep = cv2.filterHomographyDecompByVisibleRefpoints(Rs, ns, ms[:, None, :2].astype(np.float32),
+                                                            m[:, None, :2].astype(np.float32))
+        kept = [] if keep is None else [int(k) for k in np.asarray(keep).ravel()]
+        assert len(kept) == len(phys)
+        for k in kept:
+            tn = np.outer(ts[k].ravel(), ns[k].ravel())
+            assert min(rotation_error_deg(Rs[k], Ro) + np.abs(np.outer(to, no) - tn).max()
+                       for Ro, to, no in phys) < 1e-5
+        assert min(rotation_error_deg(R, Ro) for Ro, _, _ in phys) < 1e-5
+        Rj, _, _, count = homography_jit.decompose(np.ascontiguousarray(H), np.ascontiguousarray(m[:3]),
+                                                   np.ascontiguousarray(ms[:3]))
+        assert min(rotation_error_deg(R, Rj[i]) for i in range(count)) < 1e-5
         checked += 1
 
 
@@ -607,3 +630,204 @@ def test_servo_loop_skips_the_rotation_fit_far_from_the_goal_and_refits_it():
         carried.append(d.info["rotation_model_carried"])
     assert carried[:ROTATION_REFIT_FRAMES] == [True] * ROTATION_REFIT_FRAMES
     assert carried[ROTATION_REFIT_FRAMES] is False  # refitted after ROTATION_REFIT_FRAMES frames
+
+
+@pytest.mark.parametrize("kind", ["generic", "final_position", "pure_rotation", "planar"])
+def test_compiled_refinement_matches_the_numpy_reference(kind):
+    """servo.refine_jit's kernel and refine.py's numpy loop: the same iterations (count and stop
+    reason), the same minimum to rounding, for both models and a given m_star start."""
+    from servocell.servo.refine import refine_two_view
+
+    rng = np.random.default_rng(47)
+    for _ in range(6):
+        s = random_sample(kind, int(rng.integers(8, 40)), rng)
+        p, ps = s.p + rng.normal(0, 1, s.p.shape), s.p_star + rng.normal(0, 1, s.p.shape)
+        d, w0 = _hl_start(p, ps, s.K)
+        ms0 = homogeneous(ps + rng.normal(0, 0.5, ps.shape)) @ np.linalg.inv(s.K).T
+        for translation, m_star in ((True, None), (False, None), (True, ms0)):
+            kw = {"translation": translation, "m_star": m_star}
+            ref = refine_two_view(p, ps, s.K, d.R, d.t, w0, compiled=False, **kw)
+            out = refine_two_view(p, ps, s.K, d.R, d.t, w0, compiled=True, **kw)
+            a, b = ref[4], out[4]
+            assert (a["iterations"], a["reason"]) == (b["iterations"], b["reason"])
+            assert b["cost"] == pytest.approx(a["cost"], rel=1e-9)
+            assert np.abs(out[0] - ref[0]).max() < 1e-8  # R
+            for x, y in zip(out[1:4], ref[1:4]):  # t, m*, w (w and t in the same gauge)
+                assert np.allclose(x, y, rtol=1e-7, atol=1e-10)
+
+
+# --- the compiled HL (servo.homography_jit) against the numpy reference ---------------------------
+
+
+def test_compiled_small_eigen_and_svd_match_lapack():
+    from servocell.servo.homography_jit import eigh_jacobi, svd3
+
+    rng = np.random.default_rng(48)
+    for n in (3, 7):
+        for scale in (1.0, 1e-6):
+            B = rng.normal(size=(n, n)) * np.r_[np.ones(n - 2), scale, scale ** 2]  # PSD, small eigenvalues
+            A = B @ B.T
+            evals, V = eigh_jacobi(A)
+            ref = np.linalg.eigvalsh(A)
+            assert np.allclose(evals, ref, rtol=1e-9, atol=1e-14 * ref[-1])
+            assert np.allclose(V.T @ V, np.eye(n), atol=1e-13)
+            assert np.allclose(A @ V, V * evals, atol=1e-12 * ref[-1])
+    for _ in range(50):
+        H = rng.normal(size=(3, 3))
+        U, s, Vt = svd3(H)
+        assert np.allclose(s, np.linalg.svd(H, compute_uv=False), rtol=1e-12)
+        assert np.allclose((U * s) @ Vt, H, atol=1e-13) and np.allclose(Vt @ Vt.T, np.eye(3), atol=1e-13)
+
+
+def test_compiled_hl_pieces_match_the_numpy_reference():
+    """hl_collineation, reference_triples and decompose against virtual_parallax / estimation's numpy
+    functions on generic noisy scenes (well conditioned: tight tolerances)."""
+    from servocell.servo import estimation as est
+    from servocell.servo import homography_jit as hj
+
+    rng = np.random.default_rng(49)
+    for _ in range(20):
+        s = random_sample("generic", int(rng.integers(8, 30)), rng)
+        p, ps = s.p + rng.normal(0, 1, s.p.shape), s.p_star + rng.normal(0, 1, s.p.shape)
+        refs, count = hj.reference_triples(p, ps, vpx.triples(p.shape[0]), est.EXTRA_PLANES, est.TOP_TRIPLES,
+                                           est.COLLINEAR_QUALITY)
+        scores = est.reference_scores(p, ps)
+        first = est.choose_reference(p, ps, scores)
+        expected = [first] + est.other_references(p, ps, first, scores, est.EXTRA_PLANES)
+        assert count == len(expected) and np.array_equal(refs[:count], np.array(expected))
+        p_h, ps_h = homogeneous(p), homogeneous(ps)
+        G, _, status, _ = hj.hl_collineation(p_h, ps_h, refs[0])
+        g, _ = vpx.hl_diagonal_collineation(p_h, ps_h, refs[0])
+        G_ref = (p_h[refs[0]].T * g) @ np.linalg.inv(ps_h[refs[0]].T)
+        assert status == hj.GENERIC
+        G, G_ref = G / np.linalg.norm(G), G_ref / np.linalg.norm(G_ref)
+        # C^T C squares the conditioning of (26) (see _check_exact): 1e-7 rather than 1e-12
+        assert min(np.abs(G - G_ref).max(), np.abs(G + G_ref).max()) < 1e-7
+        Kinv = np.linalg.inv(s.K)
+        m, ms = p_h @ Kinv.T, ps_h @ Kinv.T
+        ref = refs[0]
+        H = est.normalise_homography(Kinv @ G_ref @ s.K, m[ref], ms[ref])
+        Rs, ts, ns, k = hj.decompose(H, m[ref], ms[ref])
+        sols = est.decompose_homography(H, m[ref], ms[ref])
+        assert k == len(sols)
+        for R, t, n in sols:  # the same set (the order may differ with the SVD's signs)
+            assert min(np.abs(R - Rs[i]).max() + np.abs(t - ts[i]).max() + np.abs(n - ns[i]).max()
+                       for i in range(k)) < 1e-9
+
+
+@pytest.mark.parametrize("kind", ["generic", "final_position", "pure_rotation", "planar"])
+def test_compiled_estimator_matches_the_numpy_reference(kind, monkeypatch):
+    """estimate_displacement with the compiled kernels (the default) and with the numpy reference
+    (COMPILED = False): the same solution to rounding for generic scenes; in the (nearly) degenerate
+    ones the 7 x 7 eigenvector is ill-conditioned (its two smallest eigenvalues close), so the two
+    agree to well under the estimate's own error, and are as accurate as each other."""
+    from servocell.servo import estimation as est
+
+    rng = np.random.default_rng(50)
+    tol = 1e-6 if kind == "generic" else 0.05
+    errs = {True: [], False: []}
+    models = set()
+    for i in range(12):
+        s = random_sample(kind, 16, rng)
+        noise = (1.0, 0.2, 0.02)[i % 3]
+        p, ps = s.p + rng.normal(0, noise, s.p.shape), s.p_star + rng.normal(0, noise, s.p.shape)
+        out = {}
+        for compiled in (True, False):
+            monkeypatch.setattr(est, "COMPILED", compiled)
+            out[compiled] = [estimate_displacement(p, ps, s.K, "hl"),
+                             estimate_displacement(p, ps, s.K, "hl", refine=True)]
+        for a, b in zip(out[True], out[False]):
+            assert rotation_error_deg(a.R, b.R) < tol, (i, noise)
+            assert a.info.get("model") == b.info.get("model")
+            models.add(a.info.get("model"))
+        for c in (True, False):
+            errs[c].append(rotation_error_deg(out[c][0].R, s.R))
+        p2 = s.p + rng.normal(0, noise, s.p.shape)
+        for refine, k in ((True, 1), (False, 0)):  # the servo loop's call, with and without the refinement
+            loop = {}
+            for compiled in (True, False):
+                monkeypatch.setattr(est, "COMPILED", compiled)
+                loop[compiled] = estimate_displacement(p2, ps, s.K, "hl", previous=out[compiled][k],
+                                                       refine=refine)
+            assert rotation_error_deg(loop[True].R, loop[False].R) < tol
+            assert loop[True].info["disambiguation"] == loop[False].info["disambiguation"]
+            assert loop[True].info.get("model") == loop[False].info.get("model")
+            models.add(loop[True].info.get("model"))
+            if kind == "generic":
+                assert np.allclose(loop[True].rho(), loop[False].rho(), rtol=1e-6)
+    assert np.mean(errs[True]) <= 1.1 * np.mean(errs[False]) + 1e-9
+    if kind == "planar":  # the plane model's branch ran in both paths (and agreed, above)
+        assert "homography" in models, models
+
+
+@pytest.mark.parametrize("kind", ["planar", "generic", "pure_rotation"])
+def test_compiled_plane_model_matches_the_numpy_reference(kind, monkeypatch):
+    """servo.estimation._homography_model (the refinement's plane model) compiled (ls_homography's G,
+    plane_model) and by numpy (OpenCV's findHomography): the same least-squares minimum, so the same
+    solution where the model is used (a plane, no parallax: OpenCV stops after 10 LM iterations in a
+    flat valley, hence 1e-5 on the unit normal rather than rounding), chosen by the normal prior (a first call) and nearest a previous
+    solution (the servo loop); on a generic scene (never the plane model there) the same rms."""
+    from servocell.servo import estimation as est
+
+    rng = np.random.default_rng(51)
+    for _ in range(4):
+        s = random_sample(kind, int(rng.integers(8, 30)), rng)
+        p, ps = s.p + rng.normal(0, 0.5, s.p.shape), s.p_star + rng.normal(0, 0.5, s.p.shape)
+        d = estimate_displacement(p, ps, s.K, "hl")
+        for prior, near in ((d.n, None), (None, (d.R, d.t, d.n))):
+            out = {}
+            for compiled in (True, False):
+                monkeypatch.setattr(est, "COMPILED", compiled)
+                out[compiled] = est._homography_model(p, ps, s.K, d.reference, near, prior)
+            a, b = out[True], out[False]
+            assert a is not None and b is not None
+            assert a[5] <= b[5] * (1 + 1e-9) + 1e-12  # converged at least as far as OpenCV
+            if kind == "generic":
+                assert a[5] == pytest.approx(b[5], rel=1e-3)
+                continue
+            assert a[5] == pytest.approx(b[5], rel=1e-6)
+            for x, y in zip(a[:5], b[:5]):  # R, t, n, H, rho
+                assert np.allclose(x, y, rtol=1e-4, atol=1e-5)
+
+
+# --- the warm-up and the implementation switch ------------------------------------------------------
+
+
+def test_no_estimate_compiles_after_the_warm_up():
+    """warm_up compiles (or loads) every kernel a servo loop calls: afterwards, estimates of every kind
+    (point counts, scenes, refinement on / off, first and loop calls, inputs as lists, float32,
+    strided views) add no compiled specialisation, so no servo frame waits on a compile."""
+    from servocell.servo import estimation as est
+
+    if not est.COMPILED:
+        pytest.skip("numba not installed")
+    est.warm_up()
+    assert est.kernels_cached()
+    before = [len(f.signatures) for f in est._kernels()]
+    assert all(n >= 1 for n in before), before
+    rng = np.random.default_rng(52)
+    for kind in ("generic", "planar", "pure_rotation", "final_position"):
+        for n in (8, 16, 30):
+            s = random_sample(kind, n, rng)
+            p, ps = s.p + rng.normal(0, 0.3, s.p.shape), s.p_star + rng.normal(0, 0.3, s.p.shape)
+            for refine in (True, False):
+                d = estimate_displacement(p.tolist(), ps.astype(np.float32), s.K, "hl", refine=refine)
+                wide = np.zeros((n, 4))
+                wide[:, ::2] = p + rng.normal(0, 0.3, p.shape)
+                for _ in range(3):
+                    d = estimate_displacement(wide[:, ::2], ps, s.K, "hl", previous=d, refine=refine)
+    assert [len(f.signatures) for f in est._kernels()] == before
+
+
+def test_the_implementation_switch(monkeypatch):
+    from servocell.cell.config import ServoSection
+    from servocell.servo import estimation as est
+
+    monkeypatch.setattr(est, "COMPILED", est.COMPILED)  # restored after the test
+    with pytest.raises(ValueError, match="estimator implementation must be one of compiled, numpy"):
+        est.set_implementation("fortran")
+    est.set_implementation("numpy")
+    assert not est.COMPILED and est.kernels_cached() and est.warm_up() == 0.0
+    assert ServoSection(estimator_impl="numpy").params().estimator_impl == "numpy"
+    with pytest.raises(ValueError, match="estimator_impl"):
+        ServoSection(estimator_impl="fortran")
