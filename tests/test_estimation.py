@@ -1,6 +1,8 @@
 """servo.estimation and servo.virtual_parallax: exactness, the rebuilt eqs. (26)-(27), decomposition,
 disambiguation, rho (34) and r (35), and the degenerate inputs."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -831,3 +833,50 @@ def test_the_implementation_switch(monkeypatch):
     assert ServoSection(estimator_impl="numpy").params().estimator_impl == "numpy"
     with pytest.raises(ValueError, match="estimator_impl"):
         ServoSection(estimator_impl="fortran")
+
+
+def test_a_first_fit_in_the_ambiguitys_basin_is_refitted_from_the_el_solution(monkeypatch):
+    # the law's first call on cloud 45 of bench/servo_clouds.py (seed 0; tests/data): HL's solution starts
+    # the general fit in a wrong basin (0.90 px rms, where the fit from EL's ends at 0.057 px); the F-test
+    # then kept the rotation-only model and the loop servoed to a false equilibrium 8.3 px from the goal
+    import json
+    from pathlib import Path
+
+    import servocell.servo.estimation as est
+
+    data = json.loads((Path(__file__).parent / "data" / "cloud45_first_frame.json").read_text())
+    p, ps, K = (np.array(data[k]) for k in ("p", "p_star", "K_hat"))
+    R_true = rotation_from_thetau(np.array(data["true_thetau_rad"])).T  # the history's is F* seen from F
+    for impl in ("numpy", "compiled"):
+        monkeypatch.setattr(est, "RESTART_RMS_PX", 0.5)
+        est.set_implementation(impl)
+        try:
+            d = estimate_displacement(p, ps, K, refine=True)
+            monkeypatch.setattr(est, "RESTART_RMS_PX", np.inf)  # no restart: HL's basin
+            d_hl = estimate_displacement(p, ps, K, refine=True)
+        finally:
+            est.set_implementation("compiled")
+        assert d.info["general_start"] == "el" and d.info["model"] == "general", impl
+        assert d.info["ml_state"]["rms_px"] < 0.1 and d.info["general_from_hl_rms_px"] > 0.5, impl
+        assert d_hl.info["model"] == "rotation" and d_hl.info["ml_state"]["rms_px"] > 0.5, impl
+        # closer to the truth (K_hat is coarse: focal +20 %, principal point at the centre)
+        assert rotation_error_deg(d.R, R_true) < rotation_error_deg(d_hl.R, R_true) - 1.0, impl
+
+
+def test_the_warm_fit_falls_back_to_the_full_solve_against_the_last_full_solves_rms():
+    # a warm fit that creeps out of its minimum never grows 50 % from one frame to the next: it is also
+    # compared with the rms of the last full solve, carried in ml_state
+    rng = np.random.default_rng(11)
+    Xs, X, R, t = _scene(rng)
+    ps = project(Xs, K)
+    p = project(X, K) + rng.normal(0, 0.2, (Xs.shape[0], 2))
+    d0 = estimate_displacement(p, ps, K, refine=True)
+    assert "warm_start" not in d0.info
+    p1 = p + rng.normal(0, 0.2, p.shape)
+    state = dict(d0.info["ml_state"], rms_px=50.0)  # the last frame's rms alone would accept anything
+    prev = dataclasses.replace(d0, info=dict(d0.info, ml_state=state))
+    d1 = estimate_displacement(p1, ps, K, previous=prev, refine=True)
+    assert d1.info.get("warm_start") and d1.info["ml_state"]["rms_full_px"] == 50.0  # the full solve's, carried
+    state["rms_full_px"] = 1e-3  # the full solve's, far below what the noise leaves
+    d2 = estimate_displacement(p1, ps, K, previous=prev, refine=True)
+    assert not d2.info.get("warm_start") and "rms_full_px" not in d2.info["ml_state"]  # a new reference
