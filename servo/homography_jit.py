@@ -1067,7 +1067,10 @@ def _transfer_cost(g, p_star, p):
 
 @njit(cache=True, error_model="numpy")
 def _solve8(S, b):
-    """S x = b (8 x 8) by Gaussian elimination with partial pivoting, x left in b; False if singular."""
+    """S x = b (8 x 8) by Gaussian elimination with partial pivoting, x left in b; False if singular.
+
+    refine_jit._solve_in_place is the same elimination; it is not called from here on purpose: numba's
+    on-disk cache of this module's kernels would not be invalidated by a change in another file."""
     m = b.shape[0]
     for k in range(m):
         piv, best = k, abs(S[k, k])

@@ -19,7 +19,7 @@ import pytest
 from servocell.cell.config import DEFAULT_CONFIG, load_config
 from servocell.cell.runtime.nodes.servo import FrozenImageWatch
 from servocell.cell.runtime.plan import plan_cell
-from servocell.cell.runtime.supervisor import Cell, wait_until
+from servocell.cell.runtime.supervisor import RUNTIME_STALL_S, Cell, wait_until
 from servocell.drivers.files import remove_stale_run_directories
 from servocell.sim.devices.cell_camera import CameraFaultLink
 from servocell.sim.devices.network import TcpLink, router_layout
@@ -543,7 +543,9 @@ def test_a_sigstopped_runtime_the_operator_stops_the_arm_node_and_sigcont_ends_t
     r = rp.operator("stop", rp.endpoints["arm"])
     assert r.returncode == 0, r.stderr
     assert wait_until(lambda: _emu_speed(emu) < 1e-4, REST_BOUND_S, 0.004), emu.state()["events"][-4:]
-    time.sleep(0.5)
+    # suspended longer than the runtime's own stall bound (a quick operator on a quiet machine took
+    # under 2 s: the runtime then saw no gap of its own)
+    time.sleep(max(0.5, RUNTIME_STALL_S + 0.5 - (time.monotonic_ns() - t_stop) * 1e-9))
     assert _emu_speed(emu) < 1e-4, "the arm moved again after the operator's stop"
     t_cont = time.monotonic_ns()
     os.kill(rp.proc.pid, signal.SIGCONT)  # the runtime sees its own gap: the cell stopped, the run ends
