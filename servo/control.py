@@ -8,7 +8,6 @@ parameters and their defaults are in servo.params.
 from __future__ import annotations
 
 import enum
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -62,34 +61,45 @@ class ConvergenceCriterion:
             raise ValueError(f"ConvergenceCriterion: need threshold > 0 and frames >= 1, got {threshold}, {frames}")
         self.threshold = float(threshold)
         self.frames = int(frames)
-        self._window: list[np.ndarray] = []
+        self._ring: np.ndarray | None = None  # (frames, n, d): the window's errors, oldest at _next
+        self._count = 0
+        self._next = 0
         self.averaged_error = float("inf")
 
     def update(self, errors: np.ndarray) -> bool:
         """errors: (n, d) error vectors of n features this frame (NaN rows: unseen)."""
         errors = np.asarray(errors, dtype=float)
-        if self._window and self._window[-1].shape != errors.shape:
-            self._window.clear()
-        self._window.append(errors)
-        if len(self._window) > self.frames:
-            self._window.pop(0)
-        if len(self._window) < self.frames:
+        if self._ring is None or self._ring.shape[1:] != errors.shape:
+            self._ring = np.empty((self.frames,) + errors.shape)
+            self._count = self._next = 0
+        self._ring[self._next] = errors
+        self._next = (self._next + 1) % self.frames
+        self._count = min(self._count + 1, self.frames)
+        if self._count < self.frames:
             return False
-        stack = np.stack(self._window)
-        self.averaged_error = self._mean_norm(stack)
+        seen = np.isfinite(self._ring)
+        values = np.where(seen, self._ring, 0.0)
+        total, count = values.sum(axis=0), seen.sum(axis=0)
+        self.averaged_error = self._mean_norm(total, count)
         if self.averaged_error >= self.threshold:
             return False
         half = self.frames // 2
-        return half < 2 or max(self._mean_norm(stack[:half]), self._mean_norm(stack[half:])) < self.threshold
+        if half < 2:
+            return True
+        older = (self._next + np.arange(half)) % self.frames  # the window's first half, in time
+        total_1, count_1 = values[older].sum(axis=0), seen[older].sum(axis=0)
+        return max(self._mean_norm(total_1, count_1),
+                   self._mean_norm(total - total_1, count - count_1)) < self.threshold
 
     @staticmethod
-    def _mean_norm(stack: np.ndarray) -> float:
-        """Mean over the features of the norm of their error averaged over the frames of ``stack``."""
-        with np.errstate(invalid="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # a feature unseen in every frame: NaN
-            norms = np.linalg.norm(np.nanmean(stack, axis=0), axis=1)
-        return float(np.nanmean(norms)) if np.any(np.isfinite(norms)) else float("inf")
+    def _mean_norm(total: np.ndarray, count: np.ndarray) -> float:
+        """Mean over the features of the norm of their error averaged over the frames (sums and counts
+        of the seen values, (n, d)); a feature unseen in every frame is left out, inf if all are."""
+        mean = np.divide(total, count, out=np.full(total.shape, np.nan), where=count > 0)
+        norms = np.sqrt(np.einsum("ij,ij->i", mean, mean))
+        finite = norms[np.isfinite(norms)]
+        return float(finite.mean()) if finite.size else float("inf")
 
     def reset(self) -> None:
-        self._window.clear()
+        self._count = self._next = 0
         self.averaged_error = float("inf")

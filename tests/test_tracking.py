@@ -124,6 +124,37 @@ def test_convergence_criterion_averages_noise_out_but_not_bias():
     assert crit.averaged_error < 0.3 and not sweep[-1]
 
 
+def test_convergence_criterion_equals_its_definition_with_unseen_features():
+    # the ring of sums (servo.control) against the definition written with nanmean, on windows with
+    # features unseen in some frames and one unseen in all of them, over a window that wraps around
+    import warnings
+
+    def mean_norm(stack):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            norms = np.linalg.norm(np.nanmean(stack, axis=0), axis=1)
+        return float(np.nanmean(norms)) if np.any(np.isfinite(norms)) else float("inf")
+
+    rng = np.random.default_rng(5)
+    for frames in (1, 3, 20):
+        crit, window = ConvergenceCriterion(0.25, frames=frames), []
+        for k in range(3 * frames + 7):
+            e = rng.normal(0, 0.3, (9, 2)) * (1.0 + (k % 5 == 0))
+            e[rng.random(9) < 0.2] = np.nan
+            e[4] = np.nan  # never seen
+            window = (window + [e])[-frames:]
+            hit = crit.update(e)
+            if len(window) < frames:
+                assert not hit and crit.averaged_error == np.inf
+                continue
+            stack, half = np.stack(window), frames // 2
+            assert crit.averaged_error == pytest.approx(mean_norm(stack), rel=1e-12)
+            expect = mean_norm(stack) < 0.25 and (half < 2 or max(mean_norm(stack[:half]), mean_norm(stack[half:])) < 0.25)
+            assert hit == expect, (frames, k)
+    crit.reset()
+    assert not crit.update(np.zeros((9, 2)))  # a reset empties the window
+
+
 def test_merged_blobs_are_taught_and_given_to_no_mark():
     """A blob twice the usual area is two marks merged: its centroid is neither mark, so no mark
     gets it (reported in ``merged``); the next frame where the marks are apart they are re-found."""
