@@ -73,6 +73,7 @@ class EmulatorControl:
         self.host, self.control_port, self.pid = host, control_port, pid
         self._sock = socket.create_connection((host, control_port), timeout=timeout_s)
         self._file = self._sock.makefile("rwb")
+        self._lock = threading.Lock()  # one request and its reply at a time (as EmulatorProcess.control)
 
     @classmethod
     def of_process(cls, pid: int, timeout_s: float = 5.0) -> "EmulatorControl":
@@ -87,9 +88,10 @@ class EmulatorControl:
         return cls(host, port, pid, timeout_s)
 
     def control(self, command: str) -> dict:
-        self._file.write(command.encode() + b"\n")
-        self._file.flush()
-        line = self._file.readline()
+        with self._lock:
+            self._file.write(command.encode() + b"\n")
+            self._file.flush()
+            line = self._file.readline()
         if not line:
             raise ConnectionError(f"emulator control channel {self.host}:{self.control_port} closed")
         return json.loads(line)

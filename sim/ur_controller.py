@@ -2090,6 +2090,9 @@ class EmulatorProcess:
         self._log = tempfile.TemporaryFile("w+")
         self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, text=True)
         self._sock = None
+        # one request and its reply at a time: the runtime's run loop, its report and a test's polling
+        # share the channel (two threads interleaving took each other's replies and hung a report)
+        self._lock = threading.Lock()
         end = time.monotonic() + timeout_s
         try:
             while time.monotonic() < end:
@@ -2108,10 +2111,11 @@ class EmulatorProcess:
             raise
 
     def control(self, command: str) -> dict:
-        """Send one control-channel command; returns the JSON reply."""
-        self._file.write(command.encode() + b"\n")
-        self._file.flush()
-        line = self._file.readline()
+        """Send one control-channel command; returns the JSON reply (thread-safe)."""
+        with self._lock:
+            self._file.write(command.encode() + b"\n")
+            self._file.flush()
+            line = self._file.readline()
         if not line:
             raise ConnectionError("emulator control channel closed")
         return json.loads(line)
