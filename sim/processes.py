@@ -7,7 +7,6 @@ processes (bench/faults.py, tests/test_faults.py, tests/test_recording.py). Linu
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import re
 import signal
@@ -18,7 +17,7 @@ import threading
 import time
 from pathlib import Path
 
-from servocell.sim.ur_controller import OWNER_ENV
+from servocell.sim.ur_controller import OWNER_ENV, control_request
 
 
 def children(pid: int) -> list[int]:
@@ -88,13 +87,7 @@ class EmulatorControl:
         return cls(host, port, pid, timeout_s)
 
     def control(self, command: str) -> dict:
-        with self._lock:
-            self._file.write(command.encode() + b"\n")
-            self._file.flush()
-            line = self._file.readline()
-        if not line:
-            raise ConnectionError(f"emulator control channel {self.host}:{self.control_port} closed")
-        return json.loads(line)
+        return control_request(self._file, self._lock, command, f"{self.host}:{self.control_port}")
 
     def state(self) -> dict:
         return self.control("state")

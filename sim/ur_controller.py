@@ -2062,6 +2062,18 @@ def model_reaching(version: str, pose: str | None) -> str:
 OWNER_ENV = "SERVOCELL_UR_EMULATOR_OWNER"
 
 
+def control_request(file, lock, command: str, where: str) -> dict:
+    """One command on an emulator's control channel (a socket file) and its JSON reply, under ``lock``:
+    one request and its reply at a time (two threads interleaving took each other's replies)."""
+    with lock:
+        file.write(command.encode() + b"\n")
+        file.flush()
+        line = file.readline()
+    if not line:
+        raise ConnectionError(f"emulator control channel {where} closed")
+    return json.loads(line)
+
+
 class EmulatorProcess:
     """``python -m servocell.sim.ur_controller`` in a subprocess, with its control channel. It exits
     with this process (``--exit-with-parent``), or with the process of pid ``$SERVOCELL_UR_EMULATOR_OWNER``
@@ -2112,13 +2124,7 @@ class EmulatorProcess:
 
     def control(self, command: str) -> dict:
         """Send one control-channel command; returns the JSON reply (thread-safe)."""
-        with self._lock:
-            self._file.write(command.encode() + b"\n")
-            self._file.flush()
-            line = self._file.readline()
-        if not line:
-            raise ConnectionError("emulator control channel closed")
-        return json.loads(line)
+        return control_request(self._file, self._lock, command, f"{self.host}")
 
     def state(self) -> dict:
         return self.control("state")
